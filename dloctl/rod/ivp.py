@@ -1,0 +1,184 @@
+"""Initial values, rod shapes and the IVP front end (paper eq. 1 integrated from s = 0 to L)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from dloctl.errors import ParameterError
+from dloctl.rod import kernels
+from dloctl.rod.model import RodModel, check_finite
+from dloctl.rod.so3 import exp_so3, log_so3
+
+__all__ = ["Gamma0", "RodShape", "RodState", "integrate", "positions_at", "as_rotation"]
+
+ROTATION_TOL = 1e-6  # how far from SO(3) an input R may be before it is refused (then re-projected)
+
+
+def as_rotation(name: str, R: object) -> np.ndarray:
+    """``R`` as a (3, 3) rotation; refuse (ParameterError naming ``name``) anything not within 1e-6 of
+    SO(3); re-project accepted matrices onto SO(3) exactly (SVD) so round-off does not accumulate."""
+    arr = check_finite(name, R)
+    if arr.shape != (3, 3):
+        raise ParameterError(f"{name} must be a 3x3 rotation matrix, got shape {arr.shape}")
+    ortho = np.abs(arr.T @ arr - np.eye(3)).max()
+    det = float(np.linalg.det(arr))
+    if ortho > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
+        raise ParameterError(
+            f"{name} is not a rotation (|R^T R - I| = {ortho:.3g}, det = {det:.6g}); a proper rotation "
+            "matrix is needed"
+        )
+    if ortho == 0.0 and det == 1.0:
+        return np.ascontiguousarray(arr)
+    u, _, vt = np.linalg.svd(arr)
+    return np.ascontiguousarray(u @ vt)
+
+
+def _vec3(name: str, v: object) -> np.ndarray:
+    arr = check_finite(name, v)
+    if arr.shape != (3,):
+        raise ParameterError(f"{name} must be a 3-vector, got shape {arr.shape}")
+    return np.ascontiguousarray(arr)
+
+
+@dataclass(frozen=True, eq=False)
+class Gamma0:
+    """Initial values at s = 0: p0 (3,) [m], R0 (3, 3) local-to-world, n0 (3,) [N], m0 (3,) [N m] (world).
+
+    As a 12-vector (the controller's coordinates) Γ0 is (p0, θ, n0, m0) around a reference, with the
+    rotation perturbed in the world frame: R0' = exp(hat(θ)) R0.
+    """
+
+    p0: np.ndarray
+    R0: np.ndarray
+    n0: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    m0: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "p0", _vec3("p0", self.p0))
+        object.__setattr__(self, "R0", as_rotation("R0", self.R0))
+        object.__setattr__(self, "n0", _vec3("n0", self.n0))
+        object.__setattr__(self, "m0", _vec3("m0", self.m0))
+
+    def perturbed(self, delta: np.ndarray) -> "Gamma0":
+        """Γ0 moved by a 12-vector ``delta`` = (dp, dθ, dn, dm)."""
+        d = np.asarray(delta, dtype=float)
+        return Gamma0(self.p0 + d[0:3], exp_so3(d[3:6]) @ self.R0, self.n0 + d[6:9], self.m0 + d[9:12])
+
+    def minus(self, other: "Gamma0") -> np.ndarray:
+        """The 12-vector ``delta`` with ``other.perturbed(delta) == self``."""
+        return np.concatenate(
+            [self.p0 - other.p0, log_so3(self.R0 @ other.R0.T), self.n0 - other.n0, self.m0 - other.m0]
+        )
+
+    def with_wrench(self, n0: np.ndarray, m0: np.ndarray) -> "Gamma0":
+        return Gamma0(self.p0, self.R0, n0, m0)
+
+    def as_dict(self) -> dict[str, list[float]]:
+        """JSON-friendly form (R0 row-major)."""
+        return {
+            "p0": self.p0.tolist(),
+            "R0": self.R0.reshape(-1).tolist(),
+            "n0": self.n0.tolist(),
+            "m0": self.m0.tolist(),
+        }
+
+
+class RodState(NamedTuple):
+    """State at one arclength: p (3,) [m], R (3, 3), n (3,) [N], m (3,) [N m] (world frame)."""
+
+    p: np.ndarray
+    R: np.ndarray
+    n: np.ndarray
+    m: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class RodShape:
+    """A rod's full state on its grid: s (N+1,), p (N+1, 3), R (N+1, 3, 3), n (N+1, 3), m (N+1, 3).
+
+    For a boundary-value solution, ``residual`` is the scaled boundary residual, ``iterations`` the
+    Newton/LM iterations spent, and ``stable`` the conjugate-point verdict (None when not checked).
+    """
+
+    model: RodModel
+    gamma0: Gamma0
+    s: np.ndarray
+    p: np.ndarray
+    R: np.ndarray
+    n: np.ndarray
+    m: np.ndarray
+    residual: float = 0.0
+    iterations: int = 0
+    stable: bool | None = None
+
+    def at(self, s: float) -> RodState:
+        """State at arclength ``s`` in [0, L]: one partial RKMK4 step from the node before it (same order
+        as the grid)."""
+        s = float(s)
+        L = self.model.length
+        if not (0.0 <= s <= L * (1 + 1e-12)):
+            raise ParameterError(f"arclength s must be in [0, {L}], got {s!r}")
+        g = self.model.grid
+        idx, off = g.locate(np.array([min(s, L)]))
+        k, hk = int(idx[0]), float(off[0])
+        if hk == 0.0:
+            return RodState(self.p[k].copy(), self.R[k].copy(), self.n[k].copy(), self.m[k].copy())
+        po, no, mo, Ro = np.empty(3), np.empty(3), np.empty(3), np.empty((3, 3))
+        kernels.step_arrays(self.p[k], self.R[k], self.n[k], self.m[k], hk, g.packed, k, po, Ro, no, mo)
+        return RodState(po, Ro, no, mo)
+
+    def positions(self, s: np.ndarray) -> np.ndarray:
+        """Positions (k, 3) [m] at arclengths ``s`` (k,)."""
+        return np.array([self.at(si).p for si in np.atleast_1d(s)])
+
+    @property
+    def end(self) -> RodState:
+        return RodState(self.p[-1], self.R[-1], self.n[-1], self.m[-1])
+
+
+def integrate(model: RodModel, gamma0: Gamma0) -> RodShape:
+    """Integrate paper eq. (1) from Γ0 over the model's grid and return the full shape."""
+    if not isinstance(gamma0, Gamma0):
+        raise ParameterError(f"gamma0 must be a Gamma0, got {type(gamma0).__name__}")
+    g = model.grid
+    N = g.n
+    P, NN, MM = np.empty((N + 1, 3)), np.empty((N + 1, 3)), np.empty((N + 1, 3))
+    RR = np.empty((N + 1, 3, 3))
+    kernels.integrate_nodes(
+gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, P, RR, NN, MM)
+    return RodShape(model, gamma0, g.s, P, RR, NN, MM)
+
+
+class PointPlan(NamedTuple):
+    """Precomputed locations of control points on a grid (for :func:`positions_at`)."""
+
+    order: np.ndarray
+    idx: np.ndarray
+    off: np.ndarray
+
+
+def plan_points(model: RodModel, s: np.ndarray) -> PointPlan:
+    """Sort and locate arclengths ``s`` (k,) on the model's grid, refusing values outside [0, L]."""
+    s = check_finite("arclengths", s).reshape(-1)
+    L = model.length
+    bad = (s < 0) | (s > L)
+    if np.any(bad):
+        raise ParameterError(f"arclength {s[bad][0]!r} is outside [0, {L}]")
+    order = np.argsort(s, kind="stable")
+    idx, off = model.grid.locate(s[order])
+    return PointPlan(order, idx, off)
+
+
+def positions_at(model: RodModel, gamma0: Gamma0, plan: PointPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (k, 3) at the planned arclengths, plus the end pose (pL (3,), RL (3, 3))."""
+    g = model.grid
+    out = np.empty((plan.idx.shape[0], 3))
+    pe, Re = np.empty(3), np.empty((3, 3))
+    kernels.integrate_points(
+gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, plan.idx, plan.off, out, pe, Re)
+    pts = np.empty_like(out)
+    pts[plan.order] = out
+    return pts, pe, Re

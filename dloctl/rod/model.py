@@ -1,0 +1,403 @@
+"""Rod model: geometry, stiffness, weight and rest strains of a Cosserat rod, and its integration grid.
+
+Conventions (SI units throughout):
+- arclength s in [0, L] [m]; the local frame's z axis is the rod's tangent at rest, x and y span the
+  cross-section (for a rectangle, x along the width w and y along the height h);
+- Kse = diag(GA, GA, EA) [N], Kbt = diag(EIx, EIy, GJ) [N m^2], both in the local frame;
+- distributed force f = linear density x gravity [N/m] in the world frame, distributed moment l [N] (0);
+- rest strains v* (default e3) and u* (rest curvature [1/m], default 0) in the local frame.
+
+A model is a stack of pieces with piecewise-constant properties (heterogeneous objects); a homogeneous rod
+is one piece. The integration grid puts a node on every piece boundary, so each step sees constant
+properties and the fixed-step integrator keeps its order.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from typing import Sequence
+
+import numpy as np
+
+from dloctl.errors import ParameterError
+
+__all__ = ["RodModel", "RodGrid", "check_positive", "check_finite"]
+
+DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
+DEFAULT_SEGMENTS = 100
+
+
+def check_finite(name: str, value: object) -> np.ndarray:
+    """Return ``value`` as a float array, or raise ParameterError naming ``name`` if any entry is NaN/inf."""
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ParameterError(f"{name} must be finite, got {np.array2string(arr, precision=6)}")
+    return arr
+
+
+def check_positive(name: str, value: float) -> float:
+    """Return ``value`` as float, or raise ParameterError if it is not a finite number > 0."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be a positive number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise ParameterError(f"{name} must be a positive finite number, got {v!r}")
+    return v
+
+
+def _shear_modulus(youngs_modulus: float, poisson_ratio: float | None, shear_modulus: float | None) -> float:
+    if shear_modulus is not None:
+        if poisson_ratio is not None:
+            raise ParameterError("give either poisson_ratio or shear_modulus, not both")
+        return check_positive("shear_modulus", shear_modulus)
+    if poisson_ratio is None:
+        raise ParameterError("poisson_ratio or shear_modulus is required")
+    nu = float(poisson_ratio)
+    if not math.isfinite(nu) or not (-1.0 < nu <= 0.5):
+        raise ParameterError(f"poisson_ratio must be in (-1, 0.5], got {nu!r}")
+    return youngs_modulus / (2.0 * (1.0 + nu))
+
+
+@dataclass(frozen=True, eq=False)
+class RodGrid:
+    """Fixed integration grid of a model: ``n`` steps, constant properties within each step.
+
+    Attributes (N = number of steps):
+        s: (N+1,) node arclengths [m]; h: (N,) step lengths [m];
+        kse_inv, kbt_inv: (N, 3) inverse diagonal stiffnesses [1/N], [1/(N m^2)];
+        v_star, u_star: (N, 3) rest strains (local frame); f, l: (N, 3) distributed force [N/m] and
+        moment [N] (world frame).
+    """
+
+    s: np.ndarray
+    h: np.ndarray
+    kse_inv: np.ndarray
+    kbt_inv: np.ndarray
+    v_star: np.ndarray
+    u_star: np.ndarray
+    f: np.ndarray
+    l: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.h.shape[0])
+
+    @cached_property
+    def packed(self) -> np.ndarray:
+        """(N, 18) per-step properties for the kernels: [kse_inv, kbt_inv, v_star, u_star, f, l]."""
+        return np.ascontiguousarray(np.hstack([self.kse_inv, self.kbt_inv, self.v_star, self.u_star, self.f, self.l]))
+
+    def with_loads(self, factor: float) -> np.ndarray:
+        """``packed`` with f and l multiplied by ``factor`` (load continuation)."""
+        out = self.packed.copy()
+        out[:, 12:18] *= factor
+        return out
+
+    def locate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Step index (int64) and offset into that step [m] for each arclength in ``s`` (in [0, L])."""
+        s = np.atleast_1d(np.asarray(s, dtype=float))
+        idx = np.searchsorted(self.s, s, side="right") - 1
+        idx = np.clip(idx, 0, self.n - 1).astype(np.int64)
+        return idx, s - self.s[idx]
+
+
+@dataclass(frozen=True, eq=False)
+class RodModel:
+    """A static Cosserat rod: piecewise-constant properties over ``n_pieces`` pieces.
+
+    Build one with :meth:`circular`, :meth:`rectangular` or :meth:`from_stiffness`; combine pieces with
+    :meth:`concatenate`, rescale stiffness with :meth:`scaled`.
+
+    Attributes:
+        length: L [m].
+        breaks: (P+1,) piece boundaries, 0 = breaks[0] < ... < breaks[P] = L [m].
+        shear_stiffness: (P, 3) diag(GA, GA, EA) per piece [N].
+        bending_stiffness: (P, 3) diag(EIx, EIy, GJ) per piece [N m^2].
+        linear_density: (P,) mass per length [kg/m].
+        rest_strain: (P, 3) v* per piece (local frame, dimensionless).
+        rest_curvature: (P, 3) u* per piece (local frame) [1/m].
+        gravity: (3,) gravity vector, world frame [m/s^2].
+        distributed_moment: (3,) l, world frame [N m/m].
+        n_segments: number of integration steps over [0, L].
+    """
+
+    length: float
+    breaks: np.ndarray
+    shear_stiffness: np.ndarray
+    bending_stiffness: np.ndarray
+    linear_density: np.ndarray
+    rest_strain: np.ndarray
+    rest_curvature: np.ndarray
+    gravity: np.ndarray = field(default_factory=lambda: np.array(DEFAULT_GRAVITY))
+    distributed_moment: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    n_segments: int = DEFAULT_SEGMENTS
+
+    def __post_init__(self) -> None:
+        check_positive("length", self.length)
+        if int(self.n_segments) != self.n_segments or self.n_segments < 1:
+            raise ParameterError(f"n_segments must be a positive integer, got {self.n_segments!r}")
+        b = check_finite("breaks", self.breaks)
+        if b.ndim != 1 or b.size < 2 or np.any(np.diff(b) <= 0) or b[0] != 0.0 or abs(b[-1] - self.length) > 1e-12 * self.length:
+            raise ParameterError(f"breaks must increase strictly from 0 to length={self.length}, got {b}")
+        p = b.size - 1
+        for name in ("shear_stiffness", "bending_stiffness", "rest_strain", "rest_curvature"):
+            arr = check_finite(name, getattr(self, name))
+            if arr.shape != (p, 3):
+                raise ParameterError(f"{name} must have shape ({p}, 3), got {arr.shape}")
+        for name, arr in (("shear_stiffness", self.shear_stiffness), ("bending_stiffness", self.bending_stiffness)):
+            bad = np.asarray(arr) <= 0
+            if np.any(bad):
+                raise ParameterError(f"{name} must be positive, got {np.asarray(arr)[bad][0]!r}")
+        rho = check_finite("linear_density", self.linear_density)
+        if rho.shape != (p,) or np.any(rho < 0):
+            raise ParameterError(f"linear_density must be ({p},) and >= 0, got {rho}")
+        if check_finite("gravity", self.gravity).shape != (3,):
+            raise ParameterError(f"gravity must be a 3-vector, got {self.gravity!r}")
+        if check_finite("distributed_moment", self.distributed_moment).shape != (3,):
+            raise ParameterError(f"distributed_moment must be a 3-vector, got {self.distributed_moment!r}")
+
+    # ----------------------------------------------------------------- constructors
+    @classmethod
+    def from_stiffness(
+        cls,
+        length: float,
+        *,
+        bending_stiffness: Sequence[float] | float,
+        torsional_stiffness: float,
+        axial_stiffness: float,
+        shear_stiffness: float | None = None,
+        linear_density: float = 0.0,
+        gravity: Sequence[float] = DEFAULT_GRAVITY,
+        rest_curvature: Sequence[float] = (0.0, 0.0, 0.0),
+        rest_strain: Sequence[float] = (0.0, 0.0, 1.0),
+        n_segments: int = DEFAULT_SEGMENTS,
+    ) -> "RodModel":
+        """A homogeneous rod from measured stiffness values (composite cables).
+
+        Args:
+            bending_stiffness: EI [N m^2], one value (isotropic) or (EIx, EIy).
+            torsional_stiffness: GJ [N m^2]. axial_stiffness: EA [N].
+            shear_stiffness: GA [N]; default EA / 3 (an incompressible solid, nu = 0.5).
+            linear_density: mass per length [kg/m].
+        """
+        L = check_positive("length", length)
+        ei = np.atleast_1d(np.asarray(bending_stiffness, dtype=float))
+        if ei.size == 1:
+            ei = np.repeat(ei, 2)
+        if ei.size != 2:
+            raise ParameterError(f"bending_stiffness must be EI or (EIx, EIy), got {bending_stiffness!r}")
+        eix = check_positive("bending_stiffness[0] (EIx)", ei[0])
+        eiy = check_positive("bending_stiffness[1] (EIy)", ei[1])
+        gj = check_positive("torsional_stiffness", torsional_stiffness)
+        ea = check_positive("axial_stiffness", axial_stiffness)
+        ga = ea / 3.0 if shear_stiffness is None else check_positive("shear_stiffness", shear_stiffness)
+        rho = float(linear_density)
+        if not math.isfinite(rho) or rho < 0:
+            raise ParameterError(f"linear_density must be >= 0, got {linear_density!r}")
+        return cls(
+            length=L,
+            breaks=np.array([0.0, L]),
+            shear_stiffness=np.array([[ga, ga, ea]]),
+            bending_stiffness=np.array([[eix, eiy, gj]]),
+            linear_density=np.array([rho]),
+            rest_strain=check_finite("rest_strain", rest_strain).reshape(1, 3),
+            rest_curvature=check_finite("rest_curvature", rest_curvature).reshape(1, 3),
+            gravity=check_finite("gravity", gravity),
+            n_segments=int(n_segments),
+        )
+
+    @classmethod
+    def circular(
+        cls,
+        length: float,
+        radius: float,
+        youngs_modulus: float,
+        poisson_ratio: float | None = None,
+        density: float = 0.0,
+        *,
+        shear_modulus: float | None = None,
+        **kwargs: object,
+    ) -> "RodModel":
+        """A homogeneous isotropic rod of circular section: A = pi r^2, I = pi r^4 / 4, J = 2 I.
+
+        Args: length [m], radius [m], youngs_modulus E [Pa], poisson_ratio nu in (-1, 0.5] or
+        shear_modulus G [Pa], density [kg/m^3]; other keywords as :meth:`from_stiffness`.
+        """
+        r = check_positive("radius", radius)
+        E = check_positive("youngs_modulus", youngs_modulus)
+        G = _shear_modulus(E, poisson_ratio, shear_modulus)
+        rho = check_finite("density", density)
+        if rho < 0:
+            raise ParameterError(f"density must be >= 0, got {density!r}")
+        A = math.pi * r * r
+        inertia = math.pi * r**4 / 4.0
+        return cls.from_stiffness(
+            length,
+            bending_stiffness=E * inertia,
+            torsional_stiffness=G * 2.0 * inertia,
+            axial_stiffness=E * A,
+            shear_stiffness=G * A,
+            linear_density=float(rho) * A,
+            **kwargs,  # type: ignore[arg-type]  # forwarded keywords are typed by from_stiffness
+        )
+
+    @classmethod
+    def rectangular(
+        cls,
+        length: float,
+        width: float,
+        height: float,
+        youngs_modulus: float,
+        poisson_ratio: float | None = None,
+        density: float = 0.0,
+        *,
+        shear_modulus: float | None = None,
+        **kwargs: object,
+    ) -> "RodModel":
+        """A homogeneous rod of rectangular section w x h (x along w, y along h).
+
+        EIx = E w h^3 / 12, EIy = E h w^3 / 12; torsion constant of a rectangle (Roark, Table 10.7):
+        J = a b^3 (1/3 - 0.21 (b/a) (1 - (b/a)^4 / 12)) with a = max(w, h), b = min(w, h).
+        """
+        w = check_positive("width", width)
+        h = check_positive("height", height)
+        E = check_positive("youngs_modulus", youngs_modulus)
+        G = _shear_modulus(E, poisson_ratio, shear_modulus)
+        rho = float(check_finite("density", density))
+        if rho < 0:
+            raise ParameterError(f"density must be >= 0, got {density!r}")
+        a, b = max(w, h), min(w, h)
+        J = a * b**3 * (1.0 / 3.0 - 0.21 * (b / a) * (1.0 - (b / a) ** 4 / 12.0))
+        A = w * h
+        return cls.from_stiffness(
+            length,
+            bending_stiffness=(E * w * h**3 / 12.0, E * h * w**3 / 12.0),
+            torsional_stiffness=G * J,
+            axial_stiffness=E * A,
+            shear_stiffness=G * A,
+            linear_density=rho * A,
+            **kwargs,  # type: ignore[arg-type]  # forwarded keywords are typed by from_stiffness
+        )
+
+    @classmethod
+    def concatenate(cls, pieces: Sequence["RodModel"], n_segments: int | None = None) -> "RodModel":
+        """A heterogeneous rod made of ``pieces`` end to end (gravity and l taken from the first)."""
+        if not pieces:
+            raise ParameterError("concatenate needs at least one piece, got none")
+        breaks = [0.0]
+        for piece in pieces:
+            breaks.extend((breaks[-1] + piece.breaks[1:]).tolist())
+        first = pieces[0]
+        return cls(
+            length=float(breaks[-1]),
+            breaks=np.array(breaks),
+            shear_stiffness=np.vstack([p.shear_stiffness for p in pieces]),
+            bending_stiffness=np.vstack([p.bending_stiffness for p in pieces]),
+            linear_density=np.concatenate([p.linear_density for p in pieces]),
+            rest_strain=np.vstack([p.rest_strain for p in pieces]),
+            rest_curvature=np.vstack([p.rest_curvature for p in pieces]),
+            gravity=first.gravity.copy(),
+            distributed_moment=first.distributed_moment.copy(),
+            n_segments=int(n_segments if n_segments is not None else first.n_segments),
+        )
+
+    # ----------------------------------------------------------------- variants
+    def scaled(
+        self,
+        *,
+        bending: float | Sequence[float] = 1.0,
+        torsion: float = 1.0,
+        axial: float = 1.0,
+        shear: float = 1.0,
+    ) -> "RodModel":
+        """A copy with stiffness multiplied: ``bending`` scales EIx and EIy (or (fx, fy) each), ``torsion``
+        GJ, ``axial`` EA, ``shear`` GA."""
+        fb = np.atleast_1d(np.asarray(bending, dtype=float))
+        fb = np.repeat(fb, 2) if fb.size == 1 else fb
+        factors_bt = np.array([fb[0], fb[1], float(torsion)])
+        factors_se = np.array([float(shear), float(shear), float(axial)])
+        for name, val in zip(("bending_x", "bending_y", "torsion"), factors_bt):
+            check_positive(f"stiffness factor {name}", val)
+        for name, val in zip(("shear", "shear", "axial"), factors_se):
+            check_positive(f"stiffness factor {name}", val)
+        return replace(
+            self,
+            bending_stiffness=self.bending_stiffness * factors_bt,
+            shear_stiffness=self.shear_stiffness * factors_se,
+        )
+
+    def with_profile(self, breaks: Sequence[float], factors: Sequence[float]) -> "RodModel":
+        """A heterogeneous copy of a homogeneous rod: stiffness (all components) multiplied by
+        ``factors[i]`` on ``[breaks[i], breaks[i+1]]``; ``breaks`` from 0 to L."""
+        if self.breaks.size != 2:
+            raise ParameterError("with_profile applies to a homogeneous (one-piece) model")
+        b = check_finite("profile breaks", breaks)
+        fac = check_finite("profile factors", factors)
+        if fac.size != b.size - 1 or np.any(fac <= 0):
+            raise ParameterError(f"profile factors must be {b.size - 1} positive numbers, got {fac}")
+        p = fac.size
+        return replace(
+            self,
+            breaks=b,
+            shear_stiffness=np.repeat(self.shear_stiffness, p, axis=0) * fac[:, None],
+            bending_stiffness=np.repeat(self.bending_stiffness, p, axis=0) * fac[:, None],
+            linear_density=np.repeat(self.linear_density, p),
+            rest_strain=np.repeat(self.rest_strain, p, axis=0),
+            rest_curvature=np.repeat(self.rest_curvature, p, axis=0),
+        )
+
+    def with_options(self, **changes: object) -> "RodModel":
+        """A copy with fields replaced (``gravity``, ``n_segments``, ``rest_curvature``...), re-validated."""
+        if "rest_curvature" in changes:
+            uc = np.broadcast_to(np.asarray(changes["rest_curvature"], dtype=float), self.rest_curvature.shape)
+            changes["rest_curvature"] = uc.copy()
+        if "gravity" in changes:
+            changes["gravity"] = np.asarray(changes["gravity"], dtype=float)
+        return replace(self, **changes)  # type: ignore[arg-type]  # fields are re-validated in __post_init__
+
+    # ----------------------------------------------------------------- derived
+    @property
+    def characteristic_bending(self) -> float:
+        """Mean bending stiffness EI over the rod [N m^2] (sets force/moment scales EI/L^2, EI/L)."""
+        w = np.diff(self.breaks) / self.length
+        return float(np.sum(w * 0.5 * (self.bending_stiffness[:, 0] + self.bending_stiffness[:, 1])))
+
+    @property
+    def weight(self) -> np.ndarray:
+        """Total weight vector (3,) [N], world frame."""
+        return float(np.sum(np.diff(self.breaks) * self.linear_density)) * self.gravity
+
+    @cached_property
+    def grid(self) -> RodGrid:
+        """The integration grid: ``n_segments`` steps spread over the pieces, a node on every break."""
+        lengths = np.diff(self.breaks)
+        p = lengths.size
+        n = max(int(self.n_segments), p)
+        counts = np.maximum(1, np.round(lengths / self.length * n).astype(int))
+        while counts.sum() > n:  # keep exactly n steps: trim the coarsest-resolved... longest steps first
+            counts[np.argmax(counts)] -= 1
+        while counts.sum() < n:
+            counts[np.argmax(lengths / counts)] += 1
+        s = [0.0]
+        piece_of_step = []
+        for i in range(p):
+            nodes = np.linspace(self.breaks[i], self.breaks[i + 1], counts[i] + 1)[1:]
+            s.extend(nodes.tolist())
+            piece_of_step.extend([i] * counts[i])
+        s_arr = np.array(s)
+        s_arr[-1] = self.length
+        idx = np.array(piece_of_step)
+        f = (self.linear_density[idx, None] * self.gravity[None, :]).copy()
+        return RodGrid(
+            s=s_arr,
+            h=np.diff(s_arr),
+            kse_inv=np.ascontiguousarray(1.0 / self.shear_stiffness[idx]),
+            kbt_inv=np.ascontiguousarray(1.0 / self.bending_stiffness[idx]),
+            v_star=np.ascontiguousarray(self.rest_strain[idx]),
+            u_star=np.ascontiguousarray(self.rest_curvature[idx]),
+            f=np.ascontiguousarray(f),
+            l=np.ascontiguousarray(np.repeat(self.distributed_moment[None, :], idx.size, axis=0)),
+        )

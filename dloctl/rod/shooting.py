@@ -1,0 +1,431 @@
+"""Boundary-value solves of the static rod by shooting on the six unknowns (n0, m0).
+
+- clamped–clamped: both end poses given; residual (p(L) - pL) / L and log(RL^T R(L)) (SO(3) log map);
+- clamped–free: base pose given, tip force F and moment M (world frame) at s = L; residual
+  (n(L) - F) / (EI/L^2) and (m(L) - M) / (EI/L). With world-frame loads n0 = F + ∫f ds is exact.
+
+Unknowns are scaled by the characteristic force EI/L^2 and moment EI/L so that one tolerance serves a
+rubber band and a steel cable. The Levenberg–Marquardt loop (forward-difference Jacobian, Marquardt
+diagonal damping) runs compiled. When a direct solve fails, or when no guess is given, a continuation
+follows a physical loading path from the unloaded rest shape: gravity, tip loads and the far end pose
+are ramped together with an adaptive step (PHYSICS_NOTES: the zero guess can land on an unstable arch).
+Every returned equilibrium meets the boundary conditions to ``tol``; otherwise ConvergenceError.
+
+Stability (clamped–clamped): no conjugate point, i.e. det Y(s) keeps its sign on (0, L], with
+Y(s) = ∂(p(s), R(s)) / ∂(n0, m0) (Till & Rucker, IEEE T-RO 2017).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from dloctl.errors import ConvergenceError, ParameterError
+from dloctl.rod import kernels
+from dloctl.rod.ivp import Gamma0, RodShape, _vec3, as_rotation, integrate
+from dloctl.rod.model import RodModel
+from dloctl.rod.so3 import exp_so3, log_into, log_so3
+
+__all__ = [
+    "solve_clamped_clamped",
+    "solve_clamped_free",
+    "is_stable",
+    "conjugate_point_determinants",
+    "DEFAULT_TOL",
+]
+
+DEFAULT_TOL = 1e-10  # scaled residual: 1e-10 L in position, 1e-10 rad in orientation
+_FD_STEP = 1e-7  # forward-difference step in scaled unknowns (~sqrt(machine eps))
+MODE_CLAMPED = 0
+MODE_FREE = 1
+
+
+@njit(cache=True)
+def _residual(mode, x, scale, p0, R0, h, par, tp, tR, L, fs, ms, r, n0, m0, pe, Re, ne, me, tmp, rv):  # type: ignore[no-untyped-def]
+    for i in range(3):
+        n0[i] = x[i] * scale[i]
+        m0[i] = x[3 + i] * scale[3 + i]
+    kernels.integrate_end(p0, R0, n0, m0, h, par, pe, Re, ne, me)
+    if mode == 0:
+        for i in range(3):
+            r[i] = (pe[i] - tp[i]) / L
+        # tmp = tR^T Re
+        for i in range(3):
+            for j in range(3):
+                tmp[i, j] = tR[0, i] * Re[0, j] + tR[1, i] * Re[1, j] + tR[2, i] * Re[2, j]
+        log_into(tmp, rv)
+        for i in range(3):
+            r[3 + i] = rv[i]
+    else:
+        for i in range(3):
+            r[i] = (ne[i] - tp[i]) / fs
+            r[3 + i] = (me[i] - tR[0, i]) / ms
+    s = 0.0
+    for i in range(6):
+        s += r[i] * r[i]
+    return math.sqrt(s)
+
+
+@njit(cache=True)
+def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit):  # type: ignore[no-untyped-def]
+    """Levenberg–Marquardt on the 6 scaled unknowns. Returns (x, residual norm, iterations)."""
+    x = x0.copy()
+    xt = np.empty(6)
+    r = np.empty(6)
+    rt = np.empty(6)
+    J = np.empty((6, 6))
+    n0 = np.empty(3)
+    m0 = np.empty(3)
+    pe = np.empty(3)
+    ne = np.empty(3)
+    me = np.empty(3)
+    Re = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    rv = np.empty(3)
+    A = np.empty((6, 6))
+    g = np.empty(6)
+    norm = _residual(mode, x, scale, p0, R0, h, par, tp, tR, L, fs, ms, r, n0, m0, pe, Re, ne, me, tmp, rv)
+    mu = 1e-6
+    it = 0
+    while it < maxit and norm > tol and math.isfinite(norm):
+        it += 1
+        for j in range(6):
+            xt[:] = x
+            dx = 1e-7 * max(1.0, abs(x[j]))
+            xt[j] += dx
+            _residual(mode, xt, scale, p0, R0, h, par, tp, tR, L, fs, ms, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+            for i in range(6):
+                J[i, j] = (rt[i] - r[i]) / dx
+        for i in range(6):
+            s = 0.0
+            for k in range(6):
+                s += J[k, i] * r[k]
+            g[i] = -s
+        accepted = False
+        for _ in range(12):
+            for i in range(6):
+                for j in range(6):
+                    s = 0.0
+                    for k in range(6):
+                        s += J[k, i] * J[k, j]
+                    A[i, j] = s
+            for i in range(6):
+                A[i, i] += mu * (A[i, i] + 1e-12)
+            step = np.linalg.solve(A, g)
+            for i in range(6):
+                xt[i] = x[i] + step[i]
+            nt = _residual(mode, xt, scale, p0, R0, h, par, tp, tR, L, fs, ms, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+            if math.isfinite(nt) and nt < norm:
+                x[:] = xt
+                r[:] = rt
+                norm = nt
+                mu = max(mu / 10.0, 1e-12)
+                accepted = True
+                break
+            mu *= 10.0
+        if not accepted:
+            break
+    return x, norm, it
+
+
+class _Problem:
+    """Arrays of one shooting problem, kept together so continuation can rescale the loads."""
+
+    def __init__(self, model: RodModel, p0: np.ndarray, R0: np.ndarray) -> None:
+        self.model = model
+        self.grid = model.grid
+        self.p0 = p0
+        self.R0 = R0
+        ei = model.characteristic_bending
+        L = model.length
+        self.force_scale = ei / L**2
+        self.moment_scale = ei / L
+        self.scale = np.array([self.force_scale] * 3 + [self.moment_scale] * 3)
+
+    def solve(self, mode: int, x0: np.ndarray, tp: np.ndarray, tR: np.ndarray, load: float, tol: float, maxit: int) -> tuple[np.ndarray, float, int]:
+        g = self.grid
+        par = g.packed if load == 1.0 else g.with_loads(load)
+        x, res, it = _lm(
+            mode, np.ascontiguousarray(x0, dtype=float), self.scale, self.p0, self.R0, g.h, par,
+            np.ascontiguousarray(tp, dtype=float),
+            np.ascontiguousarray(tR, dtype=float), self.model.length, self.force_scale, self.moment_scale,
+            tol, maxit,
+        )
+        return x, float(res), int(it)
+
+    def gamma(self, x: np.ndarray) -> Gamma0:
+        return Gamma0(self.p0, self.R0, x[:3] * self.force_scale, x[3:] * self.moment_scale)
+
+
+_PATH_TOL = 1e-7  # residual accepted at intermediate continuation points (only the last uses ``tol``)
+
+
+def _continuation(problem: _Problem, mode: int, targets, tol: float, maxit: int, x_start: np.ndarray | None = None, min_step: float = 1e-4, max_step: float = 0.5, first_guess: np.ndarray | None = None):  # type: ignore[no-untyped-def]
+    """Follow t in [0, 1] from the solution ``x_start`` at t = 0 (default 0, the unloaded rest shape);
+    ``targets(t)`` gives (tp, tR, load). Adaptive step: grows 1.5x on success, halves on failure."""
+    x = np.zeros(6) if x_start is None else x_start.copy()
+    t = 0.0
+    dt = min(0.125, max_step)
+    total = 0
+    last_res = math.inf
+    while t < 1.0:
+        t_try = min(1.0, t + dt)
+        tp, tR, load = targets(t_try)
+        step_tol = tol if t_try >= 1.0 else max(tol, _PATH_TOL)
+        guess = x if (first_guess is None or t > 0.0) else first_guess
+        x_try, res, it = problem.solve(mode, guess, tp, tR, load, step_tol, maxit)
+        total += it
+        if res <= step_tol:
+            x, t = x_try, t_try
+            dt = min(max_step, dt * 1.5)
+        else:
+            last_res = res
+            dt *= 0.5
+            if dt < min_step:
+                raise ConvergenceError(f"continuation stalled at path fraction {t:.4f}", last_res, total)
+    return x, total
+
+
+def _check_pose(p: object, R: object, what: str) -> tuple[np.ndarray, np.ndarray]:
+    return _vec3(f"{what} position", p), as_rotation(f"{what} rotation", R)
+
+
+def _rest_end(model: RodModel, p0: np.ndarray, R0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """End pose of the unloaded rod (n0 = m0 = 0, no gravity): the continuation's easy problem."""
+    g = model.grid
+    pe, ne, me, Re = np.empty(3), np.empty(3), np.empty(3), np.empty((3, 3))
+    z = np.zeros(3)
+    kernels.integrate_end(p0, R0, z, z, g.h, g.with_loads(0.0), pe, Re, ne, me)
+    return pe, Re
+
+
+def solve_clamped_clamped(
+    model: RodModel,
+    start: tuple[object, object],
+    end: tuple[object, object],
+    guess: Gamma0 | np.ndarray | None = None,
+    *,
+    tol: float = DEFAULT_TOL,
+    max_iterations: int = 50,
+    check_stability: bool = True,
+    require_stable: bool = False,
+) -> RodShape:
+    """Equilibrium of a rod clamped at ``start`` = (p0, R0) and ``end`` = (pL, RL) (world frame).
+
+    Args:
+        guess: a previous solution's Γ0 (its n0, m0 are used) or a 6-vector (n0, m0) [N, N m]; with no
+            guess the continuation from the unloaded rod runs directly (the physical loading path).
+        tol: scaled residual tolerance (position / L and orientation [rad]).
+        check_stability: run the conjugate-point test and set ``shape.stable``.
+        require_stable: raise ConvergenceError if the equilibrium found is unstable.
+    Raises:
+        ConvergenceError: no equilibrium within ``tol`` (carries residual and iterations).
+    """
+    p0, R0 = _check_pose(*start, "start")
+    pL, RL = _check_pose(*end, "end")
+    problem = _Problem(model, p0, R0)
+    total = 0
+    x = None
+    if guess is not None:
+        if isinstance(guess, Gamma0):
+            g6 = np.concatenate([guess.n0, guess.m0])
+        else:
+            g6 = np.asarray(guess, dtype=float).reshape(6)
+        x0 = g6 / problem.scale
+        x_try, res, it = problem.solve(MODE_CLAMPED, x0, pL, RL, 1.0, tol, max_iterations)
+        total += it
+        if res <= tol:
+            x = x_try
+    if x is None:
+        x, it = _physical_path(model, problem, pL, RL, tol, max_iterations)
+        total += it
+    shape = integrate(model, problem.gamma(x))
+    res = _final_residual_cc(shape, pL, RL)
+    if not res <= tol * 10:  # the re-integration must still meet the poses (guards the compiled path)
+        raise ConvergenceError("clamped-clamped solution does not meet the end pose", res, total)
+    stable = is_stable(shape) if (check_stability or require_stable) else None
+    if require_stable and stable is False:
+        raise ConvergenceError("only an unstable equilibrium was found", res, total)
+    return RodShape(model, shape.gamma0, shape.s, shape.p, shape.R, shape.n, shape.m, res, total, stable)
+
+
+def elastic_energy(shape: RodShape) -> float:
+    """Total potential energy [J]: strain energy of bending/torsion and shear/extension minus the work
+    of the distributed loads, ∫ ½ Δuᵀ Kbt Δu + ½ Δvᵀ Kse Δv - f·p ds (trapezoid over the nodes).
+    Used to rank candidate equilibria."""
+    g = shape.model.grid
+    Rt_m = np.einsum("nji,nj->ni", shape.R, shape.m)
+    Rt_n = np.einsum("nji,nj->ni", shape.R, shape.n)
+    # node k belongs to step min(k, N-1) for its properties
+    idx = np.minimum(np.arange(shape.s.size), g.n - 1)
+    e = 0.5 * np.sum(Rt_m**2 * g.kbt_inv[idx], axis=1) + 0.5 * np.sum(Rt_n**2 * g.kse_inv[idx], axis=1)
+    e = e - np.sum(g.f[idx] * shape.p, axis=1)
+    return float(np.trapezoid(e, shape.s))
+
+
+def _physical_path(model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.ndarray, tol: float, maxit: int) -> tuple[np.ndarray, int]:
+    """Continuation along physical loading paths (PHYSICS_NOTES), keeping the first stable result,
+    tried in the order B, A, C.
+
+    A: the free rod sags as a cantilever under its weight (a well-posed clamped-free solve), then its
+       tip is carried to (pL, RL) along a straight line and a geodesic;
+    B: weightless rod at (pL, RL) solved from the first buckling mode bent towards gravity, then the
+       loads ramped to 100 % in small steps;
+    C: weightless far end carried from its rest pose to (pL, RL), then the loads ramped.
+    If neither gives a stable equilibrium, the lowest-energy equilibrium found is returned (the caller
+    reports it as unstable).
+    """
+    errors: list[str] = []
+    found: list[tuple[np.ndarray, RodShape]] = []
+    total = 0
+
+    def path_a() -> np.ndarray:
+        nonlocal total
+        cant = solve_clamped_free(model, (problem.p0, problem.R0), tol=_PATH_TOL, max_iterations=maxit)
+        total += cant.iterations
+        x1 = np.concatenate([cant.gamma0.n0, cant.gamma0.m0]) / problem.scale
+        pc, Rc = cant.p[-1].copy(), cant.R[-1].copy()
+        dp, w = pL - pc, log_so3(Rc.T @ RL)
+        x, it = _continuation(
+            problem, MODE_CLAMPED, lambda t: (pc + t * dp, Rc @ exp_so3(t * w), 1.0), tol, maxit, x_start=x1
+        )
+        total += it
+        return x
+
+    def weightless_then_loads(first: np.ndarray | None, direct: bool) -> np.ndarray:
+        nonlocal total
+        if direct:
+            x, res, it = problem.solve(MODE_CLAMPED, first, pL, RL, 0.0, _PATH_TOL, maxit)
+            total += it
+            if not res <= _PATH_TOL:
+                raise ConvergenceError("weightless solve from the buckling seed failed", res, it)
+        else:
+            pr, Rr = _rest_end(model, problem.p0, problem.R0)
+            dp, w = pL - pr, log_so3(Rr.T @ RL)
+            x, it = _continuation(
+                problem, MODE_CLAMPED, lambda t: (pr + t * dp, Rr @ exp_so3(t * w), 0.0), _PATH_TOL, maxit
+            )
+            total += it
+        x, it = _continuation(problem, MODE_CLAMPED, lambda t: (pL, RL, t), tol, maxit, x_start=x, max_step=0.05)
+        total += it
+        return x
+
+    # The first clamped-clamped buckling mode (w ~ 1 - cos 2 pi s / L) bent towards gravity: axial force
+    # -4 pi^2 EI / L^2 along the tangent, no shear, base moment along t0 x g.
+    t0 = problem.R0[:, 2]
+    gnorm = float(np.linalg.norm(model.gravity))
+    gdir = model.gravity / gnorm if gnorm > 0 else -problem.R0[:, 0]
+    seed = np.concatenate([-4.0 * math.pi**2 * t0, 4.0 * np.cross(t0, gdir)])
+
+    def path_b() -> np.ndarray:
+        return weightless_then_loads(seed, direct=True)
+
+    def path_c() -> np.ndarray:
+        return weightless_then_loads(None, direct=False)
+
+    for path in (path_b, path_a, path_c):
+        try:
+            x = path()
+        except ConvergenceError as err:
+            errors.append(str(err))
+            total += err.iterations
+            continue
+        shape = integrate(model, problem.gamma(x))
+        if is_stable(shape):
+            return x, total
+        found.append((x, shape))
+    if found:
+        x, _ = min(found, key=lambda item: elastic_energy(item[1]))
+        return x, total
+    raise ConvergenceError(
+        "no equilibrium found along the physical loading paths (" + "; ".join(errors) + ")", math.inf, total
+    )
+
+
+def _final_residual_cc(shape: RodShape, pL: np.ndarray, RL: np.ndarray) -> float:
+    L = shape.model.length
+    r = np.concatenate([(shape.p[-1] - pL) / L, log_so3(RL.T @ shape.R[-1])])
+    return float(np.linalg.norm(r))
+
+
+def solve_clamped_free(
+    model: RodModel,
+    start: tuple[object, object],
+    tip_force: object = (0.0, 0.0, 0.0),
+    tip_moment: object = (0.0, 0.0, 0.0),
+    guess: Gamma0 | np.ndarray | None = None,
+    *,
+    tol: float = DEFAULT_TOL,
+    max_iterations: int = 50,
+) -> RodShape:
+    """Equilibrium of a cantilever clamped at ``start`` = (p0, R0) with tip force F [N] and moment M [N m]
+    (world frame, fixed direction) at s = L, under the model's gravity."""
+    p0, R0 = _check_pose(*start, "start")
+    F = _vec3("tip_force", tip_force)
+    M = _vec3("tip_moment", tip_moment)
+    problem = _Problem(model, p0, R0)
+    g = model.grid
+    w_int = (g.f * g.h[:, None]).sum(axis=0)
+    tR_of = lambda t: np.ascontiguousarray(np.vstack([t * M, np.zeros((2, 3))]))  # noqa: E731  # tip moment rides in row 0
+    total = 0
+    x = None
+    n0_exact = (F + w_int) / problem.force_scale
+    if guess is not None:
+        g6 = np.concatenate([guess.n0, guess.m0]) if isinstance(guess, Gamma0) else np.asarray(guess, float).reshape(6)
+        x0 = g6 / problem.scale
+        x0[:3] = n0_exact
+        x_try, res, it = problem.solve(MODE_FREE, x0, F, tR_of(1.0), 1.0, tol, max_iterations)
+        total += it
+        if res <= tol:
+            x = x_try
+    if x is None:
+        # A direct solve from zero can converge to a curled, unphysical branch of a heavy cantilever
+        # (PHYSICS_NOTES), so without a guess the loads are always ramped from the unloaded rod.
+        x, it = _continuation(
+            problem, MODE_FREE, lambda t: (t * F, tR_of(t), t), tol, max_iterations, max_step=0.1
+        )
+        total += it
+    shape = integrate(model, problem.gamma(x))
+    r = np.concatenate([(shape.n[-1] - F) / problem.force_scale, (shape.m[-1] - M) / problem.moment_scale])
+    res = float(np.linalg.norm(r))
+    if not res <= tol * 10:
+        raise ConvergenceError("clamped-free solution does not meet the tip loads", res, total)
+    return RodShape(model, shape.gamma0, shape.s, shape.p, shape.R, shape.n, shape.m, res, total, None)
+
+
+def conjugate_point_determinants(shape: RodShape, rel_step: float = 1e-5) -> np.ndarray:
+    """det Y(s) at every node (N+1,), Y(s) = ∂(p(s)/L, θ(s)) / ∂(n0/(EI/L^2), m0/(EI/L)) by central
+    differences (θ the world-frame rotation increment). Positive scalings leave the sign unchanged."""
+    model = shape.model
+    L = model.length
+    ei = model.characteristic_bending
+    scale = np.array([ei / L**2] * 3 + [ei / L] * 3)
+    base = shape.gamma0
+    N = shape.s.size
+    Y = np.empty((N, 6, 6))
+    for j in range(6):
+        d = np.zeros(12)
+        d[6 + j] = rel_step * scale[j]
+        plus = integrate(model, base.perturbed(d))
+        minus = integrate(model, base.perturbed(-d))
+        Y[:, :3, j] = (plus.p - minus.p) / (2 * rel_step * L)
+        rel = np.einsum("nij,nkj->nik", plus.R, minus.R)  # R+ R-^T, world-frame increment
+        # small-angle vee of the increment is accurate to O(step^3), far below the step itself
+        Y[:, 3, j] = (rel[:, 2, 1] - rel[:, 1, 2]) / (4 * rel_step)
+        Y[:, 4, j] = (rel[:, 0, 2] - rel[:, 2, 0]) / (4 * rel_step)
+        Y[:, 5, j] = (rel[:, 1, 0] - rel[:, 0, 1]) / (4 * rel_step)
+    return np.linalg.det(Y)
+
+
+def is_stable(shape: RodShape, skip_fraction: float = 0.02) -> bool:
+    """Conjugate-point test of a clamped–clamped equilibrium: True when det Y(s) keeps one sign for
+    s in (skip_fraction L, L]. The first nodes are skipped because det Y ~ s^9 there and its
+    finite-difference value is round-off; a conjugate point that close to a clamp is not physical."""
+    det = conjugate_point_determinants(shape)
+    keep = shape.s > skip_fraction * shape.model.length
+    d = det[keep]
+    if d.size == 0:
+        raise ParameterError("the grid is too coarse for the stability test")
+    return bool(np.all(d > 0) or np.all(d < 0))

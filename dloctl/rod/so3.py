@@ -1,0 +1,120 @@
+"""SO(3) helpers: hat map, exponential (Rodrigues) and logarithm, as small compiled kernels.
+
+All rotations are 3x3 matrices ``R`` mapping a local frame to the world (columns are the local axes in
+world coordinates). Rotation vectors are in radians.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["hat", "exp_so3", "log_so3", "rotvec_to_matrix", "matrix_to_rotvec", "is_rotation"]
+
+
+@njit(cache=True, fastmath=False)
+def exp_into(w0: float, w1: float, w2: float, out: np.ndarray) -> None:
+    """Write exp(hat(w)) into ``out`` (3, 3) (Rodrigues' formula, series below 1e-6 rad)."""
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    if th2 < 1e-12:
+        # Taylor series: errors O(th^4) ~ 1e-24 below this threshold.
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    out[0, 0] = 1.0 - b * (w1 * w1 + w2 * w2)
+    out[1, 1] = 1.0 - b * (w0 * w0 + w2 * w2)
+    out[2, 2] = 1.0 - b * (w0 * w0 + w1 * w1)
+    out[0, 1] = -a * w2 + b * w0 * w1
+    out[1, 0] = a * w2 + b * w0 * w1
+    out[0, 2] = a * w1 + b * w0 * w2
+    out[2, 0] = -a * w1 + b * w0 * w2
+    out[1, 2] = -a * w0 + b * w1 * w2
+    out[2, 1] = a * w0 + b * w1 * w2
+
+
+@njit(cache=True)
+def log_into(R: np.ndarray, out: np.ndarray) -> None:
+    """Write the rotation vector of ``R`` (3, 3) into ``out`` (3,), angle in [0, pi]."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    c = 0.5 * (tr - 1.0)
+    if c > 1.0:
+        c = 1.0
+    if c < -1.0:
+        c = -1.0
+    th = math.acos(c)
+    if th < 1e-6:
+        f = 0.5 + th * th / 12.0
+        out[0] = f * (R[2, 1] - R[1, 2])
+        out[1] = f * (R[0, 2] - R[2, 0])
+        out[2] = f * (R[1, 0] - R[0, 1])
+    elif th < math.pi - 1e-4:
+        f = th / (2.0 * math.sin(th))
+        out[0] = f * (R[2, 1] - R[1, 2])
+        out[1] = f * (R[0, 2] - R[2, 0])
+        out[2] = f * (R[1, 0] - R[0, 1])
+    else:
+        # Near pi: the axis from the symmetric part a a^T = (R + R^T - 2cI) / (2(1 - c)),
+        # its sign from the skew part (R - R^T) / 2 = sin(th) hat(a).
+        d = 2.0 * (1.0 - c)
+        a00 = (2.0 * R[0, 0] - 2.0 * c) / d
+        a11 = (2.0 * R[1, 1] - 2.0 * c) / d
+        a22 = (2.0 * R[2, 2] - 2.0 * c) / d
+        if a00 >= a11 and a00 >= a22:
+            x = a00
+            y = (R[0, 1] + R[1, 0]) / d
+            z = (R[0, 2] + R[2, 0]) / d
+        elif a11 >= a22:
+            x = (R[0, 1] + R[1, 0]) / d
+            y = a11
+            z = (R[1, 2] + R[2, 1]) / d
+        else:
+            x = (R[0, 2] + R[2, 0]) / d
+            y = (R[1, 2] + R[2, 1]) / d
+            z = a22
+        n = math.sqrt(x * x + y * y + z * z)
+        x /= n
+        y /= n
+        z /= n
+        if x * (R[2, 1] - R[1, 2]) + y * (R[0, 2] - R[2, 0]) + z * (R[1, 0] - R[0, 1]) < 0.0:
+            x, y, z = -x, -y, -z
+        out[0] = th * x
+        out[1] = th * y
+        out[2] = th * z
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """Skew-symmetric matrix (3, 3) with ``hat(w) @ x == cross(w, x)``."""
+    w = np.asarray(w, dtype=float)
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix exp(hat(w)) for a rotation vector ``w`` (3,) [rad]."""
+    out = np.empty((3, 3))
+    w = np.asarray(w, dtype=float)
+    exp_into(float(w[0]), float(w[1]), float(w[2]), out)
+    return out
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) [rad] of a rotation matrix ``R`` (3, 3), angle in [0, pi]."""
+    out = np.empty(3)
+    log_into(np.ascontiguousarray(R, dtype=float), out)
+    return out
+
+
+rotvec_to_matrix = exp_so3
+matrix_to_rotvec = log_so3
+
+
+def is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
+    """True when ``R`` is a finite 3x3 matrix with R^T R = I and det R = +1 to ``tol``."""
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        return False
+    return bool(np.abs(R.T @ R - np.eye(3)).max() <= tol and abs(np.linalg.det(R) - 1.0) <= tol)
