@@ -6,7 +6,8 @@
 
 Unknowns are scaled by the characteristic force EI/L^2 and moment EI/L so that one tolerance serves a
 rubber band and a steel cable. The Levenberg–Marquardt loop (forward-difference Jacobian, Marquardt
-diagonal damping) runs compiled. When a direct solve fails, or when no guess is given, a continuation
+diagonal damping; Broyden secant updates between FD Jacobians for a direct solve from a guess) runs
+compiled. When a direct solve fails, or when no guess is given, a continuation
 follows a physical loading path from the unloaded rest shape: gravity, tip loads and the far end pose
 are ramped together with an adaptive step (PHYSICS_NOTES: the zero guess can land on an unstable arch).
 Every returned equilibrium meets the boundary conditions to ``tol``; otherwise ConvergenceError.
@@ -38,6 +39,8 @@ __all__ = [
 
 DEFAULT_TOL = 1e-10  # scaled residual: 1e-10 L in position, 1e-10 rad in orientation
 _FD_STEP = 1e-7  # forward-difference step in scaled unknowns (~sqrt(machine eps))
+_MAX_REJECTIONS = 12  # rejected steps in a row (mu grown 1e12-fold) before the LM gives up
+_REFRESH_GAIN = 0.5  # recompute the FD Jacobian after an accepted step whose gain ratio is below this
 MODE_CLAMPED = 0
 MODE_FREE = 1
 
@@ -69,8 +72,29 @@ def _residual(mode, x, scale, p0, R0, h, par, tp, tR, L, fs, ms, r, n0, m0, pe, 
 
 
 @njit(cache=True)
-def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit):  # type: ignore[no-untyped-def]
-    """Levenberg–Marquardt on the 6 scaled unknowns. Returns (x, residual norm, iterations)."""
+def _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv):  # type: ignore[no-untyped-def]
+    """Forward-difference Jacobian J (6, 6) of the residual at x (residual r already known): 6 IVPs."""
+    for j in range(6):
+        xt[:] = x
+        dx = _FD_STEP * max(1.0, abs(x[j]))
+        xt[j] += dx
+        _residual(mode, xt, scale, p0, R0, h, par, tp, tR, L, fs, ms, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+        for i in range(6):
+            J[i, j] = (rt[i] - r[i]) / dx
+
+
+@njit(cache=True)
+def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):  # type: ignore[no-untyped-def]
+    """Levenberg–Marquardt on the 6 scaled unknowns. Returns (x, residual norm, iterations).
+
+    An iteration is an accepted step. Marquardt damping mu diag(J^T J), mu /10 after an accepted step
+    and x10 after a rejected one, at most _MAX_REJECTIONS rejections in a row. The Jacobian is a
+    forward difference (6 IVPs) at the start; after that it follows Broyden's rank-1 secant updates,
+    and is recomputed by finite differences only when the secant model fails (a rejected step, or an
+    accepted step whose gain ratio is below _REFRESH_GAIN). A warm start then costs one FD Jacobian
+    plus about one IVP per iteration instead of seven per iteration. The secant Jacobian only changes
+    the path: convergence is judged on the true residual, so the accuracy is that of the full-FD version.
+    """
     x = x0.copy()
     xt = np.empty(6)
     r = np.empty(6)
@@ -86,47 +110,70 @@ def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit):  # type
     rv = np.empty(3)
     A = np.empty((6, 6))
     g = np.empty(6)
+    d = np.empty(6)
+    jh = np.empty(6)
     norm = _residual(mode, x, scale, p0, R0, h, par, tp, tR, L, fs, ms, r, n0, m0, pe, Re, ne, me, tmp, rv)
-    mu = 1e-6
     it = 0
-    while it < maxit and norm > tol and math.isfinite(norm):
-        it += 1
-        for j in range(6):
-            xt[:] = x
-            dx = 1e-7 * max(1.0, abs(x[j]))
-            xt[j] += dx
-            _residual(mode, xt, scale, p0, R0, h, par, tp, tR, L, fs, ms, rt, n0, m0, pe, Re, ne, me, tmp, rv)
-            for i in range(6):
-                J[i, j] = (rt[i] - r[i]) / dx
+    if not (norm > tol and math.isfinite(norm)):
+        return x, norm, it
+    _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+    fresh = True  # J is a finite-difference Jacobian at x (not a secant update)
+    mu = 1e-6
+    rejections = 0
+    while it < maxit and norm > tol:
         for i in range(6):
             s = 0.0
             for k in range(6):
                 s += J[k, i] * r[k]
-            g[i] = -s
-        accepted = False
-        for _ in range(12):
+            g[i] = s
+            for j in range(6):
+                s = 0.0
+                for k in range(6):
+                    s += J[k, i] * J[k, j]
+                A[i, j] = s
+        for i in range(6):
+            d[i] = A[i, i] + 1e-12
+            A[i, i] += mu * d[i]
+        step = np.linalg.solve(A, -g)
+        hh = 0.0
+        pred = 0.0
+        for i in range(6):
+            xt[i] = x[i] + step[i]
+            hh += step[i] * step[i]
+            pred += step[i] * (mu * d[i] * step[i] - g[i])  # |r|^2 - |r + J h|^2 predicted by the model
+        nt = _residual(mode, xt, scale, p0, R0, h, par, tp, tR, L, fs, ms, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+        stepped_on_fd = fresh
+        if secant and math.isfinite(nt) and hh > 0.0:
+            # Broyden: J += (r(x+h) - r(x) - J h) h^T / h^T h, the secant information along h
             for i in range(6):
-                for j in range(6):
-                    s = 0.0
-                    for k in range(6):
-                        s += J[k, i] * J[k, j]
-                    A[i, j] = s
+                s = 0.0
+                for k in range(6):
+                    s += J[i, k] * step[k]
+                jh[i] = (rt[i] - r[i] - s) / hh
             for i in range(6):
-                A[i, i] += mu * (A[i, i] + 1e-12)
-            step = np.linalg.solve(A, g)
-            for i in range(6):
-                xt[i] = x[i] + step[i]
-            nt = _residual(mode, xt, scale, p0, R0, h, par, tp, tR, L, fs, ms, rt, n0, m0, pe, Re, ne, me, tmp, rv)
-            if math.isfinite(nt) and nt < norm:
-                x[:] = xt
-                r[:] = rt
-                norm = nt
-                mu = max(mu / 10.0, 1e-12)
-                accepted = True
-                break
+                for k in range(6):
+                    J[i, k] += jh[i] * step[k]
+            fresh = False
+        if math.isfinite(nt) and nt < norm:
+            gain = (norm * norm - nt * nt) / pred if pred > 0.0 else 0.0
+            it += 1
+            rejections = 0
+            x[:] = xt
+            r[:] = rt
+            norm = nt
+            mu = max(mu / 10.0, 1e-12)
+            if (not secant or gain < _REFRESH_GAIN) and norm > tol:
+                _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+                fresh = True
+        elif not stepped_on_fd:
+            # the secant model may be what failed: rebuild J before damping harder
+            _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+            fresh = True
+        else:
             mu *= 10.0
-        if not accepted:
-            break
+            rejections += 1
+            if rejections >= _MAX_REJECTIONS:
+                break
     return x, norm, it
 
 
@@ -144,14 +191,19 @@ class _Problem:
         self.moment_scale = ei / L
         self.scale = np.array([self.force_scale] * 3 + [self.moment_scale] * 3)
 
-    def solve(self, mode: int, x0: np.ndarray, tp: np.ndarray, tR: np.ndarray, load: float, tol: float, maxit: int) -> tuple[np.ndarray, float, int]:
+    def solve(
+        self, mode: int, x0: np.ndarray, tp: np.ndarray, tR: np.ndarray, load: float, tol: float, maxit: int,
+        secant: bool = False,
+    ) -> tuple[np.ndarray, float, int]:
+        """LM from ``x0``; ``secant`` enables Broyden updates of the Jacobian (warm starts only: on
+        continuation paths near a bifurcation a secant step can hop to the other branch)."""
         g = self.grid
         par = g.packed if load == 1.0 else g.with_loads(load)
         x, res, it = _lm(
             mode, np.ascontiguousarray(x0, dtype=float), self.scale, self.p0, self.R0, g.h, par,
             np.ascontiguousarray(tp, dtype=float),
             np.ascontiguousarray(tR, dtype=float), self.model.length, self.force_scale, self.moment_scale,
-            tol, maxit,
+            tol, maxit, secant,
         )
         return x, float(res), int(it)
 
@@ -234,7 +286,7 @@ def solve_clamped_clamped(
         else:
             g6 = np.asarray(guess, dtype=float).reshape(6)
         x0 = g6 / problem.scale
-        x_try, res, it = problem.solve(MODE_CLAMPED, x0, pL, RL, 1.0, tol, max_iterations)
+        x_try, res, it = problem.solve(MODE_CLAMPED, x0, pL, RL, 1.0, tol, max_iterations, secant=True)
         total += it
         if res <= tol:
             x = x_try
@@ -278,6 +330,7 @@ def _physical_path(model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.nd
     reports it as unstable).
     """
     errors: list[str] = []
+    best_residual = math.inf  # reported by the final error: the closest any path came to the poses
     found: list[tuple[np.ndarray, RodShape]] = []
     total = 0
 
@@ -330,6 +383,7 @@ def _physical_path(model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.nd
             x = path()
         except ConvergenceError as err:
             errors.append(str(err))
+            best_residual = min(best_residual, err.residual)
             total += err.iterations
             continue
         shape = integrate(model, problem.gamma(x))
@@ -340,7 +394,7 @@ def _physical_path(model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.nd
         x, _ = min(found, key=lambda item: elastic_energy(item[1]))
         return x, total
     raise ConvergenceError(
-        "no equilibrium found along the physical loading paths (" + "; ".join(errors) + ")", math.inf, total
+        "no equilibrium found along the physical loading paths (" + "; ".join(errors) + ")", best_residual, total
     )
 
 
@@ -376,7 +430,7 @@ def solve_clamped_free(
         g6 = np.concatenate([guess.n0, guess.m0]) if isinstance(guess, Gamma0) else np.asarray(guess, float).reshape(6)
         x0 = g6 / problem.scale
         x0[:3] = n0_exact
-        x_try, res, it = problem.solve(MODE_FREE, x0, F, tR_of(1.0), 1.0, tol, max_iterations)
+        x_try, res, it = problem.solve(MODE_FREE, x0, F, tR_of(1.0), 1.0, tol, max_iterations, secant=True)
         total += it
         if res <= tol:
             x = x_try
@@ -399,19 +453,25 @@ def conjugate_point_determinants(shape: RodShape, rel_step: float = 1e-5) -> np.
     """det Y(s) at every node (N+1,), Y(s) = ∂(p(s)/L, θ(s)) / ∂(n0/(EI/L^2), m0/(EI/L)) by central
     differences (θ the world-frame rotation increment). Positive scalings leave the sign unchanged."""
     model = shape.model
+    g = model.grid
     L = model.length
     ei = model.characteristic_bending
     scale = np.array([ei / L**2] * 3 + [ei / L] * 3)
     base = shape.gamma0
     N = shape.s.size
     Y = np.empty((N, 6, 6))
+    # Only n0 and m0 are perturbed, so the kernel is called directly on the validated Γ0 arrays
+    # (building 12 Gamma0 objects cost more than the 12 integrations).
+    P, RR = np.empty((2, N, 3)), np.empty((2, N, 3, 3))
+    NN, MM = np.empty((N, 3)), np.empty((N, 3))
+    w0 = np.concatenate([base.n0, base.m0])
     for j in range(6):
-        d = np.zeros(12)
-        d[6 + j] = rel_step * scale[j]
-        plus = integrate(model, base.perturbed(d))
-        minus = integrate(model, base.perturbed(-d))
-        Y[:, :3, j] = (plus.p - minus.p) / (2 * rel_step * L)
-        rel = np.einsum("nij,nkj->nik", plus.R, minus.R)  # R+ R-^T, world-frame increment
+        for side, sign in enumerate((1.0, -1.0)):
+            w = w0.copy()
+            w[j] += sign * rel_step * scale[j]
+            kernels.integrate_nodes(base.p0, base.R0, w[:3], w[3:], g.h, g.packed, P[side], RR[side], NN, MM)
+        Y[:, :3, j] = (P[0] - P[1]) / (2 * rel_step * L)
+        rel = np.einsum("nij,nkj->nik", RR[0], RR[1])  # R+ R-^T, world-frame increment
         # small-angle vee of the increment is accurate to O(step^3), far below the step itself
         Y[:, 3, j] = (rel[:, 2, 1] - rel[:, 1, 2]) / (4 * rel_step)
         Y[:, 4, j] = (rel[:, 0, 2] - rel[:, 2, 0]) / (4 * rel_step)

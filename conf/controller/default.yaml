@@ -1,0 +1,18 @@
+# Paper eqs. (2)-(3). Gains are dimensionless thanks to the Jacobian's column scaling, so the same
+# values serve a rubber band and a steel cable.
+defaults:
+  - controller_schema
+  - _self_
+gain: 0.1          # K, per cycle
+gain_min: 0.01
+gain_max: 0.5
+gain_step: 0.01
+damping: 1.0e-3    # epsilon_d of the damped pseudo-inverse
+translation_gain: 20.0   # K_t [1/s]
+rotation_gain: 20.0      # K_a [1/s]
+dt_s: 0.01               # 100 Hz control period
+safety:
+  max_speed_m_s: 0.10
+  max_angular_speed_rad_s: 0.6
+  sigma_min: 1.0e-6
+  stale_timeout_s: 0.5

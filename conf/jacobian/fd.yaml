@@ -1,0 +1,3 @@
+name: fd
+params:
+  scheme: forward

@@ -1,0 +1,3 @@
+# Any installed perception plugin without a YAML of its own (the CLI maps perception=NAME here).
+name: ???
+params: {}

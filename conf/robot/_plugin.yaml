@@ -1,0 +1,3 @@
+# Any installed robot plugin without a YAML of its own (the CLI maps robot=NAME here).
+name: ???
+params: {}

@@ -1,0 +1,96 @@
+"""The safety supervisor between the law and every robot plugin.
+
+It clips speeds and accelerations, keeps grippers in the workspace box and never lets them separate
+beyond L (1 - margin) (a real cable must not be stretched), and decides when the loop must stop:
+σ_min of the stability monitor below threshold, perception stale beyond a timeout, a gripper outside
+the box. Commands only ever get smaller here; nothing upstream (UI included) can bypass it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dloctl.config import SafetyConfig
+from dloctl.contracts import Pose
+from dloctl.control.law import saturate
+
+__all__ = ["Supervisor", "Verdict"]
+
+
+@dataclass
+class Verdict:
+    twists: np.ndarray
+    stop_reason: str = ""
+    notes: str = ""
+
+
+class Supervisor:
+    def __init__(self, cfg: SafetyConfig, length: float, arms: int, base: Pose | None) -> None:
+        self.cfg = cfg
+        self.length = length
+        self.arms = arms
+        self.base = base
+        self.lo = np.asarray(cfg.workspace_min, dtype=float)
+        self.hi = np.asarray(cfg.workspace_max, dtype=float)
+        self.max_separation = length * (1.0 - cfg.separation_margin)
+        self._last = np.zeros((arms, 6))
+
+    def stop_check(self, sigma_min: float, stale_s: float, grippers: list[Pose]) -> str:
+        """A reason to stop now, or ''."""
+        c = self.cfg
+        if np.isfinite(sigma_min) and sigma_min < c.sigma_min:
+            return f"stability: sigma_min {sigma_min:.3g} below threshold {c.sigma_min:.3g}"
+        if stale_s > c.stale_timeout_s:
+            return f"perception stale for {stale_s:.2f} s (timeout {c.stale_timeout_s:.2f} s)"
+        for i, g in enumerate(grippers):
+            if np.any(g.p < self.lo - 1e-9) or np.any(g.p > self.hi + 1e-9):
+                return f"gripper {i} at {np.round(g.p, 3).tolist()} is outside the workspace box"
+        return ""
+
+    def filter(self, twists: np.ndarray, grippers: list[Pose], dt_s: float) -> Verdict:
+        """Limit ``twists`` (n_arms, 6) for one period ``dt_s``."""
+        c = self.cfg
+        out = np.array(twists, dtype=float, copy=True)
+        notes = []
+        for i in range(self.arms):
+            out[i, :3] = saturate(out[i, :3], c.max_speed_m_s)
+            out[i, 3:] = saturate(out[i, 3:], c.max_angular_speed_rad_s)
+            dv = out[i, :3] - self._last[i, :3]
+            out[i, :3] = self._last[i, :3] + saturate(dv, c.max_accel_m_s2 * dt_s)
+            dw = out[i, 3:] - self._last[i, 3:]
+            out[i, 3:] = self._last[i, 3:] + saturate(dw, c.max_angular_accel_rad_s2 * dt_s)
+            # workspace: no velocity component that would leave the box within this period
+            nxt = grippers[i].p + out[i, :3] * dt_s
+            for a in range(3):
+                if (nxt[a] < self.lo[a] and out[i, a] < 0) or (nxt[a] > self.hi[a] and out[i, a] > 0):
+                    out[i, a] = 0.0
+                    notes.append(f"gripper {i} at workspace bound")
+        # separation: remove the separating component of the relative velocity beyond the limit
+        a = grippers[0].p if self.arms == 2 else self.base.p  # type: ignore[union-attr]  # base set for one arm
+        b = grippers[-1].p
+        va = out[0, :3] if self.arms == 2 else np.zeros(3)
+        vb = out[-1, :3]
+        d = b - a
+        dist = float(np.linalg.norm(d))
+        nxt = float(np.linalg.norm(d + (vb - va) * dt_s))
+        if nxt > self.max_separation and nxt > dist - 1e-12 and dist > 0:
+            u = d / dist
+            rel = float((vb - va) @ u)
+            excess = max(0.0, (dist - self.max_separation) / dt_s)  # already beyond: pull back in
+            if rel > -excess:
+                corr = (rel + excess) * u
+                if self.arms == 2:
+                    out[0, :3] += 0.5 * corr
+                    out[1, :3] -= 0.5 * corr
+                else:
+                    out[-1, :3] -= corr
+                notes.append(f"separation limited to {self.max_separation:.3f} m")
+        self._last = out.copy()
+        return Verdict(out, notes="; ".join(notes))
+
+    def hold(self) -> np.ndarray:
+        """Zero twists (a held cycle); the acceleration limit is the robot's to honour."""
+        self._last = np.zeros((self.arms, 6))
+        return self._last.copy()

@@ -1,0 +1,112 @@
+"""In-memory records of a trial and their on-disk (JSON lines) form.
+
+The on-disk trace is one JSON object per line, flat keys, appended and flushed each iteration, so a run
+killed at any moment keeps every completed iteration and ``pandas.read_json(path, lines=True)`` reads it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["IterationRecord", "TrialSummary", "to_row", "read_trace", "STATUS_CONVERGED"]
+
+STATUS_CONVERGED = "converged"
+
+
+@dataclass
+class IterationRecord:
+    """One control cycle. Units: time [s], errors [mm], poses [m] and rotation vectors [rad]."""
+
+    iteration: int
+    time_s: float
+    wall_s: float
+    errors_mm: list[float]
+    mean_error_mm: float
+    max_error_mm: float
+    gamma_hat: list[float]  # Γ̂0,k: p0 (3), rotvec R0 (3), n0 (3), m0 (3)
+    gamma_next: list[float]  # Γ0,k+1, same layout
+    grippers: list[list[float]]  # per arm: p (3), rotvec (3)
+    targets: list[list[float]]  # per arm target pose, same layout
+    commands: list[list[float]]  # per arm commanded twist after the supervisor: v (3), ω (3)
+    sigma_min: float
+    cosine: float  # NaN when undefined (too little motion in the window)
+    gain: float
+    held: bool = False  # a cycle that held the arms (missing markers, NaN, paused)
+    hold_reason: str = ""
+    frames_dropped: int = 0
+    timing_ms: dict[str, float] = field(default_factory=dict)
+    markers: list[list[float]] = field(default_factory=list)  # measured (n_c, 3) [m]
+    model_points: list[list[float]] = field(default_factory=list)  # model control points at Γ̂0 [m]
+    updated: bool = True  # a shape step was taken (False: tracking the previous targets, or held)
+    event: str = ""  # e.g. "gain 0.10 -> 0.12", "paused", "resumed"
+
+
+@dataclass
+class TrialSummary:
+    """summary.json: the outcome of a trial."""
+
+    status: str  # converged | not_converged | safety_stop | error
+    reason: str
+    iterations: int
+    final_mean_error_mm: float
+    final_max_error_mm: float
+    initial_mean_error_mm: float
+    time_to_1mm_s: float | None
+    duration_s: float
+    wall_s: float
+    object: str = ""
+    task: str = ""
+    seed: int = 0
+    held_cycles: int = 0
+    loop_rate_hz: float = math.nan
+    mean_cosine: float = math.nan
+    traceback: str = ""
+
+    def to_json(self) -> str:
+        return json.dumps(_clean(asdict(self)), indent=2)
+
+
+def _clean(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _clean(obj.item())
+    return obj
+
+
+def to_row(record: IterationRecord) -> dict[str, Any]:
+    """Flat on-disk row: lists stay lists, per-point errors and timings also as scalar columns."""
+    row = _clean(asdict(record))
+    for i, e in enumerate(record.errors_mm):
+        row[f"error_{i}_mm"] = _clean(float(e))
+    for k, v in record.timing_ms.items():
+        row[f"t_{k}_ms"] = _clean(float(v))
+    del row["timing_ms"]
+    row["timing_ms"] = _clean(dict(record.timing_ms))
+    return row
+
+
+def read_trace(path: str) -> list[dict[str, Any]]:
+    """Rows of a trace file; a torn last line (run killed mid-write) is ignored."""
+    rows = []
+    with open(path, encoding="utf-8") as fh:
+        for line in fh:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+    return rows

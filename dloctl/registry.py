@@ -1,0 +1,96 @@
+"""Plugin registry over ``importlib.metadata`` entry points.
+
+Listing reads metadata only (no plugin is imported); loading by a name that is not installed raises a
+PluginError that lists what is installed. A plugin's parameters are validated by merging them into
+``OmegaConf.structured(Plugin.Config)``, so a misspelt key or a wrong type fails before anything moves,
+with a message naming group, plugin and key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from importlib import metadata
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from dloctl.contracts import GROUPS, PluginContext
+from dloctl.errors import ConfigError, PluginError
+
+__all__ = ["PluginInfo", "available", "load_class", "validate_params", "build"]
+
+
+@dataclass(frozen=True)
+class PluginInfo:
+    group: str
+    name: str
+    value: str
+    distribution: str
+    version: str
+
+
+def _group_name(group: str) -> str:
+    if group not in GROUPS:
+        raise PluginError(f"unknown plugin group {group!r}; valid groups: {', '.join(GROUPS)}")
+    return f"dloctl.{group}"
+
+
+def available(group: str) -> dict[str, PluginInfo]:
+    """Installed plugins of ``group`` by name (metadata only, nothing imported)."""
+    out: dict[str, PluginInfo] = {}
+    for ep in metadata.entry_points(group=_group_name(group)):
+        dist = getattr(ep, "dist", None)
+        out.setdefault(
+            ep.name,
+            PluginInfo(group, ep.name, ep.value, dist.name if dist else "?", dist.version if dist else "?"),
+        )
+    return dict(sorted(out.items()))
+
+
+def load_class(group: str, name: str) -> type:
+    """Import and return the class registered as ``name`` in ``group``."""
+    plugins = available(group)
+    if name not in plugins:
+        valid = ", ".join(plugins) or "none installed"
+        raise PluginError(f"no {group} plugin named {name!r}; installed: {valid}")
+    (ep,) = [e for e in metadata.entry_points(group=_group_name(group)) if e.name == name][:1]
+    try:
+        cls = ep.load()
+    except Exception as err:  # a broken third-party plugin must not take the CLI down with a traceback
+        raise PluginError(f"{group} plugin {name!r} ({ep.value}) failed to import: {err}") from None
+    if not dataclasses.is_dataclass(getattr(cls, "Config", None)):
+        raise PluginError(f"{group} plugin {name!r} ({ep.value}) has no Config dataclass")
+    return cls
+
+
+def validate_params(group: str, name: str, cls: type, params: Any) -> Any:
+    """Merge ``params`` into the plugin's Config schema and return the Config instance."""
+    schema = OmegaConf.structured(cls.Config)  # type: ignore[attr-defined]  # checked in load_class
+    if params is None:
+        params = {}
+    if not isinstance(params, (dict, DictConfig)):
+        raise ConfigError(f"{group}.params for plugin {name!r} must be a mapping, got {params!r}")
+    try:
+        merged = OmegaConf.merge(schema, params)
+        return OmegaConf.to_object(merged)
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or getattr(err, "key", None) or "?"
+        valid = ", ".join(f.name for f in dataclasses.fields(cls.Config))  # type: ignore[attr-defined,arg-type]
+        msg = str(err).splitlines()[0]
+        raise ConfigError(
+            f"{group} plugin {name!r}: bad parameter {key!r}: {msg} (valid keys: {valid})"
+        ) from None
+
+
+def build(group: str, name: str, params: Any, context: PluginContext) -> Any:
+    """Load, validate and construct plugin ``name`` of ``group``."""
+    cls = load_class(group, name)
+    config = validate_params(group, name, cls, params)
+    try:
+        return cls(config, context)
+    except (ConfigError, PluginError):
+        raise
+    except ValueError as err:
+        raise ConfigError(f"{group} plugin {name!r}: {err}") from None

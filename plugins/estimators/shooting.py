@@ -1,0 +1,97 @@
+"""Estimator plugin ``shooting``: Γ̂0 from the measured end poses by a clamped–clamped solve on the model.
+
+Several equilibria can exist between the same end poses (PHYSICS_NOTES), so candidates are collected —
+the physical-path solution, and solves seeded from zero, from mirrored moments and from seeded random
+wrenches — and the one whose control points best fit the measured markers is kept (the paper's t = 0
+estimate). ``update`` re-solves warm-started from the previous estimate each cycle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dloctl.contracts import EstimatorInput, PluginContext, Pose
+from dloctl.errors import ConvergenceError, DloctlError
+from dloctl.rod import Gamma0, RodShape, solve_clamped_clamped
+from dloctl.rod.ivp import plan_points, positions_at
+
+__all__ = ["ShootingEstimator", "ShootingConfig", "end_poses", "best_equilibrium"]
+
+
+@dataclass
+class ShootingConfig:
+    candidates: int = 8  # seeded random starts on top of the physical path, zero and mirrored seeds
+    seed_scale: float = 3.0  # random seeds: wrench components ~ N(0, seed_scale) in units EI/L^2, EI/L
+
+
+def end_poses(data_grippers: list[Pose], arms: int, base_pose: Pose | None) -> tuple[Pose, Pose]:
+    """(s = 0 pose, s = L pose) from the grippers (two arms) or the clamp and the arm (one arm)."""
+    if arms == 2:
+        return data_grippers[0], data_grippers[1]
+    assert base_pose is not None
+    return base_pose, data_grippers[0]
+
+
+def best_equilibrium(
+    context: PluginContext, start: Pose, end: Pose, markers: np.ndarray, n_random: int, seed_scale: float
+) -> tuple[RodShape, float, int]:
+    """The model equilibrium between ``start`` and ``end`` that best fits ``markers`` (n_c, 3).
+
+    Returns (shape, RMS marker misfit [m], number of distinct candidates)."""
+    model = context.model
+    L = model.length
+    ei = model.characteristic_bending
+    scale = np.array([ei / L**2] * 3 + [ei / L] * 3)
+    plan = plan_points(model, context.marker_s)
+    ok = np.all(np.isfinite(markers), axis=1)
+    found: list[tuple[float, RodShape]] = []
+    guesses: list[np.ndarray | None] = [None, np.zeros(6)]
+    rng = np.random.default_rng(context.rng.integers(2**32))
+    guesses += [rng.normal(0.0, seed_scale, 6) * scale for _ in range(n_random)]
+    for guess in guesses:
+        try:
+            shape = solve_clamped_clamped(model, (start.p, start.R), (end.p, end.R), guess=guess, check_stability=False)
+        except ConvergenceError:
+            continue
+        pts, _, _ = positions_at(model, shape.gamma0, plan)
+        misfit = float(np.sqrt(np.mean(np.sum((pts[ok] - markers[ok]) ** 2, axis=1)))) if ok.any() else 0.0
+        if all(np.abs(s.p - shape.p).max() > 1e-6 * L for _, s in found):
+            found.append((misfit, shape))
+        if guess is None and len(found) == 1:
+            # mirrored moment seed of the physical solution: the other buckling branch
+            g = shape.gamma0
+            guesses.append(np.concatenate([g.n0, -g.m0]))
+    if not found:
+        raise DloctlError("shooting estimator: no model equilibrium between the measured end poses")
+    misfit, shape = min(found, key=lambda item: item[0])
+    return shape, misfit, len(found)
+
+
+class ShootingEstimator:
+    Config = ShootingConfig
+
+    def __init__(self, config: ShootingConfig, context: PluginContext) -> None:
+        self.config = config
+        self.context = context
+        self.last_misfit_m = float("nan")
+        self.candidates = 0
+
+    def initialize(self, data: EstimatorInput) -> Gamma0:
+        start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
+        shape, self.last_misfit_m, self.candidates = best_equilibrium(
+            self.context, start, end, data.frame.markers, self.config.candidates, self.config.seed_scale
+        )
+        return shape.gamma0
+
+    def update(self, data: EstimatorInput) -> Gamma0:
+        start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
+        guess = data.previous
+        try:
+            shape = solve_clamped_clamped(
+                self.context.model, (start.p, start.R), (end.p, end.R), guess=guess, check_stability=False
+            )
+        except ConvergenceError:
+            return self.initialize(data)
+        return shape.gamma0
