@@ -5,7 +5,7 @@ defaults:
   - task: biarm           # biarm | single_arm: who holds which end, targets, stop criteria (conf/task/)
   - controller: default   # gains K, K_t, K_a, damping, period and safety limits (conf/controller/)
   - perception: sim       # plugins, chosen by registered entry-point name (`dloctl plugins` lists them)
-  - estimator: kinematic
+  - estimator: fit
   - jacobian: fd
   - robot: sim_rod        # the simulated object; a hardware robot plugin switches to real arms
   - _self_

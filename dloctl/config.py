@@ -60,15 +60,21 @@ class ObjectConfig:
 
 @dataclass
 class WorkspaceConfig:
-    """Random poses of the grasped ends (seeded): base near ``base_position``, far end at a distance
-    ``separation`` x L along a direction within ``direction_spread_rad`` of +x, orientations within
-    ``tilt_rad`` of the nominal (tangent along the separation)."""
+    """Random poses of the grasped ends (seeded). Initial: base near ``base_position``, far end at a
+    distance ``separation`` x L along a direction within ``direction_spread_rad`` of +x, orientations
+    within ``tilt_rad`` of the nominal (tangent along the separation). Target: see below."""
 
     base_position: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     base_jitter_m: float = 0.03
     separation: list[float] = field(default_factory=lambda: [0.6, 0.85])
     direction_spread_rad: float = 0.35
     tilt_rad: float = 0.5
+    # Targets: each gripper moved from its initial pose by a random translation of length in
+    # target_translation_m and a random rotation up to target_rotation_rad (the object is then carried
+    # there, so the target is attainable). Gives initial errors like the paper's (~50-200 mm).
+    target_translation_m: list[float] = field(default_factory=lambda: [0.03, 0.12])
+    target_rotation_rad: float = 0.4
+    max_separation: float = 0.9  # fraction of L
 
 
 @dataclass

@@ -54,13 +54,24 @@ class Supervisor:
         c = self.cfg
         out = np.array(twists, dtype=float, copy=True)
         notes = []
+        # Speed and acceleration limits scale all arms' twists by one common factor, so the commanded
+        # motion keeps the direction the law asked for (per-axis clipping would bend it).
+        factor = 1.0
         for i in range(self.arms):
-            out[i, :3] = saturate(out[i, :3], c.max_speed_m_s)
-            out[i, 3:] = saturate(out[i, 3:], c.max_angular_speed_rad_s)
-            dv = out[i, :3] - self._last[i, :3]
-            out[i, :3] = self._last[i, :3] + saturate(dv, c.max_accel_m_s2 * dt_s)
-            dw = out[i, 3:] - self._last[i, 3:]
-            out[i, 3:] = self._last[i, 3:] + saturate(dw, c.max_angular_accel_rad_s2 * dt_s)
+            for sl, vmax in ((slice(0, 3), c.max_speed_m_s), (slice(3, 6), c.max_angular_speed_rad_s)):
+                n = float(np.linalg.norm(out[i, sl]))
+                if n > vmax:
+                    factor = min(factor, vmax / n)
+        out *= factor
+        last = self._last
+        lo_f, hi_f = 0.0, 1.0  # find the largest blend t: last + t (out - last) within accel limits
+        for i in range(self.arms):
+            for sl, amax in ((slice(0, 3), c.max_accel_m_s2), (slice(3, 6), c.max_angular_accel_rad_s2)):
+                dv = float(np.linalg.norm(out[i, sl] - last[i, sl]))
+                if dv > amax * dt_s:
+                    hi_f = min(hi_f, amax * dt_s / dv)
+        out = last + max(lo_f, hi_f) * (out - last)
+        for i in range(self.arms):
             # workspace: no velocity component that would leave the box within this period
             nxt = grippers[i].p + out[i, :3] * dt_s
             for a in range(3):

@@ -25,10 +25,10 @@ from dloctl.errors import ConfigError, DloctlError, HardwareError
 from dloctl.loop.control import LoopControl
 from dloctl.loop.records import STATUS_CONVERGED, IterationRecord, TrialSummary
 from dloctl.loop.sinks import Sink
-from dloctl.loop.task import attainable_shape, initial_error_mm, pose_from_list
+from dloctl.loop.task import attainable_shape, carry, initial_error_mm, pose_from_list, target_poses
 from dloctl.rod import Gamma0
 from dloctl.rod.ivp import plan_points, positions_at
-from dloctl.rod.so3 import log_so3
+from dloctl.rod.so3 import exp_so3, log_so3
 
 __all__ = ["Trial", "build_trial"]
 
@@ -108,11 +108,23 @@ class Trial:
             if self.world is None:
                 raise ConfigError("task.target=random needs a simulating robot (robot=sim_rod); on hardware give task.target=points")
             init_pts = self.world.markers()
-            for _ in range(20):
-                poses, shape = attainable_shape(self.world, self.rng, task, L, self.base)
+            init_shape = self.world.shape
+            init_poses = robot.grippers()
+            found = None
+            for _ in range(40):
+                # target poses sampled in the workspace; the target shape is what the object takes when
+                # the arms carry it there from the initial shape (so it is attainable on this branch)
+                poses = target_poses(self.rng, task.workspace, L, init_poses, self.base)
+                shape = None if poses is None else carry(self.world, init_poses, init_shape, poses)
+                if shape is None:
+                    continue
                 pts = np.array([shape.at(s).p for s in self.marker_s])
                 if initial_error_mm(pts, init_pts) >= task.min_initial_error_mm:
+                    found = (pts, shape, poses)
                     break
+            if found is None:
+                raise ConfigError("no attainable random target found in task.workspace after 40 draws; widen it or lower task.min_initial_error_mm")
+            pts, shape, poses = found
             self.target, self.target_shape, self.target_poses = pts, shape, poses
 
     # ------------------------------------------------------------------ loop
@@ -248,7 +260,18 @@ class Trial:
                     law = shape_step(jac, eps, gain, c.damping)
                     gamma_next = gamma_hat.perturbed(law.step)
                     _, pe, Re = positions_at(self.model, gamma_next, self.plan)
-                    targets_out = [Pose(gamma_next.p0, gamma_next.R0), Pose(pe, Re)] if self.arms == 2 else [Pose(pe, Re)]
+                    # Targets are the model's end-pose increments from Γ̂0 to Γ0,k+1 applied to the
+                    # measured grippers: when Γ̂0 sits exactly at the grippers (kinematic estimator)
+                    # this is the paper's absolute target; when the estimate follows the shape
+                    # (fit), a model-vs-reality offset of the ends never moves the arms.
+                    model_now = [Pose(gamma_hat.p0, gamma_hat.R0), jac.end_pose]
+                    model_next = [Pose(gamma_next.p0, gamma_next.R0), Pose(pe, Re)]
+                    if self.arms == 1:
+                        model_now, model_next = model_now[1:], model_next[1:]
+                    targets_out = [
+                        Pose(g.p + (b.p - a.p), exp_so3(log_so3(b.R @ a.R.T)) @ g.R)
+                        for g, a, b in zip(grippers, model_now, model_next)
+                    ]
                     last_sigma = law.sigma_min
                     gain_pinv_prev = law.gain_pinv
                     model_pts = jac.points
@@ -256,8 +279,9 @@ class Trial:
                 else:
                     since_update += 1
                     cos_pred.append(np.zeros_like(target))
-                raw = np.array([pose_twist(g, t, c.translation_gain, c.rotation_gain, c.safety.max_speed_m_s,
-                                           c.safety.max_angular_speed_rad_s) for g, t in zip(grippers, targets_out)])
+                # unsaturated here: the supervisor scales all arms together, keeping the direction
+                raw = np.array([pose_twist(g, t, c.translation_gain, c.rotation_gain, math.inf, math.inf)
+                                for g, t in zip(grippers, targets_out)])
                 verdict = sup.filter(raw, grippers, dt)
                 twists = verdict.twists
                 sigma_min = last_sigma

@@ -14,9 +14,9 @@ import numpy as np
 from dloctl.config import TaskConfig, WorkspaceConfig
 from dloctl.contracts import Pose
 from dloctl.errors import ConfigError, ConvergenceError
-from dloctl.rod.so3 import exp_so3
+from dloctl.rod.so3 import exp_so3, log_so3
 
-__all__ = ["pose_from_list", "random_poses", "attainable_shape", "tangent_frame"]
+__all__ = ["pose_from_list", "random_poses", "attainable_shape", "tangent_frame", "carry", "target_poses"]
 
 
 def pose_from_list(values: list[float], what: str) -> Pose:
@@ -68,6 +68,21 @@ def random_poses(rng: np.random.Generator, ws: WorkspaceConfig, length: float, a
     return [Pose(p0, R0), Pose(pL, RL)]
 
 
+def target_poses(rng: np.random.Generator, ws: WorkspaceConfig, length: float, initial: list[Pose], base: Pose | None) -> list[Pose] | None:
+    """Random target poses near ``initial`` (see WorkspaceConfig), None if the grippers would end
+    farther apart than ``max_separation`` x L."""
+    lo, hi = ws.target_translation_m
+    out = []
+    for p in initial:
+        d = rng.normal(size=3)
+        d *= rng.uniform(lo, hi) / np.linalg.norm(d)
+        out.append(Pose(p.p + d, exp_so3(_random_rotvec(rng, ws.target_rotation_rad)) @ p.R))
+    a = out[0].p if len(out) == 2 else (base.p if base is not None else out[0].p)
+    if float(np.linalg.norm(out[-1].p - a)) > ws.max_separation * length:
+        return None
+    return out
+
+
 def attainable_shape(world, rng: np.random.Generator, task: TaskConfig, length: float, base: Pose | None, tries: int = 25):  # type: ignore[no-untyped-def]
     """(poses, shape): random poses where the true object has a stable equilibrium."""
     last = None
@@ -85,6 +100,32 @@ def attainable_shape(world, rng: np.random.Generator, task: TaskConfig, length: 
     raise ConfigError(
         f"no stable equilibrium found for {tries} random poses in task.workspace ({last}); widen or move it"
     )
+
+
+def carry(world, poses_from: list[Pose], shape, poses_to: list[Pose], step_m: float = 0.01, step_rad: float = 0.05):  # type: ignore[no-untyped-def]
+    """The equilibrium reached by moving the grippers from ``poses_from`` (object in ``shape``) to
+    ``poses_to`` along straight lines and geodesics, warm-starting each small step — the shape the real
+    object would take, on the same branch. Returns None when the path snaps (a warm start fails, or the
+    shape jumps by much more than the grippers moved)."""
+    dp = max(float(np.linalg.norm(b.p - a.p)) for a, b in zip(poses_from, poses_to))
+    dr = max(float(np.linalg.norm(log_so3(b.R @ a.R.T))) for a, b in zip(poses_from, poses_to))
+    n = max(1, int(math.ceil(max(dp / step_m, dr / step_rad))))
+    current = shape
+    for i in range(1, n + 1):
+        t = i / n
+        poses = [
+            Pose(a.p + t * (b.p - a.p), exp_so3(t * log_so3(b.R @ a.R.T)) @ a.R) for a, b in zip(poses_from, poses_to)
+        ]
+        start, end = world.end_poses(poses)
+        try:
+            nxt = world.equilibrium(start, end, current)
+        except ConvergenceError:
+            return None
+        jump = float(np.abs(nxt.p - current.p).max())
+        if jump > 5.0 * max(step_m, step_rad * world.model.length) + 0.01:
+            return None
+        current = nxt
+    return current
 
 
 def initial_error_mm(a: np.ndarray, b: np.ndarray) -> float:

@@ -81,6 +81,7 @@ class SimulatedObject:
         self.base_pose = base_pose
         self.shape: RodShape | None = None
         self.solves = 0
+        self.snaps = 0  # warm starts that failed and needed a fresh solve
 
     def end_poses(self, grippers: list[Pose]) -> tuple[Pose, Pose]:
         if self.arms == 2:
@@ -102,6 +103,7 @@ class SimulatedObject:
             shape = self.equilibrium(start, end, self.shape)
         except ConvergenceError:
             # a snap-through: the warm start lost the branch; find the physical equilibrium afresh
+            self.snaps += 1
             shape = self.equilibrium(start, end, None)
         self.shape = shape
         return shape
