@@ -36,6 +36,7 @@ class Supervisor:
         self.hi = np.asarray(cfg.workspace_max, dtype=float)
         self.max_separation = length * (1.0 - cfg.separation_margin)
         self._last = np.zeros((arms, 6))
+        self.wall_horizon_s = 0.1  # approach time constant near the workspace walls [s]
 
     def stop_check(self, sigma_min: float, stale_s: float, grippers: list[Pose]) -> str:
         """A reason to stop now, or ''."""
@@ -72,12 +73,20 @@ class Supervisor:
                     hi_f = min(hi_f, amax * dt_s / dv)
         out = last + max(lo_f, hi_f) * (out - last)
         for i in range(self.arms):
-            # workspace: no velocity component that would leave the box within this period
-            nxt = grippers[i].p + out[i, :3] * dt_s
+            # workspace: the speed towards a wall is at most (distance to it) / horizon, so a gripper
+            # slows down smoothly and, even with the robot's own lag, never crosses the box
+            p = grippers[i].p
             for a in range(3):
-                if (nxt[a] < self.lo[a] and out[i, a] < 0) or (nxt[a] > self.hi[a] and out[i, a] > 0):
-                    out[i, a] = 0.0
-                    notes.append(f"gripper {i} at workspace bound")
+                if out[i, a] < 0:
+                    cap = max(0.0, p[a] - self.lo[a]) / self.wall_horizon_s
+                    if -out[i, a] > cap:
+                        out[i, a] = -cap
+                        notes.append(f"gripper {i} near workspace bound")
+                elif out[i, a] > 0:
+                    cap = max(0.0, self.hi[a] - p[a]) / self.wall_horizon_s
+                    if out[i, a] > cap:
+                        out[i, a] = cap
+                        notes.append(f"gripper {i} near workspace bound")
         # separation: remove the separating component of the relative velocity beyond the limit
         a = grippers[0].p if self.arms == 2 else self.base.p  # type: ignore[union-attr]  # base set for one arm
         b = grippers[-1].p

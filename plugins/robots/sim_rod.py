@@ -19,7 +19,7 @@ import numpy as np
 from dloctl.contracts import PluginContext, Pose
 from dloctl.errors import ConfigError, ConvergenceError, HardwareError
 from dloctl.rod import RodModel, RodShape, solve_clamped_clamped
-from dloctl.rod.so3 import exp_so3
+from dloctl.rod.so3 import exp_so3, log_so3
 
 __all__ = ["SimRodRobot", "SimulatedObject", "SimRodConfig"]
 
@@ -81,7 +81,8 @@ class SimulatedObject:
         self.base_pose = base_pose
         self.shape: RodShape | None = None
         self.solves = 0
-        self.snaps = 0  # warm starts that failed and needed a fresh solve
+        self.snaps = 0  # snap-throughs: jumps to another branch that substeps could not avoid
+        self._ends: tuple[Pose, Pose] | None = None
 
     def end_poses(self, grippers: list[Pose]) -> tuple[Pose, Pose]:
         if self.arms == 2:
@@ -98,15 +99,43 @@ class SimulatedObject:
         )
 
     def settle(self, start: Pose, end: Pose) -> RodShape:
-        """Move the ends and let the object settle (warm start from the current shape)."""
-        try:
-            shape = self.equilibrium(start, end, self.shape)
-        except ConvergenceError:
-            # a snap-through: the warm start lost the branch; find the physical equilibrium afresh
-            self.snaps += 1
+        """Move the ends and let the object settle, following its current equilibrium branch.
+
+        The move is warm-started from the current shape; if the solve fails or the shape jumps by far
+        more than the ends moved, the move is split into substeps (a shooting iterate can land on
+        another branch when the step is large). A jump that persists at the finest substep is a real
+        snap-through (a fold of the equilibrium branch) and is accepted and counted in ``snaps``; a
+        failure there falls back to a fresh physical-path solve.
+        """
+        if self.shape is None or self._ends is None:
             shape = self.equilibrium(start, end, None)
+        else:
+            shape = self._follow(self._ends[0], self._ends[1], start, end, depth=0)
         self.shape = shape
+        self._ends = (start, end)
         return shape
+
+    def _follow(self, a0: Pose, a1: Pose, b0: Pose, b1: Pose, depth: int) -> RodShape:
+        assert self.shape is not None
+        moved = max(float(np.linalg.norm(b0.p - a0.p)), float(np.linalg.norm(b1.p - a1.p)))
+        moved_rot = max(float(np.linalg.norm(log_so3(b0.R @ a0.R.T))), float(np.linalg.norm(log_so3(b1.R @ a1.R.T))))
+        bound = 5.0 * (moved + moved_rot * self.model.length) + 0.002 * self.model.length
+        try:
+            shape = self.equilibrium(b0, b1, self.shape)
+            ok = float(np.abs(shape.p - self.shape.p).max()) <= bound
+        except ConvergenceError:
+            shape, ok = None, False
+        if ok:
+            return shape  # type: ignore[return-value]  # ok implies a shape
+        if depth < 4:
+            mid0 = Pose(0.5 * (a0.p + b0.p), exp_so3(0.5 * log_so3(b0.R @ a0.R.T)) @ a0.R)
+            mid1 = Pose(0.5 * (a1.p + b1.p), exp_so3(0.5 * log_so3(b1.R @ a1.R.T)) @ a1.R)
+            self.shape = self._follow(a0, a1, mid0, mid1, depth + 1)
+            return self._follow(mid0, mid1, b0, b1, depth + 1)
+        self.snaps += 1
+        if shape is not None:
+            return shape
+        return self.equilibrium(b0, b1, None)
 
     def markers(self) -> np.ndarray:
         """True marker positions (n_c, 3) [m]."""
@@ -144,8 +173,9 @@ class SimRodRobot:
         self._poses = [Pose(np.array(p.p, float), np.array(p.R, float)) for p in poses]
         self._twist[:] = 0.0
         self.world.shape = None
+        self.world._ends = None
         start, end = self.world.end_poses(self._object_ends())
-        self.world.shape = self.world.equilibrium(start, end)
+        self.world.settle(start, end)
 
     def _slip(self) -> tuple[float, float]:
         c = self.config
