@@ -25,7 +25,7 @@ def characteristic_scales(length: float, bending_stiffness: float) -> np.ndarray
 
 
 @njit(cache=True)
-def _perturbed(p0, R0, n0, m0, j, d, pp, Rp, np_, mp):  # type: ignore[no-untyped-def]
+def _perturbed(p0, R0, n0, m0, j, d, pp, Rp, np_, mp):
     E = np.empty((3, 3))
     for i in range(3):
         pp[i] = p0[i]
@@ -49,7 +49,7 @@ def _perturbed(p0, R0, n0, m0, j, d, pp, Rp, np_, mp):  # type: ignore[no-untype
 
 
 @njit(cache=True)
-def _end_column(pa, Ra, pb, Rb, d, Je, j):  # type: ignore[no-untyped-def]
+def _end_column(pa, Ra, pb, Rb, d, Je, j):
     # position difference and the small-angle vee of Ra Rb^T (world-frame increment), over d
     for i in range(3):
         Je[i, j] = (pa[i] - pb[i]) / d
@@ -63,7 +63,7 @@ def _end_column(pa, Ra, pb, Rb, d, Je, j):  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True)
-def fd_jacobian(p0, R0, n0, m0, h, par, pt_idx, pt_off, steps, mask, central, J, Je, pts, pe, Re):  # type: ignore[no-untyped-def]
+def fd_jacobian(p0, R0, n0, m0, h, par, pt_idx, pt_off, steps, mask, central, J, Je, pts, pe, Re):
     """Fill J (3k, 12) with ∂p_c/∂Γ0 (zero columns where ``mask`` is False), Je (6, 12) with the
     derivative of the s = L pose (position, then world-frame rotation vector), pts (k, 3) and the end
     pose (pe, Re) at Γ0. ``steps`` (12,) are the perturbation sizes; ``central`` selects central

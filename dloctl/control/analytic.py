@@ -1,0 +1,73 @@
+"""Jacobian plugin ``analytic``: the exact deformation Jacobian from the IVP's forward sensitivities.
+
+One compiled pass integrates the rod and the discrete variational equations of its RKMK4 integrator
+(:mod:`dloctl.control.variational`), giving ∂p_c/∂Γ0 at the control points and ∂(p(L), θ(L))/∂Γ0 —
+the derivative of exactly what :func:`dloctl.rod.ivp.positions_at` computes, with no step size to tune.
+It costs about 2.5 IVPs for the 12 columns (the 3 p0 columns are the identity, the other 9 directions
+run four to a SIMD vector), against 13 for forward and 25 for central differences.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dloctl.contracts import JacobianResult, PluginContext, Pose
+from dloctl.control.fd import characteristic_scales
+from dloctl.control.jacobians import parse_mask
+from dloctl.control.variational import variational_jacobian
+from dloctl.rod import Gamma0, RodModel
+from dloctl.rod.ivp import PointPlan
+
+__all__ = ["AnalyticJacobian", "AnalyticConfig"]
+
+
+@dataclass
+class AnalyticConfig:
+    """``fixed``: Γ0 components whose columns are zero (``p0``, ``R0``, ``n0``, ``m0`` or one axis like
+    ``R0.z``), as for ``fd``. With one arm, p0 and R0 are always fixed (a clamped s = 0 end)."""
+
+    fixed: list[str] = field(default_factory=list)
+
+
+class AnalyticJacobian:
+    """Exact J_d = ∂p_c/∂Γ0 and J_end by forward-mode differentiation of the discrete IVP."""
+
+    Config = AnalyticConfig
+
+    def __init__(self, config: AnalyticConfig, context: PluginContext | None = None) -> None:
+        self.config = config
+        self.mask = parse_mask(list(config.fixed))
+        if context is not None and context.arms == 1:
+            self.mask &= parse_mask(["p0", "R0"])  # a clamped s = 0 end cannot move
+        self._scale_key: tuple[float, float] | None = None
+        self._scale = np.empty(12)
+        self._order: np.ndarray | None = None  # plan.order last seen, and whether it is the identity
+        self._identity = True
+
+    def _scales(self, model: RodModel) -> np.ndarray:
+        key = (model.length, model.characteristic_bending)
+        if key != self._scale_key:  # the model rarely changes; the scales are reused between cycles
+            self._scale = characteristic_scales(*key)
+            self._scale_key = key
+        return self._scale
+
+    def compute(self, model: RodModel, gamma0: Gamma0, plan: PointPlan) -> JacobianResult:
+        g = model.grid
+        k = plan.idx.shape[0]
+        J, Je, pts = np.empty((3 * k, 12)), np.empty((6, 12)), np.empty((k, 3))
+        pe, Re = np.empty(3), np.empty((3, 3))
+        variational_jacobian(
+            gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, plan.idx, plan.off, self.mask,
+            J, Je, pts, pe, Re,
+        )
+        order = plan.order
+        if order is not self._order:  # the loop reuses one plan: compare its order once
+            self._order, self._identity = order, bool(np.all(order == np.arange(k)))
+        if not self._identity:  # the kernel works in arclength order; return the plan's order
+            J_sorted, pts_sorted = J, pts
+            J, pts = np.empty_like(J), np.empty_like(pts)
+            J.reshape(k, 3, 12)[order] = J_sorted.reshape(k, 3, 12)
+            pts[order] = pts_sorted
+        return JacobianResult(J, self._scales(model).copy(), self.mask.copy(), pts, Pose(pe, Re), Je)
