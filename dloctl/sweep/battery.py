@@ -1,0 +1,160 @@
+"""Batteries: named sets of trials (``conf/battery/*.yaml``), loaded and type-checked.
+
+A battery is not a group of the run config: it is read by ``dloctl sweep``, which turns it into one
+Hydra multirun. Each trial is one seed; what a trial sets beyond the shared overrides (its seed, a
+fixed target, perturbed initial poses, per-trial values) is written as a small generated config that
+the multirun selects with ``+trial=<name>`` (Hydra's "experiment" pattern), so any launcher runs it.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from dloctl.errors import ConfigError
+
+__all__ = [
+    "BatteryConfig",
+    "PerturbationConfig",
+    "TrialSettings",
+    "KINDS",
+    "battery_dir",
+    "battery_names",
+    "load_battery",
+    "parse_seeds",
+]
+
+KINDS = ("seeds", "repeatability")
+
+
+@dataclass
+class PerturbationConfig:
+    """Repeatability: how far each trial's initial gripper poses are moved from the reference trial's
+    (uniform within a ball), like the paper's initial shapes set by hand, slightly different each time."""
+
+    translation_m: float = 0.02
+    rotation_rad: float = 0.1
+
+
+@dataclass
+class TrialSettings:
+    """Config values for one seed only, as ``dotted.key: value`` (e.g. a longer timeout for seed 7)."""
+
+    seed: int = 0
+    values: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class BatteryConfig:
+    """A battery: the trials of one experiment, run on one object per sweep.
+
+    ``kind``: ``seeds`` (one trial per seed: random attainable target and initial shape) or
+    ``repeatability`` (the target of trial ``reference_seed`` for every trial, the initial gripper
+    poses of that trial perturbed by ``initial_perturbation``, a different perturbation per seed).
+    Seeds are ``seeds`` if given, else ``first_seed`` .. ``first_seed + trials - 1``.
+    """
+
+    description: str = ""
+    kind: str = "seeds"
+    overrides: list[str] = field(default_factory=list)  # run overrides shared by every trial
+    objects: list[str] = field(default_factory=list)  # objects used when the command gives none
+    seeds: list[int] = field(default_factory=list)
+    first_seed: int = 0
+    trials: int = 0
+    reference_seed: int = 0
+    initial_perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
+    trial_settings: list[TrialSettings] = field(default_factory=list)
+    name: str = ""  # filled from the file name
+
+    def seed_list(self) -> list[int]:
+        return list(self.seeds) if self.seeds else list(range(self.first_seed, self.first_seed + self.trials))
+
+    def settings_for(self, seed: int) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for ts in self.trial_settings:
+            if ts.seed == seed:
+                out.update(ts.values)
+        return out
+
+
+def battery_dir() -> Path:
+    from dloctl.cli import conf_dir
+
+    return conf_dir() / "battery"
+
+
+def battery_names() -> list[str]:
+    return sorted(p.stem for p in battery_dir().glob("*.yaml"))
+
+
+def load_battery(name_or_path: str) -> BatteryConfig:
+    """A battery by name (``conf/battery/NAME.yaml``) or by path to a YAML file. Raises ConfigError."""
+    path = Path(name_or_path)
+    if path.suffix not in (".yaml", ".yml"):
+        path = battery_dir() / f"{name_or_path}.yaml"
+        if not path.is_file():
+            valid = ", ".join(battery_names())
+            raise ConfigError(f"unknown battery {name_or_path!r}; valid: {valid} (or a path to a .yaml file)")
+    elif not path.is_file():
+        raise ConfigError(f"battery file {str(path)!r} does not exist")
+    try:
+        raw = OmegaConf.load(path)
+        merged = OmegaConf.merge(OmegaConf.structured(BatteryConfig), raw)
+        battery: BatteryConfig = OmegaConf.to_object(merged)  # type: ignore[assignment]  # schema is BatteryConfig
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or "?"
+        msg = str(err).splitlines()[0]
+        raise ConfigError(f"battery {str(path)!r}: bad key {key!r}: {msg}") from None
+    battery.name = battery.name or path.stem
+    _check(battery, path)
+    return battery
+
+
+def _check(b: BatteryConfig, path: Path) -> None:
+    where = f"battery {str(path)!r}"
+    if b.kind not in KINDS:
+        raise ConfigError(f"{where}: kind must be one of {', '.join(KINDS)}, got {b.kind!r}")
+    if not b.seed_list():
+        raise ConfigError(f"{where}: no trials; give seeds: [..] or trials: N (> 0)")
+    if len(set(b.seed_list())) != len(b.seed_list()):
+        raise ConfigError(f"{where}: seeds repeat: {b.seed_list()}")
+    for item in b.overrides:
+        key = item.partition("=")[0].lstrip("+~")
+        if "=" not in item:
+            raise ConfigError(f"{where}: override {item!r} is not key=value")
+        if key in ("seed", "object"):
+            raise ConfigError(f"{where}: override {item!r}: seeds and objects are set by the battery, not overrides")
+    p = b.initial_perturbation
+    if p.translation_m < 0 or p.rotation_rad < 0:
+        raise ConfigError(f"{where}: initial_perturbation must be >= 0, got {p!r}")
+    known = set(b.seed_list())
+    for ts in b.trial_settings:
+        if ts.seed not in known:
+            raise ConfigError(f"{where}: trial_settings for seed {ts.seed}, which is not one of the battery's seeds")
+
+
+_RANGE = re.compile(r"^(-?\d+)-(-?\d+)$")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``3``, ``0,4,7`` or ``0-9`` (inclusive) → seeds. Raises ConfigError."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        m = _RANGE.match(part)
+        try:
+            if m:
+                lo, hi = int(m.group(1)), int(m.group(2))
+                if hi < lo:
+                    raise ValueError
+                out += list(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise ConfigError(f"seeds={text!r}: give seeds as N, N,M,... or FIRST-LAST") from None
+    return out

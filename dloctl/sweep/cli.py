@@ -1,0 +1,379 @@
+"""``dloctl sweep``: run a battery of trials as one Hydra multirun, resumable, with a progress bar.
+
+The parent process plans the trials, checks their configs, writes one generated config per trial and
+starts ``python -m dloctl.sweep`` (the multirun, with any Hydra launcher) as a child whose output goes
+to ``sweep.log``; meanwhile it watches the sweep directory and draws the progress bar. At the end it
+builds the report.
+
+Exit codes: 0 every trial has a final summary (whatever its outcome), 3 some trials did not finish
+(interrupted, or the launcher failed), 2 usage or config error.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dloctl.errors import ConfigError
+from dloctl.sweep.battery import BatteryConfig, battery_names, load_battery, parse_seeds
+from dloctl.sweep.plan import (
+    CONF_SUBDIR,
+    TrialSpec,
+    clear_trial_dir,
+    is_launcher_override,
+    sweep_dir_name,
+    trial_status,
+    write_trial_configs,
+)
+
+__all__ = ["main", "USAGE"]
+
+USAGE = """usage: dloctl sweep battery=NAME|FILE.yaml [object=NAME[,NAME...]] [seeds=0-9] [options] [overrides]
+
+Runs every trial of a battery as one Hydra multirun (default launcher: joblib, one worker per core),
+then writes the report. Re-running the same command resumes: finished trials are not run again.
+
+options:
+  -j N, --jobs N     parallel workers (joblib n_jobs, submitit array_parallelism); default: one per core
+  --out DIR          the sweep directory (default: runs/sweeps/<battery>_<object>[_<overrides hash>])
+  --retry-errors     run again the trials whose summary says error
+  --no-report        do not build the report at the end
+  --dry-run          print the plan and the multirun's command line; run nothing
+  -q, --quiet        no progress bar
+
+overrides: run overrides shared by every trial (task.timeout_s=10, estimator=vision, ...) and launcher
+choices, e.g. hydra/launcher=submitit_slurm hydra.launcher.partition=cpu, hydra/launcher=ray.
+"""
+
+
+@dataclass
+class Options:
+    battery: str = ""
+    objects: list[str] = field(default_factory=list)
+    seeds: list[int] | None = None
+    jobs: int | None = None
+    out: Path | None = None
+    retry_errors: bool = False
+    report: bool = True
+    dry_run: bool = False
+    quiet: bool = False
+    overrides: list[str] = field(default_factory=list)  # run overrides
+    launcher: list[str] = field(default_factory=list)  # hydra.* overrides
+
+
+def parse_args(args: list[str]) -> Options:
+    opts = Options()
+    it = iter(args)
+    for item in it:
+        if item in ("-j", "--jobs", "--out"):
+            value = next(it, None)
+            if value is None:
+                raise ConfigError(f"{item} needs a value")
+            item = f"{item}={value}"
+        key, eq, value = item.partition("=")
+        if key in ("-j", "--jobs"):
+            try:
+                opts.jobs = int(value)
+            except ValueError:
+                raise ConfigError(f"--jobs must be a positive integer, got {value!r}") from None
+            if opts.jobs < 1:
+                raise ConfigError(f"--jobs must be a positive integer, got {value!r}")
+        elif key == "--out":
+            opts.out = Path(value)
+        elif item == "--retry-errors":
+            opts.retry_errors = True
+        elif item == "--no-report":
+            opts.report = False
+        elif item == "--dry-run":
+            opts.dry_run = True
+        elif item in ("-q", "--quiet"):
+            opts.quiet = True
+        elif item.startswith("-"):
+            raise ConfigError(f"unknown option {item!r}; see dloctl sweep --help")
+        elif not eq:
+            raise ConfigError(f"argument {item!r} is not key=value; see dloctl sweep --help")
+        elif key == "battery":
+            opts.battery = value
+        elif key == "object":
+            opts.objects = [v for v in value.split(",") if v]
+        elif key == "seeds":
+            opts.seeds = parse_seeds(value)
+        elif key.lstrip("+~") == "seed":
+            raise ConfigError("a battery sets each trial's seed; choose trials with seeds=0-9 (or seeds=3,5)")
+        elif is_launcher_override(item):
+            opts.launcher.append(item)
+        else:
+            _refuse_sweep(item)
+            opts.overrides.append(item)
+    if not opts.battery:
+        raise ConfigError(f"battery=NAME is required; valid: {', '.join(battery_names())} (or a .yaml path)")
+    return opts
+
+
+def _refuse_sweep(item: str) -> None:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        override = OverridesParser.create().parse_override(item)
+    except HydraException as err:
+        raise ConfigError(f"cannot parse override {item!r}: {' '.join(str(err).split())}") from None
+    if override.is_sweep_override():
+        raise ConfigError(f"{item!r} sweeps {override.key_or_group}: a battery varies seeds only; "
+                          "run one sweep per value (each gets its own directory)")
+
+
+def _merge_overrides(battery: list[str], user: list[str]) -> list[str]:
+    """Battery overrides, each replaced by the user's override of the same key."""
+    def key(o: str) -> str:
+        return o.partition("=")[0].lstrip("+~")
+
+    mine = {key(o) for o in user}
+    return [o for o in battery if key(o) not in mine] + list(user)
+
+
+def _hydra_quote(text: str) -> str:
+    return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def _launcher_overrides(opts: Options, pending: int) -> tuple[list[str], str]:
+    """The launcher overrides to pass, and the launcher's name. Refuses a launcher not installed."""
+    chosen = [o for o in opts.launcher if o.startswith("hydra/launcher=")]
+    name = chosen[-1].partition("=")[2] if chosen else "joblib"
+    installed = _installed_launchers()
+    if name not in installed:
+        hint = {"ray": " (pip install 'dloctl[ray]')", "submitit_slurm": " (pip install 'dloctl[slurm]')",
+                "submitit_local": " (pip install 'dloctl[slurm]')"}.get(name, "")
+        raise ConfigError(f"hydra/launcher {name!r} is not installed{hint}; installed: {', '.join(installed)}")
+    out = list(opts.launcher) if chosen else ["hydra/launcher=joblib", *opts.launcher]
+    workers = opts.jobs or _cores()
+    if name == "joblib" and not any(o.startswith("hydra.launcher.n_jobs=") for o in opts.launcher):
+        out.append(f"hydra.launcher.n_jobs={max(1, min(workers, pending))}")
+    elif name.startswith("submitit") and opts.jobs:
+        out.append(f"hydra.launcher.array_parallelism={opts.jobs}")
+    elif opts.jobs:
+        raise ConfigError(f"--jobs is not mapped for hydra/launcher={name}; set its own hydra.launcher.* key")
+    return out, name
+
+
+def _installed_launchers() -> list[str]:
+    from hydra.core.config_store import ConfigStore
+    from hydra.core.plugins import Plugins
+
+    Plugins.instance()  # discovering the plugins stores their launcher configs
+    return sorted(n.removesuffix(".yaml") for n in ConfigStore.instance().list("hydra/launcher"))
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def main(args: list[str]) -> int:
+    if any(a in ("-h", "--help") for a in args):
+        print(USAGE + f"\nbatteries: {', '.join(battery_names())}")
+        return 0
+    opts = parse_args(args)
+    battery = load_battery(opts.battery)
+    objects = opts.objects or list(battery.objects)
+    if not objects:
+        raise ConfigError(f"battery {battery.name!r} names no objects; give object=NAME")
+    if opts.out is not None and len(objects) > 1:
+        raise ConfigError("--out names one sweep directory; give one object with it")
+    codes, dirs = [], []
+    for obj in objects:
+        code, sweep_dir = run_sweep(battery, obj, opts)
+        codes.append(code)
+        dirs.append(sweep_dir)
+    if len(dirs) > 1 and opts.report and not opts.dry_run:
+        from dloctl.sweep.report_cli import main as report_main
+
+        report_main([str(d) for d in dirs])
+    return max(codes)
+
+
+def plan_trials(battery: BatteryConfig, base: Any, seeds: list[int]) -> tuple[list[TrialSpec], dict[str, Any] | None]:
+    """The battery's trials (and the repeatability reference, as JSON) for the composed config ``base``."""
+    if battery.kind == "repeatability":
+        from dloctl.sweep.preflight import check_trial
+        from dloctl.sweep.reference import repeatability_trials
+
+        rc = check_trial(base, {"seed": battery.reference_seed})
+        reference, specs = repeatability_trials(rc, seeds, battery.initial_perturbation)
+        for spec in specs:
+            spec.values.update(battery.settings_for(spec.seed))
+        return specs, reference.to_json()
+    return [TrialSpec(s, battery.settings_for(s)) for s in seeds], None
+
+
+def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Path]:
+    """Plan, check, launch and report one battery on one object; returns (exit code, sweep dir)."""
+    from dloctl.cli import rewrite_overrides
+    from dloctl.sweep.preflight import check_trial, compose_base
+
+    overrides = _merge_overrides([*battery.overrides, f"object={obj}"], opts.overrides)
+    if not any(o.partition("=")[0] == "ui" for o in overrides):
+        overrides.append("ui=none")
+    if "ui=tui" in overrides:
+        raise ConfigError("ui=tui cannot run inside a sweep's workers; watch a sweep with dloctl monitor")
+    run_overrides = rewrite_overrides(overrides)
+    base = compose_base(run_overrides)
+    sweep_dir = (opts.out or Path("runs") / "sweeps" / sweep_dir_name(battery.name, obj, opts.overrides)).absolute()
+    seeds = opts.seeds if opts.seeds is not None else battery.seed_list()
+    _check_same_sweep(sweep_dir, battery, run_overrides)
+    specs, reference = plan_trials(battery, base, seeds)
+
+    conf_root = sweep_dir / CONF_SUBDIR
+    old_configs = {s.name: _read(conf_root / "trial" / f"{s.name}.yaml") for s in specs}
+    if not opts.dry_run:
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        write_trial_configs(sweep_dir, specs)
+    new_configs = {s.name: _read(conf_root / "trial" / f"{s.name}.yaml") for s in specs}
+    pending: list[TrialSpec] = []
+    for spec in specs:
+        status = trial_status(sweep_dir / spec.name)
+        unchanged = opts.dry_run or old_configs[spec.name] == new_configs[spec.name]
+        if status is None or (status == "error" and opts.retry_errors) or not unchanged:
+            pending.append(spec)
+    launch: list[TrialSpec] = []
+    for spec in pending:
+        try:
+            check_trial(base, {"seed": spec.seed, **spec.values})
+        except ConfigError as err:
+            if not opts.dry_run:
+                clear_trial_dir(sweep_dir / spec.name)
+                _write_config_error(sweep_dir / spec.name, obj, battery, spec, err)
+            print(f"dloctl sweep: {spec.name}: error: {err}", file=sys.stderr)
+            continue
+        launch.append(spec)
+
+    launcher, launcher_name = _launcher_overrides(opts, len(launch))
+    hydra_args = [
+        f"hydra.searchpath=[{_hydra_quote('file://' + str(conf_root))}]",
+        f"hydra.sweep.dir={_hydra_quote(str(sweep_dir))}",
+        "hydra.sweep.subdir=${hydra:runtime.choices.trial}",
+        "hydra.job.name=trial",
+        *launcher,
+        *run_overrides,
+        "+trial=" + ",".join(s.name for s in launch),
+    ]
+    done = len(specs) - len(pending)
+    print(f"dloctl sweep: {battery.name} on {obj}: {len(specs)} trials ({done} finished, {len(launch)} to run) "
+          f"with {launcher_name} -> {sweep_dir}", flush=True)
+    if opts.dry_run:
+        print("  python -m dloctl.sweep " + " ".join(hydra_args))
+        return 0, sweep_dir
+    _write_sweep_json(sweep_dir, battery, obj, run_overrides, opts, specs, reference)
+    code = 0
+    if launch:
+        for spec in launch:
+            clear_trial_dir(sweep_dir / spec.name)
+        code = _launch(sweep_dir, hydra_args, [s.name for s in specs], done, opts.quiet)
+    missing = [s.name for s in specs if trial_status(sweep_dir / s.name) is None]
+    if missing:
+        print(f"dloctl sweep: {len(missing)} trials did not finish ({', '.join(missing[:5])}"
+              f"{', ...' if len(missing) > 5 else ''}); re-run the same command to resume", file=sys.stderr)
+        code = 3
+    if opts.report:
+        from dloctl.sweep.report import build_report
+
+        result = build_report(sweep_dir)
+        print(result.headline)
+        print(f"dloctl sweep: report {result.html}")
+    return code, sweep_dir
+
+
+def _read(path: Path) -> str | None:
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError:
+        return None
+
+
+def _check_same_sweep(sweep_dir: Path, battery: BatteryConfig, run_overrides: list[str]) -> None:
+    """Refuse to resume into a directory made by a different battery or different overrides."""
+    try:
+        old = json.loads((sweep_dir / "sweep.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    if old.get("battery") != battery.name or old.get("overrides") != run_overrides:
+        raise ConfigError(
+            f"{sweep_dir} holds a sweep of battery {old.get('battery')!r} with overrides {old.get('overrides')}, "
+            f"not {battery.name!r} with {run_overrides}; give another --out or remove it"
+        )
+
+
+def _write_sweep_json(sweep_dir: Path, battery: BatteryConfig, obj: str, run_overrides: list[str], opts: Options,
+                      specs: list[TrialSpec], reference: dict[str, Any] | None) -> None:
+    from dloctl import __version__
+
+    data = {
+        "battery": battery.name, "description": battery.description, "kind": battery.kind, "object": obj,
+        "overrides": run_overrides, "launcher": opts.launcher, "trials": [s.name for s in specs],
+        "seeds": [s.seed for s in specs], "reference": reference, "dloctl_version": __version__,
+        "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    tmp = sweep_dir / "sweep.json.tmp"
+    tmp.write_text(json.dumps(data, indent=1), encoding="utf-8")
+    tmp.replace(sweep_dir / "sweep.json")
+
+
+def _write_config_error(trial_dir: Path, obj: str, battery: BatteryConfig, spec: TrialSpec, err: Exception) -> None:
+    import math
+
+    from dloctl.loop.records import TrialSummary
+    from dloctl.loop.sinks import RunWriter
+
+    nan = math.nan
+    RunWriter(trial_dir).on_end(TrialSummary(
+        status="error", reason=f"config: {err}", iterations=0, final_mean_error_mm=nan, final_max_error_mm=nan,
+        initial_mean_error_mm=nan, time_to_1mm_s=None, duration_s=0.0, wall_s=0.0, object=obj,
+        task=str(spec.values.get("task.name", "")), seed=spec.seed,
+    ))
+
+
+def _launch(sweep_dir: Path, hydra_args: list[str], names: list[str], done: int, quiet: bool) -> int:
+    """Run the multirun child, drawing progress until it exits; returns 0, or 3 when it failed."""
+    from dloctl.sweep.progress import ProgressBar, SweepWatcher
+
+    log_path = sweep_dir / "sweep.log"
+    env = dict(os.environ, HYDRA_FULL_ERROR="1")
+    with open(log_path, "a", encoding="utf-8") as log:
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} python -m dloctl.sweep {' '.join(hydra_args)}\n")
+        log.flush()
+        # own session: on Ctrl-C the whole multirun (launcher workers included) is stopped as a group
+        child = subprocess.Popen([sys.executable, "-m", "dloctl.sweep", *hydra_args], stdout=log,
+                                 stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    watcher = SweepWatcher(sweep_dir, names)
+    bar = None if quiet else ProgressBar(len(names), already_done=done)
+    try:
+        while child.poll() is None:
+            if bar:
+                bar.update(watcher.poll())
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        os.killpg(child.pid, signal.SIGTERM)
+        child.wait()
+        if bar:
+            bar.update(watcher.poll())
+            bar.close()
+        raise
+    if bar:
+        bar.update(watcher.poll())
+        bar.close()
+    if child.returncode != 0:
+        tail = log_path.read_text(encoding="utf-8", errors="replace").splitlines()[-15:]
+        print(f"dloctl sweep: the multirun exited with code {child.returncode}; last lines of {log_path}:",
+              file=sys.stderr)
+        print("\n".join("  " + line for line in tail), file=sys.stderr)
+        return 3
+    return 0

@@ -1,0 +1,170 @@
+"""The report's numbers: per-trial table, the paper's summary counts, Table II, loop timing.
+
+Units: errors [mm], times [s] (simulated when the robot simulates), rates [1/s], timings [ms].
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from dloctl.sweep.collect import SweepRuns, TrialRun
+from dloctl.sweep.outcome import CONVERGED_MM, outcome
+
+__all__ = [
+    "exp_rate",
+    "trial_row",
+    "trials_table",
+    "paper_summary",
+    "cosine_table",
+    "timing_table",
+    "summary_row",
+    "PAPER_COSINE",
+    "PAPER_EXP1",
+]
+
+# Table II of the paper: mean and inter-test std of the cosine similarity, objects 1-3
+PAPER_COSINE = {"rubber_band": (0.9884, 0.0082), "steel_cable": (0.9792, 0.0349), "sheathed_cable": (0.9771, 0.0154)}
+# Section V-A: of 35 bi-arm tests, 6 ended above 1 mm and 4 failed (> 3 mm)
+PAPER_EXP1 = {"trials": 35, "above_1mm": 6, "failed": 4}
+OBJECT_ORDER = ("rubber_band", "steel_cable", "sheathed_cable")
+PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")  # the loop's order
+
+
+def exp_rate(time_s: np.ndarray, error_mm: np.ndarray, floor_mm: float = CONVERGED_MM) -> tuple[float, float]:
+    """(λ [1/s], R²) of the least-squares fit log e(t) = a - λ t, from the start until the error first
+    falls below ``floor_mm`` (below it, sensor noise and the stop window flatten the curve).
+
+    NaN when fewer than 3 finite positive samples remain. R² says how exponential the curve is.
+    """
+    t = np.asarray(time_s, dtype=float)
+    e = np.asarray(error_mm, dtype=float)
+    ok = np.isfinite(t) & np.isfinite(e) & (e > 0)
+    t, e = t[ok], e[ok]
+    below = np.nonzero(e < floor_mm)[0]
+    if below.size:
+        t, e = t[: below[0] + 1], e[: below[0] + 1]
+    if t.size < 3 or np.ptp(t) == 0:
+        return math.nan, math.nan
+    y = np.log(e)
+    slope, intercept = np.polyfit(t, y, 1)
+    resid = y - (intercept + slope * t)
+    ss_tot = float(np.sum((y - y.mean()) ** 2))
+    r2 = 1.0 - float(np.sum(resid**2)) / ss_tot if ss_tot > 0 else math.nan
+    return float(-slope), r2
+
+
+def _num(d: dict[str, Any] | None, key: str) -> float:
+    v = None if d is None else d.get(key)
+    return math.nan if v is None else float(v)
+
+
+def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
+    s, tr = run.summary, run.trace
+    status = None if s is None else s.get("status")
+    final = _num(s, "final_mean_error_mm")
+    rate, r2 = math.nan, math.nan
+    if len(tr) and "mean_error_mm" in tr:
+        rows = tr[~tr["held"].astype(bool)] if "held" in tr else tr
+        rate, r2 = exp_rate(rows["time_s"].to_numpy(), rows["mean_error_mm"].to_numpy())
+    initial = _num(s, "initial_mean_error_mm")
+    if not math.isfinite(initial) and run.setup:
+        initial = _num(run.setup, "initial_mean_error_mm")
+    return {
+        "sweep": sweep, "trial": run.name, "object": (s or run.setup or {}).get("object", ""),
+        "task": (s or run.setup or {}).get("task", ""), "seed": run.seed,
+        "outcome": outcome(status, final), "status": status or "incomplete",
+        "initial_error_mm": initial, "final_mean_error_mm": final, "final_max_error_mm": _num(s, "final_max_error_mm"),
+        "iterations": int(s["iterations"]) if s and s.get("iterations") is not None else len(tr),
+        "time_to_1mm_s": _num(s, "time_to_1mm_s"),
+        "time_to_converge_s": _num(s, "duration_s") if status == "converged" else math.nan,
+        "duration_s": _num(s, "duration_s"), "wall_s": _num(s, "wall_s"),
+        "exp_rate_per_s": rate, "exp_fit_r2": r2, "mean_cosine": _num(s, "mean_cosine"),
+        "loop_rate_hz": _num(s, "loop_rate_hz"), "held_cycles": int((s or {}).get("held_cycles") or 0),
+        "reason": (s or {}).get("reason", "no summary.json (not run, running, or killed)"),
+    }
+
+
+def trials_table(sweep: SweepRuns) -> pd.DataFrame:
+    """One row per trial; ``outcome`` is the paper's class (see :func:`dloctl.sweep.outcome.outcome`)."""
+    return pd.DataFrame([trial_row(sweep.name, t) for t in sweep.trials])
+
+
+def paper_summary(df: pd.DataFrame) -> dict[str, Any]:
+    """Counts as the paper gives them: of N trials, how many ended above 1 mm (failures included) and
+    how many failed (> 3 mm); errors and incomplete trials are counted apart, never as outcomes."""
+    n = len(df)
+    oc = df["outcome"].value_counts() if n else pd.Series(dtype=int)
+    cos = df["mean_cosine"].dropna() if n else pd.Series(dtype=float)
+    final = df["final_mean_error_mm"].dropna() if n else pd.Series(dtype=float)
+    return {
+        "trials": n,
+        "converged": int(oc.get("converged", 0)),
+        "above_1mm": int(oc.get("above_1mm", 0) + oc.get("failed", 0)),
+        "failed": int(oc.get("failed", 0)),
+        "error": int(oc.get("error", 0)),
+        "incomplete": int(oc.get("incomplete", 0)),
+        "final_error_mean_mm": float(final.mean()) if len(final) else math.nan,
+        "final_error_median_mm": float(final.median()) if len(final) else math.nan,
+        "final_error_max_mm": float(final.max()) if len(final) else math.nan,
+        "cosine_mean": float(cos.mean()) if len(cos) else math.nan,
+        "cosine_std": float(cos.std(ddof=1)) if len(cos) > 1 else math.nan,
+        "time_to_1mm_median_s": float(df["time_to_1mm_s"].median()) if n else math.nan,
+        "exp_rate_median_per_s": float(df["exp_rate_per_s"].median()) if n else math.nan,
+    }
+
+
+def cosine_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Table II's layout: rows mean / std (inter-trial, ddof 1) / trials, one column per object, and the
+    paper's values for the same objects beside them."""
+    objects = [o for o in OBJECT_ORDER if o in set(df["object"])] + sorted(set(df["object"]) - set(OBJECT_ORDER))
+    cols: dict[str, list[float]] = {}
+    for obj in objects:
+        c = df.loc[df["object"] == obj, "mean_cosine"].dropna()
+        cols[f"ours ({obj})"] = [c.mean() if len(c) else math.nan, c.std(ddof=1) if len(c) > 1 else math.nan, len(c)]
+    for obj in objects:
+        if obj in PAPER_COSINE:
+            m, s = PAPER_COSINE[obj]
+            cols[f"paper ({obj})"] = [m, s, math.nan]
+    return pd.DataFrame(cols, index=["mean", "std", "trials"])
+
+
+def timing_table(sweep: SweepRuns) -> pd.DataFrame:
+    """Per loop phase (the trace's ``t_<phase>_ms``): mean, median, p95, max over the cycles that took
+    a shape step (``updated``), the cycles the loop rate is defined on."""
+    frames = []
+    for t in sweep.trials:
+        tr = t.trace
+        if len(tr) and "updated" in tr:
+            frames.append(tr[tr["updated"].astype(bool)])
+    found = {c[2:-3] for f in frames for c in f.columns if c.startswith("t_") and c.endswith("_ms")}
+    phases = [p for p in PHASES if p in found] + sorted(found - set(PHASES))
+    cols = [f"t_{p}_ms" for p in phases]
+    if not frames or not cols:
+        return pd.DataFrame(columns=["mean_ms", "median_ms", "p95_ms", "max_ms", "cycles"])
+    all_rows = pd.concat(frames, ignore_index=True)
+    out = {}
+    for c in cols:
+        v = all_rows[c].dropna().to_numpy(dtype=float)
+        out[c[2:-3]] = {"mean_ms": v.mean(), "median_ms": np.median(v), "p95_ms": np.percentile(v, 95),
+                        "max_ms": v.max(), "cycles": v.size} if v.size else {}
+    return pd.DataFrame(out).T
+
+
+def summary_row(sweep: SweepRuns, df: pd.DataFrame) -> dict[str, Any]:
+    """One line of the comparison table of several sweeps."""
+    s = paper_summary(df)
+    timing = timing_table(sweep)
+    cycle = float(timing.loc["cycle", "median_ms"]) if "cycle" in timing.index else math.nan
+    return {
+        "sweep": sweep.name, "battery": sweep.meta.get("battery", ""), "object": sweep.object,
+        **{k: s[k] for k in ("trials", "converged", "above_1mm", "failed", "error", "incomplete")},
+        "final_mean_mm": s["final_error_mean_mm"], "final_median_mm": s["final_error_median_mm"],
+        "final_max_mm": s["final_error_max_mm"], "cosine_mean": s["cosine_mean"], "cosine_std": s["cosine_std"],
+        "time_to_1mm_median_s": s["time_to_1mm_median_s"], "exp_rate_median_per_s": s["exp_rate_median_per_s"],
+        "loop_hz_median": 1e3 / cycle if cycle > 0 else math.nan,
+    }
+

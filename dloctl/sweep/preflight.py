@@ -1,0 +1,69 @@
+"""Checks before a battery is launched, in the parent process.
+
+The shared overrides are composed once (a bad one stops the sweep with one line, before any trial
+starts); each trial's own values are merged onto that config and type-checked, so a trial whose config
+is invalid gets an ``error`` summary instead of taking the whole multirun down (Hydra composes every
+job's config inside the launcher, and one failing composition aborts all of them).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from dloctl.errors import ConfigError
+
+__all__ = ["compose_base", "check_trial"]
+
+
+def compose_base(overrides: list[str]) -> DictConfig:
+    """The run config composed from ``overrides`` (already rewritten). Raises ConfigError."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+
+    from dloctl.cli import CONF_PACKAGE, check_overrides
+    from dloctl.config import RunConfig, register_schemas, validate_task
+
+    plain = [o for o in overrides if not o.startswith("hydra")]
+    # check_overrides gives the one-line messages for unknown group options; it cuts values at the
+    # first comma (its sweep syntax), so list values are left to the full composition below
+    check_overrides([o for o in plain if "," not in o])
+    register_schemas()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module=CONF_PACKAGE, version_base="1.3"):
+            cfg = compose(config_name="config", overrides=plain)
+        rc = OmegaConf.to_object(cfg)
+        assert isinstance(rc, RunConfig)
+        validate_task(rc.object, rc.task)
+    except (HydraException, OmegaConfBaseException) as err:
+        raise ConfigError(" ".join(str(err).split())) from None
+    finally:
+        GlobalHydra.instance().clear()
+    return cfg
+
+
+def check_trial(base: DictConfig, values: dict[str, Any]) -> Any:
+    """The trial's RunConfig: ``values`` (dotted keys) merged onto ``base``. Raises ConfigError."""
+    from dloctl.config import RunConfig, validate_task
+
+    cfg = copy.deepcopy(base)
+    try:
+        for key, value in values.items():
+            free = ".params." in key  # plugin parameters are checked by the plugin's own Config
+            if not free and OmegaConf.select(cfg, key, default=_MISSING) is _MISSING:
+                raise ConfigError(f"trial value {key!r}: no such key in the run config")
+            OmegaConf.update(cfg, key, value, merge=True)
+        rc = OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"trial value: {' '.join(str(err).split())}") from None
+    assert isinstance(rc, RunConfig)
+    validate_task(rc.object, rc.task)
+    return rc
+
+
+_MISSING = object()

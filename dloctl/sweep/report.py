@@ -1,0 +1,127 @@
+"""Build a sweep's report from its run directories alone: tables, the paper's summary, figures.
+
+Written to ``<sweep>/report/``: ``report.md`` (figures linked), ``report.html`` (self-contained, figures
+embedded), ``trials.csv`` and ``trials.parquet`` (the per-trial table), ``fig_*.png``. Several sweeps
+give one comparison table (:func:`compare`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from dloctl.sweep import figures
+from dloctl.sweep.collect import SweepRuns, load_sweep
+from dloctl.sweep.metrics import PAPER_EXP1, cosine_table, paper_summary, summary_row, timing_table, trials_table
+from dloctl.sweep.render import Doc
+
+__all__ = ["ReportResult", "build_report", "compare", "headline"]
+
+TRIAL_COLUMNS = ["seed", "outcome", "status", "initial_error_mm", "final_mean_error_mm", "final_max_error_mm",
+                 "iterations", "time_to_1mm_s", "time_to_converge_s", "exp_rate_per_s", "exp_fit_r2",
+                 "mean_cosine", "loop_rate_hz", "wall_s"]
+
+
+@dataclass
+class ReportResult:
+    out_dir: Path
+    markdown: Path
+    html: Path
+    csv: Path
+    parquet: Path
+    trials: pd.DataFrame
+    summary: dict[str, Any]
+    headline: str
+
+
+def headline(name: str, s: dict[str, Any]) -> str:
+    cos = (f"cosine {s['cosine_mean']:.4f} ± {s['cosine_std']:.4f}" if math.isfinite(s["cosine_std"])
+           else f"cosine {s['cosine_mean']:.4f}")
+    extra = f", {s['incomplete']} incomplete" if s["incomplete"] else ""
+    return (f"{name}: {s['trials']} trials: {s['converged']} below 1 mm, {s['above_1mm']} above 1 mm "
+            f"({s['failed']} failed > 3 mm), {s['error']} errors{extra}; {cos}")
+
+
+def _describe(sweep: SweepRuns) -> str:
+    m = sweep.meta
+    if not m:
+        return f"Run directories in {sweep.path} (no sweep.json: battery unknown)."
+    return (f"Battery {m.get('battery')!s} ({m.get('kind')}): {m.get('description', '')}. Object "
+            f"{m.get('object')}, overrides: {' '.join(m.get('overrides', [])) or 'none'}.")
+
+
+def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> ReportResult:
+    sweep = load_sweep(sweep_dir)
+    out = Path(out_dir) if out_dir is not None else sweep.path / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    df = trials_table(sweep)
+    s = paper_summary(df) if len(df) else paper_summary(pd.DataFrame(columns=["outcome"] + TRIAL_COLUMNS))
+    line = headline(sweep.name, s)
+    ref_shape = (sweep.meta.get("reference") or {}).get("target_shape")
+
+    doc = Doc(f"dloctl sweep report: {sweep.name}")
+    doc.p(_describe(sweep))
+    doc.h("Summary (paper section V)")
+    doc.p(f"Of {s['trials']} trials, {s['above_1mm']} ended with a final mean error above 1 mm and "
+          f"{s['failed']} of those failed (final error > 3 mm); {s['converged']} ended below 1 mm. "
+          f"{s['error']} trials crashed (error) and {s['incomplete']} have no summary; they are not counted "
+          f"as outcomes. Paper, experiment 1: {PAPER_EXP1['above_1mm']} of {PAPER_EXP1['trials']} above 1 mm, "
+          f"{PAPER_EXP1['failed']} failed.")
+    doc.table(pd.DataFrame([s]).T.rename(columns={0: "value"}), index=True)
+    if len(df):
+        doc.h("Cosine similarity (Table II layout)")
+        doc.p("Mean over trials of each trial's mean cosine similarity between predicted and measured "
+              "control-point motion, and the inter-trial standard deviation (ddof 1).")
+        doc.table(cosine_table(df), index=True)
+    timing = timing_table(sweep)
+    if len(timing):
+        doc.h("Loop timing per phase")
+        doc.p("From the trace's t_<phase>_ms columns, over the cycles that took a shape step.")
+        doc.table(timing, index=True)
+    doc.h("Trials")
+    doc.table(df[TRIAL_COLUMNS] if len(df) else df)
+    errors = df[df["outcome"] == "error"] if len(df) else df
+    if len(errors):
+        doc.h("Errors")
+        for _, row in errors.iterrows():
+            doc.p(f"seed {row['seed']} ({row['trial']}): {row['reason']}")
+    doc.h("Figures")
+    title = f"{sweep.name}: {s['converged']}/{s['trials']} below 1 mm"
+    doc.image(figures.final_error_bars(df, out / "fig_final_error.png", title), "Final mean error per trial")
+    doc.image(figures.error_curves(sweep, df, out / "fig_error_curves.png", sweep.name), "Error over time, every trial")
+    doc.image(figures.repeatability(sweep, out / "fig_repeatability.png", ref_shape),
+              "Trials sharing one target: error over time and final shapes")
+    doc.image(figures.shapes_3d(sweep, df, out / "fig_shapes.png", reference_shape=ref_shape),
+              "Initial, final and desired shapes of a sample of trials")
+
+    md, html_path, csv, parquet = out / "report.md", out / "report.html", out / "trials.csv", out / "trials.parquet"
+    md.write_text(doc.markdown(out), encoding="utf-8")
+    html_path.write_text(doc.html(), encoding="utf-8")
+    df.to_csv(csv, index=False)
+    df.to_parquet(parquet, index=False)
+    return ReportResult(out, md, html_path, csv, parquet, df, s, line)
+
+
+def compare(sweep_dirs: Sequence[str | Path]) -> tuple[pd.DataFrame, pd.DataFrame, Doc]:
+    """(one row per sweep, Table II over all their trials, the document holding both)."""
+    rows, frames = [], []
+    for d in sweep_dirs:
+        sweep = load_sweep(d)
+        df = trials_table(sweep)
+        frames.append(df)
+        rows.append(summary_row(sweep, df) if len(df) else {"sweep": sweep.name, "trials": 0})
+    table = pd.DataFrame(rows)
+    both = [f for f in frames if len(f)]
+    cos = cosine_table(pd.concat(both, ignore_index=True)) if both else pd.DataFrame()
+    doc = Doc("dloctl sweep comparison")
+    doc.p("Counts as in the paper: above_1mm includes the failed trials (> 3 mm); errors are counted apart.")
+    doc.table(table)
+    if len(cos):
+        doc.h("Cosine similarity (Table II layout)")
+        doc.table(cos, index=True)
+    return table, cos, doc
