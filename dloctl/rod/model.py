@@ -23,7 +23,7 @@ import numpy as np
 
 from dloctl.errors import ParameterError
 
-__all__ = ["RodModel", "RodGrid", "check_positive", "check_finite"]
+__all__ = ["RodModel", "RodGrid", "check_positive", "check_finite", "check_count"]
 
 DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
 DEFAULT_SEGMENTS = 100
@@ -46,6 +46,18 @@ def check_positive(name: str, value: float) -> float:
     if not math.isfinite(v) or v <= 0.0:
         raise ParameterError(f"{name} must be a positive finite number, got {v!r}")
     return v
+
+
+def check_count(name: str, value: object) -> int:
+    """Return ``value`` as an int >= 1, or raise ParameterError naming ``name`` (2.5, NaN, 0 refused:
+    a silently truncated n_segments would change the integrator's accuracy)."""
+    try:
+        v = float(value)  # type: ignore[arg-type]  # anything float() refuses is reported below
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be a positive integer, got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(v) or v != math.floor(v) or v < 1:
+        raise ParameterError(f"{name} must be a positive integer, got {value!r}")
+    return int(v)
 
 
 def _shear_modulus(youngs_modulus: float, poisson_ratio: float | None, shear_modulus: float | None) -> float:
@@ -137,8 +149,7 @@ class RodModel:
 
     def __post_init__(self) -> None:
         check_positive("length", self.length)
-        if int(self.n_segments) != self.n_segments or self.n_segments < 1:
-            raise ParameterError(f"n_segments must be a positive integer, got {self.n_segments!r}")
+        object.__setattr__(self, "n_segments", check_count("n_segments", self.n_segments))
         b = check_finite("breaks", self.breaks)
         if b.ndim != 1 or b.size < 2 or np.any(np.diff(b) <= 0) or b[0] != 0.0 or abs(b[-1] - self.length) > 1e-12 * self.length:
             raise ParameterError(f"breaks must increase strictly from 0 to length={self.length}, got {b}")
@@ -206,7 +217,7 @@ class RodModel:
             rest_strain=check_finite("rest_strain", rest_strain).reshape(1, 3),
             rest_curvature=check_finite("rest_curvature", rest_curvature).reshape(1, 3),
             gravity=check_finite("gravity", gravity),
-            n_segments=int(n_segments),
+            n_segments=check_count("n_segments", n_segments),
         )
 
     @classmethod
@@ -301,7 +312,7 @@ class RodModel:
             rest_curvature=np.vstack([p.rest_curvature for p in pieces]),
             gravity=first.gravity.copy(),
             distributed_moment=first.distributed_moment.copy(),
-            n_segments=int(n_segments if n_segments is not None else first.n_segments),
+            n_segments=check_count("n_segments", n_segments if n_segments is not None else first.n_segments),
         )
 
     # ----------------------------------------------------------------- variants

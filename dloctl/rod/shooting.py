@@ -26,7 +26,7 @@ from numba import njit
 from dloctl.errors import ConvergenceError, ParameterError
 from dloctl.rod import kernels
 from dloctl.rod.ivp import Gamma0, RodShape, _vec3, as_rotation, integrate
-from dloctl.rod.model import RodModel
+from dloctl.rod.model import RodModel, check_count, check_finite, check_positive
 from dloctl.rod.so3 import exp_so3, log_into, log_so3
 
 __all__ = [
@@ -114,8 +114,8 @@ def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):
     jh = np.empty(6)
     norm = _residual(mode, x, scale, p0, R0, h, par, tp, tR, L, fs, ms, r, n0, m0, pe, Re, ne, me, tmp, rv)
     it = 0
-    if not (norm > tol and math.isfinite(norm)):
-        return x, norm, it
+    if maxit <= 0 or not (norm > tol and math.isfinite(norm)):
+        return x, norm, it  # maxit = 0 evaluates the residual at x0 only
     _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv)
     fresh = True  # J is a finite-difference Jacobian at x (not a secant update)
     mu = 1e-6
@@ -214,6 +214,15 @@ class _Problem:
 _PATH_TOL = 1e-7  # residual accepted at intermediate continuation points (only the last uses ``tol``)
 
 
+class _PathStalled(ConvergenceError):
+    """A continuation path failed; ``x`` is the last equilibrium it reached (scaled unknowns)."""
+
+    def __init__(self, message: str, residual: float, iterations: int, x: np.ndarray) -> None:
+        super().__init__(message, residual, iterations)
+        self.reason = message
+        self.x = x
+
+
 def _continuation(problem: _Problem, mode: int, targets, tol: float, maxit: int, x_start: np.ndarray | None = None, min_step: float = 1e-4, max_step: float = 0.5, first_guess: np.ndarray | None = None):  # type: ignore[no-untyped-def]
     """Follow t in [0, 1] from the solution ``x_start`` at t = 0 (default 0, the unloaded rest shape);
     ``targets(t)`` gives (tp, tR, load). Adaptive step: grows 1.5x on success, halves on failure."""
@@ -236,12 +245,27 @@ def _continuation(problem: _Problem, mode: int, targets, tol: float, maxit: int,
             last_res = res
             dt *= 0.5
             if dt < min_step:
-                raise ConvergenceError(f"continuation stalled at path fraction {t:.4f}", last_res, total)
+                raise _PathStalled(f"continuation stalled at path fraction {t:.4f}", last_res, total, x)
     return x, total
 
 
 def _check_pose(p: object, R: object, what: str) -> tuple[np.ndarray, np.ndarray]:
     return _vec3(f"{what} position", p), as_rotation(f"{what} rotation", R)
+
+
+def _check_guess(guess: Gamma0 | np.ndarray) -> np.ndarray:
+    """(n0, m0) (6,) [N, N m] of a Gamma0 or of 6 finite numbers, else ParameterError (a NaN guess
+    would otherwise be dropped silently by the fallback path)."""
+    if isinstance(guess, Gamma0):
+        return np.concatenate([guess.n0, guess.m0])
+    g6 = check_finite("guess", guess)
+    if g6.size != 6:
+        raise ParameterError(f"guess must be a Gamma0 or the 6 values (n0, m0), got shape {g6.shape}")
+    return g6.reshape(6)
+
+
+def _check_options(tol: float, max_iterations: int) -> tuple[float, int]:
+    return check_positive("tol", tol), check_count("max_iterations", max_iterations)
 
 
 def _rest_end(model: RodModel, p0: np.ndarray, R0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -277,14 +301,12 @@ def solve_clamped_clamped(
     """
     p0, R0 = _check_pose(*start, "start")
     pL, RL = _check_pose(*end, "end")
+    tol, max_iterations = _check_options(tol, max_iterations)
+    g6 = None if guess is None else _check_guess(guess)
     problem = _Problem(model, p0, R0)
     total = 0
     x = None
-    if guess is not None:
-        if isinstance(guess, Gamma0):
-            g6 = np.concatenate([guess.n0, guess.m0])
-        else:
-            g6 = np.asarray(guess, dtype=float).reshape(6)
+    if g6 is not None:
         x0 = g6 / problem.scale
         x_try, res, it = problem.solve(MODE_CLAMPED, x0, pL, RL, 1.0, tol, max_iterations, secant=True)
         total += it
@@ -330,7 +352,7 @@ def _physical_path(model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.nd
     reports it as unstable).
     """
     errors: list[str] = []
-    best_residual = math.inf  # reported by the final error: the closest any path came to the poses
+    best_residual = math.inf  # reported if all paths fail: the closest any path's last iterate came
     found: list[tuple[np.ndarray, RodShape]] = []
     total = 0
 
@@ -351,9 +373,9 @@ def _physical_path(model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.nd
         nonlocal total
         if direct:
             x, res, it = problem.solve(MODE_CLAMPED, first, pL, RL, 0.0, _PATH_TOL, maxit)
-            total += it
             if not res <= _PATH_TOL:
-                raise ConvergenceError("weightless solve from the buckling seed failed", res, it)
+                raise _PathStalled("weightless solve from the buckling seed failed", res, it, x)
+            total += it
         else:
             pr, Rr = _rest_end(model, problem.p0, problem.R0)
             dp, w = pL - pr, log_so3(Rr.T @ RL)
@@ -383,8 +405,11 @@ def _physical_path(model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.nd
             x = path()
         except ConvergenceError as err:
             errors.append(str(err))
-            best_residual = min(best_residual, err.residual)
             total += err.iterations
+            if isinstance(err, _PathStalled):
+                # residual of the requested problem (full loads, both poses) at the path's last equilibrium
+                _, res_full, _ = problem.solve(MODE_CLAMPED, err.x, pL, RL, 1.0, tol, 0)
+                best_residual = min(best_residual, res_full)
             continue
         shape = integrate(model, problem.gamma(x))
         if is_stable(shape):
@@ -419,6 +444,8 @@ def solve_clamped_free(
     p0, R0 = _check_pose(*start, "start")
     F = _vec3("tip_force", tip_force)
     M = _vec3("tip_moment", tip_moment)
+    tol, max_iterations = _check_options(tol, max_iterations)
+    g6 = None if guess is None else _check_guess(guess)
     problem = _Problem(model, p0, R0)
     g = model.grid
     w_int = (g.f * g.h[:, None]).sum(axis=0)
@@ -426,8 +453,7 @@ def solve_clamped_free(
     total = 0
     x = None
     n0_exact = (F + w_int) / problem.force_scale
-    if guess is not None:
-        g6 = np.concatenate([guess.n0, guess.m0]) if isinstance(guess, Gamma0) else np.asarray(guess, float).reshape(6)
+    if g6 is not None:
         x0 = g6 / problem.scale
         x0[:3] = n0_exact
         x_try, res, it = problem.solve(MODE_FREE, x0, F, tR_of(1.0), 1.0, tol, max_iterations, secant=True)
@@ -437,9 +463,14 @@ def solve_clamped_free(
     if x is None:
         # A direct solve from zero can converge to a curled, unphysical branch of a heavy cantilever
         # (PHYSICS_NOTES), so without a guess the loads are always ramped from the unloaded rod.
-        x, it = _continuation(
-            problem, MODE_FREE, lambda t: (t * F, tR_of(t), t), tol, max_iterations, max_step=0.1
-        )
+        try:
+            x, it = _continuation(
+                problem, MODE_FREE, lambda t: (t * F, tR_of(t), t), tol, max_iterations, max_step=0.1
+            )
+        except _PathStalled as err:
+            # report the residual of the requested loads at the last equilibrium on the path
+            _, res_full, _ = problem.solve(MODE_FREE, err.x, F, tR_of(1.0), 1.0, tol, 0)
+            raise ConvergenceError(f"clamped-free load {err.reason}", res_full, total + err.iterations) from None
         total += it
     shape = integrate(model, problem.gamma(x))
     r = np.concatenate([(shape.n[-1] - F) / problem.force_scale, (shape.m[-1] - M) / problem.moment_scale])
