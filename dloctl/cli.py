@@ -46,6 +46,33 @@ def group_options(group: str) -> list[str]:
 PLUGIN_GROUPS = ("perception", "estimator", "jacobian", "robot")
 
 
+def is_sweep(value: str) -> bool:
+    """True for Hydra sweep values: a top-level comma (``a,b``) or ``range(...)``/``choice(...)``."""
+    if value.startswith(("range(", "choice(", "interval(", "glob(")):
+        return True
+    depth = 0
+    for ch in value:
+        depth += ch in "[{("
+        depth -= ch in "]})"
+        if ch == "," and depth == 0:
+            return True
+    return False
+
+
+def first_of_sweep(value: str) -> str:
+    if value.startswith("range("):
+        return value[6:].split(",")[0].strip(" )")
+    if value.startswith("choice("):
+        return value[7:].split(",")[0].strip(" )")
+    depth = 0
+    for i, ch in enumerate(value):
+        depth += ch in "[{("
+        depth -= ch in "]})"
+        if ch == "," and depth == 0:
+            return value[:i]
+    return value
+
+
 def rewrite_overrides(overrides: list[str]) -> list[str]:
     """User-friendly overrides → Hydra overrides.
 
@@ -63,7 +90,7 @@ def rewrite_overrides(overrides: list[str]) -> list[str]:
         if eq and bare.split(".")[0] in PLUGIN_GROUPS and ".params." in bare and not key.startswith("++"):
             out.append("++" + bare + "=" + value)
             continue
-        if eq and bare in PLUGIN_GROUPS and "," not in value and value not in group_options(bare):
+        if eq and bare in PLUGIN_GROUPS and not is_sweep(value) and value not in group_options(bare):
             if value in available(bare):
                 out += [f"{bare}=_plugin", f"{bare}.name={value}"]
                 continue
@@ -91,7 +118,7 @@ def check_overrides(overrides: list[str]) -> None:
         if not eq:
             raise ConfigError(f"argument {item!r} is not key=value")
         key = key.lstrip("+~")
-        if key in CONFIG_GROUPS and "," not in value:
+        if key in CONFIG_GROUPS and not is_sweep(value):
             valid = [v for v in group_options(key) if not v.startswith("_")]
             if value not in valid and value != "_plugin":
                 if key in PLUGIN_GROUPS:
@@ -101,7 +128,7 @@ def check_overrides(overrides: list[str]) -> None:
                 raise ConfigError(f"unknown {key} {value!r}; valid: {', '.join(valid)}")
         plain.append(item)
     # sweeps (a,b,c) are checked per value by Hydra itself; here compose the first of each
-    plain = [o if "," not in o.partition("=")[2] else o.split(",")[0] for o in plain]
+    plain = [o if not is_sweep(o.partition("=")[2]) else o.partition("=")[0] + "=" + first_of_sweep(o.partition("=")[2]) for o in plain]
     register_schemas()
     GlobalHydra.instance().clear()
     try:
@@ -111,6 +138,9 @@ def check_overrides(overrides: list[str]) -> None:
         assert isinstance(obj, RunConfig)
     except (HydraException, OmegaConfBaseException) as err:
         msg = " ".join(str(err).split())
+        cause = err.__cause__
+        if cause is not None and str(cause).strip():
+            msg += ": " + str(cause).strip().splitlines()[0]
         raise ConfigError(msg) from None
     finally:
         GlobalHydra.instance().clear()

@@ -89,9 +89,9 @@ class TaskConfig:
     name: str = "biarm"
     arms: int = 2
     target: str = "random"
-    target_points: list[list[float]] = field(default_factory=list)
+    target_points: list[Any] = field(default_factory=list)  # [[x, y, z], ...] [m]; checked by validate_task
     initial: str = "random"
-    initial_poses: list[list[float]] = field(default_factory=list)  # per arm: x y z rx ry rz (rotvec)
+    initial_poses: list[Any] = field(default_factory=list)  # per arm: x y z rx ry rz (rotvec)
     base_pose: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 1.5707963267948966, 0.0])
     workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
     tolerance_mm: float = 1.0
@@ -205,7 +205,7 @@ def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
     s = np.asarray(obj.markers, dtype=float)
     if s.size == 0:
         raise ConfigError("object.markers is empty; give at least one marker arclength in [0, L]")
-    for v in s:
+    for v in s.tolist():
         if not np.isfinite(v) or v < 0.0 or v > obj.length:
             raise ConfigError(f"object.markers: arclength {v!r} is outside [0, {obj.length}] (the object length)")
     if np.any(np.diff(s) <= 0):
