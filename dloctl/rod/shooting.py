@@ -163,11 +163,15 @@ def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):
             norm = nt
             mu = max(mu / 10.0, 1e-12)
             if (not secant or gain < _REFRESH_GAIN) and norm > tol:
-                _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+                _fd_jacobian(
+                    mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv
+                )
                 fresh = True
         elif not stepped_on_fd:
             # the secant model may be what failed: rebuild J before damping harder
-            _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+            _fd_jacobian(
+                mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv
+            )
             fresh = True
         else:
             mu *= 10.0
@@ -372,6 +376,7 @@ def _physical_path(model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.nd
     def weightless_then_loads(first: np.ndarray | None, direct: bool) -> np.ndarray:
         nonlocal total
         if direct:
+            assert first is not None  # the direct solve starts from the buckling seed
             x, res, it = problem.solve(MODE_CLAMPED, first, pL, RL, 0.0, _PATH_TOL, maxit)
             if not res <= _PATH_TOL:
                 raise _PathStalled("weightless solve from the buckling seed failed", res, it, x)

@@ -1,0 +1,250 @@
+"""RodModel: section formulas, heterogeneous pieces, the integration grid and input validation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dloctl.errors import ParameterError
+from dloctl.rod import RodModel
+
+
+def rubber_band(n_segments: int = 100) -> RodModel:
+    return RodModel.circular(0.5, 5e-3, 3.2e6, 0.5, 1100.0, n_segments=n_segments)
+
+
+# -------------------------------------------------------------------------------------- sections
+def test_circular_section_stiffness() -> None:
+    r, E, nu, rho = 5e-3, 3.2e6, 0.5, 1100.0
+    model = rubber_band()
+    G = E / (2 * (1 + nu))
+    A, inertia = math.pi * r**2, math.pi * r**4 / 4
+    # same closed forms evaluated in a different order: round-off only
+    np.testing.assert_allclose(model.bending_stiffness[0], [E * inertia, E * inertia, G * 2 * inertia], rtol=1e-14)
+    np.testing.assert_allclose(model.shear_stiffness[0], [G * A, G * A, E * A], rtol=1e-14)
+    np.testing.assert_allclose(model.linear_density, [rho * A], rtol=1e-14)
+    np.testing.assert_allclose(model.weight, [0.0, 0.0, -9.81 * rho * A * 0.5], rtol=1e-14)
+    assert model.characteristic_bending == pytest.approx(E * inertia, rel=1e-14)
+
+
+def test_circular_section_accepts_shear_modulus_instead_of_poisson_ratio() -> None:
+    model = RodModel.circular(0.5, 5e-3, 3.2e6, shear_modulus=1.0e6)
+    A = math.pi * 25e-6
+    assert model.shear_stiffness[0, 0] == pytest.approx(1.0e6 * A, rel=1e-14)
+    assert model.bending_stiffness[0, 2] == pytest.approx(1.0e6 * A * 25e-6 / 2, rel=1e-14)  # G J, J = pi r^4 / 2
+
+
+@pytest.mark.parametrize(
+    ("aspect", "k1"),
+    # Timoshenko & Goodier, Theory of Elasticity, torsion of rectangular bars: J = k1 a b^3 (a >= b)
+    [(1.0, 0.141), (2.0, 0.229), (10.0, 0.312)],
+)
+def test_rectangular_torsion_constant_matches_table(aspect: float, k1: float) -> None:
+    b = 2e-3
+    model = RodModel.rectangular(0.5, aspect * b, b, 1e6, shear_modulus=1.0)
+    J = model.bending_stiffness[0, 2]  # G = 1
+    # the table has 3 digits and Roark's fit is within 0.2 % of the exact series
+    assert J / (aspect * b * b**3) == pytest.approx(k1, rel=3e-3)
+
+
+def test_rectangular_section_bending_axes() -> None:
+    w, h, E = 0.012, 0.004, 2e8
+    model = RodModel.rectangular(0.5, w, h, E, 0.45, 1000.0)
+    # x along the width: bending about x uses h^3, about y uses w^3
+    np.testing.assert_allclose(model.bending_stiffness[0, :2], [E * w * h**3 / 12, E * h * w**3 / 12], rtol=1e-14)
+    np.testing.assert_allclose(model.linear_density, [1000.0 * w * h], rtol=1e-14)
+
+
+def test_from_stiffness_defaults_to_incompressible_shear() -> None:
+    model = RodModel.from_stiffness(1.0, bending_stiffness=(0.1, 0.2), torsional_stiffness=0.05, axial_stiffness=300.0)
+    np.testing.assert_array_equal(model.shear_stiffness[0], [100.0, 100.0, 300.0])  # GA = EA / 3 (nu = 0.5)
+    np.testing.assert_array_equal(model.bending_stiffness[0], [0.1, 0.2, 0.05])
+
+
+def test_scaled_multiplies_the_named_stiffness_only() -> None:
+    model = rubber_band()
+    scaled = model.scaled(bending=(2.0, 3.0), torsion=4.0, axial=5.0, shear=6.0)
+    np.testing.assert_allclose(scaled.bending_stiffness / model.bending_stiffness, [[2.0, 3.0, 4.0]], rtol=1e-15)
+    np.testing.assert_allclose(scaled.shear_stiffness / model.shear_stiffness, [[6.0, 6.0, 5.0]], rtol=1e-15)
+    np.testing.assert_array_equal(scaled.linear_density, model.linear_density)
+
+
+# ------------------------------------------------------------------------------ pieces and the grid
+def test_with_profile_scales_each_piece() -> None:
+    model = rubber_band().with_profile([0.0, 0.1, 0.4, 0.5], [1.0, 3.0, 0.5])
+    assert model.breaks.tolist() == [0.0, 0.1, 0.4, 0.5]
+    ei = model.bending_stiffness[:, 0] / model.bending_stiffness[0, 0]
+    np.testing.assert_allclose(ei, [1.0, 3.0, 0.5], rtol=1e-15)
+    # mean EI weighted by piece length
+    assert model.characteristic_bending == pytest.approx(
+        model.bending_stiffness[0, 0] * (0.1 * 1.0 + 0.3 * 3.0 + 0.1 * 0.5) / 0.5, rel=1e-14
+    )
+
+
+def test_concatenate_stacks_pieces_end_to_end() -> None:
+    a = RodModel.circular(0.2, 3e-3, 1e6, 0.5, 1000.0, gravity=(0.0, -9.81, 0.0))
+    b = RodModel.circular(0.3, 5e-3, 2e6, 0.4, 1200.0)
+    joined = RodModel.concatenate([a, b], n_segments=60)
+    np.testing.assert_allclose(joined.breaks, [0.0, 0.2, 0.5], rtol=0, atol=1e-16)
+    np.testing.assert_array_equal(joined.bending_stiffness, np.vstack([a.bending_stiffness, b.bending_stiffness]))
+    np.testing.assert_array_equal(joined.gravity, a.gravity)  # documented: taken from the first piece
+    mass = a.linear_density[0] * 0.2 + b.linear_density[0] * 0.3
+    np.testing.assert_allclose(joined.weight, mass * a.gravity, rtol=1e-14)
+
+
+def test_grid_has_exactly_n_segments_and_a_node_on_every_break() -> None:
+    model = rubber_band(n_segments=97).with_profile([0.0, 0.003, 0.3, 0.31, 0.5], [1.0, 2.0, 3.0, 4.0])
+    g = model.grid
+    assert g.n == 97
+    assert g.s[0] == 0.0 and g.s[-1] == model.length
+    np.testing.assert_allclose(g.h.sum(), model.length, rtol=1e-15)
+    for b in model.breaks:
+        assert np.min(np.abs(g.s - b)) == 0.0
+    # constant properties within each step: the piece the step's midpoint lies in
+    mid = 0.5 * (g.s[:-1] + g.s[1:])
+    piece = np.searchsorted(model.breaks, mid) - 1
+    np.testing.assert_array_equal(g.kbt_inv, 1.0 / model.bending_stiffness[piece])
+    # steps are spread by length: within a factor 2 of the average L / n, except a piece shorter than
+    # that, which gets one step of its own length
+    average = model.length / g.n
+    short = np.diff(model.breaks)[piece] < average
+    assert np.all((g.h[~short] > 0.5 * average) & (g.h[~short] < 2 * average))
+    np.testing.assert_allclose(g.h[short], np.diff(model.breaks)[piece[short]], rtol=1e-12)
+
+
+def test_grid_gives_every_piece_at_least_one_step() -> None:
+    model = rubber_band(n_segments=2).with_profile([0.0, 0.1, 0.2, 0.5], [1.0, 2.0, 1.0])
+    assert model.grid.n == 3  # more pieces than segments asked for: one step per piece
+    np.testing.assert_allclose(model.grid.s, [0.0, 0.1, 0.2, 0.5], rtol=0, atol=1e-16)
+
+
+def test_grid_packs_gravity_per_piece() -> None:
+    model = rubber_band().with_profile([0.0, 0.25, 0.5], [1.0, 2.0])
+    np.testing.assert_allclose(
+        model.grid.f, np.repeat(model.linear_density[:1, None] * model.gravity[None], 100, 0), rtol=1e-15
+    )
+
+
+def test_with_options_revalidates() -> None:
+    with pytest.raises(ParameterError, match="n_segments must be a positive integer, got 0"):
+        rubber_band().with_options(n_segments=0)
+
+
+# --------------------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("length", [0.0, -0.5])
+def test_refuses_non_positive_length(length: float) -> None:
+    with pytest.raises(ParameterError, match=rf"length must be a positive finite number, got {length}"):
+        RodModel.circular(length, 5e-3, 3.2e6, 0.5)
+
+
+def test_refuses_nan_length() -> None:
+    with pytest.raises(ParameterError, match="length must be a positive finite number, got nan"):
+        RodModel.from_stiffness(float("nan"), bending_stiffness=1.0, torsional_stiffness=1.0, axial_stiffness=1.0)
+
+
+def test_refuses_non_positive_radius() -> None:
+    with pytest.raises(ParameterError, match="radius must be a positive finite number, got -0.001"):
+        RodModel.circular(0.5, -1e-3, 3.2e6, 0.5)
+
+
+def test_refuses_infinite_radius() -> None:
+    with pytest.raises(ParameterError, match="radius must be a positive finite number, got inf"):
+        RodModel.circular(0.5, math.inf, 3.2e6, 0.5)
+
+
+def test_refuses_non_positive_youngs_modulus() -> None:
+    with pytest.raises(ParameterError, match="youngs_modulus must be a positive finite number, got 0.0"):
+        RodModel.circular(0.5, 5e-3, 0.0, 0.5)
+
+
+def test_refuses_non_positive_bending_stiffness() -> None:
+    with pytest.raises(
+        ParameterError, match=r"bending_stiffness\[1\] \(EIy\) must be a positive finite number, got -0.2"
+    ):
+        RodModel.from_stiffness(0.5, bending_stiffness=(0.1, -0.2), torsional_stiffness=1.0, axial_stiffness=1.0)
+
+
+def test_refuses_nan_torsional_stiffness() -> None:
+    with pytest.raises(ParameterError, match="torsional_stiffness must be a positive finite number, got nan"):
+        RodModel.from_stiffness(0.5, bending_stiffness=0.1, torsional_stiffness=float("nan"), axial_stiffness=1.0)
+
+
+def test_refuses_non_positive_axial_stiffness() -> None:
+    with pytest.raises(ParameterError, match="axial_stiffness must be a positive finite number, got 0.0"):
+        RodModel.from_stiffness(0.5, bending_stiffness=0.1, torsional_stiffness=1.0, axial_stiffness=0.0)
+
+
+@pytest.mark.parametrize("n_segments", [0, -3, 2.5, float("nan")])
+def test_refuses_bad_n_segments(n_segments: float) -> None:
+    with pytest.raises(ParameterError, match=rf"n_segments must be a positive integer, got {n_segments}"):
+        RodModel.circular(0.5, 5e-3, 3.2e6, 0.5, n_segments=n_segments)
+
+
+@pytest.mark.parametrize("nu", [0.6, -1.0, -1.5, float("nan")])
+def test_refuses_poisson_ratio_outside_range(nu: float) -> None:
+    with pytest.raises(ParameterError, match=rf"poisson_ratio must be in \(-1, 0.5\], got {nu}"):
+        RodModel.circular(0.5, 5e-3, 3.2e6, nu)
+
+
+def test_accepts_poisson_ratio_at_the_incompressible_limit() -> None:
+    model = RodModel.circular(0.5, 5e-3, 3.2e6, 0.5)
+    assert model.shear_stiffness[0, 0] == pytest.approx(model.shear_stiffness[0, 2] / 3, rel=1e-15)
+
+
+def test_refuses_both_poisson_ratio_and_shear_modulus() -> None:
+    with pytest.raises(ParameterError, match="give either poisson_ratio or shear_modulus, not both"):
+        RodModel.circular(0.5, 5e-3, 3.2e6, 0.5, shear_modulus=1e6)
+
+
+def test_refuses_neither_poisson_ratio_nor_shear_modulus() -> None:
+    with pytest.raises(ParameterError, match="poisson_ratio or shear_modulus is required"):
+        RodModel.circular(0.5, 5e-3, 3.2e6)
+
+
+def test_refuses_negative_density() -> None:
+    with pytest.raises(ParameterError, match="density must be >= 0, got -1"):
+        RodModel.circular(0.5, 5e-3, 3.2e6, 0.5, -1.0)
+
+
+def test_refuses_nan_density() -> None:
+    with pytest.raises(ParameterError, match="density must be finite, got nan"):
+        RodModel.rectangular(0.5, 0.01, 0.003, 3.2e6, 0.5, float("nan"))
+
+
+def test_refuses_nan_gravity() -> None:
+    with pytest.raises(ParameterError, match=r"gravity must be finite, got \[ *0. +0. +nan\]"):
+        RodModel.circular(0.5, 5e-3, 3.2e6, 0.5, gravity=(0.0, 0.0, float("nan")))
+
+
+def test_refuses_infinite_rest_curvature() -> None:
+    with pytest.raises(ParameterError, match=r"rest_curvature must be finite, got \[ *0. +inf +0.\]"):
+        RodModel.circular(0.5, 5e-3, 3.2e6, 0.5, rest_curvature=(0.0, math.inf, 0.0))
+
+
+def test_refuses_breaks_that_do_not_increase() -> None:
+    with pytest.raises(
+        ParameterError, match=r"breaks must increase strictly from 0 to length=0.5, got \[0.  +0.3 +0.2 +0.5\]"
+    ):
+        rubber_band().with_profile([0.0, 0.3, 0.2, 0.5], [1.0, 1.0, 1.0])
+
+
+def test_refuses_non_positive_profile_factor() -> None:
+    with pytest.raises(ParameterError, match=r"profile factors must be 2 positive numbers, got \[ *1. +-2.\]"):
+        rubber_band().with_profile([0.0, 0.2, 0.5], [1.0, -2.0])
+
+
+def test_refuses_zero_stiffness_factor() -> None:
+    with pytest.raises(ParameterError, match="stiffness factor torsion must be a positive finite number, got 0.0"):
+        rubber_band().scaled(torsion=0.0)
+
+
+def test_refuses_concatenating_nothing() -> None:
+    with pytest.raises(ParameterError, match="concatenate needs at least one piece, got none"):
+        RodModel.concatenate([])
+
+
+def test_parameter_error_is_a_value_error() -> None:
+    with pytest.raises(ValueError):
+        RodModel.circular(0.0, 5e-3, 3.2e6, 0.5)
