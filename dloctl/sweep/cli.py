@@ -277,7 +277,7 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
     if launch:
         for spec in launch:
             clear_trial_dir(sweep_dir / spec.name)
-        code = _launch(sweep_dir, hydra_args, [s.name for s in specs], done, opts.quiet)
+        code = _launch(sweep_dir, hydra_args, [s.name for s in specs], opts.quiet)
     missing = [s.name for s in specs if trial_status(sweep_dir / s.name) is None]
     if missing:
         print(f"dloctl sweep: {len(missing)} trials did not finish ({', '.join(missing[:5])}"
@@ -341,7 +341,7 @@ def _write_config_error(trial_dir: Path, obj: str, battery: BatteryConfig, spec:
     ))
 
 
-def _launch(sweep_dir: Path, hydra_args: list[str], names: list[str], done: int, quiet: bool) -> int:
+def _launch(sweep_dir: Path, hydra_args: list[str], names: list[str], quiet: bool) -> int:
     """Run the multirun child, drawing progress until it exits; returns 0, or 3 when it failed."""
     from dloctl.sweep.progress import ProgressBar, SweepWatcher
 
@@ -354,7 +354,7 @@ def _launch(sweep_dir: Path, hydra_args: list[str], names: list[str], done: int,
         child = subprocess.Popen([sys.executable, "-m", "dloctl.sweep", *hydra_args], stdout=log,
                                  stderr=subprocess.STDOUT, env=env, start_new_session=True)
     watcher = SweepWatcher(sweep_dir, names)
-    bar = None if quiet else ProgressBar(len(names), already_done=done)
+    bar = None if quiet else ProgressBar(len(names), already_done=watcher.poll().done)
     try:
         while child.poll() is None:
             if bar:

@@ -1,0 +1,160 @@
+"""The report's numbers and files, from synthetic run directories written by the real RunWriter."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from dloctl.loop.records import IterationRecord, TrialSummary
+from dloctl.loop.sinks import RunWriter
+from dloctl.sweep.metrics import exp_rate
+from dloctl.sweep.outcome import outcome
+from dloctl.sweep.progress import Counts, ProgressBar, SweepWatcher, format_duration
+from dloctl.sweep.report import build_report
+from dloctl.sweep.report_cli import main as report_main
+
+TARGET = [[0.1, 0.0, 0.0], [0.2, 0.0, 0.0], [0.3, 0.0, 0.0]]
+SHAPE = [[0.01 * i, 0.0, 0.0] for i in range(41)]
+
+
+def write_trial(run_dir: Path, seed: int, rate: float, e0: float, status: str, cosine: float,
+                target: list[list[float]] = TARGET, n: int = 50, dt: float = 0.01) -> TrialSummary:
+    """A trial whose mean error decays as e0 exp(-rate t), written as the loop writes it."""
+    w = RunWriter(run_dir)
+    w.on_start({"object": "rubber_band", "task": "biarm", "seed": seed, "target": target,
+                "initial_mean_error_mm": e0})
+    errs = []
+    for k in range(n):
+        e = e0 * math.exp(-rate * k * dt)
+        errs.append(e)
+        w.on_iteration(IterationRecord(
+            iteration=k, time_s=k * dt, wall_s=k * 1e-3, errors_mm=[e, e, e], mean_error_mm=e, max_error_mm=e,
+            gamma_hat=[], gamma_next=[], grippers=[], targets=[], commands=[], sigma_min=1.0, cosine=cosine,
+            gain=0.1, timing_ms={"perception": 0.1, "estimation": 1.0, "jacobian": 2.0, "law": 0.5,
+                                 "robot": 0.4, "cycle": 4.0},
+        ))
+    w.write_extra("shapes.json", {"target": SHAPE, "initial": SHAPE, "final": SHAPE, "final_markers": target})
+    summary = TrialSummary(status, "", n, errs[-1], errs[-1] * 1.2, e0, None, n * dt, 0.5, "rubber_band", "biarm",
+                           seed, mean_cosine=cosine, loop_rate_hz=250.0)
+    w.on_end(summary)
+    return summary
+
+
+@pytest.fixture
+def sweep(tmp_path: Path) -> Path:
+    d = tmp_path / "sweep"
+    write_trial(d / "trial_s0", 0, rate=8.0, e0=50.0, status="converged", cosine=0.99)  # 50 -> 0.49 mm
+    write_trial(d / "trial_s1", 1, rate=4.0, e0=50.0, status="not_converged", cosine=0.97)  # -> 7 mm
+    write_trial(d / "trial_s2", 2, rate=6.0, e0=20.0, status="not_converged", cosine=0.95)  # -> 1.06 mm
+    # a crashed trial: summary only (set-up failed)
+    RunWriter(d / "trial_s3").on_end(TrialSummary("error", "ValueError: boom", 0, math.nan, math.nan, math.nan,
+                                                  None, 0.0, 0.0, "rubber_band", "biarm", 3, traceback="Traceback"))
+    (d / "trial_s4" / ".hydra").mkdir(parents=True)  # started, never finished
+    return d
+
+
+def test_exp_rate_recovers_a_closed_form_decay() -> None:
+    t = np.arange(0, 3, 0.01)
+    rate, r2 = exp_rate(t, 80.0 * np.exp(-1.7 * t))
+    # the fit of an exact exponential is exact up to float rounding of log and the normal equations
+    assert rate == pytest.approx(1.7, rel=1e-9) and r2 == pytest.approx(1.0, abs=1e-12)
+    # fitted only down to 1 mm: the flat noise floor after that does not slow the rate
+    e = np.maximum(80.0 * np.exp(-1.7 * t), 0.5)
+    assert exp_rate(t, e)[0] == pytest.approx(1.7, rel=1e-9)
+    assert math.isnan(exp_rate(t[:2], e[:2])[0])
+
+
+@pytest.mark.parametrize(
+    ("status", "err", "want"),
+    [("converged", 0.99, "converged"), ("not_converged", 1.0, "above_1mm"), ("not_converged", 3.0, "above_1mm"),
+     ("not_converged", 3.01, "failed"), ("error", 0.5, "error"), ("safety_stop", None, "error"),
+     (None, None, "incomplete")],
+)
+def test_outcome_classes_follow_the_papers_thresholds(status: str | None, err: float | None, want: str) -> None:
+    assert outcome(status, err) == want
+
+
+def test_report_numbers_match_the_trial_summaries(sweep: Path) -> None:
+    result = build_report(sweep)
+    df = result.trials.set_index("seed")
+    for seed in (0, 1, 2):
+        s = json.loads((sweep / f"trial_s{seed}" / "summary.json").read_text())
+        assert df.loc[seed, "final_mean_error_mm"] == s["final_mean_error_mm"]
+        assert df.loc[seed, "mean_cosine"] == s["mean_cosine"]
+    assert list(df["outcome"]) == ["converged", "failed", "above_1mm", "error", "incomplete"]
+    assert df.loc[0, "exp_rate_per_s"] == pytest.approx(8.0, rel=1e-9)
+    assert df.loc[0, "time_to_converge_s"] == pytest.approx(0.5)
+    s = result.summary
+    assert (s["trials"], s["converged"], s["above_1mm"], s["failed"], s["error"], s["incomplete"]) == (5, 1, 2, 1, 1, 1)
+    assert s["cosine_mean"] == pytest.approx(np.mean([0.99, 0.97, 0.95]), abs=1e-15)
+    assert s["cosine_std"] == pytest.approx(np.std([0.99, 0.97, 0.95], ddof=1), abs=1e-15)
+    assert "5 trials: 1 below 1 mm, 2 above 1 mm (1 failed > 3 mm), 1 errors, 1 incomplete" in result.headline
+
+
+def test_report_files_are_complete_and_self_contained(sweep: Path) -> None:
+    result = build_report(sweep)
+    for name in ("fig_final_error.png", "fig_error_curves.png", "fig_repeatability.png", "fig_shapes.png"):
+        assert (result.out_dir / name).stat().st_size > 1000
+    md = result.markdown.read_text()
+    assert "Table II" in md and "ValueError: boom" in md and "![Final mean error per trial](fig_final_error.png)" in md
+    html = result.html.read_text()
+    assert html.count("data:image/png;base64,") == 4 and "src='fig_" not in html
+    b64 = html.split("data:image/png;base64,")[1].split("'")[0]
+    assert base64.b64decode(b64)[:8] == b"\x89PNG\r\n\x1a\n"
+    timing = md.split("## Loop timing per phase")[1]
+    assert "| jacobian | 2 | 2 | 2 | 2 | 150 |" in timing  # 3 traces x 50 cycles, 2.0 ms each
+
+
+def test_per_trial_table_round_trips_through_csv_and_parquet(sweep: Path) -> None:
+    result = build_report(sweep)
+    back_pq = pd.read_parquet(result.parquet)
+    pd.testing.assert_frame_equal(back_pq, result.trials)
+    back_csv = pd.read_csv(result.csv)
+    np.testing.assert_array_equal(back_csv["final_mean_error_mm"].to_numpy(), result.trials["final_mean_error_mm"])
+
+
+def test_repeatability_figure_only_when_trials_share_a_target(tmp_path: Path) -> None:
+    d = tmp_path / "s"
+    write_trial(d / "trial_s0", 0, 8.0, 50.0, "converged", 0.99, target=TARGET)
+    write_trial(d / "trial_s1", 1, 8.0, 50.0, "converged", 0.99, target=[[0.0, 0.1, 0.0]] * 3)
+    result = build_report(d)
+    assert not (result.out_dir / "fig_repeatability.png").exists()
+
+
+def test_report_cli_one_and_several_sweeps(sweep: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert report_main([str(sweep)]) == 0
+    assert "report.html" in capsys.readouterr().out
+    other = tmp_path / "other"
+    write_trial(other / "trial_s0", 0, 8.0, 50.0, "converged", 0.98)
+    assert report_main([str(sweep), str(other), "--out", str(tmp_path / "cmp")]) == 0
+    out = capsys.readouterr().out
+    table = pd.read_csv(tmp_path / "cmp" / "comparison.csv")
+    assert list(table["sweep"]) == ["sweep", "other"] and list(table["trials"]) == [5, 1]
+    assert list(table["converged"]) == [1, 1]
+    assert "ours (rubber_band)" in out and (tmp_path / "cmp" / "comparison.html").exists()
+
+
+def test_report_cli_refuses_what_is_not_a_directory(tmp_path: Path) -> None:
+    from dloctl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="is not a directory"):
+        report_main([str(tmp_path / "missing")])
+
+
+def test_watcher_and_bar_count_trials_by_state(sweep: Path) -> None:
+    names = [f"trial_s{i}" for i in range(6)]  # trial_s5 not started
+    c = SweepWatcher(sweep, names).poll()
+    assert (c.total, c.done, c.running, c.converged, c.above_1mm, c.failed, c.error) == (6, 4, 1, 1, 1, 1, 1)
+    bar = ProgressBar(6, already_done=2, stream=io.StringIO(), tty=False, width=6)
+    line = bar.render(c, elapsed_s=30.0)
+    # 2 trials finished in 30 s this session, 2 remain: ETA 30 s
+    assert line == "[####..] 4/6 done, 1 running | converged 1, >1 mm 1, failed 1, error 1 | 0:30 ETA 0:30"
+    assert bar.render(Counts(total=6), 0.0).endswith("ETA --")
+    assert format_duration(3725) == "1:02:05"
