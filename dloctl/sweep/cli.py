@@ -347,6 +347,10 @@ def _launch(sweep_dir: Path, hydra_args: list[str], names: list[str], quiet: boo
 
     log_path = sweep_dir / "sweep.log"
     env = dict(os.environ, HYDRA_FULL_ERROR="1")
+    # one worker per core, each single-threaded (joblib's loky workers get this anyway, the 1-worker
+    # and submitit paths would not): no oversubscription, and the same BLAS path whatever the launcher
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        env.setdefault(var, "1")
     with open(log_path, "a", encoding="utf-8") as log:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} python -m dloctl.sweep {' '.join(hydra_args)}\n")
         log.flush()

@@ -1,0 +1,163 @@
+"""Benchmark: the paper's 35-trial bi-arm battery per object, through the real ``dloctl sweep``.
+
+For each object the battery runs twice from scratch: with 1 worker (the reference) and with one worker
+per core; the figure is the wall time of the whole command (process start, numba cache load, trials,
+report), and the ratio is the speed-up. The two runs must agree bit for bit on every trial's final
+error (the sweep is reproducible whatever the parallelism). The convergence figures are compared with
+the goal (>= 34/35 below 1 mm, mean cosine >= 0.98) and the paper (6/35 above 1 mm, 4 failed; Table II).
+
+    python benchmarks/bench_battery.py [--objects rubber_band,steel_cable] [--trials 35] [--workdir DIR]
+
+Prints the figures and writes benchmarks/results/battery.json. The run directories go to a temporary
+directory unless --workdir is given (35 traces per sweep are tens to hundreds of MB).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from dloctl.sweep.metrics import PAPER_COSINE, PAPER_EXP1, paper_summary
+from dloctl.sweep.render import md_table
+from dloctl.sweep.report import compare
+
+OBJECTS = ("rubber_band", "steel_cable", "sheathed_cable")
+GOAL_BELOW_1MM = 34  # of 35
+GOAL_COSINE = 0.98
+PER_TRIAL = ["seed", "outcome", "status", "initial_error_mm", "final_mean_error_mm", "time_to_1mm_s",
+             "exp_rate_per_s", "mean_cosine", "wall_s"]
+RESULTS = Path(__file__).resolve().parent / "results" / "battery.json"
+
+
+def cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def sweep(obj: str, trials: int, jobs: int, out: Path, report: bool) -> float:
+    """Wall time [s] of one ``dloctl sweep`` of the biarm35 battery from an empty directory."""
+    if out.exists():
+        shutil.rmtree(out)
+    exe = shutil.which("dloctl", path=str(Path(sys.executable).parent)) or "dloctl"
+    cmd = [exe, "sweep", "battery=biarm35", f"object={obj}", f"seeds=0-{trials - 1}", "-j", str(jobs),
+           "--out", str(out), "-q"] + ([] if report else ["--no-report"])
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return wall
+
+
+def finals(out: Path) -> dict[str, Any]:
+    res = {}
+    for d in sorted(out.glob("trial_s*")):
+        s = json.loads((d / "summary.json").read_text())
+        res[d.name] = s["final_mean_error_mm"]
+    return res
+
+
+def code_state() -> str:
+    """The commit and a hash of the uncommitted changes to tracked files: the benchmark measures the
+    working tree, which others may edit while it runs."""
+    repo = Path(__file__).resolve().parents[1]
+
+    def git(*a: str) -> str:
+        return subprocess.run(["git", *a], cwd=repo, capture_output=True, text=True).stdout
+
+    diff = hashlib.sha1(git("diff", "HEAD").encode()).hexdigest()[:8]
+    return git("rev-parse", "--short", "HEAD").strip() + "+" + diff
+
+
+def nan_none(v: float) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--objects", default=",".join(OBJECTS))
+    ap.add_argument("--trials", type=int, default=35)
+    ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument("--skip-serial", action="store_true", help="no 1-worker reference run (no speed-up figure)")
+    args = ap.parse_args()
+    objects = [o for o in args.objects.split(",") if o]
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="dloctl_bench_battery_"))
+    n = cores()
+    results: dict[str, Any] = {
+        "benchmark": "biarm35 battery per object through dloctl sweep (joblib launcher)",
+        "trials": args.trials, "cores": n, "python": platform.python_version(), "machine": platform.machine(),
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S"), "workdir": str(work),
+        "goal": {"below_1mm": f">= {GOAL_BELOW_1MM}/35", "cosine_mean": f">= {GOAL_COSINE}"},
+        "paper": {"exp1": PAPER_EXP1, "table2_cosine": PAPER_COSINE}, "objects": {},
+    }
+    parallel_dirs = []
+    for obj in objects:
+        par = work / f"{obj}_j{n}"
+        print(f"{obj}: {args.trials} trials ...", flush=True)
+        serial_s = math.nan
+        same = None
+        state0 = code_state()
+        if not args.skip_serial:
+            ser = work / f"{obj}_j1"
+            serial_s = sweep(obj, args.trials, 1, ser, report=False)
+        parallel_s = sweep(obj, args.trials, n, par, report=True)
+        if not args.skip_serial:
+            same = finals(ser) == finals(par)
+        state1 = code_state()
+        if state1 != state0:
+            print(f"  WARNING: the code changed during this object's runs ({state0} -> {state1}); the 1-worker "
+                  "and parallel runs did not run the same code")
+        parallel_dirs.append(par)
+        df = pd.read_parquet(par / "report" / "trials.parquet")
+        s = paper_summary(df)
+        below = s["converged"]
+        line = (f"  wall: 1 worker {serial_s:7.1f} s (reference), {n} workers {parallel_s:7.1f} s, "
+                f"speed-up x{serial_s / parallel_s:.2f}" if not args.skip_serial else
+                f"  wall: {n} workers {parallel_s:7.1f} s")
+        print(line)
+        print(f"  below 1 mm {below}/{s['trials']} (goal >= {GOAL_BELOW_1MM}/35), above 1 mm {s['above_1mm']} "
+              f"(paper 6/35), failed > 3 mm {s['failed']} (paper 4/35), errors {s['error']}")
+        ref = PAPER_COSINE.get(obj, (math.nan, math.nan))
+        print(f"  cosine {s['cosine_mean']:.4f} ± {s['cosine_std']:.4f} (goal >= {GOAL_COSINE}; paper "
+              f"{ref[0]:.4f} ± {ref[1]:.4f}); median final error {s['final_error_median_mm']:.3f} mm; "
+              f"median time to 1 mm {s['time_to_1mm_median_s']:.2f} s")
+        if same is not None:
+            print(f"  1-worker and {n}-worker runs agree bit for bit on every final error: {same}")
+        results["objects"][obj] = {
+            "wall_s_1_worker": nan_none(serial_s), f"wall_s_{n}_workers": nan_none(parallel_s),
+            "speedup": nan_none(serial_s / parallel_s), "bit_identical_across_workers": same,
+            "summary": {k: (nan_none(v) if isinstance(v, float) else v) for k, v in s.items()},
+            "goal_met": bool(below >= GOAL_BELOW_1MM * args.trials / 35 and s["cosine_mean"] >= GOAL_COSINE),
+            "trial_wall_s_sum": nan_none(float(df["wall_s"].sum())),
+            "per_trial": json.loads(df[PER_TRIAL].to_json(orient="records", double_precision=15)),  # NaN -> null
+            "report": str(par / "report" / "report.html"),
+            "code_state": [state0, state1],
+        }
+    table, cos, _ = compare(parallel_dirs)
+    print()
+    print(md_table(table))
+    print()
+    print(md_table(cos, index=True))
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=1), encoding="utf-8")
+    print(f"\nwrote {RESULTS}; run directories in {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
