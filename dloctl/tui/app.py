@@ -1,0 +1,248 @@
+"""``dloctl run ... ui=tui``: a trial with the terminal UI attached.
+
+The trial runs in a Textual worker thread; the UI sees it only through :class:`TuiSink` (records in)
+and the trial's :class:`~dloctl.loop.control.LoopControl` (requests out), so nothing here can bypass the
+safety supervisor, and the loop never waits on the screen: the sink appends each record to a buffer and
+posts at most one wake-up message until the UI drains it; the UI drains and repaints at most every
+``refresh_period_s``. A slow terminal therefore drops display frames, never control cycles.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import threading
+import time
+from typing import Any
+
+from textual import on, work
+from textual.app import App, ComposeResult
+from textual.binding import Binding
+from textual.message import Message
+from textual.widgets import Footer, Static
+from textual.worker import Worker, WorkerState
+
+from dloctl.loop.records import IterationRecord, TrialSummary
+from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
+from dloctl.tui.help import HelpScreen
+from dloctl.tui.view import TrialView
+
+__all__ = ["TrialApp", "TuiSink", "run_trial_with_tui"]
+
+REFRESH_PERIOD_S = 0.1  # ~10 Hz: smooth enough to steer by, cheap enough to leave the loop its CPU
+TRIAL_ACTIONS = ("pause", "safe_stop", "gain")
+
+
+class TrialStarted(Message):
+    def __init__(self, info: dict[str, Any]) -> None:
+        super().__init__()
+        self.info = info
+
+
+class RecordsPending(Message):
+    """New records wait in the sink's buffer (posted once per drain, however many arrive)."""
+
+
+class TrialEnded(Message):
+    def __init__(self, summary: TrialSummary) -> None:
+        super().__init__()
+        self.summary = summary
+
+
+class TuiSink:
+    """The loop's side of the UI: called in the trial's thread, never blocks beyond a short lock."""
+
+    def __init__(self, app: App[Any]) -> None:
+        self._app = app
+        self._lock = threading.Lock()
+        self._pending: list[IterationRecord] = []
+        self._posted = False
+
+    def _post(self, message: Message) -> None:
+        # RuntimeError: the UI's event loop is already closed; the control loop must carry on regardless
+        with contextlib.suppress(RuntimeError):
+            self._app.post_message(message)
+
+    def on_start(self, info: dict[str, Any]) -> None:
+        self._post(TrialStarted(dict(info)))
+
+    def on_iteration(self, record: IterationRecord) -> None:
+        with self._lock:
+            self._pending.append(record)
+            if self._posted:
+                return
+            self._posted = True
+        self._post(RecordsPending())
+
+    def on_end(self, summary: TrialSummary) -> None:
+        self._post(TrialEnded(summary))
+
+    def take(self) -> list[IterationRecord]:
+        """All records since the last call (UI thread)."""
+        with self._lock:
+            out, self._pending, self._posted = self._pending, [], False
+        return out
+
+
+class TrialApp(App[TrialSummary | None]):
+    """Watch and steer one trial: space pause, s safe stop, +/- gain, q quit, ? keys."""
+
+    BINDINGS = [
+        Binding("space", "pause", "pause/resume"),
+        Binding("s", "safe_stop", "safe stop"),
+        Binding("plus,equals_sign", "gain(1)", "K+"),
+        Binding("minus", "gain(-1)", "K-"),
+        Binding("q", "quit", "quit"),
+        Binding("question_mark", "help", "keys"),
+    ]
+    ENABLE_COMMAND_PALETTE = False
+    CSS = "#title { height: 1; padding: 0 1; background: $primary-background; }"
+
+    def __init__(self, trial: Any, refresh_period_s: float = REFRESH_PERIOD_S) -> None:
+        super().__init__()
+        self.trial = trial
+        self.control = trial.control
+        self.refresh_period_s = refresh_period_s
+        self.view = TrialView()
+        self.sink = TuiSink(self)
+        trial.sinks.append(self.sink)
+        self.summary: TrialSummary | None = None  # as the UI has seen it
+        self.result: TrialSummary | None = None  # what run() returned, set in the trial's thread
+        self.error: BaseException | None = None
+        self.finished = threading.Event()  # set when the trial's run() has returned
+        self.started = False
+        self._quitting = False
+        self._last_draw = -math.inf
+        self._timer: Any = None
+
+    def compose(self) -> ComposeResult:
+        yield Static("dloctl", id="title")
+        yield TrialDashboard()
+        yield Footer()
+
+    def on_mount(self) -> None:
+        self.started = True
+        self._run_trial()
+        self._draw()
+
+    def on_unmount(self) -> None:
+        # The app is shutting down (closed terminal, crash, a test leaving run_test) with the loop still
+        # running: stop it safely now, since asyncio joins the worker thread before app.run() returns.
+        if not self.finished.is_set():
+            self.control.request_stop("the terminal UI closed")
+
+    @work(thread=True, exit_on_error=False, name="trial")
+    def _run_trial(self) -> TrialSummary:
+        try:
+            self.result = self.trial.run()
+            return self.result
+        except BaseException as err:
+            self.error = err
+            raise
+        finally:
+            self.finished.set()
+
+    # ------------------------------------------------------------------ loop -> UI
+    @on(TrialStarted)
+    def _started(self, message: TrialStarted) -> None:
+        self.view.start(message.info)
+        run_dir = str(message.info.get("run_dir") or "")
+        if run_dir:
+            with contextlib.suppress(ValueError):  # another drive (Windows): keep it absolute
+                run_dir = os.path.relpath(run_dir)
+        self.query_one("#title", Static).update(title_of(self.view, run_dir))
+
+    @on(RecordsPending)
+    def _pending(self) -> None:
+        wait = self._last_draw + self.refresh_period_s - time.monotonic()
+        if wait <= 0:
+            self._draw()
+        elif self._timer is None:
+            self._timer = self.set_timer(wait, self._draw)
+
+    @on(TrialEnded)
+    def _ended(self, message: TrialEnded) -> None:
+        self._end(message.summary)
+
+    def on_worker_state_changed(self, event: Worker.StateChanged) -> None:
+        if event.worker.name != "trial" or event.state not in (WorkerState.SUCCESS, WorkerState.ERROR):
+            return
+        if event.state == WorkerState.SUCCESS:
+            self._end(event.worker.result)
+        elif self.summary is None:  # run() itself raised (a sink failed): say so, the arms were stopped
+            err = event.worker.error
+            self._end(TrialSummary("error", f"{type(err).__name__}: {err}", self.view.iterations, math.nan,
+                                   math.nan, math.nan, None, 0.0, 0.0))
+        if self._quitting:
+            self.exit(self.summary)
+
+    def _end(self, summary: TrialSummary) -> None:
+        if self.summary is None:
+            self.summary = summary
+        self.view.end(self.summary)
+        self.refresh_bindings()
+        self._draw()
+
+    def _draw(self) -> None:
+        if self._timer is not None:
+            self._timer.stop()
+            self._timer = None
+        for record in self.sink.take():
+            self.view.add(record)
+        self._last_draw = time.monotonic()
+        state = detail = None
+        if not self.view.finished and self.control.stop_reason:
+            state, detail = "stopping", self.control.stop_reason
+        self.query_one(TrialDashboard).show(self.view, state, detail)
+
+    # ------------------------------------------------------------------ UI -> loop
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        if action in TRIAL_ACTIONS and self.finished.is_set():
+            return None  # shown greyed out: the trial is over
+        return True
+
+    def action_pause(self) -> None:
+        paused = self.control.toggle_pause()
+        self.notify("paused: the arms hold" if paused else "resumed", timeout=2)
+
+    def action_safe_stop(self) -> None:
+        self.control.request_stop()
+        self._draw()
+
+    def action_gain(self, steps: int) -> None:
+        gain = self.control.change_gain(steps)
+        self.notify(f"K = {gain:.4g}  [{self.control.gain_min:g}, {self.control.gain_max:g}]", timeout=2)
+
+    def action_help(self) -> None:
+        self.push_screen(HelpScreen(HELP_TEXT))
+
+    async def action_quit(self) -> None:
+        """Quit; a running trial is safe-stopped first and the app exits when its loop has ended."""
+        if self.finished.is_set() or not self.started:
+            self.exit(self.summary)
+            return
+        self._quitting = True
+        self.control.request_stop("operator quit the terminal UI")
+        self._draw()
+
+
+def run_trial_with_tui(trial: Any) -> TrialSummary:
+    """Run ``trial`` with the TUI attached; returns its summary once its loop has ended."""
+    app = TrialApp(trial)
+    try:
+        app.run()
+    finally:
+        if app.started and not app.finished.is_set():  # normally on_unmount has already asked
+            trial.control.request_stop("the terminal UI closed")
+            app.finished.wait()
+    if app.result is not None:
+        return app.result
+    if app.error is not None:
+        raise app.error
+    summary = TrialSummary("error", "the terminal UI could not start, so the trial did not run", 0,
+                           math.nan, math.nan, math.nan, None, 0.0, 0.0)
+    for sink in trial.sinks:
+        if sink is not app.sink:
+            sink.on_end(summary)
+    return summary

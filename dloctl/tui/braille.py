@@ -1,0 +1,108 @@
+"""A braille-dot canvas: 2 x 4 dots per terminal cell, one colour per cell, rendered to Rich text.
+
+Pixel coordinates: x to the right, y **up** (row 0 is the bottom), so plots map data to pixels without
+flipping. A cell's colour is the last one drawn into it: draw the least important layer first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from rich.style import Style
+from rich.text import Text
+
+__all__ = ["BrailleCanvas"]
+
+# Unicode braille: dot bit for (row within the cell from the top, column within the cell).
+_BITS = np.array([[0x01, 0x08], [0x02, 0x10], [0x04, 0x20], [0x40, 0x80]], dtype=np.uint8)
+
+
+class BrailleCanvas:
+    """``width`` x ``height`` cells, ``2 width`` x ``4 height`` pixels."""
+
+    def __init__(self, width: int, height: int) -> None:
+        self.width, self.height = max(int(width), 1), max(int(height), 1)
+        self.bits = np.zeros((self.height, self.width), dtype=np.uint8)
+        self.color = np.zeros((self.height, self.width), dtype=np.int16)  # index into self.styles, 0 = none
+        self.chars: dict[tuple[int, int], tuple[str, int]] = {}
+        self.styles: list[str] = [""]
+
+    @property
+    def px_width(self) -> int:
+        return 2 * self.width
+
+    @property
+    def px_height(self) -> int:
+        return 4 * self.height
+
+    def _style(self, style: str) -> int:
+        if style not in self.styles:
+            self.styles.append(style)
+        return self.styles.index(style)
+
+    def points(self, x: np.ndarray, y: np.ndarray, style: str) -> None:
+        """Set the dots at integer pixel coordinates ``x``, ``y`` (outside the canvas: ignored)."""
+        x = np.asarray(x, dtype=np.int64).ravel()
+        y = np.asarray(y, dtype=np.int64).ravel()
+        keep = (x >= 0) & (x < self.px_width) & (y >= 0) & (y < self.px_height)
+        x, y = x[keep], y[keep]
+        if x.size == 0:
+            return
+        top = self.px_height - 1 - y  # row from the top
+        cy, cx = top // 4, x // 2
+        np.bitwise_or.at(self.bits, (cy, cx), _BITS[top % 4, x % 2])
+        self.color[cy, cx] = self._style(style)
+
+    def polyline(self, x: np.ndarray, y: np.ndarray, style: str) -> None:
+        """Straight segments through float pixel coordinates; a NaN breaks the line."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        if x.size == 1 and np.isfinite(x[0]) and np.isfinite(y[0]):
+            self.points(np.round(x), np.round(y), style)
+            return
+        xs, ys = [], []
+        for i in range(x.size - 1):
+            x0, y0, x1, y1 = x[i], y[i], x[i + 1], y[i + 1]
+            if not (np.isfinite(x0) and np.isfinite(y0) and np.isfinite(x1) and np.isfinite(y1)):
+                continue
+            n = int(min(max(abs(x1 - x0), abs(y1 - y0)), 4 * (self.px_width + self.px_height))) + 2
+            xs.append(np.linspace(x0, x1, n))
+            ys.append(np.linspace(y0, y1, n))
+        if xs:
+            self.points(np.round(np.concatenate(xs)), np.round(np.concatenate(ys)), style)
+
+    def hline(self, y: float, style: str, dash: int = 2) -> None:
+        """A dashed horizontal line at pixel row ``y``."""
+        x = np.arange(self.px_width)
+        x = x[(x // dash) % 2 == 0]
+        self.points(x, np.full_like(x, round(y)), style)
+
+    def char(self, x: float, y: float, ch: str, style: str) -> None:
+        """Put a character (a marker glyph) over the cell holding pixel (``x``, ``y``)."""
+        if not (np.isfinite(x) and np.isfinite(y)):
+            return
+        cx, cy = int(round(x)) // 2, (self.px_height - 1 - int(round(y))) // 4
+        if 0 <= cx < self.width and 0 <= cy < self.height:
+            self.chars[(cy, cx)] = (ch, self._style(style))
+
+    def rows(self) -> list[Text]:
+        """One Rich ``Text`` per cell row, runs of equal colour merged."""
+        out = []
+        styles = [Style.parse(s) if s else Style() for s in self.styles]
+        for r in range(self.height):
+            line = Text(no_wrap=True, overflow="crop")
+            run, run_style = [], -1
+            for c in range(self.width):
+                if (r, c) in self.chars:
+                    ch, st = self.chars[(r, c)]
+                else:
+                    b = int(self.bits[r, c])
+                    ch, st = (chr(0x2800 + b), int(self.color[r, c])) if b else (" ", 0)
+                if st != run_style and run:
+                    line.append("".join(run), styles[run_style])
+                    run = []
+                run_style = st
+                run.append(ch)
+            if run:
+                line.append("".join(run), styles[run_style])
+            out.append(line)
+        return out

@@ -1,0 +1,81 @@
+"""The trial dashboard: every panel of one trial, laid out once, refreshed from a ``TrialView``.
+
+Used by the live app and by the monitor. ``show`` only hands the view to the panels; Textual repaints
+them on its next frame, so calling it more often than the screen refreshes costs little.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from textual.app import ComposeResult
+from textual.containers import Horizontal, Vertical
+from textual.widgets import Static
+
+from dloctl.tui.plots import ErrorPlot, ShapePlot
+from dloctl.tui.text import errors_text, grippers_text, stability_text, status_text, timing_text
+from dloctl.tui.view import TrialView
+
+__all__ = ["TrialDashboard", "HELP_TEXT", "title_of"]
+
+HELP_TEXT = """\
+ space   pause / resume (the arms hold while paused)
+ s       safe stop: the loop stops the arms and ends the trial
+ + / -   change the gain K by one step, within its configured bounds
+ q       quit (after a safe stop, if the trial is still running)
+ ?       this help
+
+The TUI only sends requests to the loop; the safety supervisor
+still filters every command the arms receive."""
+
+
+def title_of(view: TrialView, where: str = "") -> str:
+    s = view.setup
+    head = f"dloctl  {s.get('object', '?')} / {s.get('task', '?')}  seed {s.get('seed', '?')}"
+    return head + (f"   {where}" if where else "")
+
+
+class TrialDashboard(Vertical):
+    """Error curves, current errors, timing, σ_min, grippers, two shape projections, status line."""
+
+    DEFAULT_CSS = """
+    TrialDashboard { height: 1fr; }
+    TrialDashboard .row { height: 1fr; }
+    TrialDashboard .panel { border: round $primary-darken-1; border-title-color: $text-accent; padding: 0 1; }
+    TrialDashboard #error-plot { width: 1fr; }
+    TrialDashboard .side { width: 40; }
+    TrialDashboard .side Static { height: auto; }
+    TrialDashboard #shape-xz, TrialDashboard #shape-xy { width: 1fr; }
+    TrialDashboard #status { height: 1; padding: 0 1; }
+    """
+
+    def compose(self) -> ComposeResult:
+        with Horizontal(classes="row"):
+            yield self._panel(ErrorPlot(id="error-plot"), "error per control point [mm, log]")
+            with Vertical(classes="side"):
+                yield self._panel(Static(id="errors"), "current error")
+                yield self._panel(Static(id="timing"), "loop rate and timing")
+        with Horizontal(classes="row"):
+            yield self._panel(ShapePlot("xz", id="shape-xz"), "shape x-z")
+            yield self._panel(ShapePlot("xy", id="shape-xy"), "shape x-y")
+            with Vertical(classes="side"):
+                yield self._panel(Static(id="stability"), "stability monitor")
+                yield self._panel(Static(id="grippers"), "grippers and commanded speeds")
+        yield Static(id="status")
+
+    @staticmethod
+    def _panel(widget: Any, title: str) -> Any:
+        widget.add_class("panel")
+        widget.border_title = title
+        return widget
+
+    def show(self, view: TrialView, state: str | None = None, detail: str | None = None) -> None:
+        """Hand ``view`` to every panel; ``state``/``detail`` override the status line's."""
+        self.query_one("#error-plot", ErrorPlot).show(view)
+        self.query_one("#shape-xz", ShapePlot).show(view)
+        self.query_one("#shape-xy", ShapePlot).show(view)
+        self.query_one("#errors", Static).update(errors_text(view))
+        self.query_one("#timing", Static).update(timing_text(view))
+        self.query_one("#stability", Static).update(stability_text(view))
+        self.query_one("#grippers", Static).update(grippers_text(view))
+        self.query_one("#status", Static).update(status_text(view, state, detail))

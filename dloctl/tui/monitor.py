@@ -1,0 +1,150 @@
+"""``dloctl monitor [RUN_DIR]``: watch a run (or a battery of runs) from its files on disk.
+
+It follows the trace another process is writing, so a second terminal can watch a trial started with
+any ``ui``; a finished run is shown whole. It is read-only: steering keys belong to the terminal running
+the trial (``ui=tui``). With no argument it picks the newest run under ``runs/``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from textual.app import App, ComposeResult
+from textual.binding import Binding
+from textual.widgets import Footer, Static
+
+from dloctl.tui.dashboard import TrialDashboard, title_of
+from dloctl.tui.follow import TraceFollower, is_battery, is_run_dir, newest_run
+from dloctl.tui.help import HelpScreen
+from dloctl.tui.view import TrialView
+
+__all__ = ["MonitorApp", "main", "run_status", "POLL_PERIOD_S"]
+
+POLL_PERIOD_S = 0.2  # how often the files are looked at; also bounds the repaint rate (5 Hz)
+QUIET_S = 2.0  # a live trace written less recently than this gets its age on the status line
+KILLED_S = 30.0  # ... and past this, a warning that the writer may be gone
+EXIT_OK, EXIT_USAGE = 0, 2  # as dloctl.cli
+
+USAGE = """usage: dloctl monitor [RUN_DIR]
+
+Watch a run directory (setup.json / trace.jsonl / summary.json) while it is written, or a finished one;
+a directory of run directories (a sweep) shows a table of its trials. Default: the newest run under runs/."""
+
+MONITOR_HELP = """\
+ q       quit
+ ?       this help
+ up/down select a trial (battery view)
+
+The monitor only reads the run's files. To pause, stop or change the gain,
+use the terminal running the trial (dloctl run ... ui=tui)."""
+
+
+def display_path(path: Path) -> str:
+    try:
+        return os.path.relpath(path)
+    except ValueError:  # another drive (Windows)
+        return str(path)
+
+
+def run_status(view: TrialView, follower: TraceFollower, now_s: float) -> tuple[str | None, str | None]:
+    """Status-line override for a followed run: not started yet, or quiet for a while."""
+    if view.finished:
+        return None, None
+    if follower.setup is None and follower.rows_read == 0:
+        return "waiting", "for the run to start (no setup.json or trace.jsonl yet)"
+    if follower.trace_mtime is None:
+        return None, None
+    age = now_s - follower.trace_mtime
+    if age > KILLED_S:
+        return None, f"no new iteration for {age:.0f} s and no summary.json: the run may have been killed"
+    if age > QUIET_S:
+        return None, f"last iteration written {age:.0f} s ago"
+    return None, None
+
+
+class MonitorApp(App[None]):
+    """One run: the same dashboard as ``ui=tui``, fed from the run directory."""
+
+    BINDINGS = [Binding("q", "quit", "quit"), Binding("question_mark", "help", "keys")]
+    ENABLE_COMMAND_PALETTE = False
+    CSS = "#title { height: 1; padding: 0 1; background: $primary-background; }"
+
+    def __init__(self, run_dir: Path, clock: Callable[[], float] = time.time,
+                 poll_period_s: float = POLL_PERIOD_S) -> None:
+        super().__init__()
+        self.run_dir = Path(run_dir)
+        self.clock = clock  # wall clock, compared with file times (tests freeze it)
+        self.poll_period_s = poll_period_s
+        self.follower = TraceFollower(self.run_dir)
+        self.view = TrialView()
+        self._shown: tuple[object, ...] | None = None
+
+    def compose(self) -> ComposeResult:
+        yield Static("dloctl monitor", id="title")
+        yield TrialDashboard()
+        yield Footer()
+
+    def on_mount(self) -> None:
+        self.poll()
+        self.set_interval(self.poll_period_s, self.poll)
+
+    def poll(self) -> None:
+        had_setup = self.follower.setup is not None
+        rows = self.follower.poll()
+        for row in rows:
+            self.view.add(row)
+        if self.follower.setup is not None and not had_setup:
+            self.view.start(self.follower.setup)
+        if self.follower.summary is not None and not self.view.finished:
+            self.view.end(self.follower.summary)
+        state, detail = run_status(self.view, self.follower, self.clock())
+        shown = (self.view.iterations, self.follower.setup is not None, self.view.finished, state, detail)
+        if shown == self._shown and not rows:
+            return  # nothing new: leave the screen alone
+        self._shown = shown
+        where = "monitor " + display_path(self.run_dir)
+        self.query_one("#title", Static).update(title_of(self.view, where))
+        self.query_one(TrialDashboard).show(self.view, state, detail)
+
+    def action_help(self) -> None:
+        self.push_screen(HelpScreen(MONITOR_HELP))
+
+
+def _fail(message: str) -> int:
+    print(f"dloctl: error: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def main(args: list[str]) -> int:
+    """``dloctl monitor [RUN_DIR]``; returns the exit code (2: no such run)."""
+    if any(a in ("-h", "--help") for a in args):
+        print(USAGE)
+        return EXIT_OK
+    if len(args) > 1:
+        return _fail(f"monitor takes one RUN_DIR, got {len(args)} arguments: {' '.join(args)}")
+    if args:
+        path = Path(args[0])
+        if not path.is_dir():
+            return _fail(f"no such run directory: {path}")
+    else:
+        found = newest_run(Path("runs"))
+        if found is None:
+            return _fail("no runs under runs/ (no directory there holds a trace.jsonl or summary.json); "
+                         "start one with `dloctl run` or give RUN_DIR")
+        path = found
+    app: App[None]
+    if is_run_dir(path):
+        app = MonitorApp(path)
+    elif is_battery(path):
+        from dloctl.tui.battery import BatteryApp
+
+        app = BatteryApp(path)
+    else:
+        return _fail(f"{path} is neither a run directory (setup.json, trace.jsonl or summary.json) "
+                     "nor a battery (a directory of run directories)")
+    app.run()
+    return EXIT_OK

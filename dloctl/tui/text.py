@@ -1,0 +1,138 @@
+"""The text panels of a trial as Rich ``Text``: errors, timing, stability, grippers, status line.
+
+Pure functions of a :class:`~dloctl.tui.view.TrialView`; no Textual here, so they are tested directly.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from rich.text import Text
+
+from dloctl.tui.view import PHASES, TrialView, num
+
+__all__ = [
+    "POINT_STYLES", "MEAN_STYLE", "MAX_STYLE", "point_style", "fmt", "errors_text", "timing_text",
+    "stability_text", "grippers_text", "status_text", "STATE_STYLES",
+]
+
+POINT_STYLES = ("dodger_blue1", "dark_orange", "green3", "orchid", "gold1", "turquoise2", "salmon1", "purple")
+MEAN_STYLE = "bold white"
+MAX_STYLE = "red1"
+STATE_STYLES = {
+    "waiting": "grey70", "running": "bold green", "paused": "bold yellow", "holding": "bold yellow",
+    "converged": "bold green", "not converged": "bold dark_orange", "safety stop": "bold red",
+    "error": "bold red", "stopping": "bold yellow",
+}
+
+
+def point_style(i: int) -> str:
+    return POINT_STYLES[i % len(POINT_STYLES)]
+
+
+def fmt(value: Any, spec: str = ".3f", unit: str = "") -> str:
+    """``value`` formatted, ``-`` when missing or NaN."""
+    v = num(value)
+    return "-" if not math.isfinite(v) else f"{v:{spec}}{unit}"
+
+
+def _bar(value: float, limit: float, width: int = 10) -> Text:
+    """A fill bar of ``value`` / ``limit``: green below 80 %, yellow up to the limit, red at it."""
+    frac = 0.0 if not (math.isfinite(value) and limit > 0) else min(max(value / limit, 0.0), 1.0)
+    n = round(frac * width)
+    style = "green" if frac < 0.8 else "yellow" if frac < 0.999 else "red"
+    return Text.assemble(("█" * n, style), ("░" * (width - n), "grey35"))
+
+
+def errors_text(view: TrialView) -> Text:
+    """Current error per control point [mm], mean, max, initial mean and the gain K."""
+    t = Text(no_wrap=True, overflow="ellipsis")
+    marker_s = view.setup.get("marker_s") or []
+    for i, e in enumerate(view.current_errors_mm()):
+        s = f"s {marker_s[i]:.3f} m" if i < len(marker_s) else ""
+        t.append(f"p{i:<2d}", point_style(i))
+        t.append(f" {s:11s}{fmt(e, '9.3f')} mm\n")
+    t.append("mean", MEAN_STYLE)
+    t.append(f"{fmt(view.last_good(view.mean_mm), '9.3f')} mm ")
+    t.append("max", MAX_STYLE)
+    t.append(f"{fmt(view.last_good(view.max_mm), '9.3f')} mm\n")
+    initial = fmt(view.setup.get("initial_mean_error_mm"), ".1f")
+    t.append(f"initial {initial} mm  tol {fmt(view.tolerance_mm, '.3g')} mm\n")
+    bounds = view.setup.get("gain_bounds") or [math.nan, math.nan]
+    t.append(f"K {fmt(view.gain, '.3g')}  [{fmt(bounds[0], '.3g')}, {fmt(bounds[1], '.3g')}]")
+    return t
+
+
+def timing_text(view: TrialView) -> Text:
+    """Loop rate (iterations per wall second) and the mean time of each phase [ms]."""
+    t = Text(no_wrap=True, overflow="ellipsis")
+    t.append(f"loop {fmt(view.loop_rate_hz(), '.0f')} Hz", "bold")
+    t.append(f"  it {view.iterations}\n")
+    phases = view.phase_ms()
+    for name in PHASES:
+        t.append(f"{name:11s}{fmt(phases[name], '8.2f')} ms\n", "bold" if name == "cycle" else "")
+    t.rstrip()
+    return t
+
+
+def stability_text(view: TrialView) -> Text:
+    """σ_min of the stability monitor against its threshold (the supervisor stops below it)."""
+    t = Text(no_wrap=True, overflow="ellipsis")
+    threshold = num(view.setup.get("sigma_threshold"))
+    sigma = view.last_good(view.sigma_min)
+    held = view.latest is not None and bool(view.latest.get("held"))
+    t.append(f"σ_min      {fmt(sigma, '.3e')}" + ("  (held)" if held else "") + "\n")
+    t.append(f"threshold  {fmt(threshold, '.3e')}\n")
+    if math.isfinite(sigma) and math.isfinite(threshold) and threshold > 0:
+        ratio = sigma / threshold
+        t.append(f"margin     x{ratio:.3g}  ")
+        t.append("OK" if ratio >= 10 else "LOW" if ratio >= 1 else "BELOW", "green" if ratio >= 10 else "bold red")
+    else:
+        t.append("margin     -")
+    return t
+
+
+def grippers_text(view: TrialView) -> Text:
+    """Per arm: position [mm] and commanded |v|, |ω| against the supervisor's limits."""
+    t = Text(no_wrap=True, overflow="ellipsis")
+    r = view.latest or {}
+    vmax = num(view.setup.get("max_speed_m_s"))
+    wmax = num(view.setup.get("max_angular_speed_rad_s"))
+    grippers = r.get("grippers") or []
+    commands = r.get("commands") or []
+    if not grippers:
+        t.append("-")
+    for i, g in enumerate(grippers):
+        p = [num(v) * 1e3 for v in g[:3]]
+        t.append(f"arm {i} ", "bold")
+        t.append("p (" + ", ".join(fmt(v, "6.1f") for v in p) + ") mm\n")
+        cmd = np.array([num(v) for v in commands[i]]) if i < len(commands) else np.full(6, np.nan)
+        v, w = float(np.linalg.norm(cmd[:3])), float(np.linalg.norm(cmd[3:6]))
+        t.append(f" |v| {fmt(v * 1e3, '6.1f')} mm/s  ")
+        t.append_text(_bar(v, vmax))
+        t.append(f" {fmt(vmax * 1e3, '.0f')}\n")
+        t.append(f" |ω| {fmt(w, '6.3f')} rad/s ")
+        t.append_text(_bar(w, wmax))
+        t.append(f" {fmt(wmax, '.2g')}\n")
+    t.rstrip()
+    return t
+
+
+def status_text(view: TrialView, state: str | None = None, detail: str | None = None) -> Text:
+    """The status line: state (and why), then warnings; ``state``/``detail`` override the view's."""
+    s, d = view.status()
+    state = state or s
+    detail = d if detail is None else detail
+    t = Text(no_wrap=True, overflow="ellipsis")
+    t.append(f" {state.upper()} ", STATE_STYLES.get(state, "bold") + " reverse")
+    if detail:
+        t.append(f" {detail}")
+    t.append(f"   it {view.iterations}  t {fmt(view.time_s.values[-1] if len(view.time_s) else math.nan, '.2f')} s")
+    for flag in view.flags():
+        t.append("  ")
+        t.append(flag, "yellow")
+    if view.events:
+        t.append(f"  last event: {view.events[-1]}", "grey70")
+    return t

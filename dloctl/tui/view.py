@@ -1,0 +1,199 @@
+"""What the TUI shows of one trial, folded from its records; no Textual here.
+
+The same :class:`TrialView` is fed by the live sink (``IterationRecord`` objects) and by the monitor
+(trace rows read from disk): :meth:`TrialView.add` reads a record's fields by name from either. On disk
+a NaN is ``null``, so every number goes through :func:`num`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import asdict, is_dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["TrialView", "Series", "num", "fields_of", "STALE_AFTER_S", "PHASES"]
+
+PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")
+# The records carry no frame age, so staleness is inferred from markers that repeat bit for bit (the
+# perception contract returns the previous frame, same seq, between frames). 0.1 s is ten 100 Hz control
+# periods, longer than any motion-capture or camera frame interval we drive; the supervisor's own stale
+# timeout (controller.safety.stale_timeout_s, 0.5 s by default) is the real limit and stops the trial.
+STALE_AFTER_S = 0.1
+_WINDOW = 50  # iterations averaged for the loop rate and the per-phase timing
+
+
+def num(value: Any) -> float:
+    """A record's number as float; ``None`` (a NaN on disk) and junk become NaN."""
+    if value is None:
+        return math.nan
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def fields_of(record: Any) -> Mapping[str, Any]:
+    """Field access for an ``IterationRecord`` (no copy) or a trace row (already a mapping)."""
+    if isinstance(record, Mapping):
+        return record
+    if is_dataclass(record) and not isinstance(record, type):
+        return vars(record) if hasattr(record, "__dict__") else asdict(record)
+    raise TypeError(f"not a record: {type(record).__name__}")
+
+
+class Series:
+    """A growing float array, amortized O(1) append, read as a NumPy view."""
+
+    def __init__(self) -> None:
+        self._data = np.empty(256)
+        self._n = 0
+
+    def append(self, value: float) -> None:
+        if self._n == len(self._data):
+            self._data = np.concatenate([self._data, np.empty(len(self._data))])
+        self._data[self._n] = value
+        self._n += 1
+
+    @property
+    def values(self) -> np.ndarray:
+        return self._data[: self._n]
+
+    def __len__(self) -> int:
+        return self._n
+
+
+class TrialView:
+    """Setup, per-iteration history (time, per-point/mean/max error, σ_min) and the latest record.
+
+    Units as in the trace: time [s], errors [mm], positions [m], twists [m/s, rad/s], timing [ms].
+    """
+
+    def __init__(self, setup: Mapping[str, Any] | None = None) -> None:
+        self.setup: dict[str, Any] = dict(setup or {})
+        self.summary: dict[str, Any] | None = None
+        self.time_s = Series()
+        self.mean_mm = Series()
+        self.max_mm = Series()
+        self.sigma_min = Series()
+        self.point_mm: list[Series] = []
+        self.latest: dict[str, Any] | None = None
+        self.model_points: list[list[float]] | None = None  # last model control points at Γ̂0 [m]
+        self.iterations = 0
+        self.held_cycles = 0
+        self.frames_dropped = 0
+        self.gain = math.nan
+        self.events: deque[str] = deque(maxlen=4)
+        self.frame_age_s = 0.0
+        self._last_markers: Any = None
+        self._last_new_frame_t = 0.0
+        self._wall: deque[tuple[int, float]] = deque(maxlen=_WINDOW + 1)  # (iterations, wall_s)
+        self._timing: deque[Mapping[str, Any]] = deque(maxlen=_WINDOW)
+
+    # ------------------------------------------------------------------ feeding
+    def start(self, setup: Mapping[str, Any]) -> None:
+        self.setup = dict(setup)
+
+    def end(self, summary: Any) -> None:
+        self.summary = dict(summary) if isinstance(summary, Mapping) else asdict(summary)
+
+    def add(self, record: Any) -> None:
+        r = fields_of(record)
+        t = num(r.get("time_s"))
+        errors = [num(e) for e in r.get("errors_mm") or []]
+        while len(self.point_mm) < len(errors):
+            self.point_mm.append(Series())
+            for _ in range(len(self.time_s)):
+                self.point_mm[-1].append(math.nan)
+        self.time_s.append(t)
+        for i, s in enumerate(self.point_mm):
+            s.append(errors[i] if i < len(errors) else math.nan)
+        mean = num(r.get("mean_error_mm")) if errors and all(e == e for e in errors) else math.nan
+        self.mean_mm.append(mean)
+        self.max_mm.append(num(r.get("max_error_mm")) if mean == mean else math.nan)
+        self.sigma_min.append(num(r.get("sigma_min")))
+        self.iterations = int(r.get("iteration", self.iterations)) + 1
+        self.held_cycles += bool(r.get("held"))
+        self.frames_dropped += int(r.get("frames_dropped") or 0)
+        self.gain = num(r.get("gain"))
+        if r.get("event"):
+            self.events.append(f"it {self.iterations - 1}: {r['event']}")
+        markers = r.get("markers")
+        if markers != self._last_markers:
+            self._last_markers = markers
+            self._last_new_frame_t = t
+        self.frame_age_s = t - self._last_new_frame_t
+        model = r.get("model_points")
+        if model and all(v is not None and v == v for p in model for v in p):
+            self.model_points = model
+        self._wall.append((self.iterations, num(r.get("wall_s"))))
+        self._timing.append(r.get("timing_ms") or {})
+        self.latest = dict(r)
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def n_points(self) -> int:
+        return len(self.point_mm)
+
+    @property
+    def tolerance_mm(self) -> float:
+        return num(self.setup.get("tolerance_mm", 1.0))
+
+    def current_errors_mm(self) -> list[float]:
+        return [s.values[-1] if len(s) else math.nan for s in self.point_mm]
+
+    def last_good(self, series: Series) -> float:
+        """The latest finite value of ``series`` (a held cycle with missing markers has NaN errors)."""
+        v = series.values
+        finite = v[np.isfinite(v)]
+        return float(finite[-1]) if finite.size else math.nan
+
+    def loop_rate_hz(self) -> float:
+        """Iterations per second of wall time over the last ``_WINDOW`` records (a trimmed trace that
+        skips iterations still gives the loop's rate)."""
+        w = [(k, t) for k, t in self._wall if t == t]
+        if len(w) < 2 or w[-1][1] <= w[0][1]:
+            return math.nan
+        return (w[-1][0] - w[0][0]) / (w[-1][1] - w[0][1])
+
+    def phase_ms(self) -> dict[str, float]:
+        """Mean per-phase time [ms] over the cycles of the window that ran that phase."""
+        out = {}
+        for phase in PHASES:
+            vals = [num(t.get(phase)) for t in self._timing if t.get(phase) is not None]
+            vals = [v for v in vals if v == v]
+            out[phase] = float(np.mean(vals)) if vals else math.nan
+        return out
+
+    @property
+    def finished(self) -> bool:
+        return self.summary is not None
+
+    def status(self) -> tuple[str, str]:
+        """(state, detail): state is waiting, running, paused, holding, converged, not converged,
+        safety stop or error; detail says why."""
+        if self.summary is not None:
+            state = str(self.summary.get("status", "?")).replace("_", " ")
+            return state, str(self.summary.get("reason") or "")
+        if self.latest is None:
+            return "waiting", "no iteration yet"
+        reason = str(self.latest.get("hold_reason") or "")
+        if reason == "paused":
+            return "paused", "arms holding"
+        if self.latest.get("held"):
+            return "holding", reason
+        return "running", ""
+
+    def flags(self) -> list[str]:
+        """Warnings for the status line: stale perception, dropped frames, held cycles."""
+        out = []
+        if self.latest is not None and self.frame_age_s > STALE_AFTER_S:
+            out.append(f"perception stale {self.frame_age_s:.2f} s")
+        if self.frames_dropped:
+            out.append(f"frames dropped {self.frames_dropped}")
+        if self.held_cycles:
+            out.append(f"held cycles {self.held_cycles}")
+        return out

@@ -1,0 +1,170 @@
+"""What the panels show, driven by the recorded run (tests/data/tui_run) at a fixed terminal size."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from test_tui_support import DATA, SIZE, ReplayTrial, press, recorded, run, text_of, until
+
+from dloctl.tui.app import TrialApp
+from dloctl.tui.braille import BrailleCanvas
+from dloctl.tui.monitor import MonitorApp
+from dloctl.tui.plots import column_envelope, log_range
+from dloctl.tui.view import TrialView
+
+
+def test_monitor_shows_the_recorded_run_whole() -> None:
+    setup, rows, summary = recorded()
+    last = rows[-1]
+
+    async def scenario() -> None:
+        app = MonitorApp(DATA)
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.pause()
+            errors = text_of(app, "#errors")
+            for i, e in enumerate(last["errors_mm"]):
+                assert f"p{i}" in errors and f"{e:.3f} mm" in errors
+            assert f"mean{last['mean_error_mm']:9.3f} mm" in errors
+            assert f"max{last['max_error_mm']:9.3f} mm" in errors
+            assert f"initial {setup['initial_mean_error_mm']:.1f} mm" in errors
+            assert "K 0.1  [0.01, 0.5]" in errors
+            status = text_of(app, "#status")
+            assert "CONVERGED" in status and summary["reason"] in status
+            assert f"it {last['iteration'] + 1}" in status  # 281 iterations although the file keeps 95 rows
+            stability = text_of(app, "#stability")
+            assert f"σ_min      {last['sigma_min']:.3e}" in stability and "threshold  1.000e-06" in stability
+            assert "OK" in stability
+            grippers = text_of(app, "#grippers")
+            assert grippers.count("arm ") == 2
+            p0 = np.array(last["grippers"][0][:3]) * 1e3
+            assert "p (" + ", ".join(f"{v:6.1f}" for v in p0) + ") mm" in grippers
+            v0 = np.linalg.norm(last["commands"][0][:3]) * 1e3
+            assert f"|v| {v0:6.1f} mm/s" in grippers and " 100\n" in grippers  # limit: 0.1 m/s
+            timing = text_of(app, "#timing")
+            for phase in ("perception", "estimation", "jacobian", "law", "robot", "cycle"):
+                assert phase in timing
+            # loop rate over the last 50 rows: iterations (not rows: the trace is trimmed) per wall second
+            window = rows[-51:]
+            rate = (window[-1]["iteration"] - window[0]["iteration"]) / (window[-1]["wall_s"] - window[0]["wall_s"])
+            assert f"loop {rate:.0f} Hz" in timing
+            plot = text_of(app, "#error-plot")
+            assert "tol 1 mm" in plot and "2.80 s" in plot and "─ mean" in plot
+            assert any("⠀" < ch <= "⣿" for ch in plot)  # braille dots were drawn
+            assert app.query_one("#shape-xz").border_subtitle.startswith("x ")
+            assert " y " in app.query_one("#shape-xy").border_subtitle
+
+    run(scenario())
+
+
+def test_live_panels_follow_the_loop_step_by_step() -> None:
+    """The live app, fed by a gated replay: panels after 10 cycles, after a pause, a gain change, a stop."""
+    trial = ReplayTrial(gated=True)
+    rows = trial.rows
+
+    async def scenario() -> None:
+        app = TrialApp(trial, refresh_period_s=0.02)
+        async with app.run_test(size=SIZE) as pilot:
+            assert "WAITING" in text_of(app, "#status")
+            trial.release(10)
+            await until(pilot, lambda: app.view.iterations == 10, what="10 iterations")
+            status = text_of(app, "#status")
+            assert "RUNNING" in status and "it 10 " in status
+            assert f"{rows[9]['mean_error_mm']:9.3f} mm" in text_of(app, "#errors")
+
+            press(app, "space")
+            await until(pilot, lambda: trial.control.paused, what="the pause request")
+            trial.release(5)
+            await until(pilot, lambda: app.view.iterations == 15, what="5 held cycles")
+            status = text_of(app, "#status")
+            assert "PAUSED" in status and "arms holding" in status and "held cycles 5" in status
+            assert "last event: it 10: paused" in status
+            assert "(held)" in text_of(app, "#stability")
+            assert "|v|    0.0 mm/s" in text_of(app, "#grippers")
+
+            press(app, "plus")
+            await until(pilot, lambda: trial.control.gain > 0.1, what="the gain request")
+            press(app, "space")
+            await until(pilot, lambda: not trial.control.paused, what="the resume request")
+            trial.release(1)
+            await until(pilot, lambda: app.view.iterations == 16, what="one more cycle")
+            status = text_of(app, "#status")
+            assert "RUNNING" in status and "gain 0.1 -> 0.11; resumed" in status
+            assert "K 0.11  [0.01, 0.5]" in text_of(app, "#errors")
+
+            press(app, "s")
+            await until(pilot, lambda: bool(trial.control.stop_reason), what="the stop request")
+            assert "STOPPING" in text_of(app, "#status")
+            trial.release(1)
+            await until(pilot, lambda: app.view.finished, what="the end of the trial")
+            status = text_of(app, "#status")
+            assert "SAFETY STOP" in status and "safe stop requested by the operator" in status
+            assert app.result is not None and app.result.status == "safety_stop"
+
+    run(scenario())
+
+
+def test_help_screen_lists_the_keys_and_closes_on_a_key() -> None:
+    async def scenario() -> None:
+        app = MonitorApp(DATA)
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.press("question_mark")
+            assert "quit" in text_of(app.screen, "#help-text")
+            await pilot.press("x")
+            assert not app.screen.query("#help-text")
+
+    run(scenario())
+
+
+def test_view_reads_records_and_rows_alike() -> None:
+    """A trace row (NaN as null, extra scalar columns) and an IterationRecord fold the same way."""
+    from dloctl.loop.records import IterationRecord, to_row
+
+    setup, rows, _ = recorded()
+    names = set(IterationRecord.__dataclass_fields__)
+    rec = IterationRecord(**{k: (math.nan if v is None else v) for k, v in rows[0].items() if k in names})
+    a, b = TrialView(setup), TrialView(setup)
+    a.add(rec)
+    b.add(to_row(rec) | {"cosine": None})
+    assert a.current_errors_mm() == b.current_errors_mm() and a.iterations == b.iterations == 1
+    assert a.last_good(a.sigma_min) == b.last_good(b.sigma_min) == rows[0]["sigma_min"]
+    assert a.latest is not None and b.latest is not None and a.latest["markers"] == b.latest["markers"]
+
+
+def test_stale_frames_and_missing_markers_show_on_the_status_line() -> None:
+    setup, rows, _ = recorded()
+    view = TrialView(setup)
+    for k, row in enumerate(rows[:20]):
+        # the same frame (same markers) for 20 cycles: perception has stopped delivering
+        view.add({**row, "time_s": 0.01 * k, "markers": rows[0]["markers"], "frames_dropped": 1})
+    assert any(f.startswith("perception stale 0.19 s") for f in view.flags())
+    assert "frames dropped 20" in view.flags()
+    nan_row = {**rows[20], "held": True, "hold_reason": "markers missing or NaN", "errors_mm": [None] * 3}
+    view.add(nan_row)
+    assert view.status() == ("holding", "markers missing or NaN")
+    assert math.isnan(view.current_errors_mm()[0])
+    assert view.last_good(view.mean_mm) == rows[19]["mean_error_mm"]  # the panel keeps the last measured mean
+
+
+def test_column_envelope_keeps_every_sample_pixel() -> None:
+    rng = np.random.default_rng(0)
+    x = np.sort(rng.uniform(0, 19, 500))
+    y = rng.uniform(0, 30, 500)
+    xs, ys = column_envelope(x, y)
+    assert xs.size <= 4 * 20  # at most four points per pixel column, whatever the number of samples
+    for c in np.unique(np.round(x)):
+        col = y[np.round(x) == c]
+        got = ys[xs == c]
+        assert got.min() == col.min() and got.max() == col.max()
+
+
+def test_log_range_spans_whole_decades_around_data_and_tolerance() -> None:
+    assert log_range([np.array([0.3, 97.0])], 1.0) == (0.1, 100.0)
+    assert log_range([np.array([np.nan])], 1.0) == (0.1, 10.0)
+
+
+def test_braille_canvas_sets_the_right_dots() -> None:
+    c = BrailleCanvas(2, 1)
+    c.points(np.array([0, 3]), np.array([3, 0]), "red")  # top-left dot, bottom-right dot of the 2nd cell
+    rows = c.rows()
+    assert rows[0].plain == chr(0x2801) + chr(0x2880)

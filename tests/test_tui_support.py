@@ -1,0 +1,165 @@
+"""Shared helpers of the TUI tests (no tests here): the recorded run, real short trials, panel text."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+DATA = Path(__file__).parent / "data" / "tui_run"
+SIZE = (130, 42)  # every pilot and snapshot runs at this terminal size
+
+
+def recorded() -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any]]:
+    """setup, trace rows and summary of the recorded rubber_band/biarm run (tests/data/tui_run)."""
+    setup = json.loads((DATA / "setup.json").read_text(encoding="utf-8"))
+    rows = [json.loads(line) for line in (DATA / "trace.jsonl").read_text(encoding="utf-8").splitlines()]
+    summary = json.loads((DATA / "summary.json").read_text(encoding="utf-8"))
+    return setup, rows, summary
+
+
+def compose_config(run_dir: Path, *overrides: str) -> Any:
+    """A RunConfig composed the way `dloctl run` composes it (dloctl/cli.py), for a short simulated trial."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    from dloctl.cli import CONF_PACKAGE
+    from dloctl.config import register_schemas
+
+    register_schemas()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module=CONF_PACKAGE, version_base="1.3"):
+            cfg = compose(config_name="config", overrides=["object=rubber_band", "task=biarm", "seed=1", "ui=tui",
+                                                           *overrides])
+    finally:
+        GlobalHydra.instance().clear()
+    cfg.run_dir = str(run_dir)
+    return OmegaConf.to_object(cfg)
+
+
+def build_trial(run_dir: Path, *overrides: str) -> Any:
+    """A real simulated Trial writing its run directory (RunWriter) into ``run_dir``."""
+    from dloctl.loop.runner import build_trial as build
+    from dloctl.loop.sinks import RunWriter
+
+    return build(compose_config(run_dir, *overrides), [RunWriter(run_dir)])
+
+
+def text_of(app: Any, selector: str) -> str:
+    """Plain text a panel shows: a Static's content or a plot's rendering."""
+    widget = app.query_one(selector)
+    content = widget.content if hasattr(widget, "content") else widget.render()
+    return content.plain if hasattr(content, "plain") else str(content)
+
+
+async def until(pilot: Any, condition: Callable[[], bool], timeout_s: float = 15.0, what: str = "") -> None:
+    """Let the app run until ``condition()`` holds (fails the test after ``timeout_s`` of wall time)."""
+    t_end = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > t_end:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what or condition}")
+        await pilot.pause(0.02)
+
+
+def trace_rows(run_dir: Path) -> list[dict[str, Any]]:
+    from dloctl.loop.records import read_trace
+
+    return read_trace(str(run_dir / "trace.jsonl"))
+
+
+def run(coro: Any) -> Any:
+    return asyncio.run(coro)
+
+
+# A trial that never ends by itself: converging, stalling and the limits are pushed out of reach, so a
+# test decides when it stops (with `s` or `q`) and no key press can race the trial's own end.
+ENDLESS = ("task.timeout_s=1e6", "task.max_iterations=100000000", "task.window=100000000", "task.stall_s=1e6")
+
+_CHARS = {"space": " ", "plus": "+", "minus": "-", "question_mark": "?", "equals_sign": "="}
+
+
+def press(app: Any, key: str) -> None:
+    """Deliver one key to ``app`` the way its terminal driver does (``Driver.send_message`` posts the
+    same event). ``Pilot.press`` waits for the process to go idle, which a free-running simulated loop
+    in another thread never lets happen, so with a live trial the tests press keys like this and wait
+    for the effect they expect with :func:`until`."""
+    from textual import events
+
+    app.post_message(events.Key(key, _CHARS.get(key, key if len(key) == 1 else None)))
+
+
+class ReplayTrial:
+    """A stand-in for ``dloctl.loop.runner.Trial`` (``control``, ``sinks``, ``run()``) that plays a
+    recorded trace through the sinks and honours :class:`LoopControl` as the loop does: events taken
+    every cycle into ``event``, the current gain recorded, a paused control holds (held cycles with
+    hold_reason "paused", zero commands, the frame unchanged), a stop request ends with a safety stop.
+
+    ``gated``: each cycle waits for :meth:`release`, so a test can check the panels after exactly the
+    iterations it has let through.
+    """
+
+    def __init__(self, gated: bool = False) -> None:
+        from dloctl.loop.control import LoopControl
+
+        self.setup, self.rows, self.summary = recorded()
+        lo, hi = self.setup["gain_bounds"]
+        self.control = LoopControl(self.rows[0]["gain"], lo, hi, 0.01)
+        self.sinks: list[Any] = []
+        self._gate = __import__("threading").Semaphore(0) if gated else None
+
+    def release(self, cycles: int) -> None:
+        for _ in range(cycles):
+            assert self._gate is not None
+            self._gate.release()
+
+    def run(self) -> Any:
+        import dataclasses
+        import math
+
+        from dloctl.loop.records import IterationRecord, TrialSummary
+
+        names = {f.name for f in dataclasses.fields(IterationRecord)}
+        for sink in self.sinks:
+            sink.on_start(self.setup)
+        k = i = held = 0
+        offset_s = 0.0  # simulated time spent holding: the recorded times after a pause move later
+        dt_s = self.setup["dt_s"]
+        status, reason = self.summary["status"], self.summary["reason"]
+        while i < len(self.rows):
+            if self.control.stop_reason:
+                status, reason = "safety_stop", self.control.stop_reason
+                break
+            if self._gate is not None and not self._gate.acquire(timeout=20):
+                status, reason = "error", "replay gate never released"
+                break
+            row = {n: (math.nan if v is None else v) for n, v in self.rows[i].items() if n in names}
+            row.update(iteration=k, event=self.control.take_events(), gain=self.control.gain,
+                       time_s=row["time_s"] + offset_s)
+            if self.control.paused:
+                held += 1
+                offset_s += dt_s
+                # a fresh (noisy) frame every cycle, as the simulated camera delivers while the arms hold
+                markers = [[c + 1e-9 * k for c in p] for p in row["markers"]]
+                row.update(held=True, markers=markers, hold_reason="paused", sigma_min=math.nan, gamma_next=[],
+                           updated=False, commands=[[0.0] * 6 for _ in row["commands"]],
+                           timing_ms={p: row["timing_ms"][p] for p in ("perception", "robot", "cycle")})
+            else:
+                i += 1
+            record = IterationRecord(**row)
+            for sink in self.sinks:
+                sink.on_iteration(record)
+            k += 1
+        last = self.rows[min(i, len(self.rows) - 1)]
+        fields = {f.name for f in dataclasses.fields(TrialSummary)}
+        summary = TrialSummary(**{**{n: v for n, v in self.summary.items() if n in fields},
+                                  "status": status, "reason": reason, "iterations": k, "held_cycles": held,
+                                  "final_mean_error_mm": last["mean_error_mm"],
+                                  "final_max_error_mm": last["max_error_mm"]})
+        for sink in self.sinks:
+            sink.on_end(summary)
+        return summary
