@@ -116,11 +116,17 @@ def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):
     it = 0
     if maxit <= 0 or not (norm > tol and math.isfinite(norm)):
         return x, norm, it  # maxit = 0 evaluates the residual at x0 only
-    _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv)
-    fresh = True  # J is a finite-difference Jacobian at x (not a secant update)
+    # One call site each for the FD Jacobian and the trial residual: numba/LLVM inline the whole IVP
+    # at every site, and each extra site costs seconds of first-call compilation.
+    need_fd = True
+    fresh = False  # J is a finite-difference Jacobian at x (not a secant update)
     mu = 1e-6
     rejections = 0
     while it < maxit and norm > tol:
+        if need_fd:
+            _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+            fresh = True
+            need_fd = False
         for i in range(6):
             s = 0.0
             for k in range(6):
@@ -162,17 +168,9 @@ def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):
             r[:] = rt
             norm = nt
             mu = max(mu / 10.0, 1e-12)
-            if (not secant or gain < _REFRESH_GAIN) and norm > tol:
-                _fd_jacobian(
-                    mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv
-                )
-                fresh = True
+            need_fd = not secant or gain < _REFRESH_GAIN
         elif not stepped_on_fd:
-            # the secant model may be what failed: rebuild J before damping harder
-            _fd_jacobian(
-                mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv
-            )
-            fresh = True
+            need_fd = True  # the secant model may be what failed: rebuild J before damping harder
         else:
             mu *= 10.0
             rejections += 1
@@ -485,6 +483,40 @@ def solve_clamped_free(
     return RodShape(model, shape.gamma0, shape.s, shape.p, shape.R, shape.n, shape.m, res, total, None)
 
 
+@njit(cache=True)
+def _conjugate_dets(p0, R0, w0, dw, h, par, L, rel_step, out):  # type: ignore[no-untyped-def]
+    """det Y at every node into ``out`` (N+1,): central differences of 2 x 6 integrations from
+    (n0, m0) = w0 (6,) perturbed by +-dw[j] (one unknown at a time). Compiled: in Python, the array
+    bookkeeping around the 12 IVPs cost as much as the IVPs themselves."""
+    n1 = h.shape[0] + 1
+    P = np.empty((2, n1, 3))
+    RR = np.empty((2, n1, 3, 3))
+    NN = np.empty((n1, 3))
+    MM = np.empty((n1, 3))
+    Y = np.empty((n1, 6, 6))
+    w = np.empty(6)
+    for j in range(6):
+        for side in range(2):  # one call site: every site inlines the whole IVP at compile time
+            w[:] = w0
+            w[j] += dw[j] if side == 0 else -dw[j]
+            kernels.integrate_nodes(p0, R0, w[:3], w[3:], h, par, P[side], RR[side], NN, MM)
+        for k in range(n1):
+            for a in range(3):
+                Y[k, a, j] = (P[0, k, a] - P[1, k, a]) / (2.0 * rel_step * L)
+            # rel = R+ R-^T, the world-frame increment; its small-angle vee is accurate to O(step^3)
+            r21 = RR[0, k, 2, 0] * RR[1, k, 1, 0] + RR[0, k, 2, 1] * RR[1, k, 1, 1] + RR[0, k, 2, 2] * RR[1, k, 1, 2]
+            r12 = RR[0, k, 1, 0] * RR[1, k, 2, 0] + RR[0, k, 1, 1] * RR[1, k, 2, 1] + RR[0, k, 1, 2] * RR[1, k, 2, 2]
+            r02 = RR[0, k, 0, 0] * RR[1, k, 2, 0] + RR[0, k, 0, 1] * RR[1, k, 2, 1] + RR[0, k, 0, 2] * RR[1, k, 2, 2]
+            r20 = RR[0, k, 2, 0] * RR[1, k, 0, 0] + RR[0, k, 2, 1] * RR[1, k, 0, 1] + RR[0, k, 2, 2] * RR[1, k, 0, 2]
+            r10 = RR[0, k, 1, 0] * RR[1, k, 0, 0] + RR[0, k, 1, 1] * RR[1, k, 0, 1] + RR[0, k, 1, 2] * RR[1, k, 0, 2]
+            r01 = RR[0, k, 0, 0] * RR[1, k, 1, 0] + RR[0, k, 0, 1] * RR[1, k, 1, 1] + RR[0, k, 0, 2] * RR[1, k, 1, 2]
+            Y[k, 3, j] = (r21 - r12) / (4.0 * rel_step)
+            Y[k, 4, j] = (r02 - r20) / (4.0 * rel_step)
+            Y[k, 5, j] = (r10 - r01) / (4.0 * rel_step)
+    for k in range(n1):
+        out[k] = np.linalg.det(Y[k])
+
+
 def conjugate_point_determinants(shape: RodShape, rel_step: float = 1e-5) -> np.ndarray:
     """det Y(s) at every node (N+1,), Y(s) = ∂(p(s)/L, θ(s)) / ∂(n0/(EI/L^2), m0/(EI/L)) by central
     differences (θ the world-frame rotation increment). Positive scalings leave the sign unchanged."""
@@ -494,25 +526,11 @@ def conjugate_point_determinants(shape: RodShape, rel_step: float = 1e-5) -> np.
     ei = model.characteristic_bending
     scale = np.array([ei / L**2] * 3 + [ei / L] * 3)
     base = shape.gamma0
-    N = shape.s.size
-    Y = np.empty((N, 6, 6))
-    # Only n0 and m0 are perturbed, so the kernel is called directly on the validated Γ0 arrays
-    # (building 12 Gamma0 objects cost more than the 12 integrations).
-    P, RR = np.empty((2, N, 3)), np.empty((2, N, 3, 3))
-    NN, MM = np.empty((N, 3)), np.empty((N, 3))
+    out = np.empty(shape.s.size)
+    # only n0 and m0 are perturbed, so the validated Γ0 arrays go to the kernel as they are
     w0 = np.concatenate([base.n0, base.m0])
-    for j in range(6):
-        for side, sign in enumerate((1.0, -1.0)):
-            w = w0.copy()
-            w[j] += sign * rel_step * scale[j]
-            kernels.integrate_nodes(base.p0, base.R0, w[:3], w[3:], g.h, g.packed, P[side], RR[side], NN, MM)
-        Y[:, :3, j] = (P[0] - P[1]) / (2 * rel_step * L)
-        rel = np.einsum("nij,nkj->nik", RR[0], RR[1])  # R+ R-^T, world-frame increment
-        # small-angle vee of the increment is accurate to O(step^3), far below the step itself
-        Y[:, 3, j] = (rel[:, 2, 1] - rel[:, 1, 2]) / (4 * rel_step)
-        Y[:, 4, j] = (rel[:, 0, 2] - rel[:, 2, 0]) / (4 * rel_step)
-        Y[:, 5, j] = (rel[:, 1, 0] - rel[:, 0, 1]) / (4 * rel_step)
-    return np.linalg.det(Y)
+    _conjugate_dets(base.p0, base.R0, w0, rel_step * scale, g.h, g.packed, float(L), float(rel_step), out)
+    return out
 
 
 def is_stable(shape: RodShape, skip_fraction: float = 0.02) -> bool:
