@@ -31,6 +31,7 @@ class FitConfig:
     max_steps: int = 2
     damping: float = 1e-3  # Levenberg damping on the scaled columns
     initial_candidates: int = 8
+    reinit_misfit_m: float = 0.01  # RMS marker misfit beyond which the estimate restarts from shooting
 
 
 class FitEstimator:
@@ -45,6 +46,7 @@ class FitEstimator:
         self._initial = ShootingEstimator(ShootingConfig(candidates=config.initial_candidates), context)
         self._plan = plan_points(self.model, context.marker_s)
         self.last_misfit_m = float("nan")
+        self.reinits = 0
 
     def initialize(self, data: EstimatorInput) -> Gamma0:
         return self._initial.initialize(data)
@@ -80,4 +82,9 @@ class FitEstimator:
             est = est.perturbed(delta)
             pts, pe, Re = positions_at(self.model, est, self._plan)
         self.last_misfit_m = float(np.sqrt(np.mean(np.sum((markers - pts) ** 2, axis=1))))
+        if self.last_misfit_m > self.config.reinit_misfit_m:
+            # the object moved away from the model's branch (a snap-through, a slip): start afresh
+            self.reinits += 1
+            fresh = self._initial.initialize(data)
+            return fresh
         return est
