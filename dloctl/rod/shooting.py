@@ -19,6 +19,7 @@ Y(s) = ∂(p(s), R(s)) / ∂(n0, m0) (Till & Rucker, IEEE T-RO 2017).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numba import njit
@@ -46,7 +47,7 @@ MODE_FREE = 1
 
 
 @njit(cache=True)
-def _residual(mode, x, scale, p0, R0, h, par, tp, tR, L, fs, ms, r, n0, m0, pe, Re, ne, me, tmp, rv):  # type: ignore[no-untyped-def]
+def _residual(mode, x, scale, p0, R0, h, par, tp, tR, L, fs, ms, r, n0, m0, pe, Re, ne, me, tmp, rv):
     for i in range(3):
         n0[i] = x[i] * scale[i]
         m0[i] = x[3 + i] * scale[3 + i]
@@ -72,7 +73,7 @@ def _residual(mode, x, scale, p0, R0, h, par, tp, tR, L, fs, ms, r, n0, m0, pe, 
 
 
 @njit(cache=True)
-def _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv):  # type: ignore[no-untyped-def]
+def _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv):
     """Forward-difference Jacobian J (6, 6) of the residual at x (residual r already known): 6 IVPs."""
     for j in range(6):
         xt[:] = x
@@ -84,7 +85,7 @@ def _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt
 
 
 @njit(cache=True)
-def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):  # type: ignore[no-untyped-def]
+def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):
     """Levenberg–Marquardt on the 6 scaled unknowns. Returns (x, residual norm, iterations).
 
     An iteration is an accepted step. Marquardt damping mu diag(J^T J), mu /10 after an accepted step
@@ -124,7 +125,9 @@ def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):
     rejections = 0
     while it < maxit and norm > tol:
         if need_fd:
-            _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv)
+            _fd_jacobian(
+                mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt, n0, m0, pe, Re, ne, me, tmp, rv
+            )
             fresh = True
             need_fd = False
         for i in range(6):
@@ -225,7 +228,17 @@ class _PathStalled(ConvergenceError):
         self.x = x
 
 
-def _continuation(problem: _Problem, mode: int, targets, tol: float, maxit: int, x_start: np.ndarray | None = None, min_step: float = 1e-4, max_step: float = 0.5, first_guess: np.ndarray | None = None):  # type: ignore[no-untyped-def]
+def _continuation(
+    problem: _Problem,
+    mode: int,
+    targets: Callable[[float], tuple[np.ndarray, np.ndarray, float]],
+    tol: float,
+    maxit: int,
+    x_start: np.ndarray | None = None,
+    min_step: float = 1e-4,
+    max_step: float = 0.5,
+    first_guess: np.ndarray | None = None,
+) -> tuple[np.ndarray, int]:
     """Follow t in [0, 1] from the solution ``x_start`` at t = 0 (default 0, the unloaded rest shape);
     ``targets(t)`` gives (tp, tR, load). Adaptive step: grows 1.5x on success, halves on failure."""
     x = np.zeros(6) if x_start is None else x_start.copy()
@@ -341,7 +354,9 @@ def elastic_energy(shape: RodShape) -> float:
     return float(np.trapezoid(e, shape.s))
 
 
-def _physical_path(model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.ndarray, tol: float, maxit: int) -> tuple[np.ndarray, int]:
+def _physical_path(
+    model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.ndarray, tol: float, maxit: int
+) -> tuple[np.ndarray, int]:
     """Continuation along physical loading paths (PHYSICS_NOTES), keeping the first stable result,
     tried in the order B, A, C.
 
@@ -484,7 +499,7 @@ def solve_clamped_free(
 
 
 @njit(cache=True)
-def _conjugate_dets(p0, R0, w0, dw, h, par, L, rel_step, out):  # type: ignore[no-untyped-def]
+def _conjugate_dets(p0, R0, w0, dw, h, par, L, rel_step, out):
     """det Y at every node into ``out`` (N+1,): central differences of 2 x 6 integrations from
     (n0, m0) = w0 (6,) perturbed by +-dw[j] (one unknown at a time). Compiled: in Python, the array
     bookkeeping around the 12 IVPs cost as much as the IVPs themselves."""
