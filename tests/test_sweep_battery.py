@@ -10,7 +10,8 @@ from omegaconf import OmegaConf
 
 from dloctl.errors import ConfigError
 from dloctl.sweep.battery import battery_names, load_battery, parse_seeds
-from dloctl.sweep.cli import _launcher_overrides, _merge_overrides, parse_args
+from dloctl.sweep.cli import _merge_overrides, parse_args
+from dloctl.sweep.launch import launcher_overrides
 from dloctl.sweep.plan import TrialSpec, sweep_dir_name, trial_status, write_trial_configs
 from dloctl.sweep.preflight import check_trial, compose_base
 
@@ -108,14 +109,35 @@ def test_user_overrides_replace_the_batterys_own() -> None:
 
 
 def test_launcher_defaults_to_joblib_one_worker_per_core_and_refuses_missing_ones() -> None:
-    out, name = _launcher_overrides(parse_args(["battery=b"]), pending=100)
-    assert name == "joblib" and out[0] == "hydra/launcher=joblib" and out[1].startswith("hydra.launcher.n_jobs=")
-    out, name = _launcher_overrides(parse_args(["battery=b", "-j", "4"]), pending=2)
+    from dloctl.sweep.launch import cores
+
+    out, name = launcher_overrides([], None, pending=100)
+    assert (name, out) == ("joblib", ["hydra/launcher=joblib", f"hydra.launcher.n_jobs={cores()}"])
+    out, name = launcher_overrides([], 4, pending=2)
     assert out[-1] == "hydra.launcher.n_jobs=2"  # never more workers than trials
-    out, name = _launcher_overrides(parse_args(["battery=b", "hydra/launcher=submitit_local"]), pending=2)
+    out, name = launcher_overrides(["hydra/launcher=submitit_local"], None, pending=2)
     assert name == "submitit_local" and out == ["hydra/launcher=submitit_local"]
+    out, name = launcher_overrides(["hydra/launcher=submitit_local"], 3, pending=2)
+    assert out[-1] == "hydra.launcher.array_parallelism=3"
     with pytest.raises(ConfigError, match="hydra/launcher 'nope' is not installed; installed: .*joblib"):
-        _launcher_overrides(parse_args(["battery=b", "hydra/launcher=nope"]), pending=1)
+        launcher_overrides(["hydra/launcher=nope"], None, pending=1)
+
+
+def test_a_sweep_directory_is_run_by_one_sweep_at_a_time(tmp_path: Path) -> None:
+    import os
+    import socket
+
+    from dloctl.sweep.launch import sweep_lock
+
+    with sweep_lock(tmp_path):
+        assert (tmp_path / ".lock").read_text() == f"{socket.gethostname()} {os.getpid()}"
+        with pytest.raises(ConfigError, match="being run by another dloctl sweep"), sweep_lock(tmp_path):
+            pass
+    assert not (tmp_path / ".lock").exists()
+    # a lock left by a process that is gone is taken over (pid 2**22 + 1 is above Linux's pid_max)
+    (tmp_path / ".lock").write_text(f"{socket.gethostname()} {2**22 + 1}")
+    with sweep_lock(tmp_path):
+        pass
 
 
 def test_trial_configs_round_trip_floats_bit_for_bit(tmp_path: Path) -> None:

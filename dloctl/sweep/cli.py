@@ -6,15 +6,12 @@ to ``sweep.log``; meanwhile it watches the sweep directory and draws the progres
 builds the report.
 
 Exit codes: 0 every trial has a final summary (whatever its outcome), 3 some trials did not finish
-(interrupted, or the launcher failed), 2 usage or config error.
+(interrupted, or the launcher failed), 2 usage or config error (including a sweep already running).
 """
 
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -23,12 +20,14 @@ from typing import Any
 
 from dloctl.errors import ConfigError
 from dloctl.sweep.battery import BatteryConfig, battery_names, load_battery, parse_seeds
+from dloctl.sweep.launch import hydra_quote, launcher_overrides, run_multirun, sweep_lock
 from dloctl.sweep.plan import (
     CONF_SUBDIR,
     TrialSpec,
     clear_trial_dir,
     is_launcher_override,
     sweep_dir_name,
+    trial_name,
     trial_status,
     write_trial_configs,
 )
@@ -50,6 +49,9 @@ options:
 
 overrides: run overrides shared by every trial (task.timeout_s=10, estimator=vision, ...) and launcher
 choices, e.g. hydra/launcher=submitit_slurm hydra.launcher.partition=cpu, hydra/launcher=ray.
+
+exit code: 0 when every trial finished, whatever its outcome (the report says how they ended);
+3 when some did not (interrupted, launcher failure: re-run to resume); 2 usage or config error.
 """
 
 
@@ -139,45 +141,6 @@ def _merge_overrides(battery: list[str], user: list[str]) -> list[str]:
     return [o for o in battery if key(o) not in mine] + list(user)
 
 
-def _hydra_quote(text: str) -> str:
-    return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
-
-
-def _launcher_overrides(opts: Options, pending: int) -> tuple[list[str], str]:
-    """The launcher overrides to pass, and the launcher's name. Refuses a launcher not installed."""
-    chosen = [o for o in opts.launcher if o.startswith("hydra/launcher=")]
-    name = chosen[-1].partition("=")[2] if chosen else "joblib"
-    installed = _installed_launchers()
-    if name not in installed:
-        hint = {"ray": " (pip install 'dloctl[ray]')", "submitit_slurm": " (pip install 'dloctl[slurm]')",
-                "submitit_local": " (pip install 'dloctl[slurm]')"}.get(name, "")
-        raise ConfigError(f"hydra/launcher {name!r} is not installed{hint}; installed: {', '.join(installed)}")
-    out = list(opts.launcher) if chosen else ["hydra/launcher=joblib", *opts.launcher]
-    workers = opts.jobs or _cores()
-    if name == "joblib" and not any(o.startswith("hydra.launcher.n_jobs=") for o in opts.launcher):
-        out.append(f"hydra.launcher.n_jobs={max(1, min(workers, pending))}")
-    elif name.startswith("submitit") and opts.jobs:
-        out.append(f"hydra.launcher.array_parallelism={opts.jobs}")
-    elif opts.jobs:
-        raise ConfigError(f"--jobs is not mapped for hydra/launcher={name}; set its own hydra.launcher.* key")
-    return out, name
-
-
-def _installed_launchers() -> list[str]:
-    from hydra.core.config_store import ConfigStore
-    from hydra.core.plugins import Plugins
-
-    Plugins.instance()  # discovering the plugins stores their launcher configs
-    return sorted(n.removesuffix(".yaml") for n in ConfigStore.instance().list("hydra/launcher"))
-
-
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 def main(args: list[str]) -> int:
     if any(a in ("-h", "--help") for a in args):
         print(USAGE + f"\nbatteries: {', '.join(battery_names())}")
@@ -218,7 +181,7 @@ def plan_trials(battery: BatteryConfig, base: Any, seeds: list[int]) -> tuple[li
 def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Path]:
     """Plan, check, launch and report one battery on one object; returns (exit code, sweep dir)."""
     from dloctl.cli import rewrite_overrides
-    from dloctl.sweep.preflight import check_trial, compose_base
+    from dloctl.sweep.preflight import compose_base
 
     overrides = _merge_overrides([*battery.overrides, f"object={obj}"], opts.overrides)
     if not any(o.partition("=")[0] == "ui" for o in overrides):
@@ -231,53 +194,21 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
     seeds = opts.seeds if opts.seeds is not None else battery.seed_list()
     _check_same_sweep(sweep_dir, battery, run_overrides)
     specs, reference = plan_trials(battery, base, seeds)
-
-    conf_root = sweep_dir / CONF_SUBDIR
-    old_configs = {s.name: _read(conf_root / "trial" / f"{s.name}.yaml") for s in specs}
-    if not opts.dry_run:
-        sweep_dir.mkdir(parents=True, exist_ok=True)
-        write_trial_configs(sweep_dir, specs)
-    new_configs = {s.name: _read(conf_root / "trial" / f"{s.name}.yaml") for s in specs}
-    pending: list[TrialSpec] = []
-    for spec in specs:
-        status = trial_status(sweep_dir / spec.name)
-        unchanged = opts.dry_run or old_configs[spec.name] == new_configs[spec.name]
-        if status is None or (status == "error" and opts.retry_errors) or not unchanged:
-            pending.append(spec)
-    launch: list[TrialSpec] = []
-    for spec in pending:
-        try:
-            check_trial(base, {"seed": spec.seed, **spec.values})
-        except ConfigError as err:
-            if not opts.dry_run:
-                clear_trial_dir(sweep_dir / spec.name)
-                _write_config_error(sweep_dir / spec.name, obj, battery, spec, err)
-            print(f"dloctl sweep: {spec.name}: error: {err}", file=sys.stderr)
-            continue
-        launch.append(spec)
-
-    launcher, launcher_name = _launcher_overrides(opts, len(launch))
-    hydra_args = [
-        f"hydra.searchpath=[{_hydra_quote('file://' + str(conf_root))}]",
-        f"hydra.sweep.dir={_hydra_quote(str(sweep_dir))}",
-        "hydra.sweep.subdir=${hydra:runtime.choices.trial}",
-        "hydra.job.name=trial",
-        *launcher,
-        *run_overrides,
-        "+trial=" + ",".join(s.name for s in launch),
-    ]
-    done = len(specs) - len(pending)
-    print(f"dloctl sweep: {battery.name} on {obj}: {len(specs)} trials ({done} finished, {len(launch)} to run) "
-          f"with {launcher_name} -> {sweep_dir}", flush=True)
     if opts.dry_run:
+        pending = [s for s in specs if trial_status(sweep_dir / s.name) is None]
+        hydra_args, launcher = _multirun_args(sweep_dir, opts, run_overrides, pending)
+        _announce(battery, obj, specs, len(specs) - len(pending), len(pending), launcher, sweep_dir)
         print("  python -m dloctl.sweep " + " ".join(hydra_args))
         return 0, sweep_dir
-    _write_sweep_json(sweep_dir, battery, obj, run_overrides, opts, specs, reference)
-    code = 0
-    if launch:
-        for spec in launch:
-            clear_trial_dir(sweep_dir / spec.name)
-        code = _launch(sweep_dir, hydra_args, [s.name for s in specs], opts.quiet)
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    with sweep_lock(sweep_dir):
+        launch = _prepare_trials(sweep_dir, base, obj, specs, opts.retry_errors)
+        hydra_args, launcher = _multirun_args(sweep_dir, opts, run_overrides, launch)
+        finished = sum(1 for s in specs if trial_status(sweep_dir / s.name) is not None)
+        _announce(battery, obj, specs, finished, len(launch), launcher, sweep_dir)
+        _write_sweep_json(sweep_dir, battery, obj, run_overrides, opts, specs, reference)
+        names = [s.name for s in specs]
+        code = run_multirun(sweep_dir, hydra_args, names, opts.quiet) if launch else 0
     missing = [s.name for s in specs if trial_status(sweep_dir / s.name) is None]
     if missing:
         print(f"dloctl sweep: {len(missing)} trials did not finish ({', '.join(missing[:5])}"
@@ -290,6 +221,56 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
         print(result.headline)
         print(f"dloctl sweep: report {result.html}")
     return code, sweep_dir
+
+
+def _prepare_trials(
+    sweep_dir: Path, base: Any, obj: str, specs: list[TrialSpec], retry_errors: bool
+) -> list[TrialSpec]:
+    """Write the trial configs; return the trials to launch, their directories cleared. A trial runs
+    when it has no final summary, when its config changed since it ran, or (``retry_errors``) when it
+    ended in error. A trial whose config does not check gets an error summary and is not launched."""
+    from dloctl.sweep.preflight import check_trial
+
+    conf = sweep_dir / CONF_SUBDIR / "trial"
+    old = {s.name: _read(conf / f"{s.name}.yaml") for s in specs}
+    write_trial_configs(sweep_dir, specs)
+    launch = []
+    for spec in specs:
+        status = trial_status(sweep_dir / spec.name)
+        changed = old[spec.name] != _read(conf / f"{spec.name}.yaml")
+        if status is not None and not changed and not (status == "error" and retry_errors):
+            continue
+        clear_trial_dir(sweep_dir / spec.name)
+        try:
+            check_trial(base, {"seed": spec.seed, **spec.values})
+        except ConfigError as err:
+            _write_config_error(sweep_dir / spec.name, obj, spec, err)
+            print(f"dloctl sweep: {spec.name}: error: {err}", file=sys.stderr)
+            continue
+        launch.append(spec)
+    return launch
+
+
+def _multirun_args(sweep_dir: Path, opts: Options, run_overrides: list[str],
+                   launch: list[TrialSpec]) -> tuple[list[str], str]:
+    """(the multirun's command line running the trials ``launch``, the launcher's name)."""
+    launcher, launcher_name = launcher_overrides(opts.launcher, opts.jobs, len(launch))
+    hydra_args = [
+        f"hydra.searchpath=[{hydra_quote('file://' + str(sweep_dir / CONF_SUBDIR))}]",
+        f"hydra.sweep.dir={hydra_quote(str(sweep_dir))}",
+        "hydra.sweep.subdir=${hydra:runtime.choices.trial}",  # the trial's directory is its config's name
+        "hydra.job.name=trial",
+        *launcher,
+        *run_overrides,
+        "+trial=" + ",".join(s.name for s in launch),
+    ]
+    return hydra_args, launcher_name
+
+
+def _announce(battery: BatteryConfig, obj: str, specs: list[TrialSpec], finished: int, to_run: int, launcher: str,
+              sweep_dir: Path) -> None:
+    print(f"dloctl sweep: {battery.name} on {obj}: {len(specs)} trials ({finished} finished, {to_run} to run) "
+          f"with {launcher} -> {sweep_dir}", flush=True)
 
 
 def _read(path: Path) -> str | None:
@@ -305,7 +286,7 @@ def _check_same_sweep(sweep_dir: Path, battery: BatteryConfig, run_overrides: li
         old = json.loads((sweep_dir / "sweep.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return
-    if old.get("battery") != battery.name or old.get("overrides") != run_overrides:
+    if old.get("battery") != battery.name or sorted(old.get("overrides", [])) != sorted(run_overrides):
         raise ConfigError(
             f"{sweep_dir} holds a sweep of battery {old.get('battery')!r} with overrides {old.get('overrides')}, "
             f"not {battery.name!r} with {run_overrides}; give another --out or remove it"
@@ -316,10 +297,15 @@ def _write_sweep_json(sweep_dir: Path, battery: BatteryConfig, obj: str, run_ove
                       specs: list[TrialSpec], reference: dict[str, Any] | None) -> None:
     from dloctl import __version__
 
+    try:  # a sweep run seed range by seed range lists all the trials it has
+        old = json.loads((sweep_dir / "sweep.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        old = {}
+    seeds = sorted(set(old.get("seeds", [])) | {s.seed for s in specs})
     data = {
         "battery": battery.name, "description": battery.description, "kind": battery.kind, "object": obj,
-        "overrides": run_overrides, "launcher": opts.launcher, "trials": [s.name for s in specs],
-        "seeds": [s.seed for s in specs], "reference": reference, "dloctl_version": __version__,
+        "overrides": run_overrides, "launcher": opts.launcher, "trials": [trial_name(s) for s in seeds],
+        "seeds": seeds, "reference": reference, "dloctl_version": __version__,
         "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     tmp = sweep_dir / "sweep.json.tmp"
@@ -327,7 +313,7 @@ def _write_sweep_json(sweep_dir: Path, battery: BatteryConfig, obj: str, run_ove
     tmp.replace(sweep_dir / "sweep.json")
 
 
-def _write_config_error(trial_dir: Path, obj: str, battery: BatteryConfig, spec: TrialSpec, err: Exception) -> None:
+def _write_config_error(trial_dir: Path, obj: str, spec: TrialSpec, err: Exception) -> None:
     import math
 
     from dloctl.loop.records import TrialSummary
@@ -339,45 +325,3 @@ def _write_config_error(trial_dir: Path, obj: str, battery: BatteryConfig, spec:
         initial_mean_error_mm=nan, time_to_1mm_s=None, duration_s=0.0, wall_s=0.0, object=obj,
         task=str(spec.values.get("task.name", "")), seed=spec.seed,
     ))
-
-
-def _launch(sweep_dir: Path, hydra_args: list[str], names: list[str], quiet: bool) -> int:
-    """Run the multirun child, drawing progress until it exits; returns 0, or 3 when it failed."""
-    from dloctl.sweep.progress import ProgressBar, SweepWatcher
-
-    log_path = sweep_dir / "sweep.log"
-    env = dict(os.environ, HYDRA_FULL_ERROR="1")
-    # one worker per core, each single-threaded (joblib's loky workers get this anyway, the 1-worker
-    # and submitit paths would not): no oversubscription, and the same BLAS path whatever the launcher
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        env.setdefault(var, "1")
-    with open(log_path, "a", encoding="utf-8") as log:
-        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} python -m dloctl.sweep {' '.join(hydra_args)}\n")
-        log.flush()
-        # own session: on Ctrl-C the whole multirun (launcher workers included) is stopped as a group
-        child = subprocess.Popen([sys.executable, "-m", "dloctl.sweep", *hydra_args], stdout=log,
-                                 stderr=subprocess.STDOUT, env=env, start_new_session=True)
-    watcher = SweepWatcher(sweep_dir, names)
-    bar = None if quiet else ProgressBar(len(names), already_done=watcher.poll().done)
-    try:
-        while child.poll() is None:
-            if bar:
-                bar.update(watcher.poll())
-            time.sleep(0.5)
-    except KeyboardInterrupt:
-        os.killpg(child.pid, signal.SIGTERM)
-        child.wait()
-        if bar:
-            bar.update(watcher.poll())
-            bar.close()
-        raise
-    if bar:
-        bar.update(watcher.poll())
-        bar.close()
-    if child.returncode != 0:
-        tail = log_path.read_text(encoding="utf-8", errors="replace").splitlines()[-15:]
-        print(f"dloctl sweep: the multirun exited with code {child.returncode}; last lines of {log_path}:",
-              file=sys.stderr)
-        print("\n".join("  " + line for line in tail), file=sys.stderr)
-        return 3
-    return 0

@@ -29,9 +29,7 @@ def compose_base(overrides: list[str]) -> DictConfig:
     from dloctl.config import RunConfig, register_schemas, validate_task
 
     plain = [o for o in overrides if not o.startswith("hydra")]
-    # check_overrides gives the one-line messages for unknown group options; it cuts values at the
-    # first comma (its sweep syntax), so list values are left to the full composition below
-    check_overrides([o for o in plain if "," not in o])
+    check_overrides(plain)  # the CLI's one-line messages for unknown group options and bad keys
     register_schemas()
     GlobalHydra.instance().clear()
     try:
