@@ -125,7 +125,9 @@ def test_matches_central_differences_on_bent_rods(name: str, seed: int) -> None:
     assert res.J_end is not None
     # the end rotation does not depend on p0: those entries are exactly zero in both
     assert np.abs(res.J_end[3:, :3]).max() == 0.0 and np.abs(Je_ref[3:, :3]).max() < 1e-9
-    err_end = np.concatenate([_column_errors(res.J_end[:, 3:], Je_ref[:, 3:]), _column_errors(res.J_end[:3, :3], Je_ref[:3, :3])])
+    err_end = np.concatenate(
+        [_column_errors(res.J_end[:, 3:], Je_ref[:, 3:]), _column_errors(res.J_end[:3, :3], Je_ref[:3, :3])]
+    )
     assert err_end.max() <= REL_TOL, f"J_end column errors {err_end}"
 
 

@@ -2,6 +2,9 @@
 
 Γ0 is perturbed component by component — p0 (3) [m], a world-frame rotation vector on R0 (3) [rad],
 n0 (3) [N], m0 (3) [N m] — and the IVP re-integrated; all perturbed IVPs run in one compiled call.
+The p0 columns need no IVP: p never enters the right-hand side (f and l are world-frame loads), so
+moving p0 translates the whole rod and ∂p(s)/∂p0 = I, ∂θ(s)/∂p0 = 0 exactly, also for the discrete
+integrator (3 of the 13 forward / 25 central IVPs saved).
 Perturbation sizes are a relative step times the characteristic scales (L, 1 rad, EI/L^2, EI/L), so the
 same step suits a rubber band and a steel cable.
 """
@@ -86,6 +89,12 @@ def fd_jacobian(p0, R0, n0, m0, h, par, pt_idx, pt_off, steps, mask, central, J,
                 J[r, j] = 0.0
             for r in range(6):
                 Je[r, j] = 0.0
+            continue
+        if j < 3:  # a translation of the whole rod (module docstring)
+            for r in range(3 * k):
+                J[r, j] = 1.0 if r % 3 == j else 0.0
+            for r in range(6):
+                Je[r, j] = 1.0 if r == j else 0.0
             continue
         d = steps[j]
         _perturbed(p0, R0, n0, m0, j, d, pp, Rp, np_, mp)

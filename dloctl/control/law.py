@@ -7,13 +7,15 @@ grasped end is driven by v_t = -K_t e_t, v_a = -K_a e_a with e_t = p - p* and e_
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from dloctl.contracts import JacobianResult, Pose
-from dloctl.control.linalg import damped_pinv, force_moment_sigmas
-from dloctl.rod.so3 import log_so3
+from dloctl.control.linalg import damped_pinv, damped_pinv_into, singular_values_into
+from dloctl.rod.so3 import log_into
 
 __all__ = ["LawStep", "shape_step", "pose_twist", "saturate"]
 
@@ -37,17 +39,52 @@ class LawStep:
         return float(self.sigmas.min()) if self.sigmas.size else float("nan")
 
 
+@njit(cache=True)
+def _scaled_step(J, scale, mask, gain, damping, gain_pinv, sig):
+    """Compiled eq. (2): ``gain_pinv`` (12, m) <- K diag(scale) A^† / L with A = J diag(scale) / L on the
+    free columns, ``sig`` <- singular values of A's force/moment columns. Returns (pinv done, n sigmas);
+    the pseudo-inverse is left to the SVD when :func:`damped_pinv_into` declines."""
+    m = J.shape[0]
+    L = scale[0]
+    cols = np.empty(12, dtype=np.int64)
+    k = 0
+    for c in range(12):
+        if mask[c]:
+            cols[k] = c
+            k += 1
+    A = np.empty((m, k))
+    w0 = k  # the first of A's force/moment columns (cols is increasing)
+    for j in range(k):
+        f = scale[cols[j]] / L
+        if cols[j] >= 6 and w0 == k:
+            w0 = j
+        for i in range(m):
+            A[i, j] = J[i, cols[j]] * f
+    nw = k - w0
+    singular_values_into(A[:, w0:].copy(), sig[:nw])
+    gain_pinv[:, :] = 0.0
+    P = np.empty((k, m))
+    if not damped_pinv_into(A, damping, P):
+        return False, nw
+    for j in range(k):
+        f = gain * scale[cols[j]] / L
+        for i in range(m):
+            gain_pinv[cols[j], i] = f * P[j, i]
+    return True, nw
+
+
 def shape_step(jac: JacobianResult, error: np.ndarray, gain: float, damping: float) -> LawStep:
     """ΔΓ0 = K J^† ε; ``error`` (3 n_c,) = p_obj - p_c [m]. Works on J scaled by columns (and by 1/L on
     rows) so the damping ε_d is dimensionless and one gain serves every object."""
-    L = jac.scale[0]
-    cols = np.flatnonzero(jac.mask)
-    Js = jac.J[:, cols] * (jac.scale[cols] / L)
-    pinv_s, _ = damped_pinv(Js, damping)
-    gain_pinv = np.zeros((12, jac.J.shape[0]))
-    gain_pinv[cols] = gain * (jac.scale[cols, None] * pinv_s) / L
-    sig = force_moment_sigmas(jac.J * (jac.scale / L), jac.mask)
-    return LawStep(gain_pinv @ error, gain_pinv, sig)
+    gain_pinv = np.empty((12, jac.J.shape[0]))
+    sig = np.empty(6)
+    done, nw = _scaled_step(jac.J, jac.scale, jac.mask, float(gain), float(damping), gain_pinv, sig)
+    if not done:  # no damping, or too little for the Cholesky form: the SVD (see dloctl.control.linalg)
+        L = jac.scale[0]
+        cols = np.flatnonzero(jac.mask)
+        pinv_s, _ = damped_pinv(jac.J[:, cols] * (jac.scale[cols] / L), damping)
+        gain_pinv[cols] = gain * (jac.scale[cols, None] * pinv_s) / L
+    return LawStep(gain_pinv @ error, gain_pinv, sig[:nw])
 
 
 def saturate(v: np.ndarray, limit: float) -> np.ndarray:
@@ -55,8 +92,38 @@ def saturate(v: np.ndarray, limit: float) -> np.ndarray:
     return v if n <= limit or n == 0.0 else v * (limit / n)
 
 
+@njit(cache=True)
+def _pose_twist(p, R, pt, Rt, k_t, k_a, v_max, w_max, out):
+    M = np.empty((3, 3))  # R R*^T
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = R[i, 0] * Rt[j, 0] + R[i, 1] * Rt[j, 1] + R[i, 2] * Rt[j, 2]
+    e = np.empty(3)
+    log_into(M, e)
+    for i in range(3):
+        out[i] = -k_t * (p[i] - pt[i])
+        out[3 + i] = -k_a * e[i]
+    _saturate_into(out, 0, v_max)
+    _saturate_into(out, 3, w_max)
+
+
+@njit(cache=True, inline="always")
+def _saturate_into(out, b, limit):
+    """saturate() on out[b:b+3] in place."""
+    n = math.sqrt(out[b] * out[b] + out[b + 1] * out[b + 1] + out[b + 2] * out[b + 2])
+    if n > limit and n != 0.0:
+        f = limit / n
+        for i in range(b, b + 3):
+            out[i] *= f
+
+
+def _arr(x: np.ndarray) -> np.ndarray:
+    return x if isinstance(x, np.ndarray) and x.dtype == np.float64 else np.asarray(x, dtype=float)
+
+
 def pose_twist(current: Pose, target: Pose, k_t: float, k_a: float, v_max: float, w_max: float) -> np.ndarray:
     """(6,) twist (v, ω) driving ``current`` to ``target``, eq. (3), saturated."""
-    e_t = current.p - target.p
-    e_a = log_so3(current.R @ target.R.T)
-    return np.concatenate([saturate(-k_t * e_t, v_max), saturate(-k_a * e_a, w_max)])
+    out = np.empty(6)
+    _pose_twist(_arr(current.p), _arr(current.R), _arr(target.p), _arr(target.R), float(k_t), float(k_a),
+                float(v_max), float(w_max), out)
+    return out
