@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -110,12 +111,21 @@ class ReplayTrial:
         lo, hi = self.setup["gain_bounds"]
         self.control = LoopControl(self.rows[0]["gain"], lo, hi, 0.01)
         self.sinks: list[Any] = []
-        self._gate = __import__("threading").Semaphore(0) if gated else None
+        self._gate = threading.Semaphore(0) if gated else None
 
     def release(self, cycles: int) -> None:
         for _ in range(cycles):
             assert self._gate is not None
             self._gate.release()
+
+    def _wait_for_release(self) -> bool:
+        """Block until the test releases a cycle; False if the app closes meanwhile (its unmount asks
+        for a stop), so that leaving ``run_test`` never waits on a gated replay."""
+        assert self._gate is not None
+        while not self._gate.acquire(timeout=0.02):
+            if self.control.stop_reason == "the terminal UI closed":
+                return False
+        return True
 
     def run(self) -> Any:
         import dataclasses
@@ -130,12 +140,13 @@ class ReplayTrial:
         offset_s = 0.0  # simulated time spent holding: the recorded times after a pause move later
         dt_s = self.setup["dt_s"]
         status, reason = self.summary["status"], self.summary["reason"]
+        last = self.rows[0]
         while i < len(self.rows):
-            if self.control.stop_reason:
+            if self._gate is not None and not self._wait_for_release():
                 status, reason = "safety_stop", self.control.stop_reason
                 break
-            if self._gate is not None and not self._gate.acquire(timeout=20):
-                status, reason = "error", "replay gate never released"
+            if self.control.stop_reason:  # taken at the start of a cycle, as the loop does
+                status, reason = "safety_stop", self.control.stop_reason
                 break
             row = {n: (math.nan if v is None else v) for n, v in self.rows[i].items() if n in names}
             row.update(iteration=k, event=self.control.take_events(), gain=self.control.gain,
@@ -150,11 +161,10 @@ class ReplayTrial:
                            timing_ms={p: row["timing_ms"][p] for p in ("perception", "robot", "cycle")})
             else:
                 i += 1
-            record = IterationRecord(**row)
+            record, last = IterationRecord(**row), row
             for sink in self.sinks:
                 sink.on_iteration(record)
             k += 1
-        last = self.rows[min(i, len(self.rows) - 1)]
         fields = {f.name for f in dataclasses.fields(TrialSummary)}
         summary = TrialSummary(**{**{n: v for n, v in self.summary.items() if n in fields},
                                   "status": status, "reason": reason, "iterations": k, "held_cycles": held,

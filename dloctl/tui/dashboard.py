@@ -21,7 +21,7 @@ __all__ = ["TrialDashboard", "HELP_TEXT", "title_of"]
 HELP_TEXT = """\
  space   pause / resume (the arms hold while paused)
  s       safe stop: the loop stops the arms and ends the trial
- + / -   change the gain K by one step, within its configured bounds
+ + / -   gain K up / down one step, within its configured bounds
  q       quit (after a safe stop, if the trial is still running)
  ?       this help
 
