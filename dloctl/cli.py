@@ -117,6 +117,11 @@ def check_overrides(overrides: list[str]) -> None:
         key, eq, value = item.partition("=")
         if not eq:
             raise ConfigError(f"argument {item!r} is not key=value")
+        if key.startswith("+") and ".params." not in key and key.lstrip("+").split(".")[0] in CONFIG_GROUPS[:3]:
+            raise ConfigError(
+                f"{key.lstrip('+')!r}: adding keys to {key.lstrip('+').split('.')[0]} is not allowed; "
+                "its keys are fixed by the schema (check the spelling)"
+            )
         key = key.lstrip("+~")
         if key in CONFIG_GROUPS and not is_sweep(value):
             valid = [v for v in group_options(key) if not v.startswith("_")]

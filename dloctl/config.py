@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
 
 from dloctl.errors import ConfigError
 from dloctl.rod import RodModel
@@ -147,7 +148,7 @@ class ControllerConfig:
 class PluginChoice:
     """A plugin chosen by registered name, with its parameters (validated by the plugin's Config)."""
 
-    name: str = "?"
+    name: str = MISSING
     params: dict[str, Any] = field(default_factory=dict)
 
 
@@ -209,7 +210,7 @@ def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
         if not np.isfinite(v) or v < 0.0 or v > obj.length:
             raise ConfigError(f"object.markers: arclength {v!r} is outside [0, {obj.length}] (the object length)")
     if np.any(np.diff(s) <= 0):
-        raise ConfigError(f"object.markers must increase strictly along the object, got {list(s)}")
+        raise ConfigError(f"object.markers must increase strictly along the object, got {s.tolist()}")
     if task.arms not in (1, 2):
         raise ConfigError(f"task.arms must be 1 or 2, got {task.arms!r}")
     if task.target not in ("random", "points"):

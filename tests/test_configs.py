@@ -89,10 +89,13 @@ def test_every_option_of_every_group_composes_into_a_run_config(hydra_conf: None
 
 
 def test_plugin_placeholder_without_a_name_is_refused_before_building(hydra_conf: None) -> None:
-    rc = run_config("robot=_plugin")
-    assert rc.robot.name not in registry.available("robot")
-    with pytest.raises(PluginError, match=r"no robot plugin named .*; installed: .*sim_rod"):
-        registry.load_class("robot", rc.robot.name)
+    # conf/<group>/_plugin.yaml has name: ??? and PluginChoice.name is MISSING: nothing is built
+    from omegaconf.errors import MissingMandatoryValue
+
+    with pytest.raises(MissingMandatoryValue, match="robot.name"):
+        run_config("robot=_plugin")
+    with pytest.raises(PluginError, match=r"no robot plugin named '\?'; installed: .*sim_rod"):
+        registry.load_class("robot", "?")
 
 
 def test_no_config_imports_code_by_path() -> None:

@@ -27,7 +27,7 @@ def parse_mask(fixed: list[str]) -> np.ndarray:
     mask = np.ones(12, dtype=bool)
     for item in fixed:
         block, _, axis = str(item).partition(".")
-        if block not in COMPONENTS or (axis and axis not in _AXES):
+        if block not in COMPONENTS or ("." in str(item) and axis not in _AXES):
             valid = ", ".join(COMPONENTS) + " or one axis like R0.z"
             raise ConfigError(f"jacobian mask entry {item!r} is not a Γ0 component; valid: {valid}")
         b = COMPONENTS.index(block) * 3
@@ -82,6 +82,13 @@ class FDJacobian:
             gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, plan.idx, plan.off, steps, self.mask,
             self.central, J, Je, pts, pe, Re,
         )
+        # the kernel works in the plan's sorted order; put rows back in the caller's order
+        order = plan.order
+        if np.any(order != np.arange(k)):
+            J_out, pts_out = np.empty_like(J), np.empty_like(pts)
+            pts_out[order] = pts
+            J_out.reshape(k, 3, 12)[order] = J.reshape(k, 3, 12)
+            J, pts = J_out, pts_out
         return JacobianResult(J, scale, self.mask.copy(), pts, Pose(pe, Re), Je)
 
 

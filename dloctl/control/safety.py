@@ -8,6 +8,7 @@ the box. Commands only ever get smaller here; nothing upstream (UI included) can
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,26 +88,37 @@ class Supervisor:
                     if out[i, a] > cap:
                         out[i, a] = cap
                         notes.append(f"gripper {i} near workspace bound")
-        # separation: remove the separating component of the relative velocity beyond the limit
+        # separation: the next distance never exceeds max_separation. The relative velocity along
+        # the grippers' axis is chosen so that (d + v_u dt)^2 + |v_perp dt|^2 <= max^2 (the
+        # perpendicular part scaled down if it alone would exceed it); beyond the limit the arms
+        # close in, at most at max speed.
         a = grippers[0].p if self.arms == 2 else self.base.p  # type: ignore[union-attr]  # base set for one arm
         b = grippers[-1].p
         va = out[0, :3] if self.arms == 2 else np.zeros(3)
         vb = out[-1, :3]
         d = b - a
         dist = float(np.linalg.norm(d))
-        nxt = float(np.linalg.norm(d + (vb - va) * dt_s))
-        if nxt > self.max_separation and nxt > dist - 1e-12 and dist > 0:
+        rel = (vb - va) * dt_s
+        smax = self.max_separation
+        if dist > 0 and float(np.linalg.norm(d + rel)) > min(smax, max(dist, smax)) + 1e-15:
             u = d / dist
-            rel = float((vb - va) @ u)
-            excess = max(0.0, (dist - self.max_separation) / dt_s)  # already beyond: pull back in
-            if rel > -excess:
-                corr = (rel + excess) * u
-                if self.arms == 2:
-                    out[0, :3] += 0.5 * corr
-                    out[1, :3] -= 0.5 * corr
-                else:
-                    out[-1, :3] -= corr
-                notes.append(f"separation limited to {self.max_separation:.3f} m")
+            along = float(rel @ u)
+            perp = rel - along * u
+            goal = min(smax, dist) if dist <= smax else max(smax, dist - c.max_speed_m_s * dt_s)
+            pn = float(np.linalg.norm(perp))
+            if pn > goal:
+                perp *= goal / pn * (1 - 1e-9)
+                pn = float(np.linalg.norm(perp))
+            new_along = math.sqrt(max(goal * goal - pn * pn, 0.0)) - dist
+            new_along = min(along, new_along)
+            corr = (along - new_along) * u + (rel - along * u - perp)
+            corr_v = corr / dt_s
+            if self.arms == 2:
+                out[0, :3] += 0.5 * corr_v
+                out[1, :3] -= 0.5 * corr_v
+            else:
+                out[-1, :3] -= corr_v
+            notes.append(f"separation limited to {smax:.3f} m")
         self._last = out.copy()
         return Verdict(out, notes="; ".join(notes))
 
