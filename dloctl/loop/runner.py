@@ -98,6 +98,11 @@ class Trial:
             init = [pose_from_list(v, f"task.initial_poses[{i}]") for i, v in enumerate(task.initial_poses)]
             if self.world is not None:
                 robot.place(init)
+                if self.world.shape is not None and self.world.shape.stable is False:
+                    raise ConfigError(
+                        "task.initial_poses: the simulated object has only an unstable equilibrium between "
+                        "these poses (a real one would snap away); move the grippers"
+                    )
         elif self.world is not None:
             init, _ = attainable_shape(self.world, self.rng, task, L, self.base)
             robot.place(init)
