@@ -41,16 +41,15 @@ class AnalyticJacobian:
         self.mask = parse_mask(list(config.fixed))
         if context is not None and context.arms == 1:
             self.mask &= parse_mask(["p0", "R0"])  # a clamped s = 0 end cannot move
-        self._scale_key: tuple[float, float] | None = None
+        self._scale_model: RodModel | None = None  # models are immutable: scales cached per instance
         self._scale = np.empty(12)
         self._order: np.ndarray | None = None  # plan.order last seen, and whether it is the identity
         self._identity = True
 
     def _scales(self, model: RodModel) -> np.ndarray:
-        key = (model.length, model.characteristic_bending)
-        if key != self._scale_key:  # the model rarely changes; the scales are reused between cycles
-            self._scale = characteristic_scales(*key)
-            self._scale_key = key
+        if model is not self._scale_model:
+            self._scale = characteristic_scales(model.length, model.characteristic_bending)
+            self._scale_model = model
         return self._scale
 
     def compute(self, model: RodModel, gamma0: Gamma0, plan: PointPlan) -> JacobianResult:
