@@ -108,8 +108,8 @@ def test_run_trial_with_tui_returns_once_the_loop_has_stopped(tmp_path: Path, mo
         def run(self, **kwargs):  # type: ignore[override]  # no terminal in tests
             return super().run(headless=True, size=SIZE)
 
-        def _draw(self) -> None:
-            super()._draw()
+        def _draw(self, force: bool = False) -> None:
+            super()._draw(force)
             if self.view.iterations > 0 and not getattr(self, "_done", False):
                 self._done = True
                 self.call_later(self.action_quit) if how == "q" else self.exit()

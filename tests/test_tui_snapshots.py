@@ -15,6 +15,7 @@ from test_tui_support import DATA, SIZE, ReplayTrial, until
 
 from dloctl.tui.app import TrialApp
 from dloctl.tui.battery import BatteryApp
+from dloctl.tui.dashboard import TrialDashboard
 from dloctl.tui.monitor import MonitorApp
 
 FROZEN_S = 1_800_000_000.0  # the frozen wall clock [s since the epoch]
@@ -56,6 +57,7 @@ def test_snapshot_live_paused(snap_compare) -> None:
         trial.control.change_gain(+1)
         trial.release(12)
         await until(pilot, lambda: app.view.iterations == 42, what="12 held cycles")
+        await until(pilot, lambda: not app.query_one(TrialDashboard).plots_pending, what="the plots to catch up")
 
     assert snap_compare(app, terminal_size=SIZE, run_before=paused)
 

@@ -168,7 +168,7 @@ class TrialApp(App[TrialSummary | None]):
     def on_worker_state_changed(self, event: Worker.StateChanged) -> None:
         if event.worker.name != "trial" or event.state not in (WorkerState.SUCCESS, WorkerState.ERROR):
             return
-        if event.state == WorkerState.SUCCESS:
+        if event.state == WorkerState.SUCCESS and isinstance(event.worker.result, TrialSummary):
             self._end(event.worker.result)
         elif self.summary is None:  # run() itself raised (a sink failed): say so, the arms were stopped
             err = event.worker.error
@@ -182,9 +182,9 @@ class TrialApp(App[TrialSummary | None]):
             self.summary = summary
         self.view.end(self.summary)
         self.refresh_bindings()
-        self._draw()
+        self._draw(force=True)
 
-    def _draw(self) -> None:
+    def _draw(self, force: bool = False) -> None:
         if self._timer is not None:
             self._timer.stop()
             self._timer = None
@@ -194,7 +194,7 @@ class TrialApp(App[TrialSummary | None]):
         state = detail = None
         if not self.view.finished and self.control.stop_reason:
             state, detail = "stopping", self.control.stop_reason
-        self.query_one(TrialDashboard).show(self.view, state, detail)
+        self.query_one(TrialDashboard).show(self.view, state, detail, force=force)
 
     # ------------------------------------------------------------------ UI -> loop
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:

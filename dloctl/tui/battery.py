@@ -13,6 +13,7 @@ from rich.text import Text
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal
+from textual.coordinate import Coordinate
 from textual.widgets import DataTable, Footer, Static
 
 from dloctl.tui.follow import TraceFollower, battery_trials
@@ -115,7 +116,7 @@ class BatteryApp(App[None]):
         if added:
             table.sort("trial", key=_natural_key)
         if self.selected is None and self.trials:
-            first = table.coordinate_to_cell_key((table.cursor_row, 0)).row_key.value
+            first = table.coordinate_to_cell_key(Coordinate(table.cursor_row, 0)).row_key.value
             self.select(str(first))
         self._poll_selected()
         self._title()

@@ -54,21 +54,26 @@ class BrailleCanvas:
 
     def polyline(self, x: np.ndarray, y: np.ndarray, style: str) -> None:
         """Straight segments through float pixel coordinates; a NaN breaks the line."""
-        x = np.asarray(x, dtype=float)
-        y = np.asarray(y, dtype=float)
-        if x.size == 1 and np.isfinite(x[0]) and np.isfinite(y[0]):
-            self.points(np.round(x), np.round(y), style)
+        x = np.asarray(x, dtype=float).ravel()
+        y = np.asarray(y, dtype=float).ravel()
+        if x.size == 1:
+            if np.isfinite(x[0]) and np.isfinite(y[0]):
+                self.points(np.round(x), np.round(y), style)
             return
-        xs, ys = [], []
-        for i in range(x.size - 1):
-            x0, y0, x1, y1 = x[i], y[i], x[i + 1], y[i + 1]
-            if not (np.isfinite(x0) and np.isfinite(y0) and np.isfinite(x1) and np.isfinite(y1)):
-                continue
-            n = int(min(max(abs(x1 - x0), abs(y1 - y0)), 4 * (self.px_width + self.px_height))) + 2
-            xs.append(np.linspace(x0, x1, n))
-            ys.append(np.linspace(y0, y1, n))
-        if xs:
-            self.points(np.round(np.concatenate(xs)), np.round(np.concatenate(ys)), style)
+        x0, y0, x1, y1 = x[:-1], y[:-1], x[1:], y[1:]
+        ok = np.isfinite(x0) & np.isfinite(y0) & np.isfinite(x1) & np.isfinite(y1)
+        x0, y0, x1, y1 = x0[ok], y0[ok], x1[ok], y1[ok]
+        if x0.size == 0:
+            return
+        dx, dy = x1 - x0, y1 - y0
+        # samples per segment: one per pixel along its longer side (capped: a wild point off the canvas
+        # must not cost millions of samples), all segments sampled at once
+        n = np.minimum(np.ceil(np.maximum(np.abs(dx), np.abs(dy))), 2 * (self.px_width + self.px_height))
+        n = n.astype(np.int64) + 1
+        seg = np.repeat(np.arange(n.size), n)
+        step = np.arange(seg.size) - np.repeat(np.cumsum(n) - n, n)
+        t = step / np.maximum(n - 1, 1)[seg]
+        self.points(np.round(x0[seg] + t * dx[seg]), np.round(y0[seg] + t * dy[seg]), style)
 
     def hline(self, y: float, style: str, dash: int = 2) -> None:
         """A dashed horizontal line at pixel row ``y``."""
@@ -90,7 +95,8 @@ class BrailleCanvas:
         styles = [Style.parse(s) if s else Style() for s in self.styles]
         for r in range(self.height):
             line = Text(no_wrap=True, overflow="crop")
-            run, run_style = [], -1
+            run: list[str] = []
+            run_style = -1
             for c in range(self.width):
                 if (r, c) in self.chars:
                     ch, st = self.chars[(r, c)]

@@ -6,17 +6,26 @@ them on its next frame, so calling it more often than the screen refreshes costs
 
 from __future__ import annotations
 
+import math
+import time
 from typing import Any
 
+from rich.text import Text
 from textual.app import ComposeResult
 from textual.containers import Horizontal, Vertical
+from textual.timer import Timer
 from textual.widgets import Static
 
 from dloctl.tui.plots import ErrorPlot, ShapePlot
 from dloctl.tui.text import errors_text, grippers_text, stability_text, status_text, timing_text
 from dloctl.tui.view import TrialView
 
-__all__ = ["TrialDashboard", "HELP_TEXT", "title_of"]
+__all__ = ["TrialDashboard", "HELP_TEXT", "title_of", "PLOT_PERIOD_S"]
+
+# Redrawing the braille plots is most of a frame's cost (Textual composes every styled cell); at 4 Hz
+# they still move smoothly enough to steer by, and a free-running simulated loop sharing the GIL with
+# the UI keeps more of its speed.
+PLOT_PERIOD_S = 0.25
 
 HELP_TEXT = """\
  space   pause / resume (the arms hold while paused)
@@ -49,6 +58,12 @@ class TrialDashboard(Vertical):
     TrialDashboard #status { height: 1; padding: 0 1; }
     """
 
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self._lines: dict[str, int] = {}
+        self._plotted = -math.inf
+        self._plot_timer: Timer | None = None
+
     def compose(self) -> ComposeResult:
         with Horizontal(classes="row"):
             yield self._panel(ErrorPlot(id="error-plot"), "error per control point [mm, log]")
@@ -69,13 +84,38 @@ class TrialDashboard(Vertical):
         widget.border_title = title
         return widget
 
-    def show(self, view: TrialView, state: str | None = None, detail: str | None = None) -> None:
-        """Hand ``view`` to every panel; ``state``/``detail`` override the status line's."""
+    def show(self, view: TrialView, state: str | None = None, detail: str | None = None, force: bool = False) -> None:
+        """Hand ``view`` to every panel; ``state``/``detail`` override the status line's. The plots,
+        most of a frame's cost, redraw at most every ``PLOT_PERIOD_S`` unless ``force``; a skipped
+        redraw is made at the end of that period, so they never stay behind the numbers."""
+        wait = self._plotted + PLOT_PERIOD_S - time.monotonic()
+        if force or wait <= 0:
+            self._plot(view)
+        elif self._plot_timer is None:
+            self._plot_timer = self.set_timer(wait, lambda: self._plot(view))
+        self._update("#errors", errors_text(view))
+        self._update("#timing", timing_text(view))
+        self._update("#stability", stability_text(view))
+        self._update("#grippers", grippers_text(view))
+        self._update("#status", status_text(view, state, detail))
+
+    @property
+    def plots_pending(self) -> bool:
+        """A plot redraw is waiting for its period to end."""
+        return self._plot_timer is not None
+
+    def _plot(self, view: TrialView) -> None:
+        if self._plot_timer is not None:
+            self._plot_timer.stop()
+            self._plot_timer = None
+        self._plotted = time.monotonic()
         self.query_one("#error-plot", ErrorPlot).show(view)
         self.query_one("#shape-xz", ShapePlot).show(view)
         self.query_one("#shape-xy", ShapePlot).show(view)
-        self.query_one("#errors", Static).update(errors_text(view))
-        self.query_one("#timing", Static).update(timing_text(view))
-        self.query_one("#stability", Static).update(stability_text(view))
-        self.query_one("#grippers", Static).update(grippers_text(view))
-        self.query_one("#status", Static).update(status_text(view, state, detail))
+
+    def _update(self, selector: str, text: Text) -> None:
+        # A relayout repaints the whole screen; only ask for one when the panel's height changes.
+        lines = len(text.plain.splitlines())
+        relayout = self._lines.get(selector) != lines
+        self._lines[selector] = lines
+        self.query_one(selector, Static).update(text, layout=relayout)

@@ -108,7 +108,7 @@ class MonitorApp(App[None]):
         self._shown = shown
         where = "monitor " + display_path(self.run_dir)
         self.query_one("#title", Static).update(title_of(self.view, where))
-        self.query_one(TrialDashboard).show(self.view, state, detail)
+        self.query_one(TrialDashboard).show(self.view, state, detail, force=True)  # polled at 5 Hz
 
     def action_help(self) -> None:
         self.push_screen(HelpScreen(MONITOR_HELP))

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 from rich.text import Text
+from textual.strip import Strip
 from textual.widget import Widget
 
 from dloctl.tui.braille import BrailleCanvas
@@ -55,24 +56,47 @@ def column_envelope(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndar
     return xs, ys
 
 
-class ErrorPlot(Widget):
-    """Error [mm] over simulated time [s] on a log scale."""
-
-    DEFAULT_CSS = "ErrorPlot { height: 1fr; }"
+class _PlotWidget(Widget):
+    """A plot drawn once per :meth:`show` (or resize) into cached strips (Textual's line API: no
+    per-frame conversion of styled text, which a 10 Hz refresh of dense braille would pay for)."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.view: TrialView | None = None
+        self._strips: list[Strip] | None = None
+        self._strips_for: tuple[int, int] | None = None
 
     def show(self, view: TrialView) -> None:
         self.view = view
+        self._strips = None
         self.refresh()
 
+    def draw_lines(self, width: int, height: int) -> list[Text]:
+        raise NotImplementedError
+
     def render(self) -> Text:
-        w, h = self.content_size.width, self.content_size.height
+        """The plot as text (what :meth:`render_line` paints), for tests and debugging."""
+        return Text("\n").join(self.draw_lines(self.content_size.width, self.content_size.height))
+
+    def render_line(self, y: int) -> Strip:
+        size = (self.content_size.width, self.content_size.height)
+        if self._strips is None or self._strips_for != size:
+            console, base = self.app.console, self.rich_style
+            self._strips = [Strip(list(line.render(console)), line.cell_len).apply_style(base)
+                            for line in self.draw_lines(*size)]
+            self._strips_for = size
+        return self._strips[y] if y < len(self._strips) else Strip.blank(size[0], self.rich_style)
+
+
+class ErrorPlot(_PlotWidget):
+    """Error [mm] over simulated time [s] on a log scale."""
+
+    DEFAULT_CSS = "ErrorPlot { height: 1fr; }"
+
+    def draw_lines(self, w: int, h: int) -> list[Text]:
         view = self.view
         if view is None or len(view.time_s) == 0 or w <= _GUTTER + 4 or h < 4:
-            return Text("waiting for iterations ...", style="grey50")
+            return [Text("waiting for iterations ...", style="grey50")]
         canvas = BrailleCanvas(w - _GUTTER, h - 2)
         t = view.time_s.values
         t0, t1 = float(t[0]), float(max(t[-1], t[0] + 1e-9))
@@ -107,7 +131,7 @@ class ErrorPlot(Widget):
         legend.append("─ max ", MAX_STYLE)
         legend.append(f"┄ tol {tol:g} mm", TOLERANCE_STYLE)
         lines.append(legend)
-        return Text("\n").join(lines)
+        return lines
 
 
 def _points(value: Any) -> np.ndarray:
@@ -117,7 +141,7 @@ def _points(value: Any) -> np.ndarray:
     return np.array([[num(c) for c in p[:3]] for p in value], dtype=float).reshape(-1, 3)
 
 
-class ShapePlot(Widget):
+class ShapePlot(_PlotWidget):
     """The rod projected on the plane of two world axes (``axes``, e.g. ``"xz"``), in mm."""
 
     DEFAULT_CSS = "ShapePlot { height: 1fr; }"
@@ -126,21 +150,21 @@ class ShapePlot(Widget):
         super().__init__(**kwargs)
         self.axes = (("xyz".index(axes[0])), ("xyz".index(axes[1])))
         self.axes_name = axes
-        self.view: TrialView | None = None
         self._layers: list[tuple[str, np.ndarray]] = []
         self._bounds: tuple[np.ndarray, np.ndarray] | None = None
 
     def show(self, view: TrialView) -> None:
         self.view = view
-        self._layers = self.layers()
+        self._strips = None
+        self._layers = self.shape_layers()
         self._bounds = self.bounds(self._layers)
         if self._bounds is not None:
             (lo0, lo1), (hi0, hi1) = self._bounds[0] * 1e3, self._bounds[1] * 1e3
-            n0, n1 = self.axes_name
+            n0, n1 = self.axes_name[0], self.axes_name[1]
             self.border_subtitle = f"{n0} {lo0:.0f}..{hi0:.0f}  {n1} {lo1:.0f}..{hi1:.0f} mm"
         self.refresh()
 
-    def layers(self) -> list[tuple[str, np.ndarray]]:
+    def shape_layers(self) -> list[tuple[str, np.ndarray]]:
         """(kind, points (n, 3) [m]) to draw, bottom layer first: desired shape and points, model
         control points, grippers (the held ends), measured markers."""
         view = self.view
@@ -164,10 +188,9 @@ class ShapePlot(Widget):
         allp = allp[np.all(np.isfinite(allp), axis=1)]
         return (allp.min(axis=0), allp.max(axis=0)) if allp.size else None
 
-    def render(self) -> Text:
-        w, h = self.content_size.width, self.content_size.height
+    def draw_lines(self, w: int, h: int) -> list[Text]:
         if self._bounds is None or w < 6 or h < 3:
-            return Text("waiting for the first frame ...", style="grey50")
+            return [Text("waiting for the first frame ...", style="grey50")]
         canvas = BrailleCanvas(w, h - 1)
         a, b = self.axes
         lo, hi = self._bounds
@@ -193,4 +216,4 @@ class ShapePlot(Widget):
         legend.append("○─ goal ", TARGET_STYLE)
         legend.append("+ model ", MODEL_STYLE)
         legend.append("■ gripper", GRIPPER_STYLE)
-        return Text("\n").join([*canvas.rows(), legend])
+        return [*canvas.rows(), legend]
