@@ -105,56 +105,62 @@ def main() -> int:
         "goal": {"below_1mm": f">= {GOAL_BELOW_1MM}/35", "cosine_mean": f">= {GOAL_COSINE}"},
         "paper": {"exp1": PAPER_EXP1, "table2_cosine": PAPER_COSINE}, "objects": {},
     }
+    def save() -> None:
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(json.dumps(results, indent=1), encoding="utf-8")
+
+    # all cores first: the convergence figures come early (results are saved after every sweep)
     parallel_dirs = []
     for obj in objects:
         par = work / f"{obj}_j{n}"
-        print(f"{obj}: {args.trials} trials ...", flush=True)
-        serial_s = math.nan
-        same = None
+        print(f"{obj}: {args.trials} trials with {n} workers ...", flush=True)
         state0 = code_state()
-        if not args.skip_serial:
-            ser = work / f"{obj}_j1"
-            serial_s = sweep(obj, args.trials, 1, ser, report=False)
         parallel_s = sweep(obj, args.trials, n, par, report=True)
-        if not args.skip_serial:
-            same = finals(ser) == finals(par)
-        state1 = code_state()
-        if state1 != state0:
-            print(f"  WARNING: the code changed during this object's runs ({state0} -> {state1}); the 1-worker "
-                  "and parallel runs did not run the same code")
         parallel_dirs.append(par)
         df = pd.read_parquet(par / "report" / "trials.parquet")
         s = paper_summary(df)
-        below = s["converged"]
-        line = (f"  wall: 1 worker {serial_s:7.1f} s (reference), {n} workers {parallel_s:7.1f} s, "
-                f"speed-up x{serial_s / parallel_s:.2f}" if not args.skip_serial else
-                f"  wall: {n} workers {parallel_s:7.1f} s")
-        print(line)
-        print(f"  below 1 mm {below}/{s['trials']} (goal >= {GOAL_BELOW_1MM}/35), above 1 mm {s['above_1mm']} "
-              f"(paper 6/35), failed > 3 mm {s['failed']} (paper 4/35), errors {s['error']}")
         ref = PAPER_COSINE.get(obj, (math.nan, math.nan))
+        print(f"  wall {parallel_s:.1f} s ({n} workers); sum of trial wall times {df['wall_s'].sum():.1f} s")
+        print(f"  below 1 mm {s['converged']}/{s['trials']} (goal >= {GOAL_BELOW_1MM}/35), above 1 mm "
+              f"{s['above_1mm']} (paper 6/35), failed > 3 mm {s['failed']} (paper 4/35), errors {s['error']}")
         print(f"  cosine {s['cosine_mean']:.4f} ± {s['cosine_std']:.4f} (goal >= {GOAL_COSINE}; paper "
               f"{ref[0]:.4f} ± {ref[1]:.4f}); median final error {s['final_error_median_mm']:.3f} mm; "
-              f"median time to 1 mm {s['time_to_1mm_median_s']:.2f} s")
-        if same is not None:
-            print(f"  1-worker and {n}-worker runs agree bit for bit on every final error: {same}")
+              f"median time to 1 mm {s['time_to_1mm_median_s']:.2f} s", flush=True)
         results["objects"][obj] = {
-            "wall_s_1_worker": nan_none(serial_s), f"wall_s_{n}_workers": nan_none(parallel_s),
-            "speedup": nan_none(serial_s / parallel_s), "bit_identical_across_workers": same,
+            f"wall_s_{n}_workers": nan_none(parallel_s), "wall_s_1_worker": None, "speedup": None,
+            "bit_identical_across_workers": None,
             "summary": {k: (nan_none(v) if isinstance(v, float) else v) for k, v in s.items()},
-            "goal_met": bool(below >= GOAL_BELOW_1MM * args.trials / 35 and s["cosine_mean"] >= GOAL_COSINE),
+            "goal_met": bool(s["converged"] >= GOAL_BELOW_1MM * args.trials / 35
+                             and s["cosine_mean"] >= GOAL_COSINE),
             "trial_wall_s_sum": nan_none(float(df["wall_s"].sum())),
             "per_trial": json.loads(df[PER_TRIAL].to_json(orient="records", double_precision=15)),  # NaN -> null
             "report": str(par / "report" / "report.html"),
-            "code_state": [state0, state1],
+            "code_state": [state0, code_state()],
         }
+        save()
     table, cos, _ = compare(parallel_dirs)
     print()
     print(md_table(table))
     print()
-    print(md_table(cos, index=True))
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=1), encoding="utf-8")
+    print(md_table(cos, index=True), flush=True)
+    results["comparison"] = json.loads(table.to_json(orient="records", double_precision=15))
+
+    # then the 1-worker reference of the same battery, and the ratio
+    for obj in [] if args.skip_serial else objects:
+        r = results["objects"][obj]
+        print(f"{obj}: {args.trials} trials with 1 worker (the reference) ...", flush=True)
+        serial_s = sweep(obj, args.trials, 1, work / f"{obj}_j1", report=False)
+        parallel_s = r[f"wall_s_{n}_workers"]
+        same = finals(work / f"{obj}_j1") == finals(work / f"{obj}_j{n}")
+        r.update({"wall_s_1_worker": serial_s, "speedup": serial_s / parallel_s, "bit_identical_across_workers": same})
+        r["code_state"].append(code_state())
+        print(f"  wall: 1 worker {serial_s:.1f} s (reference), {n} workers {parallel_s:.1f} s, "
+              f"speed-up x{serial_s / parallel_s:.2f}; every final error bit-identical across worker counts: {same}")
+        if len(set(r["code_state"])) > 1:
+            print(f"  WARNING: the working tree changed between these runs ({' -> '.join(r['code_state'])}); "
+                  "they did not run the same code")
+        save()
+    save()
     print(f"\nwrote {RESULTS}; run directories in {work}")
     return 0
 

@@ -104,6 +104,10 @@ def sweep_lock(sweep_dir: Path) -> Iterator[None]:
         path.unlink(missing_ok=True)
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run_multirun(sweep_dir: Path, hydra_args: list[str], names: list[str], quiet: bool) -> int:
     """Run the multirun child, drawing progress over the trials ``names`` until it exits; returns 0, or
     3 when it failed (its last log lines are printed)."""
@@ -123,16 +127,20 @@ def run_multirun(sweep_dir: Path, hydra_args: list[str], names: list[str], quiet
                                  stderr=subprocess.STDOUT, env=env, start_new_session=True)
     watcher = SweepWatcher(sweep_dir, names)
     bar = None if quiet else ProgressBar(len(names), already_done=watcher.poll().done)
+    # SIGTERM (kill, a cancelled batch job) stops the multirun too, as Ctrl-C does: the child has its
+    # own session and would otherwise outlive us
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         while child.poll() is None:
             if bar:
                 bar.update(watcher.poll())
             time.sleep(0.5)
-    except KeyboardInterrupt:
+    except BaseException:
         os.killpg(child.pid, signal.SIGTERM)
         child.wait()
         raise
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if bar:
             bar.update(watcher.poll())
             bar.close()
