@@ -14,24 +14,36 @@ import math
 import os
 import threading
 import time
-from typing import Any
+from typing import Any, Protocol
 
 from textual import on, work
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.message import Message
+from textual.timer import Timer
 from textual.widgets import Footer, Static
 from textual.worker import Worker, WorkerState
 
+from dloctl.loop.control import LoopControl
 from dloctl.loop.records import IterationRecord, TrialSummary
 from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
 from dloctl.tui.help import HelpScreen
 from dloctl.tui.view import TrialView
 
-__all__ = ["TrialApp", "TuiSink", "run_trial_with_tui"]
+__all__ = ["TrialApp", "TuiSink", "SteerableTrial", "run_trial_with_tui"]
 
 REFRESH_PERIOD_S = 0.1  # ~10 Hz: smooth enough to steer by, cheap enough to leave the loop its CPU
 TRIAL_ACTIONS = ("pause", "safe_stop", "gain")
+
+
+class SteerableTrial(Protocol):
+    """What the UI needs of a trial (``dloctl.loop.runner.Trial`` has it): its control handle, its
+    sink list (the UI appends its own sink) and ``run()``, which the UI calls in a worker thread."""
+
+    control: LoopControl
+    sinks: list[Any]
+
+    def run(self) -> TrialSummary: ...
 
 
 class TrialStarted(Message):
@@ -99,7 +111,7 @@ class TrialApp(App[TrialSummary | None]):
     ENABLE_COMMAND_PALETTE = False
     CSS = "#title { height: 1; padding: 0 1; background: $primary-background; }"
 
-    def __init__(self, trial: Any, refresh_period_s: float = REFRESH_PERIOD_S) -> None:
+    def __init__(self, trial: SteerableTrial, refresh_period_s: float = REFRESH_PERIOD_S) -> None:
         super().__init__()
         self.trial = trial
         self.control = trial.control
@@ -114,7 +126,7 @@ class TrialApp(App[TrialSummary | None]):
         self.started = False
         self._quitting = False
         self._last_draw = -math.inf
-        self._timer: Any = None
+        self._timer: Timer | None = None
 
     def compose(self) -> ComposeResult:
         yield Static("dloctl", id="title")
@@ -227,7 +239,7 @@ class TrialApp(App[TrialSummary | None]):
         self._draw()
 
 
-def run_trial_with_tui(trial: Any) -> TrialSummary:
+def run_trial_with_tui(trial: SteerableTrial) -> TrialSummary:
     """Run ``trial`` with the TUI attached; returns its summary once its loop has ended."""
     app = TrialApp(trial)
     try:
