@@ -8,6 +8,7 @@ on the controller, so the checks compare the report with the trial summaries, ne
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -131,3 +132,42 @@ def test_sweep_user_errors_are_one_line_exit_2(tmp_path: Path) -> None:
     assert len(proc.stderr.strip().splitlines()) == 1 and "unknown object 'nope'" in proc.stderr
     proc = dloctl(tmp_path, "sweep", "battery=biarm35", "object=rubber_band", "hydra/launcher=nope")
     assert proc.returncode == 2 and "hydra/launcher 'nope' is not installed" in proc.stderr
+
+
+def _processes_in(cwd: Path) -> list[int]:
+    """Processes whose working directory is ``cwd``: the sweep, its multirun and the launcher's workers
+    (which inherit it; their command lines do not name the sweep)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and Path(os.readlink(proc / "cwd")) == cwd:
+                pids.append(int(proc.name))
+        except OSError:  # the process ended while we looked, or is not ours to inspect
+            continue
+    return pids
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="looks for leftover processes in /proc")
+def test_sigterm_stops_the_whole_multirun_and_the_trial_stays_unfinished(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    (tmp_path / "long.yaml").write_text("overrides: [ui=none, task.timeout_s=600, task.stall_s=600]\n"
+                                        "objects: [rubber_band]\nseeds: [0, 1]\n")  # 2 trials: joblib's loky workers
+    parent = subprocess.Popen([DLOCTL, "sweep", "battery=long.yaml", "--no-report"], cwd=tmp_path,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sweep_dir = tmp_path / "runs" / "sweeps" / "long_rubber_band"
+    deadline = time.monotonic() + 120
+    while not list(sweep_dir.glob("trial_s*/trace.jsonl")):
+        assert time.monotonic() < deadline and parent.poll() is None, parent.communicate()
+        time.sleep(0.2)
+    assert len(_processes_in(tmp_path)) >= 4  # dloctl sweep, the multirun, 2 loky workers
+    parent.send_signal(signal.SIGTERM)
+    _, err = parent.communicate(timeout=60)
+    assert parent.returncode == 3 and "interrupted" in err
+    deadline = time.monotonic() + 30
+    while _processes_in(tmp_path):  # the launcher's workers go with the multirun
+        assert time.monotonic() < deadline, _processes_in(tmp_path)
+        time.sleep(0.2)
+    assert not (sweep_dir / ".lock").exists()
+    assert not list(sweep_dir.glob("trial_s*/summary.json"))  # incomplete: the next run reruns them
