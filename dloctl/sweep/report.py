@@ -27,6 +27,16 @@ TRIAL_COLUMNS = ["seed", "outcome", "status", "initial_error_mm", "final_mean_er
                  "mean_cosine", "loop_rate_hz", "wall_s"]
 
 
+SUMMARY_LABELS = {
+    "trials": "trials", "converged": "below 1 mm", "above_1mm": "above 1 mm (failed included)",
+    "failed": "failed (> 3 mm)", "error": "error (crashed)", "incomplete": "incomplete (no summary)",
+    "final_error_mean_mm": "final mean error, mean over trials [mm]",
+    "final_error_median_mm": "final mean error, median [mm]", "final_error_max_mm": "final mean error, max [mm]",
+    "cosine_mean": "cosine similarity, mean", "cosine_std": "cosine similarity, std (ddof 1)",
+    "time_to_1mm_median_s": "time to 1 mm, median [s]", "exp_rate_median_per_s": "exponential rate, median [1/s]",
+}
+
+
 @dataclass
 class ReportResult:
     out_dir: Path
@@ -72,7 +82,8 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
           f"{s['error']} trials crashed (error) and {s['incomplete']} have no summary; they are not counted "
           f"as outcomes. Paper, experiment 1: {PAPER_EXP1['above_1mm']} of {PAPER_EXP1['trials']} above 1 mm, "
           f"{PAPER_EXP1['failed']} failed.")
-    doc.table(pd.DataFrame([s]).T.rename(columns={0: "value"}), index=True)
+    doc.table(pd.DataFrame({"value": [s[k] for k in SUMMARY_LABELS]}, index=list(SUMMARY_LABELS.values())),
+              index=True)
     if len(df):
         doc.h("Cosine similarity (Table II layout)")
         doc.p("Mean over trials of each trial's mean cosine similarity between predicted and measured "
