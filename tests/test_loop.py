@@ -145,3 +145,29 @@ def test_trace_round_trip_and_cosine_metric(tmp_path):
     cos = trace["cosine"].dropna()
     assert len(cos) > 0 and ((cos >= -1) & (cos <= 1)).all()
     assert summary.mean_cosine == pytest.approx(cos.mean())
+
+
+def test_a_failing_display_sink_is_detached_and_the_trial_goes_on(tmp_path, capsys):
+    from loop_helpers import run_config
+
+    from dloctl.loop.runner import build_trial
+    from dloctl.loop.sinks import RunWriter
+
+    class Broken:
+        def on_start(self, info):
+            pass
+
+        def on_iteration(self, record):
+            raise RuntimeError("terminal went away")
+
+        def on_end(self, summary):
+            raise AssertionError("detached sinks are not called again")
+
+    cfg = run_config("object=rubber_band", "seed=3", "task.timeout_s=0.3")
+    summary = build_trial(cfg, [RunWriter(tmp_path), Broken()]).run()
+    assert summary.status == "not_converged" and summary.iterations > 10
+    assert "display Broken failed (terminal went away); detached" in capsys.readouterr().err
+    trace = _trace(tmp_path)
+    assert len(trace) == summary.iterations
+    assert {"frame_seq", "frame_age_s", "supervisor", "speed_scale"} <= set(trace.columns)
+    assert (trace["frame_age_s"] == 0).all()  # sim perception delivers a frame every cycle

@@ -25,6 +25,7 @@ class Verdict:
     twists: np.ndarray
     stop_reason: str = ""
     notes: str = ""
+    speed_scale: float = 1.0
 
 
 class Supervisor:
@@ -65,6 +66,8 @@ class Supervisor:
                 if n > vmax:
                     factor = min(factor, vmax / n)
         out *= factor
+        if factor < 1.0:
+            notes.append(f"speed limited x{factor:.3g}")
         last = self._last
         lo_f, hi_f = 0.0, 1.0  # find the largest blend t: last + t (out - last) within accel limits
         for i in range(self.arms):
@@ -120,7 +123,7 @@ class Supervisor:
                 out[-1, :3] -= corr_v
             notes.append(f"separation limited to {smax:.3f} m")
         self._last = out.copy()
-        return Verdict(out, notes="; ".join(notes))
+        return Verdict(out, notes="; ".join(notes), speed_scale=factor)
 
     def hold(self) -> np.ndarray:
         """Zero twists (a held cycle); the acceleration limit is the robot's to honour."""

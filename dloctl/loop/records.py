@@ -42,6 +42,10 @@ class IterationRecord:
     timing_ms: dict[str, float] = field(default_factory=dict)
     markers: list[list[float]] = field(default_factory=list)  # measured (n_c, 3) [m]
     model_points: list[list[float]] = field(default_factory=list)  # model control points at Γ̂0 [m]
+    frame_seq: int = 0  # perception frame counter (unchanged = no new frame this cycle)
+    frame_age_s: float = 0.0  # time since the last new perception frame [s]
+    supervisor: str = ""  # what the safety supervisor limited this cycle ("" = nothing)
+    speed_scale: float = 1.0  # common factor the supervisor applied to the twists (1 = unclipped)
     updated: bool = True  # a shape step was taken (False: tracking the previous targets, or held)
     event: str = ""  # e.g. "gain 0.10 -> 0.12", "paused", "resumed"
 

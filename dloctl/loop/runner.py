@@ -8,6 +8,7 @@ when the robot simulates (``robot.world``), else wall-clock time is used.
 from __future__ import annotations
 
 import math
+import sys
 import time
 import traceback
 from collections import deque
@@ -24,7 +25,7 @@ from dloctl.control.safety import Supervisor
 from dloctl.errors import ConfigError, DloctlError, HardwareError
 from dloctl.loop.control import LoopControl
 from dloctl.loop.records import STATUS_CONVERGED, IterationRecord, TrialSummary
-from dloctl.loop.sinks import Sink
+from dloctl.loop.sinks import RunWriter, Sink
 from dloctl.loop.task import attainable_shape, carry, initial_error_mm, pose_from_list, target_poses
 from dloctl.rod import Gamma0
 from dloctl.rod.ivp import plan_points, positions_at
@@ -133,6 +134,19 @@ class Trial:
             self.target, self.target_shape, self.target_poses = pts, shape, poses
 
     # ------------------------------------------------------------------ loop
+    def _emit(self, method: str, arg: Any) -> None:
+        """Call ``method`` on every sink. The run writer's failures end the trial (nothing may be lost
+        silently); a display sink that raises is dropped with one line on stderr, the loop goes on."""
+        for sink in list(self.sinks):
+            if isinstance(sink, RunWriter):
+                getattr(sink, method)(arg)
+                continue
+            try:
+                getattr(sink, method)(arg)
+            except Exception as err:  # noqa: BLE001  # a broken display must not stop the arms
+                print(f"dloctl: warning: display {type(sink).__name__} failed ({err}); detached", file=sys.stderr)
+                self.sinks.remove(sink)
+
     def run(self) -> TrialSummary:
         t_wall0 = time.perf_counter()
         try:
@@ -146,8 +160,7 @@ class Trial:
                 object=self.cfg.object.name, task=self.cfg.task.name, seed=self.cfg.seed,
                 traceback="" if isinstance(err, DloctlError) else traceback.format_exc(),
             )
-            for s in self.sinks:
-                s.on_end(summary)
+            self._emit("on_end", summary)
             return summary
         finally:
             for p in (self.plugins.perception, self.plugins.robot):
@@ -175,13 +188,15 @@ class Trial:
             "tolerance_mm": task.tolerance_mm, "dt_s": dt, "run_dir": cfg.run_dir,
             "sigma_threshold": c.safety.sigma_min, "max_speed_m_s": c.safety.max_speed_m_s,
             "max_angular_speed_rad_s": c.safety.max_angular_speed_rad_s,
-            "gain_bounds": [c.gain_min, c.gain_max],
+            "gain_bounds": [c.gain_min, c.gain_max], "gain_step": c.gain_step,
+            "stale_timeout_s": c.safety.stale_timeout_s, "workspace_min": list(c.safety.workspace_min),
+            "workspace_max": list(c.safety.workspace_max),
+            "max_separation_m": self.model.length * (1 - c.safety.separation_margin),
             "target_shape": _shape_points(self.target_shape) if self.target_shape is not None else None,
             "initial_shape": _shape_points(self.initial_shape) if self.initial_shape is not None else None,
             "length": self.model.length,
         }
-        for s in self.sinks:
-            s.on_start(info)
+        self._emit("on_start", info)
         gamma_hat: Gamma0 | None = None
         gamma_next: Gamma0 | None = None
         gain_pinv_prev: np.ndarray | None = None
@@ -235,6 +250,7 @@ class Trial:
             sigma_min = math.nan
             cosine = math.nan
             model_pts = np.full_like(target, np.nan)
+            sup_notes, speed_scale = "", 1.0
             gate = c.settle_translation_m > 0 or c.settle_rotation_rad > 0
             settled = not gate or not targets_out or all(
                 np.linalg.norm(g.p - t.p) <= c.settle_translation_m
@@ -289,6 +305,7 @@ class Trial:
                                 for g, t in zip(grippers, targets_out)])
                 verdict = sup.filter(raw, grippers, dt)
                 twists = verdict.twists
+                sup_notes, speed_scale = verdict.notes, verdict.speed_scale
                 sigma_min = last_sigma
                 t4 = time.perf_counter()
                 timing.update(estimation=(t2 - t1) * 1e3, jacobian=(t3 - t2) * 1e3, law=(t4 - t3) * 1e3)
@@ -328,10 +345,10 @@ class Trial:
                 commands=np.asarray(twists).tolist(), sigma_min=sigma_min, cosine=cosine, gain=gain,
                 held=bool(hold_reason), hold_reason=hold_reason, frames_dropped=frame.dropped, timing_ms=timing,
                 markers=frame.markers.tolist(), model_points=np.asarray(model_pts).tolist(), event=event,
-                updated=updated,
+                updated=updated, frame_seq=frame.seq, frame_age_s=stale, supervisor=sup_notes,
+                speed_scale=speed_scale,
             )
-            for s in self.sinks:
-                s.on_iteration(rec)
+            self._emit("on_iteration", rec)
             k += 1
             self._k, self._last_mean = k, mean
             now = now + dt if simulated else time.perf_counter() - t_wall0
@@ -367,12 +384,12 @@ class Trial:
             mean_cosine=float(np.mean(cosines)) if cosines else math.nan,
         )
         for s in self.sinks:
-            if hasattr(s, "write_extra"):
+            if isinstance(s, RunWriter):
                 s.write_extra("shapes.json", {
                     "target": info["target_shape"], "initial": info["initial_shape"],
                     "final": self.extra.get("final_shape"), "final_markers": frame.markers.tolist(),
                 })
-            s.on_end(summary)
+        self._emit("on_end", summary)
         return summary
 
 
