@@ -32,6 +32,7 @@ class FitConfig:
     damping: float = 1e-3  # Levenberg damping on the scaled columns
     initial_candidates: int = 8
     reinit_misfit_m: float = 0.01  # RMS marker misfit beyond which the estimate restarts from shooting
+    reinit_every: int = 100  # ... at most once per this many cycles (a restart costs ~10 BVP solves)
 
 
 class FitEstimator:
@@ -47,6 +48,7 @@ class FitEstimator:
         self._plan = plan_points(self.model, context.marker_s)
         self.last_misfit_m = float("nan")
         self.reinits = 0
+        self._since_reinit = 0
 
     def initialize(self, data: EstimatorInput) -> Gamma0:
         return self._initial.initialize(data)
@@ -82,9 +84,14 @@ class FitEstimator:
             est = est.perturbed(delta)
             pts, pe, Re = positions_at(self.model, est, self._plan)
         self.last_misfit_m = float(np.sqrt(np.mean(np.sum((markers - pts) ** 2, axis=1))))
-        if self.last_misfit_m > self.config.reinit_misfit_m:
-            # the object moved away from the model's branch (a snap-through, a slip): start afresh
-            self.reinits += 1
+        self._since_reinit += 1
+        if self.last_misfit_m > self.config.reinit_misfit_m and self._since_reinit >= self.config.reinit_every:
+            # the object moved away from the model's branch (a snap-through, a slip): start afresh,
+            # keeping the restart only if it fits the markers better
+            self._since_reinit = 0
             fresh = self._initial.initialize(data)
-            return fresh
+            if self._initial.last_misfit_m < self.last_misfit_m:
+                self.reinits += 1
+                self.last_misfit_m = self._initial.last_misfit_m
+                return fresh
         return est
