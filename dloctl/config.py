@@ -123,7 +123,7 @@ class SafetyConfig:
 class ControllerConfig:
     """Paper eqs. (2)-(3): Γ0,k+1 = Γ̂0,k + K J^† ε, then v_t = -K_t e_t, v_a = -K_a e_a."""
 
-    gain: float = 0.1  # K
+    gain: float = 0.05  # K
     gain_min: float = 0.01
     gain_max: float = 0.5
     gain_step: float = 0.01

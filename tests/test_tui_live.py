@@ -61,7 +61,7 @@ def test_s_safe_stops_the_trial(tmp_path: Path) -> None:
 
 
 def test_plus_minus_change_the_gain_within_bounds_and_the_trace_records_it(tmp_path: Path) -> None:
-    trial = build_trial(tmp_path, *ENDLESS, "controller.gain_max=0.11")
+    trial = build_trial(tmp_path, *ENDLESS, "controller.gain=0.1", "controller.gain_max=0.11")
 
     async def scenario() -> None:
         app = TrialApp(trial)

@@ -3,7 +3,7 @@
 defaults:
   - controller_schema
   - _self_
-gain: 0.1          # K, per cycle
+gain: 0.05         # K, per cycle (0.1 converges faster but snaps more objects through folds)
 gain_min: 0.01
 gain_max: 0.5
 gain_step: 0.01
