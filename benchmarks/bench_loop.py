@@ -136,7 +136,8 @@ def print_table(rows: list[Row]) -> None:
     for r in rows:
         f = r.figure
         spread = f"[{_fmt(f['p10_us'])}, {_fmt(f['p90_us'])}]"
-        ratio = f"{r.ratio:.1f}x" if math.isfinite(r.ratio) else "-"
+        ratio = "-" if not math.isfinite(r.ratio) else (
+            f"{r.ratio:.0f}x" if r.ratio >= 100 else f"{r.ratio:.1f}x" if r.ratio >= 1 else f"{r.ratio:.3f}x")
         goals = "  ".join(f"{'PASS' if ok else 'MISS'} {g}" for g, ok in r.goals)
         ref = _fmt(r.ref["median_us"]) if r.ref else "-"
         print(f"{r.group:<9} {r.obj:<15} {r.case:<34} {_fmt(f['median_us']):>10} {spread:>21} {r.reference:<26} "
@@ -424,7 +425,7 @@ first("positions_at", lambda: positions_at(m, g, plan))
 jac = first("analytic", lambda: AnalyticJacobian(AnalyticConfig()).compute(m, g, plan))
 first("fd", lambda: FDJacobian(FDConfig()).compute(m, g, plan))
 first("shape_step", lambda: shape_step(jac, np.zeros(12), 0.1, 1e-3))
-first("solve_clamped_clamped", lambda: solve_clamped_clamped(m, (np.zeros(3), R), (np.array([0.6, 0, 0]), R)))
+first("solve", lambda: solve_clamped_clamped(m, (np.zeros(3), R), (np.array([0.6, 0, 0]), R)))
 t["total"] = time.perf_counter() - t0
 print(json.dumps(t))
 """
@@ -443,10 +444,10 @@ def bench_compile() -> list[Row]:
         warm = [_first_calls(cache) for _ in range(3)]
     w = {k: float(np.median([x[k] for x in warm])) for k in cold}
     rows = []
-    for key in ("total", "positions_at", "analytic", "fd", "solve_clamped_clamped"):
+    for key in ("total", "positions_at", "analytic", "fd", "solve"):
         fig = {"median_us": cold[key] * 1e6, "p10_us": cold[key] * 1e6, "p90_us": cold[key] * 1e6, "reps": 1}
         ref = {"median_us": w[key] * 1e6, "reps": 3}
-        rows.append(Row("compile", "-", f"first call, empty cache: {key}", fig, "warm cache", ref))
+        rows.append(Row("compile", "-", f"1st call, cold cache: {key}", fig, "same, warm cache", ref))
     return rows
 
 
@@ -515,7 +516,8 @@ def _machine() -> dict[str, Any]:
     commit = git.stdout.strip()
     return {"cpu": cpu, "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
             "numba": numba.__version__, "commit": commit, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-            "affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None}
+            "affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+            "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -524,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--objects", nargs="*", default=None, help="objects to run (default: all in conf/object)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
-    reps, ref_reps = (200, 2) if args.quick else (3000, 7)
+    reps, ref_reps = (200, 2) if args.quick else (3000, 9)
     objects = args.objects or default_objects()
     rows: list[Row] = []
     for name in objects:
@@ -541,6 +543,8 @@ def main(argv: list[str] | None = None) -> int:
         rows += bench_start(objects, 3)
     print()
     print_table(rows)
+    if hasattr(os, "getloadavg"):  # other processes on the same core show up as the p90 tail
+        print(f"\nload average during the run: {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     goals = {"cycle_us": GOAL_CYCLE_US, "cycle_ratio": GOAL_CYCLE_RATIO, "ivp_us": GOAL_IVP_US,
              "plant_us": GOAL_PLANT_US, "start_s": GOAL_START_S}
