@@ -6,7 +6,7 @@ defaults:
   - controller: default   # gains K, K_t, K_a, damping, period and safety limits (conf/controller/)
   - perception: sim       # plugins, chosen by registered entry-point name (`dloctl plugins` lists them)
   - estimator: fit
-  - jacobian: fd
+  - jacobian: analytic   # analytic (exact forward sensitivities, 3x faster) | fd | fd_masked
   - robot: sim_rod        # the simulated object; a hardware robot plugin switches to real arms
   - _self_
 

@@ -64,7 +64,7 @@ def test_default_config_composes(hydra_conf: None) -> None:
     rc = run_config()
     names = (rc.object.name, rc.task.name, rc.robot.name, rc.perception.name)
     assert names == ("steel_cable", "biarm", "sim_rod", "sim")
-    assert (rc.estimator.name, rc.jacobian.name, rc.seed, rc.ui) == ("fit", "fd", 0, "console")
+    assert (rc.estimator.name, rc.jacobian.name, rc.seed, rc.ui) == ("fit", "analytic", 0, "console")
 
 
 @pytest.mark.parametrize(("group", "option"), [(g, o) for g in RUN_GROUPS for o in options(g)])

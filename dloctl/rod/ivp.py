@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from dloctl.errors import ParameterError
 from dloctl.rod import kernels
@@ -17,30 +19,57 @@ __all__ = ["Gamma0", "RodShape", "RodState", "integrate", "positions_at", "as_ro
 ROTATION_TOL = 1e-6  # how far from SO(3) an input R may be before it is refused (then re-projected)
 
 
+@njit(cache=True)
+def _rotation_check(R):  # type: ignore[no-untyped-def]
+    """(max |R^T R - I|, det R, all finite) of a 3x3 matrix, compiled (the numpy version cost ~25 µs
+    per Gamma0 and three Gamma0 are built per control cycle)."""
+    fin = True
+    for i in range(3):
+        for j in range(3):
+            if not np.isfinite(R[i, j]):
+                fin = False
+    ortho = 0.0
+    for i in range(3):
+        for j in range(3):
+            v = R[0, i] * R[0, j] + R[1, i] * R[1, j] + R[2, i] * R[2, j] - (1.0 if i == j else 0.0)
+            ortho = max(ortho, abs(v))
+    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
+    return ortho, det, fin
+
+
+ROUND_OFF_TOL = 1e-12  # below this, |R^T R - I| is round-off of a composed rotation: kept as is
+
+
 def as_rotation(name: str, R: object) -> np.ndarray:
     """``R`` as a (3, 3) rotation; refuse (ParameterError naming ``name``) anything not within 1e-6 of
-    SO(3); re-project accepted matrices onto SO(3) exactly (SVD) so round-off does not accumulate."""
-    arr = check_finite(name, R)
+    SO(3); re-project matrices farther than round-off from SO(3) (SVD) so errors do not accumulate."""
+    arr = np.ascontiguousarray(R, dtype=float)
     if arr.shape != (3, 3):
+        check_finite(name, arr)
         raise ParameterError(f"{name} must be a 3x3 rotation matrix, got shape {arr.shape}")
-    ortho = np.abs(arr.T @ arr - np.eye(3)).max()
-    det = float(np.linalg.det(arr))
+    ortho, det, fin = _rotation_check(arr)
+    if not fin:
+        check_finite(name, arr)  # raises with the standard message
     if ortho > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
         raise ParameterError(
             f"{name} is not a rotation (|R^T R - I| = {ortho:.3g}, det = {det:.6g}); a proper rotation "
             "matrix is needed"
         )
-    if ortho == 0.0 and det == 1.0:
-        return np.ascontiguousarray(arr)
+    if ortho <= ROUND_OFF_TOL:
+        return arr
     u, _, vt = np.linalg.svd(arr)
     return np.ascontiguousarray(u @ vt)
 
 
 def _vec3(name: str, v: object) -> np.ndarray:
-    arr = check_finite(name, v)
+    arr = np.ascontiguousarray(v, dtype=float)
     if arr.shape != (3,):
+        check_finite(name, arr)
         raise ParameterError(f"{name} must be a 3-vector, got shape {arr.shape}")
-    return np.ascontiguousarray(arr)
+    if not (math.isfinite(arr[0]) and math.isfinite(arr[1]) and math.isfinite(arr[2])):
+        check_finite(name, arr)
+    return arr
 
 
 @dataclass(frozen=True, eq=False)
