@@ -8,7 +8,7 @@ measures, with the reference measured in the same run and the ratio reference / 
 - the deformation Jacobian with 12 columns (bi-arm) and 6 (p0, R0 fixed: single arm), ``fd`` (forward,
   13 / 7 IVPs) and ``analytic``, vs forward differences over the scipy IVP;
 - one full control cycle without perception, replicated from :mod:`dloctl.loop.runner` (estimator
-  ``kinematic``, Jacobian, damped pseudo-inverse and eq. 2, Γ0 step, IVP to the gripper targets,
+  ``fit`` (the default), Jacobian, damped pseudo-inverse and eq. 2, Γ0 step, IVP to the gripper targets,
   eq. 3 twists, supervisor) for 3, 4 and 8 control points, on a loop state taken mid-run from a closed
   loop with the simulated plant; vs the same cycle with every IVP and the Jacobian on the scipy IVP;
   and the cycle's stages one by one (4 control points);
@@ -49,7 +49,7 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 from unittest import mock  # noqa: E402
 
-import dloctl_plugins.estimators.kinematic as kinematic_module  # noqa: E402
+import dloctl_plugins.estimators.fit as fit_module  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dloctl import registry  # noqa: E402
@@ -244,7 +244,7 @@ def _interp(a: Pose, b: Pose, t: float) -> Pose:
 def build_scene(name: str, n_points: int, warmup_cycles: int, seed: int = 0) -> Scene:
     """Object ``name`` held by two simulated arms, ``n_points`` evenly spaced control points, a target
     the arms can carry the object to, and a loop state after ``warmup_cycles`` closed-loop cycles."""
-    rc = compose_run(f"object={name}", "task=biarm", "estimator=kinematic", "jacobian=analytic", "robot=sim_rod")
+    rc = compose_run(f"object={name}", "task=biarm", "estimator=fit", "jacobian=analytic", "robot=sim_rod")
     L = rc.object.length
     rc.object.markers = [L * (i + 1) / (n_points + 1) for i in range(n_points)]
     marker_s = validate_task(rc.object, rc.task)
@@ -319,17 +319,17 @@ def bench_cycle(sc: Scene, reps: int, ref_reps: int, stages: bool) -> list[Row]:
     fig = measure(lambda: control_cycle(sc, st, sc.estimator, sc.jacobian), reps)
     fd = registry.build("jacobian", "fd", {"scheme": "forward"}, sc.ctx)
     fig_fd = measure(lambda: control_cycle(sc, st, sc.estimator, fd), reps)
-    ref_est = registry.build("estimator", "kinematic", sc.rc.estimator.params, sc.ctx)
+    ref_est = registry.build("estimator", "fit", sc.rc.estimator.params, sc.ctx)
     ref_jac = ScipyFDJacobian(np.ones(12, dtype=bool))
     # the same code with every IVP on scipy: the estimator's own IVPs included
-    with mock.patch.object(kinematic_module, "positions_at", scipy_positions_at):
+    with mock.patch.object(fit_module, "positions_at", scipy_positions_at):
         ref = measure(lambda: control_cycle(sc, st, ref_est, ref_jac, scipy_positions_at), ref_reps, warmup=1)
     goals = []
     if nc == 4 and sc.model.grid.n == 100:
         goals = [(f"cycle <= {GOAL_CYCLE_US:.0f} us", fig["median_us"] <= GOAL_CYCLE_US),
                  (f"ratio >= {GOAL_CYCLE_RATIO:.0f}x", ref["median_us"] / fig["median_us"] >= GOAL_CYCLE_RATIO)]
     rows = [Row("cycle", sc.name, f"{nc} points, analytic", fig, "same cycle, scipy IVP + FD", ref, goals,
-                {"gn_steps_residual_m": sc.estimator.last_residual_m}),
+                {"fit_misfit_m": sc.estimator.last_misfit_m}),
             Row("cycle", sc.name, f"{nc} points, fd forward", fig_fd, "same cycle, scipy IVP + FD", ref)]
     if stages:
         rows += bench_stages(sc, reps)
@@ -356,7 +356,7 @@ def bench_stages(sc: Scene, reps: int) -> list[Row]:
 
     raw = twists()
     stages: list[tuple[str, Callable[[], Any]]] = [
-        ("estimator.update (kinematic)", lambda: sc.estimator.update(data)),
+        ("estimator.update (fit)", lambda: sc.estimator.update(data)),
         ("jacobian.compute (analytic)", lambda: sc.jacobian.compute(sc.model, gh, sc.plan)),
         ("shape_step (pinv + eq. 2)", lambda: shape_step(jac, eps, c.gain, c.damping)),
         ("Gamma0.perturbed", lambda: gh.perturbed(law.step)),
@@ -460,7 +460,7 @@ def _dloctl_script() -> str:
 
 def _start_to_first_cycle(obj: str, run_dir: Path) -> tuple[float, float]:
     """(seconds from process start to the first trace line, total process seconds)."""
-    cmd = [_dloctl_script(), "run", f"object={obj}", "task=biarm", "estimator=kinematic", "jacobian=analytic",
+    cmd = [_dloctl_script(), "run", f"object={obj}", "task=biarm", "estimator=fit", "jacobian=analytic",
            "ui=none", "task.timeout_s=0.02", f"hydra.run.dir={run_dir}"]
     trace = run_dir / "trace.jsonl"
     t0 = time.perf_counter()

@@ -28,7 +28,7 @@ __all__ = ["FitEstimator", "FitConfig"]
 @dataclass
 class FitConfig:
     pose_weight: float = 0.1  # weight of the grasped-end pose residuals relative to the markers
-    max_steps: int = 2
+    max_steps: int = 1  # Gauss-Newton steps per cycle (the state moves little between cycles)
     damping: float = 1e-3  # Levenberg damping on the scaled columns
     initial_candidates: int = 8
     reinit_misfit_m: float = 0.01  # RMS marker misfit beyond which the estimate restarts from shooting
@@ -49,6 +49,19 @@ class FitEstimator:
         self.last_misfit_m = float("nan")
         self.reinits = 0
         self._since_reinit = 0
+        L = self.model.length
+        w = config.pose_weight
+        self._weights = np.array([w] * 3 + [w * L] * 3)  # rotations weigh by L
+        self._pose_rows = np.zeros((6, 12))
+        self._pose_rows[:, :6] = np.diag(self._weights)
+        self._rows = 3 * len(context.marker_s) + 12
+        self._cols_cache: tuple[bytes, np.ndarray] | None = None
+
+    def _cols(self, jac: JacobianResult) -> np.ndarray:
+        key = jac.mask.tobytes()
+        if self._cols_cache is None or self._cols_cache[0] != key:
+            self._cols_cache = (key, np.flatnonzero(jac.mask))
+        return self._cols_cache[1]
 
     def initialize(self, data: EstimatorInput) -> Gamma0:
         return self._initial.initialize(data)
@@ -60,30 +73,35 @@ class FitEstimator:
             return self.initialize(data)
         markers = data.frame.markers
         start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
-        L = self.model.length
-        w = self.config.pose_weight
-        cols = np.flatnonzero(jac.mask)
+        cols = self._cols(jac)
         sc = jac.scale[cols]
-        rows_pose = np.zeros((6, 12))
-        rows_pose[:, :6] = np.eye(6)
-        weights = np.array([w] * 3 + [w * L] * 3)
-        A = np.vstack([jac.J, weights[:, None] * rows_pose, weights[:, None] * jac.J_end])[:, cols] * sc
+        A = np.empty((self._rows, cols.size))
+        k3 = jac.J.shape[0]
+        A[:k3] = jac.J[:, cols]
+        A[k3 : k3 + 6] = self._pose_rows[:, cols]
+        A[k3 + 6 :] = self._weights[:, None] * jac.J_end[:, cols]
+        A *= sc
+        AtA = A.T @ A
+        AtA[np.diag_indices_from(AtA)] += self.config.damping * (np.trace(AtA) / AtA.shape[0])
         est = prev
         pts, pe, Re = jac.points, jac.end_pose.p, jac.end_pose.R
-        for _ in range(self.config.max_steps):
-            r = np.concatenate([
-                (markers - pts).reshape(-1),
-                weights * np.concatenate([start.p - est.p0, log_so3(start.R @ est.R0.T)]),
-                weights * np.concatenate([end.p - pe, log_so3(end.R @ Re.T)]),
-            ])
-            AtA = A.T @ A
-            AtA[np.diag_indices_from(AtA)] += self.config.damping * (np.trace(AtA) / AtA.shape[0])
-            dx = np.linalg.solve(AtA, A.T @ r) * sc
+        r = np.empty(self._rows)
+        w = self._weights
+        for step in range(self.config.max_steps):
+            if step > 0:
+                pts, pe, Re = positions_at(self.model, est, self._plan)
+            r[:k3] = (markers - pts).reshape(-1)
+            r[k3 : k3 + 3] = w[:3] * (start.p - est.p0)
+            r[k3 + 3 : k3 + 6] = w[3:] * log_so3(start.R @ est.R0.T)
+            r[k3 + 6 : k3 + 9] = w[:3] * (end.p - pe)
+            r[k3 + 9 :] = w[3:] * log_so3(end.R @ Re.T)
+            dx_s = np.linalg.solve(AtA, A.T @ r)
             delta = np.zeros(12)
-            delta[cols] = dx
+            delta[cols] = dx_s * sc
             est = est.perturbed(delta)
-            pts, pe, Re = positions_at(self.model, est, self._plan)
-        self.last_misfit_m = float(np.sqrt(np.mean(np.sum((markers - pts) ** 2, axis=1))))
+        # misfit of the markers after the last step, from the linearisation (no extra IVP)
+        r_lin = r[:k3] - A[:k3] @ dx_s
+        self.last_misfit_m = float(np.sqrt(np.mean(np.sum(r_lin.reshape(-1, 3) ** 2, axis=1))))
         self._since_reinit += 1
         if self.last_misfit_m > self.config.reinit_misfit_m and self._since_reinit >= self.config.reinit_every:
             # the object moved away from the model's branch (a snap-through, a slip): start afresh,
