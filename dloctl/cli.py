@@ -90,10 +90,9 @@ def rewrite_overrides(overrides: list[str]) -> list[str]:
         if eq and bare.split(".")[0] in PLUGIN_GROUPS and ".params." in bare and not key.startswith("++"):
             out.append("++" + bare + "=" + value)
             continue
-        if eq and bare in PLUGIN_GROUPS and not is_sweep(value) and value not in group_options(bare):
-            if value in available(bare):
-                out += [f"{bare}=_plugin", f"{bare}.name={value}"]
-                continue
+        if eq and bare in PLUGIN_GROUPS and not is_sweep(value) and value not in group_options(bare) and value in available(bare):
+            out += [f"{bare}=_plugin", f"{bare}.name={value}"]
+            continue
         out.append(item)
     return out
 

@@ -84,7 +84,7 @@ class PluginContext:
         initial_poses: gripper poses at t = 0 for simulators; target: objective points (n_c, 3).
     """
 
-    model: "RodModel"
+    model: RodModel
     marker_s: np.ndarray
     arms: int
     rng: np.random.Generator
@@ -134,8 +134,8 @@ class EstimatorInput:
     frame: Frame
     error: np.ndarray
     grippers: list[Pose]
-    previous: "Gamma0 | None" = None
-    commanded: "Gamma0 | None" = None
+    previous: Gamma0 | None = None
+    commanded: Gamma0 | None = None
     step: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -159,11 +159,11 @@ class Estimator(Protocol):
 
     Config: ClassVar[type]
 
-    def initialize(self, data: EstimatorInput) -> "Gamma0":
+    def initialize(self, data: EstimatorInput) -> Gamma0:
         """Γ̂0 at t = 0 (no previous estimate)."""
         ...
 
-    def update(self, data: EstimatorInput) -> "Gamma0":
+    def update(self, data: EstimatorInput) -> Gamma0:
         """Γ̂0,k from Γ̂0,k-1, the previous Jacobian step and the current frame."""
         ...
 
@@ -174,7 +174,7 @@ class Jacobian(Protocol):
 
     Config: ClassVar[type]
 
-    def compute(self, model: "RodModel", gamma0: "Gamma0", plan: "PointPlan") -> JacobianResult: ...
+    def compute(self, model: RodModel, gamma0: Gamma0, plan: PointPlan) -> JacobianResult: ...
 
 
 @runtime_checkable

@@ -103,7 +103,7 @@ def test_killed_run_keeps_completed_iterations(tmp_path):
     trace = None
     while time.time() < deadline:
         found = list((tmp_path / "runs").rglob("trace.jsonl")) if (tmp_path / "runs").exists() else []
-        if found and sum(1 for _ in open(found[0])) >= 30:
+        if found and found[0].read_text().count("\n") >= 30:
             trace = found[0]
             break
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""

@@ -12,7 +12,6 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-
 from loop_helpers import run_config, run_trial
 
 
@@ -89,7 +88,7 @@ def test_unattainable_target_ends_not_converged_with_arms_stopped(tmp_path):
     assert trial.plugins.robot.stopped
     assert np.abs(trial.plugins.robot.velocities()).max() == 0.0
     assert _summary(tmp_path)["reason"] == summary.reason
-    assert L == trial.model.length
+    assert trial.model.length == L
 
 
 def test_missing_markers_hold_the_arms_and_are_counted(tmp_path):

@@ -30,10 +30,9 @@ def damped_pinv(A: np.ndarray, damping: float) -> tuple[np.ndarray, np.ndarray]:
     by SVD. With ε_d = 0 this is the Moore–Penrose inverse (singular values below 1e-12 σ_max are dropped).
     """
     U, s, Vt = np.linalg.svd(A, full_matrices=False)
-    if damping > 0.0:
-        w = s / (s * s + damping * damping)
-    else:
-        w = np.where(s > 1e-12 * (s[0] if s.size else 1.0), 1.0 / np.where(s > 0, s, 1.0), 0.0)
+    keep = s > 1e-12 * (s[0] if s.size else 1.0)
+    undamped = np.where(keep, 1.0 / np.where(s > 0, s, 1.0), 0.0)
+    w = s / (s * s + damping * damping) if damping > 0.0 else undamped
     return (Vt.T * w) @ U.T, s
 
 

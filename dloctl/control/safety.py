@@ -15,7 +15,6 @@ import numpy as np
 
 from dloctl.config import SafetyConfig
 from dloctl.contracts import Pose
-from dloctl.control.law import saturate
 
 __all__ = ["Supervisor", "Verdict"]
 

@@ -7,6 +7,7 @@ when the robot simulates (``robot.world``), else wall-clock time is used.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import time
@@ -164,10 +165,8 @@ class Trial:
             return summary
         finally:
             for p in (self.plugins.perception, self.plugins.robot):
-                try:
+                with contextlib.suppress(Exception):  # closing must not mask the trial's outcome
                     p.close()
-                except Exception:  # noqa: BLE001  # closing must not mask the trial's outcome
-                    pass
 
     def _run(self, t_wall0: float) -> TrialSummary:
         cfg, task, c = self.cfg, self.cfg.task, self.cfg.controller
@@ -255,7 +254,7 @@ class Trial:
             settled = not gate or not targets_out or all(
                 np.linalg.norm(g.p - t.p) <= c.settle_translation_m
                 and np.linalg.norm(log_so3(g.R @ t.R.T)) <= c.settle_rotation_rad
-                for g, t in zip(grippers, targets_out)
+                for g, t in zip(grippers, targets_out, strict=False)
             )
             settled = settled or since_update >= c.settle_max_cycles
             updated = False
@@ -291,7 +290,7 @@ class Trial:
                         model_now, model_next = model_now[1:], model_next[1:]
                     targets_out = [
                         Pose(g.p + (b.p - a.p), exp_so3(log_so3(b.R @ a.R.T)) @ g.R)
-                        for g, a, b in zip(grippers, model_now, model_next)
+                        for g, a, b in zip(grippers, model_now, model_next, strict=False)
                     ]
                     last_sigma = law.sigma_min
                     gain_pinv_prev = law.gain_pinv
@@ -302,7 +301,7 @@ class Trial:
                     cos_pred.append(np.zeros_like(target))
                 # unsaturated here: the supervisor scales all arms together, keeping the direction
                 raw = np.array([pose_twist(g, t, c.translation_gain, c.rotation_gain, math.inf, math.inf)
-                                for g, t in zip(grippers, targets_out)])
+                                for g, t in zip(grippers, targets_out, strict=False)])
                 verdict = sup.filter(raw, grippers, dt)
                 twists = verdict.twists
                 sup_notes, speed_scale = verdict.notes, verdict.speed_scale

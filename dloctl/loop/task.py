@@ -107,14 +107,14 @@ def carry(world, poses_from: list[Pose], shape, poses_to: list[Pose], step_m: fl
     ``poses_to`` along straight lines and geodesics, warm-starting each small step — the shape the real
     object would take, on the same branch. Returns None when the path snaps (a warm start fails, or the
     shape jumps by much more than the grippers moved)."""
-    dp = max(float(np.linalg.norm(b.p - a.p)) for a, b in zip(poses_from, poses_to))
-    dr = max(float(np.linalg.norm(log_so3(b.R @ a.R.T))) for a, b in zip(poses_from, poses_to))
+    dp = max(float(np.linalg.norm(b.p - a.p)) for a, b in zip(poses_from, poses_to, strict=False))
+    dr = max(float(np.linalg.norm(log_so3(b.R @ a.R.T))) for a, b in zip(poses_from, poses_to, strict=False))
     n = max(1, int(math.ceil(max(dp / step_m, dr / step_rad))))
     current = shape
     for i in range(1, n + 1):
         t = i / n
         poses = [
-            Pose(a.p + t * (b.p - a.p), exp_so3(t * log_so3(b.R @ a.R.T)) @ a.R) for a, b in zip(poses_from, poses_to)
+            Pose(a.p + t * (b.p - a.p), exp_so3(t * log_so3(b.R @ a.R.T)) @ a.R) for a, b in zip(poses_from, poses_to, strict=False)
         ]
         start, end = world.end_poses(poses)
         try:

@@ -91,18 +91,18 @@ class Gamma0:
         object.__setattr__(self, "n0", _vec3("n0", self.n0))
         object.__setattr__(self, "m0", _vec3("m0", self.m0))
 
-    def perturbed(self, delta: np.ndarray) -> "Gamma0":
+    def perturbed(self, delta: np.ndarray) -> Gamma0:
         """Γ0 moved by a 12-vector ``delta`` = (dp, dθ, dn, dm)."""
         d = np.asarray(delta, dtype=float)
         return Gamma0(self.p0 + d[0:3], exp_so3(d[3:6]) @ self.R0, self.n0 + d[6:9], self.m0 + d[9:12])
 
-    def minus(self, other: "Gamma0") -> np.ndarray:
+    def minus(self, other: Gamma0) -> np.ndarray:
         """The 12-vector ``delta`` with ``other.perturbed(delta) == self``."""
         return np.concatenate(
             [self.p0 - other.p0, log_so3(self.R0 @ other.R0.T), self.n0 - other.n0, self.m0 - other.m0]
         )
 
-    def with_wrench(self, n0: np.ndarray, m0: np.ndarray) -> "Gamma0":
+    def with_wrench(self, n0: np.ndarray, m0: np.ndarray) -> Gamma0:
         return Gamma0(self.p0, self.R0, n0, m0)
 
     def as_dict(self) -> dict[str, list[float]]:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
 __all__ = ["integrate_nodes", "integrate_end", "integrate_points", "step_arrays"]

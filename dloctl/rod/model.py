@@ -15,9 +15,9 @@ properties and the fixed-step integrator keeps its order.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
-from typing import Sequence
 
 import numpy as np
 
@@ -185,7 +185,7 @@ class RodModel:
         rest_curvature: Sequence[float] = (0.0, 0.0, 0.0),
         rest_strain: Sequence[float] = (0.0, 0.0, 1.0),
         n_segments: int = DEFAULT_SEGMENTS,
-    ) -> "RodModel":
+    ) -> RodModel:
         """A homogeneous rod from measured stiffness values (composite cables).
 
         Args:
@@ -231,7 +231,7 @@ class RodModel:
         *,
         shear_modulus: float | None = None,
         **kwargs: object,
-    ) -> "RodModel":
+    ) -> RodModel:
         """A homogeneous isotropic rod of circular section: A = pi r^2, I = pi r^4 / 4, J = 2 I.
 
         Args: length [m], radius [m], youngs_modulus E [Pa], poisson_ratio nu in (-1, 0.5] or
@@ -267,7 +267,7 @@ class RodModel:
         *,
         shear_modulus: float | None = None,
         **kwargs: object,
-    ) -> "RodModel":
+    ) -> RodModel:
         """A homogeneous rod of rectangular section w x h (x along w, y along h).
 
         EIx = E w h^3 / 12, EIy = E h w^3 / 12; torsion constant of a rectangle (Roark, Table 10.7):
@@ -294,7 +294,7 @@ class RodModel:
         )
 
     @classmethod
-    def concatenate(cls, pieces: Sequence["RodModel"], n_segments: int | None = None) -> "RodModel":
+    def concatenate(cls, pieces: Sequence[RodModel], n_segments: int | None = None) -> RodModel:
         """A heterogeneous rod made of ``pieces`` end to end (gravity and l taken from the first)."""
         if not pieces:
             raise ParameterError("concatenate needs at least one piece, got none")
@@ -323,16 +323,16 @@ class RodModel:
         torsion: float = 1.0,
         axial: float = 1.0,
         shear: float = 1.0,
-    ) -> "RodModel":
+    ) -> RodModel:
         """A copy with stiffness multiplied: ``bending`` scales EIx and EIy (or (fx, fy) each), ``torsion``
         GJ, ``axial`` EA, ``shear`` GA."""
         fb = np.atleast_1d(np.asarray(bending, dtype=float))
         fb = np.repeat(fb, 2) if fb.size == 1 else fb
         factors_bt = np.array([fb[0], fb[1], float(torsion)])
         factors_se = np.array([float(shear), float(shear), float(axial)])
-        for name, val in zip(("bending_x", "bending_y", "torsion"), factors_bt):
+        for name, val in zip(("bending_x", "bending_y", "torsion"), factors_bt, strict=False):
             check_positive(f"stiffness factor {name}", val)
-        for name, val in zip(("shear", "shear", "axial"), factors_se):
+        for name, val in zip(("shear", "shear", "axial"), factors_se, strict=False):
             check_positive(f"stiffness factor {name}", val)
         return replace(
             self,
@@ -340,7 +340,7 @@ class RodModel:
             shear_stiffness=self.shear_stiffness * factors_se,
         )
 
-    def with_profile(self, breaks: Sequence[float], factors: Sequence[float]) -> "RodModel":
+    def with_profile(self, breaks: Sequence[float], factors: Sequence[float]) -> RodModel:
         """A heterogeneous copy of a homogeneous rod: stiffness (all components) multiplied by
         ``factors[i]`` on ``[breaks[i], breaks[i+1]]``; ``breaks`` from 0 to L."""
         if self.breaks.size != 2:
@@ -360,7 +360,7 @@ class RodModel:
             rest_curvature=np.repeat(self.rest_curvature, p, axis=0),
         )
 
-    def with_options(self, **changes: object) -> "RodModel":
+    def with_options(self, **changes: object) -> RodModel:
         """A copy with fields replaced (``gravity``, ``n_segments``, ``rest_curvature``...), re-validated."""
         if "rest_curvature" in changes:
             uc = np.broadcast_to(np.asarray(changes["rest_curvature"], dtype=float), self.rest_curvature.shape)

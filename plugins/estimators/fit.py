@@ -14,13 +14,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingEstimator, end_poses
 
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext
 from dloctl.errors import PluginError
 from dloctl.rod import Gamma0
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.so3 import log_so3
-from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingEstimator, end_poses
 
 __all__ = ["FitEstimator", "FitConfig"]
 

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingEstimator, end_poses
+
 from dloctl.contracts import EstimatorInput, PluginContext
 from dloctl.rod import Gamma0
-from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingEstimator, end_poses
 
 __all__ = ["VisionEstimator", "VisionConfig"]
 
