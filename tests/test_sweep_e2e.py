@@ -75,7 +75,7 @@ def test_report_numbers_are_the_trial_summaries(swept) -> None:
     assert df.loc[1, "outcome"] == "error"
     md = (sweep_dir / "report" / "report.md").read_text()
     n_ok = sum(1 for seed in (0, 2) if s[seed]["final_mean_error_mm"] < 1.0)
-    assert f"{n_ok} ended below 1 mm" in md and "1 trials crashed (error)" in md
+    assert f"{n_ok} ended below 1 mm" in md and "1 trials crashed (error" in md
     assert "report.html" in proc.stdout
 
 

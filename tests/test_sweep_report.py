@@ -15,7 +15,7 @@ import pytest
 from dloctl.loop.records import IterationRecord, TrialSummary
 from dloctl.loop.sinks import RunWriter
 from dloctl.sweep.metrics import exp_rate
-from dloctl.sweep.outcome import outcome
+from dloctl.sweep.outcome import outcome_of
 from dloctl.sweep.progress import Counts, ProgressBar, SweepWatcher, format_duration
 from dloctl.sweep.report import build_report
 from dloctl.sweep.report_cli import main as report_main
@@ -72,13 +72,23 @@ def test_exp_rate_recovers_a_closed_form_decay() -> None:
 
 
 @pytest.mark.parametrize(
-    ("status", "err", "want"),
-    [("converged", 0.99, "converged"), ("not_converged", 1.0, "above_1mm"), ("not_converged", 3.0, "above_1mm"),
-     ("not_converged", 3.01, "failed"), ("error", 0.5, "error"), ("safety_stop", None, "error"),
-     (None, None, "incomplete")],
+    ("summary", "want"),
+    [
+        ({"status": "converged", "final_mean_error_mm": 0.99, "iterations": 9}, "converged"),
+        ({"status": "not_converged", "final_mean_error_mm": 1.0, "iterations": 9}, "above_1mm"),
+        ({"status": "not_converged", "final_mean_error_mm": 3.0, "iterations": 9}, "above_1mm"),
+        ({"status": "not_converged", "final_mean_error_mm": 3.01, "iterations": 9}, "failed"),
+        ({"status": "safety_stop", "final_mean_error_mm": 0.5, "iterations": 9}, "converged"),
+        ({"status": "safety_stop", "final_mean_error_mm": None, "iterations": 9}, "error"),
+        # the loop stopped on a known failure (estimator): classed by its error, as the paper does
+        ({"status": "error", "final_mean_error_mm": 67.5, "iterations": 100, "traceback": ""}, "failed"),
+        ({"status": "error", "final_mean_error_mm": 0.5, "iterations": 100, "traceback": "Traceback"}, "error"),
+        ({"status": "error", "final_mean_error_mm": None, "iterations": 0, "traceback": ""}, "error"),
+        (None, "incomplete"),
+    ],
 )
-def test_outcome_classes_follow_the_papers_thresholds(status: str | None, err: float | None, want: str) -> None:
-    assert outcome(status, err) == want
+def test_outcome_classes_follow_the_papers_thresholds(summary: dict | None, want: str) -> None:
+    assert outcome_of(summary) == want
 
 
 def test_report_numbers_match_the_trial_summaries(sweep: Path) -> None:

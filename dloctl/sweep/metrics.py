@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from dloctl.sweep.collect import SweepRuns, TrialRun
-from dloctl.sweep.outcome import CONVERGED_MM, outcome
+from dloctl.sweep.outcome import CONVERGED_MM, outcome_of
 
 __all__ = [
     "exp_rate",
@@ -76,7 +76,7 @@ def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
     return {
         "sweep": sweep, "trial": run.name, "object": (s or run.setup or {}).get("object", ""),
         "task": (s or run.setup or {}).get("task", ""), "seed": run.seed,
-        "outcome": outcome(status, final), "status": status or "incomplete",
+        "outcome": outcome_of(s), "status": status or "incomplete",
         "initial_error_mm": initial, "final_mean_error_mm": final, "final_max_error_mm": _num(s, "final_max_error_mm"),
         "iterations": int(s["iterations"]) if s and s.get("iterations") is not None else len(tr),
         "time_to_1mm_s": _num(s, "time_to_1mm_s"),

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from dloctl.sweep.outcome import outcome
+from dloctl.sweep.outcome import outcome_of
 
 __all__ = ["Counts", "SweepWatcher", "ProgressBar", "format_duration"]
 
@@ -60,7 +60,7 @@ class SweepWatcher:
             data = json.loads((trial_dir / "summary.json").read_text(encoding="utf-8"))
         except (OSError, ValueError):
             return None
-        return outcome(data.get("status"), data.get("final_mean_error_mm"))
+        return outcome_of(data)
 
 
 def format_duration(seconds: float) -> str:

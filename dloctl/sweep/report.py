@@ -29,7 +29,7 @@ TRIAL_COLUMNS = ["seed", "outcome", "status", "initial_error_mm", "final_mean_er
 
 SUMMARY_LABELS = {
     "trials": "trials", "converged": "below 1 mm", "above_1mm": "above 1 mm (failed included)",
-    "failed": "failed (> 3 mm)", "error": "error (crashed)", "incomplete": "incomplete (no summary)",
+    "failed": "failed (> 3 mm)", "error": "error (crashed or set-up failed)", "incomplete": "incomplete (no summary)",
     "final_error_mean_mm": "final mean error, mean over trials [mm]",
     "final_error_median_mm": "final mean error, median [mm]", "final_error_max_mm": "final mean error, max [mm]",
     "cosine_mean": "cosine similarity, mean", "cosine_std": "cosine similarity, std (ddof 1)",
@@ -79,8 +79,10 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
     doc.h("Summary (paper section V)")
     doc.p(f"Of {s['trials']} trials, {s['above_1mm']} ended with a final mean error above 1 mm and "
           f"{s['failed']} of those failed (final error > 3 mm); {s['converged']} ended below 1 mm. "
-          f"{s['error']} trials crashed (error) and {s['incomplete']} have no summary; they are not counted "
-          f"as outcomes. Paper, experiment 1: {PAPER_EXP1['above_1mm']} of {PAPER_EXP1['trials']} above 1 mm, "
+          f"{s['error']} trials crashed (error: a traceback, or set-up failed) and {s['incomplete']} have no "
+          f"summary; they are not counted as outcomes. A trial the loop stopped on a known failure (e.g. the "
+          f"estimator found no equilibrium) is classed by its final error, as the paper counts it. "
+          f"Paper, experiment 1: {PAPER_EXP1['above_1mm']} of {PAPER_EXP1['trials']} above 1 mm, "
           f"{PAPER_EXP1['failed']} failed.")
     doc.table(pd.DataFrame({"value": [s[k] for k in SUMMARY_LABELS]}, index=list(SUMMARY_LABELS.values())),
               index=True)
