@@ -1,12 +1,14 @@
 """Benchmark: the paper's 35-trial bi-arm battery per object, through the real ``dloctl sweep``.
 
-For each object the battery runs twice from scratch: with 1 worker (the reference) and with one worker
-per core; the figure is the wall time of the whole command (process start, numba cache load, trials,
-report), and the ratio is the speed-up. The two runs must agree bit for bit on every trial's final
-error (the sweep is reproducible whatever the parallelism). The convergence figures are compared with
-the goal (>= 34/35 below 1 mm, mean cosine >= 0.98) and the paper (6/35 above 1 mm, 4 failed; Table II).
+For each object the battery runs twice from scratch: with one worker per core, then with 1 worker (the
+reference); the figure is the wall time of the whole command (process start, numba cache load, trials;
+the report is built apart), and the ratio is the speed-up. The two runs must agree bit for bit on every
+trial's final error (the sweep is reproducible whatever the parallelism). The convergence figures are
+compared with the goal (>= 34/35 below 1 mm, mean cosine >= 0.98) and the paper (6/35 above 1 mm,
+4 failed; Table II).
 
     python benchmarks/bench_battery.py [--objects rubber_band,steel_cable] [--trials 35] [--workdir DIR]
+    python benchmarks/bench_battery.py --summarize-only --workdir DIR   # figures again, times kept
 
 Prints the figures and writes benchmarks/results/battery.json. The run directories go to a temporary
 directory unless --workdir is given (35 traces per sweep are tens to hundreds of MB).
@@ -32,7 +34,7 @@ import pandas as pd
 
 from dloctl.sweep.metrics import PAPER_COSINE, PAPER_EXP1, paper_summary
 from dloctl.sweep.render import md_table
-from dloctl.sweep.report import compare
+from dloctl.sweep.report import build_report, compare
 
 OBJECTS = ("rubber_band", "steel_cable", "sheathed_cable")
 GOAL_BELOW_1MM = 34  # of 35
@@ -88,16 +90,53 @@ def nan_none(v: float) -> float | None:
     return None if v is None or not math.isfinite(v) else float(v)
 
 
+def convergence(obj: str, par: Path, trials: int) -> dict[str, Any]:
+    """The convergence figures of the sweep in ``par``, from its run directories (report rebuilt)."""
+    build_report(par)
+    df = pd.read_parquet(par / "report" / "trials.parquet")
+    s = paper_summary(df)
+    ref = PAPER_COSINE.get(obj, (math.nan, math.nan))
+    print(f"  below 1 mm {s['converged']}/{s['trials']} (goal >= {GOAL_BELOW_1MM}/35), above 1 mm "
+          f"{s['above_1mm']} (paper 6/35), failed > 3 mm {s['failed']} (paper 4/35), errors {s['error']}")
+    print(f"  cosine {s['cosine_mean']:.4f} ± {s['cosine_std']:.4f} (goal >= {GOAL_COSINE}; paper "
+          f"{ref[0]:.4f} ± {ref[1]:.4f}); median final error {s['final_error_median_mm']:.3f} mm; "
+          f"median time to 1 mm {s['time_to_1mm_median_s']:.2f} s; sum of trial wall times "
+          f"{df['wall_s'].sum():.1f} s, slowest trial {df['wall_s'].max():.1f} s", flush=True)
+    return {
+        "summary": {k: (nan_none(v) if isinstance(v, float) else v) for k, v in s.items()},
+        "goal_met": bool(s["converged"] >= GOAL_BELOW_1MM * trials / 35 and s["cosine_mean"] >= GOAL_COSINE),
+        "trial_wall_s_sum": nan_none(float(df["wall_s"].sum())),
+        "trial_wall_s_max": nan_none(float(df["wall_s"].max())),
+        "per_trial": json.loads(df[PER_TRIAL].to_json(orient="records", double_precision=15)),  # NaN -> null
+        "report": str(par / "report" / "report.html"),
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--objects", default=",".join(OBJECTS))
     ap.add_argument("--trials", type=int, default=35)
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--skip-serial", action="store_true", help="no 1-worker reference run (no speed-up figure)")
+    ap.add_argument("--summarize-only", action="store_true",
+                    help="recompute the convergence figures from the run directories in --workdir; keep the times")
     args = ap.parse_args()
     objects = [o for o in args.objects.split(",") if o]
-    work = args.workdir or Path(tempfile.mkdtemp(prefix="dloctl_bench_battery_"))
     n = cores()
+    if args.summarize_only:
+        if args.workdir is None:
+            raise SystemExit("--summarize-only needs the --workdir of the run")
+        results = json.loads(RESULTS.read_text(encoding="utf-8"))
+        for obj in objects:
+            print(f"{obj}:")
+            results["objects"].setdefault(obj, {}).update(convergence(obj, args.workdir / f"{obj}_j{n}", args.trials))
+        table, cos, _ = compare([args.workdir / f"{obj}_j{n}" for obj in objects])
+        results["comparison"] = json.loads(table.to_json(orient="records", double_precision=15))
+        results["summarized"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+        RESULTS.write_text(json.dumps(results, indent=1), encoding="utf-8")
+        print(md_table(table), "", md_table(cos, index=True), f"wrote {RESULTS}", sep="\n")
+        return 0
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="dloctl_bench_battery_"))
     results: dict[str, Any] = {
         "benchmark": "biarm35 battery per object through dloctl sweep (joblib launcher)",
         "trials": args.trials, "cores": n, "python": platform.python_version(), "machine": platform.machine(),
@@ -105,6 +144,7 @@ def main() -> int:
         "goal": {"below_1mm": f">= {GOAL_BELOW_1MM}/35", "cosine_mean": f">= {GOAL_COSINE}"},
         "paper": {"exp1": PAPER_EXP1, "table2_cosine": PAPER_COSINE}, "objects": {},
     }
+
     def save() -> None:
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
         RESULTS.write_text(json.dumps(results, indent=1), encoding="utf-8")
@@ -115,26 +155,12 @@ def main() -> int:
         par = work / f"{obj}_j{n}"
         print(f"{obj}: {args.trials} trials with {n} workers ...", flush=True)
         state0 = code_state()
-        parallel_s = sweep(obj, args.trials, n, par, report=True)
+        parallel_s = sweep(obj, args.trials, n, par, report=False)
         parallel_dirs.append(par)
-        df = pd.read_parquet(par / "report" / "trials.parquet")
-        s = paper_summary(df)
-        ref = PAPER_COSINE.get(obj, (math.nan, math.nan))
-        print(f"  wall {parallel_s:.1f} s ({n} workers); sum of trial wall times {df['wall_s'].sum():.1f} s")
-        print(f"  below 1 mm {s['converged']}/{s['trials']} (goal >= {GOAL_BELOW_1MM}/35), above 1 mm "
-              f"{s['above_1mm']} (paper 6/35), failed > 3 mm {s['failed']} (paper 4/35), errors {s['error']}")
-        print(f"  cosine {s['cosine_mean']:.4f} ± {s['cosine_std']:.4f} (goal >= {GOAL_COSINE}; paper "
-              f"{ref[0]:.4f} ± {ref[1]:.4f}); median final error {s['final_error_median_mm']:.3f} mm; "
-              f"median time to 1 mm {s['time_to_1mm_median_s']:.2f} s", flush=True)
+        print(f"  wall {parallel_s:.1f} s ({n} workers)")
         results["objects"][obj] = {
             f"wall_s_{n}_workers": nan_none(parallel_s), "wall_s_1_worker": None, "speedup": None,
-            "bit_identical_across_workers": None,
-            "summary": {k: (nan_none(v) if isinstance(v, float) else v) for k, v in s.items()},
-            "goal_met": bool(s["converged"] >= GOAL_BELOW_1MM * args.trials / 35
-                             and s["cosine_mean"] >= GOAL_COSINE),
-            "trial_wall_s_sum": nan_none(float(df["wall_s"].sum())),
-            "per_trial": json.loads(df[PER_TRIAL].to_json(orient="records", double_precision=15)),  # NaN -> null
-            "report": str(par / "report" / "report.html"),
+            "bit_identical_across_workers": None, **convergence(obj, par, args.trials),
             "code_state": [state0, code_state()],
         }
         save()
