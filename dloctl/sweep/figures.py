@@ -56,7 +56,7 @@ def final_error_bars(df: pd.DataFrame, path: Path, title: str) -> Path | None:
     ax.set_xlabel("trial seed")
     ax.set_ylabel("final mean error [mm]")
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # outside: never over a bar
     return _save(fig, path)
 
 
