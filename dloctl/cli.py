@@ -153,8 +153,8 @@ def check_overrides(overrides: list[str]) -> None:
 _RESULT: dict[str, Any] = {}
 
 
-def _run_job(cfg: Any) -> int:
-    """Hydra task function body: one trial in the Hydra run dir."""
+def run_job(cfg: Any) -> int:
+    """Hydra task function body: one trial in the Hydra run dir (public: the sweep jobs call it)."""
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
@@ -210,7 +210,7 @@ def hydra_entry(args: list[str], multirun: bool = False) -> int:
 
     @hydra.main(config_path=f"pkg://{CONF_PACKAGE}", config_name="config", version_base="1.3")
     def _app(cfg: Any) -> int:
-        return _run_job(cfg)
+        return run_job(cfg)
 
     argv = sys.argv
     sys.argv = ["dloctl"] + (["--multirun"] if multirun else []) + args

@@ -43,7 +43,8 @@ def _gamma_list(g: Gamma0) -> list[float]:
     return [*g.p0.tolist(), *log_so3(g.R0).tolist(), *g.n0.tolist(), *g.m0.tolist()]
 
 
-def _shape_points(shape: Any, n: int = 41) -> list[list[float]]:
+def shape_points(shape: Any, n: int = 41) -> list[list[float]]:
+    """``n`` evenly spaced node positions of a rod shape (for setup.json / shapes.json and plots)."""
     idx = np.linspace(0, shape.p.shape[0] - 1, n).round().astype(int)
     return shape.p[idx].tolist()
 
@@ -191,9 +192,11 @@ class Trial:
             "stale_timeout_s": c.safety.stale_timeout_s, "workspace_min": list(c.safety.workspace_min),
             "workspace_max": list(c.safety.workspace_max),
             "max_separation_m": self.model.length * (1 - c.safety.separation_margin),
-            "target_shape": _shape_points(self.target_shape) if self.target_shape is not None else None,
-            "initial_shape": _shape_points(self.initial_shape) if self.initial_shape is not None else None,
+            "target_shape": shape_points(self.target_shape) if self.target_shape is not None else None,
+            "initial_shape": shape_points(self.initial_shape) if self.initial_shape is not None else None,
             "length": self.model.length,
+            "initial_grippers": [_pose_list(g) for g in P.robot.grippers()],
+            "target_grippers": [_pose_list(g) for g in getattr(self, "target_poses", [])] or None,
         }
         self._emit("on_start", info)
         gamma_hat: Gamma0 | None = None
@@ -373,7 +376,7 @@ class Trial:
         if status != "safety_stop":
             P.robot.stop()
         if self.world is not None and self.world.shape is not None:
-            self.extra["final_shape"] = _shape_points(self.world.shape)
+            self.extra["final_shape"] = shape_points(self.world.shape)
         med = float(np.median(cycle_ms)) if cycle_ms else math.nan
         summary = TrialSummary(
             status=status, reason=reason, iterations=k, final_mean_error_mm=mean, final_max_error_mm=maxe,

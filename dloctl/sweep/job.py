@@ -27,11 +27,11 @@ def trial_job(cfg: Any) -> int:
     """Hydra task function: run one trial in the job's output dir; returns the run's exit code."""
     from hydra.core.hydra_config import HydraConfig
 
-    from dloctl.cli import EXIT_INTERNAL, _run_job
+    from dloctl.cli import EXIT_INTERNAL, run_job
     from dloctl.sweep.plan import trial_status
 
     try:
-        return _run_job(cfg)
+        return run_job(cfg)
     except Exception as err:  # noqa: BLE001  # a crashed trial must not stop the battery
         run_dir = Path(HydraConfig.get().runtime.output_dir)
         if trial_status(run_dir) is None:

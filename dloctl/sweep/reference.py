@@ -37,14 +37,14 @@ class Reference:
 
 def reference_of(rc: Any) -> tuple[Reference, Any]:
     """Set up (not run) the trial of RunConfig ``rc``; return its Reference and the trial (close it)."""
-    from dloctl.loop.runner import _shape_points, build_trial
+    from dloctl.loop.runner import build_trial, shape_points
     from dloctl.rod.so3 import log_so3
 
     trial = build_trial(rc, [])
     if trial.world is None:
         raise ConfigError("a repeatability battery needs a simulating robot (robot=sim_rod) to draw its target")
     poses = [[*g.p.tolist(), *log_so3(g.R).tolist()] for g in trial.plugins.robot.grippers()]
-    shape = _shape_points(trial.target_shape) if trial.target_shape is not None else None
+    shape = shape_points(trial.target_shape) if trial.target_shape is not None else None
     return Reference(rc.seed, np.asarray(trial.target, dtype=float), shape, poses), trial
 
 
