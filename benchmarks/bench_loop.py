@@ -53,7 +53,7 @@ import dloctl_plugins.estimators.fit as fit_module  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dloctl import registry  # noqa: E402
-from dloctl.config import RunConfig, build_model, register_schemas, validate_task  # noqa: E402
+from dloctl.config import RunConfig, build_model, validate_task  # noqa: E402
 from dloctl.contracts import EstimatorInput, Frame, JacobianResult, PluginContext, Pose  # noqa: E402
 from dloctl.control.law import pose_twist, shape_step  # noqa: E402
 from dloctl.control.safety import Supervisor  # noqa: E402
@@ -147,20 +147,10 @@ def print_table(rows: list[Row]) -> None:
 # ---------------------------------------------------------------------------------------------- configs
 def compose_run(*overrides: str) -> RunConfig:
     """The run config exactly as ``dloctl run`` composes it (Hydra, structured schemas)."""
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-    from omegaconf import OmegaConf
-
     from dloctl.cli import rewrite_overrides
+    from dloctl.config import compose_config
 
-    register_schemas()
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="dloctl_conf", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=rewrite_overrides(["ui=none", *overrides]))
-    GlobalHydra.instance().clear()
-    rc = OmegaConf.to_object(cfg)
-    assert isinstance(rc, RunConfig)
-    return rc
+    return compose_config(rewrite_overrides(["ui=none", *overrides]))[1]
 
 
 def default_objects() -> list[str]:

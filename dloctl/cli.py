@@ -14,7 +14,7 @@ from typing import Any
 __all__ = ["main", "EXIT_OK", "EXIT_NOT_CONVERGED", "EXIT_USAGE", "EXIT_INTERNAL"]
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE, EXIT_NOT_CONVERGED = 0, 1, 2, 3
-CONF_PACKAGE = "dloctl_conf"
+CONF_PACKAGE = "dloctl_conf"  # same value as dloctl.config.CONF_PACKAGE (cli imports nothing heavy at start)
 CONFIG_GROUPS = ("object", "task", "controller", "perception", "estimator", "jacobian", "robot")
 
 USAGE = """usage: dloctl <command> [options] [key=value ...]
@@ -100,13 +100,7 @@ def rewrite_overrides(overrides: list[str]) -> list[str]:
 def check_overrides(overrides: list[str]) -> None:
     """Refuse unknown group options and bad keys with one line, before Hydra prints its multi-line
     errors. Raises ConfigError."""
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.errors import HydraException
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
-    from dloctl.config import RunConfig, register_schemas
+    from dloctl.config import compose_config
     from dloctl.errors import ConfigError
 
     plain = []
@@ -133,21 +127,7 @@ def check_overrides(overrides: list[str]) -> None:
         plain.append(item)
     # sweeps (a,b,c) are checked per value by Hydra itself; here compose the first of each
     plain = [o if not is_sweep(o.partition("=")[2]) else o.partition("=")[0] + "=" + first_of_sweep(o.partition("=")[2]) for o in plain]
-    register_schemas()
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_module(config_module=CONF_PACKAGE, version_base="1.3"):
-            cfg = compose(config_name="config", overrides=plain)
-        obj = OmegaConf.to_object(cfg)
-        assert isinstance(obj, RunConfig)
-    except (HydraException, OmegaConfBaseException) as err:
-        msg = " ".join(str(err).split())
-        cause = err.__cause__
-        if cause is not None and str(cause).strip():
-            msg += ": " + str(cause).strip().splitlines()[0]
-        raise ConfigError(msg) from None
-    finally:
-        GlobalHydra.instance().clear()
+    compose_config(plain)
 
 
 _RESULT: dict[str, Any] = {}

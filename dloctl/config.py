@@ -28,7 +28,11 @@ __all__ = [
     "register_schemas",
     "build_model",
     "validate_task",
+    "compose_config",
+    "CONF_PACKAGE",
 ]
+
+CONF_PACKAGE = "dloctl_conf"  # the installed package holding conf/
 
 
 @dataclass
@@ -247,3 +251,31 @@ def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
                 f"task.initial_poses must be {task.arms} rows of [x, y, z, rx, ry, rz], got {task.initial_poses!r}"
             )
     return s
+
+
+def compose_config(overrides: list[str]) -> tuple[Any, RunConfig]:
+    """Compose ``conf/config.yaml`` with Hydra overrides (as given, not rewritten) and type-check it:
+    (DictConfig, RunConfig). Composition or schema errors become one-line ConfigErrors carrying
+    Hydra's cause."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    register_schemas()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module=CONF_PACKAGE, version_base="1.3"):
+            cfg = compose(config_name="config", overrides=list(overrides))
+        rc = OmegaConf.to_object(cfg)
+    except (HydraException, OmegaConfBaseException) as err:
+        msg = " ".join(str(err).split())
+        cause = err.__cause__
+        if cause is not None and str(cause).strip():
+            msg += ": " + str(cause).strip().splitlines()[0]
+        raise ConfigError(msg) from None
+    finally:
+        GlobalHydra.instance().clear()
+    assert isinstance(rc, RunConfig)
+    return cfg, rc

@@ -4,26 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hydra import compose, initialize_config_module
-from hydra.core.global_hydra import GlobalHydra
-from omegaconf import OmegaConf
-
 from dloctl.cli import rewrite_overrides
-from dloctl.config import RunConfig, register_schemas
+from dloctl.config import RunConfig, compose_config
 from dloctl.loop.records import TrialSummary
 from dloctl.loop.runner import Trial, build_trial
 from dloctl.loop.sinks import RunWriter
 
 
 def run_config(*overrides: str) -> RunConfig:
-    register_schemas()
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="dloctl_conf", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=rewrite_overrides(["ui=none", *overrides]))
-    GlobalHydra.instance().clear()
-    rc = OmegaConf.to_object(cfg)
-    assert isinstance(rc, RunConfig)
-    return rc
+    return compose_config(rewrite_overrides(["ui=none", *overrides]))[1]
 
 
 def run_trial(run_dir: Path, *overrides: str) -> tuple[Trial, TrialSummary]:

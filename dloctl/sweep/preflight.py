@@ -21,27 +21,13 @@ __all__ = ["compose_base", "check_trial"]
 
 def compose_base(overrides: list[str]) -> DictConfig:
     """The run config composed from ``overrides`` (already rewritten). Raises ConfigError."""
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.errors import HydraException
-
-    from dloctl.cli import CONF_PACKAGE, check_overrides
-    from dloctl.config import RunConfig, register_schemas, validate_task
+    from dloctl.cli import check_overrides
+    from dloctl.config import compose_config, validate_task
 
     plain = [o for o in overrides if not o.startswith("hydra")]
     check_overrides(plain)  # the CLI's one-line messages for unknown group options and bad keys
-    register_schemas()
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_module(config_module=CONF_PACKAGE, version_base="1.3"):
-            cfg = compose(config_name="config", overrides=plain)
-        rc = OmegaConf.to_object(cfg)
-        assert isinstance(rc, RunConfig)
-        validate_task(rc.object, rc.task)
-    except (HydraException, OmegaConfBaseException) as err:
-        raise ConfigError(" ".join(str(err).split())) from None
-    finally:
-        GlobalHydra.instance().clear()
+    cfg, rc = compose_config(plain)
+    validate_task(rc.object, rc.task)
     return cfg
 
 
