@@ -80,8 +80,9 @@ class ConsoleSink:
         if now - self._last < self.period_s:
             return
         self._last = now
-        cyc = record.timing_ms.get("cycle", float("nan"))
-        rate = 1e3 / cyc if cyc and cyc == cyc else float("nan")
+        # the controller's rate: the cycle without the robot step (in simulation that step is the plant)
+        cyc = record.timing_ms.get("cycle", float("nan")) - record.timing_ms.get("robot", 0.0)
+        rate = 1e3 / cyc if cyc and cyc == cyc and cyc > 0 else float("nan")
         print(
             f"  it {record.iteration:5d}  t {record.time_s:6.2f} s  mean {record.mean_error_mm:8.3f} mm  "
             f"max {record.max_error_mm:8.3f} mm  loop {rate:7.0f} Hz  sigma_min {record.sigma_min:.3g}"
