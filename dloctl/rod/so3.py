@@ -11,30 +11,18 @@ import math
 import numpy as np
 from numba import njit
 
+from dloctl.rod.kernels import _exp
+
 __all__ = ["hat", "exp_so3", "log_so3", "rotvec_to_matrix", "matrix_to_rotvec", "is_rotation"]
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True)
 def exp_into(w0: float, w1: float, w2: float, out: np.ndarray) -> None:
-    """Write exp(hat(w)) into ``out`` (3, 3) (Rodrigues' formula, series below 1e-6 rad)."""
-    th2 = w0 * w0 + w1 * w1 + w2 * w2
-    if th2 < 1e-12:
-        # Taylor series: errors O(th^4) ~ 1e-24 below this threshold.
-        a = 1.0 - th2 / 6.0
-        b = 0.5 - th2 / 24.0
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        b = (1.0 - math.cos(th)) / th2
-    out[0, 0] = 1.0 - b * (w1 * w1 + w2 * w2)
-    out[1, 1] = 1.0 - b * (w0 * w0 + w2 * w2)
-    out[2, 2] = 1.0 - b * (w0 * w0 + w1 * w1)
-    out[0, 1] = -a * w2 + b * w0 * w1
-    out[1, 0] = a * w2 + b * w0 * w1
-    out[0, 2] = a * w1 + b * w0 * w2
-    out[2, 0] = -a * w1 + b * w0 * w2
-    out[1, 2] = -a * w0 + b * w1 * w2
-    out[2, 1] = a * w0 + b * w1 * w2
+    """Write exp(hat(w)) into ``out`` (3, 3): the IVP kernels' own Rodrigues formula (one copy)."""
+    E = _exp(w0, w1, w2)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = E[3 * i + j]
 
 
 @njit(cache=True)
