@@ -193,8 +193,18 @@ class TrialApp(App[TrialSummary | None]):
         if self.summary is None:
             self.summary = summary
         self.view.end(self.summary)
+        if not self._has_screen():
+            # the worker's last state change can arrive while the app is already shutting down
+            # (its screens popped): there is nothing left to draw
+            return
         self.refresh_bindings()
         self._draw(force=True)
+
+    def _has_screen(self) -> bool:
+        try:
+            return bool(self._screen_stack)
+        except (KeyError, IndexError):  # a mode already torn down at shutdown
+            return False
 
     def _draw(self, force: bool = False) -> None:
         if self._timer is not None:
