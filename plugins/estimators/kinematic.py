@@ -1,7 +1,7 @@
 """Estimator plugin ``kinematic``: Γ̂0 kept on the model's equilibrium at the measured gripper poses.
 
 Each cycle, p0 and R0 are taken from the s = 0 end (gripper or clamp) and n0, m0 are corrected by
-Gauss–Newton steps so that the model's s = L pose matches the measured far gripper, using the s = L
+chord-Newton steps (the Jacobian is not re-evaluated within a cycle) so that the model's s = L pose matches the measured far gripper, using the s = L
 block of the previous cycle's deformation Jacobian (``JacobianResult.J_end``) — a warm-started shooting
 step that costs one or two IVPs instead of a full solve. Unlike eq. (4) (``vision``), the estimate
 cannot wind up while the arms lag behind their targets. The t = 0 estimate is the ``shooting`` one.

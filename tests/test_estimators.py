@@ -1,0 +1,94 @@
+"""What each estimator computes, beyond the conformance test: eq. (4) exactly, the kinematic estimate's
+far end on the measured gripper, the fit estimate's marker misfit going down."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dloctl import registry
+from dloctl.contracts import EstimatorInput, Frame, PluginContext, Pose
+from dloctl.loop.task import tangent_frame
+from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
+from dloctl.rod.ivp import plan_points, positions_at
+from dloctl.rod.so3 import exp_so3, log_so3
+
+MARKERS = np.array([0.125, 0.25, 0.375])
+H = tangent_frame(np.array([1.0, 0.0, 0.0]))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = RodModel.rectangular(0.5, 0.01, 0.01, 3.2e6, 0.5, 1100.0, n_segments=50)
+    grippers = [Pose(np.zeros(3), H), Pose(np.array([0.4, 0.0, 0.02]), exp_so3(np.array([0.0, 0.2, 0.1])) @ H)]
+    ctx = PluginContext(model=model, marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
+    shape = solve_clamped_clamped(model, (grippers[0].p, grippers[0].R), (grippers[1].p, grippers[1].R))
+    plan = plan_points(model, MARKERS)
+    jac = registry.build("jacobian", "analytic", {}, ctx)
+    return model, grippers, ctx, shape.gamma0, plan, jac
+
+
+def test_vision_is_eq4_with_the_pose_from_the_robot(setup):
+    model, grippers, ctx, g0, plan, _ = setup
+    est = registry.build("estimator", "vision", {}, ctx)
+    step = np.array([1e-3, -2e-3, 0.5e-3, 0.01, -0.02, 0.03, 0.01, 0.02, -0.03, 1e-3, 2e-3, -1e-3])
+    moved = [Pose(grippers[0].p + 0.001, exp_so3(np.array([0.0, 0.0, 0.01])) @ grippers[0].R), grippers[1]]
+    data = EstimatorInput(Frame(0.0, np.zeros((3, 3)), 1), np.zeros(9), moved, previous=g0, step=step)
+    out = est.update(data)
+    expected = g0.perturbed(step)  # Γ̂0,k = Γ̂0,k-1 + K J^†_{k-1} ε_k (the loop passes that step)
+    assert np.array_equal(out.n0, expected.n0) and np.array_equal(out.m0, expected.m0)
+    # ... with p0, R0 replaced by the measured s = 0 gripper (pose_from_robot, the default)
+    assert np.array_equal(out.p0, moved[0].p) and np.allclose(out.R0, moved[0].R, atol=1e-15)
+    raw = registry.build("estimator", "vision", {"pose_from_robot": False}, ctx).update(data)
+    assert np.allclose(raw.p0, expected.p0) and np.allclose(raw.R0, expected.R0)
+
+
+def test_kinematic_puts_the_model_far_end_on_the_measured_gripper(setup):
+    model, grippers, ctx, g0, plan, jac = setup
+    est = registry.build("estimator", "kinematic", {}, ctx)
+    # the far gripper moved 5 mm and 0.02 rad since the previous estimate
+    far = Pose(grippers[1].p + np.array([0.005, -0.002, 0.003]), exp_so3(np.array([0.02, 0.0, -0.01])) @ grippers[1].R)
+    data = EstimatorInput(Frame(0.0, np.zeros((3, 3)), 1), np.zeros(9), [grippers[0], far], previous=g0,
+                          extra={"jacobian": jac.compute(model, g0, plan)})
+    out = est.update(data)
+    _, pe, Re = positions_at(model, out, plan_points(model, np.array([model.length])))
+    # chord steps (the previous cycle's Jacobian, not re-evaluated) converge linearly; each shrinks the
+    # residual at least 10x here, so 5 mm leaves at most 5 µm after the 3 default steps
+    assert np.linalg.norm(pe - far.p) < 5e-6
+    assert np.linalg.norm(log_so3(Re @ far.R.T)) < 5e-6 / model.length
+    assert np.array_equal(out.p0, grippers[0].p)
+
+
+def test_fit_follows_the_measured_markers(setup):
+    model, grippers, ctx, g0, plan, jac = setup
+    est = registry.build("estimator", "fit", {}, ctx)
+    pts0, _, _ = positions_at(model, g0, plan)
+    # markers of a slightly different shape (another Γ0 between nearly the same ends)
+    other = Gamma0(g0.p0, g0.R0, g0.n0 * 1.05, g0.m0 + np.array([0.0, 2e-4, 0.0]))
+    target, _, _ = positions_at(model, other, plan)
+    gam = g0
+    misfits = []
+    for _ in range(4):
+        data = EstimatorInput(Frame(0.0, target, 1), np.zeros(9), grippers, previous=gam,
+                              extra={"jacobian": jac.compute(model, gam, plan)})
+        gam = est.update(data)
+        pts, _, _ = positions_at(model, gam, plan)
+        misfits.append(float(np.sqrt(np.mean(np.sum((pts - target) ** 2, axis=1)))))
+    initial = float(np.sqrt(np.mean(np.sum((pts0 - target) ** 2, axis=1))))
+    assert initial > 1e-3  # the shapes really differ by millimetres
+    # the default weighs the grasped-end poses too (pose_weight 0.1) and the other shape's far end is
+    # not at the gripper, so the fit settles on a compromise: monotone, and well below the start
+    assert all(b <= a * 1.0001 for a, b in zip(misfits, misfits[1:], strict=False))
+    assert misfits[-1] < 0.3 * initial
+    # markers only (9 equations, 12 unknowns): the fit reaches them
+    pure = registry.build("estimator", "fit", {"pose_weight": 0.0}, ctx)
+    gam = g0
+    for _ in range(4):
+        data = EstimatorInput(Frame(0.0, target, 1), np.zeros(9), grippers, previous=gam,
+                              extra={"jacobian": jac.compute(model, gam, plan)})
+        gam = pure.update(data)
+    pts, _, _ = positions_at(model, gam, plan)
+    pure_misfit = float(np.sqrt(np.mean(np.sum((pts - target) ** 2, axis=1))))
+    # without the pose rows nothing holds the fit back but the Levenberg damping (1e-3 x mean curvature,
+    # which slows the weakly observed directions): it gets closer than the weighted fit
+    assert pure_misfit < misfits[-1] and pure_misfit < 0.2 * initial
