@@ -231,7 +231,7 @@ def cmd_plugins(args: list[str]) -> int:
     return EXIT_OK
 
 
-def _lazy(module: str, func: str):  # type: ignore[no-untyped-def]
+def _lazy(module: str, func: str):
     def runner(args: list[str]) -> int:
         import importlib
 

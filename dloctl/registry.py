@@ -77,7 +77,7 @@ def validate_params(group: str, name: str, cls: type, params: Any) -> Any:
         return OmegaConf.to_object(merged)
     except OmegaConfBaseException as err:
         key = getattr(err, "full_key", None) or getattr(err, "key", None) or "?"
-        valid = ", ".join(f.name for f in dataclasses.fields(cls.Config))  # type: ignore[attr-defined,arg-type]
+        valid = ", ".join(f.name for f in dataclasses.fields(cls.Config))  # type: ignore[attr-defined]  # checked in load_class
         msg = str(err).splitlines()[0]
         raise ConfigError(
             f"{group} plugin {name!r}: bad parameter {key!r}: {msg} (valid keys: {valid})"

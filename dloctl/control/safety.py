@@ -94,11 +94,11 @@ class Supervisor:
         # the grippers' axis is chosen so that (d + v_u dt)^2 + |v_perp dt|^2 <= max^2 (the
         # perpendicular part scaled down if it alone would exceed it); beyond the limit the arms
         # close in, at most at max speed.
-        a = grippers[0].p if self.arms == 2 else self.base.p  # type: ignore[union-attr]  # base set for one arm
-        b = grippers[-1].p
+        pa = grippers[0].p if self.arms == 2 else self.base.p  # type: ignore[union-attr]  # base set for one arm
+        pb = grippers[-1].p
         va = out[0, :3] if self.arms == 2 else np.zeros(3)
         vb = out[-1, :3]
-        d = b - a
+        d = pb - pa
         dist = float(np.linalg.norm(d))
         rel = (vb - va) * dt_s
         smax = self.max_separation

@@ -83,7 +83,7 @@ def target_poses(rng: np.random.Generator, ws: WorkspaceConfig, length: float, i
     return out
 
 
-def attainable_shape(world, rng: np.random.Generator, task: TaskConfig, length: float, base: Pose | None, tries: int = 25):  # type: ignore[no-untyped-def]
+def attainable_shape(world, rng: np.random.Generator, task: TaskConfig, length: float, base: Pose | None, tries: int = 25):
     """(poses, shape): random poses where the true object has a stable equilibrium."""
     last = None
     for _ in range(tries):
@@ -102,7 +102,7 @@ def attainable_shape(world, rng: np.random.Generator, task: TaskConfig, length: 
     )
 
 
-def carry(world, poses_from: list[Pose], shape, poses_to: list[Pose], step_m: float = 0.01, step_rad: float = 0.05):  # type: ignore[no-untyped-def]
+def carry(world, poses_from: list[Pose], shape, poses_to: list[Pose], step_m: float = 0.01, step_rad: float = 0.05):
     """The equilibrium reached by moving the grippers from ``poses_from`` (object in ``shape``) to
     ``poses_to`` along straight lines and geodesics, warm-starting each small step — the shape the real
     object would take, on the same branch. Returns None when the path snaps (a warm start fails, or the

@@ -20,7 +20,7 @@ ROTATION_TOL = 1e-6  # how far from SO(3) an input R may be before it is refused
 
 
 @njit(cache=True)
-def _rotation_check(R):  # type: ignore[no-untyped-def]
+def _rotation_check(R):
     """(max |R^T R - I|, det R, all finite) of a 3x3 matrix, compiled (the numpy version cost ~25 µs
     per Gamma0 and three Gamma0 are built per control cycle)."""
     fin = True

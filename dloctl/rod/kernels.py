@@ -24,7 +24,7 @@ __all__ = ["integrate_nodes", "integrate_end", "integrate_points", "step_arrays"
 
 
 @njit(cache=True, inline="always")
-def _exp(w0, w1, w2):  # type: ignore[no-untyped-def]
+def _exp(w0, w1, w2):
     th2 = w0 * w0 + w1 * w1 + w2 * w2
     if th2 < 1e-12:
         a = 1.0 - th2 / 6.0
@@ -41,7 +41,7 @@ def _exp(w0, w1, w2):  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True, inline="always")
-def _mul(A, B):  # type: ignore[no-untyped-def]
+def _mul(A, B):
     return (
         A[0] * B[0] + A[1] * B[3] + A[2] * B[6], A[0] * B[1] + A[1] * B[4] + A[2] * B[7],
         A[0] * B[2] + A[1] * B[5] + A[2] * B[8],
@@ -53,7 +53,7 @@ def _mul(A, B):  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True, inline="always")
-def _rhs(R, n0, n1, n2, m0, m1, m2, par, k):  # type: ignore[no-untyped-def]
+def _rhs(R, n0, n1, n2, m0, m1, m2, par, k):
     """(p', u, m') for rotation R (row-major 9-tuple); n' = -f is constant within a step."""
     tn0 = R[0] * n0 + R[3] * n1 + R[6] * n2
     tn1 = R[1] * n0 + R[4] * n1 + R[7] * n2
@@ -77,7 +77,7 @@ def _rhs(R, n0, n1, n2, m0, m1, m2, par, k):  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True, inline="always")
-def _dexpinv(o0, o1, o2, u0, u1, u2, h):  # type: ignore[no-untyped-def]
+def _dexpinv(o0, o1, o2, u0, u1, u2, h):
     # h * (u + 1/2 om x u + 1/12 om x (om x u)): right-trivialised dexp^-1_{-om}
     c0 = o1 * u2 - o2 * u1
     c1 = o2 * u0 - o0 * u2
@@ -89,7 +89,7 @@ def _dexpinv(o0, o1, o2, u0, u1, u2, h):  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True, inline="always")
-def _step(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2):  # type: ignore[no-untyped-def]
+def _step(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2):
     """One RKMK4 step of length h from the state; returns (p0, p1, p2, R, n0, n1, n2, m0, m1, m2)."""
     f0 = par[k, 12]
     f1 = par[k, 13]
@@ -140,12 +140,12 @@ def _step(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2):  # type: ignore[no-
 
 
 @njit(cache=True, inline="always")
-def _tup9(R):  # type: ignore[no-untyped-def]
+def _tup9(R):
     return (R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2])
 
 
 @njit(cache=True)
-def step_arrays(p, R, n, m, h, par, k, po, Ro, no, mo):  # type: ignore[no-untyped-def]
+def step_arrays(p, R, n, m, h, par, k, po, Ro, no, mo):
     """One step of length h with the properties of grid step k, array in, array out."""
     x = _step(par, k, h, p[0], p[1], p[2], _tup9(R), n[0], n[1], n[2], m[0], m[1], m[2])
     po[0], po[1], po[2] = x[0], x[1], x[2]
@@ -158,7 +158,7 @@ def step_arrays(p, R, n, m, h, par, k, po, Ro, no, mo):  # type: ignore[no-untyp
 
 
 @njit(cache=True)
-def integrate_nodes(p0, R0, n0, m0, h, par, P, RR, NN, MM):  # type: ignore[no-untyped-def]
+def integrate_nodes(p0, R0, n0, m0, h, par, P, RR, NN, MM):
     """Integrate over the whole grid, writing every node: P, NN, MM (N+1, 3), RR (N+1, 3, 3)."""
     a0, a1, a2 = p0[0], p0[1], p0[2]
     R = _tup9(R0)
@@ -176,7 +176,7 @@ def integrate_nodes(p0, R0, n0, m0, h, par, P, RR, NN, MM):  # type: ignore[no-u
 
 
 @njit(cache=True)
-def integrate_end(p0, R0, n0, m0, h, par, pe, Re, ne, me):  # type: ignore[no-untyped-def]
+def integrate_end(p0, R0, n0, m0, h, par, pe, Re, ne, me):
     """Integrate over the whole grid keeping only the end state (pe, Re, ne, me)."""
     a0, a1, a2 = p0[0], p0[1], p0[2]
     R = _tup9(R0)
@@ -193,7 +193,7 @@ def integrate_end(p0, R0, n0, m0, h, par, pe, Re, ne, me):  # type: ignore[no-un
 
 
 @njit(cache=True)
-def integrate_points(p0, R0, n0, m0, h, par, pt_idx, pt_off, out_pts, pe, Re):  # type: ignore[no-untyped-def]
+def integrate_points(p0, R0, n0, m0, h, par, pt_idx, pt_off, out_pts, pe, Re):
     """Integrate once; positions at arbitrary arclengths and the end pose.
 
     ``pt_idx`` (k,) step index and ``pt_off`` (k,) offset [m] into that step of each point (sorted by

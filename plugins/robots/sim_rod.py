@@ -59,7 +59,7 @@ def true_model(model: RodModel, cfg: SimRodConfig) -> RodModel:
             shear=cfg.shear_factor,
         )
         if cfg.profile_factors:
-            true = true.with_profile(np.asarray(cfg.profile_breaks) * model.length, cfg.profile_factors)
+            true = true.with_profile((np.asarray(cfg.profile_breaks) * model.length).tolist(), cfg.profile_factors)
         if any(cfg.rest_curvature):
             true = true.with_options(rest_curvature=np.asarray(cfg.rest_curvature, dtype=float))
     except ValueError as err:
