@@ -42,6 +42,9 @@ from scipy.optimize import least_squares  # noqa: E402
 from dloctl.rod import Gamma0, RodModel, integrate, kernels, solve_clamped_clamped  # noqa: E402
 from dloctl.rod.so3 import exp_so3, log_so3  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from reference import _rhs as reference_rhs  # noqa: E402  # the benchmarks' one scipy reference
+
 RESULTS = Path(__file__).resolve().parent / "results" / "rod.json"
 GOAL_IVP_US = 40.0
 GOAL_WARM_CC_US = 1000.0
@@ -52,28 +55,13 @@ HORIZONTAL = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # l
 
 # ------------------------------------------------------------------------------------ scipy reference
 def scipy_rhs(model: RodModel) -> Callable[[float, np.ndarray], np.ndarray]:
-    """Right-hand side of paper eq. (1) for a homogeneous rod, state [p, R (row-major), n, m] (18,)."""
-    kse_inv, kbt_inv = 1.0 / model.shear_stiffness[0], 1.0 / model.bending_stiffness[0]
-    v_star, u_star = model.rest_strain[0], model.rest_curvature[0]
-    f = model.linear_density[0] * model.gravity
-    l = model.distributed_moment
+    """Right-hand side of paper eq. (1) for a homogeneous rod, state [p, R (row-major), n, m] (18,):
+    the plain-numpy one of ``benchmarks/reference.py``, bound to the model's constants."""
+    args = (1.0 / model.shear_stiffness[0], 1.0 / model.bending_stiffness[0], model.rest_strain[0],
+            model.rest_curvature[0], model.linear_density[0] * model.gravity, model.distributed_moment)
 
-    def rhs(_s: float, y: np.ndarray) -> np.ndarray:
-        R = y[3:12].reshape(3, 3)
-        n, m = y[12:15], y[15:18]
-        v = kse_inv * (R.T @ n) + v_star
-        u = kbt_inv * (R.T @ m) + u_star
-        dp = R @ v
-        out = np.empty(18)
-        out[0:3] = dp
-        # R hat(u), column j = R (u x e_j)
-        r0, r1, r2 = R[:, 0], R[:, 1], R[:, 2]
-        out[3:12] = np.column_stack([u[2] * r1 - u[1] * r2, u[0] * r2 - u[2] * r0, u[1] * r0 - u[0] * r1]).ravel()
-        out[12:15] = -f
-        out[15] = -(dp[1] * n[2] - dp[2] * n[1]) - l[0]
-        out[16] = -(dp[2] * n[0] - dp[0] * n[2]) - l[1]
-        out[17] = -(dp[0] * n[1] - dp[1] * n[0]) - l[2]
-        return out
+    def rhs(s: float, y: np.ndarray) -> np.ndarray:
+        return reference_rhs(s, y, *args)
 
     return rhs
 

@@ -13,7 +13,6 @@ __all__ = [
     "PluginError",
     "ConvergenceError",
     "HardwareError",
-    "SafetyStop",
 ]
 
 
@@ -50,10 +49,3 @@ class ConvergenceError(DloctlError, RuntimeError):
         self.residual = float(residual)
         self.iterations = int(iterations)
 
-
-class SafetyStop(DloctlError, RuntimeError):
-    """The safety supervisor stopped the arms; ``reason`` says why."""
-
-    def __init__(self, reason: str) -> None:
-        super().__init__(reason)
-        self.reason = reason

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from rod_cases import bent_twisted_case
 
 from dloctl.config import SafetyConfig
 from dloctl.contracts import JacobianResult, PluginContext, Pose
@@ -38,21 +39,9 @@ SUM_ROUND_M = 1e-12
 
 # ---------------------------------------------------------------------------------------------- fixtures
 def bent_3d_case() -> tuple[RodModel, Gamma0, np.ndarray]:
-    """Anisotropic, precurved rod under gravity with a base wrench bending it out of plane (the IVP
-    tests' strongly nonlinear case, 2.5 rad between the end frames), and four control points."""
-    model = RodModel.from_stiffness(
-        0.6,
-        bending_stiffness=(0.02, 0.035),
-        torsional_stiffness=0.015,
-        axial_stiffness=200.0,
-        linear_density=0.05,
-        rest_curvature=(0.8, -0.5, 1.2),
-        n_segments=100,
-    )
-    gamma0 = Gamma0(
-        np.array([0.1, 0.2, 0.3]), exp_so3(np.array([0.3, -0.5, 0.2])),
-        np.array([0.05, -0.08, 0.15]), np.array([0.04, 0.03, -0.02]),
-    )
+    """The IVP tests' strongly nonlinear case (anisotropic, precurved rod under gravity bent out of
+    plane, 2.5 rad between the end frames) with four control points."""
+    model, gamma0 = bent_twisted_case()
     return model, gamma0, np.array([0.15, 0.3, 0.45, 0.6])
 
 

@@ -14,6 +14,8 @@ import pandas as pd
 import pytest
 from loop_helpers import run_config, run_trial
 
+WINDOW = run_config().task.window  # iterations below tolerance that end a trial (conf/task/biarm.yaml)
+
 
 def _trace(run_dir):
     return pd.read_json(run_dir / "trace.jsonl", lines=True)
@@ -29,9 +31,10 @@ def _assert_converged(run_dir, summary):
     on_disk = _summary(run_dir)
     assert on_disk["status"] == "converged"
     assert len(trace) == summary.iterations == on_disk["iterations"]
-    # the last `window` measured errors are all below the 1 mm tolerance
-    window = 10
-    assert (trace["mean_error_mm"].tail(window) < 1.0).all()
+    # the last `task.window` measured errors are all below the task's tolerance (1 mm)
+    setup = json.loads((run_dir / "setup.json").read_text())
+    assert setup["tolerance_mm"] == 1.0
+    assert (trace["mean_error_mm"].tail(WINDOW) < setup["tolerance_mm"]).all()
     assert on_disk["final_mean_error_mm"] < 1.0
     assert trace["mean_error_mm"].iloc[0] > 20.0  # it really started far from the target
     assert on_disk["time_to_1mm_s"] is not None
@@ -75,7 +78,6 @@ def test_sheathed_cable_single_arm_converges_with_masked_jacobian(tmp_path):
 def test_unattainable_target_ends_not_converged_with_arms_stopped(tmp_path):
     # objective points 0.4 m below a reachable shape: spacing is valid, but the arms may not follow
     # them there (workspace box floor at z = -0.25 m), so the error cannot go to zero.
-    L = 0.5
     pts = [[x, 0.0, -0.6] for x in (0.125, 0.25, 0.375)]
     trial, summary = run_trial(
         tmp_path, "object=rubber_band", "task=biarm", "task.target=points",
@@ -88,7 +90,6 @@ def test_unattainable_target_ends_not_converged_with_arms_stopped(tmp_path):
     assert trial.plugins.robot.stopped
     assert np.abs(trial.plugins.robot.velocities()).max() == 0.0
     assert _summary(tmp_path)["reason"] == summary.reason
-    assert trial.model.length == L
 
 
 def test_missing_markers_hold_the_arms_and_are_counted(tmp_path):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from rod_cases import bent_twisted_case
 from scipy.integrate import solve_ivp
 
 from dloctl.errors import ParameterError
@@ -46,24 +47,6 @@ def reference_ivp(model: RodModel, gamma0: Gamma0, s_eval: np.ndarray) -> np.nda
             out[inside] = sol.sol(s_eval[inside]).T
         y = sol.y[:, -1]
     return out
-
-
-def bent_twisted_case(n_segments: int = 100) -> tuple[RodModel, Gamma0]:
-    """Anisotropic (EIx != EIy), precurved and pretwisted rod under gravity with a base wrench that bends
-    it out of plane: 2.5 rad between the end frames (2.7 rad along the arc), curvature up to 7.6 1/m,
-    axial strain ~2e-3."""
-    model = RodModel.from_stiffness(
-        0.6,
-        bending_stiffness=(0.02, 0.035),
-        torsional_stiffness=0.015,
-        axial_stiffness=200.0,
-        linear_density=0.05,
-        rest_curvature=(0.8, -0.5, 1.2),
-        n_segments=n_segments,
-    )
-    R0 = exp_so3(np.array([0.3, -0.5, 0.2]))
-    gamma0 = Gamma0(np.array([0.1, 0.2, 0.3]), R0, np.array([0.05, -0.08, 0.15]), np.array([0.04, 0.03, -0.02]))
-    return model, gamma0
 
 
 def state_error(shape, ref: np.ndarray, length: float) -> float:

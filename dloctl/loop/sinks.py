@@ -61,11 +61,8 @@ class ConsoleSink:
         self.stream = stream or sys.stdout
         self.period_s = period_s
         self._last = -1e9
-        self._t0 = time.perf_counter()
-        self._n = 0
 
     def on_start(self, info: dict[str, Any]) -> None:
-        self._t0 = time.perf_counter()
         print(
             f"dloctl: {info.get('object')} / {info.get('task')} seed {info.get('seed')}: "
             f"{info.get('n_markers')} markers, initial mean error {info.get('initial_mean_error_mm', float('nan')):.1f} mm"
@@ -75,7 +72,6 @@ class ConsoleSink:
         )
 
     def on_iteration(self, record: IterationRecord) -> None:
-        self._n += 1
         now = time.perf_counter()
         if now - self._last < self.period_s:
             return

@@ -102,9 +102,6 @@ class Gamma0:
             [self.p0 - other.p0, log_so3(self.R0 @ other.R0.T), self.n0 - other.n0, self.m0 - other.m0]
         )
 
-    def with_wrench(self, n0: np.ndarray, m0: np.ndarray) -> Gamma0:
-        return Gamma0(self.p0, self.R0, n0, m0)
-
     def as_dict(self) -> dict[str, list[float]]:
         """JSON-friendly form (R0 row-major)."""
         return {
@@ -158,10 +155,6 @@ class RodShape:
         po, no, mo, Ro = np.empty(3), np.empty(3), np.empty(3), np.empty((3, 3))
         kernels.step_arrays(self.p[k], self.R[k], self.n[k], self.m[k], hk, g.packed, k, po, Ro, no, mo)
         return RodState(po, Ro, no, mo)
-
-    def positions(self, s: np.ndarray) -> np.ndarray:
-        """Positions (k, 3) [m] at arclengths ``s`` (k,)."""
-        return np.array([self.at(si).p for si in np.atleast_1d(s)])
 
     @property
     def end(self) -> RodState:

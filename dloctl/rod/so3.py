@@ -13,7 +13,7 @@ from numba import njit
 
 from dloctl.rod.kernels import _exp
 
-__all__ = ["hat", "exp_so3", "log_so3", "rotvec_to_matrix", "matrix_to_rotvec", "is_rotation"]
+__all__ = ["hat", "exp_so3", "log_so3"]
 
 
 @njit(cache=True)
@@ -94,15 +94,3 @@ def log_so3(R: np.ndarray) -> np.ndarray:
     out = np.empty(3)
     log_into(np.ascontiguousarray(R, dtype=float), out)
     return out
-
-
-rotvec_to_matrix = exp_so3
-matrix_to_rotvec = log_so3
-
-
-def is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
-    """True when ``R`` is a finite 3x3 matrix with R^T R = I and det R = +1 to ``tol``."""
-    R = np.asarray(R, dtype=float)
-    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
-        return False
-    return bool(np.abs(R.T @ R - np.eye(3)).max() <= tol and abs(np.linalg.det(R) - 1.0) <= tol)

@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingEstimator, end_poses
+from dloctl_plugins.estimators.shooting import ShootingStart
 
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext
 from dloctl.errors import PluginError
@@ -35,16 +35,14 @@ class FitConfig:
     reinit_every: int = 100  # ... at most once per this many cycles (a restart costs ~10 BVP solves)
 
 
-class FitEstimator:
+class FitEstimator(ShootingStart):
     Config = FitConfig
 
     def __init__(self, config: FitConfig, context: PluginContext) -> None:
         if config.max_steps < 1 or config.pose_weight < 0:
             raise PluginError(f"estimator fit: need max_steps >= 1 and pose_weight >= 0, got {config!r}")
+        super().__init__(context, config.initial_candidates)
         self.config = config
-        self.context = context
-        self.model = context.model
-        self._initial = ShootingEstimator(ShootingConfig(candidates=config.initial_candidates), context)
         self._plan = plan_points(self.model, context.marker_s)
         self.last_misfit_m = float("nan")
         self.reinits = 0
@@ -63,16 +61,13 @@ class FitEstimator:
             self._cols_cache = (key, np.flatnonzero(jac.mask))
         return self._cols_cache[1]
 
-    def initialize(self, data: EstimatorInput) -> Gamma0:
-        return self._initial.initialize(data)
-
     def update(self, data: EstimatorInput) -> Gamma0:
-        prev = data.previous
-        jac: JacobianResult | None = data.extra.get("jacobian")
-        if prev is None or jac is None or jac.J_end is None:
+        jac = self.previous_jacobian(data)
+        if jac is None or data.previous is None:
             return self.initialize(data)
+        prev = data.previous
         markers = data.frame.markers
-        start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
+        start, end = self.ends(data)
         cols = self._cols(jac)
         sc = jac.scale[cols]
         A = np.empty((self._rows, cols.size))

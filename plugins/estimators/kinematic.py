@@ -12,9 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingEstimator, end_poses
+from dloctl_plugins.estimators.shooting import ShootingStart
 
-from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext
+from dloctl.contracts import EstimatorInput, PluginContext
 from dloctl.errors import PluginError
 from dloctl.rod import Gamma0
 from dloctl.rod.ivp import plan_points, positions_at
@@ -31,28 +31,23 @@ class KinematicConfig:
     resolve_above_m: float = 0.01  # residual after the steps beyond which a full shooting solve runs
 
 
-class KinematicEstimator:
+class KinematicEstimator(ShootingStart):
     Config = KinematicConfig
 
     def __init__(self, config: KinematicConfig, context: PluginContext) -> None:
         if config.max_steps < 1:
             raise PluginError(f"estimator kinematic: max_steps must be >= 1, got {config.max_steps!r}")
+        super().__init__(context, config.initial_candidates)
         self.config = config
-        self.context = context
-        self.model = context.model
-        self._initial = ShootingEstimator(ShootingConfig(candidates=config.initial_candidates), context)
         self._plan = plan_points(self.model, np.array([self.model.length]))
         self.last_residual_m = float("nan")
 
-    def initialize(self, data: EstimatorInput) -> Gamma0:
-        return self._initial.initialize(data)
-
     def update(self, data: EstimatorInput) -> Gamma0:
-        prev = data.previous
-        jac: JacobianResult | None = data.extra.get("jacobian")
-        if prev is None or jac is None or jac.J_end is None:
+        jac = self.previous_jacobian(data)
+        if jac is None or data.previous is None:
             return self.initialize(data)
-        start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
+        prev = data.previous
+        start, end = self.ends(data)
         L = self.model.length
         d_start = np.concatenate([start.p - prev.p0, log_so3(start.R @ prev.R0.T)])
         A = jac.J_end[:, 6:12]

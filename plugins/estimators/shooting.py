@@ -12,12 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dloctl.contracts import EstimatorInput, PluginContext, Pose
+from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
 from dloctl.errors import ConvergenceError, DloctlError
 from dloctl.rod import Gamma0, RodShape, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
 
-__all__ = ["ShootingEstimator", "ShootingConfig", "end_poses", "best_equilibrium"]
+__all__ = ["ShootingEstimator", "ShootingConfig", "ShootingStart", "end_poses", "best_equilibrium"]
 
 
 @dataclass
@@ -95,3 +95,28 @@ class ShootingEstimator:
         except ConvergenceError:
             return self.initialize(data)
         return shape.gamma0
+
+
+class ShootingStart:
+    """Base of the estimators whose t = 0 estimate is the shooting one (the paper's protocol) and whose
+    cycles refine the previous estimate with the previous cycle's Jacobian."""
+
+    def __init__(self, context: PluginContext, initial_candidates: int) -> None:
+        self.context = context
+        self.model = context.model
+        self._initial = ShootingEstimator(ShootingConfig(candidates=initial_candidates), context)
+
+    def initialize(self, data: EstimatorInput) -> Gamma0:
+        return self._initial.initialize(data)
+
+    def ends(self, data: EstimatorInput) -> tuple[Pose, Pose]:
+        """(s = 0 pose, s = L pose) as measured this cycle."""
+        return end_poses(data.grippers, self.context.arms, self.context.base_pose)
+
+    @staticmethod
+    def previous_jacobian(data: EstimatorInput) -> JacobianResult | None:
+        """The previous cycle's Jacobian (with its s = L block), or None when there is nothing to refine."""
+        jac = data.extra.get("jacobian")
+        if data.previous is None or jac is None or jac.J_end is None:
+            return None
+        return jac

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingEstimator, end_poses
+from dloctl_plugins.estimators.shooting import ShootingStart
 
 from dloctl.contracts import EstimatorInput, PluginContext
 from dloctl.rod import Gamma0
@@ -24,16 +24,12 @@ class VisionConfig:
     initial_candidates: int = 8
 
 
-class VisionEstimator:
+class VisionEstimator(ShootingStart):
     Config = VisionConfig
 
     def __init__(self, config: VisionConfig, context: PluginContext) -> None:
+        super().__init__(context, config.initial_candidates)
         self.config = config
-        self.context = context
-        self._initial = ShootingEstimator(ShootingConfig(candidates=config.initial_candidates), context)
-
-    def initialize(self, data: EstimatorInput) -> Gamma0:
-        return self._initial.initialize(data)
 
     def update(self, data: EstimatorInput) -> Gamma0:
         prev = data.previous
@@ -41,6 +37,6 @@ class VisionEstimator:
             return self.initialize(data)
         est = prev if data.step is None else prev.perturbed(data.step)
         if self.config.pose_from_robot:
-            start, _ = end_poses(data.grippers, self.context.arms, self.context.base_pose)
+            start, _ = self.ends(data)
             est = Gamma0(start.p, start.R, est.n0, est.m0)
         return est
