@@ -128,7 +128,9 @@ def test_battery_table_updates_as_trials_finish(tmp_path: Path) -> None:
     async def scenario() -> None:
         app = BatteryApp(sweep, poll_period_s=0.05)
         async with app.run_test(size=SIZE) as pilot:
-            await pilot.pause()
+            # the table is mounted and filled on the first poll; on a loaded machine that takes a while
+            await until(pilot, lambda: len(app.query("DataTable")) == 1 and app.query_one("DataTable").row_count == 3,
+                        what="the battery table")
             table = app.query_one("DataTable")
             names = [str(k.value) for k in table.rows]
             assert names == ["trial_0_s0", "trial_1_s1", "trial_10_s10"]
