@@ -143,6 +143,23 @@ class ControllerConfig:
     settle_translation_m: float = 0.0
     settle_rotation_rad: float = 0.0
     settle_max_cycles: int = 10  # ... or after this many tracking cycles (a target the arms cannot reach)
+    # Trust region of eq. (2): the step K J^† ε is scaled down so that its linearised end-pose
+    # increment (J_end ΔΓ0) is at most ``step_limit`` times the offset at which eq. (3) reaches the
+    # speed limits (max_speed / K_t, max_angular_speed / K_a). The arms move along the chord to the
+    # target pose; a short chord is the tangent the Jacobian predicts. 0 disables the limit.
+    step_limit: float = 1.0
+    # How eq. (2)'s step becomes gripper targets: "integrated" (the paper: integrate Γ0,k+1 and take
+    # the s = L pose) or "tangent" (the linearised increment J_end ΔΓ0). Near a fold of the
+    # equilibrium branch the end-pose map is ill-conditioned: the few-percent difference between the
+    # chord and the tangent then moves the two ends out of the ratio the Jacobian assumed, and the
+    # markers move against the prediction (measured: cosine -0.4 on a rubber band with an exact model).
+    end_targets: str = "tangent"
+    # Fold guard (dloctl.control.fold): below the margin ``fold_zone`` the step is bent so the margin
+    # h = σ_min(scaled ∂end pose/∂(n0, m0)) decays at most by ``fold_rate`` of its distance to
+    # ``fold_floor`` per cycle. fold_zone = 0 disables it.
+    fold_zone: float = 0.005
+    fold_floor: float = 0.002
+    fold_rate: float = 0.2
     cosine_window: int = 10  # iterations summed for the cosine-similarity metric
     cosine_min_motion_mm: float = 3.0  # below this measured motion the cosine metric is not defined
     safety: SafetyConfig = field(default_factory=SafetyConfig)

@@ -61,7 +61,8 @@ def test_kinematic_puts_the_model_far_end_on_the_measured_gripper(setup):
 
 def test_fit_follows_the_measured_markers(setup):
     model, grippers, ctx, g0, plan, jac = setup
-    est = registry.build("estimator", "fit", {}, ctx)
+    # the Γ0 fit alone (the stiffness estimate is tested below), with the weights this test was made for
+    est = registry.build("estimator", "fit", {"pose_weight": 0.1, "damping": 1e-3, "adapt_stiffness": False}, ctx)
     pts0, _, _ = positions_at(model, g0, plan)
     # markers of a slightly different shape (another Γ0 between nearly the same ends)
     other = Gamma0(g0.p0, g0.R0, g0.n0 * 1.05, g0.m0 + np.array([0.0, 2e-4, 0.0]))
@@ -76,12 +77,12 @@ def test_fit_follows_the_measured_markers(setup):
         misfits.append(float(np.sqrt(np.mean(np.sum((pts - target) ** 2, axis=1)))))
     initial = float(np.sqrt(np.mean(np.sum((pts0 - target) ** 2, axis=1))))
     assert initial > 1e-3  # the shapes really differ by millimetres
-    # the default weighs the grasped-end poses too (pose_weight 0.1) and the other shape's far end is
+    # pose_weight 0.1 weighs the grasped-end poses too and the other shape's far end is
     # not at the gripper, so the fit settles on a compromise: monotone, and well below the start
     assert all(b <= a * 1.0001 for a, b in zip(misfits, misfits[1:], strict=False))
     assert misfits[-1] < 0.3 * initial
     # markers only (9 equations, 12 unknowns): the fit reaches them
-    pure = registry.build("estimator", "fit", {"pose_weight": 0.0}, ctx)
+    pure = registry.build("estimator", "fit", {"pose_weight": 0.0, "damping": 1e-3, "adapt_stiffness": False}, ctx)
     gam = g0
     for _ in range(4):
         data = EstimatorInput(Frame(0.0, target, 1), np.zeros(9), grippers, previous=gam,
@@ -92,3 +93,55 @@ def test_fit_follows_the_measured_markers(setup):
     # without the pose rows nothing holds the fit back but the Levenberg damping (1e-3 x mean curvature,
     # which slows the weakly observed directions): it gets closer than the weighted fit
     assert pure_misfit < misfits[-1] and pure_misfit < 0.2 * initial
+
+
+def _frame_of(model, gamma, plan, rng=None, noise=0.0):
+    pts, _, _ = positions_at(model, gamma, plan)
+    if rng is not None:
+        pts = pts + rng.normal(0.0, noise, pts.shape)
+    return Frame(0.0, pts, 1)
+
+
+@pytest.mark.parametrize("factor", [2.0, 0.6])
+def test_fit_measures_the_stiffness_scale_at_t0(setup, factor):
+    """Markers of a rod ``factor`` times stiffer in bending and torsion than the model (the reference is
+    that factor, by construction): the t = 0 search finds it; with 0.2 mm noise to a few per cent."""
+    model, grippers, ctx, _, plan, _ = setup
+    true = model.scaled(bending=factor, torsion=factor)
+    shape = solve_clamped_clamped(true, (grippers[0].p, grippers[0].R), (grippers[1].p, grippers[1].R))
+    est = registry.build("estimator", "fit", {}, ctx)
+    gam = est.initialize(EstimatorInput(_frame_of(true, shape.gamma0, plan), np.zeros(9), grippers))
+    assert est.stiffness_scale == pytest.approx(factor, rel=2e-3)
+    assert est.model.bending_stiffness[0, 0] == pytest.approx(factor * model.bending_stiffness[0, 0], rel=2e-3)
+    assert est.last_misfit_m < 2e-5  # the adapted model reproduces the markers
+    assert np.allclose(gam.n0, shape.gamma0.n0, rtol=0.02, atol=1e-4 * np.abs(shape.gamma0.n0).max())
+    noisy = registry.build("estimator", "fit", {}, ctx)
+    noisy.initialize(EstimatorInput(_frame_of(true, shape.gamma0, plan, np.random.default_rng(1), 2e-4), np.zeros(9), grippers))
+    assert noisy.stiffness_scale == pytest.approx(factor, rel=0.05)
+    # off: the configured model is kept
+    off = registry.build("estimator", "fit", {"adapt_stiffness": False}, ctx)
+    off.initialize(EstimatorInput(_frame_of(true, shape.gamma0, plan), np.zeros(9), grippers))
+    assert off.model is model and off.stiffness_scale == 1.0
+
+
+def test_fit_tracks_the_stiffness_while_the_grippers_move(setup):
+    """Cycles after a wrong start (α = 1, truth 2) pull the estimate to the truth as the ends move."""
+    model, grippers, ctx, _, plan, jac = setup
+    true = model.scaled(bending=2.0, torsion=2.0)
+    est = registry.build("estimator", "fit", {"stiffness_prior_m": 0.05}, ctx)
+    start = solve_clamped_clamped(model, (grippers[0].p, grippers[0].R), (grippers[1].p, grippers[1].R))
+    gam, truth = start.gamma0, None
+    for k in range(60):
+        end = Pose(grippers[1].p + np.array([0.0, 0.0005 * k, 0.0]), grippers[1].R)
+        ends = [grippers[0], end]
+        truth = solve_clamped_clamped(true, (ends[0].p, ends[0].R), (end.p, end.R), guess=None if truth is None else truth.gamma0)
+        data = EstimatorInput(_frame_of(true, truth.gamma0, plan), np.zeros(9), ends, previous=gam,
+                              extra={"jacobian": jac.compute(est.model, gam, plan)})
+        gam = est.update(data)
+    assert est.stiffness_scale == pytest.approx(2.0, rel=0.01)
+
+
+def test_fit_rejects_a_bad_stiffness_range(setup):
+    ctx = setup[2]
+    with pytest.raises(Exception, match="stiffness_range"):
+        registry.build("estimator", "fit", {"stiffness_range": [2.0, 1.0]}, ctx)

@@ -48,6 +48,9 @@ class IterationRecord:
     speed_scale: float = 1.0  # common factor the supervisor applied to the twists (1 = unclipped)
     updated: bool = True  # a shape step was taken (False: tracking the previous targets, or held)
     event: str = ""  # e.g. "gain 0.10 -> 0.12", "paused", "resumed"
+    fold_margin: float = math.nan  # h = σ_min of the scaled ∂end pose/∂(n0, m0) at Γ̂0 (0 at a fold)
+    fold_guarded: bool = False  # the fold guard bent this cycle's step
+    stiffness_scale: float = math.nan  # the estimator's stiffness factor on the configured model, if it adapts one
 
 
 @dataclass
@@ -69,6 +72,8 @@ class TrialSummary:
     held_cycles: int = 0
     loop_rate_hz: float = math.nan
     mean_cosine: float = math.nan
+    stiffness_scale: float = math.nan  # final estimate of an adapting estimator (NaN: the model was not adapted)
+    fold_guard_cycles: int = 0  # cycles whose step the fold guard bent
     traceback: str = ""
 
     def to_json(self) -> str:

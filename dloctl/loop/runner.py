@@ -20,8 +20,9 @@ import numpy as np
 
 from dloctl import registry
 from dloctl.config import RunConfig, build_model, validate_task
-from dloctl.contracts import EstimatorInput, PluginContext, Pose
-from dloctl.control.law import pose_twist, shape_step
+from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
+from dloctl.control.fold import FoldGuard, fold_margin
+from dloctl.control.law import LawStep, pose_twist, shape_step
 from dloctl.control.safety import Supervisor
 from dloctl.errors import ConfigError, DloctlError, HardwareError
 from dloctl.loop.control import LoopControl
@@ -72,7 +73,17 @@ class Trial:
         self.base = pose_from_list(cfg.task.base_pose, "task.base_pose") if self.arms == 1 else None
         self.rng = np.random.default_rng(cfg.seed)
         self.extra: dict[str, Any] = {}
+        c = cfg.controller
+        if c.end_targets not in ("tangent", "integrated"):
+            raise ConfigError(f"controller.end_targets must be 'tangent' or 'integrated', got {c.end_targets!r}")
+        if c.fold_zone < 0 or (c.fold_zone > 0 and not (0 <= c.fold_floor <= c.fold_zone and 0 < c.fold_rate <= 1)):
+            raise ConfigError(
+                "controller.fold_zone/fold_floor/fold_rate: need 0 <= fold_floor <= fold_zone and 0 < fold_rate <= 1, "
+                f"got {c.fold_zone!r}, {c.fold_floor!r}, {c.fold_rate!r}"
+            )
         self._build_plugins()
+        mask = getattr(self.plugins.jacobian, "mask", np.ones(12, dtype=bool))
+        self.fold_guard = FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask) if c.fold_zone > 0 else None
 
     # ------------------------------------------------------------------ set-up
     def _build_plugins(self) -> None:
@@ -169,6 +180,24 @@ class Trial:
                 with contextlib.suppress(Exception):  # closing must not mask the trial's outcome
                     p.close()
 
+    def _limit_step(self, law: LawStep, jac: JacobianResult) -> LawStep:
+        """Scale eq. (2)'s step so no grasped end's linearised increment exceeds the trust region."""
+        c = self.cfg.controller
+        max_t = c.step_limit * c.safety.max_speed_m_s / c.translation_gain
+        max_r = c.step_limit * c.safety.max_angular_speed_rad_s / c.rotation_gain
+        assert jac.J_end is not None
+        d_end = jac.J_end @ law.step
+        moves = [(law.step[:3], law.step[3:6]), (d_end[:3], d_end[3:])]
+        if self.arms == 1:
+            moves = moves[1:]
+        factor = 1.0
+        for dp, dr in moves:
+            factor = min(factor, max_t / max(float(np.linalg.norm(dp)), 1e-300),
+                         max_r / max(float(np.linalg.norm(dr)), 1e-300))
+        if factor >= 1.0:
+            return law
+        return LawStep(law.step * factor, law.gain_pinv * factor, law.sigmas)
+
     def _run(self, t_wall0: float) -> TrialSummary:
         cfg, task, c = self.cfg, self.cfg.task, self.cfg.controller
         P = self.plugins
@@ -218,6 +247,7 @@ class Trial:
         last_sigma = math.nan
         since_update = 0
         jac_prev = None
+        guard_cycles = 0
         while True:
             if k >= task.max_iterations:
                 reason = f"iteration limit {task.max_iterations} reached"
@@ -253,6 +283,7 @@ class Trial:
             cosine = math.nan
             model_pts = np.full_like(target, np.nan)
             sup_notes, speed_scale = "", 1.0
+            fold_h, fold_active = math.nan, False
             gate = c.settle_translation_m > 0 or c.settle_rotation_rad > 0
             settled = not gate or not targets_out or all(
                 np.linalg.norm(g.p - t.p) <= c.settle_translation_m
@@ -276,24 +307,41 @@ class Trial:
                                           None if gain_pinv_prev is None else gain_pinv_prev @ eps,
                                           extra={"jacobian": jac_prev})
                     gamma_hat = P.estimator.initialize(data) if gamma_hat is None else P.estimator.update(data)
+                    # an estimator that adapts the model's parameters exposes the adapted copy
+                    model = getattr(P.estimator, "model", None) or self.model
                     t2 = time.perf_counter()
-                    jac = P.jacobian.compute(self.model, gamma_hat, self.plan)
+                    jac = P.jacobian.compute(model, gamma_hat, self.plan)
                     jac_prev = jac
                     t3 = time.perf_counter()
                     law = shape_step(jac, eps, gain, c.damping)
+                    if self.fold_guard is not None:
+                        guarded = self.fold_guard.apply(law.step, jac, model, gamma_hat, self.plan)
+                        fold_h, fold_active = guarded.margin, guarded.active
+                        if guarded.active:
+                            guard_cycles += 1
+                            law = LawStep(guarded.step, law.gain_pinv, law.sigmas)
+                    else:
+                        fold_h = fold_margin(jac, model.length)
+                    if c.step_limit > 0 and jac.J_end is not None:
+                        law = self._limit_step(law, jac)
                     gamma_next = gamma_hat.perturbed(law.step)
-                    _, pe, Re = positions_at(self.model, gamma_next, self.plan)
                     # Targets are the model's end-pose increments from Γ̂0 to Γ0,k+1 applied to the
                     # measured grippers: when Γ̂0 sits exactly at the grippers (kinematic estimator)
                     # this is the paper's absolute target; when the estimate follows the shape
                     # (fit), a model-vs-reality offset of the ends never moves the arms.
-                    model_now = [Pose(gamma_hat.p0, gamma_hat.R0), jac.end_pose]
-                    model_next = [Pose(gamma_next.p0, gamma_next.R0), Pose(pe, Re)]
+                    if c.end_targets == "tangent" and jac.J_end is not None:
+                        # the linearised increment J_end ΔΓ0: the two ends move in exactly the ratio
+                        # the Jacobian assumed (see ControllerConfig.end_targets)
+                        d_end = jac.J_end @ law.step
+                        incs = [(law.step[:3], law.step[3:6]), (d_end[:3], d_end[3:])]
+                    else:
+                        _, pe, Re = positions_at(model, gamma_next, self.plan)
+                        incs = [(gamma_next.p0 - gamma_hat.p0, log_so3(gamma_next.R0 @ gamma_hat.R0.T)),
+                                (pe - jac.end_pose.p, log_so3(Re @ jac.end_pose.R.T))]
                     if self.arms == 1:
-                        model_now, model_next = model_now[1:], model_next[1:]
+                        incs = incs[1:]
                     targets_out = [
-                        Pose(g.p + (b.p - a.p), exp_so3(log_so3(b.R @ a.R.T)) @ g.R)
-                        for g, a, b in zip(grippers, model_now, model_next, strict=False)
+                        Pose(g.p + dp, exp_so3(dr) @ g.R) for g, (dp, dr) in zip(grippers, incs, strict=False)
                     ]
                     last_sigma = law.sigma_min
                     gain_pinv_prev = law.gain_pinv
@@ -348,7 +396,8 @@ class Trial:
                 held=bool(hold_reason), hold_reason=hold_reason, frames_dropped=frame.dropped, timing_ms=timing,
                 markers=frame.markers.tolist(), model_points=np.asarray(model_pts).tolist(), event=event,
                 updated=updated, frame_seq=frame.seq, frame_age_s=stale, supervisor=sup_notes,
-                speed_scale=speed_scale,
+                speed_scale=speed_scale, fold_margin=fold_h, fold_guarded=fold_active,
+                stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)),
             )
             self._emit("on_iteration", rec)
             k += 1
@@ -384,6 +433,7 @@ class Trial:
             wall_s=time.perf_counter() - t_wall0, object=cfg.object.name, task=cfg.task.name, seed=cfg.seed,
             held_cycles=held_cycles, loop_rate_hz=1e3 / med if med > 0 else math.nan,
             mean_cosine=float(np.mean(cosines)) if cosines else math.nan,
+            stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)), fold_guard_cycles=guard_cycles,
         )
         for s in self.sinks:
             if isinstance(s, RunWriter):

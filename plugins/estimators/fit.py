@@ -7,32 +7,64 @@ ends), so the model state follows the object's *shape* even when the model's sti
 model's ends then differ slightly from the real ones; the loop commands end-pose *increments*, so that
 difference does not move the arms). Rotations weigh by L (a rotation error of 1 rad ~ L metres).
 The t = 0 estimate is the ``shooting`` one.
+
+Stiffness adaptation (``adapt_stiffness``, on by default). The model's bending and torsional stiffness
+come from a handbook modulus and are easily off by ×2; the paper pre-estimates them offline. Under
+gravity the shape between two given end poses depends on the weight-to-stiffness ratio, so the markers
+measure one scale α of (EIx, EIy, GJ). The estimator carries θ = log α as a 13th unknown:
+- at t = 0 a 1-D search over α (continuation of the clamped–clamped equilibrium through the range, so
+  the branch is kept) picks the α whose equilibrium between the measured grippers fits the markers best;
+- every cycle θ joins the Gauss–Newton step, its column the finite difference of markers and end pose
+  when α and the internal wrench (n0, m0) grow together by ``e^h`` (that pair leaves the shape unchanged
+  without gravity, so the column measures only what the data can tell), held back by a prior row of
+  weight ``stiffness_prior_m`` on the change from the previous cycle.
+The loop integrates and differentiates with :attr:`model` (the adapted copy), so the deformation
+Jacobian and the arms' targets use the estimated stiffness. Where the data do not constrain α (a stiff
+rod whose shape barely feels its weight) the shape does not depend on it either, and the prior keeps it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
-from dloctl_plugins.estimators.shooting import ShootingStart
+from dloctl_plugins.estimators.shooting import ShootingStart, best_equilibrium, marker_misfit
 
-from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext
-from dloctl.errors import PluginError
-from dloctl.rod import Gamma0
+from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
+from dloctl.errors import ConvergenceError, DloctlError, PluginError
+from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.so3 import log_so3
 
 __all__ = ["FitEstimator", "FitConfig"]
 
+_H = 0.05  # log-scale step of the stiffness column's finite difference
+_SWEEP_STEP = 0.1  # θ step of the t = 0 continuation along a branch
+_REFINE_ITERATIONS = 14  # golden-section steps (the bracket shrinks to 0.2 * 0.618^14 ~ 2e-4)
+
 
 @dataclass
 class FitConfig:
-    pose_weight: float = 0.1  # weight of the grasped-end pose residuals relative to the markers
+    # weight of the grasped-end pose residuals relative to the markers: 3 makes the measured grippers
+    # (known to the robot's accuracy) nearly constraints, so the markers mostly inform the stiffness
+    # (0.1 let the estimate trade end-pose error for marker fit and drift off the real wrench)
+    pose_weight: float = 3.0
     max_steps: int = 1  # Gauss-Newton steps per cycle (the state moves little between cycles)
-    damping: float = 1e-3  # Levenberg damping on the scaled columns
+    # Levenberg damping on the scaled columns, relative to the mean curvature. Small: each cycle's
+    # damping shrinks the step in weakly observed directions, and during sustained motion that lag
+    # accumulates into a bias (measured: 1e-3 let the stiffness estimate drift from 2.0 to 1.57
+    # and the estimated fold margin part from the true one; 1e-8 tracks both)
+    damping: float = 1e-8
     initial_candidates: int = 8
     reinit_misfit_m: float = 0.01  # RMS marker misfit beyond which the estimate restarts from shooting
     reinit_every: int = 100  # ... at most once per this many cycles (a restart costs ~10 BVP solves)
+    adapt_stiffness: bool = True  # estimate the bending/torsion stiffness scale online (see module doc)
+    stiffness_range: list[float] = field(default_factory=lambda: [0.25, 4.0])  # bounds of α
+    stiffness_prior_m: float = 0.02  # residual [m] that one e-fold change of α per cycle costs
+    stiffness_refit_m: float = 0.002  # t = 0: worse RMS fit than this along the start's branch -> new candidates
+    stiffness_grid: int = 4  # ... at this many stiffnesses, log-spaced inside the range
+    model_refresh: float = 0.002  # rebuild the model when log α moved by more than this
 
 
 class FitEstimator(ShootingStart):
@@ -41,8 +73,17 @@ class FitEstimator(ShootingStart):
     def __init__(self, config: FitConfig, context: PluginContext) -> None:
         if config.max_steps < 1 or config.pose_weight < 0:
             raise PluginError(f"estimator fit: need max_steps >= 1 and pose_weight >= 0, got {config!r}")
+        lo_hi = list(config.stiffness_range)
+        if len(lo_hi) != 2 or not 0 < lo_hi[0] <= 1.0 <= lo_hi[1] or not math.isfinite(lo_hi[1]):
+            raise PluginError(f"estimator fit: stiffness_range must be [lo, hi] with 0 < lo <= 1 <= hi, got {lo_hi!r}")
+        if config.stiffness_prior_m <= 0 or config.stiffness_grid < 1:
+            raise PluginError(
+                f"estimator fit: need stiffness_prior_m > 0 and stiffness_grid >= 1, got "
+                f"{config.stiffness_prior_m!r}, {config.stiffness_grid!r}"
+            )
         super().__init__(context, config.initial_candidates)
         self.config = config
+        self.base_model = context.model
         self._plan = plan_points(self.model, context.marker_s)
         self.last_misfit_m = float("nan")
         self.reinits = 0
@@ -50,17 +91,145 @@ class FitEstimator(ShootingStart):
         L = self.model.length
         w = config.pose_weight
         self._weights = np.array([w] * 3 + [w * L] * 3)  # rotations weigh by L
-        self._pose_rows = np.zeros((6, 12))
+        self._adapt = bool(config.adapt_stiffness)
+        self._theta_bounds = (math.log(lo_hi[0]), math.log(lo_hi[1]))
+        self.log_stiffness = 0.0  # θ = log α, α multiplies the configured (EIx, EIy, GJ)
+        self._model_theta = 0.0  # θ of the model in use
+        self._model_h = self.base_model.scaled(bending=math.exp(_H), torsion=math.exp(_H)) if self._adapt else None
+        n = 13 if self._adapt else 12
+        self._pose_rows = np.zeros((6, n))
         self._pose_rows[:, :6] = np.diag(self._weights)
-        self._rows = 3 * len(context.marker_s) + 12
+        self._rows = 3 * len(context.marker_s) + 12 + (1 if self._adapt else 0)
         self._cols_cache: tuple[bytes, np.ndarray] | None = None
+
+    @property
+    def stiffness_scale(self) -> float:
+        """The current estimate α of the true/configured bending-torsion stiffness ratio."""
+        return math.exp(self.log_stiffness)
+
+    def _scaled(self, theta: float) -> RodModel:
+        a = math.exp(theta)
+        return self.base_model.scaled(bending=a, torsion=a)
+
+    def _set_model(self, theta: float, force: bool = False) -> float:
+        """Set the estimate θ; rebuild the model when it moved more than ``model_refresh`` from the
+        model in use. Returns the factor by which the model's stiffness changed (1.0 if kept)."""
+        self.log_stiffness = theta
+        if not force and abs(theta - self._model_theta) <= self.config.model_refresh:
+            return 1.0
+        factor = math.exp(theta - self._model_theta)
+        self.model = self._scaled(theta)
+        self._model_h = self._scaled(theta + _H)
+        self._model_theta = theta
+        return factor
 
     def _cols(self, jac: JacobianResult) -> np.ndarray:
         key = jac.mask.tobytes()
         if self._cols_cache is None or self._cols_cache[0] != key:
-            self._cols_cache = (key, np.flatnonzero(jac.mask))
+            cols = np.flatnonzero(jac.mask)
+            self._cols_cache = (key, np.append(cols, 12) if self._adapt else cols)
         return self._cols_cache[1]
 
+    # ------------------------------------------------------------------ t = 0
+    def initialize(self, data: EstimatorInput) -> Gamma0:
+        gamma = self._initial.initialize(data, self.model)
+        if not self._adapt:
+            return gamma
+        return self._calibrate(data, gamma)
+
+    def _solve(self, theta: float, start: Pose, end: Pose, near: tuple[float, Gamma0]) -> Gamma0 | None:
+        """The equilibrium at stiffness θ between the measured ends, warm-started from ``near`` = (θ', Γ0)
+        with its wrench scaled to θ (same shape without gravity); None past a fold of the branch."""
+        f = math.exp(theta - near[0])
+        g = near[1]
+        try:
+            shape = solve_clamped_clamped(
+                self._scaled(theta), (start.p, start.R), (end.p, end.R),
+                guess=np.concatenate([g.n0 * f, g.m0 * f]), check_stability=False, max_iterations=15,
+            )
+        except ConvergenceError:
+            return None
+        return shape.gamma0
+
+    def _misfit(self, theta: float, g: Gamma0, markers: np.ndarray) -> float:
+        return marker_misfit(self._scaled(theta), g, self._plan, markers)
+
+    def _calibrate(self, data: EstimatorInput, gamma: Gamma0) -> Gamma0:
+        """α at t = 0: the stiffness whose equilibrium between the measured grippers fits the markers best.
+
+        1. follow the shooting start's branch through the range by continuation in θ (steps of 0.1);
+        2. if no point of it fits within ``stiffness_refit_m`` (the start sat on a branch the true object
+           is not on), collect fresh candidate equilibria at ``stiffness_grid`` stiffnesses spread over
+           the range and follow the best of them the same way;
+        3. refine the best θ by golden-section search between its neighbours on the branch."""
+        start, end = self.ends(data)
+        markers = data.frame.markers
+        theta0 = self.log_stiffness
+        best = self._sweep(theta0, gamma, start, end, markers)
+        if best[0] > self.config.stiffness_refit_m:
+            lo, hi = self._theta_bounds
+            n = self.config.stiffness_grid
+            for i in range(n):
+                theta = lo + (i + 0.5) * (hi - lo) / n
+                try:
+                    shape, _, _ = best_equilibrium(
+                        self.context, start, end, markers, self.config.initial_candidates, 3.0, self._scaled(theta)
+                    )
+                except DloctlError:
+                    continue
+                # sweep even a worse candidate: off its own stiffness it may fit far better
+                best = min(best, self._sweep(theta, shape.gamma0, start, end, markers), key=lambda item: item[0])
+        misfit, theta, g = self._refine(best, start, end, markers)
+        self.last_misfit_m = misfit
+        self._set_model(theta, force=True)
+        return g
+
+    def _sweep(
+        self, theta0: float, gamma: Gamma0, start: Pose, end: Pose, markers: np.ndarray
+    ) -> tuple[float, float, Gamma0]:
+        """(misfit, θ, Γ0) of the best fit along the branch through (θ0, gamma) over the range."""
+        lo, hi = self._theta_bounds
+        best = (self._misfit(theta0, gamma, markers), theta0, gamma)
+        for direction in (1.0, -1.0):
+            near = (theta0, gamma)
+            while lo - 1e-12 <= near[0] + direction * _SWEEP_STEP <= hi + 1e-12:
+                theta = near[0] + direction * _SWEEP_STEP
+                g = self._solve(theta, start, end, near)
+                if g is None:
+                    break  # the branch ends (a fold) before the range does
+                near = (theta, g)
+                misfit = self._misfit(theta, g, markers)
+                if misfit < best[0]:
+                    best = (misfit, theta, g)
+        return best
+
+    def _refine(
+        self, best: tuple[float, float, Gamma0], start: Pose, end: Pose, markers: np.ndarray
+    ) -> tuple[float, float, Gamma0]:
+        """Golden-section search of the misfit over θ ± one sweep step, warm-started from ``best``."""
+        lo, hi = self._theta_bounds
+        a, b = max(best[1] - _SWEEP_STEP, lo), min(best[1] + _SWEEP_STEP, hi)
+        near = (best[1], best[2])
+        invphi = (math.sqrt(5.0) - 1.0) / 2.0
+
+        def f(theta: float) -> tuple[float, float, Gamma0]:
+            g = self._solve(theta, start, end, near)
+            return (math.inf, theta, near[1]) if g is None else (self._misfit(theta, g, markers), theta, g)
+
+        c, d = b - invphi * (b - a), a + invphi * (b - a)
+        fc, fd = f(c), f(d)
+        for _ in range(_REFINE_ITERATIONS):
+            if fc[0] < fd[0]:
+                b, d, fd = d, c, fc
+                c = b - invphi * (b - a)
+                fc = f(c)
+            else:
+                a, c, fc = c, d, fd
+                d = a + invphi * (b - a)
+                fd = f(d)
+        return min(best, fc, fd, key=lambda item: item[0])
+
+    # ------------------------------------------------------------------ cycles
     def update(self, data: EstimatorInput) -> Gamma0:
         jac = self.previous_jacobian(data)
         if jac is None or data.previous is None:
@@ -69,19 +238,35 @@ class FitEstimator(ShootingStart):
         markers = data.frame.markers
         start, end = self.ends(data)
         cols = self._cols(jac)
-        sc = jac.scale[cols]
-        A = np.empty((self._rows, cols.size))
+        adapt = self._adapt
+        ncol = cols.size
+        sc = np.ones(ncol)
+        sc[: ncol - adapt] = jac.scale[cols[: ncol - adapt]]
         k3 = jac.J.shape[0]
-        A[:k3] = jac.J[:, cols]
+        pts, pe, Re = jac.points, jac.end_pose.p, jac.end_pose.R
+        A = np.zeros((self._rows, ncol))
+        nj = ncol - adapt
+        A[:k3, :nj] = jac.J[:, cols[:nj]]
         A[k3 : k3 + 6] = self._pose_rows[:, cols]
-        A[k3 + 6 :] = self._weights[:, None] * jac.J_end[:, cols]
+        A[k3 + 6 : k3 + 12, :nj] = self._weights[:, None] * jac.J_end[:, cols[:nj]]
+        if adapt:
+            # θ column at the model's θ: α and (n0, m0) scaled together by e^h (model at θ + h cached)
+            assert self._model_h is not None
+            f = math.exp(_H)
+            ph, peh, Reh = positions_at(self._model_h, Gamma0(prev.p0, prev.R0, prev.n0 * f, prev.m0 * f), self._plan)
+            A[:k3, -1] = ((ph - pts) / _H).reshape(-1)
+            A[k3 + 6 : k3 + 9, -1] = self._weights[:3] * (peh - pe) / _H
+            A[k3 + 9 : k3 + 12, -1] = self._weights[3:] * log_so3(Reh @ Re.T) / _H
+            A[-1, -1] = self.config.stiffness_prior_m
         A *= sc
         AtA = A.T @ A
         AtA[np.diag_indices_from(AtA)] += self.config.damping * (np.trace(AtA) / AtA.shape[0])
         est = prev
-        pts, pe, Re = jac.points, jac.end_pose.p, jac.end_pose.R
-        r = np.empty(self._rows)
+        r = np.zeros(self._rows)
         w = self._weights
+        theta = self._model_theta  # the linearisation point of θ; the prior pulls to the last estimate
+        if adapt:
+            r[-1] = self.config.stiffness_prior_m * (self.log_stiffness - theta)
         for step in range(self.config.max_steps):
             if step > 0:
                 pts, pe, Re = positions_at(self.model, est, self._plan)
@@ -89,11 +274,19 @@ class FitEstimator(ShootingStart):
             r[k3 : k3 + 3] = w[:3] * (start.p - est.p0)
             r[k3 + 3 : k3 + 6] = w[3:] * log_so3(start.R @ est.R0.T)
             r[k3 + 6 : k3 + 9] = w[:3] * (end.p - pe)
-            r[k3 + 9 :] = w[3:] * log_so3(end.R @ Re.T)
+            r[k3 + 9 : k3 + 12] = w[3:] * log_so3(end.R @ Re.T)
             dx_s = np.linalg.solve(AtA, A.T @ r)
             delta = np.zeros(12)
-            delta[cols] = dx_s * sc
+            delta[cols[:nj]] = dx_s[:nj] * sc[:nj]
             est = est.perturbed(delta)
+            if adapt:
+                lo, hi = self._theta_bounds
+                f = self._set_model(min(max(theta + float(dx_s[-1]), lo), hi))
+                if f != 1.0:  # the model's stiffness moved: the wrench moves with it (same shape)
+                    est = Gamma0(est.p0, est.R0, est.n0 * f, est.m0 * f)
+                theta = self._model_theta
+                if step + 1 < self.config.max_steps:
+                    r[-1] = self.config.stiffness_prior_m * (self.log_stiffness - theta)
         # misfit of the markers after the last step, from the linearisation (no extra IVP)
         r_lin = r[:k3] - A[:k3] @ dx_s
         self.last_misfit_m = float(np.sqrt(np.mean(np.sum(r_lin.reshape(-1, 3) ** 2, axis=1))))
@@ -102,7 +295,10 @@ class FitEstimator(ShootingStart):
             # the object moved away from the model's branch (a snap-through, a slip): start afresh,
             # keeping the restart only if it fits the markers better
             self._since_reinit = 0
-            fresh = self._initial.initialize(data)
+            try:
+                fresh = self._initial.initialize(data, self.model)
+            except DloctlError:
+                return est  # no equilibrium of the model between the measured grippers: keep following
             if self._initial.last_misfit_m < self.last_misfit_m:
                 self.reinits += 1
                 self.last_misfit_m = self._initial.last_misfit_m

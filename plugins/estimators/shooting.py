@@ -14,10 +14,10 @@ import numpy as np
 
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
 from dloctl.errors import ConvergenceError, DloctlError
-from dloctl.rod import Gamma0, RodShape, solve_clamped_clamped
-from dloctl.rod.ivp import plan_points, positions_at
+from dloctl.rod import Gamma0, RodModel, RodShape, solve_clamped_clamped
+from dloctl.rod.ivp import PointPlan, plan_points, positions_at
 
-__all__ = ["ShootingEstimator", "ShootingConfig", "ShootingStart", "end_poses", "best_equilibrium"]
+__all__ = ["ShootingEstimator", "ShootingConfig", "ShootingStart", "end_poses", "best_equilibrium", "marker_misfit"]
 
 
 @dataclass
@@ -34,18 +34,28 @@ def end_poses(data_grippers: list[Pose], arms: int, base_pose: Pose | None) -> t
     return base_pose, data_grippers[0]
 
 
+def marker_misfit(model: RodModel, gamma0: Gamma0, plan: PointPlan, markers: np.ndarray) -> float:
+    """RMS distance [m] between the model's control points at ``gamma0`` and the finite ``markers``."""
+    ok = np.all(np.isfinite(markers), axis=1)
+    if not ok.any():
+        return 0.0
+    pts, _, _ = positions_at(model, gamma0, plan)
+    return float(np.sqrt(np.mean(np.sum((pts[ok] - markers[ok]) ** 2, axis=1))))
+
+
 def best_equilibrium(
-    context: PluginContext, start: Pose, end: Pose, markers: np.ndarray, n_random: int, seed_scale: float
+    context: PluginContext, start: Pose, end: Pose, markers: np.ndarray, n_random: int, seed_scale: float,
+    model: RodModel | None = None,
 ) -> tuple[RodShape, float, int]:
-    """The model equilibrium between ``start`` and ``end`` that best fits ``markers`` (n_c, 3).
+    """The equilibrium of ``model`` (default: the context's) between ``start`` and ``end`` that best
+    fits ``markers`` (n_c, 3).
 
     Returns (shape, RMS marker misfit [m], number of distinct candidates)."""
-    model = context.model
+    model = model or context.model
     L = model.length
     ei = model.characteristic_bending
     scale = np.array([ei / L**2] * 3 + [ei / L] * 3)
     plan = plan_points(model, context.marker_s)
-    ok = np.all(np.isfinite(markers), axis=1)
     found: list[tuple[float, RodShape]] = []
     guesses: list[np.ndarray | None] = [None, np.zeros(6)]
     rng = np.random.default_rng(context.rng.integers(2**32))
@@ -55,8 +65,7 @@ def best_equilibrium(
             shape = solve_clamped_clamped(model, (start.p, start.R), (end.p, end.R), guess=guess, check_stability=False)
         except ConvergenceError:
             continue
-        pts, _, _ = positions_at(model, shape.gamma0, plan)
-        misfit = float(np.sqrt(np.mean(np.sum((pts[ok] - markers[ok]) ** 2, axis=1)))) if ok.any() else 0.0
+        misfit = marker_misfit(model, shape.gamma0, plan, markers)
         if all(np.abs(s.p - shape.p).max() > 1e-6 * L for _, s in found):
             found.append((misfit, shape))
         if guess is None and len(found) == 1:
@@ -78,10 +87,10 @@ class ShootingEstimator:
         self.last_misfit_m = float("nan")
         self.candidates = 0
 
-    def initialize(self, data: EstimatorInput) -> Gamma0:
+    def initialize(self, data: EstimatorInput, model: RodModel | None = None) -> Gamma0:
         start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
         shape, self.last_misfit_m, self.candidates = best_equilibrium(
-            self.context, start, end, data.frame.markers, self.config.candidates, self.config.seed_scale
+            self.context, start, end, data.frame.markers, self.config.candidates, self.config.seed_scale, model
         )
         return shape.gamma0
 

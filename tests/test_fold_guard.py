@@ -1,0 +1,86 @@
+"""The fold guard (dloctl.control.fold): its margin is the conjugate-point matrix at s = L, and its
+corrected step satisfies the barrier condition while moving the markers' prediction as little as it can."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dloctl import registry
+from dloctl.contracts import PluginContext, Pose
+from dloctl.control.fold import FoldGuard, fold_margin
+from dloctl.loop.task import tangent_frame
+from dloctl.rod import RodModel, solve_clamped_clamped
+from dloctl.rod.ivp import plan_points, positions_at
+from dloctl.rod.shooting import conjugate_point_determinants
+from dloctl.rod.so3 import exp_so3, log_so3
+
+MARKERS = np.array([0.125, 0.25, 0.375])
+H = tangent_frame(np.array([1.0, 0.0, 0.0]))
+
+
+@pytest.fixture(scope="module")
+def case():
+    model = RodModel.rectangular(0.5, 0.01, 0.01, 6.4e6, 0.5, 1100.0, n_segments=50)
+    ctx = PluginContext(model=model, marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
+    start = Pose(np.zeros(3), H)
+    end = Pose(np.array([0.38, 0.03, 0.02]), exp_so3(np.array([0.1, 0.5, 0.2])) @ H)
+    shape = solve_clamped_clamped(model, (start.p, start.R), (end.p, end.R))
+    assert shape.stable
+    plan = plan_points(model, MARKERS)
+    jac = registry.build("jacobian", "analytic", {}, ctx).compute(model, shape.gamma0, plan)
+    return model, shape, plan, jac
+
+
+def test_margin_is_the_scaled_end_pose_block_and_tracks_the_conjugate_point_test(case):
+    model, shape, plan, jac = case
+    L = model.length
+    g = shape.gamma0
+    # independent reference: central differences of the s = L pose over (n0, m0) through the IVP
+    Y = np.empty((6, 6))
+    for i in range(6):
+        d = np.zeros(12)
+        d[6 + i] = 1e-6 * jac.scale[6 + i]
+        _, pp, Rp = positions_at(model, g.perturbed(d), plan)
+        _, pm, Rm = positions_at(model, g.perturbed(-d), plan)
+        Y[:3, i] = (pp - pm) / (2e-6 * L)
+        Y[3:, i] = log_so3(Rp @ Rm.T) / 2e-6
+    ref = np.linalg.svd(Y, compute_uv=False)[-1]
+    assert fold_margin(jac, L) == pytest.approx(ref, rel=1e-5)
+    # a stable equilibrium: det Y(s) keeps its sign over (0, L] (the conjugate-point test), and the margin
+    # is bounded away from 0
+    dets = conjugate_point_determinants(shape)
+    assert np.all(np.sign(dets[len(dets) // 50 :]) == np.sign(dets[-1]))
+    assert fold_margin(jac, L) > 1e-3
+
+
+def test_guard_is_idle_outside_its_zone(case):
+    model, shape, plan, jac = case
+    guard = FoldGuard(zone=1e-6, floor=0.0, rate=0.2, mask=jac.mask)
+    step = np.linspace(-1, 1, 12) * 1e-3 * jac.scale
+    out = guard.apply(step, jac, model, shape.gamma0, plan)
+    assert not out.active and out.step is step and guard.activations == 0
+
+
+def test_guard_step_meets_the_barrier_and_bends_the_markers_least(case):
+    model, shape, plan, jac = case
+    h = fold_margin(jac, model.length)
+    floor = 0.9 * h  # a zone and floor around the current margin make the barrier bind
+    guard = FoldGuard(zone=2 * h, floor=floor, rate=0.2, mask=jac.mask)
+    grad = guard.gradient(model, shape.gamma0, plan, jac.scale)
+    # a nominal step straight down the margin's gradient (towards the fold)
+    step = -0.05 * grad / np.linalg.norm(grad) * jac.scale
+    out = guard.apply(step, jac, model, shape.gamma0, plan)
+    assert out.active and guard.activations == 1
+    dz = out.step / jac.scale
+    assert grad @ dz >= -0.2 * (h - floor) - 1e-12  # the discrete barrier condition
+    # the margin one step later, by integration, stays above the floor (the condition is first order)
+    moved = registry.build("jacobian", "analytic", {}, PluginContext(model, MARKERS, 2, np.random.default_rng(0)))
+    assert fold_margin(moved.compute(model, shape.gamma0.perturbed(out.step), plan), model.length) > floor
+    # least change of the markers' predicted motion: no other correction meeting the same condition
+    # along ∇h moves them less
+    Js = jac.J * jac.scale
+    ours = np.linalg.norm(Js @ (dz - step / jac.scale))
+    need = -0.2 * (h - floor) - grad @ (step / jac.scale)
+    naive = np.linalg.norm(Js @ (need / (grad @ grad) * grad))
+    assert ours < naive
