@@ -160,6 +160,9 @@ class ControllerConfig:
     fold_zone: float = 0.005
     fold_floor: float = 0.002
     fold_rate: float = 0.2
+    # ... released (for the rest of the trial, with end_targets reverting to "integrated") once it has
+    # held the mean error from improving for this long; 0 never releases it
+    fold_release_s: float = 2.5
     cosine_window: int = 10  # iterations summed for the cosine-similarity metric
     cosine_min_motion_mm: float = 3.0  # below this measured motion the cosine metric is not defined
     safety: SafetyConfig = field(default_factory=SafetyConfig)

@@ -248,6 +248,9 @@ class Trial:
         since_update = 0
         jac_prev = None
         guard_cycles = 0
+        guard = self.fold_guard
+        end_targets = c.end_targets
+        pending_event = ""  # a loop event to show in the next record
         while True:
             if k >= task.max_iterations:
                 reason = f"iteration limit {task.max_iterations} reached"
@@ -268,7 +271,8 @@ class Trial:
                 last_new_frame_t = now
                 last_seq = frame.seq
             stale = now - last_new_frame_t
-            event = self.control.take_events()
+            event = "; ".join(e for e in (self.control.take_events(), pending_event) if e)
+            pending_event = ""
             gain = self.control.gain
             hold_reason = ""
             if self.control.paused:
@@ -314,8 +318,8 @@ class Trial:
                     jac_prev = jac
                     t3 = time.perf_counter()
                     law = shape_step(jac, eps, gain, c.damping)
-                    if self.fold_guard is not None:
-                        guarded = self.fold_guard.apply(law.step, jac, model, gamma_hat, self.plan)
+                    if guard is not None:
+                        guarded = guard.apply(law.step, jac, model, gamma_hat, self.plan)
                         fold_h, fold_active = guarded.margin, guarded.active
                         if guarded.active:
                             guard_cycles += 1
@@ -329,7 +333,7 @@ class Trial:
                     # measured grippers: when Γ̂0 sits exactly at the grippers (kinematic estimator)
                     # this is the paper's absolute target; when the estimate follows the shape
                     # (fit), a model-vs-reality offset of the ends never moves the arms.
-                    if c.end_targets == "tangent" and jac.J_end is not None:
+                    if end_targets == "tangent" and jac.J_end is not None:
                         # the linearised increment J_end ΔΓ0: the two ends move in exactly the ratio
                         # the Jacobian assumed (see ControllerConfig.end_targets)
                         d_end = jac.J_end @ law.step
@@ -417,6 +421,12 @@ class Trial:
                     break
                 if mean < best * (1.0 - task.stall_ratio):
                     best, best_t = mean, now
+                elif guard is not None and fold_active and 0 < c.fold_release_s < now - best_t:
+                    # the guard has held the error still: release it (and revert to the paper's
+                    # integrated targets) — a deadlock never converges, a snap-through may land on
+                    # the target's branch. The stall clock restarts for the released loop.
+                    guard, end_targets, best_t = None, "integrated", now
+                    pending_event = f"fold guard released after {c.fold_release_s:.1f} s without progress"
                 elif now - best_t > task.stall_s:
                     reason = (f"stalled: mean error {mean:.2f} mm has not improved by {task.stall_ratio:.0%} for "
                               f"{task.stall_s:.1f} s (the target may be unattainable)")

@@ -1,0 +1,70 @@
+"""The loop's defences against the 2x model error and folds of the equilibrium branch, end to end on the
+simulated rubber band (seed 4 of the biarm35 battery: its straight path to the target crosses a fold)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from loop_helpers import run_config
+
+from dloctl.errors import ConfigError
+from dloctl.loop.runner import build_trial
+
+SEED4 = ("task=biarm", "object=rubber_band", "seed=4", "controller.end_targets=tangent", "controller.fold_release_s=0")
+
+
+def _run(*overrides: str):
+    trial = build_trial(run_config(*overrides), [])
+    records = []
+
+    class Keep:
+        def on_start(self, info): ...
+        def on_iteration(self, rec): records.append(rec)
+        def on_end(self, summary): ...
+
+    trial.sinks.append(Keep())
+    return trial, trial.run(), records
+
+
+def test_fold_guard_keeps_the_object_off_the_fold_and_converges():
+    trial, summary, records = _run(*SEED4)
+    assert summary.status == "converged" and summary.final_mean_error_mm < 1.0
+    assert trial.world.snaps == 0  # the simulated object never jumped branches
+    assert summary.fold_guard_cycles > 0 and any(r.fold_guarded for r in records)
+    margins = np.array([r.fold_margin for r in records if r.updated and np.isfinite(r.fold_margin)])
+    # the barrier is first order and the arms lag their targets, so the margin may dip below the floor,
+    # but it stays well off the fold (h = 0)
+    assert margins.min() > 0.5 * trial.cfg.controller.fold_floor
+    # the stiffness estimate found the simulated object's factor (robot sim_rod: bending and torsion x2)
+    assert summary.stiffness_scale == pytest.approx(2.0, rel=0.03)
+
+
+def test_without_the_guard_the_same_trial_snaps_through():
+    trial, summary, _ = _run(*SEED4, "controller.fold_zone=0")
+    assert trial.world.snaps >= 1 and summary.status != "converged"
+    assert summary.fold_guard_cycles == 0
+
+
+def test_trust_region_caps_every_end_increment():
+    _, _, records = _run("task=biarm", "object=steel_cable", "seed=1", "task.max_iterations=60")
+    cfg = run_config("task=biarm")
+    c = cfg.controller
+    max_t = c.step_limit * c.safety.max_speed_m_s / c.translation_gain
+    max_r = c.step_limit * c.safety.max_angular_speed_rad_s / c.rotation_gain
+    steps = 0
+    for r in records:
+        if not r.updated or not r.targets:
+            continue
+        for g, t in zip(r.grippers, r.targets, strict=True):
+            assert np.linalg.norm(np.subtract(t[:3], g[:3])) <= max_t * (1 + 1e-9)
+            steps += 1
+        # rotations compose on the left, so the rotation-vector difference is only approximately the
+        # increment; the supervisor's speed scale shows the arms were asked for no more than their limit
+        assert r.speed_scale >= 0.999
+    assert steps > 50
+
+
+@pytest.mark.parametrize(("key", "value"), [("end_targets", "chord"), ("fold_rate", "0")])
+def test_bad_controller_options_name_the_key(key, value):
+    with pytest.raises(ConfigError, match=f"controller.*{key}"):
+        build_trial(run_config("task=biarm", f"controller.{key}={value}"), [])
