@@ -120,7 +120,9 @@ def check_estimator(est: Any, ctx: PluginContext, sim: dict[str, Any]) -> None:
     data = EstimatorInput(Frame(0.0, markers, 1), np.zeros(3 * MARKERS.size), [Pose(g.p, g.R) for g in GRIPPERS])
     gamma0 = est.initialize(data)
     assert isinstance(gamma0, Gamma0)
-    shape = integrate(sim["model"], gamma0)
+    # an estimator that adapts the model (fit's stiffness scale) exposes it as ``model``; the loop
+    # integrates Γ̂0 with that model, and so does this check
+    shape = integrate(getattr(est, "model", None) or sim["model"], gamma0)
     # the model's ends at Γ̂0 are the measured grippers (s = 0 and s = L)
     for k, g in ((0, GRIPPERS[0]), (-1, GRIPPERS[1])):
         assert np.linalg.norm(shape.p[k] - g.p) < END_POSE_TOL_M
