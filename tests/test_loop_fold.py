@@ -50,7 +50,6 @@ def test_trust_region_caps_every_end_increment():
     cfg = run_config("task=biarm")
     c = cfg.controller
     max_t = c.step_limit * c.safety.max_speed_m_s / c.translation_gain
-    max_r = c.step_limit * c.safety.max_angular_speed_rad_s / c.rotation_gain
     steps = 0
     for r in records:
         if not r.updated or not r.targets:

@@ -84,11 +84,11 @@ class FitEstimator(ShootingStart):
         super().__init__(context, config.initial_candidates)
         self.config = config
         self.base_model = context.model
-        self._plan = plan_points(self.model, context.marker_s)
+        self._plan = plan_points(context.model, context.marker_s)
         self.last_misfit_m = float("nan")
         self.reinits = 0
         self._since_reinit = 0
-        L = self.model.length
+        L = context.model.length
         w = config.pose_weight
         self._weights = np.array([w] * 3 + [w * L] * 3)  # rotations weigh by L
         self._adapt = bool(config.adapt_stiffness)

@@ -112,7 +112,7 @@ class ShootingStart:
 
     def __init__(self, context: PluginContext, initial_candidates: int) -> None:
         self.context = context
-        self.model = context.model
+        self.model: RodModel = context.model
         self._initial = ShootingEstimator(ShootingConfig(candidates=initial_candidates), context)
 
     def initialize(self, data: EstimatorInput) -> Gamma0:
