@@ -58,7 +58,8 @@ class FitConfig:
     damping: float = 1e-8
     initial_candidates: int = 8
     reinit_misfit_m: float = 0.01  # RMS marker misfit beyond which the estimate restarts from shooting
-    reinit_every: int = 100  # ... at most once per this many cycles (a restart costs ~10 BVP solves)
+    reinit_every: int = 100  # ... at most once per this many cycles (a restart costs ~10 BVP solves),
+    # doubling after every restart that found no better fit
     adapt_stiffness: bool = True  # estimate the bending/torsion stiffness scale online (see module doc)
     stiffness_range: list[float] = field(default_factory=lambda: [0.25, 4.0])  # bounds of α
     stiffness_prior_m: float = 0.02  # residual [m] that one e-fold change of α per cycle costs
@@ -88,6 +89,7 @@ class FitEstimator(ShootingStart):
         self.last_misfit_m = float("nan")
         self.reinits = 0
         self._since_reinit = 0
+        self._reinit_wait = config.reinit_every  # doubles after each restart that did not fit better
         L = context.model.length
         w = config.pose_weight
         self._weights = np.array([w] * 3 + [w * L] * 3)  # rotations weigh by L
@@ -291,15 +293,20 @@ class FitEstimator(ShootingStart):
         r_lin = r[:k3] - A[:k3] @ dx_s
         self.last_misfit_m = float(np.sqrt(np.mean(np.sum(r_lin.reshape(-1, 3) ** 2, axis=1))))
         self._since_reinit += 1
-        if self.last_misfit_m > self.config.reinit_misfit_m and self._since_reinit >= self.config.reinit_every:
+        if self.last_misfit_m > self.config.reinit_misfit_m and self._since_reinit >= self._reinit_wait:
             # the object moved away from the model's branch (a snap-through, a slip): start afresh,
             # keeping the restart only if it fits the markers better
             self._since_reinit = 0
             try:
                 fresh = self._initial.initialize(data, self.model)
-            except DloctlError:
-                return est  # no equilibrium of the model between the measured grippers: keep following
-            if self._initial.last_misfit_m < self.last_misfit_m:
+            except DloctlError:  # no equilibrium of the model between the measured grippers: keep following
+                self._reinit_wait *= 2
+                return est
+            if self._initial.last_misfit_m >= self.last_misfit_m:
+                # no better equilibrium: back off (on a floppy model a restart costs up to seconds)
+                self._reinit_wait *= 2
+            else:
+                self._reinit_wait = self.config.reinit_every
                 self.reinits += 1
                 self.last_misfit_m = self._initial.last_misfit_m
                 return fresh
