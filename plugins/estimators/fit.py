@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from dloctl_plugins.estimators.shooting import ShootingStart, best_equilibrium, marker_misfit
+from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingStart, best_equilibrium, marker_misfit
 
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
 from dloctl.errors import ConvergenceError, DloctlError, PluginError
@@ -151,10 +151,14 @@ class FitEstimator(ShootingStart):
             )
         except ConvergenceError:
             return None
+        self._last_solved = (theta, shape.model)
         return shape.gamma0
 
     def _misfit(self, theta: float, g: Gamma0, markers: np.ndarray) -> float:
-        return marker_misfit(self._scaled(theta), g, self._plan, markers)
+        """RMS marker misfit at stiffness θ (the model of the last solve at θ is reused)."""
+        solved = getattr(self, "_last_solved", None)
+        model = solved[1] if solved is not None and solved[0] == theta else self._scaled(theta)
+        return marker_misfit(model, g, self._plan, markers)
 
     def _calibrate(self, data: EstimatorInput, gamma: Gamma0) -> Gamma0:
         """α at t = 0: the stiffness whose equilibrium between the measured grippers fits the markers best.
@@ -175,7 +179,8 @@ class FitEstimator(ShootingStart):
                 theta = lo + (i + 0.5) * (hi - lo) / n
                 try:
                     shape, _, _ = best_equilibrium(
-                        self.context, start, end, markers, self.config.initial_candidates, 3.0, self._scaled(theta)
+                        self.context, start, end, markers, self.config.initial_candidates,
+                        ShootingConfig.seed_scale, self._scaled(theta),
                     )
                 except DloctlError:
                     continue
