@@ -28,6 +28,7 @@ __all__ = [
     "register_schemas",
     "build_model",
     "validate_task",
+    "validate_controller",
     "compose_config",
     "CONF_PACKAGE",
 ]
@@ -223,6 +224,19 @@ def build_model(obj: ObjectConfig) -> RodModel:
             **common,
         )
     raise ConfigError(f"object.section must be circular, rectangular or stiffness, got {obj.section!r}")
+
+
+def validate_controller(c: ControllerConfig) -> None:
+    """Raise ConfigError naming the first bad controller option (the fold guard and target options)."""
+    if c.end_targets not in ("tangent", "integrated"):
+        raise ConfigError(f"controller.end_targets must be 'tangent' or 'integrated', got {c.end_targets!r}")
+    if c.step_limit < 0:
+        raise ConfigError(f"controller.step_limit must be >= 0 (0 disables the trust region), got {c.step_limit!r}")
+    if c.fold_zone < 0 or (c.fold_zone > 0 and not (0 <= c.fold_floor <= c.fold_zone and 0 < c.fold_rate <= 1)):
+        raise ConfigError(
+            "controller.fold_zone/fold_floor/fold_rate: need 0 <= fold_floor <= fold_zone and 0 < fold_rate <= 1, "
+            f"got {c.fold_zone!r}, {c.fold_floor!r}, {c.fold_rate!r}"
+        )
 
 
 def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from dloctl import registry
+from dloctl.config import ControllerConfig
 from dloctl.contracts import PluginContext, Pose
 from dloctl.control.fold import FoldGuard, fold_margin
 from dloctl.loop.task import tangent_frame
@@ -50,8 +51,9 @@ def test_margin_is_the_scaled_end_pose_block_and_tracks_the_conjugate_point_test
     # a stable equilibrium: det Y(s) keeps its sign over (0, L] (the conjugate-point test), and the margin
     # is bounded away from 0
     dets = conjugate_point_determinants(shape)
+    # (det Y(s) starts at 0 for s -> 0; the first 2 % are skipped as in dloctl.rod.shooting.is_stable)
     assert np.all(np.sign(dets[len(dets) // 50 :]) == np.sign(dets[-1]))
-    assert fold_margin(jac, L) > 1e-3
+    assert fold_margin(jac, L) > ControllerConfig().fold_floor  # outside the guard's floor
 
 
 def test_guard_is_idle_outside_its_zone(case):

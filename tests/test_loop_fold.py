@@ -9,6 +9,7 @@ from loop_helpers import run_config
 
 from dloctl.errors import ConfigError
 from dloctl.loop.runner import build_trial
+from dloctl.rod.so3 import exp_so3, log_so3
 
 SEED4 = ("task=biarm", "object=rubber_band", "seed=4", "controller.end_targets=tangent", "controller.fold_release_s=0")
 
@@ -47,23 +48,26 @@ def test_without_the_guard_the_same_trial_snaps_through():
 
 def test_trust_region_caps_every_end_increment():
     _, _, records = _run("task=biarm", "object=steel_cable", "seed=1", "task.max_iterations=60")
-    cfg = run_config("task=biarm")
-    c = cfg.controller
+    c = run_config("task=biarm").controller
     max_t = c.step_limit * c.safety.max_speed_m_s / c.translation_gain
-    steps = 0
+    max_r = c.step_limit * c.safety.max_angular_speed_rad_s / c.rotation_gain
+    steps, binding = 0, 0
     for r in records:
         if not r.updated or not r.targets:
             continue
         for g, t in zip(r.grippers, r.targets, strict=True):
-            assert np.linalg.norm(np.subtract(t[:3], g[:3])) <= max_t * (1 + 1e-9)
+            dp = np.linalg.norm(np.subtract(t[:3], g[:3]))
+            # the target's rotation is exp(Δθ) R_gripper, so log(R_t R_g^T) is the increment exactly
+            dr = np.linalg.norm(log_so3(exp_so3(np.array(t[3:])) @ exp_so3(np.array(g[3:])).T))
+            assert dp <= max_t * (1 + 1e-9) and dr <= max_r * (1 + 1e-9)
+            binding += dp >= 0.999 * max_t or dr >= 0.999 * max_r
             steps += 1
-        # rotations compose on the left, so the rotation-vector difference is only approximately the
-        # increment; the supervisor's speed scale shows the arms were asked for no more than their limit
+        # eq. (3) on an increment inside the region asks for no more than the speed limits
         assert r.speed_scale >= 0.999
-    assert steps > 50
+    assert steps > 50 and binding > 0  # the region was reached, so the bound was really exercised
 
 
-@pytest.mark.parametrize(("key", "value"), [("end_targets", "chord"), ("fold_rate", "0")])
+@pytest.mark.parametrize(("key", "value"), [("end_targets", "chord"), ("fold_rate", "0"), ("step_limit", "-1")])
 def test_bad_controller_options_name_the_key(key, value):
     with pytest.raises(ConfigError, match=f"controller.*{key}"):
         build_trial(run_config("task=biarm", f"controller.{key}={value}"), [])

@@ -6,8 +6,8 @@ Rucker 2017) — becomes singular there, and a real object pushed across snaps t
 one the target is not on. The margin is h = σ_min of Y scaled to dimensionless units (positions / L,
 forces EI/L², moments EI/L); it is free, since the Jacobian already carries Y in ``J_end``.
 
-When h falls below ``zone``, the guard differentiates h along every free Γ0 direction (one analytic
-Jacobian each, ~1 ms in all) and imposes the discrete control-barrier condition
+When h falls below ``zone``, the guard differentiates h along every free Γ0 direction (central
+differences, two analytic Jacobians each: 24 for a bi-arm rod, ~1.5 ms in all) and imposes the discrete control-barrier condition
     ∇h · Δz ≥ -rate · (h - floor)          (Δz: the step in scaled coordinates)
 by the change of the step that changes the markers' predicted motion least: the solution of
     min ‖J (Δz - Δz_nom)‖² + λ‖Δz - Δz_nom‖²   s.t. the condition,

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from dloctl import registry
-from dloctl.config import RunConfig, build_model, validate_task
+from dloctl.config import RunConfig, build_model, validate_controller, validate_task
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
 from dloctl.control.fold import FoldGuard, fold_margin
 from dloctl.control.law import LawStep, pose_twist, shape_step
@@ -74,16 +74,12 @@ class Trial:
         self.rng = np.random.default_rng(cfg.seed)
         self.extra: dict[str, Any] = {}
         c = cfg.controller
-        if c.end_targets not in ("tangent", "integrated"):
-            raise ConfigError(f"controller.end_targets must be 'tangent' or 'integrated', got {c.end_targets!r}")
-        if c.fold_zone < 0 or (c.fold_zone > 0 and not (0 <= c.fold_floor <= c.fold_zone and 0 < c.fold_rate <= 1)):
-            raise ConfigError(
-                "controller.fold_zone/fold_floor/fold_rate: need 0 <= fold_floor <= fold_zone and 0 < fold_rate <= 1, "
-                f"got {c.fold_zone!r}, {c.fold_floor!r}, {c.fold_rate!r}"
-            )
+        validate_controller(c)
         self._build_plugins()
         mask = getattr(self.plugins.jacobian, "mask", np.ones(12, dtype=bool))
-        self.fold_guard = FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask) if c.fold_zone > 0 else None
+        self.fold_guard = (
+            FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask, damping=c.damping) if c.fold_zone > 0 else None
+        )
 
     # ------------------------------------------------------------------ set-up
     def _build_plugins(self) -> None:
@@ -180,23 +176,27 @@ class Trial:
                 with contextlib.suppress(Exception):  # closing must not mask the trial's outcome
                     p.close()
 
-    def _limit_step(self, law: LawStep, jac: JacobianResult) -> LawStep:
-        """Scale eq. (2)'s step so no grasped end's linearised increment exceeds the trust region."""
+    def _end_increments(self, step: np.ndarray, jac: JacobianResult) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per grasped end, the linearised increment (Δp, Δθ) of eq. (2)'s step: ΔΓ0's own p0, θ0 at
+        s = 0, J_end ΔΓ0 at s = L (only the latter with one arm)."""
+        assert jac.J_end is not None
+        d_end = jac.J_end @ step
+        incs = [(step[:3], step[3:6]), (d_end[:3], d_end[3:])]
+        return incs[1:] if self.arms == 1 else incs
+
+    def _limit_step(self, law: LawStep, incs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[LawStep, float]:
+        """Scale eq. (2)'s step so no grasped end's linearised increment exceeds the trust region.
+        Returns the step and the factor applied (1.0: unchanged)."""
         c = self.cfg.controller
         max_t = c.step_limit * c.safety.max_speed_m_s / c.translation_gain
         max_r = c.step_limit * c.safety.max_angular_speed_rad_s / c.rotation_gain
-        assert jac.J_end is not None
-        d_end = jac.J_end @ law.step
-        moves = [(law.step[:3], law.step[3:6]), (d_end[:3], d_end[3:])]
-        if self.arms == 1:
-            moves = moves[1:]
         factor = 1.0
-        for dp, dr in moves:
+        for dp, dr in incs:
             factor = min(factor, max_t / max(float(np.linalg.norm(dp)), 1e-300),
                          max_r / max(float(np.linalg.norm(dr)), 1e-300))
         if factor >= 1.0:
-            return law
-        return LawStep(law.step * factor, law.gain_pinv * factor, law.sigmas)
+            return law, 1.0
+        return LawStep(law.step * factor, law.gain_pinv * factor, law.sigmas), factor
 
     def _run(self, t_wall0: float) -> TrialSummary:
         cfg, task, c = self.cfg, self.cfg.task, self.cfg.controller
@@ -326,24 +326,24 @@ class Trial:
                             law = LawStep(guarded.step, law.gain_pinv, law.sigmas)
                     else:
                         fold_h = fold_margin(jac, model.length)
-                    if c.step_limit > 0 and jac.J_end is not None:
-                        law = self._limit_step(law, jac)
+                    incs = self._end_increments(law.step, jac) if jac.J_end is not None else None
+                    if c.step_limit > 0 and incs is not None:
+                        law, factor = self._limit_step(law, incs)
+                        if factor != 1.0:
+                            incs = self._end_increments(law.step, jac)
                     gamma_next = gamma_hat.perturbed(law.step)
                     # Targets are the model's end-pose increments from Γ̂0 to Γ0,k+1 applied to the
                     # measured grippers: when Γ̂0 sits exactly at the grippers (kinematic estimator)
                     # this is the paper's absolute target; when the estimate follows the shape
                     # (fit), a model-vs-reality offset of the ends never moves the arms.
-                    if end_targets == "tangent" and jac.J_end is not None:
-                        # the linearised increment J_end ΔΓ0: the two ends move in exactly the ratio
-                        # the Jacobian assumed (see ControllerConfig.end_targets)
-                        d_end = jac.J_end @ law.step
-                        incs = [(law.step[:3], law.step[3:6]), (d_end[:3], d_end[3:])]
-                    else:
+                    if end_targets != "tangent" or incs is None:
+                        # the paper's: integrate Γ0,k+1 and take the chord to its end poses (with
+                        # "tangent", the linearised increments above: the two ends move in exactly the
+                        # ratio the Jacobian assumed, see ControllerConfig.end_targets)
                         _, pe, Re = positions_at(model, gamma_next, self.plan)
                         incs = [(gamma_next.p0 - gamma_hat.p0, log_so3(gamma_next.R0 @ gamma_hat.R0.T)),
                                 (pe - jac.end_pose.p, log_so3(Re @ jac.end_pose.R.T))]
-                    if self.arms == 1:
-                        incs = incs[1:]
+                        incs = incs[1:] if self.arms == 1 else incs
                     targets_out = [
                         Pose(g.p + dp, exp_so3(dr) @ g.R) for g, (dp, dr) in zip(grippers, incs, strict=False)
                     ]

@@ -97,7 +97,7 @@ class FitEstimator(ShootingStart):
         self._theta_bounds = (math.log(lo_hi[0]), math.log(lo_hi[1]))
         self.log_stiffness = 0.0  # θ = log α, α multiplies the configured (EIx, EIy, GJ)
         self._model_theta = 0.0  # θ of the model in use
-        self._model_h = self.base_model.scaled(bending=math.exp(_H), torsion=math.exp(_H)) if self._adapt else None
+        self._model_h = self._scaled(_H) if self._adapt else None
         n = 13 if self._adapt else 12
         self._pose_rows = np.zeros((6, n))
         self._pose_rows[:, :6] = np.diag(self._weights)
@@ -139,34 +139,31 @@ class FitEstimator(ShootingStart):
             return gamma
         return self._calibrate(data, gamma)
 
-    def _solve(self, theta: float, start: Pose, end: Pose, near: tuple[float, Gamma0]) -> Gamma0 | None:
-        """The equilibrium at stiffness θ between the measured ends, warm-started from ``near`` = (θ', Γ0)
-        with its wrench scaled to θ (same shape without gravity); None past a fold of the branch."""
+    def _fit_at(
+        self, theta: float, start: Pose, end: Pose, near: tuple[float, Gamma0], markers: np.ndarray
+    ) -> tuple[float, float, Gamma0] | None:
+        """(misfit, θ, Γ0): the equilibrium at stiffness θ between the measured ends, warm-started from
+        ``near`` = (θ', Γ0) with its wrench scaled to θ (same shape without gravity), and its RMS marker
+        misfit; None past a fold of the branch."""
         f = math.exp(theta - near[0])
         g = near[1]
+        model = self._scaled(theta)
         try:
             shape = solve_clamped_clamped(
-                self._scaled(theta), (start.p, start.R), (end.p, end.R),
+                model, (start.p, start.R), (end.p, end.R),
                 guess=np.concatenate([g.n0 * f, g.m0 * f]), check_stability=False, max_iterations=15,
             )
         except ConvergenceError:
             return None
-        self._last_solved = (theta, shape.model)
-        return shape.gamma0
-
-    def _misfit(self, theta: float, g: Gamma0, markers: np.ndarray) -> float:
-        """RMS marker misfit at stiffness θ (the model of the last solve at θ is reused)."""
-        solved = getattr(self, "_last_solved", None)
-        model = solved[1] if solved is not None and solved[0] == theta else self._scaled(theta)
-        return marker_misfit(model, g, self._plan, markers)
+        return marker_misfit(model, shape.gamma0, self._plan, markers), theta, shape.gamma0
 
     def _calibrate(self, data: EstimatorInput, gamma: Gamma0) -> Gamma0:
         """α at t = 0: the stiffness whose equilibrium between the measured grippers fits the markers best.
 
         1. follow the shooting start's branch through the range by continuation in θ (steps of 0.1);
         2. if no point of it fits within ``stiffness_refit_m`` (the start sat on a branch the true object
-           is not on), collect fresh candidate equilibria at ``stiffness_grid`` stiffnesses spread over
-           the range and follow the best of them the same way;
+           is not on), take the best-fitting candidate equilibrium at each of ``stiffness_grid``
+           stiffnesses spread over the range and follow each of their branches the same way;
         3. refine the best θ by golden-section search between its neighbours on the branch."""
         start, end = self.ends(data)
         markers = data.frame.markers
@@ -196,18 +193,15 @@ class FitEstimator(ShootingStart):
     ) -> tuple[float, float, Gamma0]:
         """(misfit, θ, Γ0) of the best fit along the branch through (θ0, gamma) over the range."""
         lo, hi = self._theta_bounds
-        best = (self._misfit(theta0, gamma, markers), theta0, gamma)
+        best = (marker_misfit(self._scaled(theta0), gamma, self._plan, markers), theta0, gamma)
         for direction in (1.0, -1.0):
             near = (theta0, gamma)
             while lo - 1e-12 <= near[0] + direction * _SWEEP_STEP <= hi + 1e-12:
-                theta = near[0] + direction * _SWEEP_STEP
-                g = self._solve(theta, start, end, near)
-                if g is None:
+                found = self._fit_at(near[0] + direction * _SWEEP_STEP, start, end, near, markers)
+                if found is None:
                     break  # the branch ends (a fold) before the range does
-                near = (theta, g)
-                misfit = self._misfit(theta, g, markers)
-                if misfit < best[0]:
-                    best = (misfit, theta, g)
+                near = (found[1], found[2])
+                best = min(best, found, key=lambda item: item[0])
         return best
 
     def _refine(
@@ -220,8 +214,7 @@ class FitEstimator(ShootingStart):
         invphi = (math.sqrt(5.0) - 1.0) / 2.0
 
         def f(theta: float) -> tuple[float, float, Gamma0]:
-            g = self._solve(theta, start, end, near)
-            return (math.inf, theta, near[1]) if g is None else (self._misfit(theta, g, markers), theta, g)
+            return self._fit_at(theta, start, end, near, markers) or (math.inf, theta, near[1])
 
         c, d = b - invphi * (b - a), a + invphi * (b - a)
         fc, fd = f(c), f(d)
