@@ -161,6 +161,15 @@ class ControllerConfig:
     fold_zone: float = 0.005
     fold_floor: float = 0.002
     fold_rate: float = 0.2
+    # Null-space margin ascent (same module): below the margin ``fold_ascent_zone`` a component in the
+    # null space of the marker Jacobian (3 dimensions for two arms and three markers: it moves no
+    # marker to first order) is added so the margin changes by at least ``fold_ascent_rate`` x
+    # (fold_ascent_zone - h) per cycle (0: does not fall), at most ``fold_ascent_cap`` x the step's own
+    # size. It steers the approach around a fold before the barrier has to stop it (measured on the
+    # rubber band: 31 -> 35 of 35 converged). fold_ascent_zone = 0 disables it.
+    fold_ascent_zone: float = 0.01
+    fold_ascent_rate: float = 0.0
+    fold_ascent_cap: float = 1.0
     # ... released (for the rest of the trial, with end_targets reverting to "integrated") once it has
     # held the mean error from improving for this long; 0 never releases it
     fold_release_s: float = 2.5
@@ -236,6 +245,11 @@ def validate_controller(c: ControllerConfig) -> None:
         raise ConfigError(
             "controller.fold_zone/fold_floor/fold_rate: need 0 <= fold_floor <= fold_zone and 0 < fold_rate <= 1, "
             f"got {c.fold_zone!r}, {c.fold_floor!r}, {c.fold_rate!r}"
+        )
+    if c.fold_ascent_zone < 0 or c.fold_ascent_rate < 0 or c.fold_ascent_cap <= 0:
+        raise ConfigError(
+            "controller.fold_ascent_zone/fold_ascent_rate/fold_ascent_cap: need zone >= 0, rate >= 0 and cap > 0, "
+            f"got {c.fold_ascent_zone!r}, {c.fold_ascent_rate!r}, {c.fold_ascent_cap!r}"
         )
 
 

@@ -86,3 +86,42 @@ def test_guard_step_meets_the_barrier_and_bends_the_markers_least(case):
     need = -0.2 * (h - floor) - grad @ (step / jac.scale)
     naive = np.linalg.norm(Js @ (need / (grad @ grad) * grad))
     assert ours < naive
+
+
+def test_ascent_climbs_the_margin_in_the_null_space_of_the_markers(case):
+    model, shape, plan, jac = case
+    h = fold_margin(jac, model.length)
+    rate, zone = 0.2, h + 1e-4  # just below the ascent zone (a small, first-order ascent); no barrier
+    guard = FoldGuard(zone=0.0, floor=0.0, rate=0.2, mask=jac.mask, ascent_zone=zone, ascent_rate=rate, ascent_cap=100.0)
+    grad = guard.gradient(model, shape.gamma0, plan, jac.scale)
+    step = -1e-3 * grad / np.linalg.norm(grad) * jac.scale  # a nominal step towards the fold
+    out = guard.apply(step, jac, model, shape.gamma0, plan)
+    assert out.active and not out.barrier and guard.activations == 0
+    change = out.step / jac.scale - step / jac.scale
+    Js = jac.J * jac.scale
+    # the added component moves no marker to first order
+    assert np.linalg.norm(Js @ change) < 1e-8 * np.linalg.norm(Js, 2) * np.linalg.norm(change)
+    assert np.linalg.norm(change) > 0
+    # independent reference: the margin's derivative along the final step by central differences of
+    # h itself (fresh Jacobians): the margin now rises by rate x (zone - h) per step (first order)
+    ana = registry.build("jacobian", "analytic", {}, PluginContext(model, MARKERS, 2, np.random.default_rng(0)))
+    eps = 1e-3
+    hp = fold_margin(ana.compute(model, shape.gamma0.perturbed(eps * out.step), plan), model.length)
+    hm = fold_margin(ana.compute(model, shape.gamma0.perturbed(-eps * out.step), plan), model.length)
+    assert (hp - hm) / (2 * eps) == pytest.approx(rate * (zone - h), rel=0.02)
+    # the nominal step alone lowered it: the ascent really changed the outcome
+    hp = fold_margin(ana.compute(model, shape.gamma0.perturbed(eps * step), plan), model.length)
+    assert hp < h
+
+
+def test_ascent_never_outgrows_the_nominal_step(case):
+    model, shape, plan, jac = case
+    h = fold_margin(jac, model.length)
+    guard = FoldGuard(zone=0.0, floor=0.0, rate=0.2, mask=jac.mask, ascent_zone=2 * h, ascent_rate=0.2, ascent_cap=0.1)
+    grad = guard.gradient(model, shape.gamma0, plan, jac.scale)
+    dz = -1e-3 * grad / np.linalg.norm(grad)
+    out = guard.apply(dz * jac.scale, jac, model, shape.gamma0, plan)
+    assert np.linalg.norm(out.step / jac.scale - dz) == pytest.approx(0.1 * np.linalg.norm(dz), rel=1e-9)
+    # a zero step (at the target) gets no ascent at all
+    zero = guard.apply(np.zeros(12), jac, model, shape.gamma0, plan)
+    assert not zero.active and not np.any(zero.step)

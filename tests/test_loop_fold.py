@@ -41,9 +41,25 @@ def test_fold_guard_keeps_the_object_off_the_fold_and_converges():
 
 
 def test_without_the_guard_the_same_trial_snaps_through():
-    trial, summary, _ = _run(*SEED4, "controller.fold_zone=0")
+    trial, summary, _ = _run(*SEED4, "controller.fold_zone=0", "controller.fold_ascent_zone=0")
     assert trial.world.snaps >= 1 and summary.status != "converged"
     assert summary.fold_guard_cycles == 0
+
+
+SEED29 = ("task=biarm", "object=rubber_band", "seed=29")
+
+
+def test_null_space_ascent_steers_around_a_fold_the_barrier_alone_cannot():
+    # seed 29 of the rubber-band battery: with the barrier alone the guard stops at the fold, is
+    # released and the object snaps (measured, session 2); the ascent keeps the margin from falling
+    trial, summary, records = _run(*SEED29)
+    assert summary.status == "converged" and summary.final_mean_error_mm < 1.0
+    assert trial.world.snaps == 0
+    assert any(r.fold_guarded for r in records)
+    margins = np.array([r.fold_margin for r in records if r.updated and np.isfinite(r.fold_margin)])
+    assert margins.min() > 0.5 * trial.cfg.controller.fold_floor  # well off the fold (h = 0) throughout
+    barrier_only, summary_b, _ = _run(*SEED29, "controller.fold_ascent_zone=0")
+    assert barrier_only.world.snaps >= 1 and summary_b.status != "converged"
 
 
 def test_trust_region_caps_every_end_increment():
@@ -67,7 +83,7 @@ def test_trust_region_caps_every_end_increment():
     assert steps > 50 and binding > 0  # the region was reached, so the bound was really exercised
 
 
-@pytest.mark.parametrize(("key", "value"), [("end_targets", "chord"), ("fold_rate", "0"), ("step_limit", "-1")])
+@pytest.mark.parametrize(("key", "value"), [("end_targets", "chord"), ("fold_rate", "0"), ("step_limit", "-1"), ("fold_ascent_cap", "0")])
 def test_bad_controller_options_name_the_key(key, value):
     with pytest.raises(ConfigError, match=f"controller.*{key}"):
         build_trial(run_config("task=biarm", f"controller.{key}={value}"), [])

@@ -12,8 +12,18 @@ differences, two analytic Jacobians each: 24 for a bi-arm rod, ~1.5 ms in all) a
 by the change of the step that changes the markers' predicted motion least: the solution of
     min ‖J (Δz - Δz_nom)‖² + λ‖Δz - Δz_nom‖²   s.t. the condition,
 i.e. Δz = Δz_nom + μ (JᵀJ + λI)⁻¹ ∇h. It uses the null space of the marker Jacobian where that moves
-the margin, and otherwise bends the markers' motion as little as it can, so the step goes around the
-fold rather than stopping at it.
+the margin, and otherwise bends the markers' motion as little as it can.
+
+The barrier acts late, when the margin is nearly gone, and a local correction can then often only stop
+the step (a deadlock the loop resolves by releasing the guard, and the object snaps). Earlier, below
+``ascent_zone``, the guard uses the redundancy of the task instead: two arms give 12 Γ0 coordinates for
+9 marker coordinates, so the marker Jacobian has a null space N (3 dimensions) in which a step moves no
+marker to first order. The guard adds the component along N Nᵀ∇h that makes the margin change by at
+least ``ascent_rate`` (ascent_zone - h) per cycle (rate 0: the margin does not fall), no larger than
+``ascent_cap`` times the nominal step (so it never dominates the task, and vanishes with it at the
+target). It needs only the derivatives of h along N and along the nominal step: 8 analytic Jacobians.
+Measured on the rubber-band battery (biarm35, 2x stiffness error): 31 -> 35 of 35 converged; the four
+trials the barrier alone let snap now converge without a snap.
 """
 
 from __future__ import annotations
@@ -43,16 +53,20 @@ def fold_margin(jac: JacobianResult, length: float) -> float:
 class GuardResult:
     step: np.ndarray  # (12,) the (possibly) corrected step, physical units
     margin: float  # h at Γ̂0
-    active: bool  # the barrier changed the step
+    active: bool  # the guard changed the step (barrier or null-space ascent)
+    barrier: bool = False  # ... the barrier did (the step was bent against the markers' motion)
 
 
 class FoldGuard:
     """See the module docstring. ``zone`` and ``floor`` are margins h; ``rate`` per cycle in (0, 1]."""
 
     def __init__(
-        self, zone: float, floor: float, rate: float, mask: np.ndarray, rel_step: float = 1e-5, damping: float = 1e-3
+        self, zone: float, floor: float, rate: float, mask: np.ndarray, rel_step: float = 1e-5, damping: float = 1e-3,
+        ascent_zone: float = 0.0, ascent_rate: float = 0.1, ascent_cap: float = 1.0,
     ) -> None:
+        self.ascent_cap = float(ascent_cap)
         self.zone, self.floor, self.rate = float(zone), float(floor), float(rate)
+        self.ascent_zone, self.ascent_rate = float(ascent_zone), float(ascent_rate)
         self.damping = damping
         self.mask = mask.copy()
         self.rel_step = rel_step
@@ -61,32 +75,61 @@ class FoldGuard:
 
     def gradient(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray) -> np.ndarray:
         """(12,) ∂h/∂z over the free scaled coordinates z = Γ0 / scale (zeros on fixed columns)."""
-        L = model.length
         grad = np.zeros(12)
-        for i in np.flatnonzero(self.mask):
-            d = np.zeros(12)
-            d[i] = self.rel_step * scale[i]
+        cols = np.flatnonzero(self.mask)
+        grad[cols] = self.directional(model, gamma, plan, scale, np.eye(12)[:, cols])
+        return grad
+
+    def directional(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """(k,) derivatives of h along the k columns of ``dirs`` (12, k), unit vectors in scaled
+        coordinates (central differences, two analytic Jacobians each)."""
+        L = model.length
+        out = np.empty(dirs.shape[1])
+        for i in range(dirs.shape[1]):
+            d = self.rel_step * dirs[:, i] * scale
             hp = fold_margin(self._jac.compute(model, gamma.perturbed(d), plan), L)
             hm = fold_margin(self._jac.compute(model, gamma.perturbed(-d), plan), L)
-            grad[i] = (hp - hm) / (2.0 * self.rel_step)
-        return grad
+            out[i] = (hp - hm) / (2.0 * self.rel_step)
+        return out
 
     def apply(self, step: np.ndarray, jac: JacobianResult, model: RodModel, gamma: Gamma0, plan: PointPlan) -> GuardResult:
         h = fold_margin(jac, model.length)
-        if not np.isfinite(h) or h >= self.zone:
+        if not np.isfinite(h) or h >= max(self.zone, self.ascent_zone):
             return GuardResult(step, h, False)
         scale = jac.scale
-        g = self.gradient(model, gamma, plan, scale)
         dz = step / scale
-        need = -self.rate * (h - self.floor) - float(g @ dz)
-        if need <= 0.0 or not np.any(g):
-            return GuardResult(step, h, False)
         cols = np.flatnonzero(self.mask)
         Js = jac.J[:, cols] * scale[cols]
+        active = False
+        if h < self.ascent_zone:
+            # climb the margin inside the marker Jacobian's null space (no first-order marker motion):
+            # only the null directions' derivatives are needed
+            _, sv, Vt = np.linalg.svd(Js)
+            rank = int(np.sum(sv > 1e-9 * sv[0]))
+            N = np.zeros((12, len(cols) - rank))
+            N[cols] = Vt[rank:].T
+            nd = float(np.linalg.norm(dz))
+            if N.shape[1] and nd > 0.0:
+                # derivatives along the null directions and along the nominal step
+                dirs = np.column_stack([N, dz / nd])
+                dh = self.directional(model, gamma, plan, scale, dirs)
+                gn = N @ dh[:-1]
+                norm = float(np.linalg.norm(gn))
+                need = self.ascent_rate * (self.ascent_zone - h) - dh[-1] * nd
+                if norm > 0.0 and need > 0.0:
+                    size = min(need / norm, self.ascent_cap * nd)
+                    dz += size / norm * gn
+                    active = True
+        if h >= self.zone:
+            return GuardResult(dz * scale, h, active)
+        g = self.gradient(model, gamma, plan, scale)
+        need = -self.rate * (h - self.floor) - float(g @ dz)
+        if need <= 0.0 or not np.any(g):
+            return GuardResult(dz * scale, h, active)
         M = Js.T @ Js
         M[np.diag_indices_from(M)] += self.damping * np.trace(M) / M.shape[0]
         direction = np.zeros(12)
         direction[cols] = np.linalg.solve(M, g[cols])
         dz = dz + need / float(g @ direction) * direction
         self.activations += 1
-        return GuardResult(dz * scale, h, True)
+        return GuardResult(dz * scale, h, True, True)

@@ -78,7 +78,9 @@ class Trial:
         self._build_plugins()
         mask = getattr(self.plugins.jacobian, "mask", np.ones(12, dtype=bool))
         self.fold_guard = (
-            FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask, damping=c.damping) if c.fold_zone > 0 else None
+            FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask, damping=c.damping, ascent_zone=c.fold_ascent_zone,
+                      ascent_rate=c.fold_ascent_rate, ascent_cap=c.fold_ascent_cap)
+            if c.fold_zone > 0 or c.fold_ascent_zone > 0 else None
         )
 
     # ------------------------------------------------------------------ set-up
@@ -287,7 +289,7 @@ class Trial:
             cosine = math.nan
             model_pts = np.full_like(target, np.nan)
             sup_notes, speed_scale = "", 1.0
-            fold_h, fold_active = math.nan, False
+            fold_h, fold_active, fold_barrier = math.nan, False, False
             gate = c.settle_translation_m > 0 or c.settle_rotation_rad > 0
             settled = not gate or not targets_out or all(
                 np.linalg.norm(g.p - t.p) <= c.settle_translation_m
@@ -320,7 +322,7 @@ class Trial:
                     law = shape_step(jac, eps, gain, c.damping)
                     if guard is not None:
                         guarded = guard.apply(law.step, jac, model, gamma_hat, self.plan)
-                        fold_h, fold_active = guarded.margin, guarded.active
+                        fold_h, fold_active, fold_barrier = guarded.margin, guarded.active, guarded.barrier
                         if guarded.active:
                             guard_cycles += 1
                             law = LawStep(guarded.step, law.gain_pinv, law.sigmas)
@@ -421,8 +423,8 @@ class Trial:
                     break
                 if mean < best * (1.0 - task.stall_ratio):
                     best, best_t = mean, now
-                elif guard is not None and fold_active and 0 < c.fold_release_s < now - best_t:
-                    # the guard has held the error still: release it (and revert to the paper's
+                elif guard is not None and fold_barrier and 0 < c.fold_release_s < now - best_t:
+                    # the barrier has held the error still: release the guard (and revert to the paper's
                     # integrated targets) — a deadlock never converges, a snap-through may land on
                     # the target's branch. The stall clock restarts for the released loop.
                     guard, end_targets, best_t = None, "integrated", now
