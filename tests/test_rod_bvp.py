@@ -290,6 +290,18 @@ def test_warm_start_from_nearby_solution_converges_in_few_iterations() -> None:
     assert again.iterations == 0
 
 
+def test_failed_guess_falls_back_to_the_physical_path_unless_told_not_to() -> None:
+    model = rubber_band()
+    end = (np.array([0.45, 0.0, 0.0]), HORIZONTAL)
+    scratch = solve_clamped_clamped(model, (ORIGIN, HORIZONTAL), end)
+    wild = np.array([1e3, -1e3, 1e3, 50.0, -50.0, 50.0])  # a wrench no warm start recovers from in 15 steps
+    with pytest.raises(ConvergenceError, match="from the guess"):
+        solve_clamped_clamped(model, (ORIGIN, HORIZONTAL), end, guess=wild, max_iterations=15, fallback=False)
+    # with the default fallback the same call lands on the physical path's equilibrium
+    rescued = solve_clamped_clamped(model, (ORIGIN, HORIZONTAL), end, guess=wild, max_iterations=15)
+    np.testing.assert_allclose(rescued.p, scratch.p, rtol=0, atol=1e-8 * model.length)
+
+
 def test_heterogeneous_clamped_clamped_solve_meets_poses() -> None:
     model = rubber_band().with_profile([0.0, 0.15, 0.35, 0.5], [1.0, 4.0, 1.0])
     pL = np.array([0.42, -0.05, 0.02])

@@ -302,6 +302,7 @@ def solve_clamped_clamped(
     max_iterations: int = 50,
     check_stability: bool = True,
     require_stable: bool = False,
+    fallback: bool = True,
 ) -> RodShape:
     """Equilibrium of a rod clamped at ``start`` = (p0, R0) and ``end`` = (pL, RL) (world frame).
 
@@ -311,6 +312,8 @@ def solve_clamped_clamped(
         tol: scaled residual tolerance (position / L and orientation [rad]).
         check_stability: run the conjugate-point test and set ``shape.stable``.
         require_stable: raise ConvergenceError if the equilibrium found is unstable.
+        fallback: when the guess does not converge, run the physical loading path (default); False
+            raises instead (callers trying many seeds: the path's solution does not depend on the seed).
     Raises:
         ConvergenceError: no equilibrium within ``tol`` (carries residual and iterations).
     """
@@ -327,6 +330,8 @@ def solve_clamped_clamped(
         total += it
         if res <= tol:
             x = x_try
+        elif not fallback:
+            raise ConvergenceError("clamped-clamped solve from the guess did not converge", res, total)
     if x is None:
         x, it = _physical_path(model, problem, pL, RL, tol, max_iterations)
         total += it

@@ -151,7 +151,7 @@ class FitEstimator(ShootingStart):
         try:
             shape = solve_clamped_clamped(
                 model, (start.p, start.R), (end.p, end.R),
-                guess=np.concatenate([g.n0 * f, g.m0 * f]), check_stability=False, max_iterations=15,
+                guess=np.concatenate([g.n0 * f, g.m0 * f]), check_stability=False, max_iterations=15, fallback=False,
             )
         except ConvergenceError:
             return None

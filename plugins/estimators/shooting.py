@@ -62,7 +62,10 @@ def best_equilibrium(
     guesses += [rng.normal(0.0, seed_scale, 6) * scale for _ in range(n_random)]
     for guess in guesses:
         try:
-            shape = solve_clamped_clamped(model, (start.p, start.R), (end.p, end.R), guess=guess, check_stability=False)
+            # a seed that fails is dropped: its fallback would be the physical path, already tried
+            shape = solve_clamped_clamped(
+                model, (start.p, start.R), (end.p, end.R), guess=guess, check_stability=False, fallback=guess is None
+            )
         except ConvergenceError:
             continue
         misfit = marker_misfit(model, shape.gamma0, plan, markers)
