@@ -8,6 +8,7 @@ plugin's own Config dataclass.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -166,7 +167,8 @@ class ControllerConfig:
     # marker to first order) is added so the margin changes by at least ``fold_ascent_rate`` x
     # (fold_ascent_zone - h) per cycle (0: does not fall), at most ``fold_ascent_cap`` x the step's own
     # size. It steers the approach around a fold before the barrier has to stop it (measured on the
-    # rubber band: 31 -> 35 of 35 converged). fold_ascent_zone = 0 disables it.
+    # rubber band: 31 -> 35 of 35 converged). It needs redundancy: with one arm and three markers
+    # there is no null space and it does nothing. fold_ascent_zone = 0 disables it.
     fold_ascent_zone: float = 0.01
     fold_ascent_rate: float = 0.0
     fold_ascent_cap: float = 1.0
@@ -246,11 +248,13 @@ def validate_controller(c: ControllerConfig) -> None:
             "controller.fold_zone/fold_floor/fold_rate: need 0 <= fold_floor <= fold_zone and 0 < fold_rate <= 1, "
             f"got {c.fold_zone!r}, {c.fold_floor!r}, {c.fold_rate!r}"
         )
-    if c.fold_ascent_zone < 0 or c.fold_ascent_rate < 0 or c.fold_ascent_cap <= 0:
-        raise ConfigError(
-            "controller.fold_ascent_zone/fold_ascent_rate/fold_ascent_cap: need zone >= 0, rate >= 0 and cap > 0, "
-            f"got {c.fold_ascent_zone!r}, {c.fold_ascent_rate!r}, {c.fold_ascent_cap!r}"
-        )
+    for key, value, ok, valid in (
+        ("fold_ascent_zone", c.fold_ascent_zone, lambda v: v >= 0, "a margin >= 0 (0 disables the ascent)"),
+        ("fold_ascent_rate", c.fold_ascent_rate, lambda v: 0 <= v <= 1, "a fraction per cycle in [0, 1]"),
+        ("fold_ascent_cap", c.fold_ascent_cap, lambda v: v > 0, "a factor > 0 of the step's size"),
+    ):
+        if not (math.isfinite(value) and ok(value)):
+            raise ConfigError(f"controller.{key} must be {valid}, got {value!r}")
 
 
 def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:

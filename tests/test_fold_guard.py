@@ -125,3 +125,17 @@ def test_ascent_never_outgrows_the_nominal_step(case):
     # a zero step (at the target) gets no ascent at all
     zero = guard.apply(np.zeros(12), jac, model, shape.gamma0, plan)
     assert not zero.active and not np.any(zero.step)
+
+
+@pytest.mark.parametrize("fixed", [slice(0, 6), slice(0, 3)])
+def test_no_ascent_without_redundancy(case, fixed):
+    # one arm (p0, R0 fixed: 6 free columns) or p0 fixed (9): no more free coordinates than marker
+    # rows, so no null space to climb in; the step is returned unchanged
+    model, shape, plan, jac = case
+    h = fold_margin(jac, model.length)
+    mask = np.ones(12, dtype=bool)
+    mask[fixed] = False
+    guard = FoldGuard(zone=0.0, floor=0.0, rate=0.2, mask=mask, ascent_zone=2 * h, ascent_rate=0.2)
+    step = np.where(mask, np.linspace(-1, 1, 12), 0.0) * 1e-3 * jac.scale
+    out = guard.apply(step, jac, model, shape.gamma0, plan)
+    assert not out.active and np.array_equal(out.step, step)

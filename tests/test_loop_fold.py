@@ -32,6 +32,9 @@ def test_fold_guard_keeps_the_object_off_the_fold_and_converges():
     assert summary.status == "converged" and summary.final_mean_error_mm < 1.0
     assert trial.world.snaps == 0  # the simulated object never jumped branches
     assert summary.fold_guard_cycles > 0 and any(r.fold_guarded for r in records)
+    # the barrier itself bent steps (not only the null-space ascent), and the records say which
+    assert trial.fold_guard.activations > 0 and summary.fold_barrier_cycles == trial.fold_guard.activations
+    assert sum(r.fold_barrier for r in records) == summary.fold_barrier_cycles
     margins = np.array([r.fold_margin for r in records if r.updated and np.isfinite(r.fold_margin)])
     # the barrier is first order and the arms lag their targets, so the margin may dip below the floor,
     # but it stays well off the fold (h = 0)
@@ -55,7 +58,9 @@ def test_null_space_ascent_steers_around_a_fold_the_barrier_alone_cannot():
     trial, summary, records = _run(*SEED29)
     assert summary.status == "converged" and summary.final_mean_error_mm < 1.0
     assert trial.world.snaps == 0
-    assert any(r.fold_guarded for r in records)
+    # the ascent acted on cycles where the barrier did not
+    assert summary.fold_guard_cycles > summary.fold_barrier_cycles == trial.fold_guard.activations
+    assert any(r.fold_guarded and not r.fold_barrier for r in records)
     margins = np.array([r.fold_margin for r in records if r.updated and np.isfinite(r.fold_margin)])
     assert margins.min() > 0.5 * trial.cfg.controller.fold_floor  # well off the fold (h = 0) throughout
     barrier_only, summary_b, _ = _run(*SEED29, "controller.fold_ascent_zone=0")
@@ -83,7 +88,8 @@ def test_trust_region_caps_every_end_increment():
     assert steps > 50 and binding > 0  # the region was reached, so the bound was really exercised
 
 
-@pytest.mark.parametrize(("key", "value"), [("end_targets", "chord"), ("fold_rate", "0"), ("step_limit", "-1"), ("fold_ascent_cap", "0")])
+@pytest.mark.parametrize(("key", "value"), [("end_targets", "chord"), ("fold_rate", "0"), ("step_limit", "-1"), ("fold_ascent_cap", "0"),
+                          ("fold_ascent_cap", "nan"), ("fold_ascent_zone", "-0.01"), ("fold_ascent_rate", "2")])
 def test_bad_controller_options_name_the_key(key, value):
     with pytest.raises(ConfigError, match=f"controller.*{key}"):
         build_trial(run_config("task=biarm", f"controller.{key}={value}"), [])

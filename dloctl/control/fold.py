@@ -20,8 +20,10 @@ the step (a deadlock the loop resolves by releasing the guard, and the object sn
 9 marker coordinates, so the marker Jacobian has a null space N (3 dimensions) in which a step moves no
 marker to first order. The guard adds the component along N Nᵀ∇h that makes the margin change by at
 least ``ascent_rate`` (ascent_zone - h) per cycle (rate 0: the margin does not fall), no larger than
-``ascent_cap`` times the nominal step (so it never dominates the task, and vanishes with it at the
-target). It needs only the derivatives of h along N and along the nominal step: 8 analytic Jacobians.
+``ascent_cap`` times the nominal step (by default as large as the step at most, and it vanishes with
+the step at the target). It needs only the derivatives of h along N and along the nominal step: 8
+analytic Jacobians (inside the barrier's zone it reuses the full gradient). Without redundancy (one arm
+and three markers: 6 free coordinates for 9 marker rows) there is no null space and no ascent.
 Measured on the rubber-band battery (biarm35, 2x stiffness error): 31 -> 35 of 35 converged; the four
 trials the barrier alone let snap now converge without a snap.
 """
@@ -62,7 +64,7 @@ class FoldGuard:
 
     def __init__(
         self, zone: float, floor: float, rate: float, mask: np.ndarray, rel_step: float = 1e-5, damping: float = 1e-3,
-        ascent_zone: float = 0.0, ascent_rate: float = 0.1, ascent_cap: float = 1.0,
+        ascent_zone: float = 0.0, ascent_rate: float = 0.0, ascent_cap: float = 1.0,
     ) -> None:
         self.ascent_cap = float(ascent_cap)
         self.zone, self.floor, self.rate = float(zone), float(floor), float(rate)
@@ -100,29 +102,12 @@ class FoldGuard:
         dz = step / scale
         cols = np.flatnonzero(self.mask)
         Js = jac.J[:, cols] * scale[cols]
-        active = False
-        if h < self.ascent_zone:
-            # climb the margin inside the marker Jacobian's null space (no first-order marker motion):
-            # only the null directions' derivatives are needed
-            _, sv, Vt = np.linalg.svd(Js)
-            rank = int(np.sum(sv > 1e-9 * sv[0]))
-            N = np.zeros((12, len(cols) - rank))
-            N[cols] = Vt[rank:].T
-            nd = float(np.linalg.norm(dz))
-            if N.shape[1] and nd > 0.0:
-                # derivatives along the null directions and along the nominal step
-                dirs = np.column_stack([N, dz / nd])
-                dh = self.directional(model, gamma, plan, scale, dirs)
-                gn = N @ dh[:-1]
-                norm = float(np.linalg.norm(gn))
-                need = self.ascent_rate * (self.ascent_zone - h) - dh[-1] * nd
-                if norm > 0.0 and need > 0.0:
-                    size = min(need / norm, self.ascent_cap * nd)
-                    dz += size / norm * gn
-                    active = True
-        if h >= self.zone:
+        # inside the barrier's zone the full gradient is needed anyway; the ascent alone needs only
+        # the derivatives along the null space and the nominal step
+        g = self.gradient(model, gamma, plan, scale) if h < self.zone else None
+        active = h < self.ascent_zone and self._ascend(dz, h, Js, cols, g, model, gamma, plan, scale)
+        if g is None:
             return GuardResult(dz * scale, h, active)
-        g = self.gradient(model, gamma, plan, scale)
         need = -self.rate * (h - self.floor) - float(g @ dz)
         if need <= 0.0 or not np.any(g):
             return GuardResult(dz * scale, h, active)
@@ -133,3 +118,29 @@ class FoldGuard:
         dz = dz + need / float(g @ direction) * direction
         self.activations += 1
         return GuardResult(dz * scale, h, True, True)
+
+    def _ascend(
+        self, dz: np.ndarray, h: float, Js: np.ndarray, cols: np.ndarray, g: np.ndarray | None,
+        model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray,
+    ) -> bool:
+        """Add the null-space ascent to ``dz`` (scaled, in place); True if it did."""
+        nd = float(np.linalg.norm(dz))
+        if nd == 0.0 or Js.shape[1] <= Js.shape[0]:
+            return False  # nothing to do at rest; no redundancy (e.g. one arm, three markers)
+        _, sv, Vt = np.linalg.svd(Js)
+        rank = int(np.sum(sv > 1e-9 * sv[0]))
+        N = np.zeros((12, len(cols) - rank))
+        N[cols] = Vt[rank:].T
+        if g is None:
+            dh = self.directional(model, gamma, plan, scale, np.column_stack([N, dz / nd]))
+            dh_null, dh_step = dh[:-1], dh[-1] * nd
+        else:
+            dh_null, dh_step = N.T @ g, float(g @ dz)
+        gn = N @ dh_null
+        norm = float(np.linalg.norm(gn))
+        need = self.ascent_rate * (self.ascent_zone - h) - dh_step
+        # a null direction along which h does not change (to finite-difference noise) is no way up
+        if need <= 0.0 or norm <= 1e-4 * h:
+            return False
+        dz += min(need / norm, self.ascent_cap * nd) / norm * gn
+        return True

@@ -49,7 +49,8 @@ class IterationRecord:
     updated: bool = True  # a shape step was taken (False: tracking the previous targets, or held)
     event: str = ""  # e.g. "gain 0.10 -> 0.12", "paused", "resumed"
     fold_margin: float = math.nan  # h = σ_min of the scaled ∂end pose/∂(n0, m0) at Γ̂0 (0 at a fold)
-    fold_guarded: bool = False  # the fold guard bent this cycle's step
+    fold_guarded: bool = False  # the fold guard changed this cycle's step (null-space ascent or barrier)
+    fold_barrier: bool = False  # ... its barrier did (bent the step against the markers' motion)
     stiffness_scale: float = math.nan  # the estimator's stiffness factor on the configured model, if it adapts one
 
 
@@ -73,7 +74,8 @@ class TrialSummary:
     loop_rate_hz: float = math.nan
     mean_cosine: float = math.nan
     stiffness_scale: float = math.nan  # final estimate of an adapting estimator (NaN: the model was not adapted)
-    fold_guard_cycles: int = 0  # cycles whose step the fold guard bent
+    fold_guard_cycles: int = 0  # cycles whose step the fold guard changed (ascent or barrier)
+    fold_barrier_cycles: int = 0  # ... of which its barrier bent the step
     traceback: str = ""
 
     def to_json(self) -> str:

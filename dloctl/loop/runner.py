@@ -249,7 +249,7 @@ class Trial:
         last_sigma = math.nan
         since_update = 0
         jac_prev = None
-        guard_cycles = 0
+        guard_cycles = barrier_cycles = 0
         guard = self.fold_guard
         end_targets = c.end_targets
         pending_event = ""  # a loop event to show in the next record
@@ -325,6 +325,7 @@ class Trial:
                         fold_h, fold_active, fold_barrier = guarded.margin, guarded.active, guarded.barrier
                         if guarded.active:
                             guard_cycles += 1
+                            barrier_cycles += guarded.barrier
                             law = LawStep(guarded.step, law.gain_pinv, law.sigmas)
                     else:
                         fold_h = fold_margin(jac, model.length)
@@ -402,7 +403,7 @@ class Trial:
                 held=bool(hold_reason), hold_reason=hold_reason, frames_dropped=frame.dropped, timing_ms=timing,
                 markers=frame.markers.tolist(), model_points=np.asarray(model_pts).tolist(), event=event,
                 updated=updated, frame_seq=frame.seq, frame_age_s=stale, supervisor=sup_notes,
-                speed_scale=speed_scale, fold_margin=fold_h, fold_guarded=fold_active,
+                speed_scale=speed_scale, fold_margin=fold_h, fold_guarded=fold_active, fold_barrier=fold_barrier,
                 stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)),
             )
             self._emit("on_iteration", rec)
@@ -446,6 +447,7 @@ class Trial:
             held_cycles=held_cycles, loop_rate_hz=1e3 / med if med > 0 else math.nan,
             mean_cosine=float(np.mean(cosines)) if cosines else math.nan,
             stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)), fold_guard_cycles=guard_cycles,
+            fold_barrier_cycles=barrier_cycles,
         )
         for s in self.sinks:
             if isinstance(s, RunWriter):

@@ -85,6 +85,7 @@ def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
         "exp_rate_per_s": rate, "exp_fit_r2": r2, "mean_cosine": _num(s, "mean_cosine"),
         "loop_rate_hz": _num(s, "loop_rate_hz"), "held_cycles": int((s or {}).get("held_cycles") or 0),
         "stiffness_scale": _num(s, "stiffness_scale"), "fold_guard_cycles": int((s or {}).get("fold_guard_cycles") or 0),
+        "fold_barrier_cycles": int((s or {}).get("fold_barrier_cycles") or 0),
         "reason": (s or {}).get("reason", "no summary.json (not run, running, or killed)"),
     }
 

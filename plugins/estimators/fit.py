@@ -163,8 +163,7 @@ class FitEstimator(ShootingStart):
         1. follow the shooting start's branch through the range by continuation in θ (steps of 0.1);
         2. if no point of it fits within ``stiffness_refit_m`` (the start sat on a branch the true object
            is not on), take the best-fitting candidate equilibrium at each of ``stiffness_grid``
-           stiffnesses spread over the range and follow each of their branches the same way, until
-           one fits within ``stiffness_refit_m``;
+           stiffnesses spread over the range and follow each of their branches the same way;
         3. refine the best θ by golden-section search between its neighbours on the branch."""
         start, end = self.ends(data)
         markers = data.frame.markers
@@ -178,14 +177,12 @@ class FitEstimator(ShootingStart):
                 try:
                     shape, _, _ = best_equilibrium(
                         self.context, start, end, markers, self.config.initial_candidates,
-                        ShootingConfig.seed_scale, self._scaled(theta),
+                        ShootingConfig.seed_scale, self._scaled(theta), self._initial.rng,
                     )
                 except DloctlError:
                     continue
                 # sweep even a worse candidate: off its own stiffness it may fit far better
                 best = min(best, self._sweep(theta, shape.gamma0, start, end, markers), key=lambda item: item[0])
-                if best[0] <= self.config.stiffness_refit_m:
-                    break  # a branch that fits: the remaining stiffnesses cannot be needed
         misfit, theta, g = self._refine(best, start, end, markers)
         self.last_misfit_m = misfit
         self._set_model(theta, force=True)

@@ -45,10 +45,10 @@ def marker_misfit(model: RodModel, gamma0: Gamma0, plan: PointPlan, markers: np.
 
 def best_equilibrium(
     context: PluginContext, start: Pose, end: Pose, markers: np.ndarray, n_random: int, seed_scale: float,
-    model: RodModel | None = None,
+    model: RodModel | None = None, rng: np.random.Generator | None = None,
 ) -> tuple[RodShape, float, int]:
     """The equilibrium of ``model`` (default: the context's) between ``start`` and ``end`` that best
-    fits ``markers`` (n_c, 3).
+    fits ``markers`` (n_c, 3); random seeds drawn from ``rng`` (default: the context's).
 
     Returns (shape, RMS marker misfit [m], number of distinct candidates)."""
     model = model or context.model
@@ -58,7 +58,7 @@ def best_equilibrium(
     plan = plan_points(model, context.marker_s)
     found: list[tuple[float, RodShape]] = []
     guesses: list[np.ndarray | None] = [None, np.zeros(6)]
-    rng = np.random.default_rng(context.rng.integers(2**32))
+    rng = np.random.default_rng((rng or context.rng).integers(2**32))
     guesses += [rng.normal(0.0, seed_scale, 6) * scale for _ in range(n_random)]
     for guess in guesses:
         try:
@@ -89,11 +89,15 @@ class ShootingEstimator:
         self.context = context
         self.last_misfit_m = float("nan")
         self.candidates = 0
+        # a stream of its own: how many candidate searches run (a model choice) must not change the
+        # simulated marker noise, which draws from the context's
+        self.rng = context.rng.spawn(1)[0]
 
     def initialize(self, data: EstimatorInput, model: RodModel | None = None) -> Gamma0:
         start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
         shape, self.last_misfit_m, self.candidates = best_equilibrium(
-            self.context, start, end, data.frame.markers, self.config.candidates, self.config.seed_scale, model
+            self.context, start, end, data.frame.markers, self.config.candidates, self.config.seed_scale, model,
+            self.rng,
         )
         return shape.gamma0
 
