@@ -82,7 +82,8 @@ def code_state() -> str:
     def git(*a: str) -> str:
         return subprocess.run(["git", *a], cwd=repo, capture_output=True, text=True).stdout
 
-    diff = hashlib.sha1(git("diff", "HEAD").encode()).hexdigest()[:8]
+    # the benchmark's own results file is rewritten after every object: not a change of the code
+    diff = hashlib.sha1(git("diff", "HEAD", "--", ".", ":(exclude)benchmarks/results").encode()).hexdigest()[:8]
     return git("rev-parse", "--short", "HEAD").strip() + "+" + diff
 
 
