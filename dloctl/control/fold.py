@@ -60,15 +60,15 @@ class GuardResult:
 
 
 class FoldGuard:
-    """See the module docstring. ``zone`` and ``floor`` are margins h; ``rate`` per cycle in (0, 1]."""
+    """See the module docstring. ``zone``, ``floor`` and ``ascent_zone`` are margins h; ``rate`` per
+    cycle in (0, 1], ``ascent_rate`` in [0, 1]; ``ascent_cap`` a factor of the nominal step's norm."""
 
     def __init__(
         self, zone: float, floor: float, rate: float, mask: np.ndarray, rel_step: float = 1e-5, damping: float = 1e-3,
         ascent_zone: float = 0.0, ascent_rate: float = 0.0, ascent_cap: float = 1.0,
     ) -> None:
-        self.ascent_cap = float(ascent_cap)
         self.zone, self.floor, self.rate = float(zone), float(floor), float(rate)
-        self.ascent_zone, self.ascent_rate = float(ascent_zone), float(ascent_rate)
+        self.ascent_zone, self.ascent_rate, self.ascent_cap = float(ascent_zone), float(ascent_rate), float(ascent_cap)
         self.damping = damping
         self.mask = mask.copy()
         self.rel_step = rel_step
