@@ -11,7 +11,8 @@ measures, with the reference measured in the same run and the ratio reference / 
   ``fit`` (the default), Jacobian, damped pseudo-inverse and eq. 2, Γ0 step, IVP to the gripper targets,
   eq. 3 twists, supervisor) for 3, 4 and 8 control points, on a loop state taken mid-run from a closed
   loop with the simulated plant; vs the same cycle with every IVP and the Jacobian on the scipy IVP;
-  and the cycle's stages one by one (4 control points);
+  and the cycle's stages one by one (4 control points); the fold guard's margin and its ascent and
+  barrier regimes (3 control points, where the ascent has a null space);
 - one simulated-plant step (``sim_rod`` ``command``: warm-started clamped–clamped solve of the true
   object), vs a scipy LM shooting solve (``least_squares``) of the same move from the same warm start;
 - first-call compile cost (a fresh process with an empty NUMBA_CACHE_DIR vs the same, warm) and the
@@ -55,6 +56,7 @@ import numpy as np  # noqa: E402
 from dloctl import registry  # noqa: E402
 from dloctl.config import RunConfig, build_model, validate_task  # noqa: E402
 from dloctl.contracts import EstimatorInput, Frame, JacobianResult, PluginContext, Pose  # noqa: E402
+from dloctl.control.fold import FoldGuard, fold_margin  # noqa: E402
 from dloctl.control.law import pose_twist, shape_step  # noqa: E402
 from dloctl.control.safety import Supervisor  # noqa: E402
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped  # noqa: E402
@@ -359,6 +361,35 @@ def bench_stages(sc: Scene, reps: int) -> list[Row]:
     return [Row("stage", sc.name, name, measure(fn, reps)) for name, fn in stages]
 
 
+def bench_guard(sc: Scene, reps: int) -> list[Row]:
+    """The fold guard (added to the runner's cycle in sessions 2-3, not in :func:`control_cycle`): its
+    margin every cycle, and its two regimes forced on this state by zones above any margin. Run on the
+    3-point scene: with 3 markers and two arms the marker Jacobian has the null space the ascent uses."""
+    st = sc.state
+    c = sc.rc.controller
+    assert st.gamma_hat is not None and st.jac is not None
+    eps = (st.target - st.frame.markers).reshape(-1)
+    data = EstimatorInput(st.frame, eps, st.grippers, st.gamma_hat, st.gamma_next,
+                          None if st.gain_pinv is None else st.gain_pinv @ eps, extra={"jacobian": st.jac})
+    gh = sc.estimator.update(data)
+    jac = sc.jacobian.compute(sc.model, gh, sc.plan)
+    law = shape_step(jac, eps, c.gain, c.damping)
+    mask = getattr(sc.jacobian, "mask", np.ones(12, dtype=bool))
+
+    def guard(zone: float, ascent_zone: float) -> FoldGuard:
+        return FoldGuard(zone, 0.0, c.fold_rate, mask, damping=c.damping, ascent_zone=ascent_zone,
+                         ascent_rate=c.fold_ascent_rate, ascent_cap=c.fold_ascent_cap)
+
+    ascent, barrier = guard(0.0, 10.0), guard(10.0, 10.0)
+    assert ascent.apply(law.step, jac, sc.model, gh, sc.plan).margin < 10.0  # the zones really contain h
+    stages: list[tuple[str, Callable[[], Any]]] = [
+        ("fold margin (6x6 SVD, every cycle)", lambda: fold_margin(jac, sc.model.length)),
+        ("fold guard: ascent zone (5 Jacobians)", lambda: ascent.apply(law.step, jac, sc.model, gh, sc.plan)),
+        ("fold guard: barrier zone (13 Jacobians)", lambda: barrier.apply(law.step, jac, sc.model, gh, sc.plan)),
+    ]
+    return [Row("stage", sc.name, f"{name}, {sc.plan.idx.shape[0]} points", measure(fn, reps)) for name, fn in stages]
+
+
 def bench_plant(sc: Scene, reps: int, ref_reps: int) -> list[Row]:
     robot, dt = sc.robot, sc.rc.controller.dt_s
     speed, radius = 0.05, 0.01  # the far gripper runs a 1 cm circle at 5 cm/s (loop-like motions)
@@ -526,6 +557,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += bench_jacobian(scenes[4], reps, ref_reps)
         for nc in CYCLE_POINTS:
             rows += bench_cycle(scenes[nc], reps, ref_reps, stages=nc == 4)
+        rows += bench_guard(scenes[3], max(reps // 10, 50))
         rows += bench_plant(scenes[4], max(reps // 10, 50), ref_reps)
     if not args.quick:
         print("subprocesses: compile cost and start to first cycle...", flush=True)

@@ -6,8 +6,9 @@ Rucker 2017) — becomes singular there, and a real object pushed across snaps t
 one the target is not on. The margin is h = σ_min of Y scaled to dimensionless units (positions / L,
 forces EI/L², moments EI/L); it is free, since the Jacobian already carries Y in ``J_end``.
 
-When h falls below ``zone``, the guard differentiates h along every free Γ0 direction (central
-differences, two analytic Jacobians each: 24 for a bi-arm rod, ~1.5 ms in all) and imposes the discrete control-barrier condition
+When h falls below ``zone``, the guard differentiates h along every free Γ0 direction (forward
+differences of exact Jacobians: 13 analytic Jacobians for a bi-arm rod) and imposes the discrete
+control-barrier condition
     ∇h · Δz ≥ -rate · (h - floor)          (Δz: the step in scaled coordinates)
 by the change of the step that changes the markers' predicted motion least: the solution of
     min ‖J (Δz - Δz_nom)‖² + λ‖Δz - Δz_nom‖²   s.t. the condition,
@@ -21,7 +22,7 @@ the step (a deadlock the loop resolves by releasing the guard, and the object sn
 marker to first order. The guard adds the component along N Nᵀ∇h that makes the margin change by at
 least ``ascent_rate`` (ascent_zone - h) per cycle (rate 0: the margin does not fall), no larger than
 ``ascent_cap`` times the nominal step (by default as large as the step at most, and it vanishes with
-the step at the target). It needs only the derivatives of h along N and along the nominal step: 8
+the step at the target). It needs only the derivatives of h along N and along the nominal step: 5
 analytic Jacobians (inside the barrier's zone it reuses the full gradient). Without redundancy (one arm
 and three markers: 6 free coordinates for 9 marker rows) there is no null space and no ascent.
 Measured on the rubber-band battery (biarm35, 2x stiffness error): 31 -> 35 of 35 converged; the four
@@ -84,14 +85,15 @@ class FoldGuard:
 
     def directional(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """(k,) derivatives of h along the k columns of ``dirs`` (12, k), unit vectors in scaled
-        coordinates (central differences, two analytic Jacobians each)."""
+        coordinates: forward differences of h from the guard's own exact (analytic) Jacobians, k + 1 in
+        all. The truncation error is ~ rel_step x h'' (1e-5 relative), the rounding error ~1e-10: the
+        analytic Jacobian is exact to rounding, so central differences would buy nothing but cost."""
         L = model.length
+        h0 = fold_margin(self._jac.compute(model, gamma, plan), L)
         out = np.empty(dirs.shape[1])
         for i in range(dirs.shape[1]):
             d = self.rel_step * dirs[:, i] * scale
-            hp = fold_margin(self._jac.compute(model, gamma.perturbed(d), plan), L)
-            hm = fold_margin(self._jac.compute(model, gamma.perturbed(-d), plan), L)
-            out[i] = (hp - hm) / (2.0 * self.rel_step)
+            out[i] = (fold_margin(self._jac.compute(model, gamma.perturbed(d), plan), L) - h0) / self.rel_step
         return out
 
     def apply(self, step: np.ndarray, jac: JacobianResult, model: RodModel, gamma: Gamma0, plan: PointPlan) -> GuardResult:
