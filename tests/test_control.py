@@ -13,7 +13,7 @@ from dloctl.contracts import JacobianResult, PluginContext, Pose
 from dloctl.control.fd import characteristic_scales
 from dloctl.control.jacobians import FDConfig, FDJacobian, FDMaskedJacobian, parse_mask
 from dloctl.control.law import pose_twist, saturate, shape_step
-from dloctl.control.linalg import damped_pinv, force_moment_sigmas
+from dloctl.control.linalg import damped_pinv, force_moment_sigmas, normal_solve_into
 from dloctl.control.safety import Supervisor
 from dloctl.errors import ConfigError
 from dloctl.rod import Gamma0, RodModel
@@ -482,3 +482,18 @@ def test_stop_check_reasons() -> None:
     assert sup.stop_check(1e-3, 0.0, outside) == "gripper 1 at [0.3, 0.0, 1.2] is outside the workspace box"
     # stability is checked first
     assert sup.stop_check(1e-9, 2.0, outside).startswith("stability:")
+
+
+def test_compiled_normal_solve_matches_lapack_and_refuses_a_singular_gram():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(22, 13)) * np.logspace(0, -3, 13)  # columns of very different weight
+    r = rng.normal(size=22)
+    G = A.T @ A
+    # reference: LAPACK's LU on the same damped normal equations
+    ref = np.linalg.solve(G + 1e-8 * np.trace(G) / 13 * np.eye(13), A.T @ r)
+    out = np.empty(13)
+    assert normal_solve_into(A, r, 1e-8, out)
+    np.testing.assert_allclose(out, ref, rtol=1e-8, atol=1e-12 * np.abs(ref).max())
+    # a zero column without damping: the Gram matrix is singular, the kernel says so
+    A[:, 4] = 0.0
+    assert not normal_solve_into(A, r, 0.0, out)

@@ -19,7 +19,10 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["damped_pinv", "force_moment_sigmas", "damped_pinv_into", "singular_values_into", "CHOLESKY_COND_LIMIT"]
+__all__ = [
+    "damped_pinv", "force_moment_sigmas", "damped_pinv_into", "singular_values_into", "normal_solve_into",
+    "CHOLESKY_COND_LIMIT",
+]
 
 CHOLESKY_COND_LIMIT = 1e8  # bound on cond(A^T A + ε_d² I) up to which the Cholesky form is used
 _JACOBI_SWEEPS = 60  # one-sided Jacobi converges quadratically; 6-10 sweeps for n <= 12 in practice
@@ -174,4 +177,36 @@ def damped_pinv_into(A: np.ndarray, damping: float, out: np.ndarray) -> bool:
         for i in range(k):
             for j in range(m):
                 out[i, j] = Y[j, i]
+    return True
+
+
+@njit(cache=True)
+def normal_solve_into(A: np.ndarray, r: np.ndarray, rel_damping: float, out: np.ndarray) -> bool:
+    """``out`` (k,) <- (A^T A + δ I)^-1 A^T r for ``A`` (m, k), δ = ``rel_damping`` x mean diagonal of
+    A^T A (a Levenberg–Marquardt step on the scaled columns), by Cholesky. False (``out`` undefined)
+    when the damped Gram matrix is not numerically positive definite: solve it with LU then."""
+    m, k = A.shape
+    G = np.empty((k, k))
+    trace = 0.0
+    for i in range(k):
+        for j in range(i + 1):
+            s = 0.0
+            for q in range(m):
+                s += A[q, i] * A[q, j]
+            G[i, j] = s
+        trace += G[i, i]
+    d = rel_damping * trace / k
+    for i in range(k):
+        G[i, i] += d
+    if not _cholesky(G):
+        return False
+    X = np.empty((k, 1))
+    for i in range(k):
+        s = 0.0
+        for q in range(m):
+            s += A[q, i] * r[q]
+        X[i, 0] = s
+    _cholesky_solve(G, X)
+    for i in range(k):
+        out[i] = X[i, 0]
     return True

@@ -32,6 +32,7 @@ import numpy as np
 from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingStart, best_equilibrium, marker_misfit
 
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
+from dloctl.control.linalg import normal_solve_into
 from dloctl.errors import ConvergenceError, DloctlError, PluginError
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
@@ -259,8 +260,7 @@ class FitEstimator(ShootingStart):
             A[k3 + 9 : k3 + 12, -1] = self._weights[3:] * log_so3(Reh @ Re.T) / _H
             A[-1, -1] = self.config.stiffness_prior_m
         A *= sc
-        AtA = A.T @ A
-        AtA[np.diag_indices_from(AtA)] += self.config.damping * (np.trace(AtA) / AtA.shape[0])
+        dx_s = np.empty(ncol)
         est = prev
         r = np.zeros(self._rows)
         w = self._weights
@@ -275,7 +275,10 @@ class FitEstimator(ShootingStart):
             r[k3 + 3 : k3 + 6] = w[3:] * log_so3(start.R @ est.R0.T)
             r[k3 + 6 : k3 + 9] = w[:3] * (end.p - pe)
             r[k3 + 9 : k3 + 12] = w[3:] * log_so3(end.R @ Re.T)
-            dx_s = np.linalg.solve(AtA, A.T @ r)
+            if not normal_solve_into(A, r, self.config.damping, dx_s):  # compiled Cholesky; LU if not SPD
+                AtA = A.T @ A
+                AtA.flat[:: ncol + 1] += self.config.damping * (np.trace(AtA) / ncol)
+                dx_s[:] = np.linalg.solve(AtA, A.T @ r)
             delta = np.zeros(12)
             delta[cols[:nj]] = dx_s[:nj] * sc[:nj]
             est = est.perturbed(delta)
@@ -289,7 +292,7 @@ class FitEstimator(ShootingStart):
                     r[-1] = self.config.stiffness_prior_m * (self.log_stiffness - theta)
         # misfit of the markers after the last step, from the linearisation (no extra IVP)
         r_lin = r[:k3] - A[:k3] @ dx_s
-        self.last_misfit_m = float(np.sqrt(np.mean(np.sum(r_lin.reshape(-1, 3) ** 2, axis=1))))
+        self.last_misfit_m = math.sqrt(float(r_lin @ r_lin) / (k3 // 3))  # RMS over the markers
         self._since_reinit += 1
         if self.last_misfit_m > self.config.reinit_misfit_m and self._since_reinit >= self._reinit_wait:
             # the object moved away from the model's branch (a snap-through, a slip): start afresh,
