@@ -168,3 +168,18 @@ def test_braille_canvas_sets_the_right_dots() -> None:
     c.points(np.array([0, 3]), np.array([3, 0]), "red")  # top-left dot, bottom-right dot of the 2nd cell
     rows = c.rows()
     assert rows[0].plain == chr(0x2801) + chr(0x2880)
+
+
+def test_stability_panel_shows_the_fold_margin_and_what_the_guard_did() -> None:
+    from dloctl.tui.text import stability_text
+
+    view = TrialView({"sigma_threshold": 1e-6})
+    base = {"iteration": 0, "time_s": 0.0, "errors_mm": [5.0], "mean_error_mm": 5.0, "max_error_mm": 5.0,
+            "sigma_min": 1e-3}
+    view.add(base)  # a trace from before the fold guard: no margin, no guard state
+    assert "fold h     -" in stability_text(view).plain
+    for h, guarded, barrier, word in ((0.0123, False, False, "free"), (0.0081, True, False, "ascent"),
+                                      (0.0019, True, True, "BARRIER")):
+        view.add({**base, "fold_margin": h, "fold_guarded": guarded, "fold_barrier": barrier})
+        text = stability_text(view).plain
+        assert f"fold h     {h:.4f}  {word}" in text

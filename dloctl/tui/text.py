@@ -78,7 +78,8 @@ def timing_text(view: TrialView) -> Text:
 
 
 def stability_text(view: TrialView) -> Text:
-    """σ_min of the stability monitor against its threshold (the supervisor stops below it)."""
+    """σ_min of the stability monitor against its threshold (the supervisor stops below it), and the
+    fold margin h with what the fold guard did to the last step (free, ascent, barrier)."""
     t = Text(no_wrap=True, overflow="ellipsis")
     threshold = num(view.setup.get("sigma_threshold"))
     sigma = view.last_good(view.sigma_min)
@@ -91,6 +92,16 @@ def stability_text(view: TrialView) -> Text:
         t.append("OK" if ratio >= 10 else "LOW" if ratio >= 1 else "BELOW", "green" if ratio >= 10 else "bold red")
     else:
         t.append("margin     -")
+    h = view.last_good(view.fold_margin)
+    t.append(f"\nfold h     {fmt(h, '.4f')}  ")
+    if math.isfinite(h):
+        r = view.latest or {}
+        if r.get("fold_barrier"):
+            t.append("BARRIER", "bold red")
+        elif r.get("fold_guarded"):
+            t.append("ascent", "yellow")
+        else:
+            t.append("free", "green")
     return t
 
 
