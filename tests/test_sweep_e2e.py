@@ -67,15 +67,19 @@ def test_report_numbers_are_the_trial_summaries(swept) -> None:
     df = pd.read_csv(sweep_dir / "report" / "trials.csv").set_index("seed")
     s = summaries(sweep_dir)
     for seed in (0, 2):
-        for col in ("final_mean_error_mm", "final_max_error_mm", "initial_mean_error_mm", "mean_cosine"):
+        for col in ("final_mean_error_mm", "final_max_error_mm", "initial_mean_error_mm", "mean_cosine", "snaps",
+                    "fold_guard_cycles", "fold_barrier_cycles", "stiffness_scale"):
             report_col = "initial_error_mm" if col == "initial_mean_error_mm" else col
             want = float("nan") if s[seed][col] is None else s[seed][col]  # NaN is written as null
             assert df.loc[seed, report_col] == pytest.approx(want, rel=1e-15, nan_ok=True)
         assert df.loc[seed, "iterations"] == s[seed]["iterations"]
+        assert isinstance(s[seed]["snaps"], int)  # simulated: the count is known (0 or more)
     assert df.loc[1, "outcome"] == "error"
     md = (sweep_dir / "report" / "report.md").read_text()
     n_ok = sum(1 for seed in (0, 2) if s[seed]["final_mean_error_mm"] < 1.0)
     assert f"{n_ok} ended below 1 mm" in md and "1 trials crashed (error" in md
+    snapped = sum(1 for seed in (0, 2) if s[seed]["snaps"] > 0)
+    assert f"| trials with a snap-through (simulation) | {snapped} |" in md
     assert "report.html" in proc.stdout
 
 

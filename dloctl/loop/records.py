@@ -76,6 +76,7 @@ class TrialSummary:
     stiffness_scale: float = math.nan  # final estimate of an adapting estimator (NaN: the model was not adapted)
     fold_guard_cycles: int = 0  # cycles whose step the fold guard changed (ascent or barrier)
     fold_barrier_cycles: int = 0  # ... of which its barrier bent the step
+    snaps: int | None = None  # simulated object's snap-throughs to another branch (None: not simulated)
     traceback: str = ""
 
     def to_json(self) -> str:

@@ -169,6 +169,7 @@ class Trial:
                 initial_mean_error_mm=getattr(self, "_init_mean", math.nan), time_to_1mm_s=None,
                 duration_s=getattr(self, "_now", 0.0), wall_s=time.perf_counter() - t_wall0,
                 object=self.cfg.object.name, task=self.cfg.task.name, seed=self.cfg.seed,
+                snaps=getattr(getattr(self, "world", None), "snaps", None),
                 traceback="" if isinstance(err, DloctlError) else traceback.format_exc(),
             )
             self._emit("on_end", summary)
@@ -447,7 +448,7 @@ class Trial:
             held_cycles=held_cycles, loop_rate_hz=1e3 / med if med > 0 else math.nan,
             mean_cosine=float(np.mean(cosines)) if cosines else math.nan,
             stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)), fold_guard_cycles=guard_cycles,
-            fold_barrier_cycles=barrier_cycles,
+            fold_barrier_cycles=barrier_cycles, snaps=getattr(self.world, "snaps", None),
         )
         for s in self.sinks:
             if isinstance(s, RunWriter):

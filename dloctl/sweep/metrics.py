@@ -86,6 +86,7 @@ def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
         "loop_rate_hz": _num(s, "loop_rate_hz"), "held_cycles": int((s or {}).get("held_cycles") or 0),
         "stiffness_scale": _num(s, "stiffness_scale"), "fold_guard_cycles": int((s or {}).get("fold_guard_cycles") or 0),
         "fold_barrier_cycles": int((s or {}).get("fold_barrier_cycles") or 0),
+        "snaps": _num(s, "snaps"),  # NaN: not simulated (or a run from before the field)
         "reason": (s or {}).get("reason", "no summary.json (not run, running, or killed)"),
     }
 
@@ -116,6 +117,8 @@ def paper_summary(df: pd.DataFrame) -> dict[str, Any]:
         "cosine_std": float(cos.std(ddof=1)) if len(cos) > 1 else math.nan,
         "time_to_1mm_median_s": float(df["time_to_1mm_s"].median()) if n else math.nan,
         "exp_rate_median_per_s": float(df["exp_rate_per_s"].median()) if n else math.nan,
+        # simulation only: trials in which the object snapped through to another branch (NaN: no data)
+        "snapped": int((df["snaps"] > 0).sum()) if n and "snaps" in df and df["snaps"].notna().any() else math.nan,
     }
 
 

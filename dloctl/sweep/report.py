@@ -24,7 +24,7 @@ __all__ = ["ReportResult", "build_report", "compare", "headline"]
 
 TRIAL_COLUMNS = ["seed", "outcome", "status", "initial_error_mm", "final_mean_error_mm", "final_max_error_mm",
                  "iterations", "time_to_1mm_s", "time_to_converge_s", "exp_rate_per_s", "exp_fit_r2",
-                 "mean_cosine", "stiffness_scale", "fold_guard_cycles", "fold_barrier_cycles", "loop_rate_hz", "wall_s"]
+                 "mean_cosine", "stiffness_scale", "fold_guard_cycles", "fold_barrier_cycles", "snaps", "loop_rate_hz", "wall_s"]
 
 
 SUMMARY_LABELS = {
@@ -34,6 +34,7 @@ SUMMARY_LABELS = {
     "final_error_median_mm": "final mean error, median [mm]", "final_error_max_mm": "final mean error, max [mm]",
     "cosine_mean": "cosine similarity, mean", "cosine_std": "cosine similarity, std (ddof 1)",
     "time_to_1mm_median_s": "time to 1 mm, median [s]", "exp_rate_median_per_s": "exponential rate, median [1/s]",
+    "snapped": "trials with a snap-through (simulation)",
 }
 
 
