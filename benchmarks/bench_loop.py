@@ -196,7 +196,8 @@ def control_cycle(
     sc: Scene, st: LoopState, estimator: Any, jacobian: Any, positions: PositionsFn = positions_at
 ) -> tuple[LoopState, np.ndarray]:
     """One updating cycle of :meth:`dloctl.loop.runner.Trial._run` after the perception read: estimator,
-    Jacobian, eq. (2), Γ0 step, IVP to the targets, relative end-pose targets, eq. (3), supervisor."""
+    Jacobian, eq. (2), the fold margin, Γ0 step, IVP to the targets, relative end-pose targets, eq. (3),
+    supervisor (the fold guard's zones are measured apart, :func:`bench_guard`)."""
     c = sc.rc.controller
     model, plan = sc.model, sc.plan
     eps = (st.target - st.frame.markers).reshape(-1)
@@ -205,6 +206,7 @@ def control_cycle(
     gamma_hat = estimator.initialize(data) if st.gamma_hat is None else estimator.update(data)
     jac = jacobian.compute(model, gamma_hat, plan)
     law = shape_step(jac, eps, c.gain, c.damping)
+    fold_margin(jac, model.length)  # the runner's every-cycle fold margin (the guard's zones apart)
     gamma_next = gamma_hat.perturbed(law.step)
     _, pe, Re = positions(model, gamma_next, plan)
     targets = relative_targets(st.grippers, gamma_hat, jac.end_pose, gamma_next, Pose(pe, Re))
@@ -374,7 +376,7 @@ def bench_guard(sc: Scene, reps: int) -> list[Row]:
     gh = sc.estimator.update(data)
     jac = sc.jacobian.compute(sc.model, gh, sc.plan)
     law = shape_step(jac, eps, c.gain, c.damping)
-    mask = getattr(sc.jacobian, "mask", np.ones(12, dtype=bool))
+    mask = jac.mask
 
     def guard(zone: float, ascent_zone: float) -> FoldGuard:
         return FoldGuard(zone, 0.0, c.fold_rate, mask, damping=c.damping, ascent_zone=ascent_zone,

@@ -145,3 +145,26 @@ def test_fit_rejects_a_bad_stiffness_range(setup):
     ctx = setup[2]
     with pytest.raises(Exception, match="stiffness_range"):
         registry.build("estimator", "fit", {"stiffness_range": [2.0, 1.0]}, ctx)
+
+
+def test_fit_lapack_fallback_gives_the_compiled_step(setup, monkeypatch):
+    # the compiled Cholesky solve may decline (damped Gram matrix not positive definite): the LU
+    # fallback must then take the very same Gauss-Newton step
+    import dloctl_plugins.estimators.fit as fit_module
+
+    model, grippers, ctx, g0, plan, jac = setup
+    other = Gamma0(g0.p0, g0.R0, g0.n0 * 1.05, g0.m0 + np.array([0.0, 2e-4, 0.0]))
+    target, _, _ = positions_at(model, other, plan)
+    data = EstimatorInput(Frame(0.0, target, 1), np.zeros(9), grippers, previous=g0,
+                          extra={"jacobian": jac.compute(model, g0, plan)})
+    params = {"max_steps": 3}
+    compiled = registry.build("estimator", "fit", params, ctx)
+    fast = compiled.update(data)
+    monkeypatch.setattr(fit_module, "normal_solve_into", lambda A, r, d, out: False)
+    lapack = registry.build("estimator", "fit", params, ctx)
+    slow = lapack.update(data)
+    for a, b in ((fast.n0, slow.n0), (fast.m0, slow.m0), (fast.p0, slow.p0), (fast.R0, slow.R0)):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-14)
+    assert compiled.stiffness_scale == pytest.approx(lapack.stiffness_scale, rel=1e-9)
+    assert compiled.last_misfit_m == pytest.approx(lapack.last_misfit_m, rel=1e-7)
+    assert not np.allclose(fast.n0, g0.n0, rtol=1e-6)  # a real step was taken

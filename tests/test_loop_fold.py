@@ -63,8 +63,10 @@ def test_null_space_ascent_steers_around_a_fold_the_barrier_alone_cannot():
     assert any(r.fold_guarded and not r.fold_barrier for r in records)
     margins = np.array([r.fold_margin for r in records if r.updated and np.isfinite(r.fold_margin)])
     assert margins.min() > 0.5 * trial.cfg.controller.fold_floor  # well off the fold (h = 0) throughout
+    assert summary.snaps == 0
     barrier_only, summary_b, _ = _run(*SEED29, "controller.fold_ascent_zone=0")
     assert barrier_only.world.snaps >= 1 and summary_b.status != "converged"
+    assert summary_b.snaps == barrier_only.world.snaps  # the summary (and so the report) counts them
 
 
 def test_trust_region_caps_every_end_increment():

@@ -183,3 +183,6 @@ def test_stability_panel_shows_the_fold_margin_and_what_the_guard_did() -> None:
         view.add({**base, "fold_margin": h, "fold_guarded": guarded, "fold_barrier": barrier})
         text = stability_text(view).plain
         assert f"fold h     {h:.4f}  {word}" in text
+    # a held cycle records no margin and no guard state: the panel keeps the last step's
+    view.add({**base, "held": True, "sigma_min": None})
+    assert "fold h     0.0019  BARRIER" in stability_text(view).plain

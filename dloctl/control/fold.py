@@ -37,6 +37,7 @@ import numpy as np
 
 from dloctl.contracts import JacobianResult
 from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
+from dloctl.control.linalg import singular_values_into
 from dloctl.rod import Gamma0, RodModel
 from dloctl.rod.ivp import PointPlan
 
@@ -49,7 +50,9 @@ def fold_margin(jac: JacobianResult, length: float) -> float:
         return float("nan")
     Y = jac.J_end[:, 6:] * jac.scale[6:]
     Y[:3] /= length
-    return float(np.linalg.svd(Y, compute_uv=False)[-1])
+    sig = np.empty(6)
+    singular_values_into(Y, sig)  # compiled one-sided Jacobi (LAPACK's SVD costs ~8 us of overhead here)
+    return float(sig[-1])
 
 
 @dataclass

@@ -95,13 +95,8 @@ def stability_text(view: TrialView) -> Text:
     h = view.last_good(view.fold_margin)
     t.append(f"\nfold h     {fmt(h, '.4f')}  ")
     if math.isfinite(h):
-        r = view.latest or {}
-        if r.get("fold_barrier"):
-            t.append("BARRIER", "bold red")
-        elif r.get("fold_guarded"):
-            t.append("ascent", "yellow")
-        else:
-            t.append("free", "green")
+        word, style = {"barrier": ("BARRIER", "bold red"), "ascent": ("ascent", "yellow")}.get(view.fold_state, ("free", "green"))
+        t.append(word, style)
     return t
 
 

@@ -80,6 +80,7 @@ class TrialView:
         self.max_mm = Series()
         self.sigma_min = Series()
         self.fold_margin = Series()  # h of the fold guard (NaN in traces written before it existed)
+        self.fold_state = ""  # what the guard did in the record of the last finite h: free, ascent, barrier
         self.point_mm: list[Series] = []
         self.latest: dict[str, Any] | None = None
         self.model_points: list[list[float]] | None = None  # last model control points at Γ̂0 [m]
@@ -116,7 +117,10 @@ class TrialView:
         self.mean_mm.append(mean)
         self.max_mm.append(num(r.get("max_error_mm")) if mean == mean else math.nan)
         self.sigma_min.append(num(r.get("sigma_min")))
-        self.fold_margin.append(num(r.get("fold_margin")))
+        h = num(r.get("fold_margin"))
+        self.fold_margin.append(h)
+        if math.isfinite(h):  # held / tracking cycles record NaN and no guard state: keep the last
+            self.fold_state = "barrier" if r.get("fold_barrier") else "ascent" if r.get("fold_guarded") else "free"
         self.iterations = int(r.get("iteration", self.iterations)) + 1
         self.held_cycles += bool(r.get("held"))
         self.frames_dropped += int(r.get("frames_dropped") or 0)
