@@ -57,7 +57,7 @@ from dloctl import registry  # noqa: E402
 from dloctl.config import RunConfig, build_model, validate_task  # noqa: E402
 from dloctl.contracts import EstimatorInput, Frame, JacobianResult, PluginContext, Pose  # noqa: E402
 from dloctl.control.fold import FoldGuard, fold_margin  # noqa: E402
-from dloctl.control.law import pose_twist, shape_step  # noqa: E402
+from dloctl.control.law import LawStep, pose_twist, shape_step  # noqa: E402
 from dloctl.control.safety import Supervisor  # noqa: E402
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped  # noqa: E402
 from dloctl.rod.ivp import PointPlan, plan_points, positions_at  # noqa: E402
@@ -330,17 +330,22 @@ def bench_cycle(sc: Scene, reps: int, ref_reps: int, stages: bool) -> list[Row]:
     return rows
 
 
-def bench_stages(sc: Scene, reps: int) -> list[Row]:
-    """The cycle's stages one by one, on the same state (what the 'where the time goes' text cites)."""
-    st = sc.state
-    c = sc.rc.controller
+def _one_step(sc: Scene) -> tuple[np.ndarray, EstimatorInput, Gamma0, JacobianResult, LawStep]:
+    """The scene's cycle inputs and one step of it: (ε, estimator input, Γ̂0, Jacobian, eq. 2's step)."""
+    st, c = sc.state, sc.rc.controller
     assert st.gamma_hat is not None and st.jac is not None
     eps = (st.target - st.frame.markers).reshape(-1)
     data = EstimatorInput(st.frame, eps, st.grippers, st.gamma_hat, st.gamma_next,
                           None if st.gain_pinv is None else st.gain_pinv @ eps, extra={"jacobian": st.jac})
     gh = sc.estimator.update(data)
     jac = sc.jacobian.compute(sc.model, gh, sc.plan)
-    law = shape_step(jac, eps, c.gain, c.damping)
+    return eps, data, gh, jac, shape_step(jac, eps, c.gain, c.damping)
+
+
+def bench_stages(sc: Scene, reps: int) -> list[Row]:
+    """The cycle's stages one by one, on the same state (what the 'where the time goes' text cites)."""
+    st, c = sc.state, sc.rc.controller
+    eps, data, gh, jac, law = _one_step(sc)
     gn = gh.perturbed(law.step)
     _, pe, Re = positions_at(sc.model, gn, sc.plan)
     tg = [Pose(g.p + 1e-3, g.R) for g in st.grippers]
@@ -367,15 +372,8 @@ def bench_guard(sc: Scene, reps: int) -> list[Row]:
     """The fold guard (added to the runner's cycle in sessions 2-3, not in :func:`control_cycle`): its
     margin every cycle, and its two regimes forced on this state by zones above any margin. Run on the
     3-point scene: with 3 markers and two arms the marker Jacobian has the null space the ascent uses."""
-    st = sc.state
     c = sc.rc.controller
-    assert st.gamma_hat is not None and st.jac is not None
-    eps = (st.target - st.frame.markers).reshape(-1)
-    data = EstimatorInput(st.frame, eps, st.grippers, st.gamma_hat, st.gamma_next,
-                          None if st.gain_pinv is None else st.gain_pinv @ eps, extra={"jacobian": st.jac})
-    gh = sc.estimator.update(data)
-    jac = sc.jacobian.compute(sc.model, gh, sc.plan)
-    law = shape_step(jac, eps, c.gain, c.damping)
+    _, _, gh, jac, law = _one_step(sc)
     mask = jac.mask
 
     def guard(zone: float, ascent_zone: float) -> FoldGuard:

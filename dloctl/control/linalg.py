@@ -129,6 +129,18 @@ def _cholesky_solve(Lc: np.ndarray, X: np.ndarray) -> None:
 
 
 @njit(cache=True)
+def _gram_lower(A: np.ndarray, G: np.ndarray) -> None:
+    """The lower triangle (diagonal included) of G (k, k) <- A^T A for A (m, k)."""
+    m, k = A.shape
+    for i in range(k):
+        for j in range(i + 1):
+            s = 0.0
+            for r in range(m):
+                s += A[r, i] * A[r, j]
+            G[i, j] = s
+
+
+@njit(cache=True)
 def damped_pinv_into(A: np.ndarray, damping: float, out: np.ndarray) -> bool:
     """``out`` (k, m) <- (A^T A + ε_d² I)^-1 A^T for ``A`` (m, k), ε_d = ``damping`` > 0, by Cholesky on
     the smaller Gram matrix. Returns False, leaving ``out`` undefined, when ε_d <= 0 or the condition
@@ -143,12 +155,7 @@ def damped_pinv_into(A: np.ndarray, damping: float, out: np.ndarray) -> bool:
         return False
     if k <= m:
         G = np.empty((k, k))
-        for i in range(k):
-            for j in range(i + 1):
-                s = 0.0
-                for r in range(m):
-                    s += A[r, i] * A[r, j]
-                G[i, j] = s
+        _gram_lower(A, G)
         for i in range(k):
             G[i, i] += e2
         if not _cholesky(G):
@@ -187,13 +194,9 @@ def normal_solve_into(A: np.ndarray, r: np.ndarray, rel_damping: float, out: np.
     when the damped Gram matrix is not numerically positive definite: solve it with LU then."""
     m, k = A.shape
     G = np.empty((k, k))
+    _gram_lower(A, G)
     trace = 0.0
     for i in range(k):
-        for j in range(i + 1):
-            s = 0.0
-            for q in range(m):
-                s += A[q, i] * A[q, j]
-            G[i, j] = s
         trace += G[i, i]
     d = rel_damping * trace / k
     for i in range(k):
