@@ -8,6 +8,7 @@ import pytest
 
 from dloctl import registry
 from dloctl.contracts import EstimatorInput, Frame, PluginContext, Pose
+from dloctl.errors import PluginError
 from dloctl.loop.task import tangent_frame
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
@@ -143,7 +144,7 @@ def test_fit_tracks_the_stiffness_while_the_grippers_move(setup):
 
 def test_fit_rejects_a_bad_stiffness_range(setup):
     ctx = setup[2]
-    with pytest.raises(Exception, match="stiffness_range"):
+    with pytest.raises(PluginError, match="stiffness_range must be"):
         registry.build("estimator", "fit", {"stiffness_range": [2.0, 1.0]}, ctx)
 
 
@@ -163,6 +164,7 @@ def test_fit_lapack_fallback_gives_the_compiled_step(setup, monkeypatch):
     monkeypatch.setattr(fit_module, "normal_solve_into", lambda A, r, d, out: False)
     lapack = registry.build("estimator", "fit", params, ctx)
     slow = lapack.update(data)
+    # Cholesky and LU differ only by rounding: ~cond x eps, cond <= 1 / damping = 1e8 here
     for a, b in ((fast.n0, slow.n0), (fast.m0, slow.m0), (fast.p0, slow.p0), (fast.R0, slow.R0)):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-14)
     assert compiled.stiffness_scale == pytest.approx(lapack.stiffness_scale, rel=1e-9)

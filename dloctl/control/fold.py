@@ -117,7 +117,7 @@ class FoldGuard:
         if need <= 0.0 or not np.any(g):
             return GuardResult(dz * scale, h, active)
         M = Js.T @ Js
-        M[np.diag_indices_from(M)] += self.damping * np.trace(M) / M.shape[0]
+        M.flat[:: M.shape[0] + 1] += self.damping * np.trace(M) / M.shape[0]
         direction = np.zeros(12)
         direction[cols] = np.linalg.solve(M, g[cols])
         dz = dz + need / float(g @ direction) * direction
@@ -133,7 +133,7 @@ class FoldGuard:
         if nd == 0.0 or Js.shape[1] <= Js.shape[0]:
             return False  # nothing to do at rest; no redundancy (e.g. one arm, three markers)
         _, sv, Vt = np.linalg.svd(Js)
-        rank = int(np.sum(sv > 1e-9 * sv[0]))
+        rank = int(np.sum(sv > 1e-9 * sv[0]))  # Js is column-scaled (dimensionless): a relative rank cut
         N = np.zeros((12, len(cols) - rank))
         N[cols] = Vt[rank:].T
         if g is None:
@@ -144,8 +144,9 @@ class FoldGuard:
         gn = N @ dh_null
         norm = float(np.linalg.norm(gn))
         need = self.ascent_rate * (self.ascent_zone - h) - dh_step
-        # a null direction along which h does not change (to finite-difference noise) is no way up
-        if need <= 0.0 or norm <= 1e-4 * h:
+        # a null direction along which h does not change beyond the forward differences' own error
+        # (~ rel_step x h; 10x that for a margin) is no way up
+        if need <= 0.0 or norm <= 10.0 * self.rel_step * h:
             return False
         dz += min(need / norm, self.ascent_cap * nd) / norm * gn
         return True

@@ -166,12 +166,7 @@ def damped_pinv_into(A: np.ndarray, damping: float, out: np.ndarray) -> bool:
         _cholesky_solve(G, out)
     else:
         H = np.empty((m, m))
-        for i in range(m):
-            for j in range(i + 1):
-                s = 0.0
-                for r in range(k):
-                    s += A[i, r] * A[j, r]
-                H[i, j] = s
+        _gram_lower(A.T, H)  # A A^T: the same sums in the same order
         for i in range(m):
             H[i, i] += e2
         if not _cholesky(H):

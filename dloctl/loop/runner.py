@@ -184,7 +184,10 @@ class Trial:
         s = 0, J_end ΔΓ0 at s = L (only the latter with one arm)."""
         assert jac.J_end is not None
         d_end = jac.J_end @ step
-        incs = [(step[:3], step[3:6]), (d_end[:3], d_end[3:])]
+        return self._grasped([(step[:3], step[3:6]), (d_end[:3], d_end[3:])])
+
+    def _grasped(self, incs: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The (s = 0, s = L) increments of the ends an arm holds: both, or only s = L with one arm."""
         return incs[1:] if self.arms == 1 else incs
 
     def _limit_step(self, law: LawStep, incs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[LawStep, float]:
@@ -345,9 +348,8 @@ class Trial:
                         # "tangent", the linearised increments above: the two ends move in exactly the
                         # ratio the Jacobian assumed, see ControllerConfig.end_targets)
                         _, pe, Re = positions_at(model, gamma_next, self.plan)
-                        incs = [(gamma_next.p0 - gamma_hat.p0, log_so3(gamma_next.R0 @ gamma_hat.R0.T)),
-                                (pe - jac.end_pose.p, log_so3(Re @ jac.end_pose.R.T))]
-                        incs = incs[1:] if self.arms == 1 else incs
+                        incs = self._grasped([(gamma_next.p0 - gamma_hat.p0, log_so3(gamma_next.R0 @ gamma_hat.R0.T)),
+                                              (pe - jac.end_pose.p, log_so3(Re @ jac.end_pose.R.T))])
                     targets_out = [
                         Pose(g.p + dp, exp_so3(dr) @ g.R) for g, (dp, dr) in zip(grippers, incs, strict=False)
                     ]
