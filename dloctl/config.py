@@ -8,16 +8,21 @@ plugin's own Config dataclass.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from enum import StrEnum
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
 from dloctl.errors import ConfigError
-from dloctl.rod import RodModel
+from dloctl.validation import SAFE_NAME, check_dataclass, check_value, spec
+
+if TYPE_CHECKING:
+    from dloctl.rod import RodModel
 
 __all__ = [
     "ObjectConfig",
@@ -30,11 +35,53 @@ __all__ = [
     "build_model",
     "validate_task",
     "validate_controller",
+    "validate_run",
+    "validate_core",
     "compose_config",
     "CONF_PACKAGE",
 ]
 
 CONF_PACKAGE = "dloctl_conf"  # the installed package holding conf/
+
+
+class Section(StrEnum):
+    """Cross-section of the object: radius, width x height, or explicit stiffnesses."""
+
+    circular = "circular"
+    rectangular = "rectangular"
+    stiffness = "stiffness"
+
+
+class TargetKind(StrEnum):
+    random = "random"
+    points = "points"
+
+
+class InitialKind(StrEnum):
+    random = "random"
+    poses = "poses"
+
+
+class EndTargets(StrEnum):
+    tangent = "tangent"
+    integrated = "integrated"
+
+
+class UiKind(StrEnum):
+    console = "console"
+    tui = "tui"
+    none = "none"
+
+
+NAME = SAFE_NAME.pattern
+NAME_RULE = "a name of 1-64 letters, digits, '_', '-' or '.', not starting with '.' (it names the run directory)"
+MAX_SEGMENTS = 1000  # integration grid: 203 ns per segment per IVP; beyond this the loop stops being real-time
+MAX_MARKERS = 100
+MAX_SEED = 2**32 - 1  # numpy's SeedSequence accepts any non-negative int; 32 bits keep seeds printable
+DAY_S = 86400.0
+# Hard ceilings of the safety limits: no configuration can raise a limit above these (a Franka arm's
+# own Cartesian limits are 1.7 m/s, 2.5 rad/s, 13 m/s^2, 25 rad/s^2; a cable cell needs far less).
+SAFETY_CEILINGS = {"max_speed_m_s": 1.0, "max_angular_speed_rad_s": 2.5, "max_accel_m_s2": 13.0, "max_angular_accel_rad_s2": 25.0}
 
 
 @dataclass
@@ -45,24 +92,26 @@ class ObjectConfig:
     EI / GJ / EA / GA and linear density for composite cables whose stiffness is measured).
     """
 
-    name: str = "object"
+    name: str = spec("object", pattern=NAME, why=NAME_RULE)
     description: str = ""
-    length: float = 0.5
-    section: str = "circular"
-    radius: float = 0.005
-    width: float = 0.01
-    height: float = 0.01
-    youngs_modulus: float = 1e6
-    poisson_ratio: float = 0.5
-    density: float = 1000.0
-    bending_stiffness: list[float] = field(default_factory=list)  # section=stiffness: [EIx, EIy] [N m^2]
-    torsional_stiffness: float = 0.0  # GJ [N m^2]
-    axial_stiffness: float = 0.0  # EA [N]
-    shear_stiffness: float = 0.0  # GA [N]
-    linear_density: float = 0.0  # [kg/m]
-    gravity: list[float] = field(default_factory=lambda: [0.0, 0.0, -9.81])
-    n_segments: int = 100
-    markers: list[float] = field(default_factory=lambda: [0.125, 0.25, 0.375])  # arclengths [m]
+    length: float = spec(0.5, gt=0, le=10.0, unit="m")
+    section: Section = Section.circular
+    radius: float = spec(0.005, gt=0, le=1.0, unit="m")
+    width: float = spec(0.01, gt=0, le=1.0, unit="m")
+    height: float = spec(0.01, gt=0, le=1.0, unit="m")
+    youngs_modulus: float = spec(1e6, gt=0, le=1e13, unit="Pa")
+    poisson_ratio: float = spec(0.5, gt=-1.0, le=0.5)
+    density: float = spec(1000.0, gt=0, le=1e5, unit="kg/m^3")
+    # section=stiffness: [EIx, EIy] [N m^2] (one value: isotropic)
+    bending_stiffness: list[float] = spec([], gt=0, le=1e9, max_length=2, unit="N m^2")
+    torsional_stiffness: float = spec(0.0, ge=0, le=1e9, unit="N m^2", why="GJ; section=stiffness")
+    axial_stiffness: float = spec(0.0, ge=0, le=1e12, unit="N", why="EA; section=stiffness")
+    shear_stiffness: float = spec(0.0, ge=0, le=1e12, unit="N", why="GA; section=stiffness, 0: from EA")
+    linear_density: float = spec(0.0, ge=0, le=1e3, unit="kg/m", why="section=stiffness")
+    gravity: list[float] = spec([0.0, 0.0, -9.81], ge=-100.0, le=100.0, length=3, unit="m/s^2")
+    n_segments: int = spec(100, ge=4, le=MAX_SEGMENTS, why="integration grid segments")
+    markers: list[float] = spec([0.125, 0.25, 0.375], ge=0, le=10.0, min_length=1, max_length=MAX_MARKERS, unit="m",
+                                why="arclengths in [0, length], increasing")
 
 
 @dataclass
@@ -71,17 +120,17 @@ class WorkspaceConfig:
     distance ``separation`` x L along a direction within ``direction_spread_rad`` of +x, orientations
     within ``tilt_rad`` of the nominal (tangent along the separation). Target: see below."""
 
-    base_position: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    base_jitter_m: float = 0.03
-    separation: list[float] = field(default_factory=lambda: [0.6, 0.85])
-    direction_spread_rad: float = 0.35
-    tilt_rad: float = 0.5
+    base_position: list[float] = spec([0.0, 0.0, 0.0], ge=-10.0, le=10.0, length=3, unit="m")
+    base_jitter_m: float = spec(0.03, ge=0, le=1.0, unit="m")
+    separation: list[float] = spec([0.6, 0.85], gt=0, le=1.0, length=2, ordered=True, why="[lo, hi] fractions of L")
+    direction_spread_rad: float = spec(0.35, ge=0, le=math.pi, unit="rad")
+    tilt_rad: float = spec(0.5, ge=0, le=math.pi, unit="rad")
     # Targets: each gripper moved from its initial pose by a random translation of length in
     # target_translation_m and a random rotation up to target_rotation_rad (the object is then carried
     # there, so the target is attainable). Gives initial errors like the paper's (~50-200 mm).
-    target_translation_m: list[float] = field(default_factory=lambda: [0.03, 0.12])
-    target_rotation_rad: float = 0.4
-    max_separation: float = 0.9  # fraction of L
+    target_translation_m: list[float] = spec([0.03, 0.12], ge=0, le=1.0, length=2, ordered=True, unit="m")
+    target_rotation_rad: float = spec(0.4, ge=0, le=math.pi, unit="rad")
+    max_separation: float = spec(0.9, gt=0, le=1.0, why="fraction of L")
 
 
 @dataclass
@@ -93,75 +142,79 @@ class TaskConfig:
     one per marker). ``initial``: ``random`` (seeded) or ``poses`` (``initial_poses``).
     """
 
-    name: str = "biarm"
-    arms: int = 2
-    target: str = "random"
+    name: str = spec("biarm", pattern=NAME, why=NAME_RULE)
+    arms: int = spec(2, ge=1, le=2, why="2: bi-arm, 1: s = 0 clamped at base_pose")
+    target: TargetKind = TargetKind.random
     target_points: list[Any] = field(default_factory=list)  # [[x, y, z], ...] [m]; checked by validate_task
-    initial: str = "random"
-    initial_poses: list[Any] = field(default_factory=list)  # per arm: x y z rx ry rz (rotvec)
-    base_pose: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 1.5707963267948966, 0.0])
+    initial: InitialKind = InitialKind.random
+    initial_poses: list[Any] = field(default_factory=list)  # per arm: x y z rx ry rz (rotvec); checked by validate_task
+    base_pose: list[float] = spec([0.0, 0.0, 0.0, 0.0, 1.5707963267948966, 0.0], ge=-10.0, le=10.0, length=6,
+                                  why="x y z [m] and a rotation vector [rad]")
     workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
-    tolerance_mm: float = 1.0
-    window: int = 10  # iterations the mean error must stay below tolerance
-    timeout_s: float = 30.0  # simulated (or wall) seconds
-    max_iterations: int = 5000
-    stall_s: float = 5.0  # stop when the mean error has not improved by stall_ratio for this long
-    stall_ratio: float = 0.02
-    min_initial_error_mm: float = 20.0  # random tasks: resample targets closer than this
+    tolerance_mm: float = spec(1.0, gt=0, le=1000.0, unit="mm")
+    window: int = spec(10, ge=1, le=100000, why="iterations the mean error must stay below tolerance")
+    timeout_s: float = spec(30.0, gt=0, le=DAY_S, unit="s", why="simulated (or wall) seconds")
+    max_iterations: int = spec(5000, ge=1, le=100_000_000)
+    stall_s: float = spec(5.0, gt=0, le=DAY_S, unit="s", why="stop when the mean error has not improved by stall_ratio for this long")
+    stall_ratio: float = spec(0.02, ge=0, lt=1.0)
+    min_initial_error_mm: float = spec(20.0, ge=0, le=10000.0, unit="mm", why="random tasks: resample targets closer than this")
 
 
 @dataclass
 class SafetyConfig:
-    """Limits the supervisor enforces between the law and every robot."""
+    """Limits the supervisor enforces between the law and every robot. Every limit is finite and
+    positive and at most its ceiling in :data:`SAFETY_CEILINGS`; nothing can switch one off."""
 
-    max_speed_m_s: float = 0.10
-    max_angular_speed_rad_s: float = 0.6
-    max_accel_m_s2: float = 1.0
-    max_angular_accel_rad_s2: float = 6.0
-    workspace_min: list[float] = field(default_factory=lambda: [-1.0, -1.0, -1.0])
-    workspace_max: list[float] = field(default_factory=lambda: [1.5, 1.0, 1.0])
-    separation_margin: float = 0.02  # grippers never farther apart than L (1 - margin)
-    sigma_min: float = 1e-6  # stop when the force/moment block's smallest singular value falls below
-    stale_timeout_s: float = 0.5  # stop when no new perception frame arrives for this long
+    max_speed_m_s: float = spec(0.10, gt=0, le=SAFETY_CEILINGS["max_speed_m_s"], unit="m/s")
+    max_angular_speed_rad_s: float = spec(0.6, gt=0, le=SAFETY_CEILINGS["max_angular_speed_rad_s"], unit="rad/s")
+    max_accel_m_s2: float = spec(1.0, gt=0, le=SAFETY_CEILINGS["max_accel_m_s2"], unit="m/s^2")
+    max_angular_accel_rad_s2: float = spec(6.0, gt=0, le=SAFETY_CEILINGS["max_angular_accel_rad_s2"], unit="rad/s^2")
+    workspace_min: list[float] = spec([-1.0, -1.0, -1.0], ge=-10.0, le=10.0, length=3, unit="m")
+    workspace_max: list[float] = spec([1.5, 1.0, 1.0], ge=-10.0, le=10.0, length=3, unit="m")
+    # grippers never farther apart than L (1 - margin)
+    separation_margin: float = spec(0.02, ge=0, lt=1.0, why="grippers never farther apart than L (1 - margin)")
+    # stop when the force/moment block's smallest singular value falls below
+    sigma_min: float = spec(1e-6, gt=0, le=1.0, why="stability stop threshold on the scaled singular value")
+    stale_timeout_s: float = spec(0.5, gt=0, le=10.0, unit="s", why="stop when no new perception frame arrives for this long")
 
 
 @dataclass
 class ControllerConfig:
     """Paper eqs. (2)-(3): Γ0,k+1 = Γ̂0,k + K J^† ε, then v_t = -K_t e_t, v_a = -K_a e_a."""
 
-    gain: float = 0.05  # K
-    gain_min: float = 0.01
-    gain_max: float = 0.5
-    gain_step: float = 0.01
-    damping: float = 1e-3  # ε_d of the damped pseudo-inverse (scaled, dimensionless)
-    translation_gain: float = 20.0  # K_t [1/s]
-    rotation_gain: float = 20.0  # K_a [1/s]
-    dt_s: float = 0.01  # control period (simulation step) [s]
+    gain: float = spec(0.05, gt=0, le=1.0, why="K per cycle, within [gain_min, gain_max]")
+    gain_min: float = spec(0.01, gt=0, le=1.0)
+    gain_max: float = spec(0.5, gt=0, le=1.0)
+    gain_step: float = spec(0.01, gt=0, le=1.0)
+    damping: float = spec(1e-3, gt=0, le=1e3, why="ε_d of the damped pseudo-inverse (scaled, dimensionless)")
+    translation_gain: float = spec(20.0, gt=0, le=1000.0, unit="1/s", why="K_t; K_t dt_s <= 1")
+    rotation_gain: float = spec(20.0, gt=0, le=1000.0, unit="1/s", why="K_a; K_a dt_s <= 1")
+    dt_s: float = spec(0.01, ge=1e-4, le=1.0, unit="s", why="control period")
     # A new shape step (estimate, Jacobian, eq. 2) is taken once the grippers are this close to the
     # current targets; until then the cycle keeps tracking them (eq. 3). This is the paper's regime —
     # the arms reach each target within a control period — and it keeps the integrating estimator of
     # eq. (4) from winding up while the arms are speed-limited. 0 (default) disables the gate; use
     # e.g. 0.002 m / 0.02 rad with estimator=vision.
-    settle_translation_m: float = 0.0
-    settle_rotation_rad: float = 0.0
-    settle_max_cycles: int = 10  # ... or after this many tracking cycles (a target the arms cannot reach)
+    settle_translation_m: float = spec(0.0, ge=0, le=1.0, unit="m", why="0 disables the settle gate")
+    settle_rotation_rad: float = spec(0.0, ge=0, le=math.pi, unit="rad", why="0 disables the settle gate")
+    settle_max_cycles: int = spec(10, ge=1, le=100000, why="... or after this many tracking cycles")
     # Trust region of eq. (2): the step K J^† ε is scaled down so that its linearised end-pose
     # increment (J_end ΔΓ0) is at most ``step_limit`` times the offset at which eq. (3) reaches the
     # speed limits (max_speed / K_t, max_angular_speed / K_a). The arms move along the chord to the
     # target pose; a short chord is the tangent the Jacobian predicts. 0 disables the limit.
-    step_limit: float = 1.0
+    step_limit: float = spec(1.0, ge=0, le=1000.0, why="0 disables the trust region")
     # How eq. (2)'s step becomes gripper targets: "integrated" (the paper: integrate Γ0,k+1 and take
     # the s = L pose) or "tangent" (the linearised increment J_end ΔΓ0). Near a fold of the
     # equilibrium branch the end-pose map is ill-conditioned: the few-percent difference between the
     # chord and the tangent then moves the two ends out of the ratio the Jacobian assumed, and the
     # markers move against the prediction (measured: cosine -0.4 on a rubber band with an exact model).
-    end_targets: str = "tangent"
+    end_targets: EndTargets = EndTargets.tangent
     # Fold guard (dloctl.control.fold): below the margin ``fold_zone`` the step is bent so the margin
     # h = σ_min(scaled ∂end pose/∂(n0, m0)) decays at most by ``fold_rate`` of its distance to
     # ``fold_floor`` per cycle. fold_zone = 0 disables it.
-    fold_zone: float = 0.005
-    fold_floor: float = 0.002
-    fold_rate: float = 0.2
+    fold_zone: float = spec(0.005, ge=0, le=1.0, why="0 disables the fold barrier")
+    fold_floor: float = spec(0.002, ge=0, le=1.0, why="<= fold_zone")
+    fold_rate: float = spec(0.2, gt=0, le=1.0, why="fraction per cycle")
     # Null-space margin ascent (same module): below the margin ``fold_ascent_zone`` a component in the
     # null space of the marker Jacobian (3 dimensions for two arms and three markers: it moves no
     # marker to first order) is added so the margin changes by at least ``fold_ascent_rate`` x
@@ -169,14 +222,14 @@ class ControllerConfig:
     # size. It steers the approach around a fold before the barrier has to stop it (measured on the
     # rubber band: 31 -> 35 of 35 converged). It needs redundancy: with one arm and three markers
     # there is no null space and it does nothing. fold_ascent_zone = 0 disables it.
-    fold_ascent_zone: float = 0.01
-    fold_ascent_rate: float = 0.0
-    fold_ascent_cap: float = 1.0
+    fold_ascent_zone: float = spec(0.01, ge=0, le=1.0, why="a margin; 0 disables the ascent")
+    fold_ascent_rate: float = spec(0.0, ge=0, le=1.0, why="a fraction per cycle")
+    fold_ascent_cap: float = spec(1.0, gt=0, le=1000.0, why="a factor of the step's size")
     # ... released (for the rest of the trial, with end_targets reverting to "integrated") once it has
     # held the mean error from improving for this long; 0 never releases it
-    fold_release_s: float = 2.5
-    cosine_window: int = 10  # iterations summed for the cosine-similarity metric
-    cosine_min_motion_mm: float = 3.0  # below this measured motion the cosine metric is not defined
+    fold_release_s: float = spec(2.5, ge=0, le=DAY_S, unit="s", why="0 never releases the guard")
+    cosine_window: int = spec(10, ge=1, le=10000, why="iterations summed for the cosine-similarity metric")
+    cosine_min_motion_mm: float = spec(3.0, ge=0, le=10000.0, unit="mm", why="below this measured motion the cosine is not defined")
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
 
@@ -197,8 +250,8 @@ class RunConfig:
     estimator: PluginChoice = field(default_factory=PluginChoice)
     jacobian: PluginChoice = field(default_factory=PluginChoice)
     robot: PluginChoice = field(default_factory=PluginChoice)
-    seed: int = 0
-    ui: str = "console"  # console | tui | none
+    seed: int = spec(0, ge=0, le=MAX_SEED, why="fixes the random target, initial shape and sensor noise")
+    ui: UiKind = UiKind.console
     run_dir: str = ""  # filled by the CLI from Hydra's run dir
 
 
@@ -215,6 +268,8 @@ def register_schemas() -> None:
 
 def build_model(obj: ObjectConfig) -> RodModel:
     """The controller's RodModel from an object config (raises ParameterError naming the value)."""
+    from dloctl.rod import RodModel  # numba: imported only when a model is built
+
     common: dict[str, Any] = {"gravity": tuple(obj.gravity), "n_segments": int(obj.n_segments)}
     if obj.section == "circular":
         return RodModel.circular(
@@ -238,27 +293,47 @@ def build_model(obj: ObjectConfig) -> RodModel:
 
 
 def validate_controller(c: ControllerConfig) -> None:
-    """Raise ConfigError naming the first bad controller option (the fold guard and target options)."""
-    if c.end_targets not in ("tangent", "integrated"):
-        raise ConfigError(f"controller.end_targets must be 'tangent' or 'integrated', got {c.end_targets!r}")
-    if c.step_limit < 0:
-        raise ConfigError(f"controller.step_limit must be >= 0 (0 disables the trust region), got {c.step_limit!r}")
-    if c.fold_zone < 0 or (c.fold_zone > 0 and not (0 <= c.fold_floor <= c.fold_zone and 0 < c.fold_rate <= 1)):
+    """Raise ConfigError naming the first bad controller option: every field's declared range, then
+    the relations between fields."""
+    check_dataclass(c, "controller")
+    if not c.gain_min <= c.gain <= c.gain_max:
         raise ConfigError(
-            "controller.fold_zone/fold_floor/fold_rate: need 0 <= fold_floor <= fold_zone and 0 < fold_rate <= 1, "
-            f"got {c.fold_zone!r}, {c.fold_floor!r}, {c.fold_rate!r}"
+            f"controller.gain must lie in [gain_min, gain_max] = [{c.gain_min!r}, {c.gain_max!r}], got {c.gain!r}"
         )
-    for key, value, ok, valid in (
-        ("fold_ascent_zone", c.fold_ascent_zone, lambda v: v >= 0, "a margin >= 0 (0 disables the ascent)"),
-        ("fold_ascent_rate", c.fold_ascent_rate, lambda v: 0 <= v <= 1, "a fraction per cycle in [0, 1]"),
-        ("fold_ascent_cap", c.fold_ascent_cap, lambda v: v > 0, "a factor > 0 of the step's size"),
-    ):
-        if not (math.isfinite(value) and ok(value)):
-            raise ConfigError(f"controller.{key} must be {valid}, got {value!r}")
+    for key, k in (("translation_gain", c.translation_gain), ("rotation_gain", c.rotation_gain)):
+        if k * c.dt_s > 1.0:
+            raise ConfigError(
+                f"controller.{key} x controller.dt_s must be <= 1 (a proportional step beyond the target "
+                f"oscillates), got {k!r} x {c.dt_s!r}"
+            )
+    if c.fold_zone > 0 and c.fold_floor > c.fold_zone:
+        raise ConfigError(
+            f"controller.fold_floor must be <= controller.fold_zone ({c.fold_zone!r}), got {c.fold_floor!r}"
+        )
+    sc = c.safety
+    for i, (lo, hi) in enumerate(zip(sc.workspace_min, sc.workspace_max, strict=True)):
+        if not lo < hi:
+            raise ConfigError(
+                f"controller.safety.workspace_min[{i}] must be < controller.safety.workspace_max[{i}], got {lo!r} >= {hi!r}"
+            )
+
+
+def _declared(cls: type, name: str) -> Any:
+    return next(f for f in dataclasses.fields(cls) if f.name == name).metadata["valid"]
+
+
+def _float_array(value: Any, key: str, what: str) -> np.ndarray:
+    """``value`` as a float array, or ConfigError (ragged or non-numeric lists)."""
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key} must be {what}, got {value!r}") from None
 
 
 def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
-    """Check markers and explicit objective points before anything moves; return marker arclengths."""
+    """Check the object and task (declared ranges, markers, explicit objective points and poses) before
+    anything moves; return the marker arclengths."""
+    check_value("object.length", obj.length, _declared(ObjectConfig, "length"))  # the markers' range needs it
     s = np.asarray(obj.markers, dtype=float)
     if s.size == 0:
         raise ConfigError("object.markers is empty; give at least one marker arclength in [0, L]")
@@ -267,16 +342,10 @@ def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
             raise ConfigError(f"object.markers: arclength {v!r} is outside [0, {obj.length}] (the object length)")
     if np.any(np.diff(s) <= 0):
         raise ConfigError(f"object.markers must increase strictly along the object, got {s.tolist()}")
-    if task.arms not in (1, 2):
-        raise ConfigError(f"task.arms must be 1 or 2, got {task.arms!r}")
-    if task.target not in ("random", "points"):
-        raise ConfigError(f"task.target must be random or points, got {task.target!r}")
-    if task.initial not in ("random", "poses"):
-        raise ConfigError(f"task.initial must be random or poses, got {task.initial!r}")
-    if task.tolerance_mm <= 0:
-        raise ConfigError(f"task.tolerance_mm must be > 0, got {task.tolerance_mm!r}")
+    check_dataclass(obj, "object")
+    check_dataclass(task, "task")
     if task.target == "points":
-        pts = np.asarray(task.target_points, dtype=float)
+        pts = _float_array(task.target_points, "task.target_points", "a list of [x, y, z] points, one per marker")
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ConfigError(f"task.target_points must be a list of [x, y, z] points, got {task.target_points!r}")
         if pts.shape[0] < s.size:
@@ -297,12 +366,57 @@ def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
                     f"{s[i + 1] - s[i]:.4f} m apart along the object: unattainable"
                 )
     if task.initial == "poses":
-        poses = np.asarray(task.initial_poses, dtype=float)
-        if poses.shape != (task.arms, 6):
+        what = f"{task.arms} rows of [x, y, z, rx, ry, rz]"
+        poses = _float_array(task.initial_poses, "task.initial_poses", what)
+        if poses.shape != (task.arms, 6) or not np.all(np.isfinite(poses)):
             raise ConfigError(
                 f"task.initial_poses must be {task.arms} rows of [x, y, z, rx, ry, rz], got {task.initial_poses!r}"
             )
     return s
+
+
+PLUGIN_GROUPS = ("perception", "estimator", "jacobian", "robot")
+
+
+def validate_core(rc: RunConfig) -> None:
+    """The core's part of :func:`validate_run`: object, task, controller and the top-level keys."""
+    validate_task(rc.object, rc.task)
+    validate_controller(rc.controller)
+    for f in dataclasses.fields(RunConfig):
+        if "valid" in f.metadata:
+            check_value(f.name, getattr(rc, f.name), f.metadata["valid"])
+
+
+def validate_run(rc: RunConfig) -> None:
+    """The one validation of a whole run configuration, before anything is built: every declared
+    range of the core dataclasses, the relations between fields, and each chosen plugin's parameters
+    (its Config dataclass: types, then declared ranges; undeclared numbers must be finite). Raises
+    ConfigError naming the first bad key."""
+    from dloctl import registry
+
+    validate_core(rc)
+    for group in PLUGIN_GROUPS:
+        choice: PluginChoice = getattr(rc, group)
+        cls = registry.load_class(group, choice.name)
+        registry.validate_params(group, choice.name, cls, choice.params)
+
+
+def _unknown_keys(cfg: Any, schema: type, prefix: str = "") -> list[str]:
+    """Keys of the composed ``cfg`` that the dataclass ``schema`` does not declare (plugin params are
+    free-form here: the plugin's Config checks them)."""
+    names = {f.name: f for f in dataclasses.fields(schema)}
+    out = []
+    for key in cfg:
+        full = f"{prefix}{key}"
+        if key not in names:
+            out.append(full)
+            continue
+        sub = names[key].type
+        sub_cls = {"ObjectConfig": ObjectConfig, "TaskConfig": TaskConfig, "ControllerConfig": ControllerConfig,
+                   "SafetyConfig": SafetyConfig, "WorkspaceConfig": WorkspaceConfig, "PluginChoice": PluginChoice}.get(str(sub))
+        if sub_cls is not None and sub_cls is not PluginChoice and hasattr(cfg[key], "keys"):
+            out += _unknown_keys(cfg[key], sub_cls, full + ".")
+    return out
 
 
 def compose_config(overrides: list[str]) -> tuple[Any, RunConfig]:
@@ -330,4 +444,8 @@ def compose_config(overrides: list[str]) -> tuple[Any, RunConfig]:
     finally:
         GlobalHydra.instance().clear()
     assert isinstance(rc, RunConfig)
+    unknown = _unknown_keys(cfg, RunConfig)
+    if unknown:
+        raise ConfigError(f"unknown key {unknown[0]!r}: not part of the run configuration (check the spelling; `dloctl run --help` lists the groups)")
+    validate_run(rc)
     return cfg, rc

@@ -18,6 +18,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from dloctl.contracts import GROUPS, PluginContext
 from dloctl.errors import ConfigError, PluginError
+from dloctl.validation import check_dataclass
 
 __all__ = ["PluginInfo", "available", "load_class", "validate_params", "build"]
 
@@ -66,7 +67,8 @@ def load_class(group: str, name: str) -> type:
 
 
 def validate_params(group: str, name: str, cls: type, params: Any) -> Any:
-    """Merge ``params`` into the plugin's Config schema and return the Config instance."""
+    """Merge ``params`` into the plugin's Config schema, check every field's declared range
+    (:mod:`dloctl.validation`) and return the Config instance. Raises ConfigError naming the key."""
     schema = OmegaConf.structured(cls.Config)  # type: ignore[attr-defined]  # checked in load_class
     if params is None:
         params = {}
@@ -74,7 +76,7 @@ def validate_params(group: str, name: str, cls: type, params: Any) -> Any:
         raise ConfigError(f"{group}.params for plugin {name!r} must be a mapping, got {params!r}")
     try:
         merged = OmegaConf.merge(schema, params)
-        return OmegaConf.to_object(merged)
+        config = OmegaConf.to_object(merged)
     except OmegaConfBaseException as err:
         key = getattr(err, "full_key", None) or getattr(err, "key", None) or "?"
         valid = ", ".join(f.name for f in dataclasses.fields(cls.Config))  # type: ignore[attr-defined]  # checked in load_class
@@ -82,6 +84,8 @@ def validate_params(group: str, name: str, cls: type, params: Any) -> Any:
         raise ConfigError(
             f"{group} plugin {name!r}: bad parameter {key!r}: {msg} (valid keys: {valid})"
         ) from None
+    check_dataclass(config, f"{group}.params")  # declared ranges (undeclared numbers: finite)
+    return config
 
 
 def build(group: str, name: str, params: Any, context: PluginContext) -> Any:
@@ -92,5 +96,5 @@ def build(group: str, name: str, params: Any, context: PluginContext) -> Any:
         return cls(config, context)
     except (ConfigError, PluginError):
         raise
-    except ValueError as err:
+    except ValueError as err:  # a parameter the plugin refused itself
         raise ConfigError(f"{group} plugin {name!r}: {err}") from None

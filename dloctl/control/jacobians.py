@@ -6,6 +6,7 @@ Registered in the ``dloctl.jacobian`` entry-point group like any third-party plu
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
@@ -14,6 +15,7 @@ from dloctl.control.fd import characteristic_scales, fd_jacobian
 from dloctl.errors import ConfigError
 from dloctl.rod import Gamma0, RodModel
 from dloctl.rod.ivp import PointPlan
+from dloctl.validation import spec
 
 __all__ = ["FDJacobian", "FDMaskedJacobian", "FDConfig", "FDMaskedConfig", "parse_mask", "COMPONENTS"]
 
@@ -38,14 +40,19 @@ def parse_mask(fixed: list[str]) -> np.ndarray:
     return mask
 
 
+class Scheme(StrEnum):
+    forward = "forward"
+    central = "central"
+
+
 @dataclass
 class FDConfig:
     """``scheme``: forward (13 IVPs) or central (25 IVPs). ``relative_step``: perturbation as a fraction
     of the characteristic scales (L, 1 rad, EI/L^2, EI/L); default sqrt(eps) for forward, eps^(1/3) for
     central differences. ``fixed``: components whose perturbation is zero."""
 
-    scheme: str = "forward"
-    relative_step: float = 0.0
+    scheme: Scheme = Scheme.forward
+    relative_step: float = spec(0.0, ge=0, le=0.1, why="0: the scheme's default")
     fixed: list[str] = field(default_factory=list)
 
 

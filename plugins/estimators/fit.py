@@ -26,17 +26,18 @@ rod whose shape barely feels its weight) the shape does not depend on it either,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingStart, best_equilibrium, marker_misfit
 
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
 from dloctl.control.linalg import normal_solve_into
-from dloctl.errors import ConvergenceError, DloctlError, PluginError
+from dloctl.errors import ConfigError, ConvergenceError, DloctlError
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.so3 import log_so3
+from dloctl.validation import spec
 
 __all__ = ["FitEstimator", "FitConfig"]
 
@@ -50,23 +51,23 @@ class FitConfig:
     # weight of the grasped-end pose residuals relative to the markers: 3 makes the measured grippers
     # (known to the robot's accuracy) nearly constraints, so the markers mostly inform the stiffness
     # (0.1 let the estimate trade end-pose error for marker fit and drift off the real wrench)
-    pose_weight: float = 3.0
-    max_steps: int = 1  # Gauss-Newton steps per cycle (the state moves little between cycles)
+    pose_weight: float = spec(3.0, ge=0, le=1e6)
+    max_steps: int = spec(1, ge=1, le=100)  # Gauss-Newton steps per cycle (the state moves little between cycles)
     # Levenberg damping on the scaled columns, relative to the mean curvature. Small: each cycle's
     # damping shrinks the step in weakly observed directions, and during sustained motion that lag
     # accumulates into a bias (measured: 1e-3 let the stiffness estimate drift from 2.0 to 1.57
     # and the estimated fold margin part from the true one; 1e-8 tracks both)
-    damping: float = 1e-8
-    initial_candidates: int = 8
-    reinit_misfit_m: float = 0.01  # RMS marker misfit beyond which the estimate restarts from shooting
-    reinit_every: int = 100  # ... at most once per this many cycles (a restart costs ~10 BVP solves),
+    damping: float = spec(1e-8, ge=0, le=1e3)
+    initial_candidates: int = spec(8, ge=0, le=1000)
+    reinit_misfit_m: float = spec(0.01, gt=0, le=10.0, unit="m")  # RMS marker misfit beyond which the estimate restarts from shooting
+    reinit_every: int = spec(100, ge=1, le=10_000_000)  # ... at most once per this many cycles (a restart costs ~10 BVP solves),
     # doubling after every restart that found no better fit
     adapt_stiffness: bool = True  # estimate the bending/torsion stiffness scale online (see module doc)
-    stiffness_range: list[float] = field(default_factory=lambda: [0.25, 4.0])  # bounds of α
-    stiffness_prior_m: float = 0.02  # residual [m] that one e-fold change of α per cycle costs
-    stiffness_refit_m: float = 0.002  # t = 0: worse RMS fit than this along the start's branch -> new candidates
-    stiffness_grid: int = 4  # ... at this many stiffnesses, log-spaced inside the range
-    model_refresh: float = 0.002  # rebuild the model when log α moved by more than this
+    stiffness_range: list[float] = spec([0.25, 4.0], gt=0, le=1000.0, length=2, ordered=True, why="bounds [lo, hi] of α, lo <= 1 <= hi")
+    stiffness_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] that one e-fold change of α per cycle costs
+    stiffness_refit_m: float = spec(0.002, gt=0, le=10.0, unit="m")  # t = 0: worse RMS fit than this along the start's branch -> new candidates
+    stiffness_grid: int = spec(4, ge=1, le=100)  # ... at this many stiffnesses, log-spaced inside the range
+    model_refresh: float = spec(0.002, gt=0, le=1.0)  # rebuild the model when log α moved by more than this
 
 
 class FitEstimator(ShootingStart):
@@ -74,12 +75,12 @@ class FitEstimator(ShootingStart):
 
     def __init__(self, config: FitConfig, context: PluginContext) -> None:
         if config.max_steps < 1 or config.pose_weight < 0:
-            raise PluginError(f"estimator fit: need max_steps >= 1 and pose_weight >= 0, got {config!r}")
+            raise ConfigError(f"estimator fit: need max_steps >= 1 and pose_weight >= 0, got {config!r}")
         lo_hi = list(config.stiffness_range)
         if len(lo_hi) != 2 or not 0 < lo_hi[0] <= 1.0 <= lo_hi[1] or not math.isfinite(lo_hi[1]):
-            raise PluginError(f"estimator fit: stiffness_range must be [lo, hi] with 0 < lo <= 1 <= hi, got {lo_hi!r}")
+            raise ConfigError(f"estimator.params.stiffness_range must be [lo, hi] with 0 < lo <= 1 <= hi, got {lo_hi!r}")
         if config.stiffness_prior_m <= 0 or config.stiffness_grid < 1:
-            raise PluginError(
+            raise ConfigError(
                 f"estimator fit: need stiffness_prior_m > 0 and stiffness_grid >= 1, got "
                 f"{config.stiffness_prior_m!r}, {config.stiffness_grid!r}"
             )

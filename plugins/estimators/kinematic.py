@@ -15,20 +15,21 @@ import numpy as np
 from dloctl_plugins.estimators.shooting import ShootingStart
 
 from dloctl.contracts import EstimatorInput, PluginContext
-from dloctl.errors import PluginError
+from dloctl.errors import ConfigError
 from dloctl.rod import Gamma0
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.so3 import log_so3
+from dloctl.validation import spec
 
 __all__ = ["KinematicEstimator", "KinematicConfig"]
 
 
 @dataclass
 class KinematicConfig:
-    max_steps: int = 3  # Gauss-Newton steps per cycle
-    tolerance_m: float = 1e-6  # far-end position residual that ends the steps [m]
-    initial_candidates: int = 8
-    resolve_above_m: float = 0.01  # residual after the steps beyond which a full shooting solve runs
+    max_steps: int = spec(3, ge=1, le=100)  # Gauss-Newton steps per cycle
+    tolerance_m: float = spec(1e-6, gt=0, le=1.0, unit="m")  # far-end position residual that ends the steps [m]
+    initial_candidates: int = spec(8, ge=0, le=1000)
+    resolve_above_m: float = spec(0.01, gt=0, le=10.0, unit="m")  # residual after the steps beyond which a full shooting solve runs
 
 
 class KinematicEstimator(ShootingStart):
@@ -36,7 +37,7 @@ class KinematicEstimator(ShootingStart):
 
     def __init__(self, config: KinematicConfig, context: PluginContext) -> None:
         if config.max_steps < 1:
-            raise PluginError(f"estimator kinematic: max_steps must be >= 1, got {config.max_steps!r}")
+            raise ConfigError(f"estimator kinematic: max_steps must be >= 1, got {config.max_steps!r}")
         super().__init__(context, config.initial_candidates)
         self.config = config
         self._plan = plan_points(self.model, np.array([self.model.length]))

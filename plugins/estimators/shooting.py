@@ -16,14 +16,15 @@ from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
 from dloctl.errors import ConvergenceError, DloctlError
 from dloctl.rod import Gamma0, RodModel, RodShape, solve_clamped_clamped
 from dloctl.rod.ivp import PointPlan, plan_points, positions_at
+from dloctl.validation import spec
 
 __all__ = ["ShootingEstimator", "ShootingConfig", "ShootingStart", "end_poses", "best_equilibrium", "marker_misfit"]
 
 
 @dataclass
 class ShootingConfig:
-    candidates: int = 8  # seeded random starts on top of the physical path, zero and mirrored seeds
-    seed_scale: float = 3.0  # random seeds: wrench components ~ N(0, seed_scale) in units EI/L^2, EI/L
+    candidates: int = spec(8, ge=0, le=1000)  # seeded random starts on top of the physical path, zero and mirrored seeds
+    seed_scale: float = spec(3.0, gt=0, le=1000.0)  # random seeds: wrench components ~ N(0, seed_scale) in units EI/L^2, EI/L
 
 
 def end_poses(data_grippers: list[Pose], arms: int, base_pose: Pose | None) -> tuple[Pose, Pose]:

@@ -14,6 +14,7 @@ from dloctl_plugins.estimators.shooting import ShootingStart
 
 from dloctl.contracts import EstimatorInput, PluginContext
 from dloctl.rod import Gamma0
+from dloctl.validation import spec
 
 __all__ = ["VisionEstimator", "VisionConfig"]
 
@@ -21,7 +22,7 @@ __all__ = ["VisionEstimator", "VisionConfig"]
 @dataclass
 class VisionConfig:
     pose_from_robot: bool = True
-    initial_candidates: int = 8
+    initial_candidates: int = spec(8, ge=0, le=1000)
 
 
 class VisionEstimator(ShootingStart):

@@ -14,17 +14,19 @@ import numpy as np
 
 from dloctl.contracts import Frame, PluginContext
 from dloctl.errors import ConfigError, PluginError
+from dloctl.validation import spec
 
 __all__ = ["SimPerception", "SimPerceptionConfig"]
 
 
 @dataclass
 class SimPerceptionConfig:
-    noise_std_m: float = 0.0002
-    dropout_probability: float = 0.0
-    latency_s: float = 0.0
-    rate_hz: float = 0.0  # 0: a new frame every read
-    freeze_after_s: float = -1.0  # >= 0: stop delivering frames after this time (tests stale-data safety)
+    noise_std_m: float = spec(0.0002, ge=0, le=0.05, unit="m", why="marker noise standard deviation")
+    dropout_probability: float = spec(0.0, ge=0, lt=1.0)
+    latency_s: float = spec(0.0, ge=0, le=10.0, unit="s")
+    rate_hz: float = spec(0.0, ge=0, le=1e6, unit="Hz", why="0: a new frame every read")  # 0: a new frame every read
+    # >= 0: stop delivering frames after this time (tests stale-data safety)
+    freeze_after_s: float = spec(-1.0, ge=-1.0, le=1e6, unit="s", why="negative: never")
 
 
 class SimPerception:

@@ -12,7 +12,8 @@ object (shared explicitly through the PluginContext, no globals).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,6 +21,7 @@ from dloctl.contracts import PluginContext, Pose
 from dloctl.errors import ConfigError, ConvergenceError, HardwareError
 from dloctl.rod import RodModel, RodShape, solve_clamped_clamped
 from dloctl.rod.so3 import exp_so3, log_so3
+from dloctl.validation import spec
 
 __all__ = ["SimRodRobot", "SimulatedObject", "SimRodConfig"]
 
@@ -32,21 +34,21 @@ class SimRodConfig:
     twice as stiff as the model believes).
     """
 
-    bending_factor: float = 2.0
-    torsion_factor: float = 2.0
-    axial_factor: float = 1.0
-    shear_factor: float = 1.0
-    anisotropy: float = 1.0  # true EIy / EIx on top of the factors
-    rest_curvature: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # true u* [1/m], local
-    profile_breaks: list[float] = field(default_factory=list)  # fractions of L, e.g. [0, 0.3, 1]
-    profile_factors: list[float] = field(default_factory=list)  # stiffness factor per piece
-    max_speed_m_s: float = 0.25
-    max_angular_speed_rad_s: float = 1.5
-    max_accel_m_s2: float = 2.0
-    max_angular_accel_rad_s2: float = 12.0
-    slip_along_m: float = 0.0  # final slip of the s = L end along its axis [m] (paper: 0.01-0.02)
-    slip_about_rad: float = 0.0  # final slip about the axis [rad] (paper: up to pi/2)
-    slip_duration_s: float = 5.0
+    bending_factor: float = spec(2.0, gt=0, le=1000.0)
+    torsion_factor: float = spec(2.0, gt=0, le=1000.0)
+    axial_factor: float = spec(1.0, gt=0, le=1000.0)
+    shear_factor: float = spec(1.0, gt=0, le=1000.0)
+    anisotropy: float = spec(1.0, gt=0, le=1000.0)  # true EIy / EIx on top of the factors
+    rest_curvature: list[float] = spec([0.0, 0.0, 0.0], ge=-1000.0, le=1000.0, length=3, unit="1/m")  # true u* [1/m], local
+    profile_breaks: list[float] = spec([], ge=0, le=1.0, ordered=True, max_length=101)  # fractions of L, e.g. [0, 0.3, 1]
+    profile_factors: list[float] = spec([], gt=0, le=1000.0, max_length=100)  # stiffness factor per piece
+    max_speed_m_s: float = spec(0.25, gt=0, le=10.0, unit="m/s")
+    max_angular_speed_rad_s: float = spec(1.5, gt=0, le=100.0, unit="rad/s")
+    max_accel_m_s2: float = spec(2.0, gt=0, le=1000.0, unit="m/s^2")
+    max_angular_accel_rad_s2: float = spec(12.0, gt=0, le=10000.0, unit="rad/s^2")
+    slip_along_m: float = spec(0.0, ge=-1.0, le=1.0, unit="m")  # final slip of the s = L end along its axis [m] (paper: 0.01-0.02)
+    slip_about_rad: float = spec(0.0, ge=-2 * math.pi, le=2 * math.pi, unit="rad")  # final slip about the axis [rad] (paper: up to pi/2)
+    slip_duration_s: float = spec(5.0, gt=0, le=1e4, unit="s")
 
 
 def true_model(model: RodModel, cfg: SimRodConfig) -> RodModel:
