@@ -36,6 +36,12 @@ __all__ = [
     "Estimator",
     "Jacobian",
     "Robot",
+    "AdaptingEstimator",
+    "SimulatedWorld",
+    "SimulatingRobot",
+    "GROUP_PROTOCOLS",
+    "protocol_members",
+    "missing_members",
 ]
 
 GROUPS = ("perception", "estimator", "jacobian", "robot")
@@ -142,20 +148,35 @@ class EstimatorInput:
 
 @runtime_checkable
 class Perception(Protocol):
-    """Marker positions on the object at the control points' arclengths."""
+    """Marker positions on the object at the control points' arclengths.
+
+    Lifecycle: constructed from its Config without I/O; :meth:`open` connects (a vendor SDK is
+    imported there) and may raise :class:`~dloctl.errors.HardwareError`; :meth:`close` releases and
+    never raises. Time: ``now_s`` is the loop's clock (:mod:`dloctl.loop.clock`); a frame's ``stamp_s``
+    is its capture time on that same clock, so ``now_s - stamp_s`` is the frame's age.
+    """
 
     Config: ClassVar[type]
 
-    def read(self, now_s: float) -> Frame:
-        """The newest frame available at time ``now_s`` (never blocks longer than one frame period)."""
+    def open(self) -> None:
+        """Connect to the sensor. Raises HardwareError (unreachable, refused, wrong protocol)."""
         ...
 
-    def close(self) -> None: ...
+    def read(self, now_s: float) -> Frame:
+        """The newest frame available at ``now_s``. Never blocks longer than one frame period (a
+        hardware plugin returns its newest received frame at once); an unchanged ``seq`` means no new
+        frame. Raises HardwareError only for a fault that makes further frames impossible."""
+        ...
+
+    def close(self) -> None:
+        """Release the sensor (idempotent, never raises)."""
+        ...
 
 
 @runtime_checkable
 class Estimator(Protocol):
-    """Γ̂0 from the sensors."""
+    """Γ̂0 from the sensors. Pure computation: no I/O, no blocking. May raise DloctlError when no
+    estimate exists (the trial then ends with that reason)."""
 
     Config: ClassVar[type]
 
@@ -169,24 +190,54 @@ class Estimator(Protocol):
 
 
 @runtime_checkable
+class AdaptingEstimator(Estimator, Protocol):
+    """An estimator that also adapts the model: the loop integrates and differentiates with
+    ``model`` (a RodModel, the configured one scaled) and records ``stiffness_scale`` (the factor on the
+    configured bending/torsion stiffness; NaN if it adapts something else)."""
+
+    model: RodModel
+    stiffness_scale: float
+
+
+@runtime_checkable
 class Jacobian(Protocol):
-    """The deformation Jacobian at Γ0 for the planned control points."""
+    """The deformation Jacobian at Γ0 for the planned control points. Pure computation.
+
+    ``mask``: (12,) bool, the Γ0 components the Jacobian lets move (False columns are zero); the fold
+    guard and the loop use it. A plugin that can provide ``JacobianResult.J_end`` (the s = L pose's
+    derivative) should: the fold margin, the trust region and tangent targets need it."""
 
     Config: ClassVar[type]
+    mask: np.ndarray
 
     def compute(self, model: RodModel, gamma0: Gamma0, plan: PointPlan) -> JacobianResult: ...
 
 
 @runtime_checkable
 class Robot(Protocol):
-    """The arms. ``grippers()`` lists the driven ends: [s = 0, s = L] with two arms, [s = L] with one."""
+    """The arms. ``grippers()`` lists the driven ends: [s = 0, s = L] with two arms, [s = L] with one.
+
+    Lifecycle: constructed without I/O; :meth:`open` connects (SDK imported there; raises
+    HardwareError); :meth:`close` releases (idempotent, never raises). :meth:`stop` is idempotent and
+    must work whatever state the robot is in. Watchdog: a robot must come to rest by itself when no
+    :meth:`command` arrives for its documented watchdog period (a few control periods), so a loop that
+    dies cannot leave an arm moving. :meth:`command` and :meth:`grippers` raise HardwareError on a
+    fault (reflex, lost connection): the loop then stops every arm and ends the trial ``safety_stop``.
+    """
 
     Config: ClassVar[type]
 
-    def grippers(self) -> list[Pose]: ...
+    def open(self) -> None:
+        """Connect to the arms. Raises HardwareError."""
+        ...
+
+    def grippers(self) -> list[Pose]:
+        """Current gripper poses, world frame (never blocks longer than one control period)."""
+        ...
 
     def command(self, twists: np.ndarray, dt_s: float) -> None:
-        """Apply twists (n_arms, 6) = (v, ω) [m/s, rad/s], world frame, for ``dt_s`` seconds."""
+        """Apply twists (n_arms, 6) = (v, ω) [m/s, rad/s], world frame, for ``dt_s`` seconds. The twists
+        have passed the safety supervisor; a robot may only make them smaller. Non-blocking."""
         ...
 
     def hold(self) -> None:
@@ -194,11 +245,71 @@ class Robot(Protocol):
         ...
 
     def stop(self) -> None:
-        """Safe stop: decelerate to rest and stay there."""
+        """Safe stop: decelerate to rest and stay there (idempotent)."""
         ...
 
     def wrenches(self) -> np.ndarray | None:
-        """(n_arms, 6) force [N] and moment [N m] the object exerts on each gripper, or None."""
+        """(n_arms, 6) force [N] and moment [N m] the object exerts on each gripper, world frame, or
+        None when the robot cannot measure them."""
         ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release the arms (idempotent, never raises)."""
+        ...
+
+
+@runtime_checkable
+class SimulatedWorld(Protocol):
+    """The simulated object a simulating robot moves (world frame, SI). ``shape`` is the current
+    equilibrium (None before placement), ``marker_s`` the markers' arclengths [m], ``snaps`` the count of
+    snap-throughs so far. ``equilibrium`` may raise ConvergenceError."""
+
+    marker_s: np.ndarray
+    shape: Any
+    snaps: int
+
+    def markers(self) -> np.ndarray:
+        """(n_c, 3) true marker positions [m]."""
+        ...
+
+    def end_poses(self, grippers: list[Pose]) -> tuple[Pose, Pose]:
+        """(s = 0 pose, s = L pose) of the object held by ``grippers`` (the clamp for s = 0 with one arm)."""
+        ...
+
+    def equilibrium(self, start: Pose, end: Pose, guess: Any = None) -> Any:
+        """The object's stable equilibrium between two end poses (a RodShape)."""
+        ...
+
+
+@runtime_checkable
+class SimulatingRobot(Robot, Protocol):
+    """A robot that simulates the object too: the loop may ``place`` its grippers (random initial
+    shapes, attainable random targets) and the ``sim`` perception reads ``world``. Under ``clock=sim``
+    each ``command`` advances the simulation by ``dt_s``; under ``clock=realtime`` by the wall time the
+    loop passes."""
+
+    world: SimulatedWorld
+
+    def place(self, poses: list[Pose]) -> None:
+        """Put the grippers at ``poses`` and settle the object there (raises ConfigError if impossible)."""
+        ...
+
+
+GROUP_PROTOCOLS: dict[str, type] = {"perception": Perception, "estimator": Estimator, "jacobian": Jacobian, "robot": Robot}
+
+
+def protocol_members(proto: type) -> list[str]:
+    """The members a plugin must have to satisfy ``proto`` (methods and annotated attributes, its bases' included)."""
+    names: list[str] = []
+    for cls in reversed(proto.__mro__):
+        if cls in (object, Protocol) or not getattr(cls, "_is_protocol", False):
+            continue
+        for name in [*getattr(cls, "__annotations__", {}), *vars(cls)]:
+            if not name.startswith("_") and name not in names:
+                names.append(name)
+    return names
+
+
+def missing_members(obj: Any, proto: type) -> list[str]:
+    """Members of ``proto`` that ``obj`` lacks (empty: it satisfies the protocol)."""
+    return [name for name in protocol_members(proto) if not hasattr(obj, name)]

@@ -11,16 +11,16 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from importlib import metadata
-from typing import Any
+from typing import Any, Literal, overload
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from dloctl.contracts import GROUPS, PluginContext
+from dloctl.contracts import GROUP_PROTOCOLS, GROUPS, Estimator, Jacobian, Perception, PluginContext, Robot, missing_members
 from dloctl.errors import ConfigError, PluginError
 from dloctl.validation import check_dataclass
 
-__all__ = ["PluginInfo", "available", "load_class", "validate_params", "build"]
+__all__ = ["PluginInfo", "available", "load_class", "validate_params", "build", "verify"]
 
 
 @dataclass(frozen=True)
@@ -88,13 +88,40 @@ def validate_params(group: str, name: str, cls: type, params: Any) -> Any:
     return config
 
 
+@overload
+def build(group: Literal["perception"], name: str, params: Any, context: PluginContext) -> Perception: ...
+@overload
+def build(group: Literal["estimator"], name: str, params: Any, context: PluginContext) -> Estimator: ...
+@overload
+def build(group: Literal["jacobian"], name: str, params: Any, context: PluginContext) -> Jacobian: ...
+@overload
+def build(group: Literal["robot"], name: str, params: Any, context: PluginContext) -> Robot: ...
+@overload
+def build(group: str, name: str, params: Any, context: PluginContext) -> Any: ...
+
+
 def build(group: str, name: str, params: Any, context: PluginContext) -> Any:
-    """Load, validate and construct plugin ``name`` of ``group``."""
+    """Load, validate and construct plugin ``name`` of ``group``, and verify the object against the
+    group's Protocol (:data:`dloctl.contracts.GROUP_PROTOCOLS`): a missing member is a PluginError
+    naming the plugin and the member, raised before anything moves."""
     cls = load_class(group, name)
     config = validate_params(group, name, cls, params)
     try:
-        return cls(config, context)
+        plugin = cls(config, context)
     except (ConfigError, PluginError):
         raise
     except ValueError as err:  # a parameter the plugin refused itself
         raise ConfigError(f"{group} plugin {name!r}: {err}") from None
+    verify(group, name, plugin)
+    return plugin
+
+
+def verify(group: str, name: str, plugin: Any, protocol: type | None = None) -> None:
+    """Raise PluginError if ``plugin`` lacks a member of ``protocol`` (default: its group's)."""
+    proto = protocol or GROUP_PROTOCOLS[group]
+    missing = missing_members(plugin, proto)
+    if missing:
+        raise PluginError(
+            f"{group} plugin {name!r} ({type(plugin).__module__}.{type(plugin).__qualname__}) does not satisfy "
+            f"dloctl.contracts.{proto.__name__}: missing {', '.join(missing)}"
+        )

@@ -8,7 +8,7 @@ import pytest
 
 from dloctl import registry
 from dloctl.contracts import EstimatorInput, Frame, PluginContext, Pose
-from dloctl.errors import PluginError
+from dloctl.errors import ConfigError
 from dloctl.loop.task import tangent_frame
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
@@ -142,10 +142,12 @@ def test_fit_tracks_the_stiffness_while_the_grippers_move(setup):
     assert est.stiffness_scale == pytest.approx(2.0, rel=0.01)
 
 
-def test_fit_rejects_a_bad_stiffness_range(setup):
+@pytest.mark.parametrize("bad", [[2.0, 1.0], [2.0, 3.0], [0.5]])
+def test_fit_rejects_a_bad_stiffness_range(setup, bad):
+    # a parameter error is a ConfigError (exit 2), not a PluginError (a broken plugin)
     ctx = setup[2]
-    with pytest.raises(PluginError, match="stiffness_range must be"):
-        registry.build("estimator", "fit", {"stiffness_range": [2.0, 1.0]}, ctx)
+    with pytest.raises(ConfigError, match=r"estimator\.params\.stiffness_range"):
+        registry.build("estimator", "fit", {"stiffness_range": bad}, ctx)
 
 
 def test_fit_lapack_fallback_gives_the_compiled_step(setup, monkeypatch):

@@ -239,6 +239,28 @@ class ToyRobot:
         self.config = config
         self.context = context
 
+    def open(self): pass
+    def grippers(self): return []
+    def command(self, twists, dt_s): pass
+    def hold(self): pass
+    def stop(self): pass
+    def wrenches(self): return None
+    def close(self): pass
+
+
+class HalfRobot:
+    """A robot written without reading the contract: no stop, no wrenches, no open."""
+
+    Config = ToyConfig
+
+    def __init__(self, config, context):
+        pass
+
+    def grippers(self): return []
+    def command(self, twists, dt_s): pass
+    def hold(self): pass
+    def close(self): pass
+
 
 class NoConfig:
     def __init__(self, config, context):
@@ -367,6 +389,13 @@ def test_build_validates_params_into_the_config_dataclass(fake: FakeEntryPoints)
     assert obj.config.gain == 2.0 and isinstance(obj.config.gain, float)  # int converted to the field's type
     assert obj.config.axes == ["x"] and obj.config.label == "toy" and obj.context is ctx
     assert registry.build("robot", "toy", None, ctx).config.gain == 1.0  # no params: the defaults
+
+
+def test_build_verifies_the_plugin_against_its_group_protocol(fake: FakeEntryPoints) -> None:
+    fake.eps.append(robot_ep("half", "toy_plugins_mod:HalfRobot"))
+    with pytest.raises(PluginError, match=r"robot plugin 'half' \(toy_plugins_mod.HalfRobot\) does not satisfy "
+                                          r"dloctl.contracts.Robot: missing open, stop, wrenches$"):
+        registry.build("robot", "half", {}, a_context())
 
 
 @pytest.mark.parametrize(("params", "match"), [

@@ -29,11 +29,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from dloctl_plugins.estimators.shooting import ShootingConfig, ShootingStart, best_equilibrium, marker_misfit
 
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
 from dloctl.control.linalg import normal_solve_into
 from dloctl.errors import ConfigError, ConvergenceError, DloctlError
+from dloctl.estimation import DEFAULT_SEED_SCALE, ShootingStart, best_equilibrium, marker_misfit
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.so3 import log_so3
@@ -179,7 +179,7 @@ class FitEstimator(ShootingStart):
                 try:
                     shape, _, _ = best_equilibrium(
                         self.context, start, end, markers, self.config.initial_candidates,
-                        ShootingConfig.seed_scale, self._scaled(theta), self._initial.rng,
+                        DEFAULT_SEED_SCALE, self._scaled(theta), self._initial.rng,
                     )
                 except DloctlError:
                     continue

@@ -12,10 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from dloctl_plugins.estimators.shooting import ShootingStart
 
 from dloctl.contracts import EstimatorInput, PluginContext
 from dloctl.errors import ConfigError
+from dloctl.estimation import ShootingStart
 from dloctl.rod import Gamma0
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.so3 import log_so3

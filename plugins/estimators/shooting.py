@@ -1,85 +1,27 @@
 """Estimator plugin ``shooting``: Γ̂0 from the measured end poses by a clamped–clamped solve on the model.
 
-Several equilibria can exist between the same end poses (PHYSICS_NOTES), so candidates are collected —
-the physical-path solution, and solves seeded from zero, from mirrored moments and from seeded random
-wrenches — and the one whose control points best fit the measured markers is kept (the paper's t = 0
-estimate). ``update`` re-solves warm-started from the previous estimate each cycle.
+The t = 0 estimate is the best-fitting equilibrium among candidates (:class:`dloctl.estimation.CandidateSearch`,
+the paper's t = 0 estimate; several equilibria can exist between the same end poses, docs/physics.md).
+``update`` re-solves warm-started from the previous estimate each cycle.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
-from dloctl.errors import ConvergenceError, DloctlError
-from dloctl.rod import Gamma0, RodModel, RodShape, solve_clamped_clamped
-from dloctl.rod.ivp import PointPlan, plan_points, positions_at
+from dloctl.contracts import EstimatorInput, PluginContext
+from dloctl.errors import ConvergenceError
+from dloctl.estimation import DEFAULT_SEED_SCALE, CandidateSearch, end_poses
+from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.validation import spec
 
-__all__ = ["ShootingEstimator", "ShootingConfig", "ShootingStart", "end_poses", "best_equilibrium", "marker_misfit"]
+__all__ = ["ShootingEstimator", "ShootingConfig"]
 
 
 @dataclass
 class ShootingConfig:
     candidates: int = spec(8, ge=0, le=1000)  # seeded random starts on top of the physical path, zero and mirrored seeds
-    seed_scale: float = spec(3.0, gt=0, le=1000.0)  # random seeds: wrench components ~ N(0, seed_scale) in units EI/L^2, EI/L
-
-
-def end_poses(data_grippers: list[Pose], arms: int, base_pose: Pose | None) -> tuple[Pose, Pose]:
-    """(s = 0 pose, s = L pose) from the grippers (two arms) or the clamp and the arm (one arm)."""
-    if arms == 2:
-        return data_grippers[0], data_grippers[1]
-    assert base_pose is not None
-    return base_pose, data_grippers[0]
-
-
-def marker_misfit(model: RodModel, gamma0: Gamma0, plan: PointPlan, markers: np.ndarray) -> float:
-    """RMS distance [m] between the model's control points at ``gamma0`` and the finite ``markers``."""
-    ok = np.all(np.isfinite(markers), axis=1)
-    if not ok.any():
-        return 0.0
-    pts, _, _ = positions_at(model, gamma0, plan)
-    return float(np.sqrt(np.mean(np.sum((pts[ok] - markers[ok]) ** 2, axis=1))))
-
-
-def best_equilibrium(
-    context: PluginContext, start: Pose, end: Pose, markers: np.ndarray, n_random: int, seed_scale: float,
-    model: RodModel | None = None, rng: np.random.Generator | None = None,
-) -> tuple[RodShape, float, int]:
-    """The equilibrium of ``model`` (default: the context's) between ``start`` and ``end`` that best
-    fits ``markers`` (n_c, 3); random seeds drawn from ``rng`` (default: the context's).
-
-    Returns (shape, RMS marker misfit [m], number of distinct candidates)."""
-    model = model or context.model
-    L = model.length
-    ei = model.characteristic_bending
-    scale = np.array([ei / L**2] * 3 + [ei / L] * 3)
-    plan = plan_points(model, context.marker_s)
-    found: list[tuple[float, RodShape]] = []
-    guesses: list[np.ndarray | None] = [None, np.zeros(6)]
-    rng = np.random.default_rng((rng or context.rng).integers(2**32))
-    guesses += [rng.normal(0.0, seed_scale, 6) * scale for _ in range(n_random)]
-    for guess in guesses:
-        try:
-            # a seed that fails is dropped: its fallback would be the physical path, already tried
-            shape = solve_clamped_clamped(
-                model, (start.p, start.R), (end.p, end.R), guess=guess, check_stability=False, fallback=guess is None
-            )
-        except ConvergenceError:
-            continue
-        misfit = marker_misfit(model, shape.gamma0, plan, markers)
-        if all(np.abs(s.p - shape.p).max() > 1e-6 * L for _, s in found):
-            found.append((misfit, shape))
-        if guess is None and len(found) == 1:
-            # mirrored moment seed of the physical solution: the other buckling branch
-            g = shape.gamma0
-            guesses.append(np.concatenate([g.n0, -g.m0]))
-    if not found:
-        raise DloctlError("shooting estimator: no model equilibrium between the measured end poses")
-    misfit, shape = min(found, key=lambda item: item[0])
-    return shape, misfit, len(found)
+    seed_scale: float = spec(DEFAULT_SEED_SCALE, gt=0, le=1000.0)  # random seeds: wrench components ~ N(0, seed_scale) in units EI/L^2, EI/L
 
 
 class ShootingEstimator:
@@ -90,17 +32,12 @@ class ShootingEstimator:
         self.context = context
         self.last_misfit_m = float("nan")
         self.candidates = 0
-        # a stream of its own: how many candidate searches run (a model choice) must not change the
-        # simulated marker noise, which draws from the context's
-        self.rng = context.rng.spawn(1)[0]
+        self._search = CandidateSearch(context, config.candidates, config.seed_scale)
 
     def initialize(self, data: EstimatorInput, model: RodModel | None = None) -> Gamma0:
-        start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
-        shape, self.last_misfit_m, self.candidates = best_equilibrium(
-            self.context, start, end, data.frame.markers, self.config.candidates, self.config.seed_scale, model,
-            self.rng,
-        )
-        return shape.gamma0
+        gamma0 = self._search.initialize(data, model)
+        self.last_misfit_m, self.candidates = self._search.last_misfit_m, self._search.found
+        return gamma0
 
     def update(self, data: EstimatorInput) -> Gamma0:
         start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
@@ -114,26 +51,3 @@ class ShootingEstimator:
         return shape.gamma0
 
 
-class ShootingStart:
-    """Base of the estimators whose t = 0 estimate is the shooting one (the paper's protocol) and whose
-    cycles refine the previous estimate with the previous cycle's Jacobian."""
-
-    def __init__(self, context: PluginContext, initial_candidates: int) -> None:
-        self.context = context
-        self.model: RodModel = context.model
-        self._initial = ShootingEstimator(ShootingConfig(candidates=initial_candidates), context)
-
-    def initialize(self, data: EstimatorInput) -> Gamma0:
-        return self._initial.initialize(data)
-
-    def ends(self, data: EstimatorInput) -> tuple[Pose, Pose]:
-        """(s = 0 pose, s = L pose) as measured this cycle."""
-        return end_poses(data.grippers, self.context.arms, self.context.base_pose)
-
-    @staticmethod
-    def previous_jacobian(data: EstimatorInput) -> JacobianResult | None:
-        """The previous cycle's Jacobian (with its s = L block), or None when there is nothing to refine."""
-        jac = data.extra.get("jacobian")
-        if data.previous is None or jac is None or jac.J_end is None:
-            return None
-        return jac

@@ -10,9 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from dloctl_plugins.estimators.shooting import ShootingStart
-
 from dloctl.contracts import EstimatorInput, PluginContext
+from dloctl.estimation import ShootingStart
 from dloctl.rod import Gamma0
 from dloctl.validation import spec
 

@@ -78,5 +78,8 @@ class SimPerception:
             return Frame(now_s, np.full((len(self.world.marker_s), 3), np.nan), 0)
         return self._last
 
+    def open(self) -> None:
+        """Nothing to connect: the simulated object lives in the robot plugin."""
+
     def close(self) -> None:
         self._queue.clear()

@@ -249,5 +249,8 @@ class SimRodRobot:
         wl = -np.concatenate([shape.n[-1], shape.m[-1]])
         return np.vstack([w0, wl]) if self.arms == 2 else wl[None, :]
 
+    def open(self) -> None:
+        """Nothing to connect: the simulation is built with the plugin."""
+
     def close(self) -> None:
         self.stop()

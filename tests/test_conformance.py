@@ -1,0 +1,68 @@
+"""The conformance suite (dloctl.conformance) passes on every installed built-in plugin, for both
+tasks, and reports a plugin that breaks its contract one problem per line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dloctl import conformance, registry
+from dloctl.contracts import GROUPS
+
+BUILTINS = [(g, n) for g in GROUPS for n, info in registry.available(g).items() if info.distribution == "dloctl"]
+
+
+@pytest.mark.parametrize(("group", "name"), BUILTINS, ids=[f"{g}={n}" for g, n in BUILTINS])
+@pytest.mark.parametrize("arms", [2, 1])
+def test_every_builtin_plugin_is_conformant(group: str, name: str, arms: int) -> None:
+    assert conformance.check_plugin(group, name, arms=arms) == []
+
+
+class NoisyJacobian:
+    """Breaks two promises: masked columns are not zero, and construction opens a socket."""
+
+    from dloctl.control.analytic import AnalyticConfig as Config
+
+    def __init__(self, config: Any, context: Any) -> None:
+        import socket
+
+        self.mask = np.ones(12, dtype=bool)
+        self.mask[0] = False
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+
+    def compute(self, model: Any, gamma0: Any, plan: Any) -> Any:
+        raise AssertionError("not reached")
+
+
+def test_a_plugin_that_breaks_the_contract_is_reported(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(registry, "load_class", lambda group, name: NoisyJacobian)
+    problems = conformance.check_plugin("jacobian", "noisy")
+    assert len(problems) == 1 and problems[0].startswith("construction from Config without I/O: OSError: dloctl conformance: network I/O")
+
+
+def test_a_jacobian_with_nonzero_masked_columns_is_reported(monkeypatch: pytest.MonkeyPatch) -> None:
+    from dloctl.control.analytic import AnalyticJacobian
+
+    class Leaky(AnalyticJacobian):
+        def compute(self, model: Any, gamma0: Any, plan: Any) -> Any:
+            res = super().compute(model, gamma0, plan)
+            res.J[:, 0] = 1.0  # a masked column moving
+            return res
+
+        def __init__(self, config: Any, context: Any = None) -> None:
+            super().__init__(config, context)
+            self.mask[0] = False
+
+    monkeypatch.setattr(registry, "load_class", lambda group, name: Leaky)
+    assert conformance.check_plugin("jacobian", "leaky") == ["masked columns of J are not zero"]
+
+
+def test_check_plugin_command_line() -> None:
+    ok = subprocess.run([sys.executable, "-c", "from dloctl.conformance import main_check; print(main_check('jacobian=fd', ['arms=1']))"],
+                        capture_output=True, text=True, timeout=300)
+    assert "(0, \"jacobian plugin 'fd': conformant\")" in ok.stdout, ok.stderr[-2000:]
