@@ -63,7 +63,7 @@ def test_not_converged_exit_3(tmp_path):
          "task.target_points[0] and [1] are 0.5000 m apart but their markers only 0.1250 m apart"),
         (["task.target=points", "task.target_points=[[0,0,0],[0.1,0,0]]"],
          "task.target_points has 2 points but the object has 3 markers"),
-        (["object.length=-1"], "length must be a positive finite number, got -1.0"),
+        (["object.length=-1"], "object.length"),  # the validation layer's wording: key, valid range, value
     ],
 )
 def test_usage_errors_exit_2_with_one_line(tmp_path, args, needle):
@@ -81,6 +81,7 @@ def test_unknown_command_and_help(tmp_path):
     assert res.returncode == 2 and "unknown command 'fly'" in res.stderr
     res = dloctl("--help", cwd=tmp_path)
     assert res.returncode == 0 and "dloctl run object=steel_cable task=biarm" in res.stdout
+    assert "--version" in res.stdout and "dloctl run --help" in res.stdout
 
 
 def test_plugins_lists_every_group_with_distribution(tmp_path):

@@ -116,7 +116,7 @@ def test_stale_perception_stops_safely(tmp_path):
 
 
 def test_stability_monitor_stops_below_threshold(tmp_path):
-    _, summary = run_trial(tmp_path, "object=rubber_band", "seed=3", "controller.safety.sigma_min=10.0")
+    _, summary = run_trial(tmp_path, "object=rubber_band", "seed=3", "controller.safety.sigma_min=1.0")  # the largest valid threshold
     assert summary.status == "safety_stop"
     assert summary.reason.startswith("stability: sigma_min")
     assert summary.iterations == 1

@@ -17,12 +17,14 @@ def _summary(run_dir: Path) -> dict:
     return json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
 
 
-def test_space_pauses_and_the_arms_hold(tmp_path: Path) -> None:
-    trial = build_trial(tmp_path, "task.timeout_s=0.5")  # 50 simulated cycles: the trial ends by itself
+def test_space_pauses_the_arms_hold_and_simulated_time_stands_still(tmp_path: Path) -> None:
+    trial = build_trial(tmp_path, "task.timeout_s=0.5")  # 50 unpaused simulated cycles: the trial ends by itself
 
     async def scenario() -> None:
         app = TrialApp(trial)
         async with app.run_test(size=SIZE) as pilot:
+            press(app, "space")
+            await until(pilot, lambda: app.view.held_cycles >= 20, what="20 paused cycles")
             press(app, "space")
             await until(pilot, lambda: app.finished.is_set(), what="the timeout")
             await until(pilot, lambda: app.view.finished, what="the final screen")
@@ -31,14 +33,20 @@ def test_space_pauses_and_the_arms_hold(tmp_path: Path) -> None:
     run(scenario())
     rows = trace_rows(tmp_path)
     paused_at = next(i for i, r in enumerate(rows) if r["event"] == "paused")
-    held = rows[paused_at:]
-    assert len(held) >= 10 and all(r["held"] and r["hold_reason"] == "paused" for r in held)
+    resumed_at = next(i for i, r in enumerate(rows) if r["event"] == "resumed")
+    held = rows[paused_at:resumed_at]
+    assert len(held) >= 20 and all(r["held"] and r["hold_reason"] == "paused" for r in held)
     assert all(np.allclose(r["commands"], 0.0) for r in held)  # the supervisor's hold: zero twists
     grippers = np.array([r["grippers"] for r in held])
     assert np.abs(grippers - grippers[0]).max() < 1e-9  # the arms stay where they were
+    # simulated time does not advance while paused: every held cycle, and the first one after, share one time
+    assert {r["time_s"] for r in rows[paused_at:resumed_at + 1]} == {rows[paused_at]["time_s"]}
+    assert not any(r["held"] for r in rows[resumed_at:])
     summary = _summary(tmp_path)
     assert summary["status"] == "not_converged" and summary["reason"].startswith("timeout")
     assert summary["held_cycles"] == len(held)
+    # the timeout counts unpaused cycles only: 0.5 s at dt 0.01 s, plus the paused ones
+    assert summary["iterations"] - len(held) == pytest.approx(0.5 / 0.01, abs=1)
 
 
 def test_s_safe_stops_the_trial(tmp_path: Path) -> None:
@@ -52,7 +60,6 @@ def test_s_safe_stops_the_trial(tmp_path: Path) -> None:
             await until(pilot, lambda: app.view.finished, what="the safety stop")
             status = text_of(app, "#status")
             assert "SAFETY STOP" in status and "safe stop requested by the operator" in status
-            assert app.query_one("Footer") is not None and app.check_action("safe_stop", ()) is None
 
     run(scenario())
     summary = _summary(tmp_path)
@@ -97,6 +104,45 @@ def test_q_quits_after_a_safe_stop(tmp_path: Path) -> None:
 
     run(scenario())
     assert _summary(tmp_path)["reason"] == "operator quit the terminal UI"
+
+
+def test_ctrl_c_stops_the_trial_and_ends_it_interrupted(tmp_path: Path) -> None:
+    trial = build_trial(tmp_path, *ENDLESS)
+
+    async def scenario() -> None:
+        app = TrialApp(trial)
+        async with app.run_test(size=SIZE) as pilot:
+            await until(pilot, lambda: app.view.iterations > 0, what="the first iteration")
+            press(app, "ctrl+c")
+            await until(pilot, lambda: not app.is_running, what="the app to exit")
+        assert app.return_value is not None and app.return_value.status == "interrupted"
+
+    run(scenario())
+    summary = _summary(tmp_path)
+    assert summary["status"] == "interrupted" and summary["reason"] == tui_app.CTRL_C_REASON
+    assert summary["iterations"] == len(trace_rows(tmp_path)) > 0
+    assert trial.plugins.robot.stopped  # the loop stopped the arms before it ended
+
+
+def test_steering_keys_after_the_end_say_the_trial_has_ended(tmp_path: Path) -> None:
+    trial = build_trial(tmp_path, "task.timeout_s=0.2")
+    notices: list[str] = []
+
+    async def scenario() -> None:
+        app = TrialApp(trial)
+        app.notify = lambda message, **_: notices.append(str(message))  # type: ignore[method-assign]
+        async with app.run_test(size=SIZE) as pilot:
+            await until(pilot, lambda: app.view.finished, what="the timeout")
+            gain = trial.control.gain
+            for key in ("plus", "minus", "space", "s"):
+                press(app, key)
+            await until(pilot, lambda: len(notices) >= 4, what="four notices")
+            assert notices == [tui_app.ENDED_NOTICE] * 4
+            assert trial.control.gain == gain and not trial.control.paused and not trial.control.stop_reason
+            assert "NOT CONVERGED" in text_of(app, "#status")
+
+    run(scenario())
+    assert _summary(tmp_path)["status"] == "not_converged"
 
 
 @pytest.mark.parametrize("how", ["q", "closed"])

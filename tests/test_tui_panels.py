@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from test_tui_support import DATA, SIZE, ReplayTrial, press, recorded, run, text_of, until
 
 from dloctl.tui.app import TrialApp
@@ -44,10 +45,15 @@ def test_monitor_shows_the_recorded_run_whole() -> None:
             timing = text_of(app, "#timing")
             for phase in ("perception", "estimation", "jacobian", "law", "robot", "cycle"):
                 assert phase in timing
-            # loop rate over the last 50 rows: iterations (not rows: the trace is trimmed) per wall second
+            # two rates, each named: wall = iterations (not rows: the trace is trimmed) per wall second over
+            # the last 50 rows; compute = 1000 / median (cycle - robot) [ms] of their updating cycles
             window = rows[-51:]
             rate = (window[-1]["iteration"] - window[0]["iteration"]) / (window[-1]["wall_s"] - window[0]["wall_s"])
-            assert f"loop {rate:.0f} Hz" in timing
+            compute_ms = [r["timing_ms"]["cycle"] - r["timing_ms"]["robot"] for r in rows[-50:] if r["updated"]]
+            compute = 1e3 / float(np.median(compute_ms))
+            assert f"wall {rate:.0f} cyc/s" in timing
+            assert f"compute {compute / 1e3:.3g} kHz" in timing if compute >= 1e3 else f"compute {compute:.0f} Hz" in timing
+            assert "loop" not in timing and "Hz" not in timing.split("compute")[0]
             plot = text_of(app, "#error-plot")
             assert "tol 1 mm" in plot and "2.80 s" in plot and "─ mean" in plot
             assert any("⠀" < ch <= "⣿" for ch in plot)  # braille dots were drawn
@@ -186,3 +192,29 @@ def test_stability_panel_shows_the_fold_margin_and_what_the_guard_did() -> None:
     # a held cycle records no margin and no guard state: the panel keeps the last step's
     view.add({**base, "held": True, "sigma_min": None})
     assert "fold h     0.0019  BARRIER" in stability_text(view).plain
+
+
+def test_rates_are_named_for_what_they_measure_and_old_summaries_still_read() -> None:
+    """``wall`` (iterations per wall second) and ``compute`` (1000 / median compute time of a shape step)
+    are two numbers with two names; a summary.json that still says loop_rate_hz reads as compute_rate_hz."""
+    from dloctl.loop.records import TrialSummary
+    from dloctl.tui.text import fmt_rate, timing_text
+
+    view = TrialView()
+    for k in range(11):  # 10 ms apart in wall time; compute 0.4 ms on updating cycles, 5 ms on the others
+        updated = k % 2 == 0
+        view.add({"iteration": k, "time_s": 0.01 * k, "wall_s": 0.01 * k, "errors_mm": [1.0], "mean_error_mm": 1.0,
+                  "updated": updated, "timing_ms": {"robot": 1.0, "cycle": 1.4 if updated else 6.0}})
+    assert view.wall_rate_hz() == pytest.approx(100.0)
+    assert view.compute_rate_hz() == pytest.approx(1e3 / 0.4)  # the tracking cycles are not shape steps
+    text = timing_text(view).plain
+    assert text.startswith("wall 100 cyc/s  compute 2.5 kHz")
+    assert (fmt_rate(936.4), fmt_rate(2294.0), fmt_rate(float("nan"))) == ("936 Hz", "2.29 kHz", "- Hz")
+
+    _, _, old = recorded()
+    assert "loop_rate_hz" in old and "compute_rate_hz" not in old
+    summary = TrialSummary.from_dict(old)
+    assert summary.compute_rate_hz == old["loop_rate_hz"] and summary.loop_rate_hz == old["loop_rate_hz"]
+    assert math.isnan(summary.cycle_rate_hz) and summary.status == old["status"]
+    view.end(old)
+    assert view.summary is not None and view.summary["compute_rate_hz"] == old["loop_rate_hz"]

@@ -79,9 +79,9 @@ def run(coro: Any) -> Any:
 
 # A trial that never ends by itself: converging, stalling and the limits are pushed out of reach, so a
 # test decides when it stops (with `s` or `q`) and no key press can race the trial's own end.
-ENDLESS = ("task.timeout_s=1e6", "task.max_iterations=100000000", "task.window=100000000", "task.stall_s=1e6")
+ENDLESS = ("task.timeout_s=86400", "task.max_iterations=100000000", "task.window=100000", "task.stall_s=86400")
 
-_CHARS = {"space": " ", "plus": "+", "minus": "-", "question_mark": "?", "equals_sign": "="}
+_CHARS = {"space": " ", "plus": "+", "minus": "-", "question_mark": "?", "equals_sign": "=", "ctrl+c": "\x03"}
 
 
 def press(app: Any, key: str) -> None:
@@ -98,7 +98,8 @@ class ReplayTrial:
     """A stand-in for ``dloctl.loop.runner.Trial`` (``control``, ``sinks``, ``run()``) that plays a
     recorded trace through the sinks and honours :class:`LoopControl` as the loop does: events taken
     every cycle into ``event``, the current gain recorded, a paused control holds (held cycles with
-    hold_reason "paused", zero commands, the frame unchanged), a stop request ends with a safety stop.
+    hold_reason "paused", zero commands, the frame unchanged, simulated time frozen), a stop request
+    ends with a safety stop, an interrupt request as interrupted.
 
     ``gated``: each cycle waits for :meth:`release`, so a test can check the panels after exactly the
     iterations it has let through.
@@ -137,23 +138,23 @@ class ReplayTrial:
         for sink in self.sinks:
             sink.on_start(self.setup)
         k = i = held = 0
-        offset_s = 0.0  # simulated time spent holding: the recorded times after a pause move later
-        dt_s = self.setup["dt_s"]
         status, reason = self.summary["status"], self.summary["reason"]
         last = self.rows[0]
         while i < len(self.rows):
             if self._gate is not None and not self._wait_for_release():
                 status, reason = "safety_stop", self.control.stop_reason
                 break
-            if self.control.stop_reason:  # taken at the start of a cycle, as the loop does
+            if self.control.interrupt_reason:  # taken at the start of a cycle, as the loop does
+                status, reason = "interrupted", self.control.interrupt_reason
+                break
+            if self.control.stop_reason:
                 status, reason = "safety_stop", self.control.stop_reason
                 break
+            # a paused simulated cycle does not advance time: it has the time of the next cycle to run
             row = {n: (math.nan if v is None else v) for n, v in self.rows[i].items() if n in names}
-            row.update(iteration=k, event=self.control.take_events(), gain=self.control.gain,
-                       time_s=row["time_s"] + offset_s)
+            row.update(iteration=k, event=self.control.take_events(), gain=self.control.gain)
             if self.control.paused:
                 held += 1
-                offset_s += dt_s
                 # a fresh (noisy) frame every cycle, as the simulated camera delivers while the arms hold
                 markers = [[c + 1e-9 * k for c in p] for p in row["markers"]]
                 row.update(held=True, markers=markers, hold_reason="paused", sigma_min=math.nan, gamma_next=[],
@@ -165,11 +166,10 @@ class ReplayTrial:
             for sink in self.sinks:
                 sink.on_iteration(record)
             k += 1
-        fields = {f.name for f in dataclasses.fields(TrialSummary)}
-        summary = TrialSummary(**{**{n: v for n, v in self.summary.items() if n in fields},
-                                  "status": status, "reason": reason, "iterations": k, "held_cycles": held,
-                                  "final_mean_error_mm": last["mean_error_mm"],
-                                  "final_max_error_mm": last["max_error_mm"]})
+        # the recorded summary.json predates the three rates: from_dict maps its loop_rate_hz
+        summary = dataclasses.replace(TrialSummary.from_dict(self.summary), status=status, reason=reason, iterations=k,
+                                      held_cycles=held, final_mean_error_mm=last["mean_error_mm"],
+                                      final_max_error_mm=last["max_error_mm"])
         for sink in self.sinks:
             sink.on_end(summary)
         return summary

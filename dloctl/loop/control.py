@@ -1,4 +1,4 @@
-"""Thread-safe handle to steer a running loop (pause, safe stop, gain) from a UI or a signal."""
+"""Thread-safe handle to steer a running loop (pause, safe stop, interrupt, gain) from a UI or a signal."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ class LoopControl:
         self._lock = threading.Lock()
         self._paused = False
         self._stop_reason = ""
+        self._interrupt_reason = ""
         self._gain = gain
         self.gain_min, self.gain_max, self.gain_step = gain_min, gain_max, gain_step
         self._events: list[str] = []
@@ -28,6 +29,13 @@ class LoopControl:
     def stop_reason(self) -> str:
         with self._lock:
             return self._stop_reason
+
+    @property
+    def interrupt_reason(self) -> str:
+        """Non-empty once :meth:`request_interrupt` was called: the loop stops the arms and ends the
+        trial with status ``interrupted`` and this reason."""
+        with self._lock:
+            return self._interrupt_reason
 
     @property
     def gain(self) -> float:
@@ -44,6 +52,13 @@ class LoopControl:
         with self._lock:
             if not self._stop_reason:
                 self._stop_reason = reason
+
+    def request_interrupt(self, reason: str = "interrupted") -> None:
+        """End the trial as interrupted (ctrl+c in the TUI; a signal caught outside the loop's thread).
+        The first reason given is kept."""
+        with self._lock:
+            if not self._interrupt_reason:
+                self._interrupt_reason = reason
 
     def change_gain(self, steps: int) -> float:
         """Move K by ``steps`` x gain_step, clipped to [gain_min, gain_max]; returns the new K."""

@@ -8,14 +8,26 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
-__all__ = ["IterationRecord", "TrialSummary", "to_row", "read_trace", "STATUS_CONVERGED"]
+__all__ = [
+    "IterationRecord", "TrialSummary", "to_row", "read_trace", "upgrade_summary", "STATUS_CONVERGED",
+    "STATUS_NOT_CONVERGED", "STATUS_SAFETY_STOP", "STATUS_INTERRUPTED", "STATUS_ERROR", "RENAMED_SUMMARY_KEYS",
+]
 
 STATUS_CONVERGED = "converged"
+STATUS_NOT_CONVERGED = "not_converged"  # timeout, iteration limit, stall
+STATUS_SAFETY_STOP = "safety_stop"  # the supervisor, an operator's safe stop, a robot fault
+STATUS_INTERRUPTED = "interrupted"  # SIGINT / SIGTERM / ctrl+c: the arms were stopped, the trial cut short
+STATUS_ERROR = "error"  # a crash or a failed write of the run directory
+
+# Summary keys written by earlier versions -> today's name. ``loop_rate_hz`` was 1 / median compute time
+# of the updating cycles, which is what ``compute_rate_hz`` is now.
+RENAMED_SUMMARY_KEYS = {"loop_rate_hz": "compute_rate_hz"}
 
 
 @dataclass
@@ -58,7 +70,7 @@ class IterationRecord:
 class TrialSummary:
     """summary.json: the outcome of a trial."""
 
-    status: str  # converged | not_converged | safety_stop | error
+    status: str  # converged | not_converged | safety_stop | interrupted | error
     reason: str
     iterations: int
     final_mean_error_mm: float
@@ -71,7 +83,10 @@ class TrialSummary:
     task: str = ""
     seed: int = 0
     held_cycles: int = 0
-    loop_rate_hz: float = math.nan
+    # Three rates, three measurements [Hz]:
+    compute_rate_hz: float = math.nan  # 1000 / median compute time [ms] of a shape-step cycle (perception..supervisor, robot excluded)
+    cycle_rate_hz: float = math.nan  # control cycles per second of the loop's clock, paused cycles excluded (100 at dt_s 0.01)
+    wall_rate_hz: float = math.nan  # iterations / wall_s: how fast the trial ran in wall time
     mean_cosine: float = math.nan
     stiffness_scale: float = math.nan  # final estimate of an adapting estimator (NaN: the model was not adapted)
     fold_guard_cycles: int = 0  # cycles whose step the fold guard changed (ascent or barrier)
@@ -81,6 +96,38 @@ class TrialSummary:
 
     def to_json(self) -> str:
         return json.dumps(_clean(asdict(self)), indent=2)
+
+    @property
+    def loop_rate_hz(self) -> float:
+        """The old name of :attr:`compute_rate_hz` (read-only; summaries on disk use the new name)."""
+        return self.compute_rate_hz
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrialSummary:
+        """A summary read back from summary.json (this version's or an earlier one's): old key names
+        are mapped (:data:`RENAMED_SUMMARY_KEYS`), ``null`` floats become NaN, unknown keys are ignored.
+        Raises ``ValueError`` naming the first missing required key."""
+        d = upgrade_summary(data)
+        kwargs: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name not in d:
+                if f.default is MISSING and f.default_factory is MISSING:
+                    raise ValueError(f"summary: missing key {f.name!r}")
+                continue
+            v = d[f.name]
+            kwargs[f.name] = math.nan if v is None and f.type == "float" else v  # NaN is null on disk
+        return cls(**kwargs)
+
+
+def upgrade_summary(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A summary mapping with today's key names (``loop_rate_hz`` -> ``compute_rate_hz``); a key present
+    under both names keeps the new one's value."""
+    out = dict(data)
+    for old, new in RENAMED_SUMMARY_KEYS.items():
+        if old in out:
+            value = out.pop(old)
+            out.setdefault(new, value)
+    return out
 
 
 def _clean(obj: Any) -> Any:

@@ -1,8 +1,15 @@
 """The closed loop (paper Algorithm 1), assembled from plugins.
 
 perception → estimator → jacobian → law → IVP → supervisor → robot, once per period ``dt_s``; every
-cycle emits an :class:`IterationRecord` to the sinks. Simulated time advances by ``dt_s`` per cycle
-when the robot simulates (``robot.world``), else wall-clock time is used.
+cycle emits an :class:`IterationRecord` to the sinks. Time is the :class:`LoopClock`'s: simulated time
+advances by ``dt_s`` per cycle that was not paused when the robot simulates (``robot.world``), else it
+is wall-clock time; the timers that measure progress (timeout, stall, the fold guard's release) run
+on its *active* time, which a pause does not advance.
+
+Every way a trial ends goes through :meth:`Trial.run`'s clean-up: the arms are stopped, shapes.json
+and summary.json are written (best effort), the summary is returned. An interrupt (Ctrl-C, or SIGTERM
+turned into ``KeyboardInterrupt`` by the CLI) ends it ``interrupted``; a failed write of the run
+directory, ``error`` with the file and the OS error; nothing here re-raises.
 """
 
 from __future__ import annotations
@@ -13,7 +20,8 @@ import sys
 import time
 import traceback
 from collections import deque
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -26,14 +34,27 @@ from dloctl.control.law import LawStep, pose_twist, shape_step
 from dloctl.control.safety import Supervisor
 from dloctl.errors import ConfigError, DloctlError, HardwareError
 from dloctl.loop.control import LoopControl
-from dloctl.loop.records import STATUS_CONVERGED, IterationRecord, TrialSummary
+from dloctl.loop.records import (
+    STATUS_CONVERGED,
+    STATUS_ERROR,
+    STATUS_INTERRUPTED,
+    STATUS_NOT_CONVERGED,
+    STATUS_SAFETY_STOP,
+    IterationRecord,
+    TrialSummary,
+)
+from dloctl.loop.rundir import interrupt_reason
 from dloctl.loop.sinks import RunWriter, Sink
 from dloctl.loop.task import attainable_shape, carry, initial_error_mm, pose_from_list, target_poses
 from dloctl.rod import Gamma0
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.so3 import exp_so3, log_so3
 
-__all__ = ["Trial", "build_trial"]
+__all__ = ["Trial", "build_trial", "LoopClock", "ProgressMonitor", "CosineWindow", "CLEANUP_ATTEMPTS"]
+
+# Clean-up steps (stop the arms, write summary.json) an interrupt hits are restarted up to this many times
+# in all: a Ctrl-C pressed again while the first one is being handled must not lose the summary.
+CLEANUP_ATTEMPTS = 3
 
 
 def _pose_list(p: Pose) -> list[float]:
@@ -56,6 +77,172 @@ class Plugins:
     estimator: Any
     jacobian: Any
     robot: Any
+
+
+class _WriteFailed(Exception):
+    """The run writer could not write (``RunWriteError`` or another ``OSError``): the run directory is
+    incomplete. Carries the original error; raised by :meth:`Trial._emit` only."""
+
+    def __init__(self, err: BaseException) -> None:
+        super().__init__(str(err))
+        self.err = err
+
+
+def _write_failure(err: BaseException) -> str:
+    """One line naming the file and the OS error (``RunWriteError`` already says both)."""
+    if isinstance(err, DloctlError):
+        return str(err)
+    if isinstance(err, OSError):
+        where = err.filename if err.filename is not None else "the run directory"
+        return f"cannot write {where}: {err.strerror or err}"
+    return f"{type(err).__name__}: {err}"
+
+
+def _finite(*arrays: Any) -> bool:
+    return all(bool(np.all(np.isfinite(a))) for a in arrays)
+
+
+class LoopClock:
+    """The loop's time [s] and its *active* time (the loop's time minus the paused cycles').
+
+    Simulated (``simulated=True``): ``now`` advances by ``dt_s`` at the end of every cycle that was not
+    paused, so a pause freezes it (and with it whatever is measured on it). Otherwise ``now`` is the wall
+    time since ``t_wall0`` on ``wall`` (monotonic, ``time.perf_counter`` by default) and the time paused
+    cycles took is accumulated in ``paused_s``. ``active`` is what the progress timers read.
+    """
+
+    def __init__(self, simulated: bool, dt_s: float, t_wall0: float, wall: Callable[[], float] = time.perf_counter) -> None:
+        self.simulated = simulated
+        self.dt_s = dt_s
+        self.t_wall0 = t_wall0
+        self.wall = wall
+        self.now = 0.0
+        self.paused_s = 0.0  # wall time spent in paused cycles (always 0 in simulation)
+        self.active_cycles = 0  # cycles that were not paused
+
+    @property
+    def active(self) -> float:
+        """Loop time not spent paused [s] (equal to ``now`` in simulation)."""
+        return self.now - self.paused_s
+
+    def tick(self, paused: bool) -> None:
+        """End of a cycle; ``paused``: the loop held for a pause during it."""
+        self.active_cycles += not paused
+        if self.simulated:
+            if not paused:
+                self.now = self.now + self.dt_s
+            return
+        now = self.wall() - self.t_wall0
+        if paused:
+            self.paused_s += now - self.now
+        self.now = now
+
+    @property
+    def cycle_rate_hz(self) -> float:
+        """Unpaused cycles per second of active time [Hz] (1 / dt_s in simulation)."""
+        return self.active_cycles / self.active if self.active > 0 else math.nan
+
+
+class ProgressMonitor:
+    """Convergence, time to 1 mm, stall and the fold guard's release, measured on active time [s].
+
+    Fed once per cycle with a complete, unheld measurement; :meth:`observe` says what the loop must do.
+    """
+
+    CONVERGED, STALLED, RELEASE = "converged", "stalled", "release"
+
+    def __init__(self, tolerance_mm: float, window: int, stall_s: float, stall_ratio: float, fold_release_s: float) -> None:
+        self.tolerance_mm, self.window = tolerance_mm, window
+        self.stall_s, self.stall_ratio, self.fold_release_s = stall_s, stall_ratio, fold_release_s
+        self.below = 0
+        self.time_to_1mm: float | None = None
+        self.best, self.best_t = math.inf, 0.0
+
+    def observe(self, mean_mm: float, t: float, barrier: bool) -> str:
+        """``mean_mm`` measured at active time ``t``; ``barrier``: a fold guard is on and its barrier bent
+        this cycle's step. Returns CONVERGED, STALLED, RELEASE (release the guard: the stall clock has
+        restarted) or ''."""
+        if mean_mm < 1.0 and self.time_to_1mm is None:
+            self.time_to_1mm = t
+        self.below = self.below + 1 if mean_mm < self.tolerance_mm else 0
+        if self.below >= self.window:
+            return self.CONVERGED
+        if mean_mm < self.best * (1.0 - self.stall_ratio):
+            self.best, self.best_t = mean_mm, t
+        elif barrier and 0 < self.fold_release_s < t - self.best_t:
+            # the barrier has held the error still: release the guard (and revert to the paper's
+            # integrated targets) — a deadlock never converges, a snap-through may land on the
+            # target's branch. The stall clock restarts for the released loop.
+            self.best_t = t
+            return self.RELEASE
+        elif t - self.best_t > self.stall_s:
+            return self.STALLED
+        return ""
+
+
+class CosineWindow:
+    """Cosine similarity (paper Table II) of the predicted and measured control-point motion summed over
+    the last ``window`` cycles; NaN below ``min_motion_mm`` of measured motion."""
+
+    def __init__(self, window: int, min_motion_mm: float) -> None:
+        self.window, self.min_motion_mm = window, min_motion_mm
+        self.pred: deque[np.ndarray] = deque(maxlen=window)
+        self.meas: deque[np.ndarray] = deque(maxlen=window)
+        self.values: list[float] = []
+
+    def predict(self, motion: np.ndarray) -> None:
+        self.pred.append(motion)
+
+    def measure(self, motion: np.ndarray) -> float:
+        self.meas.append(motion)
+        if len(self.meas) == len(self.pred) == self.window:
+            # prediction made at cycle j shows up in the measurement of cycle j+1: align by one
+            pred = np.sum(list(self.pred), axis=0).reshape(-1)
+            meas = np.sum(list(self.meas), axis=0).reshape(-1)
+            if np.linalg.norm(meas) * 1e3 >= self.min_motion_mm and np.linalg.norm(pred) > 0:
+                cosine = float(pred @ meas / (np.linalg.norm(pred) * np.linalg.norm(meas)))
+                self.values.append(cosine)
+                return cosine
+        return math.nan
+
+
+@dataclass
+class _LoopState:
+    """What the loop carries from cycle to cycle (and what a summary of a cut-short trial reads)."""
+
+    clock: LoopClock
+    progress: ProgressMonitor
+    cosines: CosineWindow
+    guard: FoldGuard | None
+    end_targets: str
+    k: int = 0
+    mean: float = math.nan
+    maxe: float = math.nan
+    init_mean: float = math.nan
+    markers: np.ndarray | None = None  # the last frame's markers (shapes.json's final_markers)
+    gamma_hat: Gamma0 | None = None
+    gamma_next: Gamma0 | None = None
+    gain_pinv_prev: np.ndarray | None = None
+    jac_prev: JacobianResult | None = None
+    targets_out: list[Pose] = field(default_factory=list)
+    last_sigma: float = math.nan
+    since_update: int = 0
+    held_cycles: int = 0
+    guard_cycles: int = 0
+    barrier_cycles: int = 0
+    cycle_ms: list[float] = field(default_factory=list)  # compute time of the updating cycles [ms]
+
+
+@dataclass
+class _Step:
+    """One shape step's by-products for the record."""
+
+    model_pts: np.ndarray
+    t3: float  # perf_counter at the end of the Jacobian (the law's time is measured from here) [s]
+    fold_h: float = math.nan
+    fold_active: bool = False
+    fold_barrier: bool = False
+    fault: str = ""  # non-empty: a non-finite Γ̂0, step or target; nothing was commanded from it
 
 
 class Trial:
@@ -144,13 +331,17 @@ class Trial:
             pts, shape, poses = found
             self.target, self.target_shape, self.target_poses = pts, shape, poses
 
-    # ------------------------------------------------------------------ loop
+    # ------------------------------------------------------------------ sinks
     def _emit(self, method: str, arg: Any) -> None:
-        """Call ``method`` on every sink. The run writer's failures end the trial (nothing may be lost
-        silently); a display sink that raises is dropped with one line on stderr, the loop goes on."""
+        """Call ``method`` on every sink. A run writer's failed write (``RunWriteError`` or another
+        ``OSError``) raises :class:`_WriteFailed`: nothing may be lost silently, the trial ends; a display
+        sink that raises is dropped with one line on stderr, the loop goes on."""
         for sink in list(self.sinks):
             if isinstance(sink, RunWriter):
-                getattr(sink, method)(arg)
+                try:
+                    getattr(sink, method)(arg)
+                except OSError as err:  # RunWriteError is one too
+                    raise _WriteFailed(err) from err
                 continue
             try:
                 getattr(sink, method)(arg)
@@ -158,27 +349,127 @@ class Trial:
                 print(f"dloctl: warning: display {type(sink).__name__} failed ({err}); detached", file=sys.stderr)
                 self.sinks.remove(sink)
 
+    # ------------------------------------------------------------------ run and clean-up
     def run(self) -> TrialSummary:
+        """Run the trial to its end and return its summary; never raises for the trial's outcome.
+
+        Ends: converged / not_converged / safety_stop from the loop; ``interrupted`` on a
+        ``KeyboardInterrupt`` anywhere in it (reason from :func:`dloctl.loop.rundir.interrupt_reason`,
+        e.g. "interrupted by SIGTERM") or a :meth:`LoopControl.request_interrupt`; ``error`` when the
+        run directory cannot be written (the reason names the file and the OS error, no traceback) or
+        anything else raised (with its traceback unless it is a ``DloctlError``). In every case the
+        arms are stopped first, then shapes.json and summary.json are written (see :meth:`_finish`).
+        """
         t_wall0 = time.perf_counter()
+        c = self.cfg.controller
+        self._state = st = _LoopState(
+            clock=LoopClock(self.world is not None, c.dt_s, t_wall0),
+            progress=ProgressMonitor(self.cfg.task.tolerance_mm, self.cfg.task.window, self.cfg.task.stall_s,
+                                     self.cfg.task.stall_ratio, c.fold_release_s),
+            cosines=CosineWindow(c.cosine_window, c.cosine_min_motion_mm), guard=self.fold_guard, end_targets=c.end_targets,
+        )
+        self._info: dict[str, Any] | None = None
+        writer_ok = True
         try:
-            return self._run(t_wall0)
-        except Exception as err:  # a crashed trial still writes why
-            summary = TrialSummary(
-                status="error", reason=f"{type(err).__name__}: {err}", iterations=getattr(self, "_k", 0),
-                final_mean_error_mm=getattr(self, "_last_mean", math.nan), final_max_error_mm=math.nan,
-                initial_mean_error_mm=getattr(self, "_init_mean", math.nan), time_to_1mm_s=None,
-                duration_s=getattr(self, "_now", 0.0), wall_s=time.perf_counter() - t_wall0,
-                object=self.cfg.object.name, task=self.cfg.task.name, seed=self.cfg.seed,
-                snaps=getattr(getattr(self, "world", None), "snaps", None),
-                traceback="" if isinstance(err, DloctlError) else traceback.format_exc(),
-            )
-            self._emit("on_end", summary)
-            return summary
+            try:
+                status, reason = self._run(st, t_wall0)
+                summary = self._summary(status, reason, t_wall0)
+            except KeyboardInterrupt:
+                self._stop_arms()
+                summary = self._summary(STATUS_INTERRUPTED, interrupt_reason(), t_wall0)
+            except _WriteFailed as err:
+                self._stop_arms()
+                writer_ok = False
+                summary = self._summary(STATUS_ERROR, f"run directory write failed: {_write_failure(err.err)}", t_wall0)
+            except Exception as err:  # a crashed trial still writes why
+                self._stop_arms()
+                summary = self._summary(STATUS_ERROR, f"{type(err).__name__}: {err}", t_wall0,
+                                        "" if isinstance(err, DloctlError) else traceback.format_exc())
+            return self._finish(summary, writer_ok)
         finally:
             for p in (self.plugins.perception, self.plugins.robot):
                 with contextlib.suppress(Exception):  # closing must not mask the trial's outcome
                     p.close()
 
+    def _stop_arms(self) -> None:
+        """``robot.stop()`` (idempotent), retried if an interrupt hits it; a failing stop is reported on
+        stderr and does not hide the trial's outcome."""
+        def stop() -> None:
+            try:
+                self.plugins.robot.stop()
+            except Exception as err:  # noqa: BLE001  # the summary must still be written
+                print(f"dloctl: error: stopping the arms failed: {type(err).__name__}: {err}", file=sys.stderr)
+        _retry_interrupted(stop)
+
+    def _summary(self, status: str, reason: str, t_wall0: float, tb: str = "") -> TrialSummary:
+        """The summary of the trial as far as it got (also for a trial cut short)."""
+        st, P = self._state, self.plugins
+        med = float(np.median(st.cycle_ms)) if st.cycle_ms else math.nan
+        wall_s = time.perf_counter() - t_wall0
+        return TrialSummary(
+            status=status, reason=reason, iterations=st.k, final_mean_error_mm=st.mean, final_max_error_mm=st.maxe,
+            initial_mean_error_mm=st.init_mean, time_to_1mm_s=st.progress.time_to_1mm, duration_s=st.clock.now,
+            wall_s=wall_s, object=self.cfg.object.name, task=self.cfg.task.name, seed=self.cfg.seed,
+            held_cycles=st.held_cycles, compute_rate_hz=1e3 / med if med > 0 else math.nan,
+            cycle_rate_hz=st.clock.cycle_rate_hz, wall_rate_hz=st.k / wall_s if st.k and wall_s > 0 else math.nan,
+            mean_cosine=float(np.mean(st.cosines.values)) if st.cosines.values else math.nan,
+            stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)), fold_guard_cycles=st.guard_cycles,
+            fold_barrier_cycles=st.barrier_cycles, snaps=getattr(self.world, "snaps", None), traceback=tb,
+        )
+
+    def _finish(self, summary: TrialSummary, writer_ok: bool) -> TrialSummary:
+        """Stop the arms, write shapes.json (if the run directory still takes writes) and summary.json,
+        tell the displays; returns the summary as written.
+
+        A write that fails here turns the outcome into ``error`` (the run directory is incomplete) with the
+        file and the OS error in the reason; if summary.json itself cannot be written, one line on stderr
+        says so. Interrupts during the clean-up: under ``dloctl run`` a second SIGINT/SIGTERM only prints
+        a note (``dloctl.loop.rundir.signals_as_interrupt``); any ``KeyboardInterrupt`` that does arrive
+        restarts the step it hit (stopping the arms, writing summary.json) up to ``CLEANUP_ATTEMPTS``
+        times in all and skips shapes.json, so the summary is written unless interrupts keep coming.
+        """
+        self._stop_arms()
+        st = self._state
+        if self.world is not None and self.world.shape is not None:
+            self.extra["final_shape"] = shape_points(self.world.shape)
+        writers = [s for s in self.sinks if isinstance(s, RunWriter)]
+        if writer_ok and self._info is not None:
+            shapes = {
+                "target": self._info["target_shape"], "initial": self._info["initial_shape"],
+                "final": self.extra.get("final_shape"), "final_markers": None if st.markers is None else st.markers.tolist(),
+            }
+            try:
+                for w in writers:
+                    w.write_extra("shapes.json", shapes)
+            except OSError as err:
+                summary = replace(summary, status=STATUS_ERROR, reason=(
+                    f"run directory write failed: {_write_failure(err)} (the trial had ended {summary.status}"
+                    + (f": {summary.reason})" if summary.reason else ")")))
+            except KeyboardInterrupt:
+                pass  # shapes.json is the one file an impatient operator may lose
+        for w in writers:
+            def write(w: RunWriter = w) -> None:
+                nonlocal summary
+                try:
+                    w.on_end(summary)
+                except OSError as err:
+                    print(f"dloctl: error: summary not written: {_write_failure(err)}", file=sys.stderr)
+                    if summary.status != STATUS_ERROR:
+                        summary = replace(summary, status=STATUS_ERROR,
+                                          reason=f"run directory write failed: {_write_failure(err)} (the trial had ended {summary.status})")
+            if not _retry_interrupted(write):
+                print("dloctl: error: summary not written: interrupted again while writing it", file=sys.stderr)
+        for s in list(self.sinks):
+            if isinstance(s, RunWriter):
+                continue
+            try:
+                s.on_end(summary)
+            except Exception as err:  # noqa: BLE001  # a broken display must not hide the outcome
+                print(f"dloctl: warning: display {type(s).__name__} failed ({err}); detached", file=sys.stderr)
+                self.sinks.remove(s)
+        return summary
+
+    # ------------------------------------------------------------------ the shape step
     def _end_increments(self, step: np.ndarray, jac: JacobianResult) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per grasped end, the linearised increment (Δp, Δθ) of eq. (2)'s step: ΔΓ0's own p0, θ0 at
         s = 0, J_end ΔΓ0 at s = L (only the latter with one arm)."""
@@ -204,23 +495,80 @@ class Trial:
             return law, 1.0
         return LawStep(law.step * factor, law.gain_pinv * factor, law.sigmas), factor
 
-    def _run(self, t_wall0: float) -> TrialSummary:
+    def _shape_step(self, st: _LoopState, frame: Any, grippers: list[Pose], gain: float, timing: dict[str, float], t1: float) -> _Step:
+        """Estimate Γ̂0, take eq. (2)'s step (fold guard, trust region) and set the arms' targets; the
+        estimation (since ``t1``, the end of perception) and Jacobian times go into ``timing`` [ms]. A
+        non-finite Γ̂0, step or target leaves Γ0,k+1 and the targets as they were and is returned as the
+        step's ``fault``."""
+        c, P = self.cfg.controller, self.plugins
+        st.since_update = 0
+        eps = (self.target - frame.markers).reshape(-1)
+        data = EstimatorInput(frame, eps, grippers, st.gamma_hat, st.gamma_next,
+                              None if st.gain_pinv_prev is None else st.gain_pinv_prev @ eps,
+                              extra={"jacobian": st.jac_prev})
+        gamma_hat = P.estimator.initialize(data) if st.gamma_hat is None else P.estimator.update(data)
+        # an estimator that adapts the model's parameters exposes the adapted copy
+        model = getattr(P.estimator, "model", None) or self.model
+        t2 = time.perf_counter()
+        timing["estimation"] = (t2 - t1) * 1e3
+        if not _finite(gamma_hat.p0, gamma_hat.R0, gamma_hat.n0, gamma_hat.m0):
+            timing["jacobian"] = 0.0
+            return _Step(np.full_like(self.target, np.nan), t2, fault="non-finite estimate Γ̂0 from the estimator")
+        st.gamma_hat = gamma_hat
+        jac = P.jacobian.compute(model, gamma_hat, self.plan)
+        st.jac_prev = jac
+        t3 = time.perf_counter()
+        timing["jacobian"] = (t3 - t2) * 1e3
+        out = _Step(jac.points, t3)
+        law = shape_step(jac, eps, gain, c.damping)
+        if st.guard is not None:
+            guarded = st.guard.apply(law.step, jac, model, gamma_hat, self.plan)
+            out.fold_h, out.fold_active, out.fold_barrier = guarded.margin, guarded.active, guarded.barrier
+            if guarded.active:
+                st.guard_cycles += 1
+                st.barrier_cycles += guarded.barrier
+                law = LawStep(guarded.step, law.gain_pinv, law.sigmas)
+        else:
+            out.fold_h = fold_margin(jac, model.length)
+        incs = self._end_increments(law.step, jac) if jac.J_end is not None else None
+        if c.step_limit > 0 and incs is not None:
+            law, factor = self._limit_step(law, incs)
+            if factor != 1.0:
+                incs = self._end_increments(law.step, jac)
+        if not _finite(law.step):
+            out.fault = "non-finite shape step ΔΓ0 (Jacobian or law)"
+            return out
+        gamma_next = gamma_hat.perturbed(law.step)
+        # Targets are the model's end-pose increments from Γ̂0 to Γ0,k+1 applied to the
+        # measured grippers: when Γ̂0 sits exactly at the grippers (kinematic estimator)
+        # this is the paper's absolute target; when the estimate follows the shape
+        # (fit), a model-vs-reality offset of the ends never moves the arms.
+        if st.end_targets != "tangent" or incs is None:
+            # the paper's: integrate Γ0,k+1 and take the chord to its end poses (with
+            # "tangent", the linearised increments above: the two ends move in exactly the
+            # ratio the Jacobian assumed, see ControllerConfig.end_targets)
+            _, pe, Re = positions_at(model, gamma_next, self.plan)
+            incs = self._grasped([(gamma_next.p0 - gamma_hat.p0, log_so3(gamma_next.R0 @ gamma_hat.R0.T)),
+                                  (pe - jac.end_pose.p, log_so3(Re @ jac.end_pose.R.T))])
+        targets = [Pose(g.p + dp, exp_so3(dr) @ g.R) for g, (dp, dr) in zip(grippers, incs, strict=False)]
+        if not _finite(*(t.p for t in targets), *(t.R for t in targets)):
+            out.fault = "non-finite gripper target"
+            return out
+        st.gamma_next = gamma_next
+        st.targets_out = targets
+        st.last_sigma = law.sigma_min
+        st.gain_pinv_prev = law.gain_pinv
+        st.cosines.predict((jac.J @ law.step).reshape(-1, 3))
+        return out
+
+    # ------------------------------------------------------------------ the loop
+    def _setup_info(self, st: _LoopState, frame: Any) -> dict[str, Any]:
         cfg, task, c = self.cfg, self.cfg.task, self.cfg.controller
-        P = self.plugins
-        simulated = self.world is not None
-        dt = c.dt_s
-        sup = Supervisor(c.safety, self.model.length, self.arms, self.base)
-        target = self.target
-        now = 0.0
-        self._now = 0.0
-        frame = P.perception.read(now)
-        init_markers = frame.markers
-        self._init_mean = initial_error_mm(target, init_markers) if frame.complete else math.nan
-        info = {
+        return {
             "object": cfg.object.name, "task": cfg.task.name, "seed": cfg.seed, "arms": self.arms,
-            "marker_s": self.marker_s.tolist(), "n_markers": len(self.marker_s), "target": target.tolist(),
-            "initial_markers": init_markers.tolist(), "initial_mean_error_mm": self._init_mean,
-            "tolerance_mm": task.tolerance_mm, "dt_s": dt, "run_dir": cfg.run_dir,
+            "marker_s": self.marker_s.tolist(), "n_markers": len(self.marker_s), "target": self.target.tolist(),
+            "initial_markers": frame.markers.tolist(), "initial_mean_error_mm": st.init_mean,
+            "tolerance_mm": task.tolerance_mm, "dt_s": c.dt_s, "run_dir": cfg.run_dir,
             "sigma_threshold": c.safety.sigma_min, "max_speed_m_s": c.safety.max_speed_m_s,
             "max_angular_speed_rad_s": c.safety.max_angular_speed_rad_s,
             "gain_bounds": [c.gain_min, c.gain_max], "gain_step": c.gain_step,
@@ -230,158 +578,102 @@ class Trial:
             "target_shape": shape_points(self.target_shape) if self.target_shape is not None else None,
             "initial_shape": shape_points(self.initial_shape) if self.initial_shape is not None else None,
             "length": self.model.length,
-            "initial_grippers": [_pose_list(g) for g in P.robot.grippers()],
+            "initial_grippers": [_pose_list(g) for g in self.plugins.robot.grippers()],
             "target_grippers": [_pose_list(g) for g in getattr(self, "target_poses", [])] or None,
         }
-        self._emit("on_start", info)
-        gamma_hat: Gamma0 | None = None
-        gamma_next: Gamma0 | None = None
-        gain_pinv_prev: np.ndarray | None = None
-        last_seq, last_new_frame_t = -1, now
-        below, k = 0, 0
-        time_to_1mm: float | None = None
-        best, best_t = math.inf, 0.0
-        held_cycles = 0
-        cos_pred: deque[np.ndarray] = deque(maxlen=c.cosine_window)
-        cos_meas: deque[np.ndarray] = deque(maxlen=c.cosine_window)
+
+    def _run(self, st: _LoopState, t_wall0: float) -> tuple[str, str]:
+        """The loop; returns (status, reason). Raises whatever a plugin or the run writer raised."""
+        task, c = self.cfg.task, self.cfg.controller
+        P = self.plugins
+        clock = st.clock
+        dt = c.dt_s
+        sup = Supervisor(c.safety, self.model.length, self.arms, self.base)
+        target = self.target
+        frame = P.perception.read(clock.now)
+        st.markers = frame.markers
+        st.init_mean = initial_error_mm(target, frame.markers) if frame.complete else math.nan
+        self._info = self._setup_info(st, frame)
+        self._emit("on_start", self._info)
+        last_seq, last_new_frame_t = -1, clock.now
         prev_markers: np.ndarray | None = None
-        cosines: list[float] = []
-        cycle_ms: list[float] = []
-        status, reason = "not_converged", ""
-        mean = maxe = math.nan
-        targets_out: list[Pose] = []
-        last_sigma = math.nan
-        since_update = 0
-        jac_prev = None
-        guard_cycles = barrier_cycles = 0
-        guard = self.fold_guard
-        end_targets = c.end_targets
         pending_event = ""  # a loop event to show in the next record
+        gate = c.settle_translation_m > 0 or c.settle_rotation_rad > 0
         while True:
-            if k >= task.max_iterations:
-                reason = f"iteration limit {task.max_iterations} reached"
-                break
-            if now > task.timeout_s:
-                reason = f"timeout: {task.timeout_s:.1f} s elapsed with mean error {mean:.3f} mm"
-                break
-            stop_req = self.control.stop_reason
-            if stop_req:
-                status, reason = "safety_stop", stop_req
-                break
+            if st.k >= task.max_iterations:
+                return STATUS_NOT_CONVERGED, f"iteration limit {task.max_iterations} reached"
+            if clock.active > task.timeout_s:
+                return STATUS_NOT_CONVERGED, f"timeout: {task.timeout_s:.1f} s elapsed with mean error {st.mean:.3f} mm"
+            if self.control.interrupt_reason:
+                return STATUS_INTERRUPTED, self.control.interrupt_reason
+            if self.control.stop_reason:
+                return STATUS_SAFETY_STOP, self.control.stop_reason
+            now = clock.now
             t0 = time.perf_counter()
             frame = P.perception.read(now)
+            st.markers = frame.markers
             t1 = time.perf_counter()
             grippers = P.robot.grippers()
-            new_frame = frame.seq != last_seq
-            if new_frame:
+            if frame.seq != last_seq:
                 last_new_frame_t = now
                 last_seq = frame.seq
             stale = now - last_new_frame_t
             event = "; ".join(e for e in (self.control.take_events(), pending_event) if e)
             pending_event = ""
             gain = self.control.gain
-            hold_reason = ""
-            if self.control.paused:
-                hold_reason = "paused"
-            elif not frame.complete:
-                hold_reason = "markers missing or NaN"
+            paused = self.control.paused
+            hold_reason = "paused" if paused else "" if frame.complete else "markers missing or NaN"
             errors = np.linalg.norm(target - frame.markers, axis=1) * 1e3 if frame.complete else np.full(len(target), np.nan)
             if frame.complete:
-                mean, maxe = float(errors.mean()), float(errors.max())
+                if not np.all(np.isfinite(errors)):  # finite markers, overflowing error: never command from it
+                    hold_reason = hold_reason or "non-finite marker error"
+                else:
+                    st.mean, st.maxe = float(errors.mean()), float(errors.max())
             timing = {"perception": (t1 - t0) * 1e3}
-            sigma_min = math.nan
-            cosine = math.nan
-            model_pts = np.full_like(target, np.nan)
-            sup_notes, speed_scale = "", 1.0
-            fold_h, fold_active, fold_barrier = math.nan, False, False
-            gate = c.settle_translation_m > 0 or c.settle_rotation_rad > 0
-            settled = not gate or not targets_out or all(
+            sigma_min = cosine = math.nan
+            step = _Step(np.full_like(target, np.nan), t1)
+            sup_notes, speed_scale, stop = "", 1.0, ""
+            settled = not gate or not st.targets_out or all(
                 np.linalg.norm(g.p - t.p) <= c.settle_translation_m
                 and np.linalg.norm(log_so3(g.R @ t.R.T)) <= c.settle_rotation_rad
-                for g, t in zip(grippers, targets_out, strict=False)
+                for g, t in zip(grippers, st.targets_out, strict=False)
             )
-            settled = settled or since_update >= c.settle_max_cycles
+            settled = settled or st.since_update >= c.settle_max_cycles
             updated = False
             if hold_reason:
                 twists = sup.hold()
                 P.robot.hold()
-                held_cycles += 1
-                t4 = time.perf_counter()
+                st.held_cycles += 1
             else:
-                t2 = t3 = time.perf_counter()
-                if settled or gamma_hat is None:
+                if settled or st.gamma_hat is None:
                     updated = True
-                    since_update = 0
-                    eps = (target - frame.markers).reshape(-1)
-                    data = EstimatorInput(frame, eps, grippers, gamma_hat, gamma_next,
-                                          None if gain_pinv_prev is None else gain_pinv_prev @ eps,
-                                          extra={"jacobian": jac_prev})
-                    gamma_hat = P.estimator.initialize(data) if gamma_hat is None else P.estimator.update(data)
-                    # an estimator that adapts the model's parameters exposes the adapted copy
-                    model = getattr(P.estimator, "model", None) or self.model
-                    t2 = time.perf_counter()
-                    jac = P.jacobian.compute(model, gamma_hat, self.plan)
-                    jac_prev = jac
-                    t3 = time.perf_counter()
-                    law = shape_step(jac, eps, gain, c.damping)
-                    if guard is not None:
-                        guarded = guard.apply(law.step, jac, model, gamma_hat, self.plan)
-                        fold_h, fold_active, fold_barrier = guarded.margin, guarded.active, guarded.barrier
-                        if guarded.active:
-                            guard_cycles += 1
-                            barrier_cycles += guarded.barrier
-                            law = LawStep(guarded.step, law.gain_pinv, law.sigmas)
-                    else:
-                        fold_h = fold_margin(jac, model.length)
-                    incs = self._end_increments(law.step, jac) if jac.J_end is not None else None
-                    if c.step_limit > 0 and incs is not None:
-                        law, factor = self._limit_step(law, incs)
-                        if factor != 1.0:
-                            incs = self._end_increments(law.step, jac)
-                    gamma_next = gamma_hat.perturbed(law.step)
-                    # Targets are the model's end-pose increments from Γ̂0 to Γ0,k+1 applied to the
-                    # measured grippers: when Γ̂0 sits exactly at the grippers (kinematic estimator)
-                    # this is the paper's absolute target; when the estimate follows the shape
-                    # (fit), a model-vs-reality offset of the ends never moves the arms.
-                    if end_targets != "tangent" or incs is None:
-                        # the paper's: integrate Γ0,k+1 and take the chord to its end poses (with
-                        # "tangent", the linearised increments above: the two ends move in exactly the
-                        # ratio the Jacobian assumed, see ControllerConfig.end_targets)
-                        _, pe, Re = positions_at(model, gamma_next, self.plan)
-                        incs = self._grasped([(gamma_next.p0 - gamma_hat.p0, log_so3(gamma_next.R0 @ gamma_hat.R0.T)),
-                                              (pe - jac.end_pose.p, log_so3(Re @ jac.end_pose.R.T))])
-                    targets_out = [
-                        Pose(g.p + dp, exp_so3(dr) @ g.R) for g, (dp, dr) in zip(grippers, incs, strict=False)
-                    ]
-                    last_sigma = law.sigma_min
-                    gain_pinv_prev = law.gain_pinv
-                    model_pts = jac.points
-                    cos_pred.append((jac.J @ law.step).reshape(-1, 3))
+                    step = self._shape_step(st, frame, grippers, gain, timing, t1)
+                else:  # tracking the previous targets until the arms settle
+                    step.t3 = time.perf_counter()
+                    timing.update(estimation=(step.t3 - t1) * 1e3, jacobian=0.0)
+                    st.since_update += 1
+                    st.cosines.predict(np.zeros_like(target))
+                if step.fault:
+                    # the supervisor would refuse it too; stop here and say what was non-finite
+                    twists, stop = sup.hold(), f"{step.fault} at iteration {st.k}: the arms were stopped"
+                    event = "; ".join(e for e in (event, stop) if e)
                 else:
-                    since_update += 1
-                    cos_pred.append(np.zeros_like(target))
-                # unsaturated here: the supervisor scales all arms together, keeping the direction
-                raw = np.array([pose_twist(g, t, c.translation_gain, c.rotation_gain, math.inf, math.inf)
-                                for g, t in zip(grippers, targets_out, strict=False)])
-                verdict = sup.filter(raw, grippers, dt)
-                twists = verdict.twists
-                sup_notes, speed_scale = verdict.notes, verdict.speed_scale
-                sigma_min = last_sigma
-                t4 = time.perf_counter()
-                timing.update(estimation=(t2 - t1) * 1e3, jacobian=(t3 - t2) * 1e3, law=(t4 - t3) * 1e3)
+                    # unsaturated here: the supervisor scales all arms together, keeping the direction
+                    raw = np.array([pose_twist(g, t, c.translation_gain, c.rotation_gain, math.inf, math.inf)
+                                    for g, t in zip(grippers, st.targets_out, strict=False)])
+                    verdict = sup.filter(raw, grippers, dt)
+                    twists, stop = verdict.twists, verdict.stop_reason
+                    sup_notes, speed_scale = verdict.notes, verdict.speed_scale
+                sigma_min = st.last_sigma
+            t4 = time.perf_counter()
+            if not hold_reason:
+                timing["law"] = (t4 - step.t3) * 1e3  # law, fold guard, targets and supervisor
             # cosine similarity of predicted vs measured control-point motion over the window
             if frame.complete and prev_markers is not None and not hold_reason:
-                cos_meas.append(frame.markers - prev_markers)
-                if len(cos_meas) == len(cos_pred) == c.cosine_window:
-                    # prediction made at cycle j shows up in the measurement of cycle j+1: align by one
-                    pred = np.sum(list(cos_pred), axis=0).reshape(-1)
-                    meas = np.sum(list(cos_meas), axis=0).reshape(-1)
-                    if np.linalg.norm(meas) * 1e3 >= c.cosine_min_motion_mm and np.linalg.norm(pred) > 0:
-                        cosine = float(pred @ meas / (np.linalg.norm(pred) * np.linalg.norm(meas)))
-                        cosines.append(cosine)
+                cosine = st.cosines.measure(frame.markers - prev_markers)
             if frame.complete:
                 prev_markers = frame.markers.copy()
-            stop = sup.stop_check(sigma_min, stale, grippers)
+            stop = stop or sup.stop_check(sigma_min, stale, grippers)
             try:
                 if stop:
                     P.robot.stop()
@@ -389,77 +681,54 @@ class Trial:
                 P.robot.command(twists, dt)
             except HardwareError as err:
                 P.robot.stop()
-                status, reason = "safety_stop", f"robot fault: {err}"
-                stop = reason
+                stop = f"robot fault: {err}"
             t5 = time.perf_counter()
             timing["robot"] = (t5 - t4) * 1e3
             timing["cycle"] = (t5 - t0) * 1e3
             if updated:
-                cycle_ms.append((t4 - t0) * 1e3)
+                st.cycle_ms.append((t4 - t0) * 1e3)
             rec = IterationRecord(
-                iteration=k, time_s=now, wall_s=time.perf_counter() - t_wall0, errors_mm=errors.tolist(),
-                mean_error_mm=mean, max_error_mm=maxe,
-                gamma_hat=_gamma_list(gamma_hat) if gamma_hat is not None else [],
-                gamma_next=_gamma_list(gamma_next) if gamma_next is not None and not hold_reason else [],
-                grippers=[_pose_list(g) for g in grippers], targets=[_pose_list(t) for t in targets_out],
+                iteration=st.k, time_s=now, wall_s=time.perf_counter() - t_wall0, errors_mm=errors.tolist(),
+                mean_error_mm=st.mean, max_error_mm=st.maxe,
+                gamma_hat=_gamma_list(st.gamma_hat) if st.gamma_hat is not None else [],
+                gamma_next=_gamma_list(st.gamma_next) if st.gamma_next is not None and not hold_reason else [],
+                grippers=[_pose_list(g) for g in grippers], targets=[_pose_list(t) for t in st.targets_out],
                 commands=np.asarray(twists).tolist(), sigma_min=sigma_min, cosine=cosine, gain=gain,
                 held=bool(hold_reason), hold_reason=hold_reason, frames_dropped=frame.dropped, timing_ms=timing,
-                markers=frame.markers.tolist(), model_points=np.asarray(model_pts).tolist(), event=event,
+                markers=frame.markers.tolist(), model_points=np.asarray(step.model_pts).tolist(), event=event,
                 updated=updated, frame_seq=frame.seq, frame_age_s=stale, supervisor=sup_notes,
-                speed_scale=speed_scale, fold_margin=fold_h, fold_guarded=fold_active, fold_barrier=fold_barrier,
-                stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)),
+                speed_scale=speed_scale, fold_margin=step.fold_h, fold_guarded=step.fold_active,
+                fold_barrier=step.fold_barrier, stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)),
             )
             self._emit("on_iteration", rec)
-            k += 1
-            self._k, self._last_mean = k, mean
-            now = now + dt if simulated else time.perf_counter() - t_wall0
-            self._now = now
+            st.k += 1
+            clock.tick(paused)
             if stop:
-                status, reason = "safety_stop", stop
-                break
+                return STATUS_SAFETY_STOP, stop
             if frame.complete and not hold_reason:
-                if mean < 1.0 and time_to_1mm is None:
-                    time_to_1mm = now
-                below = below + 1 if mean < task.tolerance_mm else 0
-                if below >= task.window:
-                    status, reason = STATUS_CONVERGED, f"mean error below {task.tolerance_mm} mm for {task.window} iterations"
-                    P.robot.stop()
-                    break
-                if mean < best * (1.0 - task.stall_ratio):
-                    best, best_t = mean, now
-                elif guard is not None and fold_barrier and 0 < c.fold_release_s < now - best_t:
-                    # the barrier has held the error still: release the guard (and revert to the paper's
-                    # integrated targets) — a deadlock never converges, a snap-through may land on
-                    # the target's branch. The stall clock restarts for the released loop.
-                    guard, end_targets, best_t = None, "integrated", now
+                verdict_p = st.progress.observe(st.mean, clock.active, step.fold_barrier)
+                if verdict_p == ProgressMonitor.CONVERGED:
+                    return STATUS_CONVERGED, f"mean error below {task.tolerance_mm} mm for {task.window} iterations"
+                if verdict_p == ProgressMonitor.RELEASE:
+                    # released for the rest of the trial, and back to the paper's integrated targets
+                    st.guard, st.end_targets = None, "integrated"
                     pending_event = f"fold guard released after {c.fold_release_s:.1f} s without progress"
-                elif now - best_t > task.stall_s:
-                    reason = (f"stalled: mean error {mean:.2f} mm has not improved by {task.stall_ratio:.0%} for "
-                              f"{task.stall_s:.1f} s (the target may be unattainable)")
-                    P.robot.stop()
-                    break
-        if status != "safety_stop":
-            P.robot.stop()
-        if self.world is not None and self.world.shape is not None:
-            self.extra["final_shape"] = shape_points(self.world.shape)
-        med = float(np.median(cycle_ms)) if cycle_ms else math.nan
-        summary = TrialSummary(
-            status=status, reason=reason, iterations=k, final_mean_error_mm=mean, final_max_error_mm=maxe,
-            initial_mean_error_mm=self._init_mean, time_to_1mm_s=time_to_1mm, duration_s=now,
-            wall_s=time.perf_counter() - t_wall0, object=cfg.object.name, task=cfg.task.name, seed=cfg.seed,
-            held_cycles=held_cycles, loop_rate_hz=1e3 / med if med > 0 else math.nan,
-            mean_cosine=float(np.mean(cosines)) if cosines else math.nan,
-            stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)), fold_guard_cycles=guard_cycles,
-            fold_barrier_cycles=barrier_cycles, snaps=getattr(self.world, "snaps", None),
-        )
-        for s in self.sinks:
-            if isinstance(s, RunWriter):
-                s.write_extra("shapes.json", {
-                    "target": info["target_shape"], "initial": info["initial_shape"],
-                    "final": self.extra.get("final_shape"), "final_markers": frame.markers.tolist(),
-                })
-        self._emit("on_end", summary)
-        return summary
+                elif verdict_p == ProgressMonitor.STALLED:
+                    return STATUS_NOT_CONVERGED, (
+                        f"stalled: mean error {st.mean:.2f} mm has not improved by {task.stall_ratio:.0%} for "
+                        f"{task.stall_s:.1f} s (the target may be unattainable)")
+
+
+def _retry_interrupted(step: Callable[[], None], attempts: int = CLEANUP_ATTEMPTS) -> bool:
+    """Run ``step``; a ``KeyboardInterrupt`` restarts it, at most ``attempts`` runs in all. True if a run
+    completed."""
+    for _ in range(attempts):
+        try:
+            step()
+            return True
+        except KeyboardInterrupt:
+            continue
+    return False
 
 
 def build_trial(cfg: RunConfig, sinks: list[Sink], control: LoopControl | None = None) -> Trial:

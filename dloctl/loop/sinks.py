@@ -6,13 +6,17 @@ sink for more than a write; slow displays drop frames, never cycles.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
+import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Protocol, TextIO
+from typing import Any, BinaryIO, Protocol, TextIO
 
 from dloctl.loop.records import IterationRecord, TrialSummary, _clean, to_row
+from dloctl.loop.rundir import RunWriteError, atomic_write_json, atomic_write_text
 
 __all__ = ["Sink", "RunWriter", "ConsoleSink"]
 
@@ -26,32 +30,82 @@ class Sink(Protocol):
 
 
 class RunWriter:
-    """Writes ``setup.json`` at start, appends ``trace.jsonl`` (flushed per line), ``summary.json``."""
+    """The run directory's files: ``setup.json`` at start, ``trace.jsonl`` per iteration, ``summary.json``.
+
+    ``setup.json``, ``summary.json`` and ``write_extra``'s files are replaced atomically (a reader sees
+    the whole old file or the whole new one). ``trace.jsonl`` starts empty (a new run in a reused
+    directory does not append to the old trace; a stale ``summary.json`` is removed at start) and gets
+    one complete line per iteration, written unbuffered so a killed run keeps every completed iteration.
+    A failed write (disk full, I/O error) cuts the trace back to its last complete line, closes it and
+    raises ``RunWriteError`` naming the file and the OS error; later iterations are not written.
+    """
 
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self._trace: TextIO | None = None
+        self.trace_path = self.run_dir / "trace.jsonl"
+        self._trace: BinaryIO | None = None
+        self._good_bytes = 0  # length of the trace's complete lines
+        self._lines = 0
+        self.last_summary: TrialSummary | None = None  # what on_end last wrote
+
+    @property
+    def lines_written(self) -> int:
+        """Complete lines (iterations) in this run's trace so far."""
+        return self._lines
 
     def on_start(self, info: dict[str, Any]) -> None:
-        (self.run_dir / "setup.json").write_text(json.dumps(_clean(info), indent=1), encoding="utf-8")
-        self._trace = open(self.run_dir / "trace.jsonl", "a", encoding="utf-8")  # noqa: SIM115  # closed in on_end
+        atomic_write_json(self.run_dir / "setup.json", _clean(info))
+        with contextlib.suppress(FileNotFoundError):
+            (self.run_dir / "summary.json").unlink()
+        try:
+            self._trace = open(self.trace_path, "wb", buffering=0)  # noqa: SIM115  # closed in on_end or on a failed write
+        except OSError as err:
+            raise RunWriteError(f"cannot create {self.trace_path}: {err.strerror or err}") from None
+        self._good_bytes = self._lines = 0
 
     def on_iteration(self, record: IterationRecord) -> None:
-        if self._trace is not None:
-            self._trace.write(json.dumps(to_row(record)) + "\n")
-            self._trace.flush()
+        if self._trace is None:
+            return
+        line = (json.dumps(to_row(record)) + "\n").encode("utf-8")
+        data = memoryview(line)
+        try:
+            while data:
+                n = self._trace.write(data)
+                if not n:  # a raw write that writes nothing and raises nothing: treat as a full disk
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                data = data[n:]
+        except OSError as err:
+            self._cut_trace()
+            raise RunWriteError(
+                f"cannot append to {self.trace_path}: {err.strerror or err}; the trace keeps its {self._lines} complete lines"
+            ) from None
+        self._good_bytes += len(line)
+        self._lines += 1
+
+    def _cut_trace(self) -> None:
+        """Close the trace and truncate it to its last complete line (best effort: the disk may be gone)."""
+        trace, self._trace = self._trace, None
+        if trace is not None:
+            with contextlib.suppress(OSError):
+                trace.close()
+        with contextlib.suppress(OSError):
+            os.truncate(self.trace_path, self._good_bytes)
 
     def write_extra(self, name: str, data: dict[str, Any]) -> None:
-        (self.run_dir / name).write_text(json.dumps(_clean(data), indent=1), encoding="utf-8")
+        """Write ``run_dir/name`` (a plain file name) as JSON, atomically. Raises RunWriteError."""
+        if Path(name).name != name or name in ("", ".", ".."):
+            raise ValueError(f"write_extra: name must be a file name inside the run dir, got {name!r}")
+        atomic_write_json(self.run_dir / name, _clean(data))
 
     def on_end(self, summary: TrialSummary) -> None:
+        """Close the trace and write ``summary.json`` atomically. Raises RunWriteError."""
         if self._trace is not None:
-            self._trace.close()
-            self._trace = None
-        tmp = self.run_dir / "summary.json.tmp"
-        tmp.write_text(summary.to_json(), encoding="utf-8")
-        tmp.replace(self.run_dir / "summary.json")
+            trace, self._trace = self._trace, None
+            with contextlib.suppress(OSError):
+                trace.close()
+        atomic_write_text(self.run_dir / "summary.json", summary.to_json())
+        self.last_summary = summary
 
 
 class ConsoleSink:

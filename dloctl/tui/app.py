@@ -25,7 +25,8 @@ from textual.widgets import Footer, Static
 from textual.worker import Worker, WorkerState
 
 from dloctl.loop.control import LoopControl
-from dloctl.loop.records import IterationRecord, TrialSummary
+from dloctl.loop.records import STATUS_ERROR, IterationRecord, TrialSummary
+from dloctl.loop.rundir import interrupt_reason
 from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
 from dloctl.tui.help import HelpScreen
 from dloctl.tui.view import TrialView
@@ -34,6 +35,8 @@ __all__ = ["TrialApp", "TuiSink", "SteerableTrial", "run_trial_with_tui"]
 
 REFRESH_PERIOD_S = 0.1  # ~10 Hz: smooth enough to steer by, cheap enough to leave the loop its CPU
 TRIAL_ACTIONS = ("pause", "safe_stop", "gain")
+ENDED_NOTICE = "the trial has ended"  # what a key that steers the trial says once it is over
+CTRL_C_REASON = "interrupted by ctrl+c in the terminal UI"
 
 
 class SteerableTrial(Protocol):
@@ -98,7 +101,12 @@ class TuiSink:
 
 
 class TrialApp(App[TrialSummary | None]):
-    """Watch and steer one trial: space pause, s safe stop, +/- gain, q quit, ? keys."""
+    """Watch and steer one trial: space pause, s safe stop, +/- gain, q quit, ctrl+c interrupt, ? keys.
+
+    ctrl+c (a priority binding, so no widget and not Textual's own "press ctrl+q to quit" takes it)
+    ends a running trial as ``interrupted``, as SIGINT does outside the TUI, and quits once the loop
+    has stopped the arms. Steering keys pressed after the trial has ended say so.
+    """
 
     BINDINGS = [
         Binding("space", "pause", "pause/resume"),
@@ -106,6 +114,7 @@ class TrialApp(App[TrialSummary | None]):
         Binding("plus,equals_sign", "gain(1)", "K+"),
         Binding("minus", "gain(-1)", "K-"),
         Binding("q", "quit", "quit"),
+        Binding("ctrl+c", "interrupt", "interrupt", show=False, priority=True),
         Binding("question_mark", "help", "keys"),
     ]
     ENABLE_COMMAND_PALETTE = False
@@ -184,7 +193,7 @@ class TrialApp(App[TrialSummary | None]):
             self._end(event.worker.result)
         elif self.summary is None:  # run() itself raised (a sink failed): say so, the arms were stopped
             err = event.worker.error
-            self._end(TrialSummary("error", f"{type(err).__name__}: {err}", self.view.iterations, math.nan,
+            self._end(TrialSummary(STATUS_ERROR, f"{type(err).__name__}: {err}", self.view.iterations, math.nan,
                                    math.nan, math.nan, None, 0.0, 0.0))
         if self._quitting:
             self.exit(self.summary)
@@ -214,27 +223,45 @@ class TrialApp(App[TrialSummary | None]):
             self.view.add(record)
         self._last_draw = time.monotonic()
         state = detail = None
-        if not self.view.finished and self.control.stop_reason:
-            state, detail = "stopping", self.control.stop_reason
+        if not self.view.finished and (self.control.interrupt_reason or self.control.stop_reason):
+            state, detail = "stopping", self.control.interrupt_reason or self.control.stop_reason
         self.query_one(TrialDashboard).show(self.view, state, detail, force=force)
 
     # ------------------------------------------------------------------ UI -> loop
-    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
-        if action in TRIAL_ACTIONS and self.finished.is_set():
-            return None  # shown greyed out: the trial is over
+    def _trial_over(self) -> bool:
+        """True (and a notice shown) once the trial's loop is over: a steering key changes nothing then."""
+        if not (self.finished.is_set() or self.view.finished):
+            return False
+        self.notify(ENDED_NOTICE, timeout=3)
         return True
 
     def action_pause(self) -> None:
+        if self._trial_over():
+            return
         paused = self.control.toggle_pause()
         self.notify("paused: the arms hold" if paused else "resumed", timeout=2)
 
     def action_safe_stop(self) -> None:
+        if self._trial_over():
+            return
         self.control.request_stop()
         self._draw()
 
     def action_gain(self, steps: int) -> None:
+        if self._trial_over():
+            return
         gain = self.control.change_gain(steps)
         self.notify(f"K = {gain:.4g}  [{self.control.gain_min:g}, {self.control.gain_max:g}]", timeout=2)
+
+    def action_interrupt(self) -> None:
+        """ctrl+c: end a running trial as interrupted (the loop stops the arms), then quit; quit at once
+        if it is over."""
+        if self.finished.is_set() or not self.started:
+            self.exit(self.summary)
+            return
+        self._quitting = True
+        self.control.request_interrupt(CTRL_C_REASON)
+        self._draw()
 
     def action_help(self) -> None:
         self.push_screen(HelpScreen(HELP_TEXT))
@@ -253,7 +280,14 @@ def run_trial_with_tui(trial: SteerableTrial) -> TrialSummary:
     """Run ``trial`` with the TUI attached; returns its summary once its loop has ended."""
     app = TrialApp(trial)
     try:
-        app.run()
+        try:
+            app.run()
+        except KeyboardInterrupt:
+            # SIGTERM (or SIGINT from outside the terminal) turned into KeyboardInterrupt by the CLI, in
+            # this, the UI's thread: the trial's loop runs on in its worker and must end interrupted
+            trial.control.request_interrupt(interrupt_reason())
+            if app.started:
+                app.finished.wait()
     finally:
         if app.started and not app.finished.is_set():  # normally on_unmount has already asked
             trial.control.request_stop("the terminal UI closed")

@@ -32,6 +32,8 @@ HELP_TEXT = """\
  s       safe stop: the loop stops the arms and ends the trial
  + / -   gain K up / down one step, within its configured bounds
  q       quit (after a safe stop, if the trial is still running)
+ ctrl+c  interrupt: the loop stops the arms, the trial ends
+         "interrupted", then quit
  ?       this help
 
 The TUI only sends requests to the loop; the safety supervisor
@@ -69,7 +71,7 @@ class TrialDashboard(Vertical):
             yield self._panel(ErrorPlot(id="error-plot"), "error per control point [mm, log]")
             with Vertical(classes="side"):
                 yield self._panel(Static(id="errors"), "current error")
-                yield self._panel(Static(id="timing"), "loop rate and timing")
+                yield self._panel(Static(id="timing"), "rates and timing")
         with Horizontal(classes="row"):
             yield self._panel(ShapePlot("xz", id="shape-xz"), "shape x-z")
             yield self._panel(ShapePlot("xy", id="shape-xy"), "shape x-y")

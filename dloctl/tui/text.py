@@ -14,7 +14,7 @@ from rich.text import Text
 from dloctl.tui.view import PHASES, TrialView, num
 
 __all__ = [
-    "POINT_STYLES", "MEAN_STYLE", "MAX_STYLE", "point_style", "fmt", "errors_text", "timing_text",
+    "POINT_STYLES", "MEAN_STYLE", "MAX_STYLE", "point_style", "fmt", "fmt_rate", "errors_text", "timing_text",
     "stability_text", "grippers_text", "status_text", "STATE_STYLES",
 ]
 
@@ -24,7 +24,7 @@ MAX_STYLE = "red1"
 STATE_STYLES = {
     "waiting": "grey70", "running": "bold green", "paused": "bold yellow", "holding": "bold yellow",
     "converged": "bold green", "not converged": "bold dark_orange", "safety stop": "bold red",
-    "error": "bold red", "stopping": "bold yellow",
+    "interrupted": "bold dark_orange", "error": "bold red", "stopping": "bold yellow",
 }
 
 
@@ -65,11 +65,23 @@ def errors_text(view: TrialView) -> Text:
     return t
 
 
+def fmt_rate(hz: float) -> str:
+    """A rate [Hz] in Hz below 1 kHz, in kHz (3 digits) above; ``-`` when NaN."""
+    v = num(hz)
+    if not math.isfinite(v):
+        return "- Hz"
+    return f"{v / 1e3:.3g} kHz" if v >= 1e3 else f"{v:.0f} Hz"
+
+
 def timing_text(view: TrialView) -> Text:
-    """Loop rate (iterations per wall second) and the mean time of each phase [ms]."""
+    """Two rates, named for what they measure: ``wall`` iterations per second of wall time (how fast
+    the trial runs), ``compute`` 1000 / median compute time of a shape step (the controller without the
+    robot); then the mean time of each phase [ms]."""
     t = Text(no_wrap=True, overflow="ellipsis")
-    t.append(f"loop {fmt(view.loop_rate_hz(), '.0f')} Hz", "bold")
-    t.append(f"  it {view.iterations}\n")
+    t.append(f"wall {fmt(view.wall_rate_hz(), '.0f')} cyc/s", "bold")
+    t.append("  compute ")
+    t.append(fmt_rate(view.compute_rate_hz()), "bold")
+    t.append("\n")
     phases = view.phase_ms()
     for name in PHASES:
         t.append(f"{name:11s}{fmt(phases[name], '8.2f')} ms\n", "bold" if name == "cycle" else "")

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from dloctl.loop.records import upgrade_summary
+
 __all__ = ["TrialView", "Series", "num", "fields_of", "STALE_AFTER_S", "PHASES"]
 
 PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")
@@ -23,7 +25,7 @@ PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")
 # periods, longer than any motion-capture or camera frame interval we drive; the supervisor's own stale
 # timeout (controller.safety.stale_timeout_s, 0.5 s by default) is the real limit and stops the trial.
 STALE_AFTER_S = 0.1
-_WINDOW = 50  # iterations averaged for the loop rate and the per-phase timing
+_WINDOW = 50  # iterations averaged for the rates and the per-phase timing
 
 
 def num(value: Any) -> float:
@@ -94,13 +96,15 @@ class TrialView:
         self._last_new_frame_t = 0.0
         self._wall: deque[tuple[int, float]] = deque(maxlen=_WINDOW + 1)  # (iterations, wall_s)
         self._timing: deque[Mapping[str, Any]] = deque(maxlen=_WINDOW)
+        self._compute_ms: deque[float] = deque(maxlen=_WINDOW)  # compute time of the updating cycles
 
     # ------------------------------------------------------------------ feeding
     def start(self, setup: Mapping[str, Any]) -> None:
         self.setup = dict(setup)
 
     def end(self, summary: Any) -> None:
-        self.summary = dict(summary) if isinstance(summary, Mapping) else asdict(summary)
+        """The trial's summary: a ``TrialSummary`` or a summary.json mapping (old key names are mapped)."""
+        self.summary = upgrade_summary(summary) if isinstance(summary, Mapping) else asdict(summary)
 
     def add(self, record: Any) -> None:
         r = fields_of(record)
@@ -136,7 +140,12 @@ class TrialView:
         if model and all(v is not None and v == v for p in model for v in p):
             self.model_points = model
         self._wall.append((self.iterations, num(r.get("wall_s"))))
-        self._timing.append(r.get("timing_ms") or {})
+        timing = r.get("timing_ms") or {}
+        self._timing.append(timing)
+        if r.get("updated", True) and not r.get("held"):
+            compute = num(timing.get("cycle")) - num(timing.get("robot", 0.0))
+            if compute > 0:
+                self._compute_ms.append(compute)
         self.latest = dict(r)
 
     # ------------------------------------------------------------------ derived
@@ -157,13 +166,19 @@ class TrialView:
         finite = v[np.isfinite(v)]
         return float(finite[-1]) if finite.size else math.nan
 
-    def loop_rate_hz(self) -> float:
-        """Iterations per second of wall time over the last ``_WINDOW`` records (a trimmed trace that
-        skips iterations still gives the loop's rate)."""
+    def wall_rate_hz(self) -> float:
+        """Iterations per second of wall time over the last ``_WINDOW`` records (how fast the trial runs;
+        a trimmed trace that skips iterations still gives it). NaN until two records have a wall time."""
         w = [(k, t) for k, t in self._wall if t == t]
         if len(w) < 2 or w[-1][1] <= w[0][1]:
             return math.nan
         return (w[-1][0] - w[0][0]) / (w[-1][1] - w[0][1])
+
+    def compute_rate_hz(self) -> float:
+        """1000 / median compute time [ms] (cycle minus robot: perception..supervisor) of the updating
+        cycles among the last ``_WINDOW``: the rate the controller could run at, the summary's
+        ``compute_rate_hz`` over a window. NaN before the first shape step."""
+        return 1e3 / float(np.median(self._compute_ms)) if self._compute_ms else math.nan
 
     def phase_ms(self) -> dict[str, float]:
         """Mean per-phase time [ms] over the cycles of the window that ran that phase."""
@@ -180,7 +195,7 @@ class TrialView:
 
     def status(self) -> tuple[str, str]:
         """(state, detail): state is waiting, running, paused, holding, converged, not converged,
-        safety stop or error; detail says why."""
+        safety stop, interrupted or error; detail says why."""
         if self.summary is not None:
             state = str(self.summary.get("status", "?")).replace("_", " ")
             return state, str(self.summary.get("reason") or "")
