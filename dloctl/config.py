@@ -55,16 +55,28 @@ class Section(StrEnum):
 class TargetKind(StrEnum):
     random = "random"
     points = "points"
+    file = "file"
 
 
 class InitialKind(StrEnum):
     random = "random"
     poses = "poses"
+    current = "current"
 
 
 class EndTargets(StrEnum):
     tangent = "tangent"
     integrated = "integrated"
+
+
+class ClockKind(StrEnum):
+    """The loop's time base (dloctl.loop.progress): ``sim`` advances dt_s per cycle (needs a simulating
+    robot), ``realtime`` paces the loop at dt_s on the monotonic clock, ``auto`` picks ``sim`` with a
+    simulating robot and ``realtime`` otherwise."""
+
+    auto = "auto"
+    sim = "sim"
+    realtime = "realtime"
 
 
 class UiKind(StrEnum):
@@ -138,14 +150,18 @@ class TaskConfig:
     """The shape-control task.
 
     ``arms``: 2 (bi-arm) or 1 (s = 0 clamped at ``base_pose``). ``target``: ``random`` (an attainable
-    shape: the true object's equilibrium under random gripper poses) or ``points`` (``target_points``,
-    one per marker). ``initial``: ``random`` (seeded) or ``poses`` (``initial_poses``).
+    shape: the true object's equilibrium under random gripper poses; simulation only), ``points``
+    (``target_points``, one per marker) or ``file`` (``target_file``, a ``dloctl.target/1`` JSON file:
+    :mod:`dloctl.targets`). ``initial``: ``random`` (seeded; simulation only), ``poses``
+    (``initial_poses``: a simulated object is placed there; real arms are driven there slowly under the
+    supervisor before the loop starts) or ``current`` (start where the arms are; hardware).
     """
 
     name: str = spec("biarm", pattern=NAME, why=NAME_RULE)
     arms: int = spec(2, ge=1, le=2, why="2: bi-arm, 1: s = 0 clamped at base_pose")
     target: TargetKind = TargetKind.random
     target_points: list[Any] = field(default_factory=list)  # [[x, y, z], ...] [m]; checked by validate_task
+    target_file: str = ""  # task.target=file: path of a dloctl.target/1 JSON file
     initial: InitialKind = InitialKind.random
     initial_poses: list[Any] = field(default_factory=list)  # per arm: x y z rx ry rz (rotvec); checked by validate_task
     base_pose: list[float] = spec([0.0, 0.0, 0.0, 0.0, 1.5707963267948966, 0.0], ge=-10.0, le=10.0, length=6,
@@ -158,6 +174,11 @@ class TaskConfig:
     stall_s: float = spec(5.0, gt=0, le=DAY_S, unit="s", why="stop when the mean error has not improved by stall_ratio for this long")
     stall_ratio: float = spec(0.02, ge=0, lt=1.0)
     min_initial_error_mm: float = spec(20.0, ge=0, le=10000.0, unit="mm", why="random tasks: resample targets closer than this")
+    # task.initial=poses on real arms: the approach before the loop, at this fraction of the safety
+    # speed limits, ends within approach_tolerance_m / 10x that in rad, or fails after approach_timeout_s
+    approach_speed_fraction: float = spec(0.25, gt=0, le=1.0)
+    approach_tolerance_m: float = spec(0.001, gt=0, le=0.1, unit="m")
+    approach_timeout_s: float = spec(60.0, gt=0, le=3600.0, unit="s")
 
 
 @dataclass
@@ -252,6 +273,7 @@ class RunConfig:
     robot: PluginChoice = field(default_factory=PluginChoice)
     seed: int = spec(0, ge=0, le=MAX_SEED, why="fixes the random target, initial shape and sensor noise")
     ui: UiKind = UiKind.console
+    clock: ClockKind = ClockKind.auto
     run_dir: str = ""  # filled by the CLI from Hydra's run dir
 
 
@@ -344,6 +366,10 @@ def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
         raise ConfigError(f"object.markers must increase strictly along the object, got {s.tolist()}")
     check_dataclass(obj, "object")
     check_dataclass(task, "task")
+    if task.target == "file":
+        from dloctl.targets import read_target_file
+
+        read_target_file(task.target_file, obj.name, s)
     if task.target == "points":
         pts = _float_array(task.target_points, "task.target_points", "a list of [x, y, z] points, one per marker")
         if pts.ndim != 2 or pts.shape[1] != 3:

@@ -276,8 +276,8 @@ def test_fewer_objective_points_than_markers_are_refused() -> None:
     (points_task([[0.125, 0.0, 0.0], [0.25, float("inf"), 0.0], [0.375, 0.0, 0.0]]),
      r"task\.target_points\[1\]\[1\] must be a finite number, got inf"),
     (TaskConfig(arms=3), r"task\.arms must be a number in \[1, 2\] \(2: bi-arm, 1: s = 0 clamped at base_pose\), got 3"),
-    (TaskConfig(target="shape"), r"task\.target must be one of random, points, got 'shape'"),
-    (TaskConfig(initial="home"), r"task\.initial must be one of random, poses, got 'home'"),
+    (TaskConfig(target="shape"), r"task\.target must be one of random, points, file, got 'shape'"),
+    (TaskConfig(initial="home"), r"task\.initial must be one of random, poses, current, got 'home'"),
     (TaskConfig(tolerance_mm=0.0), r"task\.tolerance_mm must be a number in \(0, 1000\] \[mm\], got 0\.0"),
     (TaskConfig(initial="poses", initial_poses=[[0.0] * 6]),
      r"task\.initial_poses must be 2 rows of \[x, y, z, rx, ry, rz\]"),
@@ -289,3 +289,25 @@ def test_other_task_errors_name_the_key_and_value(task: TaskConfig, match: str) 
 
 def test_explicit_initial_poses_of_the_right_shape_are_accepted() -> None:
     validate_task(band(), TaskConfig(arms=1, initial="poses", initial_poses=[[0.4, 0.0, 0.0, 0.0, 1.5, 0.0]]))
+
+
+@pytest.mark.parametrize(("doc", "match"), [
+    (None, r"task\.target_file '.*missing\.json' cannot be read"),
+    ("not json", r"is not a JSON target file"),
+    ({"schema": "other"}, r"not a dloctl\.target/1 file"),
+    ({"schema": "dloctl.target/1", "frame": "mocap", "object": "object"}, r"frame must be 'world', got 'mocap'"),
+    ({"schema": "dloctl.target/1", "frame": "world", "object": "rope"}, r"is a target for object 'rope', not 'object'"),
+    ({"schema": "dloctl.target/1", "frame": "world", "object": "object", "marker_s": [0.1, 0.2, 0.3],
+      "points": [[0, 0, 0]] * 3}, r"its markers are at \[0\.1, 0\.2, 0\.3\] m, the object's at \[0\.125, 0\.25, 0\.375\] m"),
+    ({"schema": "dloctl.target/1", "frame": "world", "object": "object", "marker_s": [0.125, 0.25, 0.375],
+      "points": [[0, 0, 0], [0, 0, float("nan")], [0, 0, 0]]}, r"points must be 3 finite \[x, y, z\] rows"),
+])
+def test_bad_target_files_are_refused_naming_the_file(tmp_path: Path, doc: Any, match: str) -> None:
+    import json
+
+    path = tmp_path / ("missing.json" if doc is None else "target.json")
+    if doc is not None:
+        path.write_text(doc if isinstance(doc, str) else json.dumps(doc), encoding="utf-8")
+    task = TaskConfig(target="file", target_file=str(path))
+    with pytest.raises(ConfigError, match=match):
+        validate_task(ObjectConfig(), task)

@@ -23,9 +23,10 @@ from dloctl.control.fold import GuardResult
 from dloctl.control.law import LawStep
 from dloctl.control.safety import Supervisor, Verdict
 from dloctl.loop import runner
+from dloctl.loop.progress import LoopClock, ProgressMonitor
 from dloctl.loop.records import STATUS_INTERRUPTED, read_trace
 from dloctl.loop.rundir import RunWriteError
-from dloctl.loop.runner import LoopClock, ProgressMonitor, Trial, build_trial
+from dloctl.loop.runner import Trial, build_trial
 from dloctl.loop.sinks import RunWriter
 
 SHORT = ("object=rubber_band", "seed=3")

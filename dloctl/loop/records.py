@@ -64,6 +64,9 @@ class IterationRecord:
     fold_guarded: bool = False  # the fold guard changed this cycle's step (null-space ascent or barrier)
     fold_barrier: bool = False  # ... its barrier did (bent the step against the markers' motion)
     stiffness_scale: float = math.nan  # the estimator's stiffness factor on the configured model, if it adapts one
+    period_s: float = math.nan  # measured time from this cycle's start to the next's [s] (dt_s under clock=sim)
+    overrun: bool = False  # clock=realtime: this cycle ended after the next one's scheduled start
+    wrenches: list[list[float]] = field(default_factory=list)  # per arm f (3) [N], m (3) [N m] on the gripper, if measured
 
 
 @dataclass
@@ -92,6 +95,10 @@ class TrialSummary:
     fold_guard_cycles: int = 0  # cycles whose step the fold guard changed (ascent or barrier)
     fold_barrier_cycles: int = 0  # ... of which its barrier bent the step
     snaps: int | None = None  # simulated object's snap-throughs to another branch (None: not simulated)
+    clock: str = "sim"  # the loop's time base: sim (dt_s per cycle) or realtime (paced on the monotonic clock)
+    overruns: int = 0  # clock=realtime: cycles that overran their period
+    period_jitter_ms: float = math.nan  # standard deviation of the measured cycle periods [ms]
+    period_max_deviation_ms: float = math.nan  # largest |period - dt_s| [ms]
     traceback: str = ""
 
     def to_json(self) -> str:

@@ -19,7 +19,6 @@ import math
 import sys
 import time
 import traceback
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -28,12 +27,13 @@ import numpy as np
 
 from dloctl import registry
 from dloctl.config import RunConfig, build_model, validate_controller, validate_task
-from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
+from dloctl.contracts import AdaptingEstimator, EstimatorInput, JacobianResult, PluginContext, Pose, SimulatedWorld, SimulatingRobot
 from dloctl.control.fold import FoldGuard, fold_margin
 from dloctl.control.law import LawStep, pose_twist, shape_step
 from dloctl.control.safety import Supervisor
 from dloctl.errors import ConfigError, DloctlError, HardwareError
 from dloctl.loop.control import LoopControl
+from dloctl.loop.progress import CosineWindow, LoopClock, ProgressMonitor
 from dloctl.loop.records import (
     STATUS_CONVERGED,
     STATUS_ERROR,
@@ -49,6 +49,7 @@ from dloctl.loop.task import attainable_shape, carry, initial_error_mm, pose_fro
 from dloctl.rod import Gamma0
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.so3 import exp_so3, log_so3
+from dloctl.targets import read_target_file, target_document
 
 __all__ = ["Trial", "build_trial", "LoopClock", "ProgressMonitor", "CosineWindow", "CLEANUP_ATTEMPTS"]
 
@@ -102,110 +103,6 @@ def _finite(*arrays: Any) -> bool:
     return all(bool(np.all(np.isfinite(a))) for a in arrays)
 
 
-class LoopClock:
-    """The loop's time [s] and its *active* time (the loop's time minus the paused cycles').
-
-    Simulated (``simulated=True``): ``now`` advances by ``dt_s`` at the end of every cycle that was not
-    paused, so a pause freezes it (and with it whatever is measured on it). Otherwise ``now`` is the wall
-    time since ``t_wall0`` on ``wall`` (monotonic, ``time.perf_counter`` by default) and the time paused
-    cycles took is accumulated in ``paused_s``. ``active`` is what the progress timers read.
-    """
-
-    def __init__(self, simulated: bool, dt_s: float, t_wall0: float, wall: Callable[[], float] = time.perf_counter) -> None:
-        self.simulated = simulated
-        self.dt_s = dt_s
-        self.t_wall0 = t_wall0
-        self.wall = wall
-        self.now = 0.0
-        self.paused_s = 0.0  # wall time spent in paused cycles (always 0 in simulation)
-        self.active_cycles = 0  # cycles that were not paused
-
-    @property
-    def active(self) -> float:
-        """Loop time not spent paused [s] (equal to ``now`` in simulation)."""
-        return self.now - self.paused_s
-
-    def tick(self, paused: bool) -> None:
-        """End of a cycle; ``paused``: the loop held for a pause during it."""
-        self.active_cycles += not paused
-        if self.simulated:
-            if not paused:
-                self.now = self.now + self.dt_s
-            return
-        now = self.wall() - self.t_wall0
-        if paused:
-            self.paused_s += now - self.now
-        self.now = now
-
-    @property
-    def cycle_rate_hz(self) -> float:
-        """Unpaused cycles per second of active time [Hz] (1 / dt_s in simulation)."""
-        return self.active_cycles / self.active if self.active > 0 else math.nan
-
-
-class ProgressMonitor:
-    """Convergence, time to 1 mm, stall and the fold guard's release, measured on active time [s].
-
-    Fed once per cycle with a complete, unheld measurement; :meth:`observe` says what the loop must do.
-    """
-
-    CONVERGED, STALLED, RELEASE = "converged", "stalled", "release"
-
-    def __init__(self, tolerance_mm: float, window: int, stall_s: float, stall_ratio: float, fold_release_s: float) -> None:
-        self.tolerance_mm, self.window = tolerance_mm, window
-        self.stall_s, self.stall_ratio, self.fold_release_s = stall_s, stall_ratio, fold_release_s
-        self.below = 0
-        self.time_to_1mm: float | None = None
-        self.best, self.best_t = math.inf, 0.0
-
-    def observe(self, mean_mm: float, t: float, barrier: bool) -> str:
-        """``mean_mm`` measured at active time ``t``; ``barrier``: a fold guard is on and its barrier bent
-        this cycle's step. Returns CONVERGED, STALLED, RELEASE (release the guard: the stall clock has
-        restarted) or ''."""
-        if mean_mm < 1.0 and self.time_to_1mm is None:
-            self.time_to_1mm = t
-        self.below = self.below + 1 if mean_mm < self.tolerance_mm else 0
-        if self.below >= self.window:
-            return self.CONVERGED
-        if mean_mm < self.best * (1.0 - self.stall_ratio):
-            self.best, self.best_t = mean_mm, t
-        elif barrier and 0 < self.fold_release_s < t - self.best_t:
-            # the barrier has held the error still: release the guard (and revert to the paper's
-            # integrated targets) — a deadlock never converges, a snap-through may land on the
-            # target's branch. The stall clock restarts for the released loop.
-            self.best_t = t
-            return self.RELEASE
-        elif t - self.best_t > self.stall_s:
-            return self.STALLED
-        return ""
-
-
-class CosineWindow:
-    """Cosine similarity (paper Table II) of the predicted and measured control-point motion summed over
-    the last ``window`` cycles; NaN below ``min_motion_mm`` of measured motion."""
-
-    def __init__(self, window: int, min_motion_mm: float) -> None:
-        self.window, self.min_motion_mm = window, min_motion_mm
-        self.pred: deque[np.ndarray] = deque(maxlen=window)
-        self.meas: deque[np.ndarray] = deque(maxlen=window)
-        self.values: list[float] = []
-
-    def predict(self, motion: np.ndarray) -> None:
-        self.pred.append(motion)
-
-    def measure(self, motion: np.ndarray) -> float:
-        self.meas.append(motion)
-        if len(self.meas) == len(self.pred) == self.window:
-            # prediction made at cycle j shows up in the measurement of cycle j+1: align by one
-            pred = np.sum(list(self.pred), axis=0).reshape(-1)
-            meas = np.sum(list(self.meas), axis=0).reshape(-1)
-            if np.linalg.norm(meas) * 1e3 >= self.min_motion_mm and np.linalg.norm(pred) > 0:
-                cosine = float(pred @ meas / (np.linalg.norm(pred) * np.linalg.norm(meas)))
-                self.values.append(cosine)
-                return cosine
-        return math.nan
-
-
 @dataclass
 class _LoopState:
     """What the loop carries from cycle to cycle (and what a summary of a cut-short trial reads)."""
@@ -250,6 +147,7 @@ class Trial:
 
     def __init__(self, cfg: RunConfig, sinks: list[Sink], control: LoopControl | None = None) -> None:
         self.cfg = cfg
+        self._opened: list[Any] = []
         self.sinks = sinks
         c = cfg.controller
         self.control = control or LoopControl(c.gain, c.gain_min, c.gain_max, c.gain_step)
@@ -263,7 +161,7 @@ class Trial:
         c = cfg.controller
         validate_controller(c)
         self._build_plugins()
-        mask = getattr(self.plugins.jacobian, "mask", np.ones(12, dtype=bool))
+        mask = np.asarray(self.plugins.jacobian.mask, dtype=bool)  # part of the Jacobian contract
         self.fold_guard = (
             FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask, damping=c.damping, ascent_zone=c.fold_ascent_zone,
                       ascent_rate=c.fold_ascent_rate, ascent_cap=c.fold_ascent_cap)
@@ -272,27 +170,55 @@ class Trial:
 
     # ------------------------------------------------------------------ set-up
     def _build_plugins(self) -> None:
+        """Build, verify and open the plugins and set the task up; on failure close what was opened."""
+        self._opened = []
+        try:
+            self._build_plugins_inner()
+        except BaseException:
+            for p in reversed(self._opened):
+                with contextlib.suppress(Exception):
+                    p.close()
+            raise
+
+    def _build_plugins_inner(self) -> None:
         cfg = self.cfg
         ctx = PluginContext(
             model=self.model, marker_s=self.marker_s, arms=self.arms, rng=self.rng, base_pose=self.base,
             dt_s=cfg.controller.dt_s,
         )
         robot = registry.build("robot", cfg.robot.name, cfg.robot.params, ctx)
-        ctx.world = getattr(robot, "world", None)
+        simulating = isinstance(robot, SimulatingRobot)
+        if simulating:
+            registry.verify("robot", cfg.robot.name, robot.world, SimulatedWorld)
+        ctx.world = robot.world if simulating else None
         self.world = ctx.world
+        if cfg.clock == "sim" and not simulating:
+            raise ConfigError(f"clock=sim needs a simulating robot (robot=sim_rod); robot={cfg.robot.name} drives real arms: use clock=realtime (or auto)")
+        self.clock_kind = "sim" if cfg.clock == "sim" or (cfg.clock == "auto" and simulating) else "realtime"
+        robot.open()  # connects (hardware: SDK imported here); HardwareError ends the set-up
+        self._opened.append(robot)
         self._setup_task(robot)
         perception = registry.build("perception", cfg.perception.name, cfg.perception.params, ctx)
+        perception.open()
+        self._opened.append(perception)
         estimator = registry.build("estimator", cfg.estimator.name, cfg.estimator.params, ctx)
         jacobian = registry.build("jacobian", cfg.jacobian.name, cfg.jacobian.params, ctx)
+        self.adapting = isinstance(estimator, AdaptingEstimator)
         self.plugins = Plugins(perception, estimator, jacobian, robot)
         self.context = ctx
+
+    def _stiffness_scale(self) -> float:
+        return float(self.plugins.estimator.stiffness_scale) if self.adapting else math.nan  # type: ignore[attr-defined]
 
     def _setup_task(self, robot: Any) -> None:
         task = self.cfg.task
         L = self.model.length
+        self.target_poses: list[Pose] = []
+        self.target_shape = None
         if task.target == "points":
             self.target = np.asarray(task.target_points, dtype=float)
-            self.target_shape = None
+        elif task.target == "file":
+            self.target = read_target_file(task.target_file, self.cfg.object.name, self.marker_s)
         if task.initial == "poses":
             init = [pose_from_list(v, f"task.initial_poses[{i}]") for i, v in enumerate(task.initial_poses)]
             if self.world is not None:
@@ -302,15 +228,21 @@ class Trial:
                         "task.initial_poses: the simulated object has only an unstable equilibrium between "
                         "these poses (a real one would snap away); move the grippers"
                     )
+            else:
+                self._approach(robot, init)
+        elif task.initial == "current":
+            if self.world is not None and self.world.shape is None:
+                raise ConfigError("task.initial=current: the simulating robot has not placed its object anywhere; use task.initial=random or poses")
         elif self.world is not None:
             init, _ = attainable_shape(self.world, self.rng, task, L, self.base)
             robot.place(init)
-        elif task.initial == "random":
-            raise ConfigError("task.initial=random needs a simulating robot (robot=sim_rod); on hardware use task.initial=poses or start where the arms are")
+        else:
+            raise ConfigError("task.initial=random needs a simulating robot (robot=sim_rod); on hardware use "
+                              "task.initial=current (start where the arms are) or task.initial=poses")
         self.initial_shape = self.world.shape if self.world is not None else None
         if task.target == "random":
             if self.world is None:
-                raise ConfigError("task.target=random needs a simulating robot (robot=sim_rod); on hardware give task.target=points")
+                raise ConfigError("task.target=random needs a simulating robot (robot=sim_rod); on hardware give task.target=points or task.target=file")
             init_pts = self.world.markers()
             init_shape = self.world.shape
             init_poses = robot.grippers()
@@ -330,6 +262,35 @@ class Trial:
                 raise ConfigError("no attainable random target found in task.workspace after 40 draws; widen it or lower task.min_initial_error_mm")
             pts, shape, poses = found
             self.target, self.target_shape, self.target_poses = pts, shape, poses
+
+    def _approach(self, robot: Any, poses: list[Pose]) -> None:
+        """Drive real arms to ``poses`` before the loop: eq. (3)'s proportional twists at
+        ``task.approach_speed_fraction`` of the safety limits, through the supervisor, paced at dt_s on
+        the monotonic clock. Raises HardwareError if the supervisor stops it or the poses are not reached
+        within ``task.approach_timeout_s``."""
+        task, c = self.cfg.task, self.cfg.controller
+        f = task.approach_speed_fraction
+        limits = replace(c.safety, max_speed_m_s=c.safety.max_speed_m_s * f, max_angular_speed_rad_s=c.safety.max_angular_speed_rad_s * f)
+        sup = Supervisor(limits, self.model.length, self.arms, self.base)
+        clock = LoopClock(False, c.dt_s, time.perf_counter(), paced=True)
+        tol_t, tol_r = task.approach_tolerance_m, 10 * task.approach_tolerance_m
+        while True:
+            grippers = robot.grippers()
+            if all(np.linalg.norm(g.p - t.p) <= tol_t and np.linalg.norm(log_so3(g.R @ t.R.T)) <= tol_r
+                   for g, t in zip(grippers, poses, strict=True)):
+                robot.hold()
+                return
+            if clock.wall() - clock.t_wall0 > task.approach_timeout_s:
+                robot.stop()
+                raise HardwareError(f"task.initial=poses: the arms did not reach task.initial_poses within {task.approach_timeout_s:.0f} s")
+            raw = np.array([pose_twist(g, t, c.translation_gain, c.rotation_gain, math.inf, math.inf) for g, t in zip(grippers, poses, strict=True)])
+            verdict = sup.filter(raw, grippers, c.dt_s)
+            stop = verdict.stop_reason or sup.stop_check(math.nan, 0.0, grippers)
+            if stop:
+                robot.stop()
+                raise HardwareError(f"task.initial=poses: approach stopped by the supervisor: {stop}")
+            robot.command(verdict.twists, c.dt_s)
+            clock.wait()
 
     # ------------------------------------------------------------------ sinks
     def _emit(self, method: str, arg: Any) -> None:
@@ -363,7 +324,7 @@ class Trial:
         t_wall0 = time.perf_counter()
         c = self.cfg.controller
         self._state = st = _LoopState(
-            clock=LoopClock(self.world is not None, c.dt_s, t_wall0),
+            clock=LoopClock(self.clock_kind == "sim", c.dt_s, t_wall0, paced=self.clock_kind == "realtime"),
             progress=ProgressMonitor(self.cfg.task.tolerance_mm, self.cfg.task.window, self.cfg.task.stall_s,
                                      self.cfg.task.stall_ratio, c.fold_release_s),
             cosines=CosineWindow(c.cosine_window, c.cosine_min_motion_mm), guard=self.fold_guard, end_targets=c.end_targets,
@@ -403,9 +364,10 @@ class Trial:
 
     def _summary(self, status: str, reason: str, t_wall0: float, tb: str = "") -> TrialSummary:
         """The summary of the trial as far as it got (also for a trial cut short)."""
-        st, P = self._state, self.plugins
+        st = self._state
         med = float(np.median(st.cycle_ms)) if st.cycle_ms else math.nan
         wall_s = time.perf_counter() - t_wall0
+        jitter, max_dev = st.clock.jitter_ms()
         return TrialSummary(
             status=status, reason=reason, iterations=st.k, final_mean_error_mm=st.mean, final_max_error_mm=st.maxe,
             initial_mean_error_mm=st.init_mean, time_to_1mm_s=st.progress.time_to_1mm, duration_s=st.clock.now,
@@ -413,8 +375,9 @@ class Trial:
             held_cycles=st.held_cycles, compute_rate_hz=1e3 / med if med > 0 else math.nan,
             cycle_rate_hz=st.clock.cycle_rate_hz, wall_rate_hz=st.k / wall_s if st.k and wall_s > 0 else math.nan,
             mean_cosine=float(np.mean(st.cosines.values)) if st.cosines.values else math.nan,
-            stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)), fold_guard_cycles=st.guard_cycles,
-            fold_barrier_cycles=st.barrier_cycles, snaps=getattr(self.world, "snaps", None), traceback=tb,
+            stiffness_scale=self._stiffness_scale(), fold_guard_cycles=st.guard_cycles,
+            fold_barrier_cycles=st.barrier_cycles, snaps=self.world.snaps if self.world is not None else None, traceback=tb,
+            clock=self.clock_kind, overruns=st.clock.overruns, period_jitter_ms=jitter, period_max_deviation_ms=max_dev,
         )
 
     def _finish(self, summary: TrialSummary, writer_ok: bool) -> TrialSummary:
@@ -441,6 +404,9 @@ class Trial:
             try:
                 for w in writers:
                     w.write_extra("shapes.json", shapes)
+                    if st.markers is not None and np.all(np.isfinite(st.markers)):
+                        # the shape this run ended in, as a target file another run can reach again
+                        w.write_extra("final_target.json", target_document(self.cfg.object.name, self.marker_s, st.markers))
             except OSError as err:
                 summary = replace(summary, status=STATUS_ERROR, reason=(
                     f"run directory write failed: {_write_failure(err)} (the trial had ended {summary.status}"
@@ -508,7 +474,7 @@ class Trial:
                               extra={"jacobian": st.jac_prev})
         gamma_hat = P.estimator.initialize(data) if st.gamma_hat is None else P.estimator.update(data)
         # an estimator that adapts the model's parameters exposes the adapted copy
-        model = getattr(P.estimator, "model", None) or self.model
+        model = P.estimator.model if self.adapting else self.model
         t2 = time.perf_counter()
         timing["estimation"] = (t2 - t1) * 1e3
         if not _finite(gamma_hat.p0, gamma_hat.R0, gamma_hat.n0, gamma_hat.m0):
@@ -579,7 +545,7 @@ class Trial:
             "initial_shape": shape_points(self.initial_shape) if self.initial_shape is not None else None,
             "length": self.model.length,
             "initial_grippers": [_pose_list(g) for g in self.plugins.robot.grippers()],
-            "target_grippers": [_pose_list(g) for g in getattr(self, "target_poses", [])] or None,
+            "target_grippers": [_pose_list(g) for g in self.target_poses] or None,
         }
 
     def _run(self, st: _LoopState, t_wall0: float) -> tuple[str, str]:
@@ -678,10 +644,13 @@ class Trial:
                 if stop:
                     P.robot.stop()
                     twists = np.zeros_like(twists)
-                P.robot.command(twists, dt)
+                # a simulating robot under clock=realtime advances by the wall time since its last command
+                P.robot.command(twists, dt if clock.simulated or not clock.periods else clock.periods[-1])
             except HardwareError as err:
                 P.robot.stop()
                 stop = f"robot fault: {err}"
+            w = P.robot.wrenches()
+            wrenches = [] if w is None else np.asarray(w, dtype=float).tolist()
             t5 = time.perf_counter()
             timing["robot"] = (t5 - t4) * 1e3
             timing["cycle"] = (t5 - t0) * 1e3
@@ -698,8 +667,10 @@ class Trial:
                 markers=frame.markers.tolist(), model_points=np.asarray(step.model_pts).tolist(), event=event,
                 updated=updated, frame_seq=frame.seq, frame_age_s=stale, supervisor=sup_notes,
                 speed_scale=speed_scale, fold_margin=step.fold_h, fold_guarded=step.fold_active,
-                fold_barrier=step.fold_barrier, stiffness_scale=float(getattr(P.estimator, "stiffness_scale", math.nan)),
+                fold_barrier=step.fold_barrier, stiffness_scale=self._stiffness_scale(), wrenches=wrenches,
             )
+            rec.period_s = clock.wait()  # realtime: sleeps to the next period's start
+            rec.overrun = clock.last_overrun
             self._emit("on_iteration", rec)
             st.k += 1
             clock.tick(paused)

@@ -130,12 +130,12 @@ class ConsoleSink:
         if now - self._last < self.period_s:
             return
         self._last = now
-        # the controller's rate: the cycle without the robot step (in simulation that step is the plant)
+        # compute rate: 1 / the cycle's time without the robot step (in simulation that step is the plant)
         cyc = record.timing_ms.get("cycle", float("nan")) - record.timing_ms.get("robot", 0.0)
         rate = 1e3 / cyc if cyc and cyc == cyc and cyc > 0 else float("nan")
         print(
             f"  it {record.iteration:5d}  t {record.time_s:6.2f} s  mean {record.mean_error_mm:8.3f} mm  "
-            f"max {record.max_error_mm:8.3f} mm  loop {rate:7.0f} Hz  sigma_min {record.sigma_min:.3g}"
+            f"max {record.max_error_mm:8.3f} mm  compute {rate:7.0f} Hz  sigma_min {record.sigma_min:.3g}"
             + ("  HOLD " + record.hold_reason if record.held else ""),
             file=self.stream,
             flush=True,
@@ -144,10 +144,12 @@ class ConsoleSink:
     def on_end(self, summary: TrialSummary) -> None:
         t1 = f"{summary.time_to_1mm_s:.2f} s" if summary.time_to_1mm_s is not None else "never"
         print(
-            f"dloctl: {summary.status} after {summary.iterations} iterations ({summary.duration_s:.2f} s simulated, "
+            f"dloctl: {summary.status} after {summary.iterations} iterations ({summary.duration_s:.2f} s on the loop clock, "
             f"{summary.wall_s:.2f} s wall): final mean {summary.final_mean_error_mm:.3f} mm, max "
-            f"{summary.final_max_error_mm:.3f} mm, first below 1 mm at {t1}, loop {summary.loop_rate_hz:.0f} Hz"
-            f"{' - ' + summary.reason if summary.reason else ''}",
+            f"{summary.final_max_error_mm:.3f} mm, first below 1 mm at {t1}, compute {summary.compute_rate_hz:.0f} Hz, "
+            f"{summary.cycle_rate_hz:.0f} cycles/s on the {summary.clock} clock"
+            + (f" ({summary.overruns} overruns, period jitter {summary.period_jitter_ms:.2f} ms)" if summary.clock == "realtime" else "")
+            + (f" - {summary.reason}" if summary.reason else ""),
             file=self.stream,
             flush=True,
         )

@@ -1,0 +1,173 @@
+"""The loop's clock and the measurements made on it: progress (convergence, stall, the fold guard's
+release, time to 1 mm) and the cosine-similarity window (paper Table II).
+
+Two clocks (``clock=`` in the run config):
+
+- ``sim``: simulated time advances by ``dt_s`` at the end of every cycle that was not paused; the loop
+  runs as fast as it computes (batteries, tests). Needs a simulating robot.
+- ``realtime``: the loop is paced at ``dt_s`` on the monotonic clock (``time.perf_counter``): each
+  cycle starts at t0 + k dt_s. A cycle that ends after its successor's start is an *overrun*: it is
+  counted and recorded, and the schedule restarts from that moment (no burst of catch-up cycles, which
+  would command the arms faster than the period the supervisor assumes). Every cycle's measured period
+  goes into the trace (``period_s``) and the summary (overruns, period jitter). A simulating robot runs
+  under it too, advanced by the measured period: hardware-in-the-loop runs.
+
+``auto`` (the default) is ``sim`` with a simulating robot and ``realtime`` otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+__all__ = ["LoopClock", "ProgressMonitor", "CosineWindow"]
+
+
+class LoopClock:
+    """The loop's time [s] and its *active* time (the loop's time minus the paused cycles').
+
+    Simulated (``simulated=True``): ``now`` advances by ``dt_s`` at the end of every cycle that was not
+    paused, so a pause freezes it (and with it whatever is measured on it). Otherwise ``now`` is the wall
+    time since ``t_wall0`` on ``wall`` (monotonic, ``time.perf_counter`` by default) and the time paused
+    cycles took is accumulated in ``paused_s``. ``active`` is what the progress timers read.
+    """
+
+    def __init__(self, simulated: bool, dt_s: float, t_wall0: float, wall: Callable[[], float] = time.perf_counter,
+                 paced: bool = False, sleep: Callable[[float], None] = time.sleep) -> None:
+        self.simulated = simulated
+        self.paced = paced and not simulated
+        self.dt_s = dt_s
+        self.t_wall0 = t_wall0
+        self.wall = wall
+        self.sleep = sleep
+        self.now = 0.0
+        self.paused_s = 0.0  # wall time spent in paused cycles (always 0 in simulation)
+        self.active_cycles = 0  # cycles that were not paused
+        self.overruns = 0  # paced: cycles that ended after their successor's scheduled start
+        self.periods: list[float] = []  # measured period of every cycle [s] (dt_s in simulation)
+        self.last_overrun = False
+        self._next = t_wall0 + dt_s  # paced: scheduled start of the next cycle (wall clock)
+        self._cycle_start = t_wall0
+
+    @property
+    def kind(self) -> str:
+        return "sim" if self.simulated else "realtime" if self.paced else "wall"
+
+    def wait(self) -> float:
+        """Paced: sleep until the next cycle's scheduled start (an overrun does not sleep and restarts the
+        schedule); returns this cycle's measured period [s]. Unpaced clocks return at once."""
+        if self.simulated:
+            self.last_overrun = False
+            self.periods.append(self.dt_s)
+            return self.dt_s
+        now = self.wall()
+        self.last_overrun = False
+        if self.paced:
+            if now > self._next:
+                self.overruns += 1
+                self.last_overrun = True
+                self._next = now
+            else:
+                self.sleep(self._next - now)
+                now = self.wall()
+            self._next += self.dt_s
+        period = now - self._cycle_start
+        self._cycle_start = now
+        self.periods.append(period)
+        return period
+
+    def jitter_ms(self) -> tuple[float, float]:
+        """(standard deviation, largest deviation from dt_s) of the measured periods [ms]; NaN without cycles."""
+        if not self.periods:
+            return math.nan, math.nan
+        p = np.asarray(self.periods)
+        return float(np.std(p) * 1e3), float(np.max(np.abs(p - self.dt_s)) * 1e3)
+
+    @property
+    def active(self) -> float:
+        """Loop time not spent paused [s] (equal to ``now`` in simulation)."""
+        return self.now - self.paused_s
+
+    def tick(self, paused: bool) -> None:
+        """End of a cycle; ``paused``: the loop held for a pause during it."""
+        self.active_cycles += not paused
+        if self.simulated:
+            if not paused:
+                self.now = self.now + self.dt_s
+            return
+        now = self.wall() - self.t_wall0
+        if paused:
+            self.paused_s += now - self.now
+        self.now = now
+
+    @property
+    def cycle_rate_hz(self) -> float:
+        """Unpaused cycles per second of active time [Hz] (1 / dt_s in simulation)."""
+        return self.active_cycles / self.active if self.active > 0 else math.nan
+
+
+class ProgressMonitor:
+    """Convergence, time to 1 mm, stall and the fold guard's release, measured on active time [s].
+
+    Fed once per cycle with a complete, unheld measurement; :meth:`observe` says what the loop must do.
+    """
+
+    CONVERGED, STALLED, RELEASE = "converged", "stalled", "release"
+
+    def __init__(self, tolerance_mm: float, window: int, stall_s: float, stall_ratio: float, fold_release_s: float) -> None:
+        self.tolerance_mm, self.window = tolerance_mm, window
+        self.stall_s, self.stall_ratio, self.fold_release_s = stall_s, stall_ratio, fold_release_s
+        self.below = 0
+        self.time_to_1mm: float | None = None
+        self.best, self.best_t = math.inf, 0.0
+
+    def observe(self, mean_mm: float, t: float, barrier: bool) -> str:
+        """``mean_mm`` measured at active time ``t``; ``barrier``: a fold guard is on and its barrier bent
+        this cycle's step. Returns CONVERGED, STALLED, RELEASE (release the guard: the stall clock has
+        restarted) or ''."""
+        if mean_mm < 1.0 and self.time_to_1mm is None:
+            self.time_to_1mm = t
+        self.below = self.below + 1 if mean_mm < self.tolerance_mm else 0
+        if self.below >= self.window:
+            return self.CONVERGED
+        if mean_mm < self.best * (1.0 - self.stall_ratio):
+            self.best, self.best_t = mean_mm, t
+        elif barrier and 0 < self.fold_release_s < t - self.best_t:
+            # the barrier has held the error still: release the guard (and revert to the paper's
+            # integrated targets) — a deadlock never converges, a snap-through may land on the
+            # target's branch. The stall clock restarts for the released loop.
+            self.best_t = t
+            return self.RELEASE
+        elif t - self.best_t > self.stall_s:
+            return self.STALLED
+        return ""
+
+
+class CosineWindow:
+    """Cosine similarity (paper Table II) of the predicted and measured control-point motion summed over
+    the last ``window`` cycles; NaN below ``min_motion_mm`` of measured motion."""
+
+    def __init__(self, window: int, min_motion_mm: float) -> None:
+        self.window, self.min_motion_mm = window, min_motion_mm
+        self.pred: deque[np.ndarray] = deque(maxlen=window)
+        self.meas: deque[np.ndarray] = deque(maxlen=window)
+        self.values: list[float] = []
+
+    def predict(self, motion: np.ndarray) -> None:
+        self.pred.append(motion)
+
+    def measure(self, motion: np.ndarray) -> float:
+        self.meas.append(motion)
+        if len(self.meas) == len(self.pred) == self.window:
+            # prediction made at cycle j shows up in the measurement of cycle j+1: align by one
+            pred = np.sum(list(self.pred), axis=0).reshape(-1)
+            meas = np.sum(list(self.meas), axis=0).reshape(-1)
+            if np.linalg.norm(meas) * 1e3 >= self.min_motion_mm and np.linalg.norm(pred) > 0:
+                cosine = float(pred @ meas / (np.linalg.norm(pred) * np.linalg.norm(meas)))
+                self.values.append(cosine)
+                return cosine
+        return math.nan
