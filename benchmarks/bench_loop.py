@@ -377,7 +377,7 @@ def bench_guard(sc: Scene, reps: int) -> list[Row]:
     mask = jac.mask
 
     def guard(zone: float, ascent_zone: float) -> FoldGuard:
-        return FoldGuard(zone, 0.0, c.fold_rate, mask, damping=c.damping, ascent_zone=ascent_zone,
+        return FoldGuard(zone, 0.0, c.fold_rate, mask, AnalyticJacobian(AnalyticConfig()), damping=c.damping, ascent_zone=ascent_zone,
                          ascent_rate=c.fold_ascent_rate, ascent_cap=c.fold_ascent_cap)
 
     ascent, barrier = guard(0.0, 10.0), guard(10.0, 10.0)

@@ -9,12 +9,15 @@ import pytest
 from dloctl import registry
 from dloctl.config import ControllerConfig
 from dloctl.contracts import PluginContext, Pose
+from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
 from dloctl.control.fold import FoldGuard, fold_margin
 from dloctl.loop.task import tangent_frame
 from dloctl.rod import RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.shooting import conjugate_point_determinants
 from dloctl.rod.so3 import exp_so3, log_so3
+
+EXACT = AnalyticJacobian(AnalyticConfig())  # the guard differentiates the loop's Jacobian; exact here
 
 MARKERS = np.array([0.125, 0.25, 0.375])
 H = tangent_frame(np.array([1.0, 0.0, 0.0]))
@@ -58,7 +61,7 @@ def test_margin_is_the_scaled_end_pose_block_and_tracks_the_conjugate_point_test
 
 def test_guard_is_idle_outside_its_zone(case):
     model, shape, plan, jac = case
-    guard = FoldGuard(zone=1e-6, floor=0.0, rate=0.2, mask=jac.mask)
+    guard = FoldGuard(zone=1e-6, floor=0.0, rate=0.2, mask=jac.mask, jacobian=EXACT)
     step = np.linspace(-1, 1, 12) * 1e-3 * jac.scale
     out = guard.apply(step, jac, model, shape.gamma0, plan)
     assert not out.active and out.step is step and guard.activations == 0
@@ -68,7 +71,7 @@ def test_guard_step_meets_the_barrier_and_bends_the_markers_least(case):
     model, shape, plan, jac = case
     h = fold_margin(jac, model.length)
     floor = 0.9 * h  # a zone and floor around the current margin make the barrier bind
-    guard = FoldGuard(zone=2 * h, floor=floor, rate=0.2, mask=jac.mask)
+    guard = FoldGuard(zone=2 * h, floor=floor, rate=0.2, mask=jac.mask, jacobian=EXACT)
     grad = guard.gradient(model, shape.gamma0, plan, jac.scale)
     # a nominal step straight down the margin's gradient (towards the fold)
     step = -0.05 * grad / np.linalg.norm(grad) * jac.scale
@@ -92,7 +95,7 @@ def test_ascent_climbs_the_margin_in_the_null_space_of_the_markers(case):
     model, shape, plan, jac = case
     h = fold_margin(jac, model.length)
     rate, zone = 0.2, h + 1e-4  # just below the ascent zone (a small, first-order ascent); no barrier
-    guard = FoldGuard(zone=0.0, floor=0.0, rate=0.2, mask=jac.mask, ascent_zone=zone, ascent_rate=rate, ascent_cap=100.0)
+    guard = FoldGuard(zone=0.0, floor=0.0, rate=0.2, mask=jac.mask, jacobian=EXACT, ascent_zone=zone, ascent_rate=rate, ascent_cap=100.0)
     grad = guard.gradient(model, shape.gamma0, plan, jac.scale)
     step = -1e-3 * grad / np.linalg.norm(grad) * jac.scale  # a nominal step towards the fold
     out = guard.apply(step, jac, model, shape.gamma0, plan)
@@ -117,7 +120,7 @@ def test_ascent_climbs_the_margin_in_the_null_space_of_the_markers(case):
 def test_ascent_never_outgrows_the_nominal_step(case):
     model, shape, plan, jac = case
     h = fold_margin(jac, model.length)
-    guard = FoldGuard(zone=0.0, floor=0.0, rate=0.2, mask=jac.mask, ascent_zone=2 * h, ascent_rate=0.2, ascent_cap=0.1)
+    guard = FoldGuard(zone=0.0, floor=0.0, rate=0.2, mask=jac.mask, jacobian=EXACT, ascent_zone=2 * h, ascent_rate=0.2, ascent_cap=0.1)
     grad = guard.gradient(model, shape.gamma0, plan, jac.scale)
     dz = -1e-3 * grad / np.linalg.norm(grad)
     out = guard.apply(dz * jac.scale, jac, model, shape.gamma0, plan)
@@ -135,7 +138,7 @@ def test_no_ascent_without_redundancy(case, fixed):
     h = fold_margin(jac, model.length)
     mask = np.ones(12, dtype=bool)
     mask[fixed] = False
-    guard = FoldGuard(zone=0.0, floor=0.0, rate=0.2, mask=mask, ascent_zone=2 * h, ascent_rate=0.2)
+    guard = FoldGuard(zone=0.0, floor=0.0, rate=0.2, mask=mask, jacobian=EXACT, ascent_zone=2 * h, ascent_rate=0.2)
     step = np.where(mask, np.linspace(-1, 1, 12), 0.0) * 1e-3 * jac.scale
     out = guard.apply(step, jac, model, shape.gamma0, plan)
     assert not out.active and np.array_equal(out.step, step)

@@ -1,7 +1,7 @@
 """Fold guard: keep eq. (2)'s step away from folds of the equilibrium branch.
 
 A rod held at both ends loses stability where its end-pose map Γ0 ↦ (p(L), R(L)) folds: the 6×6
-block Y = ∂(p(L), θ(L))/∂(n0, m0) — the conjugate-point test's matrix at s = L (PHYSICS_NOTES; Till &
+block Y = ∂(p(L), θ(L))/∂(n0, m0) — the conjugate-point test's matrix at s = L (docs/physics.md; Till &
 Rucker 2017) — becomes singular there, and a real object pushed across snaps to another branch, usually
 one the target is not on. The margin is h = σ_min of Y scaled to dimensionless units (positions / L,
 forces EI/L², moments EI/L); it is free, since the Jacobian already carries Y in ``J_end``.
@@ -35,8 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dloctl.contracts import JacobianResult
-from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
+from dloctl.contracts import Jacobian, JacobianResult
 from dloctl.control.linalg import singular_values_into
 from dloctl.rod import Gamma0, RodModel
 from dloctl.rod.ivp import PointPlan
@@ -65,18 +64,21 @@ class GuardResult:
 
 class FoldGuard:
     """See the module docstring. ``zone``, ``floor`` and ``ascent_zone`` are margins h; ``rate`` per
-    cycle in (0, 1], ``ascent_rate`` in [0, 1]; ``ascent_cap`` a factor of the nominal step's norm."""
+    cycle in (0, 1], ``ascent_rate`` in [0, 1]; ``ascent_cap`` a factor of the nominal step's norm.
+    ``jacobian``: the Jacobian the loop uses (``jacobian=``); the margin's derivatives are forward
+    differences of its ``J_end`` (exact with ``analytic``; with ``fd`` they are differences of finite
+    differences, ~1e-3 relative noise at the default steps)."""
 
     def __init__(
-        self, zone: float, floor: float, rate: float, mask: np.ndarray, rel_step: float = 1e-5, damping: float = 1e-3,
-        ascent_zone: float = 0.0, ascent_rate: float = 0.0, ascent_cap: float = 1.0,
+        self, zone: float, floor: float, rate: float, mask: np.ndarray, jacobian: Jacobian, rel_step: float = 1e-5,
+        damping: float = 1e-3, ascent_zone: float = 0.0, ascent_rate: float = 0.0, ascent_cap: float = 1.0,
     ) -> None:
         self.zone, self.floor, self.rate = float(zone), float(floor), float(rate)
         self.ascent_zone, self.ascent_rate, self.ascent_cap = float(ascent_zone), float(ascent_rate), float(ascent_cap)
         self.damping = damping
         self.mask = mask.copy()
         self.rel_step = rel_step
-        self._jac = AnalyticJacobian(AnalyticConfig())
+        self._jac = jacobian  # the loop's own Jacobian plugin (it must provide J_end): the margin's derivatives
         self.activations = 0
 
     def gradient(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray) -> np.ndarray:

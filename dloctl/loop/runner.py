@@ -163,7 +163,7 @@ class Trial:
         self._build_plugins()
         mask = np.asarray(self.plugins.jacobian.mask, dtype=bool)  # part of the Jacobian contract
         self.fold_guard = (
-            FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask, damping=c.damping, ascent_zone=c.fold_ascent_zone,
+            FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask, self.plugins.jacobian, damping=c.damping, ascent_zone=c.fold_ascent_zone,
                       ascent_rate=c.fold_ascent_rate, ascent_cap=c.fold_ascent_cap)
             if c.fold_zone > 0 or c.fold_ascent_zone > 0 else None
         )
