@@ -30,6 +30,7 @@ commands:
   report    tables and figures of sweeps  dloctl report runs/sweeps/<sweep> [more sweeps ...]
   monitor   watch a run or a sweep live   dloctl monitor [RUN_DIR]
   plugins   list installed plugins        dloctl plugins
+  check-plugin  conformance of a plugin   dloctl check-plugin robot=myrobot [robot.params.key=value ...] [arms=1]
 
 options:
   --version   print dloctl's version
@@ -482,6 +483,26 @@ def cmd_plugins(args: list[str]) -> int:
     return EXIT_OK
 
 
+CHECK_USAGE = """usage: dloctl check-plugin GROUP=NAME [GROUP.params.KEY=VALUE ...] [arms=1|2]
+
+Builds the plugin as a trial does and runs the conformance checks of dloctl.conformance (Config
+defaults in their declared ranges, no I/O at construction, the group's Protocol and declared
+capabilities, stop()/close() idempotent, shapes and finiteness of what it returns). Hardware plugins
+are checked up to open(). Exit 0: conformant; 3: problems (one per line); 2: usage error.
+"""
+
+
+def cmd_check_plugin(args: list[str]) -> int:
+    from dloctl.conformance import main_check
+
+    if not args or any(a in ("-h", "--help") for a in args):
+        print(CHECK_USAGE)
+        return EXIT_OK if args else EXIT_USAGE
+    code, report = main_check(args[0], args[1:])
+    print(report)
+    return EXIT_OK if code == 0 else EXIT_NOT_CONVERGED
+
+
 def _lazy(module: str, func: str):
     def runner(args: list[str]) -> int:
         import importlib
@@ -495,6 +516,7 @@ def _lazy(module: str, func: str):
 COMMANDS = {
     "run": cmd_run,
     "plugins": cmd_plugins,
+    "check-plugin": cmd_check_plugin,
     "sweep": _lazy("dloctl.sweep.cli", "main"),
     "report": _lazy("dloctl.sweep.report_cli", "main"),
     "monitor": _lazy("dloctl.tui.monitor", "main"),

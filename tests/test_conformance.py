@@ -63,6 +63,11 @@ def test_a_jacobian_with_nonzero_masked_columns_is_reported(monkeypatch: pytest.
 
 
 def test_check_plugin_command_line() -> None:
-    ok = subprocess.run([sys.executable, "-c", "from dloctl.conformance import main_check; print(main_check('jacobian=fd', ['arms=1']))"],
+    ok = subprocess.run([sys.executable, "-m", "dloctl.cli", "check-plugin", "jacobian=fd", "arms=1"],
                         capture_output=True, text=True, timeout=300)
-    assert "(0, \"jacobian plugin 'fd': conformant\")" in ok.stdout, ok.stderr[-2000:]
+    assert ok.returncode == 0 and ok.stdout.strip() == "jacobian plugin 'fd': conformant", ok.stderr[-2000:]
+    bad = subprocess.run([sys.executable, "-m", "dloctl.cli", "check-plugin", "jacobian=fd", "jacobian.params.scheme=back"],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 3 and "jacobian plugin 'fd': 1 problem(s)" in bad.stdout, bad.stdout + bad.stderr
+    usage = subprocess.run([sys.executable, "-m", "dloctl.cli", "check-plugin", "gripper=x"], capture_output=True, text=True, timeout=120)
+    assert usage.returncode == 2 and usage.stderr.count("\n") == 1 and "GROUP one of perception" in usage.stderr
