@@ -15,7 +15,6 @@ from enum import StrEnum
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
 from dloctl.errors import ConfigError
@@ -279,6 +278,8 @@ class RunConfig:
 
 def register_schemas() -> None:
     """Store the schemas in Hydra's ConfigStore (idempotent)."""
+    from hydra.core.config_store import ConfigStore  # Hydra only where configs are composed
+
     cs = ConfigStore.instance()
     cs.store(name="run_schema", node=RunConfig)
     cs.store(group="object", name="object_schema", node=ObjectConfig)

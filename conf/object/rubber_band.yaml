@@ -1,7 +1,7 @@
 # Object 1 of the paper: a square-section rubber band, homogeneous and isotropic, very flexible.
 # E = 3.2 MPa and nu = 0.5 are the paper's estimates (section V-C). The section (10 mm x 10 mm), the
 # length (0.5 m) and the density (1100 kg/m^3, natural rubber ~ 920-1200) are our choice, consistent
-# with PHYSICS_NOTES' rubber-band case. Three markers, as in the paper.
+# with the rubber-band case of docs/physics.md. Three markers, as in the paper.
 defaults:
   - object_schema
   - _self_

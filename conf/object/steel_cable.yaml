@@ -1,7 +1,7 @@
 # Object 2 of the paper: a braided steel cable, stiff, neither homogeneous nor isotropic.
 # The paper gives steel's E = 180 GPa, nu = 0.303, but a braided cable bends far more easily than a
 # solid steel rod of the same radius: its wires slide on each other. We model it as the paper does,
-# with an effective (pre-estimated) modulus: r = 2 mm, L = 0.8 m, E_eff = 5 GPa (PHYSICS_NOTES'
+# with an effective (pre-estimated) modulus: r = 2 mm, L = 0.8 m, E_eff = 5 GPa (docs/physics.md's
 # braided-steel-like rod; solid steel would be 36x stiffer). Density 7800 kg/m^3 x a fill factor of
 # 0.8 for the strands. Four markers, as in the paper.
 defaults:

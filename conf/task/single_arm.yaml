@@ -4,7 +4,7 @@ defaults:
   - task_schema
   - _self_
 name: single_arm
-arms: 1
+arms: 1          # differs from default: one arm holds s = L; s = 0 is clamped at base_pose
 target: random
 initial: random
 base_pose: [0.0, 0.0, 0.0, 0.0, 1.5707963267948966, 0.0]

@@ -18,13 +18,15 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dloctl.config import SafetyConfig
 from dloctl.contracts import Pose
 from dloctl.errors import ConfigError
+
+if TYPE_CHECKING:
+    from dloctl.config import SafetyConfig
 
 __all__ = ["Supervisor", "Verdict", "WALL_HORIZON_S", "NOTE_ACCEL", "NOTE_WALL", "NOTE_SEPARATION", "NOTE_RECHECK"]
 

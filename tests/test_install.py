@@ -1,0 +1,108 @@
+"""The README's two commands in order on one venv: ``pip install .`` + ``dloctl run``, then ``pip install -e .``.
+
+A fresh venv gets dloctl installed from a copy of this repository's sources (so nothing is built inside
+the checkout), first non-editable; a real short ``dloctl run`` compiles and caches the numba kernels;
+then the same venv switches to an editable install and a fresh interpreter imports ``dloctl.rod``.
+Before the numba cache moved out of the package, ``pip uninstall`` left ``site-packages/dloctl/**/
+__pycache__/*.nbi|*.nbc`` behind, the folder became a namespace package shadowing the editable install,
+and the import failed with "cannot import name 'RodModel' from 'dloctl.rod' (unknown location)".
+
+To stay fast and offline the venv does not download dloctl's dependencies: it sees the test
+interpreter's site-packages through symbolic links (every entry except dloctl's own distribution,
+packages and editable hooks), and dloctl is installed ``--no-deps --no-build-isolation``. What is under
+test — dloctl's files in the new venv's site-packages and what they write at run time — is real.
+The run starts with an empty numba cache (the installed sources have a new path), so it compiles once.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCES = ("pyproject.toml", "README.md", "dloctl", "plugins", "conf")  # what pyproject.toml's build reads
+OWN_ENTRIES = ("dloctl", "dloctl_plugins", "dloctl_conf", "__editable__")  # the outer venv's dloctl install
+NUMBA_CACHE_FILES = ("*.nbi", "*.nbc")
+
+
+def _copy_sources(dst: Path) -> None:
+    ignore = shutil.ignore_patterns("__pycache__", "*.egg-info", *NUMBA_CACHE_FILES)
+    for name in SOURCES:
+        src = ROOT / name
+        if src.is_dir():
+            shutil.copytree(src, dst / name, ignore=ignore)
+        else:
+            shutil.copy2(src, dst / name)
+
+
+def _link_dependencies(deps: Path) -> None:
+    """``deps/``: a link to every entry of this interpreter's site-packages except dloctl's own."""
+    site = Path(sysconfig.get_paths()["purelib"])
+    deps.mkdir()
+    for entry in site.iterdir():
+        if entry.name.startswith(OWN_ENTRIES) or entry.suffix == ".pth":
+            continue
+        (deps / entry.name).symlink_to(entry)
+
+
+def _venv_site(venv: Path) -> Path:
+    out = subprocess.run([str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                         capture_output=True, text=True, check=True)
+    return Path(out.stdout.strip())
+
+
+def _run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def _pip_install(venv: Path, *args: str, cwd: Path, env: dict[str, str]) -> None:
+    # The test interpreter's pip, acting on the new venv (no ensurepip: faster, and no network).
+    cmd = [sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "-q", "--no-deps", *args]
+    done = _run(cmd, cwd, env, timeout=300)
+    assert done.returncode == 0, f"{' '.join(cmd)} failed:\n{done.stdout}\n{done.stderr}"
+
+
+def test_install_run_then_editable_in_one_venv(tmp_path: Path) -> None:
+    src, venv, work, cache_home = tmp_path / "src", tmp_path / "venv", tmp_path / "work", tmp_path / "xdg-cache"
+    src.mkdir()
+    work.mkdir()
+    _copy_sources(src)
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    site = _venv_site(venv)
+    _link_dependencies(tmp_path / "deps")
+    (site / "_dloctl_test_deps.pth").write_text(f"{tmp_path / 'deps'}\n")
+
+    # A user's environment: no NUMBA_CACHE_DIR of ours, a private XDG cache, nothing of the checkout on the path.
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "PYTHONPATH", "VIRTUAL_ENV")}
+    env["XDG_CACHE_HOME"] = str(cache_home)
+    env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}"
+
+    _pip_install(venv, str(src), cwd=work, env=env)
+    installed = site / "dloctl"
+    assert (installed / "rod" / "__init__.py").is_file(), "the non-editable install did not put dloctl in site-packages"
+
+    run = _run([str(venv / "bin" / "dloctl"), "run", "ui=none", "task.max_iterations=5"], work, env, timeout=600)
+    summaries = list((work / "runs").rglob("summary.json"))
+    assert run.returncode == 3 and len(summaries) == 1, f"dloctl run: exit {run.returncode}\n{run.stdout}\n{run.stderr}"
+    summary = json.loads(summaries[0].read_text())
+    assert summary["iterations"] == 5 and summary["status"] == "not_converged", summary
+
+    cached = [p for pattern in NUMBA_CACHE_FILES for p in (cache_home / "dloctl" / "numba").rglob(pattern)]
+    assert any(p.suffix == ".nbi" for p in cached), f"no numba index files under {cache_home}/dloctl/numba"
+    in_package = [p for pattern in NUMBA_CACHE_FILES for p in installed.rglob(pattern)]
+    assert not in_package, f"numba cache files inside the installed package: {in_package[:3]}"
+
+    _pip_install(venv, "-e", str(src), cwd=work, env=env)
+    probe = "import dloctl; from dloctl.rod import RodModel; print(dloctl.__file__)"
+    imported = _run([str(venv / "bin" / "python"), "-c", probe], work, env, timeout=120)
+    assert imported.returncode == 0, f"import after the editable reinstall failed:\n{imported.stderr}"
+    assert Path(imported.stdout.strip()).resolve() == (src / "dloctl" / "__init__.py").resolve(), imported.stdout
