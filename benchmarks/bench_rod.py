@@ -9,7 +9,7 @@ stability test) vs the same shooting with ``scipy.optimize.least_squares`` over 
 first-call JIT cost in a fresh subprocess with an empty and with a warm NUMBA_CACHE_DIR. Results go to
 benchmarks/results/rod.json.
 
-The case is PHYSICS_NOTES' rubber band (L = 0.5 m, r = 5 mm, E = 3.2 MPa, nu = 0.5, rho = 1100 kg/m^3,
+The case is docs/physics.md's rubber band (L = 0.5 m, r = 5 mm, E = 3.2 MPa, nu = 0.5, rho = 1100 kg/m^3,
 ends clamped horizontally 0.45 m apart): its sag curves up to ~6 1/m, a realistic controller load.
 """
 

@@ -2,7 +2,7 @@
 
 The same static Cosserat IVP (paper eq. 1: p' = R v, R' = R hat(u), n' = -f, m' = -p' x n - l with the
 linear constitutive law) integrated by ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-10, atol 1e-12:
-PHYSICS_NOTES' independent reference), piece by piece so each call sees constant properties; on top
+the independent reference of docs/physics.md), piece by piece so each call sees constant properties; on top
 of it a forward-difference deformation Jacobian and a Levenberg–Marquardt shooting solve
 (``scipy.optimize.least_squares``). This is what a careful first implementation in plain scipy looks
 like — cross products written out, no ``np.cross`` overhead — not a straw man.

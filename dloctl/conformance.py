@@ -52,14 +52,15 @@ def _no_network() -> Iterator[None]:
     def refuse(*_args: Any, **_kw: Any) -> None:
         raise OSError("dloctl conformance: network I/O during construction (connect in open())")
 
-    saved = socket.socket.connect, socket.socket.bind, socket.create_connection
-    socket.socket.connect = refuse  # type: ignore[method-assign]
-    socket.socket.bind = refuse  # type: ignore[method-assign]
-    socket.create_connection = refuse  # type: ignore[assignment]
+    patched: list[tuple[Any, str]] = [(socket.socket, "connect"), (socket.socket, "bind"), (socket, "create_connection")]
+    saved = [getattr(owner, name) for owner, name in patched]
+    for owner, name in patched:
+        setattr(owner, name, refuse)
     try:
         yield
     finally:
-        socket.socket.connect, socket.socket.bind, socket.create_connection = saved  # type: ignore[method-assign,assignment]
+        for (owner, name), original in zip(patched, saved, strict=True):
+            setattr(owner, name, original)
 
 
 def scene_context(arms: int = 2, seed: int = 0) -> tuple[PluginContext, list[Pose]]:

@@ -18,7 +18,7 @@ from dloctl.rod.ivp import PointPlan, plan_points, positions_at
 
 DEFAULT_SEED_SCALE = 3.0  # random candidate seeds: wrench components ~ N(0, this) in units EI/L^2, EI/L
 
-__all__ = ["DEFAULT_SEED_SCALE", "end_poses", "marker_misfit", "best_equilibrium", "CandidateSearch", "ShootingStart"]
+__all__ = ["DEFAULT_SEED_SCALE", "warm_equilibrium", "end_poses", "marker_misfit", "best_equilibrium", "CandidateSearch", "ShootingStart"]
 
 
 def end_poses(data_grippers: list[Pose], arms: int, base_pose: Pose | None) -> tuple[Pose, Pose]:
@@ -76,6 +76,18 @@ def best_equilibrium(
     return shape, misfit, len(found)
 
 
+def warm_equilibrium(context: PluginContext, data: EstimatorInput, model: RodModel | None = None) -> Gamma0 | None:
+    """Γ0 of the model's equilibrium between the measured end poses, warm-started from
+    ``data.previous`` (no stability test: a warm start stays on its branch); None if it fails."""
+    start, end = end_poses(data.grippers, context.arms, context.base_pose)
+    try:
+        shape = solve_clamped_clamped(model or context.model, (start.p, start.R), (end.p, end.R), guess=data.previous,
+                                      check_stability=False)
+    except ConvergenceError:
+        return None
+    return shape.gamma0
+
+
 class CandidateSearch:
     """Γ̂0 at t = 0: the equilibrium of the model between the measured end poses that best fits the
     markers, among ``candidates`` seeded random starts on top of the physical path, zero and mirrored
@@ -108,6 +120,11 @@ class ShootingStart:
 
     def initialize(self, data: EstimatorInput) -> Gamma0:
         return self._initial.initialize(data)
+
+    def resolve(self, data: EstimatorInput) -> Gamma0:
+        """A fresh shooting estimate: warm-started from the previous one, the t = 0 search if that fails."""
+        gamma0 = warm_equilibrium(self.context, data)
+        return gamma0 if gamma0 is not None else self._initial.initialize(data)
 
     def ends(self, data: EstimatorInput) -> tuple[Pose, Pose]:
         """(s = 0 pose, s = L pose) as measured this cycle."""

@@ -19,7 +19,6 @@ sensible parameter; a third-party plugin gets that much for free). This module i
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import re
 import typing
@@ -157,9 +156,14 @@ def _check_any(key: str, value: Any) -> None:
             _check_any(f"{key}.{k}", x)
 
 
-@functools.cache
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
 def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
+    """typing.get_type_hints of a dataclass, cached (resolving string annotations costs ~50 us)."""
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls)
+    return _HINTS[cls]
 
 
 def check_dataclass(obj: Any, prefix: str) -> None:

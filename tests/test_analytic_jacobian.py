@@ -33,7 +33,7 @@ FD_REL_STEP = 1e-4  # reference step, a fraction of the characteristic scales (L
 
 
 def _gravity_band() -> RodModel:
-    # rubber band (PHYSICS_NOTES), square section: isotropic bending, heavy relative to its stiffness
+    # rubber band (docs/physics.md), square section: isotropic bending, heavy relative to its stiffness
     return RodModel.rectangular(0.5, 0.01, 0.01, 3.2e6, 0.5, 1100.0)
 
 

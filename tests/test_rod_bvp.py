@@ -1,4 +1,4 @@
-"""Boundary-value solves: closed forms, invariants, the PHYSICS_NOTES traps and failure modes.
+"""Boundary-value solves: closed forms, invariants, the traps of docs/physics.md and failure modes.
 
 Frames: R0 = [[0,0,1],[0,1,0],[-1,0,0]] maps the local tangent z to world x, local y to world y and local
 x to world -z, so gravity (world -z) loads a horizontal rod along its local x axis and bends it about
@@ -318,7 +318,7 @@ def test_heterogeneous_clamped_clamped_solve_meets_poses() -> None:
     assert curvature[middle].mean() < curvature[~middle].mean()
 
 
-# -------------------------------------------------------------------------------- PHYSICS_NOTES traps
+# -------------------------------------------------------------------------------- docs/physics.md traps
 def test_rubber_band_default_solve_is_stable_sag_not_arch() -> None:
     model = rubber_band()
     end = (np.array([0.45, 0.0, 0.0]), HORIZONTAL)
@@ -337,7 +337,7 @@ def test_rubber_band_zero_guess_lands_on_unstable_arch() -> None:
     assert arch.stable is False  # ...that the conjugate-point test rejects
     assert not is_stable(arch)
     sag = solve_clamped_clamped(model, (ORIGIN, HORIZONTAL), end)
-    # PHYSICS_NOTES: the arch is 191 mm from the sag (measured 191.0 mm) and has the higher energy
+    # docs/physics.md: the arch is 191 mm from the sag (measured 191.0 mm) and has the higher energy
     assert np.linalg.norm(arch.p - sag.p, axis=1).max() == pytest.approx(0.191, abs=1e-3)
     assert elastic_energy(arch) > elastic_energy(sag)
     with pytest.raises(ConvergenceError, match="only an unstable equilibrium"):

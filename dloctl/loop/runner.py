@@ -188,9 +188,9 @@ class Trial:
         )
         robot = registry.build("robot", cfg.robot.name, cfg.robot.params, ctx)
         simulating = isinstance(robot, SimulatingRobot)
-        if simulating:
+        if isinstance(robot, SimulatingRobot):
             registry.verify("robot", cfg.robot.name, robot.world, SimulatedWorld)
-        ctx.world = robot.world if simulating else None
+            ctx.world = robot.world
         self.world = ctx.world
         if cfg.clock == "sim" and not simulating:
             raise ConfigError(f"clock=sim needs a simulating robot (robot=sim_rod); robot={cfg.robot.name} drives real arms: use clock=realtime (or auto)")
@@ -208,7 +208,8 @@ class Trial:
         self.context = ctx
 
     def _stiffness_scale(self) -> float:
-        return float(self.plugins.estimator.stiffness_scale) if self.adapting else math.nan  # type: ignore[attr-defined]
+        est = self.plugins.estimator
+        return float(est.stiffness_scale) if isinstance(est, AdaptingEstimator) else math.nan
 
     def _setup_task(self, robot: Any) -> None:
         task = self.cfg.task
@@ -261,7 +262,8 @@ class Trial:
             if found is None:
                 raise ConfigError("no attainable random target found in task.workspace after 40 draws; widen it or lower task.min_initial_error_mm")
             pts, shape, poses = found
-            self.target, self.target_shape, self.target_poses = pts, shape, poses
+            self.target, self.target_shape = pts, shape
+            self.target_poses = list(poses) if poses is not None else []
 
     def _approach(self, robot: Any, poses: list[Pose]) -> None:
         """Drive real arms to ``poses`` before the loop: eq. (3)'s proportional twists at
@@ -406,7 +408,7 @@ class Trial:
                     w.write_extra("shapes.json", shapes)
                     if st.markers is not None and np.all(np.isfinite(st.markers)):
                         # the shape this run ended in, as a target file another run can reach again
-                        w.write_extra("final_target.json", target_document(self.cfg.object.name, self.marker_s, st.markers))
+                        w.write_extra("final_target.json", target_document(self.cfg.object.name, self.marker_s.tolist(), st.markers))
             except OSError as err:
                 summary = replace(summary, status=STATUS_ERROR, reason=(
                     f"run directory write failed: {_write_failure(err)} (the trial had ended {summary.status}"

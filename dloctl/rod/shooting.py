@@ -9,7 +9,7 @@ rubber band and a steel cable. The Levenberg–Marquardt loop (forward-differenc
 diagonal damping; Broyden secant updates between FD Jacobians for a direct solve from a guess) runs
 compiled. When a direct solve fails, or when no guess is given, a continuation
 follows a physical loading path from the unloaded rest shape: gravity, tip loads and the far end pose
-are ramped together with an adaptive step (PHYSICS_NOTES: the zero guess can land on an unstable arch).
+are ramped together with an adaptive step (docs/physics.md: the zero guess can land on an unstable arch).
 Every returned equilibrium meets the boundary conditions to ``tol``; otherwise ConvergenceError.
 
 Stability (clamped–clamped): no conjugate point, i.e. det Y(s) keeps its sign on (0, L], with
@@ -362,7 +362,7 @@ def elastic_energy(shape: RodShape) -> float:
 def _physical_path(
     model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.ndarray, tol: float, maxit: int
 ) -> tuple[np.ndarray, int]:
-    """Continuation along physical loading paths (PHYSICS_NOTES), keeping the first stable result,
+    """Continuation along physical loading paths (docs/physics.md), keeping the first stable result,
     tried in the order B, A, C.
 
     A: the free rod sags as a cantilever under its weight (a well-posed clamped-free solve), then its
@@ -485,7 +485,7 @@ def solve_clamped_free(
             x = x_try
     if x is None:
         # A direct solve from zero can converge to a curled, unphysical branch of a heavy cantilever
-        # (PHYSICS_NOTES), so without a guess the loads are always ramped from the unloaded rod.
+        # (docs/physics.md), so without a guess the loads are always ramped from the unloaded rod.
         try:
             x, it = _continuation(
                 problem, MODE_FREE, lambda t: (t * F, tR_of(t), t), tol, max_iterations, max_step=0.1

@@ -48,9 +48,11 @@ _REFINE_ITERATIONS = 14  # golden-section steps (the bracket shrinks to 0.2 * 0.
 
 @dataclass
 class FitConfig:
-    # weight of the grasped-end pose residuals relative to the markers: 3 makes the measured grippers
-    # (known to the robot's accuracy) nearly constraints, so the markers mostly inform the stiffness
-    # (0.1 let the estimate trade end-pose error for marker fit and drift off the real wrench)
+    # weight of the grasped-end pose residuals relative to the markers' (rotations scaled by L): 3 makes
+    # the measured grippers (known to the robot's accuracy) nearly constraints, so the markers mostly
+    # inform the stiffness. Measured: 0.1 and 3 give the same biarm35 outcomes (rubber band and steel
+    # cable 35/35, same mean cosine), but from a wrong start (α = 1, truth 2) with moving grippers 3
+    # reaches the truth within 60 cycles and 0.1 is still at 1.37 (tests/test_estimators.py)
     pose_weight: float = spec(3.0, ge=0, le=1e6)
     max_steps: int = spec(1, ge=1, le=100)  # Gauss-Newton steps per cycle (the state moves little between cycles)
     # Levenberg damping on the scaled columns, relative to the mean curvature. Small: each cycle's
@@ -250,6 +252,7 @@ class FitEstimator(ShootingStart):
         nj = ncol - adapt
         A[:k3, :nj] = jac.J[:, cols[:nj]]
         A[k3 : k3 + 6] = self._pose_rows[:, cols]
+        assert jac.J_end is not None  # previous_jacobian returns only Jacobians with their s = L block
         A[k3 + 6 : k3 + 12, :nj] = self._weights[:, None] * jac.J_end[:, cols[:nj]]
         if adapt:
             # θ column at the model's θ: α and (n0, m0) scaled together by e^h (model at θ + h cached)

@@ -51,6 +51,7 @@ class KinematicEstimator(ShootingStart):
         start, end = self.ends(data)
         L = self.model.length
         d_start = np.concatenate([start.p - prev.p0, log_so3(start.R @ prev.R0.T)])
+        assert jac.J_end is not None  # previous_jacobian returns only Jacobians with their s = L block
         A = jac.J_end[:, 6:12]
         B = jac.J_end[:, 0:6]
         est = prev
@@ -69,5 +70,5 @@ class KinematicEstimator(ShootingStart):
             if self.last_residual_m < self.config.tolerance_m:
                 break
         if self.last_residual_m > self.config.resolve_above_m:
-            return self._initial.update(data)
+            return self.resolve(data)
         return est

@@ -10,9 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from dloctl.contracts import EstimatorInput, PluginContext
-from dloctl.errors import ConvergenceError
-from dloctl.estimation import DEFAULT_SEED_SCALE, CandidateSearch, end_poses
-from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
+from dloctl.estimation import DEFAULT_SEED_SCALE, CandidateSearch, warm_equilibrium
+from dloctl.rod import Gamma0, RodModel
 from dloctl.validation import spec
 
 __all__ = ["ShootingEstimator", "ShootingConfig"]
@@ -40,14 +39,7 @@ class ShootingEstimator:
         return gamma0
 
     def update(self, data: EstimatorInput) -> Gamma0:
-        start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
-        guess = data.previous
-        try:
-            shape = solve_clamped_clamped(
-                self.context.model, (start.p, start.R), (end.p, end.R), guess=guess, check_stability=False
-            )
-        except ConvergenceError:
-            return self.initialize(data)
-        return shape.gamma0
+        gamma0 = warm_equilibrium(self.context, data)
+        return gamma0 if gamma0 is not None else self.initialize(data)
 
 
