@@ -318,16 +318,52 @@ def bench_cycle(sc: Scene, reps: int, ref_reps: int, stages: bool) -> list[Row]:
     # the same code with every IVP on scipy: the estimator's own IVPs included
     with mock.patch.object(fit_module, "positions_at", scipy_positions_at):
         ref = measure(lambda: control_cycle(sc, st, ref_est, ref_jac, scipy_positions_at), ref_reps, warmup=1)
-    goals = []
+    real = real_step(sc)
+    fig_real = measure(real, reps)
+    goals, ratio_goal = [], []
     if nc == 4 and sc.model.grid.n == 100:
-        goals = [(f"cycle <= {GOAL_CYCLE_US:.0f} us", fig["median_us"] <= GOAL_CYCLE_US),
-                 (f"ratio >= {GOAL_CYCLE_RATIO:.0f}x", ref["median_us"] / fig["median_us"] >= GOAL_CYCLE_RATIO)]
-    rows = [Row("cycle", sc.name, f"{nc} points, analytic", fig, "same cycle, scipy IVP + FD", ref, goals,
-                {"fit_misfit_m": sc.estimator.last_misfit_m}),
-            Row("cycle", sc.name, f"{nc} points, fd forward", fig_fd, "same cycle, scipy IVP + FD", ref)]
+        goals = [(f"cycle <= {GOAL_CYCLE_US:.0f} us", fig_real["median_us"] <= GOAL_CYCLE_US)]
+        ratio_goal = [(f"ratio >= {GOAL_CYCLE_RATIO:.0f}x", ref["median_us"] / fig["median_us"] >= GOAL_CYCLE_RATIO)]
+    rows = [Row("cycle", sc.name, f"{nc} points, the runner's shape step + supervisor", fig_real,
+                "same cycle, scipy IVP + FD", ref, goals),
+            Row("cycle", sc.name, f"{nc} points, analytic (replica on swappable IVPs)", fig, "same cycle, scipy IVP + FD", ref,
+                ratio_goal, {"fit_misfit_m": sc.estimator.last_misfit_m}),
+            Row("cycle", sc.name, f"{nc} points, fd forward (replica)", fig_fd, "same cycle, scipy IVP + FD", ref)]
     if stages:
         rows += bench_stages(sc, reps)
     return rows
+
+
+def real_step(sc: Scene, warmup_cycles: int = 150) -> Callable[[], Any]:
+    """The runner's own updating cycle after the perception read — :meth:`Trial.shape_step` (estimate,
+    Jacobian, eq. 2, fold guard, trust region, targets) then eq. (3) and the supervisor, as
+    :meth:`Trial._run` calls them — on the mid-run state of a real trial of the scene (same object,
+    control points and target; ``warmup_cycles`` cycles run first)."""
+    import copy
+
+    from dloctl.loop.runner import build_trial
+
+    rc = copy.deepcopy(sc.rc)
+    L = rc.object.length
+    rc.task.target, rc.task.target_points = "points", sc.state.target.tolist()
+    rc.task.initial = "poses"
+    rc.task.initial_poses = [[0.0, 0.0, 0.0, 0.0, math.pi / 2, 0.0], [0.7 * L, 0.0, 0.0, 0.0, math.pi / 2, 0.0]]
+    rc.task.max_iterations = warmup_cycles
+    trial = build_trial(rc, [])
+    trial.run()  # to a mid-run state; the trial's own loop state stays in trial._state
+    st, c = trial._state, rc.controller
+    frame = trial.plugins.perception.read(st.clock.now)
+    grippers = trial.plugins.robot.grippers()
+    sup = Supervisor(c.safety, L, 2, None)
+
+    def step() -> Any:
+        timing: dict[str, float] = {}
+        trial.shape_step(st, frame, grippers, c.gain, timing, time.perf_counter())
+        raw = np.array([pose_twist(g, t, c.translation_gain, c.rotation_gain, math.inf, math.inf)
+                        for g, t in zip(grippers, st.targets_out, strict=True)])
+        return sup.filter(raw, grippers, c.dt_s)
+
+    return step
 
 
 def _one_step(sc: Scene) -> tuple[np.ndarray, EstimatorInput, Gamma0, JacobianResult, LawStep]:
@@ -372,6 +408,8 @@ def bench_guard(sc: Scene, reps: int) -> list[Row]:
     """The fold guard (added to the runner's cycle in sessions 2-3, not in :func:`control_cycle`): its
     margin every cycle, and its two regimes forced on this state by zones above any margin. Run on the
     3-point scene: with 3 markers and two arms the marker Jacobian has the null space the ascent uses."""
+    from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
+
     c = sc.rc.controller
     _, _, gh, jac, law = _one_step(sc)
     mask = jac.mask

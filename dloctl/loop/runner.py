@@ -463,7 +463,7 @@ class Trial:
             return law, 1.0
         return LawStep(law.step * factor, law.gain_pinv * factor, law.sigmas), factor
 
-    def _shape_step(self, st: _LoopState, frame: Any, grippers: list[Pose], gain: float, timing: dict[str, float], t1: float) -> _Step:
+    def shape_step(self, st: _LoopState, frame: Any, grippers: list[Pose], gain: float, timing: dict[str, float], t1: float) -> _Step:
         """Estimate Γ̂0, take eq. (2)'s step (fold guard, trust region) and set the arms' targets; the
         estimation (since ``t1``, the end of perception) and Jacobian times go into ``timing`` [ms]. A
         non-finite Γ̂0, step or target leaves Γ0,k+1 and the targets as they were and is returned as the
@@ -615,7 +615,7 @@ class Trial:
             else:
                 if settled or st.gamma_hat is None:
                     updated = True
-                    step = self._shape_step(st, frame, grippers, gain, timing, t1)
+                    step = self.shape_step(st, frame, grippers, gain, timing, t1)
                 else:  # tracking the previous targets until the arms settle
                     step.t3 = time.perf_counter()
                     timing.update(estimation=(step.t3 - t1) * 1e3, jacobian=0.0)
