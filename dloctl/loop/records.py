@@ -1,7 +1,11 @@
-"""In-memory records of a trial and their on-disk (JSON lines) form.
+"""The run formats: in-memory records of a trial and their on-disk form.
 
-The on-disk trace is one JSON object per line, flat keys, appended and flushed each iteration, so a run
-killed at any moment keeps every completed iteration and ``pandas.read_json(path, lines=True)`` reads it.
+A run directory holds ``setup.json`` (:class:`RunSetup`, written at start), ``trace.jsonl`` (one
+:class:`IterationRecord` per line as :func:`to_row` flattens it, appended and flushed each iteration, so
+a run killed at any moment keeps every completed iteration and ``pandas.read_json(path, lines=True)``
+reads it) and ``summary.json`` (:class:`TrialSummary`, written at the end). ``setup.json`` and
+``summary.json`` carry ``schema_version`` (:data:`SCHEMA_VERSION`); the trace's version is its
+setup's. NaN is written as ``null``. Read them back with :mod:`dloctl.loop.runfiles`.
 """
 
 from __future__ import annotations
@@ -17,13 +21,18 @@ import numpy as np
 __all__ = [
     "IterationRecord", "TrialSummary", "to_row", "read_trace", "upgrade_summary", "STATUS_CONVERGED",
     "STATUS_NOT_CONVERGED", "STATUS_SAFETY_STOP", "STATUS_INTERRUPTED", "STATUS_ERROR", "RENAMED_SUMMARY_KEYS",
+    "SCHEMA_VERSION", "RunSetup", "STATUSES", "from_row",
 ]
+
+SCHEMA_VERSION = 1  # of setup.json, trace.jsonl and summary.json; raised on an incompatible change
 
 STATUS_CONVERGED = "converged"
 STATUS_NOT_CONVERGED = "not_converged"  # timeout, iteration limit, stall
 STATUS_SAFETY_STOP = "safety_stop"  # the supervisor, an operator's safe stop, a robot fault
 STATUS_INTERRUPTED = "interrupted"  # SIGINT / SIGTERM / ctrl+c: the arms were stopped, the trial cut short
 STATUS_ERROR = "error"  # a crash or a failed write of the run directory
+
+STATUSES = (STATUS_CONVERGED, STATUS_NOT_CONVERGED, STATUS_SAFETY_STOP, STATUS_INTERRUPTED, STATUS_ERROR)
 
 # Summary keys written by earlier versions -> today's name. ``loop_rate_hz`` was 1 / median compute time
 # of the updating cycles, which is what ``compute_rate_hz`` is now.
@@ -70,6 +79,66 @@ class IterationRecord:
 
 
 @dataclass
+class RunSetup:
+    """setup.json: what a trial set out to do. Units: m, mm, s, m/s, rad/s; poses as p (3) + rotation
+    vector (3); shapes as 41 node positions (None when the object is not simulated)."""
+
+    object: str
+    task: str
+    seed: int
+    arms: int
+    marker_s: list[float]
+    n_markers: int
+    target: list[list[float]]  # (n_c, 3) target marker positions [m], world frame
+    initial_markers: list[list[float]]
+    initial_mean_error_mm: float
+    tolerance_mm: float
+    dt_s: float
+    run_dir: str
+    sigma_threshold: float
+    max_speed_m_s: float
+    max_angular_speed_rad_s: float
+    gain_bounds: list[float]
+    gain_step: float
+    stale_timeout_s: float
+    workspace_min: list[float]
+    workspace_max: list[float]
+    max_separation_m: float
+    length: float
+    initial_grippers: list[list[float]]
+    target_shape: list[list[float]] | None = None
+    initial_shape: list[list[float]] | None = None
+    target_grippers: list[list[float]] | None = None
+    clock: str = "sim"
+    schema_version: int = SCHEMA_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        return _clean(asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> RunSetup:
+        """Read back a setup.json mapping (``null`` floats become NaN, unknown keys are ignored; raises
+        ``ValueError`` naming the first missing key, or a newer schema version)."""
+        return _from_dict(cls, data, "setup")
+
+
+def _from_dict(cls: Any, data: Mapping[str, Any], what: str) -> Any:
+    version = data.get("schema_version", 0)  # files written before the version existed are version 0
+    if not isinstance(version, int) or version > SCHEMA_VERSION:
+        raise ValueError(f"{what}: schema_version {version!r} is newer than this dloctl's ({SCHEMA_VERSION}); upgrade dloctl")
+    kwargs: dict[str, Any] = {}
+    for f in fields(cls):
+        if f.name not in data:
+            if f.default is MISSING and f.default_factory is MISSING:
+                raise ValueError(f"{what}: missing key {f.name!r}")
+            continue
+        v = data[f.name]
+        kwargs[f.name] = math.nan if v is None and f.type == "float" else v  # NaN is null on disk
+    kwargs["schema_version"] = SCHEMA_VERSION if "schema_version" in kwargs else 0
+    return cls(**kwargs)
+
+
+@dataclass
 class TrialSummary:
     """summary.json: the outcome of a trial."""
 
@@ -96,6 +165,7 @@ class TrialSummary:
     fold_barrier_cycles: int = 0  # ... of which its barrier bent the step
     snaps: int | None = None  # simulated object's snap-throughs to another branch (None: not simulated)
     clock: str = "sim"  # the loop's time base: sim (dt_s per cycle) or realtime (paced on the monotonic clock)
+    schema_version: int = SCHEMA_VERSION
     overruns: int = 0  # clock=realtime: cycles that overran their period
     period_jitter_ms: float = math.nan  # standard deviation of the measured cycle periods [ms]
     period_max_deviation_ms: float = math.nan  # largest |period - dt_s| [ms]
@@ -114,16 +184,7 @@ class TrialSummary:
         """A summary read back from summary.json (this version's or an earlier one's): old key names
         are mapped (:data:`RENAMED_SUMMARY_KEYS`), ``null`` floats become NaN, unknown keys are ignored.
         Raises ``ValueError`` naming the first missing required key."""
-        d = upgrade_summary(data)
-        kwargs: dict[str, Any] = {}
-        for f in fields(cls):
-            if f.name not in d:
-                if f.default is MISSING and f.default_factory is MISSING:
-                    raise ValueError(f"summary: missing key {f.name!r}")
-                continue
-            v = d[f.name]
-            kwargs[f.name] = math.nan if v is None and f.type == "float" else v  # NaN is null on disk
-        return cls(**kwargs)
+        return _from_dict(cls, upgrade_summary(data), "summary")
 
 
 def upgrade_summary(data: Mapping[str, Any]) -> dict[str, Any]:
@@ -161,6 +222,20 @@ def to_row(record: IterationRecord) -> dict[str, Any]:
     del row["timing_ms"]
     row["timing_ms"] = _clean(dict(record.timing_ms))
     return row
+
+
+def from_row(row: Mapping[str, Any]) -> IterationRecord:
+    """The IterationRecord of an on-disk trace row (:func:`to_row`'s inverse: the flattened
+    ``error_i_mm`` / ``t_*_ms`` columns are dropped, ``null`` floats become NaN)."""
+    names = {f.name: f for f in fields(IterationRecord)}
+    kwargs: dict[str, Any] = {}
+    for k, v in row.items():
+        if k in names:
+            kwargs[k] = math.nan if v is None and names[k].type == "float" else v
+    missing = [n for n, f in names.items() if n not in kwargs and f.default is MISSING and f.default_factory is MISSING]
+    if missing:
+        raise ValueError(f"trace row: missing key {missing[0]!r}")
+    return IterationRecord(**kwargs)
 
 
 def read_trace(path: str) -> list[dict[str, Any]]:

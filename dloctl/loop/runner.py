@@ -41,6 +41,7 @@ from dloctl.loop.records import (
     STATUS_NOT_CONVERGED,
     STATUS_SAFETY_STOP,
     IterationRecord,
+    RunSetup,
     TrialSummary,
 )
 from dloctl.loop.rundir import interrupt_reason
@@ -531,8 +532,9 @@ class Trial:
 
     # ------------------------------------------------------------------ the loop
     def _setup_info(self, st: _LoopState, frame: Any) -> dict[str, Any]:
+        """setup.json's content (:class:`RunSetup`, as a mapping the sinks take)."""
         cfg, task, c = self.cfg, self.cfg.task, self.cfg.controller
-        return {
+        return RunSetup(**{
             "object": cfg.object.name, "task": cfg.task.name, "seed": cfg.seed, "arms": self.arms,
             "marker_s": self.marker_s.tolist(), "n_markers": len(self.marker_s), "target": self.target.tolist(),
             "initial_markers": frame.markers.tolist(), "initial_mean_error_mm": st.init_mean,
@@ -548,7 +550,8 @@ class Trial:
             "length": self.model.length,
             "initial_grippers": [_pose_list(g) for g in self.plugins.robot.grippers()],
             "target_grippers": [_pose_list(g) for g in self.target_poses] or None,
-        }
+            "clock": self.clock_kind,
+        }).to_dict()
 
     def _run(self, st: _LoopState, t_wall0: float) -> tuple[str, str]:
         """The loop; returns (status, reason). Raises whatever a plugin or the run writer raised."""

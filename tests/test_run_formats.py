@@ -1,0 +1,102 @@
+"""Round trip of the run formats (rosbags' test_roundtrip.py): records written by the run writer and
+read back through dloctl.loop.records compare equal, field by field (NaN written as null reads back as
+NaN); readers refuse a file from a newer schema version and map the keys of older ones."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dloctl.loop.records import (
+    SCHEMA_VERSION,
+    IterationRecord,
+    RunSetup,
+    TrialSummary,
+    from_row,
+    read_trace,
+)
+from dloctl.loop.sinks import RunWriter
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return (math.isnan(a) and math.isnan(b)) or a == b
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    return bool(a == b) and type(a) is type(b) or (isinstance(a, (int, float)) and isinstance(b, (int, float)) and a == b)
+
+
+def _record(k: int, rng: np.random.Generator) -> IterationRecord:
+    f = lambda: float(rng.normal())  # noqa: E731
+    errors = [abs(f()) for _ in range(3)]
+    return IterationRecord(
+        iteration=k, time_s=0.01 * k, wall_s=0.002 * k, errors_mm=errors, mean_error_mm=float(np.mean(errors)),
+        max_error_mm=max(errors), gamma_hat=[f() for _ in range(12)], gamma_next=[] if k % 3 else [f() for _ in range(12)],
+        grippers=[[f() for _ in range(6)] for _ in range(2)], targets=[[f() for _ in range(6)] for _ in range(2)],
+        commands=[[f() for _ in range(6)] for _ in range(2)], sigma_min=f(), cosine=math.nan if k % 2 else f(),
+        gain=0.05, held=bool(k % 4 == 0), hold_reason="paused" if k % 4 == 0 else "", frames_dropped=k % 2,
+        timing_ms={"perception": abs(f()), "cycle": abs(f())}, markers=[[f() for _ in range(3)] for _ in range(3)],
+        model_points=[[f() for _ in range(3)] for _ in range(3)], frame_seq=k, frame_age_s=0.0, supervisor="speed limited x0.5",
+        speed_scale=0.5, updated=bool(k % 2), event="gain 0.05 -> 0.06" if k == 2 else "", fold_margin=math.nan,
+        fold_guarded=k == 1, fold_barrier=False, stiffness_scale=2.0, period_s=0.01, overrun=k == 3,
+        wrenches=[[f() for _ in range(6)] for _ in range(2)],
+    )
+
+
+def _setup() -> RunSetup:
+    return RunSetup(
+        object="steel_cable", task="biarm", seed=3, arms=2, marker_s=[0.16, 0.32], n_markers=2,
+        target=[[0.1, 0.0, 0.0], [0.2, 0.0, 0.0]], initial_markers=[[0.1, 0.0, -0.01], [0.2, 0.0, -0.02]],
+        initial_mean_error_mm=15.0, tolerance_mm=1.0, dt_s=0.01, run_dir="runs/x", sigma_threshold=1e-6,
+        max_speed_m_s=0.1, max_angular_speed_rad_s=0.6, gain_bounds=[0.01, 0.5], gain_step=0.01, stale_timeout_s=0.5,
+        workspace_min=[-1.0, -1.0, -1.0], workspace_max=[1.5, 1.0, 1.0], max_separation_m=0.784, length=0.8,
+        initial_grippers=[[0.0] * 6, [0.6, 0, 0, 0, 1.57, 0]], target_shape=None, initial_shape=[[0.0, 0.0, 0.0]] * 41,
+        target_grippers=None, clock="realtime",
+    )
+
+
+def test_trace_setup_and_summary_round_trip(tmp_path: Path) -> None:
+    rng = np.random.default_rng(11)
+    records = [_record(k, rng) for k in range(7)]
+    setup = _setup()
+    summary = TrialSummary("interrupted", "interrupted by SIGTERM", 7, 0.5, math.nan, 20.0, None, 0.07, 0.3,
+                           object="steel_cable", task="biarm", seed=3, compute_rate_hz=4000.0, clock="realtime",
+                           overruns=2, period_jitter_ms=0.05, snaps=None)
+    w = RunWriter(tmp_path)
+    w.on_start(setup.to_dict())
+    for r in records:
+        w.on_iteration(r)
+    w.on_end(summary)
+    back = [from_row(row) for row in read_trace(str(tmp_path / "trace.jsonl"))]
+    assert len(back) == len(records)
+    for r, b in zip(records, back, strict=True):
+        for f in dataclasses.fields(IterationRecord):
+            assert _same(getattr(r, f.name), getattr(b, f.name)), (r.iteration, f.name, getattr(r, f.name), getattr(b, f.name))
+    setup_back = RunSetup.from_dict(json.loads((tmp_path / "setup.json").read_text()))
+    for f in dataclasses.fields(RunSetup):
+        assert _same(getattr(setup, f.name), getattr(setup_back, f.name)), f.name
+    summary_back = TrialSummary.from_dict(json.loads((tmp_path / "summary.json").read_text()))
+    for f in dataclasses.fields(TrialSummary):
+        assert _same(getattr(summary, f.name), getattr(summary_back, f.name)), f.name
+    assert summary_back.schema_version == setup_back.schema_version == SCHEMA_VERSION
+
+
+def test_a_newer_schema_is_refused_and_an_older_summary_is_mapped() -> None:
+    s = json.loads(TrialSummary("converged", "", 1, 0.5, 0.6, 20.0, 0.1, 0.01, 0.1).to_json())
+    with pytest.raises(ValueError, match=r"summary: schema_version 2 is newer than this dloctl's \(1\)"):
+        TrialSummary.from_dict({**s, "schema_version": SCHEMA_VERSION + 1})
+    old = {k: v for k, v in s.items() if k not in ("schema_version", "compute_rate_hz")} | {"loop_rate_hz": 1234.0}
+    read = TrialSummary.from_dict(old)
+    assert read.schema_version == 0 and read.compute_rate_hz == 1234.0
+    with pytest.raises(ValueError, match=r"setup: missing key 'object'"):
+        RunSetup.from_dict({})
+    with pytest.raises(ValueError, match=r"trace row: missing key 'iteration'"):
+        from_row({"time_s": 0.0})
