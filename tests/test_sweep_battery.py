@@ -9,7 +9,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from dloctl.errors import ConfigError
-from dloctl.sweep.battery import battery_names, load_battery, parse_seeds
+from dloctl.sweep.battery import MAX_TRIALS, battery_names, load_battery, parse_seeds
 from dloctl.sweep.cli import _merge_overrides, parse_args
 from dloctl.sweep.launch import launcher_overrides
 from dloctl.sweep.plan import TrialSpec, sweep_dir_name, trial_status, write_trial_configs
@@ -66,10 +66,42 @@ def test_unknown_battery_lists_the_valid_ones() -> None:
 def test_parse_seeds() -> None:
     assert parse_seeds("3") == [3]
     assert parse_seeds("0-3,7") == [0, 1, 2, 3, 7]
-    with pytest.raises(ConfigError, match="FIRST-LAST"):
-        parse_seeds("5-2")
-    with pytest.raises(ConfigError, match="FIRST-LAST"):
-        parse_seeds("a")
+    assert len(parse_seeds(f"0-{MAX_TRIALS - 1}")) == MAX_TRIALS
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("5-2", r"seeds='5-2': range 5-2 is empty \(FIRST must be <= LAST\)"),
+        ("a", r"seeds='a': 'a' is not a seed or a range"),
+        ("-1", r"seeds='-1': seed -1 is negative"),
+        ("1,1", "seeds repeat"),
+        ("", "is not a seed or a range"),
+        ("0-4294967296", "seed 4294967296 is above 4294967295"),
+        (f"0-{MAX_TRIALS}", f"{MAX_TRIALS + 1} trials, more than a battery's maximum of {MAX_TRIALS}"),
+        ("0-100000000000000000000", "above 4294967295"),  # refused before anything is expanded
+        ("0-4000000000", "4000000001 trials"),
+    ],
+)
+def test_parse_seeds_refuses_in_one_line(text: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match) as err:
+        parse_seeds(text)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("trials: 100000000\n", r"trials must be 0\.\.10000 .* got trials: 100000000"),
+        ("first_seed: -3\ntrials: 2\n", "must be 0..4294967295, got -3"),
+        ("seeds: [1, -2]\n", "got -2"),
+    ],
+)
+def test_battery_sizes_and_seeds_are_bounded(tmp_path: Path, text: str, match: str) -> None:
+    path = tmp_path / "big.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        load_battery(str(path))
 
 
 def test_sweep_dir_name_depends_on_what_is_computed_not_how() -> None:
@@ -124,20 +156,25 @@ def test_launcher_defaults_to_joblib_one_worker_per_core_and_refuses_missing_one
 
 
 def test_a_sweep_directory_is_run_by_one_sweep_at_a_time(tmp_path: Path) -> None:
+    import json
     import os
     import socket
 
     from dloctl.sweep.launch import sweep_lock
 
     with sweep_lock(tmp_path):
-        assert (tmp_path / ".lock").read_text() == f"{socket.gethostname()} {os.getpid()}"
-        with pytest.raises(ConfigError, match="being run by another dloctl sweep"), sweep_lock(tmp_path):
+        assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
+        with pytest.raises(ConfigError, match=rf"being run by another dloctl sweep \(pid {os.getpid()} "), sweep_lock(tmp_path):
             pass
     assert not (tmp_path / ".lock").exists()
-    # a lock left by a process that is gone is taken over (pid 2**22 + 1 is above Linux's pid_max)
-    (tmp_path / ".lock").write_text(f"{socket.gethostname()} {2**22 + 1}")
-    with sweep_lock(tmp_path):
-        pass
+    # a lock left by a process that is gone is taken over (pid 2**22 + 1 is above Linux's pid_max), and
+    # so is one in the format of earlier versions ("host pid")
+    dead = {"pid": 2**22 + 1, "start_ticks": 1, "boot_id": "", "pgid": 2**22 + 1, "hostname": socket.gethostname(),
+            "started": 0.0}
+    for text in (json.dumps(dead), f"{socket.gethostname()} {2**22 + 1}"):
+        (tmp_path / ".lock").write_text(text)
+        with sweep_lock(tmp_path):
+            assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
 
 
 def test_trial_configs_round_trip_floats_bit_for_bit(tmp_path: Path) -> None:
@@ -154,9 +191,18 @@ def test_trial_configs_round_trip_floats_bit_for_bit(tmp_path: Path) -> None:
 
 
 def test_trial_status_only_counts_final_summaries(tmp_path: Path) -> None:
+    import json
+
+    from dloctl.loop.records import TrialSummary
+
     assert trial_status(tmp_path) is None
-    (tmp_path / "summary.json").write_text('{"status": "converged"}')
+    summary = json.loads(TrialSummary("converged", "", 5, 0.5, 0.7, 50.0, 1.0, 2.0, 1.0).to_json())
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
     assert trial_status(tmp_path) == "converged"
+    (tmp_path / "summary.json").write_text(json.dumps({**summary, "status": "interrupted"}))
+    assert trial_status(tmp_path) is None  # cut short by a signal: runs again
+    (tmp_path / "summary.json").write_text('{"status": "converged"}')  # keys missing: does not check
+    assert trial_status(tmp_path) is None
     (tmp_path / "summary.json").write_text('{"status": "conv')  # torn write
     assert trial_status(tmp_path) is None
 
@@ -177,7 +223,7 @@ def test_check_trial_refuses_unknown_keys_and_bad_values() -> None:
         check_trial(base, {"task.timeout": 2.5})
     with pytest.raises(ConfigError, match="timeout_s"):
         check_trial(base, {"task.timeout_s": "soon"})
-    with pytest.raises(ConfigError, match="tolerance_mm must be > 0"):
+    with pytest.raises(ConfigError, match="tolerance_mm must be .*got -1.0"):
         check_trial(base, {"task.tolerance_mm": -1.0})
 
 

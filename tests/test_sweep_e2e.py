@@ -1,7 +1,8 @@
 """A small battery end to end through the real CLI (``dloctl sweep`` as a subprocess).
 
-Three rubber-band trials with a short timeout; seed 1 is made to crash during set-up (a workspace
-separation with one value makes the task's pose sampler raise ValueError). The trials' outcomes depend
+Three rubber-band trials with a short timeout; seed 1 is made to crash (the sweep job's test hook
+``DLOCTL_TEST_RAISE_SEED`` raises RuntimeError in its worker: every config value that used to crash a
+trial is now refused before it runs). The trials' outcomes depend
 on the controller, so the checks compare the report with the trial summaries, never with fixed errors.
 """
 
@@ -18,23 +19,22 @@ import pandas as pd
 import pytest
 
 from dloctl.loop.records import read_trace
+from dloctl.sweep.plan import trial_status
 
 BATTERY = """\
 description: end-to-end test battery
 overrides: [task=biarm, ui=none, task.timeout_s=1.5]
 objects: [rubber_band]
 seeds: [0, 1, 2]
-trial_settings:
-  - seed: 1
-    values: {task.workspace.separation: [0.6]}
 """
 
 
 DLOCTL = shutil.which("dloctl", path=str(Path(sys.executable).parent)) or "dloctl"  # the installed entry point
 
 
-def dloctl(cwd: Path, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([DLOCTL, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+def dloctl(cwd: Path, *args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([DLOCTL, *args], cwd=cwd, capture_output=True, text=True, timeout=300,
+                          env=None if env is None else {**os.environ, **env})
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +42,7 @@ def swept(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, subproc
     """(working dir, sweep dir, the first sweep's completed process)."""
     cwd = tmp_path_factory.mktemp("e2e")
     (cwd / "tiny.yaml").write_text(BATTERY)
-    proc = dloctl(cwd, "sweep", "battery=tiny.yaml", "-j", "2")
+    proc = dloctl(cwd, "sweep", "battery=tiny.yaml", "-j", "2", env={"DLOCTL_TEST_RAISE_SEED": "1"})
     return cwd, cwd / "runs" / "sweeps" / "tiny_rubber_band", proc
 
 
@@ -54,8 +54,8 @@ def test_battery_runs_every_trial_and_a_crash_is_an_error(swept) -> None:
     _, sweep_dir, proc = swept
     assert proc.returncode == 0, proc.stderr
     s = summaries(sweep_dir)
-    assert s[1]["status"] == "error" and "ValueError" in s[1]["reason"]
-    assert "Traceback" in s[1]["traceback"] and "random_poses" in s[1]["traceback"]
+    assert s[1]["status"] == "error" and "RuntimeError: DLOCTL_TEST_RAISE_SEED hook" in s[1]["reason"]
+    assert "Traceback" in s[1]["traceback"] and "_test_hooks" in s[1]["traceback"]
     for seed in (0, 2):
         assert s[seed]["status"] != "error" and s[seed]["seed"] == seed and s[seed]["iterations"] > 0
         assert (sweep_dir / f"trial_s{seed}" / "trace.jsonl").stat().st_size > 0
@@ -101,6 +101,7 @@ def test_rerun_resumes_and_a_killed_trial_reruns_bit_for_bit(swept) -> None:
     assert [r["errors_mm"] for r in after] == [r["errors_mm"] for r in before]  # same seed, same trial
     assert [r["gamma_hat"] for r in after] == [r["gamma_hat"] for r in before]
     assert (sweep_dir / "trial_s0" / "summary.json").stat().st_mtime_ns == mtimes[0]
+    assert read_trace(str(sweep_dir / "trial_s2.partial-1" / "trace.jsonl")) == before  # kept, never appended to
 
 
 def test_report_builds_from_a_copy_of_the_run_directories(swept, tmp_path: Path) -> None:
@@ -168,10 +169,13 @@ def test_sigterm_stops_the_whole_multirun_and_the_trial_stays_unfinished(tmp_pat
     assert len(_processes_in(tmp_path)) >= 4  # dloctl sweep, the multirun, 2 loky workers
     parent.send_signal(signal.SIGTERM)
     _, err = parent.communicate(timeout=60)
-    assert parent.returncode == 3 and "interrupted" in err
+    from dloctl.cli import EXIT_INTERRUPTED
+
+    assert parent.returncode == EXIT_INTERRUPTED and "interrupted" in err
     deadline = time.monotonic() + 30
     while _processes_in(tmp_path):  # the launcher's workers go with the multirun
         assert time.monotonic() < deadline, _processes_in(tmp_path)
         time.sleep(0.2)
     assert not (sweep_dir / ".lock").exists()
-    assert not list(sweep_dir.glob("trial_s*/summary.json"))  # incomplete: the next run reruns them
+    # incomplete (no summary, or one that says interrupted): the next run reruns them
+    assert [trial_status(d) for d in sweep_dir.glob("trial_s*")] == [None, None]

@@ -42,7 +42,7 @@ def write_trial(run_dir: Path, seed: int, rate: float, e0: float, status: str, c
         ))
     w.write_extra("shapes.json", {"target": SHAPE, "initial": SHAPE, "final": SHAPE, "final_markers": target})
     summary = TrialSummary(status, "", n, errs[-1], errs[-1] * 1.2, e0, None, n * dt, 0.5, "rubber_band", "biarm",
-                           seed, mean_cosine=cosine, loop_rate_hz=250.0)
+                           seed, mean_cosine=cosine, compute_rate_hz=250.0)
     w.on_end(summary)
     return summary
 

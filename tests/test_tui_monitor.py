@@ -106,6 +106,60 @@ def test_monitor_warns_when_a_run_stops_writing_without_a_summary(tmp_path: Path
     run(scenario())
 
 
+def _dead_lock(run_dir: Path) -> int:
+    """A ``.lock`` naming a process that is gone (pid 2**22 + 1 is above Linux's pid_max); returns the pid."""
+    from dataclasses import asdict, replace
+
+    from dloctl.loop.rundir import LockInfo
+
+    info = replace(LockInfo.mine(), pid=2**22 + 1, pgid=2**22 + 1)
+    (run_dir / ".lock").write_text(json.dumps(asdict(info)), encoding="utf-8")
+    return info.pid
+
+
+def test_monitor_shows_an_interrupted_run_as_interrupted(tmp_path: Path) -> None:
+    setup, rows, summary = recorded()
+    (tmp_path / "setup.json").write_text(json.dumps(setup), encoding="utf-8")
+    (tmp_path / "trace.jsonl").write_bytes(b"".join(_lines(rows[:30])))
+    interrupted = {**summary, "status": "interrupted", "reason": "interrupted by SIGTERM", "iterations": 30}
+    (tmp_path / "summary.json").write_text(json.dumps(interrupted), encoding="utf-8")
+
+    async def scenario() -> None:
+        app = MonitorApp(tmp_path)
+        async with app.run_test(size=SIZE) as pilot:
+            await until(pilot, lambda: app.view.finished, what="the summary")
+            status = text_of(app, "#status")
+            assert "INTERRUPTED" in status and "interrupted by SIGTERM" in status and "RUNNING" not in status
+
+    run(scenario())
+
+
+def test_monitor_shows_a_run_whose_process_died_as_died(tmp_path: Path) -> None:
+    setup, rows, _ = recorded()
+    (tmp_path / "setup.json").write_text(json.dumps(setup), encoding="utf-8")
+    (tmp_path / "trace.jsonl").write_bytes(b"".join(_lines(rows[:30])))
+    pid = _dead_lock(tmp_path)
+    now = (tmp_path / "trace.jsonl").stat().st_mtime  # just written: the age alone would say running
+
+    async def scenario() -> None:
+        app = MonitorApp(tmp_path, clock=lambda: now)
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.pause()
+            status = text_of(app, "#status")
+            assert "DIED" in status and f"pid {pid}" in status and "RUNNING" not in status
+            # the same directory owned by a live process (this one) is running
+            from dataclasses import asdict
+
+            from dloctl.loop.rundir import LockInfo
+
+            (tmp_path / ".lock").write_text(json.dumps(asdict(LockInfo.mine())), encoding="utf-8")
+            with open(tmp_path / "trace.jsonl", "ab") as fh:
+                fh.write(b"".join(_lines(rows[30:31])))
+            await until(pilot, lambda: "RUNNING" in text_of(app, "#status"), what="the live owner")
+
+    run(scenario())
+
+
 def _battery(root: Path) -> Path:
     """A sweep: trial_0 finished, trial_1 half written, trial_10 just started (natural order: 0, 1, 10)."""
     sweep = root / "sweep"
@@ -165,9 +219,27 @@ def test_battery_table_updates_as_trials_finish(tmp_path: Path) -> None:
 
 def test_run_and_battery_detection(tmp_path: Path) -> None:
     sweep = _battery(tmp_path)
+    shutil.copytree(sweep / "trial_1_s1", sweep / "trial_1_s1.partial-1")  # moved aside by a resume: not a trial
     assert is_battery(sweep) and not is_run_dir(sweep)
     assert is_run_dir(sweep / "trial_0_s0") and not is_battery(sweep / "trial_0_s0")
     assert [p.name for p in battery_trials(sweep)] == ["trial_0_s0", "trial_1_s1", "trial_10_s10"]
+
+
+def test_battery_rows_of_died_and_interrupted_trials(tmp_path: Path) -> None:
+    from dloctl.tui.battery import trial_row
+
+    sweep = _battery(tmp_path)
+    _, _, summary = recorded()
+    pid = _dead_lock(sweep / "trial_1_s1")
+    follower = TraceFollower(sweep / "trial_1_s1")
+    follower.poll(parse=False)
+    row = trial_row(follower)
+    assert row[1] == "died" and f"pid {pid}" in row[5]
+    (sweep / "trial_10_s10" / "summary.json").write_text(
+        json.dumps({**summary, "status": "interrupted", "reason": "interrupted by SIGINT"}), encoding="utf-8")
+    follower = TraceFollower(sweep / "trial_10_s10")
+    follower.poll(parse=False)
+    assert trial_row(follower)[1] == "interrupted" and trial_row(follower)[5] == "interrupted by SIGINT"
 
 
 def test_newest_run_is_the_most_recently_written(tmp_path: Path) -> None:

@@ -27,9 +27,13 @@ __all__ = [
     "battery_names",
     "load_battery",
     "parse_seeds",
+    "MAX_TRIALS",
+    "MAX_SEED",
 ]
 
 KINDS = ("seeds", "repeatability")
+MAX_TRIALS = 10_000  # trials per battery (per sweep command): the plan, the configs and the launcher's job list stay small
+MAX_SEED = 2**32 - 1  # numpy's classic seed range; a trial's seed selects its random target and initial shape
 
 
 @dataclass
@@ -119,6 +123,14 @@ def _check(b: BatteryConfig, path: Path) -> None:
     where = f"battery {str(path)!r}"
     if b.kind not in KINDS:
         raise ConfigError(f"{where}: kind must be one of {', '.join(KINDS)}, got {b.kind!r}")
+    # sizes first: seed_list() expands trials: N, which must not be allowed to exhaust memory
+    if b.trials < 0 or b.trials > MAX_TRIALS or len(b.seeds) > MAX_TRIALS:
+        raise ConfigError(f"{where}: trials must be 0..{MAX_TRIALS} and seeds: at most {MAX_TRIALS} values, "
+                          f"got trials: {b.trials} and {len(b.seeds)} seeds")
+    bad = [s for s in [*b.seeds, b.first_seed, b.reference_seed] if not 0 <= s <= MAX_SEED]
+    if bad or (not b.seeds and b.trials and b.first_seed + b.trials - 1 > MAX_SEED):
+        raise ConfigError(f"{where}: seeds (seeds, first_seed, reference_seed, first_seed + trials - 1) must be "
+                          f"0..{MAX_SEED}, got {bad[0] if bad else b.first_seed + b.trials - 1}")
     if not b.seed_list():
         raise ConfigError(f"{where}: no trials; give seeds: [..] or trials: N (> 0)")
     if len(set(b.seed_list())) != len(b.seed_list()):
@@ -138,23 +150,41 @@ def _check(b: BatteryConfig, path: Path) -> None:
             raise ConfigError(f"{where}: trial_settings for seed {ts.seed}, which is not one of the battery's seeds")
 
 
-_RANGE = re.compile(r"^(-?\d+)-(-?\d+)$")
+_RANGE = re.compile(r"^(\d+)-(\d+)$")
+_SEED = re.compile(r"^\d+$")
+
+
+def _seed_error(text: str, why: str) -> ConfigError:
+    return ConfigError(f"seeds={text!r}: {why}; give seeds as N, N,M,... or FIRST-LAST "
+                       f"(integers 0..{MAX_SEED}, at most {MAX_TRIALS} trials)")
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``3``, ``0,4,7`` or ``0-9`` (inclusive) → seeds. Raises ConfigError."""
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
+    """``3``, ``0,4,7`` or ``0-9`` (inclusive) → seeds, each in 0..MAX_SEED, no repeats, at most
+    MAX_TRIALS of them (counted before any range is expanded). Raises ConfigError."""
+    parts = [part.strip() for part in text.split(",")]
+    ranges: list[tuple[int, int]] = []
+    for part in parts:
         m = _RANGE.match(part)
-        try:
-            if m:
-                lo, hi = int(m.group(1)), int(m.group(2))
-                if hi < lo:
-                    raise ValueError
-                out += list(range(lo, hi + 1))
-            else:
-                out.append(int(part))
-        except ValueError:
-            raise ConfigError(f"seeds={text!r}: give seeds as N, N,M,... or FIRST-LAST") from None
+        if m:
+            lo, hi = int(m.group(1)), int(m.group(2))
+            if hi < lo:
+                raise _seed_error(text, f"range {part} is empty (FIRST must be <= LAST)")
+        elif _SEED.match(part):
+            lo = hi = int(part)
+        elif part.startswith("-") and _SEED.match(part[1:]):
+            raise _seed_error(text, f"seed {part} is negative")
+        else:
+            raise _seed_error(text, f"{part!r} is not a seed or a range")
+        if hi > MAX_SEED:
+            raise _seed_error(text, f"seed {hi} is above {MAX_SEED}")
+        ranges.append((lo, hi))
+    count = sum(hi - lo + 1 for lo, hi in ranges)
+    if count > MAX_TRIALS:
+        raise ConfigError(f"seeds={text!r}: {count} trials, more than a battery's maximum of {MAX_TRIALS} per command; "
+                          f"run it in parts (seeds=0-{MAX_TRIALS - 1}, then seeds={MAX_TRIALS}-{2 * MAX_TRIALS - 1}, ...: "
+                          "each part resumes the same sweep directory)")
+    out = [s for lo, hi in ranges for s in range(lo, hi + 1)]
+    if len(set(out)) != len(out):
+        raise _seed_error(text, "seeds repeat")
     return out

@@ -6,7 +6,15 @@ to ``sweep.log``; meanwhile it watches the sweep directory and draws the progres
 builds the report.
 
 Exit codes: 0 every trial has a final summary (whatever its outcome), 3 some trials did not finish
-(interrupted, or the launcher failed), 2 usage or config error (including a sweep already running).
+(the launcher failed), 2 usage or config error (including a sweep already running), 130 interrupted
+(Ctrl-C / SIGINT or SIGTERM: the multirun and its workers are stopped; re-run to resume).
+
+Faults: the multirun and its workers die with this process, even when it is SIGKILLed
+(:mod:`dloctl.sweep.lifeline`); a worker that dies costs its own trial only (:mod:`dloctl.sweep.supervise`);
+a resume never appends to what an earlier run wrote: an unfinished trial's directory is moved aside as
+``<trial>.partial-<n>`` and the trial starts again in an empty one, and a directory that a live process
+still owns stops the sweep with one line. A finished trial whose summary or trace does not check
+(:mod:`dloctl.sweep.validate`) gets one warning line and runs again.
 """
 
 from __future__ import annotations
@@ -20,7 +28,7 @@ from typing import Any
 
 from dloctl.errors import ConfigError
 from dloctl.sweep.battery import BatteryConfig, battery_names, load_battery, parse_seeds
-from dloctl.sweep.launch import hydra_quote, launcher_overrides, run_multirun, sweep_lock
+from dloctl.sweep.launch import hydra_quote, launcher_overrides, sweep_lock
 from dloctl.sweep.plan import (
     CONF_SUBDIR,
     TrialSpec,
@@ -37,7 +45,9 @@ __all__ = ["main", "USAGE"]
 USAGE = """usage: dloctl sweep battery=NAME|FILE.yaml [object=NAME[,NAME...]] [seeds=0-9] [options] [overrides]
 
 Runs every trial of a battery as one Hydra multirun (default launcher: joblib, one worker per core),
-then writes the report. Re-running the same command resumes: finished trials are not run again.
+then writes the report. Re-running the same command resumes: finished trials are not run again, an
+unfinished one starts again from scratch (what it had written is kept as trial_s<seed>.partial-<n>).
+seeds: N, N,M,... or FIRST-LAST, each 0..4294967295, at most 10000 trials per command.
 
 options:
   -j N, --jobs N     parallel workers (joblib n_jobs, submitit array_parallelism); default: one per core
@@ -51,7 +61,8 @@ overrides: run overrides shared by every trial (task.timeout_s=10, estimator=vis
 choices, e.g. hydra/launcher=submitit_slurm hydra.launcher.partition=cpu, hydra/launcher=ray.
 
 exit code: 0 when every trial finished, whatever its outcome (the report says how they ended);
-3 when some did not (interrupted, launcher failure: re-run to resume); 2 usage or config error.
+3 when some did not (launcher failure: re-run to resume); 2 usage or config error; 130 interrupted
+(Ctrl-C or SIGTERM: re-run to resume).
 """
 
 
@@ -203,12 +214,18 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
     sweep_dir.mkdir(parents=True, exist_ok=True)
     with sweep_lock(sweep_dir):
         launch = _prepare_trials(sweep_dir, base, obj, specs, opts.retry_errors)
-        hydra_args, launcher = _multirun_args(sweep_dir, opts, run_overrides, launch)
+        _, launcher = _multirun_args(sweep_dir, opts, run_overrides, launch)
         finished = sum(1 for s in specs if trial_status(sweep_dir / s.name) is not None)
         _announce(battery, obj, specs, finished, len(launch), launcher, sweep_dir)
         _write_sweep_json(sweep_dir, battery, obj, run_overrides, opts, specs, reference)
-        names = [s.name for s in specs]
-        code = run_multirun(sweep_dir, hydra_args, names, opts.quiet) if launch else 0
+        code = 0
+        if launch:
+            from dloctl.sweep.supervise import run_trials
+
+            def args_for(batch: list[TrialSpec]) -> list[str]:
+                return _multirun_args(sweep_dir, opts, run_overrides, batch)[0]
+
+            code = run_trials(sweep_dir, launch, args_for, obj, opts.quiet)
     missing = [s.name for s in specs if trial_status(sweep_dir / s.name) is None]
     if missing:
         print(f"dloctl sweep: {len(missing)} trials did not finish ({', '.join(missing[:5])}"
@@ -218,6 +235,8 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
         from dloctl.sweep.report import build_report
 
         result = build_report(sweep_dir)
+        for line in result.warnings:
+            print(f"dloctl sweep: {line}", file=sys.stderr)
         print(result.headline)
         print(f"dloctl sweep: report {result.html}")
     return code, sweep_dir
@@ -226,21 +245,34 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
 def _prepare_trials(
     sweep_dir: Path, base: Any, obj: str, specs: list[TrialSpec], retry_errors: bool
 ) -> list[TrialSpec]:
-    """Write the trial configs; return the trials to launch, their directories cleared. A trial runs
-    when it has no final summary, when its config changed since it ran, or (``retry_errors``) when it
-    ended in error. A trial whose config does not check gets an error summary and is not launched."""
+    """Write the trial configs; return the trials to launch, their directories made room for. A trial
+    runs when it has no final summary (an unfinished run's directory is moved aside), when its summary
+    or trace does not check (a warning line; moved aside), when its config changed since it ran, or
+    (``retry_errors``) when it ended in error (those two: removed). A trial whose config does not check
+    gets an error summary and is not launched. Raises ConfigError, before anything is moved, when a
+    live process still owns one of the trial directories."""
     from dloctl.sweep.preflight import check_trial
+    from dloctl.sweep.supervise import make_room
+    from dloctl.sweep.validate import check_trial_dir
 
     conf = sweep_dir / CONF_SUBDIR / "trial"
     old = {s.name: _read(conf / f"{s.name}.yaml") for s in specs}
+    _refuse_busy(sweep_dir, specs)
     write_trial_configs(sweep_dir, specs)
     launch = []
     for spec in specs:
-        status = trial_status(sweep_dir / spec.name)
+        trial_dir = sweep_dir / spec.name
+        status = trial_status(trial_dir)
         changed = old[spec.name] != _read(conf / f"{spec.name}.yaml")
-        if status is not None and not changed and not (status == "error" and retry_errors):
+        problems = check_trial_dir(trial_dir, parse=False).problems if status is not None else []
+        if problems:
+            print(f"dloctl sweep: warning: {trial_dir}: corrupt, runs again: {'; '.join(problems)}", file=sys.stderr)
+        elif status is not None and not changed and not (status == "error" and retry_errors):
             continue
-        clear_trial_dir(sweep_dir / spec.name)
+        if status is not None and not problems:
+            clear_trial_dir(trial_dir)  # a finished result, superseded
+        else:
+            make_room(trial_dir)
         try:
             check_trial(base, {"seed": spec.seed, **spec.values})
         except ConfigError as err:
@@ -249,6 +281,19 @@ def _prepare_trials(
             continue
         launch.append(spec)
     return launch
+
+
+def _refuse_busy(sweep_dir: Path, specs: list[TrialSpec]) -> None:
+    """One line when some trial directory is still owned by a live process (a previous sweep's worker
+    that outlived it): nothing may be moved or started under it."""
+    from dloctl.loop.rundir import RunDirBusy, check_free
+
+    for spec in specs:
+        if (sweep_dir / spec.name).is_dir():
+            try:
+                check_free(sweep_dir / spec.name)
+            except RunDirBusy as err:
+                raise ConfigError(f"cannot resume {sweep_dir}: {err}") from None
 
 
 def _multirun_args(sweep_dir: Path, opts: Options, run_overrides: list[str],
@@ -308,9 +353,9 @@ def _write_sweep_json(sweep_dir: Path, battery: BatteryConfig, obj: str, run_ove
         "seeds": seeds, "reference": reference, "dloctl_version": __version__,
         "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    tmp = sweep_dir / "sweep.json.tmp"
-    tmp.write_text(json.dumps(data, indent=1), encoding="utf-8")
-    tmp.replace(sweep_dir / "sweep.json")
+    from dloctl.loop.rundir import atomic_write_text
+
+    atomic_write_text(sweep_dir / "sweep.json", json.dumps(data, indent=1))
 
 
 def _write_config_error(trial_dir: Path, obj: str, spec: TrialSpec, err: Exception) -> None:

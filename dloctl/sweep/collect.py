@@ -1,7 +1,10 @@
 """Read a sweep back from its run directories alone (no battery file, no launcher state).
 
-A trial directory is any subdirectory holding ``summary.json``, ``setup.json`` or Hydra's ``.hydra``;
-without a summary it is reported ``incomplete``. ``sweep.json``, when present, only names the sweep
+A trial directory is any subdirectory holding ``summary.json``, ``setup.json`` or Hydra's ``.hydra``
+(not a hidden one, and not a ``<trial>.partial-<n>`` directory a resume moved aside); without a summary
+it is reported ``incomplete``. What is read is checked (:mod:`dloctl.sweep.validate`): a trial whose
+summary or trace is corrupt keeps its problems in :attr:`TrialRun.problems`, and neither its summary
+nor its trace nor its shapes are used. ``sweep.json``, when present, only names the sweep
 and carries the repeatability reference's target shape (a trial given ``task.target=points`` has no
 target shape of its own).
 """
@@ -16,9 +19,9 @@ from typing import Any
 
 import pandas as pd
 
-from dloctl.loop.records import read_trace
+from dloctl.sweep.validate import check_trial_dir
 
-__all__ = ["TrialRun", "SweepRuns", "load_sweep", "find_trial_dirs", "TRACE_COLUMNS"]
+__all__ = ["TrialRun", "SweepRuns", "load_sweep", "load_trial", "find_trial_dirs", "is_partial_dir", "TRACE_COLUMNS"]
 
 # the trace columns the report uses (a trace row also holds poses, Γ0 and markers: not loaded)
 TRACE_COLUMNS = ("iteration", "time_s", "mean_error_mm", "max_error_mm", "cosine", "updated", "held")
@@ -32,12 +35,18 @@ class TrialRun:
     setup: dict[str, Any] | None
     shapes: dict[str, Any] | None
     trace: pd.DataFrame
+    problems: list[str] = field(default_factory=list)  # why the trial is corrupt (empty: it is not)
+
+    @property
+    def corrupt(self) -> bool:
+        return bool(self.problems)
 
     @property
     def seed(self) -> int | None:
         for src in (self.summary, self.setup):
-            if src and src.get("seed") is not None:
-                return int(src["seed"])
+            value = src.get("seed") if isinstance(src, dict) else None
+            if isinstance(value, int) and not isinstance(value, bool):
+                return value
         m = re.search(r"_s(\d+)$", self.name)
         return int(m.group(1)) if m else None
 
@@ -53,20 +62,20 @@ class SweepRuns:
     def object(self) -> str:
         for t in self.trials:
             for src in (t.summary, t.setup):
-                if src and src.get("object"):
+                if isinstance(src, dict) and src.get("object"):
                     return str(src["object"])
         return str(self.meta.get("object", ""))
 
 
 def _json(path: Path) -> dict[str, Any] | None:
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
+    return data if isinstance(data, dict) else None
 
 
-def _trace(path: Path) -> pd.DataFrame:
-    rows = read_trace(str(path)) if path.is_file() else []
+def _trace(rows: list[dict[str, Any]]) -> pd.DataFrame:
     keys = rows[0].keys() if rows else []
     cols = [c for c in keys if c in TRACE_COLUMNS or (c.startswith("t_") and c.endswith("_ms"))]
     df = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
@@ -76,27 +85,82 @@ def _trace(path: Path) -> pd.DataFrame:
     return df
 
 
+_PARTIAL = re.compile(r"\.partial-\d+$")
+
+
+def is_partial_dir(path: Path) -> bool:
+    """A trial directory a resume moved aside (``<trial>.partial-<n>``): kept, never reported."""
+    return bool(_PARTIAL.search(Path(path).name))
+
+
 def find_trial_dirs(sweep_dir: Path) -> list[Path]:
     out = []
     for d in sorted(Path(sweep_dir).iterdir()):
+        if d.name.startswith(".") or is_partial_dir(d):
+            continue
         if d.is_dir() and any((d / f).exists() for f in ("summary.json", "setup.json", ".hydra")):
             out.append(d)
     return out
 
 
 def load_trial(path: Path) -> TrialRun:
-    return TrialRun(path.name, path, _json(path / "summary.json"), _json(path / "setup.json"),
-                    _json(path / "shapes.json"), _trace(path / "trace.jsonl"))
+    """One trial directory, checked: a corrupt trial has ``problems`` and no summary, trace or shapes."""
+    check = check_trial_dir(path)
+    setup = _json(path / "setup.json")
+    if check.corrupt:
+        return TrialRun(path.name, path, None, setup, None, _trace([]), check.problems)
+    return TrialRun(path.name, path, check.summary, setup, _json(path / "shapes.json"), _trace(check.rows))
+
+
+RUN_FILES = ("summary.json", "setup.json", "trace.jsonl")
+
+
+def _is_run_dir(path: Path) -> bool:
+    return any((path / f).is_file() for f in RUN_FILES)
+
+
+def _sweeps_below(path: Path, depth: int = 2, limit: int = 3) -> list[Path]:
+    """Up to ``limit`` directories at most ``depth`` levels below ``path`` that hold run directories."""
+    found: list[Path] = []
+    level = [path]
+    for _ in range(depth):
+        nxt = []
+        for d in level:
+            try:
+                subdirs = sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith("."))
+            except OSError:
+                continue
+            for sub in subdirs:
+                if (sub / "sweep.json").is_file() or find_trial_dirs(sub):
+                    found.append(sub)
+                    if len(found) >= limit:
+                        return found
+                else:
+                    nxt.append(sub)
+        level = nxt
+    return found
+
+
+def _no_runs(path: Path) -> str:
+    below = _sweeps_below(path)
+    if below:
+        names = ", ".join(str(p) for p in below)
+        return (f"{str(path)!r} holds no run directories itself; give a sweep or run directory below it, e.g. {names}")
+    return (f"{str(path)!r} holds no runs (no subdirectory with summary.json, setup.json or .hydra); "
+            "give a sweep directory (runs/sweeps/<sweep>) or a run directory")
 
 
 def load_sweep(sweep_dir: str | Path) -> SweepRuns:
-    """Every trial of ``sweep_dir``, ordered by seed. A single run directory is a sweep of one."""
+    """Every trial of ``sweep_dir``, ordered by seed. A single run directory is a sweep of one.
+    Raises ConfigError when ``sweep_dir`` is not a directory or holds no runs (``runs/`` itself)."""
+    from dloctl.errors import ConfigError
+
     path = Path(sweep_dir)
     if not path.is_dir():
-        from dloctl.errors import ConfigError
-
         raise ConfigError(f"{str(path)!r} is not a directory")
-    dirs = [path] if (path / "summary.json").exists() else find_trial_dirs(path)
+    dirs = [path] if _is_run_dir(path) else find_trial_dirs(path)
+    if not dirs:
+        raise ConfigError(_no_runs(path))
     trials = [load_trial(d) for d in dirs]
     trials.sort(key=lambda t: (t.seed is None, t.seed if t.seed is not None else 0, t.name))
     return SweepRuns(path, path.name, _json(path / "sweep.json") or {}, trials)

@@ -24,7 +24,7 @@ from dloctl.sweep.outcome import CONVERGED_MM, FAILED_MM  # noqa: E402
 __all__ = ["final_error_bars", "error_curves", "repeatability", "shapes_3d", "repeat_groups", "COLORS"]
 
 COLORS = {"converged": "tab:green", "above_1mm": "tab:orange", "failed": "tab:red", "error": "tab:gray",
-          "incomplete": "lightgray"}
+          "incomplete": "lightgray", "corrupt": "tab:purple"}
 DPI = 110
 
 
@@ -47,7 +47,7 @@ def final_error_bars(df: pd.DataFrame, path: Path, title: str) -> Path | None:
     heights = np.where(np.isfinite(err), err, floor)
     ax.bar(x, heights, color=[COLORS[o] for o in df["outcome"]], hatch=None)
     for i, o in enumerate(df["outcome"]):
-        if o in ("error", "incomplete"):
+        if o in ("error", "incomplete", "corrupt"):
             ax.text(i, floor, o, rotation=90, ha="center", va="bottom", fontsize=7)
     ax.axhline(CONVERGED_MM, color="k", lw=0.8, ls="--", label="1 mm")
     ax.axhline(FAILED_MM, color="tab:red", lw=0.8, ls=":", label="3 mm (failed)")

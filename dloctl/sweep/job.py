@@ -3,20 +3,36 @@
 ``python -m dloctl.sweep <hydra overrides>`` runs it with ``--multirun``. Whatever launcher Hydra is
 given (joblib, submitit, ray) calls :func:`trial_job` in its workers; a job that raises would make
 Hydra abort the remaining batch, so every exception is caught here and written to the trial's
-``summary.json`` (status ``error``, with the traceback), and the battery goes on.
+``summary.json`` (status ``error``, with the traceback), and the battery goes on. A job whose process
+dies outright (SIGKILL, the OOM killer) cannot write anything; ``dloctl sweep`` finds that trial from
+outside (:mod:`dloctl.sweep.supervise`). The multirun and the joblib workers die with their parent
+(:mod:`dloctl.sweep.lifeline`).
+
+Test hooks, for the test suite only; unset (as always outside it) they do nothing:
+``DLOCTL_TEST_SIGKILL_SEED=N``: the job of the trial with seed N SIGKILLs its own process as soon as that
+trial's first trace line is written (a worker killed from outside, deterministically);
+``DLOCTL_TEST_RAISE_SEED=N``: that job raises RuntimeError before the trial starts (a bug in a trial).
 """
 
 from __future__ import annotations
 
 import math
+import os
+import signal
 import sys
+import threading
+import time
 import traceback
 from pathlib import Path
 from typing import Any
 
 from dloctl.config import register_schemas
+from dloctl.sweep.lifeline import die_with_parent, pass_on_to_workers, stop_group_on_sigterm
 
-__all__ = ["trial_job", "main"]
+__all__ = ["trial_job", "main", "KILL_SEED_ENV", "RAISE_SEED_ENV"]
+
+KILL_SEED_ENV = "DLOCTL_TEST_SIGKILL_SEED"
+RAISE_SEED_ENV = "DLOCTL_TEST_RAISE_SEED"
 
 # Launcher workers compose each job's config before calling the task function; unpickling the task
 # function imports this module first, so registering the schemas at import makes them available there.
@@ -30,14 +46,62 @@ def trial_job(cfg: Any) -> int:
     from dloctl.cli import EXIT_INTERNAL, run_job
     from dloctl.sweep.plan import trial_status
 
+    die_with_parent()  # a joblib worker: SIGTERM when the multirun dies
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
-        return run_job(cfg)
+        _test_hooks(cfg)
+        code = run_job(cfg)
     except Exception as err:  # noqa: BLE001  # a crashed trial must not stop the battery
-        run_dir = Path(HydraConfig.get().runtime.output_dir)
         if trial_status(run_dir) is None:
             _write_error(run_dir, cfg, err)
         print(traceback.format_exc(), file=sys.stderr)
-        return EXIT_INTERNAL
+        code = EXIT_INTERNAL
+    _interrupted_not_error(run_dir)
+    return code
+
+
+def _interrupted_not_error(run_dir: Path) -> None:
+    """A trial that ended ``error`` after SIGINT/SIGTERM reached it was cut short by the signal (an
+    interrupt raised inside compiled code surfaces as a SystemError): rewrite its summary as
+    ``interrupted``, so that the battery's resume runs it again instead of counting a crash."""
+    import json
+
+    from dloctl.loop.rundir import atomic_write_text, last_signal
+    from dloctl.sweep.plan import trial_status
+
+    if last_signal() is None or trial_status(run_dir) != "error":
+        return
+    path = run_dir / "summary.json"
+    data = json.loads(path.read_text(encoding="utf-8"))
+    data.update(status="interrupted", reason=f"interrupted by {last_signal()} (the trial then failed: {data.get('reason', '')})")
+    atomic_write_text(path, json.dumps(data, indent=2))
+
+
+def _hooked(env: str, cfg: Any) -> bool:
+    wanted = os.environ.get(env, "")
+    return wanted.isdigit() and int(cfg.get("seed", -1)) == int(wanted)
+
+
+def _test_hooks(cfg: Any) -> None:
+    """The test hooks of the module docstring: raise now, or SIGKILL this process once the trial has
+    written its first trace line."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if _hooked(RAISE_SEED_ENV, cfg):
+        raise RuntimeError(f"{RAISE_SEED_ENV} hook: this trial crashes")
+    if not _hooked(KILL_SEED_ENV, cfg):
+        return
+    trace = Path(HydraConfig.get().runtime.output_dir) / "trace.jsonl"
+
+    def kill_when_written() -> None:
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline:
+            if trace.is_file() and trace.stat().st_size > 0:
+                break
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=kill_when_written, daemon=True).start()
 
 
 def _write_error(run_dir: Path, cfg: Any, err: Exception) -> None:
@@ -68,6 +132,9 @@ def main(argv: list[str]) -> int:
 
     from dloctl.cli import CONF_PACKAGE
 
+    die_with_parent()  # SIGTERM when dloctl sweep dies (even by SIGKILL)
+    stop_group_on_sigterm()  # ... and on SIGTERM, the launcher's workers too
+    pass_on_to_workers(local_children=any(a == "hydra/launcher=joblib" for a in argv))
     app = hydra.main(config_path=f"pkg://{CONF_PACKAGE}", config_name="config", version_base="1.3")(trial_job)
     saved = sys.argv
     sys.argv = ["dloctl-sweep-job", "--multirun", *argv]

@@ -1,27 +1,29 @@
 """Starting the multirun: launcher overrides, one sweep at a time per directory, the child process.
 
 The multirun runs as a child process (``python -m dloctl.sweep``) whose output goes to ``sweep.log``,
-so whatever the launcher prints never garbles the progress bar; the parent only watches files.
+so whatever the launcher prints never garbles the progress bar; the parent only watches files. The
+child and the launcher's workers die with the parent (:mod:`dloctl.sweep.lifeline`).
 """
 
 from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 from dloctl.errors import ConfigError
 
-__all__ = ["hydra_quote", "launcher_overrides", "installed_launchers", "cores", "sweep_lock", "run_multirun"]
+__all__ = ["hydra_quote", "launcher_overrides", "installed_launchers", "cores", "sweep_lock", "run_multirun", "log_tail",
+           "POLL_S"]
 
 # the extras that install each launcher (pyproject's optional dependencies)
 LAUNCHER_EXTRAS = {"ray": "ray", "submitit_slurm": "slurm", "submitit_local": "slurm"}
+POLL_S = 0.5  # how often the parent looks at the sweep directory while the multirun runs [s]
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
@@ -65,56 +67,54 @@ def launcher_overrides(launcher: list[str], jobs: int | None, pending: int) -> t
     return out, name
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)  # signal 0: only asks whether the process exists
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+LOCK_WAIT_S = 20.0  # a dead sweep's processes end within GROUP_GRACE_S + ORPHAN_GRACE_S (lifeline): wait that long
 
 
 @contextmanager
 def sweep_lock(sweep_dir: Path) -> Iterator[None]:
-    """Hold ``sweep_dir/.lock`` while a sweep runs there: a second ``dloctl sweep`` of the same
-    directory would clear the first one's running trials. A lock left by a dead process on this host
-    is taken over."""
-    path = sweep_dir / ".lock"
-    host = socket.gethostname()
-    for _ in range(2):
+    """Own ``sweep_dir`` while a sweep runs there (``dloctl.loop.rundir.RunDirLock`` on the sweep
+    directory: ``.lock`` names this process): a second ``dloctl sweep`` of the same directory would
+    clear the first one's running trials. A lock whose owner died is taken over once the processes it
+    started have ended (they die with it, see :mod:`dloctl.sweep.lifeline`; they are waited for up to
+    LOCK_WAIT_S); until then, and while the owner lives, one-line ConfigError."""
+    from dloctl.loop.rundir import RunDirBusy, RunDirLock, owner
+
+    lock = RunDirLock(sweep_dir)
+    deadline = time.monotonic() + LOCK_WAIT_S
+    while True:
         try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            lock.acquire()
             break
-        except FileExistsError:
-            owner = path.read_text(encoding="utf-8", errors="replace").strip()
-            o_host, _, o_pid = owner.partition(" ")
-            if o_host == host and o_pid.isdigit() and not _alive(int(o_pid)):
-                path.unlink(missing_ok=True)
+        except RunDirBusy as err:
+            info = owner(sweep_dir)
+            if info is not None and not info.is_alive() and time.monotonic() < deadline:
+                time.sleep(0.2)  # its workers are still stopping
                 continue
-            raise ConfigError(f"{sweep_dir} is being run by another dloctl sweep (host and pid: {owner}); "
-                              f"wait for it, or remove {path} if that process is gone") from None
-    else:
-        raise ConfigError(f"cannot take {path}")
-    os.write(fd, f"{host} {os.getpid()}".encode())
-    os.close(fd)
+            if info is not None and info.is_alive():
+                since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.started))
+                raise ConfigError(f"{sweep_dir} is being run by another dloctl sweep (pid {info.pid} on {info.hostname}, "
+                                  f"since {since}); wait for it to end or stop it") from None
+            raise ConfigError(f"{sweep_dir} is being run by another dloctl sweep: {err}") from None
     try:
         yield
     finally:
-        path.unlink(missing_ok=True)
+        lock.release()
 
 
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
-def run_multirun(sweep_dir: Path, hydra_args: list[str], names: list[str], quiet: bool) -> int:
-    """Run the multirun child, drawing progress over the trials ``names`` until it exits; returns 0, or
-    3 when it failed (its last log lines are printed)."""
-    from dloctl.sweep.progress import ProgressBar, SweepWatcher
+def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], None] | None = None,
+                 extra_env: dict[str, str] | None = None) -> int:
+    """Run the multirun child until it exits, calling ``on_poll`` every POLL_S; returns its exit code
+    (negative: killed by that signal). SIGINT and SIGTERM stop it (and its workers) and re-raise as
+    KeyboardInterrupt. The child dies with this process even if this one is SIGKILLed (lifeline)."""
+    from dloctl.sweep.lifeline import PARENT_ENV
 
     log_path = sweep_dir / "sweep.log"
-    env = dict(os.environ, HYDRA_FULL_ERROR="1")
+    env = dict(os.environ, HYDRA_FULL_ERROR="1", **(extra_env or {}))
+    env[PARENT_ENV] = str(os.getpid())
     # one worker per core, each single-threaded (joblib's loky workers get this anyway, the 1-worker
     # and submitit paths would not): no oversubscription, and the same BLAS path whatever the launcher
     for var in THREAD_VARS:
@@ -125,29 +125,28 @@ def run_multirun(sweep_dir: Path, hydra_args: list[str], names: list[str], quiet
         # own session: on Ctrl-C the whole multirun (launcher workers included) is stopped as a group
         child = subprocess.Popen([sys.executable, "-m", "dloctl.sweep", *hydra_args], stdout=log,
                                  stderr=subprocess.STDOUT, env=env, start_new_session=True)
-    watcher = SweepWatcher(sweep_dir, names)
-    bar = None if quiet else ProgressBar(len(names), already_done=watcher.poll().done)
-    # SIGTERM (kill, a cancelled batch job) stops the multirun too, as Ctrl-C does: the child has its
-    # own session and would otherwise outlive us
+    # SIGTERM (kill, a cancelled batch job) stops the multirun too, as Ctrl-C does
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         while child.poll() is None:
-            if bar:
-                bar.update(watcher.poll())
-            time.sleep(0.5)
+            if on_poll:
+                on_poll()
+            time.sleep(POLL_S)
     except BaseException:
-        os.killpg(child.pid, signal.SIGTERM)
+        with suppress(ProcessLookupError):
+            os.killpg(child.pid, signal.SIGTERM)
         child.wait()
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)
-        if bar:
-            bar.update(watcher.poll())
-            bar.close()
-    if child.returncode != 0:
-        tail = log_path.read_text(encoding="utf-8", errors="replace").splitlines()[-15:]
-        print(f"dloctl sweep: the multirun exited with code {child.returncode}; last lines of {log_path}:",
-              file=sys.stderr)
-        print("\n".join("  " + line for line in tail), file=sys.stderr)
-        return 3
-    return 0
+        if on_poll:
+            on_poll()
+    return child.returncode
+
+
+def log_tail(sweep_dir: Path, lines: int = 15) -> list[str]:
+    """The last ``lines`` lines of ``sweep.log``."""
+    try:
+        return (sweep_dir / "sweep.log").read_text(encoding="utf-8", errors="replace").splitlines()[-lines:]
+    except OSError:
+        return []

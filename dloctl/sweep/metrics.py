@@ -1,6 +1,7 @@
 """The report's numbers: per-trial table, the paper's summary counts, Table II, loop timing.
 
-Units: errors [mm], times [s] (simulated when the robot simulates), rates [1/s], timings [ms].
+Units: errors [mm], times [s] (simulated when the robot simulates), convergence rates [1/s], loop rates
+[Hz] (three, each named for what it measures: :func:`rates`), timings [ms].
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ __all__ = [
     "cosine_table",
     "timing_table",
     "summary_row",
+    "rates",
+    "corrupt_row",
     "PAPER_COSINE",
     "PAPER_EXP1",
 ]
@@ -62,7 +65,48 @@ def _num(d: dict[str, Any] | None, key: str) -> float:
     return math.nan if v is None else float(v)
 
 
+def rates(s: dict[str, Any] | None) -> dict[str, float]:
+    """The summary's three rates [Hz], each named for what it measures:
+
+    - ``compute_rate_hz``: 1000 / the median compute time [ms] of a cycle that took a shape step (the
+      cycle without the robot step: what the controller could sustain). Older summaries call it
+      ``loop_rate_hz``; that key is read as this one.
+    - ``cycle_rate_hz``: iterations / the loop clock's duration (simulated time in simulation): the
+      control rate the loop ran at. Derived as iterations / ``duration_s`` when the summary predates it.
+    - ``wall_rate_hz``: iterations / wall-clock seconds. Derived as iterations / ``wall_s`` likewise.
+    """
+    compute = _num(s, "compute_rate_hz")
+    if not math.isfinite(compute):
+        compute = _num(s, "loop_rate_hz")
+    n = _num(s, "iterations")
+    out = {"compute_rate_hz": compute}
+    for key, duration in (("cycle_rate_hz", "duration_s"), ("wall_rate_hz", "wall_s")):
+        value = _num(s, key)
+        if s is not None and key not in s:
+            d = _num(s, duration)
+            value = n / d if n > 0 and d > 0 else math.nan
+        out[key] = value
+    return out
+
+
+def corrupt_row(sweep: str, run: TrialRun) -> dict[str, Any]:
+    """The row of a trial whose files do not check: no number is taken from them."""
+    setup = run.setup or {}
+    nan = math.nan
+    return {
+        "sweep": sweep, "trial": run.name, "object": setup.get("object", ""), "task": setup.get("task", ""),
+        "seed": run.seed, "outcome": "corrupt", "status": "corrupt", "initial_error_mm": nan,
+        "final_mean_error_mm": nan, "final_max_error_mm": nan, "iterations": 0, "time_to_1mm_s": nan,
+        "time_to_converge_s": nan, "duration_s": nan, "wall_s": nan, "exp_rate_per_s": nan, "exp_fit_r2": nan,
+        "mean_cosine": nan, "compute_rate_hz": nan, "cycle_rate_hz": nan, "wall_rate_hz": nan, "held_cycles": 0,
+        "stiffness_scale": nan, "fold_guard_cycles": 0, "fold_barrier_cycles": 0, "snaps": nan,
+        "reason": "corrupt: " + "; ".join(run.problems),
+    }
+
+
 def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
+    if run.corrupt:
+        return corrupt_row(sweep, run)
     s, tr = run.summary, run.trace
     status = None if s is None else s.get("status")
     final = _num(s, "final_mean_error_mm")
@@ -83,7 +127,7 @@ def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
         "time_to_converge_s": _num(s, "duration_s") if status == "converged" else math.nan,
         "duration_s": _num(s, "duration_s"), "wall_s": _num(s, "wall_s"),
         "exp_rate_per_s": rate, "exp_fit_r2": r2, "mean_cosine": _num(s, "mean_cosine"),
-        "loop_rate_hz": _num(s, "loop_rate_hz"), "held_cycles": int((s or {}).get("held_cycles") or 0),
+        **rates(s), "held_cycles": int((s or {}).get("held_cycles") or 0),
         "stiffness_scale": _num(s, "stiffness_scale"), "fold_guard_cycles": int((s or {}).get("fold_guard_cycles") or 0),
         "fold_barrier_cycles": int((s or {}).get("fold_barrier_cycles") or 0),
         "snaps": _num(s, "snaps"),  # NaN: not simulated (or a run from before the field)
@@ -98,7 +142,8 @@ def trials_table(sweep: SweepRuns) -> pd.DataFrame:
 
 def paper_summary(df: pd.DataFrame) -> dict[str, Any]:
     """Counts as the paper gives them: of N trials, how many ended above 1 mm (failures included) and
-    how many failed (> 3 mm); errors and incomplete trials are counted apart, never as outcomes."""
+    how many failed (> 3 mm); errors, incomplete and corrupt trials are counted apart, never as outcomes
+    (a corrupt trial's row carries no numbers, so no mean or median includes it)."""
     n = len(df)
     oc = df["outcome"].value_counts() if n else pd.Series(dtype=int)
     cos = df["mean_cosine"].dropna() if n else pd.Series(dtype=float)
@@ -110,6 +155,7 @@ def paper_summary(df: pd.DataFrame) -> dict[str, Any]:
         "failed": int(oc.get("failed", 0)),
         "error": int(oc.get("error", 0)),
         "incomplete": int(oc.get("incomplete", 0)),
+        "corrupt": int(oc.get("corrupt", 0)),
         "final_error_mean_mm": float(final.mean()) if len(final) else math.nan,
         "final_error_median_mm": float(final.median()) if len(final) else math.nan,
         "final_error_max_mm": float(final.max()) if len(final) else math.nan,
@@ -139,7 +185,7 @@ def cosine_table(df: pd.DataFrame) -> pd.DataFrame:
 
 def timing_table(sweep: SweepRuns) -> pd.DataFrame:
     """Per loop phase (the trace's ``t_<phase>_ms``): mean, median, p95, max over the cycles that took
-    a shape step (``updated``), the cycles the loop rate is defined on."""
+    a shape step (``updated``), the cycles ``compute_rate_hz`` is defined on."""
     frames = []
     for t in sweep.trials:
         tr = t.trace
@@ -162,14 +208,19 @@ def timing_table(sweep: SweepRuns) -> pd.DataFrame:
 def summary_row(sweep: SweepRuns, df: pd.DataFrame) -> dict[str, Any]:
     """One line of the comparison table of several sweeps."""
     s = paper_summary(df)
-    timing = timing_table(sweep)
-    cycle = float(timing.loc["cycle", "median_ms"]) if "cycle" in timing.index else math.nan
+
+    def median(col: str) -> float:
+        v = df[col].dropna() if col in df else pd.Series(dtype=float)
+        return float(v.median()) if len(v) else math.nan
+
     return {
         "sweep": sweep.name, "battery": sweep.meta.get("battery", ""), "object": sweep.object,
-        **{k: s[k] for k in ("trials", "converged", "above_1mm", "failed", "error", "incomplete")},
+        **{k: s[k] for k in ("trials", "converged", "above_1mm", "failed", "error", "incomplete", "corrupt")},
         "final_mean_mm": s["final_error_mean_mm"], "final_median_mm": s["final_error_median_mm"],
         "final_max_mm": s["final_error_max_mm"], "cosine_mean": s["cosine_mean"], "cosine_std": s["cosine_std"],
         "time_to_1mm_median_s": s["time_to_1mm_median_s"], "exp_rate_median_per_s": s["exp_rate_median_per_s"],
-        "loop_hz_median": 1e3 / cycle if cycle > 0 else math.nan,
+        # medians over the trials of each summary rate (see :func:`rates`), named as in the summaries
+        "compute_rate_hz_median": median("compute_rate_hz"), "cycle_rate_hz_median": median("cycle_rate_hz"),
+        "wall_rate_hz_median": median("wall_rate_hz"),
     }
 

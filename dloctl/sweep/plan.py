@@ -7,6 +7,7 @@
         battery_conf/trial/     one generated config per trial (``+trial=<name>`` selects it)
         sweep.log               the Hydra multirun's output
         trial_s<seed>/          one run directory per trial (setup.json, trace.jsonl, summary.json, ...)
+        trial_s<seed>.partial-<n>/  an unfinished run of that trial, moved aside when it was run again
         report/                 written by ``dloctl report``
 
 The directory name depends only on the battery, the object and the run overrides (not on the launcher
@@ -16,7 +17,6 @@ or the seeds chosen), so re-running the same command finds the trials already fi
 from __future__ import annotations
 
 import hashlib
-import json
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,10 +33,11 @@ __all__ = [
     "trial_status",
     "write_trial_configs",
     "clear_trial_dir",
+    "move_aside",
     "CONF_SUBDIR",
 ]
 
-FINAL_STATUSES = ("converged", "not_converged", "safety_stop", "error")
+FINAL_STATUSES = ("converged", "not_converged", "safety_stop", "error")  # not "interrupted": it runs again
 CONF_SUBDIR = "battery_conf"
 
 
@@ -73,12 +74,12 @@ def sweep_dir_name(battery: str, obj: str, overrides: list[str]) -> str:
 
 
 def trial_status(trial_dir: Path) -> str | None:
-    """The final status in ``trial_dir/summary.json``, or None (not run, running, or killed mid-run)."""
-    path = trial_dir / "summary.json"
-    try:
-        status = json.loads(path.read_text(encoding="utf-8")).get("status")
-    except (OSError, ValueError):
-        return None
+    """The final status in ``trial_dir/summary.json``, or None (not run, running, killed or interrupted
+    mid-run, or a summary that does not check: :func:`dloctl.sweep.validate.read_summary`)."""
+    from dloctl.sweep.validate import read_summary
+
+    summary, _, _ = read_summary(Path(trial_dir) / "summary.json")
+    status = None if summary is None else summary.get("status")
     return status if status in FINAL_STATUSES else None
 
 
@@ -97,8 +98,22 @@ def write_trial_configs(sweep_dir: Path, trials: list[TrialSpec]) -> Path:
     return root
 
 
+def move_aside(trial_dir: Path) -> Path | None:
+    """Rename ``trial_dir`` to ``<trial>.partial-<n>`` (the first n free), so the trial starts again in an
+    empty directory and what the unfinished run wrote is kept; returns the new path (None: no directory).
+    The caller has made sure no live process writes there (``dloctl.loop.rundir.check_free``)."""
+    trial_dir = Path(trial_dir)
+    if not trial_dir.exists():
+        return None
+    n = 1
+    while (aside := trial_dir.with_name(f"{trial_dir.name}.partial-{n}")).exists():
+        n += 1
+    trial_dir.rename(aside)
+    return aside
+
+
 def clear_trial_dir(trial_dir: Path) -> None:
-    """Remove an unfinished trial's leftovers (a killed run's partial trace would otherwise be appended
-    to, since the run writer opens trace.jsonl for appending)."""
+    """Remove a finished trial that is run again (``--retry-errors``, or its config changed): its result
+    is superseded. An unfinished one is moved aside instead (:func:`move_aside`)."""
     if trial_dir.is_dir():
         shutil.rmtree(trial_dir)

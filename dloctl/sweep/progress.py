@@ -56,11 +56,16 @@ class SweepWatcher:
 
     @staticmethod
     def _read(trial_dir: Path) -> str | None:
+        """The trial's outcome once it has a final summary, else None (an ``interrupted`` summary is
+        not final: that trial runs again on resume)."""
         try:
             data = json.loads((trial_dir / "summary.json").read_text(encoding="utf-8"))
         except (OSError, ValueError):
             return None
-        return outcome_of(data)
+        if not isinstance(data, dict):
+            return None
+        kind = outcome_of(data)
+        return None if kind == "incomplete" else kind
 
 
 def format_duration(seconds: float) -> str:

@@ -20,16 +20,23 @@ from dloctl.sweep.collect import SweepRuns, load_sweep
 from dloctl.sweep.metrics import PAPER_EXP1, cosine_table, paper_summary, summary_row, timing_table, trials_table
 from dloctl.sweep.render import Doc
 
-__all__ = ["ReportResult", "build_report", "compare", "headline"]
+__all__ = ["ReportResult", "build_report", "compare", "headline", "warnings_of", "RATES_NOTE"]
+
+RATES_NOTE = ("Rates: compute_rate_hz is 1000 / the median compute time of a cycle that took a shape step (the "
+              "cycle without the robot step); cycle_rate_hz is iterations / the loop clock's duration (simulated "
+              "time in simulation), the control rate the loop ran at; wall_rate_hz is iterations / wall-clock "
+              "seconds. Summaries written before these names have loop_rate_hz, read as compute_rate_hz.")
 
 TRIAL_COLUMNS = ["seed", "outcome", "status", "initial_error_mm", "final_mean_error_mm", "final_max_error_mm",
                  "iterations", "time_to_1mm_s", "time_to_converge_s", "exp_rate_per_s", "exp_fit_r2",
-                 "mean_cosine", "stiffness_scale", "fold_guard_cycles", "fold_barrier_cycles", "snaps", "loop_rate_hz", "wall_s"]
+                 "mean_cosine", "stiffness_scale", "fold_guard_cycles", "fold_barrier_cycles", "snaps", "compute_rate_hz", "cycle_rate_hz",
+                 "wall_rate_hz", "wall_s"]
 
 
 SUMMARY_LABELS = {
     "trials": "trials", "converged": "below 1 mm", "above_1mm": "above 1 mm (failed included)",
-    "failed": "failed (> 3 mm)", "error": "error (crashed or set-up failed)", "incomplete": "incomplete (no summary)",
+    "failed": "failed (> 3 mm)", "error": "error (crashed or set-up failed)", "incomplete": "incomplete (no summary, or interrupted)",
+    "corrupt": "corrupt (summary or trace does not check)",
     "final_error_mean_mm": "final mean error, mean over trials [mm]",
     "final_error_median_mm": "final mean error, median [mm]", "final_error_max_mm": "final mean error, max [mm]",
     "cosine_mean": "cosine similarity, mean", "cosine_std": "cosine similarity, std (ddof 1)",
@@ -48,12 +55,19 @@ class ReportResult:
     trials: pd.DataFrame
     summary: dict[str, Any]
     headline: str
+    warnings: list[str]
+
+
+def warnings_of(sweep: SweepRuns) -> list[str]:
+    """One line per corrupt trial: which and why (what :func:`build_report` and :func:`compare` warn)."""
+    return [f"warning: {t.path}: corrupt, not counted: {'; '.join(t.problems)}" for t in sweep.trials if t.corrupt]
 
 
 def headline(name: str, s: dict[str, Any]) -> str:
     cos = (f"cosine {s['cosine_mean']:.4f} ± {s['cosine_std']:.4f}" if math.isfinite(s["cosine_std"])
            else f"cosine {s['cosine_mean']:.4f}")
     extra = f", {s['incomplete']} incomplete" if s["incomplete"] else ""
+    extra += f", {s['corrupt']} corrupt" if s.get("corrupt") else ""
     return (f"{name}: {s['trials']} trials: {s['converged']} below 1 mm, {s['above_1mm']} above 1 mm "
             f"({s['failed']} failed > 3 mm), {s['error']} errors{extra}; {cos}")
 
@@ -80,8 +94,9 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
     doc.h("Summary (paper section V)")
     doc.p(f"Of {s['trials']} trials, {s['above_1mm']} ended with a final mean error above 1 mm and "
           f"{s['failed']} of those failed (final error > 3 mm); {s['converged']} ended below 1 mm. "
-          f"{s['error']} trials crashed (error: a traceback, or set-up failed) and {s['incomplete']} have no "
-          f"summary; they are not counted as outcomes. A trial the loop stopped on a known failure (e.g. the "
+          f"{s['error']} trials crashed (error: a traceback, or set-up failed), {s['incomplete']} have no final "
+          f"summary (not run, running, killed or interrupted) and {s['corrupt']} are corrupt (their summary or trace "
+          f"does not check); they are not counted as outcomes. A trial the loop stopped on a known failure (e.g. the "
           f"estimator found no equilibrium) is classed by its final error, as the paper counts it. "
           f"Paper, experiment 1: {PAPER_EXP1['above_1mm']} of {PAPER_EXP1['trials']} above 1 mm, "
           f"{PAPER_EXP1['failed']} failed.")
@@ -98,7 +113,15 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
         doc.p("From the trace's t_<phase>_ms columns, over the cycles that took a shape step.")
         doc.table(timing, index=True)
     doc.h("Trials")
+    doc.p(RATES_NOTE)
     doc.table(df[TRIAL_COLUMNS] if len(df) else df)
+    corrupt = [t for t in sweep.trials if t.corrupt]
+    if corrupt:
+        doc.h("Corrupt trials")
+        doc.p("Their files contradict what the run writer guarantees; nothing of them is counted. Re-running the "
+              "sweep runs them again (the old directory is moved aside as <trial>.partial-<n>).")
+        for t in corrupt:
+            doc.p(f"{t.name}: {'; '.join(t.problems)}")
     errors = df[df["outcome"] == "error"] if len(df) else df
     if len(errors):
         doc.h("Errors")
@@ -118,14 +141,17 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
     html_path.write_text(doc.html(), encoding="utf-8")
     df.to_csv(csv, index=False)
     df.to_parquet(parquet, index=False)
-    return ReportResult(out, md, html_path, csv, parquet, df, s, line)
+    return ReportResult(out, md, html_path, csv, parquet, df, s, line, warnings_of(sweep))
 
 
-def compare(sweep_dirs: Sequence[str | Path]) -> tuple[pd.DataFrame, pd.DataFrame, Doc]:
-    """(one row per sweep, Table II over all their trials, the document holding both)."""
+def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None) -> tuple[pd.DataFrame, pd.DataFrame, Doc]:
+    """(one row per sweep, Table II over all their trials, the document holding both); the corrupt
+    trials' warning lines are appended to ``warnings`` when given."""
     rows, frames = [], []
     for d in sweep_dirs:
         sweep = load_sweep(d)
+        if warnings is not None:
+            warnings += warnings_of(sweep)
         df = trials_table(sweep)
         frames.append(df)
         rows.append(summary_row(sweep, df) if len(df) else {"sweep": sweep.name, "trials": 0})
@@ -133,7 +159,8 @@ def compare(sweep_dirs: Sequence[str | Path]) -> tuple[pd.DataFrame, pd.DataFram
     both = [f for f in frames if len(f)]
     cos = cosine_table(pd.concat(both, ignore_index=True)) if both else pd.DataFrame()
     doc = Doc("dloctl sweep comparison")
-    doc.p("Counts as in the paper: above_1mm includes the failed trials (> 3 mm); errors are counted apart.")
+    doc.p("Counts as in the paper: above_1mm includes the failed trials (> 3 mm); errors, incomplete and corrupt "
+          "trials are counted apart. The rate columns are medians over the trials of each summary rate. " + RATES_NOTE)
     doc.table(table)
     if len(cos):
         doc.h("Cosine similarity (Table II layout)")

@@ -6,6 +6,7 @@ and with ``--out`` also written there (comparison.md, .html, .csv).
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from dloctl.errors import ConfigError
@@ -16,6 +17,8 @@ USAGE = """usage: dloctl report SWEEP_DIR [SWEEP_DIR ...] [--out DIR]
 
 One sweep directory (or one run directory): report.md, report.html, trials.csv, trials.parquet and
 figures in SWEEP_DIR/report/ (or DIR). Several: a comparison table, one row per sweep.
+A trial whose summary.json or trace.jsonl does not check is marked corrupt (one warning line each).
+Exit code: 0 report written, 2 usage error (not a directory, no runs in it).
 """
 
 
@@ -47,13 +50,18 @@ def main(args: list[str]) -> int:
         from dloctl.sweep.report import build_report
 
         result = build_report(paths[0], out)
+        for line in result.warnings:
+            print(f"dloctl report: {line}", file=sys.stderr)
         print(result.headline)
         print(f"report: {result.markdown}\n        {result.html}\n        {result.csv}\n        {result.parquet}")
         return 0
     from dloctl.sweep.render import md_table
     from dloctl.sweep.report import compare
 
-    table, cos, doc = compare(paths)
+    warnings: list[str] = []
+    table, cos, doc = compare(paths, warnings)
+    for line in warnings:
+        print(f"dloctl report: {line}", file=sys.stderr)
     print(md_table(table))
     if len(cos):
         print()

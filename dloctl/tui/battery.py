@@ -18,7 +18,7 @@ from textual.widgets import DataTable, Footer, Static
 
 from dloctl.tui.follow import TraceFollower, battery_trials
 from dloctl.tui.help import HelpScreen
-from dloctl.tui.monitor import MONITOR_HELP, display_path, run_status
+from dloctl.tui.monitor import DIED, MONITOR_HELP, died_detail, display_path, run_status
 from dloctl.tui.plots import ErrorPlot
 from dloctl.tui.text import STATE_STYLES, errors_text, fmt, status_text
 from dloctl.tui.view import TrialView, num
@@ -27,21 +27,29 @@ __all__ = ["BatteryApp", "trial_row", "COLUMNS"]
 
 COLUMNS = ("trial", "status", "mean [mm]", "max [mm]", "iterations", "reason")
 BATTERY_POLL_PERIOD_S = 0.5  # many files to look at; trials last seconds to minutes
+# states the run view does not have (dloctl.tui.text.STATE_STYLES has the others)
+EXTRA_STYLES = {"interrupted": "bold yellow", DIED: "bold red"}
 
 
 def trial_row(follower: TraceFollower) -> tuple[str, str, str, str, str, str]:
-    """One table row: the summary of a finished trial, else the last iteration written so far."""
+    """One table row: the summary of a finished (or interrupted) trial, else the last iteration written
+    so far, as ``running`` or, when the trial's owning process is gone, ``died``."""
     s = follower.summary
     if s is not None:
         status = str(s.get("status", "?")).replace("_", " ")
         return (follower.run_dir.name, status, fmt(s.get("final_mean_error_mm")), fmt(s.get("final_max_error_mm")),
                 str(s.get("iterations", "-")), str(s.get("reason") or ""))
+    owner = follower.owner()
+    dead = owner is not None and not owner.alive
     r = follower.last_row
     if r is None:
+        if dead:
+            return follower.run_dir.name, DIED, "-", "-", "0", died_detail(owner.pid)  # type: ignore[union-attr]  # dead: not None
         return follower.run_dir.name, "waiting", "-", "-", "0", ""
     held = str(r.get("hold_reason") or "")
-    return (follower.run_dir.name, "running", fmt(r.get("mean_error_mm")), fmt(r.get("max_error_mm")),
-            str(int(num(r.get("iteration", -1))) + 1), f"holding: {held}" if held else "")
+    detail = died_detail(owner.pid) if dead else f"holding: {held}" if held else ""  # type: ignore[union-attr]  # dead: not None
+    return (follower.run_dir.name, DIED if dead else "running", fmt(r.get("mean_error_mm")), fmt(r.get("max_error_mm")),
+            str(int(num(r.get("iteration", -1))) + 1), detail)
 
 
 def _natural_key(name: Any) -> list[Any]:
@@ -123,7 +131,7 @@ class BatteryApp(App[None]):
 
     def _cell(self, col: str, value: str) -> Any:
         if col == "status":
-            return Text(value, style=STATE_STYLES.get(value, ""))
+            return Text(value, style=STATE_STYLES.get(value, EXTRA_STYLES.get(value, "")))
         return value
 
     def _cells(self, row: tuple[str, ...]) -> list[Any]:

@@ -1,8 +1,11 @@
 """Run directories on disk, followed while another process writes them; no Textual here.
 
 A run directory holds ``setup.json`` (written at start), ``trace.jsonl`` (one JSON line per iteration,
-appended and flushed) and ``summary.json`` (written atomically at the end). A battery is a directory
-whose subdirectories are run directories (a Hydra sweep directory).
+appended and flushed), ``summary.json`` (written atomically at the end) and, while a process owns it,
+``.lock`` (:mod:`dloctl.loop.rundir`: removed after the summary is written, so a lock whose process is
+gone and no summary means that process died). A battery is a directory whose subdirectories are run
+directories (a Hydra sweep directory); ``<trial>.partial-<n>`` directories (unfinished runs a resume
+moved aside) are not among its trials.
 """
 
 from __future__ import annotations
@@ -10,16 +13,29 @@ from __future__ import annotations
 import json
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TraceFollower", "is_run_dir", "is_battery", "battery_trials", "newest_run"]
+__all__ = ["TraceFollower", "OwnerState", "is_run_dir", "is_battery", "battery_trials", "newest_run"]
 
 RUN_FILES = ("trace.jsonl", "summary.json")
 
 
 def is_run_dir(path: Path) -> bool:
     return path.is_dir() and any((path / f).is_file() for f in (*RUN_FILES, "setup.json"))
+
+
+_PARTIAL = re.compile(r"\.partial-\d+$")
+
+
+@dataclass(frozen=True)
+class OwnerState:
+    """Who owns a run directory: ``pid`` and whether that process is alive (a lock from another host
+    counts as alive: it cannot be checked from here)."""
+
+    pid: int
+    alive: bool
 
 
 def _natural(path: Path) -> list[Any]:
@@ -31,7 +47,8 @@ def battery_trials(path: Path) -> list[Path]:
     """The run directories directly under ``path``, in natural order of their names."""
     if not path.is_dir():
         return []
-    subdirs = [p for p in path.iterdir() if p.is_dir() and not p.name.startswith(".") and is_run_dir(p)]
+    subdirs = [p for p in path.iterdir()
+               if p.is_dir() and not p.name.startswith(".") and not _PARTIAL.search(p.name) and is_run_dir(p)]
     return sorted(subdirs, key=_natural)
 
 
@@ -93,6 +110,13 @@ class TraceFollower:
         if self.summary is None and self.refresh_summary() is not None:
             rows += self._read_trace(parse)  # the writer closed the trace before the summary: read its tail
         return rows
+
+    def owner(self) -> OwnerState | None:
+        """The run directory's lock owner now (None: no lock, e.g. a run from before locks, or ended)."""
+        from dloctl.loop.rundir import owner
+
+        info = owner(self.run_dir)
+        return None if info is None else OwnerState(info.pid, info.is_alive())
 
     def refresh_summary(self) -> dict[str, Any] | None:
         """Load ``summary.json`` if it has appeared (it is written atomically, at the very end)."""

@@ -1,8 +1,10 @@
 """``dloctl monitor [RUN_DIR]``: watch a run (or a battery of runs) from its files on disk.
 
 It follows the trace another process is writing, so a second terminal can watch a trial started with
-any ``ui``; a finished run is shown whole. It is read-only: steering keys belong to the terminal running
-the trial (``ui=tui``). With no argument it picks the newest run under ``runs/``.
+any ``ui``; a finished run is shown whole, with its summary's status (an ``interrupted`` run as
+interrupted). A run without a summary whose owning process (``.lock``) is gone is shown as ``died``.
+It is read-only: steering keys belong to the terminal running the trial (``ui=tui``). With no argument
+it picks the newest run under ``runs/``.
 """
 
 from __future__ import annotations
@@ -22,12 +24,13 @@ from dloctl.tui.follow import TraceFollower, is_battery, is_run_dir, newest_run
 from dloctl.tui.help import HelpScreen
 from dloctl.tui.view import TrialView
 
-__all__ = ["MonitorApp", "main", "run_status", "POLL_PERIOD_S"]
+__all__ = ["MonitorApp", "main", "run_status", "died_detail", "DIED", "POLL_PERIOD_S"]
 
 POLL_PERIOD_S = 0.2  # how often the files are looked at; also bounds the repaint rate (5 Hz)
 QUIET_S = 2.0  # a live trace written less recently than this gets its age on the status line
 KILLED_S = 30.0  # ... and past this, a warning that the writer may be gone
 EXIT_OK, EXIT_USAGE = 0, 2  # as dloctl.cli
+DIED = "died"  # the state of a run whose owning process is gone without a summary
 
 USAGE = """usage: dloctl monitor [RUN_DIR]
 
@@ -50,10 +53,20 @@ def display_path(path: Path) -> str:
         return str(path)
 
 
+def died_detail(pid: int) -> str:
+    return (f"its process (pid {pid}) ended without writing summary.json: killed (SIGKILL, out of memory) "
+            "or crashed; the trace keeps every completed iteration")
+
+
 def run_status(view: TrialView, follower: TraceFollower, now_s: float) -> tuple[str | None, str | None]:
-    """Status-line override for a followed run: not started yet, or quiet for a while."""
+    """Status-line override for a followed run: not started yet, died (its lock's process is gone and
+    there is no summary), or quiet for a while. A finished run (``interrupted`` included) shows its
+    summary's status."""
     if view.finished:
         return None, None
+    owner = follower.owner()
+    if owner is not None and not owner.alive:
+        return DIED, died_detail(owner.pid)
     if follower.setup is None and follower.rows_read == 0:
         return "waiting", "for the run to start (no setup.json or trace.jsonl yet)"
     if follower.trace_mtime is None:
