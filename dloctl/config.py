@@ -133,7 +133,7 @@ class WorkspaceConfig:
 
     base_position: list[float] = spec([0.0, 0.0, 0.0], ge=-10.0, le=10.0, length=3, unit="m")
     base_jitter_m: float = spec(0.03, ge=0, le=1.0, unit="m")
-    separation: list[float] = spec([0.6, 0.85], gt=0, le=1.0, length=2, ordered=True, why="[lo, hi] fractions of L")
+    separation: list[float] = spec([0.6, 0.85], gt=0, lt=1.0, length=2, ordered=True, why="[lo, hi] fractions of L")
     direction_spread_rad: float = spec(0.35, ge=0, le=math.pi, unit="rad")
     tilt_rad: float = spec(0.5, ge=0, le=math.pi, unit="rad")
     # Targets: each gripper moved from its initial pose by a random translation of length in
@@ -290,7 +290,16 @@ def register_schemas() -> None:
 
 
 def build_model(obj: ObjectConfig) -> RodModel:
-    """The controller's RodModel from an object config (raises ParameterError naming the value)."""
+    """The controller's RodModel from an object config (ConfigError naming ``object.<key>`` and the value)."""
+    from dloctl.errors import ParameterError
+
+    try:
+        return _build_model(obj)
+    except ParameterError as err:
+        raise ConfigError(f"object.{err}") from None
+
+
+def _build_model(obj: ObjectConfig) -> RodModel:
     from dloctl.rod import RodModel  # numba: imported only when a model is built
 
     common: dict[str, Any] = {"gravity": tuple(obj.gravity), "n_segments": int(obj.n_segments)}
@@ -341,6 +350,17 @@ def validate_controller(c: ControllerConfig) -> None:
             )
 
 
+def _check_points(pts: np.ndarray, s: np.ndarray, key: str) -> None:
+    """Consecutive target points no farther apart than their markers along the object (attainable)."""
+    for i in range(s.size - 1):
+        d = float(np.linalg.norm(pts[i + 1] - pts[i]))
+        if d > (s[i + 1] - s[i]) * (1 + 1e-9):
+            raise ConfigError(
+                f"{key}[{i}] and [{i + 1}] are {d:.4f} m apart but their markers only "
+                f"{s[i + 1] - s[i]:.4f} m apart along the object: unattainable"
+            )
+
+
 def _declared(cls: type, name: str) -> Any:
     return next(f for f in dataclasses.fields(cls) if f.name == name).metadata["valid"]
 
@@ -370,7 +390,7 @@ def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
     if task.target == "file":
         from dloctl.targets import read_target_file
 
-        read_target_file(task.target_file, obj.name, s)
+        _check_points(read_target_file(task.target_file, obj.name, s), s, f"task.target_file {task.target_file!r}: points")
     if task.target == "points":
         pts = _float_array(task.target_points, "task.target_points", "a list of [x, y, z] points, one per marker")
         if pts.ndim != 2 or pts.shape[1] != 3:
@@ -385,20 +405,13 @@ def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
             )
         if not np.all(np.isfinite(pts)):
             raise ConfigError(f"task.target_points must be finite, got {task.target_points!r}")
-        for i in range(s.size - 1):
-            d = float(np.linalg.norm(pts[i + 1] - pts[i]))
-            if d > (s[i + 1] - s[i]) * (1 + 1e-9):
-                raise ConfigError(
-                    f"task.target_points[{i}] and [{i + 1}] are {d:.4f} m apart but their markers only "
-                    f"{s[i + 1] - s[i]:.4f} m apart along the object: unattainable"
-                )
+        _check_points(pts, s, "task.target_points")
     if task.initial == "poses":
-        what = f"{task.arms} rows of [x, y, z, rx, ry, rz]"
+        what = f"{task.arms} rows of [x, y, z, rx, ry, rz] (positions within ±10 m, rotation vectors up to 2π rad)"
         poses = _float_array(task.initial_poses, "task.initial_poses", what)
-        if poses.shape != (task.arms, 6) or not np.all(np.isfinite(poses)):
-            raise ConfigError(
-                f"task.initial_poses must be {task.arms} rows of [x, y, z, rx, ry, rz], got {task.initial_poses!r}"
-            )
+        if (poses.shape != (task.arms, 6) or not np.all(np.isfinite(poses)) or np.any(np.abs(poses[:, :3]) > 10.0)
+                or np.any(np.linalg.norm(poses[:, 3:], axis=1) > 2 * math.pi)):
+            raise ConfigError(f"task.initial_poses must be {what}, got {task.initial_poses!r}")
     return s
 
 

@@ -12,8 +12,11 @@ cable model, 3 markers, the given number of arms), then exercises what the contr
 - what the group returns has the documented shapes and is finite (a Frame of (n_c, 3) markers, a
   JacobianResult with J (3 n_c, 12), a finite Γ̂0 from ``initialize``).
 
-Hardware plugins are checked up to ``open()`` (not called: it needs the device) unless
-``open_device=True``. Each failed expectation is one line in the returned list; empty means conformant.
+Robots that are not simulating and every perception plugin are checked up to ``open()`` (not called:
+it needs the device) unless ``open_device=True`` (``open=1`` on the command line). A perception plugin
+is built with a ``sim_rod`` robot's world in its context, so the built-in ``sim`` perception can be
+exercised with ``open=1``. Each failed expectation is one line in the returned list; empty means
+conformant.
 """
 
 from __future__ import annotations
@@ -106,9 +109,11 @@ def check_plugin(group: str, name: str, params: dict[str, Any] | None = None, ar
         for f in dataclasses.fields(defaults):
             if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 problems.append(f"Config.{f.name} has no default (every parameter needs one)")
+    if arms not in (1, 2):
+        raise DloctlError(f"check-plugin: arms must be 1 or 2, got {arms!r}")
     ctx, poses = scene_context(arms)
     sim_robot = None
-    if group == "perception":
+    if group == "perception":  # given a simulated world (the sim perception needs one); opened only if asked
         if world is None:
             sim_robot = registry.build("robot", "sim_rod", {}, scene_context(arms)[0])
             sim_robot.place(poses)  # type: ignore[attr-defined]  # sim_rod is a SimulatingRobot
@@ -122,9 +127,14 @@ def check_plugin(group: str, name: str, params: dict[str, Any] | None = None, ar
     if missing:
         problems.append(f"missing members of dloctl.contracts.{GROUP_PROTOCOLS[group].__name__}: {', '.join(missing)}")
         return problems
-    if open_device or group in ("estimator", "jacobian") or isinstance(plugin, SimulatingRobot) or sim_robot is not None:
+    # exercised: pure plugins always, a simulating robot always, a device plugin only when asked to open it
+    # (a perception plugin cannot say whether it reads the simulated world, so it counts as a device)
+    if open_device or group in ("estimator", "jacobian") or isinstance(plugin, SimulatingRobot):
+        n_before = len(problems)
         if hasattr(plugin, "open"):
             _try(problems, "open()", plugin.open)
+        if len(problems) > n_before:  # a device that does not open cannot be exercised
+            return problems
         {"robot": _check_robot, "perception": _check_perception, "estimator": _check_estimator,
          "jacobian": _check_jacobian}[group](plugin, ctx, poses, problems)
     for method in ("stop", "close", "close"):  # idempotent: twice in a row must be fine
@@ -241,15 +251,22 @@ def main_check(spec: str, extra: list[str]) -> tuple[int, str]:
         raise DloctlError(f"check-plugin needs GROUP=NAME with GROUP one of {', '.join(GROUP_PROTOCOLS)}, got {spec!r}")
     params: dict[str, Any] = {}
     arms = 2
+    open_device = False
     for item in extra:
         key, eq, value = item.partition("=")
         if key == "arms" and eq:
+            if value not in ("1", "2"):
+                raise DloctlError(f"check-plugin: arms must be 1 or 2, got {value!r}")
             arms = int(value)
+        elif key == "open" and eq:
+            if value not in ("0", "1"):
+                raise DloctlError(f"check-plugin: open must be 0 or 1 (1: open the device and exercise it), got {value!r}")
+            open_device = value == "1"
         elif key.startswith(f"{group}.params.") and eq:
             import yaml
 
             params[key.split(".", 2)[2]] = yaml.safe_load(value)
         else:
-            raise DloctlError(f"check-plugin: unexpected argument {item!r}; give {group}.params.KEY=VALUE or arms=1|2")
-    problems = check_plugin(group, name, params, arms=arms)
+            raise DloctlError(f"check-plugin: unexpected argument {item!r}; give {group}.params.KEY=VALUE, arms=1|2 or open=0|1")
+    problems = check_plugin(group, name, params, arms=arms, open_device=open_device)
     return (0 if not problems else 3), format_report(group, name, problems)

@@ -152,7 +152,7 @@ class Perception(Protocol):
 
     Lifecycle: constructed from its Config without I/O; :meth:`open` connects (a vendor SDK is
     imported there) and may raise :class:`~dloctl.errors.HardwareError`; :meth:`close` releases and
-    never raises. Time: ``now_s`` is the loop's clock (:mod:`dloctl.loop.clock`); a frame's ``stamp_s``
+    never raises. Time: ``now_s`` is the loop's clock (:mod:`dloctl.loop.progress`); a frame's ``stamp_s``
     is its capture time on that same clock, so ``now_s - stamp_s`` is the frame's age.
     """
 

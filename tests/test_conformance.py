@@ -19,7 +19,33 @@ BUILTINS = [(g, n) for g in GROUPS for n, info in registry.available(g).items() 
 @pytest.mark.parametrize(("group", "name"), BUILTINS, ids=[f"{g}={n}" for g, n in BUILTINS])
 @pytest.mark.parametrize("arms", [2, 1])
 def test_every_builtin_plugin_is_conformant(group: str, name: str, arms: int) -> None:
-    assert conformance.check_plugin(group, name, arms=arms) == []
+    assert conformance.check_plugin(group, name, arms=arms, open_device=True) == []
+
+
+class Camera:
+    """A device perception plugin: connects in open(), which has no camera to reach here."""
+
+    from dloctl_plugins.perception.sim import SimPerceptionConfig as Config
+
+    def __init__(self, config: Any, context: Any) -> None:
+        self.opened = False
+
+    def open(self) -> None:
+        raise OSError("no camera at 10.0.0.5")
+
+    def read(self, now_s: float) -> Any:
+        raise AssertionError("not reached")
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_device_plugin_is_not_opened_unless_asked(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = registry.load_class
+    monkeypatch.setattr(registry, "load_class", lambda group, name: Camera if group == "perception" else real(group, name))
+    assert conformance.check_plugin("perception", "camera") == []
+    problems = conformance.check_plugin("perception", "camera", open_device=True)
+    assert problems == ["open(): OSError: no camera at 10.0.0.5"]
 
 
 class NoisyJacobian:
@@ -63,7 +89,7 @@ def test_a_jacobian_with_nonzero_masked_columns_is_reported(monkeypatch: pytest.
 
 
 def test_check_plugin_command_line() -> None:
-    ok = subprocess.run([sys.executable, "-m", "dloctl.cli", "check-plugin", "jacobian=fd", "arms=1"],
+    ok = subprocess.run([sys.executable, "-m", "dloctl.cli", "check-plugin", "jacobian=fd", "arms=1", "open=1"],
                         capture_output=True, text=True, timeout=300)
     assert ok.returncode == 0 and ok.stdout.strip() == "jacobian plugin 'fd': conformant", ok.stderr[-2000:]
     bad = subprocess.run([sys.executable, "-m", "dloctl.cli", "check-plugin", "jacobian=fd", "jacobian.params.scheme=back"],
@@ -71,3 +97,5 @@ def test_check_plugin_command_line() -> None:
     assert bad.returncode == 3 and "jacobian plugin 'fd': 1 problem(s)" in bad.stdout, bad.stdout + bad.stderr
     usage = subprocess.run([sys.executable, "-m", "dloctl.cli", "check-plugin", "gripper=x"], capture_output=True, text=True, timeout=120)
     assert usage.returncode == 2 and usage.stderr.count("\n") == 1 and "GROUP one of perception" in usage.stderr
+    arms = subprocess.run([sys.executable, "-m", "dloctl.cli", "check-plugin", "jacobian=fd", "arms=x"], capture_output=True, text=True, timeout=120)
+    assert arms.returncode == 2 and arms.stderr.strip() == "dloctl: error: check-plugin: arms must be 1 or 2, got 'x'", arms.stderr

@@ -48,10 +48,11 @@ class LoopClock:
         self.paused_s = 0.0  # wall time spent in paused cycles (always 0 in simulation)
         self.active_cycles = 0  # cycles that were not paused
         self.overruns = 0  # paced: cycles that ended after their successor's scheduled start
-        self.periods: list[float] = []  # measured period of every cycle [s] (dt_s in simulation)
+        self.periods: list[float] = []  # measured period of every cycle after the first [s] (dt_s in simulation)
         self.last_overrun = False
         self._next = t_wall0 + dt_s  # paced: scheduled start of the next cycle (wall clock)
         self._cycle_start = t_wall0
+        self.first_cycle_s: float | None = None  # wall time of cycle 0 (set-up tail + t = 0 estimate) [s]
 
     @property
     def kind(self) -> str:
@@ -62,10 +63,18 @@ class LoopClock:
         schedule); returns this cycle's measured period [s]. Unpaced clocks return at once."""
         if self.simulated:
             self.last_overrun = False
+            self.first_cycle_s = self.dt_s if self.first_cycle_s is None else self.first_cycle_s
             self.periods.append(self.dt_s)
             return self.dt_s
         now = self.wall()
         self.last_overrun = False
+        if self.first_cycle_s is None:
+            # cycle 0 holds the set-up's tail and the estimator's t = 0 search: the schedule starts at its
+            # end, and it is reported apart (first_cycle_s), not as an overrun nor in the periods' spread
+            self.first_cycle_s = now - self._cycle_start
+            self._next = now + self.dt_s
+            self._cycle_start = now
+            return self.first_cycle_s
         if self.paced:
             if now > self._next:
                 self.overruns += 1
@@ -106,8 +115,13 @@ class LoopClock:
 
     @property
     def cycle_rate_hz(self) -> float:
-        """Unpaused cycles per second of active time [Hz] (1 / dt_s in simulation)."""
-        return self.active_cycles / self.active if self.active > 0 else math.nan
+        """Unpaused cycles per second of active time [Hz] (1 / dt_s in simulation); on wall clocks
+        without cycle 0 (see :meth:`wait`)."""
+        if self.simulated:
+            return self.active_cycles / self.active if self.active > 0 else math.nan
+        first = self.first_cycle_s or 0.0
+        n, t = self.active_cycles - (self.first_cycle_s is not None), self.active - first
+        return n / t if n > 0 and t > 0 else math.nan
 
 
 class ProgressMonitor:

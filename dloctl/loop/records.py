@@ -167,8 +167,9 @@ class TrialSummary:
     clock: str = "sim"  # the loop's time base: sim (dt_s per cycle) or realtime (paced on the monotonic clock)
     schema_version: int = SCHEMA_VERSION
     overruns: int = 0  # clock=realtime: cycles that overran their period
-    period_jitter_ms: float = math.nan  # standard deviation of the measured cycle periods [ms]
-    period_max_deviation_ms: float = math.nan  # largest |period - dt_s| [ms]
+    period_jitter_ms: float = math.nan  # standard deviation of the measured cycle periods [ms] (cycle 0 excluded)
+    period_max_deviation_ms: float = math.nan  # largest |period - dt_s| [ms] (cycle 0 excluded)
+    first_cycle_s: float = math.nan  # wall time of cycle 0: the set-up's tail and the t = 0 estimate [s]
     traceback: str = ""
 
     def to_json(self) -> str:

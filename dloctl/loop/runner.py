@@ -27,7 +27,16 @@ import numpy as np
 
 from dloctl import registry
 from dloctl.config import RunConfig, build_model, validate_controller, validate_task
-from dloctl.contracts import AdaptingEstimator, EstimatorInput, JacobianResult, PluginContext, Pose, SimulatedWorld, SimulatingRobot
+from dloctl.contracts import (
+    AdaptingEstimator,
+    EstimatorInput,
+    JacobianResult,
+    PluginContext,
+    Pose,
+    Robot,
+    SimulatedWorld,
+    SimulatingRobot,
+)
 from dloctl.control.fold import FoldGuard, fold_margin
 from dloctl.control.law import LawStep, pose_twist, shape_step
 from dloctl.control.safety import Supervisor
@@ -44,7 +53,7 @@ from dloctl.loop.records import (
     RunSetup,
     TrialSummary,
 )
-from dloctl.loop.rundir import interrupt_reason
+from dloctl.loop.rundir import interrupt_reason, last_signal
 from dloctl.loop.sinks import RunWriter, Sink
 from dloctl.loop.task import attainable_shape, carry, initial_error_mm, pose_from_list, target_poses
 from dloctl.rod import Gamma0
@@ -148,7 +157,7 @@ class Trial:
 
     def __init__(self, cfg: RunConfig, sinks: list[Sink], control: LoopControl | None = None) -> None:
         self.cfg = cfg
-        self._opened: list[Any] = []
+        self._opened: list[Any] = []  # plugins opened so far (stopped and closed if the set-up fails)
         self.sinks = sinks
         c = cfg.controller
         self.control = control or LoopControl(c.gain, c.gain_min, c.gain_max, c.gain_step)
@@ -161,27 +170,36 @@ class Trial:
         self.extra: dict[str, Any] = {}
         c = cfg.controller
         validate_controller(c)
-        self._build_plugins()
-        mask = np.asarray(self.plugins.jacobian.mask, dtype=bool)  # part of the Jacobian contract
-        self.fold_guard = (
-            FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask, self.plugins.jacobian, damping=c.damping, ascent_zone=c.fold_ascent_zone,
-                      ascent_rate=c.fold_ascent_rate, ascent_cap=c.fold_ascent_cap)
-            if c.fold_zone > 0 or c.fold_ascent_zone > 0 else None
-        )
-
-    # ------------------------------------------------------------------ set-up
-    def _build_plugins(self) -> None:
-        """Build, verify and open the plugins and set the task up; on failure close what was opened."""
+        self._approach_to: list[Pose] | None = None  # real arms to drive to task.initial_poses before the loop
         self._opened = []
         try:
-            self._build_plugins_inner()
+            self._build_plugins()
+            mask = np.asarray(self.plugins.jacobian.mask, dtype=bool)  # part of the Jacobian contract
+            self.fold_guard = (
+                FoldGuard(c.fold_zone, c.fold_floor, c.fold_rate, mask, self.plugins.jacobian, damping=c.damping,
+                          ascent_zone=c.fold_ascent_zone, ascent_rate=c.fold_ascent_rate, ascent_cap=c.fold_ascent_cap)
+                if c.fold_zone > 0 or c.fold_ascent_zone > 0 else None
+            )
+            self._open_plugins()
         except BaseException:
-            for p in reversed(self._opened):
-                with contextlib.suppress(Exception):
-                    p.close()
+            self._release_opened()
             raise
 
-    def _build_plugins_inner(self) -> None:
+    # ------------------------------------------------------------------ set-up
+    def _release_opened(self) -> None:
+        """Stop (robots) and close what was opened, newest first; never raises."""
+        for p in reversed(self._opened):
+            if isinstance(p, Robot):
+                with contextlib.suppress(Exception):
+                    p.stop()
+            with contextlib.suppress(Exception):
+                p.close()
+        self._opened = []
+
+    def _build_plugins(self) -> None:
+        """Build and verify every plugin and set the task up — no I/O on hardware yet: every
+        configuration error is found before anything connects or moves (a simulating robot is opened
+        first, as its world is the task's). Real devices are opened by :meth:`_open_plugins`."""
         cfg = self.cfg
         ctx = PluginContext(
             model=self.model, marker_s=self.marker_s, arms=self.arms, rng=self.rng, base_pose=self.base,
@@ -196,17 +214,24 @@ class Trial:
         if cfg.clock == "sim" and not simulating:
             raise ConfigError(f"clock=sim needs a simulating robot (robot=sim_rod); robot={cfg.robot.name} drives real arms: use clock=realtime (or auto)")
         self.clock_kind = "sim" if cfg.clock == "sim" or (cfg.clock == "auto" and simulating) else "realtime"
-        robot.open()  # connects (hardware: SDK imported here); HardwareError ends the set-up
-        self._opened.append(robot)
+        if simulating:
+            robot.open()  # a simulation: nothing to connect, and its world is needed to set the task up
+            self._opened.append(robot)
         self._setup_task(robot)
         perception = registry.build("perception", cfg.perception.name, cfg.perception.params, ctx)
-        perception.open()
-        self._opened.append(perception)
         estimator = registry.build("estimator", cfg.estimator.name, cfg.estimator.params, ctx)
         jacobian = registry.build("jacobian", cfg.jacobian.name, cfg.jacobian.params, ctx)
         self.adapting = isinstance(estimator, AdaptingEstimator)
         self.plugins = Plugins(perception, estimator, jacobian, robot)
         self.context = ctx
+
+    def _open_plugins(self) -> None:
+        """Connect the robot, then the perception (HardwareError: the set-up ends, what was opened is
+        stopped and closed)."""
+        for p in (self.plugins.robot, self.plugins.perception):
+            if p not in self._opened:
+                p.open()
+                self._opened.append(p)
 
     def _stiffness_scale(self) -> float:
         est = self.plugins.estimator
@@ -231,7 +256,7 @@ class Trial:
                         "these poses (a real one would snap away); move the grippers"
                     )
             else:
-                self._approach(robot, init)
+                self._approach_to = init  # driven there at the start of run(), under its clean-up
         elif task.initial == "current":
             if self.world is not None and self.world.shape is None:
                 raise ConfigError("task.initial=current: the simulating robot has not placed its object anywhere; use task.initial=random or poses")
@@ -336,19 +361,29 @@ class Trial:
         writer_ok = True
         try:
             try:
+                if self._approach_to is not None:
+                    self._approach(self.plugins.robot, self._approach_to)
                 status, reason = self._run(st, t_wall0)
                 summary = self._summary(status, reason, t_wall0)
             except KeyboardInterrupt:
                 self._stop_arms()
                 summary = self._summary(STATUS_INTERRUPTED, interrupt_reason(), t_wall0)
+            except HardwareError as err:  # a robot or sensor fault (reflex, lost connection): every arm stops
+                self._stop_arms()
+                summary = self._summary(STATUS_SAFETY_STOP, f"hardware fault: {err}", t_wall0)
             except _WriteFailed as err:
                 self._stop_arms()
                 writer_ok = False
                 summary = self._summary(STATUS_ERROR, f"run directory write failed: {_write_failure(err.err)}", t_wall0)
             except Exception as err:  # a crashed trial still writes why
                 self._stop_arms()
-                summary = self._summary(STATUS_ERROR, f"{type(err).__name__}: {err}", t_wall0,
-                                        "" if isinstance(err, DloctlError) else traceback.format_exc())
+                if _interrupted_inside(err):
+                    # an interrupt raised inside compiled code surfaces as SystemError with the
+                    # KeyboardInterrupt in its chain: it is an interrupt, not a crash
+                    summary = self._summary(STATUS_INTERRUPTED, interrupt_reason(), t_wall0)
+                else:
+                    summary = self._summary(STATUS_ERROR, f"{type(err).__name__}: {err}", t_wall0,
+                                            "" if isinstance(err, DloctlError) else traceback.format_exc())
             return self._finish(summary, writer_ok)
         finally:
             for p in (self.plugins.perception, self.plugins.robot):
@@ -381,6 +416,7 @@ class Trial:
             stiffness_scale=self._stiffness_scale(), fold_guard_cycles=st.guard_cycles,
             fold_barrier_cycles=st.barrier_cycles, snaps=self.world.snaps if self.world is not None else None, traceback=tb,
             clock=self.clock_kind, overruns=st.clock.overruns, period_jitter_ms=jitter, period_max_deviation_ms=max_dev,
+            first_cycle_s=st.clock.first_cycle_s if st.clock.first_cycle_s is not None and not st.clock.simulated else math.nan,
         )
 
     def _finish(self, summary: TrialSummary, writer_ok: bool) -> TrialSummary:
@@ -577,6 +613,8 @@ class Trial:
                 return STATUS_NOT_CONVERGED, f"timeout: {task.timeout_s:.1f} s elapsed with mean error {st.mean:.3f} mm"
             if self.control.interrupt_reason:
                 return STATUS_INTERRUPTED, self.control.interrupt_reason
+            if last_signal() is not None:  # a signal whose KeyboardInterrupt something swallowed
+                return STATUS_INTERRUPTED, interrupt_reason()
             if self.control.stop_reason:
                 return STATUS_SAFETY_STOP, self.control.stop_reason
             now = clock.now
@@ -588,7 +626,11 @@ class Trial:
             if frame.seq != last_seq:
                 last_new_frame_t = now
                 last_seq = frame.seq
+            # age: since the last new frame, or since the frame's capture (its stamp, on the loop's
+            # clock) if that is older — a sensor that re-sends old data under new numbers is stale too
             stale = now - last_new_frame_t
+            if math.isfinite(frame.stamp_s):
+                stale = max(stale, now - frame.stamp_s)
             event = "; ".join(e for e in (self.control.take_events(), pending_event) if e)
             pending_event = ""
             gain = self.control.gain
@@ -649,8 +691,9 @@ class Trial:
                 if stop:
                     P.robot.stop()
                     twists = np.zeros_like(twists)
-                # a simulating robot under clock=realtime advances by the wall time since its last command
-                P.robot.command(twists, dt if clock.simulated or not clock.periods else clock.periods[-1])
+                # the twists hold for one period dt_s: the supervisor limited them for that long (a
+                # paused simulation does not advance: its clock stands still)
+                P.robot.command(twists, 0.0 if paused and clock.simulated else dt)
             except HardwareError as err:
                 P.robot.stop()
                 stop = f"robot fault: {err}"
@@ -693,6 +736,18 @@ class Trial:
                     return STATUS_NOT_CONVERGED, (
                         f"stalled: mean error {st.mean:.2f} mm has not improved by {task.stall_ratio:.0%} for "
                         f"{task.stall_s:.1f} s (the target may be unattainable)")
+
+
+def _interrupted_inside(err: BaseException) -> bool:
+    """True if a KeyboardInterrupt is in ``err``'s cause/context chain (or a signal was taken)."""
+    seen: set[int] = set()
+    e: BaseException | None = err
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return last_signal() is not None
 
 
 def _retry_interrupted(step: Callable[[], None], attempts: int = CLEANUP_ATTEMPTS) -> bool:
