@@ -152,8 +152,8 @@ def test_in_plane_rest_curvature_keeps_a_planar_shape_and_loads_the_clamps() -> 
 
 @pytest.mark.parametrize(("params", "match"), [
     ({"profile_breaks": [0.0, 1.0], "profile_factors": [1.0, 2.0]}, r"robot sim_rod: profile factors must be 1"),
-    ({"bending_factor": 0.0}, r"robot sim_rod: stiffness factor bending_x must be a positive finite number, got 0\.0"),
-    ({"max_accel_m_s2": 0.0}, r"robot sim_rod: max_accel_m_s2 must be > 0, got 0\.0"),
+    ({"bending_factor": 0.0}, r"^robot\.params\.bending_factor must be a number in \(0, 1000\], got 0\.0$"),
+    ({"max_accel_m_s2": 0.0}, r"^robot\.params\.max_accel_m_s2 must be a number in \(0, 1000\] \[m/s\^2\], got 0\.0$"),
 ])
 def test_bad_true_object_parameters_are_config_errors(params: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
@@ -421,10 +421,10 @@ def test_sim_perception_without_a_simulating_robot_is_a_plugin_error() -> None:
 
 
 @pytest.mark.parametrize(("params", "match"), [
-    ({"noise_std_m": -1e-4}, r"noise_std_m must be >= 0 and dropout_probability in \[0, 1\), got -0\.0001, 0\.0"),
-    ({"dropout_probability": 1.0}, r"dropout_probability in \[0, 1\), got 0\.0002, 1\.0"),
-    ({"latency_s": -0.1}, r"latency_s and rate_hz must be >= 0, got -0\.1, 0\.0"),
-    ({"rate_hz": -5.0}, r"latency_s and rate_hz must be >= 0, got 0\.0, -5\.0"),
+    ({"noise_std_m": -1e-4}, r"^perception\.params\.noise_std_m must be a number in \[0, 0\.05\] \[m\] \(marker noise standard deviation\), got -0\.0001$"),
+    ({"dropout_probability": 1.0}, r"^perception\.params\.dropout_probability must be a number in \[0, 1\), got 1\.0$"),
+    ({"latency_s": -0.1}, r"^perception\.params\.latency_s must be a number in \[0, 10\] \[s\], got -0\.1$"),
+    ({"rate_hz": -5.0}, r"^perception\.params\.rate_hz must be a number in \[0, 1000000\] \[Hz\] \(0: a new frame every read\), got -5\.0$"),
 ])
 def test_bad_perception_parameters_are_config_errors(params: dict, match: str) -> None:
     robot = sim_robot()

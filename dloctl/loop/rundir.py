@@ -52,6 +52,7 @@ __all__ = [
     "check_creatable",
     "signals_as_interrupt",
     "last_signal",
+    "signal_count",
     "interrupt_reason",
 ]
 
@@ -499,6 +500,12 @@ def check_creatable(directory: str | os.PathLike[str]) -> Path:
 
 _last_signal: str | None = None
 _signal_count = 0
+
+
+def signal_count() -> int:
+    """Signals taken by ``signals_as_interrupt``'s handler since it was last entered (a loop compares two
+    readings: an increase is a signal during its run, whatever an earlier run left behind)."""
+    return _signal_count
 
 
 def last_signal() -> str | None:

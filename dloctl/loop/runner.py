@@ -53,7 +53,7 @@ from dloctl.loop.records import (
     RunSetup,
     TrialSummary,
 )
-from dloctl.loop.rundir import interrupt_reason, last_signal
+from dloctl.loop.rundir import interrupt_reason, signal_count
 from dloctl.loop.sinks import RunWriter, Sink
 from dloctl.loop.task import attainable_shape, carry, initial_error_mm, pose_from_list, target_poses
 from dloctl.rod import Gamma0
@@ -350,6 +350,7 @@ class Trial:
         arms are stopped first, then shapes.json and summary.json are written (see :meth:`_finish`).
         """
         t_wall0 = time.perf_counter()
+        self._signals_at_start = signal_count()
         c = self.cfg.controller
         self._state = st = _LoopState(
             clock=LoopClock(self.clock_kind == "sim", c.dt_s, t_wall0, paced=self.clock_kind == "realtime"),
@@ -377,7 +378,7 @@ class Trial:
                 summary = self._summary(STATUS_ERROR, f"run directory write failed: {_write_failure(err.err)}", t_wall0)
             except Exception as err:  # a crashed trial still writes why
                 self._stop_arms()
-                if _interrupted_inside(err):
+                if _interrupted_inside(err) or signal_count() > self._signals_at_start:
                     # an interrupt raised inside compiled code surfaces as SystemError with the
                     # KeyboardInterrupt in its chain: it is an interrupt, not a crash
                     summary = self._summary(STATUS_INTERRUPTED, interrupt_reason(), t_wall0)
@@ -613,7 +614,7 @@ class Trial:
                 return STATUS_NOT_CONVERGED, f"timeout: {task.timeout_s:.1f} s elapsed with mean error {st.mean:.3f} mm"
             if self.control.interrupt_reason:
                 return STATUS_INTERRUPTED, self.control.interrupt_reason
-            if last_signal() is not None:  # a signal whose KeyboardInterrupt something swallowed
+            if signal_count() > self._signals_at_start:  # a signal whose KeyboardInterrupt something swallowed
                 return STATUS_INTERRUPTED, interrupt_reason()
             if self.control.stop_reason:
                 return STATUS_SAFETY_STOP, self.control.stop_reason
@@ -739,7 +740,7 @@ class Trial:
 
 
 def _interrupted_inside(err: BaseException) -> bool:
-    """True if a KeyboardInterrupt is in ``err``'s cause/context chain (or a signal was taken)."""
+    """True if a KeyboardInterrupt is in ``err``'s cause/context chain."""
     seen: set[int] = set()
     e: BaseException | None = err
     while e is not None and id(e) not in seen:
@@ -747,7 +748,7 @@ def _interrupted_inside(err: BaseException) -> bool:
             return True
         seen.add(id(e))
         e = e.__cause__ or e.__context__
-    return last_signal() is not None
+    return False
 
 
 def _retry_interrupted(step: Callable[[], None], attempts: int = CLEANUP_ATTEMPTS) -> bool:
