@@ -15,12 +15,29 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dloctl.services import (  # re-exported: the CLI's public names
+    _RESULT,
+    CONF_PACKAGE,
+    CONFIG_GROUPS,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_NOT_CONVERGED,
+    EXIT_OK,
+    EXIT_USAGE,
+    PLUGIN_GROUPS,
+    _interrupt_reason,
+    check_overrides,
+    fail,
+    group_options,
+    is_sweep,
+    rewrite_overrides,
+    run_job,
+)
+
+_fail = fail
+
 __all__ = ["main", "run_job", "run_help", "EXIT_OK", "EXIT_NOT_CONVERGED", "EXIT_USAGE", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "TUI_KEYS", "COMMON_KEYS"]
 
-EXIT_OK, EXIT_INTERNAL, EXIT_USAGE, EXIT_NOT_CONVERGED = 0, 1, 2, 3
-EXIT_INTERRUPTED = 130  # the shells' convention for death by SIGINT (128 + 2); also used for SIGTERM
-CONF_PACKAGE = "dloctl_conf"  # same value as dloctl.config.CONF_PACKAGE (cli imports nothing heavy at start)
-CONFIG_GROUPS = ("object", "task", "controller", "perception", "estimator", "jacobian", "robot")
 
 USAGE = """usage: dloctl <command> [options] [key=value ...]
 
@@ -124,259 +141,6 @@ def run_help() -> str:
               "  dloctl run object=sheathed_cable task=single_arm jacobian=fd_masked ui=tui",
               "  dloctl run controller.gain=0.2 task.timeout_s=10 ui=none"]
     return "\n".join(lines)
-
-
-def _fail(message: str, code: int = EXIT_USAGE) -> int:
-    print(f"dloctl: error: {message}", file=sys.stderr)
-    return code
-
-
-def conf_dir() -> Path:
-    import dloctl_conf
-
-    return Path(dloctl_conf.__path__[0])
-
-
-def group_options(group: str) -> list[str]:
-    return sorted(p.stem for p in (conf_dir() / group).glob("*.yaml"))
-
-
-PLUGIN_GROUPS = ("perception", "estimator", "jacobian", "robot")
-
-
-def is_sweep(value: str) -> bool:
-    """True for Hydra sweep values: a top-level comma (``a,b``) or ``range(...)``/``choice(...)``."""
-    if value.startswith(("range(", "choice(", "interval(", "glob(")):
-        return True
-    depth = 0
-    for ch in value:
-        depth += ch in "[{("
-        depth -= ch in "]})"
-        if ch == "," and depth == 0:
-            return True
-    return False
-
-
-def first_of_sweep(value: str) -> str:
-    if value.startswith("range("):
-        return value[6:].split(",")[0].strip(" )")
-    if value.startswith("choice("):
-        return value[7:].split(",")[0].strip(" )")
-    depth = 0
-    for i, ch in enumerate(value):
-        depth += ch in "[{("
-        depth -= ch in "]})"
-        if ch == "," and depth == 0:
-            return value[:i]
-    return value
-
-
-def rewrite_overrides(overrides: list[str]) -> list[str]:
-    """User-friendly overrides → Hydra overrides.
-
-    - ``group.params.key=value`` for a plugin group becomes ``++group.params.key=value`` (plugin
-      parameters are validated by the plugin's own Config, not by the YAML's keys);
-    - ``group=name`` for an installed plugin without a YAML file becomes ``group=_plugin group.name=name``
-      (third-party plugins need no config file of ours).
-    """
-    from dloctl.registry import available
-
-    out: list[str] = []
-    for item in overrides:
-        key, eq, value = item.partition("=")
-        bare = key.lstrip("+~")
-        if eq and bare.split(".")[0] in PLUGIN_GROUPS and ".params." in bare and not key.startswith("++"):
-            out.append("++" + bare + "=" + value)
-            continue
-        if eq and bare in PLUGIN_GROUPS and not is_sweep(value) and value not in group_options(bare) and value in available(bare):
-            out += [f"{bare}=_plugin", f"{bare}.name={value}"]
-            continue
-        out.append(item)
-    return out
-
-
-def check_overrides(overrides: list[str]) -> None:
-    """Refuse unknown group options and bad keys with one line, before Hydra prints its multi-line
-    errors. Raises ConfigError."""
-    from dloctl.config import compose_config
-    from dloctl.errors import ConfigError
-
-    plain = []
-    for item in overrides:
-        if item.startswith("hydra") or item.startswith("-"):
-            continue
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise ConfigError(f"argument {item!r} is not key=value")
-        if key.startswith("+") and ".params." not in key and key.lstrip("+").split(".")[0] in CONFIG_GROUPS[:3]:
-            raise ConfigError(
-                f"{key.lstrip('+')!r}: adding keys to {key.lstrip('+').split('.')[0]} is not allowed; "
-                "its keys are fixed by the schema (check the spelling)"
-            )
-        key = key.lstrip("+~")
-        if key in CONFIG_GROUPS and not is_sweep(value):
-            valid = [v for v in group_options(key) if not v.startswith("_")]
-            if value not in valid and value != "_plugin":
-                if key in PLUGIN_GROUPS:
-                    from dloctl.registry import available
-
-                    valid = sorted(set(valid) | set(available(key)))
-                raise ConfigError(f"unknown {key} {value!r}; valid: {', '.join(valid)}")
-        plain.append(item)
-    # sweeps (a,b,c) are checked per value by Hydra itself; here compose the first of each
-    plain = [o if not is_sweep(o.partition("=")[2]) else o.partition("=")[0] + "=" + first_of_sweep(o.partition("=")[2]) for o in plain]
-    compose_config(plain)
-
-
-_RESULT: dict[str, Any] = {}
-
-
-def _exit_code(status: str, has_traceback: bool) -> int:
-    if status == "interrupted":
-        return EXIT_INTERRUPTED
-    if status == "error" and has_traceback:
-        return EXIT_INTERNAL
-    return EXIT_OK if status == "converged" else EXIT_NOT_CONVERGED
-
-
-def run_job(cfg: Any) -> int:
-    """Hydra task function body: one trial in the Hydra run dir (public: the sweep jobs call it).
-
-    Before anything is built: the run dir must be writable and not owned by another live process
-    (``RunDirLock``, held until the trial has ended), else one line and exit 2. SIGINT and SIGTERM raise
-    ``KeyboardInterrupt`` while it runs (``dloctl.loop.rundir.signals_as_interrupt``); the trial turns it
-    into an ``interrupted`` summary, and if the interrupt escapes anyway (during set-up, or from the TUI's
-    thread) this writes summary.json with status ``interrupted`` itself. Returns the exit code.
-    """
-    from hydra.core.hydra_config import HydraConfig
-
-    from dloctl.errors import DloctlError
-    from dloctl.loop.rundir import RunDirLock, check_writable, signals_as_interrupt
-
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
-    with signals_as_interrupt():
-        try:
-            check_writable(run_dir)
-            lock = RunDirLock(run_dir).acquire()
-        except DloctlError as err:
-            print(f"dloctl: error: {err}", file=sys.stderr)
-            _RESULT["code"] = EXIT_USAGE
-            return EXIT_USAGE
-        except KeyboardInterrupt:
-            _RESULT["code"] = EXIT_INTERRUPTED
-            return _fail(_interrupt_reason(), EXIT_INTERRUPTED)
-        try:
-            code = _run_locked(cfg, run_dir)
-        finally:
-            lock.release()
-    _RESULT["code"] = code
-    return code
-
-
-def _interrupt_reason() -> str:
-    from dloctl.loop.rundir import interrupt_reason
-
-    return interrupt_reason()
-
-
-def _run_locked(cfg: Any, run_dir: Path) -> int:
-    """``run_job`` once the run dir is ours: build, run, map the summary to an exit code."""
-    from omegaconf import OmegaConf
-
-    from dloctl.config import RunConfig
-    from dloctl.errors import DloctlError
-    from dloctl.loop.records import TrialSummary
-    from dloctl.loop.rundir import atomic_write_text, last_signal
-    from dloctl.loop.sinks import ConsoleSink, RunWriter
-
-    nan = float("nan")
-    writer: RunWriter | None = None
-    trial: Any = None
-    try:
-        cfg.run_dir = str(run_dir)
-        writer = RunWriter(run_dir)
-        try:
-            atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-            from dloctl.loop.runner import build_trial
-
-            rc: RunConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]  # schema is RunConfig
-            sinks: list[Any] = [writer]
-            if rc.ui == "console":
-                sinks.append(ConsoleSink())
-            elif rc.ui not in ("tui", "none"):
-                raise DloctlError(f"ui must be console, tui or none, got {rc.ui!r}")
-            trial = build_trial(rc, sinks)
-        except DloctlError as err:
-            with contextlib.suppress(DloctlError):  # the disk may be what failed; the line below says why
-                writer.on_end(TrialSummary("error", str(err), 0, nan, nan, nan, None, 0.0, 0.0))
-            return _fail(str(err))
-        if rc.ui == "tui":
-            from dloctl.tui.app import run_trial_with_tui
-
-            summary = run_trial_with_tui(trial)
-            if last_signal() is not None and summary.status != "interrupted":
-                # the signal's KeyboardInterrupt hit Textual's loop in this thread, which closed the app
-                # and so ended the trial as "the terminal UI closed": it was an interrupt
-                summary = _write_interrupted(writer, cfg, run_dir)
-        else:
-            summary = trial.run()
-    except KeyboardInterrupt:
-        _stop_arms(trial)
-        _write_interrupted(writer, cfg, run_dir)
-        return _fail(_interrupt_reason(), EXIT_INTERRUPTED)
-    except DloctlError as err:  # e.g. a RunWriteError the trial could not record (disk full mid-run)
-        _stop_arms(trial)
-        return _fail(str(err), EXIT_NOT_CONVERGED)
-    if summary.status == "error" and summary.traceback:
-        print(summary.traceback, file=sys.stderr)
-    elif summary.status == "error":
-        print(f"dloctl: error: {summary.reason}", file=sys.stderr)
-    elif summary.status == "interrupted":
-        print(f"dloctl: {summary.reason or _interrupt_reason()}", file=sys.stderr)
-    return _exit_code(summary.status, bool(summary.traceback))
-
-
-def _stop_arms(trial: Any) -> None:
-    """Best effort: the trial normally stops its arms itself; ``stop()`` is idempotent by contract."""
-    robot = getattr(getattr(trial, "plugins", None), "robot", None)
-    if robot is not None:
-        with contextlib.suppress(Exception):
-            robot.stop()
-
-
-def _write_interrupted(writer: Any, cfg: Any, run_dir: Path) -> Any:
-    """summary.json with status ``interrupted`` after an interrupt escaped the trial.
-
-    If the trial had already written its summary (the TUI's thread ends the trial when the app is torn
-    down), its figures are kept and only status and reason change; otherwise the summary counts the
-    trace's complete lines as iterations. Best effort: a failing disk must not hide the interrupt.
-    Returns the summary (a ``TrialSummary``).
-    """
-    import dataclasses
-
-    from omegaconf import OmegaConf
-
-    from dloctl.errors import DloctlError
-    from dloctl.loop.records import TrialSummary
-    from dloctl.loop.sinks import RunWriter
-
-    nan = float("nan")
-    reason = _interrupt_reason()
-    writer = writer if writer is not None else RunWriter(run_dir)
-    previous = writer.last_summary
-    if previous is not None:
-        summary = dataclasses.replace(previous, status="interrupted", reason=f"{reason} ({previous.status}: {previous.reason})" if previous.reason else reason)
-    else:
-        def get(key: str, default: Any) -> Any:
-            with contextlib.suppress(Exception):  # the config itself may be incomplete
-                return OmegaConf.select(cfg, key, default=default)
-            return default
-
-        summary = TrialSummary("interrupted", reason, writer.lines_written, nan, nan, nan, None, 0.0, 0.0,
-                               object=str(get("object.name", "")), task=str(get("task.name", "")), seed=int(get("seed", 0)))
-    with contextlib.suppress(DloctlError, OSError):
-        writer.on_end(summary)
-    return summary
 
 
 def hydra_entry(args: list[str], multirun: bool = False) -> int:

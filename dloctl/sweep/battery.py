@@ -87,7 +87,7 @@ class BatteryConfig:
 
 
 def battery_dir() -> Path:
-    from dloctl.cli import conf_dir
+    from dloctl.services import conf_dir
 
     return conf_dir() / "battery"
 

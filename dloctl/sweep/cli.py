@@ -191,7 +191,7 @@ def plan_trials(battery: BatteryConfig, base: Any, seeds: list[int]) -> tuple[li
 
 def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Path]:
     """Plan, check, launch and report one battery on one object; returns (exit code, sweep dir)."""
-    from dloctl.cli import rewrite_overrides
+    from dloctl.services import rewrite_overrides
     from dloctl.sweep.preflight import compose_base
 
     overrides = _merge_overrides([*battery.overrides, f"object={obj}"], opts.overrides)

@@ -43,7 +43,7 @@ def trial_job(cfg: Any) -> int:
     """Hydra task function: run one trial in the job's output dir; returns the run's exit code."""
     from hydra.core.hydra_config import HydraConfig
 
-    from dloctl.cli import EXIT_INTERNAL, run_job
+    from dloctl.services import EXIT_INTERNAL, run_job
     from dloctl.sweep.plan import trial_status
 
     die_with_parent()  # a joblib worker: SIGTERM when the multirun dies
@@ -130,7 +130,7 @@ def main(argv: list[str]) -> int:
     """Run the multirun with ``argv`` as Hydra overrides."""
     import hydra
 
-    from dloctl.cli import CONF_PACKAGE
+    from dloctl.services import CONF_PACKAGE
 
     die_with_parent()  # SIGTERM when dloctl sweep dies (even by SIGKILL)
     stop_group_on_sigterm()  # ... and on SIGTERM, the launcher's workers too

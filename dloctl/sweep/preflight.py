@@ -21,8 +21,8 @@ __all__ = ["compose_base", "check_trial"]
 
 def compose_base(overrides: list[str]) -> DictConfig:
     """The run config composed from ``overrides`` (already rewritten). Raises ConfigError."""
-    from dloctl.cli import check_overrides
     from dloctl.config import compose_config, validate_task
+    from dloctl.services import check_overrides
 
     plain = [o for o in overrides if not o.startswith("hydra")]
     check_overrides(plain)  # the CLI's one-line messages for unknown group options and bad keys

@@ -18,8 +18,8 @@ from textual.widgets import DataTable, Footer, Static
 
 from dloctl.tui.follow import TraceFollower, battery_trials
 from dloctl.tui.help import HelpScreen
-from dloctl.tui.monitor import DIED, MONITOR_HELP, died_detail, display_path, run_status
 from dloctl.tui.plots import ErrorPlot
+from dloctl.tui.runstatus import DIED, MONITOR_HELP, died_detail, display_path, run_status
 from dloctl.tui.text import STATE_STYLES, errors_text, fmt, status_text
 from dloctl.tui.view import TrialView, num
 

@@ -9,7 +9,6 @@ it picks the newest run under ``runs/``.
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -22,62 +21,18 @@ from textual.widgets import Footer, Static
 from dloctl.tui.dashboard import TrialDashboard, title_of
 from dloctl.tui.follow import TraceFollower, is_battery, is_run_dir, newest_run
 from dloctl.tui.help import HelpScreen
+from dloctl.tui.runstatus import DIED, KILLED_S, MONITOR_HELP, died_detail, display_path, run_status
 from dloctl.tui.view import TrialView
 
-__all__ = ["MonitorApp", "main", "run_status", "died_detail", "DIED", "POLL_PERIOD_S"]
+__all__ = ["MonitorApp", "main", "run_status", "died_detail", "DIED", "KILLED_S", "POLL_PERIOD_S"]
 
 POLL_PERIOD_S = 0.2  # how often the files are looked at; also bounds the repaint rate (5 Hz)
-QUIET_S = 2.0  # a live trace written less recently than this gets its age on the status line
-KILLED_S = 30.0  # ... and past this, a warning that the writer may be gone
 EXIT_OK, EXIT_USAGE = 0, 2  # as dloctl.cli
-DIED = "died"  # the state of a run whose owning process is gone without a summary
 
 USAGE = """usage: dloctl monitor [RUN_DIR]
 
 Watch a run directory (setup.json / trace.jsonl / summary.json) while it is written, or a finished one;
 a directory of run directories (a sweep) shows a table of its trials. Default: the newest run under runs/."""
-
-MONITOR_HELP = """\
- q       quit
- ?       this help
- up/down select a trial (battery view)
-
-The monitor only reads the run's files. To pause, stop or change the gain,
-use the terminal running the trial (dloctl run ... ui=tui)."""
-
-
-def display_path(path: Path) -> str:
-    try:
-        return os.path.relpath(path)
-    except ValueError:  # another drive (Windows)
-        return str(path)
-
-
-def died_detail(pid: int) -> str:
-    return (f"its process (pid {pid}) ended without writing summary.json: killed (SIGKILL, out of memory) "
-            "or crashed; the trace keeps every completed iteration")
-
-
-def run_status(view: TrialView, follower: TraceFollower, now_s: float) -> tuple[str | None, str | None]:
-    """Status-line override for a followed run: not started yet, died (its lock's process is gone and
-    there is no summary), or quiet for a while. A finished run (``interrupted`` included) shows its
-    summary's status."""
-    if view.finished:
-        return None, None
-    owner = follower.owner()
-    if owner is not None and not owner.alive:
-        return DIED, died_detail(owner.pid)
-    if follower.setup is None and follower.rows_read == 0:
-        return "waiting", "for the run to start (no setup.json or trace.jsonl yet)"
-    if follower.trace_mtime is None:
-        return None, None
-    age = now_s - follower.trace_mtime
-    if age > KILLED_S:
-        return None, f"no new iteration for {age:.0f} s and no summary.json: the run may have been killed"
-    if age > QUIET_S:
-        return None, f"last iteration written {age:.0f} s ago"
-    return None, None
-
 
 class MonitorApp(App[None]):
     """One run: the same dashboard as ``ui=tui``, fed from the run directory."""
