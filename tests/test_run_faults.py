@@ -463,7 +463,7 @@ def test_sigterm_becomes_keyboard_interrupt_and_handlers_are_restored():
 
 
 def test_interrupt_during_setup_writes_an_interrupted_summary(tmp_path, monkeypatch):
-    from dloctl import cli
+    from dloctl import services as cli  # run_job's body lives in the application services
     from dloctl.config import compose_config
     from dloctl.loop import runner
 

@@ -557,6 +557,7 @@ def signals_as_interrupt(signals: tuple[signal.Signals, ...] = (signal.SIGINT, s
     finally:
         for s, h in previous.items():
             signal.signal(s, h if h is not None else signal.SIG_DFL)
+        _last_signal = None  # a later Ctrl-C outside the context is not this run's signal
 
 
 def _is_main_thread() -> bool:
