@@ -100,3 +100,21 @@ def test_a_newer_schema_is_refused_and_an_older_summary_is_mapped() -> None:
         RunSetup.from_dict({})
     with pytest.raises(ValueError, match=r"trace row: missing key 'iteration'"):
         from_row({"time_s": 0.0})
+
+
+def test_the_checked_readers_refuse_a_newer_schema_and_read_older_files(tmp_path: Path) -> None:
+    from dloctl.loop.runfiles import read_setup, read_summary
+
+    s = json.loads(TrialSummary("converged", "", 1, 0.5, 0.6, 20.0, 0.1, 0.01, 0.1).to_json())
+    (tmp_path / "summary.json").write_text(json.dumps({**s, "schema_version": SCHEMA_VERSION + 1}))
+    data, problems, exists = read_summary(tmp_path / "summary.json")
+    assert data is None and exists and problems == ["summary.json: summary: schema_version 2 is newer than this dloctl's (1); upgrade dloctl"]
+    old = {k: v for k, v in s.items() if k not in ("schema_version", "compute_rate_hz")} | {"loop_rate_hz": 99.0}
+    (tmp_path / "summary.json").write_text(json.dumps(old))
+    data, problems, _ = read_summary(tmp_path / "summary.json")
+    assert problems == [] and data is not None and data["compute_rate_hz"] == 99.0  # old key mapped
+    (tmp_path / "setup.json").write_text(json.dumps({**_setup().to_dict(), "schema_version": SCHEMA_VERSION + 1}))
+    assert read_setup(tmp_path / "setup.json") is None
+    recorded = Path(__file__).parent / "data" / "tui_run" / "setup.json"  # written before schema_version existed
+    setup = RunSetup.from_dict(read_setup(recorded) or {})
+    assert setup.schema_version == 0 and math.isnan(setup.gain_step) and setup.object

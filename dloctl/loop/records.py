@@ -99,13 +99,14 @@ class RunSetup:
     max_speed_m_s: float
     max_angular_speed_rad_s: float
     gain_bounds: list[float]
-    gain_step: float
-    stale_timeout_s: float
-    workspace_min: list[float]
-    workspace_max: list[float]
-    max_separation_m: float
     length: float
-    initial_grippers: list[list[float]]
+    # keys added after the first version (older files read with these defaults)
+    gain_step: float = math.nan
+    stale_timeout_s: float = math.nan
+    workspace_min: list[float] = field(default_factory=list)
+    workspace_max: list[float] = field(default_factory=list)
+    max_separation_m: float = math.nan
+    initial_grippers: list[list[float]] = field(default_factory=list)
     target_shape: list[list[float]] | None = None
     initial_shape: list[list[float]] | None = None
     target_grippers: list[list[float]] | None = None

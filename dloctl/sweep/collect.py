@@ -19,7 +19,7 @@ from typing import Any
 
 import pandas as pd
 
-from dloctl.sweep.validate import check_trial_dir
+from dloctl.loop.runfiles import check_trial_dir, read_setup
 
 __all__ = ["TrialRun", "SweepRuns", "load_sweep", "load_trial", "find_trial_dirs", "is_partial_dir", "TRACE_COLUMNS"]
 
@@ -106,7 +106,7 @@ def find_trial_dirs(sweep_dir: Path) -> list[Path]:
 def load_trial(path: Path) -> TrialRun:
     """One trial directory, checked: a corrupt trial has ``problems`` and no summary, trace or shapes."""
     check = check_trial_dir(path)
-    setup = _json(path / "setup.json")
+    setup = read_setup(path / "setup.json")
     if check.corrupt:
         return TrialRun(path.name, path, None, setup, None, _trace([]), check.problems)
     return TrialRun(path.name, path, check.summary, setup, _json(path / "shapes.json"), _trace(check.rows))

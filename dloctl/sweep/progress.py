@@ -6,7 +6,6 @@ sweep directory, so the parent process only watches files; it never talks to the
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from dataclasses import dataclass
@@ -58,11 +57,10 @@ class SweepWatcher:
     def _read(trial_dir: Path) -> str | None:
         """The trial's outcome once it has a final summary, else None (an ``interrupted`` summary is
         not final: that trial runs again on resume)."""
-        try:
-            data = json.loads((trial_dir / "summary.json").read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return None
-        if not isinstance(data, dict):
+        from dloctl.loop.runfiles import read_summary
+
+        data, _, _ = read_summary(trial_dir / "summary.json")
+        if data is None:
             return None
         kind = outcome_of(data)
         return None if kind == "incomplete" else kind

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dloctl.loop.runfiles import read_setup, read_summary
+
 __all__ = ["TraceFollower", "OwnerState", "is_run_dir", "is_battery", "battery_trials", "newest_run"]
 
 RUN_FILES = ("trace.jsonl", "summary.json")
@@ -75,15 +77,6 @@ def newest_run(root: Path) -> Path | None:
     return None if best is None else best[1]
 
 
-def _load_json(path: Path) -> dict[str, Any] | None:
-    """The JSON object in ``path``, or None while it is missing or half written."""
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
-
-
 class TraceFollower:
     """Incremental reader of one run directory.
 
@@ -95,6 +88,7 @@ class TraceFollower:
         self.run_dir = Path(run_dir)
         self.setup: dict[str, Any] | None = None
         self.summary: dict[str, Any] | None = None
+        self.summary_problems: list[str] = []  # why an existing summary.json was not taken (corrupt)
         self.rows_read = 0
         self.last_row: dict[str, Any] | None = None
         self.trace_mtime: float | None = None  # wall-clock time of the last write to the trace [s]
@@ -105,7 +99,7 @@ class TraceFollower:
         """New trace rows since the last poll (``parse=False``: only the last one is parsed, into
         ``last_row``, and none are returned; cheap for a table of many trials)."""
         if self.setup is None:
-            self.setup = _load_json(self.run_dir / "setup.json")
+            self.setup = read_setup(self.run_dir / "setup.json")
         rows = self._read_trace(parse)
         if self.summary is None and self.refresh_summary() is not None:
             rows += self._read_trace(parse)  # the writer closed the trace before the summary: read its tail
@@ -121,7 +115,7 @@ class TraceFollower:
     def refresh_summary(self) -> dict[str, Any] | None:
         """Load ``summary.json`` if it has appeared (it is written atomically, at the very end)."""
         if self.summary is None:
-            self.summary = _load_json(self.run_dir / "summary.json")
+            self.summary, self.summary_problems, _ = read_summary(self.run_dir / "summary.json")
         return self.summary
 
     def _read_trace(self, parse: bool) -> list[dict[str, Any]]:
