@@ -185,9 +185,10 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
     from dloctl.config import RunConfig
     from dloctl.errors import DloctlError
     from dloctl.loop.records import TrialSummary
-    from dloctl.loop.rundir import atomic_write_text, last_signal
+    from dloctl.loop.rundir import atomic_write_text, interrupted_by, last_signal, signal_count
     from dloctl.loop.sinks import ConsoleSink, RunWriter
 
+    signals0 = signal_count()
     nan = float("nan")
     writer: RunWriter | None = None
     trial: Any = None
@@ -206,6 +207,8 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
                 raise DloctlError(f"ui must be console, tui or none, got {rc.ui!r}")
             trial = build_trial(rc, sinks)
         except DloctlError as err:
+            if interrupted_by(err, signals0):  # e.g. a search cut short by the signal: an interrupt
+                raise KeyboardInterrupt from err
             with contextlib.suppress(DloctlError):  # the disk may be what failed; the line below says why
                 writer.on_end(TrialSummary("error", str(err), 0, nan, nan, nan, None, 0.0, 0.0))
             return fail(str(err))
@@ -225,7 +228,17 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
         return fail(_interrupt_reason(), EXIT_INTERRUPTED)
     except DloctlError as err:  # e.g. a RunWriteError the trial could not record (disk full mid-run)
         _stop_arms(trial)
+        if interrupted_by(err, signals0):
+            _write_interrupted(writer, cfg, run_dir)
+            return fail(_interrupt_reason(), EXIT_INTERRUPTED)
         return fail(str(err), EXIT_NOT_CONVERGED)
+    except Exception as err:
+        # an interrupt raised inside compiled code surfaces as SystemError: still an interrupt
+        if not interrupted_by(err, signals0):
+            raise
+        _stop_arms(trial)
+        _write_interrupted(writer, cfg, run_dir)
+        return fail(_interrupt_reason(), EXIT_INTERRUPTED)
     if summary.status == "error" and summary.traceback:
         print(summary.traceback, file=sys.stderr)
     elif summary.status == "error":

@@ -53,6 +53,7 @@ __all__ = [
     "signals_as_interrupt",
     "last_signal",
     "signal_count",
+    "interrupted_by",
     "interrupt_reason",
 ]
 
@@ -506,6 +507,20 @@ def signal_count() -> int:
     """Signals taken by ``signals_as_interrupt``'s handler since it was last entered (a loop compares two
     readings: an increase is a signal during its run, whatever an earlier run left behind)."""
     return _signal_count
+
+
+def interrupted_by(err: BaseException, signals_before: int) -> bool:
+    """True if ``err`` is really an interrupt: a KeyboardInterrupt in its cause/context chain (one raised
+    inside compiled code surfaces as SystemError), or a signal taken since ``signal_count()`` read
+    ``signals_before``."""
+    seen: set[int] = set()
+    e: BaseException | None = err
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return _signal_count > signals_before
 
 
 def last_signal() -> str | None:

@@ -53,7 +53,7 @@ from dloctl.loop.records import (
     RunSetup,
     TrialSummary,
 )
-from dloctl.loop.rundir import interrupt_reason, signal_count
+from dloctl.loop.rundir import interrupt_reason, interrupted_by, signal_count
 from dloctl.loop.sinks import RunWriter, Sink
 from dloctl.loop.task import attainable_shape, carry, initial_error_mm, pose_from_list, target_poses
 from dloctl.rod import Gamma0
@@ -383,7 +383,7 @@ class Trial:
                 summary = self._summary(STATUS_ERROR, f"run directory write failed: {_write_failure(err.err)}", t_wall0)
             except Exception as err:  # a crashed trial still writes why
                 self._stop_arms()
-                if _interrupted_inside(err) or signal_count() > self._signals_at_start:
+                if interrupted_by(err, self._signals_at_start):
                     # an interrupt raised inside compiled code surfaces as SystemError with the
                     # KeyboardInterrupt in its chain: it is an interrupt, not a crash
                     summary = self._summary(STATUS_INTERRUPTED, interrupt_reason(), t_wall0)
@@ -742,18 +742,6 @@ class Trial:
                     return STATUS_NOT_CONVERGED, (
                         f"stalled: mean error {st.mean:.2f} mm has not improved by {task.stall_ratio:.0%} for "
                         f"{task.stall_s:.1f} s (the target may be unattainable)")
-
-
-def _interrupted_inside(err: BaseException) -> bool:
-    """True if a KeyboardInterrupt is in ``err``'s cause/context chain."""
-    seen: set[int] = set()
-    e: BaseException | None = err
-    while e is not None and id(e) not in seen:
-        if isinstance(e, KeyboardInterrupt):
-            return True
-        seen.add(id(e))
-        e = e.__cause__ or e.__context__
-    return False
 
 
 def _retry_interrupted(step: Callable[[], None], attempts: int = CLEANUP_ATTEMPTS) -> bool:
