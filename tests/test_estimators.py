@@ -126,10 +126,12 @@ def test_fit_measures_the_stiffness_scale_at_t0(setup, factor):
 
 
 def test_fit_tracks_the_stiffness_while_the_grippers_move(setup):
-    """Cycles after a wrong start (α = 1, truth 2) pull the estimate to the truth as the ends move."""
+    """Cycles after a wrong start (α = 1, truth 2) pull the estimate to the truth as the ends move, with
+    the grippers weighed as near-constraints (pose_weight 3; the default 0.1 gets there more slowly:
+    1.37 after these 60 cycles)."""
     model, grippers, ctx, _, plan, jac = setup
     true = model.scaled(bending=2.0, torsion=2.0)
-    est = registry.build("estimator", "fit", {"stiffness_prior_m": 0.05}, ctx)
+    est = registry.build("estimator", "fit", {"stiffness_prior_m": 0.05, "pose_weight": 3.0}, ctx)
     start = solve_clamped_clamped(model, (grippers[0].p, grippers[0].R), (grippers[1].p, grippers[1].R))
     gam, truth = start.gamma0, None
     for k in range(60):

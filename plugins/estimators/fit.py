@@ -48,12 +48,13 @@ _REFINE_ITERATIONS = 14  # golden-section steps (the bracket shrinks to 0.2 * 0.
 
 @dataclass
 class FitConfig:
-    # weight of the grasped-end pose residuals relative to the markers' (rotations scaled by L): 3 makes
-    # the measured grippers (known to the robot's accuracy) nearly constraints, so the markers mostly
-    # inform the stiffness. Measured: 0.1 and 3 give the same biarm35 outcomes (rubber band and steel
-    # cable 35/35, same mean cosine), but from a wrong start (α = 1, truth 2) with moving grippers 3
-    # reaches the truth within 60 cycles and 0.1 is still at 1.37 (tests/test_estimators.py)
-    pose_weight: float = spec(3.0, ge=0, le=1e6)
+    # weight of the grasped-end pose residuals relative to the markers' (rotations scaled by L).
+    # Measured (README, Design decisions): 0.1 and 3 give the same biarm35 outcomes on seeds 0-34;
+    # on seeds 35-69 3 loses a rubber-band trial that starts next to a fold (seed 53: the estimate's
+    # stiffness runs to 0.39 and the object snaps 4 times) which 0.1 converges, and 3 costs ~13 % more
+    # time per trial (the scaled model is refreshed more often). 3 tracks a wrong stiffness faster when
+    # the t = 0 search was skipped (tests/test_estimators.py), which the t = 0 search makes rare.
+    pose_weight: float = spec(0.1, ge=0, le=1e6)
     max_steps: int = spec(1, ge=1, le=100)  # Gauss-Newton steps per cycle (the state moves little between cycles)
     # Levenberg damping on the scaled columns, relative to the mean curvature. Small: each cycle's
     # damping shrinks the step in weakly observed directions, and during sustained motion that lag
