@@ -34,8 +34,6 @@ from dloctl.services import (  # re-exported: the CLI's public names
     run_job,
 )
 
-_fail = fail
-
 __all__ = ["main", "run_job", "run_help", "EXIT_OK", "EXIT_NOT_CONVERGED", "EXIT_USAGE", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "TUI_KEYS", "COMMON_KEYS"]
 
 
@@ -224,7 +222,7 @@ def cmd_run(args: list[str]) -> int:
         check_overrides(args)
         check_run_dir(args)
     except DloctlError as err:
-        return _fail(str(err))
+        return fail(str(err))
     return hydra_entry(args)
 
 
@@ -236,7 +234,7 @@ def cmd_plugins(args: list[str]) -> int:
         print(PLUGINS_USAGE)
         return EXIT_OK
     if args:
-        return _fail(f"dloctl plugins takes no arguments, got {args[0]!r}")
+        return fail(f"dloctl plugins takes no arguments, got {args[0]!r}")
     for group in GROUPS:
         print(f"dloctl.{group}")
         plugins = available(group)
@@ -298,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_OK
     cmd, rest = args[0], args[1:]
     if cmd not in COMMANDS:
-        return _fail(f"unknown command {cmd!r}; valid: {', '.join(COMMANDS)}")
+        return fail(f"unknown command {cmd!r}; valid: {', '.join(COMMANDS)}")
     from dloctl.errors import DloctlError
     from dloctl.loop.rundir import signals_as_interrupt
 
@@ -308,9 +306,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             return COMMANDS[cmd](rest)
         except DloctlError as err:
-            return _fail(str(err))
+            return fail(str(err))
         except KeyboardInterrupt:
-            return _fail(_interrupt_reason(), EXIT_INTERRUPTED)
+            return fail(_interrupt_reason(), EXIT_INTERRUPTED)
 
 
 def version() -> str:

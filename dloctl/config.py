@@ -403,13 +403,11 @@ def validate_task(obj: ObjectConfig, task: TaskConfig) -> np.ndarray:
             raise ConfigError(
                 f"task.target_points has {pts.shape[0]} points for {s.size} markers; give exactly one per marker"
             )
-        if not np.all(np.isfinite(pts)):
-            raise ConfigError(f"task.target_points must be finite, got {task.target_points!r}")
         _check_points(pts, s, "task.target_points")
     if task.initial == "poses":
         what = f"{task.arms} rows of [x, y, z, rx, ry, rz] (positions within ±10 m, rotation vectors up to 2π rad)"
         poses = _float_array(task.initial_poses, "task.initial_poses", what)
-        if (poses.shape != (task.arms, 6) or not np.all(np.isfinite(poses)) or np.any(np.abs(poses[:, :3]) > 10.0)
+        if (poses.shape != (task.arms, 6) or np.any(np.abs(poses[:, :3]) > 10.0)
                 or np.any(np.linalg.norm(poses[:, 3:], axis=1) > 2 * math.pi)):
             raise ConfigError(f"task.initial_poses must be {what}, got {task.initial_poses!r}")
     return s

@@ -187,13 +187,19 @@ def _check_perception(perception: Any, ctx: PluginContext, poses: list[Pose], pr
         problems.append("Frame.seq decreased between reads")
 
 
-def _check_estimator(estimator: Any, ctx: PluginContext, poses: list[Pose], problems: list[str]) -> None:
+def _scene_equilibrium(ctx: PluginContext, poses: list[Pose]) -> Any:
+    """The model's equilibrium between the scene's end poses (the clamp and the arm with one arm)."""
+    from dloctl.estimation import end_poses
     from dloctl.rod import solve_clamped_clamped
+
+    start, end = end_poses(poses, ctx.arms, ctx.base_pose)
+    return solve_clamped_clamped(ctx.model, (start.p, start.R), (end.p, end.R))
+
+
+def _check_estimator(estimator: Any, ctx: PluginContext, poses: list[Pose], problems: list[str]) -> None:
     from dloctl.rod.ivp import plan_points, positions_at
 
-    start, end = (ctx.base_pose, poses[0]) if ctx.arms == 1 else (poses[0], poses[1])
-    assert start is not None
-    shape = solve_clamped_clamped(ctx.model, (start.p, start.R), (end.p, end.R))
+    shape = _scene_equilibrium(ctx, poses)
     markers, _, _ = positions_at(ctx.model, shape.gamma0, plan_points(ctx.model, ctx.marker_s))
     frame = Frame(0.0, markers, 0)
     data = EstimatorInput(frame, np.zeros(markers.size), poses)
@@ -214,12 +220,9 @@ def _check_estimator(estimator: Any, ctx: PluginContext, poses: list[Pose], prob
 
 
 def _check_jacobian(jacobian: Any, ctx: PluginContext, poses: list[Pose], problems: list[str]) -> None:
-    from dloctl.rod import solve_clamped_clamped
     from dloctl.rod.ivp import plan_points
 
-    start, end = (ctx.base_pose, poses[0]) if ctx.arms == 1 else (poses[0], poses[1])
-    assert start is not None
-    shape = solve_clamped_clamped(ctx.model, (start.p, start.R), (end.p, end.R))
+    shape = _scene_equilibrium(ctx, poses)
     n_c = len(ctx.marker_s)
     res = _try(problems, "compute()", lambda: jacobian.compute(ctx.model, shape.gamma0, plan_points(ctx.model, ctx.marker_s)))
     if res is None:

@@ -173,4 +173,4 @@ def test_real_time_clock_keeps_cycle_zero_out_of_its_statistics() -> None:
     assert len(clock.periods) == 10 and clock.periods[0] == pytest.approx(0.01)
     assert clock.periods[4] == pytest.approx(0.025)  # the overrun, not absorbed
     assert clock.periods[5] == pytest.approx(0.01)  # the schedule restarted at the overrun: no catch-up burst
-    assert clock.cycle_rate_hz == pytest.approx(10 / (0.3 + 9 * 0.01 + 0.025 - 0.3))
+    assert clock.cycle_rate_hz == pytest.approx(10 / (9 * 0.01 + 0.025))  # 10 cycles after cycle 0, over their periods

@@ -210,12 +210,14 @@ def test_contract_only_plugins_run_a_trial_paced_at_100_hz(cell_site: dict[str, 
     assert summary["final_mean_error_mm"] < 1.0
     assert summary["clock"] == "realtime"
     # paced: cycles per second of the loop's (wall) clock within 5 % of 100 Hz; overruns counted, not absorbed
+    # (above 100 Hz only by the sleep's wake-up granularity, ~0.1 ms a period; below by overruns)
     assert 95.0 <= summary["cycle_rate_hz"] <= 100.5, summary
     assert summary["overruns"] <= 0.05 * summary["iterations"], summary
     assert np.isfinite(summary["period_jitter_ms"]) and np.isfinite(summary["period_max_deviation_ms"])
     trace = [json.loads(ln) for ln in (summaries[0].parent / "trace.jsonl").read_text().splitlines()]
     periods = np.array([r["period_s"] for r in trace])
-    assert abs(float(np.median(periods)) - 0.01) < 0.0005  # the period the supervisor assumes
+    # the period the supervisor assumes; 0.5 ms is five times the wake-up granularity of time.sleep here
+    assert abs(float(np.median(periods)) - 0.01) < 0.0005
     assert sum(r["overrun"] for r in trace) == summary["overruns"]
     assert all(len(r["wrenches"]) == 2 for r in trace)  # the robot's wrenches reach the trace
     report = json.loads((tmp_path / "cell_report.json").read_text())

@@ -48,7 +48,7 @@ class LoopClock:
         self.paused_s = 0.0  # wall time spent in paused cycles (always 0 in simulation)
         self.active_cycles = 0  # cycles that were not paused
         self.overruns = 0  # paced: cycles that ended after their successor's scheduled start
-        self.periods: list[float] = []  # measured period of every cycle after the first [s] (dt_s in simulation)
+        self.periods: list[float] = []  # measured period of every cycle after the first [s] (wall clocks only)
         self.last_overrun = False
         self._next = t_wall0 + dt_s  # paced: scheduled start of the next cycle (wall clock)
         self._cycle_start = t_wall0
@@ -61,10 +61,7 @@ class LoopClock:
     def wait(self) -> float:
         """Paced: sleep until the next cycle's scheduled start (an overrun does not sleep and restarts the
         schedule); returns this cycle's measured period [s]. Unpaced clocks return at once."""
-        if self.simulated:
-            self.last_overrun = False
-            self.first_cycle_s = self.dt_s if self.first_cycle_s is None else self.first_cycle_s
-            self.periods.append(self.dt_s)
+        if self.simulated:  # every period is dt_s: nothing to record
             return self.dt_s
         now = self.wall()
         self.last_overrun = False

@@ -135,7 +135,7 @@ def _from_dict(cls: Any, data: Mapping[str, Any], what: str) -> Any:
             continue
         v = data[f.name]
         kwargs[f.name] = math.nan if v is None and f.type == "float" else v  # NaN is null on disk
-    kwargs["schema_version"] = SCHEMA_VERSION if "schema_version" in kwargs else 0
+    kwargs["schema_version"] = version
     return cls(**kwargs)
 
 

@@ -176,7 +176,6 @@ class Trial:
         c = cfg.controller
         validate_controller(c)
         self._approach_to: list[Pose] | None = None  # real arms to drive to task.initial_poses before the loop
-        self._opened = []
         try:
             self._build_plugins()
             mask = np.asarray(self.plugins.jacobian.mask, dtype=bool)  # part of the Jacobian contract
@@ -422,7 +421,7 @@ class Trial:
             stiffness_scale=self._stiffness_scale(), fold_guard_cycles=st.guard_cycles,
             fold_barrier_cycles=st.barrier_cycles, snaps=self.world.snaps if self.world is not None else None, traceback=tb,
             clock=self.clock_kind, overruns=st.clock.overruns, period_jitter_ms=jitter, period_max_deviation_ms=max_dev,
-            first_cycle_s=st.clock.first_cycle_s if st.clock.first_cycle_s is not None and not st.clock.simulated else math.nan,
+            first_cycle_s=math.nan if st.clock.first_cycle_s is None else st.clock.first_cycle_s,
         )
 
     def _finish(self, summary: TrialSummary, writer_ok: bool) -> TrialSummary:

@@ -56,25 +56,7 @@ def trial_job(cfg: Any) -> int:
             _write_error(run_dir, cfg, err)
         print(traceback.format_exc(), file=sys.stderr)
         code = EXIT_INTERNAL
-    _interrupted_not_error(run_dir)
     return code
-
-
-def _interrupted_not_error(run_dir: Path) -> None:
-    """A trial that ended ``error`` after SIGINT/SIGTERM reached it was cut short by the signal (an
-    interrupt raised inside compiled code surfaces as a SystemError): rewrite its summary as
-    ``interrupted``, so that the battery's resume runs it again instead of counting a crash."""
-    import json
-
-    from dloctl.loop.rundir import atomic_write_text, last_signal
-    from dloctl.sweep.plan import trial_status
-
-    if last_signal() is None or trial_status(run_dir) != "error":
-        return
-    path = run_dir / "summary.json"
-    data = json.loads(path.read_text(encoding="utf-8"))
-    data.update(status="interrupted", reason=f"interrupted by {last_signal()} (the trial then failed: {data.get('reason', '')})")
-    atomic_write_text(path, json.dumps(data, indent=2))
 
 
 def _hooked(env: str, cfg: Any) -> bool:
