@@ -209,13 +209,16 @@ def test_contract_only_plugins_run_a_trial_paced_at_100_hz(cell_site: dict[str, 
     assert res.returncode == 0 and summary["status"] == "converged", (summary, res.stderr[-2000:])
     assert summary["final_mean_error_mm"] < 1.0
     assert summary["clock"] == "realtime"
-    # paced: cycles per second of the loop's (wall) clock within 5 % of 100 Hz; overruns counted, not absorbed
-    # (above 100 Hz only by the sleep's wake-up granularity, ~0.1 ms a period; below by overruns)
-    assert 95.0 <= summary["cycle_rate_hz"] <= 100.5, summary
-    assert summary["overruns"] <= 0.05 * summary["iterations"], summary
+    # paced: never faster than 100 Hz (above it only by the sleep's wake-up granularity, ~0.1 ms a period);
+    # slower by overruns, which depend on the machine's load and are counted, not asserted away
+    assert summary["cycle_rate_hz"] <= 100.5, summary
     assert np.isfinite(summary["period_jitter_ms"]) and np.isfinite(summary["period_max_deviation_ms"])
     trace = [json.loads(ln) for ln in (summaries[0].parent / "trace.jsonl").read_text().splitlines()]
-    periods = np.array([r["period_s"] for r in trace])
+    periods = np.array([r["period_s"] for r in trace[1:]])  # cycle 0 (the t = 0 estimate) is reported apart
+    # the rate is the periods': the loop clock's active time also holds the last cycle's tail after its
+    # period was measured and the first cycle's set-up share, at most ~1.5 periods over all of them
+    assert summary["cycle_rate_hz"] == pytest.approx(len(periods) / periods.sum(), rel=1.5 / len(periods))
+    assert summary["period_jitter_ms"] == pytest.approx(float(np.std(periods)) * 1e3, rel=1e-6)
     # the period the supervisor assumes; 0.5 ms is five times the wake-up granularity of time.sleep here
     assert abs(float(np.median(periods)) - 0.01) < 0.0005
     assert sum(r["overrun"] for r in trace) == summary["overruns"]

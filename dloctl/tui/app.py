@@ -26,7 +26,7 @@ from textual.worker import Worker, WorkerState
 
 from dloctl.loop.control import LoopControl
 from dloctl.loop.records import STATUS_ERROR, IterationRecord, TrialSummary
-from dloctl.loop.rundir import interrupt_reason
+from dloctl.loop.rundir import interrupt_reason, signal_count
 from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
 from dloctl.tui.help import HelpScreen
 from dloctl.tui.view import TrialView
@@ -132,6 +132,7 @@ class TrialApp(App[TrialSummary | None]):
         self.result: TrialSummary | None = None  # what run() returned, set in the trial's thread
         self.error: BaseException | None = None
         self.finished = threading.Event()  # set when the trial's run() has returned
+        self._signals0 = signal_count()  # a signal taken after this ends the trial and then closes the app
         self.started = False
         self._quitting = False
         self._last_draw = -math.inf
@@ -146,6 +147,11 @@ class TrialApp(App[TrialSummary | None]):
         self.started = True
         self._run_trial()
         self._draw()
+
+    def _ended_by_signal(self) -> bool:
+        """The trial ended ``interrupted`` by SIGINT/SIGTERM (whose KeyboardInterrupt may have been
+        swallowed instead of closing the app): the app closes as after ctrl+c."""
+        return self.summary is not None and self.summary.status == "interrupted" and signal_count() > self._signals0
 
     def on_unmount(self) -> None:
         # The app is shutting down (closed terminal, crash, a test leaving run_test) with the loop still
@@ -195,7 +201,7 @@ class TrialApp(App[TrialSummary | None]):
             err = event.worker.error
             self._end(TrialSummary(STATUS_ERROR, f"{type(err).__name__}: {err}", self.view.iterations, math.nan,
                                    math.nan, math.nan, None, 0.0, 0.0))
-        if self._quitting:
+        if self._quitting or self._ended_by_signal():
             self.exit(self.summary)
 
     def _end(self, summary: TrialSummary) -> None:
