@@ -217,8 +217,9 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
 
             summary = run_trial_with_tui(trial)
             if last_signal() is not None and summary.status != "interrupted":
-                # the signal's KeyboardInterrupt hit Textual's loop in this thread, which closed the app
-                # and so ended the trial as "the terminal UI closed": it was an interrupt
+                # a signal before the app's event loop took them over (or after it gave them back) raised
+                # KeyboardInterrupt into Textual, which closed the app and so ended the trial as "the
+                # terminal UI closed": it was an interrupt
                 summary = _write_interrupted(writer, cfg, run_dir)
         else:
             summary = trial.run()

@@ -381,8 +381,8 @@ def test_sigint_interrupts_with_status_and_complete_trace(tmp_path):
 
 @pytest.mark.slow
 def test_sigterm_on_the_tui_ends_the_run_interrupted(tmp_path):
-    """ui=tui on a pseudo-terminal: SIGTERM closes the app (its KeyboardInterrupt lands in Textual's loop)
-    and the run still ends ``interrupted`` with exit 130 and the terminal restored."""
+    """ui=tui on a pseudo-terminal: SIGTERM (taken by the app's event loop) ends the trial ``interrupted``,
+    the app closes, exit 130, the terminal restored."""
     import pty
     import select
 

@@ -166,3 +166,37 @@ def test_run_trial_with_tui_returns_once_the_loop_has_stopped(tmp_path: Path, mo
     assert summary.status == "safety_stop"
     assert summary.reason == ("operator quit the terminal UI" if how == "q" else "the terminal UI closed")
     assert _summary(tmp_path)["status"] == "safety_stop"
+
+
+@pytest.mark.parametrize("signals", [("SIGTERM",), ("SIGINT", "SIGTERM")])
+def test_a_signal_during_the_cli_run_ends_the_trial_interrupted_and_closes_the_app(tmp_path: Path, signals) -> None:
+    """Inside ``signals_as_interrupt`` (as under ``dloctl run ui=tui``) the app's event loop takes
+    SIGINT/SIGTERM: the first ends the trial ``interrupted`` (arms stopped) and closes the app, a second
+    one meanwhile changes nothing but a notice; afterwards the CLI's handler is back in place."""
+    import os
+    import signal as sig
+
+    from dloctl.loop import rundir
+
+    trial = build_trial(tmp_path, *ENDLESS)
+    notices: list[str] = []
+
+    async def scenario() -> None:
+        app = TrialApp(trial)
+        app.notify = lambda message, **_: notices.append(str(message))  # type: ignore[method-assign]
+        async with app.run_test(size=SIZE) as pilot:
+            await until(pilot, lambda: app.view.iterations > 0, what="the first iteration")
+            assert rundir.uses_interrupt_handler(sig.SIGTERM) is False  # the app's loop holds it now
+            for name in signals:
+                os.kill(os.getpid(), getattr(sig, name))
+            await until(pilot, lambda: not app.is_running, what="the app to exit")
+        assert app.return_value is not None and app.return_value.status == "interrupted"
+
+    with rundir.signals_as_interrupt():
+        run(scenario())
+        assert rundir.uses_interrupt_handler(sig.SIGTERM) and rundir.uses_interrupt_handler(sig.SIGINT)
+        assert rundir.last_signal() == signals[0] and rundir.signal_count() == len(signals)
+    summary = _summary(tmp_path)
+    assert summary["status"] == "interrupted" and summary["reason"] == f"interrupted by {signals[0]}"
+    assert trial.plugins.robot.stopped
+    assert len(notices) == len(signals) - 1 and all("signal again" in n for n in notices)

@@ -53,6 +53,8 @@ __all__ = [
     "signals_as_interrupt",
     "last_signal",
     "signal_count",
+    "note_signal",
+    "uses_interrupt_handler",
     "interrupted_by",
     "interrupt_reason",
 ]
@@ -537,13 +539,28 @@ def interrupt_reason() -> str:
     return f"interrupted by {_last_signal or 'SIGINT'}"
 
 
-def _handler(signum: int, frame: FrameType | None) -> None:
+def note_signal(signum: int) -> int:
+    """Count a SIGINT/SIGTERM taken for the current run (the first one names ``last_signal()``); returns
+    how many have been taken. ``_handler`` calls it, and so does a UI that takes the signals in its own
+    event loop instead (the terminal UI: no ``KeyboardInterrupt`` then, see ``uses_interrupt_handler``)."""
     global _last_signal, _signal_count
     _signal_count += 1
     if _signal_count == 1:
         _last_signal = signal.Signals(signum).name
+    return _signal_count
+
+
+def uses_interrupt_handler(signum: int) -> bool:
+    """True if ``signals_as_interrupt`` currently handles ``signum`` in this process (so a UI may take it
+    over for the run and must hand it back afterwards)."""
+    return signal.getsignal(signum) is _handler
+
+
+def _handler(signum: int, frame: FrameType | None) -> None:
+    count = note_signal(signum)
+    if count == 1:
         raise KeyboardInterrupt(interrupt_reason())
-    if _signal_count == 2:
+    if count == 2:
         # the first one is still being handled (arms stopping, summary being written): let it finish
         print("dloctl: stopping the arms and writing the summary; signal again to abort at once", file=sys.stderr, flush=True)
         return

@@ -9,9 +9,11 @@ posts at most one wake-up message until the UI drains it; the UI drains and repa
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import math
 import os
+import signal
 import threading
 import time
 from typing import Any, Protocol
@@ -26,6 +28,7 @@ from textual.worker import Worker, WorkerState
 
 from dloctl.loop.control import LoopControl
 from dloctl.loop.records import STATUS_ERROR, IterationRecord, TrialSummary
+from dloctl.loop import rundir
 from dloctl.loop.rundir import interrupt_reason, signal_count
 from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
 from dloctl.tui.help import HelpScreen
@@ -137,6 +140,7 @@ class TrialApp(App[TrialSummary | None]):
         self._quitting = False
         self._last_draw = -math.inf
         self._timer: Timer | None = None
+        self._signals_taken: dict[signal.Signals, Any] = {}  # signal -> the handler to hand back
 
     def compose(self) -> ComposeResult:
         yield Static("dloctl", id="title")
@@ -144,9 +148,51 @@ class TrialApp(App[TrialSummary | None]):
         yield Footer()
 
     def on_mount(self) -> None:
+        self._take_signals()
         self.started = True
         self._run_trial()
         self._draw()
+
+    # ------------------------------------------------------------------ signals
+    def _take_signals(self) -> None:
+        """While the app runs, SIGINT/SIGTERM are callbacks of its event loop instead of a
+        ``KeyboardInterrupt`` raised into whatever Textual code the main thread is in (which Textual may
+        swallow, leaving the app open): each one is counted as ``signals_as_interrupt`` counts it, the
+        first ends the trial ``interrupted`` and closes the app once the loop has stopped the arms, the
+        second only says so, a third closes the app at once (the loop is still asked to stop, and
+        awaited). Only signals ``signals_as_interrupt`` handles are taken (the CLI's run, not a test's
+        app), and they are handed back to it when the app unmounts."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            if rundir.uses_interrupt_handler(sig):
+                previous = signal.getsignal(sig)
+                try:
+                    loop.add_signal_handler(sig, self._on_signal, sig)
+                except (RuntimeError, ValueError):  # not the main thread, or no signal support: leave it
+                    continue
+                self._signals_taken[sig] = previous
+
+    def _give_signals_back(self) -> None:
+        loop = asyncio.get_running_loop()
+        while self._signals_taken:
+            sig, previous = self._signals_taken.popitem()
+            loop.remove_signal_handler(sig)
+            signal.signal(sig, previous)
+
+    def _on_signal(self, sig: signal.Signals) -> None:
+        count = rundir.note_signal(sig)
+        if count == 1:
+            if self.finished.is_set():
+                self.exit(self.summary)
+                return
+            self._quitting = True
+            self.control.request_interrupt(interrupt_reason())
+            if self._has_screen():
+                self._draw()
+        elif count == 2:
+            self.notify("stopping the arms and writing the summary; signal again to close at once", timeout=5)
+        else:
+            self.exit(self.summary)
 
     def _ended_by_signal(self) -> bool:
         """The trial ended ``interrupted`` by SIGINT/SIGTERM (whose KeyboardInterrupt may have been
@@ -154,6 +200,7 @@ class TrialApp(App[TrialSummary | None]):
         return self.summary is not None and self.summary.status == "interrupted" and signal_count() > self._signals0
 
     def on_unmount(self) -> None:
+        self._give_signals_back()
         # The app is shutting down (closed terminal, crash, a test leaving run_test) with the loop still
         # running: stop it safely now, since asyncio joins the worker thread before app.run() returns.
         if not self.finished.is_set():
