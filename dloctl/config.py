@@ -28,6 +28,7 @@ __all__ = [
     "TaskConfig",
     "ControllerConfig",
     "SafetyConfig",
+    "DivergenceConfig",
     "PluginChoice",
     "RunConfig",
     "register_schemas",
@@ -81,6 +82,18 @@ class ClockKind(StrEnum):
 class UiKind(StrEnum):
     console = "console"
     tui = "tui"
+    none = "none"
+
+
+class RecordKind(StrEnum):
+    """Recording the run as a ROS bag in its run directory (:mod:`dloctl.bag`): ``mcap`` (rosbag2,
+    MCAP storage), ``sqlite3`` (rosbag2, SQLite), ``rosbag1`` (a ROS 1 .bag), ``none``; ``auto`` (the
+    default) is ``mcap`` under ``clock=realtime`` outside sweeps and ``none`` otherwise."""
+
+    auto = "auto"
+    mcap = "mcap"
+    sqlite3 = "sqlite3"
+    rosbag1 = "rosbag1"
     none = "none"
 
 
@@ -199,6 +212,28 @@ class SafetyConfig:
 
 
 @dataclass
+class DivergenceConfig:
+    """The divergence guard (:class:`dloctl.loop.progress.DivergenceGuard`): when the mean error rises
+    above ``best + margin_mm + margin_ratio * best`` or the predicted and measured motions oppose each
+    other for ``cosine_cycles`` cycles, the loop slows down and re-estimates, then holds and
+    re-estimates, then stops (``safety_stop``) if neither helped within ``recover_s`` each.
+
+    Off by default: on the model-error case it was built for (steel cable, far 60 % three times stiffer,
+    seeds 100-109) it ends diverging trials earlier and lower, but also stops three that would have
+    recovered (docs/physics.md, "Divergence guard"). Turn it on where a runaway matters more than a
+    lost trial (``controller.divergence.enabled=true``)."""
+
+    enabled: bool = False
+    margin_mm: float = spec(3.0, gt=0, le=1000.0, unit="mm", why="absolute part of the divergence line above the best error")
+    margin_ratio: float = spec(0.1, ge=0, le=10.0, why="relative part of the divergence line (fraction of the best error)")
+    cosine_below: float = spec(-0.2, ge=-1.0, le=0.0, why="a windowed cosine below this opposes the prediction")
+    cosine_cycles: int = spec(25, ge=1, le=100000, why="measured cycles in a row of opposed motion that count as divergence")
+    recover_s: float = spec(2.0, gt=0, le=3600.0, unit="s", why="time a reaction has to reduce the error before the next one")
+    slow_factor: float = spec(0.5, gt=0, lt=1.0, why="gain multiplier per reaction level")
+    hold_s: float = spec(0.5, ge=0, le=60.0, unit="s", why="how long the second reaction holds the arms")
+
+
+@dataclass
 class ControllerConfig:
     """Paper eqs. (2)-(3): Γ0,k+1 = Γ̂0,k + K J^† ε, then v_t = -K_t e_t, v_a = -K_a e_a."""
 
@@ -251,6 +286,7 @@ class ControllerConfig:
     cosine_window: int = spec(10, ge=1, le=10000, why="iterations summed for the cosine-similarity metric")
     cosine_min_motion_mm: float = spec(3.0, ge=0, le=10000.0, unit="mm", why="below this measured motion the cosine is not defined")
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    divergence: DivergenceConfig = field(default_factory=DivergenceConfig)
 
 
 @dataclass
@@ -273,6 +309,7 @@ class RunConfig:
     seed: int = spec(0, ge=0, le=MAX_SEED, why="fixes the random target, initial shape and sensor noise")
     ui: UiKind = UiKind.console
     clock: ClockKind = ClockKind.auto
+    record: RecordKind = RecordKind.auto  # a ROS bag of the run (auto: mcap under clock=realtime, none in simulation and sweeps)
     run_dir: str = ""  # filled by the CLI from Hydra's run dir
 
 

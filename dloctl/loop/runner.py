@@ -42,7 +42,7 @@ from dloctl.control.law import LawStep, pose_twist, shape_step
 from dloctl.control.safety import Supervisor
 from dloctl.errors import ConfigError, DloctlError, HardwareError
 from dloctl.loop.control import LoopControl
-from dloctl.loop.progress import CosineWindow, LoopClock, ProgressMonitor
+from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor
 from dloctl.loop.records import (
     STATUS_CONVERGED,
     STATUS_ERROR,
@@ -127,6 +127,8 @@ class _LoopState:
     cosines: CosineWindow
     guard: FoldGuard | None
     end_targets: str
+    divergence: DivergenceGuard | None = None
+    hold_until: float = -math.inf  # active time until which the divergence guard holds the arms [s]
     k: int = 0
     mean: float = math.nan
     maxe: float = math.nan
@@ -361,6 +363,8 @@ class Trial:
             progress=ProgressMonitor(self.cfg.task.tolerance_mm, self.cfg.task.window, self.cfg.task.stall_s,
                                      self.cfg.task.stall_ratio, c.fold_release_s),
             cosines=CosineWindow(c.cosine_window, c.cosine_min_motion_mm), guard=self.fold_guard, end_targets=c.end_targets,
+            divergence=DivergenceGuard(d.margin_mm, d.margin_ratio, d.cosine_below, d.cosine_cycles, d.recover_s,
+                                       d.slow_factor, d.hold_s) if (d := c.divergence).enabled else None,
         )
         self._info: dict[str, Any] | None = None
         writer_ok = True
@@ -639,8 +643,12 @@ class Trial:
             event = "; ".join(e for e in (self.control.take_events(), pending_event) if e)
             pending_event = ""
             gain = self.control.gain
+            if st.divergence is not None:
+                gain *= st.divergence.gain_factor
             paused = self.control.paused
             hold_reason = "paused" if paused else "" if frame.complete else "markers missing or NaN"
+            if not hold_reason and clock.active < st.hold_until:
+                hold_reason = "divergence guard: holding before re-estimating"
             errors = np.linalg.norm(target - frame.markers, axis=1) * 1e3 if frame.complete else np.full(len(target), np.nan)
             if frame.complete:
                 if not np.all(np.isfinite(errors)):  # finite markers, overflowing error: never command from it
@@ -729,6 +737,21 @@ class Trial:
             clock.tick(paused)
             if stop:
                 return STATUS_SAFETY_STOP, stop
+            if frame.complete and not hold_reason and st.divergence is not None:
+                dv = st.divergence
+                reaction = dv.observe(st.mean, clock.active, cosine)
+                if reaction == DivergenceGuard.STOP:
+                    return STATUS_SAFETY_STOP, (f"diverging: {dv.describe(st.mean)}; slowing down, holding and "
+                                                "re-estimating did not help: the arms were stopped")
+                if reaction in (DivergenceGuard.SLOW, DivergenceGuard.HOLD):
+                    st.gamma_hat = None  # the next cycle re-estimates from scratch (the estimator's initialize)
+                    if reaction == DivergenceGuard.HOLD:
+                        st.hold_until = clock.active + dv.hold_s
+                    pending_event = (f"divergence guard ({reaction}): {dv.describe(st.mean)}; gain x{dv.gain_factor:g}"
+                                     + (f", holding {dv.hold_s:g} s" if reaction == DivergenceGuard.HOLD else "")
+                                     + ", re-estimating")
+                elif reaction == "recovered":
+                    pending_event = f"divergence guard stood down: {dv.describe(st.mean)}"
             if frame.complete and not hold_reason:
                 verdict_p = st.progress.observe(st.mean, clock.active, step.fold_barrier)
                 if verdict_p == ProgressMonitor.CONVERGED:
