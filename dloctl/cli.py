@@ -46,6 +46,11 @@ commands:
   monitor   watch a run or a sweep live   dloctl monitor [RUN_DIR]
   plugins   list installed plugins        dloctl plugins
   check-plugin  conformance of a plugin   dloctl check-plugin robot=myrobot [robot.params.key=value ...] [arms=1]
+  mocap     Motive (NatNet) emulator      dloctl mocap serve [options]
+  capture-target  teach a target shape   dloctl capture-target OUT.yaml [perception.params.key=value ...]
+  export    a run's trace as a ROS bag    dloctl export RUN_DIR [--storage mcap|sqlite3|rosbag1]
+  replay    re-run the loop on a record   dloctl replay BAG_OR_RUN [estimator=... jacobian=... controller...]
+  recover   clear a Franka arm's reflex   dloctl recover robot.params.arms=... (asks for confirmation)
 
 options:
   --version   print dloctl's version
@@ -282,6 +287,11 @@ COMMANDS = {
     "sweep": _lazy("dloctl.sweep.cli", "main"),
     "report": _lazy("dloctl.sweep.report_cli", "main"),
     "monitor": _lazy("dloctl.tui.monitor", "main"),
+    "mocap": _lazy("dloctl.natnet.cli", "mocap_main"),
+    "capture-target": _lazy("dloctl.natnet.cli", "capture_target_main"),
+    "export": _lazy("dloctl.bag.cli", "export_main"),
+    "replay": _lazy("dloctl.bag.cli", "replay_main"),
+    "recover": _lazy("dloctl_plugins.robots.franka_cli", "recover_main"),
 }
 
 

@@ -39,6 +39,7 @@ __all__ = [
     "AdaptingEstimator",
     "SimulatedWorld",
     "SimulatingRobot",
+    "ReportingRobot",
     "GROUP_PROTOCOLS",
     "protocol_members",
     "missing_members",
@@ -88,6 +89,11 @@ class PluginContext:
         rng: the run's seeded generator (plugins draw from it, never from global state).
         world: the simulated object shared by a simulating robot and perception (None on hardware).
         initial_poses: gripper poses at t = 0 for simulators; target: objective points (n_c, 3).
+        dt_s: the control period [s].
+        safety: the supervisor's limits (``dloctl.config.SafetyConfig``: ``max_speed_m_s``,
+            ``max_angular_speed_rad_s``, ``max_accel_m_s2``, ``max_angular_accel_rad_s2``, ...), so that a
+            robot can set them in its own controller too (they then hold even if the loop dies); None
+            outside a trial.
     """
 
     model: RodModel
@@ -99,6 +105,7 @@ class PluginContext:
     initial_poses: list[Pose] | None = None
     target: np.ndarray | None = None
     dt_s: float = 0.01
+    safety: Any = None
 
 
 @dataclass
@@ -293,6 +300,14 @@ class SimulatingRobot(Robot, Protocol):
     def place(self, poses: list[Pose]) -> None:
         """Put the grippers at ``poses`` and settle the object there (raises ConfigError if impossible)."""
         ...
+
+
+@runtime_checkable
+class ReportingRobot(Robot, Protocol):
+    """A robot with a status worth recording each cycle (the trace's ``robot_status``): e.g. a Franka's
+    ``control_command_success_rate`` per arm, its own clock and warnings. JSON-serialisable, cheap."""
+
+    def status(self) -> dict[str, Any]: ...
 
 
 GROUP_PROTOCOLS: dict[str, type] = {"perception": Perception, "estimator": Estimator, "jacobian": Jacobian, "robot": Robot}

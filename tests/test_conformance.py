@@ -14,12 +14,19 @@ from dloctl import conformance, registry
 from dloctl.contracts import GROUPS
 
 BUILTINS = [(g, n) for g in GROUPS for n, info in registry.available(g).items() if info.distribution == "dloctl"]
+# Plugins whose open() reaches a device or a recording their defaults do not name: checked here up to
+# open(); with open() against the real protocol in their own tests (test_franka_sim.py, test_optitrack_perception.py,
+# test_bag_replay.py).
+NEEDS_A_DEVICE = {("robot", "franka"), ("perception", "optitrack"), ("perception", "replay"), ("robot", "replay")}
+# Plugins whose defaults describe the bi-arm cell: the single-arm check gives them its own (one arm, holding s = L)
+SINGLE_ARM_PARAMS: dict[tuple[str, str], dict[str, Any]] = {("robot", "franka"): {"arms": [{"host": "172.16.0.3", "holds": "sL"}]}}
 
 
 @pytest.mark.parametrize(("group", "name"), BUILTINS, ids=[f"{g}={n}" for g, n in BUILTINS])
 @pytest.mark.parametrize("arms", [2, 1])
 def test_every_builtin_plugin_is_conformant(group: str, name: str, arms: int) -> None:
-    assert conformance.check_plugin(group, name, arms=arms, open_device=True) == []
+    params = SINGLE_ARM_PARAMS.get((group, name)) if arms == 1 else None
+    assert conformance.check_plugin(group, name, params, arms=arms, open_device=(group, name) not in NEEDS_A_DEVICE) == []
 
 
 class Camera:

@@ -76,6 +76,7 @@ class IterationRecord:
     period_s: float = math.nan  # measured time from this cycle's start to the next's [s] (dt_s under clock=sim)
     overrun: bool = False  # clock=realtime: this cycle ended after the next one's scheduled start
     wrenches: list[list[float]] = field(default_factory=list)  # per arm f (3) [N], m (3) [N m] on the gripper, if measured
+    robot_status: dict[str, Any] = field(default_factory=dict)  # a ReportingRobot's status() (e.g. Franka success rates)
 
 
 @dataclass

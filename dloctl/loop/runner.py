@@ -33,6 +33,7 @@ from dloctl.contracts import (
     JacobianResult,
     PluginContext,
     Pose,
+    ReportingRobot,
     Robot,
     SimulatedWorld,
     SimulatingRobot,
@@ -209,7 +210,7 @@ class Trial:
         cfg = self.cfg
         ctx = PluginContext(
             model=self.model, marker_s=self.marker_s, arms=self.arms, rng=self.rng, base_pose=self.base,
-            dt_s=cfg.controller.dt_s,
+            dt_s=cfg.controller.dt_s, safety=cfg.controller.safety,
         )
         robot = registry.build("robot", cfg.robot.name, cfg.robot.params, ctx)
         simulating = isinstance(robot, SimulatingRobot)
@@ -228,6 +229,7 @@ class Trial:
         estimator = registry.build("estimator", cfg.estimator.name, cfg.estimator.params, ctx)
         jacobian = registry.build("jacobian", cfg.jacobian.name, cfg.jacobian.params, ctx)
         self.adapting = isinstance(estimator, AdaptingEstimator)
+        self.reporting = isinstance(robot, ReportingRobot)
         self.plugins = Plugins(perception, estimator, jacobian, robot)
         self.context = ctx
 
@@ -712,6 +714,7 @@ class Trial:
                 stop = f"robot fault: {err}"
             w = P.robot.wrenches()
             wrenches = [] if w is None else np.asarray(w, dtype=float).tolist()
+            robot_status = P.robot.status() if self.reporting else {}
             t5 = time.perf_counter()
             timing["robot"] = (t5 - t4) * 1e3
             timing["cycle"] = (t5 - t0) * 1e3
@@ -729,6 +732,7 @@ class Trial:
                 updated=updated, frame_seq=frame.seq, frame_age_s=stale, supervisor=sup_notes,
                 speed_scale=speed_scale, fold_margin=step.fold_h, fold_guarded=step.fold_active,
                 fold_barrier=step.fold_barrier, stiffness_scale=self._stiffness_scale(), wrenches=wrenches,
+                robot_status=robot_status,
             )
             rec.period_s = clock.wait()  # realtime: sleeps to the next period's start
             rec.overrun = clock.last_overrun

@@ -26,9 +26,9 @@ from textual.timer import Timer
 from textual.widgets import Footer, Static
 from textual.worker import Worker, WorkerState
 
+from dloctl.loop import rundir
 from dloctl.loop.control import LoopControl
 from dloctl.loop.records import STATUS_ERROR, IterationRecord, TrialSummary
-from dloctl.loop import rundir
 from dloctl.loop.rundir import interrupt_reason, signal_count
 from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
 from dloctl.tui.help import HelpScreen

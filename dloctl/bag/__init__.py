@@ -1,0 +1,1 @@
+"""Recording runs as ROS bags (rosbags) and reading them back."""

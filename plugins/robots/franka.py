@@ -1,0 +1,514 @@
+"""Robot plugin ``franka``: Franka arms (FR3; a Panda/FER with a matching franky build) through franky.
+
+One ``franky.Robot`` per arm. Every :meth:`FrankaRobot.command` re-issues, on each arm in turn within the
+same call, an asynchronous ``CartesianVelocityMotion(Twist, Duration)`` whose duration (``watchdog_periods``
+loop periods, in the robot's 1 kHz time) is the watchdog: if the loop stops sending, each arm brakes
+and rests by itself once the last motion's duration has run out.
+
+Frames (R maps local to world; the rod's rest tangent is local z):
+
+- W: dloctl's world frame. O_i: arm i's base frame, ``base_pose`` = W_T_O (position [m] and rotation).
+- F: the flange; EE: the end-effector frame libfranka controls (``O_T_EE``; F_T_EE is read from the
+  robot, i.e. whatever end effector is configured in Desk); K: the stiffness frame (``EE_T_K``).
+- G: the rod end the arm holds, ``grasp_offset`` = F_T_G. The default is the Franka Hand's TCP
+  (0.1034 m along the flange's z, -45 deg about it): the model assumes the rod end at the TCP with the
+  rod's tangent along the gripper's local z. A gripper pose (:meth:`grippers`) is W_T_G = W_T_O O_T_EE
+  inv(F_T_EE) F_T_G.
+- Twists: libfranka's Cartesian velocity (what ``franky.Twist`` carries to the robot, no ``ee_frame``
+  given) is the EE origin's linear velocity and the angular velocity, both expressed in O
+  (libfranka ``CartesianVelocities``: "a frame parallel to the base frame whose origin is the
+  end-effector frame"). The world twist (v_G, w) of the rod end is rotated into O and moved to the EE
+  origin: v_EE = v_G + w x (p_EE - p_G) (rigid body); w is unchanged.
+
+Wrenches (:meth:`wrenches`): libfranka's ``O_F_ext_hat_K`` is the external wrench estimated from the
+joint torques at K, expressed in O. Its sign is configurable (``wrench_sign``): the default -1 takes it
+as the wrench the robot exerts on its environment (libfranka issue #26: pulling the hand along +z_K
+reads negative z), so the object's wrench on the gripper is -O_F_ext_hat_K. The moment is then moved
+from K to the rod end G (m_G = m_K + (p_K - p_G) x f) and both are rotated into W. Check the sign on
+the cell (docs/franka.md: hang a known mass): franky-sim reports zero external wrench, so no test
+against it can.
+
+Faults: a reflex (franky ``ControlException``), a network or command error on any arm stops every arm
+at once (the object is held by both) and raises :class:`~dloctl.errors.HardwareError` naming the arm
+and libfranka's error names; the plugin then refuses to move until :meth:`recover` (``dloctl recover``)
+is called explicitly. It never recovers by itself.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from dloctl.contracts import PluginContext, Pose
+from dloctl.errors import ConfigError, HardwareError
+from dloctl.rod.so3 import exp_so3
+from dloctl.validation import check_dataclass, spec
+
+__all__ = ["FrankaRobot", "FrankaConfig", "ArmConfig", "End", "Realtime", "FR3_LIMITS", "pose_matrix", "world_to_ee_twist",
+           "gripper_pose", "gripper_wrench"]
+
+log = logging.getLogger(__name__)
+
+# FR3 Cartesian limits as libfranka 0.21.2 / franky 2.0.0 report them (Robot.*_limit.max)
+LIMIT_KEYS = ("max_speed_m_s", "max_angular_speed_rad_s", "max_accel_m_s2", "max_angular_accel_rad_s2")
+FR3_LIMITS = {"max_speed_m_s": 1.7, "max_angular_speed_rad_s": 2.5, "max_accel_m_s2": 13.0, "max_angular_accel_rad_s2": 25.0}
+HAND_TCP = [0.0, 0.0, 0.1034, 0.0, 0.0, -math.pi / 4]  # Franka Hand TCP in the flange frame (x y z rx ry rz)
+HOST_PATTERN = r"[A-Za-z0-9][A-Za-z0-9.\-]{0,252}"
+ROTATION_TOL = 1e-6  # |R^T R - I| and |det R - 1| for a configured matrix (a double-precision calibration)
+
+
+class End(StrEnum):
+    """Which end of the rod an arm holds."""
+
+    s0 = "s0"
+    sL = "sL"
+
+
+class Realtime(StrEnum):
+    """franky's RealtimeConfig: ``enforce`` refuses to connect without a real-time kernel."""
+
+    enforce = "enforce"
+    ignore = "ignore"
+
+
+@dataclass
+class ArmConfig:
+    """One arm. Poses are [x, y, z, rx, ry, rz] (position [m], rotation vector [rad]) or [x, y, z,
+    R11, R12, ..., R33] (a row-major rotation matrix, checked to be a proper rotation)."""
+
+    host: str = spec("172.16.0.2", pattern=HOST_PATTERN, why="the arm's FCI address (IPv4 or host name)")
+    holds: End = spec(End.s0)
+    base_pose: list[float] = spec([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], ge=-10.0, le=10.0, min_length=6, max_length=12,
+                                  why="W_T_O: x y z [m] + rotation vector [rad] or 9 matrix entries")
+    grasp_offset: list[float] = spec(list(HAND_TCP), ge=-4.0, le=4.0, min_length=6, max_length=12,
+                                     why="F_T_G, the rod end in the flange frame: x y z [m] + rotation")
+    relative_dynamics_factor: float = spec(0.2, gt=0, le=1.0, why="franky's scaling of the robot's velocity/acceleration/jerk limits")
+    torque_thresholds: list[float] = spec([20.0] * 7, gt=0, le=100.0, length=7, unit="N m", why="collision thresholds per joint")
+    force_thresholds: list[float] = spec([30.0] * 6, gt=0, le=200.0, length=6, unit="N", why="Cartesian collision thresholds (x y z, moments)")
+
+
+def _two_arms() -> list[ArmConfig]:
+    return [ArmConfig(host="172.16.0.2", holds=End.s0), ArmConfig(host="172.16.0.3", holds=End.sL, base_pose=[0.8, 0.0, 0.0, 0.0, 0.0, math.pi])]
+
+
+@dataclass
+class FrankaConfig:
+    """The Franka cell. ``arms``: two for ``task=biarm`` (one holding s0, one sL), one holding sL for
+    ``task=single_arm`` (s = 0 is clamped at ``task.base_pose``). Limits are set in the robots so they
+    hold even if the loop dies; they may not exceed the FR3's (:data:`FR3_LIMITS`)."""
+
+    arms: list[ArmConfig] = field(default_factory=_two_arms)
+    realtime: Realtime = spec(Realtime.enforce)
+    watchdog_periods: float = spec(3.0, ge=1.0, le=50.0, why="motion duration in control periods: the arm rests this long after the last command")
+    max_speed_m_s: float = spec(0.10, gt=0, le=FR3_LIMITS["max_speed_m_s"], unit="m/s", why="rod end speed limit set in the robot")
+    max_angular_speed_rad_s: float = spec(0.6, gt=0, le=FR3_LIMITS["max_angular_speed_rad_s"], unit="rad/s")
+    max_accel_m_s2: float = spec(1.0, gt=0, le=FR3_LIMITS["max_accel_m_s2"], unit="m/s^2")
+    max_angular_accel_rad_s2: float = spec(6.0, gt=0, le=FR3_LIMITS["max_angular_accel_rad_s2"], unit="rad/s^2")
+    success_rate_warn: float = spec(0.95, ge=0, le=1.0, why="warn when an arm's control_command_success_rate falls below")
+    success_rate_stop: float = spec(0.80, ge=0, le=1.0, why="stop both arms when it falls below (<= success_rate_warn)")
+    wrench_sign: float = spec(-1.0, ge=-1.0, le=1.0, why="-1: O_F_ext_hat_K is the robot's wrench on the object; +1: the object's on the robot")
+    stop_timeout_s: float = spec(1.0, gt=0, le=10.0, unit="s", why="how long stop() waits for the arms to brake before the robot's own stop")
+
+
+# ---------------------------------------------------------------------------------------------- frame math (pure)
+def pose_matrix(values: list[float] | np.ndarray, key: str) -> np.ndarray:
+    """4x4 homogeneous transform from [x y z rx ry rz] or [x y z R11 .. R33]; ConfigError naming ``key``
+    if the rotation is not proper (orthonormal, det +1)."""
+    v = np.asarray(values, dtype=float)
+    T = np.eye(4)
+    T[:3, 3] = v[:3]
+    if v.shape == (6,):
+        T[:3, :3] = exp_so3(v[3:])
+    elif v.shape == (12,):
+        R = v[3:].reshape(3, 3)
+        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOL or abs(np.linalg.det(R) - 1.0) > ROTATION_TOL:
+            raise ConfigError(f"{key}: the 3x3 matrix is not a proper rotation (R^T R = I and det R = +1 within {ROTATION_TOL:g}), got {v[3:].tolist()}")
+        T[:3, :3] = R
+    else:
+        raise ConfigError(f"{key} must be [x, y, z, rx, ry, rz] or [x, y, z, R11, ..., R33], got {len(v)} numbers")
+    return T
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def gripper_pose(W_T_O: np.ndarray, O_T_EE: np.ndarray, F_T_EE: np.ndarray, F_T_G: np.ndarray) -> np.ndarray:
+    """W_T_G, the held rod end in the world: W_T_O O_T_EE inv(F_T_EE) F_T_G."""
+    return W_T_O @ O_T_EE @ _inv(F_T_EE) @ F_T_G
+
+
+def world_to_ee_twist(twist_w: np.ndarray, R_WO: np.ndarray, p_ee_o: np.ndarray, p_g_o: np.ndarray) -> np.ndarray:
+    """The rod end's world twist (v_G, w) [m/s, rad/s] as libfranka's EE twist in O: v_EE = v_G + w x
+    (p_EE - p_G), rotated into O (positions in O [m])."""
+    v_o = R_WO.T @ twist_w[:3]
+    w_o = R_WO.T @ twist_w[3:]
+    return np.concatenate([v_o + np.cross(w_o, p_ee_o - p_g_o), w_o])
+
+
+def gripper_wrench(f_ext_o: np.ndarray, sign: float, R_WO: np.ndarray, p_k_o: np.ndarray, p_g_o: np.ndarray) -> np.ndarray:
+    """The object's wrench on the gripper at G in W from libfranka's O_F_ext_hat_K (force [N], moment
+    [N m] at K, in O): f = sign f_ext, m_G = sign m_K + (p_K - p_G) x f, rotated into W."""
+    f = sign * np.asarray(f_ext_o[:3], dtype=float)
+    m = sign * np.asarray(f_ext_o[3:], dtype=float) + np.cross(p_k_o - p_g_o, f)
+    return np.concatenate([R_WO @ f, R_WO @ m])
+
+
+def _matrix(affine: Any) -> np.ndarray:
+    return np.asarray(affine.matrix, dtype=float)
+
+
+def error_names(errors: Any) -> list[str]:
+    """The set flags of a ``franky.Errors`` (libfranka's error names)."""
+    return sorted(n for n in dir(errors) if not n.startswith("_") and isinstance(getattr(errors, n, None), bool) and getattr(errors, n))
+
+
+def _names_in(message: str) -> list[str]:
+    return re.findall(r'"([a-z_]+)"', message)
+
+
+# ---------------------------------------------------------------------------------------------- the plugin
+@dataclass
+class _Arm:
+    """A connected arm: its config, franky Robot and the transforms fixed at open()."""
+
+    index: int
+    cfg: ArmConfig
+    W_T_O: np.ndarray
+    F_T_G: np.ndarray
+    robot: Any = None
+    EE_T_G: np.ndarray = field(default_factory=lambda: np.eye(4))
+    EE_T_K: np.ndarray = field(default_factory=lambda: np.eye(4))
+    O_T_EE: np.ndarray = field(default_factory=lambda: np.eye(4))
+    f_ext: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    success_rate: float = 1.0
+    time_s: float = math.nan  # the robot's own clock (1 ms per state packet)
+
+
+class FrankaRobot:
+    """The Franka arms of the cell (see the module docstring). Built without I/O; :meth:`open` imports
+    franky and connects."""
+
+    Config = FrankaConfig
+
+    def __init__(self, config: FrankaConfig, context: PluginContext) -> None:
+        self.config = config
+        self.dt_s = float(context.dt_s)
+        arms = list(config.arms)
+        for i, a in enumerate(arms):
+            if not isinstance(a, ArmConfig):
+                raise ConfigError(f"robot.params.arms[{i}] must be a mapping of ArmConfig keys, got {a!r}")
+            check_dataclass(a, f"robot.params.arms[{i}]")
+        holds = [End(a.holds) for a in arms]
+        if context.arms == 2 and sorted(h.value for h in holds) != ["s0", "sL"]:
+            raise ConfigError(f"robot.params.arms: task with 2 arms needs two arms, one with holds=s0 and one with holds=sL; got {[h.value for h in holds]}")
+        if context.arms == 1 and holds != [End.sL]:
+            raise ConfigError("robot.params.arms: task with 1 arm (s = 0 clamped at task.base_pose) needs exactly one arm with holds=sL; "
+                              f"got {[h.value for h in holds]}")
+        if len({a.host for a in arms}) != len(arms):
+            raise ConfigError(f"robot.params.arms: each arm needs its own host, got {[a.host for a in arms]}")
+        if config.success_rate_stop > config.success_rate_warn:
+            raise ConfigError(f"robot.params.success_rate_stop ({config.success_rate_stop}) must be <= success_rate_warn ({config.success_rate_warn})")
+        if config.wrench_sign not in (-1.0, 1.0):
+            raise ConfigError(f"robot.params.wrench_sign must be -1 or 1, got {config.wrench_sign!r}")
+        order = sorted(range(len(arms)), key=lambda i: holds[i].value)  # grippers() lists s0 first
+        self._arms = []
+        for i in order:
+            a = arms[i]
+            T_go = pose_matrix(a.grasp_offset, f"robot.params.arms[{i}].grasp_offset")
+            if np.linalg.norm(T_go[:3, 3]) > 0.5:
+                raise ConfigError(f"robot.params.arms[{i}].grasp_offset: the rod end is {np.linalg.norm(T_go[:3, 3]):.3f} m from the flange; at most 0.5 m")
+            self._arms.append(_Arm(i, a, pose_matrix(a.base_pose, f"robot.params.arms[{i}].base_pose"), T_go))
+        self.base_pose = context.base_pose  # the clamp (single arm), world frame; informational here
+        # the limits set in the robots: the plugin's own, or the supervisor's where those are lower (a
+        # plugin may only tighten a limit, never loosen one)
+        self.limits = {k: float(getattr(config, k)) for k in LIMIT_KEYS}
+        if context.safety is not None:
+            for k in LIMIT_KEYS:
+                self.limits[k] = min(self.limits[k], float(getattr(context.safety, k)))
+        self.duration_ms = max(1, int(math.ceil(config.watchdog_periods * self.dt_s * 1000.0)))
+        self._franky: Any = None
+        self._fault: str | None = None
+        self._stopped = False
+        self._moving = False
+        self._lock = threading.Lock()  # stop() may come from another thread (signal clean-up, TUI)
+        self.warnings: list[str] = []
+        self.command_times_s: np.ndarray = np.full(len(self._arms), math.nan)  # monotonic time each arm's last command went out
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def watchdog_s(self) -> float:
+        """How long an arm keeps its last commanded twist without a new command [s of robot time]."""
+        return self.duration_ms / 1000.0
+
+    @property
+    def fault(self) -> str | None:
+        """The fault that stopped the arms (None: none); cleared only by :meth:`recover`."""
+        return self._fault
+
+    def open(self) -> None:
+        """Import franky, connect every arm and set its limits and collision thresholds, then read its
+        state. Raises HardwareError (franky missing, unreachable host, version mismatch, another client,
+        no real-time kernel with realtime=enforce, limits above the robot's), one line naming the arm."""
+        try:
+            import franky
+        except ImportError:
+            raise HardwareError("robot franka needs franky: pip install 'dloctl[franka]' (franky-control; see docs/franka.md for Panda/FER)") from None
+        self._franky = franky
+        rt = franky.RealtimeConfig.Enforce if Realtime(self.config.realtime) is Realtime.enforce else franky.RealtimeConfig.Ignore
+        try:
+            for arm in self._arms:
+                arm.robot = self._connect(franky, arm, rt)
+                self._configure(arm)
+                self._read(arm)
+                arm.EE_T_G = _inv(_matrix(arm.robot.state.F_T_EE)) @ arm.F_T_G
+                arm.EE_T_K = _matrix(arm.robot.state.EE_T_K)
+        except BaseException:
+            self.close()
+            raise
+
+    def _where(self, arm: _Arm) -> str:
+        return f"robot franka: arm {arm.index} ({arm.cfg.host}, holds {End(arm.cfg.holds).value})"
+
+    def _connect(self, franky: Any, arm: _Arm, rt: Any) -> Any:
+        where = self._where(arm)
+        try:
+            return franky.Robot(arm.cfg.host, realtime_config=rt)
+        except franky.IncompatibleVersionException as err:
+            raise HardwareError(f"{where}: robot server version does not match this franky's libfranka ({err}); install a franky built against "
+                                "the libfranka your robot's system version needs (docs/franka.md)") from None
+        except franky.RealtimeException as err:
+            raise HardwareError(f"{where}: no real-time kernel ({err}); run on a PREEMPT_RT kernel, or set robot.params.realtime=ignore "
+                                "(more communication_constraints_violation reflexes)") from None
+        except franky.NetworkException as err:
+            raise HardwareError(f"{where}: cannot connect ({' '.join(str(err).split())}); check the address, the cable, that FCI is "
+                                "activated in Desk and that no other client is connected") from None
+        except franky.Exception as err:
+            raise HardwareError(f"{where}: {type(err).__name__}: {' '.join(str(err).split())}") from None
+
+    def _configure(self, arm: _Arm) -> None:
+        r, where = arm.robot, self._where(arm)
+        lever = float(np.linalg.norm(arm.F_T_G[:3, 3] - _matrix(r.state.F_T_EE)[:3, 3]))
+        # the robot limits the EE, the supervisor the rod end: the EE's speed is at most v + w |lever|
+        lim = self.limits
+        wanted = {"translation_velocity_limit": lim["max_speed_m_s"] + lim["max_angular_speed_rad_s"] * lever,
+                  "rotation_velocity_limit": lim["max_angular_speed_rad_s"],
+                  "translation_acceleration_limit": lim["max_accel_m_s2"] + lim["max_angular_accel_rad_s2"] * lever,
+                  "rotation_acceleration_limit": lim["max_angular_accel_rad_s2"]}
+        try:
+            for name, value in wanted.items():
+                limit = getattr(r, name)
+                if value > limit.max:
+                    raise HardwareError(f"{where}: {name} {value:g} is above the robot's {limit.max:g}; lower robot.params limits")
+                limit.set(value)
+            r.relative_dynamics_factor = arm.cfg.relative_dynamics_factor
+            r.set_collision_behavior(list(arm.cfg.torque_thresholds), list(arm.cfg.force_thresholds))
+        except self._franky.Exception as err:
+            raise HardwareError(f"{where}: could not set limits or collision behaviour: {' '.join(str(err).split())}") from None
+
+    def _read(self, arm: _Arm) -> None:
+        """Refresh the arm's cached state (pose, external wrench, success rate, robot time); a reflex
+        the robot reports, or a success rate below ``success_rate_stop`` while moving, is a fault."""
+        s = arm.robot.state
+        arm.O_T_EE = _matrix(s.O_T_EE)
+        arm.f_ext = np.asarray(s.O_F_ext_hat_K, dtype=float)
+        arm.success_rate = float(s.control_command_success_rate)
+        arm.time_s = float(s.time.to_sec())
+        if self._fault is not None:
+            return
+        mode = str(s.robot_mode)
+        if mode.endswith("Reflex") or mode.endswith("UserStopped"):
+            names = error_names(s.current_errors) or error_names(s.last_motion_errors)
+            kind = "reflex" if mode.endswith("Reflex") else "user stop (the enabling device or an emergency stop)"
+            self._halt(f"{self._where(arm)}: {kind}: {', '.join(names) or mode}; both arms stopped; check the cell, then `dloctl recover`")
+        if self._moving and arm.success_rate < self.config.success_rate_warn and mode.endswith("Move"):
+            if arm.success_rate < self.config.success_rate_stop:
+                self._halt(f"{self._where(arm)}: control_command_success_rate {arm.success_rate:.3f} below {self.config.success_rate_stop} "
+                           "(network or real-time trouble); both arms stopped")
+            msg = f"{self._where(arm)}: control_command_success_rate {arm.success_rate:.3f} below {self.config.success_rate_warn}"
+            if not self.warnings or self.warnings[-1] != msg:
+                self.warnings.append(msg)
+                log.warning(msg)
+
+    def raw_state(self, i: int) -> Any:
+        """Arm i's (in :meth:`grippers` order) current ``franky.RobotState``, for diagnostics and tests."""
+        return self._arms[i].robot.state
+
+    def close(self) -> None:
+        """Stop and release the arms (idempotent, never raises)."""
+        with contextlib.suppress(Exception):  # close never raises
+            self.stop()
+        for arm in self._arms:
+            arm.robot = None
+
+    # ------------------------------------------------------------------ state
+    def grippers(self) -> list[Pose]:
+        """Rod-end poses W_T_G, world frame, [s0, sL] (reads each arm's state, ~0.1 ms). Raises
+        HardwareError when it finds a fault (a reflex, a lost connection), once; after that it returns
+        the last poses it could read (the loop's clean-up may still ask) while :meth:`command` refuses."""
+        faulted = self._fault is not None
+        out = []
+        for arm in self._arms:
+            if arm.robot is None:
+                raise HardwareError(f"{self._where(arm)}: not connected (open() first)")
+            try:
+                self._read(arm)
+            except HardwareError:
+                raise
+            except Exception as err:  # noqa: BLE001  # any SDK error reading the state is a hardware fault
+                if not faulted:
+                    self._fail(arm, err)
+            T = arm.W_T_O @ arm.O_T_EE @ arm.EE_T_G
+            out.append(Pose(T[:3, 3].copy(), T[:3, :3].copy()))
+        return out
+
+    def wrenches(self) -> np.ndarray | None:
+        """(n_arms, 6) force [N] and moment [N m] the object exerts on each gripper at its rod end,
+        world frame, from the last state read (see the module docstring for the sign)."""
+        rows = []
+        for arm in self._arms:
+            p_g = (arm.O_T_EE @ arm.EE_T_G)[:3, 3]
+            p_k = (arm.O_T_EE @ arm.EE_T_K)[:3, 3]
+            rows.append(gripper_wrench(arm.f_ext, self.config.wrench_sign, arm.W_T_O[:3, :3], p_k, p_g))
+        return np.array(rows)
+
+    def status(self) -> dict[str, Any]:
+        """What the trace/TUI may record: each arm's control_command_success_rate, robot time [s],
+        the fault (or None) and the success-rate warnings so far."""
+        return {"success_rate": [a.success_rate for a in self._arms], "robot_time_s": [a.time_s for a in self._arms],
+                "fault": self._fault, "warnings": list(self.warnings)}
+
+    # ------------------------------------------------------------------ motion
+    def _check(self, arm: _Arm) -> None:
+        if self._fault is not None:
+            raise HardwareError(self._fault)
+        if arm.robot is None:
+            raise HardwareError(f"{self._where(arm)}: not connected (open() first)")
+
+    def command(self, twists: np.ndarray, dt_s: float) -> None:
+        """Re-issue each arm's velocity motion: (n_arms, 6) rod-end twists (v [m/s], w [rad/s]), world
+        frame, held for the watchdog duration. Non-blocking (franky queues the motion for its control
+        thread). Raises HardwareError on a fault on any arm, after stopping every arm."""
+        tw = np.asarray(twists, dtype=float).reshape(len(self._arms), 6)
+        if not np.all(np.isfinite(tw)):
+            self._halt(f"robot franka: non-finite twist command {tw.tolist()}; both arms stopped")
+        if self._fault is not None:
+            raise HardwareError(self._fault)
+        if self._stopped:
+            return
+        franky = self._franky
+        motions = []
+        for arm, t in zip(self._arms, tw, strict=True):
+            self._check(arm)
+            p_ee = arm.O_T_EE[:3, 3]
+            p_g = (arm.O_T_EE @ arm.EE_T_G)[:3, 3]
+            ee = world_to_ee_twist(t, arm.W_T_O[:3, :3], p_ee, p_g)
+            motions.append(franky.CartesianVelocityMotion(franky.Twist(ee[:3], ee[3:]), franky.Duration(self.duration_ms)))
+        self._moving = True
+        for arm, motion in zip(self._arms, motions, strict=True):  # built first: the moves go out back to back
+            try:
+                arm.robot.move(motion, asynchronous=True)
+            except Exception as err:  # noqa: BLE001  # franky raises its own types and plain RuntimeError ("Net Exception")
+                self._fail(arm, err)
+            self.command_times_s[self._arms.index(arm)] = time.perf_counter()
+
+    def hold(self) -> None:
+        """Zero velocity now (decelerating within the limits); raises HardwareError on a fault."""
+        self.command(np.zeros((len(self._arms), 6)), self.dt_s)
+
+    def stop(self) -> None:
+        """Safe stop, idempotent, in any state: a zero-twist motion on every arm (braking within the
+        configured limits), waited for up to ``stop_timeout_s``; an arm that does not come to rest that
+        way (or has failed) gets libfranka's own stop. Never raises; afterwards :meth:`command` sends nothing."""
+        with self._lock:
+            self._stopped = True
+            if self._franky is None:
+                return
+            franky = self._franky
+            zero = [franky.CartesianVelocityMotion(franky.Twist([0.0] * 3, [0.0] * 3), franky.Duration(1)) for _ in self._arms]
+            braking = []
+            for arm, motion in zip(self._arms, zero, strict=True):
+                if arm.robot is None:
+                    continue
+                try:
+                    if self._fault is None and self._moving:
+                        arm.robot.move(motion, asynchronous=True)
+                        braking.append(arm)
+                    else:
+                        arm.robot.stop()
+                except Exception:  # noqa: BLE001  # stop must work in any state: fall through to the robot's stop
+                    self._robot_stop(arm)
+            deadline = time.monotonic() + self.config.stop_timeout_s
+            for arm in braking:
+                try:
+                    if not arm.robot.join_motion(max(0.0, deadline - time.monotonic())):
+                        self._robot_stop(arm)
+                except Exception:  # noqa: BLE001
+                    self._robot_stop(arm)
+            self._moving = False
+
+    @staticmethod
+    def _robot_stop(arm: _Arm) -> None:
+        with contextlib.suppress(Exception):  # a lost connection: the robot's watchdog (the motion's duration) stops it
+            arm.robot.stop()
+
+    def _halt(self, message: str) -> None:
+        """Record the fault, stop every arm at once, raise HardwareError(message)."""
+        if self._fault is None:
+            self._fault = message
+        for arm in self._arms:
+            if arm.robot is not None:
+                self._robot_stop(arm)
+        self._stopped = True
+        self._moving = False
+        raise HardwareError(self._fault)
+
+    def _fail(self, arm: _Arm, err: BaseException) -> None:
+        franky = self._franky
+        text = " ".join(str(err).split())
+        names = _names_in(text)
+        network = isinstance(err, franky.NetworkException) or "Net" in text or "UDP" in text or "TCP" in text
+        if not names and isinstance(err, franky.ControlException):
+            try:
+                names = error_names(arm.robot.state.last_motion_errors)
+            except Exception:  # noqa: BLE001  # the state may be unreadable after a network error
+                names = []
+        kind = "reflex" if isinstance(err, franky.ControlException) and names else "network error" if network else type(err).__name__
+        detail = ", ".join(names) if names else text
+        self._halt(f"{self._where(arm)}: {kind}: {detail}; both arms stopped; check the cell, then `dloctl recover`")
+
+    # ------------------------------------------------------------------ recovery (operator action only)
+    def recover(self) -> list[str]:
+        """libfranka's automatic error recovery on every arm — an explicit operator action (``dloctl
+        recover``, a TUI key); the plugin never calls it itself. Returns one line per arm; clears the
+        fault if every arm recovered. Raises HardwareError if an arm cannot be reached."""
+        lines = []
+        ok = True
+        for arm in self._arms:
+            if arm.robot is None:
+                raise HardwareError(f"{self._where(arm)}: not connected (open() first)")
+            with contextlib.suppress(Exception):  # the old fault, already reported
+                arm.robot.join_motion(0.5)  # consume the exception the stopped motion left behind ("Move command preempted")
+            try:
+                before = error_names(arm.robot.state.current_errors)
+                done = bool(arm.robot.recover_from_errors())
+            except Exception as err:  # noqa: BLE001  # any SDK error: recovery failed
+                raise HardwareError(f"{self._where(arm)}: recovery failed: {' '.join(str(err).split())}") from None
+            ok &= done
+            lines.append(f"arm {arm.index} ({arm.cfg.host}): {'recovered' if done else 'NOT recovered'}" + (f" from {', '.join(before)}" if before else ""))
+        if ok:
+            self._fault = None
+            self._stopped = False
+        return lines

@@ -1,0 +1,275 @@
+"""franky-sim servers for the Franka plugin's tests: the robot side of the libfranka protocol on loopback.
+
+:func:`start_sim` starts ``python tests/franky_sim_support.py`` in a subprocess (its own GIL: the
+server's 1 kHz loop must not share the interpreter with the client under test). That process builds one
+MuJoCo scene with ``n_arms`` FR3 arms placed apart (``MujocoSimulator.add_robot(position=...)``; by
+default franky-sim puts every arm at the origin and they collide), binds one franky-sim
+``FrankaRobotServer`` per arm on a random free loopback address (libfranka's command port is the fixed
+1337, so parallel test workers need distinct addresses, not ports) and prints ``READY host0 host1 ...``.
+
+Each arm's state as the client sees it is in that arm's own base frame (O = the arm's base): the
+arm's ``position`` in the scene only keeps the arms from colliding.
+
+Control lines on the process's stdin (the server has no API for faults, so the process adds them on
+the wire exactly as a robot reports them; the client side is the unmodified libfranka):
+
+- ``reflex I NAME``: arm I reports a reflex: the ``NAME`` flag (a libfranka error name) set in the
+  state's ``errors`` and ``reflex_reason`` (libfranka's ``current_errors`` / ``last_motion_errors``),
+  robot mode ``kReflex``, and the running Move command answered ``kReflexAborted``; the arm holds its
+  joints. The flags stay until the client's ``automatic_error_recovery`` command clears them.
+- ``rate I X``: arm I reports ``control_command_success_rate`` = X.
+- ``version N``: every server answers ``Connect`` with ``kIncompatibleLibraryVersion`` and server
+  version N (a robot whose system version this libfranka does not speak).
+- ``vanish``: the whole server disappears at once (``os._exit``: sockets closed by the kernel, no
+  goodbye) — a robot that loses power or network mid-motion.
+- ``quit``: clean shutdown.
+
+franky-sim 1.0.4 itself produces no control errors, never lowers the success rate, and does not model
+collision thresholds (it acknowledges ``set_collision_behavior``); these lines are the closest real
+thing: the same bytes a robot sends.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import random
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+__all__ = ["SimServer", "start_sim", "free_loopback_hosts", "ERROR_NAMES", "ARM_SPACING_M"]
+
+# libfranka's franka::Errors, in the order of its 41 flags (errors.h; the wire order of RobotState)
+ERROR_NAMES = (
+    "joint_position_limits_violation", "cartesian_position_limits_violation", "self_collision_avoidance_violation",
+    "joint_velocity_violation", "cartesian_velocity_violation", "force_control_safety_violation", "joint_reflex",
+    "cartesian_reflex", "max_goal_pose_deviation_violation", "max_path_pose_deviation_violation",
+    "cartesian_velocity_profile_safety_violation", "joint_position_motion_generator_start_pose_invalid",
+    "joint_motion_generator_position_limits_violation", "joint_motion_generator_velocity_limits_violation",
+    "joint_motion_generator_velocity_discontinuity", "joint_motion_generator_acceleration_discontinuity",
+    "cartesian_position_motion_generator_start_pose_invalid", "cartesian_motion_generator_elbow_limit_violation",
+    "cartesian_motion_generator_velocity_limits_violation", "cartesian_motion_generator_velocity_discontinuity",
+    "cartesian_motion_generator_acceleration_discontinuity", "cartesian_motion_generator_elbow_sign_inconsistent",
+    "cartesian_motion_generator_start_elbow_invalid", "cartesian_motion_generator_joint_position_limits_violation",
+    "cartesian_motion_generator_joint_velocity_limits_violation", "cartesian_motion_generator_joint_velocity_discontinuity",
+    "cartesian_motion_generator_joint_acceleration_discontinuity", "cartesian_position_motion_generator_invalid_frame",
+    "force_controller_desired_force_tolerance_violation", "controller_torque_discontinuity",
+    "start_elbow_sign_inconsistent", "communication_constraints_violation", "power_limit_violation",
+    "joint_p2p_insufficient_torque_for_planning", "tau_j_range_violation", "instability_detected",
+    "joint_move_in_wrong_direction", "cartesian_spline_motion_generator_violation",
+    "joint_via_motion_generator_planning_joint_limit_violation", "base_acceleration_initialization_timeout",
+    "base_acceleration_invalid_reading",
+)
+ARM_SPACING_M = 1.2  # the simulated arms' bases along the scene's y axis (an FR3 reaches 0.855 m)
+FRANKA_PORTS = (1337, 1338)  # libfranka's robot and gripper command ports (fixed by the protocol)
+
+
+def _port_free(host: str, port: int) -> bool:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        s.bind((host, port))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def free_loopback_hosts(n: int, rng: random.Random | None = None) -> list[str]:
+    """``n`` distinct random 127.x.y.z addresses whose Franka ports are free now (chosen at run time, so
+    parallel workers do not collide; 127.0.0.1 is avoided, a developer's own franky-sim may hold it)."""
+    rng = rng or random.Random()
+    hosts: list[str] = []
+    while len(hosts) < n:
+        host = f"127.{rng.randint(1, 254)}.{rng.randint(0, 255)}.{rng.randint(1, 254)}"
+        if host not in hosts and all(_port_free(host, p) for p in FRANKA_PORTS):
+            hosts.append(host)
+    return hosts
+
+
+@dataclass
+class SimServer:
+    """A running franky-sim process (see the module docstring); ``hosts[i]`` is arm i's address."""
+
+    proc: subprocess.Popen[str]
+    hosts: list[str]
+    log: list[str] = field(default_factory=list)
+
+    def send(self, line: str) -> None:
+        """One control line (``reflex I NAME``, ``rate I X``, ``version N``, ``vanish``, ``quit``)."""
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+        if line != "vanish" and line != "quit":
+            self._expect("OK")
+
+    def _expect(self, word: str, timeout_s: float = 60.0) -> str:
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError(f"franky-sim exited (code {self.proc.poll()}): {' | '.join(self.log[-10:])}")
+            self.log.append(line.rstrip())
+            if line.startswith(word):
+                return line.strip()
+        raise RuntimeError(f"franky-sim: no {word!r} within {timeout_s} s")
+
+    def vanish(self) -> None:
+        """The server disappears without a goodbye."""
+        self.send("vanish")
+        self.proc.wait(timeout=30)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            with contextlib.suppress(OSError, ValueError):
+                self.send("quit")
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+
+
+def start_sim(n_arms: int, timeout_s: float = 120.0) -> SimServer:
+    """Start a franky-sim process with ``n_arms`` arms on free loopback addresses; returns once the
+    servers listen."""
+    hosts = free_loopback_hosts(n_arms)
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "disable")  # headless
+    proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), *hosts], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, bufsize=1, env=env)
+    server = SimServer(proc, hosts)
+    try:
+        ready = server._expect("READY", timeout_s)
+    except BaseException:
+        server.close()
+        raise
+    server.hosts = ready.split()[1:]
+    return server
+
+
+@contextlib.contextmanager
+def running_sim(n_arms: int) -> Iterator[SimServer]:
+    server = start_sim(n_arms)
+    try:
+        yield server
+    finally:
+        server.close()
+
+
+# ---------------------------------------------------------------------------------------- the server process
+def _serve(hosts: list[str]) -> None:  # pragma: no cover - runs in the subprocess
+    import dataclasses
+    import struct
+
+    from franky_sim import SimulationServer, franka_server
+    from franky_sim import franka_robot_protocol as proto
+    from franky_sim.mujoco_simulator import MujocoSimulator
+
+    faults: dict[int, dict[str, object]] = {}  # arm -> {"errors": tuple, "rate": float}
+    lock = threading.Lock()
+
+    with MujocoSimulator(enable_visualization=False) as sim:
+        for i in range(len(hosts)):
+            sim.add_robot(position=(0.0, ARM_SPACING_M * i, 0.0))
+        with SimulationServer(sim, hostname_candidates=hosts) as server:
+            by_host = {rs.hostname: i for i, rs in enumerate(server.robot_servers)}
+            for i, rs in enumerate(server.robot_servers):
+                original = rs._get_state_bytes
+
+                def state_bytes(i: int = i, rs: object = rs, original: object = original) -> bytes:
+                    with lock:
+                        fault = dict(faults.get(i, {}))
+                    if not fault:
+                        return original()  # type: ignore[operator]
+                    state = rs.robot_state  # type: ignore[attr-defined]
+                    changes: dict[str, object] = {}
+                    if "errors" in fault:
+                        changes.update(errors=fault["errors"], reflex_reason=fault["errors"], robot_mode=proto.RobotMode.kReflex)
+                    if "rate" in fault:
+                        changes["control_command_success_rate"] = fault["rate"]
+                    return dataclasses.replace(state, **changes).pack_state()
+
+                rs._get_state_bytes = state_bytes  # type: ignore[method-assign]
+
+            def recovery(self: proto.AutomaticErrorRecoveryCommand, srv: object) -> None:
+                i = by_host.get(srv.hostname)  # type: ignore[attr-defined]
+                with lock:
+                    if i is not None and i in faults:
+                        faults[i].pop("errors", None)
+                self.reply(proto.AutomaticErrorRecoveryStatus.kSuccess)
+
+            proto.AutomaticErrorRecoveryCommand.handle = recovery  # type: ignore[method-assign]
+            pending: list[tuple[object, threading.Event]] = []
+
+            def run_pending(_sim: object) -> None:  # in the server's loop thread, between two ticks
+                with lock:
+                    todo = list(pending)
+                    pending.clear()
+                for action, done in todo:
+                    action()  # type: ignore[operator]
+                    done.set()
+
+            sim.register_pre_step_callback(run_pending)
+
+            def reflex(i: int, name: str) -> None:
+                rs = server.robot_servers[i]
+                with lock:
+                    faults.setdefault(i, {})["errors"] = tuple(n == name for n in ERROR_NAMES)
+                motion = rs.current_motion_id
+                rs.stop_motion(send_preemption_signal=False)  # the robot holds its joints
+                if motion:
+                    proto.BaseCommand.send_response(rs._tcp_socket, proto.RobotCommand.kMove, motion, proto.MoveStatus.kReflexAborted)
+                    rs.reset_current_motion_id()
+
+            def rate(i: int, value: float) -> None:
+                with lock:
+                    faults.setdefault(i, {})["rate"] = value
+
+            refuse_version: list[int] = []
+
+            def version(n: int) -> None:
+                refuse_version[:] = [n]
+
+            original_connect = franka_server.ConnectCommand.handle
+
+            def connect(self: franka_server.ConnectCommand, srv: object, command_type_struct: str = "I") -> None:
+                if not refuse_version:
+                    return original_connect(self, srv, command_type_struct=command_type_struct)  # type: ignore[arg-type]
+                # a robot whose server version is not the client's: Connect answered kIncompatibleLibraryVersion
+                header = franka_server.MessageHeader(self.command_type, self.command_id, 8).to_bytes(command_type_struct=command_type_struct)
+                status = franka_server.ConnectStatus.kIncompatibleLibraryVersion.value
+                self.client_socket.sendall(header + struct.pack("<BH5x", status, refuse_version[0]))
+                return None
+
+            franka_server.ConnectCommand.handle = connect  # type: ignore[method-assign]
+
+            server.run_async()
+            print("READY " + " ".join(rs.hostname for rs in server.robot_servers), flush=True)
+            for line in sys.stdin:
+                words = line.split()
+                if not words:
+                    continue
+                if words[0] == "vanish":
+                    os._exit(0)
+                if words[0] == "quit":
+                    break
+                w = list(words)
+                actions = {"reflex": lambda w=w: reflex(int(w[1]), w[2]), "rate": lambda w=w: rate(int(w[1]), float(w[2])),
+                           "version": lambda w=w: version(int(w[1]))}
+                done = threading.Event()
+                with lock:
+                    pending.append((actions[words[0]], done))
+                done.wait(10.0)
+                print("OK", flush=True)
+            server.running = False
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _serve(sys.argv[1:])

@@ -1,0 +1,228 @@
+"""Fast unit tests of the Franka plugin's own logic: configuration checks, frame math, the fault path's
+bookkeeping and the recover command's confirmation. A small fake of franky's API stands in for the SDK
+here only; the evidence that the plugin drives real libfranka is tests/test_franka_sim.py."""
+
+from __future__ import annotations
+
+import io
+import math
+import sys
+import types
+from typing import Any
+
+import numpy as np
+import pytest
+from dloctl_plugins.robots import franka
+from dloctl_plugins.robots.franka_cli import recover_main
+
+from dloctl import registry
+from dloctl.conformance import scene_context
+from dloctl.errors import ConfigError, HardwareError
+from dloctl.rod.so3 import exp_so3
+
+TWO = [{"host": "10.0.0.2", "holds": "s0"}, {"host": "10.0.0.3", "holds": "sL", "base_pose": [0.8, 0, 0, 0, 0, math.pi]}]
+
+
+def build(params: dict[str, Any], arms: int = 2) -> Any:
+    return registry.build("robot", "franka", params, scene_context(arms)[0])
+
+
+@pytest.mark.parametrize(("params", "arms", "match"), [
+    ({"arms": TWO[:1]}, 2, r"^robot\.params\.arms: task with 2 arms needs two arms"),
+    ({"arms": TWO}, 1, r"^robot\.params\.arms: task with 1 arm .*exactly one arm with holds=sL"),
+    ({"arms": [TWO[0], {**TWO[1], "holds": "s0"}]}, 2, r"one with holds=s0 and one with holds=sL"),
+    ({"arms": [TWO[0], {**TWO[1], "host": "10.0.0.2"}]}, 2, r"each arm needs its own host"),
+    ({"arms": [TWO[0], {**TWO[1], "base_pose": [0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 2]}]}, 2,
+     r"^robot\.params\.arms\[1\]\.base_pose: the 3x3 matrix is not a proper rotation"),
+    ({"arms": [TWO[0], {**TWO[1], "base_pose": [0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, -1]}]}, 2, r"not a proper rotation"),  # a reflection
+    ({"arms": [TWO[0], {**TWO[1], "base_pose": [0, 0, 0, 0, 0, 0, 0]}]}, 2, r"arms\[1\]\.base_pose must be \[x, y, z, rx, ry, rz\]"),
+    ({"arms": [TWO[0], {**TWO[1], "grasp_offset": [0, 0, 0.9, 0, 0, 0]}]}, 2, r"arms\[1\]\.grasp_offset: the rod end is 0\.900 m"),
+    ({"arms": [TWO[0], {**TWO[1], "relative_dynamics_factor": 1.5}]}, 2, r"^robot\.params\.arms\[1\]\.relative_dynamics_factor must be"),
+    ({"arms": [TWO[0], {**TWO[1], "host": "bad host!"}]}, 2, r"^robot\.params\.arms\[1\]\.host must be the arm's FCI address"),
+    ({"max_speed_m_s": 2.0}, 2, r"^robot\.params\.max_speed_m_s must be a number in \(0, 1\.7\]"),  # above the FR3's
+    ({"success_rate_warn": 0.5, "success_rate_stop": 0.9}, 2, r"success_rate_stop \(0\.9\) must be <= success_rate_warn"),
+    ({"wrench_sign": 0.5}, 2, r"wrench_sign must be -1 or 1"),
+])
+def test_bad_configuration_is_one_line_naming_the_key(params: dict[str, Any], arms: int, match: str) -> None:
+    with pytest.raises(ConfigError, match=match) as err:
+        build(params, arms)
+    assert "\n" not in str(err.value)
+
+
+def test_construction_imports_no_sdk_and_orders_grippers_s0_first() -> None:
+    sys.modules.pop("franky", None)
+    r = build({"arms": list(reversed(TWO))})
+    assert "franky" not in sys.modules
+    assert [a.cfg.holds for a in r._arms] == [franka.End.s0, franka.End.sL]
+    assert r.duration_ms == 30 and r.watchdog_s == pytest.approx(0.03)  # 3 periods of 10 ms
+    single = build({"arms": [{"host": "10.0.0.3", "holds": "sL"}]}, arms=1)
+    assert len(single._arms) == 1
+
+
+def test_the_world_twist_of_the_rod_end_becomes_the_ee_twist_in_the_base_frame() -> None:
+    R = exp_so3(np.array([0.0, 0.0, math.pi / 2]))  # base rotated 90 deg about z
+    p_ee, p_g = np.array([0.5, 0.0, 0.4]), np.array([0.5, 0.0, 0.35])  # rod end 5 cm below the EE
+    tw = np.array([0.0, 0.01, 0.0, 0.0, 0.0, 0.0])
+    assert franka.world_to_ee_twist(tw, R, p_ee, p_g) == pytest.approx([0.01, 0.0, 0.0, 0.0, 0.0, 0.0])  # world +y is base +x
+    spin = np.array([0.0, 0.0, 0.0, 0.2, 0.0, 0.0])  # about world x = base -y at the rod end
+    out = franka.world_to_ee_twist(spin, R, p_ee, p_g)
+    w_o = np.array([0.0, -0.2, 0.0])
+    assert out[3:] == pytest.approx(w_o)
+    assert out[:3] == pytest.approx(np.cross(w_o, p_ee - p_g))  # the EE swings around the rod end
+    # consistency: the EE velocity implied at the rod end is zero
+    assert out[:3] + np.cross(out[3:], p_g - p_ee) == pytest.approx(np.zeros(3))
+
+
+def test_gripper_pose_and_wrench_follow_the_frame_chain() -> None:
+    W_T_O = franka.pose_matrix([1.0, 0.0, 0.0, 0.0, 0.0, math.pi], "base")
+    O_T_EE = franka.pose_matrix([0.5, 0.1, 0.4, math.pi, 0.0, 0.0], "ee")
+    F_T_EE = franka.pose_matrix(franka.HAND_TCP, "tcp")
+    G = franka.gripper_pose(W_T_O, O_T_EE, F_T_EE, F_T_EE)  # grasp at the TCP: G is the EE
+    assert pytest.approx(W_T_O @ O_T_EE) == G
+    # a pure force f on the robot at K = G: the object's wrench on the gripper is -f (default sign), no moment
+    f_ext = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0])
+    w = franka.gripper_wrench(f_ext, -1.0, W_T_O[:3, :3], np.zeros(3), np.zeros(3))
+    assert w == pytest.approx([0.0, 0.0, -2.0, 0.0, 0.0, 0.0])
+    # K 0.1 m above G along base z with a force along base x: moment at G = (p_K - p_G) x f
+    w = franka.gripper_wrench(np.array([1.0, 0, 0, 0, 0, 0]), 1.0, np.eye(3), np.array([0, 0, 0.1]), np.zeros(3))
+    assert w == pytest.approx([1.0, 0, 0, 0, 0.1, 0])
+
+
+# ---------------------------------------------------------------------------------------------- fake franky
+class _Limit:
+    def __init__(self, mx: float) -> None:
+        self.max, self.value = mx, mx
+
+    def set(self, v: float) -> None:
+        self.value = v
+
+
+class _Affine:
+    def __init__(self, m: np.ndarray) -> None:
+        self.matrix = m
+
+
+class _Fake(types.ModuleType):
+    """The few names of franky the plugin uses; robots log their calls in ``calls``."""
+
+    def __init__(self, rotation_max: float = 2.5) -> None:
+        super().__init__("franky")
+        fake = self
+        self.calls: list[tuple[str, str]] = []
+        self.fail_move: set[str] = set()
+
+        class Exception_(Exception):  # noqa: N801  # franky.Exception
+            pass
+
+        class ControlException(Exception_):
+            pass
+
+        class NetworkException(Exception_):
+            pass
+
+        class Duration:
+            def __init__(self, ms: int) -> None:
+                self.ms = ms
+
+            def to_sec(self) -> float:
+                return self.ms / 1000
+
+        class State:
+            O_T_EE = _Affine(franka.pose_matrix([0.5, 0, 0.5, math.pi, 0, 0], "x"))
+            F_T_EE = _Affine(franka.pose_matrix(franka.HAND_TCP, "x"))
+            EE_T_K = _Affine(np.eye(4))
+            O_F_ext_hat_K = [0.0] * 6
+            control_command_success_rate = 1.0
+            time = Duration(5)
+            robot_mode = "RobotMode.Idle"
+            current_errors = last_motion_errors = object()
+
+        class Robot:
+            def __init__(self, host: str, realtime_config: Any = None) -> None:
+                self.host = host
+                self.state = State()
+                for n, mx in (("translation_velocity_limit", 1.7), ("rotation_velocity_limit", rotation_max),
+                              ("translation_acceleration_limit", 13.0), ("rotation_acceleration_limit", 25.0)):
+                    setattr(self, n, _Limit(mx))
+
+            def set_collision_behavior(self, *a: Any) -> None:
+                pass
+
+            def move(self, motion: Any, asynchronous: bool = False) -> None:
+                fake.calls.append(("move", self.host))
+                if self.host in fake.fail_move:
+                    raise ControlException('libfranka: Move command aborted: motion aborted by reflex! ["joint_reflex"]')
+
+            def stop(self) -> None:
+                fake.calls.append(("stop", self.host))
+
+            def join_motion(self, timeout: float | None = None) -> bool:
+                return True
+
+        self.Exception, self.ControlException, self.NetworkException = Exception_, ControlException, NetworkException
+        self.IncompatibleVersionException = self.RealtimeException = type("Other", (Exception_,), {})
+        self.Robot, self.Duration = Robot, Duration
+        self.RealtimeConfig = types.SimpleNamespace(Enforce=0, Ignore=1)
+        self.Twist = lambda lin, ang: (tuple(lin), tuple(ang))
+        self.CartesianVelocityMotion = lambda twist, duration: (twist, duration.ms)
+
+
+@pytest.fixture
+def fake(monkeypatch: pytest.MonkeyPatch) -> _Fake:
+    module = _Fake()
+    monkeypatch.setitem(sys.modules, "franky", module)
+    return module
+
+
+def test_a_fault_on_one_arm_stops_both_and_the_plugin_refuses_until_recovered(fake: _Fake) -> None:
+    r = build({"arms": TWO})
+    r.open()
+    fake.fail_move.add("10.0.0.3")
+    with pytest.raises(HardwareError, match=r"^robot franka: arm 1 \(10\.0\.0\.3, holds sL\): reflex: joint_reflex; both arms stopped"):
+        r.command(np.zeros((2, 6)), 0.01)
+    assert ("stop", "10.0.0.2") in fake.calls and ("stop", "10.0.0.3") in fake.calls
+    n = len(fake.calls)
+    with pytest.raises(HardwareError, match="joint_reflex"):
+        r.command(np.zeros((2, 6)), 0.01)
+    assert len(fake.calls) == n  # nothing sent while faulted
+    r.stop()
+    r.stop()  # idempotent after a fault
+
+
+def test_limits_above_the_connected_robots_are_refused_at_open(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "franky", _Fake(rotation_max=0.5))  # e.g. another model's lower limit
+    r = build({"arms": TWO})
+    with pytest.raises(HardwareError, match=r"^robot franka: arm 0 .*rotation_velocity_limit 0\.6 is above the robot's 0\.5"):
+        r.open()
+
+
+def test_without_franky_open_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "franky", None)
+    with pytest.raises(HardwareError, match=r"^robot franka needs franky: pip install 'dloctl\[franka\]'"):
+        build({"arms": TWO}).open()
+
+
+def test_recover_asks_for_the_typed_word_and_does_nothing_without_it(fake: _Fake) -> None:
+    out = io.StringIO()
+    args = ["robot.params.arms=[{host: 10.0.0.2, holds: s0}, {host: 10.0.0.3, holds: sL}]"]
+    assert recover_main(args, stdin=io.StringIO("yes\n"), stdout=out) == 2
+    assert "type 'recover'" in out.getvalue() and "not confirmed; nothing done" in out.getvalue()
+    assert fake.calls == []
+    with pytest.raises(ConfigError, match=r"only robot\.params\.KEY=VALUE overrides"):
+        recover_main(["task.arms=1"], stdin=io.StringIO(""), stdout=io.StringIO())
+
+
+def test_the_robot_side_limits_are_the_supervisors_where_those_are_lower(fake: _Fake) -> None:
+    """A plugin may only tighten a limit: the trial's supervisor limits (PluginContext.safety) win where they
+    are lower than robot.params', and robot.params' win where the supervisor's are higher."""
+    from dloctl.config import SafetyConfig
+
+    ctx = scene_context(2)[0]
+    ctx.safety = SafetyConfig(max_speed_m_s=0.05, max_angular_speed_rad_s=0.9)
+    r = registry.build("robot", "franka", {"arms": TWO}, ctx)
+    assert r.limits["max_speed_m_s"] == 0.05 and r.limits["max_angular_speed_rad_s"] == 0.6  # the plugin's 0.6 < 0.9
+    r.open()
+    arm = r._arms[0]
+    lever = float(np.linalg.norm(arm.F_T_G[:3, 3] - franka.pose_matrix(franka.HAND_TCP, "x")[:3, 3]))
+    assert arm.robot.translation_velocity_limit.value == pytest.approx(0.05 + 0.6 * lever)
+    assert arm.robot.rotation_velocity_limit.value == pytest.approx(0.6)

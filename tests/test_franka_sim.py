@@ -1,0 +1,292 @@
+"""The Franka plugin against the robot's real network protocol: franky (with its bundled libfranka
+0.21.2) connects to franky-sim servers on loopback (tests/franky_sim_support.py), MuJoCo physics of
+the FR3. No fake of franky here: this file is the evidence that ``robot=franka`` works.
+
+Time: franky-sim steps its physics in Python and on a loaded machine runs slower than real time
+(~220 of its 1 ms ticks per wall second with two arms on this 2-core machine). libfranka's time — and
+so a motion's duration, the watchdog — is the robot's: one tick per state packet. Distances are
+therefore compared with the commanded velocity times the *robot* time that passed (``status()``'s
+``robot_time_s``, the state's ``time``), never with wall time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from franky_sim_support import ARM_SPACING_M, SimServer, free_loopback_hosts, start_sim
+
+from dloctl import conformance, registry
+from dloctl.conformance import scene_context
+from dloctl.errors import HardwareError
+from dloctl.rod.so3 import log_so3
+
+pytest.importorskip("franky")  # in the dev extra; the import-time guard keeps a bare install collectable
+pytest.importorskip("franky_sim")
+
+REFLEX = "cartesian_motion_generator_velocity_discontinuity"
+
+
+def arm_params(hosts: list[str], **extra: object) -> dict[str, object]:
+    """Two arms as the simulated scene has them: arm 1's base ARM_SPACING_M along world y."""
+    arms = [{"host": hosts[0], "holds": "s0", "base_pose": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": 1.0},
+            {"host": hosts[1], "holds": "sL", "base_pose": [0.0, ARM_SPACING_M, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": 1.0}]
+    return {"realtime": "ignore", "arms": arms, **extra}
+
+
+@pytest.fixture(scope="module")
+def sim() -> Iterator[SimServer]:
+    server = start_sim(2)
+    try:
+        yield server
+    finally:
+        server.close()
+
+
+def build(hosts: list[str], **extra: object) -> object:
+    ctx, _ = scene_context(2)
+    return registry.build("robot", "franka", arm_params(hosts, **extra), ctx)
+
+
+@pytest.fixture
+def robot(sim: SimServer) -> Iterator[object]:
+    r = build(sim.hosts)
+    r.open()  # type: ignore[attr-defined]
+    try:
+        yield r
+    finally:
+        if r.fault is not None:  # type: ignore[attr-defined]  # leave the shared server clean
+            r.recover()  # type: ignore[attr-defined]
+        r.close()  # type: ignore[attr-defined]
+
+
+def drive(robot: object, twists: np.ndarray, cycles: int, dt_s: float = 0.01) -> None:
+    """The loop's pattern: read the grippers, command, sleep the rest of the period."""
+    for _ in range(cycles):
+        t0 = time.perf_counter()
+        robot.grippers()  # type: ignore[attr-defined]
+        robot.command(twists, dt_s)  # type: ignore[attr-defined]
+        time.sleep(max(0.0, dt_s - (time.perf_counter() - t0)))
+
+
+def settle(robot: object, quiet_s: float = 0.05, timeout_s: float = 20.0) -> list[object]:
+    """Read the grippers until they stay still for ``quiet_s`` of robot time (< 1 um); returns them."""
+    deadline = time.monotonic() + timeout_s
+    last = robot.grippers()  # type: ignore[attr-defined]
+    t_last = robot.status()["robot_time_s"][0]  # type: ignore[attr-defined]
+    while time.monotonic() < deadline:
+        time.sleep(0.05)
+        now = robot.grippers()  # type: ignore[attr-defined]
+        t_now = robot.status()["robot_time_s"][0]  # type: ignore[attr-defined]
+        if max(float(np.linalg.norm(a.p - b.p)) for a, b in zip(now, last, strict=True)) < 1e-6:
+            if t_now - t_last >= quiet_s:
+                return now
+        else:
+            last, t_last = now, t_now
+    raise AssertionError("the arms did not come to rest")
+
+
+def test_connect_and_read_state(robot: object) -> None:
+    g = robot.grippers()  # type: ignore[attr-defined]
+    assert len(g) == 2
+    # both simulated arms start in the same joint configuration in their own base frames
+    assert np.allclose(g[1].p - g[0].p, [0.0, ARM_SPACING_M, 0.0], atol=1e-4)
+    for pose in g:
+        assert np.allclose(pose.R.T @ pose.R, np.eye(3), atol=1e-6) and np.linalg.det(pose.R) == pytest.approx(1.0, abs=1e-6)
+        assert pose.R[:, 2] @ np.array([0.0, 0.0, -1.0]) > 0.999  # franky-sim's start pose: the hand points down
+        assert 0.3 < pose.p[2] < 0.7  # the TCP 0.52 m above the base, in front of it
+    w = robot.wrenches()  # type: ignore[attr-defined]
+    assert w is not None and w.shape == (2, 6) and np.all(np.isfinite(w))
+    s = robot.status()  # type: ignore[attr-defined]
+    assert s["success_rate"] == [1.0, 1.0] and s["fault"] is None and all(t > 0 for t in s["robot_time_s"])
+
+
+@pytest.mark.slow
+def test_velocity_motions_move_each_end_effector_by_the_commanded_amount(robot: object) -> None:
+    v = np.array([[0.03, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, -0.02, 0.015, 0.0, 0.0, 0.0]])
+    start = robot.grippers()  # type: ignore[attr-defined]
+    t_start = np.array(robot.status()["robot_time_s"])  # type: ignore[attr-defined]
+    # on the wire: once franky's ramp is over, the twist libfranka sends is the commanded one (the robot
+    # echoes it as O_dP_EE_c; the rod end is the hand's TCP by default, so no lever arm; bases unrotated)
+    sent = [np.zeros(6), np.zeros(6)]
+    for _ in range(300):
+        drive(robot, v, 1)
+        sent = [np.r_[robot.raw_state(i).O_dP_EE_c.linear, robot.raw_state(i).O_dP_EE_c.angular] for i in range(2)]  # type: ignore[attr-defined]
+        if all(np.allclose(sent[i], v[i], atol=1e-6) for i in range(2)):
+            break
+    drive(robot, v, 10)
+    t_last = np.array(robot.status()["robot_time_s"])  # type: ignore[attr-defined]  # at the last command (read just before it)
+    end = settle(robot)
+    hold_s = robot.watchdog_s  # type: ignore[attr-defined]
+    for i in range(2):
+        assert np.allclose(sent[i], v[i], atol=1e-6), (sent[i], v[i])  # float32 on the wire
+        moved = end[i].p - start[i].p
+        speed = float(np.linalg.norm(v[i, :3]))
+        # direction: within 10 deg of the commanded one. franky-sim resolves the twist to joint velocities
+        # with a damped pseudo-inverse under a PD joint controller fighting gravity: it tracks z ~15 %
+        # short or long (measured: -1.01 / +0.88 mm for -1.14 / +0.86 mm commanded, 7 deg)
+        assert float(moved @ v[i, :3]) / (np.linalg.norm(moved) * speed) > math.cos(math.radians(10.0)), moved
+        # amount: v x (robot time from the first to the last command + the motion's hold). The ramps at the
+        # start and the end (acceleration-limited, the same shape) cancel to first order; 15 % + 0.2 mm
+        # covers franky-sim's tracking (above) and one state packet of timing either side
+        expected = speed * ((t_last[i] - t_start[i]) + hold_s)
+        assert abs(float(np.linalg.norm(moved)) - expected) < 0.15 * expected + 2e-4, (moved, expected)
+        assert np.linalg.norm(log_so3(end[i].R @ start[i].R.T)) < 0.01  # no rotation commanded
+
+
+@pytest.mark.slow
+def test_a_rotation_about_the_rod_end_keeps_the_rod_end_in_place(sim: SimServer) -> None:
+    # the rod end 5 cm beyond the hand's TCP: the EE must move on a circle for the rod end to stay put
+    offset = [0.0, 0.0, 0.1534, 0.0, 0.0, -math.pi / 4]
+    params = arm_params(sim.hosts)
+    params["arms"][0]["grasp_offset"] = offset  # type: ignore[index]
+    r = registry.build("robot", "franka", params, scene_context(2)[0])
+    r.open()  # type: ignore[attr-defined]
+    try:
+        start = r.grippers()  # type: ignore[attr-defined]
+        tw = np.zeros((2, 6))
+        tw[0, 5] = 0.5  # 0.5 rad/s about world z at the rod end
+        drive(r, tw, 30)
+        end = settle(r)
+        turned = float(np.linalg.norm(log_so3(end[0].R @ start[0].R.T)))
+        assert turned > 0.01  # it did turn (by ~0.5 rad/s x the robot time)
+        # the lever arm is 0.05 m: without the v_EE = w x (p_EE - p_G) term the rod end would move
+        # 0.05 x turned (> 0.5 mm); with it, it stays within 0.1 of that
+        assert np.linalg.norm(end[0].p - start[0].p) < 0.1 * 0.05 * turned + 5e-5
+        assert np.linalg.norm(end[1].p - start[1].p) < 5e-5  # the other arm was commanded zero
+    finally:
+        r.close()  # type: ignore[attr-defined]
+
+
+@pytest.mark.slow
+def test_the_watchdog_stops_an_arm_when_commands_stop(robot: object) -> None:
+    v = np.array([[0.02, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    drive(robot, v, 15)
+    t_last = robot.status()["robot_time_s"][0]  # type: ignore[attr-defined]
+    p_last = robot.grippers()[0].p  # type: ignore[attr-defined]
+    end = settle(robot)  # nothing sent any more: the arm must come to rest by itself
+    t_rest = robot.status()["robot_time_s"][0]  # type: ignore[attr-defined]
+    # it went on for at most the hold (watchdog_s) plus the braking ramp, not further
+    assert np.linalg.norm(end[0].p - p_last) < 0.02 * (robot.watchdog_s + 0.05)  # type: ignore[attr-defined]
+    assert t_rest - t_last < 2.0  # and it did rest (settle() requires it; bound the robot time it took)
+
+
+@pytest.mark.slow
+def test_stop_is_a_safe_stop_and_idempotent(robot: object) -> None:
+    v = np.array([[0.02, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.02, 0.0, 0.0, 0.0, 0.0]])
+    drive(robot, v, 10)
+    robot.stop()  # type: ignore[attr-defined]
+    robot.stop()  # type: ignore[attr-defined]
+    rest = settle(robot)
+    drive(robot, v, 10)  # after a stop, commands move nothing
+    after = settle(robot)
+    assert all(np.linalg.norm(a.p - b.p) < 1e-6 for a, b in zip(rest, after, strict=True))
+    assert robot.fault is None  # type: ignore[attr-defined]  # a stop is not a fault
+
+
+@pytest.mark.slow
+def test_a_reflex_on_one_arm_stops_both_and_names_the_error_until_recovered(sim: SimServer, robot: object) -> None:
+    v = np.array([[0.02, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.02, 0.0, 0.0, 0.0, 0.0]])
+    drive(robot, v, 5)
+    sim.send(f"reflex 1 {REFLEX}")  # arm 1 reports a reflex on the wire, as a robot does
+    with pytest.raises(HardwareError, match=rf"^robot franka: arm 1 \(.*holds sL\): reflex: {REFLEX}; both arms stopped") as err:
+        drive(robot, v, 200)
+    assert "\n" not in str(err.value)
+    rest = settle(robot)  # arm 0 was stopped too (grippers() still reads after a fault)
+    with pytest.raises(HardwareError, match=REFLEX):  # never restarted by itself
+        robot.command(v, 0.01)  # type: ignore[attr-defined]
+    assert settle(robot)[0].p == pytest.approx(rest[0].p, abs=1e-6)
+    assert not robot.raw_state(0).robot_mode.name.endswith("Move")  # type: ignore[attr-defined]  # arm 0 is not in a motion
+    lines = robot.recover()  # type: ignore[attr-defined]  # the operator's explicit recovery
+    assert lines[1].startswith("arm 1") and "recovered from " + REFLEX in lines[1], lines
+    assert robot.fault is None  # type: ignore[attr-defined]
+    start = robot.grippers()  # type: ignore[attr-defined]
+    drive(robot, v, 10)  # moves again after recovery
+    assert np.linalg.norm(settle(robot)[1].p - start[1].p) > 1e-4
+
+
+@pytest.mark.slow
+def test_a_success_rate_below_the_thresholds_warns_then_stops(sim: SimServer, robot: object) -> None:
+    v = np.zeros((2, 6))
+    v[:, 0] = 0.01
+    drive(robot, v, 3)
+    sim.send("rate 0 0.9")
+    drive(robot, v, 5)
+    assert any("arm 0" in w and "0.900" in w for w in robot.status()["warnings"])  # type: ignore[attr-defined]
+    assert robot.fault is None  # type: ignore[attr-defined]
+    sim.send("rate 0 0.5")
+    with pytest.raises(HardwareError, match=r"arm 0 .*control_command_success_rate 0\.500 below 0\.8"):
+        drive(robot, v, 20)
+    sim.send("rate 0 1.0")
+
+
+@pytest.mark.slow
+def test_a_server_that_disappears_mid_motion_is_a_hardware_error_naming_the_arm() -> None:
+    server = start_sim(2)
+    try:
+        r = build(server.hosts)
+        r.open()  # type: ignore[attr-defined]
+        v = np.zeros((2, 6))
+        v[:, 0] = 0.02
+        drive(r, v, 5)
+        server.vanish()
+        with pytest.raises(HardwareError, match=r"^robot franka: arm [01] \(127\.[0-9.]+, holds s[0L]\): .*both arms stopped") as err:
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                drive(r, v, 1)
+        assert "\n" not in str(err.value)
+        r.stop()  # type: ignore[attr-defined]  # still safe to call
+        r.close()  # type: ignore[attr-defined]
+    finally:
+        server.close()
+
+
+def test_a_wrong_host_is_one_line_naming_the_arm() -> None:
+    hosts = free_loopback_hosts(2)  # nothing listens there
+    r = build(hosts)
+    with pytest.raises(HardwareError, match=rf"^robot franka: arm 0 \({hosts[0]}, holds s0\): cannot connect .*no other client is connected$"):
+        r.open()  # type: ignore[attr-defined]
+
+
+@pytest.mark.slow
+def test_a_version_mismatch_is_one_line_before_anything_moves() -> None:
+    server = start_sim(2)
+    try:
+        server.send("version 9")
+        r = build(server.hosts)
+        with pytest.raises(HardwareError, match=r"^robot franka: arm 0 .*version does not match.*docs/franka\.md\)$"):
+            r.open()  # type: ignore[attr-defined]
+    finally:
+        server.close()
+
+
+def test_the_plugin_is_conformant_against_the_real_protocol(sim: SimServer) -> None:
+    assert conformance.check_plugin("robot", "franka", params=arm_params(sim.hosts), arms=2, open_device=True) == []
+
+
+@pytest.mark.slow
+def test_a_closed_loop_at_100_hz_brings_both_rod_ends_to_their_targets(robot: object) -> None:
+    """Eq. (3)'s proportional law on the plugin alone, paced at 100 Hz until 0.4 s of the robot's time
+    has passed (~2 s of wall time with franky-sim at ~20 % of real time)."""
+    start = robot.grippers()  # type: ignore[attr-defined]
+    targets = [start[0].p + [0.004, 0.0, -0.003], start[1].p + [0.0, -0.005, 0.002]]
+    gain, vmax, dt = 20.0, 0.05, 0.01
+    errors = []
+    t0_robot = robot.status()["robot_time_s"][0]  # type: ignore[attr-defined]
+    deadline = time.monotonic() + 20.0
+    while robot.status()["robot_time_s"][0] - t0_robot < 0.4 and time.monotonic() < deadline:  # type: ignore[attr-defined]
+        t0 = time.perf_counter()
+        g = robot.grippers()  # type: ignore[attr-defined]
+        e = np.array([t - p.p for t, p in zip(targets, g, strict=True)])
+        errors.append(float(np.linalg.norm(e, axis=1).max()))
+        v = gain * e
+        v *= np.minimum(1.0, vmax / np.maximum(np.linalg.norm(v, axis=1), 1e-12))[:, None]
+        robot.command(np.hstack([v, np.zeros((2, 3))]), dt)  # type: ignore[attr-defined]
+        time.sleep(max(0.0, dt - (time.perf_counter() - t0)))
+    robot.stop()  # type: ignore[attr-defined]
+    # 5.4 mm to go at first; the law's time constant is 1/gain = 0.05 s of robot time, the speed limit
+    # covers 5 mm in 0.1 s: after 0.4 s the error is far below 0.5 mm (plus franky-sim's tracking)
+    assert errors[0] > 4e-3 and errors[-1] < 5e-4, errors[::10]
