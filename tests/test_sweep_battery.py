@@ -129,6 +129,8 @@ def test_parse_args_splits_options_overrides_and_launcher() -> None:
         (["battery=biarm35", "--jobs", "0"], "--jobs must be a positive integer"),
         (["battery=biarm35", "--frobnicate"], "unknown option"),
         (["battery=biarm35", "task.timeout_s"], "is not key=value"),
+        (["battery=biarm35", "hydra.sweep.dir=/tmp/x"], r"hydra\.sweep\.dir is set by dloctl sweep; choose the sweep directory with --out DIR"),
+        (["battery=biarm35", "hydra.run.dir=/tmp/x"], "choose the sweep directory with --out"),
     ],
 )
 def test_parse_args_refuses(args: list[str], match: str) -> None:

@@ -120,6 +120,9 @@ def parse_args(args: list[str]) -> Options:
             opts.seeds = parse_seeds(value)
         elif key.lstrip("+~") == "seed":
             raise ConfigError("a battery sets each trial's seed; choose trials with seeds=0-9 (or seeds=3,5)")
+        elif key.lstrip("+~") in ("hydra.sweep.dir", "hydra.sweep.subdir", "hydra.run.dir"):
+            # the sweep's own bookkeeping (sweep.json, its lock, resumption) lives in the sweep directory
+            raise ConfigError(f"{key} is set by dloctl sweep; choose the sweep directory with --out DIR")
         elif is_launcher_override(item):
             opts.launcher.append(item)
         else:
