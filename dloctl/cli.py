@@ -51,6 +51,8 @@ commands:
   export    a run's trace as a ROS bag    dloctl export RUN_DIR [--storage mcap|sqlite3|rosbag1]
   replay    re-run the loop on a record   dloctl replay BAG_OR_RUN [estimator=... jacobian=... controller...]
   recover   clear a Franka arm's reflex   dloctl recover robot.params.arms=... (asks for confirmation)
+  twin      a simulated cell on loopback  dloctl twin object=steel_cable task=biarm seed=3 [faults]
+  calibrate robot-world / hand-eye        dloctl calibrate robot=franka perception=optitrack ... OUT.yaml
 
 options:
   --version   print dloctl's version
@@ -292,6 +294,8 @@ COMMANDS = {
     "export": _lazy("dloctl.bag.cli", "export_main"),
     "replay": _lazy("dloctl.bag.cli", "replay_main"),
     "recover": _lazy("dloctl_plugins.robots.franka_cli", "recover_main"),
+    "twin": _lazy("dloctl.twin.cli", "twin_main"),
+    "calibrate": _lazy("dloctl.twin.calibrate", "calibrate_main"),
 }
 
 
