@@ -65,12 +65,15 @@ class Frame:
         markers: (n_c, 3) marker positions [m], world frame; NaN rows for markers not seen.
         seq: frame counter; the same seq as the previous read means no new frame arrived.
         dropped: frames lost since the previous read (perception's own count).
+        latency_s: the sensor's own latency of this frame (e.g. camera exposure to receipt) [s], NaN if
+            it does not measure one; the trace records it as ``frame_latency_ms``.
     """
 
     stamp_s: float
     markers: np.ndarray
     seq: int
     dropped: int = 0
+    latency_s: float = float("nan")
 
     @property
     def complete(self) -> bool:
@@ -88,7 +91,8 @@ class PluginContext:
         base_pose: pose of the s = 0 end when clamped (single arm), else None.
         rng: the run's seeded generator (plugins draw from it, never from global state).
         world: the simulated object shared by a simulating robot and perception (None on hardware).
-        initial_poses: gripper poses at t = 0 for simulators; target: objective points (n_c, 3).
+        initial_poses: gripper poses at t = 0 for simulators; with a real robot, set to its gripper poses
+            when it has opened (before perception opens); target: objective points (n_c, 3).
         dt_s: the control period [s].
         safety: the supervisor's limits (``dloctl.config.SafetyConfig``: ``max_speed_m_s``,
             ``max_angular_speed_rad_s``, ``max_accel_m_s2``, ``max_angular_accel_rad_s2``, ...), so that a

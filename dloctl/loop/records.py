@@ -77,6 +77,7 @@ class IterationRecord:
     overrun: bool = False  # clock=realtime: this cycle ended after the next one's scheduled start
     wrenches: list[list[float]] = field(default_factory=list)  # per arm f (3) [N], m (3) [N m] on the gripper, if measured
     robot_status: dict[str, Any] = field(default_factory=dict)  # a ReportingRobot's status() (e.g. Franka success rates)
+    frame_latency_ms: float = math.nan  # the perception's own latency of this frame (exposure to receipt), if it measures one
 
 
 @dataclass

@@ -240,6 +240,10 @@ class Trial:
             if p not in self._opened:
                 p.open()
                 self._opened.append(p)
+            if p is self.plugins.robot and self.context.initial_poses is None:
+                # where the grippers are as perception connects: e.g. the s = 0 end a marker tracker
+                # orders the cable's markers from
+                self.context.initial_poses = list(self.plugins.robot.grippers())
 
     def _stiffness_scale(self) -> float:
         est = self.plugins.estimator
@@ -729,6 +733,7 @@ class Trial:
                 commands=np.asarray(twists).tolist(), sigma_min=sigma_min, cosine=cosine, gain=gain,
                 held=bool(hold_reason), hold_reason=hold_reason, frames_dropped=frame.dropped, timing_ms=timing,
                 markers=frame.markers.tolist(), model_points=np.asarray(step.model_pts).tolist(), event=event,
+                frame_latency_ms=float(frame.latency_s) * 1e3,
                 updated=updated, frame_seq=frame.seq, frame_age_s=stale, supervisor=sup_notes,
                 speed_scale=speed_scale, fold_margin=step.fold_h, fold_guarded=step.fold_active,
                 fold_barrier=step.fold_barrier, stiffness_scale=self._stiffness_scale(), wrenches=wrenches,

@@ -1,0 +1,197 @@
+"""The NatNet client against the Motive emulator over loopback UDP: handshake in every version,
+unicast and multicast (multicast on 127.0.0.1 works on this machine's lo: IP_MULTICAST_IF and
+IP_ADD_MEMBERSHIP on 127.0.0.1), the bitstream switch, dropped-frame counting, latency, and the errors
+of an unreachable server and a wrong version. Ports are chosen free at run time."""
+
+from __future__ import annotations
+
+import random
+import socket
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+from natnet_samples import VERSIONS
+
+from dloctl.errors import HardwareError
+from dloctl.natnet.client import ClockSync, NatNetClient, ReceivedFrame
+from dloctl.natnet.frames import FrameOfData
+from dloctl.natnet.server import Faults, MotiveEmulator
+
+POINTS = np.array([[0.1, 0.2, 0.3], [0.2, 0.2, 0.3], [0.3, 0.25, 0.3]])
+
+
+def wait_for(cond: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+    """Poll ``cond`` until it holds (a generous timeout on a loaded machine; not a timing assertion)."""
+    end = time.perf_counter() + timeout_s
+    while time.perf_counter() < end:
+        if cond():
+            return True
+        time.sleep(0.005)
+    return cond()
+
+
+def free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return int(port)
+
+
+def random_group() -> str:
+    return f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}"
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_unicast_handshake_and_frames_in_every_version(version: tuple[int, int]) -> None:
+    with MotiveEmulator(lambda: POINTS, version=version, rate_hz=240) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1")
+        try:
+            info = c.connect()
+            assert info.version == version and c.version == version and not c.multicast
+            assert c.model is not None and c.model.marker_set("cable") is not None
+            assert c.clock is not None and c.clock.synced
+            assert wait_for(lambda: c.stats().frames >= 5)
+            rec = c.newest()
+            assert rec is not None
+            # world -> Motive (y-up): (x, y, z)_mocap = (x_w, z_w, -y_w)
+            expected = np.column_stack([POINTS[:, 0], POINTS[:, 2], -POINTS[:, 1]]).astype("<f4")
+            lm = rec.frame.labeled_markers
+            assert np.array_equal(lm.positions, expected) and np.all(lm.model_ids == 0)
+            assert rec.frame.marker_set("cable") is not None and np.array_equal(rec.frame.marker_set("cable").positions, expected)  # type: ignore[union-attr]
+            assert c.stats().decode_errors == 0
+        finally:
+            c.close()
+        assert not c.alive
+
+
+def test_multicast_on_loopback() -> None:
+    group = random_group()
+    with MotiveEmulator(lambda: POINTS, version=(4, 1), rate_hz=240, multicast_group=group) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1")
+        try:
+            info = c.connect()
+            assert info.multicast and info.multicast_group == group and info.data_port == emu.data_port and c.multicast
+            assert wait_for(lambda: c.stats().frames >= 10)
+            st = c.stats()
+            assert st.restarts == 0 and st.decode_errors == 0  # the group only: no duplicate unicast copies
+        finally:
+            c.close()
+
+
+def test_multicast_needs_a_local_interface() -> None:
+    with MotiveEmulator(lambda: POINTS, multicast_group=random_group()) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "0.0.0.0")
+        with pytest.raises(HardwareError, match="local_interface must be this machine's address"):
+            c.connect()
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1", multicast_group="10.0.0.1")
+        with pytest.raises(HardwareError, match="multicast_group '10.0.0.1' is not an IPv4 multicast address"):
+            c.connect()
+
+
+def test_bitstream_switch_over_unicast() -> None:
+    with MotiveEmulator(lambda: POINTS, version=(4, 2)) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1", version=(4, 1))
+        try:
+            c.connect()
+            assert c.version == (4, 1)
+            assert wait_for(lambda: c.stats().frames >= 3) and c.stats().decode_errors == 0
+        finally:
+            c.close()
+
+
+def test_wrong_version_names_the_setting() -> None:
+    with MotiveEmulator(lambda: POINTS, version=(3, 0)) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1", version=(4, 1))
+        with pytest.raises(HardwareError, match=r"natnet_version is 4\.1 but the server 'Motive' streams 3\.0"):
+            c.connect()
+        assert not c.alive
+
+
+def test_unreachable_server_names_the_setting() -> None:
+    c = NatNetClient("127.0.0.1", free_port(), "127.0.0.1", timeout_s=0.2)
+    with pytest.raises(HardwareError, match=r"server_address, command_port"):
+        c.connect()
+
+
+def test_dropped_frames_are_the_gaps_in_frame_numbers() -> None:
+    numbers: list[int] = []
+    lock = threading.Lock()
+
+    def on_frame(rec: ReceivedFrame) -> None:
+        with lock:
+            numbers.append(rec.frame.frame_number)
+
+    with MotiveEmulator(lambda: POINTS, version=(4, 1), rate_hz=300, faults=Faults(drop_probability=0.2, seed=5)) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1", on_frame=on_frame)
+        try:
+            c.connect()
+            assert wait_for(lambda: c.stats().frames >= 60)
+        finally:
+            c.close()
+        with lock:
+            got = list(numbers)
+        st = c.stats()
+        missing = set(range(got[0], got[-1] + 1)) - set(got)
+        assert st.dropped == len(missing) > 0
+        # every gap is a frame the emulator dropped on purpose: loopback lost nothing
+        assert missing <= set(emu.dropped_numbers)
+
+
+def test_latency_includes_the_servers_exposure_delay() -> None:
+    lat: list[float] = []
+    with MotiveEmulator(lambda: POINTS, faults=Faults(latency_s=0.02)) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1", on_frame=lambda r: lat.append(r.latency_s))
+        try:
+            c.connect()
+            assert wait_for(lambda: len(lat) >= 20)
+        finally:
+            c.close()
+    # mid-exposure is stamped 20 ms before the frame is sent; the clocks agree to half an echo round trip
+    assert float(np.median(lat)) >= 0.019
+
+
+def test_clock_sync_maps_server_ticks() -> None:
+    cs = ClockSync(1000)
+    assert not cs.synced and np.isnan(cs.to_local(5))
+    cs.add(10.0, 10.2, 5000)  # rtt 0.2 s: server tick 5000 = our 10.1 s
+    cs.add(20.0, 20.02, 15000)  # rtt 0.02 s wins: tick 15000 = our 20.01 s
+    assert cs.synced and cs.to_local(15000) == pytest.approx(20.01) and cs.to_local(16000) == pytest.approx(21.01)
+
+
+def test_garbage_on_the_data_channel_is_counted_not_fatal() -> None:
+    with MotiveEmulator(lambda: POINTS, version=(4, 1)) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1")
+        try:
+            c.connect()
+            assert c._cmd is not None
+            port = c._cmd.getsockname()[1]
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.sendto(b"\x07\x00\x10\x00" + b"\xff" * 16, ("127.0.0.1", port))
+            s.close()
+            assert wait_for(lambda: c.stats().decode_errors >= 1)
+            n = c.stats().frames
+            assert wait_for(lambda: c.stats().frames > n + 3) and c.alive
+            assert "impossible" in c.stats().last_error or "truncated" in c.stats().last_error
+        finally:
+            c.close()
+
+
+def test_stopped_stream_keeps_the_newest_frame() -> None:
+    with MotiveEmulator(lambda: POINTS) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1")
+        try:
+            c.connect()
+            assert wait_for(lambda: c.stats().frames >= 3)
+            emu.paused.set()
+            time.sleep(0.05)
+            a = c.stats().frames
+            time.sleep(0.1)
+            assert c.stats().frames == a
+            rec = c.newest()
+            assert rec is not None and isinstance(rec.frame, FrameOfData)
+        finally:
+            c.close()
