@@ -12,6 +12,7 @@ defaults:
 
 seed: 0        # fixes the random target, initial shape and sensor noise
 ui: console    # console | tui | none
+record: auto   # a ROS bag of the run: auto (mcap under clock=realtime, none in simulation and sweeps) | mcap | sqlite3 | rosbag1 | none
 
 hydra:
   run:

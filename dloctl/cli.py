@@ -43,7 +43,7 @@ commands:
   run       run one trial                 dloctl run object=steel_cable task=biarm [seed=N] [ui=tui] [overrides]
   sweep     run a battery of trials       dloctl sweep battery=biarm35 object=steel_cable
   report    tables and figures of sweeps  dloctl report runs/sweeps/<sweep> [more sweeps ...]
-  monitor   watch a run or a sweep live   dloctl monitor [RUN_DIR]
+  monitor   watch a run or a sweep live   dloctl monitor [RUN_DIR | BAG]
   plugins   list installed plugins        dloctl plugins
   check-plugin  conformance of a plugin   dloctl check-plugin robot=myrobot [robot.params.key=value ...] [arms=1]
   mocap     Motive (NatNet) emulator      dloctl mocap serve [options]
@@ -82,6 +82,7 @@ TUI_KEYS: tuple[tuple[str, str, str], ...] = (
 COMMON_KEYS: tuple[tuple[str, str], ...] = (
     ("seed", "fixes the random target, initial shape and sensor noise (integer >= 0)"),
     ("ui", "console (progress lines, default) | tui (terminal UI) | none (summary.json only)"),
+    ("record", "a ROS bag of the run: auto (mcap under clock=realtime, none in simulation and sweeps) | mcap | sqlite3 | rosbag1 | none"),
     ("controller.gain", "K, the law's step per cycle"),
     ("controller.damping", "damping of the pseudo-inverse"),
     ("controller.dt_s", "control period [s]"),

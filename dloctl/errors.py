@@ -13,6 +13,7 @@ __all__ = [
     "PluginError",
     "ConvergenceError",
     "HardwareError",
+    "EndOfStream",
 ]
 
 
@@ -34,6 +35,11 @@ class PluginError(DloctlError, LookupError):
 
 class HardwareError(DloctlError, RuntimeError):
     """A robot or sensor could not be reached or reported a fault."""
+
+
+class EndOfStream(HardwareError):
+    """A recorded source (a bag, a run directory) has no more data: the trial ends ``not_converged``
+    with the reason "end of stream: ...", not as a fault (nothing went wrong with the arms)."""
 
 
 class ConvergenceError(DloctlError, RuntimeError):

@@ -192,6 +192,7 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
     nan = float("nan")
     writer: RunWriter | None = None
     trial: Any = None
+    bag: Any = None  # dloctl.bag.sink.BagSink: closed below whatever happens, so nothing recorded is lost
     try:
         cfg.run_dir = str(run_dir)
         writer = RunWriter(run_dir)
@@ -206,6 +207,11 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
             elif rc.ui not in ("tui", "none"):
                 raise DloctlError(f"ui must be console, tui or none, got {rc.ui!r}")
             trial = build_trial(rc, sinks)
+            from dloctl.bag.sink import sink_for_run
+
+            bag = sink_for_run(rc.record, trial.clock_kind, run_dir, OmegaConf.to_yaml(cfg, resolve=True))
+            if bag is not None:  # the trial's sinks are this list: the bag records from on_start on
+                sinks.append(bag)
         except DloctlError as err:
             if interrupted_by(err, signals0):  # e.g. a search cut short by the signal: an interrupt
                 raise KeyboardInterrupt from err
@@ -221,6 +227,9 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
                 # KeyboardInterrupt into Textual, which closed the app and so ended the trial as "the
                 # terminal UI closed": it was an interrupt
                 summary = _write_interrupted(writer, cfg, run_dir)
+            from dloctl.tui.view import print_summary
+
+            print_summary(summary)  # the same line a console run ends with, once the UI has gone
         else:
             summary = trial.run()
     except KeyboardInterrupt:
@@ -240,6 +249,9 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
         _stop_arms(trial)
         _write_interrupted(writer, cfg, run_dir)
         return fail(_interrupt_reason(), EXIT_INTERRUPTED)
+    finally:
+        if bag is not None:
+            bag.close()  # idempotent (the trial's end already closed it); drains what the loop queued
     if summary.status == "error" and summary.traceback:
         print(summary.traceback, file=sys.stderr)
     elif summary.status == "error":

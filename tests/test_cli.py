@@ -54,7 +54,7 @@ def test_not_converged_exit_3(tmp_path):
     [
         (["object=foo"], "unknown object 'foo'; valid: rubber_band, sheathed_cable, steel_cable"),
         (["task=nope"], "unknown task 'nope'; valid: biarm, single_arm"),
-        (["robot=nope"], "unknown robot 'nope'; valid: sim_rod"),
+        (["robot=nope"], "unknown robot 'nope'; valid: der_rod, franka, replay, sim_rod"),
         (["controller.gainn=3"], "controller.gainn"),
         (["controller.gain=abc"], "controller.gain"),
         (["robot.params.bending_factr=2"], "robot plugin 'sim_rod': bad parameter 'bending_factr'"),

@@ -117,7 +117,7 @@ def test_report_marks_a_corrupt_trial_with_one_warning(two_trials: Path, kind: s
     assert df.loc["trial_s1", "seed"] == 1  # from setup.json or the name, whatever the summary says
     md = (two_trials / "report" / "report.md").read_text()
     assert "| corrupt (summary or trace does not check) | 1 |" in md and "## Corrupt trials" in md
-    assert "cosine similarity, mean | 0.99 |" in md  # the corrupt trial's 0.97 is not averaged in
+    assert "cosine similarity, mean | 0.9900 |" in md  # the corrupt trial's 0.97 is not averaged in
 
 
 def test_a_torn_last_line_without_summary_is_incomplete_not_corrupt(two_trials: Path) -> None:

@@ -119,7 +119,7 @@ def test_report_files_are_complete_and_self_contained(sweep: Path) -> None:
     b64 = html.split("data:image/png;base64,")[1].split("'")[0]
     assert base64.b64decode(b64)[:8] == b"\x89PNG\r\n\x1a\n"
     timing = md.split("## Loop timing per phase")[1]
-    assert "| jacobian | 2 | 2 | 2 | 2 | 150 |" in timing  # 3 traces x 50 cycles, 2.0 ms each
+    assert "| jacobian | 2.000 | 2.000 | 2.000 | 2.000 | 150 |" in timing  # 3 traces x 50 cycles, 2.0 ms each
 
 
 def test_per_trial_table_round_trips_through_csv_and_parquet(sweep: Path) -> None:
@@ -148,7 +148,8 @@ def test_report_cli_one_and_several_sweeps(sweep: Path, tmp_path: Path, capsys: 
     table = pd.read_csv(tmp_path / "cmp" / "comparison.csv")
     assert list(table["sweep"]) == ["sweep", "other"] and list(table["trials"]) == [5, 1]
     assert list(table["converged"]) == [1, 1]
-    assert "ours (rubber_band)" in out and (tmp_path / "cmp" / "comparison.html").exists()
+    # one Table II column per battery: the two sweeps are never pooled
+    assert "ours (rubber_band, sweep)" in out and "ours (rubber_band, other)" in out and (tmp_path / "cmp" / "comparison.html").exists()
 
 
 def test_report_cli_refuses_what_is_not_a_directory(tmp_path: Path) -> None:

@@ -41,7 +41,8 @@ def test_monitor_shows_the_recorded_run_whole() -> None:
             p0 = np.array(last["grippers"][0][:3]) * 1e3
             assert "p (" + ", ".join(f"{v:6.1f}" for v in p0) + ") mm" in grippers
             v0 = np.linalg.norm(last["commands"][0][:3]) * 1e3
-            assert f"|v| {v0:6.1f} mm/s" in grippers and " 100\n" in grippers  # limit: 0.1 m/s
+            assert f"|v| {v0:6.1f} mm/s" in grippers and " / 100 mm/s\n" in grippers  # limit: 0.1 m/s, with its unit
+            assert " / 0.60 rad/s" in grippers  # the angular limit, 0.6 rad/s
             timing = text_of(app, "#timing")
             for phase in ("perception", "estimation", "jacobian", "law", "robot", "cycle"):
                 assert phase in timing
@@ -57,8 +58,11 @@ def test_monitor_shows_the_recorded_run_whole() -> None:
             plot = text_of(app, "#error-plot")
             assert "tol 1 mm" in plot and "2.80 s" in plot and "─ mean" in plot
             assert any("⠀" < ch <= "⣿" for ch in plot)  # braille dots were drawn
-            assert app.query_one("#shape-xz").border_subtitle.startswith("x ")
-            assert " y " in app.query_one("#shape-xy").border_subtitle
+            xz, xy = text_of(app, "#shape-xz"), text_of(app, "#shape-xy")
+            assert "x -22..308 mm" in xz and "z -161..15 mm" in xz and "y -135..-6 mm" in xy  # ranges, with units
+            # this trace predates the model's rod in the records: its control points are drawn, and named
+            assert "+ model pts" in xz and "● markers" in xz and "┄ goal" in xz  # short names: a 41-cell plot
+            assert "model rod" not in xz and "true rod" not in xz  # nothing is named that is not drawn
 
     run(scenario())
 
@@ -218,3 +222,140 @@ def test_rates_are_named_for_what_they_measure_and_old_summaries_still_read() ->
     assert math.isnan(summary.cycle_rate_hz) and summary.status == old["status"]
     view.end(old)
     assert view.summary is not None and view.summary["compute_rate_hz"] == old["loop_rate_hz"]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# shapes, curves, small terminals (issue 18)
+
+def _line(n: int, x0: float, x1: float, z: float) -> list[list[float]]:
+    return [[x0 + (x1 - x0) * k / (n - 1), 0.0, z] for k in range(n)]
+
+
+def test_shape_plot_draws_the_model_and_true_rods_and_names_each() -> None:
+    """A record carrying the model's rod at Γ̂0 and the true rod: both are drawn (as lines of their own
+    colour) and named; the model's control points are then not drawn separately."""
+    from dloctl.tui.plots import MODEL_STYLE, TRUE_STYLE, ShapePlot
+
+    view = TrialView({"target": [[0.1, 0.0, 0.0]], "target_shape": _line(11, 0.0, 0.3, 0.0)})
+    view.add({"iteration": 0, "time_s": 0.0, "errors_mm": [5.0], "mean_error_mm": 5.0, "markers": [[0.1, 0.0, -0.05]],
+              "model_points": [[0.1, 0.0, -0.05]], "grippers": [[0.0, 0.0, -0.05, 0, 0, 0], [0.3, 0.0, -0.05, 0, 0, 0]],
+              "model_shape": _line(21, 0.0, 0.3, -0.05), "true_shape": _line(21, 0.0, 0.3, -0.1)})
+    plot = ShapePlot("xz")
+    plot.show(view)
+    lines = plot.draw_lines(60, 20)
+    text = "\n".join(line.plain for line in lines)
+    assert "─ model rod at Γ̂0" in text and "─ true rod (sim)" in text and "+ model points" not in text
+    styles = {str(sp.style) for line in lines for sp in line.spans}
+    assert MODEL_STYLE in styles and TRUE_STYLE in styles
+    assert "x 0..300 mm" in text and "z -100..0 mm" in text
+    # a trace without them: the control points, named as such
+    view.model_shape = view.true_shape = None
+    plot.show(view)
+    text = "\n".join(line.plain for line in plot.draw_lines(60, 20))
+    assert "+ model points" in text and "model rod" not in text and "true rod" not in text
+
+
+def test_error_plot_max_leaves_the_worst_points_curve_visible() -> None:
+    """max is p1's curve exactly; drawn as sparse dots, p1's own colour still shows along it."""
+    from dloctl.tui.plots import ErrorPlot
+    from dloctl.tui.text import MAX_STYLE, MEAN_STYLE, point_style
+
+    view = TrialView({"tolerance_mm": 1.0})
+    for k in range(200):
+        e = [10.0 * math.exp(-k / 50), 80.0 * math.exp(-k / 50)]
+        view.add({"iteration": k, "time_s": 0.01 * k, "errors_mm": e, "mean_error_mm": sum(e) / 2, "max_error_mm": e[1]})
+    plot = ErrorPlot()
+    plot.view = view
+    lines = plot.draw_lines(80, 20)
+    cells: dict[str, int] = {}
+    for line in lines[:-2]:
+        for sp in line.spans:
+            cells[str(sp.style)] = cells.get(str(sp.style), 0) + sp.end - sp.start
+    assert cells.get(point_style(1), 0) > cells.get(MAX_STYLE, 0) > 0  # mostly p1, dotted with max
+    assert cells.get(MEAN_STYLE, 0) > 0 and cells.get(point_style(0), 0) > 0
+    legend = lines[-1].plain
+    assert all(name in legend for name in ("p0", "p1", "mean", "max", "tol 1 mm"))
+
+
+def test_plots_say_when_they_are_too_small() -> None:
+    from dloctl.tui.plots import ErrorPlot, ShapePlot
+
+    _, rows, _ = recorded()
+    view = TrialView(recorded()[0])
+    for row in rows:
+        view.add(row)
+    plot = ErrorPlot()
+    plot.view = view
+    assert "needs" in plot.draw_lines(12, 4)[0].plain and "has 12x4" in plot.draw_lines(12, 4)[0].plain
+    shapes = ShapePlot("xz")
+    shapes.show(view)
+    assert "needs" in shapes.draw_lines(10, 3)[0].plain
+    # a legend too wide for one line wraps instead of being cut
+    lines = plot.draw_lines(30, 12)
+    text = " ".join(line.plain for line in lines)
+    assert all(name in text for name in ("p0", "p2", "mean", "max", "tol 1 mm")) and max(line.cell_len for line in lines) <= 30
+
+
+@pytest.mark.parametrize(("size", "narrow", "compact"), [((160, 48), False, False), ((100, 30), False, True), ((60, 15), True, True)])
+def test_small_terminals_get_a_compact_layout_and_say_what_is_missing(size: tuple[int, int], narrow: bool, compact: bool) -> None:
+    """Below the plots' size they are replaced by a line saying what they need; a short terminal gets
+    the compact text panels; the side panels are never cut (they fit, or their column scrolls)."""
+    from dloctl.tui.dashboard import TrialDashboard
+
+    async def scenario() -> None:
+        app = MonitorApp(DATA)
+        async with app.run_test(size=size) as pilot:
+            await pilot.pause()
+            dash = app.query_one(TrialDashboard)
+            assert dash.has_class("narrow") is narrow and dash.compact is compact
+            notice = text_of(app, "#too-small")
+            assert ("the plots need a terminal of at least 80x19" in notice) is narrow
+            timing = text_of(app, "#timing")
+            assert ("estimation" in timing.splitlines()[1]) is compact  # two phases a line when compact
+            side = app.query_one("#side")
+            # every line of every side panel is inside the column's scrollable area
+            assert side.virtual_size.height >= sum(w.outer_size.height for w in side.children)
+            if size == (100, 30):  # 3 points, 2 arms: the compact panels fit without scrolling
+                assert side.max_scroll_y == 0
+            status = text_of(app, "#status")
+            assert "CONVERGED" in status and "it 281" in status  # wrapped, not cut, on a narrow terminal
+
+    run(scenario())
+
+
+def test_plots_show_the_same_iteration_as_the_numbers_at_every_refresh() -> None:
+    """The plots are redrawn with the numbers: after each batch of cycles the error plot's time axis
+    ends at the time the status line shows."""
+    trial = ReplayTrial(gated=True)
+
+    async def scenario() -> None:
+        app = TrialApp(trial, refresh_period_s=0.02)
+        async with app.run_test(size=SIZE) as pilot:
+            for n in (5, 17, 40):
+                trial.release(n - app.view.iterations)
+                await until(pilot, lambda n=n: app.view.iterations == n and f"it {n} " in text_of(app, "#status"),
+                            what=f"{n} iterations")
+                await pilot.pause()
+                t = app.view.time_s.values[-1]
+                assert f"t {t:.2f} s" in text_of(app, "#status")
+                assert f"{t:.2f} s" in text_of(app, "#error-plot").splitlines()[-2]
+            trial.control.request_stop()
+            trial.release(1)
+            await until(pilot, lambda: app.view.finished, what="the end")
+
+    run(scenario())
+
+
+def test_console_summary_line_after_the_tui_is_the_console_runs() -> None:
+    import io
+
+    from dloctl.loop.records import TrialSummary
+    from dloctl.loop.sinks import ConsoleSink
+    from dloctl.tui.view import print_summary
+
+    _, _, old = recorded()
+    summary = TrialSummary.from_dict(old)
+    a, b = io.StringIO(), io.StringIO()
+    print_summary(summary, a)
+    ConsoleSink(b).on_end(summary)
+    assert a.getvalue() == b.getvalue() and a.getvalue().startswith("dloctl: converged after")

@@ -7,15 +7,17 @@ working directory, and no screen has a blinking cursor (no Input/TextArea; DataT
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 from pathlib import Path
 
+import pytest
 from test_tui_monitor import _battery
-from test_tui_support import DATA, SIZE, ReplayTrial, until
+from test_tui_support import DATA, SIZE, ReplayTrial, compose_config, until
 
 from dloctl.tui.app import TrialApp
 from dloctl.tui.battery import BatteryApp
-from dloctl.tui.dashboard import TrialDashboard
 from dloctl.tui.monitor import MonitorApp
 
 FROZEN_S = 1_800_000_000.0  # the frozen wall clock [s since the epoch]
@@ -57,7 +59,7 @@ def test_snapshot_live_paused(snap_compare) -> None:
         trial.control.change_gain(+1)
         trial.release(12)
         await until(pilot, lambda: app.view.iterations == 42, what="12 held cycles")
-        await until(pilot, lambda: not app.query_one(TrialDashboard).plots_pending, what="the plots to catch up")
+        await until(pilot, lambda: "it 42 " in app.query_one("#status").content.plain, what="the panels to show it 42")
 
     assert snap_compare(app, terminal_size=SIZE, run_before=paused)
 
@@ -70,3 +72,63 @@ def test_snapshot_help(snap_compare) -> None:
         await until(pilot, lambda: app.view.finished, what="the end of the replay")
 
     assert snap_compare(app, terminal_size=SIZE, run_before=finished, press=["question_mark"])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the terminal sizes of issue 18, and the model's rod
+
+SIZES = [(160, 48), (100, 30), (60, 15)]
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_snapshot_monitor_at_terminal_sizes(snap_compare, monkeypatch, size: tuple[int, int]) -> None:
+    """160x48 and 100x30: every panel (compact side panels at 100x30); 60x15: the text panels, scrolling,
+    and a line saying what the plots need."""
+    monkeypatch.chdir(DATA.parent)
+    assert snap_compare(MonitorApp(Path(DATA.name), clock=lambda: FROZEN_S), terminal_size=size)
+
+
+def test_snapshot_live_help_on_a_small_terminal(snap_compare) -> None:
+    app = TrialApp(ReplayTrial())
+
+    async def finished(pilot) -> None:
+        await until(pilot, lambda: app.view.finished, what="the end of the replay")
+        # the final status line wraps to two rows at 60 columns: wait for the relayout that gives it them
+        await until(pilot, lambda: app.query_one("#status").size.height == 2 and "CONVERGED" in
+                    app.query_one("#status").content.plain, what="the status line's two rows")
+
+    assert snap_compare(app, terminal_size=(60, 15), run_before=finished, press=["question_mark"])
+
+
+def _with_model_rod(dest: Path) -> Path:
+    """The recorded run, each trace row carrying ``model_shape``: the configured rubber band's rod
+    integrated from the row's Γ̂0 (21 nodes), what the records carry once the runner writes it."""
+    import numpy as np
+
+    from dloctl.config import build_model
+    from dloctl.loop.runner import shape_points
+    from dloctl.rod import Gamma0, integrate
+    from dloctl.rod.so3 import exp_so3
+
+    model = build_model(compose_config(dest).object)
+    run = dest / DATA.name
+    run.mkdir(parents=True)
+    for name in ("setup.json", "summary.json"):
+        shutil.copy(DATA / name, run / name)
+    lines = []
+    for line in (DATA / "trace.jsonl").read_text(encoding="utf-8").splitlines():
+        row = json.loads(line)
+        g = np.array(row["gamma_hat"], dtype=float)
+        if g.size == 12:
+            row["model_shape"] = shape_points(integrate(model, Gamma0(g[:3], exp_so3(g[3:6]), g[6:9], g[9:12])), 21)
+        lines.append(json.dumps(row))
+    (run / "trace.jsonl").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return run
+
+
+def test_snapshot_monitor_draws_the_model_rod(snap_compare, monkeypatch, tmp_path: Path) -> None:
+    run = _with_model_rod(tmp_path)
+    for p in run.iterdir():
+        os.utime(p, (FROZEN_S - 5, FROZEN_S - 5))
+    monkeypatch.chdir(tmp_path)
+    assert snap_compare(MonitorApp(Path(run.name), clock=lambda: FROZEN_S), terminal_size=(160, 48))

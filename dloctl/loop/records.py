@@ -76,6 +76,9 @@ class IterationRecord:
     period_s: float = math.nan  # measured time from this cycle's start to the next's [s] (dt_s under clock=sim)
     overrun: bool = False  # clock=realtime: this cycle ended after the next one's scheduled start
     wrenches: list[list[float]] = field(default_factory=list)  # per arm f (3) [N], m (3) [N m] on the gripper, if measured
+    gripper_rotations: list[list[float]] = field(default_factory=list)  # per arm R row-major (9): exact, for bit-for-bit replay
+    model_shape: list[list[float]] = field(default_factory=list)  # the model's rod at Γ̂0, 21 nodes evenly in s [m], world (0.1 µm); [] without a shape step
+    true_shape: list[list[float]] = field(default_factory=list)  # simulation only: the object's equilibrium after this cycle, 21 nodes [m]
     robot_status: dict[str, Any] = field(default_factory=dict)  # a ReportingRobot's status() (e.g. Franka success rates)
     frame_latency_ms: float = math.nan  # the perception's own latency of this frame (exposure to receipt), if it measures one
 

@@ -41,7 +41,7 @@ from dloctl.contracts import (
 from dloctl.control.fold import FoldGuard, fold_margin
 from dloctl.control.law import LawStep, pose_twist, shape_step
 from dloctl.control.safety import Supervisor
-from dloctl.errors import ConfigError, DloctlError, HardwareError
+from dloctl.errors import ConfigError, DloctlError, EndOfStream, HardwareError
 from dloctl.loop.control import LoopControl
 from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor
 from dloctl.loop.records import (
@@ -75,6 +75,9 @@ def _pose_list(p: Pose) -> list[float]:
 
 def _gamma_list(g: Gamma0) -> list[float]:
     return [*g.p0.tolist(), *log_so3(g.R0).tolist(), *g.n0.tolist(), *g.m0.tolist()]
+
+
+SHAPE_NODES = 21  # nodes of the rods each record carries (model at Γ̂0, true object in simulation), for the TUI
 
 
 def shape_points(shape: Any, n: int = 41) -> list[list[float]]:
@@ -158,6 +161,7 @@ class _Step:
     fold_active: bool = False
     fold_barrier: bool = False
     fault: str = ""  # non-empty: a non-finite Γ̂0, step or target; nothing was commanded from it
+    model_shape: np.ndarray | None = None  # (SHAPE_NODES, 3) the model's rod at Γ̂0 [m], world
 
 
 class Trial:
@@ -172,6 +176,7 @@ class Trial:
         self.model = build_model(cfg.object)
         self.marker_s = validate_task(cfg.object, cfg.task)
         self.plan = plan_points(self.model, self.marker_s)
+        self.shape_plan = plan_points(self.model, np.linspace(0.0, self.model.length, SHAPE_NODES))  # the drawn rod
         self.arms = cfg.task.arms
         self.base = pose_from_list(cfg.task.base_pose, "task.base_pose") if self.arms == 1 else None
         self.rng = np.random.default_rng(cfg.seed)
@@ -383,6 +388,9 @@ class Trial:
             except KeyboardInterrupt:
                 self._stop_arms()
                 summary = self._summary(STATUS_INTERRUPTED, interrupt_reason(), t_wall0)
+            except EndOfStream as err:  # a recording ran out: the trial ends there, not as a fault
+                self._stop_arms()
+                summary = self._summary(STATUS_NOT_CONVERGED, f"end of stream: {err}", t_wall0)
             except HardwareError as err:  # a robot or sensor fault (reflex, lost connection): every arm stops
                 self._stop_arms()
                 summary = self._summary(STATUS_SAFETY_STOP, f"hardware fault: {err}", t_wall0)
@@ -540,6 +548,7 @@ class Trial:
         t3 = time.perf_counter()
         timing["jacobian"] = (t3 - t2) * 1e3
         out = _Step(jac.points, t3)
+        out.model_shape, _, _ = positions_at(model, gamma_hat, self.shape_plan)
         law = shape_step(jac, eps, gain, c.damping)
         if st.guard is not None:
             guarded = st.guard.apply(law.step, jac, model, gamma_hat, self.plan)
@@ -730,6 +739,10 @@ class Trial:
                 gamma_hat=_gamma_list(st.gamma_hat) if st.gamma_hat is not None else [],
                 gamma_next=_gamma_list(st.gamma_next) if st.gamma_next is not None and not hold_reason else [],
                 grippers=[_pose_list(g) for g in grippers], targets=[_pose_list(t) for t in st.targets_out],
+                gripper_rotations=[np.asarray(g.R, dtype=float).reshape(-1).tolist() for g in grippers],
+                model_shape=[] if step.model_shape is None else np.round(step.model_shape, 7).tolist(),
+                true_shape=np.round(shape_points(self.world.shape, SHAPE_NODES), 7).tolist()
+                if self.world is not None and self.world.shape is not None else [],
                 commands=np.asarray(twists).tolist(), sigma_min=sigma_min, cosine=cosine, gain=gain,
                 held=bool(hold_reason), hold_reason=hold_reason, frames_dropped=frame.dropped, timing_ms=timing,
                 markers=frame.markers.tolist(), model_points=np.asarray(step.model_pts).tolist(), event=event,

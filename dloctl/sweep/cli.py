@@ -344,6 +344,7 @@ def _check_same_sweep(sweep_dir: Path, battery: BatteryConfig, run_overrides: li
 def _write_sweep_json(sweep_dir: Path, battery: BatteryConfig, obj: str, run_overrides: list[str], opts: Options,
                       specs: list[TrialSpec], reference: dict[str, Any] | None) -> None:
     from dloctl import __version__
+    from dloctl.sweep.provenance import git_commit
 
     try:  # a sweep run seed range by seed range lists all the trials it has
         old = json.loads((sweep_dir / "sweep.json").read_text(encoding="utf-8"))
@@ -353,7 +354,7 @@ def _write_sweep_json(sweep_dir: Path, battery: BatteryConfig, obj: str, run_ove
     data = {
         "battery": battery.name, "description": battery.description, "kind": battery.kind, "object": obj,
         "overrides": run_overrides, "launcher": opts.launcher, "trials": [trial_name(s) for s in seeds],
-        "seeds": seeds, "reference": reference, "dloctl_version": __version__,
+        "seeds": seeds, "reference": reference, "dloctl_version": __version__, "commit": git_commit(),
         "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     from dloctl.loop.rundir import atomic_write_text

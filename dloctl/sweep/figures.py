@@ -25,59 +25,70 @@ __all__ = ["final_error_bars", "error_curves", "repeatability", "shapes_3d", "re
 
 COLORS = {"converged": "tab:green", "above_1mm": "tab:orange", "failed": "tab:red", "error": "tab:gray",
           "incomplete": "lightgray", "corrupt": "tab:purple"}
+LABELS = {"converged": "below 1 mm", "above_1mm": "1-3 mm", "failed": "failed (> 3 mm)", "error": "error",
+          "incomplete": "incomplete", "corrupt": "corrupt"}
 DPI = 110
 
 
-def _save(fig: Any, path: Path) -> Path:
-    fig.tight_layout()
+def _save(fig: Any, path: Path, rect: tuple[float, float, float, float] | None = None) -> Path:
+    """Lay ``fig`` out (within ``rect`` of the figure, if given), write it to ``path`` and close it."""
+    fig.tight_layout(rect=rect)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
 
 
 def final_error_bars(df: pd.DataFrame, path: Path, title: str) -> Path | None:
-    """Final mean error per trial (the paper's figure of final errors), log scale, 1 and 3 mm marked."""
+    """Final mean error per trial (the paper's figure of final errors) on a linear axis from 0, with
+    the 1 mm and 3 mm (failed) lines. The axis ends a little above 3 mm or above the largest error if
+    that is below 10 mm; a larger error runs off the top, its value written there."""
     if not len(df):
         return None
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.22 * len(df) + 2), 3.2))
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.22 * len(df) + 2.5), 3.2))
     x = np.arange(len(df))
-    err = df["final_mean_error_mm"].to_numpy(dtype=float)
+    err = df["final_mean_error_mm"].to_numpy(dtype=float, na_value=np.nan)
     finite = err[np.isfinite(err)]
-    floor = max(float(finite.min()) * 0.5, 1e-3) if finite.size else 0.1
-    heights = np.where(np.isfinite(err), err, floor)
-    ax.bar(x, heights, color=[COLORS[o] for o in df["outcome"]], hatch=None)
-    for i, o in enumerate(df["outcome"]):
+    top = max(FAILED_MM * 1.2, min(float(finite.max()) * 1.08 if finite.size else 0.0, 10.0))
+    heights = np.where(np.isfinite(err), np.minimum(err, top), 0.0)
+    ax.bar(x, heights, color=[COLORS[o] for o in df["outcome"]])
+    for i, (o, e) in enumerate(zip(df["outcome"], err, strict=True)):
         if o in ("error", "incomplete", "corrupt"):
-            ax.text(i, floor, o, rotation=90, ha="center", va="bottom", fontsize=7)
+            ax.text(i, 0.02 * top, o, rotation=90, ha="center", va="bottom", fontsize=7)
+        elif np.isfinite(e) and e > top:
+            ax.text(i, top, f"{e:.1f} mm", rotation=90, ha="center", va="top", fontsize=7, color="white")
     ax.axhline(CONVERGED_MM, color="k", lw=0.8, ls="--", label="1 mm")
-    ax.axhline(FAILED_MM, color="tab:red", lw=0.8, ls=":", label="3 mm (failed)")
-    ax.set_yscale("log")
+    ax.axhline(FAILED_MM, color="tab:red", lw=0.8, ls=":", label="3 mm (failed above)")
+    ax.set_ylim(0.0, top)
     ax.set_xticks(x, [str(s) for s in df["seed"]], fontsize=7)
     ax.set_xlabel("trial seed")
     ax.set_ylabel("final mean error [mm]")
     ax.set_title(title, fontsize=9)
+    for o, c in COLORS.items():
+        if o in set(df["outcome"]):
+            ax.bar([0], [0], color=c, label=LABELS[o])  # legend swatch only (zero height)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # outside: never over a bar
     return _save(fig, path)
 
 
 def error_curves(sweep: SweepRuns, df: pd.DataFrame, path: Path, title: str) -> Path | None:
-    """Mean marker error over time for every trial, log scale, coloured by outcome."""
+    """Mean marker error over time for every trial, log scale, coloured by outcome; the legend names
+    the outcome colours and the 1 mm line."""
     pairs = zip(sweep.trials, df["outcome"], strict=True)
     runs = [(t, o) for t, o in pairs if len(t.trace) and "mean_error_mm" in t.trace]
     if not runs:
         return None
-    fig, ax = plt.subplots(figsize=(6, 3.6))
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
     for t, o in runs:
         ax.plot(t.trace["time_s"], t.trace["mean_error_mm"], color=COLORS[o], lw=0.8, alpha=0.8)
-    ax.axhline(CONVERGED_MM, color="k", lw=0.8, ls="--")
     ax.set_yscale("log")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("mean marker error [mm]")
     ax.set_title(title, fontsize=9)
     for o, c in COLORS.items():
-        if o in set(df["outcome"]):
-            ax.plot([], [], color=c, label=o)
-    ax.legend(fontsize=7)
+        if o in {o for _, o in runs}:
+            ax.plot([], [], color=c, lw=1.2, label=f"one trial: {LABELS[o]}")
+    ax.axhline(CONVERGED_MM, color="k", lw=0.8, ls="--", label="1 mm")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     return _save(fig, path)
 
 
@@ -93,30 +104,40 @@ def repeat_groups(sweep: SweepRuns) -> list[list[TrialRun]]:
 
 
 def _pts(data: Any) -> np.ndarray | None:
+    """(n, 3) points [m] of a JSON list, None when absent or mis-shaped."""
     if not data:
         return None
     a = np.asarray(data, dtype=float)
     return a if a.ndim == 2 and a.shape[1] == 3 else None
 
 
+def _mm(data: Any) -> np.ndarray | None:
+    """:func:`_pts` in mm (the figures' unit)."""
+    p = _pts(data)
+    return None if p is None else p * 1e3
+
+
 def _equal_3d(ax: Any, clouds: list[np.ndarray]) -> None:
     allp = np.vstack(clouds)
     lo, hi = allp.min(axis=0), allp.max(axis=0)
-    mid, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-3)
+    mid, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1.0)  # [mm]
     ax.set_xlim(mid[0] - half, mid[0] + half)
     ax.set_ylim(mid[1] - half, mid[1] + half)
     ax.set_zlim(mid[2] - half, mid[2] + half)
     ax.set_box_aspect((1, 1, 1))
-    ax.tick_params(labelsize=6)
+    ax.tick_params(labelsize=6, pad=0)
+    for axis, name in (("x", "x"), ("y", "y"), ("z", "z")):
+        getattr(ax, f"set_{axis}label")(f"{name} [mm]", fontsize=7, labelpad=-2)
 
 
 def repeatability(sweep: SweepRuns, path: Path, reference_shape: Any = None) -> Path | None:
-    """Error curves and final shapes of the trials that share a target (paper's repeatability figure)."""
+    """Error curves and final shapes [mm, world frame] of the trials that share a target (the paper's
+    repeatability figure); the legend names every curve and mark."""
     groups = repeat_groups(sweep)
     if not groups:
         return None
     group = groups[0]
-    fig = plt.figure(figsize=(10, 4))
+    fig = plt.figure(figsize=(11, 4.2))
     ax = fig.add_subplot(1, 2, 1)
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
     clouds = []
@@ -124,35 +145,44 @@ def repeatability(sweep: SweepRuns, path: Path, reference_shape: Any = None) -> 
         color = f"C{i % 10}"
         if len(t.trace):
             ax.plot(t.trace["time_s"], t.trace["mean_error_mm"], color=color, lw=1, label=f"seed {t.seed}")
-        final = _pts((t.shapes or {}).get("final"))
+        final = _mm((t.shapes or {}).get("final"))
         if final is not None:
-            ax3.plot(*final.T, color=color, lw=1.2)
+            ax3.plot(*final.T, color=color, lw=1.2, label=f"seed {t.seed}: final shape")
             clouds.append(final)
-    target_pts = _pts((group[0].setup or {}).get("target"))
-    desired = _pts((group[0].shapes or {}).get("target")) if _pts(reference_shape) is None else _pts(reference_shape)
+    target_pts = _mm((group[0].setup or {}).get("target"))
+    desired = _mm((group[0].shapes or {}).get("target")) if _mm(reference_shape) is None else _mm(reference_shape)
     if desired is not None:
-        ax3.plot(*desired.T, color="k", ls=":", lw=1.5, label="desired")
+        ax3.plot(*desired.T, color="k", ls=":", lw=1.5, label="desired shape")
         clouds.append(desired)
     if target_pts is not None:
-        ax3.scatter(*target_pts.T, color="k", marker="x", s=30, label="target markers")
+        ax3.scatter(*target_pts.T, color="k", marker="x", s=30, label="target marker points")
         clouds.append(target_pts)
-    ax.axhline(CONVERGED_MM, color="k", lw=0.8, ls="--")
+    ax.axhline(CONVERGED_MM, color="k", lw=0.8, ls="--", label="1 mm")
     ax.set_yscale("log")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("mean marker error [mm]")
     ax.set_title(f"{len(group)} trials, one target: error over time", fontsize=9)
     ax.legend(fontsize=7)
-    ax3.set_title("final shapes", fontsize=9)
+    ax3.set_title("final shapes (world frame)", fontsize=9)
     if clouds:
         _equal_3d(ax3, clouds)
-    ax3.legend(fontsize=7)
+    ax3.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     return _save(fig, path)
+
+
+# what each mark of a shape figure is (drawn, and named in the figure's one legend)
+SHAPE_MARKS = (
+    ("initial", "initial shape (true object, t = 0)", dict(color="tab:gray", ls="--", lw=1.3)),
+    ("final", "final shape (true object, at the end)", dict(color="tab:blue", lw=1.3)),
+    ("target", "desired shape", dict(color="tab:green", ls=":", lw=1.6)),
+)
 
 
 def shapes_3d(
     sweep: SweepRuns, df: pd.DataFrame, path: Path, sample: int = 6, reference_shape: Any = None
 ) -> Path | None:
-    """Initial, final and desired shapes in 3D for up to ``sample`` trials spread over the sweep."""
+    """Initial, final and desired shapes in 3D [mm, world frame] for up to ``sample`` trials spread over
+    the sweep, with the target marker points and the final measured markers; one legend names them all."""
     have = [i for i, t in enumerate(sweep.trials) if _pts((t.shapes or {}).get("final")) is not None]
     if not have:
         return None
@@ -160,27 +190,32 @@ def shapes_3d(
     pick = list(dict.fromkeys(pick))
     ncol = min(3, len(pick))
     nrow = math.ceil(len(pick) / ncol)
-    fig = plt.figure(figsize=(3.4 * ncol, 3.2 * nrow))
+    fig = plt.figure(figsize=(3.6 * ncol, 3.4 * nrow + 0.7))
+    handles: dict[str, Any] = {}
     for k, i in enumerate(pick):
         t, row = sweep.trials[i], df.iloc[i]
         ax = fig.add_subplot(nrow, ncol, k + 1, projection="3d")
         shapes = t.shapes or {}
-        curves = [("initial", shapes.get("initial"), dict(color="tab:gray", ls="--")),
-                  ("final", shapes.get("final"), dict(color="tab:blue")),
-                  ("desired", shapes.get("target") or reference_shape, dict(color="tab:green", ls=":"))]
         clouds = []
-        for label, data, style in curves:
-            p = _pts(data)
+        for key, label, style in SHAPE_MARKS:
+            p = _mm(shapes.get(key) or (reference_shape if key == "target" else None))
             if p is not None:
-                ax.plot(*p.T, lw=1.3, label=label, **style)
+                (handles[label],) = ax.plot(*p.T, **style)
                 clouds.append(p)
-        target = _pts((t.setup or {}).get("target"))
+        target = _mm((t.setup or {}).get("target"))
         if target is not None:
-            ax.scatter(*target.T, color="tab:green", marker="x", s=20)
+            handles["target marker points"] = ax.scatter(*target.T, color="tab:green", marker="x", s=24)
             clouds.append(target)
+        final_markers = _mm(shapes.get("final_markers"))
+        if final_markers is not None:
+            handles["measured markers at the end"] = ax.scatter(*final_markers.T, facecolors="none",
+                                                                edgecolors="tab:blue", marker="o", s=22)
+            clouds.append(final_markers)
         if clouds:
             _equal_3d(ax, clouds)
-        ax.set_title(f"seed {t.seed}: {row['outcome']}, {row['final_mean_error_mm']:.2f} mm", fontsize=8)
-        if k == 0:
-            ax.legend(fontsize=6)
-    return _save(fig, path)
+        final = row["final_mean_error_mm"]
+        err = f"{final:.3f} mm" if isinstance(final, float) and math.isfinite(final) else "no final error"
+        ax.set_title(f"seed {t.seed}: {LABELS.get(row['outcome'], row['outcome'])}, {err}", fontsize=8)
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(3, len(handles)), fontsize=7,
+               frameon=False)
+    return _save(fig, path, rect=(0, 0.84 / fig.get_figheight(), 1, 1))  # the legend's strip at the bottom

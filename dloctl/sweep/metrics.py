@@ -14,6 +14,7 @@ import pandas as pd
 
 from dloctl.sweep.collect import SweepRuns, TrialRun
 from dloctl.sweep.outcome import CONVERGED_MM, outcome_of
+from dloctl.sweep.paper import PAPER_ARAP_COSINE, PAPER_COSINE
 
 __all__ = [
     "exp_rate",
@@ -26,13 +27,14 @@ __all__ = [
     "rates",
     "corrupt_row",
     "PAPER_COSINE",
-    "PAPER_EXP1",
+    "INT_COLUMNS",
+    "OUTCOME_CLASSES",
+    "COSINE_ROWS",
 ]
 
-# Table II of the paper: mean and inter-test std of the cosine similarity, objects 1-3
-PAPER_COSINE = {"rubber_band": (0.9884, 0.0082), "steel_cable": (0.9792, 0.0349), "sheathed_cable": (0.9771, 0.0154)}
-# Section V-A: of 35 bi-arm tests, 6 ended above 1 mm and 4 failed (> 3 mm)
-PAPER_EXP1 = {"trials": 35, "above_1mm": 6, "failed": 4}
+# counts: integers in the table and in the parquet (nullable: NA where a trial has no value)
+INT_COLUMNS = ("seed", "iterations", "held_cycles", "fold_guard_cycles", "fold_barrier_cycles", "snaps")
+OUTCOME_CLASSES = ("converged", "above_1mm", "failed")  # the outcomes of trials that ran to an end
 OBJECT_ORDER = ("rubber_band", "steel_cable", "sheathed_cable")
 PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")  # the loop's order
 
@@ -63,6 +65,11 @@ def exp_rate(time_s: np.ndarray, error_mm: np.ndarray, floor_mm: float = CONVERG
 def _num(d: dict[str, Any] | None, key: str) -> float:
     v = None if d is None else d.get(key)
     return math.nan if v is None else float(v)
+
+
+def _int(d: dict[str, Any] | None, key: str) -> int | None:
+    v = None if d is None else d.get(key)
+    return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else int(v)
 
 
 def rates(s: dict[str, Any] | None) -> dict[str, float]:
@@ -99,7 +106,7 @@ def corrupt_row(sweep: str, run: TrialRun) -> dict[str, Any]:
         "final_mean_error_mm": nan, "final_max_error_mm": nan, "iterations": 0, "time_to_1mm_s": nan,
         "time_to_converge_s": nan, "duration_s": nan, "wall_s": nan, "exp_rate_per_s": nan, "exp_fit_r2": nan,
         "mean_cosine": nan, "compute_rate_hz": nan, "cycle_rate_hz": nan, "wall_rate_hz": nan, "held_cycles": 0,
-        "stiffness_scale": nan, "fold_guard_cycles": 0, "fold_barrier_cycles": 0, "snaps": nan,
+        "stiffness_scale": nan, "fold_guard_cycles": 0, "fold_barrier_cycles": 0, "snaps": None,
         "reason": "corrupt: " + "; ".join(run.problems),
     }
 
@@ -130,14 +137,18 @@ def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
         **rates(s), "held_cycles": int((s or {}).get("held_cycles") or 0),
         "stiffness_scale": _num(s, "stiffness_scale"), "fold_guard_cycles": int((s or {}).get("fold_guard_cycles") or 0),
         "fold_barrier_cycles": int((s or {}).get("fold_barrier_cycles") or 0),
-        "snaps": _num(s, "snaps"),  # NaN: not simulated (or a run from before the field)
+        "snaps": _int(s, "snaps"),  # None (NA): not simulated (or a run from before the field)
         "reason": (s or {}).get("reason", "no summary.json (not run, running, or killed)"),
     }
 
 
 def trials_table(sweep: SweepRuns) -> pd.DataFrame:
     """One row per trial; ``outcome`` is the paper's class (see :func:`dloctl.sweep.outcome.outcome`)."""
-    return pd.DataFrame([trial_row(sweep.name, t) for t in sweep.trials])
+    df = pd.DataFrame([trial_row(sweep.name, t) for t in sweep.trials])
+    for col in INT_COLUMNS:
+        if col in df:
+            df[col] = df[col].astype("Int64")
+    return df
 
 
 def paper_summary(df: pd.DataFrame) -> dict[str, Any]:
@@ -146,7 +157,8 @@ def paper_summary(df: pd.DataFrame) -> dict[str, Any]:
     (a corrupt trial's row carries no numbers, so no mean or median includes it)."""
     n = len(df)
     oc = df["outcome"].value_counts() if n else pd.Series(dtype=int)
-    cos = df["mean_cosine"].dropna() if n else pd.Series(dtype=float)
+    ended = df[df["outcome"].isin(OUTCOME_CLASSES)] if n else df
+    cos = ended["mean_cosine"].dropna() if n else pd.Series(dtype=float)
     final = df["final_mean_error_mm"].dropna() if n else pd.Series(dtype=float)
     return {
         "trials": n,
@@ -161,6 +173,8 @@ def paper_summary(df: pd.DataFrame) -> dict[str, Any]:
         "final_error_max_mm": float(final.max()) if len(final) else math.nan,
         "cosine_mean": float(cos.mean()) if len(cos) else math.nan,
         "cosine_std": float(cos.std(ddof=1)) if len(cos) > 1 else math.nan,
+        "with_cosine": len(cos),
+        "without_cosine": len(ended) - len(cos),  # ran to an end, but the cosine was never defined
         "time_to_1mm_median_s": float(df["time_to_1mm_s"].median()) if n else math.nan,
         "exp_rate_median_per_s": float(df["exp_rate_per_s"].median()) if n else math.nan,
         # simulation only: trials in which the object snapped through to another branch (NaN: no data)
@@ -169,18 +183,30 @@ def paper_summary(df: pd.DataFrame) -> dict[str, Any]:
 
 
 def cosine_table(df: pd.DataFrame) -> pd.DataFrame:
-    """Table II's layout: rows mean / std (inter-trial, ddof 1) / trials, one column per object, and the
-    paper's values for the same objects beside them."""
+    """Table II's layout: one column per group of trials (``df["group"]`` when present, else the
+    object), rows mean / std (inter-trial, ddof 1) of the trials' mean cosines, the number of trials
+    with a cosine and of those without one (they ran to an end but never moved the markers 3 mm within a
+    10-cycle window: the cosine is undefined, see README); then the paper's columns for the same
+    objects and its ARAP-SS column. Groups are never pooled: each sweep's battery is its own column."""
+    key = df["group"] if "group" in df else df["object"]
     objects = [o for o in OBJECT_ORDER if o in set(df["object"])] + sorted(set(df["object"]) - set(OBJECT_ORDER))
+    order = sorted(set(key), key=lambda g: (min(objects.index(o) for o in set(df.loc[key == g, "object"])), str(g)))
     cols: dict[str, list[float]] = {}
-    for obj in objects:
-        c = df.loc[df["object"] == obj, "mean_cosine"].dropna()
-        cols[f"ours ({obj})"] = [c.mean() if len(c) else math.nan, c.std(ddof=1) if len(c) > 1 else math.nan, len(c)]
+    for g in order:
+        rows = df[key == g]
+        ended = rows[rows["outcome"].isin(OUTCOME_CLASSES)]
+        c = ended["mean_cosine"].dropna()
+        cols[f"ours ({g})"] = [c.mean() if len(c) else math.nan, c.std(ddof=1) if len(c) > 1 else math.nan,
+                               len(c), len(ended) - len(c)]
     for obj in objects:
         if obj in PAPER_COSINE:
             m, s = PAPER_COSINE[obj]
-            cols[f"paper ({obj})"] = [m, s, math.nan]
-    return pd.DataFrame(cols, index=["mean", "std", "trials"])
+            cols[f"paper ({obj})"] = [m, s, math.nan, math.nan]
+    cols["paper (ARAP-SS)"] = [*PAPER_ARAP_COSINE, math.nan, math.nan]
+    return pd.DataFrame(cols, index=list(COSINE_ROWS))
+
+
+COSINE_ROWS = {"mean": ".4f", "std": ".4f", "trials with a cosine": "d", "trials without a cosine": "d"}
 
 
 def timing_table(sweep: SweepRuns) -> pd.DataFrame:
@@ -202,7 +228,10 @@ def timing_table(sweep: SweepRuns) -> pd.DataFrame:
         v = all_rows[c].dropna().to_numpy(dtype=float)
         out[c[2:-3]] = {"mean_ms": v.mean(), "median_ms": np.median(v), "p95_ms": np.percentile(v, 95),
                         "max_ms": v.max(), "cycles": v.size} if v.size else {}
-    return pd.DataFrame(out).T
+    table = pd.DataFrame(out).T
+    if "cycles" in table:
+        table["cycles"] = table["cycles"].astype("Int64")
+    return table
 
 
 def summary_row(sweep: SweepRuns, df: pd.DataFrame) -> dict[str, Any]:

@@ -17,17 +17,19 @@ import pandas as pd
 
 from dloctl.sweep import figures
 from dloctl.sweep.collect import SweepRuns, load_sweep
-from dloctl.sweep.metrics import PAPER_EXP1, cosine_table, paper_summary, summary_row, timing_table, trials_table
+from dloctl.sweep.metrics import COSINE_ROWS, cosine_table, paper_summary, summary_row, timing_table, trials_table
+from dloctl.sweep.paper import comparison, experiment_for, seed_ranges
+from dloctl.sweep.provenance import provenance_of
 from dloctl.sweep.render import Doc
 
-__all__ = ["ReportResult", "build_report", "compare", "headline", "warnings_of", "RATES_NOTE"]
+__all__ = ["ReportResult", "build_report", "compare", "headline", "warnings_of", "RATES_NOTE", "shown_trials"]
 
 RATES_NOTE = ("Rates: compute_rate_hz is 1000 / the median compute time of a cycle that took a shape step (the "
               "cycle without the robot step); cycle_rate_hz is iterations / the loop clock's duration (simulated "
               "time in simulation), the control rate the loop ran at; wall_rate_hz is iterations / wall-clock "
               "seconds. Summaries written before these names have loop_rate_hz, read as compute_rate_hz.")
 
-TRIAL_COLUMNS = ["seed", "outcome", "status", "initial_error_mm", "final_mean_error_mm", "final_max_error_mm",
+TRIAL_COLUMNS = ["seed", "outcome", "initial_error_mm", "final_mean_error_mm", "final_max_error_mm",
                  "iterations", "time_to_1mm_s", "time_to_converge_s", "exp_rate_per_s", "exp_fit_r2",
                  "mean_cosine", "stiffness_scale", "fold_guard_cycles", "fold_barrier_cycles", "snaps", "compute_rate_hz", "cycle_rate_hz",
                  "wall_rate_hz", "wall_s"]
@@ -40,9 +42,24 @@ SUMMARY_LABELS = {
     "final_error_mean_mm": "final mean error, mean over trials [mm]",
     "final_error_median_mm": "final mean error, median [mm]", "final_error_max_mm": "final mean error, max [mm]",
     "cosine_mean": "cosine similarity, mean", "cosine_std": "cosine similarity, std (ddof 1)",
+    "with_cosine": "trials with a cosine", "without_cosine": "trials without a cosine (markers never moved 3 mm in 10 cycles)",
     "time_to_1mm_median_s": "time to 1 mm, median [s]", "exp_rate_median_per_s": "exponential rate, median [1/s]",
     "snapped": "trials with a snap-through (simulation)",
 }
+SUMMARY_FORMATS = {"final_error_mean_mm": ".3f", "final_error_median_mm": ".3f", "final_error_max_mm": ".3f",
+                   "cosine_mean": ".4f", "cosine_std": ".4f", "time_to_1mm_median_s": ".2f", "exp_rate_median_per_s": ".3f"}
+# the status a trial's outcome implies; the trials table writes the status only where it says more
+_USUAL_STATUS = {"converged": "converged", "above_1mm": "not_converged", "failed": "not_converged", "error": "error",
+                 "incomplete": "incomplete", "corrupt": "corrupt"}
+
+
+def shown_trials(df: pd.DataFrame) -> pd.DataFrame:
+    """The trials table as the report shows it: :data:`TRIAL_COLUMNS`, with one ``outcome`` column that
+    carries the loop's status in brackets where it is not the usual one for that outcome (e.g.
+    ``converged (safety_stop)``); trials.csv / .parquet keep ``outcome`` and ``status`` apart."""
+    out = df[TRIAL_COLUMNS].copy()
+    out["outcome"] = [o if _USUAL_STATUS.get(o) == st else f"{o} ({st})" for o, st in zip(df["outcome"], df["status"], strict=True)]
+    return out
 
 
 @dataclass
@@ -72,12 +89,40 @@ def headline(name: str, s: dict[str, Any]) -> str:
             f"({s['failed']} failed > 3 mm), {s['error']} errors{extra}; {cos}")
 
 
-def _describe(sweep: SweepRuns) -> str:
+def _describe(sweep: SweepRuns, seeds: list[int]) -> str:
     m = sweep.meta
     if not m:
+        if len(sweep.trials) == 1 and sweep.trials[0].path == sweep.path:
+            return f"One run directory, {sweep.path} (not a battery)."
         return f"Run directories in {sweep.path} (no sweep.json: battery unknown)."
-    return (f"Battery {m.get('battery')!s} ({m.get('kind')}): {m.get('description', '')}. Object "
-            f"{m.get('object')}, overrides: {' '.join(m.get('overrides', [])) or 'none'}.")
+    name, kind = m.get("battery"), m.get("kind")
+    full = _battery_seeds(str(name))
+    subset = full is not None and set(seeds) != set(full)
+    what = (f"a subset: {len(seeds)} of the battery's {len(full)} trials (seeds {seed_ranges(seeds)}; the battery's are "
+            f"{seed_ranges(full)})" if subset and full is not None else f"{m.get('description', '')}")
+    if kind == "repeatability":
+        ref = (m.get("reference") or {}).get("seed")
+        what += f"; the target is reference seed {ref}'s"
+    return f"Battery {name} ({kind}), {what}. Object {m.get('object')}, {len(seeds)} trials (seeds {seed_ranges(seeds)})."
+
+
+def _battery_seeds(name: str) -> list[int] | None:
+    """The seeds of the battery file ``name`` as it is now (None when it cannot be read)."""
+    from dloctl.errors import ConfigError
+    from dloctl.sweep.battery import load_battery
+
+    try:
+        return load_battery(name).seed_list()
+    except (ConfigError, OSError):
+        return None
+
+
+def _seeds(sweep: SweepRuns) -> list[int]:
+    return sorted({t.seed for t in sweep.trials if t.seed is not None})
+
+
+def _tasks(df: pd.DataFrame) -> set[str]:
+    return {str(t) for t in df["task"] if t} if len(df) and "task" in df else set()
 
 
 def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> ReportResult:
@@ -85,36 +130,46 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
     out = Path(out_dir) if out_dir is not None else sweep.path / "report"
     out.mkdir(parents=True, exist_ok=True)
     df = trials_table(sweep)
-    s = paper_summary(df) if len(df) else paper_summary(pd.DataFrame(columns=["outcome"] + TRIAL_COLUMNS))
+    s = paper_summary(df) if len(df) else paper_summary(pd.DataFrame(columns=["outcome", "status"] + TRIAL_COLUMNS))
     line = headline(sweep.name, s)
     ref_shape = (sweep.meta.get("reference") or {}).get("target_shape")
+    seeds = _seeds(sweep)
+    single = len(sweep.trials) == 1 and sweep.trials[0].path == sweep.path
+    objects = sorted({str(o) for o in df["object"] if o}) if len(df) else []
 
     doc = Doc(f"dloctl sweep report: {sweep.name}")
-    doc.p(_describe(sweep))
+    doc.p(_describe(sweep, seeds))
     doc.h("Summary (paper section V)")
     doc.p(f"Of {s['trials']} trials, {s['above_1mm']} ended with a final mean error above 1 mm and "
           f"{s['failed']} of those failed (final error > 3 mm); {s['converged']} ended below 1 mm. "
           f"{s['error']} trials crashed (error: a traceback, or set-up failed), {s['incomplete']} have no final "
           f"summary (not run, running, killed or interrupted) and {s['corrupt']} are corrupt (their summary or trace "
           f"does not check); they are not counted as outcomes. A trial the loop stopped on a known failure (e.g. the "
-          f"estimator found no equilibrium) is classed by its final error, as the paper counts it. "
-          f"Paper, experiment 1: {PAPER_EXP1['above_1mm']} of {PAPER_EXP1['trials']} above 1 mm, "
-          f"{PAPER_EXP1['failed']} failed.")
+          f"estimator found no equilibrium) is classed by its final error, as the paper counts it.")
     doc.table(pd.DataFrame({"value": [s[k] for k in SUMMARY_LABELS]}, index=list(SUMMARY_LABELS.values())),
-              index=True)
+              index=True, row_formats={SUMMARY_LABELS[k]: SUMMARY_FORMATS.get(k, "d") for k in SUMMARY_LABELS})
+    doc.h("Compared with the paper")
+    text, table = comparison(None if single else experiment_for(sweep.meta, _tasks(df)), s, objects)
+    doc.p(text)
+    if table is not None:
+        doc.table(table, index=True)
     if len(df):
         doc.h("Cosine similarity (Table II layout)")
         doc.p("Mean over trials of each trial's mean cosine similarity between predicted and measured "
-              "control-point motion, and the inter-trial standard deviation (ddof 1).")
-        doc.table(cosine_table(df), index=True)
+              "control-point motion, and the inter-trial standard deviation (ddof 1), over the trials that ran to an "
+              "end (below 1 mm, above, failed). A trial whose markers never moved 3 mm within a 10-cycle window has "
+              f"no cosine: {s['without_cosine']} such trials here, counted in the last row, not in the mean. The "
+              "paper's columns are its Table II: its three objects over all its tests, and the ARAP-SS method.")
+        doc.table(cosine_table(df), index=True, row_formats=COSINE_ROWS)
     timing = timing_table(sweep)
     if len(timing):
         doc.h("Loop timing per phase")
         doc.p("From the trace's t_<phase>_ms columns, over the cycles that took a shape step.")
         doc.table(timing, index=True)
     doc.h("Trials")
-    doc.p(RATES_NOTE)
-    doc.table(df[TRIAL_COLUMNS] if len(df) else df)
+    doc.p(RATES_NOTE + " The outcome column gives the loop's status in brackets where it is not the usual one "
+          "(converged below 1 mm, not_converged above); trials.csv and trials.parquet hold both columns.")
+    doc.table(shown_trials(df) if len(df) else df)
     corrupt = [t for t in sweep.trials if t.corrupt]
     if corrupt:
         doc.h("Corrupt trials")
@@ -128,13 +183,28 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
         for _, row in errors.iterrows():
             doc.p(f"seed {row['seed']} ({row['trial']}): {row['reason']}")
     doc.h("Figures")
+    doc.p("Final mean error per trial on a linear axis from 0 [mm] with the 1 mm and 3 mm lines (an error above the "
+          "axis has its value written at the top); the mean marker error over time of every trial on a log axis, "
+          "coloured by outcome; shapes in the world frame [mm]: initial and final shapes of the true (simulated) "
+          "object, the desired shape, the target marker points and the markers measured at the end.")
     title = f"{sweep.name}: {s['converged']}/{s['trials']} below 1 mm"
-    doc.image(figures.final_error_bars(df, out / "fig_final_error.png", title), "Final mean error per trial")
-    doc.image(figures.error_curves(sweep, df, out / "fig_error_curves.png", sweep.name), "Error over time, every trial")
+    doc.image(figures.final_error_bars(df, out / "fig_final_error.png", title),
+              "Final mean error per trial")
+    doc.image(figures.error_curves(sweep, df, out / "fig_error_curves.png", sweep.name),
+              "Error over time, every trial")
     doc.image(figures.repeatability(sweep, out / "fig_repeatability.png", ref_shape),
               "Trials sharing one target: error over time and final shapes")
     doc.image(figures.shapes_3d(sweep, df, out / "fig_shapes.png", reference_shape=ref_shape),
               "Initial, final and desired shapes of a sample of trials")
+    doc.h("Reproducing this report")
+    prov = provenance_of(sweep.path, sweep.meta, seeds, single)
+    for text in prov.lines():
+        if text.startswith(("Re-run", "Rebuild")):
+            head, _, command = text.partition(": ")
+            doc.p(head + ":")
+            doc.code(command)
+        else:
+            doc.p(text)
 
     md, html_path, csv, parquet = out / "report.md", out / "report.html", out / "trials.csv", out / "trials.parquet"
     md.write_text(doc.markdown(out), encoding="utf-8")
@@ -145,24 +215,40 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
 
 
 def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None) -> tuple[pd.DataFrame, pd.DataFrame, Doc]:
-    """(one row per sweep, Table II over all their trials, the document holding both); the corrupt
-    trials' warning lines are appended to ``warnings`` when given."""
+    """(one row per sweep, Table II with one column per battery and object, the document holding
+    both); the corrupt trials' warning lines are appended to ``warnings`` when given. Trials of
+    different batteries are never pooled: sweeps of the same battery and object share a column; a sweep
+    without sweep.json (battery unknown) has a column of its own."""
     rows, frames = [], []
     for d in sweep_dirs:
         sweep = load_sweep(d)
         if warnings is not None:
             warnings += warnings_of(sweep)
         df = trials_table(sweep)
+        if len(df):
+            battery = sweep.meta.get("battery")
+            df["group"] = [f"{battery}, {o}" if battery else f"{o}, {sweep.name}" for o in df["object"]]
         frames.append(df)
-        rows.append(summary_row(sweep, df) if len(df) else {"sweep": sweep.name, "trials": 0})
+        row = summary_row(sweep, df) if len(df) else {"sweep": sweep.name, "trials": 0}
+        exp = experiment_for(sweep.meta, _tasks(df))
+        row["paper"] = ("—" if exp is None else f"exp. {exp.number}: " + (
+            f"{exp.below_1mm} / {exp.trials} below 1 mm" if exp.trials else "no count given"))
+        rows.append(row)
     table = pd.DataFrame(rows)
+    for col in ("trials", "converged", "above_1mm", "failed", "error", "incomplete", "corrupt"):
+        if col in table:
+            table[col] = table[col].astype("Int64")
     both = [f for f in frames if len(f)]
     cos = cosine_table(pd.concat(both, ignore_index=True)) if both else pd.DataFrame()
     doc = Doc("dloctl sweep comparison")
     doc.p("Counts as in the paper: above_1mm includes the failed trials (> 3 mm); errors, incomplete and corrupt "
-          "trials are counted apart. The rate columns are medians over the trials of each summary rate. " + RATES_NOTE)
+          "trials are counted apart. The paper column names the paper's matching experiment and its count (experiment "
+          "1's 35 tests span its three objects; experiment 3 gives no count). The rate columns are medians over the trials of each summary rate. " + RATES_NOTE)
     doc.table(table)
     if len(cos):
         doc.h("Cosine similarity (Table II layout)")
-        doc.table(cos, index=True)
+        doc.p("One column per battery and object (trials of different batteries are never pooled), over the trials "
+              "that ran to an end; trials without a cosine (markers never moved 3 mm within 10 cycles) are counted "
+              "in the last row. The paper's columns are its Table II (its objects over all its tests, and ARAP-SS).")
+        doc.table(cos, index=True, row_formats=COSINE_ROWS)
     return table, cos, doc

@@ -55,6 +55,7 @@ def main(args: list[str]) -> int:
         print(result.headline)
         print(f"report: {result.markdown}\n        {result.html}\n        {result.csv}\n        {result.parquet}")
         return 0
+    from dloctl.sweep.metrics import COSINE_ROWS
     from dloctl.sweep.render import md_table
     from dloctl.sweep.report import compare
 
@@ -65,7 +66,7 @@ def main(args: list[str]) -> int:
     print(md_table(table))
     if len(cos):
         print()
-        print(md_table(cos, index=True))
+        print(md_table(cos, index=True, row_formats=COSINE_ROWS))
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "comparison.md").write_text(doc.markdown(out), encoding="utf-8")

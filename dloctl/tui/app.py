@@ -121,7 +121,7 @@ class TrialApp(App[TrialSummary | None]):
         Binding("question_mark", "help", "keys"),
     ]
     ENABLE_COMMAND_PALETTE = False
-    CSS = "#title { height: 1; padding: 0 1; background: $primary-background; }"
+    CSS = "#title { height: auto; max-height: 2; padding: 0 1; background: $primary-background; }"
 
     def __init__(self, trial: SteerableTrial, refresh_period_s: float = REFRESH_PERIOD_S) -> None:
         super().__init__()

@@ -7,8 +7,7 @@ flipping. A cell's colour is the last one drawn into it: draw the least importan
 from __future__ import annotations
 
 import numpy as np
-from rich.style import Style
-from rich.text import Text
+from rich.text import Span, Text
 
 __all__ = ["BrailleCanvas"]
 
@@ -52,8 +51,9 @@ class BrailleCanvas:
         np.bitwise_or.at(self.bits, (cy, cx), _BITS[top % 4, x % 2])
         self.color[cy, cx] = self._style(style)
 
-    def polyline(self, x: np.ndarray, y: np.ndarray, style: str) -> None:
-        """Straight segments through float pixel coordinates; a NaN breaks the line."""
+    def polyline(self, x: np.ndarray, y: np.ndarray, style: str, every: int = 1) -> None:
+        """Straight segments through float pixel coordinates; a NaN breaks the line. ``every`` > 1
+        sets only every ``every``-th sample pixel (a dotted line)."""
         x = np.asarray(x, dtype=float).ravel()
         y = np.asarray(y, dtype=float).ravel()
         if x.size == 1:
@@ -73,7 +73,8 @@ class BrailleCanvas:
         seg = np.repeat(np.arange(n.size), n)
         step = np.arange(seg.size) - np.repeat(np.cumsum(n) - n, n)
         t = step / np.maximum(n - 1, 1)[seg]
-        self.points(np.round(x0[seg] + t * dx[seg]), np.round(y0[seg] + t * dy[seg]), style)
+        keep = slice(None, None, max(int(every), 1))
+        self.points(np.round(x0[seg] + t * dx[seg])[keep], np.round(y0[seg] + t * dy[seg])[keep], style)
 
     def hline(self, y: float, style: str, dash: int = 2) -> None:
         """A dashed horizontal line at pixel row ``y``."""
@@ -90,25 +91,17 @@ class BrailleCanvas:
             self.chars[(cy, cx)] = (ch, self._style(style))
 
     def rows(self) -> list[Text]:
-        """One Rich ``Text`` per cell row, runs of equal colour merged."""
+        """One Rich ``Text`` per cell row, runs of equal colour as spans (built with NumPy, not per cell)."""
+        chars = np.where(self.bits > 0, 0x2800 + self.bits.astype(np.int32), 0x20)
+        color = np.where(self.bits > 0, self.color, 0)
+        for (r, c), (ch, st) in self.chars.items():
+            chars[r, c], color[r, c] = ord(ch), st
         out = []
-        styles = [Style.parse(s) if s else Style() for s in self.styles]
         for r in range(self.height):
-            line = Text(no_wrap=True, overflow="crop")
-            run: list[str] = []
-            run_style = -1
-            for c in range(self.width):
-                if (r, c) in self.chars:
-                    ch, st = self.chars[(r, c)]
-                else:
-                    b = int(self.bits[r, c])
-                    ch, st = (chr(0x2800 + b), int(self.color[r, c])) if b else (" ", 0)
-                if st != run_style and run:
-                    line.append("".join(run), styles[run_style])
-                    run = []
-                run_style = st
-                run.append(ch)
-            if run:
-                line.append("".join(run), styles[run_style])
-            out.append(line)
+            line = "".join(map(chr, chars[r].tolist()))
+            row = color[r]
+            cuts = (np.flatnonzero(row[1:] != row[:-1]) + 1).tolist()
+            starts, ends, ids = [0, *cuts], [*cuts, self.width], row[[0, *cuts]].tolist()
+            spans = [Span(a, b, self.styles[i]) for a, b, i in zip(starts, ends, ids, strict=True) if i]
+            out.append(Text(line, no_wrap=True, overflow="crop", spans=spans))
         return out

@@ -55,9 +55,9 @@ def errors_text(view: TrialView) -> Text:
         t.append(f"p{i:<2d}", point_style(i))
         t.append(f" {s:11s}{fmt(e, '9.3f')} mm\n")
     t.append("mean", MEAN_STYLE)
-    t.append(f"{fmt(view.last_good(view.mean_mm), '9.3f')} mm ")
+    t.append(f" {fmt(view.last_good(view.mean_mm), '8.3f')} mm ")
     t.append("max", MAX_STYLE)
-    t.append(f"{fmt(view.last_good(view.max_mm), '9.3f')} mm\n")
+    t.append(f" {fmt(view.last_good(view.max_mm), '8.3f')} mm\n")
     initial = fmt(view.setup.get("initial_mean_error_mm"), ".1f")
     t.append(f"initial {initial} mm  tol {fmt(view.tolerance_mm, '.3g')} mm\n")
     bounds = view.setup.get("gain_bounds") or [math.nan, math.nan]
@@ -73,18 +73,23 @@ def fmt_rate(hz: float) -> str:
     return f"{v / 1e3:.3g} kHz" if v >= 1e3 else f"{v:.0f} Hz"
 
 
-def timing_text(view: TrialView) -> Text:
+def timing_text(view: TrialView, compact: bool = False) -> Text:
     """Two rates, named for what they measure: ``wall`` iterations per second of wall time (how fast
     the trial runs), ``compute`` 1000 / median compute time of a shape step (the controller without the
-    robot); then the mean time of each phase [ms]."""
+    robot); then the mean time of each phase [ms], one a line (``compact``: two a line)."""
     t = Text(no_wrap=True, overflow="ellipsis")
     t.append(f"wall {fmt(view.wall_rate_hz(), '.0f')} cyc/s", "bold")
     t.append("  compute ")
     t.append(fmt_rate(view.compute_rate_hz()), "bold")
     t.append("\n")
     phases = view.phase_ms()
-    for name in PHASES:
-        t.append(f"{name:11s}{fmt(phases[name], '8.2f')} ms\n", "bold" if name == "cycle" else "")
+    for k, name in enumerate(PHASES):
+        cell = f"{name:11s}{fmt(phases[name], '6.2f')} ms"
+        if compact:
+            cell = f"{name:10s}{fmt(phases[name], '6.2f')} ms" + ("  " if k % 2 == 0 else "\n")
+        else:
+            cell += "\n"
+        t.append(cell, "bold" if name == "cycle" else "")
     t.rstrip()
     return t
 
@@ -100,7 +105,7 @@ def stability_text(view: TrialView) -> Text:
     t.append(f"threshold  {fmt(threshold, '.3e')}\n")
     if math.isfinite(sigma) and math.isfinite(threshold) and threshold > 0:
         ratio = sigma / threshold
-        t.append(f"margin     x{ratio:.3g}  ")
+        t.append(f"margin     ×{ratio:.3g}  ")
         t.append("OK" if ratio >= 10 else "LOW" if ratio >= 1 else "BELOW", "green" if ratio >= 10 else "bold red")
     else:
         t.append("margin     -")
@@ -112,8 +117,9 @@ def stability_text(view: TrialView) -> Text:
     return t
 
 
-def grippers_text(view: TrialView) -> Text:
-    """Per arm: position [mm] and commanded |v|, |ω| against the supervisor's limits."""
+def grippers_text(view: TrialView, compact: bool = False) -> Text:
+    """Per arm: position [mm] and commanded |v| [mm/s], |ω| [rad/s] against the supervisor's limits
+    (``compact``: two lines per arm, the fill bars left out)."""
     t = Text(no_wrap=True, overflow="ellipsis")
     r = view.latest or {}
     vmax = num(view.setup.get("max_speed_m_s"))
@@ -128,12 +134,15 @@ def grippers_text(view: TrialView) -> Text:
         t.append("p (" + ", ".join(fmt(v, "6.1f") for v in p) + ") mm\n")
         cmd = np.array([num(v) for v in commands[i]]) if i < len(commands) else np.full(6, np.nan)
         v, w = float(np.linalg.norm(cmd[:3])), float(np.linalg.norm(cmd[3:6]))
+        if compact:
+            t.append(f" |v| {fmt(v * 1e3, '.1f')}/{fmt(vmax * 1e3, '.0f')} mm/s  |ω| {fmt(w, '.3f')}/{fmt(wmax, '.2f')} rad/s\n")
+            continue
         t.append(f" |v| {fmt(v * 1e3, '6.1f')} mm/s  ")
-        t.append_text(_bar(v, vmax))
-        t.append(f" {fmt(vmax * 1e3, '.0f')}\n")
+        t.append_text(_bar(v, vmax, 8))
+        t.append(f" / {fmt(vmax * 1e3, '.0f')} mm/s\n")
         t.append(f" |ω| {fmt(w, '6.3f')} rad/s ")
-        t.append_text(_bar(w, wmax))
-        t.append(f" {fmt(wmax, '.2g')}\n")
+        t.append_text(_bar(w, wmax, 8))
+        t.append(f" / {fmt(wmax, '.2f')} rad/s\n")
     t.rstrip()
     return t
 
@@ -143,7 +152,7 @@ def status_text(view: TrialView, state: str | None = None, detail: str | None = 
     s, d = view.status()
     state = state or s
     detail = d if detail is None else detail
-    t = Text(no_wrap=True, overflow="ellipsis")
+    t = Text(overflow="fold")  # wraps on a narrow terminal (the dashboard gives it up to 3 rows)
     t.append(f" {state.upper()} ", STATE_STYLES.get(state, "bold") + " reverse")
     if detail:
         t.append(f" {detail}")

@@ -17,7 +17,7 @@ import numpy as np
 
 from dloctl.loop.records import upgrade_summary
 
-__all__ = ["TrialView", "Series", "num", "fields_of", "STALE_AFTER_S", "PHASES"]
+__all__ = ["TrialView", "Series", "num", "fields_of", "print_summary", "STALE_AFTER_S", "PHASES"]
 
 PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")
 # The records carry no frame age, so staleness is inferred from markers that repeat bit for bit (the
@@ -45,6 +45,14 @@ def fields_of(record: Any) -> Mapping[str, Any]:
     if is_dataclass(record) and not isinstance(record, type):
         return vars(record) if hasattr(record, "__dict__") else asdict(record)
     raise TypeError(f"not a record: {type(record).__name__}")
+
+
+def print_summary(summary: Any, stream: Any = None) -> None:
+    """Print the summary line a console run (``ui=none``) ends with, for a ``TrialSummary``: what the
+    CLI prints after the TUI has closed (the same formatter, :class:`dloctl.loop.sinks.ConsoleSink`)."""
+    from dloctl.loop.sinks import ConsoleSink
+
+    ConsoleSink(stream).on_end(summary)
 
 
 class Series:
@@ -86,6 +94,10 @@ class TrialView:
         self.point_mm: list[Series] = []
         self.latest: dict[str, Any] | None = None
         self.model_points: list[list[float]] | None = None  # last model control points at Γ̂0 [m]
+        # the rods as node positions [m], world frame, when the records carry them: the model's shape at
+        # Γ̂0 (``model_shape``) and, in simulation, the object's true shape (``true_shape``)
+        self.model_shape: list[list[float]] | None = None
+        self.true_shape: list[list[float]] | None = None
         self.iterations = 0
         self.held_cycles = 0
         self.frames_dropped = 0
@@ -139,6 +151,10 @@ class TrialView:
         model = r.get("model_points")
         if model and all(v is not None and v == v for p in model for v in p):
             self.model_points = model
+        for key in ("model_shape", "true_shape"):
+            shape = r.get(key)
+            if shape and all(v is not None and v == v for p in shape for v in p):
+                setattr(self, key, shape)
         self._wall.append((self.iterations, num(r.get("wall_s"))))
         timing = r.get("timing_ms") or {}
         self._timing.append(timing)

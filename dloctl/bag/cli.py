@@ -1,0 +1,306 @@
+"""``dloctl export`` (a run directory's trace as a ROS bag) and ``dloctl replay`` (the loop re-run
+open-loop on a recording).
+
+``dloctl replay BAG_OR_RUN [group=name ...] [key=value ...]`` takes the recording's resolved config,
+applies the overrides (``estimator=kinematic``, ``jacobian=fd``, ``controller.gain=0.1``,
+``estimator.params.pose_weight=3``, ``hydra.run.dir=DIR``), and runs the loop with ``perception=replay``
+and ``robot=replay`` on it under ``clock=sim``: at every recorded cycle the recorded markers and gripper
+poses go in, the estimator, Jacobian, law and supervisor run, and nothing is sent anywhere. It ends
+after the recording's last cycle (``task.max_iterations`` = the recorded cycles; the timeout and the
+stall stop are set out of reach, so they end nothing the recording did not). The run directory is a
+normal one (config.yaml, setup.json, trace.jsonl, summary.json: the report, the monitor and pandas read
+it) plus ``replay.jsonl`` (per cycle: the recorded and the replayed twists, their difference, the
+largest differences of Γ̂0 and Γ0,k+1, and the cosine of predicted vs measured marker motion, replayed
+and recorded) and ``replay.json`` (totals). With the recording's own config the replayed Γ̂0, Γ0,k+1
+and twists equal the recorded ones exactly when the recorded gripper rotations are exact (see
+docs/bags.md).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from dloctl.errors import ConfigError, DloctlError
+
+__all__ = ["export_main", "replay_main", "compare", "EXPORT_USAGE", "REPLAY_USAGE"]
+
+EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
+
+EXPORT_USAGE = """usage: dloctl export RUN_DIR [--storage mcap|sqlite3|rosbag1] [--out PATH]
+
+Writes the run's trace as a ROS bag: RUN_DIR/rosbag (rosbag2 directory; MCAP by default) or
+RUN_DIR/rosbag.bag (ROS 1). An existing bag is never overwritten. A killed recording's MCAP (no
+metadata.yaml) is re-written complete with --recover BAG [--out PATH]."""
+
+REPLAY_USAGE = """usage: dloctl replay BAG_OR_RUN [group=name ...] [key=value ...]
+
+Runs the loop open-loop on a recording (a dloctl bag or run directory): the recorded markers and
+gripper poses in, estimator, Jacobian and law at every recorded cycle, nothing sent. Overrides change
+the recording's own config (estimator=kinematic jacobian=fd controller.gain=0.1 hydra.run.dir=DIR).
+Writes a run directory with replay.jsonl (recorded vs replayed twists, Γ̂0, Γ0,k+1, cosine).
+Exit 0: every recorded cycle replayed; 3: the replay ended early; 2: usage or config error."""
+
+PLUGIN_GROUPS = ("perception", "estimator", "jacobian", "robot")
+FORCED = ("perception", "robot", "clock", "task.initial", "task.target", "task.target_points", "task.max_iterations")
+
+
+def _fail(message: str, code: int = EXIT_USAGE) -> int:
+    print(f"dloctl: error: {message}", file=sys.stderr)
+    return code
+
+
+# ---------------------------------------------------------------------------------------------- export
+def export_main(args: list[str]) -> int:
+    """``dloctl export RUN_DIR [--storage S] [--out PATH]`` / ``dloctl export --recover BAG [--out PATH]``."""
+    if not args or any(a in ("-h", "--help") for a in args):
+        print(EXPORT_USAGE)
+        return EXIT_OK if args else EXIT_USAGE
+    storage, out, recover_bag, rest = "mcap", None, False, []
+    it = iter(args)
+    for a in it:
+        if a in ("--storage", "--out"):
+            value = next(it, None)
+            if value is None:
+                return _fail(f"{a} needs a value")
+            if a == "--storage":
+                storage = value
+            else:
+                out = Path(value)
+        elif a.startswith("--storage="):
+            storage = a.split("=", 1)[1]
+        elif a.startswith("--out="):
+            out = Path(a.split("=", 1)[1])
+        elif a == "--recover":
+            recover_bag = True
+        elif a.startswith("-"):
+            return _fail(f"unknown option {a!r}; see dloctl export --help")
+        else:
+            rest.append(a)
+    if len(rest) != 1:
+        return _fail(f"export takes one RUN_DIR, got {len(rest)}: {' '.join(rest) or '(none)'}")
+    from dloctl.bag.reader import load_rows, recover
+    from dloctl.bag.writer import STORAGES, bag_path, write_recording
+
+    try:
+        if recover_bag:
+            path = recover(Path(rest[0]), out)
+            print(f"dloctl: recovered {rest[0]} as {path}")
+            return EXIT_OK
+        if storage not in STORAGES:
+            return _fail(f"--storage must be one of {', '.join(STORAGES)}, got {storage!r}")
+        run_dir = Path(rest[0])
+        if not (run_dir / "trace.jsonl").is_file():
+            return _fail(f"{run_dir} is not a run directory (no trace.jsonl)")
+        from dloctl.loop.runfiles import check_trial_dir
+
+        check = check_trial_dir(run_dir)
+        if check.problems:
+            return _fail(f"{run_dir}: {check.problems[0]}")
+        rec = load_rows(run_dir)
+        target = out if out is not None else bag_path(run_dir, storage)
+        if storage == "rosbag1" and target.suffix != ".bag":
+            return _fail(f"--out {target}: a ROS 1 bag's name must end in .bag")
+        if target.exists():
+            return _fail(f"{target} exists already; remove it or give --out PATH")
+        n = write_recording(target, storage, rec.config_yaml, rec.setup, rec.rows, rec.summary, rec.epoch_ns)
+    except DloctlError as err:
+        return _fail(str(err))
+    except OSError as err:
+        return _fail(f"{err.filename or 'the bag'}: {err.strerror or err}")
+    print(f"dloctl: wrote {target} ({storage}): {len(rec.rows)} cycles, {n} messages")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------- replay
+def _group_node(group: str, name: str) -> dict[str, Any]:
+    """conf/<group>/<name>.yaml as a mapping (a plugin without a YAML: ``{name, params: {}}``)."""
+    from omegaconf import OmegaConf
+
+    from dloctl.services import conf_dir, group_options
+
+    if name in group_options(group):
+        node = OmegaConf.to_container(OmegaConf.load(conf_dir() / group / f"{name}.yaml"))
+        assert isinstance(node, dict)
+        node.pop("defaults", None)
+        return {str(k): v for k, v in node.items()}
+    if group in PLUGIN_GROUPS:
+        from dloctl.registry import available
+
+        if name in available(group):
+            return {"name": name, "params": {}}
+    raise ConfigError(f"unknown {group} {name!r}; valid: {', '.join(group_options(group))}")
+
+
+def replay_config(rec: Any, overrides: list[str]) -> tuple[Any, Any, Path | None]:
+    """(DictConfig, RunConfig, run dir or None) of a replay of ``rec`` with ``overrides``. Raises ConfigError."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from dloctl.config import DAY_S, RunConfig, register_schemas, validate_run
+
+    if not rec.config_yaml.strip():
+        raise ConfigError(f"{rec.path}: the recording carries no config (/dloctl/config or config.yaml); it cannot be replayed")
+    if not rec.rows:
+        raise ConfigError(f"{rec.path}: the recording has no cycles")
+    register_schemas()
+    run_dir: Path | None = None
+    try:
+        base = OmegaConf.create(rec.config_yaml)
+        base.pop("run_dir", None)
+        base.pop("hydra", None)
+        base.ui = "console"
+        base.record = "none"
+        for item in overrides:
+            key, eq, value = item.partition("=")
+            key = key.lstrip("+~")
+            if not eq:
+                raise ConfigError(f"argument {item!r} is not key=value")
+            if key == "hydra.run.dir":
+                run_dir = Path(value)
+                continue
+            if key.split(".")[0] in ("perception", "robot") or key in FORCED:
+                raise ConfigError(f"{key} is set by the replay (perception=replay, robot=replay, clock=sim, the recorded task); "
+                                  "change the estimator, jacobian, controller or object instead")
+            if key in PLUGIN_GROUPS or key in ("controller", "object", "task"):
+                base[key] = _group_node(key, value)
+            else:
+                base = OmegaConf.merge(base, OmegaConf.from_dotlist([f"{key}={value}"]))
+        src = str(Path(rec.path).resolve())
+        base.perception = {"name": "replay", "params": {"source": src, "time_base": "cycle"}}
+        base.robot = {"name": "replay", "params": {"source": src}}
+        base.clock = "sim"
+        base.task.initial = "current"
+        base.task.target = "points"
+        base.task.target_points = rec.setup["target"]
+        base.task.max_iterations = len(rec.rows)
+        base.task.timeout_s = DAY_S
+        base.task.stall_s = DAY_S
+        cfg = OmegaConf.merge(OmegaConf.structured(RunConfig), base)
+        rc = OmegaConf.to_object(cfg)
+    except (OmegaConfBaseException, ValueError, KeyError) as err:
+        if isinstance(err, ConfigError):
+            raise
+        raise ConfigError(" ".join(str(err).split()).split(" full_key")[0]) from None
+    assert isinstance(rc, RunConfig)
+    validate_run(rc)
+    return cfg, rc, run_dir
+
+
+def _max_diff(a: list[Any] | None, b: list[Any] | None) -> float:
+    """Largest |a - b| of two equally shaped nested lists (inf if the shapes differ; NaN = NaN)."""
+    import numpy as np
+
+    x = np.asarray(a if a else [], dtype=float)
+    y = np.asarray(b if b else [], dtype=float)
+    if x.shape != y.shape:
+        return math.inf
+    if x.size == 0:
+        return 0.0
+    d = np.abs(x - y)
+    d[np.isnan(x) & np.isnan(y)] = 0.0
+    return float(np.max(np.where(np.isnan(d), np.inf, d)))
+
+
+def compare(recorded: list[dict[str, Any]], replayed: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per cycle and in total: recorded vs replayed twists (``command_diff``: replayed - recorded, per arm
+    v [m/s], ω [rad/s]), Γ̂0, Γ0,k+1, and the cosine of predicted vs measured marker motion."""
+    import numpy as np
+
+    out = []
+    for rec, rep in zip(recorded, replayed, strict=False):
+        c_rec = np.asarray(rec.get("commands") or [], dtype=float)
+        c_rep = np.asarray(rep.get("commands") or [], dtype=float)
+        diff = (c_rep - c_rec).tolist() if c_rec.shape == c_rep.shape else []
+        keys = ("gamma_hat", "gamma_next", "commands")
+        exact = all((rec.get(k) or []) == (rep.get(k) or []) for k in keys)
+        out.append({
+            "iteration": rep["iteration"], "commands_recorded": rec.get("commands"), "commands_replayed": rep.get("commands"),
+            "command_diff": diff, "command_diff_max": _max_diff(rec.get("commands"), rep.get("commands")),
+            "gamma_hat_diff_max": _max_diff(rec.get("gamma_hat"), rep.get("gamma_hat")),
+            "gamma_next_diff_max": _max_diff(rec.get("gamma_next"), rep.get("gamma_next")),
+            "identical": exact, "cosine": rep.get("cosine"), "cosine_recorded": rec.get("cosine"),
+        })
+
+    def mx(key: str) -> float:
+        vals = [r[key] for r in out]
+        return max(vals) if vals else math.nan
+
+    def mean(key: str) -> float | None:
+        vals = [r[key] for r in out if r[key] is not None and math.isfinite(r[key])]
+        return float(np.mean(vals)) if vals else None
+
+    total = {
+        "cycles_recorded": len(recorded), "cycles_replayed": len(replayed), "identical_cycles": sum(r["identical"] for r in out),
+        "command_diff_max": mx("command_diff_max"), "gamma_hat_diff_max": mx("gamma_hat_diff_max"),
+        "gamma_next_diff_max": mx("gamma_next_diff_max"), "mean_cosine": mean("cosine"), "mean_cosine_recorded": mean("cosine_recorded"),
+    }
+    return out, total
+
+
+def _finite_json(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite_json(v) for v in obj]
+    return obj
+
+
+def replay_main(args: list[str]) -> int:
+    """``dloctl replay BAG_OR_RUN [overrides]``; returns the exit code."""
+    if not args or any(a in ("-h", "--help") for a in args):
+        print(REPLAY_USAGE)
+        return EXIT_OK if args else EXIT_USAGE
+    flags = [a for a in args[1:] if a.startswith("-")]
+    if flags or args[0].startswith("-"):
+        return _fail(f"dloctl replay takes BAG_OR_RUN and key=value arguments only, not {(flags or args)[0]!r}")
+    from dloctl.bag.reader import load_rows
+    from dloctl.loop.rundir import RunDirLock, check_creatable, check_free, signals_as_interrupt
+    from dloctl.services import EXIT_INTERRUPTED, _run_locked
+
+    try:
+        rec = load_rows(Path(args[0]))
+        cfg, rc, run_dir = replay_config(rec, args[1:])
+        if run_dir is None:
+            stamp = datetime.now().strftime("%Y-%m-%d/%H-%M-%S-%f")
+            run_dir = Path("runs") / f"{stamp}_replay_{rc.object.name}_{rc.task.name}_s{rc.seed}"
+        check_creatable(run_dir)
+        if run_dir.is_dir():
+            check_free(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except DloctlError as err:
+        return _fail(str(err))
+    with signals_as_interrupt():
+        try:
+            lock = RunDirLock(run_dir).acquire()
+        except DloctlError as err:
+            return _fail(str(err))
+        except KeyboardInterrupt:
+            return _fail("interrupted", EXIT_INTERRUPTED)
+        try:
+            code = _run_locked(cfg, run_dir)
+        finally:
+            lock.release()
+    from dloctl.loop.records import read_trace
+
+    replayed = read_trace(str(run_dir / "trace.jsonl")) if (run_dir / "trace.jsonl").exists() else []
+    per_cycle, total = compare(rec.rows, replayed)
+    with open(run_dir / "replay.jsonl", "w", encoding="utf-8") as fh:
+        for row in per_cycle:
+            fh.write(json.dumps(_finite_json(row)) + "\n")
+    total["source"] = str(rec.path)
+    (run_dir / "replay.json").write_text(json.dumps(_finite_json(total), indent=2), encoding="utf-8")
+    print(f"dloctl: replayed {total['cycles_replayed']} of {total['cycles_recorded']} recorded cycles -> {run_dir}: "
+          f"{total['identical_cycles']} identical (Γ̂0, Γ0,k+1, twists); largest differences: twist {total['command_diff_max']:.3g}, "
+          f"Γ̂0 {total['gamma_hat_diff_max']:.3g}, Γ0,k+1 {total['gamma_next_diff_max']:.3g}; mean cosine "
+          f"{total['mean_cosine'] if total['mean_cosine'] is not None else float('nan'):.3f} "
+          f"(recorded {total['mean_cosine_recorded'] if total['mean_cosine_recorded'] is not None else float('nan'):.3f})")
+    if code in (EXIT_USAGE, EXIT_INTERRUPTED, EXIT_INTERNAL):
+        return code
+    return EXIT_OK if total["cycles_replayed"] == total["cycles_recorded"] else 3
