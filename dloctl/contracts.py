@@ -146,6 +146,8 @@ class EstimatorInput:
         grippers: current gripper poses (index 0 holds s = 0 when two arms, else the single arm holds
             s = L); previous: Γ̂0 of the previous cycle (None at t = 0); commanded: Γ0,k+1 of the previous
             cycle; pinv: the previous cycle's K J^† in physical units (12, 3 n_c) or None.
+        wrenches: (n_arms, 6) what ``Robot.wrenches()`` read at the same instant as ``grippers`` (force [N]
+            and moment [N m] the object exerts on each gripper, world frame), None if it measures none.
     """
 
     frame: Frame
@@ -155,6 +157,7 @@ class EstimatorInput:
     commanded: Gamma0 | None = None
     step: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    wrenches: np.ndarray | None = None
 
 
 @runtime_checkable

@@ -133,6 +133,7 @@ class _LoopState:
     end_targets: str
     divergence: DivergenceGuard | None = None
     hold_until: float = -math.inf  # active time until which the divergence guard holds the arms [s]
+    wrenches: Any = None  # the robot's wrenches read with this cycle's gripper poses
     k: int = 0
     mean: float = math.nan
     maxe: float = math.nan
@@ -533,7 +534,8 @@ class Trial:
         eps = (self.target - frame.markers).reshape(-1)
         data = EstimatorInput(frame, eps, grippers, st.gamma_hat, st.gamma_next,
                               None if st.gain_pinv_prev is None else st.gain_pinv_prev @ eps,
-                              extra={"jacobian": st.jac_prev})
+                              extra={"jacobian": st.jac_prev},
+                              wrenches=None if st.wrenches is None else np.asarray(st.wrenches, dtype=float))
         gamma_hat = P.estimator.initialize(data) if st.gamma_hat is None else P.estimator.update(data)
         # an estimator that adapts the model's parameters exposes the adapted copy
         model = P.estimator.model if self.adapting else self.model
@@ -647,6 +649,7 @@ class Trial:
             st.markers = frame.markers
             t1 = time.perf_counter()
             grippers = P.robot.grippers()
+            st.wrenches = P.robot.wrenches()  # the same instant as the poses: what a force-torque estimator reads
             if frame.seq != last_seq:
                 last_new_frame_t = now
                 last_seq = frame.seq

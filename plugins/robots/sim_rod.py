@@ -8,14 +8,33 @@ slippage moves the object's grasped end relative to a gripper, growing linearly 
 
 The :class:`SimulatedObject` is exposed as ``robot.world`` so the ``sim`` perception reads the same
 object (shared explicitly through the PluginContext, no globals).
+
+Wrench sensing (``wrench_sensor``; docs/force_torque.md). ``ideal`` (default) returns the object's true
+end wrenches. ``ft_sensor`` (a 6-axis F/T sensor between flange and gripper, e.g. an ATI Net F/T) and
+``franka_estimate`` (Franka's ``O_F_ext_hat_K``, estimated from joint torques) return, per arm, what
+the sensor reads, rotated to the world frame with moments about the gripper pose's origin:
+
+    f = f_obj + m_g g + b_f + w_f,    m = m_obj + (c - p_g) x m_g g + b_m + w_m
+
+(f_obj, m_obj the object's wrench on the gripper about p_g; m_g, c the mass and world centre of mass
+of the gripper hanging between sensor and rod, ``gripper_mass_kg``/``gripper_com_m``; w white Gaussian
+noise of σ ``wrench_noise_force_n``/``wrench_noise_moment_nm`` per axis). The kinds differ in the
+bias b = ``wrench_bias``: fixed in the sensor's (gripper's) frame for ``ft_sensor``, which turns with
+the gripper, fixed in the world (robot base) frame for ``franka_estimate``, whose offsets come from the
+joint-torque sensors and the configured load. A new sample is taken every 1 / ``wrench_rate_hz`` of
+simulated time (0: every simulation step) and held until the next; the noise comes from a stream of
+its own, so switching the sensor on changes no other draw.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
 
 import numpy as np
+from dloctl_plugins.robots.sim_mocap import MocapServeConfig, start_mocap
 
 from dloctl.contracts import PluginContext, Pose
 from dloctl.errors import ConfigError, ConvergenceError, HardwareError
@@ -23,7 +42,15 @@ from dloctl.rod import RodModel, RodShape, solve_clamped_clamped
 from dloctl.rod.so3 import exp_so3, log_so3
 from dloctl.validation import spec
 
-__all__ = ["SimRodRobot", "SimulatedObject", "SimRodConfig"]
+__all__ = ["SimRodRobot", "SimulatedObject", "SimRodConfig", "WrenchSensor", "WrenchSampler"]
+
+
+class WrenchSensor(StrEnum):
+    """How ``wrenches()`` measures (module doc)."""
+
+    ideal = "ideal"
+    ft_sensor = "ft_sensor"
+    franka_estimate = "franka_estimate"
 
 
 @dataclass
@@ -49,6 +76,17 @@ class SimRodConfig:
     slip_along_m: float = spec(0.0, ge=-1.0, le=1.0, unit="m")  # final slip of the s = L end along its axis [m] (paper: 0.01-0.02)
     slip_about_rad: float = spec(0.0, ge=-2 * math.pi, le=2 * math.pi, unit="rad")  # final slip about the axis [rad] (paper: up to pi/2)
     slip_duration_s: float = spec(5.0, gt=0, le=1e4, unit="s")
+    # wrench sensing (module doc): ideal = the object's true end wrenches, nothing else allowed
+    wrench_sensor: WrenchSensor = WrenchSensor.ideal
+    wrench_noise_force_n: float = spec(0.0, ge=0, le=1000.0, unit="N")  # σ per axis (F/T sensor ~0.05, Franka estimate ~0.5)
+    wrench_noise_moment_nm: float = spec(0.0, ge=0, le=1000.0, unit="N m")  # σ per axis (~0.002 / ~0.05)
+    # constant offset (fx, fy, fz [N], mx, my, mz [N m]): sensor frame for ft_sensor, world for franka_estimate
+    wrench_bias: list[float] = spec([0.0] * 6, ge=-1000.0, le=1000.0, length=6)
+    wrench_rate_hz: float = spec(0.0, ge=0, le=1e5, unit="Hz")  # sample rate; 0: a sample every simulation step
+    gripper_mass_kg: float = spec(0.0, ge=0, le=100.0, unit="kg")  # hanging between sensor and rod (not compensated by the sensor)
+    gripper_com_m: list[float] = spec([0.0, 0.0, 0.0], ge=-1.0, le=1.0, length=3, unit="m")  # in the gripper frame, from the rod end [m]
+    # the object's markers streamed over NatNet by a Motive emulator (plugins/robots/sim_mocap.py)
+    mocap: MocapServeConfig = field(default_factory=MocapServeConfig)
 
 
 def true_model(model: RodModel, cfg: SimRodConfig) -> RodModel:
@@ -67,6 +105,62 @@ def true_model(model: RodModel, cfg: SimRodConfig) -> RodModel:
     except ValueError as err:
         raise ConfigError(f"robot sim_rod: {err}") from None
     return true
+
+
+_NOISE_STREAM = 0x57524E43  # spawn key of the wrench-noise stream ("WRNC"), never one of spawn()'s small indices
+
+
+def _noise_stream(rng: np.random.Generator) -> np.random.Generator:
+    """A generator of its own derived from the run's ``rng`` without drawing from it or spawning (so
+    every other plugin's draws stay what they were)."""
+    ss = getattr(rng.bit_generator, "seed_seq", None)
+    if isinstance(ss, np.random.SeedSequence):
+        return np.random.default_rng(np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, _NOISE_STREAM)))
+    return rng.spawn(1)[0]  # pragma: no cover - a generator not built from a SeedSequence
+
+
+class WrenchSampler:
+    """The simulated wrench sensor of every arm (module doc): a sample every 1 / ``rate_hz`` [s] of
+    simulated time (every step when 0), held in between.
+
+    ``sample`` takes the true wrenches (n_arms, 6) the object exerts on the grippers (world frame,
+    moments about each gripper pose's origin) and the gripper poses; ``reading`` is the held sample."""
+
+    def __init__(self, cfg: SimRodConfig, rng: np.random.Generator, gravity: np.ndarray) -> None:
+        self.kind = WrenchSensor(cfg.wrench_sensor)
+        self.sigma_f, self.sigma_m = float(cfg.wrench_noise_force_n), float(cfg.wrench_noise_moment_nm)
+        self.bias = np.asarray(cfg.wrench_bias, dtype=float)
+        self.rate_hz = float(cfg.wrench_rate_hz)
+        self.weight = float(cfg.gripper_mass_kg) * np.asarray(gravity, dtype=float)  # [N], world
+        self.com = np.asarray(cfg.gripper_com_m, dtype=float)  # gripper frame, from the rod end [m]
+        self.rng = _noise_stream(rng)
+        self.reading: np.ndarray | None = None
+        self.samples = 0
+        self._index: int | None = None
+
+    def due(self, time_s: float) -> bool:
+        """Whether a new sample is taken at ``time_s`` (the first of its sample period)."""
+        if self.rate_hz == 0.0:
+            return True
+        k = math.floor(time_s * self.rate_hz + 1e-9)  # the tolerance keeps k/rate itself in period k
+        if k == self._index:
+            return False
+        self._index = k
+        return True
+
+    def sample(self, true: np.ndarray, grippers: list[Pose]) -> None:
+        out = np.empty_like(true)
+        for i, g in enumerate(grippers):
+            f = true[i, :3] + self.weight
+            m = true[i, 3:] + np.cross(g.R @ self.com, self.weight)
+            if self.kind is WrenchSensor.ft_sensor:
+                f, m = f + g.R @ self.bias[:3], m + g.R @ self.bias[3:]
+            else:
+                f, m = f + self.bias[:3], m + self.bias[3:]
+            out[i, :3] = f + self.rng.normal(0.0, self.sigma_f, 3) if self.sigma_f else f
+            out[i, 3:] = m + self.rng.normal(0.0, self.sigma_m, 3) if self.sigma_m else m
+        self.reading = out
+        self.samples += 1
 
 
 class SimulatedObject:
@@ -164,6 +258,19 @@ class SimRodRobot:
         self._twist = np.zeros((self.arms, 6))
         self.time_s = 0.0
         self.stopped = False
+        self.sensor: WrenchSampler | None = None
+        self._mocap: Any = None
+        if WrenchSensor(config.wrench_sensor) is not WrenchSensor.ideal:
+            self.sensor = WrenchSampler(config, context.rng, self.world.model.gravity)
+        else:
+            for name in ("wrench_noise_force_n", "wrench_noise_moment_nm", "wrench_rate_hz", "gripper_mass_kg"):
+                if getattr(config, name) != 0:
+                    raise ConfigError(f"robot.params.{name}={getattr(config, name)!r} needs a sensor model: "
+                                      "robot.params.wrench_sensor=ft_sensor or franka_estimate (ideal has no errors)")
+            for name in ("wrench_bias", "gripper_com_m"):
+                if any(getattr(config, name)):
+                    raise ConfigError(f"robot.params.{name}={list(getattr(config, name))!r} needs a sensor model: "
+                                      "robot.params.wrench_sensor=ft_sensor or franka_estimate (ideal has no errors)")
         if context.initial_poses is not None:
             self.place(context.initial_poses)
 
@@ -178,6 +285,16 @@ class SimRodRobot:
         self.world._ends = None
         start, end = self.world.end_poses(self._object_ends())
         self.world.settle(start, end)
+        if self.sensor is not None:
+            self.sensor.due(self.time_s)
+            self._sample()
+
+    def _sample(self) -> None:
+        """A new sensor sample of the object's current wrenches."""
+        assert self.sensor is not None
+        true = self.true_wrenches()
+        if true is not None:
+            self.sensor.sample(true, self._poses)
 
     def _slip(self) -> tuple[float, float]:
         c = self.config
@@ -227,6 +344,8 @@ class SimRodRobot:
             self.world.settle(start, end)
         except ConvergenceError as err:
             raise HardwareError(f"simulated object has no equilibrium at the commanded poses: {err}") from None
+        if self.sensor is not None and self.sensor.due(self.time_s):
+            self._sample()
 
     def hold(self) -> None:
         self._twist[:] = 0.0
@@ -241,7 +360,10 @@ class SimRodRobot:
 
     def wrenches(self) -> np.ndarray | None:
         """Force and moment the object exerts on each gripper (world frame): (n0, m0) at s = 0 and
-        (-n(L), -m(L)) at s = L, n and m being the internal force and moment of the rod."""
+        (-n(L), -m(L)) at s = L, n and m being the internal force and moment of the rod; with a sensor
+        model (``wrench_sensor``), the held sample of what the sensor reads (module doc)."""
+        if self.sensor is not None:
+            return None if self.sensor.reading is None else self.sensor.reading.copy()
         shape = self.world.shape
         if shape is None:
             return None
@@ -249,8 +371,35 @@ class SimRodRobot:
         wl = -np.concatenate([shape.n[-1], shape.m[-1]])
         return np.vstack([w0, wl]) if self.arms == 2 else wl[None, :]
 
+    def true_wrenches(self) -> np.ndarray | None:
+        """(n_arms, 6) the object's true wrench on each gripper, world frame, moments about the gripper
+        pose's origin (the rod end's, unless the s = L end has slipped along its gripper)."""
+        shape = self.world.shape
+        if shape is None:
+            return None
+        ends = self._object_ends()
+        rows = []
+        if self.arms == 2:
+            rows.append(np.concatenate([shape.n[0], shape.m[0]]))
+        f, m = -shape.n[-1], -shape.m[-1]
+        rows.append(np.concatenate([f, m + np.cross(ends[-1].p - self._poses[-1].p, f)]))
+        return np.vstack(rows)
+
     def open(self) -> None:
-        """Nothing to connect: the simulation is built with the plugin."""
+        """Nothing to connect (the simulation is built with the plugin); with ``mocap.serve`` the Motive
+        emulator starts streaming the object's markers (HardwareError if its port cannot be bound)."""
+        if self._mocap is None and self.config.mocap.serve:
+            self._mocap = start_mocap(self.config.mocap, self._true_markers, self.grippers, seed=0)
+
+    def _true_markers(self) -> np.ndarray:
+        """The emulator's source (its own thread): the object's markers, NaN before it is placed."""
+        try:
+            return self.world.markers()
+        except Exception:  # not placed yet, or a shape being replaced: nothing visible this frame
+            return np.full((len(self.world.marker_s), 3), np.nan)
 
     def close(self) -> None:
         self.stop()
+        if self._mocap is not None:
+            self._mocap.stop()
+            self._mocap = None
