@@ -227,9 +227,7 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
                 # KeyboardInterrupt into Textual, which closed the app and so ended the trial as "the
                 # terminal UI closed": it was an interrupt
                 summary = _write_interrupted(writer, cfg, run_dir)
-            from dloctl.tui.view import print_summary
-
-            print_summary(summary)  # the same line a console run ends with, once the UI has gone
+            ConsoleSink().on_end(summary)  # the same line a console run ends with, once the UI has gone
         else:
             summary = trial.run()
     except KeyboardInterrupt:

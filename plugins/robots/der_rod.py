@@ -504,10 +504,11 @@ class DerRod:
                     break
             else:
                 if not (pd and size < 1e-4):  # else the Newton region, where E's rounding hides the decrease
-                    raise ConvergenceError(f"der_rod: no decrease of the energy along the Newton step (iteration {it})")
+                    raise ConvergenceError(f"der_rod: no decrease of the energy along the Newton step (iteration {it})",
+                                           float(np.max(np.abs(gs))), it)
                 q = q.copy()
                 q[free] += step
-        raise ConvergenceError(f"der_rod: no equilibrium after {max_iter} Newton iterations")
+        raise ConvergenceError(f"der_rod: no equilibrium after {max_iter} Newton iterations", float(np.max(np.abs(gs))), max_iter)
 
     def wrench(self, g: np.ndarray, x: np.ndarray, t: np.ndarray, edge: int, p: np.ndarray) -> np.ndarray:
         """(6,) force [N] and moment about ``p`` [N m] the rod exerts on the clamp of edge ``edge`` (module doc)."""
