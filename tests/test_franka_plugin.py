@@ -226,3 +226,46 @@ def test_the_robot_side_limits_are_the_supervisors_where_those_are_lower(fake: _
     lever = float(np.linalg.norm(arm.F_T_G[:3, 3] - franka.pose_matrix(franka.HAND_TCP, "x")[:3, 3]))
     assert arm.robot.translation_velocity_limit.value == pytest.approx(0.05 + 0.6 * lever)
     assert arm.robot.rotation_velocity_limit.value == pytest.approx(0.6)
+
+
+def test_a_net_ft_sensor_gives_the_wrench_at_the_rod_end_in_the_world(fake: _Fake) -> None:
+    """An arm with ``netft_host``: its wrench comes over RDT/UDP from the sensor (here the Net F/T
+    emulator on loopback), rotated from the sensor frame into the world and its moment carried from the
+    sensor's origin to the rod end: m_G = m_S + (p_S - p_G) x f (reference: rigid-body statics)."""
+    from dloctl.netft import NetFTEmulator
+
+    w_sensor = np.array([1.0, -2.0, 3.0, 0.1, 0.2, -0.3])
+    emu = NetFTEmulator(lambda: w_sensor)
+    try:
+        arms = [{**TWO[0], "netft_host": emu.address[0], "netft_port": emu.address[1], "sensor_pose": [0, 0, 0.02, 0, 0, 0.5]}, TWO[1]]
+        r = build({"arms": arms})
+        r.open()
+        arm = r._arms[0]
+        assert arm.netft is not None and r._arms[1].netft is None
+        O_T_S = arm.O_T_EE @ arm.EE_T_S
+        # the sensor frame is the flange's, 2 cm along its z and turned 0.5 rad about it
+        F_T_S = franka.pose_matrix([0, 0, 0.02, 0, 0, 0.5], "s")
+        O_T_F = arm.O_T_EE @ np.linalg.inv(franka.pose_matrix(franka.HAND_TCP, "tcp"))
+        assert np.allclose(O_T_S, O_T_F @ F_T_S, atol=1e-12)
+        W_T_S = arm.W_T_O @ O_T_S
+        W_T_G = arm.W_T_O @ arm.O_T_EE @ arm.EE_T_G
+        f = W_T_S[:3, :3] @ w_sensor[:3]
+        m = W_T_S[:3, :3] @ w_sensor[3:] + np.cross(W_T_S[:3, 3] - W_T_G[:3, 3], f)
+        got = r.wrenches()
+        assert got.shape == (2, 6) and np.allclose(got[0], np.concatenate([f, m]), atol=1e-5)  # counts: 1e-6 N resolution
+        r.close()
+        assert arm.netft is None
+    finally:
+        emu.close()
+
+
+def test_an_unreachable_net_ft_sensor_is_one_line_naming_the_arm(fake: _Fake) -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a port nobody answers on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    r = build({"arms": [{**TWO[0], "netft_host": "127.0.0.1", "netft_port": port}, TWO[1]]})
+    with pytest.raises(HardwareError, match=r"^robot franka: arm 0 \(10\.0\.0\.2, holds s0\): Net F/T 127\.0\.0\.1:\d+: ") as err:
+        r.open()
+    assert "\n" not in str(err.value)

@@ -94,6 +94,13 @@ class ArmConfig:
     relative_dynamics_factor: float = spec(0.2, gt=0, le=1.0, why="franky's scaling of the robot's velocity/acceleration/jerk limits")
     torque_thresholds: list[float] = spec([20.0] * 7, gt=0, le=100.0, length=7, unit="N m", why="collision thresholds per joint")
     force_thresholds: list[float] = spec([30.0] * 6, gt=0, le=200.0, length=6, unit="N", why="Cartesian collision thresholds (x y z, moments)")
+    # an ATI Net F/T sensor between flange and gripper (dloctl.netft, RDT over UDP): its wrench instead of O_F_ext_hat_K
+    netft_host: str = spec("", pattern=rf"^$|^{HOST_PATTERN}$", why="the sensor's address; empty: the wrench is libfranka's O_F_ext_hat_K")
+    netft_port: int = spec(49152, ge=1, le=65535, why="the sensor's RDT port")
+    netft_counts_per_force: float = spec(1_000_000.0, gt=0, le=1e9, why="the sensor's calibration (Net F/T web page), counts per N")
+    netft_counts_per_torque: float = spec(1_000_000.0, gt=0, le=1e9, why="counts per N m")
+    sensor_pose: list[float] = spec([0.0] * 6, ge=-4.0, le=4.0, min_length=6, max_length=12,
+                                    why="F_T_S, the sensor frame in the flange frame: x y z [m] + rotation")
 
 
 def _two_arms() -> list[ArmConfig]:
@@ -193,6 +200,8 @@ class _Arm:
     EE_T_K: np.ndarray = field(default_factory=lambda: np.eye(4))
     O_T_EE: np.ndarray = field(default_factory=lambda: np.eye(4))
     f_ext: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    netft: Any = None  # a dloctl.netft.NetFTClient when the arm has a Net F/T sensor
+    EE_T_S: np.ndarray = field(default_factory=lambda: np.eye(4))  # the sensor frame in the EE frame
     success_rate: float = 1.0
     time_s: float = math.nan  # the robot's own clock (1 ms per state packet)
 
@@ -275,9 +284,26 @@ class FrankaRobot:
                 self._read(arm)
                 arm.EE_T_G = _inv(_matrix(arm.robot.state.F_T_EE)) @ arm.F_T_G
                 arm.EE_T_K = _matrix(arm.robot.state.EE_T_K)
+                if arm.cfg.netft_host:
+                    arm.netft = self._open_netft(arm)
         except BaseException:
             self.close()
             raise
+
+    def _open_netft(self, arm: _Arm) -> Any:
+        """Start the arm's Net F/T stream and wait for its first record. Raises HardwareError naming the arm."""
+        from dloctl.netft import NetFTClient
+
+        c = arm.cfg
+        client = NetFTClient(c.netft_host, c.netft_port, c.netft_counts_per_force, c.netft_counts_per_torque)
+        try:
+            client.open()
+            client.read()
+        except HardwareError as err:
+            client.close()
+            raise HardwareError(f"{self._where(arm)}: {err}") from None
+        arm.EE_T_S = _inv(_matrix(arm.robot.state.F_T_EE)) @ pose_matrix(c.sensor_pose, f"robot.params.arms[{arm.index}].sensor_pose")
+        return client
 
     def _where(self, arm: _Arm) -> str:
         return f"robot franka: arm {arm.index} ({arm.cfg.host}, holds {End(arm.cfg.holds).value})"
@@ -352,6 +378,9 @@ class FrankaRobot:
             self.stop()
         for arm in self._arms:
             arm.robot = None
+            if arm.netft is not None:
+                arm.netft.close()
+                arm.netft = None
 
     # ------------------------------------------------------------------ state
     def grippers(self) -> list[Pose]:
@@ -380,6 +409,14 @@ class FrankaRobot:
         rows = []
         for arm in self._arms:
             p_g = (arm.O_T_EE @ arm.EE_T_G)[:3, 3]
+            if arm.netft is not None:
+                # the sensor reports the wrench on its tool side (gripper + object) in its own frame S:
+                # rotate into O and carry the moment from S's origin to the rod end, then into W
+                O_T_S = arm.O_T_EE @ arm.EE_T_S
+                w = np.asarray(arm.netft.read().wrench, dtype=float)
+                f_o, m_o = O_T_S[:3, :3] @ w[:3], O_T_S[:3, :3] @ w[3:]
+                rows.append(gripper_wrench(np.concatenate([f_o, m_o]), 1.0, arm.W_T_O[:3, :3], O_T_S[:3, 3], p_g))
+                continue
             p_k = (arm.O_T_EE @ arm.EE_T_K)[:3, 3]
             rows.append(gripper_wrench(arm.f_ext, self.config.wrench_sign, arm.W_T_O[:3, :3], p_k, p_g))
         return np.array(rows)
