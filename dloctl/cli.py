@@ -74,6 +74,7 @@ TUI_KEYS: tuple[tuple[str, str, str], ...] = (
     ("plus,equals_sign", "+ or =", "K+"),
     ("minus", "-", "K-"),
     ("q", "q", "quit"),
+    ("r", "r", "recover the arms (asks y/n)"),
     ("ctrl+c", "ctrl+c", "interrupt"),
     ("question_mark", "?", "keys"),
 )

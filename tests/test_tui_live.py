@@ -200,3 +200,54 @@ def test_a_signal_during_the_cli_run_ends_the_trial_interrupted_and_closes_the_a
     assert summary["status"] == "interrupted" and summary["reason"] == f"interrupted by {signals[0]}"
     assert trial.plugins.robot.stopped
     assert len(notices) == len(signals) - 1 and all("signal again" in n for n in notices)
+
+
+def test_r_recovers_the_arms_only_after_the_end_and_only_when_confirmed(tmp_path: Path, monkeypatch) -> None:
+    """``r`` while the trial runs says to stop first; afterwards it asks, ``n`` does nothing, ``y`` builds a
+    fresh robot from the trial's config, opens it, calls ``recover()`` and closes it. (The robot here is a
+    stand-in recording calls: the Franka plugin's recover() itself is tested against franky-sim.)"""
+    from dloctl import registry
+
+    calls: list[str] = []
+
+    class Recoverable:
+        def __init__(self, *a: object) -> None:
+            pass
+
+        def open(self) -> None:
+            calls.append("open")
+
+        def recover(self) -> list[str]:
+            calls.append("recover")
+            return ["arm 0: recovered"]
+
+        def close(self) -> None:
+            calls.append("close")
+
+    trial = build_trial(tmp_path, *ENDLESS)
+    notices: list[str] = []
+    monkeypatch.setattr(registry, "load_class", lambda group, name: Recoverable)
+    monkeypatch.setattr(registry, "build", lambda group, name, params, ctx: Recoverable())
+
+    async def scenario() -> None:
+        app = TrialApp(trial)
+        app.notify = lambda message, **_: notices.append(str(message))  # type: ignore[method-assign]
+        async with app.run_test(size=SIZE) as pilot:
+            await until(pilot, lambda: app.view.iterations > 0, what="the first iteration")
+            press(app, "r")
+            await until(pilot, lambda: any("only once the trial has ended" in n for n in notices), what="the refusal")
+            press(app, "s")
+            await until(pilot, lambda: app.view.finished, what="the safe stop")
+            press(app, "r")
+            await pilot.pause()
+            press(app, "n")
+            await until(pilot, lambda: any("not confirmed" in n for n in notices), what="the cancel")
+            assert calls == []
+            press(app, "r")
+            await pilot.pause()
+            press(app, "y")
+            await until(pilot, lambda: any("arm 0: recovered" in n for n in notices), what="the recovery")
+        assert calls == ["open", "recover", "close"]
+
+    run(scenario())
+    assert _summary(tmp_path)["status"] == "safety_stop"

@@ -30,6 +30,7 @@ from dloctl.loop import rundir
 from dloctl.loop.control import LoopControl
 from dloctl.loop.records import STATUS_ERROR, IterationRecord, TrialSummary
 from dloctl.loop.rundir import interrupt_reason, signal_count
+from dloctl.tui.confirm import ConfirmScreen
 from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
 from dloctl.tui.help import HelpScreen
 from dloctl.tui.view import TrialView
@@ -117,6 +118,7 @@ class TrialApp(App[TrialSummary | None]):
         Binding("plus,equals_sign", "gain(1)", "K+"),
         Binding("minus", "gain(-1)", "K-"),
         Binding("q", "quit", "quit"),
+        Binding("r", "recover", "recover the arms (asks y/n)", show=False),
         Binding("ctrl+c", "interrupt", "interrupt", show=False, priority=True),
         Binding("question_mark", "help", "keys"),
     ]
@@ -318,6 +320,53 @@ class TrialApp(App[TrialSummary | None]):
 
     def action_help(self) -> None:
         self.push_screen(HelpScreen(HELP_TEXT))
+
+    def action_recover(self) -> None:
+        """``r``: after a trial has ended (a reflex stops it ``safety_stop``), clear the arms' errors — an
+        explicit operator action, confirmed with ``y``. A fresh instance of the trial's robot plugin is
+        built from the same config and context, opened, asked to ``recover()`` and closed; nothing
+        restarts the trial. Robots without ``recover()`` say so."""
+        if not (self.finished.is_set() or self.view.finished):
+            self.notify("recover: only once the trial has ended (s: safe stop first)", timeout=4)
+            return
+        cfg, ctx = getattr(self.trial, "cfg", None), getattr(self.trial, "context", None)
+        from dloctl import registry
+
+        name = str(getattr(getattr(cfg, "robot", None), "name", "") or "")
+        try:
+            cls = registry.load_class("robot", name) if name else None
+        except Exception:  # noqa: BLE001  # a broken plugin: nothing to recover with
+            cls = None
+        if cls is None or ctx is None or not callable(getattr(cls, "recover", None)):
+            self.notify(f"recover: robot {name or '?'} has no error recovery", timeout=4)
+            return
+
+        def answered(yes: bool | None) -> None:
+            if yes:
+                self.notify("recovering the arms ...", timeout=3)
+                self._recover(name, dict(cfg.robot.params), ctx)  # type: ignore[union-attr]
+            else:
+                self.notify("recover: not confirmed; nothing done", timeout=3)
+
+        self.push_screen(ConfirmScreen(f"Recover the arms of robot {name} from their errors? They may move when released.\n"
+                                       "Check that the cell is clear and the object is safe.", "recover the arms"), answered)
+
+    @work(thread=True, exit_on_error=False, name="recover")
+    def _recover(self, name: str, params: dict[str, Any], ctx: Any) -> None:
+        from dloctl import registry
+        from dloctl.errors import DloctlError
+
+        try:
+            robot = registry.build("robot", name, params, ctx)
+            robot.open()
+            try:
+                lines = list(robot.recover())
+            finally:
+                robot.close()
+        except DloctlError as err:
+            self.call_from_thread(self.notify, f"recover failed: {err}", severity="error", timeout=8)
+            return
+        self.call_from_thread(self.notify, "\n".join(lines) or "recovered", timeout=8)
 
     async def action_quit(self) -> None:
         """Quit; a running trial is safe-stopped first and the app exits when its loop has ended."""

@@ -42,6 +42,8 @@ HELP_TEXT = """\
  s       safe stop: the arms stop, the trial ends
  + / -   gain K up / down one step, within its bounds
  q       quit (after a safe stop if the trial runs)
+ r       recover the arms' errors after the trial
+         ended (a Franka reflex); asks y / n
  ctrl+c  interrupt: the arms stop, the trial ends
          "interrupted", then quit
  ?       this help
