@@ -173,6 +173,9 @@ class MarkerTracker:
             raise ParameterError(f"length_m must be a finite length >= the last marker arclength ({s[-1]} m), got {length_m!r}")
         self.config = config
         self.marker_s = s.copy()
+        # the gate grows with the frames elapsed (dropped frames, a late read), but never beyond the
+        # closest two markers may come: past that a point could take its neighbour's marker
+        self._gate_cap = closest if n >= 2 else math.inf
         self._n = n
         self._start: np.ndarray | None = None
         self._guess: np.ndarray | None = None
@@ -310,6 +313,10 @@ class MarkerTracker:
                            ghosts=ghosts, invalid=invalid, ids=ids_out, id_changes=id_changes, reason=reason)
 
     # -- tracking ----------------------------------------------------------------------------------
+    def _gate(self, frames: int) -> float:
+        """The assignment gate [m] after ``frames`` mocap frames: max_jump_m per frame, capped."""
+        return min(self.config.max_jump_m * frames, self._gate_cap)
+
     def _usual_frame(self, pts: np.ndarray, ex: np.ndarray, id_arr: np.ndarray | None, frames: int) -> TrackResult | None:
         """The frame at 360 Hz, in one compiled pass: every control point tracked, exactly one usable
         input in each gate and none in two. Same result as the general path (which handles the rest);
@@ -323,7 +330,7 @@ class MarkerTracker:
             pts = np.array(pts)
         if not (ex.flags.c_contiguous and ex.flags.writeable):
             ex = np.array(ex)
-        c, counts = _usual_frame_kernel(pts, ex, pred, (cfg.max_jump_m * frames) ** 2, cfg.exclusion_radius_m ** 2,
+        c, counts = _usual_frame_kernel(pts, ex, pred, self._gate(frames) ** 2, cfg.exclusion_radius_m ** 2,
                                         cfg.ghost_distance_m ** 2)
         if c[0] < 0:
             return None
@@ -354,7 +361,7 @@ class MarkerTracker:
         cfg = self.config
         n = self._n
         m = cand.shape[0]
-        gate2 = (cfg.max_jump_m * frames) ** 2
+        gate2 = self._gate(frames) ** 2
         x = self._x
         # Expected positions: tracked points moved by their velocity, hidden ones where they were carried
         # (their velocity is zero).

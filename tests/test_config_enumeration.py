@@ -105,14 +105,27 @@ def test_core_field_refuses_bad_values_or_declares_them_valid(key: str, f: datac
         assert declared_valid(f, value), f"{key}={value!r} was accepted but is outside its declared range"
 
 
+def _get(obj: Any, dotted: str) -> Any:
+    """``obj.a.b`` for ``"a.b"`` (a plugin's nested Config dataclasses)."""
+    for part in dotted.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _nested(dotted: str, value: Any) -> dict[str, Any]:
+    """``{"a": {"b": value}}`` for ``"a.b"``: the params a user's ``group.params.a.b=value`` gives."""
+    head, _, rest = dotted.partition(".")
+    return {head: _nested(rest, value) if rest else value}
+
+
 @pytest.mark.parametrize(("group", "name", "key", "f"), plugin_fields(), ids=[f"{g}={n}:{k}" for g, n, k, _ in plugin_fields()])
 def test_plugin_field_refuses_bad_values_or_declares_them_valid(group: str, name: str, key: str, f: dataclasses.Field[Any]) -> None:
     cls = registry.load_class(group, name)
-    current = getattr(cls.Config(), key)
+    current = _get(cls.Config(), key)
     for bad in BAD_VALUES:
         value = value_for(f, current, bad)
         try:
-            registry.validate_params(group, name, cls, {key: value})
+            registry.validate_params(group, name, cls, _nested(key, value))
         except ConfigError as err:
             msg = str(err)
             assert "\n" not in msg, msg
@@ -141,7 +154,7 @@ def compose_cases() -> list[tuple[str, list[str]]]:
         seen.add((owner.__name__, _kind(f, current)))
         cases.append((key, [f"{key}=nan"]))
     for group, name, key, f in plugin_fields():
-        current = getattr(registry.load_class(group, name).Config(), key)
+        current = _get(registry.load_class(group, name).Config(), key)
         if (f"{group}={name}", _kind(f, current)) in seen:
             continue
         seen.add((f"{group}={name}", _kind(f, current)))

@@ -24,6 +24,9 @@ from dloctl.conformance import scene_context
 from dloctl.errors import HardwareError
 from dloctl.rod.so3 import log_so3
 
+# real-time trials and franky-sim servers: one at a time, on one xdist worker (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("realtime")
+
 pytest.importorskip("franky")  # in the dev extra; the import-time guard keeps a bare install collectable
 pytest.importorskip("franky_sim")
 

@@ -17,6 +17,9 @@ from pathlib import Path
 
 import pytest
 
+# real-time trials and franky-sim servers: one at a time, on one xdist worker (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("realtime")
+
 DLOCTL = [sys.executable, "-m", "dloctl.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR", "/tmp/numba-cache")}
 

@@ -36,7 +36,7 @@ from dloctl.contracts import (
     Robot,
 )
 from dloctl.control.fd import characteristic_scales
-from dloctl.errors import ConfigError, PluginError
+from dloctl.errors import ConfigError, HardwareError, PluginError
 from dloctl.loop.task import tangent_frame
 from dloctl.rod import Gamma0, RodModel, integrate, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
@@ -96,6 +96,9 @@ def test_every_group_has_a_builtin_plugin() -> None:
     assert groups == set(GROUPS)
 
 
+DRIVES_REAL_ARMS = {("robot", "franka")}
+
+
 def test_plugin_conforms_to_its_group_contract(plugin: tuple[str, str], sim: dict[str, Any]) -> None:
     group, name = plugin
     cls = registry.load_class(group, name)
@@ -104,6 +107,12 @@ def test_plugin_conforms_to_its_group_contract(plugin: tuple[str, str], sim: dic
     obj = registry.build(group, name, {}, ctx)  # default params, simulated context
     assert isinstance(obj, PROTOCOLS[group])
     assert isinstance(obj, cls)
+    if (group, name) in DRIVES_REAL_ARMS:
+        # nothing to drive without its robot: construction and the contract only here; its motions are
+        # checked through the real libfranka against franky-sim (tests/test_franka_sim.py)
+        with pytest.raises(HardwareError, match="not connected"):
+            obj.grippers()
+        return
     CHECKS[group](obj, ctx, sim)
 
 

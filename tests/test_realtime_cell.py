@@ -18,6 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# real-time trials and franky-sim servers: one at a time, on one xdist worker (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("realtime")
+
 CELL_MODULE = '''
 """A kinematic two-arm cell over a quasi-static rod: the contract's Robot and Perception, nothing more."""
 

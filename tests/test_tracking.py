@@ -361,6 +361,22 @@ def test_dropped_frames_widen_the_gate() -> None:
         assert bool(np.all(res.assigned >= 0)) is seen
 
 
+def test_the_widened_gate_never_reaches_the_closest_two_markers_may_come() -> None:
+    """After many dropped frames (a reader stalled by a loaded machine) the gate grows with the frames
+    elapsed, but is capped at (1 - gap_tolerance) x smallest gap - gap_slack_m (65 mm here): beyond it a
+    hidden point could take its neighbour's marker (seen once under load: a ghost 0.2 m away taken)."""
+    base = arc(S, 1.0)
+    t = tracker(predict_velocity=False)
+    t.update(base)
+    cap = (1.0 - t.config.gap_tolerance) * 0.1 - t.config.gap_slack_m
+    res = t.update(base + [cap - 0.005, 0.0, 0.0], frames=500)  # within the cap: still the same points
+    assert np.all(res.assigned >= 0)
+    t2 = tracker(predict_velocity=False)
+    t2.update(base)
+    res = t2.update(base + [cap + 0.01, 0.0, 0.0], frames=500)  # 500 x 20 mm would be 10 m: capped
+    assert np.all(res.assigned == -1) and res.lost == list(range(len(S)))
+
+
 def test_constant_velocity_prediction_follows_fast_motion() -> None:
     base = arc(S, 1.0)
     shifts = np.cumsum(np.minimum(np.arange(1, 16) * 0.004, 0.03))  # accelerates to 30 mm per frame

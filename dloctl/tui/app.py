@@ -357,7 +357,7 @@ class TrialApp(App[TrialSummary | None]):
         from dloctl.errors import DloctlError
 
         try:
-            robot = registry.build("robot", name, params, ctx)
+            robot: Any = registry.build("robot", name, params, ctx)  # a robot with recover(), checked by action_recover
             robot.open()
             try:
                 lines = list(robot.recover())

@@ -1,0 +1,90 @@
+"""``dloctl twin`` as a subprocess, for tests, benchmarks and rehearsal scripts: start it, wait for its
+``READY`` line, read its ``twin.json``, send control lines, stop it with SIGINT."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dloctl.errors import HardwareError
+
+__all__ = ["TwinProcess", "start_twin", "running_twin"]
+
+
+@dataclass
+class TwinProcess:
+    """A running ``dloctl twin``: ``info`` is its twin.json (addresses, truth, overrides)."""
+
+    proc: subprocess.Popen[str]
+    out_dir: Path
+    info: dict[str, Any] = field(default_factory=dict)
+    lines: list[str] = field(default_factory=list)
+    _ok: threading.Event = field(default_factory=threading.Event)
+
+    def _pump(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+            if line.startswith("OK"):
+                self._ok.set()
+
+    def send(self, line: str, timeout_s: float = 30.0) -> None:
+        """A control line (``reflex I NAME``, ``rate I X``, ``mocap stop``, ``mocap resume``), waited for."""
+        assert self.proc.stdin is not None
+        self._ok.clear()
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+        if not self._ok.wait(timeout_s):
+            raise HardwareError(f"twin: no answer to {line!r} within {timeout_s} s: {' | '.join(self.lines[-5:])}")
+
+    def stop(self) -> int:
+        """SIGINT, then wait (kill after 20 s). Returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        return int(self.proc.returncode)
+
+
+def start_twin(args: list[str], out_dir: Path, timeout_s: float = 180.0) -> TwinProcess:
+    """``python -m dloctl.cli twin ARGS --out OUT_DIR``, returned once it printed READY."""
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "disable")
+    proc = subprocess.Popen([sys.executable, "-m", "dloctl.cli", "twin", *args, "--out", str(out_dir)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, env=env)
+    tp = TwinProcess(proc, out_dir)
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        tp.lines.append(line.rstrip())
+        if line.startswith("READY"):
+            tp.info = json.loads((out_dir / "twin.json").read_text(encoding="utf-8"))
+            threading.Thread(target=tp._pump, daemon=True).start()
+            return tp
+    tp.stop()
+    raise HardwareError(f"dloctl twin did not get ready (exit {proc.poll()}): {' | '.join(tp.lines[-8:])}")
+
+
+@contextlib.contextmanager
+def running_twin(args: list[str], out_dir: Path) -> Iterator[TwinProcess]:
+    tp = start_twin(args, out_dir)
+    try:
+        yield tp
+    finally:
+        tp.stop()

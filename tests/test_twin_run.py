@@ -1,0 +1,112 @@
+"""The hardware code path end to end, as a user runs it: ``dloctl run perception=optitrack robot=franka
+task.target=file clock=realtime`` in a subprocess against ``dloctl twin`` (franky-sim arms on libfranka's
+protocol, the true cable, Motive over NatNet), commanded at 100 Hz.
+
+franky-sim runs at ~6-20 % of real time here (robot time / wall time; measured in each run's trace as
+``robot_status.robot_time_s`` against ``wall_s``), so the arms move at that fraction of the commanded
+speed in wall time: the trials take tens of seconds of wall time and are marked slow. The loop's stall
+timer counts wall time, so it is lengthened in proportion (``task.stall_s``).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dloctl.twin.process import TwinProcess, running_twin
+
+# the twin (franky-sim arms at 1 kHz + the cable + Motive in one process): a separate, opt-in suite
+pytestmark = [pytest.mark.twin, pytest.mark.xdist_group("realtime")]
+
+pytest.importorskip("franky")
+pytest.importorskip("franky_sim")
+
+# wall-clock limits of the loop lengthened for arms at ~10 % speed: 5000 iterations are 50 s at 100 Hz
+RUN_LIMITS = ["task.timeout_s=300", "task.stall_s=60", "task.max_iterations=30000", "ui=none", "record=none"]
+
+
+def run_against(twin: TwinProcess, run_dir: Path, *extra: str, wait: bool = True) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "dloctl.cli", "run", *twin.info["overrides"], *RUN_LIMITS, f"hydra.run.dir={run_dir}", *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if wait:
+        proc.wait(timeout=600)
+    return proc
+
+
+def summary(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def trace(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "trace.jsonl").read_text().splitlines()]
+
+
+def robot_speed_ratio(rows: list[dict]) -> float:
+    """Robot time / wall time over the trial (franky-sim's pace)."""
+    t = [(r["wall_s"], r["robot_status"]["robot_time_s"][0]) for r in rows if r.get("robot_status")]
+    return (t[-1][1] - t[0][1]) / (t[-1][0] - t[0][0])
+
+
+@pytest.mark.slow
+def test_single_arm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None:
+    with running_twin(["object=steel_cable", "task=single_arm", "seed=1"], tmp_path / "twin") as twin:
+        proc = run_against(twin, tmp_path / "run")
+    out = proc.stdout.read() if proc.stdout else ""
+    s = summary(tmp_path / "run")
+    assert proc.returncode == 0 and s["status"] == "converged", (s["reason"], out[-2000:])
+    assert s["final_mean_error_mm"] < 1.0 and s["initial_mean_error_mm"] > 20.0 and s["clock"] == "realtime"
+    rows = trace(tmp_path / "run")
+    # the wrench libfranka reports (O_F_ext_hat_K, injected by the twin) reaches the trace, in the world
+    assert all(r["wrenches"] is not None for r in rows[-10:])
+    # the mocap path: every frame's markers were ordered (no NaN row once the loop ran)
+    assert all(all(v is not None for v in m) for r in rows[-10:] for m in r["markers"])
+    print(f"robot time / wall time {robot_speed_ratio(rows):.3f}, wall {s['wall_s']:.1f} s, {s['iterations']} iterations")
+
+
+@pytest.mark.slow
+def test_biarm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None:
+    # seed 6: a target whose approach crosses no fold (in simulation that trial never needs the fold guard);
+    # seed 3's does, and on the hardware path it snaps through (docs/twin.md, "What the twin found")
+    with running_twin(["object=steel_cable", "task=biarm", "seed=6"], tmp_path / "twin") as twin:
+        proc = run_against(twin, tmp_path / "run")
+    s = summary(tmp_path / "run")
+    assert proc.returncode == 0 and s["status"] == "converged", s["reason"]
+    assert s["final_mean_error_mm"] < 1.0 and s["initial_mean_error_mm"] > 20.0
+    rows = trace(tmp_path / "run")
+    assert all(len(r["wrenches"]) == 2 for r in rows[-10:])
+    print(f"robot time / wall time {robot_speed_ratio(rows):.3f}, wall {s['wall_s']:.1f} s, {s['iterations']} iterations")
+
+
+@pytest.mark.slow
+def test_a_reflex_on_one_arm_mid_trial_stops_both_safely_naming_the_arm(tmp_path: Path) -> None:
+    with running_twin(["object=steel_cable", "task=single_arm", "seed=1"], tmp_path / "twin") as twin:
+        proc = run_against(twin, tmp_path / "run", wait=False)
+        trace_file = tmp_path / "run" / "trace.jsonl"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (not trace_file.exists() or trace_file.read_text().count("\n") < 100):
+            time.sleep(0.2)
+        twin.send("reflex 0 cartesian_reflex")  # the arm reports a reflex on the wire, as a robot does
+        proc.wait(timeout=120)
+    s = summary(tmp_path / "run")
+    assert proc.returncode == 3 and s["status"] == "safety_stop", s
+    assert "arm 0" in s["reason"] and "reflex: cartesian_reflex" in s["reason"] and "dloctl recover" in s["reason"]
+
+
+@pytest.mark.slow
+def test_a_mocap_stream_that_stops_mid_trial_stops_the_arms(tmp_path: Path) -> None:
+    with running_twin(["object=steel_cable", "task=single_arm", "seed=1"], tmp_path / "twin") as twin:
+        proc = run_against(twin, tmp_path / "run", wait=False)
+        trace_file = tmp_path / "run" / "trace.jsonl"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (not trace_file.exists() or trace_file.read_text().count("\n") < 100):
+            time.sleep(0.2)
+        twin.send("mocap stop")
+        proc.wait(timeout=120)
+    s = summary(tmp_path / "run")
+    assert proc.returncode == 3 and s["status"] == "safety_stop", s
+    assert "perception" in s["reason"] or "frame" in s["reason"], s["reason"]
