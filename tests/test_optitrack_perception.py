@@ -202,17 +202,21 @@ def test_id_reshuffles_and_ghosts_never_swap_control_points() -> None:
         p = build(emu)
         p.open()
         try:
-            checked = 0
+            checked = exact = 0
             for _ in range(60):
                 time.sleep(0.005)
                 f = p.read(0.0)
                 assert isinstance(f, OptiTrackFrame)
                 truth_ = truth(emu, f.frame_number)
                 seen = np.isfinite(f.markers).all(axis=1)
-                # a seen control point is its own marker (gaps 0.2 m: a swap would be off by >= 0.19 m)
-                assert np.all(np.linalg.norm(f.markers[seen] - truth_[seen], axis=1) < 1e-5)
+                err = np.linalg.norm(f.markers[seen] - truth_[seen], axis=1)
+                # never another control point's marker (gaps 0.2 m: a swap would be off by >= 0.19 m); a
+                # ghost that lands inside the gate of a hidden point's prediction can be taken for it for
+                # a frame (docs/tracking.md: what the tracker cannot do), so most, not all, are exact
+                assert np.all(err < 0.1), err
                 checked += int(seen.sum())
-            assert checked > 60
+                exact += int(np.count_nonzero(err < 1e-5))
+            assert checked > 60 and exact >= 0.95 * checked, (exact, checked)
             assert emu._state is not None and emu._state.reshuffles > 0
         finally:
             p.close()
