@@ -42,29 +42,10 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+from dloctl.twin.arms import ERROR_NAMES  # libfranka's franka::Errors in wire order: one list for these tests and the twin
+
 __all__ = ["SimServer", "start_sim", "free_loopback_hosts", "ERROR_NAMES", "ARM_SPACING_M"]
 
-# libfranka's franka::Errors, in the order of its 41 flags (errors.h; the wire order of RobotState)
-ERROR_NAMES = (
-    "joint_position_limits_violation", "cartesian_position_limits_violation", "self_collision_avoidance_violation",
-    "joint_velocity_violation", "cartesian_velocity_violation", "force_control_safety_violation", "joint_reflex",
-    "cartesian_reflex", "max_goal_pose_deviation_violation", "max_path_pose_deviation_violation",
-    "cartesian_velocity_profile_safety_violation", "joint_position_motion_generator_start_pose_invalid",
-    "joint_motion_generator_position_limits_violation", "joint_motion_generator_velocity_limits_violation",
-    "joint_motion_generator_velocity_discontinuity", "joint_motion_generator_acceleration_discontinuity",
-    "cartesian_position_motion_generator_start_pose_invalid", "cartesian_motion_generator_elbow_limit_violation",
-    "cartesian_motion_generator_velocity_limits_violation", "cartesian_motion_generator_velocity_discontinuity",
-    "cartesian_motion_generator_acceleration_discontinuity", "cartesian_motion_generator_elbow_sign_inconsistent",
-    "cartesian_motion_generator_start_elbow_invalid", "cartesian_motion_generator_joint_position_limits_violation",
-    "cartesian_motion_generator_joint_velocity_limits_violation", "cartesian_motion_generator_joint_velocity_discontinuity",
-    "cartesian_motion_generator_joint_acceleration_discontinuity", "cartesian_position_motion_generator_invalid_frame",
-    "force_controller_desired_force_tolerance_violation", "controller_torque_discontinuity",
-    "start_elbow_sign_inconsistent", "communication_constraints_violation", "power_limit_violation",
-    "joint_p2p_insufficient_torque_for_planning", "tau_j_range_violation", "instability_detected",
-    "joint_move_in_wrong_direction", "cartesian_spline_motion_generator_violation",
-    "joint_via_motion_generator_planning_joint_limit_violation", "base_acceleration_initialization_timeout",
-    "base_acceleration_invalid_reading",
-)
 ARM_SPACING_M = 1.2  # the simulated arms' bases along the scene's y axis (an FR3 reaches 0.855 m)
 FRANKA_PORTS = (1337, 1338)  # libfranka's robot and gripper command ports (fixed by the protocol)
 

@@ -728,8 +728,8 @@ class Trial:
             except HardwareError as err:
                 P.robot.stop()
                 stop = f"robot fault: {err}"
-            w = P.robot.wrenches()
-            wrenches = [] if w is None else np.asarray(w, dtype=float).tolist()
+            # the wrenches read with this cycle's gripper poses (one read per cycle: a sensor's newest sample)
+            wrenches = [] if st.wrenches is None else np.asarray(st.wrenches, dtype=float).tolist()
             robot_status = P.robot.status() if self.reporting else {}
             t5 = time.perf_counter()
             timing["robot"] = (t5 - t4) * 1e3
