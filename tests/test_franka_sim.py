@@ -205,7 +205,7 @@ def test_a_reflex_on_one_arm_stops_both_and_names_the_error_until_recovered(sim:
     assert not robot.raw_state(0).robot_mode.name.endswith("Move")  # type: ignore[attr-defined]  # arm 0 is not in a motion
     lines = robot.recover()  # type: ignore[attr-defined]  # the operator's explicit recovery
     assert lines[1].startswith("arm 1") and "recovered from " + REFLEX in lines[1], lines
-    assert robot.fault is None  # type: ignore[attr-defined]
+    assert robot.fault is None, lines  # type: ignore[attr-defined]
     start = robot.grippers()  # type: ignore[attr-defined]
     drive(robot, v, 10)  # moves again after recovery
     assert np.linalg.norm(settle(robot)[1].p - start[1].p) > 1e-4
@@ -219,7 +219,7 @@ def test_a_success_rate_below_the_thresholds_warns_then_stops(sim: SimServer, ro
     sim.send("rate 0 0.9")
     drive(robot, v, 5)
     assert any("arm 0" in w and "0.900" in w for w in robot.status()["warnings"])  # type: ignore[attr-defined]
-    assert robot.fault is None  # type: ignore[attr-defined]
+    assert robot.fault is None, lines  # type: ignore[attr-defined]
     sim.send("rate 0 0.5")
     with pytest.raises(HardwareError, match=r"arm 0 .*control_command_success_rate 0\.500 below 0\.8"):
         drive(robot, v, 20)

@@ -118,3 +118,30 @@ def test_the_checked_readers_refuse_a_newer_schema_and_read_older_files(tmp_path
     recorded = Path(__file__).parent / "data" / "tui_run" / "setup.json"  # written before schema_version existed
     setup = RunSetup.from_dict(read_setup(recorded) or {})
     assert setup.schema_version == 0 and math.isnan(setup.gain_step) and setup.object
+
+
+def test_a_trace_line_is_the_flattened_row_and_reads_back_bit_for_bit() -> None:
+    """row_json (orjson) writes what json.dumps(to_row(record)) wrote, and every float reads back as the
+    same double: random doubles over the whole exponent range, subnormals, ±0, non-finite -> null, numpy
+    arrays and scalars in place of lists and floats."""
+    from dloctl.loop.records import row_json, to_row
+
+    rng = np.random.default_rng(7)
+    doubles = (rng.normal(size=400) * 10.0 ** rng.integers(-300, 300, size=400)).tolist() + [5e-324, -0.0, 1e308, 0.1, 1 / 3]
+    for k in range(20):
+        rec = _record(k, rng)
+        rec.gamma_hat = doubles[k * 12:(k + 1) * 12]
+        rec.model_shape = rng.normal(size=(21, 3))  # an array where a list is declared: written as the list
+        rec.sigma_min = np.float64(doubles[300 + k])  # type: ignore[assignment]
+        rec.frames_dropped = np.int64(k)  # type: ignore[assignment]
+        rec.robot_status = {"fault": None, "rates": np.array([0.99, 1.0]), 3: {1.5, 2.5}, "inf": math.inf}
+        line = row_json(rec)
+        assert line.endswith(b"\n") and line.count(b"\n") == 1
+        got = json.loads(line)
+        assert got["gamma_hat"] == rec.gamma_hat and [math.copysign(1, v) for v in got["gamma_hat"]] == [math.copysign(1, v) for v in rec.gamma_hat]
+        assert got["model_shape"] == rec.model_shape.tolist() and got["sigma_min"] == float(rec.sigma_min)
+        assert got["robot_status"] == {"fault": None, "rates": [0.99, 1.0], "3": [1.5, 2.5], "inf": None}
+        rec.model_shape, rec.robot_status = rec.model_shape.tolist(), {}
+        rec.sigma_min, rec.frames_dropped = float(rec.sigma_min), int(rec.frames_dropped)
+        assert json.loads(row_json(rec)) == json.loads(json.dumps(to_row(rec)))  # same keys, same values, NaN -> null
+        assert (k % 2 == 0) or got["cosine"] is None

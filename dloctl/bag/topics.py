@@ -38,9 +38,11 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import orjson
 
 from dloctl.bag.cdr import Cdr, Prefixes
 from dloctl.bag.types import msgtype, typestore
+from dloctl.loop.records import json_default
 
 __all__ = [
     "WORLD", "T_CONFIG", "T_SETUP", "T_TARGET", "T_SUMMARY", "T_RECORD", "T_TF", "T_MARKERS", "T_SHAPES",
@@ -146,20 +148,12 @@ def end_messages(summary: dict[str, Any]) -> list[Message]:
     return [(T_SUMMARY, _STRING, _types().String(json.dumps(summary)))]
 
 
-def _np_default(o: Any) -> Any:
-    """json.dumps' fallback for numpy scalars and arrays in a record."""
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(f"{type(o).__name__} is not JSON serializable")
-
-
 def record_json(rec: Any) -> str:
-    """The lossless JSON of a record: an IterationRecord's fields as they are (NaN written as NaN; the
-    reader turns it into null and adds the flattened columns, :func:`dloctl.bag.reader.normalize_row`),
-    or an on-disk row as it is."""
-    return json.dumps(rec if isinstance(rec, dict) else vars(rec), default=_np_default)
+    """The JSON of a record: an IterationRecord's fields as they are, or an on-disk row as it is;
+    non-finite numbers as ``null``, floats in their shortest round-trip form (bit-identical when read
+    back). The reader adds the flattened columns (:func:`dloctl.bag.reader.normalize_row`)."""
+    return orjson.dumps(rec if isinstance(rec, dict) else vars(rec), default=json_default,
+                        option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS).decode("utf-8")
 
 
 _D6, _D7, _D12, _U32 = struct.Struct("<6d"), struct.Struct("<7d"), struct.Struct("<12d"), struct.Struct("<I")

@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import json
 import os
 import sys
 import time
 from pathlib import Path
 from typing import Any, BinaryIO, Protocol, TextIO
 
-from dloctl.loop.records import IterationRecord, TrialSummary, _clean, to_row
+from dloctl.loop.records import IterationRecord, TrialSummary, _clean, row_json
 from dloctl.loop.rundir import RunWriteError, atomic_write_json, atomic_write_text
 
 __all__ = ["Sink", "RunWriter", "ConsoleSink"]
@@ -67,7 +66,7 @@ class RunWriter:
     def on_iteration(self, record: IterationRecord) -> None:
         if self._trace is None:
             return
-        line = (json.dumps(to_row(record)) + "\n").encode("utf-8")
+        line = row_json(record)
         data = memoryview(line)
         try:
             while data:

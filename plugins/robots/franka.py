@@ -64,6 +64,8 @@ FR3_LIMITS = {"max_speed_m_s": 1.7, "max_angular_speed_rad_s": 2.5, "max_accel_m
 HAND_TCP = [0.0, 0.0, 0.1034, 0.0, 0.0, -math.pi / 4]  # Franka Hand TCP in the flange frame (x y z rx ry rz)
 HOST_PATTERN = r"[A-Za-z0-9][A-Za-z0-9.\-]{0,252}"
 ROTATION_TOL = 1e-6  # |R^T R - I| and |det R - 1| for a configured matrix (a double-precision calibration)
+_RECOVERY_RETRIES = 10  # recover(): attempts after the first while an arm is not idle yet ...
+_RECOVERY_WAIT_S = 0.1  # ... this far apart [s]
 
 
 class End(StrEnum):
@@ -537,10 +539,15 @@ class FrankaRobot:
             if arm.robot is None:
                 raise HardwareError(f"{self._where(arm)}: not connected (open() first)")
             with contextlib.suppress(Exception):  # the old fault, already reported
-                arm.robot.join_motion(0.5)  # consume the exception the stopped motion left behind ("Move command preempted")
+                arm.robot.join_motion(max(0.5, self.config.stop_timeout_s))  # consume what the stopped motion left behind ("Move command preempted")
             try:
                 before = error_names(arm.robot.state.current_errors)
                 done = bool(arm.robot.recover_from_errors())
+                for _ in range(_RECOVERY_RETRIES):  # an arm still braking from the stop refuses recovery until it is idle
+                    if done:
+                        break
+                    time.sleep(_RECOVERY_WAIT_S)
+                    done = bool(arm.robot.recover_from_errors())
             except Exception as err:  # noqa: BLE001  # any SDK error: recovery failed
                 raise HardwareError(f"{self._where(arm)}: recovery failed: {' '.join(str(err).split())}") from None
             ok &= done
