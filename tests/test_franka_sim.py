@@ -219,7 +219,7 @@ def test_a_success_rate_below_the_thresholds_warns_then_stops(sim: SimServer, ro
     sim.send("rate 0 0.9")
     drive(robot, v, 5)
     assert any("arm 0" in w and "0.900" in w for w in robot.status()["warnings"])  # type: ignore[attr-defined]
-    assert robot.fault is None, lines  # type: ignore[attr-defined]
+    assert robot.fault is None  # type: ignore[attr-defined]
     sim.send("rate 0 0.5")
     with pytest.raises(HardwareError, match=r"arm 0 .*control_command_success_rate 0\.500 below 0\.8"):
         drive(robot, v, 20)
