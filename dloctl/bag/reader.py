@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
 from dloctl.bag.types import typestore
 from dloctl.errors import ConfigError, EndOfStream
@@ -257,10 +258,21 @@ def _nan_to_none(v: Any) -> Any:
     return v
 
 
-def normalize_row(row: dict[str, Any]) -> dict[str, Any]:
+def record_row(text: str) -> dict[str, Any]:
+    """The trace row of a ``/dloctl/record`` message's JSON (:func:`normalize_row`). Records are written
+    by orjson (no NaN literals: parsed as they are, ~10x faster); bags of earlier versions wrote NaN and
+    Infinity, which only the standard parser reads. Raises ValueError."""
+    try:
+        return normalize_row(orjson.loads(text), finite=True)
+    except orjson.JSONDecodeError:
+        return normalize_row(json.loads(text))
+
+
+def normalize_row(row: dict[str, Any], finite: bool = False) -> dict[str, Any]:
     """A recorded record as its trace.jsonl row (``dloctl.loop.records.to_row``): non-finite numbers as
-    null, the per-marker errors and per-phase times also as ``error_<i>_mm`` / ``t_<phase>_ms`` columns."""
-    out = _nan_to_none(row)
+    null, the per-marker errors and per-phase times also as ``error_<i>_mm`` / ``t_<phase>_ms`` columns.
+    ``finite``: the row is known to hold no NaN or infinity (parsed JSON without such literals)."""
+    out = dict(row) if finite else _nan_to_none(row)
     for i, e in enumerate(out.get("errors_mm") or []):
         out.setdefault(f"error_{i}_mm", e)
     timing = out.pop("timing_ms", None)
@@ -293,7 +305,7 @@ def _run_rows(path: Path) -> RecordingRows:
     rows = []
     for i, line in enumerate(text("trace.jsonl").splitlines()):
         try:
-            row = json.loads(line)
+            row = orjson.loads(line)
         except ValueError:
             break  # a torn last line: a run killed mid-write
         if not isinstance(row, dict) or row.get("iteration") != i:
@@ -314,7 +326,7 @@ def _bag_rows(path: Path) -> RecordingRows:
         seen.add(topic)
         try:
             if topic == T_RECORD:
-                rows.append(normalize_row(json.loads(msg.row_json)))
+                rows.append(record_row(msg.row_json))
             elif topic == T_CONFIG:
                 config, epoch = msg.data, ns
             elif topic == T_SETUP:
