@@ -30,6 +30,7 @@ __all__ = [
     "Pose",
     "Frame",
     "PluginContext",
+    "SimulationTruth",
     "JacobianResult",
     "EstimatorInput",
     "Perception",
@@ -275,8 +276,8 @@ class Robot(Protocol):
 @runtime_checkable
 class SimulatedWorld(Protocol):
     """The simulated object a simulating robot moves (world frame, SI). ``shape`` is the current
-    equilibrium (None before placement), ``marker_s`` the markers' arclengths [m], ``snaps`` the count of
-    snap-throughs so far. ``equilibrium`` may raise ConvergenceError."""
+    equilibrium (None before placement), ``marker_s`` the markers' true arclengths [m] (a simulated
+    model error may put them off the configured ones), ``snaps`` the count of snap-throughs so far. ``equilibrium`` may raise ConvergenceError."""
 
     marker_s: np.ndarray
     shape: Any
@@ -315,6 +316,15 @@ class ReportingRobot(Robot, Protocol):
     ``control_command_success_rate`` per arm, its own clock and warnings. JSON-serialisable, cheap."""
 
     def status(self) -> dict[str, Any]: ...
+
+
+@runtime_checkable
+class SimulationTruth(Protocol):
+    """A simulating robot that can say how its true object differs from the configured one (the realized
+    model errors: marker arclengths, length, grasp offsets...). JSON-serialisable; setup.json's
+    ``object_truth``, for analysis only (the controller never reads it)."""
+
+    def truth(self) -> dict[str, Any]: ...
 
 
 GROUP_PROTOCOLS: dict[str, type] = {"perception": Perception, "estimator": Estimator, "jacobian": Jacobian, "robot": Robot}

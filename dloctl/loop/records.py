@@ -117,6 +117,7 @@ class RunSetup:
     initial_shape: list[list[float]] | None = None
     target_grippers: list[list[float]] | None = None
     clock: str = "sim"
+    object_truth: dict[str, Any] | None = None  # simulation: how the true object differs (SimulationTruth.truth())
     schema_version: int = SCHEMA_VERSION
 
     def to_dict(self) -> dict[str, Any]:

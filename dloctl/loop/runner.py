@@ -37,6 +37,7 @@ from dloctl.contracts import (
     Robot,
     SimulatedWorld,
     SimulatingRobot,
+    SimulationTruth,
 )
 from dloctl.control.fold import FoldGuard, fold_margin
 from dloctl.control.law import LawStep, pose_twist, shape_step
@@ -299,7 +300,7 @@ class Trial:
                 shape = None if poses is None else carry(self.world, init_poses, init_shape, poses)
                 if shape is None:
                     continue
-                pts = np.array([shape.at(s).p for s in self.marker_s])
+                pts = np.array([shape.at(s).p for s in self.world.marker_s])  # where the object's markers would be
                 if initial_error_mm(pts, init_pts) >= task.min_initial_error_mm:
                     found = (pts, shape, poses)
                     break
@@ -613,6 +614,7 @@ class Trial:
             "initial_grippers": [_pose_list(g) for g in self.plugins.robot.grippers()],
             "target_grippers": [_pose_list(g) for g in self.target_poses] or None,
             "clock": self.clock_kind,
+            "object_truth": robot.truth() if isinstance(robot := self.plugins.robot, SimulationTruth) else None,
         }).to_dict()
 
     def _run(self, st: _LoopState, t_wall0: float) -> tuple[str, str]:

@@ -360,6 +360,28 @@ class RodModel:
             rest_curvature=np.repeat(self.rest_curvature, p, axis=0),
         )
 
+    def refined(self, pieces: int) -> RodModel:
+        """The same rod on at least ``pieces`` pieces: the existing breaks plus ``pieces`` equal ones,
+        every new piece with the properties of the old piece it lies in (so per-piece state such as a
+        creeping rest curvature has room to vary along s). Shapes are unchanged."""
+        n = check_count("pieces", pieces)
+        b = np.unique(np.concatenate([self.breaks, np.linspace(0.0, self.length, n + 1)]))
+        b = b[np.concatenate([[True], np.diff(b) > 1e-12 * self.length])]
+        b[-1] = self.length
+        old = np.clip(np.searchsorted(self.breaks, 0.5 * (b[:-1] + b[1:]), side="right") - 1, 0, self.breaks.size - 2)
+        return replace(
+            self, breaks=b, shear_stiffness=self.shear_stiffness[old].copy(), bending_stiffness=self.bending_stiffness[old].copy(),
+            linear_density=self.linear_density[old].copy(), rest_strain=self.rest_strain[old].copy(),
+            rest_curvature=self.rest_curvature[old].copy(),
+        )
+
+    def stretched(self, factor: float) -> RodModel:
+        """The same rod ``factor`` times as long (every piece stretched alike; properties per length kept)."""
+        f = float(factor)
+        if not math.isfinite(f) or f <= 0:
+            raise ParameterError(f"length factor must be a positive number, got {factor!r}")
+        return replace(self, length=self.length * f, breaks=self.breaks * f)
+
     def with_options(self, **changes: object) -> RodModel:
         """A copy with fields replaced (``gravity``, ``n_segments``, ``rest_curvature``...), re-validated."""
         if "rest_curvature" in changes:

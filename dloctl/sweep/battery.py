@@ -9,7 +9,7 @@ the multirun selects with ``+trial=<name>`` (Hydra's "experiment" pattern), so a
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +73,24 @@ class BatteryConfig:
     reference_seed: int = 0
     initial_perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
     trial_settings: list[TrialSettings] = field(default_factory=list)
+    # named variants, each run as a sweep of its own (``<battery>-<case>_<object>``) with the battery's
+    # overrides plus the case's, on the same seeds: e.g. one model error per case (battery=robustness)
+    cases: dict[str, list[str]] = field(default_factory=dict)
     name: str = ""  # filled from the file name
+
+    def case_batteries(self, only: list[str] | None = None) -> list[BatteryConfig]:
+        """One battery per case (named ``<battery>-<case>``, the case's overrides after the battery's),
+        or ``[self]`` without cases; ``only``: these cases, in this order. Raises ConfigError."""
+        if not self.cases:
+            if only:
+                raise ConfigError(f"battery {self.name!r} has no cases; drop case=")
+            return [self]
+        names = list(only) if only else list(self.cases)
+        unknown = [n for n in names if n not in self.cases]
+        if unknown:
+            raise ConfigError(f"battery {self.name!r} has no case {unknown[0]!r}; valid: {', '.join(self.cases)}")
+        return [replace(self, name=f"{self.name}-{n}", overrides=[*self.overrides, *self.cases[n]], cases={},
+                        description=f"{self.description} [case {n}]") for n in names]
 
     def seed_list(self) -> list[int]:
         return list(self.seeds) if self.seeds else list(range(self.first_seed, self.first_seed + self.trials))
@@ -135,7 +152,12 @@ def _check(b: BatteryConfig, path: Path) -> None:
         raise ConfigError(f"{where}: no trials; give seeds: [..] or trials: N (> 0)")
     if len(set(b.seed_list())) != len(b.seed_list()):
         raise ConfigError(f"{where}: seeds repeat: {b.seed_list()}")
-    for item in b.overrides:
+    for case, items in b.cases.items():
+        if not re.fullmatch(r"[a-z0-9][a-z0-9_]{0,39}", case):
+            raise ConfigError(f"{where}: case name {case!r} must be 1-40 of a-z, 0-9, _ (it names a sweep directory)")
+        if not isinstance(items, list):
+            raise ConfigError(f"{where}: case {case!r} must be a list of key=value overrides")
+    for item in [*b.overrides, *(o for items in b.cases.values() for o in items)]:
         key = item.partition("=")[0].lstrip("+~")
         if "=" not in item:
             raise ConfigError(f"{where}: override {item!r} is not key=value")

@@ -42,12 +42,14 @@ from dloctl.sweep.plan import (
 
 __all__ = ["main", "USAGE"]
 
-USAGE = """usage: dloctl sweep battery=NAME|FILE.yaml [object=NAME[,NAME...]] [seeds=0-9] [options] [overrides]
+USAGE = """usage: dloctl sweep battery=NAME|FILE.yaml [object=NAME[,NAME...]] [seeds=0-9] [case=NAME[,NAME...]] [options] [overrides]
 
 Runs every trial of a battery as one Hydra multirun (default launcher: joblib, one worker per core),
 then writes the report. Re-running the same command resumes: finished trials are not run again, an
 unfinished one starts again from scratch (what it had written is kept as trial_s<seed>.partial-<n>).
 seeds: N, N,M,... or FIRST-LAST, each 0..4294967295, at most 10000 trials per command.
+A battery with cases (battery=robustness) runs each case as a sweep of its own,
+runs/sweeps/<battery>-<case>_<object>, and ends with one comparison table; case= picks some.
 
 options:
   -j N, --jobs N     parallel workers (joblib n_jobs, submitit array_parallelism); default: one per core
@@ -71,6 +73,7 @@ class Options:
     battery: str = ""
     objects: list[str] = field(default_factory=list)
     seeds: list[int] | None = None
+    cases: list[str] | None = None  # case=a,b: only these cases of a battery with cases
     jobs: int | None = None
     out: Path | None = None
     retry_errors: bool = False
@@ -118,6 +121,8 @@ def parse_args(args: list[str]) -> Options:
             opts.objects = [v for v in value.split(",") if v]
         elif key == "seeds":
             opts.seeds = parse_seeds(value)
+        elif key == "case":
+            opts.cases = [v for v in value.split(",") if v]
         elif key.lstrip("+~") == "seed":
             raise ConfigError("a battery sets each trial's seed; choose trials with seeds=0-9 (or seeds=3,5)")
         elif key.lstrip("+~") in ("hydra.sweep.dir", "hydra.sweep.subdir", "hydra.run.dir"):
@@ -164,13 +169,15 @@ def main(args: list[str]) -> int:
     objects = opts.objects or list(battery.objects)
     if not objects:
         raise ConfigError(f"battery {battery.name!r} names no objects; give object=NAME")
-    if opts.out is not None and len(objects) > 1:
-        raise ConfigError("--out names one sweep directory; give one object with it")
+    batteries = battery.case_batteries(opts.cases)
+    if opts.out is not None and len(objects) * len(batteries) > 1:
+        raise ConfigError("--out names one sweep directory; give one object (and one case=) with it")
     codes, dirs = [], []
     for obj in objects:
-        code, sweep_dir = run_sweep(battery, obj, opts)
-        codes.append(code)
-        dirs.append(sweep_dir)
+        for b in batteries:
+            code, sweep_dir = run_sweep(b, obj, opts)
+            codes.append(code)
+            dirs.append(sweep_dir)
     if len(dirs) > 1 and opts.report and not opts.dry_run:
         from dloctl.sweep.report_cli import main as report_main
 

@@ -87,10 +87,21 @@ class SimRodConfig:
     gripper_com_m: list[float] = spec([0.0, 0.0, 0.0], ge=-1.0, le=1.0, length=3, unit="m")  # in the gripper frame, from the rod end [m]
     # the object's markers streamed over NatNet by a Motive emulator (plugins/robots/sim_mocap.py)
     mocap: MocapServeConfig = field(default_factory=MocapServeConfig)
+    # model errors beyond stiffness (docs/robustness.md). Each is a magnitude a; a trial draws its own
+    # realization uniformly in [-a, a] (per marker, per end, per axis) from a stream of its seed, so
+    # switching one on changes no other draw. The drawn values are in setup.json's object_truth.
+    marker_arclength_error_m: float = spec(0.0, ge=0, le=0.05, unit="m", why="markers glued off their configured arclengths (real: ±0.005)")
+    length_error: float = spec(0.0, ge=0, le=0.1, why="relative error of the object's length (real: ±0.01)")
+    weight_error: float = spec(0.0, ge=0, le=0.9, why="relative error of the weight per length (real: ±0.2)")
+    grasp_offset_m: float = spec(0.0, ge=0, le=0.05, unit="m", why="each grasped end off its TCP, per gripper axis (real: ±0.003)")
+    grasp_offset_rad: float = spec(0.0, ge=0, le=0.5, unit="rad", why="each grasped end turned in its gripper, per axis (real: ±0.05)")
+    creep_time_s: float = spec(0.0, ge=0, le=1e6, unit="s", why="plastic set: rest curvature creeps to the current one, time constant (0: off)")
+    creep_pieces: int = spec(8, ge=1, le=100, why="pieces along s over which the rest curvature creeps")
 
 
-def true_model(model: RodModel, cfg: SimRodConfig) -> RodModel:
-    """The simulated object's true parameters derived from the controller's model."""
+def true_model(model: RodModel, cfg: SimRodConfig, errors: ModelErrors | None = None) -> RodModel:
+    """The simulated object's true parameters derived from the controller's model (and, with ``errors``,
+    its length and weight per length; with ``creep_time_s``, refined into ``creep_pieces`` pieces)."""
     try:
         true = model.scaled(
             bending=(cfg.bending_factor, cfg.bending_factor * cfg.anisotropy),
@@ -102,21 +113,57 @@ def true_model(model: RodModel, cfg: SimRodConfig) -> RodModel:
             true = true.with_profile((np.asarray(cfg.profile_breaks) * model.length).tolist(), cfg.profile_factors)
         if any(cfg.rest_curvature):
             true = true.with_options(rest_curvature=np.asarray(cfg.rest_curvature, dtype=float))
+        if errors is not None and errors.length_factor != 1.0:
+            true = true.stretched(errors.length_factor)
+        if errors is not None and errors.weight_factor != 1.0:
+            true = true.with_options(linear_density=true.linear_density * errors.weight_factor)
+        if cfg.creep_time_s > 0:
+            true = true.refined(cfg.creep_pieces)
     except ValueError as err:
         raise ConfigError(f"robot sim_rod: {err}") from None
     return true
 
 
 _NOISE_STREAM = 0x57524E43  # spawn key of the wrench-noise stream ("WRNC"), never one of spawn()'s small indices
+_ERROR_STREAM = 0x4D455252  # ... of the model-error realization ("MERR")
 
 
-def _noise_stream(rng: np.random.Generator) -> np.random.Generator:
+def _noise_stream(rng: np.random.Generator, key: int = _NOISE_STREAM) -> np.random.Generator:
     """A generator of its own derived from the run's ``rng`` without drawing from it or spawning (so
     every other plugin's draws stay what they were)."""
     ss = getattr(rng.bit_generator, "seed_seq", None)
     if isinstance(ss, np.random.SeedSequence):
-        return np.random.default_rng(np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, _NOISE_STREAM)))
+        return np.random.default_rng(np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, key)))
     return rng.spawn(1)[0]  # pragma: no cover - a generator not built from a SeedSequence
+
+
+@dataclass
+class ModelErrors:
+    """One trial's realization of the model errors (SimRodConfig's magnitudes): per marker the arclength
+    offset [m], the length and weight factors, per grasped end the offset of the rod end in its gripper
+    frame (translation [m], rotation vector [rad]: end = gripper * offset)."""
+
+    marker_offsets_m: np.ndarray
+    length_factor: float = 1.0
+    weight_factor: float = 1.0
+    grasp: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # per grasped end, in gripper order
+
+    @classmethod
+    def draw(cls, cfg: SimRodConfig, rng: np.random.Generator, n_markers: int, grasped: int) -> ModelErrors:
+        """Draw all of them, always in the same order, so each option's values do not depend on the others'
+        magnitudes (a zero magnitude draws and scales to zero)."""
+        r = _noise_stream(rng, _ERROR_STREAM)
+        u = lambda *shape: r.uniform(-1.0, 1.0, size=shape)  # noqa: E731
+        marker = u(n_markers) * cfg.marker_arclength_error_m
+        length = 1.0 + float(u()) * cfg.length_error
+        weight = 1.0 + float(u()) * cfg.weight_error
+        grasp = [(u(3) * cfg.grasp_offset_m, u(3) * cfg.grasp_offset_rad) for _ in range(grasped)]
+        return cls(marker, length, weight, grasp)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"marker_offsets_m": self.marker_offsets_m.tolist(), "length_factor": self.length_factor,
+                "weight_factor": self.weight_factor,
+                "grasp_offsets": [{"translation_m": d.tolist(), "rotation_rad": w.tolist()} for d, w in self.grasp]}
 
 
 class WrenchSampler:
@@ -170,17 +217,24 @@ class SimulatedObject:
     ``base_pose`` and gripper 0 holds s = L.
     """
 
-    def __init__(self, model: RodModel, marker_s: np.ndarray, arms: int, base_pose: Pose | None) -> None:
+    def __init__(self, model: RodModel, marker_s: np.ndarray, arms: int, base_pose: Pose | None,
+                 grasp: list[tuple[np.ndarray, np.ndarray]] | None = None) -> None:
         self.model = model
-        self.marker_s = np.asarray(marker_s, dtype=float)
+        self.marker_s = np.asarray(marker_s, dtype=float)  # where the markers really are along the object [m]
         self.arms = arms
         self.base_pose = base_pose
+        # per grasped end (gripper order): the rod end's pose in its gripper's frame (d [m], R); None: at the TCP
+        self.grasp = None if not grasp or not any(np.any(d) or np.any(w) for d, w in grasp) else \
+            [(np.asarray(d, dtype=float), exp_so3(np.asarray(w, dtype=float))) for d, w in grasp]
         self.shape: RodShape | None = None
         self.solves = 0
         self.snaps = 0  # snap-throughs: jumps to another branch that substeps could not avoid
         self._ends: tuple[Pose, Pose] | None = None
 
     def end_poses(self, grippers: list[Pose]) -> tuple[Pose, Pose]:
+        """(s = 0, s = L) end poses: each grasped end at its gripper pose times its grasp offset."""
+        if self.grasp is not None:
+            grippers = [Pose(g.p + g.R @ d, g.R @ R) for g, (d, R) in zip(grippers, self.grasp, strict=True)]
         if self.arms == 2:
             return grippers[0], grippers[1]
         assert self.base_pose is not None
@@ -250,9 +304,10 @@ class SimRodRobot:
         for name in ("max_speed_m_s", "max_angular_speed_rad_s", "max_accel_m_s2", "max_angular_accel_rad_s2"):
             if getattr(config, name) <= 0:
                 raise ConfigError(f"robot sim_rod: {name} must be > 0, got {getattr(config, name)!r}")
-        self.world = SimulatedObject(
-            true_model(context.model, config), context.marker_s, context.arms, context.base_pose
-        )
+        self.errors = ModelErrors.draw(config, context.rng, len(context.marker_s), context.arms)
+        model = true_model(context.model, config, self.errors)
+        marker_s = np.clip(np.asarray(context.marker_s, dtype=float) + self.errors.marker_offsets_m, 0.0, model.length)
+        self.world = SimulatedObject(model, marker_s, context.arms, context.base_pose, self.errors.grasp)
         self.arms = context.arms
         self._poses: list[Pose] = []
         self._twist = np.zeros((self.arms, 6))
@@ -344,8 +399,34 @@ class SimRodRobot:
             self.world.settle(start, end)
         except ConvergenceError as err:
             raise HardwareError(f"simulated object has no equilibrium at the commanded poses: {err}") from None
+        if c.creep_time_s > 0:
+            self._creep(dt_s)
         if self.sensor is not None and self.sensor.due(self.time_s):
             self._sample()
+
+    def _creep(self, dt_s: float) -> None:
+        """Plastic set: each piece's rest curvature u* moves towards the piece's mean current curvature
+        u by dt / creep_time_s of the difference (first order, time constant creep_time_s). u - u* =
+        K^-1 R^T m at every node (the constitutive law, local frame); the new rest curvature takes
+        effect from the next solve (warm-started from the current shape)."""
+        shape, model = self.world.shape, self.world.model
+        if shape is None:
+            return
+        excess = np.einsum("nji,nj->ni", shape.R, shape.m)  # R^T m, local frame
+        piece = np.clip(np.searchsorted(model.breaks, shape.s, side="right") - 1, 0, model.breaks.size - 2)
+        excess /= model.bending_stiffness[piece]
+        counts = np.bincount(piece, minlength=model.breaks.size - 1)[:, None]
+        mean = np.stack([np.bincount(piece, weights=excess[:, k], minlength=model.breaks.size - 1) for k in range(3)], axis=1)
+        mean = np.divide(mean, counts, out=np.zeros_like(mean), where=counts > 0)
+        rate = min(1.0, dt_s / self.config.creep_time_s)
+        self.world.model = model.with_options(rest_curvature=model.rest_curvature + rate * mean)
+
+    def truth(self) -> dict[str, Any]:
+        """The true object's realized model errors (setup.json's ``object_truth``)."""
+        out = self.errors.to_dict()
+        out["marker_s"] = self.world.marker_s.tolist()
+        out["length"] = self.world.model.length
+        return out
 
     def hold(self) -> None:
         self._twist[:] = 0.0
@@ -364,25 +445,20 @@ class SimRodRobot:
         model (``wrench_sensor``), the held sample of what the sensor reads (module doc)."""
         if self.sensor is not None:
             return None if self.sensor.reading is None else self.sensor.reading.copy()
-        shape = self.world.shape
-        if shape is None:
-            return None
-        w0 = np.concatenate([shape.n[0], shape.m[0]])
-        wl = -np.concatenate([shape.n[-1], shape.m[-1]])
-        return np.vstack([w0, wl]) if self.arms == 2 else wl[None, :]
+        return self.true_wrenches()
 
     def true_wrenches(self) -> np.ndarray | None:
         """(n_arms, 6) the object's true wrench on each gripper, world frame, moments about the gripper
-        pose's origin (the rod end's, unless the s = L end has slipped along its gripper)."""
+        pose's origin (the rod end's, unless the end has slipped or sits off the TCP: grasp offset)."""
         shape = self.world.shape
         if shape is None:
             return None
-        ends = self._object_ends()
         rows = []
-        if self.arms == 2:
-            rows.append(np.concatenate([shape.n[0], shape.m[0]]))
-        f, m = -shape.n[-1], -shape.m[-1]
-        rows.append(np.concatenate([f, m + np.cross(ends[-1].p - self._poses[-1].p, f)]))
+        start, end = self.world.end_poses(self._object_ends())  # where the rod ends are held (exactly the TCPs without offsets)
+        ends = [(shape.n[0], shape.m[0], start.p), (-shape.n[-1], -shape.m[-1], end.p)][2 - self.arms:]
+        for (f, m, p_end), g in zip(ends, self._poses, strict=True):
+            lever = p_end - g.p
+            rows.append(np.concatenate([f, m + np.cross(lever, f) if np.any(lever) else m]))
         return np.vstack(rows)
 
     def open(self) -> None:
