@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from dloctl import registry
-from dloctl.contracts import PluginContext, Pose, SimulationTruth
+from dloctl.contracts import PluginContext, SimulationTruth
 from dloctl.errors import ConfigError
 from dloctl.rod import RodModel
 from dloctl.rod.so3 import exp_so3, log_so3
