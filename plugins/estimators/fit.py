@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -71,6 +72,18 @@ class FitConfig:
     stiffness_refit_m: float = spec(0.002, gt=0, le=10.0, unit="m")  # t = 0: worse RMS fit than this along the start's branch -> new candidates
     stiffness_grid: int = spec(4, ge=1, le=100)  # ... at this many stiffnesses, log-spaced inside the range
     model_refresh: float = spec(0.002, gt=0, le=1.0)  # rebuild the model when log α moved by more than this
+    # stiffness profile (module doc, "Profile"): this many equal pieces along s, each with its own factor
+    # exp(δ_j) on top of α (Σ δ_j = 0); 1: one scale for the whole object
+    stiffness_pieces: int = spec(1, ge=1, le=8)
+    profile_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] that one e-fold change of a δ_j per cycle costs
+    profile_range: list[float] = spec([0.25, 4.0], gt=0, le=1000.0, length=2, ordered=True, why="bounds [lo, hi] of each piece's exp(δ_j), lo <= 1 <= hi")
+    # anisotropy: EIx e^(-η/2), EIy e^(η/2) with η a further unknown, |η| <= log(anisotropy_max)
+    adapt_anisotropy: bool = False
+    anisotropy_max: float = spec(2.0, ge=1.0, le=100.0, why="largest EIy/EIx (and EIx/EIy) the estimate may reach")
+    # a uniform rest curvature u* (local frame, 3 unknowns [1/m]), |u*_i| <= rest_curvature_max
+    adapt_rest_curvature: bool = False
+    rest_curvature_max: float = spec(5.0, gt=0, le=1000.0, unit="1/m")
+    rest_curvature_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] that a per-cycle change of 1 1/m costs
 
 
 class FitEstimator(ShootingStart):
@@ -100,13 +113,42 @@ class FitEstimator(ShootingStart):
         self._weights = np.array([w] * 3 + [w * L] * 3)  # rotations weigh by L
         self._adapt = bool(config.adapt_stiffness)
         self._theta_bounds = (math.log(lo_hi[0]), math.log(lo_hi[1]))
+        pr = list(config.profile_range)
+        if len(pr) != 2 or not 0 < pr[0] <= 1.0 <= pr[1] or not math.isfinite(pr[1]):
+            raise ConfigError(f"estimator.params.profile_range must be [lo, hi] with 0 < lo <= 1 <= hi, got {pr!r}")
+        self._pieces = int(config.stiffness_pieces) if self._adapt else 1
+        if self._pieces > 1 and context.model.breaks.size != 2:
+            raise ConfigError("estimator.params.stiffness_pieces > 1 needs a homogeneous object model (one piece)")
+        self._breaks = np.linspace(0.0, context.model.length, self._pieces + 1)
+        self._breaks[-1] = context.model.length
         self.log_stiffness = 0.0  # θ = log α, α multiplies the configured (EIx, EIy, GJ)
         self._model_theta = 0.0  # θ of the model in use
+        # φ: the further model unknowns, each with bounds, a finite-difference step and a prior weight:
+        # δ_1..δ_P (profile, P > 1, Σ δ = 0), η (anisotropy), u*_x, u*_y, u*_z (rest curvature)
+        lo, hi, step, prior = [], [], [], []
+        self._np = self._pieces if self._pieces > 1 else 0  # profile unknowns (the first of φ)
+        for _ in range(self._np):
+            lo.append(math.log(pr[0])), hi.append(math.log(pr[1])), step.append(_H), prior.append(config.profile_prior_m)
+        self._eta = len(lo) if self._adapt and config.adapt_anisotropy else -1  # index of η in φ
+        if self._eta >= 0:
+            a = math.log(config.anisotropy_max)
+            lo.append(-a), hi.append(a), step.append(_H), prior.append(config.profile_prior_m)
+        self._ustar = len(lo) if self._adapt and config.adapt_rest_curvature else -1  # index of u*_x in φ
+        if self._ustar >= 0:
+            for _ in range(3):
+                lo.append(-config.rest_curvature_max), hi.append(config.rest_curvature_max)
+                step.append(0.05), prior.append(config.rest_curvature_prior_m)
+        self._phi_lo, self._phi_hi = np.array(lo, dtype=float), np.array(hi, dtype=float)
+        self._phi_h, self._phi_prior = np.array(step, dtype=float), np.array(prior, dtype=float)
+        self._nphi = len(lo)
+        self.phi = np.zeros(self._nphi)  # the estimate of φ
+        self._model_phi = np.zeros(self._nphi)  # φ of the model in use
         self._model_h = self._scaled(_H) if self._adapt else None
-        n = 13 if self._adapt else 12
+        self._models_phi = self._phi_models()
+        n = 12 + (1 if self._adapt else 0) + self._nphi
         self._pose_rows = np.zeros((6, n))
         self._pose_rows[:, :6] = np.diag(self._weights)
-        self._rows = 3 * len(context.marker_s) + 12 + (1 if self._adapt else 0)
+        self._rows = 3 * len(context.marker_s) + 12 + (1 if self._adapt else 0) + self._nphi + (1 if self._np else 0)
         self._cols_cache: tuple[bytes, np.ndarray] | None = None
 
     @property
@@ -114,27 +156,67 @@ class FitEstimator(ShootingStart):
         """The current estimate α of the true/configured bending-torsion stiffness ratio."""
         return math.exp(self.log_stiffness)
 
-    def _scaled(self, theta: float) -> RodModel:
-        a = math.exp(theta)
-        return self.base_model.scaled(bending=a, torsion=a)
+    @property
+    def stiffness_profile(self) -> list[float]:
+        """The estimated stiffness factor of each piece (α e^δ_j), in order along s ([α] without a profile)."""
+        return (self.stiffness_scale * np.exp(self.phi[: self._np] if self._np else np.zeros(1))).tolist()
 
-    def _set_model(self, theta: float, force: bool = False) -> float:
-        """Set the estimate θ; rebuild the model when it moved more than ``model_refresh`` from the
-        model in use. Returns the factor by which the model's stiffness changed (1.0 if kept)."""
+    def model_unknowns(self) -> dict[str, Any]:
+        """The estimated model parameters: stiffness scale, profile, anisotropy EIy/EIx, rest curvature [1/m]."""
+        out: dict[str, Any] = {"stiffness_scale": self.stiffness_scale, "stiffness_profile": self.stiffness_profile}
+        if self._eta >= 0:
+            out["anisotropy"] = math.exp(float(self.phi[self._eta]))
+        if self._ustar >= 0:
+            out["rest_curvature"] = self.phi[self._ustar : self._ustar + 3].tolist()
+        return out
+
+    def _scaled(self, theta: float, phi: np.ndarray | None = None) -> RodModel:
+        a = math.exp(theta)
+        f = self._model_phi if phi is None else phi
+        if self._eta >= 0:
+            e = math.exp(0.5 * float(f[self._eta]))
+            model = self.base_model.scaled(bending=(a / e, a * e), torsion=a)
+        else:
+            model = self.base_model.scaled(bending=a, torsion=a)
+        if self._np:
+            model = model.with_profile(self._breaks.tolist(), np.exp(f[: self._np]).tolist())
+        if self._ustar >= 0:
+            model = model.with_options(rest_curvature=self.base_model.rest_curvature[0] + f[self._ustar : self._ustar + 3])
+        return model
+
+    def _phi_models(self) -> list[RodModel]:
+        """The models of the φ columns: φ_i grown by its step at the model's (θ, φ)."""
+        out = []
+        for i in range(self._nphi):
+            f = self._model_phi.copy()
+            f[i] += self._phi_h[i]
+            out.append(self._scaled(self._model_theta, f))
+        return out
+
+    def _set_model(self, theta: float, force: bool = False, phi: np.ndarray | None = None) -> float:
+        """Set the estimate θ (and φ); rebuild the model when either moved more than ``model_refresh``
+        (φ: relative to its step) from the model in use. Returns the factor by which the model's
+        uniform stiffness changed (1.0 if kept)."""
         self.log_stiffness = theta
-        if not force and abs(theta - self._model_theta) <= self.config.model_refresh:
+        if phi is not None:
+            self.phi = np.asarray(phi, dtype=float)
+        moved = bool(self._nphi) and float(np.abs((self.phi - self._model_phi) / self._phi_h).max()) * _H > self.config.model_refresh
+        if not force and not moved and abs(theta - self._model_theta) <= self.config.model_refresh:
             return 1.0
         factor = math.exp(theta - self._model_theta)
+        self._model_theta = theta
+        self._model_phi = self.phi.copy()
         self.model = self._scaled(theta)
         self._model_h = self._scaled(theta + _H)
-        self._model_theta = theta
+        self._models_phi = self._phi_models()
         return factor
 
     def _cols(self, jac: JacobianResult) -> np.ndarray:
         key = jac.mask.tobytes()
         if self._cols_cache is None or self._cols_cache[0] != key:
             cols = np.flatnonzero(jac.mask)
-            self._cols_cache = (key, np.append(cols, 12) if self._adapt else cols)
+            extra = ([12] if self._adapt else []) + list(range(13, 13 + self._nphi))
+            self._cols_cache = (key, np.append(cols, extra).astype(int))
         return self._cols_cache[1]
 
     # ------------------------------------------------------------------ t = 0
@@ -235,6 +317,14 @@ class FitEstimator(ShootingStart):
         return min(best, fc, fd, key=lambda item: item[0])
 
     # ------------------------------------------------------------------ cycles
+    def _phi_residuals(self, r: np.ndarray, k3: int, phi0: np.ndarray) -> None:
+        """φ's prior rows (pulling to the last estimate) and the profile's Σ δ = 0 row, linearised at ``phi0``."""
+        n = self._nphi
+        if n:
+            r[k3 + 13 : k3 + 13 + n] = self._phi_prior * (self.phi - phi0)
+        if self._np:
+            r[-1] = -10.0 * self.config.profile_prior_m * float(phi0[: self._np].sum())
+
     def update(self, data: EstimatorInput) -> Gamma0:
         jac = self.previous_jacobian(data)
         if jac is None or data.previous is None:
@@ -244,13 +334,14 @@ class FitEstimator(ShootingStart):
         start, end = self.ends(data)
         cols = self._cols(jac)
         adapt = self._adapt
+        npf = self._nphi
         ncol = cols.size
+        nj = ncol - adapt - npf
         sc = np.ones(ncol)
-        sc[: ncol - adapt] = jac.scale[cols[: ncol - adapt]]
+        sc[:nj] = jac.scale[cols[:nj]]
         k3 = jac.J.shape[0]
         pts, pe, Re = jac.points, jac.end_pose.p, jac.end_pose.R
         A = np.zeros((self._rows, ncol))
-        nj = ncol - adapt
         A[:k3, :nj] = jac.J[:, cols[:nj]]
         A[k3 : k3 + 6] = self._pose_rows[:, cols]
         assert jac.J_end is not None  # previous_jacobian returns only Jacobians with their s = L block
@@ -260,18 +351,33 @@ class FitEstimator(ShootingStart):
             assert self._model_h is not None
             f = math.exp(_H)
             ph, peh, Reh = positions_at(self._model_h, Gamma0(prev.p0, prev.R0, prev.n0 * f, prev.m0 * f), self._plan)
-            A[:k3, -1] = ((ph - pts) / _H).reshape(-1)
-            A[k3 + 6 : k3 + 9, -1] = self._weights[:3] * (peh - pe) / _H
-            A[k3 + 9 : k3 + 12, -1] = self._weights[3:] * log_so3(Reh @ Re.T) / _H
-            A[-1, -1] = self.config.stiffness_prior_m
+            A[:k3, nj] = ((ph - pts) / _H).reshape(-1)
+            A[k3 + 6 : k3 + 9, nj] = self._weights[:3] * (peh - pe) / _H
+            A[k3 + 9 : k3 + 12, nj] = self._weights[3:] * log_so3(Reh @ Re.T) / _H
+            A[k3 + 12, nj] = self.config.stiffness_prior_m
+        if npf:
+            # φ columns at fixed Γ0 (a piece's stiffness, the anisotropy, the rest curvature change where
+            # and how the rod bends), their per-cycle prior rows, and with a profile one row holding
+            # Σ δ_j at 0 (the uniform part is θ's)
+            for j, model_j in enumerate(self._models_phi):
+                c, h = nj + 1 + j, self._phi_h[j]
+                pj, pej, Rej = positions_at(model_j, prev, self._plan)
+                A[:k3, c] = ((pj - pts) / h).reshape(-1)
+                A[k3 + 6 : k3 + 9, c] = self._weights[:3] * (pej - pe) / h
+                A[k3 + 9 : k3 + 12, c] = self._weights[3:] * log_so3(Rej @ Re.T) / h
+                A[k3 + 13 + j, c] = self._phi_prior[j]
+            if self._np:
+                A[-1, nj + 1 : nj + 1 + self._np] = 10.0 * self.config.profile_prior_m
         A *= sc
         dx_s = np.empty(ncol)
         est = prev
         r = np.zeros(self._rows)
         w = self._weights
         theta = self._model_theta  # the linearisation point of θ; the prior pulls to the last estimate
+        phi0 = self._model_phi.copy()  # ... and of φ
         if adapt:
-            r[-1] = self.config.stiffness_prior_m * (self.log_stiffness - theta)
+            r[k3 + 12] = self.config.stiffness_prior_m * (self.log_stiffness - theta)
+        self._phi_residuals(r, k3, phi0)
         for step in range(self.config.max_steps):
             if step > 0:
                 pts, pe, Re = positions_at(self.model, est, self._plan)
@@ -289,12 +395,15 @@ class FitEstimator(ShootingStart):
             est = est.perturbed(delta)
             if adapt:
                 lo, hi = self._theta_bounds
-                f = self._set_model(min(max(theta + float(dx_s[-1]), lo), hi))
+                phi = np.clip(phi0 + dx_s[nj + 1 :], self._phi_lo, self._phi_hi) if npf else None
+                f = self._set_model(min(max(theta + float(dx_s[nj]), lo), hi), phi=phi)
                 if f != 1.0:  # the model's stiffness moved: the wrench moves with it (same shape)
                     est = Gamma0(est.p0, est.R0, est.n0 * f, est.m0 * f)
                 theta = self._model_theta
                 if step + 1 < self.config.max_steps:
-                    r[-1] = self.config.stiffness_prior_m * (self.log_stiffness - theta)
+                    r[k3 + 12] = self.config.stiffness_prior_m * (self.log_stiffness - theta)
+                    phi0 = self._model_phi.copy()
+                    self._phi_residuals(r, k3, phi0)
         # misfit of the markers after the last step, from the linearisation (no extra IVP)
         r_lin = r[:k3] - A[:k3] @ dx_s
         self.last_misfit_m = math.sqrt(float(r_lin @ r_lin) / (k3 // 3))  # RMS over the markers
