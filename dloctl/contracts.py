@@ -31,6 +31,7 @@ __all__ = [
     "Frame",
     "PluginContext",
     "SimulationTruth",
+    "DescribingEstimator",
     "JacobianResult",
     "EstimatorInput",
     "Perception",
@@ -212,6 +213,17 @@ class AdaptingEstimator(Estimator, Protocol):
 
     model: RodModel
     stiffness_scale: float
+
+
+@runtime_checkable
+class DescribingEstimator(Estimator, Protocol):
+    """An estimator that says what it found beyond Γ̂0: ``take_events()`` what it noticed since the last
+    call (a slip, a restart; "" for nothing; the trace's event column), ``model_unknowns()`` its
+    estimated model parameters (JSON-serialisable; summary.json's ``estimated_model``)."""
+
+    def take_events(self) -> str: ...
+
+    def model_unknowns(self) -> dict[str, Any]: ...
 
 
 @runtime_checkable

@@ -169,6 +169,7 @@ class TrialSummary:
     wall_rate_hz: float = math.nan  # iterations / wall_s: how fast the trial ran in wall time
     mean_cosine: float = math.nan
     stiffness_scale: float = math.nan  # final estimate of an adapting estimator (NaN: the model was not adapted)
+    estimated_model: dict[str, Any] | None = None  # a DescribingEstimator's final model_unknowns()
     fold_guard_cycles: int = 0  # cycles whose step the fold guard changed (ascent or barrier)
     fold_barrier_cycles: int = 0  # ... of which its barrier bent the step
     snaps: int | None = None  # simulated object's snap-throughs to another branch (None: not simulated)

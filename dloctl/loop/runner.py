@@ -29,6 +29,7 @@ from dloctl import registry
 from dloctl.config import RunConfig, build_model, validate_controller, validate_task
 from dloctl.contracts import (
     AdaptingEstimator,
+    DescribingEstimator,
     EstimatorInput,
     JacobianResult,
     PluginContext,
@@ -252,6 +253,16 @@ class Trial:
                 # orders the cable's markers from
                 self.context.initial_poses = list(self.plugins.robot.grippers())
 
+    def _estimated_model(self) -> dict[str, Any] | None:
+        """A DescribingEstimator's model unknowns for the summary (None: not one, or it cannot say now)."""
+        est = self.plugins.estimator
+        if not isinstance(est, DescribingEstimator):
+            return None
+        try:
+            return dict(est.model_unknowns())
+        except Exception:  # noqa: BLE001  # the summary of a trial that crashed must still be written
+            return None
+
     def _stiffness_scale(self) -> float:
         est = self.plugins.estimator
         return float(est.stiffness_scale) if isinstance(est, AdaptingEstimator) else math.nan
@@ -439,6 +450,7 @@ class Trial:
             cycle_rate_hz=st.clock.cycle_rate_hz, wall_rate_hz=st.k / wall_s if st.k and wall_s > 0 else math.nan,
             mean_cosine=float(np.mean(st.cosines.values)) if st.cosines.values else math.nan,
             stiffness_scale=self._stiffness_scale(), fold_guard_cycles=st.guard_cycles,
+            estimated_model=self._estimated_model(),
             fold_barrier_cycles=st.barrier_cycles, snaps=self.world.snaps if self.world is not None else None, traceback=tb,
             clock=self.clock_kind, overruns=st.clock.overruns, period_jitter_ms=jitter, period_max_deviation_ms=max_dev,
             first_cycle_s=math.nan if st.clock.first_cycle_s is None else st.clock.first_cycle_s,
@@ -660,7 +672,8 @@ class Trial:
             stale = now - last_new_frame_t
             if math.isfinite(frame.stamp_s):
                 stale = max(stale, now - frame.stamp_s)
-            event = "; ".join(e for e in (self.control.take_events(), pending_event) if e)
+            found = estimator.take_events() if isinstance(estimator := self.plugins.estimator, DescribingEstimator) else ""
+            event = "; ".join(e for e in (self.control.take_events(), pending_event, found) if e)
             pending_event = ""
             gain = self.control.gain
             if st.divergence is not None:

@@ -37,7 +37,7 @@ from dloctl.errors import ConfigError, ConvergenceError, DloctlError
 from dloctl.estimation import DEFAULT_SEED_SCALE, ShootingStart, best_equilibrium, marker_misfit
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import plan_points, positions_at
-from dloctl.rod.so3 import log_so3
+from dloctl.rod.so3 import exp_so3, log_so3
 from dloctl.validation import spec
 
 __all__ = ["FitEstimator", "FitConfig"]
@@ -84,6 +84,14 @@ class FitConfig:
     adapt_rest_curvature: bool = False
     rest_curvature_max: float = spec(5.0, gt=0, le=1000.0, unit="1/m")
     rest_curvature_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] that a per-cycle change of 1 1/m costs
+    # slip of the s = L end in its gripper (module doc, "Slip"): along and about the gripper's z axis,
+    # two unknowns of the measured end pose; reported as an event once beyond slip_report_m / _rad
+    adapt_slip: bool = False
+    slip_max_m: float = spec(0.05, gt=0, le=1.0, unit="m")
+    slip_max_rad: float = spec(math.pi, gt=0, le=2 * math.pi, unit="rad")
+    slip_prior: float = spec(0.1, gt=0, le=1e6, why="residual [m] per metre (rotations: per L rad) of per-cycle slip change")
+    slip_report_m: float = spec(0.005, gt=0, le=1.0, unit="m")
+    slip_report_rad: float = spec(0.2, gt=0, le=2 * math.pi, unit="rad")
 
 
 class FitEstimator(ShootingStart):
@@ -138,6 +146,15 @@ class FitEstimator(ShootingStart):
             for _ in range(3):
                 lo.append(-config.rest_curvature_max), hi.append(config.rest_curvature_max)
                 step.append(0.05), prior.append(config.rest_curvature_prior_m)
+        self._nmodel = len(lo)  # φ entries that change the model (the rest change the measured end pose)
+        self._slip = len(lo) if self._adapt and config.adapt_slip else -1  # index of the slip along z in φ
+        if self._slip >= 0:
+            lo += [-config.slip_max_m, -config.slip_max_rad]
+            hi += [config.slip_max_m, config.slip_max_rad]
+            step += [1.0, 1.0]  # (analytic columns)
+            prior += [config.slip_prior, config.slip_prior * context.model.length]
+        self._slip_reported = False
+        self._events: list[str] = []
         self._phi_lo, self._phi_hi = np.array(lo, dtype=float), np.array(hi, dtype=float)
         self._phi_h, self._phi_prior = np.array(step, dtype=float), np.array(prior, dtype=float)
         self._nphi = len(lo)
@@ -168,7 +185,14 @@ class FitEstimator(ShootingStart):
             out["anisotropy"] = math.exp(float(self.phi[self._eta]))
         if self._ustar >= 0:
             out["rest_curvature"] = self.phi[self._ustar : self._ustar + 3].tolist()
+        if self._slip >= 0:
+            out["slip_along_m"], out["slip_about_rad"] = float(self.phi[self._slip]), float(self.phi[self._slip + 1])
         return out
+
+    def take_events(self) -> str:
+        """What the estimator noticed since the last call (e.g. a slip), for the loop's event column."""
+        text, self._events = "; ".join(self._events), []
+        return text
 
     def _scaled(self, theta: float, phi: np.ndarray | None = None) -> RodModel:
         a = math.exp(theta)
@@ -187,7 +211,7 @@ class FitEstimator(ShootingStart):
     def _phi_models(self) -> list[RodModel]:
         """The models of the φ columns: φ_i grown by its step at the model's (θ, φ)."""
         out = []
-        for i in range(self._nphi):
+        for i in range(self._nmodel):
             f = self._model_phi.copy()
             f[i] += self._phi_h[i]
             out.append(self._scaled(self._model_theta, f))
@@ -200,7 +224,8 @@ class FitEstimator(ShootingStart):
         self.log_stiffness = theta
         if phi is not None:
             self.phi = np.asarray(phi, dtype=float)
-        moved = bool(self._nphi) and float(np.abs((self.phi - self._model_phi) / self._phi_h).max()) * _H > self.config.model_refresh
+        n = self._nmodel
+        moved = bool(n) and float(np.abs((self.phi[:n] - self._model_phi[:n]) / self._phi_h[:n]).max()) * _H > self.config.model_refresh
         if not force and not moved and abs(theta - self._model_theta) <= self.config.model_refresh:
             return 1.0
         factor = math.exp(theta - self._model_theta)
@@ -325,6 +350,13 @@ class FitEstimator(ShootingStart):
         if self._np:
             r[-1] = -10.0 * self.config.profile_prior_m * float(phi0[: self._np].sum())
 
+    def _check_slip(self, phi: np.ndarray) -> None:
+        along, about = float(phi[self._slip]), float(phi[self._slip + 1])
+        if not self._slip_reported and (abs(along) > self.config.slip_report_m or abs(about) > self.config.slip_report_rad):
+            self._slip_reported = True
+            self._events.append(f"slip: the s = L end sits {along * 1e3:+.1f} mm along and {math.degrees(about):+.0f} deg about its "
+                                "gripper's axis (estimated; compensated)")
+
     def update(self, data: EstimatorInput) -> Gamma0:
         jac = self.previous_jacobian(data)
         if jac is None or data.previous is None:
@@ -366,6 +398,12 @@ class FitEstimator(ShootingStart):
                 A[k3 + 6 : k3 + 9, c] = self._weights[:3] * (pej - pe) / h
                 A[k3 + 9 : k3 + 12, c] = self._weights[3:] * log_so3(Rej @ Re.T) / h
                 A[k3 + 13 + j, c] = self._phi_prior[j]
+            if self._slip >= 0:  # the measured s = L pose moved along / turned about its z axis
+                c, z = nj + 1 + self._slip, end.R[:, 2]
+                A[k3 + 6 : k3 + 9, c] = -self._weights[:3] * z
+                A[k3 + 9 : k3 + 12, c + 1] = -self._weights[3:] * z
+                A[k3 + 13 + self._slip, c] = self._phi_prior[self._slip]
+                A[k3 + 14 + self._slip, c + 1] = self._phi_prior[self._slip + 1]
             if self._np:
                 A[-1, nj + 1 : nj + 1 + self._np] = 10.0 * self.config.profile_prior_m
         A *= sc
@@ -378,9 +416,13 @@ class FitEstimator(ShootingStart):
         if adapt:
             r[k3 + 12] = self.config.stiffness_prior_m * (self.log_stiffness - theta)
         self._phi_residuals(r, k3, phi0)
+        end_measured = end
         for step in range(self.config.max_steps):
             if step > 0:
                 pts, pe, Re = positions_at(self.model, est, self._plan)
+            if self._slip >= 0:  # the rod end where the slip estimate puts it in its gripper
+                along, about = float(self._model_phi[self._slip]), float(self._model_phi[self._slip + 1])
+                end = Pose(end_measured.p + along * end_measured.R[:, 2], end_measured.R @ exp_so3(np.array([0.0, 0.0, about])))
             r[:k3] = (markers - pts).reshape(-1)
             r[k3 : k3 + 3] = w[:3] * (start.p - est.p0)
             r[k3 + 3 : k3 + 6] = w[3:] * log_so3(start.R @ est.R0.T)
@@ -396,6 +438,9 @@ class FitEstimator(ShootingStart):
             if adapt:
                 lo, hi = self._theta_bounds
                 phi = np.clip(phi0 + dx_s[nj + 1 :], self._phi_lo, self._phi_hi) if npf else None
+            if phi is not None and self._slip >= 0:
+                self._model_phi[self._slip :] = phi[self._slip :]  # not a model parameter: in use at once
+                self._check_slip(phi)
                 f = self._set_model(min(max(theta + float(dx_s[nj]), lo), hi), phi=phi)
                 if f != 1.0:  # the model's stiffness moved: the wrench moves with it (same shape)
                     est = Gamma0(est.p0, est.R0, est.n0 * f, est.m0 * f)
