@@ -438,9 +438,9 @@ class FitEstimator(ShootingStart):
             if adapt:
                 lo, hi = self._theta_bounds
                 phi = np.clip(phi0 + dx_s[nj + 1 :], self._phi_lo, self._phi_hi) if npf else None
-            if phi is not None and self._slip >= 0:
-                self._model_phi[self._slip :] = phi[self._slip :]  # not a model parameter: in use at once
-                self._check_slip(phi)
+                if phi is not None and self._slip >= 0:
+                    self._model_phi[self._slip :] = phi[self._slip :]  # not a model parameter: in use at once
+                    self._check_slip(phi)
                 f = self._set_model(min(max(theta + float(dx_s[nj]), lo), hi), phi=phi)
                 if f != 1.0:  # the model's stiffness moved: the wrench moves with it (same shape)
                     est = Gamma0(est.p0, est.R0, est.n0 * f, est.m0 * f)

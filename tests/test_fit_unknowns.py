@@ -1,0 +1,118 @@
+"""The fit estimator's model unknowns beyond the stiffness scale (docs/robustness.md): a stiffness
+profile, the anisotropy, a uniform rest curvature and the slip of the s = L end in its gripper.
+
+Each test builds the true object with one error of known size (the reference value, by construction),
+moves the s = L gripper slowly as a trial does, feeds the exact markers of the true equilibrium and
+checks that the estimate approaches the truth, and that the model's markers then fit. The rod is
+test_estimators' 0.5 m rubber band with three markers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dloctl import registry
+from dloctl.contracts import DescribingEstimator, EstimatorInput, Frame, PluginContext, Pose
+from dloctl.errors import ConfigError
+from dloctl.loop.task import tangent_frame
+from dloctl.rod import RodModel, solve_clamped_clamped
+from dloctl.rod.ivp import plan_points, positions_at
+from dloctl.rod.so3 import exp_so3
+
+MARKERS = np.array([0.125, 0.25, 0.375])
+H = tangent_frame(np.array([1.0, 0.0, 0.0]))
+START = Pose(np.zeros(3), H)
+END = Pose(np.array([0.4, 0.0, 0.02]), exp_so3(np.array([0.0, 0.2, 0.1])) @ H)
+
+
+def model() -> RodModel:
+    return RodModel.rectangular(0.5, 0.01, 0.01, 3.2e6, 0.5, 1100.0, n_segments=50)
+
+
+def track(true: RodModel, params: dict, cycles: int = 150, slip: tuple[float, float] = (0.0, 0.0)):  # type: ignore[no-untyped-def]
+    """Run the estimator over ``cycles`` cycles of a slow 3D motion of the s = L gripper; the true rod's
+    s = L end sits ``slip`` = (along [m], about [rad]) its gripper's z axis. Returns (estimator, misfit)."""
+    base = model()
+    plan = plan_points(base, MARKERS)
+    ctx = PluginContext(model=base, marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
+    jac = registry.build("jacobian", "analytic", {}, ctx)
+    est = registry.build("estimator", "fit", params, ctx)
+    truth = gam = None
+    misfit = math.nan
+    for k in range(cycles):
+        t = k / cycles
+        g = Pose(END.p + np.array([-0.03 * t, 0.04 * math.sin(3 * t), 0.03 * t]), exp_so3(np.array([0.3 * t, -0.2 * t, 0.4 * t])) @ END.R)
+        rod_end = Pose(g.p + slip[0] * g.R[:, 2], g.R @ exp_so3(np.array([0.0, 0.0, slip[1]])))
+        truth = solve_clamped_clamped(true, (START.p, START.R), (rod_end.p, rod_end.R), guess=None if truth is None else truth.gamma0)
+        pts, _, _ = positions_at(true, truth.gamma0, plan_points(true, MARKERS))
+        frame = Frame(0.01 * k, pts, k + 1)
+        if gam is None:
+            gam = est.initialize(EstimatorInput(frame, np.zeros(9), [START, g]))
+        else:
+            gam = est.update(EstimatorInput(frame, np.zeros(9), [START, g], previous=gam,
+                                            extra={"jacobian": jac.compute(est.model, gam, plan)}))
+        model_pts, _, _ = positions_at(est.model, gam, plan)
+        misfit = float(np.sqrt(np.mean(np.sum((model_pts - pts) ** 2, axis=1))))
+    return est, misfit
+
+
+def test_a_stiffness_profile_is_learnt_where_one_scale_cannot_fit() -> None:
+    """True: 2 x [0.5, 1, 2] on the thirds (the estimator's own pieces). One scale leaves a misfit the
+    three-piece profile removes, and the profile's pieces come out in the true order and near 1 : 2 : 4."""
+    true = model().scaled(bending=2.0, torsion=2.0).with_profile([0.0, 0.5 / 3, 1.0 / 3, 0.5], [0.5, 1.0, 2.0])
+    one, misfit_one = track(true, {})
+    three, misfit_three = track(true, {"stiffness_pieces": 3})
+    prof = three.stiffness_profile
+    assert prof[0] < prof[1] < prof[2]
+    assert prof[1] / prof[0] == pytest.approx(2.0, rel=0.3) and prof[2] / prof[1] == pytest.approx(2.0, rel=0.3)
+    assert misfit_three < 0.3 * misfit_one and misfit_three < 2e-4
+    assert len(one.stiffness_profile) == 1
+
+
+def test_the_anisotropy_is_learnt() -> None:
+    true = model().scaled(bending=(2.0, 3.0), torsion=2.0)  # EIy / EIx = 1.5
+    est, misfit = track(true, {"adapt_anisotropy": True})
+    assert isinstance(est, DescribingEstimator)
+    assert est.model_unknowns()["anisotropy"] == pytest.approx(1.5, rel=0.15) and misfit < 2e-4
+
+
+def test_a_rest_curvature_is_learnt() -> None:
+    true = model().scaled(bending=2.0, torsion=2.0).with_options(rest_curvature=np.array([2.0, 0.0, 0.0]))
+    est, misfit = track(true, {"adapt_rest_curvature": True})
+    u = est.model_unknowns()["rest_curvature"]
+    assert u[0] == pytest.approx(2.0, abs=0.4) and abs(u[1]) < 0.4 and abs(u[2]) < 0.4 and misfit < 2e-4
+
+
+def test_a_slip_is_learnt_and_reported_once() -> None:
+    true = model().scaled(bending=2.0, torsion=2.0)
+    est, misfit = track(true, {"adapt_slip": True}, slip=(0.012, 0.6))
+    u = est.model_unknowns()
+    assert u["slip_along_m"] == pytest.approx(0.012, abs=0.002) and u["slip_about_rad"] == pytest.approx(0.6, abs=0.1)
+    events = est.take_events()
+    assert events.startswith("slip: the s = L end sits +") and "compensated" in events
+    assert est.take_events() == ""  # reported once
+    plain, misfit_plain = track(true, {}, slip=(0.012, 0.6))
+    assert misfit < 0.5 * misfit_plain  # without the unknowns the model cannot put its end there
+
+
+def test_without_errors_the_unknowns_stay_at_their_neutral_values() -> None:
+    true = model().scaled(bending=2.0, torsion=2.0)
+    est, misfit = track(true, {"stiffness_pieces": 3, "adapt_anisotropy": True, "adapt_rest_curvature": True, "adapt_slip": True})
+    u = est.model_unknowns()
+    assert np.allclose(u["stiffness_profile"], 2.0, rtol=0.1) and u["anisotropy"] == pytest.approx(1.0, abs=0.1)
+    assert np.abs(u["rest_curvature"]).max() < 0.2 and abs(u["slip_along_m"]) < 0.002 and abs(u["slip_about_rad"]) < 0.05
+    assert misfit < 1e-4 and est.take_events() == ""
+
+
+def test_bad_unknown_settings_are_refused() -> None:
+    ctx = PluginContext(model=model(), marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="profile_range"):
+        registry.build("estimator", "fit", {"profile_range": [2.0, 3.0]}, ctx)
+    with pytest.raises(ConfigError, match="stiffness_pieces"):
+        registry.build("estimator", "fit", {"stiffness_pieces": 0}, ctx)
+    hetero = PluginContext(model=model().with_profile([0.0, 0.25, 0.5], [1.0, 2.0]), marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="homogeneous object model"):
+        registry.build("estimator", "fit", {"stiffness_pieces": 3}, hetero)
