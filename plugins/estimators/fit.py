@@ -127,7 +127,10 @@ class FitEstimator(ShootingStart):
         self._pieces = int(config.stiffness_pieces) if self._adapt else 1
         if self._pieces > 1 and context.model.breaks.size != 2:
             raise ConfigError("estimator.params.stiffness_pieces > 1 needs a homogeneous object model (one piece)")
-        self._breaks = np.linspace(0.0, context.model.length, self._pieces + 1)
+        # piece boundaries on nodes of the model's integration grid, so the piecewise model keeps exactly
+        # that grid and the control-point plan made for the configured model stays valid for it
+        n_seg = int(context.model.n_segments)
+        self._breaks = np.round(np.linspace(0.0, n_seg, self._pieces + 1)) * (context.model.length / n_seg)
         self._breaks[-1] = context.model.length
         self.log_stiffness = 0.0  # θ = log α, α multiplies the configured (EIx, EIy, GJ)
         self._model_theta = 0.0  # θ of the model in use
