@@ -63,8 +63,8 @@ def test_a_stiffness_profile_is_learnt_where_one_scale_cannot_fit() -> None:
     """True: 2 x [0.5, 1, 2] on the thirds (the estimator's own pieces). One scale leaves a misfit the
     three-piece profile removes, and the profile's pieces come out in the true order and near 1 : 2 : 4."""
     true = model().scaled(bending=2.0, torsion=2.0).with_profile([0.0, 0.5 / 3, 1.0 / 3, 0.5], [0.5, 1.0, 2.0])
-    one, misfit_one = track(true, {})
-    three, misfit_three = track(true, {"stiffness_pieces": 3})
+    one, misfit_one = track(true, {"stiffness_pieces": 1})
+    three, misfit_three = track(true, {})  # the default: three pieces
     prof = three.stiffness_profile
     assert prof[0] < prof[1] < prof[2]
     assert prof[1] / prof[0] == pytest.approx(2.0, rel=0.3) and prof[2] / prof[1] == pytest.approx(2.0, rel=0.3)
@@ -100,7 +100,7 @@ def test_a_slip_is_learnt_and_reported_once() -> None:
     events = est.take_events()
     assert events.startswith("slip: the s = L end sits +") and "compensated" in events
     assert est.take_events() == ""  # reported once
-    plain, misfit_plain = track(true, {}, slip=(0.012, 0.6))
+    plain, misfit_plain = track(true, {}, slip=(0.012, 0.6))  # (profile on: it cannot move the end either)
     assert misfit < misfit_plain  # without the unknowns the model cannot put its end there
 
 

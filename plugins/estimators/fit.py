@@ -21,6 +21,14 @@ measure one scale α of (EIx, EIy, GJ). The estimator carries θ = log α as a 1
 The loop integrates and differentiates with :attr:`model` (the adapted copy), so the deformation
 Jacobian and the arms' targets use the estimated stiffness. Where the data do not constrain α (a stiff
 rod whose shape barely feels its weight) the shape does not depend on it either, and the prior keeps it.
+
+Further unknowns φ (docs/robustness.md), each a column at fixed Γ0 with a random-walk prior row and
+bounds: a stiffness profile e^δ_j on ``stiffness_pieces`` equal pieces (Σ δ = 0, the uniform part is
+θ's; the pieces break on grid nodes so the control-point plan stays valid), the anisotropy η
+(``adapt_anisotropy``), a uniform rest curvature (``adapt_rest_curvature``) and the slip of the s = L
+end along and about its gripper's axis (``adapt_slip``, which moves the measured end pose, not the
+model, and is reported once as an event). Unknowns the markers do not constrain drift under the
+random-walk prior and spoil the Jacobian, which is why only the profile is on by default.
 """
 
 from __future__ import annotations
@@ -72,9 +80,11 @@ class FitConfig:
     stiffness_refit_m: float = spec(0.002, gt=0, le=10.0, unit="m")  # t = 0: worse RMS fit than this along the start's branch -> new candidates
     stiffness_grid: int = spec(4, ge=1, le=100)  # ... at this many stiffnesses, log-spaced inside the range
     model_refresh: float = spec(0.002, gt=0, le=1.0)  # rebuild the model when log α moved by more than this
-    # stiffness profile (module doc, "Profile"): this many equal pieces along s, each with its own factor
-    # exp(δ_j) on top of α (Σ δ_j = 0); 1: one scale for the whole object
-    stiffness_pieces: int = spec(1, ge=1, le=8)
+    # stiffness profile (module doc): this many equal pieces along s, each with its own factor exp(δ_j)
+    # on top of α (Σ δ_j = 0); 1: one scale for the whole object. Measured (steel cable, battery=robustness,
+    # seeds 100-134): 3 pieces take the heterogeneous case from 19/35 below 1 mm (14 failed) to 32/35
+    # (3 failed) and keep the baseline at 35/35
+    stiffness_pieces: int = spec(3, ge=1, le=8)
     profile_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] that one e-fold change of a δ_j per cycle costs
     profile_range: list[float] = spec([0.25, 4.0], gt=0, le=1000.0, length=2, ordered=True, why="bounds [lo, hi] of each piece's exp(δ_j), lo <= 1 <= hi")
     # anisotropy: EIx e^(-η/2), EIy e^(η/2) with η a further unknown, |η| <= log(anisotropy_max)
