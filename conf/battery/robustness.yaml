@@ -15,9 +15,9 @@ first_seed: 100
 trials: 35
 cases:
   baseline: []  # the uniform x2 stiffness error alone
-  heterogeneous:  # three pieces, stiffness factors across the stated range [0.5, 2]
-    - robot.params.profile_breaks=[0,0.333,0.667,1]
-    - robot.params.profile_factors=[0.5,1.0,2.0]
+  heterogeneous:  # three unequal pieces (not the estimator's thirds), factors across the stated range [0.5, 2]
+    - robot.params.profile_breaks=[0,0.25,0.6,1]
+    - robot.params.profile_factors=[0.5,2.0,1.0]
   anisotropy:
     - robot.params.anisotropy=1.5
   rest_curvature:  # set from a spool: 2 1/m about the local x axis
@@ -37,8 +37,8 @@ cases:
     - robot.params.slip_along_m=0.015
     - robot.params.slip_about_rad=1.5708
   combined:  # all of the above at half magnitude (the factors' logarithms halved)
-    - robot.params.profile_breaks=[0,0.333,0.667,1]
-    - robot.params.profile_factors=[0.707,1.0,1.414]
+    - robot.params.profile_breaks=[0,0.25,0.6,1]
+    - robot.params.profile_factors=[0.707,1.414,1.0]
     - robot.params.anisotropy=1.25
     - robot.params.rest_curvature=[1.0,0.0,0.0]
     - robot.params.marker_arclength_error_m=0.0025

@@ -81,9 +81,10 @@ class FitConfig:
     stiffness_grid: int = spec(4, ge=1, le=100)  # ... at this many stiffnesses, log-spaced inside the range
     model_refresh: float = spec(0.002, gt=0, le=1.0)  # rebuild the model when log α moved by more than this
     # stiffness profile (module doc): this many equal pieces along s, each with its own factor exp(δ_j)
-    # on top of α (Σ δ_j = 0); 1: one scale for the whole object. Measured (steel cable, battery=robustness,
-    # seeds 100-134): 3 pieces take the heterogeneous case from 19/35 below 1 mm (14 failed) to 32/35
-    # (3 failed) and keep the baseline at 35/35
+    # on top of α (Σ δ_j = 0); 1: one scale for the whole object. Measured (steel cable, seeds 100-134, a
+    # true profile 2 x [0.5, 1, 2] on the thirds): 3 pieces take it from 19/35 below 1 mm (14 failed) to
+    # 32/35 (3 failed) and keep the uniform x2 case at 35/35; the robustness battery's profile breaks
+    # elsewhere (0.25 L, 0.6 L): README, "Robustness to model errors"
     stiffness_pieces: int = spec(3, ge=1, le=8)
     profile_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] that one e-fold change of a δ_j per cycle costs
     profile_range: list[float] = spec([0.25, 4.0], gt=0, le=1000.0, length=2, ordered=True, why="bounds [lo, hi] of each piece's exp(δ_j), lo <= 1 <= hi")
