@@ -180,6 +180,7 @@ class Trial:
         self.marker_s = validate_task(cfg.object, cfg.task)
         self.plan = plan_points(self.model, self.marker_s)
         self.shape_plan = plan_points(self.model, np.linspace(0.0, self.model.length, SHAPE_NODES))  # the drawn rod
+        self._planned: tuple[Any, Any, Any] = (self.model, self.plan, self.shape_plan)  # (model, its plans)
         self.arms = cfg.task.arms
         self.base = pose_from_list(cfg.task.base_pose, "task.base_pose") if self.arms == 1 else None
         self.rng = np.random.default_rng(cfg.seed)
@@ -252,6 +253,18 @@ class Trial:
                 # where the grippers are as perception connects: e.g. the s = 0 end a marker tracker
                 # orders the cable's markers from
                 self.context.initial_poses = list(self.plugins.robot.grippers())
+
+    def _plans_for(self, model: Any) -> tuple[Any, Any]:
+        """The control-point and drawing plans for ``model``: the configured model's when its
+        integration grid is the same (an adapted copy usually is), else planned anew (a plan locates
+        arclengths on one grid; on another it would read the wrong points)."""
+        if model is not self._planned[0]:
+            g, g0 = model.grid, self.model.grid
+            if g.n == g0.n and np.array_equal(g.s, g0.s):
+                self._planned = (model, self.plan, self.shape_plan)
+            else:
+                self._planned = (model, plan_points(model, self.marker_s), plan_points(model, np.linspace(0.0, model.length, SHAPE_NODES)))
+        return self._planned[1], self._planned[2]
 
     def _estimated_model(self) -> dict[str, Any] | None:
         """A DescribingEstimator's model unknowns for the summary (None: not one, or it cannot say now)."""
@@ -558,15 +571,16 @@ class Trial:
             timing["jacobian"] = 0.0
             return _Step(np.full_like(self.target, np.nan), t2, fault="non-finite estimate Γ̂0 from the estimator")
         st.gamma_hat = gamma_hat
-        jac = P.jacobian.compute(model, gamma_hat, self.plan)
+        plan, shape_plan = self._plans_for(model)
+        jac = P.jacobian.compute(model, gamma_hat, plan)
         st.jac_prev = jac
         t3 = time.perf_counter()
         timing["jacobian"] = (t3 - t2) * 1e3
         out = _Step(jac.points, t3)
-        out.model_shape, _, _ = positions_at(model, gamma_hat, self.shape_plan)
+        out.model_shape, _, _ = positions_at(model, gamma_hat, shape_plan)
         law = shape_step(jac, eps, gain, c.damping)
         if st.guard is not None:
-            guarded = st.guard.apply(law.step, jac, model, gamma_hat, self.plan)
+            guarded = st.guard.apply(law.step, jac, model, gamma_hat, plan)
             out.fold_h, out.fold_active, out.fold_barrier = guarded.margin, guarded.active, guarded.barrier
             if guarded.active:
                 st.guard_cycles += 1
@@ -591,7 +605,7 @@ class Trial:
             # the paper's: integrate Γ0,k+1 and take the chord to its end poses (with
             # "tangent", the linearised increments above: the two ends move in exactly the
             # ratio the Jacobian assumed, see ControllerConfig.end_targets)
-            _, pe, Re = positions_at(model, gamma_next, self.plan)
+            _, pe, Re = positions_at(model, gamma_next, plan)
             incs = self._grasped([(gamma_next.p0 - gamma_hat.p0, log_so3(gamma_next.R0 @ gamma_hat.R0.T)),
                                   (pe - jac.end_pose.p, log_so3(Re @ jac.end_pose.R.T))])
         targets = [Pose(g.p + dp, exp_so3(dr) @ g.R) for g, (dp, dr) in zip(grippers, incs, strict=False)]
