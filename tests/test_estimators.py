@@ -131,7 +131,8 @@ def test_fit_tracks_the_stiffness_while_the_grippers_move(setup):
     1.37 after these 60 cycles)."""
     model, grippers, ctx, _, plan, jac = setup
     true = model.scaled(bending=2.0, torsion=2.0)
-    est = registry.build("estimator", "fit", {"stiffness_prior_m": 0.05, "pose_weight": 3.0}, ctx)
+    # the stiffness alone (with the default slip unknowns on, the end may also slide: 1.95 after these 60 cycles)
+    est = registry.build("estimator", "fit", {"stiffness_prior_m": 0.05, "pose_weight": 3.0, "adapt_slip": False}, ctx)
     start = solve_clamped_clamped(model, (grippers[0].p, grippers[0].R), (grippers[1].p, grippers[1].R))
     gam, truth = start.gamma0, None
     for k in range(60):

@@ -92,7 +92,7 @@ def test_a_rest_curvature_moves_only_as_far_as_the_markers_demand() -> None:
 
 def test_a_slip_is_learnt_and_reported_once() -> None:
     true = model().scaled(bending=2.0, torsion=2.0)
-    est, misfit = track(true, {"adapt_slip": True}, slip=(0.012, 0.6))
+    est, misfit = track(true, {}, slip=(0.012, 0.6))  # on by default
     u = est.model_unknowns()
     # along the axis: found; about it: a nearly straight soft band shows no twist at its centreline
     # markers, so the estimate stays small (a bent steel cable shows it: docs/robustness.md)
@@ -100,7 +100,7 @@ def test_a_slip_is_learnt_and_reported_once() -> None:
     events = est.take_events()
     assert events.startswith("slip: the s = L end sits +") and "compensated" in events
     assert est.take_events() == ""  # reported once
-    plain, misfit_plain = track(true, {}, slip=(0.012, 0.6))  # (profile on: it cannot move the end either)
+    plain, misfit_plain = track(true, {"adapt_slip": False}, slip=(0.012, 0.6))
     assert misfit < misfit_plain  # without the unknowns the model cannot put its end there
 
 

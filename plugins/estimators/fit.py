@@ -28,7 +28,7 @@ bounds: a stiffness profile e^δ_j on ``stiffness_pieces`` equal pieces (Σ δ =
 (``adapt_anisotropy``), a uniform rest curvature (``adapt_rest_curvature``) and the slip of the s = L
 end along and about its gripper's axis (``adapt_slip``, which moves the measured end pose, not the
 model, and is reported once as an event). Unknowns the markers do not constrain drift under the
-random-walk prior and spoil the Jacobian, which is why only the profile is on by default.
+random-walk prior and spoil the Jacobian, which is why only the profile and the slip are on by default.
 """
 
 from __future__ import annotations
@@ -97,7 +97,10 @@ class FitConfig:
     rest_curvature_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] that a per-cycle change of 1 1/m costs
     # slip of the s = L end in its gripper (module doc, "Slip"): along and about the gripper's z axis,
     # two unknowns of the measured end pose; reported as an event once beyond slip_report_m / _rad
-    adapt_slip: bool = False
+    # Measured (steel cable, battery=robustness seeds 100-134): reported in 35/35 trials of the slip case
+    # (estimates ~15 mm along, true 15 mm; up to pi/2 about), never in the baseline case (largest
+    # estimate there 0.4 mm), which stays 35/35; hence on by default
+    adapt_slip: bool = True
     slip_max_m: float = spec(0.05, gt=0, le=1.0, unit="m")
     slip_max_rad: float = spec(math.pi, gt=0, le=2 * math.pi, unit="rad")
     slip_prior: float = spec(0.1, gt=0, le=1e6, why="residual [m] per metre (rotations: per L rad) of per-cycle slip change")
