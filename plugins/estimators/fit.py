@@ -150,19 +150,25 @@ class FitEstimator(ShootingStart):
         self._model_theta = 0.0  # θ of the model in use
         # φ: the further model unknowns, each with bounds, a finite-difference step and a prior weight:
         # δ_1..δ_P (profile, P > 1, Σ δ = 0), η (anisotropy), u*_x, u*_y, u*_z (rest curvature)
-        lo, hi, step, prior = [], [], [], []
+        lo: list[float] = []
+        hi: list[float] = []
+        step: list[float] = []
+        prior: list[float] = []
         self._np = self._pieces if self._pieces > 1 else 0  # profile unknowns (the first of φ)
-        for _ in range(self._np):
-            lo.append(math.log(pr[0])), hi.append(math.log(pr[1])), step.append(_H), prior.append(config.profile_prior_m)
+        lo += [math.log(pr[0])] * self._np
+        hi += [math.log(pr[1])] * self._np
+        step += [_H] * self._np
+        prior += [config.profile_prior_m] * self._np
         self._eta = len(lo) if self._adapt and config.adapt_anisotropy else -1  # index of η in φ
         if self._eta >= 0:
             a = math.log(config.anisotropy_max)
-            lo.append(-a), hi.append(a), step.append(_H), prior.append(config.profile_prior_m)
+            lo, hi, step, prior = lo + [-a], hi + [a], step + [_H], prior + [config.profile_prior_m]
         self._ustar = len(lo) if self._adapt and config.adapt_rest_curvature else -1  # index of u*_x in φ
         if self._ustar >= 0:
-            for _ in range(3):
-                lo.append(-config.rest_curvature_max), hi.append(config.rest_curvature_max)
-                step.append(0.05), prior.append(config.rest_curvature_prior_m)
+            lo += [-config.rest_curvature_max] * 3
+            hi += [config.rest_curvature_max] * 3
+            step += [0.05] * 3
+            prior += [config.rest_curvature_prior_m] * 3
         self._nmodel = len(lo)  # φ entries that change the model (the rest change the measured end pose)
         self._slip = len(lo) if self._adapt and config.adapt_slip else -1  # index of the slip along z in φ
         if self._slip >= 0:

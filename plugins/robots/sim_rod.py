@@ -153,10 +153,12 @@ class ModelErrors:
         """Draw all of them, always in the same order, so each option's values do not depend on the others'
         magnitudes (a zero magnitude draws and scales to zero)."""
         r = _noise_stream(rng, _ERROR_STREAM)
-        u = lambda *shape: r.uniform(-1.0, 1.0, size=shape)  # noqa: E731
+        def u(n: int) -> np.ndarray:
+            return r.uniform(-1.0, 1.0, size=n)
+
         marker = u(n_markers) * cfg.marker_arclength_error_m
-        length = 1.0 + float(u()) * cfg.length_error
-        weight = 1.0 + float(u()) * cfg.weight_error
+        length = 1.0 + float(u(1)[0]) * cfg.length_error
+        weight = 1.0 + float(u(1)[0]) * cfg.weight_error
         grasp = [(u(3) * cfg.grasp_offset_m, u(3) * cfg.grasp_offset_rad) for _ in range(grasped)]
         return cls(marker, length, weight, grasp)
 
