@@ -269,3 +269,41 @@ def test_an_unreachable_net_ft_sensor_is_one_line_naming_the_arm(fake: _Fake) ->
     with pytest.raises(HardwareError, match=r"^robot franka: arm 0 \(10\.0\.0\.2, holds s0\): Net F/T 127\.0\.0\.1:\d+: ") as err:
         r.open()
     assert "\n" not in str(err.value)
+
+
+def test_a_calibration_file_gives_each_arm_its_base_pose(tmp_path: Any) -> None:
+    """`dloctl calibrate`'s OUT.yaml (the document calibration_document writes) is read by host: the
+    arms' base poses W_T_O become the file's, whatever arms[i].base_pose says; a missing arm or one
+    calibrated holding the other end is refused naming the file and the host."""
+    import yaml
+
+    from dloctl.twin.calibrate import calibration_document
+    from dloctl.twin.handeye import HandEyeResult
+
+    R = exp_so3(np.array([0.0, 0.0, 0.3]))
+    W_T_M = np.eye(4)
+    results = []
+    for k in range(2):
+        Y = np.eye(4)
+        Y[:3, :3], Y[:3, 3] = R.T, [-(0.1 + k), 0.2, 0.0]  # base_T_mocap: its inverse is the base pose
+        results.append(HandEyeResult(np.eye(4), Y, np.zeros(5), np.zeros(5), 1.0))
+    arms = [{"host": TWO[0]["host"], "holds": "s0"}, {"host": TWO[1]["host"], "holds": "sL"}]
+    doc = calibration_document(arms, results, [1, 2], W_T_M)
+    path = tmp_path / "cal.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    robot = build({"arms": TWO, "calibration_file": str(path)})
+    for k, arm in enumerate(robot._arms):
+        expected = np.linalg.inv(results[k].Y)
+        np.testing.assert_allclose(arm.W_T_O, expected, atol=1e-12)
+    assert robot.calibration["schema"] == "dloctl.calibration/1"
+    wrong = dict(doc, arms=[doc["arms"][0]])
+    path.write_text(yaml.safe_dump(wrong))
+    with pytest.raises(ConfigError, match=rf"calibration_file .* has no arm '{TWO[1]['host']}'"):
+        build({"arms": TWO, "calibration_file": str(path)})
+    swapped = dict(doc, arms=[dict(doc["arms"][0], holds="sL"), doc["arms"][1]])
+    path.write_text(yaml.safe_dump(swapped))
+    with pytest.raises(ConfigError, match="was calibrated holding sL"):
+        build({"arms": TWO, "calibration_file": str(path)})
+    path.write_text("schema: other\n")
+    with pytest.raises(ConfigError, match="is not a dloctl.calibration/1 file"):
+        build({"arms": TWO, "calibration_file": str(path)})

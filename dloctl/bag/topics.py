@@ -42,7 +42,7 @@ import orjson
 
 from dloctl.bag.cdr import Cdr, Prefixes
 from dloctl.bag.types import msgtype, typestore
-from dloctl.loop.records import json_default
+from dloctl.jsonio import json_default
 
 __all__ = [
     "WORLD", "T_CONFIG", "T_SETUP", "T_TARGET", "T_SUMMARY", "T_RECORD", "T_TF", "T_MARKERS", "T_SHAPES",

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import orjson
 
+from dloctl.jsonio import json_default
+
 __all__ = [
     "IterationRecord", "TrialSummary", "to_row", "row_json", "json_default", "read_trace", "upgrade_summary", "STATUS_CONVERGED",
     "STATUS_NOT_CONVERGED", "STATUS_SAFETY_STOP", "STATUS_INTERRUPTED", "STATUS_ERROR", "RENAMED_SUMMARY_KEYS",
@@ -236,19 +238,6 @@ def to_row(record: IterationRecord) -> dict[str, Any]:
 
 _RECORD_FIELDS = tuple(f.name for f in fields(IterationRecord))
 _ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS | orjson.OPT_APPEND_NEWLINE
-
-
-def json_default(obj: Any) -> Any:
-    """orjson's fallback: numpy arrays it does not take natively (non-contiguous, object dtype), numpy
-    scalars, sets; anything else is written as its ``str`` (a status value of an unknown type must not
-    cost the trace its line)."""
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, (set, frozenset)):
-        return sorted(obj, key=str)
-    return str(obj)
 
 
 def row_json(record: IterationRecord) -> bytes:

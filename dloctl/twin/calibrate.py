@@ -37,13 +37,13 @@ from typing import Any
 
 import numpy as np
 
+from dloctl.calibration import CALIBRATION_SCHEMA, read_calibration
 from dloctl.errors import ConfigError, DloctlError, HardwareError
 from dloctl.rod.so3 import exp_so3, log_so3
 from dloctl.twin.handeye import HandEyeResult, inverse, solve_ax_yb, transform
 
 __all__ = ["calibrate_main", "pose_set", "calibration_document", "read_calibration", "CALIBRATION_SCHEMA"]
 
-CALIBRATION_SCHEMA = "dloctl.calibration/1"
 _OPTIONS = ("--poses", "--angle", "--step", "--bodies", "--max-residual-mm", "--max-residual-deg", "--timeout")
 
 
@@ -89,19 +89,6 @@ def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.12g}"
     return str(v)
-
-
-def read_calibration(path: str | Path) -> dict[str, Any]:
-    """A calibration file's document; ConfigError (one line) if it is not one."""
-    import yaml
-
-    try:
-        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError) as err:
-        raise ConfigError(f"calibration file {str(path)!r} cannot be read: {err}") from None
-    if not isinstance(doc, dict) or doc.get("schema") != CALIBRATION_SCHEMA:
-        raise ConfigError(f"calibration file {str(path)!r} is not a {CALIBRATION_SCHEMA} file")
-    return doc
 
 
 @dataclass

@@ -126,6 +126,9 @@ class FrankaConfig:
     success_rate_stop: float = spec(0.80, ge=0, le=1.0, why="stop both arms when it falls below (<= success_rate_warn)")
     wrench_sign: float = spec(-1.0, ge=-1.0, le=1.0, why="-1: O_F_ext_hat_K is the robot's wrench on the object; +1: the object's on the robot")
     stop_timeout_s: float = spec(1.0, gt=0, le=10.0, unit="s", why="how long stop() waits for the arms to brake before the robot's own stop")
+    # a `dloctl calibrate` OUT.yaml: each arm's base_pose is taken from it (matched by host; the file wins
+    # over arms[i].base_pose), and an arm the file does not name, or names with another `holds`, is refused
+    calibration_file: str = ""
 
 
 # ---------------------------------------------------------------------------------------------- frame math (pure)
@@ -145,6 +148,25 @@ def pose_matrix(values: list[float] | np.ndarray, key: str) -> np.ndarray:
     else:
         raise ConfigError(f"{key} must be [x, y, z, rx, ry, rz] or [x, y, z, R11, ..., R33], got {len(v)} numbers")
     return T
+
+
+def _calibrated_bases(path: str, arms: list[ArmConfig], bases: dict[int, list[float]]) -> dict[str, Any]:
+    """Put each arm's calibrated base pose (``dloctl calibrate``'s file) into ``bases``; returns the
+    document. ConfigError (one line, naming the file and the arm) if an arm is missing or holds another end."""
+    from dloctl.calibration import read_calibration
+
+    doc = read_calibration(path)
+    found = {str(a.get("host")): a for a in doc.get("arms") or [] if isinstance(a, dict)}
+    for i, a in enumerate(arms):
+        entry = found.get(a.host)
+        if entry is None:
+            raise ConfigError(f"robot.params.calibration_file {path!r} has no arm {a.host!r} (it has {sorted(found) or 'none'}); "
+                              "calibrate this cell or fix robot.params.arms")
+        if str(entry.get("holds")) != End(a.holds).value:
+            raise ConfigError(f"robot.params.calibration_file {path!r}: arm {a.host} was calibrated holding {entry.get('holds')}, "
+                              f"robot.params.arms says {End(a.holds).value}")
+        bases[i] = list(entry.get("base_pose") or [])
+    return doc
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -234,6 +256,10 @@ class FrankaRobot:
             raise ConfigError(f"robot.params.success_rate_stop ({config.success_rate_stop}) must be <= success_rate_warn ({config.success_rate_warn})")
         if config.wrench_sign not in (-1.0, 1.0):
             raise ConfigError(f"robot.params.wrench_sign must be -1 or 1, got {config.wrench_sign!r}")
+        bases = {i: list(a.base_pose) for i, a in enumerate(arms)}
+        self.calibration: dict[str, Any] | None = None
+        if config.calibration_file:
+            self.calibration = _calibrated_bases(config.calibration_file, arms, bases)
         order = sorted(range(len(arms)), key=lambda i: holds[i].value)  # grippers() lists s0 first
         self._arms = []
         for i in order:
@@ -241,7 +267,8 @@ class FrankaRobot:
             T_go = pose_matrix(a.grasp_offset, f"robot.params.arms[{i}].grasp_offset")
             if np.linalg.norm(T_go[:3, 3]) > 0.5:
                 raise ConfigError(f"robot.params.arms[{i}].grasp_offset: the rod end is {np.linalg.norm(T_go[:3, 3]):.3f} m from the flange; at most 0.5 m")
-            self._arms.append(_Arm(i, a, pose_matrix(a.base_pose, f"robot.params.arms[{i}].base_pose"), T_go))
+            where = f"robot.params.calibration_file arm {a.host}" if self.calibration is not None else f"robot.params.arms[{i}].base_pose"
+            self._arms.append(_Arm(i, a, pose_matrix(bases[i], where), T_go))
         self.base_pose = context.base_pose  # the clamp (single arm), world frame; informational here
         # the limits set in the robots: the plugin's own, or the supervisor's where those are lower (a
         # plugin may only tighten a limit, never loosen one)
