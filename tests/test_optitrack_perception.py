@@ -362,3 +362,23 @@ def test_mocap_serve_bad_options() -> None:
         mocap_main(["serve", "--rate", "fast"])
     with pytest.raises(ConfigError, match="trace.jsonl"):
         mocap_main(["serve", "--run", "/nonexistent/run"])
+
+
+def test_a_calibration_file_gives_the_mocap_to_world_transform(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """perception.params.calibration_file: the file's world_T_mocap (what `dloctl calibrate` used)
+    replaces rotation and translation_m; a file without it, or with an improper rotation, is refused."""
+    import yaml
+
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    doc = {"schema": "dloctl.calibration/1", "world_T_mocap": {"rotation": R.ravel().tolist(), "translation_m": [0.1, -0.2, 0.3]}, "arms": []}
+    path = tmp_path / "cal.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    p = build(None, calibration_file=str(path))
+    np.testing.assert_array_equal(p.R, R)
+    np.testing.assert_array_equal(p.t, [0.1, -0.2, 0.3])
+    path.write_text(yaml.safe_dump({**doc, "world_T_mocap": {"rotation": (-R).ravel().tolist(), "translation_m": [0, 0, 0]}}))
+    with pytest.raises(ConfigError, match="calibration_file's world_T_mocap.rotation .* reflection"):
+        build(None, calibration_file=str(path))
+    path.write_text(yaml.safe_dump({"schema": "dloctl.calibration/1", "arms": []}))
+    with pytest.raises(ConfigError, match="has no world_T_mocap"):
+        build(None, calibration_file=str(path))

@@ -83,6 +83,7 @@ class OptiTrackConfig(_TrackerFields):  # type: ignore[misc,valid-type]  # a gen
     rotation: list[float] = spec(list(Y_UP_TO_Z_UP), length=9, ge=-1.0, le=1.0,
                                  why="mocap-to-world rotation R, row-major; p_world = R p_mocap + t; a proper rotation")
     translation_m: list[float] = spec([0.0, 0.0, 0.0], length=3, ge=-100.0, le=100.0, unit="m", why="t: the mocap origin in the world frame")
+    calibration_file: str = ""  # a `dloctl calibrate` OUT.yaml: its world_T_mocap replaces rotation and translation_m
     start_point: list[float] = spec([], max_length=3, ge=-100.0, le=100.0, unit="m",
                                     why="world position of the s = 0 end; empty: the clamped base or the first gripper's initial pose")
     stale_timeout_s: float = spec(0.25, gt=0, le=60.0, unit="s", why="no frame for this long: every control point NaN")
@@ -105,18 +106,31 @@ class OptiTrackFrame(Frame):
 
 
 def mocap_to_world(config: OptiTrackConfig, key: str = "perception.params") -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) of the config, R checked to be a proper rotation. Raises ConfigError."""
-    R = np.asarray(config.rotation, dtype=float)
+    """(R, t) of the config (or of its ``calibration_file``'s ``world_T_mocap``), R checked to be a proper
+    rotation. Raises ConfigError."""
+    rotation, translation = list(config.rotation), list(config.translation_m)
+    if config.calibration_file:
+        from dloctl.calibration import read_calibration
+
+        doc = read_calibration(config.calibration_file)
+        w = doc.get("world_T_mocap")
+        if not isinstance(w, dict) or not isinstance(w.get("rotation"), list) or not isinstance(w.get("translation_m"), list):
+            raise ConfigError(f"{key}.calibration_file {config.calibration_file!r} has no world_T_mocap rotation and translation_m")
+        rotation, translation = list(w["rotation"]), list(w["translation_m"])
+        key = f"{key}.calibration_file's world_T_mocap"
+    R = np.asarray(rotation, dtype=float)
     if R.shape != (9,) or not np.all(np.isfinite(R)):
-        raise ConfigError(f"{key}.rotation must be 9 finite numbers (a 3x3 rotation, row-major), got {config.rotation!r}")
+        raise ConfigError(f"{key}.rotation must be 9 finite numbers (a 3x3 rotation, row-major), got {rotation!r}")
     R = R.reshape(3, 3)
     orth = float(np.abs(R @ R.T - np.eye(3)).max())
     det = float(np.linalg.det(R))
     if orth > _ROTATION_TOLERANCE or abs(det - 1.0) > _ROTATION_TOLERANCE:
         what = "a reflection (det -1)" if det < 0 else f"not orthonormal (|R Rᵀ - I| = {orth:.2g})"
-        raise ConfigError(f"{key}.rotation {config.rotation!r} is {what}; it must be a proper rotation (orthonormal, det +1), "
+        raise ConfigError(f"{key}.rotation {rotation!r} is {what}; it must be a proper rotation (orthonormal, det +1), "
                           f"e.g. {Y_UP_TO_Z_UP} for Motive's y-up to a z-up world")
-    t = np.asarray(config.translation_m, dtype=float)
+    t = np.asarray(translation, dtype=float)
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise ConfigError(f"{key}.translation_m must be 3 finite numbers, got {translation!r}")
     return R, t
 
 
