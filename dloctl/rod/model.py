@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
 
 import numpy as np
@@ -334,11 +334,7 @@ class RodModel:
             check_positive(f"stiffness factor {name}", val)
         for name, val in zip(("shear", "shear", "axial"), factors_se, strict=False):
             check_positive(f"stiffness factor {name}", val)
-        return replace(
-            self,
-            bending_stiffness=self.bending_stiffness * factors_bt,
-            shear_stiffness=self.shear_stiffness * factors_se,
-        )
+        return self._derived(bending_stiffness=self.bending_stiffness * factors_bt, shear_stiffness=self.shear_stiffness * factors_se)
 
     def with_profile(self, breaks: Sequence[float], factors: Sequence[float]) -> RodModel:
         """A heterogeneous copy of a homogeneous rod: stiffness (all components) multiplied by
@@ -350,8 +346,9 @@ class RodModel:
         if fac.size != b.size - 1 or np.any(fac <= 0):
             raise ParameterError(f"profile factors must be {b.size - 1} positive numbers, got {fac}")
         p = fac.size
-        return replace(
-            self,
+        if b.ndim != 1 or b[0] != 0.0 or np.any(np.diff(b) <= 0) or abs(b[-1] - self.length) > 1e-12 * self.length:
+            raise ParameterError(f"profile breaks must increase strictly from 0 to length={self.length}, got {b}")
+        return self._derived(
             breaks=b,
             shear_stiffness=np.repeat(self.shear_stiffness, p, axis=0) * fac[:, None],
             bending_stiffness=np.repeat(self.bending_stiffness, p, axis=0) * fac[:, None],
@@ -359,6 +356,18 @@ class RodModel:
             rest_strain=np.repeat(self.rest_strain, p, axis=0),
             rest_curvature=np.repeat(self.rest_curvature, p, axis=0),
         )
+
+    def _derived(self, **changes: np.ndarray) -> RodModel:
+        """A copy with ``changes`` that the caller has already validated, built without ``__post_init__``
+        (an estimator derives a few models per cycle; their numbers are those ``replace`` would give).
+        Raises ParameterError if a changed array is not finite (a product that overflowed)."""
+        new = object.__new__(type(self))
+        for f in fields(self):
+            value = changes[f.name] if f.name in changes else getattr(self, f.name)
+            if f.name in changes and not np.all(np.isfinite(value)):
+                raise ParameterError(f"{f.name} must be finite, got {value!r}")
+            object.__setattr__(new, f.name, value)
+        return new
 
     def refined(self, pieces: int) -> RodModel:
         """The same rod on at least ``pieces`` pieces: the existing breaks plus ``pieces`` equal ones,
