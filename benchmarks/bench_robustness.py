@@ -41,11 +41,9 @@ def run_case(workdir: Path, obj: str, case: str, overrides: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def sweep_dir(workdir: Path, obj: str, case: str) -> Path:
+def sweep_dir(workdir: Path, obj: str, case: str) -> Path | None:
     found = sorted((workdir / "runs" / "sweeps").glob(f"robustness-{case}_{obj}*"))
-    if not found:
-        raise SystemExit(f"no sweep directory for case {case} on {obj} under {workdir}")
-    return found[-1]
+    return found[-1] if found else None
 
 
 def figures(d: Path) -> dict[str, Any]:
@@ -85,7 +83,11 @@ def main() -> int:
     for obj in objects:
         for case in cases:
             wall = math.nan if args.summarize_only else run_case(workdir, obj, case, overrides)
-            fig = figures(sweep_dir(workdir, obj, case))
+            d = sweep_dir(workdir, obj, case)
+            if d is None:  # --summarize-only over a case that was not run
+                print(f"{case:15s} {obj:15s} not run")
+                continue
+            fig = figures(d)
             fig["wall_s"] = wall
             table[f"{case}/{obj}"] = fig
             print(f"{case:15s} {obj:15s} {fig['below_1mm']:2d}/{fig['trials']} below 1 mm, {fig['failed']} failed, cosine "
@@ -101,8 +103,11 @@ def main() -> int:
     for case in cases:
         cells = []
         for obj in objects:
-            f = table[f"{case}/{obj}"]
-            cells.append(f"{f['below_1mm']}/{f['trials']}, {f['failed']} failed, cos {f['cosine_mean']:.3f}, "
+            f = table.get(f"{case}/{obj}")
+            if f is None:
+                cells.append("not run")
+                continue
+            cells.append(f"{f['below_1mm']}/{f['trials']}, {f['failed']} failed, cos {f['cosine_mean']:.2f}, "
                          f"t1 {f['median_time_to_1mm_s']:.1f} s")
         print(f"| {case} | " + " | ".join(cells) + " |")
     missed = [k for k, g in goals.items() if not all(g.values())]
