@@ -123,3 +123,17 @@ def test_bad_unknown_settings_are_refused() -> None:
     hetero = PluginContext(model=model().with_profile([0.0, 0.25, 0.5], [1.0, 2.0]), marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
     with pytest.raises(ConfigError, match="homogeneous object model"):
         registry.build("estimator", "fit", {"stiffness_pieces": 3}, hetero)
+
+
+def test_a_restart_solves_between_the_ends_the_slip_estimate_gives() -> None:
+    """The misfit restart and the fit must agree on where the s = L end is: the restart's input has the
+    last gripper moved by the slip estimate (along, then about its z axis), the others unchanged."""
+    ctx = PluginContext(model=model(), marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
+    est = registry.build("estimator", "fit", {}, ctx)
+    data = EstimatorInput(Frame(0.0, np.zeros((3, 3)), 1), np.zeros(9), [START, END])
+    assert est._slipped(data) is data  # no slip estimated yet
+    est._model_phi[est._slip : est._slip + 2] = [0.01, 0.5]
+    moved = est._slipped(data)
+    assert moved.grippers[0] is START
+    np.testing.assert_allclose(moved.grippers[1].p, END.p + 0.01 * END.R[:, 2])
+    np.testing.assert_allclose(moved.grippers[1].R, END.R @ exp_so3(np.array([0.0, 0.0, 0.5])))

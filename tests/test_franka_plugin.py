@@ -307,3 +307,10 @@ def test_a_calibration_file_gives_each_arm_its_base_pose(tmp_path: Any) -> None:
     path.write_text("schema: other\n")
     with pytest.raises(ConfigError, match="is not a dloctl.calibration/1 file"):
         build({"arms": TWO, "calibration_file": str(path)})
+    for bad in ([0.1, 0.2], 1.5, [0.0] * 5 + [float("nan")], [0.0] * 5 + [99.0]):
+        path.write_text(yaml.safe_dump(dict(doc, arms=[dict(doc["arms"][0], base_pose=bad), doc["arms"][1]])))
+        with pytest.raises(ConfigError, match=rf"arm {TWO[0]['host']}'s base_pose must be 6 or 12 finite numbers"):
+            build({"arms": TWO, "calibration_file": str(path)})
+    path.write_text(yaml.safe_dump(dict(doc, arms=5)))
+    with pytest.raises(ConfigError, match="'arms' must be a list"):
+        build({"arms": TWO, "calibration_file": str(path)})

@@ -33,6 +33,7 @@ random-walk prior and spoil the Jacobian, which is why only the profile and the 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -227,8 +228,8 @@ class FitEstimator(ShootingStart):
             model = self.base_model.scaled(bending=a, torsion=a)
         if self._np:
             model = model.with_profile(self._breaks.tolist(), np.exp(f[: self._np]).tolist())
-        if self._ustar >= 0:
-            model = model.with_options(rest_curvature=self.base_model.rest_curvature[0] + f[self._ustar : self._ustar + 3])
+        if self._ustar >= 0:  # on top of each piece's configured rest curvature
+            model = model.with_options(rest_curvature=model.rest_curvature + f[self._ustar : self._ustar + 3])
         return model
 
     def _phi_models(self) -> list[RodModel]:
@@ -373,6 +374,18 @@ class FitEstimator(ShootingStart):
         if self._np:
             r[-1] = -10.0 * self.config.profile_prior_m * float(phi0[: self._np].sum())
 
+    def _slipped(self, data: EstimatorInput) -> EstimatorInput:
+        """``data`` with the s = L gripper moved to where the slip estimate puts the rod end (the last
+        gripper holds s = L with one arm or two), so a restart solves between the ends the fit uses."""
+        if self._slip < 0 or not data.grippers:
+            return data
+        along, about = float(self._model_phi[self._slip]), float(self._model_phi[self._slip + 1])
+        if along == 0.0 and about == 0.0:
+            return data
+        g = data.grippers[-1]
+        moved = Pose(g.p + along * g.R[:, 2], g.R @ exp_so3(np.array([0.0, 0.0, about])))
+        return dataclasses.replace(data, grippers=[*data.grippers[:-1], moved])
+
     def _check_slip(self, phi: np.ndarray) -> None:
         along, about = float(phi[self._slip]), float(phi[self._slip + 1])
         if not self._slip_reported and (abs(along) > self.config.slip_report_m or abs(about) > self.config.slip_report_rad):
@@ -481,7 +494,7 @@ class FitEstimator(ShootingStart):
             # keeping the restart only if it fits the markers better
             self._since_reinit = 0
             try:
-                fresh = self._initial.initialize(data, self.model)
+                fresh = self._initial.initialize(self._slipped(data), self.model)
             except DloctlError:  # no equilibrium of the model between the measured grippers: keep following
                 self._reinit_wait *= 2
                 return est

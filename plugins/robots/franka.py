@@ -156,7 +156,9 @@ def _calibrated_bases(path: str, arms: list[ArmConfig], bases: dict[int, list[fl
     from dloctl.calibration import read_calibration
 
     doc = read_calibration(path)
-    found = {str(a.get("host")): a for a in doc.get("arms") or [] if isinstance(a, dict)}
+    if not isinstance(doc.get("arms"), list):
+        raise ConfigError(f"robot.params.calibration_file {path!r}: 'arms' must be a list of calibrated arms, got {doc.get('arms')!r}")
+    found = {str(a.get("host")): a for a in doc["arms"] if isinstance(a, dict)}
     for i, a in enumerate(arms):
         entry = found.get(a.host)
         if entry is None:
@@ -165,7 +167,12 @@ def _calibrated_bases(path: str, arms: list[ArmConfig], bases: dict[int, list[fl
         if str(entry.get("holds")) != End(a.holds).value:
             raise ConfigError(f"robot.params.calibration_file {path!r}: arm {a.host} was calibrated holding {entry.get('holds')}, "
                               f"robot.params.arms says {End(a.holds).value}")
-        bases[i] = list(entry.get("base_pose") or [])
+        pose = entry.get("base_pose")
+        if (not isinstance(pose, list) or len(pose) not in (6, 12)
+                or not all(isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 10.0 for v in pose)):
+            raise ConfigError(f"robot.params.calibration_file {path!r}: arm {a.host}'s base_pose must be 6 or 12 finite numbers "
+                              f"within ±10 ([x, y, z, rx, ry, rz] or [x, y, z, R11..R33]), got {pose!r}")
+        bases[i] = [float(v) for v in pose]
     return doc
 
 
