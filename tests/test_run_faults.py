@@ -318,10 +318,10 @@ def test_unusable_run_dir_is_one_line_exit_2(tmp_path, case):
 
 
 def _start_run(cwd: Path, run_dir: Path) -> subprocess.Popen[str]:
-    # slow to converge (gain 0.01) so the signal always lands mid-run
+    # cannot end by itself (slow gain, a tolerance out of reach, a day of loop time): the signal always lands mid-run
     return subprocess.Popen(
-        [*DLOCTL, "run", "object=rubber_band", "seed=2", "ui=none", "task.timeout_s=120", "task.stall_s=120",
-         "controller.gain=0.01", f"hydra.run.dir={run_dir}"],
+        [*DLOCTL, "run", "object=rubber_band", "seed=2", "ui=none", "task.timeout_s=86400", "task.stall_s=86400",
+         "task.tolerance_mm=1e-9", "controller.gain=0.01", f"hydra.run.dir={run_dir}"],
         cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
     )
 
@@ -389,8 +389,8 @@ def test_sigterm_on_the_tui_ends_the_run_interrupted(tmp_path):
     run_dir = tmp_path / "runs" / "tui"
     master, slave = pty.openpty()
     proc = subprocess.Popen(
-        [*DLOCTL, "run", "object=rubber_band", "seed=2", "ui=tui", "task.timeout_s=120", "task.stall_s=120",
-         "controller.gain=0.01", f"hydra.run.dir={run_dir}"],
+        [*DLOCTL, "run", "object=rubber_band", "seed=2", "ui=tui", "task.timeout_s=86400", "task.stall_s=86400",
+         "task.tolerance_mm=1e-9", "controller.gain=0.01", f"hydra.run.dir={run_dir}"],
         cwd=tmp_path, stdin=slave, stdout=slave, stderr=slave, env={**ENV, "TERM": "xterm-256color"}, start_new_session=True,
     )
     os.close(slave)
