@@ -163,11 +163,15 @@ def test_sigterm_stops_the_whole_multirun_and_the_trial_stays_unfinished(tmp_pat
                                         " task.max_iterations=100000000]\n"
                                         "objects: [rubber_band]\nseeds: [0, 1]\n")  # 2 trials: joblib's loky workers
     parent = subprocess.Popen([DLOCTL, "sweep", "battery=long.yaml", "--no-report"], cwd=tmp_path,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     sweep_dir = tmp_path / "runs" / "sweeps" / "long_rubber_band"
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 400  # a fresh clone's workers first compile the numba kernels (~1 min each, 2 cores)
     while not list(sweep_dir.glob("trial_s*/trace.jsonl")):
-        assert time.monotonic() < deadline and parent.poll() is None, parent.communicate()
+        if parent.poll() is not None:
+            pytest.fail(f"the sweep ended before any trial started: {parent.communicate()}")
+        if time.monotonic() > deadline:
+            os.killpg(parent.pid, signal.SIGKILL)  # its trials cannot end by themselves: never wait on them
+            pytest.fail("no trial wrote a trace within 400 s")
         time.sleep(0.2)
     assert len(_processes_in(tmp_path)) >= 4  # dloctl sweep, the multirun, 2 loky workers
     parent.send_signal(signal.SIGTERM)
