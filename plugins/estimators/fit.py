@@ -379,12 +379,15 @@ class FitEstimator(ShootingStart):
         gripper holds s = L with one arm or two), so a restart solves between the ends the fit uses."""
         if self._slip < 0 or not data.grippers:
             return data
-        along, about = float(self._model_phi[self._slip]), float(self._model_phi[self._slip + 1])
-        if along == 0.0 and about == 0.0:
+        if not self._model_phi[self._slip : self._slip + 2].any():
             return data
-        g = data.grippers[-1]
-        moved = Pose(g.p + along * g.R[:, 2], g.R @ exp_so3(np.array([0.0, 0.0, about])))
-        return dataclasses.replace(data, grippers=[*data.grippers[:-1], moved])
+        return dataclasses.replace(data, grippers=[*data.grippers[:-1], self._slip_end(data.grippers[-1])])
+
+    def _slip_end(self, g: Pose) -> Pose:
+        """Where the slip estimate puts the rod end held by the gripper at ``g``: moved along, then turned
+        about the gripper's z axis."""
+        along, about = float(self._model_phi[self._slip]), float(self._model_phi[self._slip + 1])
+        return Pose(g.p + along * g.R[:, 2], g.R @ exp_so3(np.array([0.0, 0.0, about])))
 
     def _check_slip(self, phi: np.ndarray) -> None:
         along, about = float(phi[self._slip]), float(phi[self._slip + 1])
@@ -457,8 +460,7 @@ class FitEstimator(ShootingStart):
             if step > 0:
                 pts, pe, Re = positions_at(self.model, est, self._plan)
             if self._slip >= 0:  # the rod end where the slip estimate puts it in its gripper
-                along, about = float(self._model_phi[self._slip]), float(self._model_phi[self._slip + 1])
-                end = Pose(end_measured.p + along * end_measured.R[:, 2], end_measured.R @ exp_so3(np.array([0.0, 0.0, about])))
+                end = self._slip_end(end_measured)
             r[:k3] = (markers - pts).reshape(-1)
             r[k3 : k3 + 3] = w[:3] * (start.p - est.p0)
             r[k3 + 3 : k3 + 6] = w[3:] * log_so3(start.R @ est.R0.T)
