@@ -195,3 +195,33 @@ def test_stopped_stream_keeps_the_newest_frame() -> None:
             assert rec is not None and isinstance(rec.frame, FrameOfData)
         finally:
             c.close()
+
+
+def test_unlabeled_ids_stay_in_model_0_after_the_emulator_has_used_up_its_id_range() -> None:
+    """A NatNet id is (model << 16) | marker: however many ids ghosts and occlusions use up, an unlabeled
+    marker's id stays below 65536 (model 0) and no two markers of a frame share one. (Before the ids
+    wrapped, a 240 Hz stream with 2 ghosts reached 65536 after ~30 s and the client then took the cable's
+    markers for an asset's.)"""
+    ids: list[np.ndarray] = []
+    lock = threading.Lock()
+
+    def on_frame(rec: ReceivedFrame) -> None:
+        with lock:
+            ids.append(rec.frame.labeled_markers.records["id"].astype(np.int64))
+
+    faults = Faults(ghosts=40, occlusion_rate_hz=50, reshuffle_rate_hz=20, seed=3)
+    with MotiveEmulator(lambda: POINTS, version=(4, 1), rate_hz=1000, faults=faults) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1", on_frame=on_frame)
+        try:
+            c.connect()
+            # 40 ghosts a frame use up the 15 536 ids from 50000 in ~400 frames: wait for two wraps
+            assert wait_for(lambda: c.stats().frames >= 1000, timeout_s=60)
+        finally:
+            c.close()
+    with lock:
+        got = list(ids)
+    issued = 40 * len(got)
+    assert issued > 2 * (65536 - 50000)
+    for frame_ids in got:
+        assert (frame_ids >> 16 == 0).all() and frame_ids.min() >= 50000, frame_ids.max()
+        assert len(np.unique(frame_ids)) == len(frame_ids)

@@ -45,7 +45,7 @@ def run_over_udp(tmp_path: Path, name: str, *extra: str) -> tuple[subprocess.Com
 @pytest.mark.slow
 def test_a_trial_over_natnet_converges_below_1mm(tmp_path: Path) -> None:
     res, s, rows = run_over_udp(tmp_path, "clean")
-    assert res.returncode == 0, (res.returncode, res.stderr[-3000:])
+    assert res.returncode == 0, (res.returncode, res.stderr[-3000:], {k: s.get(k) for k in ("status", "reason", "final_mean_error_mm", "iterations")})
     assert s["status"] == "converged" and s["final_mean_error_mm"] < 1.0 and s["clock"] == "realtime", s
     # every frame went through the NatNet client: its latency (Motive's stamps) is in the trace
     lat = [r["frame_latency_ms"] for r in rows if r["frame_latency_ms"] is not None]
@@ -57,7 +57,7 @@ def test_a_trial_over_a_faulty_stream_still_converges(tmp_path: Path) -> None:
     res, s, rows = run_over_udp(tmp_path, "faulty", "robot.params.mocap.occlusion_rate_hz=2", "robot.params.mocap.ghosts=2",
                                 "robot.params.mocap.reshuffle_rate_hz=1", "robot.params.mocap.drop_probability=0.05",
                                 "robot.params.mocap.jitter_s=0.001")
-    assert res.returncode == 0, (res.returncode, res.stderr[-3000:])
+    assert res.returncode == 0, (res.returncode, res.stderr[-3000:], {k: s.get(k) for k in ("status", "reason", "final_mean_error_mm", "iterations")})
     assert s["status"] == "converged" and s["final_mean_error_mm"] < 1.0, s
     # the faults really happened: frames dropped, cycles held on an occluded control point
     assert sum(r["frames_dropped"] for r in rows) > 0

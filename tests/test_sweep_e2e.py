@@ -152,6 +152,21 @@ def _processes_in(cwd: Path) -> list[int]:
     return pids
 
 
+def _describe(pids: list[int]) -> list[str]:
+    """pid, state, kernel wait channel and command line of each process (for a failure message)."""
+    out = []
+    for pid in pids:
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            wchan = Path(f"/proc/{pid}/wchan").read_text()
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        fields = stat[stat.rfind(")") + 2:].split()
+        out.append(f"  {pid} ppid {fields[1]} pgrp {fields[2]} state {fields[0]} wchan {wchan} {cmd[:200]}")
+    return out
+
+
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="looks for leftover processes in /proc")
 def test_sigterm_stops_the_whole_multirun_and_the_trial_stays_unfinished(tmp_path: Path) -> None:
     import signal
@@ -175,13 +190,20 @@ def test_sigterm_stops_the_whole_multirun_and_the_trial_stays_unfinished(tmp_pat
         time.sleep(0.2)
     assert len(_processes_in(tmp_path)) >= 4  # dloctl sweep, the multirun, 2 loky workers
     parent.send_signal(signal.SIGTERM)
-    _, err = parent.communicate(timeout=60)
+    try:  # the sweep bounds its stop (the multirun's group is SIGKILLed 15 s after its SIGTERM)
+        _, err = parent.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        seen = _describe(_processes_in(tmp_path))
+        os.killpg(parent.pid, signal.SIGKILL)
+        log = (sweep_dir / "sweep.log").read_text(errors="replace").splitlines()[-30:]
+        pytest.fail("the sweep did not end within 120 s of its SIGTERM; processes:\n" + "\n".join(seen)
+                    + "\nsweep.log:\n" + "\n".join(log))
     from dloctl.cli import EXIT_INTERRUPTED
 
-    assert parent.returncode == EXIT_INTERRUPTED and "interrupted" in err
+    assert parent.returncode == EXIT_INTERRUPTED and "interrupted by SIGTERM" in err, err
     deadline = time.monotonic() + 30
     while _processes_in(tmp_path):  # the launcher's workers go with the multirun
-        assert time.monotonic() < deadline, _processes_in(tmp_path)
+        assert time.monotonic() < deadline, _describe(_processes_in(tmp_path))
         time.sleep(0.2)
     assert not (sweep_dir / ".lock").exists()
     # incomplete (no summary, or one that says interrupted): the next run reruns them

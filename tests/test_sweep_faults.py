@@ -353,6 +353,20 @@ def test_children_die_with_a_sigkilled_parent(tmp_path: Path) -> None:
         time.sleep(0.05)
 
 
+def test_a_stop_is_bounded_even_if_the_multirun_ignores_its_sigterm(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The parent's stop of a multirun that cannot run its SIGTERM handler (here: it ignores SIGTERM)
+    SIGKILLs its group after STOP_WAIT_S instead of waiting for ever."""
+    from dloctl.sweep import launch
+
+    monkeypatch.setattr(launch, "STOP_WAIT_S", 0.5)
+    child = subprocess.Popen([sys.executable, "-c", "import signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                              "print('ready', flush=True); time.sleep(120)"], stdout=subprocess.PIPE, start_new_session=True)
+    assert child.stdout is not None and child.stdout.readline().strip() == b"ready"
+    t0 = time.monotonic()
+    launch._stop(child)
+    assert child.returncode == -signal.SIGKILL and time.monotonic() - t0 < 30
+
+
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]

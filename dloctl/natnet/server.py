@@ -65,6 +65,10 @@ Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 """Rotation mapping Motive's y-up axes to a z-up world: world (x, y, z) = (x_m, -z_m, y_m)."""
 
 _FIRST_UNLABELED_ID = 50000
+# A NatNet marker id is (model id << 16) | marker id, model 0 for unlabeled markers: an unlabeled marker's
+# id must stay within 16 bits, else a client reads it as a marker of model 1, an asset's (a stream with
+# ghosts at 240 Hz uses up the ids from 50000 in about 30 s). New ids count up and wrap within the range.
+_LAST_UNLABELED_ID = 0xFFFF
 _FOREIGN_BODY_ID = 1
 
 
@@ -108,6 +112,19 @@ class _Markers:
     occluded: np.ndarray
     next_id: int = _FIRST_UNLABELED_ID
     reshuffles: int = 0
+
+    def take(self, k: int) -> np.ndarray:
+        """``k`` new unlabeled-marker ids, counting up from ``next_id`` and wrapping within
+        [_FIRST_UNLABELED_ID, _LAST_UNLABELED_ID], none held by a marker now."""
+        out: list[int] = []
+        busy = set(self.ids.tolist())
+        while len(out) < k:
+            i = self.next_id
+            self.next_id = _FIRST_UNLABELED_ID if i >= _LAST_UNLABELED_ID else i + 1
+            if i not in busy:
+                out.append(i)
+                busy.add(i)
+        return np.array(out, dtype=np.int64)
 
 
 @dataclass
@@ -366,15 +383,13 @@ class MotiveEmulator:
                                         _FIRST_UNLABELED_ID + n)
         rng, dt = self._rng, 1.0 / self.rate_hz
         if f.reshuffle_rate_hz > 0 and rng.random() < f.reshuffle_rate_hz * dt:
-            st.ids = st.next_id + rng.permutation(n)
-            st.next_id += n
+            st.ids = st.take(n)[rng.permutation(n)]
             st.reshuffles += 1
         if f.occlusion_rate_hz > 0 and n and rng.random() < f.occlusion_rate_hz * dt:
             i = int(rng.integers(n))
             if st.occluded[i] == 0:
                 st.occluded[i] = f.occlusion_frames
-                st.ids[i] = st.next_id  # Motive gives a reappearing marker a new id
-                st.next_id += 1
+                st.ids[i] = st.take(1)[0]  # Motive gives a reappearing marker a new id
         visible = (st.occluded == 0) & np.isfinite(world).all(axis=1)
         st.occluded = np.maximum(st.occluded - 1, 0)
         mocap = self._to_mocap(world)
@@ -391,8 +406,7 @@ class MotiveEmulator:
             offs = rng.normal(size=(k, 3))
             offs *= (f.ghost_spread_m * rng.random(k) ** (1 / 3) / np.linalg.norm(offs, axis=1).clip(1e-12))[:, None]
             pts = np.vstack([pts, base[rng.integers(len(base), size=k)] + offs])
-            ids = np.concatenate([ids, st.next_id + np.arange(k)])
-            st.next_id += k
+            ids = np.concatenate([ids, st.take(k)])
         order = np.argsort(ids, kind="stable")
         pts, ids = pts[order], ids[order]
         labeled_ids, labeled_pts = ids.astype(np.int64), pts

@@ -24,6 +24,7 @@ __all__ = ["hydra_quote", "launcher_overrides", "installed_launchers", "cores", 
 # the extras that install each launcher (pyproject's optional dependencies)
 LAUNCHER_EXTRAS = {"ray": "ray", "submitit_slurm": "slurm", "submitit_local": "slurm"}
 POLL_S = 0.5  # how often the parent looks at the sweep directory while the multirun runs [s]
+STOP_WAIT_S = 15.0  # on a stop, how long the multirun gets (it takes GROUP_GRACE_S = 5 s at most) before SIGKILL [s]
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
@@ -102,7 +103,25 @@ def sweep_lock(sweep_dir: Path) -> Iterator[None]:
 
 
 def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
+    from dloctl.loop.rundir import interrupt_reason, note_signal
+
+    note_signal(signum)  # the one line at exit names the signal that came (SIGTERM, not "SIGINT")
+    raise KeyboardInterrupt(interrupt_reason())
+
+
+def _stop(child: subprocess.Popen[bytes]) -> None:
+    """SIGTERM to the multirun's group (it stops its workers within GROUP_GRACE_S, then SIGKILLs them);
+    if it is not gone within STOP_WAIT_S (a process that cannot run its handler: a loaded machine, a
+    native call), SIGKILL the group: a stop is bounded whatever state the multirun is in. Workers outside
+    the group still die with it (lifeline)."""
+    with suppress(ProcessLookupError):
+        os.killpg(child.pid, signal.SIGTERM)
+    try:
+        child.wait(timeout=STOP_WAIT_S)
+    except subprocess.TimeoutExpired:
+        with suppress(ProcessLookupError):
+            os.killpg(child.pid, signal.SIGKILL)
+        child.wait()
 
 
 def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], None] | None = None,
@@ -133,9 +152,7 @@ def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], N
                 on_poll()
             time.sleep(POLL_S)
     except BaseException:
-        with suppress(ProcessLookupError):
-            os.killpg(child.pid, signal.SIGTERM)
-        child.wait()
+        _stop(child)
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)
