@@ -84,6 +84,7 @@ class IterationRecord:
     true_shape: list[list[float]] = field(default_factory=list)  # simulation only: the object's equilibrium after this cycle, 21 nodes [m]
     robot_status: dict[str, Any] = field(default_factory=dict)  # a ReportingRobot's status() (e.g. Franka success rates)
     frame_latency_ms: float = math.nan  # the perception's own latency of this frame (exposure to receipt), if it measures one
+    command_latency_ms: float = math.nan  # clock=realtime: the frame's capture (stamp_s) to this cycle's command sent [ms]
 
 
 @dataclass

@@ -747,6 +747,7 @@ class Trial:
             if frame.complete:
                 prev_markers = frame.markers.copy()
             stop = stop or sup.stop_check(sigma_min, stale, grippers)
+            t_sent = None
             try:
                 if stop:
                     P.robot.stop()
@@ -754,6 +755,7 @@ class Trial:
                 # the twists hold for one period dt_s: the supervisor limited them for that long (a
                 # paused simulation does not advance: its clock stands still)
                 P.robot.command(twists, 0.0 if paused and clock.simulated else dt)
+                t_sent = time.perf_counter()
             except HardwareError as err:
                 P.robot.stop()
                 stop = f"robot fault: {err}"
@@ -761,6 +763,10 @@ class Trial:
             wrenches = [] if st.wrenches is None else np.asarray(st.wrenches, dtype=float).tolist()
             robot_status = P.robot.status() if self.reporting else {}
             t5 = time.perf_counter()
+            # capture -> command out: the frame's age when read (its stamp is on the loop's clock) plus
+            # the cycle up to the command; only on the wall clock (a simulated stamp is not wall time)
+            command_latency = ((now - frame.stamp_s) + (t_sent - t0)) * 1e3 \
+                if not clock.simulated and t_sent is not None and math.isfinite(frame.stamp_s) else math.nan
             timing["robot"] = (t5 - t4) * 1e3
             timing["cycle"] = (t5 - t0) * 1e3
             if updated:
@@ -778,7 +784,7 @@ class Trial:
                 commands=np.asarray(twists).tolist(), sigma_min=sigma_min, cosine=cosine, gain=gain,
                 held=bool(hold_reason), hold_reason=hold_reason, frames_dropped=frame.dropped, timing_ms=timing,
                 markers=frame.markers.tolist(), model_points=np.asarray(step.model_pts).tolist(), event=event,
-                frame_latency_ms=float(frame.latency_s) * 1e3,
+                frame_latency_ms=float(frame.latency_s) * 1e3, command_latency_ms=command_latency,
                 updated=updated, frame_seq=frame.seq, frame_age_s=stale, supervisor=sup_notes,
                 speed_scale=speed_scale, fold_margin=step.fold_h, fold_guarded=step.fold_active,
                 fold_barrier=step.fold_barrier, stiffness_scale=self._stiffness_scale(), wrenches=wrenches,

@@ -76,6 +76,11 @@ class BatteryConfig:
     # named variants, each run as a sweep of its own (``<battery>-<case>_<object>``) with the battery's
     # overrides plus the case's, on the same seeds: e.g. one model error per case (battery=robustness)
     cases: dict[str, list[str]] = field(default_factory=dict)
+    # hardware-in-the-loop: each trial runs, one at a time, against its own ``dloctl twin`` (the object,
+    # the task and the trial's seed, plus ``twin_args``) with the twin's ``dloctl run`` overrides (robot,
+    # perception, target file) after the battery's; needs the franka extra (franky, franky-sim)
+    twin: bool = False
+    twin_args: list[str] = field(default_factory=list)  # e.g. [--faults, "occlusion=1,drop=0.01", --nominal]
     name: str = ""  # filled from the file name
 
     def case_batteries(self, only: list[str] | None = None) -> list[BatteryConfig]:
@@ -166,6 +171,11 @@ def _check(b: BatteryConfig, path: Path) -> None:
     p = b.initial_perturbation
     if p.translation_m < 0 or p.rotation_rad < 0:
         raise ConfigError(f"{where}: initial_perturbation must be >= 0, got {p!r}")
+    if b.twin and b.kind != "seeds":
+        raise ConfigError(f"{where}: twin: true needs kind: seeds (each trial's target is its twin's), got kind {b.kind!r}")
+    for arg in b.twin_args:
+        if arg.split("=", 1)[0] in ("--out", "object", "task", "seed"):
+            raise ConfigError(f"{where}: twin_args {arg!r}: the sweep sets the twin's object, task, seed and --out")
     known = set(b.seed_list())
     for ts in b.trial_settings:
         if ts.seed not in known:

@@ -221,6 +221,10 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
         _announce(battery, obj, specs, len(specs) - len(pending), len(pending), launcher, sweep_dir)
         print("  python -m dloctl.sweep " + " ".join(hydra_args))
         return 0, sweep_dir
+    if battery.twin:
+        from dloctl.sweep.twin_trials import require_twin
+
+        require_twin()
     sweep_dir.mkdir(parents=True, exist_ok=True)
     with sweep_lock(sweep_dir):
         launch = _prepare_trials(sweep_dir, base, obj, specs, opts.retry_errors)
@@ -229,7 +233,15 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
         _announce(battery, obj, specs, finished, len(launch), launcher, sweep_dir)
         _write_sweep_json(sweep_dir, battery, obj, run_overrides, opts, specs, reference)
         code = 0
-        if launch:
+        if launch and battery.twin:
+            from dloctl.sweep.twin_trials import run_twin_trials
+
+            def args_with(batch: list[TrialSpec], extra: list[str]) -> list[str]:
+                # the twin's run overrides (robot, perception, target) after the battery's and the user's
+                return _multirun_args(sweep_dir, opts, rewrite_overrides(_merge_overrides(overrides, extra)), batch)[0]
+
+            code = run_twin_trials(sweep_dir, launch, obj, str(base.task.name), battery.twin_args, args_with, opts.quiet)
+        elif launch:
             from dloctl.sweep.supervise import run_trials
 
             def args_for(batch: list[TrialSpec]) -> list[str]:

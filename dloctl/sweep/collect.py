@@ -24,7 +24,11 @@ from dloctl.loop.runfiles import check_trial_dir, read_setup
 __all__ = ["TrialRun", "SweepRuns", "load_sweep", "load_trial", "find_trial_dirs", "is_partial_dir", "TRACE_COLUMNS"]
 
 # the trace columns the report uses (a trace row also holds poses, Γ0 and markers: not loaded)
-TRACE_COLUMNS = ("iteration", "time_s", "mean_error_mm", "max_error_mm", "cosine", "updated", "held")
+TRACE_COLUMNS = ("iteration", "time_s", "mean_error_mm", "max_error_mm", "cosine", "updated", "held",
+                 "period_s", "overrun", "frame_latency_ms", "command_latency_ms")
+# a real robot's status (``robot_status``) per cycle, flattened: the arms' command skew and their lowest
+# control success rate (libfranka's), when the robot reports them
+STATUS_COLUMNS = {"command_skew_ms": "command_skew_ms", "success_rate": "success_rate_min"}
 
 
 @dataclass
@@ -75,13 +79,26 @@ def _json(path: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
+def _status_value(status: Any, key: str) -> float | None:
+    v = status.get(key) if isinstance(status, dict) else None
+    if isinstance(v, list):
+        vals = [float(x) for x in v if isinstance(x, int | float)]
+        return min(vals) if vals else None
+    return float(v) if isinstance(v, int | float) else None
+
+
 def _trace(rows: list[dict[str, Any]]) -> pd.DataFrame:
     keys = rows[0].keys() if rows else []
     cols = [c for c in keys if c in TRACE_COLUMNS or (c.startswith("t_") and c.endswith("_ms"))]
     df = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
     for c in cols:
-        if c not in ("updated", "held"):
+        if c not in ("updated", "held", "overrun"):
             df[c] = pd.to_numeric(df[c], errors="coerce")  # NaN is written as null
+    if rows and isinstance(rows[0].get("robot_status"), dict) and rows[0]["robot_status"]:
+        for key, col in STATUS_COLUMNS.items():
+            vals = [_status_value(r.get("robot_status"), key) for r in rows]
+            if any(v is not None for v in vals):
+                df[col] = pd.to_numeric(pd.Series(vals, dtype=object), errors="coerce")
     return df
 
 

@@ -23,6 +23,8 @@ __all__ = [
     "paper_summary",
     "cosine_table",
     "timing_table",
+    "realtime_table",
+    "REALTIME_GOALS",
     "summary_row",
     "rates",
     "corrupt_row",
@@ -232,6 +234,61 @@ def timing_table(sweep: SweepRuns) -> pd.DataFrame:
     if "cycles" in table:
         table["cycles"] = table["cycles"].astype("Int64")
     return table
+
+
+# issue #16's goals for a real-time trial on the hardware path (100 Hz loop, mocap over NatNet)
+REALTIME_GOALS = {"command_latency_p99_ms": 5.0, "period_jitter_p99_ms": 2.0, "overruns": 0}
+
+
+def _p(v: np.ndarray, q: float) -> float:
+    return float(np.percentile(v, q)) if v.size else math.nan
+
+
+def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
+    """Per trial run under ``clock=realtime`` (and ``all``, over every cycle of them): what only a
+    real-time run has. ``period_jitter_p99_ms``: p99 of |measured period - dt_s| (cycle 0, the set-up's
+    tail, excluded); ``overruns``: cycles that ended after their successor's scheduled start;
+    ``mocap_latency``: the frame's exposure to its receipt (the perception's stamps, Motive's clock);
+    ``command_latency``: the frame's exposure to this cycle's command sent (it includes the wait for the
+    next cycle); ``command_skew_p99_ms``: between the arms' moves of one cycle; ``success_rate_min``:
+    libfranka's lowest control_command_success_rate. Empty when no trial ran in real time."""
+    rows: dict[str, dict[str, Any]] = {}
+    pooled: dict[str, list[np.ndarray]] = {k: [] for k in ("dev", "mocap", "cmd", "skew", "rate")}
+    overruns = 0
+    for t in sweep.trials:
+        summ = t.summary or {}
+        if summ.get("clock") != "realtime" or not len(t.trace):
+            continue
+        tr = t.trace
+        dt = float((t.setup or {}).get("dt_s") or 0.01)
+
+        def col(name: str, frame: pd.DataFrame = tr) -> np.ndarray:
+            return frame[name].dropna().to_numpy(dtype=float) if name in frame else np.zeros(0)
+
+        dev = np.abs(col("period_s", tr.iloc[1:]) - dt) * 1e3
+        vals = {"dev": dev, "mocap": col("frame_latency_ms"), "cmd": col("command_latency_ms"),
+                "skew": col("command_skew_ms"), "rate": col("success_rate_min")}
+        for k, v in vals.items():
+            pooled[k].append(v)
+        n_over = int(tr["overrun"].fillna(False).astype(bool).iloc[1:].sum()) if "overrun" in tr else 0
+        overruns += n_over
+        rows[t.name] = {"status": summ.get("status", ""), "final_mm": summ.get("final_mean_error_mm", math.nan),
+                        "cycles": len(tr), "overruns": n_over, "period_jitter_p99_ms": _p(dev, 99),
+                        "mocap_latency_p50_ms": _p(vals["mocap"], 50), "mocap_latency_p99_ms": _p(vals["mocap"], 99),
+                        "command_latency_p50_ms": _p(vals["cmd"], 50), "command_latency_p99_ms": _p(vals["cmd"], 99),
+                        "command_skew_p99_ms": _p(vals["skew"], 99),
+                        "success_rate_min": float(vals["rate"].min()) if vals["rate"].size else math.nan}
+    if not rows:
+        return pd.DataFrame()
+    cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in pooled.items()}
+    finals = [r["final_mm"] for r in rows.values()]
+    rows["all"] = {"status": f"{sum(1 for f in finals if f < CONVERGED_MM)}/{len(finals)} below 1 mm",
+                   "final_mm": max(finals), "cycles": sum(r["cycles"] for r in rows.values()), "overruns": overruns,
+                   "period_jitter_p99_ms": _p(cat["dev"], 99), "mocap_latency_p50_ms": _p(cat["mocap"], 50),
+                   "mocap_latency_p99_ms": _p(cat["mocap"], 99), "command_latency_p50_ms": _p(cat["cmd"], 50),
+                   "command_latency_p99_ms": _p(cat["cmd"], 99), "command_skew_p99_ms": _p(cat["skew"], 99),
+                   "success_rate_min": float(cat["rate"].min()) if cat["rate"].size else math.nan}
+    return pd.DataFrame(rows).T
 
 
 def summary_row(sweep: SweepRuns, df: pd.DataFrame) -> dict[str, Any]:

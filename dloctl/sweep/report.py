@@ -17,7 +17,16 @@ import pandas as pd
 
 from dloctl.sweep import figures
 from dloctl.sweep.collect import SweepRuns, load_sweep
-from dloctl.sweep.metrics import COSINE_ROWS, cosine_table, paper_summary, summary_row, timing_table, trials_table
+from dloctl.sweep.metrics import (
+    COSINE_ROWS,
+    REALTIME_GOALS,
+    cosine_table,
+    paper_summary,
+    realtime_table,
+    summary_row,
+    timing_table,
+    trials_table,
+)
 from dloctl.sweep.paper import comparison, experiment_for, seed_ranges
 from dloctl.sweep.provenance import provenance_of
 from dloctl.sweep.render import Doc
@@ -166,6 +175,17 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
         doc.h("Loop timing per phase")
         doc.p("From the trace's t_<phase>_ms columns, over the cycles that took a shape step.")
         doc.table(timing, index=True)
+    realtime = realtime_table(sweep)
+    if len(realtime):
+        doc.h("Real time")
+        goals = REALTIME_GOALS
+        doc.p("The trials run under clock=realtime (a cell, or the twin): per trial and over all their cycles (row all: "
+              "its final_mm is the largest), p99 of the loop period's deviation from dt_s, overruns, the mocap latency "
+              "(exposure to receipt, the perception's stamps), the latency from a frame's exposure to the command sent "
+              "in the cycle that read it (including the wait for that cycle), the skew between the arms' moves of one "
+              f"cycle and libfranka's lowest control success rate. Goals: command latency p99 <= {goals['command_latency_p99_ms']:g} ms, "
+              f"period jitter p99 <= {goals['period_jitter_p99_ms']:g} ms, {goals['overruns']} overruns, every trial below 1 mm.")
+        doc.table(realtime, index=True)
     doc.h("Trials")
     doc.p(RATES_NOTE + " The outcome column gives the loop's status in brackets where it is not the usual one "
           "(converged below 1 mm, not_converged above); trials.csv and trials.parquet hold both columns.")

@@ -30,7 +30,7 @@ from dloctl.errors import ConfigError
 from dloctl.sweep.launch import log_tail, run_multirun
 from dloctl.sweep.plan import TrialSpec, move_aside, trial_status
 
-__all__ = ["CHUNK", "run_trials", "started", "died", "make_room", "record_worker_died", "ArgsFor"]
+__all__ = ["CHUNK", "run_trials", "started", "died", "make_room", "record_worker_died", "record_error", "ArgsFor"]
 
 CHUNK = 1000  # trials per multirun: its +trial=a,b,... list stays far below Linux's 128 KiB per argument
 ArgsFor = Callable[[list[TrialSpec]], list[str]]  # the multirun's command line for these trials
@@ -86,21 +86,26 @@ def _how(code: int) -> str:
 
 def record_worker_died(trial_dir: Path, obj: str, spec: TrialSpec, code: int) -> str:
     """Move the dead trial's partial run aside and give the trial an ``error`` summary; returns the reason."""
-    from dloctl.loop.records import TrialSummary
-    from dloctl.loop.rundir import atomic_write_text
-
     aside = make_room(trial_dir)
     kept = f"; what it wrote is in {aside.name}" if aside is not None else ""
     reason = f"worker died: the process running this trial ended without a summary ({_how(code)}){kept}"
+    record_error(trial_dir, obj, spec, reason)
+    return reason
+
+
+def record_error(trial_dir: Path, obj: str, spec: TrialSpec, reason: str, task: str = "") -> None:
+    """Give a trial that did not run (or whose process died) an ``error`` summary saying ``reason``."""
+    from dloctl.loop.records import TrialSummary
+    from dloctl.loop.rundir import atomic_write_text
+
     nan = math.nan
     summary = TrialSummary(
         status="error", reason=reason, iterations=0, final_mean_error_mm=nan, final_max_error_mm=nan,
         initial_mean_error_mm=nan, time_to_1mm_s=None, duration_s=0.0, wall_s=0.0, object=obj,
-        task=str(spec.values.get("task.name", "")), seed=spec.seed,
+        task=task or str(spec.values.get("task.name", "")), seed=spec.seed,
     )
     trial_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(trial_dir / "summary.json", summary.to_json())
-    return reason
 
 
 def _names(specs: list[TrialSpec]) -> str:

@@ -459,9 +459,12 @@ class FrankaRobot:
 
     def status(self) -> dict[str, Any]:
         """What the trace/TUI may record: each arm's control_command_success_rate, robot time [s],
-        the fault (or None) and the success-rate warnings so far."""
+        the fault (or None), the success-rate warnings so far, and the skew between the arms' last
+        commands (the second arm's move went out this long after the first's) [ms] (NaN: one arm)."""
+        t = self.command_times_s
+        skew = float(np.ptp(t)) * 1e3 if len(t) > 1 and np.all(np.isfinite(t)) else math.nan
         return {"success_rate": [a.success_rate for a in self._arms], "robot_time_s": [a.time_s for a in self._arms],
-                "fault": self._fault, "warnings": list(self.warnings)}
+                "fault": self._fault, "warnings": list(self.warnings), "command_skew_ms": skew}
 
     # ------------------------------------------------------------------ motion
     def _check(self, arm: _Arm) -> None:
