@@ -69,6 +69,8 @@ class Frame:
         dropped: frames lost since the previous read (perception's own count).
         latency_s: the sensor's own latency of this frame (e.g. camera exposure to receipt) [s], NaN if
             it does not measure one; the trace records it as ``frame_latency_ms``.
+        frame_number: the sensor's own number of this frame (Motive's frame number), -1 if it has none;
+            the trace records it, so a frame can be followed from the sensor's stamps to the command.
     """
 
     stamp_s: float
@@ -76,6 +78,7 @@ class Frame:
     seq: int
     dropped: int = 0
     latency_s: float = float("nan")
+    frame_number: int = -1
 
     @property
     def complete(self) -> bool:

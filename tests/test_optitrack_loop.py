@@ -50,6 +50,15 @@ def test_a_trial_over_natnet_converges_below_1mm(tmp_path: Path) -> None:
     # every frame went through the NatNet client: its latency (Motive's stamps) is in the trace
     lat = [r["frame_latency_ms"] for r in rows if r["frame_latency_ms"] is not None]
     assert len(lat) > 0.9 * len(rows) and all(0.0 < v < 100.0 for v in lat), lat[:10]
+    # each cycle names Motive's frame it read, and the frame's exposure -> the command sent is at least its
+    # exposure -> receipt (the frame waits for the cycle, then the cycle computes)
+    cycles = [r for r in rows[1:] if r["command_latency_ms"] is not None and r["frame_latency_ms"] is not None]
+    assert len(cycles) > 0.9 * len(rows)
+    assert all(r["command_latency_ms"] >= r["frame_latency_ms"] and r["frame_number"] >= 0 for r in cycles)
+    numbers = [r["frame_number"] for r in cycles]
+    assert numbers == sorted(numbers) and numbers[-1] > numbers[0]
+    sent = [r["command_sent_s"] for r in cycles]
+    assert all(b > a for a, b in zip(sent, sent[1:], strict=False))
 
 
 @pytest.mark.slow

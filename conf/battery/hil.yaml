@@ -16,4 +16,5 @@ overrides:
   - task.stall_s=60
   - task.max_iterations=30000
 objects: [steel_cable]
+twin_args: [--record-sends]  # the twin writes its Motive send stamps (benchmarks/bench_hil.py compares)
 seeds: [6, 7, 8]

@@ -85,6 +85,8 @@ class IterationRecord:
     robot_status: dict[str, Any] = field(default_factory=dict)  # a ReportingRobot's status() (e.g. Franka success rates)
     frame_latency_ms: float = math.nan  # the perception's own latency of this frame (exposure to receipt), if it measures one
     command_latency_ms: float = math.nan  # clock=realtime: the frame's capture (stamp_s) to this cycle's command sent [ms]
+    frame_number: int = -1  # the sensor's own number of the frame this cycle read (Motive's), -1 if none
+    command_sent_s: float = math.nan  # clock=realtime: when this cycle's command went out, time.perf_counter() [s] (the machine's monotonic clock)
 
 
 @dataclass

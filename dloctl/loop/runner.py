@@ -785,6 +785,8 @@ class Trial:
                 held=bool(hold_reason), hold_reason=hold_reason, frames_dropped=frame.dropped, timing_ms=timing,
                 markers=frame.markers.tolist(), model_points=np.asarray(step.model_pts).tolist(), event=event,
                 frame_latency_ms=float(frame.latency_s) * 1e3, command_latency_ms=command_latency,
+                frame_number=int(frame.frame_number),
+                command_sent_s=t_sent if t_sent is not None and not clock.simulated else math.nan,
                 updated=updated, frame_seq=frame.seq, frame_age_s=stale, supervisor=sup_notes,
                 speed_scale=speed_scale, fold_margin=step.fold_h, fold_guarded=step.fold_active,
                 fold_barrier=step.fold_barrier, stiffness_scale=self._stiffness_scale(), wrenches=wrenches,

@@ -83,6 +83,7 @@ class TwinOptions:
     mocap_faults: Faults = field(default_factory=Faults)
     marker_noise_m: float = 0.0  # white noise on the streamed cable markers, per axis [m]
     cable: bool = True  # False: the grippers hold nothing (calibration: the arms move freely; Motive streams the bodies only)
+    record_sends: bool = False  # keep every Motive frame's send stamp (write_sends: mocap_sends.csv)
 
 
 class Twin:
@@ -267,7 +268,8 @@ class Twin:
         W = self.truth.W_T_M
         bodies = [Body(f"gripper_{a.holds}", a.body_markers, functools.partial(self.body_pose, i)) for i, a in enumerate(self.truth.arms)]
         self.motive = TwinMotive(self.markers, bodies, rate_hz=self.options.mocap_rate_hz, host="127.0.0.1",
-                                 mocap_to_world=(W[:3, :3], W[:3, 3]), faults=self.options.mocap_faults, record_sends=False)
+                                 mocap_to_world=(W[:3, :3], W[:3, 3]), faults=self.options.mocap_faults,
+                                 record_sends=self.options.record_sends)
         self.motive.start()
         self.netft = [NetFTEmulator(functools.partial(self.ft_reading, i), host="127.0.0.1", rate_hz=self.options.netft_rate_hz)
                       for i in range(self.arms)]
@@ -318,6 +320,17 @@ class Twin:
                 "initial_grippers": [pose6(transform(p.R, p.p)) for p in self.initial_poses],
                 "truth": self.truth.to_dict(), "overrides": self.overrides(target_file, truth=True),
                 "overrides_nominal": self.overrides(target_file, truth=False)}
+
+    def write_sends(self, out_dir: Path) -> Path | None:
+        """``mocap_sends.csv``: every frame Motive sent (``record_sends``): its number and the send time on
+        this machine's monotonic clock (``time.perf_counter``, the clock a loop on the same machine reads)
+        [s]. None when sends were not recorded."""
+        if self.motive is None or self.motive.sends is None:
+            return None
+        path = out_dir / "mocap_sends.csv"
+        lines = ["frame_number,sent_s"] + [f"{r.frame_number},{r.sent_s:.9f}" for r in list(self.motive.sends)]
+        path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        return path
 
     def write_files(self, out_dir: Path) -> tuple[Path, Path]:
         """Write ``target.json`` (dloctl.target/1) and ``twin.json`` (:meth:`info`) into ``out_dir``."""

@@ -2,7 +2,7 @@
 
     dloctl twin object=steel_cable task=biarm seed=3 [robot.params.KEY=VALUE ...] [--out DIR]
                 [--faults occlusion=HZ,drop=P,jitter=S,latency=S,ghosts=N,reflex=ARM@T,rate=ARM@T:X,mocap_stop=T]
-                [--mocap-rate HZ] [--marker-noise M] [--nominal] [--no-cable]
+                [--mocap-rate HZ] [--marker-noise M] [--nominal] [--no-cable] [--record-sends]
 
 Overrides are ``dloctl run``'s: the object, the task, the seed and ``robot.params.*`` of ``sim_rod``
 (the true cable's stiffness factors and model errors). It prints each arm's address, Motive's and the
@@ -16,7 +16,8 @@ drops to 0.5 at 3 s; ``mocap_stop=8`` Motive stops streaming at 8 s. The mocap f
 are the Motive emulator's. Lines on stdin do the same at once: ``reflex I NAME``, ``rate I X``,
 ``mocap stop``, ``mocap resume``, ``quit``. ``--no-cable``: the grippers hold nothing (for ``dloctl
 calibrate``: the arms move freely, Motive streams the rigid bodies only; the target file is still
-written).
+written). ``--record-sends``: on exit, write ``DIR/mocap_sends.csv`` (every Motive frame's number and send
+time on the machine's monotonic clock), the twin's own stamps a benchmark compares the loop's with.
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ def _parse(args: list[str]) -> tuple[list[str], dict[str, str], bool]:
     for a in it:
         if a == "--nominal":
             nominal = True
-        elif a == "--no-cable":
+        elif a in ("--no-cable", "--record-sends"):
             opts[a] = "1"
         elif a in ("--out", "--faults", "--mocap-rate", "--marker-noise"):
             try:
@@ -110,7 +111,8 @@ def _parse(args: list[str]) -> tuple[list[str], dict[str, str], bool]:
             k, v = a.split("=", 1)
             opts[k] = v
         elif a.startswith("-"):
-            raise ConfigError(f"twin: unknown option {a!r}; valid: --out DIR, --faults SPEC, --mocap-rate HZ, --marker-noise M, --nominal, --no-cable")
+            raise ConfigError(f"twin: unknown option {a!r}; valid: --out DIR, --faults SPEC, --mocap-rate HZ, --marker-noise M, --nominal, --no-cable, "
+                              "--record-sends")
         elif "=" not in a:
             raise ConfigError(f"twin: {a!r} is not a key=value override")
         else:
@@ -155,7 +157,8 @@ def twin_main(args: list[str]) -> int:
             raise ConfigError("twin: --mocap-rate must be in [1, 1000] Hz and --marker-noise in [0, 0.01] m")
         if "object" not in names:
             overrides.insert(0, "object=steel_cable")
-        twin = Twin(TwinOptions(overrides=overrides, mocap_rate_hz=rate, marker_noise_m=noise, cable="--no-cable" not in opts))
+        twin = Twin(TwinOptions(overrides=overrides, mocap_rate_hz=rate, marker_noise_m=noise, cable="--no-cable" not in opts,
+                                record_sends="--record-sends" in opts))
         twin.options.mocap_faults, timed = parse_faults(opts.get("--faults", ""), twin.arms)
     except (DloctlError, ValueError) as err:
         print(f"dloctl twin: {err}", file=sys.stderr)
@@ -177,6 +180,8 @@ def twin_main(args: list[str]) -> int:
         return 3
     finally:
         twin.stop()
+        if twin.options.record_sends and out.is_dir():
+            twin.write_sends(out)
         for s, h in old.items():
             signal.signal(s, h)
 

@@ -98,10 +98,10 @@ class OptiTrackConfig(_TrackerFields):  # type: ignore[misc,valid-type]  # a gen
 @dataclass(frozen=True)
 class OptiTrackFrame(Frame):
     """A :class:`~dloctl.contracts.Frame` with the frame's latency [s] (camera mid-exposure to control
-    points available; NaN if unknown), Motive's frame number and the inputs the tracker rejected."""
+    points available; NaN if unknown), Motive's frame number (``frame_number``) and the inputs the
+    tracker rejected."""
 
     latency_s: float = math.nan
-    frame_number: int = -1
     rejected: int = 0
 
 

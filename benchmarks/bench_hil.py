@@ -1,0 +1,131 @@
+"""Hardware-in-the-loop benchmark: ``python benchmarks/bench_hil.py [--sweep DIR] [--seeds 6,7,8]``.
+
+Runs ``dloctl sweep battery=hil`` (bi-arm steel cable trials, each against its own ``dloctl twin`` on this
+machine: franky-sim arms on libfranka's protocol, the cable, Motive over NatNet; robot=franka,
+perception=optitrack, clock=realtime at 100 Hz), or reads an existing sweep (``--sweep``), and checks
+issue #16's goals:
+
+- mocap frame to twist command p99 <= 5 ms, measured three ways per cycle: from the frame's exposure
+  (the perception's stamps: Motive's clock mapped to ours), from the twin's own send stamp of that frame
+  (``mocap_sends.csv``: the twin's ``time.perf_counter`` just before ``sendto``, joined on Motive's frame
+  number with the cycle's ``command_sent_s``, the loop's ``time.perf_counter`` once the arms' moves went out
+  -- one monotonic clock, two processes), and from the cycle's read of the frame (the loop's own work);
+- 100 Hz loop period jitter p99 <= 2 ms (|period - dt_s|, cycle 0 excluded); no overrun;
+- every trial below 1 mm.
+
+The reference measured in the same run: the twin's own send period (its stamps' spacing against
+1 / mocap rate), i.e. how regular the stream the loop samples is. Results: printed, and written to
+benchmarks/results/hil.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+GOALS = {"frame_to_command_p99_ms": 5.0, "period_jitter_p99_ms": 2.0, "overruns": 0}
+
+
+def _p(v: np.ndarray, q: float) -> float:
+    return float(np.percentile(v, q)) if v.size else float("nan")
+
+
+def trial_figures(trial: Path, twin: Path) -> dict[str, Any]:
+    rows = [json.loads(line) for line in (trial / "trace.jsonl").read_text().splitlines()][1:]  # cycle 0: set-up's tail
+    summary = json.loads((trial / "summary.json").read_text())
+    setup = json.loads((trial / "setup.json").read_text())
+    dt = float(setup.get("dt_s") or 0.01)
+    sends_path = twin / "mocap_sends.csv"
+    sends_arr = np.loadtxt(sends_path, delimiter=",", skiprows=1, ndmin=2) if sends_path.is_file() else np.zeros((0, 2))
+    sends = {int(n): float(t) for n, t in sends_arr}
+
+    def col(key: str) -> np.ndarray:
+        return np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
+
+    cyc = [r for r in rows if r.get("command_latency_ms") is not None and r.get("frame_age_s") is not None]
+    exposure = np.array([r["command_latency_ms"] for r in cyc])
+    read = np.array([r["command_latency_ms"] - r["frame_age_s"] * 1e3 for r in cyc])
+    twin_sent = np.array([(r["command_sent_s"] - sends[r["frame_number"]]) * 1e3 for r in rows
+                          if r.get("command_sent_s") is not None and r.get("frame_number") in sends])
+    periods = col("period_s")
+    send_gaps = np.diff(sends_arr[:, 1]) * 1e3 if len(sends_arr) > 2 else np.zeros(0)
+    rate = 1e3 / float(np.median(send_gaps)) if send_gaps.size else float("nan")
+    skew = np.array([r["robot_status"].get("command_skew_ms") for r in rows
+                     if isinstance(r.get("robot_status"), dict) and r["robot_status"].get("command_skew_ms") is not None], dtype=float)
+    return {
+        "status": summary["status"], "final_mean_error_mm": summary["final_mean_error_mm"],
+        "initial_mean_error_mm": summary["initial_mean_error_mm"], "wall_s": summary["wall_s"], "cycles": len(rows) + 1,
+        "overruns": int(sum(bool(r.get("overrun")) for r in rows)),
+        "period_jitter_p99_ms": _p(np.abs(periods - dt) * 1e3, 99),
+        "frame_to_command_from_exposure_p50_ms": _p(exposure, 50), "frame_to_command_from_exposure_p99_ms": _p(exposure, 99),
+        "frame_to_command_from_twin_send_p50_ms": _p(twin_sent, 50), "frame_to_command_from_twin_send_p99_ms": _p(twin_sent, 99),
+        "frame_to_command_from_read_p99_ms": _p(read, 99), "joined_cycles": int(twin_sent.size),
+        "mocap_latency_p99_ms": _p(col("frame_latency_ms"), 99), "command_skew_p99_ms": _p(skew, 99),
+        "twin_send_rate_hz": rate,
+        "twin_send_period_deviation_p99_ms": _p(np.abs(send_gaps - 1e3 / rate), 99) if send_gaps.size else float("nan"),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sweep", type=Path, help="an existing battery=hil sweep directory (else one is run)")
+    ap.add_argument("--seeds", default=None, help="seeds for the battery (default: the battery's)")
+    args = ap.parse_args()
+    sweep = args.sweep
+    if sweep is None:
+        work = Path(tempfile.mkdtemp(prefix="bench_hil_"))
+        cmd = [sys.executable, "-m", "dloctl.cli", "sweep", "battery=hil", "--no-report"]
+        if args.seeds:
+            cmd.append(f"seeds={args.seeds}")
+        print("running:", " ".join(cmd), f"(in {work})", flush=True)
+        res = subprocess.run(cmd, cwd=work, env=dict(os.environ, MUJOCO_GL="disable"))
+        if res.returncode not in (0, 3):
+            return res.returncode
+        sweep = work / "runs" / "sweeps" / "hil_steel_cable"
+    trials = {}
+    for trial in sorted(p for p in sweep.glob("trial_s*") if (p / "summary.json").is_file() and ".partial-" not in p.name):
+        trials[trial.name] = trial_figures(trial, sweep / "twins" / trial.name)
+    if not trials:
+        print(f"no finished trial in {sweep}")
+        return 1
+    worst = {k: max(t[k] for t in trials.values()) for k in next(iter(trials.values())) if isinstance(next(iter(trials.values()))[k], float | int)}
+    print(f"\n{'trial':10s} {'status':14s} {'final mm':>8s} {'jitter p99':>10s} {'overruns':>8s} {'exp->cmd p99':>12s} "
+          f"{'send->cmd p50/p99':>18s} {'read->cmd p99':>13s} {'skew p99':>8s} {'twin send dev p99':>17s}")
+    for name, t in trials.items():
+        print(f"{name:10s} {t['status']:14s} {t['final_mean_error_mm']:8.3f} {t['period_jitter_p99_ms']:10.3f} {t['overruns']:8d} "
+              f"{t['frame_to_command_from_exposure_p99_ms']:12.2f} {t['frame_to_command_from_twin_send_p50_ms']:8.2f}/"
+              f"{t['frame_to_command_from_twin_send_p99_ms']:<9.2f} {t['frame_to_command_from_read_p99_ms']:13.2f} "
+              f"{t['command_skew_p99_ms']:8.3f} {t['twin_send_period_deviation_p99_ms']:17.3f}")
+    below = sum(1 for t in trials.values() if t["final_mean_error_mm"] < 1.0)
+    verdicts = {
+        "frame_to_command_p99_ms (from the twin's send stamp)": (worst["frame_to_command_from_twin_send_p99_ms"], GOALS["frame_to_command_p99_ms"]),
+        "frame_to_command_p99_ms (from the cycle's read)": (worst["frame_to_command_from_read_p99_ms"], GOALS["frame_to_command_p99_ms"]),
+        "period_jitter_p99_ms": (worst["period_jitter_p99_ms"], GOALS["period_jitter_p99_ms"]),
+        "overruns": (sum(t["overruns"] for t in trials.values()), GOALS["overruns"]),
+    }
+    print()
+    for name, (value, goal) in verdicts.items():
+        print(f"{name:55s} {value:9.3f}  goal <= {goal:g}: {'met' if value <= goal else 'MISSED'}")
+    print(f"{'trials below 1 mm':55s} {below}/{len(trials)}  goal all: {'met' if below == len(trials) else 'MISSED'}")
+    print(f"reference: the twin's Motive stream at {worst['twin_send_rate_hz']:.1f} Hz, send period deviation p99 "
+          f"{worst['twin_send_period_deviation_p99_ms']:.3f} ms (its own stamps)")
+    out = ROOT / "benchmarks" / "results" / "hil.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"sweep": str(sweep), "goals": GOALS, "trials": trials,
+                               "verdicts": {k: {"value": v, "goal": g, "met": v <= g} for k, (v, g) in verdicts.items()},
+                               "below_1mm": f"{below}/{len(trials)}"}, indent=1))
+    print(f"written {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
