@@ -13,9 +13,13 @@ issue #16's goals:
 - 100 Hz loop period jitter p99 <= 2 ms (|period - dt_s|, cycle 0 excluded); no overrun;
 - every trial below 1 mm.
 
+``--mocap-rate HZ`` runs the twins' Motive at HZ instead of its 120 Hz (a copy of battery=hil with
+``--mocap-rate`` in its ``twin_args``): the wait of a frame for the next 100 Hz cycle is up to one mocap
+period.
+
 The reference measured in the same run: the twin's own send period (its stamps' spacing against
 1 / mocap rate), i.e. how regular the stream the loop samples is. Results: printed, and written to
-benchmarks/results/hil.json.
+benchmarks/results/hil.json (hil_<HZ>hz.json with --mocap-rate).
 """
 
 from __future__ import annotations
@@ -79,18 +83,27 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sweep", type=Path, help="an existing battery=hil sweep directory (else one is run)")
     ap.add_argument("--seeds", default=None, help="seeds for the battery (default: the battery's)")
+    ap.add_argument("--mocap-rate", type=float, default=None, help="the twins' Motive frame rate [Hz] (default: the twin's, 120)")
     args = ap.parse_args()
     sweep = args.sweep
     if sweep is None:
         work = Path(tempfile.mkdtemp(prefix="bench_hil_"))
-        cmd = [sys.executable, "-m", "dloctl.cli", "sweep", "battery=hil", "--no-report"]
+        battery = "hil"
+        if args.mocap_rate:  # battery=hil with the twins' Motive at another rate
+            from omegaconf import OmegaConf
+
+            conf = OmegaConf.load(ROOT / "conf" / "battery" / "hil.yaml")
+            conf.twin_args = [*conf.twin_args, "--mocap-rate", f"{args.mocap_rate:g}"]
+            battery = str(work / f"hil_{args.mocap_rate:g}hz.yaml")
+            OmegaConf.save(conf, battery)
+        cmd = [sys.executable, "-m", "dloctl.cli", "sweep", f"battery={battery}", "--no-report"]
         if args.seeds:
             cmd.append(f"seeds={args.seeds}")
         print("running:", " ".join(cmd), f"(in {work})", flush=True)
         res = subprocess.run(cmd, cwd=work, env=dict(os.environ, MUJOCO_GL="disable"))
         if res.returncode not in (0, 3):
             return res.returncode
-        sweep = work / "runs" / "sweeps" / "hil_steel_cable"
+        sweep = work / "runs" / "sweeps" / f"{Path(battery).stem}_steel_cable"
     trials = {}
     for trial in sorted(p for p in sweep.glob("trial_s*") if (p / "summary.json").is_file() and ".partial-" not in p.name):
         trials[trial.name] = trial_figures(trial, sweep / "twins" / trial.name)
@@ -118,7 +131,7 @@ def main() -> int:
     print(f"{'trials below 1 mm':55s} {below}/{len(trials)}  goal all: {'met' if below == len(trials) else 'MISSED'}")
     print(f"reference: the twin's Motive stream at {worst['twin_send_rate_hz']:.1f} Hz, send period deviation p99 "
           f"{worst['twin_send_period_deviation_p99_ms']:.3f} ms (its own stamps)")
-    out = ROOT / "benchmarks" / "results" / "hil.json"
+    out = ROOT / "benchmarks" / "results" / (f"hil_{args.mocap_rate:g}hz.json" if args.mocap_rate else "hil.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"sweep": str(sweep), "goals": GOALS, "trials": trials,
                                "verdicts": {k: {"value": v, "goal": g, "met": v <= g} for k, (v, g) in verdicts.items()},
