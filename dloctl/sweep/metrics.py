@@ -251,7 +251,8 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
     ``mocap_latency``: the frame's exposure to its receipt (the perception's stamps, Motive's clock);
     ``command_latency``: the frame's exposure to this cycle's command sent (it includes the wait for the
     next cycle); ``command_skew_p99_ms``: between the arms' moves of one cycle; ``success_rate_min``:
-    libfranka's lowest control_command_success_rate. Empty when no trial ran in real time."""
+    libfranka's lowest control_command_success_rate. Row ``all``: its ``final_mm`` is the largest final
+    error. Empty when no trial ran in real time."""
     rows: dict[str, dict[str, Any]] = {}
     pooled: dict[str, list[np.ndarray]] = {k: [] for k in ("dev", "mocap", "cmd", "skew", "rate")}
     overruns = 0
@@ -272,7 +273,8 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
             pooled[k].append(v)
         n_over = int(tr["overrun"].fillna(False).astype(bool).iloc[1:].sum()) if "overrun" in tr else 0
         overruns += n_over
-        rows[t.name] = {"status": summ.get("status", ""), "final_mm": summ.get("final_mean_error_mm", math.nan),
+        final = summ.get("final_mean_error_mm")
+        rows[t.name] = {"status": summ.get("status", ""), "final_mm": float(final) if isinstance(final, int | float) else math.nan,
                         "cycles": len(tr), "overruns": n_over, "period_jitter_p99_ms": _p(dev, 99),
                         "mocap_latency_p50_ms": _p(vals["mocap"], 50), "mocap_latency_p99_ms": _p(vals["mocap"], 99),
                         "command_latency_p50_ms": _p(vals["cmd"], 50), "command_latency_p99_ms": _p(vals["cmd"], 99),
@@ -281,9 +283,10 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
     if not rows:
         return pd.DataFrame()
     cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in pooled.items()}
-    finals = [r["final_mm"] for r in rows.values()]
-    rows["all"] = {"status": f"{sum(1 for f in finals if f < CONVERGED_MM)}/{len(finals)} below 1 mm",
-                   "final_mm": max(finals), "cycles": sum(r["cycles"] for r in rows.values()), "overruns": overruns,
+    finals = np.array([float(r["final_mm"]) for r in rows.values()], dtype=float)
+    worst = float(np.nanmax(finals)) if np.isfinite(finals).any() else math.nan  # a trial without a final error: not counted
+    rows["all"] = {"status": f"{int(np.sum(finals < CONVERGED_MM))}/{len(finals)} below 1 mm",
+                   "final_mm": worst, "cycles": sum(r["cycles"] for r in rows.values()), "overruns": overruns,
                    "period_jitter_p99_ms": _p(cat["dev"], 99), "mocap_latency_p50_ms": _p(cat["mocap"], 50),
                    "mocap_latency_p99_ms": _p(cat["mocap"], 99), "command_latency_p50_ms": _p(cat["cmd"], 50),
                    "command_latency_p99_ms": _p(cat["cmd"], 99), "command_skew_p99_ms": _p(cat["skew"], 99),
