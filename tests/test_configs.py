@@ -135,10 +135,12 @@ def test_run_and_sweep_dirs_point_into_runs(hydra_conf: None) -> None:
 
 @pytest.mark.parametrize("battery", options("battery"))
 def test_every_battery_composes_for_each_of_its_objects(hydra_conf: None, battery: str) -> None:
-    spec = OmegaConf.load(CONF / "battery" / f"{battery}.yaml")
-    assert spec.objects and spec.trials >= 1
+    from dloctl.sweep.battery import load_battery
+
+    spec = load_battery(battery)
+    assert spec.objects and spec.seed_list()
     for obj in spec.objects:
-        rc = run_config(*spec.overrides, f"object={obj}", f"seed={spec.first_seed}")
+        rc = run_config(*spec.overrides, f"object={obj}", f"seed={spec.seed_list()[0]}")
         assert rc.object.name == obj
         validate_task(rc.object, rc.task)
 
