@@ -167,10 +167,6 @@ class MarkerTracker:
             if config.max_jump_m >= closest:
                 raise ConfigError(f"{config_key}.max_jump_m must be below the closest two markers may come ({closest:.4g} m: "
                                   f"(1 - gap_tolerance) x smallest gap - gap_slack_m), got {config.max_jump_m}")
-        if (end_point is None) != (length_m is None):
-            raise ParameterError("end_point and length_m go together: give both or neither")
-        if length_m is not None and not (math.isfinite(length_m) and length_m >= s[-1]):
-            raise ParameterError(f"length_m must be a finite length >= the last marker arclength ({s[-1]} m), got {length_m!r}")
         self.config = config
         self.marker_s = s.copy()
         # the gate grows with the frames elapsed (dropped frames, a late read), but never beyond the
@@ -181,8 +177,7 @@ class MarkerTracker:
         self._guess: np.ndarray | None = None
         self.start_point = start_point
         self.initial_guess = initial_guess
-        self._end = _point(end_point, "end_point")
-        self._length = None if length_m is None else float(length_m)
+        self.set_end(end_point, length_m)
         self.reset()
         # Compile (or load from numba's cache) the per-frame kernel now, not in the first tracked frame.
         _usual_frame_kernel(np.zeros((1, 3)), np.zeros((0, 3)), np.zeros((1, 3)), 1.0, 1.0, 1.0)
@@ -197,6 +192,22 @@ class MarkerTracker:
     @start_point.setter
     def start_point(self, value: np.ndarray | None) -> None:
         self._start = _point(value, "start_point")
+
+    @property
+    def end_point(self) -> np.ndarray | None:
+        """(3,) position of the s = ``length_m`` end used at the next acquisition [m], or None."""
+        return None if self._end is None else self._end.copy()
+
+    def set_end(self, end_point: np.ndarray | None, length_m: float | None) -> None:
+        """Set (or, with two Nones, clear) the far-end hint at any time: the s = ``length_m`` end's position
+        (the second gripper, or the one arm's gripper with the other end clamped) [m]. Raises
+        ParameterError as the constructor does."""
+        if (end_point is None) != (length_m is None):
+            raise ParameterError("end_point and length_m go together: give both or neither")
+        if length_m is not None and not (math.isfinite(length_m) and length_m >= self.marker_s[-1]):
+            raise ParameterError(f"length_m must be a finite length >= the last marker arclength ({self.marker_s[-1]} m), got {length_m!r}")
+        self._end = _point(end_point, "end_point")
+        self._length = None if length_m is None else float(length_m)
 
     @property
     def initial_guess(self) -> np.ndarray | None:

@@ -139,6 +139,30 @@ def test_acquire_with_end_point_only_resolves_direction() -> None:
     expect(res, perm)
 
 
+# A frame the Motive emulator sent at a trial's start (steel cable, seed 2: markers at s = 0.16 ... 0.64 of
+# 0.8 m, 2 ghosts): chained from the first gripper alone, m0 -> m1 -> ghost -> ghost fits the gaps better
+# than the cable does (each chord within 30 % of 0.16 m; the chain folds back, which the gaps allow)
+FOLD_FRAME = np.array([[0.221, -0.218, 0.144], [0.133, -0.117, 0.059], [0.498, -0.165, 0.119], [0.369, -0.233, 0.179],
+                       [0.188, -0.231, 0.139], [0.173, -0.109, 0.044]])
+FOLD_TRUE = FOLD_FRAME[[1, 0, 3, 2]]
+FOLD_START, FOLD_END = np.array([0.0075, -0.0041, -0.0287]), np.array([0.634, -0.128, 0.050])  # the grippers (rod ends)
+
+
+def test_the_far_end_keeps_a_ghost_from_standing_in_for_the_far_markers() -> None:
+    s = np.array([0.16, 0.32, 0.48, 0.64])
+    alone = MarkerTracker(s, TrackerConfig(), start_point=FOLD_START)
+    got = alone.update(FOLD_FRAME).points
+    assert alone.acquired and not np.allclose(got, FOLD_TRUE)  # the folded chain: what the far-end hint is for
+    both = MarkerTracker(s, TrackerConfig(), start_point=FOLD_START)
+    both.set_end(FOLD_END, 0.8)
+    res = both.update(FOLD_FRAME)
+    assert res.acquired and np.allclose(res.points, FOLD_TRUE) and np.allclose(both.end_point, FOLD_END)
+    with pytest.raises(ParameterError, match="go together"):
+        both.set_end(FOLD_END, None)
+    with pytest.raises(ParameterError, match="length_m must be"):
+        both.set_end(FOLD_END, 0.5)
+
+
 def test_acquisition_with_too_few_markers_retries_next_frame() -> None:
     rng = np.random.default_rng(7)
     t = tracker()

@@ -201,6 +201,10 @@ class OptiTrackPerception:
             raise
 
     def _set_start(self) -> None:
+        """The tracker's hints for ordering the markers: the s = 0 end (``start_point``, else the clamp,
+        else the first gripper) and, when the robot's grippers are known, the s = L end (the second
+        gripper, or the one arm's) with the model's length: a chain of markers must reach both ends, so a
+        ghost beside the cable cannot stand in for the far markers."""
         ctx = self.context
         start = None
         if self.config.start_point:
@@ -210,6 +214,9 @@ class OptiTrackPerception:
         elif ctx.initial_poses and ctx.arms == 2:
             start = np.asarray(ctx.initial_poses[0].p, dtype=float)
         self.tracker.start_point = start
+        holds_end = ctx.initial_poses[-1] if ctx.initial_poses and len(ctx.initial_poses) == ctx.arms else None
+        if holds_end is not None and ctx.model is not None and ctx.model.length >= float(self.marker_s[-1]):
+            self.tracker.set_end(np.asarray(holds_end.p, dtype=float), float(ctx.model.length))
 
     def _check_model(self) -> None:
         c, client = self.config, self._client
