@@ -64,7 +64,11 @@ def run_twin_trials(sweep_dir: Path, specs: list[TrialSpec], obj: str, task: str
             continue
         try:
             extra = [str(o) for o in twin.info["overrides"]]
-            code = max(code, run_trials(sweep_dir, [spec], lambda batch, extra=extra: args_with(batch, extra), obj, quiet))
+
+            def args_for(batch: list[TrialSpec], extra: list[str] = extra) -> list[str]:
+                return args_with(batch, extra)
+
+            code = max(code, run_trials(sweep_dir, [spec], args_for, obj, quiet))
         finally:
             twin.stop()
         summary, _, _ = read_summary(sweep_dir / spec.name / "summary.json")
