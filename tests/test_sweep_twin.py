@@ -1,5 +1,5 @@
 """Hardware-in-the-loop batteries (``twin: true``, ``battery=hil``): their checks, the report's real-time
-table on trials written as the loop writes them, and (opt-in, ``-m twin``) the battery run as a user
+table on trials written as the loop writes them, and (marker ``twin``) the battery run as a user
 types it against the digital twin."""
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ import pytest
 
 from dloctl.twin.process import TwinProcess, running_twin
 
-# the twin (franky-sim arms at 1 kHz + the cable + Motive in one process): a separate, opt-in suite
+# the twin (franky-sim arms at 1 kHz + the cable + Motive in one process): marker twin (-m twin runs them alone)
 pytestmark = [pytest.mark.twin, pytest.mark.xdist_group("realtime")]
 
 pytest.importorskip("franky")
