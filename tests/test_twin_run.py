@@ -71,7 +71,8 @@ def test_single_arm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) ->
 @pytest.mark.slow
 def test_biarm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None:
     # seed 6: a target whose approach crosses no fold (in simulation that trial never needs the fold guard);
-    # seed 3's does, and on the hardware path it snaps through (docs/twin.md, "What the twin found")
+    # seed 3's does (docs/twin.md, "Seed 3: a target beyond a fold"): it converges when franky-sim keeps up, it
+    # snapped through when franky-sim ran at 6 % of real time
     with running_twin(["object=steel_cable", "task=biarm", "seed=6"], tmp_path / "twin") as twin:
         proc = run_against(twin, tmp_path / "run")
     s = summary(tmp_path / "run")
