@@ -225,3 +225,20 @@ def test_unlabeled_ids_stay_in_model_0_after_the_emulator_has_used_up_its_id_ran
     for frame_ids in got:
         assert (frame_ids >> 16 == 0).all() and frame_ids.min() >= 50000, frame_ids.max()
         assert len(np.unique(frame_ids)) == len(frame_ids)
+
+
+def test_a_latency_spike_delays_one_frame_past_its_exposure_and_the_stream_goes_on() -> None:
+    lat: list[float] = []
+    with MotiveEmulator(lambda: POINTS, rate_hz=240) as emu:
+        c = NatNetClient("127.0.0.1", emu.command_port, "127.0.0.1", on_frame=lambda r: lat.append(r.latency_s))
+        try:
+            c.connect()
+            assert wait_for(lambda: len(lat) >= 20)
+            emu.delay_next_s = 0.2
+            n = len(lat)
+            assert wait_for(lambda: len(lat) >= n + 40)
+        finally:
+            c.close()
+    late = [v for v in lat if v > 0.15]
+    # one frame left 0.2 s after its exposure stamp (those that fell due meanwhile were not sent); the rest is normal
+    assert len(late) == 1 and 0.2 <= late[0] < 0.4 and float(np.median(lat[-20:])) < 0.05

@@ -71,6 +71,11 @@ def test_fault_specs_are_parsed_or_refused_in_one_line() -> None:
         parse_faults("reflex=2@5", 2)
     with pytest.raises(ConfigError, match=r"drop='1.5' must be in \[0, 0.99\]"):
         parse_faults("drop=1.5", 2)
+    assert parse_faults("spike=4:0.3,spike=1:0.1", 2)[1].spikes == [(4.0, 0.3), (1.0, 0.1)]
+    with pytest.raises(ConfigError, match=r"spike='4' must be T:S"):
+        parse_faults("spike=4", 2)
+    with pytest.raises(ConfigError, match=r"spike='9' must be in \[0, 5\]"):
+        parse_faults("spike=4:9", 2)
 
 
 def test_a_bad_override_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:

@@ -111,3 +111,23 @@ def test_a_mocap_stream_that_stops_mid_trial_stops_the_arms(tmp_path: Path) -> N
     s = summary(tmp_path / "run")
     assert proc.returncode == 3 and s["status"] == "safety_stop", s
     assert "perception" in s["reason"] or "frame" in s["reason"], s["reason"]
+
+
+@pytest.mark.slow
+def test_a_latency_spike_mid_trial_holds_the_arms_and_the_trial_rides_through(tmp_path: Path) -> None:
+    # 0.35 s without a frame: past the perception's stale_timeout_s (0.25 s, the markers read as missing: the
+    # loop holds), short of the supervisor's (0.5 s, a safety stop)
+    with running_twin(["object=steel_cable", "task=single_arm", "seed=1"], tmp_path / "twin") as twin:
+        proc = run_against(twin, tmp_path / "run", wait=False)
+        trace_file = tmp_path / "run" / "trace.jsonl"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (not trace_file.exists() or trace_file.read_text().count("\n") < 100):
+            time.sleep(0.2)
+        twin.send("mocap delay 0.35")
+        proc.wait(timeout=600)
+    s = summary(tmp_path / "run")
+    assert proc.returncode == 0 and s["status"] == "converged" and s["final_mean_error_mm"] < 1.0, s
+    rows = trace(tmp_path / "run")
+    held = [r for r in rows if r["held"] and r["hold_reason"] == "markers missing or NaN"]
+    assert held and max(r["frame_age_s"] for r in held) > 0.25  # the loop held on the stale stream, then went on
+    assert max(r["frame_latency_ms"] or 0.0 for r in rows) > 300.0  # the late frame, as the perception measured it

@@ -190,6 +190,9 @@ class MotiveEmulator:
         self._cmd: socket.socket | None = None
         self._data: socket.socket | None = None
         self._state: _Markers | None = None
+        # a latency spike on demand: the next frame is held this long after its exposure stamp, then sent
+        # (the frames after it keep their schedule); set from another thread, taken by the stream thread
+        self.delay_next_s = 0.0
         self._frame_number = 1000
         self._t0 = 0.0
 
@@ -428,6 +431,9 @@ class MotiveEmulator:
         if f.jitter_s > 0:
             delay = float(rng.uniform(0.0, min(f.jitter_s, 0.5 / self.rate_hz)))
             time.sleep(delay)
+        spike, self.delay_next_s = self.delay_next_s, 0.0
+        if spike > 0:
+            time.sleep(spike)
         wall = time.time()
         frame = FrameOfData(
             number, (MarkerSet(self.marker_set, ms.astype("<f4")), MarkerSet("all", ms.astype("<f4"))), pts.astype("<f4"), bodies,

@@ -1,7 +1,7 @@
 """``dloctl twin``: start the digital twin of the cell and keep it running until Ctrl-C.
 
     dloctl twin object=steel_cable task=biarm seed=3 [robot.params.KEY=VALUE ...] [--out DIR]
-                [--faults occlusion=HZ,drop=P,jitter=S,latency=S,ghosts=N,reflex=ARM@T,rate=ARM@T:X,mocap_stop=T]
+                [--faults occlusion=HZ,drop=P,jitter=S,latency=S,ghosts=N,reflex=ARM@T,rate=ARM@T:X,mocap_stop=T,spike=T:S]
                 [--mocap-rate HZ] [--marker-noise M] [--nominal] [--no-cable] [--record-sends]
 
 Overrides are ``dloctl run``'s: the object, the task, the seed and ``robot.params.*`` of ``sim_rod``
@@ -11,10 +11,12 @@ Net F/T sensors', writes ``DIR/target.json`` (an attainable random target, ``dlo
 overrides for this cell (the true base poses; ``--nominal``: the nominal ones, as a user knows them
 before ``dloctl calibrate``) and a line ``READY``. Timed faults (T in seconds of robot time from the
 start): ``reflex=1@5`` arm 1 reports a cartesian reflex at 5 s; ``rate=0@3:0.5`` arm 0's success rate
-drops to 0.5 at 3 s; ``mocap_stop=8`` Motive stops streaming at 8 s. The mocap faults
+drops to 0.5 at 3 s; ``mocap_stop=8`` Motive stops streaming at 8 s; ``spike=4:0.3`` at 4 s Motive's
+network stalls for 0.3 s (a latency spike: the next frame leaves 0.3 s after its exposure stamp, those that
+fell due meanwhile are not sent). The mocap faults
 (occlusion bursts per second, dropped-frame probability, send jitter and latency [s], ghost markers)
 are the Motive emulator's. Lines on stdin do the same at once: ``reflex I NAME``, ``rate I X``,
-``mocap stop``, ``mocap resume``, ``quit``. ``--no-cable``: the grippers hold nothing (for ``dloctl
+``mocap stop``, ``mocap resume``, ``mocap delay S``, ``quit``. ``--no-cable``: the grippers hold nothing (for ``dloctl
 calibrate``: the arms move freely, Motive streams the rigid bodies only; the target file is still
 written). ``--record-sends``: on exit, write ``DIR/mocap_sends.csv`` (every Motive frame's number and send
 time on the machine's monotonic clock), the twin's own stamps a benchmark compares the loop's with.
@@ -47,6 +49,7 @@ class TimedFaults:
     reflex: list[tuple[int, float]] = field(default_factory=list)
     rate: list[tuple[int, float, float]] = field(default_factory=list)
     mocap_stop_s: float = math.inf
+    spikes: list[tuple[float, float]] = field(default_factory=list)  # (t, extra delay [s]) of one Motive frame
 
 
 def _number(key: str, value: str, lo: float = 0.0, hi: float = math.inf) -> float:
@@ -66,7 +69,7 @@ def parse_faults(spec: str, arms: int) -> tuple[Faults, TimedFaults]:
     for item in filter(None, (s.strip() for s in spec.split(","))):
         key, _, value = item.partition("=")
         if not value:
-            raise ConfigError(f"twin --faults: {item!r} must be KEY=VALUE (keys: occlusion, drop, jitter, latency, ghosts, reflex, rate, mocap_stop)")
+            raise ConfigError(f"twin --faults: {item!r} must be KEY=VALUE (keys: occlusion, drop, jitter, latency, ghosts, reflex, rate, mocap_stop, spike)")
         if key == "occlusion":
             mocap.occlusion_rate_hz = _number(key, value, 0, 100)
         elif key == "drop":
@@ -88,8 +91,13 @@ def parse_faults(spec: str, arms: int) -> tuple[Faults, TimedFaults]:
                 timed.rate.append((int(arm), _number(key, t, 0, 1e6), _number(key, x, 0, 1)))
         elif key == "mocap_stop":
             timed.mocap_stop_s = _number(key, value, 0, 1e6)
+        elif key == "spike":
+            t, _, d = value.partition(":")
+            if not d:
+                raise ConfigError(f"twin --faults: spike={value!r} must be T:S (at T s of robot time, one frame S s late)")
+            timed.spikes.append((_number(key, t, 0, 1e6), _number(key, d, 0, 5)))
         else:
-            raise ConfigError(f"twin --faults: unknown fault {key!r}; valid: occlusion, drop, jitter, latency, ghosts, reflex, rate, mocap_stop")
+            raise ConfigError(f"twin --faults: unknown fault {key!r}; valid: occlusion, drop, jitter, latency, ghosts, reflex, rate, mocap_stop, spike")
     mocap.check()
     return mocap, timed
 
@@ -133,10 +141,15 @@ def _control(twin: Any, line: str) -> str:
             twin.motive.paused.set()
         elif words[:2] == ["mocap", "resume"]:
             twin.motive.paused.clear()
+        elif words[:2] == ["mocap", "delay"] and len(words) == 3:
+            delay = float(words[2])
+            if not 0 <= delay <= 5:
+                raise ValueError(f"a delay must be in [0, 5] s, got {delay}")
+            twin.motive.delay_next_s = delay
         elif words[0] == "quit":
             return "quit"
         else:
-            return f"twin: unknown control line {line.strip()!r} (reflex I NAME, rate I X, mocap stop|resume, quit)"
+            return f"twin: unknown control line {line.strip()!r} (reflex I NAME, rate I X, mocap stop|resume|delay S, quit)"
     except (ValueError, IndexError, DloctlError) as err:
         return f"twin: {line.strip()!r}: {err}"
     return "OK"
@@ -201,6 +214,7 @@ def _announce(twin: Any, target: Path, info: Path, nominal: bool) -> None:
 
 def _serve(twin: Any, timed: TimedFaults, stop: threading.Event) -> int:
     reflexes, rates = sorted(timed.reflex, key=lambda r: r[1]), sorted(timed.rate, key=lambda r: r[1])
+    spikes = sorted(timed.spikes)
     stdin_open = not sys.stdin.isatty() if sys.stdin is not None else False
     while not stop.is_set():
         t = twin.robot.ticks / 1000.0
@@ -212,6 +226,10 @@ def _serve(twin: Any, timed: TimedFaults, stop: threading.Event) -> int:
             arm, _, x = rates.pop(0)
             twin.robot.success_rate(arm, x)
             print(f"twin: arm {arm} success rate {x:g} at {t:.3f} s robot time", flush=True)
+        while spikes and spikes[0][0] <= t:
+            _, delay = spikes.pop(0)
+            twin.motive.delay_next_s = delay
+            print(f"twin: Motive's next frame {delay * 1e3:g} ms late at {t:.3f} s robot time", flush=True)
         if t >= timed.mocap_stop_s and not twin.motive.paused.is_set():
             twin.motive.paused.set()
             print(f"twin: Motive stopped streaming at {t:.3f} s robot time", flush=True)
