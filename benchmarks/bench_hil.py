@@ -55,18 +55,25 @@ def trial_figures(trial: Path, twin: Path) -> dict[str, Any]:
     def col(key: str) -> np.ndarray:
         return np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
 
-    cyc = [r for r in rows if r.get("command_latency_ms") is not None and r.get("frame_age_s") is not None]
+    # a frame counts once, in the first cycle that read it (a cycle re-reading it adds no new latency)
+    first, seen = [], set()
+    for r in rows:
+        if r.get("frame_seq") not in seen:
+            seen.add(r.get("frame_seq"))
+            first.append(r)
+    cyc = [r for r in first if r.get("command_latency_ms") is not None and r.get("frame_age_s") is not None]
     exposure = np.array([r["command_latency_ms"] for r in cyc])
     read = np.array([r["command_latency_ms"] - r["frame_age_s"] * 1e3 for r in cyc])
-    twin_sent = np.array([(r["command_sent_s"] - sends[r["frame_number"]]) * 1e3 for r in rows
+    twin_sent = np.array([(r["command_sent_s"] - sends[r["frame_number"]]) * 1e3 for r in first
                           if r.get("command_sent_s") is not None and r.get("frame_number") in sends])
     periods = col("period_s")
     send_gaps = np.diff(sends_arr[:, 1]) * 1e3 if len(sends_arr) > 2 else np.zeros(0)
     rate = 1e3 / float(np.median(send_gaps)) if send_gaps.size else float("nan")
     skew = np.array([r["robot_status"].get("command_skew_ms") for r in rows
                      if isinstance(r.get("robot_status"), dict) and r["robot_status"].get("command_skew_ms") is not None], dtype=float)
+    final = summary.get("final_mean_error_mm")
     return {
-        "status": summary["status"], "final_mean_error_mm": summary["final_mean_error_mm"],
+        "status": summary["status"], "final_mean_error_mm": float(final) if isinstance(final, int | float) else float("nan"),
         "initial_mean_error_mm": summary["initial_mean_error_mm"], "wall_s": summary["wall_s"], "cycles": len(rows) + 1,
         "overruns": int(sum(bool(r.get("overrun")) for r in rows)),
         "period_jitter_p99_ms": _p(np.abs(periods - dt) * 1e3, 99),
@@ -105,12 +112,20 @@ def main() -> int:
             return res.returncode
         sweep = work / "runs" / "sweeps" / f"{Path(battery).stem}_steel_cable"
     trials = {}
+    skipped = []
     for trial in sorted(p for p in sweep.glob("trial_s*") if (p / "summary.json").is_file() and ".partial-" not in p.name):
+        if not (trial / "trace.jsonl").is_file() or not (trial / "setup.json").is_file():
+            skipped.append(trial.name)  # an error before the loop (e.g. its twin did not start): no figures
+            continue
         trials[trial.name] = trial_figures(trial, sweep / "twins" / trial.name)
+    if skipped:
+        print(f"without a trace (counted as not below 1 mm): {', '.join(skipped)}")
     if not trials:
         print(f"no finished trial in {sweep}")
         return 1
-    worst = {k: max(t[k] for t in trials.values()) for k in next(iter(trials.values())) if isinstance(next(iter(trials.values()))[k], float | int)}
+    numeric = [k for k, v in next(iter(trials.values())).items() if isinstance(v, float | int)]
+    worst = {k: float(np.nanmax([t[k] for t in trials.values()])) if any(np.isfinite(t[k]) for t in trials.values()) else float("nan")
+             for k in numeric}
     print(f"\n{'trial':10s} {'status':14s} {'final mm':>8s} {'jitter p99':>10s} {'overruns':>8s} {'exp->cmd p99':>12s} "
           f"{'send->cmd p50/p99':>18s} {'read->cmd p99':>13s} {'skew p99':>8s} {'twin send dev p99':>17s}")
     for name, t in trials.items():
@@ -119,6 +134,7 @@ def main() -> int:
               f"{t['frame_to_command_from_twin_send_p99_ms']:<9.2f} {t['frame_to_command_from_read_p99_ms']:13.2f} "
               f"{t['command_skew_p99_ms']:8.3f} {t['twin_send_period_deviation_p99_ms']:17.3f}")
     below = sum(1 for t in trials.values() if t["final_mean_error_mm"] < 1.0)
+    total = len(trials) + len(skipped)
     verdicts = {
         "frame_to_command_p99_ms (from the twin's send stamp)": (worst["frame_to_command_from_twin_send_p99_ms"], GOALS["frame_to_command_p99_ms"]),
         "frame_to_command_p99_ms (from the cycle's read)": (worst["frame_to_command_from_read_p99_ms"], GOALS["frame_to_command_p99_ms"]),
@@ -128,14 +144,14 @@ def main() -> int:
     print()
     for name, (value, goal) in verdicts.items():
         print(f"{name:55s} {value:9.3f}  goal <= {goal:g}: {'met' if value <= goal else 'MISSED'}")
-    print(f"{'trials below 1 mm':55s} {below}/{len(trials)}  goal all: {'met' if below == len(trials) else 'MISSED'}")
+    print(f"{'trials below 1 mm':55s} {below}/{total}  goal all: {'met' if below == total else 'MISSED'}")
     print(f"reference: the twin's Motive stream at {worst['twin_send_rate_hz']:.1f} Hz, send period deviation p99 "
           f"{worst['twin_send_period_deviation_p99_ms']:.3f} ms (its own stamps)")
     out = ROOT / "benchmarks" / "results" / (f"hil_{args.mocap_rate:g}hz.json" if args.mocap_rate else "hil.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"sweep": str(sweep), "goals": GOALS, "trials": trials,
                                "verdicts": {k: {"value": v, "goal": g, "met": v <= g} for k, (v, g) in verdicts.items()},
-                               "below_1mm": f"{below}/{len(trials)}"}, indent=1))
+                               "below_1mm": f"{below}/{total}", "without_trace": skipped}, indent=1))
     print(f"written {out}")
     return 0
 

@@ -54,7 +54,7 @@ def test_without_franky_a_twin_battery_is_one_line_naming_what_to_install(monkey
 
 
 def _realtime_trial(run_dir: Path, seed: int, periods: list[float], overrun_at: int | None, skew_ms: float,
-                    clock: str = "realtime") -> None:
+                    clock: str = "realtime", repeat: int = 1) -> None:
     """A trial written by the run writer as a real-time run writes it: measured periods, latencies, the
     Franka status (success rates, command skew)."""
     w = RunWriter(run_dir)
@@ -64,7 +64,7 @@ def _realtime_trial(run_dir: Path, seed: int, periods: list[float], overrun_at: 
             iteration=k, time_s=k * 0.01, wall_s=k * 0.01, errors_mm=[1.0], mean_error_mm=1.0, max_error_mm=1.0,
             gamma_hat=[], gamma_next=[], grippers=[], targets=[], commands=[], sigma_min=1.0, cosine=0.9, gain=0.1,
             period_s=period, overrun=k == overrun_at, frame_latency_ms=2.0 + 0.01 * k, command_latency_ms=5.0 + 0.01 * k,
-            frame_number=100 + 2 * k, command_sent_s=1000.0 + 0.01 * k,
+            frame_number=100 + 2 * (k // repeat), frame_seq=k // repeat, command_sent_s=1000.0 + 0.01 * k,
             robot_status={"success_rate": [1.0, 0.97 if k == 3 else 1.0], "robot_time_s": [k * 0.01] * 2, "fault": None,
                           "warnings": [], "command_skew_ms": skew_ms},
         ))
@@ -77,7 +77,8 @@ def test_the_real_time_table_has_each_trials_jitter_overruns_latencies_skew_and_
     # trial 0: period 10 ms +- 0.5 ms, one overrun; cycle 0 (the set-up's tail, 0.5 s) is not counted
     periods0 = [0.5] + [0.01 + (0.0005 if k % 2 else -0.0005) for k in range(1, 101)]
     _realtime_trial(d / "trial_s0", 0, periods0, overrun_at=40, skew_ms=0.03)
-    _realtime_trial(d / "trial_s1", 1, [0.3] + [0.01] * 100, overrun_at=None, skew_ms=0.05)
+    # trial 1: every frame read by two cycles: its latency counts once, in the first (even cycles)
+    _realtime_trial(d / "trial_s1", 1, [0.3] + [0.01] * 100, overrun_at=None, skew_ms=0.05, repeat=2)
     _realtime_trial(d / "trial_s2", 2, [0.01] * 20, overrun_at=None, skew_ms=0.0, clock="sim")  # not a real-time run
     table = realtime_table(load_sweep(d))
     assert list(table.index) == ["trial_s0", "trial_s1", "all"]
@@ -86,6 +87,7 @@ def test_the_real_time_table_has_each_trials_jitter_overruns_latencies_skew_and_
     assert t0["overruns"] == 1 and t1["overruns"] == 0 and all_["overruns"] == 1
     assert math.isclose(t0["mocap_latency_p50_ms"], float(np.percentile(2.0 + 0.01 * np.arange(101), 50)))
     assert math.isclose(t0["command_latency_p99_ms"], float(np.percentile(5.0 + 0.01 * np.arange(101), 99)))
+    assert math.isclose(t1["command_latency_p50_ms"], float(np.percentile(5.0 + 0.01 * np.arange(0, 101, 2), 50)))
     assert math.isclose(t0["command_skew_p99_ms"], 0.03) and math.isclose(all_["command_skew_p99_ms"], 0.05)
     assert t0["success_rate_min"] == 0.97 and all_["status"] == "2/2 below 1 mm" and all_["cycles"] == 202
 
@@ -117,3 +119,59 @@ def test_battery_hil_runs_a_trial_on_the_hardware_path_against_its_twin(tmp_path
     assert len(lat) > 0.9 * (len(rows) - 1) and all(0.0 < v < 0.1 for v in lat)
     report = (sweep / "report" / "report.md").read_text()
     assert "## Real time" in report and "command_latency_p99_ms" in report
+
+
+def _in(cwd: Path) -> list[int]:
+    """Processes whose working directory is ``cwd`` (the sweep, its multirun, its twin: they inherit it)."""
+    import os
+
+    out = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and Path(os.readlink(proc / "cwd")) == cwd:
+                out.append(int(proc.name))
+        except OSError:
+            continue
+    return out
+
+
+@pytest.mark.xdist_group("realtime")
+def test_a_twin_that_does_not_start_gives_its_trial_an_error_naming_why_and_the_battery_goes_on(tmp_path: Path) -> None:
+    pytest.importorskip("franky")
+    pytest.importorskip("franky_sim")
+    (tmp_path / "bad.yaml").write_text("twin: true\ntwin_args: [--mocap-rate, '5000']\noverrides: [task=biarm]\n"
+                                       "objects: [steel_cable]\nseeds: [0, 1]\n")
+    res = subprocess.run([sys.executable, "-m", "dloctl.cli", "sweep", "battery=bad.yaml", "--no-report"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    for seed in (0, 1):
+        s = json.loads((tmp_path / "runs" / "sweeps" / "bad_steel_cable" / f"trial_s{seed}" / "summary.json").read_text())
+        assert s["status"] == "error" and s["clock"] == "realtime" and "--mocap-rate must be in [1, 1000]" in s["reason"], s
+    assert "--retry-errors" in res.stderr and not _in(tmp_path)
+
+
+@pytest.mark.twin
+@pytest.mark.xdist_group("realtime")
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="looks for leftover processes in /proc")
+def test_a_sigterm_while_a_twin_battery_runs_stops_the_sweep_and_its_twin(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    pytest.importorskip("franky_sim")
+    sweep = subprocess.Popen([sys.executable, "-m", "dloctl.cli", "sweep", "battery=hil", "seeds=6", "--no-report",
+                              "task.tolerance_mm=1e-9"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    # the sweep's directory is named for the battery, the object and the command line's overrides
+    while not any(t.stat().st_size > 0 for t in (tmp_path / "runs" / "sweeps").glob("hil_steel_cable*/trial_s6/trace.jsonl")):
+        if sweep.poll() is not None or time.monotonic() > deadline:
+            sweep.kill()
+            pytest.fail(f"no trace within 300 s: {sweep.communicate()}")
+        time.sleep(0.2)
+    sweep.send_signal(signal.SIGTERM)
+    _, err = sweep.communicate(timeout=120)
+    assert sweep.returncode == 130 and "interrupted by SIGTERM" in err, err[-2000:]
+    deadline = time.monotonic() + 30
+    while _in(tmp_path):  # the multirun, its worker and the twin are gone
+        assert time.monotonic() < deadline, _in(tmp_path)
+        time.sleep(0.2)
+    assert list((tmp_path / "runs" / "sweeps").glob("hil_steel_cable*/twins/trial_s6/twin.log"))

@@ -129,5 +129,6 @@ def test_a_latency_spike_mid_trial_holds_the_arms_and_the_trial_rides_through(tm
     assert proc.returncode == 0 and s["status"] == "converged" and s["final_mean_error_mm"] < 1.0, s
     rows = trace(tmp_path / "run")
     held = [r for r in rows if r["held"] and r["hold_reason"] == "markers missing or NaN"]
-    assert held and max(r["frame_age_s"] for r in held) > 0.25  # the loop held on the stale stream, then went on
-    assert max(r["frame_latency_ms"] or 0.0 for r in rows) > 300.0  # the late frame, as the perception measured it
+    # the loop held on the stale stream (past the perception's 0.25 s, short of the supervisor's 0.5 s), then
+    # went on (the late frame itself is the newest for one mocap period only: a cycle need not read it)
+    assert held and 0.25 < max(r["frame_age_s"] for r in held) < 0.5

@@ -220,10 +220,16 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
         hydra_args, launcher = _multirun_args(sweep_dir, opts, run_overrides, pending)
         _announce(battery, obj, specs, len(specs) - len(pending), len(pending), launcher, sweep_dir)
         print("  python -m dloctl.sweep " + " ".join(hydra_args))
+        if battery.twin:
+            print("  (one trial at a time, each against its own dloctl twin: the twin's run overrides are added when it has started)")
         return 0, sweep_dir
     if battery.twin:
         from dloctl.sweep.twin_trials import require_twin
 
+        remote = [o for o in opts.launcher if o.startswith("hydra/launcher=") and o.split("=", 1)[1] not in ("joblib", "basic")]
+        if remote:
+            raise ConfigError(f"{remote[0]}: a twin battery runs its trials on this machine (its twins listen on loopback); "
+                              "drop the launcher override (joblib, one trial at a time)")
         require_twin()
     sweep_dir.mkdir(parents=True, exist_ok=True)
     with sweep_lock(sweep_dir):

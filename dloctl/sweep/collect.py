@@ -25,7 +25,7 @@ __all__ = ["TrialRun", "SweepRuns", "load_sweep", "load_trial", "find_trial_dirs
 
 # the trace columns the report uses (a trace row also holds poses, Γ0 and markers: not loaded)
 TRACE_COLUMNS = ("iteration", "time_s", "mean_error_mm", "max_error_mm", "cosine", "updated", "held",
-                 "period_s", "overrun", "frame_latency_ms", "command_latency_ms")
+                 "period_s", "overrun", "frame_latency_ms", "command_latency_ms", "frame_seq")
 # a real robot's status (``robot_status``) per cycle, flattened: the arms' command skew and their lowest
 # control success rate (libfranka's), when the robot reports them
 STATUS_COLUMNS = {"command_skew_ms": "command_skew_ms", "success_rate": "success_rate_min"}

@@ -250,7 +250,8 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
     tail, excluded); ``overruns``: cycles that ended after their successor's scheduled start;
     ``mocap_latency``: the frame's exposure to its receipt (the perception's stamps, Motive's clock);
     ``command_latency``: the frame's exposure to this cycle's command sent (it includes the wait for the
-    next cycle); ``command_skew_p99_ms``: between the arms' moves of one cycle; ``success_rate_min``:
+    next cycle; counted once per frame, in the first cycle that read it: a cycle that reads the same frame
+    again adds no new latency); ``command_skew_p99_ms``: between the arms' moves of one cycle; ``success_rate_min``:
     libfranka's lowest control_command_success_rate. Row ``all``: its ``final_mm`` is the largest final
     error. Empty when no trial ran in real time."""
     rows: dict[str, dict[str, Any]] = {}
@@ -258,7 +259,7 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
     overruns = 0
     for t in sweep.trials:
         summ = t.summary or {}
-        if summ.get("clock") != "realtime" or not len(t.trace):
+        if summ.get("clock") != "realtime":  # a real-time trial without a trace (its set-up failed) still counts
             continue
         tr = t.trace
         dt = float((t.setup or {}).get("dt_s") or 0.01)
@@ -266,12 +267,14 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
         def col(name: str, frame: pd.DataFrame = tr) -> np.ndarray:
             return frame[name].dropna().to_numpy(dtype=float) if name in frame else np.zeros(0)
 
+        # a frame's latency counts once: in the first cycle that read it (frame_seq changed)
+        first = tr[tr["frame_seq"].diff().fillna(1) != 0] if "frame_seq" in tr and len(tr) else tr
         dev = np.abs(col("period_s", tr.iloc[1:]) - dt) * 1e3
-        vals = {"dev": dev, "mocap": col("frame_latency_ms"), "cmd": col("command_latency_ms"),
+        vals = {"dev": dev, "mocap": col("frame_latency_ms", first), "cmd": col("command_latency_ms", first),
                 "skew": col("command_skew_ms"), "rate": col("success_rate_min")}
         for k, v in vals.items():
             pooled[k].append(v)
-        n_over = int(tr["overrun"].fillna(False).astype(bool).iloc[1:].sum()) if "overrun" in tr else 0
+        n_over = int(tr["overrun"].fillna(False).astype(bool).iloc[1:].sum()) if "overrun" in tr and len(tr) else 0
         overruns += n_over
         final = summ.get("final_mean_error_mm")
         rows[t.name] = {"status": summ.get("status", ""), "final_mm": float(final) if isinstance(final, int | float) else math.nan,

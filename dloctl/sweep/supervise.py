@@ -93,8 +93,9 @@ def record_worker_died(trial_dir: Path, obj: str, spec: TrialSpec, code: int) ->
     return reason
 
 
-def record_error(trial_dir: Path, obj: str, spec: TrialSpec, reason: str, task: str = "") -> None:
-    """Give a trial that did not run (or whose process died) an ``error`` summary saying ``reason``."""
+def record_error(trial_dir: Path, obj: str, spec: TrialSpec, reason: str, task: str = "", clock: str = "sim") -> None:
+    """Give a trial that did not run (or whose process died) an ``error`` summary saying ``reason``
+    (``clock``: the clock it was to run on, so a real-time report counts it)."""
     from dloctl.loop.records import TrialSummary
     from dloctl.loop.rundir import atomic_write_text
 
@@ -102,7 +103,7 @@ def record_error(trial_dir: Path, obj: str, spec: TrialSpec, reason: str, task: 
     summary = TrialSummary(
         status="error", reason=reason, iterations=0, final_mean_error_mm=nan, final_max_error_mm=nan,
         initial_mean_error_mm=nan, time_to_1mm_s=None, duration_s=0.0, wall_s=0.0, object=obj,
-        task=task or str(spec.values.get("task.name", "")), seed=spec.seed,
+        task=task or str(spec.values.get("task.name", "")), seed=spec.seed, clock=clock,
     )
     trial_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(trial_dir / "summary.json", summary.to_json())
@@ -117,9 +118,11 @@ def _say(text: str) -> None:
     print(f"dloctl sweep: {text}", file=sys.stderr, flush=True)
 
 
-def run_trials(sweep_dir: Path, specs: list[TrialSpec], args_for: ArgsFor, obj: str, quiet: bool) -> int:
+def run_trials(sweep_dir: Path, specs: list[TrialSpec], args_for: ArgsFor, obj: str, quiet: bool, alone: bool = False) -> int:
     """Run ``specs`` (their directories already made room for) in rounds; returns 0, or 3 when a
-    multirun failed without any trial dying (the launcher is broken: its log's tail is printed)."""
+    multirun failed without any trial dying (the launcher is broken: its log's tail is printed).
+    ``alone``: the first round already counts as running each trial alone (a trial whose worker dies gets
+    its ``error`` summary at once, not a rerun: a twin's trial cannot be rerun against the same twin)."""
     from dloctl.sweep.progress import ProgressBar, SweepWatcher
 
     watcher = SweepWatcher(sweep_dir, [s.name for s in specs])
@@ -129,7 +132,7 @@ def run_trials(sweep_dir: Path, specs: list[TrialSpec], args_for: ArgsFor, obj: 
         if bar is not None:
             bar.update(watcher.poll())
 
-    queue: list[tuple[list[TrialSpec], bool]] = [(specs[i:i + CHUNK], False) for i in range(0, len(specs), CHUNK)]
+    queue: list[tuple[list[TrialSpec], bool]] = [(specs[i:i + CHUNK], alone) for i in range(0, len(specs), CHUNK)]
     try:
         while queue:
             batch, alone = queue.pop(0)

@@ -5,13 +5,19 @@ files in ``<sweep>/twins/<trial>/``: ``twin.json`` with the twin's hidden truth,
 trial runs as a multirun of one with the battery's overrides followed by the twin's ``dloctl run``
 overrides (``robot=franka``, ``perception=optitrack``, the arms' addresses and base poses, Motive's
 address, ``task.target=file`` with the twin's attainable target for that seed, ``clock=realtime``), and
-the twin is stopped. The twin uses the machine's cores (franky-sim's 1 kHz loops): trials never run in
-parallel. A twin that does not start gives its trial an ``error`` summary naming why, and the battery
-goes on; a sweep that is stopped (Ctrl-C, SIGTERM) stops the twin too.
+the twin is stopped (its output in ``twin.log`` beside its files). The twin uses the machine's cores
+(franky-sim's 1 kHz loops): trials never run in parallel, and only on this machine (the twin listens on
+loopback: the joblib and basic launchers only). ``--nominal`` in ``twin_args``: the trials get the twin's
+nominal base poses (as a user knows them before ``dloctl calibrate``) instead of its true ones. A twin that
+does not start gives its trial an ``error`` summary naming why (``--retry-errors`` runs it again), and
+the battery goes on; a trial whose worker dies is not rerun against the same twin; a sweep that is
+stopped (Ctrl-C, SIGTERM, even while a twin starts) stops the twin, and a twin whose sweep dies anyway
+(SIGKILL) dies with it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import shutil
 import sys
@@ -40,38 +46,66 @@ def _say(text: str) -> None:
     print(f"dloctl sweep: {text}", file=sys.stderr, flush=True)
 
 
+def _as_interrupt(signum: int, frame: object) -> None:
+    from dloctl.loop.rundir import interrupt_reason, note_signal
+
+    note_signal(signum)
+    raise KeyboardInterrupt(interrupt_reason())
+
+
 def run_twin_trials(sweep_dir: Path, specs: list[TrialSpec], obj: str, task: str, twin_args: list[str],
                     args_with: ArgsWith, quiet: bool) -> int:
     """Run ``specs`` one after the other, each against a fresh twin; returns the largest exit code of
-    their multiruns (0 when all ran to an end)."""
+    their multiruns (0 when all ran to an end). SIGTERM is Ctrl-C for the whole of it (while a twin starts
+    or stops too): the twin is stopped, and a twin whose parent dies anyway dies with it (lifeline)."""
+    import signal
+
+    require_twin()
+    previous = signal.signal(signal.SIGTERM, _as_interrupt)
+    try:
+        code = 0
+        for i, spec in enumerate(specs, 1):
+            code = max(code, _one_trial(sweep_dir, spec, i, len(specs), obj, task, twin_args, args_with, quiet))
+        return code
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _one_trial(sweep_dir: Path, spec: TrialSpec, i: int, n: int, obj: str, task: str, twin_args: list[str],
+               args_with: ArgsWith, quiet: bool) -> int:
     from dloctl.sweep.validate import read_summary
     from dloctl.twin.process import start_twin
 
-    require_twin()
+    twin_dir = sweep_dir / TWINS_SUBDIR / spec.name
+    if twin_dir.exists():
+        shutil.rmtree(twin_dir)  # the twin of an earlier run of this trial: its target is written again
+    args = [f"object={obj}", f"task={task}", f"seed={spec.seed}", *twin_args]
+    _say(f"{spec.name} ({i}/{n}): starting dloctl twin {' '.join(args)}")
+    try:
+        twin = start_twin(args, twin_dir)
+    except HardwareError as err:
+        reason = f"twin: {err}"
+        record_error(sweep_dir / spec.name, obj, spec, reason, task, clock="realtime")
+        _say(f"{spec.name}: error: {reason} (dloctl sweep ... --retry-errors runs it again)")
+        return 0
     code = 0
-    for i, spec in enumerate(specs, 1):
-        twin_dir = sweep_dir / TWINS_SUBDIR / spec.name
-        if twin_dir.exists():
-            shutil.rmtree(twin_dir)  # the twin of an earlier run of this trial: its target is written again
-        args = [f"object={obj}", f"task={task}", f"seed={spec.seed}", *twin_args]
-        _say(f"{spec.name} ({i}/{len(specs)}): starting dloctl twin {' '.join(args)}")
-        try:
-            twin = start_twin(args, twin_dir)
-        except HardwareError as err:
-            reason = f"twin: {err}"
-            record_error(sweep_dir / spec.name, obj, spec, reason, task)
-            _say(f"{spec.name}: error: {reason}")
-            continue
-        try:
-            extra = [str(o) for o in twin.info["overrides"]]
+    try:
+        # the base poses the twin's user knows: its true ones, or with --nominal the uncalibrated ones
+        key = "overrides_nominal" if "--nominal" in twin_args else "overrides"
+        extra = [str(o) for o in twin.info[key]]
 
-            def args_for(batch: list[TrialSpec], extra: list[str] = extra) -> list[str]:
-                return args_with(batch, extra)
+        def args_for(batch: list[TrialSpec], extra: list[str] = extra) -> list[str]:
+            return args_with(batch, extra)
 
-            code = max(code, run_trials(sweep_dir, [spec], args_for, obj, quiet))
-        finally:
-            twin.stop()
-        summary, _, _ = read_summary(sweep_dir / spec.name / "summary.json")
-        if summary is not None and trial_status(sweep_dir / spec.name) is not None:
-            _say(f"{spec.name}: {summary.get('status')}, final mean error {float(summary.get('final_mean_error_mm') or 'nan'):.3f} mm")
+        # alone: a trial whose worker dies is not run again against this twin (its arms moved, its faults fired)
+        code = run_trials(sweep_dir, [spec], args_for, obj, quiet, alone=True)
+    finally:
+        twin.stop()
+        with contextlib.suppress(OSError):
+            (twin_dir / "twin.log").write_text("\n".join(twin.lines) + "\n", encoding="utf-8")
+    summary, _, _ = read_summary(sweep_dir / spec.name / "summary.json")
+    if summary is not None and trial_status(sweep_dir / spec.name) is not None:
+        final = summary.get("final_mean_error_mm")
+        shown = f"{float(final):.3f} mm" if isinstance(final, int | float) else "none"
+        _say(f"{spec.name}: {summary.get('status')}, final mean error {shown}")
     return code

@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,12 +30,17 @@ class TwinProcess:
     lines: list[str] = field(default_factory=list)
     _ok: threading.Event = field(default_factory=threading.Event)
 
+    _ready: threading.Event = field(default_factory=threading.Event)
+
     def _pump(self) -> None:
         assert self.proc.stdout is not None
         for line in self.proc.stdout:
             self.lines.append(line.rstrip())
             if line.startswith("OK"):
                 self._ok.set()
+            elif line.startswith("READY"):
+                self._ready.set()
+        self._ready.set()  # the twin exited: whoever waits for READY looks at why
 
     def send(self, line: str, timeout_s: float = 30.0) -> None:
         """A control line (``reflex I NAME``, ``rate I X``, ``mocap stop``, ``mocap resume``), waited for."""
@@ -60,25 +64,30 @@ class TwinProcess:
 
 
 def start_twin(args: list[str], out_dir: Path, timeout_s: float = 180.0) -> TwinProcess:
-    """``python -m dloctl.cli twin ARGS --out OUT_DIR``, returned once it printed READY."""
+    """``python -m dloctl.cli twin ARGS --out OUT_DIR``, returned once it printed READY. The twin dies with
+    this process (the sweep's lifeline: SIGTERM when it dies, even by SIGKILL). Raises HardwareError
+    when it exits or has not printed READY within ``timeout_s``; on that, and on any exception here (an
+    interrupt while it starts), the twin is stopped."""
+    from dloctl.sweep.lifeline import PARENT_ENV
+
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "disable")
+    env[PARENT_ENV] = str(os.getpid())
     proc = subprocess.Popen([sys.executable, "-m", "dloctl.cli", "twin", *args, "--out", str(out_dir)], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, env=env)
     tp = TwinProcess(proc, out_dir)
-    assert proc.stdout is not None
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        tp.lines.append(line.rstrip())
-        if line.startswith("READY"):
+    try:
+        threading.Thread(target=tp._pump, daemon=True).start()
+        ready = tp._ready.wait(timeout_s)
+        if ready and any(line.startswith("READY") for line in tp.lines):
             tp.info = json.loads((out_dir / "twin.json").read_text(encoding="utf-8"))
-            threading.Thread(target=tp._pump, daemon=True).start()
             return tp
+    except BaseException:
+        tp.stop()
+        raise
     tp.stop()
-    raise HardwareError(f"dloctl twin did not get ready (exit {proc.poll()}): {' | '.join(tp.lines[-8:])}")
+    why = f"exit {proc.returncode}" if ready else f"no READY within {timeout_s:g} s"
+    raise HardwareError(f"dloctl twin did not get ready ({why}): {' | '.join(tp.lines[-8:])}")
 
 
 @contextlib.contextmanager

@@ -204,7 +204,8 @@ class OptiTrackPerception:
         """The tracker's hints for ordering the markers: the s = 0 end (``start_point``, else the clamp,
         else the first gripper) and, when the robot's grippers are known, the s = L end (the second
         gripper, or the one arm's) with the model's length: a chain of markers must reach both ends, so a
-        ghost beside the cable cannot stand in for the far markers."""
+        ghost beside the cable cannot stand in for the far markers. The far end is a hint for the first
+        acquisition only (it is cleared once the ordering is acquired)."""
         ctx = self.context
         start = None
         if self.config.start_point:
@@ -297,6 +298,10 @@ class OptiTrackPerception:
                 pts, exclude = self._candidates(frame)
                 gap = frame.frame_number - self._last_number if self._last_number >= 0 else 1
                 res = self.tracker.update(pts, None, exclude, frames=gap if 1 <= gap <= 1000 else 1)
+                if res.new_acquisition and self.tracker.end_point is not None:
+                    # the far end was where the arm held it when the perception opened: after a total loss
+                    # later (the arms moved), ordering from s = 0 alone again, as without the hint
+                    self.tracker.set_end(None, None)
                 markers, rejected = res.points, res.rejected
                 if not res.acquired:
                     self._last_reason = res.reason

@@ -493,6 +493,7 @@ class FrankaRobot:
             ee = world_to_ee_twist(t, arm.W_T_O[:3, :3], p_ee, p_g)
             motions.append(franky.CartesianVelocityMotion(franky.Twist(ee[:3], ee[3:]), franky.Duration(self.duration_ms)))
         self._moving = True
+        self.command_times_s[:] = math.nan  # this cycle's moves only (the skew is NaN unless every arm's went out)
         for arm, motion in zip(self._arms, motions, strict=True):  # built first: the moves go out back to back
             try:
                 arm.robot.move(motion, asynchronous=True)
