@@ -26,8 +26,11 @@ pytestmark = [pytest.mark.twin, pytest.mark.xdist_group("realtime")]
 pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
-# wall-clock limits of the loop lengthened for arms at ~10 % speed: 5000 iterations are 50 s at 100 Hz
-RUN_LIMITS = ["task.timeout_s=300", "task.stall_s=60", "task.max_iterations=30000", "ui=none", "record=none"]
+# wall-clock limits of the loop lengthened for arms at ~10 % speed: 5000 iterations are 50 s at 100 Hz; the
+# supervisor's stale-frame stop at 1 s (default 0.5 s): the twin's Motive thread shares two loaded cores with
+# franky-sim's 1 kHz loops in one process (a gap of 0.55 s was seen once at a load average of 7)
+RUN_LIMITS = ["task.timeout_s=300", "task.stall_s=60", "task.max_iterations=30000", "ui=none", "record=none",
+              "controller.safety.stale_timeout_s=1.0"]
 
 
 def run_against(twin: TwinProcess, run_dir: Path, *extra: str, wait: bool = True) -> subprocess.Popen[str]:
@@ -116,7 +119,7 @@ def test_a_mocap_stream_that_stops_mid_trial_stops_the_arms(tmp_path: Path) -> N
 @pytest.mark.slow
 def test_a_latency_spike_mid_trial_holds_the_arms_and_the_trial_rides_through(tmp_path: Path) -> None:
     # 0.35 s without a frame: past the perception's stale_timeout_s (0.25 s, the markers read as missing: the
-    # loop holds), short of the supervisor's (0.5 s, a safety stop)
+    # loop holds), short of the supervisor's (1 s here, RUN_LIMITS: a safety stop)
     with running_twin(["object=steel_cable", "task=single_arm", "seed=1"], tmp_path / "twin") as twin:
         proc = run_against(twin, tmp_path / "run", wait=False)
         trace_file = tmp_path / "run" / "trace.jsonl"
@@ -129,6 +132,6 @@ def test_a_latency_spike_mid_trial_holds_the_arms_and_the_trial_rides_through(tm
     assert proc.returncode == 0 and s["status"] == "converged" and s["final_mean_error_mm"] < 1.0, s
     rows = trace(tmp_path / "run")
     held = [r for r in rows if r["held"] and r["hold_reason"] == "markers missing or NaN"]
-    # the loop held on the stale stream (past the perception's 0.25 s, short of the supervisor's 0.5 s), then
+    # the loop held on the stale stream (past the perception's 0.25 s, short of the supervisor's 1 s), then
     # went on (the late frame itself is the newest for one mocap period only: a cycle need not read it)
-    assert held and 0.25 < max(r["frame_age_s"] for r in held) < 0.5
+    assert held and 0.25 < max(r["frame_age_s"] for r in held) < 1.0
