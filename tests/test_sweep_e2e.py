@@ -174,8 +174,10 @@ def test_sigterm_stops_the_whole_multirun_and_the_trial_stays_unfinished(tmp_pat
 
     # trials that cannot end by themselves: no tolerance reached, no iteration cap, a day of loop time (with
     # 600 s a trial near its target, whose cycles are cheap, once timed out before the signal came)
-    (tmp_path / "long.yaml").write_text("overrides: [ui=none, task.timeout_s=86400, task.stall_s=86400, task.tolerance_mm=1e-9,"
-                                        " task.max_iterations=100000000]\n"
+    # clock=realtime: paced at 100 Hz, so the two trials neither burn both cores nor write a trace of GB
+    # while the test waits (unpaced, they wrote ~4 MB/s each and starved the other tests of a loaded CI)
+    (tmp_path / "long.yaml").write_text("overrides: [ui=none, clock=realtime, record=none, task.timeout_s=86400, task.stall_s=86400,"
+                                        " task.tolerance_mm=1e-9, task.max_iterations=100000000]\n"
                                         "objects: [rubber_band]\nseeds: [0, 1]\n")  # 2 trials: joblib's loky workers
     parent = subprocess.Popen([DLOCTL, "sweep", "battery=long.yaml", "--no-report"], cwd=tmp_path,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)

@@ -134,9 +134,10 @@ def test_franky_motive_and_net_ft_agree_with_the_cable_between_the_end_effectors
         M_T_B = transform(rotation(rb.orientations[i]), np.asarray(rb.positions[i], dtype=float))
         want = from_pose6(arm["W_T_O"]) @ O_T_EE[i] @ inverse(HAND_TCP_T) @ from_pose6(arm["F_T_B"])
         got = W_T_M @ M_T_B
-        # franky-sim's joint PD hold still creeps by ~20 um between franky's read and this frame (measured
-        # 17 um); float32 quaternions are good to ~1e-7 rad
-        assert np.linalg.norm(got[:3, 3] - want[:3, 3]) < 1e-4 and np.linalg.norm(log_so3(got[:3, :3] @ want[:3, :3].T)) < 1e-4
+        # franky-sim's joint PD hold still creeps between franky's read and this frame: 17 um on a quiet
+        # machine, 55 um and 1.4e-4 rad once on a loaded one (the frame later after the read); float32
+        # quaternions are good to ~1e-7 rad. A wrong transform in the chain is off by mm and 1e-2 rad.
+        assert np.linalg.norm(got[:3, 3] - want[:3, 3]) < 3e-4 and np.linalg.norm(log_so3(got[:3, :3] @ want[:3, :3].T)) < 3e-4
     # the bodies' labeled markers are excluded from the cable's candidates by their model id
     assert set((fr.labeled_markers.ids >> 16).tolist()) == {0, 1, 2}
     # 3. the wrench the object exerts on the s = 0 gripper: (n(0), m(0)) of that equilibrium. A steel cable
