@@ -20,3 +20,18 @@ def run_trial(run_dir: Path, *overrides: str) -> tuple[Trial, TrialSummary]:
     cfg.run_dir = str(run_dir)
     trial = build_trial(cfg, [RunWriter(run_dir)])
     return trial, trial.run()
+
+
+def processes_in(cwd: Path) -> list[int]:
+    """Processes whose working directory is ``cwd``: a sweep, its multirun, the launcher's workers and a
+    twin it started (they inherit it; their command lines need not name the sweep). Linux /proc."""
+    import os
+
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and Path(os.readlink(proc / "cwd")) == cwd:
+                pids.append(int(proc.name))
+        except OSError:  # the process ended while we looked, or is not ours to inspect
+            continue
+    return pids

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from loop_helpers import processes_in
 
 from dloctl.loop.records import read_trace
 from dloctl.sweep.plan import trial_status
@@ -139,19 +140,6 @@ def test_sweep_user_errors_are_one_line_exit_2(tmp_path: Path) -> None:
     assert proc.returncode == 2 and "hydra/launcher 'nope' is not installed" in proc.stderr
 
 
-def _processes_in(cwd: Path) -> list[int]:
-    """Processes whose working directory is ``cwd``: the sweep, its multirun and the launcher's workers
-    (which inherit it; their command lines do not name the sweep)."""
-    pids = []
-    for proc in Path("/proc").iterdir():
-        try:
-            if proc.name.isdigit() and Path(os.readlink(proc / "cwd")) == cwd:
-                pids.append(int(proc.name))
-        except OSError:  # the process ended while we looked, or is not ours to inspect
-            continue
-    return pids
-
-
 def _describe(pids: list[int]) -> list[str]:
     """pid, state, kernel wait channel and command line of each process (for a failure message)."""
     out = []
@@ -190,12 +178,12 @@ def test_sigterm_stops_the_whole_multirun_and_the_trial_stays_unfinished(tmp_pat
             os.killpg(parent.pid, signal.SIGKILL)  # its trials cannot end by themselves: never wait on them
             pytest.fail("no trial wrote a trace within 400 s")
         time.sleep(0.2)
-    assert len(_processes_in(tmp_path)) >= 4  # dloctl sweep, the multirun, 2 loky workers
+    assert len(processes_in(tmp_path)) >= 4  # dloctl sweep, the multirun, 2 loky workers
     parent.send_signal(signal.SIGTERM)
     try:  # the sweep bounds its stop (the multirun's group is SIGKILLed 15 s after its SIGTERM)
         _, err = parent.communicate(timeout=120)
     except subprocess.TimeoutExpired:
-        seen = _describe(_processes_in(tmp_path))
+        seen = _describe(processes_in(tmp_path))
         os.killpg(parent.pid, signal.SIGKILL)
         log = (sweep_dir / "sweep.log").read_text(errors="replace").splitlines()[-30:]
         pytest.fail("the sweep did not end within 120 s of its SIGTERM; processes:\n" + "\n".join(seen)
@@ -204,8 +192,8 @@ def test_sigterm_stops_the_whole_multirun_and_the_trial_stays_unfinished(tmp_pat
 
     assert parent.returncode == EXIT_INTERRUPTED and "interrupted by SIGTERM" in err, err
     deadline = time.monotonic() + 30
-    while _processes_in(tmp_path):  # the launcher's workers go with the multirun
-        assert time.monotonic() < deadline, _describe(_processes_in(tmp_path))
+    while processes_in(tmp_path):  # the launcher's workers go with the multirun
+        assert time.monotonic() < deadline, _describe(processes_in(tmp_path))
         time.sleep(0.2)
     assert not (sweep_dir / ".lock").exists()
     # incomplete (no summary, or one that says interrupted): the next run reruns them

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from loop_helpers import processes_in
 
 from dloctl.errors import ConfigError
 from dloctl.loop.records import IterationRecord, TrialSummary
@@ -116,23 +117,12 @@ def test_battery_hil_runs_a_trial_on_the_hardware_path_against_its_twin(tmp_path
     sends = dict(np.loadtxt(sweep / "twins" / "trial_s6" / "mocap_sends.csv", delimiter=",", skiprows=1, ndmin=2))
     rows = [json.loads(line) for line in (sweep / "trial_s6" / "trace.jsonl").read_text().splitlines()]
     lat = [r["command_sent_s"] - sends[r["frame_number"]] for r in rows[1:] if r["frame_number"] in sends]
-    assert len(lat) > 0.9 * (len(rows) - 1) and all(0.0 < v < 0.1 for v in lat)
+    # positive (the command follows the frame's send), never older than the supervisor's stale-frame stop (0.5 s:
+    # a cycle reading an older frame stops the arms; 0.1 s more for that cycle's own work: the first cycles after
+    # the t = 0 estimate can read a frame the receiver took late), and ~ a mocap period + a cycle typically
+    assert len(lat) > 0.9 * (len(rows) - 1) and all(0.0 < v < 0.6 for v in lat) and float(np.median(lat)) < 0.02
     report = (sweep / "report" / "report.md").read_text()
     assert "## Real time" in report and "command_latency_p99_ms" in report
-
-
-def _in(cwd: Path) -> list[int]:
-    """Processes whose working directory is ``cwd`` (the sweep, its multirun, its twin: they inherit it)."""
-    import os
-
-    out = []
-    for proc in Path("/proc").iterdir():
-        try:
-            if proc.name.isdigit() and Path(os.readlink(proc / "cwd")) == cwd:
-                out.append(int(proc.name))
-        except OSError:
-            continue
-    return out
 
 
 @pytest.mark.xdist_group("realtime")
@@ -147,7 +137,7 @@ def test_a_twin_that_does_not_start_gives_its_trial_an_error_naming_why_and_the_
     for seed in (0, 1):
         s = json.loads((tmp_path / "runs" / "sweeps" / "bad_steel_cable" / f"trial_s{seed}" / "summary.json").read_text())
         assert s["status"] == "error" and s["clock"] == "realtime" and "--mocap-rate must be in [1, 1000]" in s["reason"], s
-    assert "--retry-errors" in res.stderr and not _in(tmp_path)
+    assert "--retry-errors" in res.stderr and not processes_in(tmp_path)
 
 
 @pytest.mark.twin
@@ -171,7 +161,7 @@ def test_a_sigterm_while_a_twin_battery_runs_stops_the_sweep_and_its_twin(tmp_pa
     _, err = sweep.communicate(timeout=120)
     assert sweep.returncode == 130 and "interrupted by SIGTERM" in err, err[-2000:]
     deadline = time.monotonic() + 30
-    while _in(tmp_path):  # the multirun, its worker and the twin are gone
-        assert time.monotonic() < deadline, _in(tmp_path)
+    while processes_in(tmp_path):  # the multirun, its worker and the twin are gone
+        assert time.monotonic() < deadline, processes_in(tmp_path)
         time.sleep(0.2)
     assert list((tmp_path / "runs" / "sweeps").glob("hil_steel_cable*/twins/trial_s6/twin.log"))

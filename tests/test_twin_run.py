@@ -41,6 +41,18 @@ def run_against(twin: TwinProcess, run_dir: Path, *extra: str, wait: bool = True
     return proc
 
 
+def run_and_send(twin: TwinProcess, run_dir: Path, line: str, timeout_s: float) -> subprocess.Popen[str]:
+    """Run against the twin, send it ``line`` once the trial has written 100 cycles, wait for the end."""
+    proc = run_against(twin, run_dir, wait=False)
+    trace_file = run_dir / "trace.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not trace_file.exists() or trace_file.read_text().count("\n") < 100):
+        time.sleep(0.2)
+    twin.send(line)
+    proc.wait(timeout=timeout_s)
+    return proc
+
+
 def summary(run_dir: Path) -> dict:
     return json.loads((run_dir / "summary.json").read_text())
 
@@ -89,13 +101,8 @@ def test_biarm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None
 @pytest.mark.slow
 def test_a_reflex_on_one_arm_mid_trial_stops_both_safely_naming_the_arm(tmp_path: Path) -> None:
     with running_twin(["object=steel_cable", "task=single_arm", "seed=1"], tmp_path / "twin") as twin:
-        proc = run_against(twin, tmp_path / "run", wait=False)
-        trace_file = tmp_path / "run" / "trace.jsonl"
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and (not trace_file.exists() or trace_file.read_text().count("\n") < 100):
-            time.sleep(0.2)
-        twin.send("reflex 0 cartesian_reflex")  # the arm reports a reflex on the wire, as a robot does
-        proc.wait(timeout=120)
+        # the arm reports a reflex on the wire, as a robot does
+        proc = run_and_send(twin, tmp_path / "run", "reflex 0 cartesian_reflex", timeout_s=120)
     s = summary(tmp_path / "run")
     assert proc.returncode == 3 and s["status"] == "safety_stop", s
     assert "arm 0" in s["reason"] and "reflex: cartesian_reflex" in s["reason"] and "dloctl recover" in s["reason"]
@@ -104,13 +111,7 @@ def test_a_reflex_on_one_arm_mid_trial_stops_both_safely_naming_the_arm(tmp_path
 @pytest.mark.slow
 def test_a_mocap_stream_that_stops_mid_trial_stops_the_arms(tmp_path: Path) -> None:
     with running_twin(["object=steel_cable", "task=single_arm", "seed=1"], tmp_path / "twin") as twin:
-        proc = run_against(twin, tmp_path / "run", wait=False)
-        trace_file = tmp_path / "run" / "trace.jsonl"
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and (not trace_file.exists() or trace_file.read_text().count("\n") < 100):
-            time.sleep(0.2)
-        twin.send("mocap stop")
-        proc.wait(timeout=120)
+        proc = run_and_send(twin, tmp_path / "run", "mocap stop", timeout_s=120)
     s = summary(tmp_path / "run")
     assert proc.returncode == 3 and s["status"] == "safety_stop", s
     assert "perception" in s["reason"] or "frame" in s["reason"], s["reason"]
@@ -121,13 +122,7 @@ def test_a_latency_spike_mid_trial_holds_the_arms_and_the_trial_rides_through(tm
     # 0.35 s without a frame: past the perception's stale_timeout_s (0.25 s, the markers read as missing: the
     # loop holds), short of the supervisor's (1 s here, RUN_LIMITS: a safety stop)
     with running_twin(["object=steel_cable", "task=single_arm", "seed=1"], tmp_path / "twin") as twin:
-        proc = run_against(twin, tmp_path / "run", wait=False)
-        trace_file = tmp_path / "run" / "trace.jsonl"
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and (not trace_file.exists() or trace_file.read_text().count("\n") < 100):
-            time.sleep(0.2)
-        twin.send("mocap delay 0.35")
-        proc.wait(timeout=600)
+        proc = run_and_send(twin, tmp_path / "run", "mocap delay 0.35", timeout_s=600)
     s = summary(tmp_path / "run")
     assert proc.returncode == 0 and s["status"] == "converged" and s["final_mean_error_mm"] < 1.0, s
     rows = trace(tmp_path / "run")

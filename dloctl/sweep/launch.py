@@ -19,7 +19,7 @@ from pathlib import Path
 from dloctl.errors import ConfigError
 
 __all__ = ["hydra_quote", "launcher_overrides", "installed_launchers", "cores", "sweep_lock", "run_multirun", "log_tail",
-           "POLL_S"]
+           "POLL_S", "interrupt_on_signal"]
 
 # the extras that install each launcher (pyproject's optional dependencies)
 LAUNCHER_EXTRAS = {"ray": "ray", "submitit_slurm": "slurm", "submitit_local": "slurm"}
@@ -102,7 +102,8 @@ def sweep_lock(sweep_dir: Path) -> Iterator[None]:
         lock.release()
 
 
-def _interrupt(signum: int, frame: object) -> None:
+def interrupt_on_signal(signum: int, frame: object) -> None:
+    """A signal handler: note the signal (the exit line names it) and raise KeyboardInterrupt, Ctrl-C's way."""
     from dloctl.loop.rundir import interrupt_reason, note_signal
 
     note_signal(signum)  # the one line at exit names the signal that came (SIGTERM, not "SIGINT")
@@ -145,7 +146,7 @@ def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], N
         child = subprocess.Popen([sys.executable, "-m", "dloctl.sweep", *hydra_args], stdout=log,
                                  stderr=subprocess.STDOUT, env=env, start_new_session=True)
     # SIGTERM (kill, a cancelled batch job) stops the multirun too, as Ctrl-C does
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    previous = signal.signal(signal.SIGTERM, interrupt_on_signal)
     try:
         while child.poll() is None:
             if on_poll:

@@ -244,6 +244,17 @@ def _p(v: np.ndarray, q: float) -> float:
     return float(np.percentile(v, q)) if v.size else math.nan
 
 
+def _realtime_row(status: str, final_mm: float, cycles: int, overruns: int, vals: dict[str, np.ndarray]) -> dict[str, Any]:
+    """One row of :func:`realtime_table` from its samples (``dev``: |period - dt_s| [ms], ``mocap``,
+    ``cmd`` [ms], ``skew`` [ms], ``rate``)."""
+    return {"status": status, "final_mm": final_mm, "cycles": cycles, "overruns": overruns,
+            "period_jitter_p99_ms": _p(vals["dev"], 99),
+            "mocap_latency_p50_ms": _p(vals["mocap"], 50), "mocap_latency_p99_ms": _p(vals["mocap"], 99),
+            "command_latency_p50_ms": _p(vals["cmd"], 50), "command_latency_p99_ms": _p(vals["cmd"], 99),
+            "command_skew_p99_ms": _p(vals["skew"], 99),
+            "success_rate_min": float(vals["rate"].min()) if vals["rate"].size else math.nan}
+
+
 def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
     """Per trial run under ``clock=realtime`` (and ``all``, over every cycle of them): what only a
     real-time run has. ``period_jitter_p99_ms``: p99 of |measured period - dt_s| (cycle 0, the set-up's
@@ -256,7 +267,6 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
     error. Empty when no trial ran in real time."""
     rows: dict[str, dict[str, Any]] = {}
     pooled: dict[str, list[np.ndarray]] = {k: [] for k in ("dev", "mocap", "cmd", "skew", "rate")}
-    overruns = 0
     for t in sweep.trials:
         summ = t.summary or {}
         if summ.get("clock") != "realtime":  # a real-time trial without a trace (its set-up failed) still counts
@@ -275,25 +285,16 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
         for k, v in vals.items():
             pooled[k].append(v)
         n_over = int(tr["overrun"].fillna(False).astype(bool).iloc[1:].sum()) if "overrun" in tr and len(tr) else 0
-        overruns += n_over
         final = summ.get("final_mean_error_mm")
-        rows[t.name] = {"status": summ.get("status", ""), "final_mm": float(final) if isinstance(final, int | float) else math.nan,
-                        "cycles": len(tr), "overruns": n_over, "period_jitter_p99_ms": _p(dev, 99),
-                        "mocap_latency_p50_ms": _p(vals["mocap"], 50), "mocap_latency_p99_ms": _p(vals["mocap"], 99),
-                        "command_latency_p50_ms": _p(vals["cmd"], 50), "command_latency_p99_ms": _p(vals["cmd"], 99),
-                        "command_skew_p99_ms": _p(vals["skew"], 99),
-                        "success_rate_min": float(vals["rate"].min()) if vals["rate"].size else math.nan}
+        rows[t.name] = _realtime_row(summ.get("status", ""), float(final) if isinstance(final, int | float) else math.nan,
+                                     len(tr), n_over, vals)
     if not rows:
         return pd.DataFrame()
-    cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in pooled.items()}
     finals = np.array([float(r["final_mm"]) for r in rows.values()], dtype=float)
     worst = float(np.nanmax(finals)) if np.isfinite(finals).any() else math.nan  # a trial without a final error: not counted
-    rows["all"] = {"status": f"{int(np.sum(finals < CONVERGED_MM))}/{len(finals)} below 1 mm",
-                   "final_mm": worst, "cycles": sum(r["cycles"] for r in rows.values()), "overruns": overruns,
-                   "period_jitter_p99_ms": _p(cat["dev"], 99), "mocap_latency_p50_ms": _p(cat["mocap"], 50),
-                   "mocap_latency_p99_ms": _p(cat["mocap"], 99), "command_latency_p50_ms": _p(cat["cmd"], 50),
-                   "command_latency_p99_ms": _p(cat["cmd"], 99), "command_skew_p99_ms": _p(cat["skew"], 99),
-                   "success_rate_min": float(cat["rate"].min()) if cat["rate"].size else math.nan}
+    rows["all"] = _realtime_row(f"{int(np.sum(finals < CONVERGED_MM))}/{len(finals)} below 1 mm", worst,
+                                sum(r["cycles"] for r in rows.values()), sum(r["overruns"] for r in rows.values()),
+                                {k: np.concatenate(v) for k, v in pooled.items()})
     return pd.DataFrame(rows).T
 
 

@@ -30,7 +30,7 @@ from dloctl.errors import ConfigError
 from dloctl.sweep.launch import log_tail, run_multirun
 from dloctl.sweep.plan import TrialSpec, move_aside, trial_status
 
-__all__ = ["CHUNK", "run_trials", "started", "died", "make_room", "record_worker_died", "record_error", "ArgsFor"]
+__all__ = ["CHUNK", "run_trials", "started", "died", "make_room", "record_worker_died", "record_error", "say", "ArgsFor"]
 
 CHUNK = 1000  # trials per multirun: its +trial=a,b,... list stays far below Linux's 128 KiB per argument
 ArgsFor = Callable[[list[TrialSpec]], list[str]]  # the multirun's command line for these trials
@@ -114,7 +114,8 @@ def _names(specs: list[TrialSpec]) -> str:
     return shown + (", ..." if len(specs) > 5 else "")
 
 
-def _say(text: str) -> None:
+def say(text: str) -> None:
+    """One ``dloctl sweep:`` line on stderr."""
     print(f"dloctl sweep: {text}", file=sys.stderr, flush=True)
 
 
@@ -142,16 +143,16 @@ def run_trials(sweep_dir: Path, specs: list[TrialSpec], args_for: ArgsFor, obj: 
                 continue
             dead = [s for s in left if died(sweep_dir / s.name)]
             if not dead:
-                _say(f"the multirun exited with code {code}; last lines of {sweep_dir / 'sweep.log'}:")
+                say(f"the multirun exited with code {code}; last lines of {sweep_dir / 'sweep.log'}:")
                 print("\n".join("  " + line for line in log_tail(sweep_dir)), file=sys.stderr)
                 return 3
             if alone:
                 for spec in dead:
                     reason = record_worker_died(sweep_dir / spec.name, obj, spec, code)
-                    _say(f"{spec.name}: {reason}; recorded as error, the battery goes on")
+                    say(f"{spec.name}: {reason}; recorded as error, the battery goes on")
                 continue
             rest = [s for s in left if s not in dead and not started(sweep_dir / s.name)]
-            _say(f"a worker died (the multirun exited with code {code}); {len(dead)} trials it left unfinished "
+            say(f"a worker died (the multirun exited with code {code}); {len(dead)} trials it left unfinished "
                  f"({_names(dead)}) run again one at a time to find which, {len(rest)} not started run after them")
             for spec in dead:
                 make_room(sweep_dir / spec.name)

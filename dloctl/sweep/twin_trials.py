@@ -20,13 +20,13 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import shutil
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
 from dloctl.errors import ConfigError, HardwareError
+from dloctl.sweep.launch import interrupt_on_signal
 from dloctl.sweep.plan import TrialSpec, trial_status
-from dloctl.sweep.supervise import record_error, run_trials
+from dloctl.sweep.supervise import record_error, run_trials, say
 
 __all__ = ["run_twin_trials", "TWINS_SUBDIR", "require_twin"]
 
@@ -42,17 +42,6 @@ def require_twin() -> None:
                           "(both are in the dev extra; docs/twin.md)")
 
 
-def _say(text: str) -> None:
-    print(f"dloctl sweep: {text}", file=sys.stderr, flush=True)
-
-
-def _as_interrupt(signum: int, frame: object) -> None:
-    from dloctl.loop.rundir import interrupt_reason, note_signal
-
-    note_signal(signum)
-    raise KeyboardInterrupt(interrupt_reason())
-
-
 def run_twin_trials(sweep_dir: Path, specs: list[TrialSpec], obj: str, task: str, twin_args: list[str],
                     args_with: ArgsWith, quiet: bool) -> int:
     """Run ``specs`` one after the other, each against a fresh twin; returns the largest exit code of
@@ -61,7 +50,7 @@ def run_twin_trials(sweep_dir: Path, specs: list[TrialSpec], obj: str, task: str
     import signal
 
     require_twin()
-    previous = signal.signal(signal.SIGTERM, _as_interrupt)
+    previous = signal.signal(signal.SIGTERM, interrupt_on_signal)
     try:
         code = 0
         for i, spec in enumerate(specs, 1):
@@ -80,13 +69,13 @@ def _one_trial(sweep_dir: Path, spec: TrialSpec, i: int, n: int, obj: str, task:
     if twin_dir.exists():
         shutil.rmtree(twin_dir)  # the twin of an earlier run of this trial: its target is written again
     args = [f"object={obj}", f"task={task}", f"seed={spec.seed}", *twin_args]
-    _say(f"{spec.name} ({i}/{n}): starting dloctl twin {' '.join(args)}")
+    say(f"{spec.name} ({i}/{n}): starting dloctl twin {' '.join(args)}")
     try:
         twin = start_twin(args, twin_dir)
     except HardwareError as err:
         reason = f"twin: {err}"
         record_error(sweep_dir / spec.name, obj, spec, reason, task, clock="realtime")
-        _say(f"{spec.name}: error: {reason} (dloctl sweep ... --retry-errors runs it again)")
+        say(f"{spec.name}: error: {reason} (dloctl sweep ... --retry-errors runs it again)")
         return 0
     code = 0
     try:
@@ -107,5 +96,5 @@ def _one_trial(sweep_dir: Path, spec: TrialSpec, i: int, n: int, obj: str, task:
     if summary is not None and trial_status(sweep_dir / spec.name) is not None:
         final = summary.get("final_mean_error_mm")
         shown = f"{float(final):.3f} mm" if isinstance(final, int | float) else "none"
-        _say(f"{spec.name}: {summary.get('status')}, final mean error {shown}")
+        say(f"{spec.name}: {summary.get('status')}, final mean error {shown}")
     return code

@@ -40,6 +40,8 @@ from dloctl.natnet.server import Faults
 __all__ = ["twin_main", "parse_faults", "TimedFaults"]
 
 REFLEX = "cartesian_reflex"
+FAULT_KEYS = ("occlusion", "drop", "jitter", "latency", "ghosts", "reflex", "rate", "mocap_stop", "spike")
+MAX_SPIKE_S = 5.0  # longest latency spike [s] (--faults spike=T:S, stdin "mocap delay S")
 
 
 @dataclass
@@ -69,7 +71,7 @@ def parse_faults(spec: str, arms: int) -> tuple[Faults, TimedFaults]:
     for item in filter(None, (s.strip() for s in spec.split(","))):
         key, _, value = item.partition("=")
         if not value:
-            raise ConfigError(f"twin --faults: {item!r} must be KEY=VALUE (keys: occlusion, drop, jitter, latency, ghosts, reflex, rate, mocap_stop, spike)")
+            raise ConfigError(f"twin --faults: {item!r} must be KEY=VALUE (keys: {', '.join(FAULT_KEYS)})")
         if key == "occlusion":
             mocap.occlusion_rate_hz = _number(key, value, 0, 100)
         elif key == "drop":
@@ -95,9 +97,9 @@ def parse_faults(spec: str, arms: int) -> tuple[Faults, TimedFaults]:
             t, _, d = value.partition(":")
             if not d:
                 raise ConfigError(f"twin --faults: spike={value!r} must be T:S (at T s of robot time, one frame S s late)")
-            timed.spikes.append((_number(key, t, 0, 1e6), _number(key, d, 0, 5)))
+            timed.spikes.append((_number(key, t, 0, 1e6), _number(key, d, 0, MAX_SPIKE_S)))
         else:
-            raise ConfigError(f"twin --faults: unknown fault {key!r}; valid: occlusion, drop, jitter, latency, ghosts, reflex, rate, mocap_stop, spike")
+            raise ConfigError(f"twin --faults: unknown fault {key!r}; valid: {', '.join(FAULT_KEYS)}")
     mocap.check()
     return mocap, timed
 
@@ -142,10 +144,7 @@ def _control(twin: Any, line: str) -> str:
         elif words[:2] == ["mocap", "resume"]:
             twin.motive.paused.clear()
         elif words[:2] == ["mocap", "delay"] and len(words) == 3:
-            delay = float(words[2])
-            if not 0 <= delay <= 5:
-                raise ValueError(f"a delay must be in [0, 5] s, got {delay}")
-            twin.motive.delay_next_s = delay
+            twin.motive.delay_next_s = _number("mocap delay", words[2], 0, MAX_SPIKE_S)
         elif words[0] == "quit":
             return "quit"
         else:
