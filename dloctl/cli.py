@@ -231,10 +231,26 @@ def cmd_run(args: list[str]) -> int:
         _refuse_flags(args)
         args = rewrite_overrides(args)
         check_overrides(args)
+        check_run_choices(args)
         check_run_dir(args)
     except DloctlError as err:
         return fail(str(err))
     return hydra_entry(args)
+
+
+def check_run_choices(args: list[str]) -> None:
+    """What a trial needs of where it runs, refused with one line before Hydra creates the run dir: the
+    robot's needs (:func:`dloctl.config.validate_robot_choice`: robot=franka without its arms, real arms
+    with the simulation's defaults) and ``ui=tui`` without a terminal on stdin and stdout (the app could
+    neither draw nor read keys, and would stay open after the trial). Raises ConfigError."""
+    from dloctl.config import compose_config, validate_robot_choice
+    from dloctl.errors import ConfigError
+
+    _, rc = compose_config([a for a in args if not a.startswith(("hydra", "-"))])
+    validate_robot_choice(rc)
+    if rc.ui == "tui" and not (sys.stdin.isatty() and sys.stdout.isatty()):
+        raise ConfigError("ui=tui needs a terminal (stdin and stdout are not one here); use ui=console or ui=none, "
+                          "and follow the run with dloctl monitor")
 
 
 def cmd_plugins(args: list[str]) -> int:

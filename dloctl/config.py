@@ -39,6 +39,8 @@ __all__ = [
     "validate_controller",
     "validate_run",
     "validate_core",
+    "validate_robot_choice",
+    "REQUIRED_PARAMS",
     "compose_config",
     "CONF_PACKAGE",
 ]
@@ -516,6 +518,51 @@ def validate_run(rc: RunConfig) -> None:
         choice: PluginChoice = getattr(rc, group)
         cls = registry.load_class(group, choice.name)
         registry.validate_params(group, choice.name, cls, choice.params)
+
+
+# parameters of a hardware plugin whose defaults only stand in for the cell's own values: left unset, the
+# plugin would try a default address (robot=franka: 172.16.0.2 and .3, a connection that fails only after
+# about a minute). (group, plugin) -> {key: what to give}
+REQUIRED_PARAMS: dict[tuple[str, str], dict[str, str]] = {
+    ("robot", "franka"): {"arms": "the cell's arms, e.g. robot.params.arms='[{host: 172.16.0.2, holds: s0, base_pose: [0,0,0,0,0,0]}, "
+                                  "{host: 172.16.0.3, holds: sL, base_pose: [0.8,0,0,0,0,3.14159]}]' (conf/robot/franka.yaml)"},
+}
+
+# what a run that drives real arms must give instead of a default that needs a simulated object:
+# (the setting, the default that needs one, what to give)
+_HARDWARE_SETTINGS = (("task.initial", "random", "task.initial=current (or poses)"),
+                      ("task.target", "random", "task.target=file task.target_file=PATH (or points)"),
+                      ("perception", "sim", "perception=optitrack (or another real perception)"),
+                      ("clock", "sim", "clock=realtime (or auto)"))
+
+
+def _setting(rc: RunConfig, key: str) -> str:
+    if key == "perception":
+        return str(rc.perception.name)
+    section, _, name = key.rpartition(".")
+    return str(getattr(rc.task, name) if section == "task" else getattr(rc, name))
+
+
+def validate_robot_choice(rc: RunConfig) -> None:
+    """What a trial's robot needs of the rest of the run, checked before anything is built or connects
+    (``dloctl run``): a plugin's :data:`REQUIRED_PARAMS` given; a robot that does not simulate its object
+    (real arms) not combined with the defaults that need a simulated one (random initial shape and
+    target, ``perception=sim``, ``clock=sim``): one line naming every such setting and what to give.
+    Raises ConfigError."""
+    from dloctl import registry
+
+    robot = rc.robot.name
+    params = rc.robot.params or {}
+    for key, what in REQUIRED_PARAMS.get(("robot", robot), {}).items():
+        if key not in params:
+            raise ConfigError(f"robot={robot} needs robot.params.{key}: {what}")
+    if registry.simulates(registry.load_class("robot", robot)):
+        return
+    bad = [(key, give) for key, default, give in _HARDWARE_SETTINGS if _setting(rc, key) == default]
+    if bad:
+        given = ", ".join(f"{k}={_setting(rc, k)}" for k, _ in bad)
+        raise ConfigError(f"robot={robot} drives real arms, but {given} {'needs' if len(bad) == 1 else 'need'} a simulating robot (robot=sim_rod): "
+                          f"give {'; '.join(g for _, g in bad)}")
 
 
 def _unknown_keys(cfg: Any, schema: type, prefix: str = "") -> list[str]:

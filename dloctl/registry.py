@@ -20,7 +20,7 @@ from dloctl.contracts import GROUP_PROTOCOLS, GROUPS, Estimator, Jacobian, Perce
 from dloctl.errors import ConfigError, PluginError
 from dloctl.validation import check_dataclass
 
-__all__ = ["PluginInfo", "available", "load_class", "validate_params", "build", "verify"]
+__all__ = ["PluginInfo", "available", "load_class", "validate_params", "build", "verify", "simulates"]
 
 
 @dataclass(frozen=True)
@@ -125,3 +125,12 @@ def verify(group: str, name: str, plugin: Any, protocol: type | None = None) -> 
             f"{group} plugin {name!r} ({type(plugin).__module__}.{type(plugin).__qualname__}) does not satisfy "
             f"dloctl.contracts.{proto.__name__}: missing {', '.join(missing)}"
         )
+
+
+def simulates(cls: type) -> bool:
+    """Whether the robot plugin class ``cls`` simulates its object (declares
+    :class:`dloctl.contracts.SimulatingRobot`'s method ``place``), known before it is built, so a run's
+    config can be checked against it before anything connects. The protocol's ``world`` is an instance
+    attribute, so only the method can be seen on the class; the loop's ``isinstance`` check on the built
+    robot stays the authority."""
+    return callable(getattr(cls, "place", None))

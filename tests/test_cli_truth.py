@@ -158,3 +158,48 @@ def test_a_quiet_sweep_without_report_prints_its_outcomes(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     lines = [ln for ln in res.stdout.splitlines() if "trials:" in ln]
     assert lines == [f"dloctl sweep: steel_cable: 2 trials: 2 not_converged; dloctl report {out} builds the report"], res.stdout
+
+
+ARMS = "robot.params.arms=[{host: 172.16.0.2, holds: s0}, {host: 172.16.0.3, holds: sL, base_pose: [0.8,0,0,0,0,3.14159]}]"
+
+
+def test_franka_without_arms_is_refused_at_once_naming_the_key(tmp_path):
+    """robot=franka without robot.params.arms used to fall back to the default host 172.16.0.2 and fail
+    after about a minute of connecting: now one line naming the key, before anything is built."""
+    res = dloctl("run", "robot=franka", "task.initial=current", "perception=optitrack", cwd=tmp_path, timeout=60)
+    assert res.returncode == 2
+    line = one_error_line(res)
+    assert line.startswith("dloctl: error: robot=franka needs robot.params.arms: the cell's arms, e.g. robot.params.arms=")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_real_arms_with_the_simulation_defaults_get_one_line_naming_the_three_overrides(tmp_path):
+    """A robot that drives real arms with the defaults task.initial=random, task.target=random and
+    perception=sim: one line saying all three overrides to give (it was refused three times, one a run)."""
+    res = dloctl("run", "robot=franka", ARMS, cwd=tmp_path, timeout=60)
+    assert res.returncode == 2
+    line = one_error_line(res)
+    assert "robot=franka drives real arms, but task.initial=random, task.target=random, perception=sim need a simulating robot" in line
+    for give in ("task.initial=current", "task.target=file task.target_file=PATH", "perception=optitrack"):
+        assert give in line
+    res = dloctl("run", "robot=franka", ARMS, "task.initial=current", "perception=optitrack", cwd=tmp_path, timeout=60)
+    assert one_error_line(res).endswith("task.target=random needs a simulating robot (robot=sim_rod): "
+                                        "give task.target=file task.target_file=PATH (or points)")
+
+
+def test_tui_without_a_terminal_is_refused_with_one_line(tmp_path):
+    """ui=tui with stdin and stdout not a terminal (a pipe here): refused before the run dir exists,
+    instead of a trial whose app could neither draw nor read keys."""
+    res = subprocess.run([*DLOCTL, "run", "ui=tui"], cwd=tmp_path, capture_output=True, text=True, timeout=60, env=ENV,
+                         stdin=subprocess.DEVNULL)
+    assert res.returncode == 2
+    assert one_error_line(res).startswith("dloctl: error: ui=tui needs a terminal")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_simulates_reads_the_robot_class_before_it_is_built():
+    from dloctl import registry
+
+    assert registry.simulates(registry.load_class("robot", "sim_rod"))
+    assert registry.simulates(registry.load_class("robot", "der_rod"))
+    assert not registry.simulates(registry.load_class("robot", "franka"))
