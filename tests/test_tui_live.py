@@ -24,11 +24,14 @@ def test_space_pauses_the_arms_hold_and_simulated_time_stands_still(tmp_path: Pa
         app = TrialApp(trial)
         async with app.run_test(size=SIZE) as pilot:
             press(app, "space")
-            await until(pilot, lambda: app.view.held_cycles >= 20, what="20 paused cycles")
+            await until(pilot, lambda: app.view.pauses.cycles >= 20, what="20 paused cycles")
             press(app, "space")
             await until(pilot, lambda: app.finished.is_set(), what="the timeout")
             await until(pilot, lambda: app.view.finished, what="the final screen")
-            assert "held cycles" in text_of(app, "#status")
+            # the pause's cycles are counted as paused, not as held (issue 28)
+            status = text_of(app, "#status")
+            assert f"paused {app.view.pauses.cycles} cycles" in status and "held cycles" not in status
+            assert app.view.held_cycles == 0
 
     run(scenario())
     rows = trace_rows(tmp_path)

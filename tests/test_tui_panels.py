@@ -87,9 +87,11 @@ def test_live_panels_follow_the_loop_step_by_step() -> None:
             trial.release(5)
             await until(pilot, lambda: app.view.iterations == 15, what="5 held cycles")
             status = text_of(app, "#status")
-            assert "PAUSED" in status and "arms holding" in status and "held cycles 5" in status
+            # a pause is not a held cycle (issue 28): its cycles are counted as paused
+            assert "PAUSED" in status and "arms holding" in status and "paused 5 cycles" in status
+            assert "held cycles" not in status
             assert "last event: it 10: paused" in status
-            assert "(held)" in text_of(app, "#stability")
+            assert "(paused)" in text_of(app, "#stability")
             assert "|v|    0.0 mm/s" in text_of(app, "#grippers")
 
             press(app, "plus")

@@ -33,12 +33,13 @@ from dloctl.loop.rundir import interrupt_reason, signal_count
 from dloctl.tui.confirm import ConfirmScreen
 from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
 from dloctl.tui.help import HelpScreen
-from dloctl.tui.view import TrialView
+from dloctl.tui.view import TrialView, num
 
 __all__ = ["TrialApp", "TuiSink", "SteerableTrial", "run_trial_with_tui"]
 
 REFRESH_PERIOD_S = 0.1  # ~10 Hz: smooth enough to steer by, cheap enough to leave the loop its CPU
-TRIAL_ACTIONS = ("pause", "safe_stop", "gain")
+TRIAL_ACTIONS = ("pause", "safe_stop", "gain")  # the steering actions: offered (footer) only while the trial runs
+STEERING_KEYS = "space,s,plus,equals_sign,minus"  # their keys, which once the trial is over only say so
 ENDED_NOTICE = "the trial has ended"  # what a key that steers the trial says once it is over
 CTRL_C_REASON = "interrupted by ctrl+c in the terminal UI"
 
@@ -109,7 +110,8 @@ class TrialApp(App[TrialSummary | None]):
 
     ctrl+c (a priority binding, so no widget and not Textual's own "press ctrl+q to quit" takes it)
     ends a running trial as ``interrupted``, as SIGINT does outside the TUI, and quits once the loop
-    has stopped the arms. Steering keys pressed after the trial has ended say so.
+    has stopped the arms. Once the trial has ended the footer no longer offers the steering keys
+    (:meth:`check_action`), and pressing one says the trial has ended.
     """
 
     BINDINGS = [
@@ -117,6 +119,7 @@ class TrialApp(App[TrialSummary | None]):
         Binding("s", "safe_stop", "safe stop"),
         Binding("plus,equals_sign", "gain(1)", "K+"),
         Binding("minus", "gain(-1)", "K-"),
+        Binding(STEERING_KEYS, "ended", "", show=False),  # checked after the steering bindings: only once over
         Binding("q", "quit", "quit"),
         Binding("r", "recover", "recover the arms (asks y/n)", show=False),
         Binding("ctrl+c", "interrupt", "interrupt", show=False, priority=True),
@@ -223,6 +226,8 @@ class TrialApp(App[TrialSummary | None]):
     @on(TrialStarted)
     def _started(self, message: TrialStarted) -> None:
         self.view.start(message.info)
+        if not math.isfinite(self.view.timeout_s):  # the setup does not carry it: the trial's config does
+            self.view.timeout_s = num(getattr(getattr(getattr(self.trial, "cfg", None), "task", None), "timeout_s", None))
         run_dir = str(message.info.get("run_dir") or "")
         if run_dir:
             with contextlib.suppress(ValueError):  # another drive (Windows): keep it absolute
@@ -286,27 +291,30 @@ class TrialApp(App[TrialSummary | None]):
 
     # ------------------------------------------------------------------ UI -> loop
     def _trial_over(self) -> bool:
-        """True (and a notice shown) once the trial's loop is over: a steering key changes nothing then."""
-        if not (self.finished.is_set() or self.view.finished):
-            return False
-        self.notify(ENDED_NOTICE, timeout=3)
+        """The trial's loop is over: a steering key changes nothing then."""
+        return self.finished.is_set() or self.view.finished
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        """Steering actions run (and the footer shows their keys) only while the trial runs; afterwards
+        their keys reach ``ended``, which says so."""
+        if action in TRIAL_ACTIONS:
+            return not self._trial_over()
+        if action == "ended":
+            return self._trial_over()
         return True
 
+    def action_ended(self) -> None:
+        self.notify(ENDED_NOTICE, timeout=3)
+
     def action_pause(self) -> None:
-        if self._trial_over():
-            return
         paused = self.control.toggle_pause()
         self.notify("paused: the arms hold" if paused else "resumed", timeout=2)
 
     def action_safe_stop(self) -> None:
-        if self._trial_over():
-            return
         self.control.request_stop()
         self._draw()
 
     def action_gain(self, steps: int) -> None:
-        if self._trial_over():
-            return
         gain = self.control.change_gain(steps)
         self.notify(f"K = {gain:.4g}  [{self.control.gain_min:g}, {self.control.gain_max:g}]", timeout=2)
 
@@ -328,7 +336,7 @@ class TrialApp(App[TrialSummary | None]):
         explicit operator action, confirmed with ``y``. A fresh instance of the trial's robot plugin is
         built from the same config and context, opened, asked to ``recover()`` and closed; nothing
         restarts the trial. Robots without ``recover()`` say so."""
-        if not (self.finished.is_set() or self.view.finished):
+        if not self._trial_over():
             self.notify("recover: only once the trial has ended (s: safe stop first)", timeout=4)
             return
         cfg, ctx = getattr(self.trial, "cfg", None), getattr(self.trial, "context", None)

@@ -1,7 +1,8 @@
 """A braille-dot canvas: 2 x 4 dots per terminal cell, one colour per cell, rendered to Rich text.
 
 Pixel coordinates: x to the right, y **up** (row 0 is the bottom), so plots map data to pixels without
-flipping. A cell's colour is the last one drawn into it: draw the least important layer first.
+flipping. A cell's colour is the last one drawn into it: draw the least important layer first. Cell
+columns can be shaded (a background colour behind whatever is drawn in them).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ class BrailleCanvas:
         self.color = np.zeros((self.height, self.width), dtype=np.int16)  # index into self.styles, 0 = none
         self.chars: dict[tuple[int, int], tuple[str, int]] = {}
         self.styles: list[str] = [""]
+        self.shading = np.zeros(self.width, dtype=np.int16)  # per cell column: index of a background style
 
     @property
     def px_width(self) -> int:
@@ -76,6 +78,21 @@ class BrailleCanvas:
         keep = slice(None, None, max(int(every), 1))
         self.points(np.round(x0[seg] + t * dx[seg])[keep], np.round(y0[seg] + t * dy[seg])[keep], style)
 
+    def polyline_over(self, x: np.ndarray, y: np.ndarray, style: str, under: str) -> None:
+        """:meth:`polyline` over cells already drawn in ``under``, which keep their colour in every other
+        cell column: where the two lines run together both stay visible (a cell has one colour)."""
+        had = np.where(self.bits > 0, self.color, 0) == self._style(under)
+        self.polyline(x, y, style)
+        keep = had & (self.color == self._style(style)) & (np.arange(self.width) % 2 == 1)[None, :]
+        self.color[keep] = self._style(under)
+
+    def shade(self, first: int, last: int, background: str) -> None:
+        """Shade the cell columns ``first`` .. ``last`` (inclusive, clipped to the canvas) with the
+        colour ``background`` (a colour name: drawn as ``on <colour>``)."""
+        lo, hi = max(int(first), 0), min(int(last), self.width - 1)
+        if lo <= hi:
+            self.shading[lo:hi + 1] = self._style(f"on {background}")
+
     def hline(self, y: float, style: str, dash: int = 2) -> None:
         """A dashed horizontal line at pixel row ``y``."""
         x = np.arange(self.px_width)
@@ -93,15 +110,21 @@ class BrailleCanvas:
     def rows(self) -> list[Text]:
         """One Rich ``Text`` per cell row, runs of equal colour as spans (built with NumPy, not per cell)."""
         chars = np.where(self.bits > 0, 0x2800 + self.bits.astype(np.int32), 0x20)
-        color = np.where(self.bits > 0, self.color, 0)
+        color = np.where(self.bits > 0, self.color, 0).astype(np.int32)
         for (r, c), (ch, st) in self.chars.items():
             chars[r, c], color[r, c] = ord(ch), st
+        n = len(self.styles)
+        key = color * n + self.shading[None, :]  # (foreground, background) as one number per cell
         out = []
         for r in range(self.height):
             line = "".join(map(chr, chars[r].tolist()))
-            row = color[r]
+            row = key[r]
             cuts = (np.flatnonzero(row[1:] != row[:-1]) + 1).tolist()
             starts, ends, ids = [0, *cuts], [*cuts, self.width], row[[0, *cuts]].tolist()
-            spans = [Span(a, b, self.styles[i]) for a, b, i in zip(starts, ends, ids, strict=True) if i]
+            spans = [Span(a, b, self._key_style(i, n)) for a, b, i in zip(starts, ends, ids, strict=True) if i]
             out.append(Text(line, no_wrap=True, overflow="crop", spans=spans))
         return out
+
+    def _key_style(self, key: int, n: int) -> str:
+        fg, bg = self.styles[key // n], self.styles[key % n]
+        return f"{fg} {bg}" if fg and bg else fg or bg

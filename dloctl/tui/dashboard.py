@@ -17,7 +17,7 @@ from textual.containers import Horizontal, Vertical, VerticalScroll
 from textual.widgets import Static
 
 from dloctl.tui.plots import ErrorPlot, ShapePlot
-from dloctl.tui.text import errors_text, grippers_text, stability_text, status_text, timing_text
+from dloctl.tui.text import PANELS_HELP, errors_text, grippers_text, jacobian_line, period_lines, stability_text, status_text, timing_text
 from dloctl.tui.view import TrialView
 
 __all__ = ["TrialDashboard", "HELP_TEXT", "title_of", "PLOTS_MIN_SIZE", "SIDE_WIDTH", "side_lines"]
@@ -32,9 +32,10 @@ def side_lines(view: TrialView, compact: bool) -> int:
     """Rows the four text panels take (borders included), full or ``compact``."""
     arms = len((view.latest or {}).get("grippers") or []) or int(view.setup.get("arms") or 2)
     errors = view.n_points + 4
-    timing = 1 + (3 if compact else 6)
+    timing = 1 + len(period_lines(view)) + (3 if compact else 6)
+    stability = 5 + (jacobian_line(view) is not None)
     grippers = arms * (2 if compact else 3)
-    return errors + timing + 4 + grippers + 4 * 2
+    return errors + timing + stability + grippers + 4 * 2
 
 
 HELP_TEXT = """\
@@ -49,7 +50,11 @@ HELP_TEXT = """\
  ?       this help
 
 Keys only send requests to the loop; the safety
-supervisor still filters every command to the arms."""
+supervisor still filters every command to the arms.
+The footer offers space, s, + and - only while the
+trial runs.
+
+""" + PANELS_HELP
 
 
 def title_of(view: TrialView, where: str = "") -> str:

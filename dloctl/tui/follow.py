@@ -11,6 +11,7 @@ moved aside) are not among its trials.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ from typing import Any
 
 from dloctl.loop.runfiles import read_setup, read_summary
 
-__all__ = ["TraceFollower", "OwnerState", "is_run_dir", "is_battery", "battery_trials", "newest_run"]
+__all__ = ["TraceFollower", "OwnerState", "is_run_dir", "is_battery", "battery_trials", "newest_run", "config_timeout_s"]
 
 RUN_FILES = ("trace.jsonl", "summary.json")
 
@@ -75,6 +76,18 @@ def newest_run(root: Path) -> Path | None:
                 if best is None or mtime > best[0]:
                     best = (mtime, Path(dirpath))
     return None if best is None else best[1]
+
+
+def config_timeout_s(run_dir: Path) -> float:
+    """``task.timeout_s`` [s] of the run's resolved ``config.yaml`` (written by ``dloctl run``); NaN when
+    there is none, or it cannot be read (a run written by a test, a corrupt file)."""
+    import yaml
+
+    try:
+        cfg = yaml.safe_load((Path(run_dir) / "config.yaml").read_text(encoding="utf-8"))
+        return float(cfg["task"]["timeout_s"])
+    except (OSError, ValueError, TypeError, KeyError, yaml.YAMLError):
+        return math.nan
 
 
 class TraceFollower:

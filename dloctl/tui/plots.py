@@ -1,8 +1,10 @@
 """Terminal plots of a trial, drawn with :class:`~dloctl.tui.braille.BrailleCanvas`.
 
-:class:`ErrorPlot`: error over time per control point, mean and max, log scale, tolerance line.
-:class:`ShapePlot`: one orthogonal projection of the rod: measured markers, the goal (points and shape),
-the model's rod at Γ̂0 and, in simulation, the true rod, equal scale on both axes.
+:class:`ErrorPlot`: error over time per control point, mean and max, log scale, tolerance line, the
+pauses shaded.
+:class:`ShapePlot`: one orthogonal projection of the rod: measured markers and goal points (each in its
+error curve's colour), the goal shape, the model's rod at Γ̂0 and, in simulation, the true rod (drawn
+over the model's, sharing the cells where they coincide), equal scale on both axes.
 Both redraw only when :meth:`show` hands them a view and Textual asks for a frame.
 """
 
@@ -28,8 +30,9 @@ __all__ = ["ErrorPlot", "ShapePlot", "column_envelope", "log_range", "wrap_legen
 
 _GUTTER = 8  # y-axis labels
 TOLERANCE_STYLE = "grey58"
-CURRENT_STYLE, TARGET_STYLE, MODEL_STYLE, GRIPPER_STYLE = "bold yellow", "green3", "bold cyan", "bold magenta"
-TRUE_STYLE = "grey85"
+# the goal shape is grey, not a colour of POINT_STYLES: the markers and goal points have those
+TARGET_STYLE, MODEL_STYLE, GRIPPER_STYLE, TRUE_STYLE = "grey50", "bold cyan", "bold magenta", "grey85"
+PAUSE_SHADE = "grey23"  # background of the error plot's cell columns during a pause
 
 
 def log_range(values: list[np.ndarray], tolerance: float) -> tuple[float, float]:
@@ -116,15 +119,20 @@ class _PlotWidget(Widget):
         return self._strips[y] if y < len(self._strips) else Strip.blank(size[0], self.rich_style)
 
 
-def wrap_legend(items: list[tuple[str, str]], width: int, indent: int = 0) -> list[Text]:
-    """Legend entries (text, style) on as many lines of ``width`` cells as they need, never cut."""
+def wrap_legend(items: list[tuple[str | Text, str]], width: int, indent: int = 0) -> list[Text]:
+    """Legend entries (text, style) on as many lines of ``width`` cells as they need, never cut; a
+    ``Text`` entry keeps its own styles."""
     lines: list[Text] = []
     line = Text(" " * indent, no_wrap=True, overflow="crop")
     for text, style in items:
         if line.cell_len > indent and line.cell_len + len(text) > width:
             lines.append(line)
             line = Text(" " * indent, no_wrap=True, overflow="crop")
-        line.append(text + " ", style)
+        if isinstance(text, Text):
+            line.append_text(text)
+            line.append(" ")
+        else:
+            line.append(text + " ", style)
     lines.append(line)
     return lines
 
@@ -137,14 +145,17 @@ def too_small(what: str, need: tuple[int, int], have: tuple[int, int]) -> list[T
 
 class ErrorPlot(_PlotWidget):
     """Error [mm] over the loop's time [s] on a log scale: one curve per control point, the mean, the
-    max (dotted, over the worst point's curve, which shows between its dots) and the tolerance."""
+    max (dotted, over the worst point's curve, which shows between its dots) and the tolerance; the
+    cell columns of a pause shaded (at least one: a pause freezes simulated time)."""
 
     DEFAULT_CSS = "ErrorPlot { height: 1fr; }"
     MIN_SIZE = (_GUTTER + 16, 6)  # cells: the gutter, 16 columns of curve, 3 rows of it, axis, legend
 
     def legend_items(self, view: TrialView) -> list[tuple[str, str]]:
         items = [(f"─ p{i}", point_style(i)) for i in range(view.n_points)]
-        return [*items, ("─ mean", MEAN_STYLE), ("┄ max", MAX_STYLE), (f"┄ tol {view.tolerance_mm:g} mm", TOLERANCE_STYLE)]
+        paused = [("█ paused", PAUSE_SHADE)] if view.pauses.intervals else []
+        return [*items, ("─ mean", MEAN_STYLE), ("┄ max", MAX_STYLE), (f"┄ tol {view.tolerance_mm:g} mm", TOLERANCE_STYLE),
+                *paused]
 
     def draw_lines(self, w: int, h: int) -> list[Text]:
         view = self.view
@@ -167,6 +178,9 @@ class ErrorPlot(_PlotWidget):
             return (lv - l_lo) / (l_hi - l_lo) * (canvas.px_height - 1)
 
         x = (t - t0) / (t1 - t0) * (canvas.px_width - 1)
+        for start, end in view.pauses.intervals:
+            cols = np.round((np.array([start, end]) - t0) / (t1 - t0) * (canvas.px_width - 1)) // 2
+            canvas.shade(int(cols[0]), int(cols[1]), PAUSE_SHADE)
         canvas.hline(float(y_px(np.array([tol]))[0]), TOLERANCE_STYLE)
         # the mean first: it lies between the points' curves, which stay visible where it meets them
         for values, style in [(view.mean_mm.values, MEAN_STYLE), *points]:
@@ -203,21 +217,34 @@ def _points(value: Any) -> np.ndarray:
 
 # what each layer of a shape plot is: (glyph or None for a line, style, legend text, short legend text for
 # a narrow plot), bottom layer first
+# a point layer of style POINTS draws point i in point_style(i), the colour of its error curve
+POINTS = "points"
 SHAPE_LAYERS: dict[str, tuple[str | None, str, str, str]] = {
     "target_shape": (None, TARGET_STYLE, "┄ goal shape", "┄ goal"),
-    "true_shape": (None, TRUE_STYLE, "─ true rod (sim)", "─ true rod"),
     "model_shape": (None, MODEL_STYLE, "─ model rod at Γ̂0", "─ model"),
-    "target": ("○", TARGET_STYLE, "○ goal points", "○ goal pts"),
+    "true_shape": (None, TRUE_STYLE, "─ true rod (sim)", "─ true rod"),
+    "target": ("○", POINTS, "goal points", "goal pts"),
     "model": ("+", MODEL_STYLE, "+ model points", "+ model pts"),
     "grippers": ("■", GRIPPER_STYLE, "■ grippers", "■ grippers"),
-    "markers": ("●", CURRENT_STYLE, "● markers (measured)", "● markers"),
+    "markers": ("●", POINTS, "markers (measured)", "markers"),
 }
+
+
+def _legend_entry(kind: str, n: int, short: bool) -> tuple[str | Text, str]:
+    """A layer's legend entry; a point layer's glyph repeated in its points' colours (at most 4)."""
+    glyph, style, text, short_text = SHAPE_LAYERS[kind]
+    name = short_text if short else text
+    if style != POINTS:
+        return name, style
+    glyphs = Text.assemble(*[(str(glyph), point_style(i)) for i in range(max(min(n, 4), 1))])
+    return glyphs + Text(" " + name), ""
 
 
 class ShapePlot(_PlotWidget):
     """The rod projected on the plane of two world axes (``axes``, e.g. ``"xz"``), equal scale, in mm:
-    the goal (shape and marker points), the true rod in simulation, the model's rod at Γ̂0 (or, in a
-    trace that does not carry it, the model's control points), the grippers and the measured markers.
+    the goal (shape and marker points), the model's rod at Γ̂0 (or, in a trace that does not carry it,
+    the model's control points), the true rod in simulation over it, the grippers and the measured
+    markers; markers and goal points in the colours of their error curves.
     The legend names only what is drawn; the axis ranges [mm] are written under it."""
 
     DEFAULT_CSS = "ShapePlot { height: 1fr; }"
@@ -255,8 +282,8 @@ class ShapePlot(_PlotWidget):
         model_shape = _points(view.model_shape)
         layers = [
             ("target_shape", _points(view.setup.get("target_shape"))),
-            ("true_shape", _points(view.true_shape)),
             ("model_shape", model_shape),
+            ("true_shape", _points(view.true_shape)),
             ("target", _points(view.setup.get("target"))),
             ("model", np.empty((0, 3)) if len(model_shape) else _points(view.model_points)),
             ("grippers", _points(r.get("grippers"))),
@@ -276,7 +303,7 @@ class ShapePlot(_PlotWidget):
     def draw_lines(self, w: int, h: int) -> list[Text]:
         if self._bounds is None:
             return [Text("waiting for the first frame ...", style="grey50")]
-        names = [(SHAPE_LAYERS[k][2] if w >= 44 else SHAPE_LAYERS[k][3], SHAPE_LAYERS[k][1]) for k, _ in reversed(self._layers)]
+        names = [_legend_entry(k, len(p), w < 44) for k, p in reversed(self._layers)]
         legend = wrap_legend(names, w)
         legend += wrap_legend([(r, "grey70") for r in self.ranges_text().split("  ")], w)
         need = (self.MIN_SIZE[0], self.MIN_SIZE[1] + len(legend) - 1)
@@ -296,9 +323,11 @@ class ShapePlot(_PlotWidget):
             if glyph is None:
                 if kind == "target_shape":  # dotted: every other pixel of the polyline
                     canvas.polyline(q[:, 0], q[:, 1], style, every=2)
+                elif kind == "true_shape":  # over the model's rod, which still shows where they coincide
+                    canvas.polyline_over(q[:, 0], q[:, 1], style, MODEL_STYLE)
                 else:
                     canvas.polyline(q[:, 0], q[:, 1], style)
             else:
-                for xi, yi in q:
-                    canvas.char(xi, yi, glyph, style)
+                for i, (xi, yi) in enumerate(q):
+                    canvas.char(xi, yi, glyph, point_style(i) if style == POINTS else style)
         return [*canvas.rows(), *legend]

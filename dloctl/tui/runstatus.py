@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 
 from dloctl.tui.follow import TraceFollower
+from dloctl.tui.text import PANELS_HELP
 from dloctl.tui.view import TrialView
 
 __all__ = ["DIED", "MONITOR_HELP", "QUIET_S", "KILLED_S", "display_path", "died_detail", "run_status"]
@@ -22,7 +23,9 @@ MONITOR_HELP = """\
  up/down select a trial (battery view)
 
 The monitor only reads the run's files. To pause, stop or change the gain,
-use the terminal running the trial (dloctl run ... ui=tui)."""
+use the terminal running the trial (dloctl run ... ui=tui).
+
+""" + PANELS_HELP
 
 
 def display_path(path: Path) -> str:

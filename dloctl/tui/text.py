@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 from rich.text import Text
 
-from dloctl.tui.view import PHASES, TrialView, num
+from dloctl.tui.view import OVERRUN_FLAG, PHASES, TrialView, num
 
 __all__ = [
     "POINT_STYLES", "MEAN_STYLE", "MAX_STYLE", "point_style", "fmt", "fmt_rate", "errors_text", "timing_text",
-    "stability_text", "grippers_text", "status_text", "STATE_STYLES",
+    "stability_text", "grippers_text", "status_text", "STATE_STYLES", "PANELS_HELP", "period_lines", "jacobian_line",
 ]
 
 POINT_STYLES = ("dodger_blue1", "dark_orange", "green3", "orchid", "gold1", "turquoise2", "salmon1", "purple")
@@ -26,6 +26,31 @@ STATE_STYLES = {
     "converged": "bold green", "not converged": "bold dark_orange", "safety stop": "bold red",
     "interrupted": "bold dark_orange", "error": "bold red", "stopping": "bold yellow",
 }
+
+
+# What the panels' words mean: appended to the key help of the live app and of the monitor.
+PANELS_HELP = """\
+What the panels say
+ stability  σ_min: smallest singular value of the Jacobian; the
+            supervisor stops the trial below its threshold.
+            fold h: the fold guard's margin (0 at a fold, where
+            the cable would snap to another shape). free: the
+            guard left the step alone; ascent: it added a step
+            the markers do not feel, to raise h; BARRIER: h is
+            near its floor and the guard's barrier bent the step
+            against the markers' motion (trace fold_barrier).
+            cosine: between the markers' predicted and measured
+            motion over the loop's window (1: as predicted).
+            Jacobian (jacobian=adaptive): the learned
+            correction's weight, the step's trust factor,
+            PROBING while trust is below 1 (smaller steps).
+ timing     period, overruns (clock=realtime): a cycle that
+            ended after the next one's start is an overrun;
+            flagged on the status line when one occurs.
+ status     timeout in: active (unpaused) time left; a pause is
+            shaded in the error plot and not counted as held.
+ shapes     markers (●) and goal points (○) in the colours of
+            their error curves."""
 
 
 def point_style(i: int) -> str:
@@ -82,6 +107,9 @@ def timing_text(view: TrialView, compact: bool = False) -> Text:
     t.append("  compute ")
     t.append(fmt_rate(view.compute_rate_hz()), "bold")
     t.append("\n")
+    for line in period_lines(view):
+        t.append_text(line)
+        t.append("\n")
     phases = view.phase_ms()
     for k, name in enumerate(PHASES):
         cell = f"{name:11s}{fmt(phases[name], '6.2f')} ms"
@@ -94,14 +122,44 @@ def timing_text(view: TrialView, compact: bool = False) -> Text:
     return t
 
 
+def period_lines(view: TrialView) -> list[Text]:
+    """Under a wall clock (``clock=realtime``), the measured period over the window [ms] (mean ± standard
+    deviation, largest deviation from dt_s) and the overruns of the whole trial, red while they occur
+    (within the window), yellow once they have; nothing under ``clock=sim`` (every period is dt_s)."""
+    watch = view.periods
+    if watch.cycles == 0 or str(view.setup.get("clock", "sim")) == "sim":
+        return []
+    mean, std, dev = watch.spread_ms(view.dt_s)
+    period = Text(f"period {fmt(mean, '.2f')} ± {fmt(std, '.2f')} ms  max off {fmt(dev, '.1f')} ms",
+                  "bold yellow" if watch.jitter_flagged(view.dt_s) else "")
+    share = 100.0 * watch.overruns / watch.cycles
+    style = "bold red" if watch.recent_overruns else "yellow" if watch.overruns else "green"
+    overruns = Text(f"overruns {watch.overruns} of {watch.cycles} ({share:.1f} %)", style)
+    return [period, overruns]
+
+
+def jacobian_line(view: TrialView) -> Text | None:
+    """The adaptive Jacobian's status this cycle (trace ``jacobian_status``): the learned correction's
+    weight, the step's trust factor and whether it is probing; None when the Jacobian does not observe."""
+    status = view.jacobian_status()
+    if not status:
+        return None
+    t = Text(f"Jacobian   w {fmt(status.get('weight'), '.2f')}  trust {fmt(status.get('trust'), '.2f')}")
+    if status.get("probing"):
+        t.append("  PROBING", "bold yellow")
+    return t
+
+
 def stability_text(view: TrialView) -> Text:
     """σ_min of the stability monitor against its threshold (the supervisor stops below it), and the
-    fold margin h with what the fold guard did to the last step (free, ascent, barrier)."""
+    fold margin h with what the fold guard did to the last step (free, ascent, barrier); the live cosine
+    of the predicted and measured marker motion; the adaptive Jacobian's status when it observes."""
     t = Text(no_wrap=True, overflow="ellipsis")
     threshold = num(view.setup.get("sigma_threshold"))
     sigma = view.last_good(view.sigma_min)
-    held = view.latest is not None and bool(view.latest.get("held"))
-    t.append(f"σ_min      {fmt(sigma, '.3e')}" + ("  (held)" if held else "") + "\n")
+    held = "" if view.latest is None or not view.latest.get("held") else \
+        "  (paused)" if view.status()[0] == "paused" else "  (held)"
+    t.append(f"σ_min      {fmt(sigma, '.3e')}{held}\n")
     t.append(f"threshold  {fmt(threshold, '.3e')}\n")
     if math.isfinite(sigma) and math.isfinite(threshold) and threshold > 0:
         ratio = sigma / threshold
@@ -114,6 +172,10 @@ def stability_text(view: TrialView) -> Text:
     if math.isfinite(h):
         word, style = {"barrier": ("BARRIER", "bold red"), "ascent": ("ascent", "yellow")}.get(view.fold_state, ("free", "green"))
         t.append(word, style)
+    t.append(f"\ncosine     {fmt(view.cosine, '.3f')}")
+    if (line := jacobian_line(view)) is not None:
+        t.append("\n")
+        t.append_text(line)
     return t
 
 
@@ -157,9 +219,14 @@ def status_text(view: TrialView, state: str | None = None, detail: str | None = 
     if detail:
         t.append(f" {detail}")
     t.append(f"   it {view.iterations}  t {fmt(view.time_s.values[-1] if len(view.time_s) else math.nan, '.2f')} s")
+    remaining = view.remaining_s()
+    if not view.finished and math.isfinite(remaining):
+        t.append(f"  timeout in {max(remaining, 0.0):.1f} s")
     for flag in view.flags():
         t.append("  ")
-        t.append(flag, "yellow")
+        t.append(flag, "bold red" if flag.startswith(OVERRUN_FLAG) and view.periods.recent_overruns else "yellow")
+    if view.pauses.cycles:
+        t.append(f"  paused {view.pauses.cycles} cycles", "grey70")
     if view.events:
         t.append(f"  last event: {view.events[-1]}", "grey70")
     return t

@@ -16,8 +16,9 @@ from typing import Any
 import numpy as np
 
 from dloctl.loop.records import upgrade_summary
+from dloctl.tui.cycles import PAUSED, PauseLog, PeriodWatch
 
-__all__ = ["TrialView", "Series", "num", "fields_of", "print_summary", "STALE_AFTER_S", "PHASES"]
+__all__ = ["TrialView", "Series", "num", "fields_of", "print_summary", "STALE_AFTER_S", "PHASES", "OVERRUN_FLAG"]
 
 PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")
 # The records carry no frame age, so staleness is inferred from markers that repeat bit for bit (the
@@ -25,7 +26,8 @@ PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")
 # periods, longer than any motion-capture or camera frame interval we drive; the supervisor's own stale
 # timeout (controller.safety.stale_timeout_s, 0.5 s by default) is the real limit and stops the trial.
 STALE_AFTER_S = 0.1
-_WINDOW = 50  # iterations averaged for the rates and the per-phase timing
+_WINDOW = 50  # iterations averaged for the rates, the per-phase timing and the period's spread
+OVERRUN_FLAG = "OVERRUNS"  # the status line's flag of cycles that overran their period (clock=realtime)
 
 
 def num(value: Any) -> float:
@@ -80,6 +82,8 @@ class TrialView:
     """Setup, per-iteration history (time, per-point/mean/max error, σ_min) and the latest record.
 
     Units as in the trace: time [s], errors [mm], positions [m], twists [m/s, rad/s], timing [ms].
+    ``timeout_s`` is the task's limit on active (unpaused) loop time [s], from ``setup["timeout_s"]``
+    when the setup carries it, else set by the caller from the run's config; NaN when unknown.
     """
 
     def __init__(self, setup: Mapping[str, Any] | None = None) -> None:
@@ -99,7 +103,11 @@ class TrialView:
         self.model_shape: list[list[float]] | None = None
         self.true_shape: list[list[float]] | None = None
         self.iterations = 0
-        self.held_cycles = 0
+        self.held_cycles = 0  # cycles held for a reason other than a pause (missing markers, the guard)
+        self.pauses = PauseLog()
+        self.periods = PeriodWatch(_WINDOW)
+        self.cosine = math.nan  # the latest defined cosine of the loop's window (NaN: too little motion yet)
+        self.timeout_s = math.nan
         self.frames_dropped = 0
         self.gain = math.nan
         self.events: deque[str] = deque(maxlen=4)
@@ -113,6 +121,8 @@ class TrialView:
     # ------------------------------------------------------------------ feeding
     def start(self, setup: Mapping[str, Any]) -> None:
         self.setup = dict(setup)
+        if "timeout_s" in self.setup:
+            self.timeout_s = num(self.setup["timeout_s"])
 
     def end(self, summary: Any) -> None:
         """The trial's summary: a ``TrialSummary`` or a summary.json mapping (old key names are mapped)."""
@@ -138,7 +148,12 @@ class TrialView:
         if math.isfinite(h):  # held / tracking cycles record NaN and no guard state: keep the last
             self.fold_state = "barrier" if r.get("fold_barrier") else "ascent" if r.get("fold_guarded") else "free"
         self.iterations = int(r.get("iteration", self.iterations)) + 1
-        self.held_cycles += bool(r.get("held"))
+        paused = r.get("hold_reason") == PAUSED
+        self.pauses.add(t, paused)
+        self.held_cycles += bool(r.get("held")) and not paused
+        self.periods.add(self.iterations - 1, num(r.get("period_s")), bool(r.get("overrun")))
+        if math.isfinite(cosine := num(r.get("cosine"))):
+            self.cosine = cosine
         self.frames_dropped += int(r.get("frames_dropped") or 0)
         self.gain = num(r.get("gain"))
         if r.get("event"):
@@ -172,6 +187,22 @@ class TrialView:
     @property
     def tolerance_mm(self) -> float:
         return num(self.setup.get("tolerance_mm", 1.0))
+
+    @property
+    def dt_s(self) -> float:
+        return num(self.setup.get("dt_s"))
+
+    def remaining_s(self) -> float:
+        """Active loop time left before the task's timeout [s] (negative past it); NaN when unknown."""
+        if not len(self.time_s):
+            return self.timeout_s
+        return self.timeout_s - self.pauses.active_s(float(self.time_s.values[-1]))
+
+    def jacobian_status(self) -> dict[str, Any]:
+        """The latest record's ``jacobian_status`` (an observing Jacobian's weight, trust, probing, ...),
+        ``{}`` when the Jacobian does not observe."""
+        status = (self.latest or {}).get("jacobian_status")
+        return dict(status) if isinstance(status, Mapping) else {}
 
     def current_errors_mm(self) -> list[float]:
         return [s.values[-1] if len(s) else math.nan for s in self.point_mm]
@@ -218,15 +249,21 @@ class TrialView:
         if self.latest is None:
             return "waiting", "no iteration yet"
         reason = str(self.latest.get("hold_reason") or "")
-        if reason == "paused":
+        if reason == PAUSED:
             return "paused", "arms holding"
         if self.latest.get("held"):
             return "holding", reason
         return "running", ""
 
     def flags(self) -> list[str]:
-        """Warnings for the status line: stale perception, dropped frames, held cycles."""
+        """Warnings for the status line: overruns and period jitter (clock=realtime), stale perception,
+        dropped frames, held cycles (pauses are not held cycles: the status says PAUSED)."""
         out = []
+        if self.periods.overruns:
+            out.append(f"{OVERRUN_FLAG} {self.periods.overruns} of {self.periods.cycles} cycles")
+        if self.periods.jitter_flagged(self.dt_s):
+            _, std, dev = self.periods.spread_ms(self.dt_s)
+            out.append(f"period jitter ±{std:.2f} ms (max {dev:.1f} ms off {self.dt_s * 1e3:g} ms)")
         if self.latest is not None and self.frame_age_s > STALE_AFTER_S:
             out.append(f"perception stale {self.frame_age_s:.2f} s")
         if self.frames_dropped:
