@@ -169,3 +169,28 @@ def test_watcher_and_bar_count_trials_by_state(sweep: Path) -> None:
     assert line == "[####..] 4/6 done, 1 running | converged 1, >1 mm 1, failed 1, error 1 | 0:30 ETA 0:30"
     assert bar.render(Counts(total=6), 0.0).endswith("ETA --")
     assert format_duration(3725) == "1:02:05"
+
+
+def test_report_of_some_seeds_counts_only_those(sweep: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A sweep directory keeps every seed range run into it; ``seeds=`` (and dloctl sweep's own report,
+    over the seeds it was given) counts only the trials asked for, not the larger set on disk."""
+    result = build_report(sweep, seeds=[0, 1])
+    assert list(result.trials["seed"]) == [0, 1] and result.summary["trials"] == 2
+    assert report_main([str(sweep), "seeds=0-2"]) == 0
+    assert "sweep: 3 trials: 1 below 1 mm, 2 above 1 mm" in capsys.readouterr().out
+    from dloctl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="holds no trial of seeds 7-9"):
+        build_report(sweep, seeds=[7, 8, 9])
+
+
+def test_report_of_a_sweep_name_without_its_overrides_hash_names_the_hashed_one(tmp_path: Path) -> None:
+    """`dloctl sweep battery=biarm35 object=steel_cable task.timeout_s=20` writes biarm35_steel_cable_<hash>;
+    `dloctl report runs/sweeps/biarm35_steel_cable` then says where it is and with which overrides."""
+    from dloctl.errors import ConfigError
+
+    hashed = tmp_path / "biarm35_steel_cable_0123abcd"
+    hashed.mkdir()
+    (hashed / "sweep.json").write_text(json.dumps({"battery": "biarm35", "user_overrides": ["task.timeout_s=20"]}))
+    with pytest.raises(ConfigError, match=r"gets a hash of them in its name: .*biarm35_steel_cable_0123abcd \(task.timeout_s=20\)"):
+        report_main([str(tmp_path / "biarm35_steel_cable")])

@@ -182,7 +182,7 @@ def main(args: list[str]) -> int:
     if len(dirs) > 1 and opts.report and not opts.dry_run:
         from dloctl.sweep.report_cli import main as report_main
 
-        report_main([str(d) for d in dirs])
+        report_main([str(d) for d in dirs] + ([f"seeds={','.join(map(str, opts.seeds))}"] if opts.seeds is not None else []))
     return max(codes)
 
 
@@ -268,7 +268,7 @@ def run_sweep(battery: BatteryConfig, obj: str, opts: Options) -> tuple[int, Pat
     if opts.report:
         from dloctl.sweep.report import build_report
 
-        result = build_report(sweep_dir)
+        result = build_report(sweep_dir, seeds=[s.seed for s in specs])  # this command's trials, not every seed the directory holds
         for line in result.warnings:
             print(f"dloctl sweep: {line}", file=sys.stderr)
         print(result.headline)
@@ -384,7 +384,8 @@ def _write_sweep_json(sweep_dir: Path, battery: BatteryConfig, obj: str, run_ove
     seeds = sorted(set(old.get("seeds", [])) | {s.seed for s in specs})
     data = {
         "battery": battery.name, "description": battery.description, "kind": battery.kind, "object": obj,
-        "overrides": run_overrides, "launcher": opts.launcher, "trials": [trial_name(s) for s in seeds],
+        "overrides": run_overrides, "user_overrides": [o for o in opts.overrides if not is_launcher_override(o)],
+        "launcher": opts.launcher, "trials": [trial_name(s) for s in seeds],
         "seeds": seeds, "reference": reference, "dloctl_version": __version__, "commit": git_commit(),
         "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -171,9 +172,11 @@ def _no_runs(path: Path) -> str:
             "give a sweep directory (runs/sweeps/<sweep>) or a run directory")
 
 
-def load_sweep(sweep_dir: str | Path) -> SweepRuns:
-    """Every trial of ``sweep_dir``, ordered by seed. A single run directory is a sweep of one.
-    Raises ConfigError when ``sweep_dir`` is not a directory or holds no runs (``runs/`` itself)."""
+def load_sweep(sweep_dir: str | Path, seeds: Collection[int] | None = None) -> SweepRuns:
+    """Every trial of ``sweep_dir`` (only those of ``seeds`` when given: a sweep directory keeps every
+    seed range run into it), ordered by seed. A single run directory is a sweep of one. Raises
+    ConfigError when ``sweep_dir`` is not a directory or holds no runs (``runs/`` itself), or none of
+    ``seeds``."""
     from dloctl.errors import ConfigError
 
     path = Path(sweep_dir)
@@ -183,5 +186,12 @@ def load_sweep(sweep_dir: str | Path) -> SweepRuns:
     if not dirs:
         raise ConfigError(_no_runs(path))
     trials = [load_trial(d) for d in dirs]
+    if seeds is not None:
+        wanted = set(seeds)
+        trials = [t for t in trials if t.seed in wanted]
+        if not trials:
+            from dloctl.sweep.paper import seed_ranges
+
+            raise ConfigError(f"{str(path)!r} holds no trial of seeds {seed_ranges(sorted(wanted))}")
     trials.sort(key=lambda t: (t.seed is None, t.seed if t.seed is not None else 0, t.name))
     return SweepRuns(path, path.name, _json(path / "sweep.json") or {}, trials)

@@ -137,8 +137,10 @@ def _tasks(df: pd.DataFrame) -> set[str]:
     return {str(t) for t in df["task"] if t} if len(df) and "task" in df else set()
 
 
-def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> ReportResult:
-    sweep = load_sweep(sweep_dir)
+def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds: Sequence[int] | None = None) -> ReportResult:
+    """The report of ``sweep_dir`` (its trials of ``seeds`` when given) in ``out_dir`` (default
+    ``<sweep>/report``)."""
+    sweep = load_sweep(sweep_dir, seeds)
     out = Path(out_dir) if out_dir is not None else sweep.path / "report"
     out.mkdir(parents=True, exist_ok=True)
     df = trials_table(sweep)
@@ -252,14 +254,15 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> Re
     return ReportResult(out, md, html_path, csv, parquet, df, s, line, warnings_of(sweep))
 
 
-def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None) -> tuple[pd.DataFrame, pd.DataFrame, Doc]:
+def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None,
+            seeds: Sequence[int] | None = None) -> tuple[pd.DataFrame, pd.DataFrame, Doc]:
     """(one row per sweep, Table II with one column per battery and object, the document holding
     both); the corrupt trials' warning lines are appended to ``warnings`` when given. Trials of
     different batteries are never pooled: sweeps of the same battery and object share a column; a sweep
     without sweep.json (battery unknown) has a column of its own."""
     rows, frames = [], []
     for d in sweep_dirs:
-        sweep = load_sweep(d)
+        sweep = load_sweep(d, seeds)
         if warnings is not None:
             warnings += warnings_of(sweep)
         df = trials_table(sweep)
