@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import chain
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -40,6 +41,7 @@ NOTE_RECHECK = "rescaled by the final check"
 
 # Shrink steps for the final check when the factor it computed misses a limit by round-off (a few ulps);
 # 0 always passes (a zero command keeps every gripper where it is), so the search ends.
+_ZERO3 = [0.0, 0.0, 0.0]  # the clamped end's velocity [m/s] (read only)
 _SHRINK = (1.0, 1.0 - 1e-12, 1.0 - 1e-9, 1.0 - 1e-6, 0.999, 0.9, 0.5, 0.1, 0.0)
 
 
@@ -95,35 +97,46 @@ def _check_vector3(key: str, value: Any, unit: str) -> np.ndarray:
     return np.array([float(x) for x in items])
 
 
-def _pose_problem(pose: Any) -> tuple[str, str]:
-    """('', '') if ``pose`` has a finite p (3,) and R (3, 3), else ('non-finite' or 'invalid', what is wrong)."""
+def _pose_position(pose: Any) -> tuple[str, str, list[float]]:
+    """('', '', p as 3 floats [m]) if ``pose`` has a finite p (3,) and R (3, 3), else
+    ('non-finite' or 'invalid', what is wrong, [])."""
     try:
         p = np.asarray(pose.p, dtype=float)
         R = np.asarray(pose.R, dtype=float)
     except (AttributeError, TypeError, ValueError):
-        return "invalid", "not a pose with numeric p and R"
+        return "invalid", "not a pose with numeric p and R", []
     if p.shape != (3,) or R.shape != (3, 3):
-        return "invalid", f"shapes p {p.shape}, R {R.shape} (expected (3,) and (3, 3))"
-    if not all(map(math.isfinite, p.tolist())):
-        return "non-finite", f"p {p.tolist()}"
+        return "invalid", f"shapes p {p.shape}, R {R.shape} (expected (3,) and (3, 3))", []
+    position: list[float] = p.tolist()
+    if not all(map(math.isfinite, position)):
+        return "non-finite", f"p {position}", []
     if not all(map(math.isfinite, R.ravel().tolist())):
-        return "non-finite", f"R {R.tolist()}"
-    return "", ""
+        return "non-finite", f"R {R.tolist()}", []
+    return "", "", position
 
 
-def _grippers_problem(grippers: Any, arms: int) -> str:
-    """'' if ``grippers`` is one finite pose per arm, else the stop reason."""
+def _pose_problem(pose: Any) -> tuple[str, str]:
+    """('', '') if ``pose`` has a finite p (3,) and R (3, 3), else ('non-finite' or 'invalid', what is wrong)."""
+    kind, detail, _ = _pose_position(pose)
+    return kind, detail
+
+
+def _gripper_positions(grippers: Any, arms: int) -> tuple[str, list[list[float]]]:
+    """('', the grippers' positions as rows of 3 floats [m, world frame]) if ``grippers`` is one finite
+    pose per arm, else (the stop reason, [])."""
     try:
         n = len(grippers)
     except TypeError:
-        return f"gripper poses are not a list of {arms} poses: {grippers!r}"
+        return f"gripper poses are not a list of {arms} poses: {grippers!r}", []
     if n != arms:
-        return f"expected {arms} gripper poses, got {n}"
+        return f"expected {arms} gripper poses, got {n}", []
+    positions = []
     for i, g in enumerate(grippers):
-        kind, detail = _pose_problem(g)
+        kind, detail, p = _pose_position(g)
         if kind:
-            return f"{kind} gripper {i} pose: {detail}"
-    return ""
+            return f"{kind} gripper {i} pose: {detail}", []
+        positions.append(p)
+    return "", positions
 
 
 class Supervisor:
@@ -168,6 +181,8 @@ class Supervisor:
         self.base = base
         self.max_separation = self.length * (1.0 - margin)
         self._lo, self._hi = self.lo.tolist(), self.hi.tolist()
+        self._lo_inside = [x - 1e-9 for x in self._lo]  # the box with the round-off stop_check allows [m]
+        self._hi_inside = [x + 1e-9 for x in self._hi]
         self._base_p: list[float] = np.asarray(base.p, dtype=float).tolist() if arms == 1 and base is not None else []
         self._last: list[list[float]] = [[0.0] * 6 for _ in range(self.arms)]  # previous output (accel reference)
         self.wall_horizon_s = WALL_HORIZON_S
@@ -186,7 +201,7 @@ class Supervisor:
         - ``stale_s`` above the timeout (exactly at it is not stale yet);
         - a gripper outside the workspace box (1e-9 m of round-off allowed).
         """
-        problem = _grippers_problem(grippers, self.arms)
+        problem, ps = _gripper_positions(grippers, self.arms)
         if problem:
             return problem
         try:
@@ -202,36 +217,37 @@ class Supervisor:
             return f"stability: sigma_min {sigma:.3g} below threshold {self.sigma_threshold:.3g}"
         if stale > self.stale_timeout:
             return f"perception stale for {stale:.2f} s (timeout {self.stale_timeout:.2f} s)"
-        for i, g in enumerate(grippers):
-            p = np.asarray(g.p, dtype=float)
-            if np.any(p < self.lo - 1e-9) or np.any(p > self.hi + 1e-9):
-                return f"gripper {i} at {np.round(p, 3).tolist()} is outside the workspace box"
+        lo, hi = self._lo_inside, self._hi_inside
+        for i, p in enumerate(ps):
+            if p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0] or p[1] > hi[1] or p[2] > hi[2]:
+                return f"gripper {i} at {np.round(np.array(p), 3).tolist()} is outside the workspace box"
         return ""
 
     # ---------------------------------------------------------------------------------------- filter
-    def _input_problem(self, twists: Any, grippers: list[Pose], dt_s: Any) -> tuple[str, list[list[float]] | None]:
-        """('', twists as rows of floats) if the input is usable, else (the stop reason, None)."""
+    def _input_problem(self, twists: Any, grippers: list[Pose], dt_s: Any) -> tuple[str, list[list[float]], list[list[float]]]:
+        """('', twists as rows of floats, gripper positions as rows of floats [m]) if the input is usable,
+        else (the stop reason, [], [])."""
         ok = isinstance(dt_s, (int, float, np.floating, np.integer)) and not isinstance(dt_s, bool)
         if not (ok and math.isfinite(float(dt_s)) and float(dt_s) > 0):
-            return f"non-finite or non-positive period dt_s {_fmt(dt_s)} (must be a finite number > 0 [s])", None
+            return f"non-finite or non-positive period dt_s {_fmt(dt_s)} (must be a finite number > 0 [s])", [], []
         try:
             tw = np.asarray(twists, dtype=float)
         except (TypeError, ValueError):
-            return "commanded twists are not numeric", None
+            return "commanded twists are not numeric", [], []
         if tw.shape != (self.arms, 6):
-            return f"commanded twists have shape {tw.shape}, expected {(self.arms, 6)}", None
+            return f"commanded twists have shape {tw.shape}, expected {(self.arms, 6)}", [], []
         rows: list[list[float]] = tw.tolist()
         bad = [f"non-finite commanded twist for arm {i}: {row}" for i, row in enumerate(rows) if not all(map(math.isfinite, row))]
         if bad:
-            return "; ".join(bad), None
-        problem = _grippers_problem(grippers, self.arms)
-        return (problem, None) if problem else ("", rows)
+            return "; ".join(bad), [], []
+        problem, ps = _gripper_positions(grippers, self.arms)
+        return (problem, [], []) if problem else ("", rows, ps)
 
     def _ends(self, out: list[list[float]], ps: list[list[float]]) -> tuple[list[float], list[float], list[float], list[float]]:
         """(p_a, p_b, v_a, v_b) [m, m/s]: the two ends whose distance is limited (the clamp for one arm)."""
         if self.arms == 2:
             return ps[0], ps[1], out[0][:3], out[1][:3]
-        return self._base_p, ps[-1], [0.0, 0.0, 0.0], out[-1][:3]
+        return self._base_p, ps[-1], _ZERO3, out[-1][:3]
 
     def _violates(self, out: list[list[float]], ps: list[list[float]], dt: float) -> bool:
         """True if ``out`` breaks a speed, workspace or separation limit (NaN breaks every one).
@@ -240,17 +256,18 @@ class Supervisor:
         next distance |(p_b + v_b dt) - (p_a + v_a dt)|), so what passes here passes there bit for bit.
         """
         hmax = max(self.wall_horizon_s, dt)
+        vmax, wmax = self.max_speed, self.max_angular_speed
         for row, p in zip(out, ps, strict=True):
-            if not (_hyp(row[:3]) <= self.max_speed and _hyp(row[3:]) <= self.max_angular_speed):
+            if not (math.hypot(row[0], row[1], row[2]) <= vmax and math.hypot(row[3], row[4], row[5]) <= wmax):
                 return True
-            for lo, hi, x, v in zip(self._lo, self._hi, p, row[:3], strict=False):
+            for lo, hi, x, v in zip(self._lo, self._hi, p, row, strict=False):  # zip stops at the 3 positions
                 if v > 0 and not (v <= max(0.0, hi - x) / hmax and (x > hi or x + v * dt <= hi)):
                     return True
                 if v < 0 and not (-v <= max(0.0, x - lo) / hmax and (x < lo or x + v * dt >= lo)):
                     return True
         pa, pb, va, vb = self._ends(out, ps)
-        dist = _hyp([b - a for a, b in zip(pa, pb, strict=True)])
-        nxt = _hyp([(b + wb * dt) - (a + wa * dt) for a, b, wa, wb in zip(pa, pb, va, vb, strict=True)])
+        dist = math.hypot(pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2])
+        nxt = math.hypot(*[(b + wb * dt) - (a + wa * dt) for a, b, wa, wb in zip(pa, pb, va, vb, strict=True)])
         return not nxt <= max(self.max_separation, dist)
 
     def _safe_factor(self, out: list[list[float]], ps: list[list[float]], dt: float) -> float:
@@ -281,6 +298,95 @@ class Supervisor:
             f = min(f, max(0.0, root))
         return f
 
+    def _limit_speed(self, out: list[list[float]], notes: list[str]) -> tuple[list[list[float]], float]:
+        """Step 2: (the twists scaled by one common factor within both speed limits, that factor)."""
+        factor = 1.0
+        vmax, wmax = self.max_speed, self.max_angular_speed
+        for row in out:  # math.hypot cannot overflow, and NaN was refused before
+            n = math.hypot(row[0], row[1], row[2])
+            if n > vmax:
+                factor = min(factor, vmax / n)
+            n = math.hypot(row[3], row[4], row[5])
+            if n > wmax:
+                factor = min(factor, wmax / n)
+        if factor < 1.0:
+            out = [[x * factor for x in row] for row in out]
+            notes.append(f"speed limited x{factor:.3g}")
+        return out, factor
+
+    def _limit_accel(self, out: list[list[float]], dt: float, notes: list[str]) -> list[list[float]]:
+        """Step 3: the largest blend t with last + t (out - last) within both acceleration limits."""
+        t = 1.0
+        last = self._last
+        for row, prev in zip(out, last, strict=True):
+            for k, amax in ((0, self.max_accel), (3, self.max_angular_accel)):
+                dv = math.hypot(row[k] - prev[k], row[k + 1] - prev[k + 1], row[k + 2] - prev[k + 2])
+                if dv > amax * dt:
+                    t = min(t, amax * dt / dv)
+        if t < 1.0:
+            out = [[y + t * (x - y) for x, y in zip(row, prev, strict=True)] for row, prev in zip(out, last, strict=True)]
+            notes.append(f"{NOTE_ACCEL} x{t:.3g}")
+        return out
+
+    def _limit_walls(self, out: list[list[float]], ps: list[list[float]], dt: float, notes: list[str]) -> None:
+        """Step 4, in place: the speed towards a wall at most (distance to it) / max(wall horizon, dt)."""
+        hmax = max(self.wall_horizon_s, dt)
+        for i, (row, p) in enumerate(zip(out, ps, strict=True)):
+            capped = False
+            for a, (lo, hi) in enumerate(zip(self._lo, self._hi, strict=True)):
+                v = row[a]
+                cap = max(0.0, (hi - p[a]) if v > 0 else (p[a] - lo)) / hmax
+                if abs(v) > cap:
+                    row[a] = math.copysign(cap, v)
+                    capped = True
+            if capped:
+                notes.append(f"gripper {i} {NOTE_WALL}")
+
+    def _limit_separation(self, out: list[list[float]], ps: list[list[float]], dt: float, notes: list[str]) -> None:
+        """Step 5, in place: the relative velocity along the ends' axis is chosen so that
+        (d + v_u dt)^2 + |v_perp dt|^2 <= goal^2 (the perpendicular part scaled down if it alone would
+        exceed it); beyond the limit the ends close in, at most at max speed."""
+        pa, pb, va, vb = self._ends(out, ps)
+        d_list = [b - a for a, b in zip(pa, pb, strict=True)]
+        rel_list = [(wb - wa) * dt for wa, wb in zip(va, vb, strict=True)]
+        dist = _hyp(d_list)
+        smax = self.max_separation
+        if not (dist > 0 and _hyp([x + y for x, y in zip(d_list, rel_list, strict=True)]) > smax + 1e-15):
+            return
+        d, rel = np.array(d_list), np.array(rel_list)
+        u = d / dist
+        along = float(rel @ u)
+        perp = rel - along * u
+        goal = dist if dist <= smax else max(smax, dist - self.max_speed * dt)
+        pn = _hyp(perp)
+        if pn > goal:
+            perp *= goal / pn * (1 - 1e-9)
+            pn = _hyp(perp)
+        new_along = min(along, math.sqrt(max(goal * goal - pn * pn, 0.0)) - dist)
+        corr_v = (((along - new_along) * u + (rel - along * u - perp)) / dt).tolist()
+        if self.arms == 2:
+            out[0][:3] = [x + 0.5 * c for x, c in zip(out[0][:3], corr_v, strict=True)]
+            out[1][:3] = [x - 0.5 * c for x, c in zip(out[1][:3], corr_v, strict=True)]
+        else:
+            out[-1][:3] = [x - c for x, c in zip(out[-1][:3], corr_v, strict=True)]
+        notes.append(f"{NOTE_SEPARATION} to {smax:.3f} m")
+
+    def _final_check(self, out: list[list[float]], ps: list[list[float]], dt: float, notes: list[str]) -> list[list[float]]:
+        """Step 6: ``out`` if it keeps every speed, workspace and separation limit, else ``out`` scaled by
+        the largest common factor that does (0 always does)."""
+        if not all(map(math.isfinite, chain.from_iterable(out))):
+            notes.append(f"{NOTE_RECHECK} x0 (non-finite intermediate)")
+            return [[0.0] * 6 for _ in range(self.arms)]  # only from overflowing limits (~1e308); zero keeps every limit
+        if not self._violates(out, ps, dt):
+            return out
+        f0 = self._safe_factor(out, ps, dt)
+        for s in _SHRINK:
+            cand = [[x * (f0 * s) for x in row] for row in out]
+            if not self._violates(cand, ps, dt):
+                break
+        notes.append(f"{NOTE_RECHECK} x{f0 * s:.3g}")
+        return cand
+
     def filter(self, twists: np.ndarray, grippers: list[Pose], dt_s: float) -> Verdict:
         """Limit ``twists`` (n_arms, 6) [v m/s, ω rad/s, world frame] for one period ``dt_s`` [s].
 
@@ -305,83 +411,22 @@ class Supervisor:
         gripper reported at a wall while moving towards it): the position limits win, because a
         crossed wall or a stretched cable is damage, while a hard deceleration is only the robot's own
         acceleration limits to smooth. The speed limits always hold.
+
+        The steps are plain Python over the rows' floats (no numpy on the common path: the call overhead
+        of numpy on 3-vectors was most of the supervisor's time), with the same operations in the same
+        order as the array form, so the results are bit for bit those of the array form.
         """
-        problem, out = self._input_problem(twists, grippers, dt_s)
-        if out is None:
+        problem, out, ps = self._input_problem(twists, grippers, dt_s)
+        if problem:
             self._last = [[0.0] * 6 for _ in range(self.arms)]
             return Verdict(np.zeros((self.arms, 6)), stop_reason=problem, notes=problem, speed_scale=0.0)
         dt = float(dt_s)
-        ps: list[list[float]] = [np.asarray(g.p, dtype=float).tolist() for g in grippers]
         notes: list[str] = []
-        # 2. speed: one common factor (math.hypot cannot overflow, and NaN was refused above)
-        factor = 1.0
-        for row in out:
-            for n, vmax in ((_hyp(row[:3]), self.max_speed), (_hyp(row[3:]), self.max_angular_speed)):
-                if n > vmax:
-                    factor = min(factor, vmax / n)
-        if factor < 1.0:
-            out = [[x * factor for x in row] for row in out]
-            notes.append(f"speed limited x{factor:.3g}")
-        # 3. acceleration: the largest blend t with last + t (out - last) within the limits
-        last = self._last
-        t = 1.0
-        for row, prev in zip(out, last, strict=True):
-            for k, amax in ((0, self.max_accel), (3, self.max_angular_accel)):
-                dv = math.hypot(row[k] - prev[k], row[k + 1] - prev[k + 1], row[k + 2] - prev[k + 2])
-                if dv > amax * dt:
-                    t = min(t, amax * dt / dv)
-        if t < 1.0:
-            out = [[y + t * (x - y) for x, y in zip(row, prev, strict=True)] for row, prev in zip(out, last, strict=True)]
-            notes.append(f"{NOTE_ACCEL} x{t:.3g}")
-        # 4. workspace walls
-        hmax = max(self.wall_horizon_s, dt)
-        for i, (row, p) in enumerate(zip(out, ps, strict=True)):
-            capped = False
-            for a, (lo, hi) in enumerate(zip(self._lo, self._hi, strict=True)):
-                v = row[a]
-                cap = max(0.0, (hi - p[a]) if v > 0 else (p[a] - lo)) / hmax
-                if abs(v) > cap:
-                    row[a] = math.copysign(cap, v)
-                    capped = True
-            if capped:
-                notes.append(f"gripper {i} {NOTE_WALL}")
-        # 5. separation: the relative velocity along the ends' axis is chosen so that
-        # (d + v_u dt)^2 + |v_perp dt|^2 <= goal^2 (the perpendicular part scaled down if it alone would
-        # exceed it); beyond the limit the ends close in, at most at max speed
-        pa, pb, va, vb = self._ends(out, ps)
-        d = np.array(pb) - np.array(pa)
-        rel = (np.array(vb) - np.array(va)) * dt
-        dist = _hyp(d)
-        smax = self.max_separation
-        if dist > 0 and _hyp(d + rel) > smax + 1e-15:
-            u = d / dist
-            along = float(rel @ u)
-            perp = rel - along * u
-            goal = dist if dist <= smax else max(smax, dist - self.max_speed * dt)
-            pn = _hyp(perp)
-            if pn > goal:
-                perp *= goal / pn * (1 - 1e-9)
-                pn = _hyp(perp)
-            new_along = min(along, math.sqrt(max(goal * goal - pn * pn, 0.0)) - dist)
-            corr_v = (((along - new_along) * u + (rel - along * u - perp)) / dt).tolist()
-            if self.arms == 2:
-                out[0][:3] = [x + 0.5 * c for x, c in zip(out[0][:3], corr_v, strict=True)]
-                out[1][:3] = [x - 0.5 * c for x, c in zip(out[1][:3], corr_v, strict=True)]
-            else:
-                out[-1][:3] = [x - c for x, c in zip(out[-1][:3], corr_v, strict=True)]
-            notes.append(f"{NOTE_SEPARATION} to {smax:.3f} m")
-        # 6. final check: every speed, workspace and separation limit, by one common factor
-        if not all(math.isfinite(x) for row in out for x in row):
-            out = [[0.0] * 6 for _ in range(self.arms)]  # only from overflowing limits (~1e308); zero keeps every limit
-            notes.append(f"{NOTE_RECHECK} x0 (non-finite intermediate)")
-        elif self._violates(out, ps, dt):
-            f0 = self._safe_factor(out, ps, dt)
-            for s in _SHRINK:
-                cand = [[x * (f0 * s) for x in row] for row in out]
-                if not self._violates(cand, ps, dt):
-                    break
-            out = cand
-            notes.append(f"{NOTE_RECHECK} x{f0 * s:.3g}")
+        out, factor = self._limit_speed(out, notes)
+        out = self._limit_accel(out, dt, notes)
+        self._limit_walls(out, ps, dt, notes)
+        self._limit_separation(out, ps, dt, notes)
+        out = self._final_check(out, ps, dt, notes)
         self._last = out
         return Verdict(np.array(out), notes="; ".join(notes), speed_scale=factor)
 
