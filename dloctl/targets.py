@@ -4,60 +4,121 @@
 Format (JSON, ``schema`` ``dloctl.target/1``)::
 
     {"schema": "dloctl.target/1", "object": "steel_cable", "frame": "world",
-     "marker_s": [0.16, 0.32, 0.48, 0.64], "points": [[x, y, z], ...]}
+     "marker_s": [0.16, 0.32, 0.48, 0.64], "points": [[x, y, z], ...],
+     "grippers": [[x, y, z, rx, ry, rz], ...]}
 
 ``points`` [m] are the desired positions of the markers at arclengths ``marker_s`` [m], in the world
-frame. Every run writes the shape it ended in as ``final_target.json`` in its run directory, in this
-format, and ``dloctl twin`` writes attainable targets the same way.
+frame. ``grippers`` (optional) are the poses of the grasped rod ends when the shape was taken, world
+frame, position [m] and rotation vector [rad], in the order the robot lists its grippers (s = 0 first;
+one row, s = L, for a single arm): with them the target's end poses are known, which is what the
+null-space step (``controller.shape_gain``) and the whole-shape error need beyond the markers. A file
+without them is a markers-only target. Every run writes the shape it ended in as ``final_target.json``
+in its run directory, in this format, and ``dloctl twin`` writes attainable targets the same way.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dloctl.contracts import Pose
 from dloctl.errors import ConfigError
+from dloctl.rod.so3 import exp_so3, log_so3
 
-__all__ = ["TARGET_SCHEMA", "read_target_file", "target_document"]
+__all__ = ["TARGET_SCHEMA", "TargetFile", "read_target", "read_target_file", "target_document", "pose_row"]
 
 TARGET_SCHEMA = "dloctl.target/1"
+_KEY = "task.target_file"
+_POSITION_LIMIT_M = 10.0  # the bound task.initial_poses has (dloctl.config.validate_task)
 
 
-def target_document(object_name: str, marker_s: Sequence[float], points: Any) -> dict[str, Any]:
-    """The JSON document of a target file."""
-    return {"schema": TARGET_SCHEMA, "object": object_name, "frame": "world",
-            "marker_s": [float(s) for s in marker_s], "points": np.asarray(points, dtype=float).tolist()}
+@dataclass(frozen=True)
+class TargetFile:
+    """A read target file: ``points`` (n_c, 3) [m] and, when it was captured with them, ``grippers``
+    (the rod ends' poses, world frame, s = 0 first), else None."""
+
+    points: np.ndarray
+    grippers: list[Pose] | None
+
+    def gripper_rows(self) -> list[list[float]] | None:
+        """``grippers`` as [x, y, z, rx, ry, rz] rows (position [m], rotation vector [rad])."""
+        return None if self.grippers is None else [pose_row(g) for g in self.grippers]
 
 
-def read_target_file(path: str, object_name: str, marker_s: np.ndarray) -> np.ndarray:
-    """The (n_c, 3) target points of the file at ``path`` for an object named ``object_name`` with
-    markers at ``marker_s``. Raises ConfigError (one line naming the file and what is wrong)."""
-    key = "task.target_file"
+def pose_row(pose: Pose) -> list[float]:
+    """[x, y, z, rx, ry, rz]: position [m] and rotation vector [rad] of ``pose`` (its frame unchanged)."""
+    return [*np.asarray(pose.p, dtype=float).tolist(), *log_so3(np.asarray(pose.R, dtype=float)).tolist()]
+
+
+def target_document(object_name: str, marker_s: Sequence[float], points: Any,
+                    grippers: Sequence[Pose] | None = None) -> dict[str, Any]:
+    """The JSON document of a target file; ``grippers`` (world-frame rod-end poses, s = 0 first) are
+    written when given."""
+    doc: dict[str, Any] = {"schema": TARGET_SCHEMA, "object": object_name, "frame": "world",
+                           "marker_s": [float(s) for s in marker_s], "points": np.asarray(points, dtype=float).tolist()}
+    if grippers:
+        doc["grippers"] = [pose_row(g) for g in grippers]
+    return doc
+
+
+def _load(path: str) -> dict[str, Any]:
     if not path:
-        raise ConfigError(f"{key} is empty; task.target=file needs the path of a target file ({TARGET_SCHEMA})")
+        raise ConfigError(f"{_KEY} is empty; task.target=file needs the path of a target file ({TARGET_SCHEMA})")
     try:
         doc = json.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as err:
-        raise ConfigError(f"{key} {path!r} cannot be read: {err.strerror or err}") from None
+        raise ConfigError(f"{_KEY} {path!r} cannot be read: {err.strerror or err}") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ConfigError(f"{key} {path!r} is not a JSON target file: {err}") from None
+        raise ConfigError(f"{_KEY} {path!r} is not a JSON target file: {err}") from None
     if not isinstance(doc, dict) or doc.get("schema") != TARGET_SCHEMA:
-        raise ConfigError(f"{key} {path!r}: not a {TARGET_SCHEMA} file (its 'schema' key is {doc.get('schema') if isinstance(doc, dict) else None!r})")
+        raise ConfigError(f"{_KEY} {path!r}: not a {TARGET_SCHEMA} file (its 'schema' key is {doc.get('schema') if isinstance(doc, dict) else None!r})")
     if doc.get("frame") != "world":
-        raise ConfigError(f"{key} {path!r}: frame must be 'world', got {doc.get('frame')!r}")
+        raise ConfigError(f"{_KEY} {path!r}: frame must be 'world', got {doc.get('frame')!r}")
+    return doc
+
+
+def _grippers(path: str, value: Any, arms: int | None) -> list[Pose] | None:
+    """The file's ``grippers`` as poses (None when absent). Raises ConfigError naming what is wrong."""
+    if value is None:
+        return None
+    what = "rows of [x, y, z, rx, ry, rz] (positions within ±10 m, rotation vectors up to 2π rad)"
+    try:
+        rows = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{_KEY} {path!r}: grippers must be {what}") from None
+    if (rows.ndim != 2 or rows.shape[1] != 6 or rows.shape[0] not in (1, 2) or not np.all(np.isfinite(rows))
+            or np.any(np.abs(rows[:, :3]) > _POSITION_LIMIT_M) or np.any(np.linalg.norm(rows[:, 3:], axis=1) > 2 * math.pi)):
+        raise ConfigError(f"{_KEY} {path!r}: grippers must be one or two {what}")
+    if arms is not None and rows.shape[0] != arms:
+        raise ConfigError(f"{_KEY} {path!r} holds {rows.shape[0]} gripper poses; the task has {arms} arms")
+    return [Pose(r[:3].copy(), exp_so3(r[3:])) for r in rows]
+
+
+def read_target(path: str, object_name: str, marker_s: np.ndarray, arms: int | None = None) -> TargetFile:
+    """The target file at ``path`` for an object named ``object_name`` with markers at ``marker_s`` [m]
+    (and, when ``arms`` is given, its gripper poses checked to be one per arm). Raises ConfigError (one
+    line naming the file and what is wrong)."""
+    doc = _load(path)
     if doc.get("object") != object_name:
-        raise ConfigError(f"{key} {path!r} is a target for object {doc.get('object')!r}, not {object_name!r}")
+        raise ConfigError(f"{_KEY} {path!r} is a target for object {doc.get('object')!r}, not {object_name!r}")
     try:
         s = np.asarray(doc.get("marker_s"), dtype=float)
         pts = np.asarray(doc.get("points"), dtype=float)
     except (TypeError, ValueError):
-        raise ConfigError(f"{key} {path!r}: marker_s must be a list of numbers and points a list of [x, y, z]") from None
+        raise ConfigError(f"{_KEY} {path!r}: marker_s must be a list of numbers and points a list of [x, y, z]") from None
     if s.shape != marker_s.shape or not np.allclose(s, marker_s, rtol=0, atol=1e-9):
-        raise ConfigError(f"{key} {path!r}: its markers are at {s.tolist()} m, the object's at {marker_s.tolist()} m")
+        raise ConfigError(f"{_KEY} {path!r}: its markers are at {s.tolist()} m, the object's at {marker_s.tolist()} m")
     if pts.shape != (len(marker_s), 3) or not np.all(np.isfinite(pts)):
-        raise ConfigError(f"{key} {path!r}: points must be {len(marker_s)} finite [x, y, z] rows")
-    return pts
+        raise ConfigError(f"{_KEY} {path!r}: points must be {len(marker_s)} finite [x, y, z] rows")
+    return TargetFile(pts, _grippers(path, doc.get("grippers"), arms))
+
+
+def read_target_file(path: str, object_name: str, marker_s: np.ndarray) -> np.ndarray:
+    """The (n_c, 3) target points [m, world] of the file at ``path`` (:func:`read_target`'s points)."""
+    return read_target(path, object_name, marker_s).points
