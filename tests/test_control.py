@@ -484,6 +484,23 @@ def test_stop_check_reasons() -> None:
     assert sup.stop_check(1e-9, 2.0, outside).startswith("stability:")
 
 
+@pytest.mark.parametrize("arm", [0, 1])
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("face", ["min", "max"])
+def test_stop_check_workspace_round_off_is_1e_9_m_on_every_face(face: str, axis: int, arm: int) -> None:
+    """The box allows 1e-9 m of round-off (the docstring's figure): a gripper exactly at the bound -+ 1e-9
+    is inside, one float further out is outside, on each of the six faces and for either arm."""
+    lo, hi = [-1.0, -0.5, 0.1], [1.5, 0.5, 0.9]
+    sup = Supervisor(SafetyConfig(workspace_min=lo, workspace_max=hi), L_ROD, 2, None)
+    edge = lo[axis] - 1e-9 if face == "min" else hi[axis] + 1e-9
+    beyond = float(np.nextafter(edge, -np.inf if face == "min" else np.inf))
+    for x, outside in ((edge, False), (beyond, True)):
+        p = [[0.0, 0.0, 0.5], [0.3, 0.0, 0.5]]
+        p[arm][axis] = x
+        reason = sup.stop_check(1e-3, 0.0, poses(*p))
+        assert reason.endswith("is outside the workspace box") if outside else reason == ""
+        assert reason.startswith(f"gripper {arm} at") or not outside
+
 def test_compiled_normal_solve_matches_lapack_and_refuses_a_singular_gram():
     rng = np.random.default_rng(3)
     A = rng.normal(size=(22, 13)) * np.logspace(0, -3, 13)  # columns of very different weight
