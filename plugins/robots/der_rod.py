@@ -57,7 +57,7 @@ from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
 from dloctl.contracts import PluginContext, Pose
 from dloctl.errors import ConfigError, ConvergenceError, HardwareError
 from dloctl.rod import RodModel
-from dloctl.rod.so3 import exp_so3, log_so3
+from dloctl.simrobot import BranchFollowingWorld, GripperLimits, SimulatedGrippers, TrueObjectConfig, true_object_model
 from dloctl.validation import spec
 
 __all__ = ["DerRodRobot", "DerRodConfig", "DerWorld", "DerShape", "DerRod", "ShapePoint", "solve", "true_model"]
@@ -67,37 +67,18 @@ COLOURS = 2 * BAND + 1  # coordinates this far apart never share an energy term:
 
 
 @dataclass
-class DerRodConfig:
-    """The true object (stiffness factors on the controller's model, as ``sim_rod``'s), the
-    discretisation and the simulated grippers' limits."""
+class DerRodConfig(GripperLimits, TrueObjectConfig):
+    """The true object (:class:`~dloctl.simrobot.TrueObjectConfig`, as ``sim_rod``'s; no shear: a
+    Kirchhoff rod), the simulated grippers' limits (:class:`~dloctl.simrobot.GripperLimits`) and the
+    discretisation."""
 
-    bending_factor: float = spec(2.0, gt=0, le=1000.0)
-    torsion_factor: float = spec(2.0, gt=0, le=1000.0)
-    axial_factor: float = spec(1.0, gt=0, le=1000.0)
-    anisotropy: float = spec(1.0, gt=0, le=1000.0)  # true EIy / EIx on top of the factors
-    rest_curvature: list[float] = spec([0.0, 0.0, 0.0], ge=-1000.0, le=1000.0, length=3, unit="1/m")  # true u* [1/m], local
-    profile_breaks: list[float] = spec([], ge=0, le=1.0, ordered=True, max_length=101)  # fractions of L, e.g. [0, 0.3, 1]
-    profile_factors: list[float] = spec([], gt=0, le=1000.0, max_length=100)  # stiffness factor per piece
     n_intervals: int = spec(40, ge=8, le=400, why="edges between the two clamped edges' midpoints (N - 1)")
     max_newton: int = spec(200, ge=5, le=10000, why="Newton iterations per equilibrium")
-    max_speed_m_s: float = spec(0.25, gt=0, le=10.0, unit="m/s")
-    max_angular_speed_rad_s: float = spec(1.5, gt=0, le=100.0, unit="rad/s")
-    max_accel_m_s2: float = spec(2.0, gt=0, le=1000.0, unit="m/s^2")
-    max_angular_accel_rad_s2: float = spec(12.0, gt=0, le=10000.0, unit="rad/s^2")
 
 
 def true_model(model: RodModel, cfg: DerRodConfig) -> RodModel:
     """The true object's parameters: the controller's model with the configured factors (parameters only)."""
-    try:
-        true = model.scaled(bending=(cfg.bending_factor, cfg.bending_factor * cfg.anisotropy), torsion=cfg.torsion_factor,
-                            axial=cfg.axial_factor)
-        if cfg.profile_factors:
-            true = true.with_profile((np.asarray(cfg.profile_breaks) * model.length).tolist(), cfg.profile_factors)
-        if any(cfg.rest_curvature):
-            true = true.with_options(rest_curvature=np.asarray(cfg.rest_curvature, dtype=float))
-    except ValueError as err:
-        raise ConfigError(f"robot der_rod: {err}") from None
-    return true
+    return true_object_model(model, cfg, "der_rod")
 
 
 # ---------------------------------------------------------------------------------------------- vectors
@@ -616,72 +597,35 @@ def _shape(rod: DerRod, q: np.ndarray, a: np.ndarray, t0: np.ndarray, start: Pos
     return DerShape(s, p, t, d1, q, a, t0, start, end, float(E), its, pd, w, rod.l)
 
 
-class DerWorld:
+class DerWorld(BranchFollowingWorld[DerShape]):
     """The true object between its clamps (``SimulatedWorld``; world frame, SI): ``arms`` = 2: s = 0 and
-    s = L follow grippers 0 and 1; ``arms`` = 1: s = 0 clamped at ``base_pose``, gripper 0 holds s = L."""
+    s = L follow grippers 0 and 1; ``arms`` = 1: s = 0 clamped at ``base_pose``, gripper 0 holds s = L.
+    Branch following (module doc): :class:`~dloctl.simrobot.BranchFollowingWorld`."""
+
+    plugin = "der_rod"
 
     def __init__(self, model: RodModel, marker_s: np.ndarray, arms: int, base_pose: Pose | None, n_intervals: int = 40,
                  max_newton: int = 200) -> None:
-        self.model = model
+        super().__init__(model, marker_s, arms, base_pose)
         self.rod = DerRod(model, n_intervals)
-        self.marker_s = np.asarray(marker_s, dtype=float)
-        self.arms = arms
-        self.base_pose = base_pose
         self.max_newton = max_newton
-        self.shape: DerShape | None = None
-        self.solves = 0
-        self.snaps = 0  # snap-throughs: jumps that halving the move could not avoid
 
-    def end_poses(self, grippers: list[Pose]) -> tuple[Pose, Pose]:
-        if self.arms == 2:
-            return grippers[0], grippers[1]
-        if self.base_pose is None:
-            raise ConfigError("robot der_rod: one arm needs the s = 0 clamp (task.base_pose)")
-        return self.base_pose, grippers[0]
-
-    def equilibrium(self, start: Pose, end: Pose, guess: DerShape | None = None) -> DerShape:
+    def _solve(self, start: Pose, end: Pose, guess: DerShape | None) -> DerShape:
         """A stable equilibrium between the two clamps: Newton from ``guess`` (carried with its clamps) or
         from a sagging initial curve. Raises ConvergenceError."""
-        self.solves += 1
         return solve(self.rod, start, end, guess, self.max_newton)
-
-    def settle(self, start: Pose, end: Pose) -> DerShape:
-        """Move the clamps and let the object settle on its current branch (module doc)."""
-        shape = self.equilibrium(start, end) if self.shape is None else self._follow(self.shape, start, end, 0)
-        self.shape = shape
-        return shape
-
-    def _follow(self, prev: DerShape, b0: Pose, b1: Pose, depth: int) -> DerShape:
-        a0, a1 = prev.start, prev.end
-        moved = max(float(np.linalg.norm(b0.p - a0.p)), float(np.linalg.norm(b1.p - a1.p)))
-        turned = max(float(np.linalg.norm(log_so3(b0.R @ a0.R.T))), float(np.linalg.norm(log_so3(b1.R @ a1.R.T))))
-        bound = 5.0 * (moved + turned * self.model.length) + 0.002 * self.model.length  # sim_rod's jump test
-        shape: DerShape | None
-        try:
-            shape = self.equilibrium(b0, b1, prev)
-        except ConvergenceError:
-            shape = None
-        if shape is not None and float(np.abs(shape.p - prev.p).max()) <= bound:
-            return shape
-        if depth < 4:
-            mid0 = Pose(0.5 * (a0.p + b0.p), exp_so3(0.5 * log_so3(b0.R @ a0.R.T)) @ a0.R)
-            mid1 = Pose(0.5 * (a1.p + b1.p), exp_so3(0.5 * log_so3(b1.R @ a1.R.T)) @ a1.R)
-            return self._follow(self._follow(prev, mid0, mid1, depth + 1), b0, b1, depth + 1)
-        self.snaps += 1
-        return shape if shape is not None else self.equilibrium(b0, b1, None)
 
     def markers(self) -> np.ndarray:
         """True marker positions (n_c, 3) [m]: the centreline at ``marker_s``, linear between nodes."""
-        if self.shape is None:
-            raise HardwareError("the simulated object has not been placed yet")
-        return self.shape.points(self.marker_s)
+        return self.placed().points(self.marker_s)
 
 
-class DerRodRobot:
-    """Simulated grippers (kinematic, following the commanded twists under speed and acceleration
-    limits, as ``sim_rod``'s) driving a :class:`DerWorld`; the object re-settles every command."""
+class DerRodRobot(SimulatedGrippers):
+    """Simulated grippers (:class:`~dloctl.simrobot.SimulatedGrippers`, as ``sim_rod``'s) driving a
+    :class:`DerWorld`; the object re-settles every command."""
 
     Config = DerRodConfig
+    plugin = "der_rod"
 
     def __init__(self, config: DerRodConfig, context: PluginContext) -> None:
         self.config = config
@@ -689,29 +633,19 @@ class DerRodRobot:
             raise ConfigError(f"robot der_rod: arms must be 1 or 2, got {context.arms!r}")
         if context.arms == 1 and context.base_pose is None:
             raise ConfigError("robot der_rod: one arm needs the s = 0 clamp pose (task.base_pose)")
-        for name in ("max_speed_m_s", "max_angular_speed_rad_s", "max_accel_m_s2", "max_angular_accel_rad_s2"):
-            if not getattr(config, name) > 0:
-                raise ConfigError(f"robot der_rod: {name} must be > 0, got {getattr(config, name)!r}")
+        super().__init__(config, context.arms)
         if not (8 <= int(config.n_intervals) <= 400) or int(config.n_intervals) != config.n_intervals:
             raise ConfigError(f"robot.params.n_intervals must be an integer in [8, 400], got {config.n_intervals!r}")
         self.world = DerWorld(true_model(context.model, config), context.marker_s, context.arms, context.base_pose,
                               int(config.n_intervals), int(config.max_newton))
-        self.arms = context.arms
-        self._poses: list[Pose] = []
-        self._twist = np.zeros((self.arms, 6))
-        self.time_s = 0.0
-        self.stopped = False
         if context.initial_poses is not None:
             self.place(context.initial_poses)
 
     # ------------------------------------------------------------------ simulation only
     def place(self, poses: list[Pose]) -> None:
         """Put the grippers at ``poses`` (one per arm) and settle the object there from scratch."""
-        if len(poses) != self.arms:
-            raise ConfigError(f"robot der_rod: {len(poses)} initial poses for {self.arms} arms")
-        self._poses = [Pose(np.array(p.p, float), np.array(p.R, float)) for p in poses]
-        self._twist[:] = 0.0
-        self.world.shape = None
+        self._place_grippers(poses)
+        self.world.reset()
         start, end = self.world.end_poses(self._poses)
         try:
             self.world.settle(start, end)
@@ -719,48 +653,15 @@ class DerRodRobot:
             raise ConfigError(f"robot der_rod: no equilibrium of the object between the given poses: {err}") from None
 
     # ------------------------------------------------------------------ Robot protocol
-    def grippers(self) -> list[Pose]:
-        return [Pose(p.p.copy(), p.R.copy()) for p in self._poses]
-
     def command(self, twists: np.ndarray, dt_s: float) -> None:
-        """Integrate the twists (world frame) for ``dt_s`` under the speed and acceleration limits, then
+        """Follow the twists (world frame) for ``dt_s`` [s] under the speed and acceleration limits, then
         settle the object. Raises HardwareError if the object has no equilibrium there."""
-        c = self.config
-        tw = np.asarray(twists, dtype=float).reshape(self.arms, 6)
-        if self.stopped:
-            tw = np.zeros_like(tw)
-        new = np.empty_like(tw)
-        for i in range(self.arms):
-            for sl, vmax, amax in ((slice(0, 3), c.max_speed_m_s, c.max_accel_m_s2),
-                                   (slice(3, 6), c.max_angular_speed_rad_s, c.max_angular_accel_rad_s2)):
-                want = tw[i, sl]
-                speed = float(np.linalg.norm(want))
-                if speed > vmax:
-                    want = want * (vmax / speed)
-                dv = want - self._twist[i, sl]
-                dnorm = float(np.linalg.norm(dv))
-                if dnorm > amax * dt_s:
-                    dv = dv * (amax * dt_s / dnorm)
-                new[i, sl] = self._twist[i, sl] + dv
-        self._twist = new
-        self._poses = [Pose(p.p + new[i, :3] * dt_s, exp_so3(new[i, 3:] * dt_s) @ p.R) for i, p in enumerate(self._poses)]
-        self.time_s += dt_s
+        self._move_grippers(twists, dt_s)
         start, end = self.world.end_poses(self._poses)
         try:
             self.world.settle(start, end)
         except ConvergenceError as err:
             raise HardwareError(f"simulated object (der_rod) has no equilibrium at the commanded poses: {err}") from None
-
-    def hold(self) -> None:
-        self._twist[:] = 0.0
-
-    def stop(self) -> None:
-        self._twist[:] = 0.0
-        self.stopped = True
-
-    def velocities(self) -> np.ndarray:
-        """Current gripper twists (n_arms, 6) after the limits."""
-        return self._twist.copy()
 
     def wrenches(self) -> np.ndarray | None:
         """(n_arms, 6) force [N] and moment about the gripper point [N m] the object exerts on each
@@ -770,9 +671,3 @@ class DerRodRobot:
             return None
         w = shape.wrenches.copy()
         return w if self.arms == 2 else w[1:]
-
-    def open(self) -> None:
-        """Nothing to connect: the simulation is built with the plugin."""
-
-    def close(self) -> None:
-        self.stop()
