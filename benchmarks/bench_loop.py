@@ -131,7 +131,7 @@ def _fmt(us: float) -> str:
 
 
 def print_table(rows: list[Row]) -> None:
-    head = (f"{'group':<9} {'object':<15} {'case':<34} {'median':>10} {'[p10, p90]':>21} {'reference':<26} "
+    head = (f"{'group':<9} {'object':<15} {'case':<34} {'median':>10} {'IVPs':>7} {'[p10, p90]':>21} {'reference':<26} "
             f"{'ref':>10} {'ref/fig':>8}  goals")
     print(head)
     print("-" * len(head))
@@ -142,7 +142,9 @@ def print_table(rows: list[Row]) -> None:
             f"{r.ratio:.0f}x" if r.ratio >= 100 else f"{r.ratio:.1f}x" if r.ratio >= 1 else f"{r.ratio:.3f}x")
         goals = "  ".join(f"{'PASS' if ok else 'MISS'} {g}" for g, ok in r.goals)
         ref = _fmt(r.ref["median_us"]) if r.ref else "-"
-        print(f"{r.group:<9} {r.obj:<15} {r.case:<34} {_fmt(f['median_us']):>10} {spread:>21} {r.reference:<26} "
+        ivps = r.extra.get("ivps", math.nan)
+        ivps_txt = f"{ivps:.1f}" if math.isfinite(ivps) and ivps < 1e4 else f"{ivps:.3g}" if math.isfinite(ivps) else "-"
+        print(f"{r.group:<9} {r.obj:<15} {r.case:<34} {_fmt(f['median_us']):>10} {ivps_txt:>7} {spread:>21} {r.reference:<26} "
               f"{ref:>10} {ratio:>8}  {goals}")
 
 
@@ -364,6 +366,72 @@ def real_step(sc: Scene, warmup_cycles: int = 150) -> Callable[[], Any]:
         return sup.filter(raw, grippers, c.dt_s)
 
     return step
+
+
+def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int = 50) -> dict[str, Any]:
+    """The runner's own step timed cycle by cycle inside a closed-loop trial of the scene (same object,
+    control points and target as :func:`real_step`, the simulated plant moving the object between
+    cycles): :meth:`Trial.shape_step` plus the :meth:`Supervisor.filter` call of the same cycle, as
+    :meth:`Trial._run` makes them, with ``jacobian`` (``analytic``: the default; ``adaptive``: the model
+    Jacobian corrected by the measured response, which learns only from states that move). The first
+    ``warmup_cycles`` cycles are dropped. Figures [us] as :func:`measure` gives them."""
+    import copy
+
+    from dloctl.loop.runner import build_trial
+
+    rc = compose_run(f"object={sc.name}", "task=biarm", "estimator=fit", f"jacobian={jacobian}", "robot=sim_rod")
+    rc.object.markers = copy.deepcopy(sc.rc.object.markers)
+    L = rc.object.length
+    rc.task.target, rc.task.target_points = "points", sc.state.target.tolist()
+    rc.task.initial = "poses"
+    rc.task.initial_poses = [[0.0, 0.0, 0.0, 0.0, math.pi / 2, 0.0], [0.7 * L, 0.0, 0.0, 0.0, math.pi / 2, 0.0]]
+    rc.task.max_iterations = warmup_cycles + cycles
+    rc.task.tolerance_mm = 1e-6  # out of reach, and no stall or timeout stop: the trial runs every cycle asked for
+    rc.task.stall_s = rc.task.timeout_s = 3600.0
+    trial = build_trial(rc, [])
+    per_cycle: list[int] = []  # ns: shape step + the supervisor calls that follow it
+    clock = time.perf_counter_ns
+    step_fn, filter_fn = trial.shape_step, Supervisor.filter
+
+    def timed_step(*args: Any, **kw: Any) -> Any:
+        a = clock()
+        out = step_fn(*args, **kw)
+        per_cycle.append(clock() - a)
+        return out
+
+    def timed_filter(self: Supervisor, *args: Any, **kw: Any) -> Any:
+        a = clock()
+        out = filter_fn(self, *args, **kw)
+        if per_cycle:  # the approach's filter calls before the first cycle are not a cycle's
+            per_cycle[-1] += clock() - a
+        return out
+
+    trial.shape_step = timed_step  # type: ignore[method-assign]  # instance attribute shadows the method
+    with mock.patch.object(Supervisor, "filter", timed_filter):
+        trial.run()
+    t = np.array(per_cycle[warmup_cycles:], dtype=float) * 1e-3
+    if t.size == 0:
+        raise RuntimeError(f"closed loop {sc.name}, jacobian={jacobian}: the trial ended before {warmup_cycles} cycles")
+    return {"median_us": float(np.median(t)), "p10_us": float(np.percentile(t, 10)),
+            "p90_us": float(np.percentile(t, 90)), "reps": int(t.size)}
+
+
+def bench_closed_loop(sc: Scene, cycles: int) -> list[Row]:
+    """:func:`closed_loop_step` with the default Jacobian and with ``jacobian=adaptive``."""
+    nc = sc.plan.idx.shape[0]
+    return [Row("closed", sc.name, f"{nc} points, runner step in closed loop, {name}", closed_loop_step(sc, name, cycles))
+            for name in ("analytic", "adaptive")]
+
+
+def add_ivp_units(rows: list[Row]) -> None:
+    """Every row's median also in IVPs of the same run: / the median of one IVP (100 segments, 4 points +
+    the end) of the same object (rows without an object of their own: the first object's IVP)."""
+    ivp = {r.obj: r.figure["median_us"] for r in rows if r.group == "ivp" and r.case.startswith("100 segments")}
+    first = next(iter(ivp.values()), math.nan)
+    for r in rows:
+        unit = ivp.get(r.obj, first)
+        r.extra["ivp_us"] = unit
+        r.extra["ivps"] = r.figure["median_us"] / unit
 
 
 def _one_step(sc: Scene) -> tuple[np.ndarray, EstimatorInput, Gamma0, JacobianResult, LawStep]:
@@ -595,12 +663,15 @@ def main(argv: list[str] | None = None) -> int:
         rows += bench_jacobian(scenes[4], reps, ref_reps)
         for nc in CYCLE_POINTS:
             rows += bench_cycle(scenes[nc], reps, ref_reps, stages=nc == 4)
+        rows += bench_closed_loop(scenes[4], max(reps // 10, 200))
+        rows += bench_closed_loop(scenes[8], max(reps // 10, 200))
         rows += bench_guard(scenes[3], max(reps // 10, 50))
         rows += bench_plant(scenes[4], max(reps // 10, 50), ref_reps)
     if not args.quick:
         print("subprocesses: compile cost and start to first cycle...", flush=True)
         rows += bench_compile()
         rows += bench_start(objects, 3)
+    add_ivp_units(rows)
     print()
     print_table(rows)
     if hasattr(os, "getloadavg"):  # other processes on the same core show up as the p90 tail
