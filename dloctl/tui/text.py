@@ -31,16 +31,21 @@ STATE_STYLES = {
 # What the panels' words mean: appended to the key help of the live app and of the monitor.
 PANELS_HELP = """\
 What the panels say
- stability  σ_min: smallest singular value of the Jacobian; the
-            supervisor stops the trial below its threshold.
+ stability  σ_min: smallest singular value of the Jacobian's
+            scaled force/moment block; the supervisor stops
+            the trial below its threshold.
             fold h: the fold guard's margin (0 at a fold, where
             the cable would snap to another shape). free: the
             guard left the step alone; ascent: it added a step
             the markers do not feel, to raise h; BARRIER: h is
-            near its floor and the guard's barrier bent the step
-            against the markers' motion (trace fold_barrier).
+            below controller.fold_zone and the guard's barrier
+            bent the step against the markers' motion so that
+            h falls no faster than it allows (trace
+            fold_barrier). A barrier that holds the error still
+            for fold_release_s releases the guard.
             cosine: between the markers' predicted and measured
-            motion over the loop's window (1: as predicted).
+            motion over the loop's window (1: as predicted; -:
+            too little motion in the window to tell).
             Jacobian (jacobian=adaptive): the learned
             correction's weight, the step's trust factor,
             PROBING while trust is below 1 (smaller steps).
@@ -173,6 +178,8 @@ def stability_text(view: TrialView) -> Text:
         word, style = {"barrier": ("BARRIER", "bold red"), "ascent": ("ascent", "yellow")}.get(view.fold_state, ("free", "green"))
         t.append(word, style)
     t.append(f"\ncosine     {fmt(view.cosine, '.3f')}")
+    if not math.isfinite(view.cosine) and view.last_cosine is not None:
+        t.append(f"  (last {view.last_cosine[0]:.3f} at it {view.last_cosine[1]})", "grey70")
     if (line := jacobian_line(view)) is not None:
         t.append("\n")
         t.append_text(line)

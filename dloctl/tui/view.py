@@ -106,7 +106,10 @@ class TrialView:
         self.held_cycles = 0  # cycles held for a reason other than a pause (missing markers, the guard)
         self.pauses = PauseLog()
         self.periods = PeriodWatch(_WINDOW)
-        self.cosine = math.nan  # the latest defined cosine of the loop's window (NaN: too little motion yet)
+        # the latest record's cosine of the loop's window (NaN: too little motion in it), and the last
+        # defined one with its iteration
+        self.cosine = math.nan
+        self.last_cosine: tuple[float, int] | None = None
         self.timeout_s = math.nan
         self.frames_dropped = 0
         self.gain = math.nan
@@ -152,8 +155,9 @@ class TrialView:
         self.pauses.add(t, paused)
         self.held_cycles += bool(r.get("held")) and not paused
         self.periods.add(self.iterations - 1, num(r.get("period_s")), bool(r.get("overrun")))
-        if math.isfinite(cosine := num(r.get("cosine"))):
-            self.cosine = cosine
+        self.cosine = num(r.get("cosine"))
+        if math.isfinite(self.cosine):
+            self.last_cosine = (self.cosine, self.iterations - 1)
         self.frames_dropped += int(r.get("frames_dropped") or 0)
         self.gain = num(r.get("gain"))
         if r.get("event"):
