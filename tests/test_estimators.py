@@ -156,7 +156,7 @@ def test_fit_rejects_a_bad_stiffness_range(setup, bad):
 def test_fit_lapack_fallback_gives_the_compiled_step(setup, monkeypatch):
     # the compiled Cholesky solve may decline (damped Gram matrix not positive definite): the LU
     # fallback must then take the very same Gauss-Newton step
-    import dloctl_plugins.estimators.fit as fit_module
+    import dloctl.estimation.stiffness as gauss_newton
 
     model, grippers, ctx, g0, plan, jac = setup
     other = Gamma0(g0.p0, g0.R0, g0.n0 * 1.05, g0.m0 + np.array([0.0, 2e-4, 0.0]))
@@ -166,7 +166,7 @@ def test_fit_lapack_fallback_gives_the_compiled_step(setup, monkeypatch):
     params = {"max_steps": 3}
     compiled = registry.build("estimator", "fit", params, ctx)
     fast = compiled.update(data)
-    monkeypatch.setattr(fit_module, "normal_solve_into", lambda A, r, d, out: False)
+    monkeypatch.setattr(gauss_newton, "normal_solve_into", lambda A, r, d, out: False)
     lapack = registry.build("estimator", "fit", params, ctx)
     slow = lapack.update(data)
     # Cholesky and LU differ only by rounding: ~cond x eps, cond <= 1 / damping = 1e8 here

@@ -132,7 +132,8 @@ def test_a_restart_solves_between_the_ends_the_slip_estimate_gives() -> None:
     est = registry.build("estimator", "fit", {}, ctx)
     data = EstimatorInput(Frame(0.0, np.zeros((3, 3)), 1), np.zeros(9), [START, END])
     assert est._slipped(data) is data  # no slip estimated yet
-    est._model_phi[est._slip : est._slip + 2] = [0.01, 0.5]
+    est.unknowns.get("slip_along_m", est.unknowns.model_values)[:] = 0.01
+    est.unknowns.get("slip_about_rad", est.unknowns.model_values)[:] = 0.5
     moved = est._slipped(data)
     assert moved.grippers[0] is START
     np.testing.assert_allclose(moved.grippers[1].p, END.p + 0.01 * END.R[:, 2])

@@ -1,4 +1,4 @@
-"""Building blocks shared by estimators (the built-ins and third parties'): the measured end poses,
+"""The t = 0 building blocks shared by estimators: the measured end poses,
 the marker misfit of a Γ0, the best-fitting equilibrium among candidates, and the t = 0 start that
 every built-in estimator uses (the paper's protocol).
 

@@ -49,17 +49,24 @@ and later cycles keep the previous n0, m0 (``missing_wrenches`` counts them).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
 
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
-from dloctl.control.linalg import normal_solve_into
-from dloctl.errors import ConfigError, ConvergenceError, DloctlError
-from dloctl.estimation import DEFAULT_SEED_SCALE, ShootingStart, best_equilibrium, marker_misfit
-from dloctl.rod import Gamma0, RodModel, integrate, solve_clamped_clamped
+from dloctl.estimation import (
+    LOG_STEP,
+    SWEEP_STEP,
+    AdaptingStart,
+    BranchPoint,
+    Unknowns,
+    damped_step,
+    golden_section,
+    log_range,
+    pose_residuals,
+)
+from dloctl.rod import Gamma0, integrate
 from dloctl.rod.ivp import plan_points, positions_at
 from dloctl.rod.so3 import exp_so3, log_so3
 from dloctl.validation import spec
@@ -68,11 +75,6 @@ __all__ = [
     "ForceTorqueEstimator", "ForceTorqueConfig", "FTMode", "WrenchFrame", "LowPass", "WrenchGeometry",
     "rod_end_wrench", "tare_bias",
 ]
-
-_H = 0.05  # log-scale step of the stiffness column's finite difference
-_SWEEP_STEP = 0.1  # θ step of the t = 0 continuation
-_REFINE_ITERATIONS = 14  # golden-section steps (bracket 0.2 · 0.618^14 ≈ 2e-4 in log α)
-
 
 class FTMode(StrEnum):
     direct = "direct"  # paper III-B: n0, m0 as measured
@@ -183,14 +185,13 @@ class LowPass:
 
 
 # ---------------------------------------------------------------------- the estimator
-class ForceTorqueEstimator(ShootingStart):
+class ForceTorqueEstimator(AdaptingStart):
     Config = ForceTorqueConfig
 
     def __init__(self, config: ForceTorqueConfig, context: PluginContext) -> None:
-        lo_hi = list(config.stiffness_range)
-        if len(lo_hi) != 2 or not 0 < lo_hi[0] <= 1.0 <= lo_hi[1]:
-            raise ConfigError(f"estimator.params.stiffness_range must be [lo, hi] with 0 < lo <= 1 <= hi, got {lo_hi!r}")
-        super().__init__(context, config.initial_candidates)
+        bounds = log_range("stiffness_range", config.stiffness_range)
+        super().__init__(context, config.initial_candidates, Unknowns(()), bounds, config.model_refresh,
+                         config.stiffness_refit_m, config.stiffness_grid)
         self.config = config
         self.mode = FTMode(config.mode)
         self.base_model = context.model
@@ -199,10 +200,6 @@ class ForceTorqueEstimator(ShootingStart):
         self._plan = plan_points(context.model, context.marker_s)
         self._plan_end = plan_points(context.model, np.array([context.model.length]))
         self._adapt = bool(config.adapt_stiffness)
-        self._bounds = (math.log(lo_hi[0]), math.log(lo_hi[1]))
-        self.log_stiffness = 0.0
-        self._model_theta = 0.0
-        self._model_h = self._scaled(_H)
         self.missing_wrenches = 0
         self.last_wrench: np.ndarray | None = None  # filtered (n0, m0) of the last cycle
         self._last_stamp: float | None = None
@@ -210,26 +207,6 @@ class ForceTorqueEstimator(ShootingStart):
         w = config.pose_weight
         self._pose_w = np.array([w] * 3 + [w * L] * 3)
         self._wrench_w = np.array([config.force_weight_m_per_n] * 3 + [config.moment_weight_m_per_nm] * 3)
-
-    @property
-    def stiffness_scale(self) -> float:
-        """Estimated α, the object's (EIx, EIy, GJ) over the configured model's."""
-        return math.exp(self.log_stiffness)
-
-    def _scaled(self, theta: float) -> RodModel:
-        a = math.exp(theta)
-        return self.base_model.scaled(bending=a, torsion=a)
-
-    def _set_model(self, theta: float, force: bool = False) -> float:
-        """Set θ = log α; rebuild the model past ``model_refresh``. Returns the model's stiffness factor change."""
-        self.log_stiffness = theta
-        if not force and abs(theta - self._model_theta) <= self.config.model_refresh:
-            return 1.0
-        factor = math.exp(theta - self._model_theta)
-        self.model = self._scaled(theta)
-        self._model_h = self._scaled(theta + _H)
-        self._model_theta = theta
-        return factor
 
     def measured(self, data: EstimatorInput, shape_of: Gamma0 | None = None) -> np.ndarray | None:
         """(n0, m0) (6,) from this cycle's reading of arm 0 (filtered), or None without one.
@@ -278,11 +255,11 @@ class ForceTorqueEstimator(ShootingStart):
                 self._direct_calibrate(gamma, end, markers)
             return gamma
         assert shooting is not None
-        return self._fused_calibrate(shooting, start, end, markers, wrench) if self._adapt else shooting
+        return self._fused_calibrate(shooting, (start, end), markers, wrench) if self._adapt else shooting
 
     def _direct_misfit(self, theta: float, gamma: Gamma0, end: Pose, markers: np.ndarray) -> float:
         """Squared residual [m²] of markers and far end of the model at stiffness θ integrated from ``gamma``."""
-        pts, pe, Re = positions_at(self._scaled(theta), gamma, self._plan)
+        pts, pe, Re = positions_at(self.adapted.at(theta), gamma, self._plan)
         ok = np.all(np.isfinite(markers), axis=1)
         r = float(np.sum((pts[ok] - markers[ok]) ** 2))
         w = self._pose_w
@@ -290,96 +267,32 @@ class ForceTorqueEstimator(ShootingStart):
 
     def _direct_calibrate(self, gamma: Gamma0, end: Pose, markers: np.ndarray) -> None:
         """θ on a grid of the range, then golden section around the best (IVPs only)."""
-        lo, hi = self._bounds
-        grid = np.arange(lo, hi + 1e-12, _SWEEP_STEP)
+        lo, hi = self.search.bounds
+        grid = np.arange(lo, hi + 1e-12, SWEEP_STEP)
         costs = [self._direct_misfit(t, gamma, end, markers) for t in grid]
         k = int(np.argmin(costs))
         a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
-        theta = self._golden(lambda t: self._direct_misfit(t, gamma, end, markers), a, b)
-        self._set_model(theta, force=True)
+        fc, fd = golden_section(lambda t: (self._direct_misfit(t, gamma, end, markers), t), a, b)
+        self.set_stiffness(fc[1] if fc[0] < fd[0] else fd[1], force=True)
 
-    @staticmethod
-    def _golden(f: Callable[[float], float], a: float, b: float) -> float:
-        """Golden-section minimum of ``f`` on [a, b]."""
-        invphi = (math.sqrt(5.0) - 1.0) / 2.0
-        c, d = b - invphi * (b - a), a + invphi * (b - a)
-        fc, fd = f(c), f(d)
-        for _ in range(_REFINE_ITERATIONS):
-            if fc < fd:
-                b, d, fd = d, c, fc
-                c = b - invphi * (b - a)
-                fc = f(c)
-            else:
-                a, c, fc = c, d, fd
-                d = a + invphi * (b - a)
-                fd = f(d)
-        return c if fc < fd else d
-
-    def _fused_cost(self, model: RodModel, gamma: Gamma0, markers: np.ndarray, wrench: np.ndarray) -> float:
-        """Squared residual [m²] of the markers and the wrench rows of an equilibrium ``gamma``."""
-        mis = marker_misfit(model, gamma, self._plan, markers)
+    def _fused_cost(self, point: BranchPoint, markers: np.ndarray, wrench: np.ndarray) -> float:
+        """Squared residual [m²] of the markers and the wrench rows of an equilibrium."""
         n_mk = int(np.all(np.isfinite(markers), axis=1).sum())
-        dw = self._wrench_w * (wrench - np.concatenate([gamma.n0, gamma.m0]))
-        return mis**2 * n_mk + float(dw @ dw)
+        g = point.gamma0
+        dw = self._wrench_w * (wrench - np.concatenate([g.n0, g.m0]))
+        return point.misfit**2 * n_mk + float(dw @ dw)
 
-    def _fused_calibrate(self, gamma: Gamma0, start: Pose, end: Pose, markers: np.ndarray, wrench: np.ndarray) -> Gamma0:
-        """α at t = 0, as the ``fit`` estimator finds it, scored on markers + wrench:
-        1. continuation of the start's equilibrium through the stiffness range (steps of 0.1 in log α,
-           the wrench scaled with α as a warm start);
-        2. if no point of that branch fits the markers within ``stiffness_refit_m`` (the start sat on a
-           branch the object is not on), the best-fitting candidate equilibrium at each of
-           ``stiffness_grid`` stiffnesses, each followed through the range the same way;
-        3. golden section between the best point's neighbours."""
-        found = self._sweep(0.0, gamma, start, end)
-        if min(marker_misfit(self._scaled(t), g, self._plan, markers) for t, g in found) > self.config.stiffness_refit_m:
-            lo, hi = self._bounds
-            n = self.config.stiffness_grid
-            for i in range(n):
-                theta = lo + (i + 0.5) * (hi - lo) / n
-                try:
-                    shape, _, _ = best_equilibrium(self.context, start, end, markers, self.config.initial_candidates,
-                                                   DEFAULT_SEED_SCALE, self._scaled(theta), self._initial.rng)
-                except DloctlError:
-                    continue
-                found += self._sweep(theta, shape.gamma0, start, end)
-        scored = [(self._fused_cost(self._scaled(t), g, markers, wrench), t, g) for t, g in found]
-        cost, best, best_g = min(scored, key=lambda item: item[0])
-        lo, hi = self._bounds
-
-        def f(theta: float) -> float:
-            g = self._solve_at(theta, best, best_g, start, end)
-            return math.inf if g is None else self._fused_cost(self._scaled(theta), g, markers, wrench)
-
-        theta = self._golden(f, max(best - _SWEEP_STEP, lo), min(best + _SWEEP_STEP, hi))
-        refined = self._solve_at(theta, best, best_g, start, end)
-        if refined is None or self._fused_cost(self._scaled(theta), refined, markers, wrench) > cost:
-            theta, refined = best, best_g
-        self._set_model(theta, force=True)
-        return refined
-
-    def _sweep(self, theta0: float, gamma: Gamma0, start: Pose, end: Pose) -> list[tuple[float, Gamma0]]:
-        """(θ, Γ0) along the branch through (θ0, gamma) over the stiffness range, until it folds."""
-        lo, hi = self._bounds
-        found = [(theta0, gamma)]
-        for direction in (1.0, -1.0):
-            theta, g = theta0, gamma
-            while lo - 1e-12 <= theta + direction * _SWEEP_STEP <= hi + 1e-12:
-                nxt = self._solve_at(theta + direction * _SWEEP_STEP, theta, g, start, end)
-                if nxt is None:
-                    break  # the branch folds before the range ends
-                theta, g = theta + direction * _SWEEP_STEP, nxt
-                found.append((theta, g))
-        return found
-
-    def _solve_at(self, theta: float, near_theta: float, near: Gamma0, start: Pose, end: Pose) -> Gamma0 | None:
-        f = math.exp(theta - near_theta)
-        try:
-            shape = solve_clamped_clamped(self._scaled(theta), (start.p, start.R), (end.p, end.R),
-                                          guess=np.concatenate([near.n0 * f, near.m0 * f]), check_stability=False,
-                                          max_iterations=15, fallback=False)
-        except ConvergenceError:
-            return None
-        return shape.gamma0
+    def _fused_calibrate(self, gamma: Gamma0, ends: tuple[Pose, Pose], markers: np.ndarray, wrench: np.ndarray) -> Gamma0:
+        """α at t = 0, as the ``fit`` estimator finds it (:class:`StiffnessSearch`), scored on markers +
+        wrench; the golden section's result is kept only if it scores no worse than the best branch point."""
+        points = self.search.candidates(0.0, gamma, ends, markers)
+        cost, best = min(((self._fused_cost(p, markers, wrench), p) for p in points), key=lambda item: item[0])
+        fc, fd = self.search.refine(best, ends, markers, lambda p: self._fused_cost(p, markers, wrench))
+        refined_cost, refined = fc if fc[0] < fd[0] else fd
+        if refined is None or refined_cost > cost:
+            refined = best
+        self.set_stiffness(refined.theta, force=True)
+        return refined.gamma0
 
     # ------------------------------------------------------------------ cycles
     def update(self, data: EstimatorInput) -> Gamma0:
@@ -401,26 +314,25 @@ class ForceTorqueEstimator(ShootingStart):
 
     def _direct_step(self, gamma: Gamma0, end: Pose, markers: np.ndarray) -> None:
         """One Gauss-Newton step of θ on the markers and far end (finite-difference derivative), with the prior."""
-        theta = self.log_stiffness
+        theta = self.adapted.log_stiffness
         ok = np.all(np.isfinite(markers), axis=1)
         w = self._pose_w
 
         def resid(t: float) -> np.ndarray:
-            pts, pe, Re = positions_at(self._scaled(t), gamma, self._plan)
+            pts, pe, Re = positions_at(self.adapted.at(t), gamma, self._plan)
             return np.concatenate([(markers[ok] - pts[ok]).reshape(-1), w[:3] * (end.p - pe), w[3:] * log_so3(end.R @ Re.T)])
 
         r0 = resid(theta)
-        d = (resid(theta + _H) - r0) / _H  # ∂r/∂θ
+        d = (resid(theta + LOG_STEP) - r0) / LOG_STEP  # ∂r/∂θ
         prior = self.config.stiffness_prior_m
         step = -float(d @ r0) / (float(d @ d) + prior**2)
-        lo, hi = self._bounds
-        self._set_model(min(max(theta + step, lo), hi))
+        lo, hi = self.search.bounds
+        self.set_stiffness(min(max(theta + step, lo), hi))
 
     def _fused_step(self, data: EstimatorInput, prev: Gamma0, jac: JacobianResult, start: Pose, end: Pose,
                     wrench: np.ndarray | None) -> Gamma0:
         """One Gauss-Newton step on markers, ends, wrench (and θ) from the previous cycle's Jacobian."""
         assert jac.J_end is not None  # previous_jacobian returns only Jacobians with their s = L block
-        markers = data.frame.markers
         cols = np.flatnonzero(jac.mask)
         adapt = self._adapt
         nj = cols.size
@@ -435,41 +347,31 @@ class ForceTorqueEstimator(ShootingStart):
         eye = np.eye(12)
         A[k3:k3 + 6, :nj] = pw[:, None] * eye[:6, cols]
         A[k3 + 6:k3 + 12, :nj] = pw[:, None] * jac.J_end[:, cols]
-        pts, pe, Re = jac.points, jac.end_pose.p, jac.end_pose.R
-        r[:k3] = (markers - pts).reshape(-1)
-        r[k3:k3 + 3] = pw[:3] * (start.p - prev.p0)
-        r[k3 + 3:k3 + 6] = pw[3:] * log_so3(start.R @ prev.R0.T)
-        r[k3 + 6:k3 + 9] = pw[:3] * (end.p - pe)
-        r[k3 + 9:k3 + 12] = pw[3:] * log_so3(end.R @ Re.T)
+        at = (jac.points, jac.end_pose.p, jac.end_pose.R)
+        r[:k3] = (data.frame.markers - jac.points).reshape(-1)
+        pose_residuals(r, k3, pw, (start, end), prev, (jac.end_pose.p, jac.end_pose.R))
         nm = np.concatenate([prev.n0, prev.m0])
         if use_w:
             assert wrench is not None
             A[k3 + 12:k3 + 18, :nj] = ww[:, None] * eye[6:, cols]
             r[k3 + 12:k3 + 18] = ww * (wrench - nm)
         if adapt:
-            f = math.exp(_H)
-            ph, peh, Reh = positions_at(self._model_h, Gamma0(prev.p0, prev.R0, prev.n0 * f, prev.m0 * f), self._plan)
-            A[:k3, -1] = ((ph - pts) / _H).reshape(-1)
-            A[k3 + 6:k3 + 9, -1] = pw[:3] * (peh - pe) / _H
-            A[k3 + 9:k3 + 12, -1] = pw[3:] * log_so3(Reh @ Re.T) / _H
-            if use_w:
-                A[k3 + 12:k3 + 18, -1] = ww * nm * (f - 1.0) / _H
+            A[:k3, -1], A[k3 + 6:k3 + 9, -1], A[k3 + 9:k3 + 12, -1] = self.adapted.stiffness_column(prev, self._plan, at, pw)
+            if use_w:  # the wrench grows with α (n0, m0 scaled together)
+                A[k3 + 12:k3 + 18, -1] = ww * nm * (math.exp(LOG_STEP) - 1.0) / LOG_STEP
             A[-1, -1] = self.config.stiffness_prior_m
-            r[-1] = self.config.stiffness_prior_m * (self.log_stiffness - self._model_theta)
+            r[-1] = self.config.stiffness_prior_m * (self.adapted.log_stiffness - self.adapted.model_theta)
         sc = np.ones(ncol)
         sc[:nj] = jac.scale[cols]
         A *= sc
         dx = np.empty(ncol)
-        if not normal_solve_into(A, r, self.config.damping, dx):
-            AtA = A.T @ A
-            AtA.flat[:: ncol + 1] += self.config.damping * (np.trace(AtA) / ncol)
-            dx[:] = np.linalg.solve(AtA, A.T @ r)
+        damped_step(A, r, self.config.damping, dx)
         delta = np.zeros(12)
         delta[cols] = dx[:nj] * sc[:nj]
         est = prev.perturbed(delta)
         if adapt:
-            lo, hi = self._bounds
-            factor = self._set_model(min(max(self._model_theta + float(dx[-1]), lo), hi))
+            lo, hi = self.search.bounds
+            factor = self.set_stiffness(min(max(self.adapted.model_theta + float(dx[-1]), lo), hi))
             if factor != 1.0:  # the model's stiffness moved: the wrench moves with it (same shape without gravity)
                 est = Gamma0(est.p0, est.R0, est.n0 * factor, est.m0 * factor)
         return est

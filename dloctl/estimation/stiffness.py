@@ -1,0 +1,283 @@
+"""The stiffness scale α = e^θ of (EIx, EIy, GJ) that the ``fit`` and ``force_torque`` estimators
+carry, and what they share to estimate it and the further unknowns (docs/estimation.md):
+
+- :class:`AdaptedModel`: the configured model with θ and the unknowns applied, rebuilt only when the
+  estimate moved past ``refresh``, with the models of the finite-difference columns;
+- :class:`AdaptingStart`: the base of the estimators that adapt their model (both built-ins);
+- :class:`StiffnessSearch`: θ at t = 0 — continuation of an equilibrium's branch through the range
+  (steps of :data:`SWEEP_STEP` in θ, the wrench scaled with α as the warm start: the same shape without
+  gravity), fresh candidates at a grid of stiffnesses when that branch fits badly, and
+  :func:`golden_section` between the best point's neighbours;
+- the per-cycle Gauss–Newton pieces: a model's column (:func:`model_column`), the grasped ends' rows
+  (:func:`pose_residuals`) and the damped solve (:func:`damped_step`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+
+from dloctl.contracts import PluginContext, Pose
+from dloctl.control.linalg import normal_solve_into
+from dloctl.errors import ConfigError, ConvergenceError, DloctlError
+from dloctl.estimation.start import DEFAULT_SEED_SCALE, CandidateSearch, ShootingStart, best_equilibrium, marker_misfit
+from dloctl.estimation.unknowns import ModelParameters, Unknowns
+from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
+from dloctl.rod.ivp import PointPlan, plan_points, positions_at
+from dloctl.rod.so3 import log_so3
+
+__all__ = [
+    "LOG_STEP", "SWEEP_STEP", "REFINE_ITERATIONS", "log_range", "AdaptedModel", "AdaptingStart", "BranchPoint", "StiffnessSearch",
+    "golden_section", "model_column", "pose_residuals", "damped_step",
+]
+
+LOG_STEP = 0.05  # θ step of the stiffness column's finite difference
+SWEEP_STEP = 0.1  # θ step of the t = 0 continuation along a branch
+REFINE_ITERATIONS = 14  # golden-section steps (the bracket shrinks to 0.2 * 0.618^14 ~ 2e-4 in θ)
+
+T = TypeVar("T")
+
+
+def log_range(key: str, values: list[float]) -> tuple[float, float]:
+    """(log lo, log hi) of a factor's range ``values`` = [lo, hi] with 0 < lo <= 1 <= hi (finite);
+    ConfigError naming ``estimator.params.<key>`` otherwise."""
+    lo_hi = list(values)
+    if len(lo_hi) != 2 or not 0 < lo_hi[0] <= 1.0 <= lo_hi[1] or not math.isfinite(lo_hi[1]):
+        raise ConfigError(f"estimator.params.{key} must be [lo, hi] with 0 < lo <= 1 <= hi, got {lo_hi!r}")
+    return math.log(lo_hi[0]), math.log(lo_hi[1])
+
+
+class AdaptedModel:
+    """The configured model ``base`` with the estimate applied: its stiffness scaled by α = e^θ
+    (``log_stiffness``) and the model unknowns of ``unknowns``. ``model`` is built at (``model_theta``,
+    ``unknowns.model_values``) and rebuilt when θ moved by more than ``refresh`` or a model unknown by
+    more than ``refresh`` / :data:`LOG_STEP` of its step; ``model_h`` is it at θ + :data:`LOG_STEP`,
+    ``column_models`` it with each model component grown by its step (the columns' models)."""
+
+    def __init__(self, base: RodModel, unknowns: Unknowns, refresh: float) -> None:
+        self.base, self.unknowns, self.refresh = base, unknowns, float(refresh)
+        self.log_stiffness = 0.0  # θ = log α, α multiplies the configured (EIx, EIy, GJ)
+        self.model_theta = 0.0  # θ of the model in use
+        self.model = base
+        self.model_h = self.at(LOG_STEP)
+        self.column_models = self._column_models()
+
+    @property
+    def stiffness_scale(self) -> float:
+        """The estimate α of the true/configured bending-torsion stiffness ratio."""
+        return math.exp(self.log_stiffness)
+
+    def at(self, theta: float, vector: np.ndarray | None = None) -> RodModel:
+        """The model at stiffness θ and unknowns ``vector`` (default: the model's values)."""
+        a = math.exp(theta)
+        return self.unknowns.parameters(ModelParameters((a, a), a), vector).build(self.base)
+
+    def _column_models(self) -> list[RodModel]:
+        return [self.at(self.model_theta, v) for v in self.unknowns.column_vectors()]
+
+    def set(self, theta: float, force: bool = False, values: np.ndarray | None = None) -> float:
+        """Set the estimate θ (and the unknowns' ``values``); rebuild the models when either moved past
+        ``refresh`` (or ``force``). Returns the factor by which the model's uniform stiffness changed
+        (1.0 if kept): the wrench (n0, m0) moves with it to keep the shape."""
+        self.log_stiffness = theta
+        u = self.unknowns
+        if values is not None:
+            u.values = np.asarray(values, dtype=float)
+        moved = u.moved() * LOG_STEP > self.refresh
+        if not force and not moved and abs(theta - self.model_theta) <= self.refresh:
+            return 1.0
+        factor = math.exp(theta - self.model_theta)
+        self.model_theta = theta
+        u.model_values = u.values.copy()
+        self.model = self.at(theta)
+        self.model_h = self.at(theta + LOG_STEP)
+        self.column_models = self._column_models()
+        return factor
+
+    def stiffness_column(
+        self, prev: Gamma0, plan: PointPlan, at: tuple[np.ndarray, np.ndarray, np.ndarray], weights: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """θ's column at the model's θ: α and (n0, m0) of ``prev`` grown together by e^h (the pair that
+        leaves the shape unchanged without gravity, so it measures only what the data can tell)."""
+        f = math.exp(LOG_STEP)
+        return model_column(self.model_h, Gamma0(prev.p0, prev.R0, prev.n0 * f, prev.m0 * f), plan, at, weights, LOG_STEP)
+
+
+def model_column(
+    model: RodModel, gamma0: Gamma0, plan: PointPlan, at: tuple[np.ndarray, np.ndarray, np.ndarray],
+    weights: np.ndarray, h: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Finite-difference column of a changed ``model`` integrated from ``gamma0``, against ``at`` =
+    (control points (n_c, 3) [m], s = L position (3,) [m], s = L rotation (3, 3)), world frame: (markers
+    (3 n_c,), s = L position rows (3,), s = L rotation rows (3,)), the end rows weighted by ``weights``
+    (6,) (rotations as rotation vectors [rad] times their weight), all divided by the step ``h``."""
+    pts, pe, Re = at
+    p, p_end, R_end = positions_at(model, gamma0, plan)
+    return ((p - pts) / h).reshape(-1), weights[:3] * (p_end - pe) / h, weights[3:] * log_so3(R_end @ Re.T) / h
+
+
+def pose_residuals(
+    r: np.ndarray, row: int, weights: np.ndarray, measured: tuple[Pose, Pose], gamma0: Gamma0, end: tuple[np.ndarray, np.ndarray]
+) -> None:
+    """The grasped ends' 12 residual rows from ``row``: ``weights`` (6,) x (s = 0 pose measured − the
+    estimate's (p0, R0); s = L pose measured − the model's ``end`` = (p (3,), R (3, 3))), rotations as
+    rotation vectors, world frame."""
+    start, stop = measured
+    r[row : row + 3] = weights[:3] * (start.p - gamma0.p0)
+    r[row + 3 : row + 6] = weights[3:] * log_so3(start.R @ gamma0.R0.T)
+    r[row + 6 : row + 9] = weights[:3] * (stop.p - end[0])
+    r[row + 9 : row + 12] = weights[3:] * log_so3(stop.R @ end[1].T)
+
+
+def damped_step(A: np.ndarray, r: np.ndarray, damping: float, out: np.ndarray) -> None:
+    """``out`` <- the Levenberg step (A^T A + δ I)^-1 A^T r, δ = ``damping`` x mean diagonal: the
+    compiled Cholesky, LU when the damped Gram matrix is not numerically positive definite."""
+    if not normal_solve_into(A, r, damping, out):
+        n = A.shape[1]
+        AtA = A.T @ A
+        AtA.flat[:: n + 1] += damping * (np.trace(AtA) / n)
+        out[:] = np.linalg.solve(AtA, A.T @ r)
+
+
+def golden_section(
+    f: Callable[[float], tuple[float, T]], a: float, b: float, iterations: int = REFINE_ITERATIONS
+) -> tuple[tuple[float, T], tuple[float, T]]:
+    """Golden-section search of the cost ``f(x)[0]`` on [a, b]: the last two evaluations (f(c), f(d)),
+    c < d, each (cost, what ``f`` found there)."""
+    invphi = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - invphi * (b - a), a + invphi * (b - a)
+    fc, fd = f(c), f(d)
+    for _ in range(iterations):
+        if fc[0] < fd[0]:
+            b, d, fd = d, c, fc
+            c = b - invphi * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + invphi * (b - a)
+            fd = f(d)
+    return fc, fd
+
+
+@dataclass(frozen=True)
+class BranchPoint:
+    """An equilibrium between the measured ends at stiffness θ: its Γ0, its model, and its RMS marker misfit [m]."""
+
+    theta: float
+    gamma0: Gamma0
+    model: RodModel
+    misfit: float
+
+
+class StiffnessSearch:
+    """θ at t = 0 on the branches of the model's equilibria between the measured ends (module doc):
+    within ``bounds`` (log α), a branch whose best RMS marker fit is worse than ``refit_m`` [m] calls for
+    ``grid`` fresh candidate searches (``initial``'s settings and random stream) spread over the range."""
+
+    def __init__(
+        self, context: PluginContext, adapted: AdaptedModel, bounds: tuple[float, float], refit_m: float, grid: int,
+        initial: CandidateSearch,
+    ) -> None:
+        self.context, self.adapted, self.bounds = context, adapted, bounds
+        self.refit_m, self.grid, self.initial = float(refit_m), int(grid), initial
+        self.plan = plan_points(context.model, context.marker_s)
+
+    def point(self, theta: float, gamma0: Gamma0, markers: np.ndarray, model: RodModel | None = None) -> BranchPoint:
+        """``gamma0`` as a point at θ, its misfit to ``markers`` (n_c, 3) [m] measured."""
+        model = model or self.adapted.at(theta)
+        return BranchPoint(theta, gamma0, model, marker_misfit(model, gamma0, self.plan, markers))
+
+    def solve_at(self, theta: float, near: BranchPoint, ends: tuple[Pose, Pose], markers: np.ndarray) -> BranchPoint | None:
+        """The equilibrium at θ between ``ends``, warm-started from ``near`` with its wrench scaled to θ;
+        None past a fold of the branch."""
+        f = math.exp(theta - near.theta)
+        g = near.gamma0
+        model = self.adapted.at(theta)
+        start, end = ends
+        try:
+            shape = solve_clamped_clamped(
+                model, (start.p, start.R), (end.p, end.R),
+                guess=np.concatenate([g.n0 * f, g.m0 * f]), check_stability=False, max_iterations=15, fallback=False,
+            )
+        except ConvergenceError:
+            return None
+        return self.point(theta, shape.gamma0, markers, model)
+
+    def branch(self, origin: BranchPoint, ends: tuple[Pose, Pose], markers: np.ndarray) -> list[BranchPoint]:
+        """``origin`` and the points of its branch up and down the range, each until the branch folds."""
+        lo, hi = self.bounds
+        found = [origin]
+        for direction in (1.0, -1.0):
+            near = origin
+            while lo - 1e-12 <= near.theta + direction * SWEEP_STEP <= hi + 1e-12:
+                nxt = self.solve_at(near.theta + direction * SWEEP_STEP, near, ends, markers)
+                if nxt is None:
+                    break  # the branch ends (a fold) before the range does
+                near = nxt
+                found.append(nxt)
+        return found
+
+    def candidates(self, theta0: float, gamma0: Gamma0, ends: tuple[Pose, Pose], markers: np.ndarray) -> list[BranchPoint]:
+        """The branch through (θ0, ``gamma0``); if none of it fits within ``refit_m`` (the start sat on a
+        branch the object is not on), also the branches of the best-fitting candidate equilibrium at
+        each of ``grid`` stiffnesses spread over the range (swept even when worse at its own stiffness:
+        off it, it may fit far better)."""
+        found = self.branch(self.point(theta0, gamma0, markers), ends, markers)
+        if min(p.misfit for p in found) > self.refit_m:
+            lo, hi = self.bounds
+            start, end = ends
+            for i in range(self.grid):
+                theta = lo + (i + 0.5) * (hi - lo) / self.grid
+                model = self.adapted.at(theta)
+                try:
+                    shape, _, _ = best_equilibrium(
+                        self.context, start, end, markers, self.initial.candidates, DEFAULT_SEED_SCALE, model, self.initial.rng,
+                    )
+                except DloctlError:
+                    continue
+                found += self.branch(self.point(theta, shape.gamma0, markers, model), ends, markers)
+        return found
+
+    def refine(
+        self, best: BranchPoint, ends: tuple[Pose, Pose], markers: np.ndarray, cost: Callable[[BranchPoint], float]
+    ) -> tuple[tuple[float, BranchPoint | None], tuple[float, BranchPoint | None]]:
+        """Golden section of ``cost`` over θ within one sweep step of ``best`` (solves warm-started from
+        it; a failed solve costs inf): the last two evaluations, see :func:`golden_section`."""
+        lo, hi = self.bounds
+
+        def f(theta: float) -> tuple[float, BranchPoint | None]:
+            p = self.solve_at(theta, best, ends, markers)
+            return (math.inf, None) if p is None else (cost(p), p)
+
+        return golden_section(f, max(best.theta - SWEEP_STEP, lo), min(best.theta + SWEEP_STEP, hi))
+
+
+class AdaptingStart(ShootingStart):
+    """Base of the estimators that adapt their model (an ``AdaptingEstimator``): the shooting start,
+    :attr:`adapted` (θ and ``unknowns`` on the configured model, rebuilt past ``refresh``) and
+    :attr:`search` (θ at t = 0 within ``bounds``, log α). :attr:`model`, what the loop integrates and
+    differentiates, is the adapted model in use."""
+
+    def __init__(
+        self, context: PluginContext, initial_candidates: int, unknowns: Unknowns, bounds: tuple[float, float],
+        refresh: float, refit_m: float, grid: int,
+    ) -> None:
+        super().__init__(context, initial_candidates)
+        self.adapted = AdaptedModel(context.model, unknowns, refresh)
+        self.search = StiffnessSearch(context, self.adapted, bounds, refit_m, grid, self._initial)
+
+    @property
+    def stiffness_scale(self) -> float:
+        """The estimate α of the object's (EIx, EIy, GJ) over the configured model's."""
+        return self.adapted.stiffness_scale
+
+    def set_stiffness(self, theta: float, force: bool = False, values: np.ndarray | None = None) -> float:
+        """:meth:`AdaptedModel.set` (θ and the unknowns' ``values``), :attr:`model` following it. Returns
+        the factor by which the model's uniform stiffness changed (1.0 if kept)."""
+        factor = self.adapted.set(theta, force, values)
+        self.model = self.adapted.model
+        return factor
