@@ -23,8 +23,10 @@ CHECK = textwrap.dedent(
     groups = ("dloctl.perception", "dloctl.estimator", "dloctl.jacobian", "dloctl.robot")
     loaded = [ep.load() for g in groups for ep in entry_points(group=g)]
     assert loaded, "no plugins installed?"
-    # the TUI's pure parts (view model, file follower, text panels, braille canvas) are Textual-free too
-    for name in ("dloctl.tui", "dloctl.tui.view", "dloctl.tui.follow", "dloctl.tui.text", "dloctl.tui.braille"):
+    # the TUI's pure parts (view model, clock measures, file follower, text panels, braille canvas,
+    # run status) are Textual-free too
+    for name in ("dloctl.tui", "dloctl.tui.view", "dloctl.tui.cycles", "dloctl.tui.follow", "dloctl.tui.text",
+                 "dloctl.tui.braille", "dloctl.tui.runstatus"):
         importlib.import_module(name)
     leaked = sorted(m for m in sys.modules if m == "textual" or m.startswith("textual."))
     print("LEAKED" if leaked else "CLEAN", len(loaded), leaked[:5])
