@@ -23,6 +23,7 @@ from dloctl.control.fold import GuardResult
 from dloctl.control.law import LawStep
 from dloctl.control.safety import Supervisor, Verdict
 from dloctl.loop import runner
+from dloctl.loop import step as shape_stepping
 from dloctl.loop.progress import LoopClock, ProgressMonitor
 from dloctl.loop.records import STATUS_INTERRUPTED, read_trace
 from dloctl.loop.rundir import RunWriteError
@@ -222,14 +223,14 @@ def test_a_supervisor_stop_reason_stops_the_arms_with_that_reason(tmp_path: Path
 
 
 def test_a_non_finite_step_is_never_commanded_and_the_record_says_why(tmp_path: Path, monkeypatch) -> None:
-    real, calls = runner.shape_step, []
+    real, calls = shape_stepping.shape_step, []
 
     def nan_at_5(*args: Any) -> LawStep:
         law = real(*args)
         calls.append(1)
         return LawStep(np.full_like(law.step, np.nan), law.gain_pinv, law.sigmas) if len(calls) == 5 else law
 
-    monkeypatch.setattr(runner, "shape_step", nan_at_5)
+    monkeypatch.setattr(shape_stepping, "shape_step", nan_at_5)
     trial = _trial(tmp_path, "task.timeout_s=10")
     summary = trial.run()
     assert summary.status == "safety_stop" and summary.reason.startswith("non-finite shape step")

@@ -4,7 +4,9 @@ release, time to 1 mm) and the cosine-similarity window (paper Table II).
 Two clocks (``clock=`` in the run config):
 
 - ``sim``: simulated time advances by ``dt_s`` at the end of every cycle that was not paused; the loop
-  runs as fast as it computes (batteries, tests). Needs a simulating robot.
+  runs as fast as it computes (batteries, tests) — but paused cycles, in which simulated time stands
+  still, are paced at ``dt_s`` on the wall clock (no rows written at machine speed while paused).
+  Needs a simulating robot.
 - ``realtime``: the loop is paced at ``dt_s`` on the monotonic clock (``time.perf_counter``): each
   cycle starts at t0 + k dt_s. A cycle that ends after its successor's start is an *overrun*: it is
   counted and recorded, and the schedule restarts from that moment (no burst of catch-up cycles, which
@@ -53,15 +55,22 @@ class LoopClock:
         self._next = t_wall0 + dt_s  # paced: scheduled start of the next cycle (wall clock)
         self._cycle_start = t_wall0
         self.first_cycle_s: float | None = None  # wall time of cycle 0 (set-up tail + t = 0 estimate) [s]
+        self._pause_next: float | None = None  # simulated, paused: wall time the next paused cycle may start [s]
 
     @property
     def kind(self) -> str:
         return "sim" if self.simulated else "realtime" if self.paced else "wall"
 
-    def wait(self) -> float:
+    def wait(self, paused: bool = False) -> float:
         """Paced: sleep until the next cycle's scheduled start (an overrun does not sleep and restarts the
-        schedule); returns this cycle's measured period [s]. Unpaced clocks return at once."""
+        schedule); returns this cycle's measured period [s]. Unpaced clocks return at once — except a
+        simulated clock during a pause (``paused``: this cycle held for one), which paces the paused
+        cycles at ``dt_s`` on the wall clock (see :meth:`_pace_pause`)."""
         if self.simulated:  # every period is dt_s: nothing to record
+            if paused:
+                self._pace_pause()
+            else:
+                self._pause_next = None
             return self.dt_s
         now = self.wall()
         self.last_overrun = False
@@ -85,6 +94,17 @@ class LoopClock:
         self._cycle_start = now
         self.periods.append(period)
         return period
+
+    def _pace_pause(self) -> None:
+        """Simulated time stands still in a pause, so nothing would pace its cycles: paused cycles are
+        kept ``dt_s`` apart on the wall clock (the first at once; one that took longer restarts the
+        schedule, no catch-up burst), so a pause writes rows at the control rate, not at machine speed."""
+        now = self.wall()
+        if self._pause_next is None or now >= self._pause_next:
+            self._pause_next = now + self.dt_s
+            return
+        self.sleep(self._pause_next - now)
+        self._pause_next += self.dt_s
 
     def jitter_ms(self) -> tuple[float, float]:
         """(standard deviation, largest deviation from dt_s) of the measured periods [ms]; NaN without cycles."""

@@ -1,22 +1,39 @@
-"""Trial set-up: seeded random gripper poses, attainable targets and initial shapes.
+"""Trial set-up: seeded random gripper poses, attainable targets and initial shapes, and the frozen
+:class:`TrialTask` they make.
 
 A random *attainable* target is the true object's stable equilibrium under random gripper poses in the
 task's workspace, so a perfect controller can reach it exactly; it needs a simulating robot
 (``robot.world``). On hardware, give ``task.target=points``.
+
+:func:`set_up_task` is the one task set-up: the runner, the twin (through :func:`draw_target`) and the
+sweep's repeatability reference use it. It holds no state and reads only its arguments: the same task
+config, the same generator state and the same simulated object give an equal task. Its one effect is
+the placement it asks of the simulating robot it is given (the target is drawn from where the object
+then is); on hardware (``sim=None``) it touches nothing.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
 from dloctl.config import TaskConfig, WorkspaceConfig
-from dloctl.contracts import Pose
+from dloctl.contracts import Pose, SimulatedWorld
 from dloctl.errors import ConfigError, ConvergenceError
+from dloctl.rod.ivp import plan_points
 from dloctl.rod.so3 import exp_so3, log_so3
+from dloctl.targets import read_target_file
 
-__all__ = ["pose_from_list", "random_poses", "attainable_shape", "tangent_frame", "carry", "target_poses"]
+__all__ = ["pose_from_list", "random_poses", "attainable_shape", "tangent_frame", "carry", "target_poses",
+           "initial_error_mm", "TrialTask", "DrawnTarget", "PlacingRobot", "draw_target", "set_up_task",
+           "SHAPE_NODES", "TARGET_DRAWS"]
+
+SHAPE_NODES = 21  # nodes of the rods each record carries (model at Γ̂0, true object in simulation), for the TUI
+TARGET_DRAWS = 40  # random target poses drawn before a random task gives up
 
 
 def pose_from_list(values: list[float], what: str) -> Pose:
@@ -130,3 +147,137 @@ def carry(world, poses_from: list[Pose], shape, poses_to: list[Pose], step_m: fl
 
 def initial_error_mm(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean(np.linalg.norm(a - b, axis=1)) * 1e3) if a.size else math.nan
+
+
+@dataclass(frozen=True, eq=False)
+class DrawnTarget:
+    """An attainable random target: marker points (n_c, 3) [m], the object's shape there (a RodShape)
+    and the gripper poses that carry it there (world frame)."""
+
+    points: np.ndarray
+    shape: Any
+    poses: tuple[Pose, ...]
+
+
+def draw_target(world: SimulatedWorld, rng: np.random.Generator, ws: WorkspaceConfig, length: float,
+                base: Pose | None, start_poses: list[Pose], start_shape: Any, start_markers: np.ndarray,
+                marker_s: np.ndarray, min_initial_error_mm: float,
+                accept: Callable[[list[Pose]], None] | None = None, draws: int = TARGET_DRAWS) -> DrawnTarget | None:
+    """Draw target poses near ``start_poses`` (object in ``start_shape``, markers ``start_markers``
+    (n_c, 3) [m]) until the object carried there (:func:`carry`, so on the same branch) puts its markers
+    at ``marker_s`` [m] at least ``min_initial_error_mm`` from the start. ``accept(poses)`` may refuse a
+    draw by raising (the twin's reachability check: its error propagates). None after ``draws`` draws."""
+    for _ in range(draws):
+        poses = target_poses(rng, ws, length, start_poses, base)
+        shape = None if poses is None else carry(world, start_poses, start_shape, poses)
+        if shape is None or poses is None:
+            continue
+        pts = np.array([shape.at(s).p for s in marker_s])  # where the object's markers would be
+        if initial_error_mm(pts, start_markers) < min_initial_error_mm:
+            continue
+        if accept is not None:
+            accept(poses)
+        return DrawnTarget(pts, shape, tuple(poses))
+    return None
+
+
+class PlacingRobot(Protocol):
+    """What the task set-up needs of a simulating robot (:class:`dloctl.contracts.SimulatingRobot` is one)."""
+
+    world: SimulatedWorld
+
+    def place(self, poses: list[Pose]) -> None:
+        """Put the grippers at ``poses`` and settle the object there."""
+        ...
+
+    def grippers(self) -> list[Pose]:
+        """The grippers' poses (world frame) [m, rotation]."""
+        ...
+
+
+@dataclass(frozen=True, eq=False)
+class TrialTask:
+    """One trial's task, fixed before the loop starts (world frame, SI).
+
+    ``target``: (n_c, 3) marker targets [m] (read-only); ``target_shape``/``target_poses``: the target's
+    shape and gripper poses where known (a random target), else None/(); ``initial_shape``: the simulated
+    object's shape as the loop starts (None on hardware); ``approach_to``: poses real arms are driven to
+    before the loop (``task.initial=poses`` on hardware), else None; ``plan``/``shape_plan``: the
+    configured model's plans of the marker arclengths and of ``SHAPE_NODES`` drawn nodes."""
+
+    target: np.ndarray
+    target_shape: Any
+    target_poses: tuple[Pose, ...]
+    initial_shape: Any
+    approach_to: tuple[Pose, ...] | None
+    plan: Any
+    shape_plan: Any
+
+
+def _frozen(a: Any) -> np.ndarray:
+    out = np.array(a, dtype=float)
+    out.setflags(write=False)
+    return out
+
+
+def _given_target(task: TaskConfig, object_name: str, marker_s: np.ndarray) -> np.ndarray | None:
+    """``task.target=points`` or ``file``: the target points (n_c, 3) [m]; None for a random target."""
+    if task.target == "points":
+        return np.asarray(task.target_points, dtype=float)
+    if task.target == "file":
+        return read_target_file(task.target_file, object_name, marker_s)
+    return None
+
+
+def _place_initial(task: TaskConfig, rng: np.random.Generator, length: float, base: Pose | None,
+                   sim: PlacingRobot | None) -> tuple[Pose, ...] | None:
+    """Put the simulated object at its initial shape (``task.initial``); returns the poses real arms
+    must be driven to first (``poses`` on hardware), else None. Raises ConfigError for what cannot be."""
+    world = None if sim is None else sim.world
+    if task.initial == "poses":
+        init = [pose_from_list(v, f"task.initial_poses[{i}]") for i, v in enumerate(task.initial_poses)]
+        if sim is None:
+            return tuple(init)  # driven there at the start of the run, under its clean-up
+        sim.place(init)
+        if sim.world.shape is not None and sim.world.shape.stable is False:
+            raise ConfigError(
+                "task.initial_poses: the simulated object has only an unstable equilibrium between "
+                "these poses (a real one would snap away); move the grippers"
+            )
+    elif task.initial == "current":
+        if world is not None and world.shape is None:
+            raise ConfigError("task.initial=current: the simulating robot has not placed its object anywhere; use task.initial=random or poses")
+    elif sim is not None:
+        init, _ = attainable_shape(sim.world, rng, task, length, base)
+        sim.place(init)
+    else:
+        raise ConfigError("task.initial=random needs a simulating robot (robot=sim_rod); on hardware use "
+                          "task.initial=current (start where the arms are) or task.initial=poses")
+    return None
+
+
+def set_up_task(task: TaskConfig, object_name: str, model: Any, marker_s: np.ndarray, rng: np.random.Generator,
+                base: Pose | None, sim: PlacingRobot | None) -> TrialTask:
+    """The trial's task: the initial shape (``task.initial``, placed through ``sim``), the target
+    (``task.target``; a random one drawn from the placed shape) and the model's plans. ``rng`` is the
+    trial's generator (consumed in order: initial poses, then target draws). Raises ConfigError."""
+    given = _given_target(task, object_name, marker_s)
+    approach_to = _place_initial(task, rng, model.length, base, sim)
+    initial_shape = None if sim is None else sim.world.shape
+    drawn = None
+    if given is None:
+        if sim is None:
+            raise ConfigError("task.target=random needs a simulating robot (robot=sim_rod); on hardware give task.target=points or task.target=file")
+        w = sim.world
+        drawn = draw_target(w, rng, task.workspace, model.length, base, sim.grippers(), w.shape, w.markers(),
+                            w.marker_s, task.min_initial_error_mm)
+        if drawn is None:
+            raise ConfigError(f"no attainable random target found in task.workspace after {TARGET_DRAWS} draws; widen it or lower task.min_initial_error_mm")
+    return TrialTask(
+        target=_frozen(given if drawn is None else drawn.points),
+        target_shape=None if drawn is None else drawn.shape,
+        target_poses=() if drawn is None else drawn.poses,
+        initial_shape=initial_shape, approach_to=approach_to,
+        plan=plan_points(model, marker_s),
+        shape_plan=plan_points(model, np.linspace(0.0, model.length, SHAPE_NODES)),
+    )

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from dloctl.errors import ConfigError, ConvergenceError
+from dloctl.loop.setup import SimulatedSetUp, simulated_task
 from dloctl.sweep.battery import PerturbationConfig
 from dloctl.sweep.plan import TrialSpec
 
@@ -35,17 +36,16 @@ class Reference:
                 "initial_poses": self.initial_poses}
 
 
-def reference_of(rc: Any) -> tuple[Reference, Any]:
-    """Set up (not run) the trial of RunConfig ``rc``; return its Reference and the trial (close it)."""
-    from dloctl.loop.runner import build_trial, shape_points
+def reference_of(rc: Any) -> tuple[Reference, SimulatedSetUp]:
+    """Set up (not run) the task of RunConfig ``rc`` as its trial would (:func:`simulated_task`: the
+    robot and the task only); return its Reference and the set-up (close it)."""
+    from dloctl.loop.runner import shape_points
     from dloctl.rod.so3 import log_so3
 
-    trial = build_trial(rc, [])
-    if trial.world is None:
-        raise ConfigError("a repeatability battery needs a simulating robot (robot=sim_rod) to draw its target")
-    poses = [[*g.p.tolist(), *log_so3(g.R).tolist()] for g in trial.plugins.robot.grippers()]
-    shape = shape_points(trial.target_shape) if trial.target_shape is not None else None
-    return Reference(rc.seed, np.asarray(trial.target, dtype=float), shape, poses), trial
+    setup = simulated_task(rc, "a repeatability battery")
+    poses = [[*g.p.tolist(), *log_so3(g.R).tolist()] for g in setup.robot.grippers()]
+    shape = shape_points(setup.task.target_shape) if setup.task.target_shape is not None else None
+    return Reference(rc.seed, np.asarray(setup.task.target, dtype=float), shape, poses), setup
 
 
 def _ball(rng: np.random.Generator, radius: float) -> np.ndarray:
@@ -54,16 +54,17 @@ def _ball(rng: np.random.Generator, radius: float) -> np.ndarray:
     return v / np.linalg.norm(v) * radius * rng.uniform() ** (1.0 / 3.0)
 
 
-def perturbed_poses(trial: Any, reference: Reference, perturbation: PerturbationConfig,
-                    rng: np.random.Generator, tries: int = 20) -> list[list[float]]:
+def perturbed_poses(setup: SimulatedSetUp, reference: Reference, perturbation: PerturbationConfig,
+                    rng: np.random.Generator, separation_margin: float, tries: int = 20) -> list[list[float]]:
     """The reference's initial poses moved within ``perturbation``, such that the true object has a
-    stable equilibrium and the grippers stay within the supervisor's separation limit."""
+    stable equilibrium and the grippers stay within the supervisor's separation limit
+    (``controller.safety.separation_margin``: at most L (1 - margin) apart)."""
     from dloctl.contracts import Pose
     from dloctl.rod.so3 import exp_so3, log_so3
 
-    world = trial.world
-    length = trial.model.length
-    max_sep = length * (1.0 - trial.cfg.controller.safety.separation_margin)
+    world = setup.context.world
+    length = setup.context.model.length
+    max_sep = length * (1.0 - separation_margin)
     last = "no try"
     for _ in range(tries):
         poses = []
@@ -95,17 +96,16 @@ def repeatability_trials(
 ) -> tuple[Reference, list[TrialSpec]]:
     """Trials reaching the target of RunConfig ``rc`` (its seed is the reference seed) from perturbed
     initial shapes, one per seed; the perturbation of seed k is drawn from ``default_rng([ref, k])``."""
-    reference, trial = reference_of(rc)
+    reference, setup = reference_of(rc)
     try:
         specs = []
         for seed in seeds:
             rng = np.random.default_rng([reference.seed, seed])
-            poses = perturbed_poses(trial, reference, perturbation, rng)
+            poses = perturbed_poses(setup, reference, perturbation, rng, rc.controller.safety.separation_margin)
             specs.append(TrialSpec(seed, {
                 "task.target": "points", "task.target_points": reference.target.tolist(),
                 "task.initial": "poses", "task.initial_poses": poses,
             }))
     finally:
-        for plugin in (trial.plugins.perception, trial.plugins.robot):
-            plugin.close()
+        setup.close()
     return reference, specs

@@ -40,7 +40,7 @@ from dloctl import registry
 from dloctl.config import build_model, compose_config
 from dloctl.contracts import PluginContext, Pose
 from dloctl.errors import ConfigError
-from dloctl.loop.task import attainable_shape, carry, initial_error_mm, pose_from_list, target_poses
+from dloctl.loop.task import TARGET_DRAWS, attainable_shape, draw_target, pose_from_list
 from dloctl.natnet.server import Faults
 from dloctl.targets import target_document
 from dloctl.twin.arms import SimArms
@@ -145,20 +145,20 @@ class Twin:
         self.cable_error: str | None = None
 
     def _target(self, init: list[Pose], shape: Any, truth: CellTruth, kin: Any) -> tuple[np.ndarray, list[Pose]]:
+        """An attainable random target (the loop's own :func:`dloctl.loop.task.draw_target`) whose poses
+        the arms reach (inverse kinematics; an unreachable draw raises ConfigError: draw another cell)."""
         init_pts = np.array([shape.at(s).p for s in self.marker_s])
-        ws = self.rc.task.workspace
-        for _ in range(40):
-            poses = target_poses(self.rng, ws, self.model.length, init, self.base)
-            got = None if poses is None else carry(self.world, init, shape, poses)
-            if got is None or poses is None:
-                continue
-            pts = np.array([got.at(s).p for s in self.marker_s])
-            if initial_error_mm(pts, init_pts) < self.rc.task.min_initial_error_mm:
-                continue
+
+        def reachable(poses: list[Pose]) -> None:
             for a, p in zip(truth.arms, poses, strict=True):
                 solve_ik(kin, ee_target(a, transform(p.R, p.p)))  # reachable, or ConfigError: draw another cell
-            return pts, poses
-        raise ConfigError("twin: no attainable random target found in task.workspace after 40 draws")
+
+        task = self.rc.task
+        drawn = draw_target(self.world, self.rng, task.workspace, self.model.length, self.base, init, shape, init_pts,
+                            self.marker_s, task.min_initial_error_mm, accept=reachable)
+        if drawn is None:
+            raise ConfigError(f"twin: no attainable random target found in task.workspace after {TARGET_DRAWS} draws")
+        return drawn.points, list(drawn.poses)
 
     # ------------------------------------------------------------------ the cable step (franky-sim's thread)
     def _on_tick(self, arms: SimArms) -> None:

@@ -1,0 +1,188 @@
+"""The shape step (paper Algorithm 1, lines 3–7): estimate Γ̂0, compute the Jacobian, take eq. (2)'s
+step (with the whole-shape null-space term, the fold guard, a probing Jacobian's trust and the trust
+region) and turn Γ0,k+1 into the grippers' target poses.
+
+Frames and units: marker errors and positions are world-frame [m]; Γ0 is the rod's base state (p0 [m],
+R0, n0 [N], m0 [N m]); gripper targets are world-frame poses. Times in ``timing`` are [ms].
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, TypeVar
+
+import numpy as np
+
+from dloctl.config import ControllerConfig
+from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose
+from dloctl.control.fold import fold_margin
+from dloctl.control.law import LawStep, null_space_step, shape_step
+from dloctl.loop.state import LoopState, StepResult
+from dloctl.loop.task import SHAPE_NODES, TrialTask
+from dloctl.rod import Gamma0
+from dloctl.rod.ivp import plan_points, positions_at
+from dloctl.rod.so3 import exp_so3, log_so3
+
+__all__ = ["ShapeStep", "finite"]
+
+_T = TypeVar("_T")
+
+
+def finite(*arrays: Any) -> bool:
+    """All elements finite. A sum is NaN or ±inf as soon as one element is (and also, conservatively,
+    when finite elements near 1e308 overflow), so one running sum decides."""
+    total = 0.0
+    for a in arrays:
+        total += a.sum()  # the method: ~1 us per small array, a third of np.all(np.isfinite(...))
+    return math.isfinite(total)
+
+
+class ShapeStep:
+    """The shape step of one trial: its controller settings, configured model, task and plugins
+    (``estimator``, ``jacobian``; ``adapting``: the estimator exposes an adapted ``model``)."""
+
+    def __init__(self, controller: ControllerConfig, model: Any, marker_s: np.ndarray, arms: int, task: TrialTask,
+                 estimator: Any, jacobian: Any, adapting: bool) -> None:
+        self.c, self.model, self.marker_s, self.arms = controller, model, marker_s, arms
+        self.target, self.target_poses = task.target, list(task.target_poses)
+        self.estimator, self.jacobian, self.adapting = estimator, jacobian, adapting
+        self._planned: tuple[Any, Any, Any] = (model, task.plan, task.shape_plan)  # (model, its plans)
+        self.plan, self.shape_plan = task.plan, task.shape_plan
+
+    def plans_for(self, model: Any) -> tuple[Any, Any]:
+        """The control-point and drawing plans for ``model``: the configured model's when its
+        integration grid is the same (an adapted copy usually is), else planned anew (a plan locates
+        arclengths on one grid; on another it would read the wrong points)."""
+        if model is not self._planned[0]:
+            g, g0 = model.grid, self.model.grid
+            if g.n == g0.n and np.array_equal(g.s, g0.s):
+                self._planned = (model, self.plan, self.shape_plan)
+            else:
+                self._planned = (model, plan_points(model, self.marker_s), plan_points(model, np.linspace(0.0, model.length, SHAPE_NODES)))
+        return self._planned[1], self._planned[2]
+
+    def grasped(self, ends: list[_T]) -> list[_T]:
+        """Of the (s = 0, s = L) ends' increments or poses, those an arm holds: both, or only s = L with one arm."""
+        return ends[1:] if self.arms == 1 else ends
+
+    def end_increments(self, step: np.ndarray, jac: JacobianResult) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per grasped end, the linearised increment (Δp, Δθ) of eq. (2)'s step: ΔΓ0's own p0, θ0 at
+        s = 0, J_end ΔΓ0 at s = L (only the latter with one arm)."""
+        assert jac.J_end is not None
+        d_end = jac.J_end @ step
+        return self.grasped([(step[:3], step[3:6]), (d_end[:3], d_end[3:])])
+
+    def limit_step(self, law: LawStep, incs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[LawStep, float]:
+        """Scale eq. (2)'s step so no grasped end's linearised increment exceeds the trust region.
+        Returns the step and the factor applied (1.0: unchanged)."""
+        c = self.c
+        max_t = c.step_limit * c.safety.max_speed_m_s / c.translation_gain
+        max_r = c.step_limit * c.safety.max_angular_speed_rad_s / c.rotation_gain
+        factor = 1.0
+        for dp, dr in incs:
+            factor = min(factor, max_t / max(float(np.linalg.norm(dp)), 1e-300),
+                         max_r / max(float(np.linalg.norm(dr)), 1e-300))
+        if factor >= 1.0:
+            return law, 1.0
+        return LawStep(law.step * factor, law.gain_pinv * factor, law.sigmas), factor
+
+    def __call__(self, st: LoopState, frame: Frame, grippers: list[Pose], gain: float, timing: dict[str, float], t1: float) -> StepResult:
+        """Estimate Γ̂0, take eq. (2)'s step (fold guard, trust region) and set the arms' targets; the
+        estimation (since ``t1``, the end of perception) and Jacobian times go into ``timing`` [ms]. A
+        non-finite Γ̂0, step or target leaves Γ0,k+1 and the targets as they were and is returned as the
+        step's ``fault``."""
+        st.since_update = 0
+        eps = (self.target - frame.markers).reshape(-1)
+        gamma_hat, model = self._estimate(st, frame, grippers, eps)
+        t2 = time.perf_counter()
+        timing["estimation"] = (t2 - t1) * 1e3
+        if not finite(gamma_hat.p0, gamma_hat.R0, gamma_hat.n0, gamma_hat.m0):
+            timing["jacobian"] = 0.0
+            return StepResult(np.full_like(self.target, np.nan), t2, fault="non-finite estimate Γ̂0 from the estimator")
+        st.gamma_hat = gamma_hat
+        plan, shape_plan = self.plans_for(model)
+        jac = self.jacobian.compute(model, gamma_hat, plan)
+        st.jac_prev = jac
+        t3 = time.perf_counter()
+        timing["jacobian"] = (t3 - t2) * 1e3
+        out = StepResult(jac.points, t3)
+        out.model_shape, _, _ = positions_at(model, gamma_hat, shape_plan)
+        law, incs = self._law(st, jac, eps, grippers, gain, model, gamma_hat, plan, out)
+        if not finite(law.step):
+            out.fault = "non-finite shape step ΔΓ0 (Jacobian or law)"
+            return out
+        gamma_next = gamma_hat.perturbed(law.step)
+        targets = self._targets(st, jac, gamma_hat, gamma_next, grippers, incs, model, plan)
+        if not finite(*(t.p for t in targets), *(t.R for t in targets)):
+            out.fault = "non-finite gripper target"
+            return out
+        st.gamma_next = gamma_next
+        st.targets_out = targets
+        st.last_sigma = law.sigma_min
+        st.gain_pinv_prev = law.gain_pinv
+        st.cosines.predict((jac.J @ law.step).reshape(-1, 3))
+        return out
+
+    def _estimate(self, st: LoopState, frame: Frame, grippers: list[Pose], eps: np.ndarray) -> tuple[Gamma0, Any]:
+        """Γ̂0 (the estimator's initialize at the start or after a reset, else its update) and the model
+        it holds for (an adapting estimator's adapted copy, else the configured one)."""
+        data = EstimatorInput(frame, eps, grippers, st.gamma_hat, st.gamma_next,
+                              None if st.gain_pinv_prev is None else st.gain_pinv_prev @ eps,
+                              extra={"jacobian": st.jac_prev},
+                              wrenches=None if st.wrenches is None else np.asarray(st.wrenches, dtype=float))
+        gamma_hat = self.estimator.initialize(data) if st.gamma_hat is None else self.estimator.update(data)
+        return gamma_hat, (self.estimator.model if self.adapting else self.model)
+
+    def _law(self, st: LoopState, jac: JacobianResult, eps: np.ndarray, grippers: list[Pose], gain: float, model: Any,
+             gamma_hat: Gamma0, plan: Any, out: StepResult) -> tuple[LawStep, list[tuple[np.ndarray, np.ndarray]] | None]:
+        """Eq. (2)'s step ΔΓ0 with the null-space term, the fold guard (its margin into ``out``), a
+        probing Jacobian's trust and the trust region; returns it and its grasped ends' linearised
+        increments (None without J_end)."""
+        c = self.c
+        law = shape_step(jac, eps, gain, c.damping)
+        if c.shape_gain > 0 and self.target_poses and jac.J_end is not None:
+            # the whole shape: what the markers leave free brings the ends towards the target's end poses
+            e_u = np.concatenate([np.concatenate([t.p - g.p, log_so3(t.R @ g.R.T)])
+                                  for g, t in zip(grippers, self.target_poses, strict=True)])  # per arm, as grippers
+            law = LawStep(law.step + null_space_step(jac, self.arms, e_u, gain * c.shape_gain), law.gain_pinv, law.sigmas)
+        if st.guard is not None:
+            guarded = st.guard.apply(law.step, jac, model, gamma_hat, plan)
+            out.fold_h, out.fold_active, out.fold_barrier = guarded.margin, guarded.active, guarded.barrier
+            if guarded.active:
+                st.guard_cycles += 1
+                st.barrier_cycles += guarded.barrier
+                law = LawStep(guarded.step, law.gain_pinv, law.sigmas)
+        else:
+            out.fold_h = fold_margin(jac, model.length)
+        if not jac.trust >= 1.0:  # the Jacobian asks for a probing step (ObservingJacobian); NaN: no step
+            t = float(jac.trust) if jac.trust > 0.0 else 0.0
+            law = LawStep(law.step * t, law.gain_pinv * t, law.sigmas)
+        incs = self.end_increments(law.step, jac) if jac.J_end is not None else None
+        if c.step_limit > 0 and incs is not None:
+            law, factor = self.limit_step(law, incs)
+            if factor != 1.0:
+                incs = self.end_increments(law.step, jac)
+        return law, incs
+
+    def _targets(self, st: LoopState, jac: JacobianResult, gamma_hat: Gamma0, gamma_next: Gamma0, grippers: list[Pose],
+                 incs: list[tuple[np.ndarray, np.ndarray]] | None, model: Any, plan: Any) -> list[Pose]:
+        """The grippers' targets for Γ0,k+1 (``st.end_targets``, see ControllerConfig.end_targets)."""
+        # Targets are the model's end-pose increments from Γ̂0 to Γ0,k+1 applied to the
+        # measured grippers: when Γ̂0 sits exactly at the grippers (kinematic estimator)
+        # this is the paper's absolute target; when the estimate follows the shape
+        # (fit), a model-vs-reality offset of the ends never moves the arms.
+        if st.end_targets == "absolute":
+            # Algorithm 1 as written: the arms go to the end poses of the IVP of Γ0,k+1 (the paper's
+            # [e_t, e_a]), not by increments from where they are
+            _, pe, Re = positions_at(model, gamma_next, plan)
+            absolute = self.grasped([Pose(gamma_next.p0, gamma_next.R0), Pose(pe, Re)])
+            incs = [(t.p - g.p, log_so3(t.R @ g.R.T)) for g, t in zip(grippers, absolute, strict=True)]
+        elif st.end_targets != "tangent" or incs is None:
+            # the paper's: integrate Γ0,k+1 and take the chord to its end poses (with
+            # "tangent", the linearised increments above: the two ends move in exactly the
+            # ratio the Jacobian assumed, see ControllerConfig.end_targets)
+            _, pe, Re = positions_at(model, gamma_next, plan)
+            incs = self.grasped([(gamma_next.p0 - gamma_hat.p0, log_so3(gamma_next.R0 @ gamma_hat.R0.T)),
+                                 (pe - jac.end_pose.p, log_so3(Re @ jac.end_pose.R.T))])
+        return [Pose(g.p + dp, exp_so3(dr) @ g.R) for g, (dp, dr) in zip(grippers, incs, strict=False)]
