@@ -202,9 +202,49 @@ def _max_diff(a: list[Any] | None, b: list[Any] | None) -> float:
         return math.inf
     if x.size == 0:
         return 0.0
+    return float(np.max(_abs_diff(x, y)))
+
+
+def _abs_diff(x: Any, y: Any) -> Any:
+    """|x - y| elementwise for arrays of one shape, NaN = NaN giving 0 and any other NaN inf."""
+    import numpy as np
+
     d = np.abs(x - y)
     d[np.isnan(x) & np.isnan(y)] = 0.0
-    return float(np.max(np.where(np.isnan(d), np.inf, d)))
+    return np.where(np.isnan(d), np.inf, d)
+
+
+def _stacked(rows: list[dict[str, Any]], key: str) -> Any:
+    """``rows``' ``key`` values as one array (n_rows, ...), or None when they do not stack (ragged)."""
+    import numpy as np
+
+    try:
+        return np.array([r.get(key) or [] for r in rows], dtype=float)
+    except (ValueError, TypeError):
+        return None
+
+
+def _column_diffs(recorded: list[dict[str, Any]], replayed: list[dict[str, Any]], key: str) -> tuple[list[float], Any]:
+    """(per cycle: :func:`_max_diff` of ``key``, replayed - recorded as one array or None), in one array
+    operation over all cycles when every cycle's values have one shape (the usual case: per-row numpy
+    costs ~20 us a row), else cycle by cycle."""
+    n = min(len(recorded), len(replayed))
+    x, y = _stacked(recorded[:n], key), _stacked(replayed[:n], key)
+    if x is None or y is None or x.shape != y.shape:
+        return [_max_diff(a.get(key), b.get(key)) for a, b in zip(recorded, replayed, strict=False)], None
+    if x.size == 0:
+        return [0.0] * n, y - x
+    d = _abs_diff(x, y).reshape(n, -1)
+    return d.max(axis=1).tolist(), y - x
+
+
+def _command_diff(rec: list[Any] | None, rep: list[Any] | None) -> list[Any]:
+    """replayed - recorded twists (nested lists), or [] if the shapes differ."""
+    import numpy as np
+
+    c_rec = np.asarray(rec or [], dtype=float)
+    c_rep = np.asarray(rep or [], dtype=float)
+    return (c_rep - c_rec).tolist() if c_rec.shape == c_rep.shape else []
 
 
 def compare(recorded: list[dict[str, Any]], replayed: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
@@ -212,18 +252,18 @@ def compare(recorded: list[dict[str, Any]], replayed: list[dict[str, Any]]) -> t
     v [m/s], ω [rad/s]), Γ̂0, Γ0,k+1, and the cosine of predicted vs measured marker motion."""
     import numpy as np
 
+    keys = ("gamma_hat", "gamma_next", "commands")
+    diff_max = {k: _column_diffs(recorded, replayed, k) for k in keys}
+    commands = diff_max["commands"][1]
+    command_diffs = commands.tolist() if commands is not None else [
+        _command_diff(a.get("commands"), b.get("commands")) for a, b in zip(recorded, replayed, strict=False)]
     out = []
-    for rec, rep in zip(recorded, replayed, strict=False):
-        c_rec = np.asarray(rec.get("commands") or [], dtype=float)
-        c_rep = np.asarray(rep.get("commands") or [], dtype=float)
-        diff = (c_rep - c_rec).tolist() if c_rec.shape == c_rep.shape else []
-        keys = ("gamma_hat", "gamma_next", "commands")
+    for i, (rec, rep) in enumerate(zip(recorded, replayed, strict=False)):
         exact = all((rec.get(k) or []) == (rep.get(k) or []) for k in keys)
         out.append({
             "iteration": rep["iteration"], "commands_recorded": rec.get("commands"), "commands_replayed": rep.get("commands"),
-            "command_diff": diff, "command_diff_max": _max_diff(rec.get("commands"), rep.get("commands")),
-            "gamma_hat_diff_max": _max_diff(rec.get("gamma_hat"), rep.get("gamma_hat")),
-            "gamma_next_diff_max": _max_diff(rec.get("gamma_next"), rep.get("gamma_next")),
+            "command_diff": command_diffs[i], "command_diff_max": diff_max["commands"][0][i],
+            "gamma_hat_diff_max": diff_max["gamma_hat"][0][i], "gamma_next_diff_max": diff_max["gamma_next"][0][i],
             "identical": exact, "cosine": rep.get("cosine"), "cosine_recorded": rec.get("cosine"),
         })
 
@@ -292,9 +332,10 @@ def replay_main(args: list[str]) -> int:
 
     replayed = read_trace(str(run_dir / "trace.jsonl")) if (run_dir / "trace.jsonl").exists() else []
     per_cycle, total = compare(rec.rows, replayed)
-    with open(run_dir / "replay.jsonl", "w", encoding="utf-8") as fh:
-        for row in per_cycle:
-            fh.write(json.dumps(_finite_json(row)) + "\n")
+    import orjson
+
+    with open(run_dir / "replay.jsonl", "wb") as fh:  # orjson writes NaN and inf as null, as _finite_json does
+        fh.writelines(orjson.dumps(row, option=orjson.OPT_APPEND_NEWLINE) for row in per_cycle)
     total["source"] = str(rec.path)
     if rec.truncated:  # a recording cut short (a killed writer): the replay could only go as far as the cut
         last = rec.rows[-1]
