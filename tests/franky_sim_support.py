@@ -52,10 +52,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from dloctl.twin.arms import ERROR_NAMES  # libfranka's franka::Errors in wire order: one list for these tests and the twin
 from dloctl.twin.fr3 import RobotSide
 
-__all__ = ["SimServer", "start_sim", "free_loopback_hosts", "ERROR_NAMES", "ARM_SPACING_M"]
+__all__ = ["SimServer", "start_sim", "free_loopback_hosts", "ERROR_NAMES", "ARM_SPACING_M", "StopMeasurement", "measure_stop"]
 
 ARM_SPACING_M = 1.2  # the simulated arms' bases along the scene's y axis (an FR3 reaches 0.855 m)
 FRANKA_PORTS = (1337, 1338)  # libfranka's robot and gripper command ports (fixed by the protocol)
@@ -161,6 +163,68 @@ def running_sim(n_arms: int) -> Iterator[SimServer]:
         yield server
     finally:
         server.close()
+
+
+# ---------------------------------------------------------------------------------------- stopping
+REST_TOL_M = 1e-4  # "at rest": within 0.1 mm of where the arm ends (franky-sim's joint damper settles slowly below that)
+ZERO_SPEED_M_S = 1e-5  # the commanded velocity is "zero" below 10 um/s (float32 on the wire; franky-sim echoes its measured velocity once idle)
+
+
+@dataclass
+class StopMeasurement:
+    """How one arm stopped, in robot time from the state read just before its last command: when the
+    commanded EE velocity (the robot's echo O_dP_EE_c) reached zero, when the EE came within REST_TOL_M of
+    where it rests [s], and how far the EE travelled meanwhile [m]; ``speed_m_s``: the commanded speed then."""
+
+    speed_m_s: float
+    commanded_zero_s: float
+    rest_s: float
+    distance_m: float
+
+
+def _ee_state(robot: Any, i: int) -> tuple[float, Any, float]:
+    s = robot.raw_state(i)
+    return float(s.time.to_sec()), np.asarray(s.O_T_EE.matrix, dtype=float)[:3, 3], float(np.linalg.norm(s.O_dP_EE_c.linear))
+
+
+def measure_stop(robot: Any, twists: Any, how: str, arm: int = 0, timeout_s: float = 60.0, dt_s: float = 0.01) -> StopMeasurement:
+    """Drive ``twists`` (n_arms, 6) in the loop's pattern until arm ``arm``'s commanded EE velocity has
+    reached the twist's speed, then stop commanding: ``how`` = "watchdog" (nothing more is sent: the
+    loop died) or "stop" (``robot.stop()``, in another thread, as the loop's clean-up may call it). Samples
+    the arm's state until it stays within 1 um for 0.1 s of robot time. Raises AssertionError if it does
+    not come to rest within ``timeout_s`` (wall)."""
+    speed = float(np.linalg.norm(np.asarray(twists)[arm, :3]))
+    deadline = time.monotonic() + timeout_s
+    while True:
+        t0 = time.perf_counter()
+        robot.grippers()
+        if abs(_ee_state(robot, arm)[2] - speed) < 1e-4 * max(speed, 1e-3) or time.monotonic() > deadline:
+            break
+        robot.command(twists, dt_s)
+        time.sleep(max(0.0, dt_s - (time.perf_counter() - t0)))
+    robot.command(twists, dt_s)  # the last command, at full speed
+    t_last, p_last, _ = _ee_state(robot, arm)  # read just before it went out
+    stopper = threading.Thread(target=robot.stop) if how == "stop" else None
+    if stopper is not None:
+        stopper.start()
+    samples = [(t_last, p_last, speed)]
+    while time.monotonic() < deadline:
+        time.sleep(0.002)
+        t, p, c = _ee_state(robot, arm)
+        if t != samples[-1][0]:
+            samples.append((t, p, c))
+        quiet = [x for x in samples if x[0] >= t - 0.1]
+        if t - samples[0][0] > 0.2 and quiet[0][0] <= t - 0.1 + 0.005 and max(float(np.linalg.norm(x[1] - p)) for x in quiet) < 1e-6:
+            break
+    else:
+        raise AssertionError(f"arm {arm} did not come to rest within {timeout_s} s")
+    if stopper is not None:
+        stopper.join(timeout_s)
+    p_end = samples[-1][1]
+    zero = next((x[0] for x in samples if x[2] < ZERO_SPEED_M_S), np.nan)
+    moving = [x[0] for x in samples if float(np.linalg.norm(x[1] - p_end)) >= REST_TOL_M]
+    rest = next((x[0] for x in samples if x[0] > (moving[-1] if moving else -np.inf)), samples[0][0])
+    return StopMeasurement(speed, zero - t_last, rest - t_last, float(np.linalg.norm(p_end - p_last)))
 
 
 # ---------------------------------------------------------------------------------------- the server process

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from dloctl_plugins.robots import franka
 from franky_sim_support import SimServer
-from test_franka_sim import arm_params, drive, settle
+from test_franka_sim import arm_params, drive, drive_for, settle
 
 from dloctl import registry
 from dloctl.conformance import scene_context
@@ -43,7 +43,7 @@ def test_a_fast_rotation_and_its_stop_stay_within_the_fr3_joint_limits(sim: SimS
         start = r.grippers()  # type: ignore[attr-defined]
         tw = np.zeros((2, 6))
         tw[0, 5], tw[1, 3] = 0.6, 0.6
-        drive(r, tw, 40)
+        drive_for(r, tw, 0.3)  # 0.3 s of robot time: the ramp to full speed (0.19 s at factor 0.2), then on at speed
         end = settle(r)  # the watchdog's brake ends the motion
         assert r.fault is None, r.fault  # type: ignore[attr-defined]
         for i in range(2):
@@ -110,3 +110,33 @@ def test_a_reflex_past_the_wire_orders_index_23_reaches_libfranka_by_its_name(si
         r.recover()  # type: ignore[attr-defined]
         r.close()  # type: ignore[attr-defined]
 
+
+
+@pytest.mark.parametrize("factor", [0.2, 1.0])
+@pytest.mark.parametrize("how", ["stop", "watchdog"])
+def test_the_arm_brakes_at_the_fr3s_deceleration_when_commands_stop(sim: SimServer, factor: float, how: str) -> None:
+    """From 0.1 m/s (the default max_speed_m_s) the arm brakes at the deceleration its joints allow, up to the
+    FR3's Cartesian limit, not at the smooth motions' share, within the emulated FR3's joint limits.
+    Measured (benchmarks/bench_franka_stop.py, franky-sim's start pose): stop() at rest after 55-62 ms, 3.1-3.4 mm;
+    the watchdog (the last motion's 30 ms hold, then the brake) 85-92 ms, 6.1-6.4 mm. Before (the configured
+    1 m/s^2 at the smooth factor): stop() 81-85 ms, 5.1-5.2 mm; the watchdog 223-224 ms, 13.5-13.6 mm.
+    Bounds: stop() the aim (0.1 s, 5 mm); the watchdog the same after its hold: 0.1 s + hold and
+    0.1 m/s x hold + 4 mm (the hold's 3 mm are the watchdog's by design, docs/franka.md "Stopping")."""
+    from franky_sim_support import measure_stop
+
+    before = len(sim.limits(0)["violations"])
+    r = build(sim, factor)
+    r.open()  # type: ignore[attr-defined]
+    try:
+        tw = np.zeros((2, 6))
+        tw[0, 0] = 0.1 if how == "stop" else -0.1  # one way, then back: the arm stays where it started
+        m = measure_stop(r, tw, how)
+        hold = 0.0 if how == "stop" else r.watchdog_s  # type: ignore[attr-defined]
+        assert r.fault is None, r.fault  # type: ignore[attr-defined]  # no reflex: the brake keeps the joints' limits
+        assert len(sim.limits(0)["violations"]) == before, sim.limits(0)
+        assert m.rest_s <= 0.1 + hold and m.distance_m <= 0.1 * hold + 5e-3 - (1e-3 if hold else 0.0), m
+        assert m.distance_m > 0.1 * hold  # it did run at speed until commands stopped (the test could fail)
+    finally:
+        if r.fault is not None:  # type: ignore[attr-defined]
+            r.recover()  # type: ignore[attr-defined]
+        r.close()  # type: ignore[attr-defined]

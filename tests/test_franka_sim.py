@@ -103,7 +103,6 @@ def test_connect_and_read_state(robot: object) -> None:
 def test_velocity_motions_move_each_end_effector_by_the_commanded_amount(robot: object) -> None:
     v = np.array([[0.03, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, -0.02, 0.015, 0.0, 0.0, 0.0]])
     start = robot.grippers()  # type: ignore[attr-defined]
-    t_start = np.array(robot.status()["robot_time_s"])  # type: ignore[attr-defined]
     # on the wire: once franky's ramp is over, the twist libfranka sends is the commanded one (the robot
     # echoes it as O_dP_EE_c; the rod end is the hand's TCP by default, so no lever arm; bases unrotated)
     sent = [np.zeros(6), np.zeros(6)]
@@ -112,10 +111,12 @@ def test_velocity_motions_move_each_end_effector_by_the_commanded_amount(robot: 
         sent = [np.r_[robot.raw_state(i).O_dP_EE_c.linear, robot.raw_state(i).O_dP_EE_c.angular] for i in range(2)]  # type: ignore[attr-defined]
         if all(np.allclose(sent[i], v[i], atol=1e-6) for i in range(2)):
             break
-    drive(robot, v, 10)
-    t_last = np.array(robot.status()["robot_time_s"])  # type: ignore[attr-defined]  # at the last command (read just before it)
+    steady = robot.grippers()  # type: ignore[attr-defined]  # both arms at the commanded twist from here on
+    t_steady = np.array(robot.status()["robot_time_s"])  # type: ignore[attr-defined]
+    drive(robot, v, 30)
+    last = robot.grippers()  # type: ignore[attr-defined]
+    t_last = np.array(robot.status()["robot_time_s"])  # type: ignore[attr-defined]
     end = settle(robot)
-    hold_s = robot.watchdog_s  # type: ignore[attr-defined]
     for i in range(2):
         assert np.allclose(sent[i], v[i], atol=1e-6), (sent[i], v[i])  # float32 on the wire
         moved = end[i].p - start[i].p
@@ -124,11 +125,13 @@ def test_velocity_motions_move_each_end_effector_by_the_commanded_amount(robot: 
         # with a damped pseudo-inverse under a PD joint controller fighting gravity: it tracks z ~15 %
         # short or long (measured: -1.01 / +0.88 mm for -1.14 / +0.86 mm commanded, 7 deg)
         assert float(moved @ v[i, :3]) / (np.linalg.norm(moved) * speed) > math.cos(math.radians(10.0)), moved
-        # amount: v x (robot time from the first to the last command + the motion's hold). The ramps at the
-        # start and the end (acceleration-limited, the same shape) cancel to first order; 15 % + 0.2 mm
-        # covers franky-sim's tracking (above) and one state packet of timing either side
-        expected = speed * ((t_last[i] - t_start[i]) + hold_s)
-        assert abs(float(np.linalg.norm(moved)) - expected) < 0.15 * expected + 2e-4, (moved, expected)
+        # amount: v x the robot time between two reads at the commanded twist (the ramps are outside it: the
+        # start's at the smooth factor, the brake's faster, docs/franka.md "Stopping"); 15 % + 0.2 mm covers
+        # franky-sim's tracking (above) and one state packet of timing either side
+        expected = speed * (t_last[i] - t_steady[i])
+        went = float(np.linalg.norm(last[i].p - steady[i].p))
+        assert abs(went - expected) < 0.15 * expected + 2e-4, (went, expected)
+        assert float(np.linalg.norm(end[i].p - last[i].p)) > speed * robot.watchdog_s  # type: ignore[attr-defined]  # then on for the hold, and the brake
         assert np.linalg.norm(log_so3(end[i].R @ start[i].R.T)) < 0.01  # no rotation commanded
 
 
@@ -144,7 +147,7 @@ def test_a_rotation_about_the_rod_end_keeps_the_rod_end_in_place(sim: SimServer)
         start = r.grippers()  # type: ignore[attr-defined]
         tw = np.zeros((2, 6))
         tw[0, 5] = 0.5  # 0.5 rad/s about world z at the rod end
-        drive(r, tw, 30)
+        drive_for(r, tw, 0.15)  # robot time: past the ramp (6 rad/s^2: 0.08 s), whatever the machine's load
         end = settle(r)
         turned = float(np.linalg.norm(log_so3(end[0].R @ start[0].R.T)))
         assert turned > 0.01  # it did turn (by ~0.5 rad/s x the robot time)

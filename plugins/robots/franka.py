@@ -1,9 +1,11 @@
 """Robot plugin ``franka``: Franka arms (FR3; a Panda/FER with a matching franky build) through franky.
 
 One ``franky.Robot`` per arm. Every :meth:`FrankaRobot.command` re-issues, on each arm in turn within the
-same call, an asynchronous ``CartesianVelocityMotion(Twist, Duration)`` whose duration (``watchdog_periods``
-loop periods, in the robot's 1 kHz time) is the watchdog: if the loop stops sending, each arm brakes
-and rests by itself once the last motion's duration has run out.
+same call, an asynchronous ``CartesianVelocityWaypointMotion``: the twist, held for ``watchdog_periods``
+loop periods (the robot's 1 kHz time), then a brake to rest. That is the watchdog: if the loop stops
+sending, each arm brakes by itself once the hold has run out, at the deceleration the FR3's joints allow
+(up to its Cartesian limit, not the smooth motions' share; :meth:`FrankaRobot.stop` brakes the same way
+at once; docs/franka.md "Stopping").
 
 Frames (R maps local to world; the rod's rest tangent is local z):
 
@@ -77,6 +79,9 @@ _DQ_UPPER_END = np.array([2.75010, 1.79180, 2.90650, -0.1458, 2.81010, 4.52050, 
 _DQ_LOWER_END = np.array([-2.750100, -1.791800, -2.906500, -3.048100, -2.810100, 0.54092, -3.019600])
 _JACOBIAN_STEP_S = 0.01  # the Jacobian's rate along the motion is taken over one 10 ms loop period
 _MIN_FACTOR = 1e-3  # franky's dynamics factors must be in (0, 1]
+_ACCEL_NAMES = ("translation_acceleration_limit", "rotation_acceleration_limit")
+_FR3_CEILING = {"translation_acceleration_limit": FR3_LIMITS["max_accel_m_s2"], "rotation_acceleration_limit": FR3_LIMITS["max_angular_accel_rad_s2"]}
+BRAKE_HOLD_MS = 50  # the brake waypoint holds the zero twist this long (robot time) before the motion ends
 HAND_TCP = [0.0, 0.0, 0.1034, 0.0, 0.0, -math.pi / 4]  # Franka Hand TCP in the flange frame (x y z rx ry rz)
 HOST_PATTERN = r"[A-Za-z0-9][A-Za-z0-9.\-]{0,252}"
 ROTATION_TOL = 1e-6  # |R^T R - I| and |det R - 1| for a configured matrix (a double-precision calibration)
@@ -138,7 +143,8 @@ class FrankaConfig:
 
     arms: list[ArmConfig] = field(default_factory=_two_arms)
     realtime: Realtime = spec(Realtime.enforce)
-    watchdog_periods: float = spec(3.0, ge=1.0, le=50.0, why="motion duration in control periods: the arm rests this long after the last command")
+    watchdog_periods: float = spec(3.0, ge=1.0, le=50.0,
+                                   why="motion duration in control periods: the arm holds its last twist this long after the last command, then brakes")
     max_speed_m_s: float = spec(0.10, gt=0, le=FR3_LIMITS["max_speed_m_s"], unit="m/s", why="rod end speed limit set in the robot")
     max_angular_speed_rad_s: float = spec(0.6, gt=0, le=FR3_LIMITS["max_angular_speed_rad_s"], unit="rad/s")
     max_accel_m_s2: float = spec(1.0, gt=0, le=FR3_LIMITS["max_accel_m_s2"], unit="m/s^2")
@@ -279,6 +285,28 @@ def joint_safe_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray
     return scale, f_acc, f_jerk
 
 
+def brake_headroom(wanted: dict[str, float], ceiling: dict[str, float]) -> float:
+    """The factor k >= 1 by which both configured Cartesian acceleration limits (``wanted``, franky's limit
+    names [m/s^2], [rad/s^2]) can be raised together within ``ceiling`` (the FR3's and the robot's): the
+    robot's limits are set to k x wanted, a smooth motion ramps at 1/k of them (the configured limits),
+    a brake at up to all of them."""
+    return max(1.0, min(ceiling[n] / wanted[n] for n in _ACCEL_NAMES))
+
+
+def brake_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray, previous: np.ndarray, q: np.ndarray,
+                   accel: np.ndarray, jerk: np.ndarray, margin: float) -> tuple[float, float]:
+    """(acceleration factor, jerk factor) for braking from EE twist ``ee_twist`` (O, [m/s, rad/s]) to rest
+    within ``margin`` of the FR3's joint limits (:func:`joint_safe_dynamics`'s bounds). Only the twist's
+    components that move — in this twist or in ``previous``, the one the arm may still be ramping from —
+    decelerate: franky plans each Cartesian component on its own (ruckig), and a component at rest with a
+    zero target stays at rest, so the others' limits add nothing to the joints' acceleration."""
+    moving = (np.abs(ee_twist) > 0.0) | (np.abs(previous) > 0.0)
+    if not moving.any():
+        return 1.0, 1.0
+    _, f_acc, f_jerk = joint_safe_dynamics(J, J_ahead, ee_twist, q, accel * moving, jerk * moving, margin)
+    return f_acc, f_jerk
+
+
 def _matrix(affine: Any) -> np.ndarray:
     return np.asarray(affine.matrix, dtype=float)
 
@@ -315,6 +343,9 @@ class _Arm:
     accel: np.ndarray = field(default_factory=lambda: np.zeros(6))  # the Cartesian limits set in the robot, per component
     jerk: np.ndarray = field(default_factory=lambda: np.zeros(6))
     dynamics: tuple[float, float, float] = (1.0, 1.0, 1.0)  # the last command's (speed scale, acceleration, jerk factor)
+    smooth: float = 1.0  # the relative acceleration factor that gives the configured limits back (1/k, _configure)
+    brake: tuple[float, float] = (1.0, 1.0)  # the last command's brake (acceleration, jerk factor), for stop()
+    twist: np.ndarray = field(default_factory=lambda: np.zeros(6))  # the last EE twist sent (O) [m/s, rad/s]
 
 
 class FrankaRobot:
@@ -452,10 +483,16 @@ class FrankaRobot:
         try:
             for name, value in wanted.items():
                 limit = getattr(r, name)
-                fr3 = FR3_LIMITS["max_accel_m_s2"] if name == "translation_acceleration_limit" else math.inf
-                if value > min(limit.max, fr3):
-                    raise HardwareError(f"{where}: {name} {value:g} is above the robot's {min(limit.max, fr3):g}; lower robot.params limits")
-                limit.set(value)
+                if value > min(limit.max, _FR3_CEILING.get(name, math.inf)):
+                    raise HardwareError(f"{where}: {name} {value:g} is above the robot's {min(limit.max, _FR3_CEILING.get(name, math.inf)):g}; "
+                                        "lower robot.params limits")
+            # the acceleration limits set in the robot are the brake's: the configured ones raised by one factor
+            # k (both, so one relative factor 1/k gives every other motion exactly the configured limits back),
+            # as far as the FR3 and the robot allow (docs/franka.md "Stopping")
+            k = brake_headroom(wanted, {n: min(getattr(r, n).max, _FR3_CEILING[n]) for n in _ACCEL_NAMES})
+            arm.smooth = 1.0 / k
+            for name, value in wanted.items():
+                getattr(r, name).set(value * k if name in _ACCEL_NAMES else value)
             # Cartesian jerk: the FR3's (franky reports the Panda's, higher); the joint-limit factors scale it down per motion
             for name, value in (("translation_jerk_limit", FR3_JERK["translation"]), ("rotation_jerk_limit", FR3_JERK["rotation"])):
                 limit = getattr(r, name)
@@ -601,54 +638,67 @@ class FrankaRobot:
 
     def _dynamics(self, arm: _Arm, ee: np.ndarray) -> tuple[float, float, float]:
         """(speed scale, acceleration factor, jerk factor) within the FR3's joint limits for EE twist ``ee``
-        at the arm's last state (:func:`joint_safe_dynamics`, its Jacobian from franky's model)."""
+        at the arm's last state (:func:`joint_safe_dynamics`, its Jacobian from franky's model; factors
+        relative to the limits set in the robot); also sets ``arm.brake``, the factors of the brake from
+        the scaled twist (:func:`brake_dynamics`)."""
         franky, s = self._franky, arm.state
         model = arm.robot.model
         J = np.asarray(model.zero_jacobian(franky.Frame.EndEffector, s), dtype=float)
         q = np.asarray(s.q, dtype=float)
         ahead = q + np.linalg.pinv(J) @ ee * _JACOBIAN_STEP_S
         J_ahead = np.asarray(model.zero_jacobian(franky.Frame.EndEffector, ahead, s.F_T_EE, s.EE_T_K), dtype=float)
-        return joint_safe_dynamics(J, J_ahead, ee, q, arm.accel, arm.jerk, self.config.joint_limit_margin)
+        margin = self.config.joint_limit_margin
+        scale, f_acc, f_jerk = joint_safe_dynamics(J, J_ahead, ee, q, arm.accel, arm.jerk, margin)
+        arm.brake = brake_dynamics(J, J_ahead, ee * scale, arm.twist, q, arm.accel, arm.jerk, margin)
+        return scale, f_acc, f_jerk
+
+    def _brake(self, arm: _Arm) -> Any:
+        """A zero-twist waypoint at the arm's brake factors (``arm.brake``: the largest the joints allow,
+        up to the FR3's Cartesian acceleration, not the smooth motions' share)."""
+        franky = self._franky
+        b_acc, b_jerk = arm.brake
+        return franky.CartesianVelocityWaypoint(franky.Twist([0.0] * 3, [0.0] * 3),
+                                                relative_dynamics_factor=franky.RelativeDynamicsFactor(1.0, b_acc, b_jerk),
+                                                hold_target_duration=franky.Duration(BRAKE_HOLD_MS))
 
     def _motion(self, arm: _Arm, ee: np.ndarray) -> Any:
         """The arm's motion for one cycle: the EE twist (scaled down if a joint would pass its speed limit),
-        reached at the configured dynamics factor or lower where the joints need it, held for the watchdog;
-        then a zero twist braking at the largest factors the joints allow (what runs when commands stop)."""
+        reached at the configured dynamics factor (of the configured acceleration limits, ``arm.smooth``
+        of those set in the robot) or lower where the joints need it, held for the watchdog; then the
+        brake (:meth:`_brake`), which runs when commands stop."""
         franky = self._franky
-        scale, f_acc, f_jerk = self._dynamics(arm, ee)  # the brake from the scaled twist needs the same factors
-        brake_acc, brake_jerk = f_acc, f_jerk
+        scale, f_acc, f_jerk = self._dynamics(arm, ee)
         arm.dynamics = (scale, f_acc, f_jerk)
         f = arm.cfg.relative_dynamics_factor
         ee = ee * scale
+        arm.twist = ee
         go = franky.CartesianVelocityWaypoint(franky.Twist(ee[:3], ee[3:]),
-                                              relative_dynamics_factor=franky.RelativeDynamicsFactor(1.0, min(f, f_acc), min(f, f_jerk)),
+                                              relative_dynamics_factor=franky.RelativeDynamicsFactor(1.0, min(f * arm.smooth, f_acc), min(f, f_jerk)),
                                               hold_target_duration=franky.Duration(self.duration_ms), max_total_duration=franky.Duration(self.duration_ms))
-        brake = franky.CartesianVelocityWaypoint(franky.Twist([0.0] * 3, [0.0] * 3),
-                                                 relative_dynamics_factor=franky.RelativeDynamicsFactor(1.0, brake_acc, brake_jerk),
-                                                 hold_target_duration=franky.Duration(50))
-        return franky.CartesianVelocityWaypointMotion([go, brake])
+        return franky.CartesianVelocityWaypointMotion([go, self._brake(arm)])
 
     def hold(self) -> None:
         """Zero velocity now (decelerating within the limits); raises HardwareError on a fault."""
         self.command(np.zeros((len(self._arms), 6)), self.dt_s)
 
     def stop(self) -> None:
-        """Safe stop, idempotent, in any state: a zero-twist motion on every arm (braking within the
-        configured limits), waited for up to ``stop_timeout_s``; an arm that does not come to rest that
-        way (or has failed) gets libfranka's own stop. Never raises; afterwards :meth:`command` sends nothing."""
+        """Safe stop, idempotent, in any state: every arm brakes now (:meth:`_brake`: the deceleration the
+        FR3's joints allow, not the smooth motions'), waited for up to ``stop_timeout_s``; an arm that does
+        not come to rest that way (or has failed) gets libfranka's own stop. Never raises; afterwards
+        :meth:`command` sends nothing."""
         with self._lock:
             self._stopped = True
             if self._franky is None:
                 return
             franky = self._franky
-            zero = [franky.CartesianVelocityMotion(franky.Twist([0.0] * 3, [0.0] * 3), franky.Duration(1)) for _ in self._arms]
             braking = []
-            for arm, motion in zip(self._arms, zero, strict=True):
+            for arm in self._arms:
                 if arm.robot is None:
                     continue
                 try:
                     if self._fault is None and self._moving:
-                        arm.robot.move(motion, asynchronous=True)
+                        arm.robot.move(franky.CartesianVelocityWaypointMotion([self._brake(arm)]), asynchronous=True)
+                        arm.twist = np.zeros(6)
                         braking.append(arm)
                     else:
                         arm.robot.stop()
