@@ -48,10 +48,10 @@ class HoldPolicy:
         return reason
 
     @staticmethod
-    def error_hold(reason: str, errors_mm: np.ndarray) -> str:
-        """``reason``, or a hold for a complete frame whose marker errors [mm] are not all finite
-        (finite markers, overflowing error: never command from it)."""
-        return reason or ("" if np.all(np.isfinite(errors_mm)) else NON_FINITE_ERROR)
+    def error_hold(reason: str, errors_finite: bool) -> str:
+        """``reason``, or a hold for a complete frame whose marker errors are not all finite
+        (``errors_finite`` False: finite markers, overflowing error; never command from it)."""
+        return reason or ("" if errors_finite else NON_FINITE_ERROR)
 
     def settled(self, grippers: list[Pose], targets: list[Pose], since_update: int) -> bool:
         """The arms are at their last targets (or there is no gate, no target yet, or they tracked them
