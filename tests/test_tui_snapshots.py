@@ -132,3 +132,47 @@ def test_snapshot_monitor_draws_the_model_rod(snap_compare, monkeypatch, tmp_pat
         os.utime(p, (FROZEN_S - 5, FROZEN_S - 5))
     monkeypatch.chdir(tmp_path)
     assert snap_compare(MonitorApp(Path(run.name), clock=lambda: FROZEN_S), terminal_size=(160, 48))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# issue 28: what a real-time run flags, a pause in the curves, the adaptive Jacobian, the true rod
+
+def test_snapshot_live_realtime_overruns_pause_and_jacobian(snap_compare) -> None:
+    """clock=realtime rows with 6 overruns (25 ms periods) among 10 ms ones, a 10-cycle pause after
+    cycle 20 (one shaded column: the replay freezes time while paused), the adaptive Jacobian probing,
+    the countdown of a 30 s timeout: 60 cycles in, the overruns still within the window."""
+    from types import SimpleNamespace
+
+    trial = ReplayTrial(gated=True)
+    trial.setup["clock"] = "realtime"
+    trial.cfg = SimpleNamespace(task=SimpleNamespace(timeout_s=30.0))  # type: ignore[attr-defined]
+    for i, row in enumerate(trial.rows):
+        row["overrun"] = i in (30, 31, 33, 36, 40, 45)
+        row["period_s"] = 0.025 if row["overrun"] else 0.01
+        row["jacobian_status"] = {"model_error": 0.31, "corrected_error": 0.12, "weight": 0.6, "trust": 0.55,
+                                  "probing": True, "updates": i, "resets": 1}
+    app = TrialApp(trial)
+
+    async def running(pilot) -> None:
+        trial.release(20)
+        await until(pilot, lambda: app.view.iterations == 20, what="20 iterations")
+        trial.control.toggle_pause()
+        trial.release(10)
+        await until(pilot, lambda: app.view.iterations == 30, what="10 paused cycles")
+        trial.control.toggle_pause()
+        trial.release(30)
+        await until(pilot, lambda: "it 60 " in app.query_one("#status").content.plain, what="the panels to show it 60")
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=running)
+
+
+def test_snapshot_monitor_true_rod_over_the_model(snap_compare, monkeypatch, tmp_path: Path) -> None:
+    """Each row's true rod is its model rod (an exact model): both colours stay visible along it."""
+    run = _with_model_rod(tmp_path)
+    lines = [json.loads(line) for line in (run / "trace.jsonl").read_text(encoding="utf-8").splitlines()]
+    (run / "trace.jsonl").write_text("".join(json.dumps({**r, "true_shape": r.get("model_shape", [])}) + "\n"
+                                             for r in lines), encoding="utf-8")
+    for p in run.iterdir():
+        os.utime(p, (FROZEN_S - 5, FROZEN_S - 5))
+    monkeypatch.chdir(tmp_path)
+    assert snap_compare(MonitorApp(Path(run.name), clock=lambda: FROZEN_S), terminal_size=(160, 48))

@@ -151,9 +151,9 @@ class ErrorPlot(_PlotWidget):
     DEFAULT_CSS = "ErrorPlot { height: 1fr; }"
     MIN_SIZE = (_GUTTER + 16, 6)  # cells: the gutter, 16 columns of curve, 3 rows of it, axis, legend
 
-    def legend_items(self, view: TrialView) -> list[tuple[str, str]]:
+    def legend_items(self, view: TrialView) -> list[tuple[str | Text, str]]:
         items = [(f"─ p{i}", point_style(i)) for i in range(view.n_points)]
-        paused = [("█ paused", PAUSE_SHADE)] if view.pauses.intervals else []
+        paused = [(Text.assemble(("█", PAUSE_SHADE), (" paused", "grey70")), "")] if view.pauses.intervals else []
         return [*items, ("─ mean", MEAN_STYLE), ("┄ max", MAX_STYLE), (f"┄ tol {view.tolerance_mm:g} mm", TOLERANCE_STYLE),
                 *paused]
 
