@@ -25,8 +25,10 @@ SHAPE = [[0.01 * i, 0.0, 0.0] for i in range(41)]
 
 
 def write_trial(run_dir: Path, seed: int, rate: float, e0: float, status: str, cosine: float,
-                target: list[list[float]] = TARGET, n: int = 50, dt: float = 0.01) -> TrialSummary:
-    """A trial whose mean error decays as e0 exp(-rate t), written as the loop writes it."""
+                target: list[list[float]] = TARGET, n: int = 50, dt: float = 0.01, first_jacobian_ms: float = 2.0,
+                paused: range = range(0)) -> TrialSummary:
+    """A trial whose mean error decays as e0 exp(-rate t), written as the loop writes it (its first
+    cycle's Jacobian taking ``first_jacobian_ms``, the iterations ``paused`` held by a pause)."""
     w = RunWriter(run_dir)
     w.on_start({"object": "rubber_band", "task": "biarm", "seed": seed, "target": target,
                 "initial_mean_error_mm": e0})
@@ -37,8 +39,9 @@ def write_trial(run_dir: Path, seed: int, rate: float, e0: float, status: str, c
         w.on_iteration(IterationRecord(
             iteration=k, time_s=k * dt, wall_s=k * 1e-3, errors_mm=[e, e, e], mean_error_mm=e, max_error_mm=e,
             gamma_hat=[], gamma_next=[], grippers=[], targets=[], commands=[], sigma_min=1.0, cosine=cosine,
-            gain=0.1, timing_ms={"perception": 0.1, "estimation": 1.0, "jacobian": 2.0, "law": 0.5,
+            gain=0.1, timing_ms={"perception": 0.1, "estimation": 1.0, "jacobian": first_jacobian_ms if k == 0 else 2.0, "law": 0.5,
                                  "robot": 0.4, "cycle": 4.0},
+            held=k in paused, updated=k not in paused, hold_reason="paused" if k in paused else "",
         ))
     w.write_extra("shapes.json", {"target": SHAPE, "initial": SHAPE, "final": SHAPE, "final_markers": target})
     summary = TrialSummary(status, "", n, errs[-1], errs[-1] * 1.2, e0, None, n * dt, 0.5, "rubber_band", "biarm",
@@ -119,7 +122,8 @@ def test_report_files_are_complete_and_self_contained(sweep: Path) -> None:
     b64 = html.split("data:image/png;base64,")[1].split("'")[0]
     assert base64.b64decode(b64)[:8] == b"\x89PNG\r\n\x1a\n"
     timing = md.split("## Loop timing per phase")[1]
-    assert "| jacobian | 2.000 | 2.000 | 2.000 | 2.000 | 150 |" in timing  # 3 traces x 50 cycles, 2.0 ms each
+    # 3 traces x 49 cycles after the first, 2.0 ms each; the first cycles apart
+    assert "| jacobian | 2.000 | 2.000 | 2.000 | 2.000 | 147 | 2.000 | 2.000 |" in timing
 
 
 def test_per_trial_table_round_trips_through_csv_and_parquet(sweep: Path) -> None:
@@ -194,3 +198,28 @@ def test_report_of_a_sweep_name_without_its_overrides_hash_names_the_hashed_one(
     (hashed / "sweep.json").write_text(json.dumps({"battery": "biarm35", "user_overrides": ["task.timeout_s=20"]}))
     with pytest.raises(ConfigError, match=r"gets a hash of them in its name: .*biarm35_steel_cable_0123abcd \(task.timeout_s=20\)"):
         report_main([str(tmp_path / "biarm35_steel_cable")])
+
+
+def test_timing_keeps_the_first_cycle_apart(tmp_path: Path) -> None:
+    """The first cycle (numba compilation, the t = 0 search) is not in the per-phase statistics: a
+    900 ms first Jacobian leaves the max at 2 ms and shows as the first-cycle columns."""
+    from dloctl.sweep.collect import load_sweep
+    from dloctl.sweep.metrics import timing_table
+
+    d = tmp_path / "s"
+    write_trial(d / "trial_s0", 0, 8.0, 50.0, "converged", 0.99, first_jacobian_ms=900.0)
+    write_trial(d / "trial_s1", 1, 8.0, 50.0, "converged", 0.99, first_jacobian_ms=500.0)
+    row = timing_table(load_sweep(d)).loc["jacobian"]
+    assert (row["max_ms"], row["cycles"]) == (2.0, 98)
+    assert (row["first_cycle_median_ms"], row["first_cycle_max_ms"]) == (700.0, 900.0)
+
+
+def test_a_pause_is_a_span_of_the_trace_and_shaded_in_the_time_figures(tmp_path: Path) -> None:
+    from dloctl.sweep import figures
+    from dloctl.sweep.collect import load_sweep
+
+    d = tmp_path / "s"
+    write_trial(d / "trial_s0", 0, 8.0, 50.0, "converged", 0.99, paused=range(10, 20))
+    sweep = load_sweep(d)
+    assert figures.paused_spans(sweep.trials[0].trace) == [(0.1, 0.2)]  # rows 10-19 paused, 20 runs again (dt 0.01)
+    assert figures.paused_spans(load_sweep(d, [0]).trials[0].trace.iloc[:15]) == [(0.1, 0.14)]  # still paused at the end

@@ -25,7 +25,7 @@ from dloctl.loop.runfiles import check_trial_dir, read_setup
 __all__ = ["TrialRun", "SweepRuns", "load_sweep", "load_trial", "find_trial_dirs", "is_partial_dir", "TRACE_COLUMNS"]
 
 # the trace columns the report uses (a trace row also holds poses, Γ0 and markers: not loaded)
-TRACE_COLUMNS = ("iteration", "time_s", "mean_error_mm", "max_error_mm", "cosine", "updated", "held",
+TRACE_COLUMNS = ("iteration", "time_s", "mean_error_mm", "max_error_mm", "cosine", "updated", "held", "hold_reason",
                  "period_s", "overrun", "frame_latency_ms", "command_latency_ms", "frame_seq")
 # a real robot's status (``robot_status``) per cycle, flattened: the arms' command skew and their lowest
 # control success rate (libfranka's), when the robot reports them
@@ -96,7 +96,7 @@ def _trace(rows: list[dict[str, Any]]) -> pd.DataFrame:
     cols = [c for c in keys if c in TRACE_COLUMNS or (c.startswith("t_") and c.endswith("_ms"))]
     df = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
     for c in cols:
-        if c not in ("updated", "held", "overrun"):
+        if c not in ("updated", "held", "overrun", "hold_reason"):
             df[c] = pd.to_numeric(df[c], errors="coerce")  # NaN is written as null
     for field_name, columns in (("robot_status", STATUS_COLUMNS), ("jacobian_status", JACOBIAN_COLUMNS)):
         if rows and isinstance(rows[0].get(field_name), dict) and rows[0][field_name]:

@@ -14,6 +14,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only: no display, and safe in worker processes
 
+import matplotlib.patches  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402  # after the backend is chosen
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
@@ -21,7 +22,7 @@ import pandas as pd  # noqa: E402
 from dloctl.sweep.collect import SweepRuns, TrialRun  # noqa: E402
 from dloctl.sweep.outcome import CONVERGED_MM, FAILED_MM  # noqa: E402
 
-__all__ = ["final_error_bars", "error_curves", "repeatability", "shapes_3d", "repeat_groups", "COLORS"]
+__all__ = ["final_error_bars", "pooled_final_error", "error_curves", "paused_spans", "repeatability", "shapes_3d", "shape_sample", "repeat_groups", "COLORS"]
 
 COLORS = {"converged": "tab:green", "above_1mm": "tab:orange", "failed": "tab:red", "error": "tab:gray",
           "incomplete": "lightgray", "corrupt": "tab:purple"}
@@ -38,17 +39,17 @@ def _save(fig: Any, path: Path, rect: tuple[float, float, float, float] | None =
     return path
 
 
-def final_error_bars(df: pd.DataFrame, path: Path, title: str) -> Path | None:
-    """Final mean error per trial (the paper's figure of final errors) on a linear axis from 0, with
-    the 1 mm and 3 mm (failed) lines. The axis ends a little above 3 mm or above the largest error if
-    that is below 10 mm; a larger error runs off the top, its value written there."""
-    if not len(df):
-        return None
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.22 * len(df) + 2.5), 3.2))
+def _error_axis_top(err: np.ndarray) -> float:
+    """The final-error axis' top [mm]: a little above 3 mm, or above the largest error if that is below 10 mm."""
+    finite = err[np.isfinite(err)]
+    return max(FAILED_MM * 1.2, min(float(finite.max()) * 1.08 if finite.size else 0.0, 10.0))
+
+
+def _error_bars(ax: Any, df: pd.DataFrame, top: float) -> None:
+    """One bar per trial of ``df`` (final mean error, coloured by outcome) on ``ax``, clipped at ``top``
+    with the value written there; the 1 mm and 3 mm lines; x labelled by seed."""
     x = np.arange(len(df))
     err = df["final_mean_error_mm"].to_numpy(dtype=float, na_value=np.nan)
-    finite = err[np.isfinite(err)]
-    top = max(FAILED_MM * 1.2, min(float(finite.max()) * 1.08 if finite.size else 0.0, 10.0))
     heights = np.where(np.isfinite(err), np.minimum(err, top), 0.0)
     ax.bar(x, heights, color=[COLORS[o] for o in df["outcome"]])
     for i, (o, e) in enumerate(zip(df["outcome"], err, strict=True)):
@@ -60,36 +61,113 @@ def final_error_bars(df: pd.DataFrame, path: Path, title: str) -> Path | None:
     ax.axhline(FAILED_MM, color="tab:red", lw=0.8, ls=":", label="3 mm (failed above)")
     ax.set_ylim(0.0, top)
     ax.set_xticks(x, [str(s) for s in df["seed"]], fontsize=7)
+    ax.set_xlim(-0.6, len(df) - 0.4)
+
+
+def _outcome_swatches(ax: Any, outcomes: set[str]) -> None:
+    for o, c in COLORS.items():
+        if o in outcomes:
+            ax.bar([0], [0], color=c, label=LABELS[o])  # legend swatch only (zero height)
+
+
+def final_error_bars(df: pd.DataFrame, path: Path, title: str) -> Path | None:
+    """Final mean error per trial (the paper's figure of final errors) on a linear axis from 0, with
+    the 1 mm and 3 mm (failed) lines. The axis ends a little above 3 mm or above the largest error if
+    that is below 10 mm; a larger error runs off the top, its value written there."""
+    if not len(df):
+        return None
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.22 * len(df) + 2.5), 3.2))
+    _error_bars(ax, df, _error_axis_top(df["final_mean_error_mm"].to_numpy(dtype=float, na_value=np.nan)))
     ax.set_xlabel("trial seed")
     ax.set_ylabel("final mean error [mm]")
     ax.set_title(title, fontsize=9)
-    for o, c in COLORS.items():
-        if o in set(df["outcome"]):
-            ax.bar([0], [0], color=c, label=LABELS[o])  # legend swatch only (zero height)
+    _outcome_swatches(ax, set(df["outcome"]))
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # outside: never over a bar
     return _save(fig, path)
 
 
-def error_curves(sweep: SweepRuns, df: pd.DataFrame, path: Path, title: str) -> Path | None:
-    """Mean marker error over time for every trial, log scale, coloured by outcome; the legend names
-    the outcome colours and the 1 mm line."""
-    pairs = zip(sweep.trials, df["outcome"], strict=True)
-    runs = [(t, o) for t, o in pairs if len(t.trace) and "mean_error_mm" in t.trace]
+def pooled_final_error(per_object: dict[str, pd.DataFrame], path: Path, title: str) -> Path | None:
+    """:func:`final_error_bars` for several objects' trials pooled (the paper's experiment 1 spans its
+    three objects): one row of bars per object, the same linear axis from 0 [mm] in every row."""
+    frames = {o: d for o, d in per_object.items() if len(d)}
+    if not frames:
+        return None
+    every = np.concatenate([d["final_mean_error_mm"].to_numpy(dtype=float, na_value=np.nan) for d in frames.values()])
+    top = _error_axis_top(every)
+    width = max(5.0, 0.22 * max(len(d) for d in frames.values()) + 2.5)
+    fig, axes = plt.subplots(len(frames), 1, figsize=(width, 1.9 * len(frames) + 0.8), squeeze=False)
+    outcomes: set[str] = set()
+    for ax, (obj, d) in zip(axes[:, 0], frames.items(), strict=True):
+        _error_bars(ax, d, top)
+        n_ok = int((d["outcome"] == "converged").sum())
+        ax.set_ylabel("final mean\nerror [mm]", fontsize=8)
+        ax.set_title(f"{obj}: {n_ok}/{len(d)} below 1 mm", fontsize=8)
+        outcomes |= set(d["outcome"])
+    axes[-1, 0].set_xlabel("trial seed")
+    _outcome_swatches(axes[0, 0], outcomes)
+    axes[0, 0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.suptitle(title, fontsize=9)
+    return _save(fig, path)
+
+
+PAUSE_STYLE = dict(color="0.85", lw=0, zorder=0)  # a pause, shaded the same way in every time figure
+
+
+def paused_spans(trace: pd.DataFrame) -> list[tuple[float, float]]:
+    """The trial's pauses as (start, end) times [s] of the loop's clock: runs of rows held with
+    ``hold_reason`` ``paused`` (space in the terminal UI), each to the next row's time."""
+    if not len(trace) or "hold_reason" not in trace or "time_s" not in trace:
+        return []
+    paused = (trace["hold_reason"] == "paused").to_numpy()
+    t = trace["time_s"].to_numpy(dtype=float)
+    spans, start = [], None
+    for i, p in enumerate(paused):
+        if p and start is None:
+            start = t[i]
+        if start is not None and (not p or i == len(t) - 1):
+            spans.append((float(start), float(t[i])))
+            start = None
+    return spans
+
+
+def _shade_pauses(ax: Any, trace: pd.DataFrame) -> bool:
+    """Shade ``trace``'s pauses on a time axis; True when there was one."""
+    spans = paused_spans(trace)
+    for a, b in spans:
+        ax.axvspan(a, b, **PAUSE_STYLE)
+    return bool(spans)
+
+
+def error_curves(sweep: SweepRuns, df: pd.DataFrame, path: Path, title: str, columns: int = 7) -> Path | None:
+    """Mean marker error over time as small multiples, one panel per trial titled by its seed (and final
+    error), coloured by outcome, on shared log and time axes with the 1 mm line; a pause is shaded."""
+    pairs = zip(sweep.trials, df["outcome"], df["final_mean_error_mm"], strict=True)
+    runs = [(t, o, e) for t, o, e in pairs if len(t.trace) and "mean_error_mm" in t.trace]
     if not runs:
         return None
-    fig, ax = plt.subplots(figsize=(6.5, 3.6))
-    for t, o in runs:
-        ax.plot(t.trace["time_s"], t.trace["mean_error_mm"], color=COLORS[o], lw=0.8, alpha=0.8)
-    ax.set_yscale("log")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("mean marker error [mm]")
-    ax.set_title(title, fontsize=9)
-    for o, c in COLORS.items():
-        if o in {o for _, o in runs}:
-            ax.plot([], [], color=c, lw=1.2, label=f"one trial: {LABELS[o]}")
-    ax.axhline(CONVERGED_MM, color="k", lw=0.8, ls="--", label="1 mm")
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    return _save(fig, path)
+    ncol = min(columns, len(runs))
+    nrow = math.ceil(len(runs) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(1.45 * ncol + 1.6, 1.15 * nrow + 1.0), sharex=True, sharey=True, squeeze=False)
+    paused = False
+    for ax, (t, o, e) in zip(axes.ravel(), runs, strict=False):
+        paused |= _shade_pauses(ax, t.trace)
+        ax.plot(t.trace["time_s"], t.trace["mean_error_mm"], color=COLORS[o], lw=0.9)
+        ax.axhline(CONVERGED_MM, color="k", lw=0.6, ls="--")
+        final = f"{e:.2f} mm" if isinstance(e, float) and math.isfinite(e) else o
+        ax.set_title(f"seed {t.seed}: {final}", fontsize=6.5, pad=2)
+        ax.tick_params(labelsize=6)
+    for ax in axes.ravel()[len(runs):]:
+        ax.set_visible(False)
+    axes[0, 0].set_yscale("log")
+    fig.supxlabel("time [s] (the loop's clock)", fontsize=8)
+    fig.supylabel("mean marker error [mm]", fontsize=8)
+    handles = [plt.Line2D([], [], color=c, lw=1.2, label=LABELS[k]) for k, c in COLORS.items() if k in {o for _, o, _ in runs}]
+    handles.append(plt.Line2D([], [], color="k", lw=0.8, ls="--", label="1 mm"))
+    if paused:
+        handles.append(matplotlib.patches.Patch(label="paused", **{k: v for k, v in PAUSE_STYLE.items() if k == "color"}))
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
+    fig.suptitle(title, fontsize=9)
+    return _save(fig, path, rect=(0, 0.45 / fig.get_figheight(), 1, 1))
 
 
 def repeat_groups(sweep: SweepRuns) -> list[list[TrialRun]]:
@@ -144,6 +222,8 @@ def repeatability(sweep: SweepRuns, path: Path, reference_shape: Any = None) -> 
     for i, t in enumerate(group):
         color = f"C{i % 10}"
         if len(t.trace):
+            if _shade_pauses(ax, t.trace) and "paused" not in ax.get_legend_handles_labels()[1]:
+                ax.axvspan(0, 0, label="paused", **PAUSE_STYLE)  # legend entry once
             ax.plot(t.trace["time_s"], t.trace["mean_error_mm"], color=color, lw=1, label=f"seed {t.seed}")
         final = _mm((t.shapes or {}).get("final"))
         if final is not None:
@@ -170,6 +250,21 @@ def repeatability(sweep: SweepRuns, path: Path, reference_shape: Any = None) -> 
     return _save(fig, path)
 
 
+def shape_sample(df: pd.DataFrame, have: list[int], sample: int) -> tuple[set[int], list[int]]:
+    """(the worst, every trial to draw): of the rows ``have`` of ``df`` (trials with a final shape), the
+    ``ceil(sample / 2)`` with the largest final mean error (or, where the whole-shape error is known,
+    the largest node-wise max), then the rest spread evenly over the others, up to ``sample`` in all,
+    in the sweep's order."""
+    n = min(sample, len(have))
+    key = "shape_error_max_mm" if "shape_error_max_mm" in df and df["shape_error_max_mm"].iloc[have].notna().any() else "final_mean_error_mm"
+    err = df[key].to_numpy(dtype=float, na_value=np.nan)
+    ranked = sorted(have, key=lambda i: (-err[i] if math.isfinite(err[i]) else math.inf, i))
+    worst = set(ranked[: math.ceil(n / 2)])
+    others = [i for i in have if i not in worst]
+    spread = [others[int(round(j))] for j in np.linspace(0, len(others) - 1, n - len(worst))] if others and n > len(worst) else []
+    return worst, sorted(worst | set(spread))
+
+
 # what each mark of a shape figure is (drawn, and named in the figure's one legend)
 SHAPE_MARKS = (
     ("initial", "initial shape (true object, t = 0)", dict(color="tab:gray", ls="--", lw=1.3)),
@@ -181,13 +276,13 @@ SHAPE_MARKS = (
 def shapes_3d(
     sweep: SweepRuns, df: pd.DataFrame, path: Path, sample: int = 6, reference_shape: Any = None
 ) -> Path | None:
-    """Initial, final and desired shapes in 3D [mm, world frame] for up to ``sample`` trials spread over
-    the sweep, with the target marker points and the final measured markers; one legend names them all."""
+    """Initial, final and desired shapes in 3D [mm, world frame] for up to ``sample`` trials: the worst
+    ones always (:func:`shape_sample`), the rest spread over the sweep, with the target marker points and
+    the final measured markers; one legend names them all."""
     have = [i for i, t in enumerate(sweep.trials) if _pts((t.shapes or {}).get("final")) is not None]
     if not have:
         return None
-    pick = [have[int(round(j))] for j in np.linspace(0, len(have) - 1, min(sample, len(have)))]
-    pick = list(dict.fromkeys(pick))
+    worst, pick = shape_sample(df, have, sample)
     ncol = min(3, len(pick))
     nrow = math.ceil(len(pick) / ncol)
     fig = plt.figure(figsize=(3.6 * ncol, 3.4 * nrow + 0.7))
@@ -215,7 +310,7 @@ def shapes_3d(
             _equal_3d(ax, clouds)
         final = row["final_mean_error_mm"]
         err = f"{final:.3f} mm" if isinstance(final, float) and math.isfinite(final) else "no final error"
-        ax.set_title(f"seed {t.seed}: {LABELS.get(row['outcome'], row['outcome'])}, {err}", fontsize=8)
+        ax.set_title(f"{'worst: ' if i in worst else ''}seed {t.seed}: {LABELS.get(row['outcome'], row['outcome'])}, {err}", fontsize=8)
     fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(3, len(handles)), fontsize=7,
                frameon=False)
     return _save(fig, path, rect=(0, 0.84 / fig.get_figheight(), 1, 1))  # the legend's strip at the bottom

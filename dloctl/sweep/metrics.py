@@ -191,6 +191,9 @@ def paper_summary(df: pd.DataFrame) -> dict[str, Any]:
         "final_error_mean_mm": float(final.mean()) if len(final) else math.nan,
         "final_error_median_mm": float(final.median()) if len(final) else math.nan,
         "final_error_max_mm": float(final.max()) if len(final) else math.nan,
+        # the per-point maximum beside the mean: trials below 1 mm at every marker, and the median final max
+        "max_below_1mm": int(((df["outcome"] == "converged") & (df["final_max_error_mm"] <= CONVERGED_MM)).sum()) if n else 0,
+        "final_max_median_mm": float(df["final_max_error_mm"].median()) if n else math.nan,
         "cosine_mean": float(cos.mean()) if len(cos) else math.nan,
         "cosine_std": float(cos.std(ddof=1)) if len(cos) > 1 else math.nan,
         "with_cosine": len(cos),
@@ -238,26 +241,35 @@ COSINE_ROWS = {"mean": ".4f", "std": ".4f", "trials with a cosine": "d", "trials
 
 def timing_table(sweep: SweepRuns) -> pd.DataFrame:
     """Per loop phase (the trace's ``t_<phase>_ms``): mean, median, p95, max over the cycles that took
-    a shape step (``updated``), the cycles ``compute_rate_hz`` is defined on."""
-    frames = []
+    a shape step (``updated``), the cycles ``compute_rate_hz`` is defined on, each trial's first cycle
+    left out; that first cycle (numba compilation, the t = 0 search for Γ0) is kept apart: the median and
+    max over trials of its time."""
+    frames, firsts = [], []
     for t in sweep.trials:
         tr = t.trace
         if len(tr) and "updated" in tr:
-            frames.append(tr[tr["updated"].astype(bool)])
+            rest = tr.iloc[1:]
+            frames.append(rest[rest["updated"].astype(bool)])
+            firsts.append(tr.iloc[:1])
     found = {c[2:-3] for f in frames for c in f.columns if c.startswith("t_") and c.endswith("_ms")}
     phases = [p for p in PHASES if p in found] + sorted(found - set(PHASES))
     cols = [f"t_{p}_ms" for p in phases]
+    names = ["mean_ms", "median_ms", "p95_ms", "max_ms", "cycles", "first_cycle_median_ms", "first_cycle_max_ms"]
     if not frames or not cols:
-        return pd.DataFrame(columns=["mean_ms", "median_ms", "p95_ms", "max_ms", "cycles"])
+        return pd.DataFrame(columns=names)
     all_rows = pd.concat(frames, ignore_index=True)
+    first_rows = pd.concat(firsts, ignore_index=True)
     out = {}
     for c in cols:
-        v = all_rows[c].dropna().to_numpy(dtype=float)
-        out[c[2:-3]] = {"mean_ms": v.mean(), "median_ms": np.median(v), "p95_ms": np.percentile(v, 95),
-                        "max_ms": v.max(), "cycles": v.size} if v.size else {}
-    table = pd.DataFrame(out).T
-    if "cycles" in table:
-        table["cycles"] = table["cycles"].astype("Int64")
+        v = all_rows[c].dropna().to_numpy(dtype=float) if c in all_rows else np.array([])
+        f = first_rows[c].dropna().to_numpy(dtype=float) if c in first_rows else np.array([])
+        row: dict[str, Any] = {"mean_ms": v.mean(), "median_ms": np.median(v), "p95_ms": np.percentile(v, 95),
+                               "max_ms": v.max(), "cycles": v.size} if v.size else {"cycles": 0}
+        if f.size:
+            row.update(first_cycle_median_ms=np.median(f), first_cycle_max_ms=f.max())
+        out[c[2:-3]] = row
+    table = pd.DataFrame(out).T.reindex(columns=names)
+    table["cycles"] = table["cycles"].astype("Int64")
     return table
 
 

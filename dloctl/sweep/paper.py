@@ -24,7 +24,7 @@ from typing import Any
 import pandas as pd
 
 __all__ = ["PaperExperiment", "EXPERIMENTS", "PAPER_COSINE", "PAPER_ARAP_COSINE", "experiment_for", "comparison",
-           "seed_ranges"]
+           "pooled_comparison", "seed_ranges", "COUNT_READING", "OTHER_READING_BELOW_1MM"]
 
 # Table II: cosine similarity, mean and inter-test std (objects 1-3, and the ARAP-SS method)
 PAPER_COSINE = {"rubber_band": (0.9884, 0.0082), "steel_cable": (0.9792, 0.0349), "sheathed_cable": (0.9771, 0.0154)}
@@ -62,6 +62,15 @@ EXPERIMENTS = {
 }
 
 
+# Experiment 1's text, "only 6 converge with a final error larger than 1 mm ... also 4 cases of failure",
+# read two ways: the 4 failures among the 6 (29 of 35 below 1 mm) or beside them (6 + 4 above: 25 of 35)
+OTHER_READING_BELOW_1MM = 25
+COUNT_READING = ("The paper's count is read as 29 of 35 below 1 mm: its text, \"only 6 converge with a final error larger "
+                 "than 1 mm ... also 4 cases of failure\", is taken as 6 above 1 mm of which 4 failed, because a failure "
+                 "(final error > 3 mm) is itself an end above 1 mm and the 6 + 29 make its 35 tests; the other reading, 4 "
+                 "failures beside the 6, gives 25 of 35 (its row below).")
+
+
 def experiment_for(meta: dict[str, Any], tasks: set[str]) -> PaperExperiment | None:
     """The paper's experiment a sweep repeats: a repeatability battery is experiment 2; a battery whose
     trials are all single-arm is experiment 3; any other battery is experiment 1. None without a
@@ -94,8 +103,31 @@ def _share(n: int | None, of: int | None) -> float:
     return n / of if n is not None and of else math.nan
 
 
-def comparison(exp: PaperExperiment | None, summary: dict[str, Any], objects: list[str]) -> tuple[str, pd.DataFrame | None]:
-    """(a paragraph, a table ours vs the paper or None) comparing a sweep's counts with ``exp``."""
+def _count_table(exp: PaperExperiment, columns: dict[str, dict[str, Any]]) -> pd.DataFrame:
+    """Counts and shares of each summary in ``columns`` (name -> paper_summary) beside ``exp``'s."""
+    assert exp.trials is not None
+    paper = f"paper (exp. {exp.number})"
+    rows: dict[str, list[Any]] = {}
+    counted = {name: s["converged"] + s["above_1mm"] for name, s in columns.items()}  # errors etc. apart
+    rows["tests with an outcome"] = [*counted.values(), exp.trials]
+    rows["below 1 mm (mean over the markers)"] = [*(s["converged"] for s in columns.values()), exp.below_1mm]
+    if exp.number == 1:
+        rows["below 1 mm, the other reading of the paper's count"] = [*(s["converged"] for s in columns.values()), OTHER_READING_BELOW_1MM]
+    rows["below 1 mm at every marker (per-point max)"] = [*(s.get("max_below_1mm") for s in columns.values()), None]
+    rows["above 1 mm (failed included)"] = [*(s["above_1mm"] for s in columns.values()), exp.above_1mm]
+    rows["failed (> 3 mm)"] = [*(s["failed"] for s in columns.values()), exp.failed]
+    table = pd.DataFrame(rows, index=[*columns, paper]).T.astype("Int64")
+    for name in columns:
+        table[f"{name}, share"] = [_share(None if pd.isna(v) else int(v), counted[name]) for v in table[name]]
+    table[f"{paper}, share"] = [_share(None if pd.isna(v) else int(v), exp.trials) for v in table[paper]]
+    table.index.name = ""
+    return table
+
+
+def comparison(exp: PaperExperiment | None, summary: dict[str, Any], objects: list[str],
+               conditions: str = "") -> tuple[str, pd.DataFrame | None]:
+    """(a paragraph, a table ours vs the paper or None) comparing a sweep's counts with ``exp``;
+    ``conditions`` (how ours was measured and how a trial stops) is said beside the paper's numbers."""
     if exp is None:
         return ("Not a battery (no sweep.json): the paper's counts are over batteries of tests (experiment 1: "
                 "29 of 35 below 1 mm over its three objects), so none is compared here."), None
@@ -103,19 +135,23 @@ def comparison(exp: PaperExperiment | None, summary: dict[str, Any], objects: li
     text = f"Paper, experiment {exp.number} (section {exp.section}, {exp.title}): {exp.says}. Here: {summary['trials']} trials on {where}."
     if exp.number == 1:
         text += (" The paper's 35 tests span its three objects; a sweep runs one object, so compare the shares "
-                 "rather than the counts (or compare the three objects' sweeps together with dloctl report A B C).")
+                 "rather than the counts (or compare the three objects' sweeps together with dloctl report A B C, "
+                 "which pools them into one row). " + COUNT_READING)
+    if conditions:
+        text += " " + conditions
     if exp.trials is None:
         return text, None
-    counted = summary["converged"] + summary["above_1mm"]  # trials with an outcome (errors etc. apart)
-    rows = {
-        "tests with an outcome": [counted, exp.trials],
-        "below 1 mm": [summary["converged"], exp.below_1mm],
-        "above 1 mm (failed included)": [summary["above_1mm"], exp.above_1mm],
-        "failed (> 3 mm)": [summary["failed"], exp.failed],
-    }
-    table = pd.DataFrame(rows, index=["ours", f"paper (exp. {exp.number})"]).T.astype("Int64")
-    table["ours, share"] = [_share(v, counted) for v in table["ours"].astype("float").fillna(math.nan)]
-    table[f"paper (exp. {exp.number}), share"] = [_share(None if pd.isna(v) else int(v), exp.trials)
-                                                  for v in table[f"paper (exp. {exp.number})"]]
-    table.index.name = ""
-    return text, table
+    return text, _count_table(exp, {"ours": summary})
+
+
+def pooled_comparison(exp: PaperExperiment, pooled: dict[str, Any], per_object: dict[str, dict[str, Any]],
+                      conditions: str = "") -> tuple[str, pd.DataFrame]:
+    """(a paragraph, a table) for the sweeps of one battery on several objects pooled into one row of
+    ours beside ``exp``'s counts (experiment 1's 35 tests span the paper's three objects), with each
+    object's own column."""
+    text = (f"Paper, experiment {exp.number} (section {exp.section}, {exp.title}): {exp.says}. Ours pooled over "
+            f"{len(per_object)} objects ({', '.join(per_object)}): {pooled['trials']} trials, "
+            f"{pooled['converged']} below 1 mm. " + COUNT_READING)
+    if conditions:
+        text += " " + conditions
+    return text, _count_table(exp, {"ours, pooled": pooled, **{f"ours, {o}": s for o, s in per_object.items()}})

@@ -18,8 +18,11 @@ import pandas as pd
 from dloctl.loop.shape_error import SHAPE_ERROR_NODES
 from dloctl.sweep import figures
 from dloctl.sweep.collect import SweepRuns, load_sweep
+from dloctl.sweep.conditions import conditions_sentence
 from dloctl.sweep.metrics import (
     COSINE_ROWS,
+    OBJECT_ORDER,
+    OUTCOME_CLASSES,
     REALTIME_GOALS,
     SHAPE_GOAL_MM,
     column_median,
@@ -30,7 +33,7 @@ from dloctl.sweep.metrics import (
     timing_table,
     trials_table,
 )
-from dloctl.sweep.paper import comparison, experiment_for, seed_ranges
+from dloctl.sweep.paper import EXPERIMENTS, comparison, experiment_for, pooled_comparison, seed_ranges
 from dloctl.sweep.provenance import provenance_of
 from dloctl.sweep.render import Doc
 
@@ -53,12 +56,13 @@ SUMMARY_LABELS = {
     "corrupt": "corrupt (summary or trace does not check)",
     "final_error_mean_mm": "final mean error, mean over trials [mm]",
     "final_error_median_mm": "final mean error, median [mm]", "final_error_max_mm": "final mean error, max [mm]",
+    "max_below_1mm": "below 1 mm at every marker too (final per-point max)", "final_max_median_mm": "final per-point max, median [mm]",
     "cosine_mean": "cosine similarity, mean", "cosine_std": "cosine similarity, std (ddof 1)",
     "with_cosine": "trials with a cosine", "without_cosine": "trials without a cosine (markers never moved 3 mm in 10 cycles)",
     "time_to_1mm_median_s": "time to 1 mm, median [s]", "exp_rate_median_per_s": "exponential rate, median [1/s]",
     "snapped": "trials with a snap-through (simulation)",
 }
-SUMMARY_FORMATS = {"final_error_mean_mm": ".3f", "final_error_median_mm": ".3f", "final_error_max_mm": ".3f",
+SUMMARY_FORMATS = {"final_error_mean_mm": ".3f", "final_max_median_mm": ".3f", "final_error_median_mm": ".3f", "final_error_max_mm": ".3f",
                    "cosine_mean": ".4f", "cosine_std": ".4f", "time_to_1mm_median_s": ".2f", "exp_rate_median_per_s": ".3f"}
 # the status a trial's outcome implies; the trials table writes the status only where it says more
 _USUAL_STATUS = {"converged": "converged", "above_1mm": "not_converged", "failed": "not_converged", "error": "error",
@@ -129,6 +133,27 @@ def _battery_seeds(name: str) -> list[int] | None:
         return None
 
 
+def _no_cosine(df: pd.DataFrame) -> pd.Series:
+    """The trials that ran to an end without a cosine (the ones Table II counts apart)."""
+    if not len(df):
+        return pd.Series(dtype=bool)
+    return df["outcome"].isin(OUTCOME_CLASSES) & df["mean_cosine"].isna()
+
+
+def _named(rows: pd.DataFrame, limit: int = 12) -> str:
+    """``seed 3, seed 7, ...`` naming ``rows`` by seed (and object, when several), '' when none."""
+    if not len(rows):
+        return ""
+    several = "object" in rows and rows["object"].nunique() > 1
+    names = [f"{r['object']} seed {r['seed']}" if several else f"seed {r['seed']}" for _, r in rows.iterrows()]
+    more = f", and {len(names) - limit} more" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more
+
+
+def _in_brackets(text: str) -> str:
+    return f" ({text})" if text else ""
+
+
 def _seeds(sweep: SweepRuns) -> list[int]:
     return sorted({t.seed for t in sweep.trials if t.seed is not None})
 
@@ -159,11 +184,13 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
           f"{s['error']} trials crashed (error: a traceback, or set-up failed), {s['incomplete']} have no final "
           f"summary (not run, running, killed or interrupted) and {s['corrupt']} are corrupt (their summary or trace "
           f"does not check); they are not counted as outcomes. A trial the loop stopped on a known failure (e.g. the "
-          f"estimator found no equilibrium) is classed by its final error, as the paper counts it.")
+          f"estimator found no equilibrium) is classed by its final error, as the paper counts it. Trials without a cosine "
+          f"(markers never moved 3 mm within 10 cycles; not in Table II's mean): {_named(df[_no_cosine(df)]) or 'none'}.")
     doc.table(pd.DataFrame({"value": [s[k] for k in SUMMARY_LABELS]}, index=list(SUMMARY_LABELS.values())),
               index=True, row_formats={SUMMARY_LABELS[k]: SUMMARY_FORMATS.get(k, "d") for k in SUMMARY_LABELS})
     tol = next((float(t.setup["tolerance_mm"]) for t in sweep.trials if isinstance(t.setup, dict) and t.setup.get("tolerance_mm")), math.nan)
-    doc.p(f"How a trial ends: converged when the mean marker error stays below {tol:g} mm for the task's window of "
+    tol_text = f"{tol:g} mm" if math.isfinite(tol) else "task.tolerance_mm"
+    doc.p(f"How a trial ends: converged when the mean marker error stays below {tol_text} for the task's window of "
           "iterations (task.tolerance_mm, task.window); not converged on the timeout, the iteration limit or a stall; "
           "safety stop when the supervisor or the robot stops it. The per-point maximum beside the mean: median "
           f"final max {column_median(df, 'final_max_error_mm'):.3f} mm. Simulated conditions (true object vs the "
@@ -178,7 +205,7 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
         doc.table(df[["trial", "final_mean_error_mm", "shape_error_mean_mm", "shape_error_max_mm"]].sort_values(
             "shape_error_max_mm", ascending=False).head(10), index=False)
     doc.h("Compared with the paper")
-    text, table = comparison(None if single else experiment_for(sweep.meta, _tasks(df)), s, objects)
+    text, table = comparison(None if single else experiment_for(sweep.meta, _tasks(df)), s, objects, conditions_sentence([sweep]))
     doc.p(text)
     if table is not None:
         doc.table(table, index=True)
@@ -187,13 +214,15 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
         doc.p("Mean over trials of each trial's mean cosine similarity between predicted and measured "
               "control-point motion, and the inter-trial standard deviation (ddof 1), over the trials that ran to an "
               "end (below 1 mm, above, failed). A trial whose markers never moved 3 mm within a 10-cycle window has "
-              f"no cosine: {s['without_cosine']} such trials here, counted in the last row, not in the mean. The "
-              "paper's columns are its Table II: its three objects over all its tests, and the ARAP-SS method.")
+              f"no cosine: {s['without_cosine']} such trials here{_in_brackets(_named(df[_no_cosine(df)]))}, counted in the last row, not in "
+              "the mean. The paper's columns are its Table II: its three objects over all its tests, and the ARAP-SS method.")
         doc.table(cosine_table(df), index=True, row_formats=COSINE_ROWS)
     timing = timing_table(sweep)
     if len(timing):
         doc.h("Loop timing per phase")
-        doc.p("From the trace's t_<phase>_ms columns, over the cycles that took a shape step.")
+        doc.p("From the trace's t_<phase>_ms columns, over the cycles that took a shape step, each trial's first cycle "
+              "left out: it compiles the numba kernels on a fresh install and runs the t = 0 search for Γ0, so its time "
+              "is in the last two columns apart (median and max over the trials).")
         doc.table(timing, index=True)
     realtime = realtime_table(sweep)
     if len(realtime):
@@ -255,12 +284,14 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
 
 
 def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None,
-            seeds: Sequence[int] | None = None) -> tuple[pd.DataFrame, pd.DataFrame, Doc]:
+            seeds: Sequence[int] | None = None, out_dir: Path | None = None) -> tuple[pd.DataFrame, pd.DataFrame, Doc]:
     """(one row per sweep, Table II with one column per battery and object, the document holding
     both); the corrupt trials' warning lines are appended to ``warnings`` when given. Trials of
     different batteries are never pooled: sweeps of the same battery and object share a column; a sweep
-    without sweep.json (battery unknown) has a column of its own."""
-    rows, frames = [], []
+    without sweep.json (battery unknown) has a column of its own. Sweeps of one bi-arm battery on
+    several objects are also pooled into one row beside the paper's experiment 1 (its 35 tests span its
+    three objects), with a figure in ``out_dir`` when given."""
+    rows, frames, loaded = [], [], []
     for d in sweep_dirs:
         sweep = load_sweep(d, seeds)
         if warnings is not None:
@@ -270,11 +301,18 @@ def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None,
             battery = sweep.meta.get("battery")
             df["group"] = [f"{battery}, {o}" if battery else f"{o}, {sweep.name}" for o in df["object"]]
         frames.append(df)
+        loaded.append((sweep, df))
         row = summary_row(sweep, df) if len(df) else {"sweep": sweep.name, "trials": 0}
         exp = experiment_for(sweep.meta, _tasks(df))
         row["paper"] = ("—" if exp is None else f"exp. {exp.number}: " + (
             f"{exp.below_1mm} / {exp.trials} below 1 mm" if exp.trials else "no count given"))
         rows.append(row)
+    pools = _pools(loaded)
+    for battery, members in pools.items():
+        for r in rows:
+            if r.get("battery") == battery and r["sweep"] in {m.name for m, _ in members}:
+                r["paper"] = "exp. 1: see the pooled row"
+        rows.append(_pooled_row(battery, members))
     table = pd.DataFrame(rows)
     for col in ("trials", "converged", "above_1mm", "failed", "error", "incomplete", "corrupt"):
         if col in table:
@@ -284,12 +322,62 @@ def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None,
     doc = Doc("dloctl sweep comparison")
     doc.p("Counts as in the paper: above_1mm includes the failed trials (> 3 mm); errors, incomplete and corrupt "
           "trials are counted apart. The paper column names the paper's matching experiment and its count (experiment "
-          "1's 35 tests span its three objects; experiment 3 gives no count). The rate columns are medians over the trials of each summary rate. " + RATES_NOTE)
+          "1's 35 tests span its three objects: sweeps of one bi-arm battery on several objects are pooled into one "
+          "row, compared below; experiment 3 gives no count). The rate columns are medians over the trials of each "
+          "summary rate. " + RATES_NOTE)
     doc.table(table)
+    for battery, members in pools.items():
+        _pooled_section(doc, battery, members, out_dir)
     if len(cos):
         doc.h("Cosine similarity (Table II layout)")
+        every = pd.concat(both, ignore_index=True)
         doc.p("One column per battery and object (trials of different batteries are never pooled), over the trials "
               "that ran to an end; trials without a cosine (markers never moved 3 mm within 10 cycles) are counted "
-              "in the last row. The paper's columns are its Table II (its objects over all its tests, and ARAP-SS).")
+              "in the last row" + _in_brackets(_named(every[_no_cosine(every)]))
+              + ". The paper's columns are its Table II (its objects over all its tests, and ARAP-SS).")
         doc.table(cos, index=True, row_formats=COSINE_ROWS)
     return table, cos, doc
+
+
+def _pools(loaded: list[tuple[SweepRuns, pd.DataFrame]]) -> dict[str, list[tuple[SweepRuns, pd.DataFrame]]]:
+    """The sweeps to pool, by battery: those whose battery is experiment 1 (bi-arm) when they cover two
+    objects or more."""
+    by_battery: dict[str, list[tuple[SweepRuns, pd.DataFrame]]] = {}
+    for sweep, df in loaded:
+        battery = sweep.meta.get("battery")
+        if battery and len(df) and experiment_for(sweep.meta, _tasks(df)) is EXPERIMENTS[1]:
+            by_battery.setdefault(str(battery), []).append((sweep, df))
+    return {b: m for b, m in by_battery.items() if len({s.object for s, _ in m}) > 1}
+
+
+def _pooled_frames(members: list[tuple[SweepRuns, pd.DataFrame]]) -> tuple[pd.DataFrame, dict[str, pd.DataFrame]]:
+    """(every trial of ``members``, each object's trials), objects in the paper's order."""
+    pooled = pd.concat([df for _, df in members], ignore_index=True)
+    objects = sorted({str(o) for o in pooled["object"]}, key=lambda o: (OBJECT_ORDER.index(o) if o in OBJECT_ORDER else 99, o))
+    return pooled, {o: pooled[pooled["object"] == o].reset_index(drop=True) for o in objects}
+
+
+def _pooled_row(battery: str, members: list[tuple[SweepRuns, pd.DataFrame]]) -> dict[str, Any]:
+    pooled, per_object = _pooled_frames(members)
+    meta = {"battery": battery, "object": "+".join(per_object)}
+    row = summary_row(SweepRuns(Path("."), f"pooled: {battery}", meta, []), pooled)
+    exp = EXPERIMENTS[1]
+    row["paper"] = f"exp. 1: {exp.below_1mm} / {exp.trials} below 1 mm (pooled, as ours)"
+    return row
+
+
+def _pooled_section(doc: Doc, battery: str, members: list[tuple[SweepRuns, pd.DataFrame]], out_dir: Path | None) -> None:
+    """The pooled comparison with experiment 1: counts beside the paper's, each object's, a figure."""
+    pooled, per_object = _pooled_frames(members)
+    text, table = pooled_comparison(EXPERIMENTS[1], paper_summary(pooled), {o: paper_summary(d) for o, d in per_object.items()},
+                                    conditions_sentence([s for s, _ in members]))
+    doc.h(f"Pooled over the objects ({battery}), compared with the paper's experiment 1")
+    doc.p(text)
+    doc.table(table, index=True)
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        s = paper_summary(pooled)
+        doc.image(figures.pooled_final_error(per_object, out_dir / f"fig_pooled_{battery}.png",
+                                             f"{battery}, pooled: {s['converged']}/{s['trials']} below 1 mm "
+                                             f"(paper: {EXPERIMENTS[1].below_1mm}/{EXPERIMENTS[1].trials})"),
+                  "Final mean error per trial, one row per object")

@@ -69,7 +69,7 @@ def main(args: list[str]) -> int:
     from dloctl.sweep.report import compare
 
     warnings: list[str] = []
-    table, cos, doc = compare(paths, warnings, seeds)
+    table, cos, doc = compare(paths, warnings, seeds, out)
     for line in warnings:
         print(f"dloctl report: {line}", file=sys.stderr)
     print(md_table(table))
