@@ -225,9 +225,8 @@ class TrialApp(App[TrialSummary | None]):
     # ------------------------------------------------------------------ loop -> UI
     @on(TrialStarted)
     def _started(self, message: TrialStarted) -> None:
-        self.view.start(message.info)
-        if not math.isfinite(self.view.timeout_s):  # the setup does not carry it: the trial's config does
-            self.view.timeout_s = num(getattr(getattr(getattr(self.trial, "cfg", None), "task", None), "timeout_s", None))
+        # the setup does not carry the timeout: the trial's config does
+        self.view.start(message.info, num(getattr(getattr(getattr(self.trial, "cfg", None), "task", None), "timeout_s", None)))
         run_dir = str(message.info.get("run_dir") or "")
         if run_dir:
             with contextlib.suppress(ValueError):  # another drive (Windows): keep it absolute

@@ -166,7 +166,7 @@ class BatteryApp(App[None]):
         for row in rows:
             view.add(row)
         if f.setup is not None and not had_setup:
-            view.start(f.setup)
+            view.start(f.setup, f.timeout_s)
         if f.summary is not None and not view.finished:
             view.end(f.summary)
             force = True

@@ -105,6 +105,7 @@ class TraceFollower:
         self.rows_read = 0
         self.last_row: dict[str, Any] | None = None
         self.trace_mtime: float | None = None  # wall-clock time of the last write to the trace [s]
+        self.timeout_s = math.nan  # task.timeout_s of the run's config.yaml [s], read with the setup
         self._offset = 0
         self._partial = b""
 
@@ -113,6 +114,8 @@ class TraceFollower:
         ``last_row``, and none are returned; cheap for a table of many trials)."""
         if self.setup is None:
             self.setup = read_setup(self.run_dir / "setup.json")
+            if self.setup is not None:
+                self.timeout_s = config_timeout_s(self.run_dir)
         rows = self._read_trace(parse)
         if self.summary is None and self.refresh_summary() is not None:
             rows += self._read_trace(parse)  # the writer closed the trace before the summary: read its tail

@@ -10,7 +10,6 @@ config, setup, trace and summary copied to a temporary run directory, removed on
 
 from __future__ import annotations
 
-import math
 import shutil
 import sys
 import tempfile
@@ -24,7 +23,7 @@ from textual.widgets import Footer, Static
 
 from dloctl.errors import DloctlError
 from dloctl.tui.dashboard import TrialDashboard, title_of
-from dloctl.tui.follow import TraceFollower, config_timeout_s, is_battery, is_run_dir, newest_run
+from dloctl.tui.follow import TraceFollower, is_battery, is_run_dir, newest_run
 from dloctl.tui.help import HelpScreen
 from dloctl.tui.runstatus import DIED, KILLED_S, MONITOR_HELP, died_detail, display_path, run_status
 from dloctl.tui.view import TrialView
@@ -72,9 +71,7 @@ class MonitorApp(App[None]):
         for row in rows:
             self.view.add(row)
         if self.follower.setup is not None and not had_setup:
-            self.view.start(self.follower.setup)
-            if not math.isfinite(self.view.timeout_s):  # the setup does not carry it: the run's config does
-                self.view.timeout_s = config_timeout_s(self.run_dir)
+            self.view.start(self.follower.setup, self.follower.timeout_s)
         if self.follower.summary is not None and not self.view.finished:
             self.view.end(self.follower.summary)
         state, detail = run_status(self.view, self.follower, self.clock())

@@ -83,7 +83,7 @@ class TrialView:
 
     Units as in the trace: time [s], errors [mm], positions [m], twists [m/s, rad/s], timing [ms].
     ``timeout_s`` is the task's limit on active (unpaused) loop time [s], from ``setup["timeout_s"]``
-    when the setup carries it, else set by the caller from the run's config; NaN when unknown.
+    when the setup carries it, else as :meth:`start` is given it from the run's config; NaN when unknown.
     """
 
     def __init__(self, setup: Mapping[str, Any] | None = None) -> None:
@@ -122,10 +122,11 @@ class TrialView:
         self._compute_ms: deque[float] = deque(maxlen=_WINDOW)  # compute time of the updating cycles
 
     # ------------------------------------------------------------------ feeding
-    def start(self, setup: Mapping[str, Any]) -> None:
+    def start(self, setup: Mapping[str, Any], timeout_s: float = math.nan) -> None:
+        """The trial's setup (setup.json's mapping); ``timeout_s`` [s]: the task's timeout from the run's
+        config, for a setup that does not carry it."""
         self.setup = dict(setup)
-        if "timeout_s" in self.setup:
-            self.timeout_s = num(self.setup["timeout_s"])
+        self.timeout_s = num(self.setup.get("timeout_s", timeout_s))
 
     def end(self, summary: Any) -> None:
         """The trial's summary: a ``TrialSummary`` or a summary.json mapping (old key names are mapped)."""
