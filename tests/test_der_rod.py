@@ -3,6 +3,7 @@ Cosserat solver. Each test says where its reference comes from; tolerances are m
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +12,10 @@ from dloctl_plugins.robots.der_rod import DerRod, DerRodConfig, DerRodRobot, Der
 from loop_helpers import run_trial
 
 from dloctl.contracts import PluginContext, Pose, SimulatedWorld, SimulatingRobot
+from dloctl.errors import ConvergenceError
 from dloctl.rod import RodModel, solve_clamped_clamped
 from dloctl.rod.so3 import exp_so3
+from dloctl.simrobot import GripperLimits, TrueObjectConfig
 
 # local z (the rest tangent) along world +x, local y along world +y
 ALONG_X = np.column_stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
@@ -164,6 +167,49 @@ def test_one_arm_clamps_s0_at_the_base_pose() -> None:
     np.testing.assert_allclose(robot.world.shape.p[0], ctx.base_pose.p, atol=1e-12)
     w = robot.wrenches()
     assert w is not None and w.shape == (1, 6)
+
+
+def test_the_true_object_and_the_grippers_are_declared_once_for_both_simulated_robots() -> None:
+    """The shared ``robot.params`` keys come from dloctl.simrobot's dataclasses: der_rod's and sim_rod's
+    schemas hold the very same declarations (default and valid range), so they cannot drift apart."""
+    from dloctl_plugins.robots.sim_rod import SimRodConfig
+
+    core = {f.name: f for cls in (TrueObjectConfig, GripperLimits) for f in dataclasses.fields(cls)}
+    assert len(core) == 11
+    for schema in (DerRodConfig, SimRodConfig):
+        assert issubclass(schema, TrueObjectConfig) and issubclass(schema, GripperLimits)
+        mine = {f.name: f for f in dataclasses.fields(schema)}
+        for name, f in core.items():
+            assert mine[name] is f, (schema.__name__, name)  # the core's field itself: its default and range
+    assert "shear_factor" in {f.name for f in dataclasses.fields(SimRodConfig)} - set(core)  # sim_rod's own: GA
+    assert "shear_factor" not in {f.name for f in dataclasses.fields(DerRodConfig)}  # a Kirchhoff rod
+
+
+def test_a_failed_warm_start_is_halved_and_lands_where_a_solve_from_scratch_does(monkeypatch: pytest.MonkeyPatch) -> None:
+    """DerWorld follows its branch with dloctl.simrobot's halving: warm starts that move the s = L clamp
+    by more than 6 mm are made to fail, so a 20 mm move is solved in quarters (the whole move and both
+    halves fail: 1 + 2 (1 + 2) solves, no snap). Reference: the minimiser from scratch at the final
+    clamps (the same sagging branch); both stop at a scaled Newton step below 1e-7, i.e. 1e-7 l = 5e-9 m
+    at l = 0.05 m, the tolerance here (Newton's last step is quadratic: 1.8e-12 m measured)."""
+    from dloctl.conformance import scene_context
+
+    ctx, (start, end) = scene_context(2)
+    world = DerWorld(ctx.model.scaled(bending=2.0, torsion=2.0), ctx.marker_s, 2, None, n_intervals=16)
+    world.settle(start, end)
+    real = DerWorld._solve
+
+    def picky(self: DerWorld, a: Pose, b: Pose, guess: object) -> object:
+        if guess is not None and float(np.linalg.norm(b.p - guess.end.p)) > 0.006:  # type: ignore[attr-defined]
+            raise ConvergenceError("forced", 1.0, 0)
+        return real(self, a, b, guess)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(DerWorld, "_solve", picky)
+    world.solves = 0
+    moved = Pose(end.p + np.array([0.0, 0.0, 0.02]), end.R)
+    shape = world.settle(start, moved)
+    assert (world.solves, world.snaps) == (7, 0) and shape.stable
+    direct = solve(world.rod, start, moved)
+    np.testing.assert_allclose(shape.p, direct.p, rtol=0, atol=1e-7 * world.rod.l)
 
 
 @pytest.mark.slow

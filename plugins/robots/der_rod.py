@@ -36,7 +36,8 @@ when not positive definite). A converged minimiser whose unshifted Hessian facto
 minimum of the energy: ``shape.stable = True``. Every control cycle is warm-started from the previous
 shape, carried rigidly with its two clamps, so the object follows its quasi-static branch; when it
 jumps by far more than the grippers moved, the move is split (up to 4 halvings) and a jump that stays
-is a snap-through, counted in ``world.snaps``.
+is a snap-through, counted in ``world.snaps`` (:class:`dloctl.simrobot.BranchFollowingWorld`, shared
+with ``sim_rod``, as are the grippers and the true object's factors).
 
 Wrenches (the contract's sign): what the object exerts on each gripper, world frame, moment about the
 gripper point: f = -Σ_k ∂E/∂x_k over the clamped edge's two nodes (whose weight the gripper carries)

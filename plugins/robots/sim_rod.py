@@ -3,7 +3,8 @@
 At every step the equilibrium of the *true* object under the current gripper poses is solved
 (warm-started clamped–clamped shooting). The true object differs from the controller's model by
 configurable stiffness factors, and optionally by heterogeneity along s, anisotropy and rest curvature.
-Grippers integrate the commanded twists (world frame) under speed and acceleration limits. Optional
+Grippers integrate the commanded twists (world frame) under speed and acceleration limits. Those parts,
+and following the equilibrium branch, are the core's (:mod:`dloctl.simrobot`, shared with ``der_rod``). Optional
 slippage moves the object's grasped end relative to a gripper, growing linearly to its amplitude.
 
 The :class:`SimulatedObject` is exposed as ``robot.world`` so the ``sim`` perception reads the same
