@@ -394,3 +394,26 @@ def test_the_true_rod_is_visible_where_it_coincides_with_the_models(tmp_path: Pa
             assert "─ true rod" in text and "─ model" in text
 
     run(scenario())
+
+
+def test_a_real_realtime_trial_shows_every_overrun_its_trace_records(tmp_path: Path) -> None:
+    """A real simulated trial paced on the wall clock (clock=realtime, the simulated robot advanced by
+    the measured period): however many cycles overran on this (loaded) machine, the final screen counts
+    exactly the trace's overrun rows among its cycles after the first, and flags them iff there are any."""
+    from test_tui_support import trace_rows
+
+    trial = build_trial(tmp_path, "clock=realtime", "task.timeout_s=4")  # cycle 0 alone takes ~2 s here
+
+    async def scenario() -> None:
+        app = TrialApp(trial)
+        async with app.run_test(size=SIZE) as pilot:
+            await until(pilot, lambda: app.view.finished, timeout_s=60, what="the timeout")
+            rows = trace_rows(tmp_path)
+            cycles = sum(1 for r in rows[1:] if r["period_s"] is not None)
+            overruns = sum(1 for r in rows[1:] if r["overrun"])
+            print(f"clock=realtime: {overruns} overruns in {cycles} cycles on this machine")
+            assert cycles == len(rows) - 1 > 0
+            assert f"overruns {overruns} of {cycles} (" in text_of(app, "#timing")
+            assert (f"OVERRUNS {overruns} of {cycles} cycles" in text_of(app, "#status")) is (overruns > 0)
+
+    run(scenario())
