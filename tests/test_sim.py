@@ -15,9 +15,9 @@ from scipy import stats
 
 from dloctl import registry
 from dloctl.contracts import Frame, PluginContext, Pose
-from dloctl.errors import ConfigError, HardwareError, PluginError
+from dloctl.errors import ConfigError, ConvergenceError, HardwareError, PluginError
 from dloctl.loop.task import tangent_frame
-from dloctl.rod import RodModel
+from dloctl.rod import RodModel, solve_clamped_clamped
 from dloctl.rod.shooting import DEFAULT_TOL
 from dloctl.rod.so3 import log_so3
 
@@ -158,6 +158,31 @@ def test_in_plane_rest_curvature_keeps_a_planar_shape_and_loads_the_clamps() -> 
 def test_bad_true_object_parameters_are_config_errors(params: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         registry.build("robot", "sim_rod", params, context())
+
+
+def test_a_failed_warm_start_is_halved_and_lands_where_a_solve_from_scratch_does(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The object follows its branch with dloctl.simrobot's halving: warm starts that move the s = L end
+    by more than 6 mm from the guess's are made to fail, so a 20 mm move is solved in quarters (the whole
+    move and both halves fail: 1 + 2 (1 + 2) solves, no snap). Reference: the solve from scratch
+    (continuation) at the final poses, on the same sagging branch; both meet their end poses to
+    10 DEFAULT_TOL (scaled), and the shapes agree to that (as in the rest-curvature test above; 4e-12 m
+    measured)."""
+    robot = sim_robot()
+    world = robot.world
+    real = type(world)._solve
+
+    def picky(self, a: Pose, b: Pose, guess):  # type: ignore[no-untyped-def]
+        if guess is not None and float(np.linalg.norm(b.p - guess.p[-1])) > 0.006:
+            raise ConvergenceError("forced", 1.0, 0)
+        return real(self, a, b, guess)
+
+    monkeypatch.setattr(type(world), "_solve", picky)
+    world.solves = 0
+    moved = Pose(END.p + np.array([0.0, 0.0, 0.02]), END.R)
+    shape = world.settle(START, moved)
+    assert (world.solves, world.snaps) == (7, 0)
+    direct = solve_clamped_clamped(world.model, (START.p, START.R), (moved.p, moved.R))
+    np.testing.assert_allclose(shape.p, direct.p, rtol=0, atol=POSE_TOL_M)
 
 
 def test_command_integrates_twists_within_speed_and_acceleration_limits() -> None:
