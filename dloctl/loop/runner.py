@@ -35,8 +35,7 @@ import math
 import sys
 import time
 import traceback
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -58,7 +57,9 @@ from dloctl.control.fold import FoldGuard
 from dloctl.control.law import pose_twist
 from dloctl.control.safety import Supervisor
 from dloctl.errors import ConfigError, DloctlError, EndOfStream, HardwareError
+from dloctl.loop.approach import approach
 from dloctl.loop.control import LoopControl
+from dloctl.loop.fanout import CLEANUP_ATTEMPTS, Fanout, WriteFailed, retry_interrupted, write_failure
 from dloctl.loop.policy import HOLD, RETREAT, UPDATE, HoldPolicy
 from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor
 from dloctl.loop.record import build_record, pose_list, shape_points
@@ -71,11 +72,11 @@ from dloctl.loop.records import (
     RunSetup,
     TrialSummary,
 )
-from dloctl.loop.retreat import near, record_path, retreat_done, return_to_best, start_retreat
+from dloctl.loop.retreat import record_path, retreat_done, return_to_best, start_retreat
 from dloctl.loop.rundir import interrupt_reason, interrupted_by, signal_count
 from dloctl.loop.setup import build_robot, trial_context
 from dloctl.loop.shape_error import whole_shape_error
-from dloctl.loop.sinks import RunWriter, Sink
+from dloctl.loop.sinks import Sink
 from dloctl.loop.state import Acted, LoopState, Sensed, StepResult
 from dloctl.loop.step import ShapeStep
 from dloctl.loop.stop import Decision, End, StopMonitor
@@ -85,36 +86,12 @@ from dloctl.targets import target_document
 __all__ = ["Trial", "build_trial", "LoopClock", "ProgressMonitor", "CosineWindow", "CLEANUP_ATTEMPTS",
            "shape_points", "SHAPE_NODES", "Plugins"]
 
-# Clean-up steps (stop the arms, write summary.json) an interrupt hits are restarted up to this many times
-# in all: a Ctrl-C pressed again while the first one is being handled must not lose the summary.
-CLEANUP_ATTEMPTS = 3
-
-
 @dataclass
 class Plugins:
     perception: Any
     estimator: Any
     jacobian: Any
     robot: Any
-
-
-class _WriteFailed(Exception):
-    """The run writer could not write (``RunWriteError`` or another ``OSError``): the run directory is
-    incomplete. Carries the original error; raised by :meth:`Trial._emit` only."""
-
-    def __init__(self, err: BaseException) -> None:
-        super().__init__(str(err))
-        self.err = err
-
-
-def _write_failure(err: BaseException) -> str:
-    """One line naming the file and the OS error (``RunWriteError`` already says both)."""
-    if isinstance(err, DloctlError):
-        return str(err)
-    if isinstance(err, OSError):
-        where = err.filename if err.filename is not None else "the run directory"
-        return f"cannot write {where}: {err.strerror or err}"
-    return f"{type(err).__name__}: {err}"
 
 
 class Trial:
@@ -124,6 +101,7 @@ class Trial:
         self.cfg = cfg
         self._opened: list[Any] = []  # plugins opened so far (stopped and closed if the set-up fails)
         self.sinks = sinks
+        self.fanout = Fanout(sinks)
         c = cfg.controller
         self.control = control or LoopControl(c.gain, c.gain_min, c.gain_max, c.gain_step)
         self.context = ctx = trial_context(cfg)
@@ -218,52 +196,6 @@ class Trial:
         est = self.plugins.estimator
         return float(est.stiffness_scale) if isinstance(est, AdaptingEstimator) else math.nan
 
-    def _approach(self, robot: Any, poses: list[Pose]) -> None:
-        """Drive real arms to ``poses`` before the loop: eq. (3)'s proportional twists at
-        ``task.approach_speed_fraction`` of the safety limits, through the supervisor, paced at dt_s on
-        the monotonic clock. Raises HardwareError if the supervisor stops it or the poses are not reached
-        within ``task.approach_timeout_s``."""
-        task, c = self.cfg.task, self.cfg.controller
-        f = task.approach_speed_fraction
-        limits = replace(c.safety, max_speed_m_s=c.safety.max_speed_m_s * f, max_angular_speed_rad_s=c.safety.max_angular_speed_rad_s * f)
-        sup = Supervisor(limits, self.model.length, self.arms, self.base)
-        clock = LoopClock(False, c.dt_s, time.perf_counter(), paced=True)
-        tol_t, tol_r = task.approach_tolerance_m, 10 * task.approach_tolerance_m
-        while True:
-            grippers = robot.grippers()
-            if near(grippers, poses, tol_t, tol_r):
-                robot.hold()
-                return
-            if clock.wall() - clock.t_wall0 > task.approach_timeout_s:
-                robot.stop()
-                raise HardwareError(f"task.initial=poses: the arms did not reach task.initial_poses within {task.approach_timeout_s:.0f} s")
-            raw = np.array([pose_twist(g, t, c.translation_gain, c.rotation_gain, math.inf, math.inf) for g, t in zip(grippers, poses, strict=True)])
-            verdict = sup.filter(raw, grippers, c.dt_s)
-            stop = verdict.stop_reason or sup.stop_check(math.nan, 0.0, grippers)
-            if stop:
-                robot.stop()
-                raise HardwareError(f"task.initial=poses: approach stopped by the supervisor: {stop}")
-            robot.command(verdict.twists, c.dt_s)
-            clock.wait()
-
-    # ------------------------------------------------------------------ sinks
-    def _emit(self, method: str, arg: Any) -> None:
-        """Call ``method`` on every sink. A run writer's failed write (``RunWriteError`` or another
-        ``OSError``) raises :class:`_WriteFailed`: nothing may be lost silently, the trial ends; a display
-        sink that raises is dropped with one line on stderr, the loop goes on."""
-        for sink in list(self.sinks):
-            if isinstance(sink, RunWriter):
-                try:
-                    getattr(sink, method)(arg)
-                except OSError as err:  # RunWriteError is one too
-                    raise _WriteFailed(err) from err
-                continue
-            try:
-                getattr(sink, method)(arg)
-            except Exception as err:  # noqa: BLE001  # a broken display must not stop the arms
-                print(f"dloctl: warning: display {type(sink).__name__} failed ({err}); detached", file=sys.stderr)
-                self.sinks.remove(sink)
-
     # ------------------------------------------------------------------ run and clean-up
     def run(self) -> TrialSummary:
         """Run the trial to its end and return its summary; never raises for the trial's outcome.
@@ -292,7 +224,7 @@ class Trial:
         try:
             try:
                 if self._approach_to is not None:
-                    self._approach(self.plugins.robot, self._approach_to)
+                    approach(self.plugins.robot, self._approach_to, self.cfg.task, c, self.model.length, self.arms, self.base)
                 status, reason = self._run(st, t_wall0)
                 summary = self._summary(status, reason, t_wall0)
             except KeyboardInterrupt:
@@ -304,10 +236,10 @@ class Trial:
             except HardwareError as err:  # a robot or sensor fault (reflex, lost connection): every arm stops
                 self._stop_arms()
                 summary = self._summary(STATUS_SAFETY_STOP, f"hardware fault: {err}", t_wall0)
-            except _WriteFailed as err:
+            except WriteFailed as err:
                 self._stop_arms()
                 writer_ok = False
-                summary = self._summary(STATUS_ERROR, f"run directory write failed: {_write_failure(err.err)}", t_wall0)
+                summary = self._summary(STATUS_ERROR, f"run directory write failed: {write_failure(err.err)}", t_wall0)
             except Exception as err:  # a crashed trial still writes why
                 self._stop_arms()
                 if interrupted_by(err, self._signals_at_start):
@@ -331,7 +263,7 @@ class Trial:
                 self.plugins.robot.stop()
             except Exception as err:  # noqa: BLE001  # the summary must still be written
                 print(f"dloctl: error: stopping the arms failed: {type(err).__name__}: {err}", file=sys.stderr)
-        _retry_interrupted(stop)
+        retry_interrupted(stop)
 
     def _summary(self, status: str, reason: str, t_wall0: float, tb: str = "") -> TrialSummary:
         """The summary of the trial as far as it got (also for a trial cut short)."""
@@ -380,45 +312,16 @@ class Trial:
         st = self._state
         if self.world is not None and self.world.shape is not None:
             self.extra["final_shape"] = shape_points(self.world.shape)
-        writers = [s for s in self.sinks if isinstance(s, RunWriter)]
         if writer_ok and self._info is not None:
-            shapes = {
+            files: list[tuple[str, Any]] = [("shapes.json", {
                 "target": self._info["target_shape"], "initial": self._info["initial_shape"],
                 "final": self.extra.get("final_shape"), "final_markers": None if st.markers is None else st.markers.tolist(),
-            }
-            try:
-                for w in writers:
-                    w.write_extra("shapes.json", shapes)
-                    if st.markers is not None and np.all(np.isfinite(st.markers)):
-                        # the shape this run ended in, as a target file another run can reach again
-                        w.write_extra("final_target.json", target_document(self.cfg.object.name, self.marker_s.tolist(), st.markers))
-            except OSError as err:
-                summary = replace(summary, status=STATUS_ERROR, reason=(
-                    f"run directory write failed: {_write_failure(err)} (the trial had ended {summary.status}"
-                    + (f": {summary.reason})" if summary.reason else ")")))
-            except KeyboardInterrupt:
-                pass  # shapes.json is the one file an impatient operator may lose
-        for w in writers:
-            def write(w: RunWriter = w) -> None:
-                nonlocal summary
-                try:
-                    w.on_end(summary)
-                except OSError as err:
-                    print(f"dloctl: error: summary not written: {_write_failure(err)}", file=sys.stderr)
-                    if summary.status != STATUS_ERROR:
-                        summary = replace(summary, status=STATUS_ERROR,
-                                          reason=f"run directory write failed: {_write_failure(err)} (the trial had ended {summary.status})")
-            if not _retry_interrupted(write):
-                print("dloctl: error: summary not written: interrupted again while writing it", file=sys.stderr)
-        for s in list(self.sinks):
-            if isinstance(s, RunWriter):
-                continue
-            try:
-                s.on_end(summary)
-            except Exception as err:  # noqa: BLE001  # a broken display must not hide the outcome
-                print(f"dloctl: warning: display {type(s).__name__} failed ({err}); detached", file=sys.stderr)
-                self.sinks.remove(s)
-        return summary
+            })]
+            if st.markers is not None and np.all(np.isfinite(st.markers)):
+                # the shape this run ended in, as a target file another run can reach again
+                files.append(("final_target.json", target_document(self.cfg.object.name, self.marker_s.tolist(), st.markers)))
+            summary = self.fanout.write_files(summary, files)
+        return self.fanout.end(summary)
 
     # ------------------------------------------------------------------ the cycle (Algorithm 1)
     def shape_step(self, st: LoopState, frame: Frame, grippers: list[Pose], gain: float, timing: dict[str, float],
@@ -467,7 +370,7 @@ class Trial:
             rec = self._record(st, seen, done, t_wall0)
             rec.period_s = st.clock.wait(seen.paused)  # realtime: sleeps to the next period's start
             rec.overrun = st.clock.last_overrun
-            self._emit("on_iteration", rec)
+            self.fanout.emit("on_iteration", rec)
             st.k += 1
             st.clock.tick(seen.paused)
             end = self._after_cycle(st, seen, done)
@@ -480,7 +383,7 @@ class Trial:
         st.markers = frame.markers
         st.init_mean = initial_error_mm(self.target, frame.markers) if frame.complete else math.nan
         self._info = self._setup_info(st, frame)
-        self._emit("on_start", self._info)
+        self.fanout.emit("on_start", self._info)
         st.last_seq, st.last_new_frame_t = -1, st.clock.now
 
     def _before_cycle(self, st: LoopState) -> End | None:
@@ -699,18 +602,6 @@ class Trial:
         if d.event:
             st.pending_event = d.event
         return None
-
-
-def _retry_interrupted(step: Callable[[], None], attempts: int = CLEANUP_ATTEMPTS) -> bool:
-    """Run ``step``; a ``KeyboardInterrupt`` restarts it, at most ``attempts`` runs in all. True if a run
-    completed."""
-    for _ in range(attempts):
-        try:
-            step()
-            return True
-        except KeyboardInterrupt:
-            continue
-    return False
 
 
 def build_trial(cfg: RunConfig, sinks: list[Sink], control: LoopControl | None = None) -> Trial:
