@@ -453,7 +453,9 @@ def marker_frames(path: Path, n_markers: int, fmt: str = "auto", topic: str = ""
     path = Path(path)
     if fmt not in FORMATS:
         raise BagReadError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
-    if fmt in ("auto", "dloctl", "run") and (fmt != "auto" or (path.is_dir() and (path / "trace.jsonl").exists()) or _has_topic(path, T_RECORD)):
+    ours = fmt in ("auto", "dloctl", "run") and path.exists() and _CACHE.get(_stamp(path)) is not None  # read as ours already
+    if ours or fmt in ("auto", "dloctl", "run") and (fmt != "auto" or (path.is_dir() and (path / "trace.jsonl").exists())
+                                                  or _has_topic(path, T_RECORD)):
         rec = load_rows(path)
         frames = _rows_frames(rec.rows, str(path), n_markers)
     elif fmt == "mocap4r2" or (fmt == "auto" and not topic_map):
