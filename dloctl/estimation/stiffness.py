@@ -275,6 +275,16 @@ class AdaptingStart(ShootingStart):
         """The estimate α of the object's (EIx, EIy, GJ) over the configured model's."""
         return self.adapted.stiffness_scale
 
+    @property
+    def base_model(self) -> RodModel:
+        """The configured model the estimate adapts (settable: a benchmark gives it the object's exact
+        stiffness; the models in use are rebuilt from it at the next refresh)."""
+        return self.adapted.base
+
+    @base_model.setter
+    def base_model(self, model: RodModel) -> None:
+        self.adapted.base = model
+
     def set_stiffness(self, theta: float, force: bool = False, values: np.ndarray | None = None) -> float:
         """:meth:`AdaptedModel.set` (θ and the unknowns' ``values``), :attr:`model` following it. Returns
         the factor by which the model's uniform stiffness changed (1.0 if kept)."""

@@ -29,6 +29,11 @@ bounds: a stiffness profile e^δ_j on ``stiffness_pieces`` equal pieces (Σ δ =
 end along and about its gripper's axis (``adapt_slip``, which moves the measured end pose, not the
 model, and is reported once as an event). Unknowns the markers do not constrain drift under the
 random-walk prior and spoil the Jacobian, which is why only the profile and the slip are on by default.
+
+Each further unknown is one :class:`dloctl.estimation.Unknown` specification in :func:`fit_unknowns`
+(bounds, neutral value, priors, how it changes the model or the measured end; docs/estimation.md), packed
+by name into :class:`dloctl.estimation.Unknowns`; the stiffness search, the adapted model and the
+Gauss–Newton pieces are the core's (:mod:`dloctl.estimation.stiffness`), shared with ``force_torque``.
 """
 
 from __future__ import annotations
@@ -178,7 +183,6 @@ class FitEstimator(AdaptingStart):
                          config.model_refresh, config.stiffness_refit_m, config.stiffness_grid)
         self.unknowns = self.adapted.unknowns
         self.config = config
-        self.base_model = context.model
         self._plan = plan_points(context.model, context.marker_s)
         self.last_misfit_m = float("nan")
         self.reinits = 0

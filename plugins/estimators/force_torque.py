@@ -194,11 +194,9 @@ class ForceTorqueEstimator(AdaptingStart):
                          config.stiffness_refit_m, config.stiffness_grid)
         self.config = config
         self.mode = FTMode(config.mode)
-        self.base_model = context.model
         self.geometry = WrenchGeometry.from_config(config, context.model.gravity)
         self.filter = LowPass(config.filter_time_constant_s)
         self._plan = plan_points(context.model, context.marker_s)
-        self._plan_end = plan_points(context.model, np.array([context.model.length]))
         self._adapt = bool(config.adapt_stiffness)
         self.missing_wrenches = 0
         self.last_wrench: np.ndarray | None = None  # filtered (n0, m0) of the last cycle
