@@ -229,3 +229,56 @@ def test_replay_reproduces_a_recorded_simulated_run_bit_for_bit(tmp_path: Path) 
     assert replay_main([str(run / "rosbag"), f"hydra.run.dir={tmp_path / 'kin'}", "ui=none", "estimator=kinematic"]) == 0
     other = json.loads((tmp_path / "kin" / "replay.json").read_text())
     assert other["cycles_replayed"] == 40 and other["identical_cycles"] < 40 and other["command_diff_max"] > 0
+
+
+def _per_row_reference(rec: dict[str, Any], rep: dict[str, Any], key: str) -> float:
+    """The comparison's definition for one cycle, written out independently: largest |replayed - recorded|
+    of equally shaped values, NaN (null) against NaN 0, NaN against a number (or inf against inf) inf,
+    different shapes inf."""
+    a = np.asarray(rec.get(key) or [], dtype=float)
+    b = np.asarray(rep.get(key) or [], dtype=float)
+    if a.shape != b.shape:
+        return float("inf")
+    worst = 0.0
+    for x, y in zip(a.ravel().tolist(), b.ravel().tolist(), strict=True):
+        both_nan = x != x and y != y
+        d = 0.0 if both_nan else abs(x - y)
+        worst = max(worst, float("inf") if d != d else d)
+    return worst
+
+
+@pytest.mark.parametrize("ragged", [False, True])
+def test_compare_per_cycle_differences_follow_their_definition(ragged: bool) -> None:
+    """``compare`` works on all cycles at once when their values stack and cycle by cycle when they do
+    not (a cycle without commands): both give the per-cycle definition exactly, nulls and infinities
+    included, and the replayed - recorded twists."""
+    from dloctl.bag.cli import compare
+
+    rng = np.random.default_rng(5)
+    recorded, replayed = [], []
+    for i in range(12):
+        rec = {"iteration": i, "commands": rng.normal(size=(2, 6)).tolist(), "gamma_hat": rng.normal(size=12).tolist(),
+               "gamma_next": rng.normal(size=12).tolist(), "cosine": 0.5}
+        rep = json.loads(json.dumps(rec))
+        if i % 3 == 1:
+            rep["commands"][1][2] += 1e-7 * i
+        if i % 4 == 2:
+            rec["gamma_hat"][3] = rep["gamma_hat"][3] = None  # NaN both sides: no difference
+            rep["gamma_next"][0] = None  # NaN on one side: infinitely apart
+        if i == 7:
+            rec["gamma_next"][5], rep["gamma_next"][5] = float("inf"), float("inf")  # inf - inf: not identical
+        recorded.append(rec)
+        replayed.append(rep)
+    if ragged:
+        replayed[3]["commands"] = []
+    per_cycle, total = compare(recorded, replayed)
+    for rec, rep, row in zip(recorded, replayed, per_cycle, strict=True):
+        for key, column in (("commands", "command_diff_max"), ("gamma_hat", "gamma_hat_diff_max"), ("gamma_next", "gamma_next_diff_max")):
+            assert row[column] == _per_row_reference(rec, rep, key)
+        same_shape = np.shape(rec["commands"]) == np.shape(rep["commands"] or [])
+        expected = (np.asarray(rep["commands"]) - np.asarray(rec["commands"])).tolist() if same_shape else []
+        assert row["command_diff"] == expected
+    assert per_cycle[3]["command_diff_max"] == (float("inf") if ragged else 0.0)
+    assert per_cycle[7]["gamma_next_diff_max"] == float("inf") and per_cycle[2]["gamma_next_diff_max"] == float("inf")
+    assert per_cycle[1]["command_diff_max"] == pytest.approx(1e-7, rel=1e-6)  # 1e-7 added to a number of order 1
+    assert total["cycles_replayed"] == 12 and total["command_diff_max"] == max(r["command_diff_max"] for r in per_cycle)

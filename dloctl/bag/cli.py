@@ -209,7 +209,8 @@ def _abs_diff(x: Any, y: Any) -> Any:
     """|x - y| elementwise for arrays of one shape, NaN = NaN giving 0 and any other NaN inf."""
     import numpy as np
 
-    d = np.abs(x - y)
+    with np.errstate(invalid="ignore"):  # inf - inf is NaN, made inf below
+        d = np.abs(x - y)
     d[np.isnan(x) & np.isnan(y)] = 0.0
     return np.where(np.isnan(d), np.inf, d)
 
@@ -234,8 +235,11 @@ def _column_diffs(recorded: list[dict[str, Any]], replayed: list[dict[str, Any]]
         return [_max_diff(a.get(key), b.get(key)) for a, b in zip(recorded, replayed, strict=False)], None
     if x.size == 0:
         return [0.0] * n, y - x
+    import numpy as np
+
     d = _abs_diff(x, y).reshape(n, -1)
-    return d.max(axis=1).tolist(), y - x
+    with np.errstate(invalid="ignore"):
+        return d.max(axis=1).tolist(), y - x
 
 
 def _command_diff(rec: list[Any] | None, rep: list[Any] | None) -> list[Any]:
