@@ -192,7 +192,8 @@ def bench_replay(quick: bool) -> dict[str, Any]:
         "replay": {"loop_wall_s": rsum["wall_s"], "command_wall_s": replay_wall, "cycles": total["cycles_replayed"],
                    "speed_vs_real_time_loop": summary["duration_s"] / rsum["wall_s"],
                    "speed_vs_real_time_command": summary["duration_s"] / replay_wall, "exit": proc.returncode,
-                   "command_diff_max": total["command_diff_max"], "compute_rate_hz": rsum.get("compute_rate_hz"),
+                   "command_diff_max": total["command_diff_max"], "identical_cycles": total["identical_cycles"],
+                   "compute_rate_hz": rsum.get("compute_rate_hz"), "load_average_1min": os.getloadavg()[0],
                    "command_cpu_s": replay_cpu, "speed_vs_real_time_cpu": summary["duration_s"] / replay_cpu,
                    "loop_cpu_estimate_s": r_cycles / rsum["compute_rate_hz"] if rsum.get("compute_rate_hz") else None},
         "size": {"bag_mb_per_min": bag_bytes / 1e6 / minutes, "trace_jsonl_mb_per_min": trace_bytes / 1e6 / minutes,
@@ -200,10 +201,32 @@ def bench_replay(quick: bool) -> dict[str, Any]:
     }
 
 
+def print_replay(rep: dict[str, Any]) -> None:
+    """Sections 3 and 4 as printed lines."""
+    r, s = rep["replay"], rep["size"]
+    print(f"replay of a {rep['recording']['loop_time_s']:.0f} s recording ({r['cycles']} cycles): loop {r['loop_wall_s']:.2f} s wall ="
+          f" {r['speed_vs_real_time_loop']:.1f}x real time, whole command {r['command_wall_s']:.2f} s = {r['speed_vs_real_time_command']:.1f}x"
+          f" (goal >= 20x: {'met' if r['speed_vs_real_time_loop'] >= 20 else 'missed'}); largest twist difference {r['command_diff_max']:.2g},"
+          f" {r['identical_cycles']} of {r['cycles']} cycles identical; load average {r['load_average_1min']:.1f}")
+    print(f"  CPU time of the whole replay command {r['command_cpu_s']:.1f} s = {r['speed_vs_real_time_cpu']:.1f}x real time per CPU second;"
+          f" the loop's compute alone (cycles / compute rate {r['compute_rate_hz']:.0f} Hz) {r['loop_cpu_estimate_s']:.1f} s ="
+          f" {rep['recording']['loop_time_s'] / r['loop_cpu_estimate_s']:.1f}x")
+    print(f"  reference: recording it took {rep['recording']['wall_s']:.2f} s of loop wall (with the simulated plant)")
+    print(f"bag size: {s['bag_mb_per_min']:.2f} MB per minute at 100 Hz (trace.jsonl {s['trace_jsonl_mb_per_min']:.2f} MB per minute)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--replay-only", action="store_true", help="sections 3 and 4 only (record and replay the 60 s run)")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "bag.json")
     args = ap.parse_args()
+    if args.replay_only:
+        rep = bench_replay(args.quick)
+        print_replay(rep)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({**rep, "quick": args.quick}, indent=2))
+        return 0
     rec = bench_recording(args.quick)
     h = rec["100hz"]
     print("recording on the loop's thread, 100 Hz, 4 markers, 2 arms:")
@@ -223,18 +246,9 @@ def main() -> int:
           f" {1e6 / rec['writer_process_cpu_us_per_record']:.0f} records per CPU second; feeder in the loop's process"
           f" {rec['feeder_cpu_us_per_record']:.0f} us (the loop thread's puts included)")
     rep = bench_replay(args.quick)
-    r, s = rep["replay"], rep["size"]
-    print(f"replay of a {rep['recording']['loop_time_s']:.0f} s recording ({r['cycles']} cycles): loop {r['loop_wall_s']:.2f} s wall ="
-          f" {r['speed_vs_real_time_loop']:.1f}x real time, whole command {r['command_wall_s']:.2f} s = {r['speed_vs_real_time_command']:.1f}x"
-          f" (goal >= 20x: {'met' if r['speed_vs_real_time_loop'] >= 20 else 'missed'}); largest twist difference {r['command_diff_max']:.2g}")
-    print(f"  CPU time of the whole replay command {r['command_cpu_s']:.1f} s = {r['speed_vs_real_time_cpu']:.1f}x real time per CPU second;"
-          f" the loop's compute alone (cycles / compute rate {r['compute_rate_hz']:.0f} Hz) {r['loop_cpu_estimate_s']:.1f} s ="
-          f" {rep['recording']['loop_time_s'] / r['loop_cpu_estimate_s']:.1f}x")
-    print(f"  reference: recording it took {rep['recording']['wall_s']:.2f} s of loop wall (with the simulated plant)")
-    print(f"bag size: {s['bag_mb_per_min']:.2f} MB per minute at 100 Hz (trace.jsonl {s['trace_jsonl_mb_per_min']:.2f} MB per minute)")
-    out = ROOT / "benchmarks" / "results" / "bag.json"
-    out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({"recording": rec, **rep, "quick": args.quick}, indent=2))
+    print_replay(rep)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"recording": rec, **rep, "quick": args.quick}, indent=2))
     return 0
 
 
