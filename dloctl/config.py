@@ -561,7 +561,7 @@ def validate_robot_choice(rc: RunConfig) -> None:
     bad = [(key, give) for key, default, give in _HARDWARE_SETTINGS if _setting(rc, key) == default]
     if bad:
         given = ", ".join(f"{k}={_setting(rc, k)}" for k, _ in bad)
-        raise ConfigError(f"robot={robot} drives real arms, but {given} {'needs' if len(bad) == 1 else 'need'} a simulating robot (robot=sim_rod): "
+        raise ConfigError(f"robot={robot} drives real arms, but {given}{': each' if len(bad) > 1 else ''} needs a simulating robot (robot=sim_rod): "
                           f"give {'; '.join(g for _, g in bad)}")
 
 

@@ -179,7 +179,7 @@ def test_real_arms_with_the_simulation_defaults_get_one_line_naming_the_three_ov
     res = dloctl("run", "robot=franka", ARMS, cwd=tmp_path, timeout=60)
     assert res.returncode == 2
     line = one_error_line(res)
-    assert "robot=franka drives real arms, but task.initial=random, task.target=random, perception=sim need a simulating robot" in line
+    assert "robot=franka drives real arms, but task.initial=random, task.target=random, perception=sim: each needs a simulating robot" in line
     for give in ("task.initial=current", "task.target=file task.target_file=PATH", "perception=optitrack"):
         assert give in line
     res = dloctl("run", "robot=franka", ARMS, "task.initial=current", "perception=optitrack", cwd=tmp_path, timeout=60)

@@ -84,7 +84,8 @@ def conditions_sentence(sweeps: Sequence[SweepRuns]) -> str:
     where = "in simulation" if simulated else "on real or emulated arms"
     return (f"Ours were measured {where}: robot={_values(s, 'robot')} with {_params(s, 'robot')} (the true object's "
             f"factors and model errors against the controller's model; other parameters at the plugin's defaults), "
-            f"perception={_values(s, 'perception')} with {_params(s, 'perception')} (noise_std_m: the marker noise σ [m]); "
+            f"perception={_values(s, 'perception')} with {_params(s, 'perception')}"
+            f"{' (noise_std_m: the marker noise σ [m])' if 'perception.params.noise_std_m' in s else ''}; "
             f"a trial stops converged when the mean marker error stays below {_values(s, 'task.tolerance_mm')} mm for "
             f"{_values(s, 'task.window')} iterations (task.tolerance_mm, task.window), else on the timeout, the "
             "iteration limit, a stall or a safety stop. The paper's numbers are real objects on its hardware.")

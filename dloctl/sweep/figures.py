@@ -156,10 +156,13 @@ def error_curves(sweep: SweepRuns, df: pd.DataFrame, path: Path, title: str, col
         final = f"{e:.2f} mm" if isinstance(e, float) and math.isfinite(e) else o
         ax.set_title(f"seed {t.seed}: {final}", fontsize=6.5, pad=2)
         ax.tick_params(labelsize=6)
-    for ax in axes.ravel()[len(runs):]:
-        ax.set_visible(False)
+    for k, ax in enumerate(axes.ravel()):
+        if k >= len(runs):
+            ax.set_visible(False)
+        elif k + ncol >= len(runs):  # the lowest panel of its column: it carries the time axis
+            ax.xaxis.set_tick_params(labelbottom=True)
+            ax.set_xlabel("time [s]", fontsize=7)
     axes[0, 0].set_yscale("log")
-    fig.supxlabel("time [s] (the loop's clock)", fontsize=8)
     fig.supylabel("mean marker error [mm]", fontsize=8)
     handles = [plt.Line2D([], [], color=c, lw=1.2, label=LABELS[k]) for k, c in COLORS.items() if k in {o for _, o, _ in runs}]
     handles.append(plt.Line2D([], [], color="k", lw=0.8, ls="--", label="1 mm"))
@@ -167,7 +170,7 @@ def error_curves(sweep: SweepRuns, df: pd.DataFrame, path: Path, title: str, col
         handles.append(matplotlib.patches.Patch(label="paused", **{k: v for k, v in PAUSE_STYLE.items() if k == "color"}))
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
     fig.suptitle(title, fontsize=9)
-    return _save(fig, path, rect=(0, 0.45 / fig.get_figheight(), 1, 1))
+    return _save(fig, path, rect=(0, 0.35 / fig.get_figheight(), 1, 1))  # the legend's strip at the bottom
 
 
 def repeat_groups(sweep: SweepRuns) -> list[list[TrialRun]]:
@@ -310,7 +313,11 @@ def shapes_3d(
             _equal_3d(ax, clouds)
         final = row["final_mean_error_mm"]
         err = f"{final:.3f} mm" if isinstance(final, float) and math.isfinite(final) else "no final error"
+        shape_max = row.get("shape_error_max_mm", math.nan)
+        if isinstance(shape_max, float) and math.isfinite(shape_max):
+            err += f"\nwhole shape: max {shape_max:.1f} mm off"
         ax.set_title(f"{'worst: ' if i in worst else ''}seed {t.seed}: {LABELS.get(row['outcome'], row['outcome'])}, {err}", fontsize=8)
     fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(3, len(handles)), fontsize=7,
                frameon=False)
-    return _save(fig, path, rect=(0, 0.84 / fig.get_figheight(), 1, 1))  # the legend's strip at the bottom
+    top = 1 - 0.2 / fig.get_figheight()  # room above for two-line titles (tight_layout does not see a 3D title)
+    return _save(fig, path, rect=(0, 0.84 / fig.get_figheight(), 1, top))  # the legend's strip at the bottom

@@ -117,8 +117,8 @@ def _count_table(exp: PaperExperiment, columns: dict[str, dict[str, Any]]) -> pd
     rows["above 1 mm (failed included)"] = [*(s["above_1mm"] for s in columns.values()), exp.above_1mm]
     rows["failed (> 3 mm)"] = [*(s["failed"] for s in columns.values()), exp.failed]
     table = pd.DataFrame(rows, index=[*columns, paper]).T.astype("Int64")
-    for name in columns:
-        table[f"{name}, share"] = [_share(None if pd.isna(v) else int(v), counted[name]) for v in table[name]]
+    first = next(iter(columns))  # the share of ours beside the paper's (each object's column keeps its counts only)
+    table[f"{first}, share"] = [_share(None if pd.isna(v) else int(v), counted[first]) for v in table[first]]
     table[f"{paper}, share"] = [_share(None if pd.isna(v) else int(v), exp.trials) for v in table[paper]]
     table.index.name = ""
     return table
