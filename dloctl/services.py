@@ -267,6 +267,9 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
                 viz = viz_for_run(rc.viz, run_dir)
                 if viz is not None:
                     sinks.append(viz)
+            from dloctl.warmup import warm_up
+
+            warm_up(rc)  # real-time trials: every numba kernel compiled or loaded before any device opens (one line on stderr)
             trial = build_trial(rc, sinks)
             from dloctl.bag.sink import sink_for_run
 
