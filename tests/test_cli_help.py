@@ -64,7 +64,8 @@ def test_run_help_is_run_specific(tmp_path):
 def test_tui_keys_in_help_match_the_apps_bindings():
     from dloctl.tui.app import TrialApp
 
-    bindings = {(b.key, b.description) for b in TrialApp.BINDINGS}
+    # a binding without a description is no key of its own (the steering keys' "ended" fallback once over)
+    bindings = {(b.key, b.description) for b in TrialApp.BINDINGS if b.description}
     assert {(key, what) for key, _, what in cli.TUI_KEYS} == bindings
 
 
