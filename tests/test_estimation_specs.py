@@ -156,3 +156,22 @@ def test_an_unknown_the_data_do_not_constrain_does_not_move(monkeypatch: pytest.
     found = est.model_unknowns()
     assert found["inert"] == 0.3
     assert abs(found["slip_along_m"]) > 0.005 and max(found["stiffness_profile"]) / min(found["stiffness_profile"]) > 2.0  # the others moved
+
+
+def test_an_anchor_and_a_step_limit_hold_the_new_unknown_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same torsion unknown and object as above over 60 cycles: free, it moves towards log 1.5; with
+    a per-cycle step limit of 1e-3 it moves by at most 60 x 1e-3 (and does move); anchored at neutral
+    with a weight 50 times its data's pull (1 m per unit against residuals of ~0.02 m), it stays a small
+    fraction of the free value."""
+    true, params = model().scaled(bending=2.0, torsion=3.0), {"adapt_slip": False, "stiffness_pieces": 1}
+
+    def torsion_after(**settings: float) -> float:
+        _with(monkeypatch, Unknown("torsion", -2.0, 2.0, 0.002, apply=_torsion, **settings))  # type: ignore[arg-type]
+        est, _ = track(true, params, cycles=60)
+        monkeypatch.undo()
+        return float(est.unknowns.get("torsion")[0])
+
+    free, limited, anchored = torsion_after(), torsion_after(max_step=1e-3), torsion_after(anchor_m=1.0)
+    assert free > 0.2
+    assert 0.0 < limited <= 60 * 1e-3 + 1e-12 and limited < free
+    assert 0.0 <= anchored < 0.1 * free

@@ -77,7 +77,7 @@ class Unknown:
 
     ``prior_m``: residual [m] that a per-cycle change of one unit costs (the random-walk prior row);
     ``anchor_m``: residual [m] that one unit away from ``neutral`` costs (0: no such row);
-    ``max_step``: largest change of a component per cycle (inf: none); ``sum_weight``: weight of one row
+    ``max_step``: largest change of a component per Gauss–Newton step, one per cycle by default (inf: none); ``sum_weight``: weight of one row
     holding the components' sum at ``size`` x ``neutral`` (0: none; a profile's pieces, whose uniform
     part another unknown carries); ``step``: the finite-difference step of a model column;
     ``describe``: the value reported by ``model_unknowns()`` under ``name`` (None: not reported)."""
