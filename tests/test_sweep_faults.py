@@ -452,3 +452,28 @@ def test_a_worker_killed_by_sigkill_costs_one_trial_not_the_battery(killed_then_
     df = pd.read_csv(sweep / "report" / "trials.csv").set_index("seed")
     assert df.loc[1, "outcome"] == "error" and df.loc[0, "outcome"] != "error"
     assert not _processes_in(r["cwd"])
+
+
+def test_a_smaller_seed_set_into_an_existing_sweep_reports_only_its_own_seeds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """seeds=0-3 then seeds=0-1 into the same directory: the second command's report (and its headline)
+    counts its 2 trials, not the 4 the directory holds; sweep.json still lists all 4; dloctl report of
+    the directory reports all 4. The multirun is faked: it finishes each trial it is given."""
+    from dloctl.sweep import cli as sweep_cli
+    from dloctl.sweep import supervise
+
+    def fake_multirun(sweep_dir: Path, args: list[str], on_poll=None) -> int:
+        trials = next(a for a in args if a.startswith("+trial=")).partition("=")[2].split(",")
+        for name in trials:
+            _finished(sweep_dir / name, int(name.removeprefix("trial_s")))
+        return 0
+
+    monkeypatch.setattr(supervise, "run_multirun", fake_multirun)
+    out = tmp_path / "sweep"
+    assert sweep_cli.main(["battery=biarm35", "object=rubber_band", "seeds=0-3", "-q", "--out", str(out)]) == 0
+    assert "sweep: 4 trials: 4 below 1 mm" in capsys.readouterr().out
+    assert sweep_cli.main(["battery=biarm35", "object=rubber_band", "seeds=0-1", "-q", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "sweep: 2 trials: 2 below 1 mm" in printed and "4 trials" not in printed
+    assert json.loads((out / "sweep.json").read_text())["seeds"] == [0, 1, 2, 3]
+    assert dloctl_main(["report", str(out)]) == 0 and "sweep: 4 trials: 4 below 1 mm" in capsys.readouterr().out
