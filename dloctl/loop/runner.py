@@ -62,24 +62,23 @@ from dloctl.loop.control import LoopControl
 from dloctl.loop.fanout import CLEANUP_ATTEMPTS, Fanout, WriteFailed, retry_interrupted, write_failure
 from dloctl.loop.policy import HOLD, RETREAT, UPDATE, HoldPolicy
 from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor
-from dloctl.loop.record import build_record, pose_list, shape_points
+from dloctl.loop.record import build_record, shape_points
 from dloctl.loop.records import (
     STATUS_ERROR,
     STATUS_INTERRUPTED,
     STATUS_NOT_CONVERGED,
     STATUS_SAFETY_STOP,
     IterationRecord,
-    RunSetup,
     TrialSummary,
 )
 from dloctl.loop.retreat import record_path, retreat_done, return_to_best, start_retreat
 from dloctl.loop.rundir import interrupt_reason, interrupted_by, signal_count
 from dloctl.loop.setup import build_robot, trial_context
-from dloctl.loop.shape_error import whole_shape_error
 from dloctl.loop.sinks import Sink
 from dloctl.loop.state import Acted, LoopState, Sensed, StepResult
 from dloctl.loop.step import ShapeStep
 from dloctl.loop.stop import Decision, End, StopMonitor
+from dloctl.loop.summary import setup_document, shape_error_of, trial_summary
 from dloctl.loop.task import SHAPE_NODES, initial_error_mm, set_up_task
 from dloctl.targets import target_document
 
@@ -267,35 +266,12 @@ class Trial:
 
     def _summary(self, status: str, reason: str, t_wall0: float, tb: str = "") -> TrialSummary:
         """The summary of the trial as far as it got (also for a trial cut short)."""
-        st = self._state
-        med = float(np.median(st.cycle_ms)) if st.cycle_ms else math.nan
         wall_s = time.perf_counter() - t_wall0
-        jitter, max_dev = st.clock.jitter_ms()
-        return TrialSummary(
-            status=status, reason=reason, iterations=st.k, final_mean_error_mm=st.mean, final_max_error_mm=st.maxe,
-            initial_mean_error_mm=st.init_mean, time_to_1mm_s=st.progress.time_to_1mm, duration_s=st.clock.now,
-            wall_s=wall_s, object=self.cfg.object.name, task=self.cfg.task.name, seed=self.cfg.seed,
-            held_cycles=st.held_cycles, compute_rate_hz=1e3 / med if med > 0 else math.nan,
-            cycle_rate_hz=st.clock.cycle_rate_hz, wall_rate_hz=st.k / wall_s if st.k and wall_s > 0 else math.nan,
-            mean_cosine=float(np.mean(st.cosines.values)) if st.cosines.values else math.nan,
-            stiffness_scale=self._stiffness_scale(), fold_guard_cycles=st.guard_cycles,
-            estimated_model=self._estimated_model(),
-            fold_barrier_cycles=st.barrier_cycles, snaps=self.world.snaps if self.world is not None else None, traceback=tb,
-            clock=self.clock_kind, overruns=st.clock.overruns, period_jitter_ms=jitter, period_max_deviation_ms=max_dev,
-            first_cycle_s=math.nan if st.clock.first_cycle_s is None else st.clock.first_cycle_s,
-            best_mean_error_mm=st.best_mean if math.isfinite(st.best_mean) else math.nan,
-            **self._shape_error(),
-        )
-
-    def _shape_error(self) -> dict[str, Any]:
-        """The whole shape's error against the target shape, where both are known (simulation)."""
         world = self.world
-        if world is None or world.shape is None or self.target_shape is None:
-            return {}
-        try:
-            return whole_shape_error(world.shape, self.target_shape)
-        except Exception:  # noqa: BLE001  # the summary of a trial must be written whatever the shapes hold
-            return {}
+        return trial_summary(status, reason, tb, self._state, self.cfg, wall_s, self.clock_kind,
+                             snaps=world.snaps if world is not None else None, stiffness_scale=self._stiffness_scale(),
+                             estimated_model=self._estimated_model(),
+                             shape_error=shape_error_of(None if world is None else world.shape, self.target_shape))
 
     def _finish(self, summary: TrialSummary, writer_ok: bool) -> TrialSummary:
         """Stop the arms, write shapes.json (if the run directory still takes writes) and summary.json,
@@ -330,27 +306,11 @@ class Trial:
         return self.stepper(st, frame, grippers, gain, timing, t1)
 
     def _setup_info(self, st: LoopState, frame: Any) -> dict[str, Any]:
-        """setup.json's content (:class:`RunSetup`, as a mapping the sinks take)."""
-        cfg, task, c = self.cfg, self.cfg.task, self.cfg.controller
-        return RunSetup(**{
-            "object": cfg.object.name, "task": cfg.task.name, "seed": cfg.seed, "arms": self.arms,
-            "marker_s": self.marker_s.tolist(), "n_markers": len(self.marker_s), "target": self.target.tolist(),
-            "initial_markers": frame.markers.tolist(), "initial_mean_error_mm": st.init_mean,
-            "tolerance_mm": task.tolerance_mm, "dt_s": c.dt_s, "run_dir": cfg.run_dir,
-            "sigma_threshold": c.safety.sigma_min, "max_speed_m_s": c.safety.max_speed_m_s,
-            "max_angular_speed_rad_s": c.safety.max_angular_speed_rad_s,
-            "gain_bounds": [c.gain_min, c.gain_max], "gain_step": c.gain_step,
-            "stale_timeout_s": c.safety.stale_timeout_s, "workspace_min": list(c.safety.workspace_min),
-            "workspace_max": list(c.safety.workspace_max),
-            "max_separation_m": self.model.length * (1 - c.safety.separation_margin),
-            "target_shape": shape_points(self.target_shape) if self.target_shape is not None else None,
-            "initial_shape": shape_points(self.initial_shape) if self.initial_shape is not None else None,
-            "length": self.model.length,
-            "initial_grippers": [pose_list(g) for g in self.plugins.robot.grippers()],
-            "target_grippers": [pose_list(g) for g in self.target_poses] or None,
-            "clock": self.clock_kind,
-            "object_truth": robot.truth() if isinstance(robot := self.plugins.robot, SimulationTruth) else None,
-        }).to_dict()
+        """setup.json's content (:func:`setup_document`)."""
+        robot = self.plugins.robot
+        grippers = robot.grippers()
+        return setup_document(self.cfg, self.task, self.marker_s, self.arms, self.model.length, self.clock_kind, st,
+                              frame.markers, grippers, robot.truth() if isinstance(robot, SimulationTruth) else None)
 
     def _run(self, st: LoopState, t_wall0: float) -> tuple[str, str]:
         """The loop, Algorithm 1's cycle once per period: read (frame, grippers), update (hold / retreat /
