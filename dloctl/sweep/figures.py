@@ -110,7 +110,8 @@ def pooled_final_error(per_object: dict[str, pd.DataFrame], path: Path, title: s
     return _save(fig, path)
 
 
-PAUSE_STYLE = dict(color="0.85", lw=0, zorder=0)  # a pause, shaded the same way in every time figure
+PAUSE_COLOR = "0.85"
+PAUSE_STYLE: dict[str, Any] = {"color": PAUSE_COLOR, "lw": 0, "zorder": 0}  # a pause, shaded the same way in every time figure
 
 
 def paused_spans(trace: pd.DataFrame) -> list[tuple[float, float]]:
@@ -164,10 +165,10 @@ def error_curves(sweep: SweepRuns, df: pd.DataFrame, path: Path, title: str, col
             ax.set_xlabel("time [s]", fontsize=7)
     axes[0, 0].set_yscale("log")
     fig.supylabel("mean marker error [mm]", fontsize=8)
-    handles = [plt.Line2D([], [], color=c, lw=1.2, label=LABELS[k]) for k, c in COLORS.items() if k in {o for _, o, _ in runs}]
+    handles: list[Any] = [plt.Line2D([], [], color=c, lw=1.2, label=LABELS[k]) for k, c in COLORS.items() if k in {o for _, o, _ in runs}]
     handles.append(plt.Line2D([], [], color="k", lw=0.8, ls="--", label="1 mm"))
     if paused:
-        handles.append(matplotlib.patches.Patch(label="paused", **{k: v for k, v in PAUSE_STYLE.items() if k == "color"}))
+        handles.append(matplotlib.patches.Patch(label="paused", color=PAUSE_COLOR))
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
     fig.suptitle(title, fontsize=9)
     return _save(fig, path, rect=(0, 0.35 / fig.get_figheight(), 1, 1))  # the legend's strip at the bottom
