@@ -24,6 +24,7 @@ from dloctl.estimation.stiffness import (
     AdaptedModel,
     AdaptingStart,
     BranchPoint,
+    StiffnessConfig,
     StiffnessSearch,
     damped_step,
     golden_section,
@@ -36,6 +37,6 @@ from dloctl.estimation.unknowns import EndShift, ModelParameters, Unknown, Unkno
 __all__ = [
     "DEFAULT_SEED_SCALE", "CandidateSearch", "ShootingStart", "best_equilibrium", "end_poses", "marker_misfit",
     "warm_equilibrium", "LOG_STEP", "REFINE_ITERATIONS", "SWEEP_STEP", "AdaptedModel", "AdaptingStart", "BranchPoint",
-    "StiffnessSearch", "damped_step", "golden_section", "log_range", "model_column", "pose_residuals", "EndShift",
+    "StiffnessConfig", "StiffnessSearch", "damped_step", "golden_section", "log_range", "model_column", "pose_residuals", "EndShift",
     "ModelParameters", "Unknown", "Unknowns",
 ]

@@ -29,9 +29,10 @@ from dloctl.estimation.unknowns import ModelParameters, Unknowns
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import PointPlan, plan_points, positions_at
 from dloctl.rod.so3 import log_so3
+from dloctl.validation import spec
 
 __all__ = [
-    "LOG_STEP", "SWEEP_STEP", "REFINE_ITERATIONS", "log_range", "AdaptedModel", "AdaptingStart", "BranchPoint", "StiffnessSearch",
+    "LOG_STEP", "SWEEP_STEP", "REFINE_ITERATIONS", "StiffnessConfig", "log_range", "AdaptedModel", "AdaptingStart", "BranchPoint", "StiffnessSearch",
     "golden_section", "model_column", "pose_residuals", "damped_step",
 ]
 
@@ -40,6 +41,20 @@ SWEEP_STEP = 0.1  # θ step of the t = 0 continuation along a branch
 REFINE_ITERATIONS = 14  # golden-section steps (the bracket shrinks to 0.2 * 0.618^14 ~ 2e-4 in θ)
 
 T = TypeVar("T")
+
+
+@dataclass
+class StiffnessConfig:
+    """The stiffness settings of an adapting estimator (``estimator.params.*``; the base of ``fit``'s and
+    ``force_torque``'s configs, which add their own fields after these)."""
+
+    initial_candidates: int = spec(8, ge=0, le=1000)  # t = 0: seeded random candidate equilibria on top of the physical path
+    adapt_stiffness: bool = True  # estimate the bending/torsion stiffness scale α online
+    stiffness_range: list[float] = spec([0.25, 4.0], gt=0, le=1000.0, length=2, ordered=True, why="bounds [lo, hi] of α, lo <= 1 <= hi")
+    stiffness_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] that one e-fold change of α per cycle costs
+    stiffness_refit_m: float = spec(0.002, gt=0, le=10.0, unit="m")  # t = 0: worse RMS marker fit than this along the start's branch -> new candidates
+    stiffness_grid: int = spec(4, ge=1, le=100)  # ... at this many stiffnesses, log-spaced inside the range
+    model_refresh: float = spec(0.002, gt=0, le=1.0)  # rebuild the model when log α moved by more than this
 
 
 def log_range(key: str, values: list[float]) -> tuple[float, float]:

@@ -52,6 +52,7 @@ from dloctl.estimation import (
     AdaptingStart,
     EndShift,
     ModelParameters,
+    StiffnessConfig,
     Unknown,
     Unknowns,
     damped_step,
@@ -67,7 +68,8 @@ __all__ = ["FitEstimator", "FitConfig", "fit_unknowns"]
 
 
 @dataclass
-class FitConfig:
+class FitConfig(StiffnessConfig):
+    # the stiffness settings (initial_candidates, adapt_stiffness, stiffness_*, model_refresh): StiffnessConfig
     # weight of the grasped-end pose residuals relative to the markers' (rotations scaled by L).
     # Measured (README, Design decisions): 0.1 and 3 give the same biarm35 outcomes on seeds 0-34;
     # on seeds 35-69 3 loses a rubber-band trial that starts next to a fold (seed 53: the estimate's
@@ -81,16 +83,9 @@ class FitConfig:
     # accumulates into a bias (measured: 1e-3 let the stiffness estimate drift from 2.0 to 1.57
     # and the estimated fold margin part from the true one; 1e-8 tracks both)
     damping: float = spec(1e-8, ge=0, le=1e3)
-    initial_candidates: int = spec(8, ge=0, le=1000)
     reinit_misfit_m: float = spec(0.01, gt=0, le=10.0, unit="m")  # RMS marker misfit beyond which the estimate restarts from shooting
     reinit_every: int = spec(100, ge=1, le=10_000_000)  # ... at most once per this many cycles (a restart costs ~10 BVP solves),
     # doubling after every restart that found no better fit
-    adapt_stiffness: bool = True  # estimate the bending/torsion stiffness scale online (see module doc)
-    stiffness_range: list[float] = spec([0.25, 4.0], gt=0, le=1000.0, length=2, ordered=True, why="bounds [lo, hi] of α, lo <= 1 <= hi")
-    stiffness_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] that one e-fold change of α per cycle costs
-    stiffness_refit_m: float = spec(0.002, gt=0, le=10.0, unit="m")  # t = 0: worse RMS fit than this along the start's branch -> new candidates
-    stiffness_grid: int = spec(4, ge=1, le=100)  # ... at this many stiffnesses, log-spaced inside the range
-    model_refresh: float = spec(0.002, gt=0, le=1.0)  # rebuild the model when log α moved by more than this
     # stiffness profile (module doc): this many equal pieces along s, each with its own factor exp(δ_j)
     # on top of α (Σ δ_j = 0); 1: one scale for the whole object. Measured (steel cable, seeds 100-134, a
     # true profile 2 x [0.5, 1, 2] on the thirds): 3 pieces take it from 19/35 below 1 mm (14 failed) to

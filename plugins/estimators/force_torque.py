@@ -60,6 +60,7 @@ from dloctl.estimation import (
     SWEEP_STEP,
     AdaptingStart,
     BranchPoint,
+    StiffnessConfig,
     Unknowns,
     damped_step,
     golden_section,
@@ -87,7 +88,8 @@ class WrenchFrame(StrEnum):
 
 
 @dataclass
-class ForceTorqueConfig:
+class ForceTorqueConfig(StiffnessConfig):
+    # the stiffness settings (initial_candidates, adapt_stiffness, stiffness_*, model_refresh): StiffnessConfig
     mode: FTMode = FTMode.fused
     filter_time_constant_s: float = spec(0.1, ge=0, le=100.0, unit="s")  # τ of the first-order low-pass (0: none)
     wrench_frame: WrenchFrame = WrenchFrame.world
@@ -103,13 +105,6 @@ class ForceTorqueConfig:
     moment_weight_m_per_nm: float = spec(0.1, ge=0, le=1e4, unit="m/(N m)")
     pose_weight: float = spec(0.1, ge=0, le=1e6)  # grasped-end pose rows against the markers' (rotations by L)
     damping: float = spec(1e-8, ge=0, le=1e3)  # Levenberg damping on the scaled columns (relative)
-    adapt_stiffness: bool = True
-    stiffness_range: list[float] = spec([0.25, 4.0], gt=0, le=1000.0, length=2, ordered=True, why="bounds [lo, hi] of α, lo <= 1 <= hi")
-    stiffness_prior_m: float = spec(0.02, gt=0, le=10.0, unit="m")  # residual [m] one e-fold change of α per cycle costs
-    model_refresh: float = spec(0.002, gt=0, le=1.0)  # rebuild the model when log α moved by more than this
-    stiffness_refit_m: float = spec(0.002, gt=0, le=10.0, unit="m")  # t = 0: worse RMS marker fit along the start's branch -> new candidates
-    stiffness_grid: int = spec(4, ge=1, le=100)  # ... at this many stiffnesses, log-spaced inside the range
-    initial_candidates: int = spec(8, ge=0, le=1000)
 
 
 # ---------------------------------------------------------------------- wrench processing (pure)
