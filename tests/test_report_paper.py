@@ -184,6 +184,7 @@ def test_report_of_the_three_objects_pools_them_into_one_row_beside_the_paper(tm
     table = compare(dirs)[0]
     pooled = table[table["sweep"] == "pooled: biarm35"].iloc[0]
     assert (pooled["trials"], pooled["converged"], pooled["above_1mm"], pooled["failed"]) == (6, 5, 1, 1)
+    assert pooled["below_1mm_every_marker"] == 5  # the writer's max is 1.2 x the mean: 0.73 mm for the fast trials
     assert pooled["paper"] == "exp. 1: 29 / 35 below 1 mm (pooled, as ours)"
     assert list(table["paper"][:3]) == ["exp. 1: see the pooled row"] * 3  # not the 35-test count per object
     assert "## Pooled over the objects (biarm35), compared with the paper's experiment 1" in md

@@ -349,7 +349,10 @@ def summary_row(sweep: SweepRuns, df: pd.DataFrame) -> dict[str, Any]:
         "sweep": sweep.name, "battery": sweep.meta.get("battery", ""), "object": sweep.object,
         **{k: s[k] for k in ("trials", "converged", "above_1mm", "failed", "error", "incomplete", "corrupt")},
         "final_mean_mm": s["final_error_mean_mm"], "final_median_mm": s["final_error_median_mm"],
-        "final_max_mm": s["final_error_max_mm"], "cosine_mean": s["cosine_mean"], "cosine_std": s["cosine_std"],
+        "final_max_mm": s["final_error_max_mm"],
+        # the per-point maximum beside the mean: below 1 mm at every marker too, and the median final per-point max
+        "below_1mm_every_marker": s["max_below_1mm"], "final_point_max_median_mm": s["final_max_median_mm"],
+        "cosine_mean": s["cosine_mean"], "cosine_std": s["cosine_std"],
         "time_to_1mm_median_s": s["time_to_1mm_median_s"], "exp_rate_median_per_s": s["exp_rate_median_per_s"],
         "snapped": s["snapped"], "snaps_total": s["snaps_total"], "runaways": s["runaways"],
         "shape_max_median_mm": s["shape_max_median_mm"], "shape_within_5mm": s["shape_within_5mm"],

@@ -314,7 +314,7 @@ def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None,
                 r["paper"] = "exp. 1: see the pooled row"
         rows.append(_pooled_row(battery, members))
     table = pd.DataFrame(rows)
-    for col in ("trials", "converged", "above_1mm", "failed", "error", "incomplete", "corrupt"):
+    for col in ("trials", "converged", "above_1mm", "failed", "error", "incomplete", "corrupt", "below_1mm_every_marker"):
         if col in table:
             table[col] = table[col].astype("Int64")
     both = [f for f in frames if len(f)]
@@ -324,7 +324,7 @@ def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None,
           "trials are counted apart. The paper column names the paper's matching experiment and its count (experiment "
           "1's 35 tests span its three objects: sweeps of one bi-arm battery on several objects are pooled into one "
           "row, compared below; experiment 3 gives no count). The rate columns are medians over the trials of each "
-          "summary rate. " + RATES_NOTE)
+          "summary rate. " + RATES_NOTE + (" " + conditions_sentence([sw for sw, _ in loaded]) if loaded else ""))
     doc.table(table)
     for battery, members in pools.items():
         _pooled_section(doc, battery, members, out_dir)
