@@ -253,7 +253,7 @@ def _serve(hosts: list[str], enforce_limits: bool = True) -> None:  # pragma: no
                     with lock:
                         fault = dict(faults.get(i, {}))
                     state = rs.robot_state  # type: ignore[attr-defined]  # a fresh snapshot per call: set its fields in place
-                    changes: dict[str, object] = {"control_command_success_rate": sides[i].success_rate}
+                    changes: dict[str, object] = {"control_command_success_rate": sides[i].success_rate, **sides[i].idle_command()}
                     if "errors" in fault:
                         changes.update(errors=fault["errors"], reflex_reason=fault["errors"], robot_mode=proto.RobotMode.kReflex)
                     if "rate" in fault:

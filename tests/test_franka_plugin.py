@@ -327,3 +327,52 @@ def test_a_calibration_file_gives_each_arm_its_base_pose(tmp_path: Any) -> None:
     path.write_text(yaml.safe_dump(dict(doc, arms=5)))
     with pytest.raises(ConfigError, match="'arms' must be a list"):
         build({"arms": TWO, "calibration_file": str(path)})
+
+
+def test_a_motion_that_ended_and_restarted_between_two_reads_is_not_a_low_success_rate(fake: _Fake) -> None:
+    """A move issued while the last motion was ending (franky's is_in_control still true) starts a new
+    motion on the robot once that one ends: its success rate restarts at 0.0 (libfranka: the share of the
+    last 100 commands) although the plugin read no state without a motion. Seen against the emulated FR3 in
+    1 of 40 calibrate-like pose moves (twice: "control_command_success_rate 0.000 below 0.8", "0.010"):
+    the rate fell from ~1.0 to 0.0 within 10 ms, faster than one motion's window can (0.01 per 1 ms tick)."""
+    r = build({"arms": TWO})
+    r.open()
+    states = [a.robot.state for a in r._arms]
+    for s in states:
+        s.robot_mode = "RobotMode.Move"
+
+    def at(ms: int, rate: float) -> None:
+        for s in states:
+            s.time, s.control_command_success_rate = fake.Duration(ms), rate
+        r.grippers()
+    at(10, 0.0)
+    r.command(np.zeros((2, 6)), 0.01)
+    at(20, 0.1)
+    at(150, 1.0)
+    for a in r._arms:
+        a.robot.is_in_control = True  # the next move finds the motion still running ...
+    r.command(np.zeros((2, 6)), 0.01)  # a motion past its 100-tick window, every command received
+    at(160, 0.0)  # 10 ms later: a new motion's first state (0.0), not 100 lost commands
+    at(170, 0.09)
+    assert r.fault is None and r.status()["warnings"] == []
+    with pytest.raises(HardwareError, match=r"control_command_success_rate 0\.500 below 0\.8"):
+        at(300, 0.5)  # the new motion past its window, half its commands lost: a fault, as before
+
+
+def test_the_brake_uses_the_headroom_up_to_the_fr3s_acceleration_and_only_the_moving_components() -> None:
+    """brake_headroom: both configured acceleration limits raised by one factor to the nearer FR3 limit
+    (9 m/s^2, 17 rad/s^2); brake_dynamics: a component at rest adds nothing to the joints' acceleration."""
+    ceiling = {"translation_acceleration_limit": 9.0, "rotation_acceleration_limit": 17.0}
+    assert franka.brake_headroom({"translation_acceleration_limit": 1.0, "rotation_acceleration_limit": 6.0}, ceiling) == pytest.approx(17.0 / 6.0)
+    assert franka.brake_headroom({"translation_acceleration_limit": 9.0, "rotation_acceleration_limit": 17.0}, ceiling) == 1.0
+    J = np.zeros((6, 7))
+    for k, j in enumerate([0, 1, 3, 4, 5, 6]):
+        J[k, j] = 0.5
+    q = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 2.53, 0.0])
+    accel, jerk = np.array([9.0] * 3 + [17.0] * 3), np.array([3600.0] * 3 + [6800.0] * 3)
+    ee = np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+    f_acc, _ = franka.brake_dynamics(J, J, ee, np.zeros(6), q, accel, jerk, 0.8)
+    assert f_acc == pytest.approx(0.8 * 10.0 / (2.0 * 9.0))  # joint 1 only: 2 rad/s^2 per m/s^2 of x
+    both, _ = franka.brake_dynamics(J, J, ee, np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.1]), q, accel, jerk, 0.8)
+    assert both == pytest.approx(0.8 * 10.0 / (2.0 * 17.0))  # still ramping from a rotation: its limit counts too
+    assert franka.brake_dynamics(J, J, np.zeros(6), np.zeros(6), q, accel, jerk, 0.8) == (1.0, 1.0)

@@ -237,7 +237,12 @@ def test_a_motion_start_is_not_a_low_success_rate(robot: object) -> None:
         late = [r for t, r in moving if t - t_first >= 0.1 + 0.01]
         assert late and min(late) >= 0.95, moving
         settle(robot)  # commands stop: the watchdog ends the motion and the arm rests (the next one starts anew)
-        assert robot.raw_state(0).robot_mode.name == "Idle"  # type: ignore[attr-defined]
+        s = robot.raw_state(0)  # type: ignore[attr-defined]
+        assert s.robot_mode.name == "Idle"
+        # at rest the commanded motion is the last command's, zero, as an FR3 reports it (dloctl.twin.fr3
+        # RobotSide.idle_command): franky starts the next motion's planner from these fields
+        commanded = [s.O_dP_EE_c.linear, s.O_dP_EE_c.angular, s.O_ddP_EE_c.linear, s.O_ddP_EE_c.angular, s.delbow_c, s.ddelbow_c]
+        assert all(np.all(np.asarray(v, dtype=float) == 0.0) for v in commanded), commanded
 
 
 @pytest.mark.slow
@@ -245,13 +250,15 @@ def test_a_success_rate_below_the_thresholds_warns_then_stops(sim: SimServer, ro
     v = np.zeros((2, 6))
     v[:, 0] = 0.01
     drive_for(robot, v, 0.12)  # past the robot's 100-tick window (before it, the rate is not judged)
+    # the injected rate jumps (a real one falls by at most 0.01 a tick): the plugin takes a fall that fast for
+    # a new motion's window (FrankaRobot._read) and judges it once that window is full again
     sim.send("rate 0 0.9")
-    drive(robot, v, 5)
+    drive_for(robot, v, 0.12)
     assert any("arm 0" in w and "0.900" in w for w in robot.status()["warnings"])  # type: ignore[attr-defined]
     assert robot.fault is None  # type: ignore[attr-defined]
     sim.send("rate 0 0.5")
     with pytest.raises(HardwareError, match=r"arm 0 .*control_command_success_rate 0\.500 below 0\.8"):
-        drive(robot, v, 20)
+        drive_for(robot, v, 0.3)
     sim.send("rate 0 1.0")
 
 

@@ -84,10 +84,11 @@ json.dump({"code": code, "before": [d for d, o in seen if not o], "after": [d fo
 def test_a_fresh_install_compiles_everything_before_a_real_time_trial_opens_its_devices(tmp_path: Path) -> None:
     """An empty numba cache (a fresh install), a real-time trial (clock=realtime on the simulated rod: the
     same estimator, Jacobian and law kernels as on real arms, without them): numba compiles nothing once the
-    trial opens its devices. Before the warm-up, the first cycle compiled the Jacobian's and the law's
-    kernels (28 compilations after the devices opened, measured; cycle 0 took 26.7 s on the cell's
-    machine, issue 26). The first cycle is recorded (printed); what it still holds is the estimator's
-    t = 0 search (0.67-0.71 s measured with a warm cache), which needs the first frame."""
+    trial opens its devices. Measured on this (loaded) machine: without the warm-up 27 of 96 compilations came
+    after the devices opened (the Jacobian's, the law's, the linear algebra's: the simulated rod's set-up
+    compiles the rest before) and the first cycle took 56.1 s; with it 0 of 97, first cycle 0.54 s. The
+    first cycle is printed, not bounded: what it still holds is the estimator's t = 0 search (0.67-0.71 s
+    measured with a warm cache), which needs the first frame (dloctl.loop: not a compilation)."""
     cache = tmp_path / "numba"
     cache.mkdir()
     out, run_dir = tmp_path / "probe.json", tmp_path / "run"

@@ -194,6 +194,21 @@ class RobotSide:
                     self.on_reflex(names[kind])
                 return
 
+    def idle_command(self) -> dict[str, tuple[float, ...]]:
+        """The state fields that hold the *commanded* motion, as an FR3 reports them while no motion runs:
+        the last command's, i.e. zero once a motion has ended at rest (libfranka RobotState ``O_dP_EE_c``,
+        ``O_ddP_EE_c``, ``delbow_c``, ``ddelbow_c``: "last commanded"). franky-sim 1.0.4 reports there,
+        between motions, the desired velocity its joint controller holds and that velocity's
+        finite-difference derivative, and for the elbow the finite-difference derivative of joint 3's
+        measured velocity (as its velocity) and that velocity (as its acceleration): a creeping arm's noise,
+        from which franky starts the next motion's planner (franky ``CartesianVelocityWaypointMotion``
+        takes a motion's initial velocity and acceleration, elbow included, from these fields when no
+        motion runs), and which made it fail now and then (ruckig -110/-111) on a calibration pose move. Zero also in a motion's
+        states before its first command arrived (franky reads the first of those); empty from then on."""
+        if int(self.rs.current_motion_id) and self._window_started:
+            return {}
+        return {"O_dP_EE_c": (0.0,) * 6, "O_ddP_EE_c": (0.0,) * 6, "delbow_c": (0.0, 0.0), "ddelbow_c": (0.0, 0.0)}
+
     def describe(self) -> str:
         """The violations so far, one per line (joint numbers 1-7, as Franka counts them)."""
         return "; ".join(f"tick {t}: {n} (joint {k + 1}: {v:.4g} vs {lim:.4g})" for t, n, k, v, lim in self.violations) or "none"

@@ -89,6 +89,8 @@ ROTATION_TOL = 1e-6  # |R^T R - I| and |det R - 1| for a configured matrix (a do
 # received (1 kHz): 0.0 while no motion loop runs, and so 0.0 in a motion's first state, 1.0 only once the
 # motion has run 100 ticks. It is judged only after that (robot time, 1 ms per state packet).
 SUCCESS_WINDOW_S = 0.1
+SUCCESS_WINDOW_TICKS = 100
+_TICK_S = 0.001  # the FR3's control tick [s]
 _RECOVERY_RETRIES = 10  # recover(): attempts after the first while an arm is not idle yet ...
 _RECOVERY_WAIT_S = 0.1  # ... this far apart [s]
 
@@ -307,6 +309,16 @@ def brake_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray, pre
     return f_acc, f_jerk
 
 
+def _new_motion(rate_before: float, t_before_s: float, rate: float, t_s: float) -> bool:
+    """True if the success rate fell faster than it can within one motion: by more than one command
+    (0.01) per 1 ms tick of robot time since the last read. Then a new motion started in between (its
+    window restarts at 0.0) although the plugin saw no state without one: a move issued while the last
+    motion was ending (franky ``is_in_control`` still true) starts a new one when that motion ends first."""
+    if not (math.isfinite(rate_before) and math.isfinite(t_before_s) and math.isfinite(t_s)):
+        return False
+    return rate_before - rate > 1e-9 + (1.0 / SUCCESS_WINDOW_TICKS) * max(0.0, t_s - t_before_s) / _TICK_S
+
+
 def _matrix(affine: Any) -> np.ndarray:
     return np.asarray(affine.matrix, dtype=float)
 
@@ -513,6 +525,7 @@ class FrankaRobot:
         arm.state = s
         arm.O_T_EE = _matrix(s.O_T_EE)
         arm.f_ext = np.asarray(s.O_F_ext_hat_K, dtype=float)
+        rate_before, t_before = arm.success_rate, arm.time_s
         arm.success_rate = float(s.control_command_success_rate)
         arm.time_s = float(s.time.to_sec())
         mode = str(s.robot_mode)
@@ -520,7 +533,7 @@ class FrankaRobot:
         now = arm.time_s if math.isfinite(arm.time_s) else time.monotonic()
         if not mode.endswith("Move"):
             arm.motion_since_s = math.nan
-        elif math.isnan(arm.motion_since_s):
+        elif math.isnan(arm.motion_since_s) or _new_motion(rate_before, t_before, arm.success_rate, arm.time_s):
             arm.motion_since_s = now
         if self._fault is not None:
             return

@@ -1,0 +1,65 @@
+"""`dloctl calibrate` against the twin, N times in a row: how many runs pass, and how close each gets.
+
+Each run starts a fresh twin (``dloctl twin object=steel_cable task=biarm seed=S --no-cable``: hidden
+base poses and rigid bodies), calibrates it from the nominal base poses (``--poses P``), and compares the
+calibrated base poses and flange-to-body transforms with the twin's truth. Printed per run: pass/fail,
+the wall time, the largest base error [mm, mrad] and, for a failure, the last lines of the output (e.g.
+franky's "Motion planner failed with error code -110"). Issue 26: 1 of 4 to 1 of 6 runs failed that way.
+
+Run: ``python benchmarks/bench_calibrate.py [--runs 20] [--poses 6] [--seed 3]`` (needs the dev extra).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dloctl.rod.so3 import log_so3
+from dloctl.twin.calibrate import read_calibration
+from dloctl.twin.handeye import transform
+from dloctl.twin.process import running_twin
+from dloctl.twin.truth import from_pose6
+
+
+def one(run: int, poses: int, seed: int, root: Path) -> bool:
+    out = root / f"cal{run}.yaml"
+    t0 = time.perf_counter()
+    with running_twin(["object=steel_cable", "task=biarm", f"seed={seed}", "--no-cable"], root / f"twin{run}") as twin:
+        proc = subprocess.run([sys.executable, "-m", "dloctl.cli", "calibrate", *twin.info["overrides_nominal"], "--poses", str(poses), str(out)],
+                              capture_output=True, text=True, timeout=1800)
+        truth = twin.info["truth"]
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        tail = " | ".join((proc.stdout + proc.stderr).strip().splitlines()[-3:])
+        print(f"run {run:2d}: FAIL exit {proc.returncode} after {wall:5.1f} s: {tail}", flush=True)
+        return False
+    worst_mm = worst_mrad = 0.0
+    for arm, want in zip(read_calibration(out)["arms"], truth["arms"], strict=True):
+        base = np.asarray(arm["base_pose"])
+        got, true = transform(base[3:].reshape(3, 3), base[:3]), from_pose6(want["W_T_O"])
+        worst_mm = max(worst_mm, float(np.linalg.norm(got[:3, 3] - true[:3, 3])) * 1e3)
+        worst_mrad = max(worst_mrad, float(np.linalg.norm(log_so3(got[:3, :3] @ true[:3, :3].T))) * 1e3)
+    ok = worst_mm < 0.5 and worst_mrad < 2.0  # tests/test_calibrate.py's tolerances
+    print(f"run {run:2d}: {'pass' if ok else 'FAIL (accuracy)'} in {wall:5.1f} s; base error up to {worst_mm:.3f} mm / {worst_mrad:.3f} mrad", flush=True)
+    return ok
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--poses", type=int, default=6)
+    ap.add_argument("--seed", type=int, default=3)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-calibrate-") as tmp:
+        passed = sum(one(k, args.poses, args.seed, Path(tmp)) for k in range(args.runs))
+    print(f"{passed}/{args.runs} calibrations passed")
+
+
+if __name__ == "__main__":
+    main()
