@@ -257,17 +257,24 @@ class Supervisor:
         """
         hmax = max(self.wall_horizon_s, dt)
         vmax, wmax = self.max_speed, self.max_angular_speed
+        los, his = self._lo, self._hi
         for row, p in zip(out, ps, strict=True):
             if not (math.hypot(row[0], row[1], row[2]) <= vmax and math.hypot(row[3], row[4], row[5]) <= wmax):
                 return True
-            for lo, hi, x, v in zip(self._lo, self._hi, p, row, strict=False):  # zip stops at the 3 positions
-                if v > 0 and not (v <= max(0.0, hi - x) / hmax and (x > hi or x + v * dt <= hi)):
-                    return True
-                if v < 0 and not (-v <= max(0.0, x - lo) / hmax and (x < lo or x + v * dt >= lo)):
-                    return True
+            for a in (0, 1, 2):  # (w if w > 0.0 else 0.0) is max(0.0, w) for every float, NaN and -0.0 included
+                v, x = row[a], p[a]
+                if v > 0:
+                    room = his[a] - x
+                    if not (v <= (room if room > 0.0 else 0.0) / hmax and (x > his[a] or x + v * dt <= his[a])):
+                        return True
+                elif v < 0:
+                    room = x - los[a]
+                    if not (-v <= (room if room > 0.0 else 0.0) / hmax and (x < los[a] or x + v * dt >= los[a])):
+                        return True
         pa, pb, va, vb = self._ends(out, ps)
         dist = math.hypot(pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2])
-        nxt = math.hypot(*[(b + wb * dt) - (a + wa * dt) for a, b, wa, wb in zip(pa, pb, va, vb, strict=True)])
+        nxt = math.hypot((pb[0] + vb[0] * dt) - (pa[0] + va[0] * dt), (pb[1] + vb[1] * dt) - (pa[1] + va[1] * dt),
+                         (pb[2] + vb[2] * dt) - (pa[2] + va[2] * dt))
         return not nxt <= max(self.max_separation, dist)
 
     def _safe_factor(self, out: list[list[float]], ps: list[list[float]], dt: float) -> float:
@@ -331,11 +338,13 @@ class Supervisor:
     def _limit_walls(self, out: list[list[float]], ps: list[list[float]], dt: float, notes: list[str]) -> None:
         """Step 4, in place: the speed towards a wall at most (distance to it) / max(wall horizon, dt)."""
         hmax = max(self.wall_horizon_s, dt)
+        los, his = self._lo, self._hi
         for i, (row, p) in enumerate(zip(out, ps, strict=True)):
             capped = False
-            for a, (lo, hi) in enumerate(zip(self._lo, self._hi, strict=True)):
+            for a in (0, 1, 2):
                 v = row[a]
-                cap = max(0.0, (hi - p[a]) if v > 0 else (p[a] - lo)) / hmax
+                room = (his[a] - p[a]) if v > 0 else (p[a] - los[a])
+                cap = (room if room > 0.0 else 0.0) / hmax  # max(0.0, room), as in _violates
                 if abs(v) > cap:
                     row[a] = math.copysign(cap, v)
                     capped = True
@@ -347,11 +356,11 @@ class Supervisor:
         (d + v_u dt)^2 + |v_perp dt|^2 <= goal^2 (the perpendicular part scaled down if it alone would
         exceed it); beyond the limit the ends close in, at most at max speed."""
         pa, pb, va, vb = self._ends(out, ps)
-        d_list = [b - a for a, b in zip(pa, pb, strict=True)]
-        rel_list = [(wb - wa) * dt for wa, wb in zip(va, vb, strict=True)]
-        dist = _hyp(d_list)
+        d_list = [pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]]
+        rel_list = [(vb[0] - va[0]) * dt, (vb[1] - va[1]) * dt, (vb[2] - va[2]) * dt]
+        dist = math.hypot(d_list[0], d_list[1], d_list[2])
         smax = self.max_separation
-        if not (dist > 0 and _hyp([x + y for x, y in zip(d_list, rel_list, strict=True)]) > smax + 1e-15):
+        if not (dist > 0 and math.hypot(d_list[0] + rel_list[0], d_list[1] + rel_list[1], d_list[2] + rel_list[2]) > smax + 1e-15):
             return
         d, rel = np.array(d_list), np.array(rel_list)
         u = d / dist
