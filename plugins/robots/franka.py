@@ -88,9 +88,9 @@ ROTATION_TOL = 1e-6  # |R^T R - I| and |det R - 1| for a configured matrix (a do
 # libfranka RobotState::control_command_success_rate is the share of the last 100 commands the robot
 # received (1 kHz): 0.0 while no motion loop runs, and so 0.0 in a motion's first state, 1.0 only once the
 # motion has run 100 ticks. It is judged only after that (robot time, 1 ms per state packet).
-SUCCESS_WINDOW_S = 0.1
 SUCCESS_WINDOW_TICKS = 100
 _TICK_S = 0.001  # the FR3's control tick [s]
+SUCCESS_WINDOW_S = SUCCESS_WINDOW_TICKS * _TICK_S
 _RECOVERY_RETRIES = 10  # recover(): attempts after the first while an arm is not idle yet ...
 _RECOVERY_WAIT_S = 0.1  # ... this far apart [s]
 
