@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -41,7 +42,7 @@ def main() -> None:
                 {"host": server.hosts[1], "holds": "sL", "base_pose": [0.0, ARM_SPACING_M, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": factor}]}
             for how in ("watchdog", "stop"):
                 for run in range(args.runs):
-                    robot = registry.build("robot", "franka", params, scene_context(2)[0])
+                    robot: Any = registry.build("robot", "franka", params, scene_context(2)[0])
                     robot.open()
                     try:
                         tw = np.zeros((2, 6))

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -16,7 +17,7 @@ from dloctl.config import compose_config
 from dloctl.services import rewrite_overrides
 
 
-def config(*overrides: str):  # type: ignore[no-untyped-def]
+def config(*overrides: str) -> Any:
     return compose_config(rewrite_overrides(list(overrides)))[1]
 
 
