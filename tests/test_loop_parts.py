@@ -151,6 +151,12 @@ def test_the_stop_monitor_ends_on_requests_interrupt_first() -> None:
     assert end is not None and (end.status, end.reason) == (STATUS_INTERRUPTED, "interrupted by a test")
 
 
+def test_the_stop_monitor_ends_on_a_safety_stop_only_when_there_is_one() -> None:
+    end = StopMonitor.safety("workspace limit: arm 0 at z = -0.2 m")
+    assert end is not None and (end.status, end.reason) == (STATUS_SAFETY_STOP, "workspace limit: arm 0 at z = -0.2 m")
+    assert StopMonitor.safety("") is None
+
+
 def test_the_stop_monitor_reacts_to_divergence_and_progress() -> None:
     dv = DivergenceGuard(5.0, 0.2, 0.0, 3, 1.0, 0.5, 0.3)
     m = _monitor()

@@ -511,8 +511,8 @@ class Trial:
     def _after_cycle(self, st: LoopState, seen: Sensed, done: Acted) -> End | None:
         """The monitors after the command: a stop, the retreat's progress, the best error, the
         divergence guard and the progress monitor (only on a complete, unheld measurement)."""
-        if done.stop:
-            return End(STATUS_SAFETY_STOP, done.stop)
+        if (end := self.monitor.safety(done.stop)) is not None:
+            return end
         if seen.retreating:
             return self._retreat_step(st, seen.grippers)
         if not seen.frame.complete or seen.hold_reason:

@@ -7,6 +7,7 @@ the divergence guard's and the progress monitor's verdicts): the runner applies 
 - limits: ``task.max_iterations`` (counted over unpaused cycles: a pause uses up neither it nor the
   timeout) and ``task.timeout_s`` of active time; both may first return the arms to the poses of the
   best error (``task.return_to_best``);
+- safety: the supervisor's stop (or a robot fault, or a non-finite step) ends the trial ``safety_stop``;
 - requests: an interrupt (LoopControl, or a signal whose ``KeyboardInterrupt`` something swallowed)
   and a safe stop (the operator, a display);
 - divergence (``controller.divergence``): slow down / hold / stop, or retreat along the path since the
@@ -86,6 +87,12 @@ class StopMonitor:
         if self.control.stop_reason:
             return End(STATUS_SAFETY_STOP, self.control.stop_reason)
         return None
+
+    @staticmethod
+    def safety(stop_reason: str) -> End | None:
+        """The supervisor (or a robot fault, or a non-finite step) stopped the arms this cycle: the trial
+        ends ``safety_stop`` with that reason; None when ``stop_reason`` is empty."""
+        return End(STATUS_SAFETY_STOP, stop_reason) if stop_reason else None
 
     def divergence(self, reaction: str, dv: DivergenceGuard, mean_mm: float) -> Decision:
         """The divergence guard's ``reaction`` to the mean error ``mean_mm`` [mm]."""
