@@ -214,7 +214,8 @@ def _equal_3d(ax: Any, clouds: list[np.ndarray]) -> None:
 
 def repeatability(sweep: SweepRuns, path: Path, reference_shape: Any = None) -> Path | None:
     """Error curves and final shapes [mm, world frame] of the trials that share a target (the paper's
-    repeatability figure); the legend names every curve and mark."""
+    repeatability figure); the legend names every curve and mark. A trial's pause is shaded in its own
+    colour (the trials share one time axis)."""
     groups = repeat_groups(sweep)
     if not groups:
         return None
@@ -226,8 +227,8 @@ def repeatability(sweep: SweepRuns, path: Path, reference_shape: Any = None) -> 
     for i, t in enumerate(group):
         color = f"C{i % 10}"
         if len(t.trace):
-            if _shade_pauses(ax, t.trace) and "paused" not in ax.get_legend_handles_labels()[1]:
-                ax.axvspan(0, 0, label="paused", **PAUSE_STYLE)  # legend entry once
+            for k, (a, b) in enumerate(paused_spans(t.trace)):  # several trials share the axis: the pause is this one's
+                ax.axvspan(a, b, color=color, alpha=0.18, lw=0, zorder=0, label=f"seed {t.seed}: paused" if k == 0 else None)
             ax.plot(t.trace["time_s"], t.trace["mean_error_mm"], color=color, lw=1, label=f"seed {t.seed}")
         final = _mm((t.shapes or {}).get("final"))
         if final is not None:

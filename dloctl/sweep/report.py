@@ -253,9 +253,13 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
             doc.p(f"seed {row['seed']} ({row['trial']}): {row['reason']}")
     doc.h("Figures")
     doc.p("Final mean error per trial on a linear axis from 0 [mm] with the 1 mm and 3 mm lines (an error above the "
-          "axis has its value written at the top); the mean marker error over time of every trial on a log axis, "
-          "coloured by outcome; shapes in the world frame [mm]: initial and final shapes of the true (simulated) "
-          "object, the desired shape, the target marker points and the markers measured at the end.")
+          "axis has its value written at the top); the mean marker error over time, one panel per trial titled by its "
+          "seed and final error, coloured by outcome, on shared log and time axes; shapes in the world frame [mm] of "
+          "the worst trials (largest final error, or largest node-wise whole-shape error where the target shape is "
+          "known; titled worst) and of others spread over the sweep: initial and final shapes of the true (simulated) "
+          "object, the desired shape, the target marker points and the markers measured at the end. A pause (the "
+          "terminal UI's space) is shaded in every time figure: grey in a trial's own panel, in the trial's colour "
+          "where trials share an axis; its rows are held, so the timing table (shape steps only) leaves them out.")
     title = f"{sweep.name}: {s['converged']}/{s['trials']} below 1 mm"
     doc.image(figures.final_error_bars(df, out / "fig_final_error.png", title),
               "Final mean error per trial")
