@@ -209,3 +209,18 @@ def test_shape_panels_always_include_the_worst_trials() -> None:
     assert worst == {4, 17, 30} and len(pick) == 6 and worst <= set(pick)
     df["shape_error_max_mm"] = np.where(np.arange(35) == 8, 60.0, 1.0)  # the whole shape known: ranked by its max
     assert 8 in figures.shape_sample(df, list(range(35)), 6)[0]
+
+
+def test_a_pause_is_shaded_in_every_time_figure(tmp_path: Path, captured: list[Any]) -> None:
+    """One trial paused for rows 10-19 (t 0.10-0.20 s): shaded in its own error-curve panel (and named in
+    the legend) and, in the repeatability overlay where trials share the axis, shaded and named as its."""
+    d = tmp_path / "s"
+    write_trial(d / "trial_s0", 0, rate=8.0, e0=50.0, status="converged", cosine=0.99)
+    write_trial(d / "trial_s1", 1, rate=8.0, e0=50.0, status="converged", cosine=0.99, paused=range(10, 20))
+    build_report(d)
+    curves, repeat = captured[1], captured[2]
+    panels = [ax for ax in curves.axes if ax.get_visible()]
+    assert [len(ax.patches) for ax in panels] == [0, 1]  # the span, in seed 1's panel only
+    assert "paused" in {t.get_text() for t in curves.legends[0].get_texts()}
+    overlay = repeat.axes[0]
+    assert len(overlay.patches) == 1 and "seed 1: paused" in overlay.get_legend_handles_labels()[1]
