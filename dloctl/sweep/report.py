@@ -178,6 +178,27 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
 
     doc = Doc(f"dloctl sweep report: {sweep.name}")
     doc.p(_describe(sweep, seeds))
+    _summary_sections(doc, sweep, df, s)
+    doc.h("Compared with the paper")
+    text, table = comparison(None if single else experiment_for(sweep.meta, _tasks(df)), s, objects, conditions_sentence([sweep]))
+    doc.p(text)
+    if table is not None:
+        doc.table(table, index=True)
+    _table_sections(doc, sweep, df, s)
+    _trial_sections(doc, sweep, df)
+    _figure_section(doc, sweep, df, s, out, ref_shape)
+    _provenance_section(doc, sweep, seeds, single)
+
+    md, html_path, csv, parquet = out / "report.md", out / "report.html", out / "trials.csv", out / "trials.parquet"
+    md.write_text(doc.markdown(out), encoding="utf-8")
+    html_path.write_text(doc.html(), encoding="utf-8")
+    df.to_csv(csv, index=False)
+    df.to_parquet(parquet, index=False)
+    return ReportResult(out, md, html_path, csv, parquet, df, s, line, warnings_of(sweep))
+
+
+def _summary_sections(doc: Doc, sweep: SweepRuns, df: pd.DataFrame, s: dict[str, Any]) -> None:
+    """The report's summary (the paper's counts), how a trial ends, and the whole shape where it is known."""
     doc.h("Summary (paper section V)")
     doc.p(f"Of {s['trials']} trials, {s['above_1mm']} ended with a final mean error above 1 mm and "
           f"{s['failed']} of those failed (final error > 3 mm); {s['converged']} ended below 1 mm. "
@@ -204,11 +225,10 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
               "(controller.shape_gain, README).")
         doc.table(df[["trial", "final_mean_error_mm", "shape_error_mean_mm", "shape_error_max_mm"]].sort_values(
             "shape_error_max_mm", ascending=False).head(10), index=False)
-    doc.h("Compared with the paper")
-    text, table = comparison(None if single else experiment_for(sweep.meta, _tasks(df)), s, objects, conditions_sentence([sweep]))
-    doc.p(text)
-    if table is not None:
-        doc.table(table, index=True)
+
+
+def _table_sections(doc: Doc, sweep: SweepRuns, df: pd.DataFrame, s: dict[str, Any]) -> None:
+    """Table II, the loop timing per phase and, for real-time trials, their timing."""
     if len(df):
         doc.h("Cosine similarity (Table II layout)")
         doc.p("Mean over trials of each trial's mean cosine similarity between predicted and measured "
@@ -235,6 +255,10 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
               f"cycle and libfranka's lowest control success rate. Goals: command latency p99 <= {goals['command_latency_p99_ms']:g} ms, "
               f"period jitter p99 <= {goals['period_jitter_p99_ms']:g} ms, {goals['overruns']} overruns, every trial below 1 mm.")
         doc.table(realtime, index=True)
+
+
+def _trial_sections(doc: Doc, sweep: SweepRuns, df: pd.DataFrame) -> None:
+    """The per-trial table, the corrupt trials and the errors."""
     doc.h("Trials")
     doc.p(RATES_NOTE + " The outcome column gives the loop's status in brackets where it is not the usual one "
           "(converged below 1 mm, not_converged above); trials.csv and trials.parquet hold both columns.")
@@ -251,6 +275,10 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
         doc.h("Errors")
         for _, row in errors.iterrows():
             doc.p(f"seed {row['seed']} ({row['trial']}): {row['reason']}")
+
+
+def _figure_section(doc: Doc, sweep: SweepRuns, df: pd.DataFrame, s: dict[str, Any], out: Path, ref_shape: Any) -> None:
+    """The figures, drawn into ``out``."""
     doc.h("Figures")
     doc.p("Final mean error per trial on a linear axis from 0 [mm] with the 1 mm and 3 mm lines (an error above the "
           "axis has its value written at the top); the mean marker error over time, one panel per trial titled by its "
@@ -269,6 +297,10 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
               "Trials sharing one target: error over time and final shapes")
     doc.image(figures.shapes_3d(sweep, df, out / "fig_shapes.png", reference_shape=ref_shape),
               "Initial, final and desired shapes of a sample of trials")
+
+
+def _provenance_section(doc: Doc, sweep: SweepRuns, seeds: list[int], single: bool) -> None:
+    """How to make the runs and this report again."""
     doc.h("Reproducing this report")
     prov = provenance_of(sweep.path, sweep.meta, seeds, single)
     for text in prov.lines():
@@ -278,13 +310,6 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None, seeds
             doc.code(command)
         else:
             doc.p(text)
-
-    md, html_path, csv, parquet = out / "report.md", out / "report.html", out / "trials.csv", out / "trials.parquet"
-    md.write_text(doc.markdown(out), encoding="utf-8")
-    html_path.write_text(doc.html(), encoding="utf-8")
-    df.to_csv(csv, index=False)
-    df.to_parquet(parquet, index=False)
-    return ReportResult(out, md, html_path, csv, parquet, df, s, line, warnings_of(sweep))
 
 
 def compare(sweep_dirs: Sequence[str | Path], warnings: list[str] | None = None,
