@@ -86,13 +86,16 @@ class AdaptedModel:
         """The estimate α of the true/configured bending-torsion stiffness ratio."""
         return math.exp(self.log_stiffness)
 
-    def at(self, theta: float, vector: np.ndarray | None = None) -> RodModel:
-        """The model at stiffness θ and unknowns ``vector`` (default: the model's values)."""
+    def at(
+        self, theta: float, vector: np.ndarray | None = None, scaled: dict[tuple[float, float, float], RodModel] | None = None
+    ) -> RodModel:
+        """The model at stiffness θ and unknowns ``vector`` (default: the model's values); ``scaled``:
+        see :meth:`ModelParameters.build`."""
         a = math.exp(theta)
-        return self.unknowns.parameters(ModelParameters((a, a), a), vector).build(self.base)
+        return self.unknowns.parameters(ModelParameters((a, a), a), vector).build(self.base, scaled)
 
-    def _column_models(self) -> list[RodModel]:
-        return [self.at(self.model_theta, v) for v in self.unknowns.column_vectors()]
+    def _column_models(self, scaled: dict[tuple[float, float, float], RodModel] | None = None) -> list[RodModel]:
+        return [self.at(self.model_theta, v, scaled) for v in self.unknowns.column_vectors()]
 
     def set(self, theta: float, force: bool = False, values: np.ndarray | None = None) -> float:
         """Set the estimate θ (and the unknowns' ``values``); rebuild the models when either moved past
@@ -108,9 +111,10 @@ class AdaptedModel:
         factor = math.exp(theta - self.model_theta)
         self.model_theta = theta
         u.model_values = u.values.copy()
-        self.model = self.at(theta)
-        self.model_h = self.at(theta + LOG_STEP)
-        self.column_models = self._column_models()
+        scaled: dict[tuple[float, float, float], RodModel] = {}  # the profile's columns share the model's scaled copy
+        self.model = self.at(theta, scaled=scaled)
+        self.model_h = self.at(theta + LOG_STEP, scaled=scaled)
+        self.column_models = self._column_models(scaled)
         return factor
 
     def stiffness_column(

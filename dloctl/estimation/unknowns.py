@@ -36,9 +36,16 @@ class ModelParameters:
     profile: tuple[list[float], list[float]] | None = None
     rest_curvature: np.ndarray | None = None
 
-    def build(self, base: RodModel) -> RodModel:
-        """``base`` with these parameters: stiffness scaled, then the profile, then the rest curvature."""
-        model = base.scaled(bending=self.bending, torsion=self.torsion)
+    def build(self, base: RodModel, scaled: dict[tuple[float, float, float], RodModel] | None = None) -> RodModel:
+        """``base`` with these parameters: stiffness scaled, then the profile, then the rest curvature.
+        ``scaled`` memoises the scaled copies of ``base`` by their factors (EIx, EIy, GJ): the models of
+        one refresh share them (the same numbers; a copy is never modified)."""
+        key = (self.bending[0], self.bending[1], self.torsion)
+        model = None if scaled is None else scaled.get(key)
+        if model is None:
+            model = base.scaled(bending=self.bending, torsion=self.torsion)
+            if scaled is not None:
+                scaled[key] = model
         if self.profile is not None:
             model = model.with_profile(*self.profile)
         if self.rest_curvature is not None:  # on top of each piece's configured rest curvature
