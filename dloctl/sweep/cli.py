@@ -48,13 +48,16 @@ USAGE = """usage: dloctl sweep battery=NAME|FILE.yaml [object=NAME[,NAME...]] [s
 Runs every trial of a battery as one Hydra multirun (default launcher: joblib, one worker per core),
 then writes the report. Re-running the same command resumes: finished trials are not run again, an
 unfinished one starts again from scratch (what it had written is kept as trial_s<seed>.partial-<n>).
-seeds: N, N,M,... or FIRST-LAST, each 0..4294967295, at most 10000 trials per command.
+seeds: N, N,M,... or FIRST-LAST, each 0..4294967295, at most 10000 trials per command. The sweep
+directory keeps every seed range run into it; the report at the end counts this command's seeds
+(dloctl report DIR counts them all, dloctl report DIR seeds=... some).
 A battery with cases (battery=robustness) runs each case as a sweep of its own,
 runs/sweeps/<battery>-<case>_<object>, and ends with one comparison table; case= picks some.
 
 options:
   -j N, --jobs N     parallel workers (joblib n_jobs, submitit array_parallelism); default: one per core
-  --out DIR          the sweep directory (default: runs/sweeps/<battery>_<object>[_<overrides hash>])
+  --out DIR          the sweep directory (default: runs/sweeps/<battery>_<object>, plus _<hash of the
+                     overrides> when overrides are given; the sweep prints the directory it uses)
   --retry-errors     run again the trials whose summary says error
   --no-report        do not build the report at the end
   --dry-run          print the plan and the multirun's command line; run nothing
