@@ -76,12 +76,16 @@ class EndTargets(StrEnum):
 
 class ClockKind(StrEnum):
     """The loop's time base (dloctl.loop.progress): ``sim`` advances dt_s per cycle (needs a simulating
-    robot), ``realtime`` paces the loop at dt_s on the monotonic clock, ``auto`` picks ``sim`` with a
-    simulating robot and ``realtime`` otherwise."""
+    robot), ``realtime`` paces the loop at dt_s on the monotonic clock, ``frame`` starts a cycle when the
+    perception's next frame arrives (never sooner than dt_s after the previous cycle, at the latest a
+    deadline of 2 dt_s after it; needs a perception that signals its frames, ``FrameWaiting``: set dt_s
+    to at most the frame period), ``auto`` picks ``sim`` with a simulating robot and ``realtime``
+    otherwise."""
 
     auto = "auto"
     sim = "sim"
     realtime = "realtime"
+    frame = "frame"
 
 
 class UiKind(StrEnum):
