@@ -69,7 +69,8 @@ def _simulated_copy(rc: Any) -> Any:
 def warm_up(rc: Any, say: Callable[[str], None] | None = None) -> float:
     """Run the simulated copy of ``rc`` (module docstring) if ``rc`` is a real-time trial; returns the
     wall time it took [s] (0.0 when not needed). Never raises for the copy's own failure (it says so in
-    one line); KeyboardInterrupt passes."""
+    one line); an interrupt while it runs (Ctrl-C, SIGTERM: the copy ends ``interrupted``) is raised as
+    KeyboardInterrupt, so the real trial is not started."""
     if not needs_warm_up(rc):
         return 0.0
     say = say or (lambda line: print(line, file=sys.stderr, flush=True))
@@ -82,6 +83,8 @@ def warm_up(rc: Any, say: Callable[[str], None] | None = None) -> float:
     try:
         trial = build_trial(_simulated_copy(rc), [])
         summary = trial.run()
+        if summary.status == "interrupted":  # the trial turns a Ctrl-C / SIGTERM into its summary: it is the user's
+            raise KeyboardInterrupt(summary.reason)
         if summary.status == "error":
             say(f"dloctl: the kernels' warm-up ended in an error ({summary.reason}); the first cycle compiles what is left")
     except (DloctlError, ValueError, ArithmeticError) as err:

@@ -103,3 +103,17 @@ def test_a_fresh_install_compiles_everything_before_a_real_time_trial_opens_its_
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["iterations"] == 5, summary
     print(f"first cycle {summary['first_cycle_s']:.3f} s (period 0.01 s); {len(probe['before'])} compilations, all before the devices opened")
+
+
+def test_an_interrupt_during_the_warm_up_is_raised_so_the_trial_does_not_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Trial.run turns a KeyboardInterrupt into an ``interrupted`` summary; the warm-up must not swallow it."""
+    import types
+
+    import dloctl.loop.runner as runner
+
+    trial = types.SimpleNamespace(run=lambda: types.SimpleNamespace(status="interrupted", reason="interrupted by SIGINT"),
+                                  plugins=types.SimpleNamespace(robot=types.SimpleNamespace(close=lambda: None)))
+    monkeypatch.setattr(runner, "build_trial", lambda cfg, sinks: trial)
+    with pytest.raises(KeyboardInterrupt, match="SIGINT"):
+        warmup.warm_up(config("clock=realtime"), say=lambda line: None)
+    assert warmup.warm_up(config(), say=lambda line: None) == 0.0  # simulated clock: nothing to warm
