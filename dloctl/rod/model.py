@@ -17,16 +17,17 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
 from dloctl.errors import ParameterError
 
-__all__ = ["RodModel", "RodGrid", "check_positive", "check_finite", "check_count"]
+__all__ = ["RodModel", "RodGrid", "GridLayout", "check_positive", "check_finite", "check_count"]
 
 DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
 DEFAULT_SEGMENTS = 100
+LAYOUT_CACHE_SIZE = 64  # distinct (length, breaks, n_segments) layouts kept: a trial uses a handful
 
 
 def check_finite(name: str, value: object) -> np.ndarray:
@@ -74,33 +75,98 @@ def _shear_modulus(youngs_modulus: float, poisson_ratio: float | None, shear_mod
 
 
 @dataclass(frozen=True, eq=False)
-class RodGrid:
-    """Fixed integration grid of a model: ``n`` steps, constant properties within each step.
+class GridLayout:
+    """Where a model's integration steps lie: a pure function of (length, breaks, n_segments), shared by
+    every model with that arclength structure (a scaled or profiled copy, the next cycle's rebuild).
 
-    Attributes (N = number of steps):
-        s: (N+1,) node arclengths [m]; h: (N,) step lengths [m];
-        kse_inv, kbt_inv: (N, 3) inverse diagonal stiffnesses [1/N], [1/(N m^2)];
-        v_star, u_star: (N, 3) rest strains (local frame); f, l: (N, 3) distributed force [N/m] and
-        moment [N] (world frame).
+    Attributes (N = number of steps; all read-only, since models share them):
+        s: (N+1,) node arclengths [m]; h: (N,) step lengths [m]; piece: (N,) int64 index of the piece
+        each step lies in.
     """
 
     s: np.ndarray
     h: np.ndarray
-    kse_inv: np.ndarray
-    kbt_inv: np.ndarray
-    v_star: np.ndarray
-    u_star: np.ndarray
-    f: np.ndarray
-    l: np.ndarray
+    piece: np.ndarray
+
+
+@lru_cache(maxsize=LAYOUT_CACHE_SIZE)
+def _layout(length: float, n_segments: int, breaks: bytes) -> GridLayout:
+    """The layout of ``n_segments`` steps over pieces with boundaries ``breaks`` (float64 bytes) [m]:
+    steps spread by piece length, a node on every break, at least one step per piece."""
+    b = np.frombuffer(breaks, dtype=float)
+    lengths = np.diff(b)
+    p = lengths.size
+    n = max(n_segments, p)
+    counts = np.maximum(1, np.round(lengths / length * n).astype(int))
+    while counts.sum() > n:  # keep exactly n steps: trim the coarsest-resolved... longest steps first
+        counts[np.argmax(counts)] -= 1
+    while counts.sum() < n:
+        counts[np.argmax(lengths / counts)] += 1
+    s = [0.0]
+    piece_of_step: list[int] = []
+    for i in range(p):
+        nodes = np.linspace(b[i], b[i + 1], counts[i] + 1)[1:]
+        s.extend(nodes.tolist())
+        piece_of_step.extend([i] * counts[i])
+    s_arr = np.array(s)
+    s_arr[-1] = length
+    layout = GridLayout(s=s_arr, h=np.diff(s_arr), piece=np.array(piece_of_step, dtype=np.int64))
+    for arr in (layout.s, layout.h, layout.piece):
+        arr.flags.writeable = False
+    return layout
+
+
+@dataclass(frozen=True, eq=False)
+class RodGrid:
+    """Fixed integration grid of a model: ``n`` steps, constant properties within each step.
+
+    ``layout`` is the steps' placement (shared between models, read-only); ``packed`` (N, 18) the
+    per-step properties the kernels read: [kse_inv, kbt_inv, v_star, u_star, f, l], where (N = number
+    of steps) kse_inv, kbt_inv: (N, 3) inverse diagonal stiffnesses [1/N], [1/(N m^2)]; v_star, u_star:
+    (N, 3) rest strains (local frame); f, l: (N, 3) distributed force [N/m] and moment [N] (world
+    frame). Each block is also an attribute of its own (a contiguous copy, made when first read).
+    """
+
+    layout: GridLayout
+    packed: np.ndarray
+
+    @property
+    def s(self) -> np.ndarray:
+        """(N+1,) node arclengths [m] (read-only)."""
+        return self.layout.s
+
+    @property
+    def h(self) -> np.ndarray:
+        """(N,) step lengths [m] (read-only)."""
+        return self.layout.h
 
     @property
     def n(self) -> int:
-        return int(self.h.shape[0])
+        return int(self.layout.h.shape[0])
 
     @cached_property
-    def packed(self) -> np.ndarray:
-        """(N, 18) per-step properties for the kernels: [kse_inv, kbt_inv, v_star, u_star, f, l]."""
-        return np.ascontiguousarray(np.hstack([self.kse_inv, self.kbt_inv, self.v_star, self.u_star, self.f, self.l]))
+    def kse_inv(self) -> np.ndarray:
+        return np.ascontiguousarray(self.packed[:, 0:3])
+
+    @cached_property
+    def kbt_inv(self) -> np.ndarray:
+        return np.ascontiguousarray(self.packed[:, 3:6])
+
+    @cached_property
+    def v_star(self) -> np.ndarray:
+        return np.ascontiguousarray(self.packed[:, 6:9])
+
+    @cached_property
+    def u_star(self) -> np.ndarray:
+        return np.ascontiguousarray(self.packed[:, 9:12])
+
+    @cached_property
+    def f(self) -> np.ndarray:
+        return np.ascontiguousarray(self.packed[:, 12:15])
+
+    @cached_property
+    def l(self) -> np.ndarray:  # noqa: E743  # the paper's name for the distributed moment
+        return np.ascontiguousarray(self.packed[:, 15:18])
 
     def with_loads(self, factor: float) -> np.ndarray:
         """``packed`` with f and l multiplied by ``factor`` (load continuation)."""
@@ -111,9 +177,10 @@ class RodGrid:
     def locate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Step index (int64) and offset into that step [m] for each arclength in ``s`` (in [0, L])."""
         s = np.atleast_1d(np.asarray(s, dtype=float))
-        idx = np.searchsorted(self.s, s, side="right") - 1
+        grid_s = self.layout.s
+        idx = np.searchsorted(grid_s, s, side="right") - 1
         idx = np.clip(idx, 0, self.n - 1).astype(np.int64)
-        return idx, s - self.s[idx]
+        return idx, s - grid_s[idx]
 
 
 @dataclass(frozen=True, eq=False)
@@ -412,34 +479,21 @@ class RodModel:
         """Total weight vector (3,) [N], world frame."""
         return float(np.sum(np.diff(self.breaks) * self.linear_density)) * self.gravity
 
+    @property
+    def layout(self) -> GridLayout:
+        """Where the grid's steps lie (shared by every model of the same length, breaks and n_segments)."""
+        return _layout(float(self.length), int(self.n_segments), np.asarray(self.breaks, dtype=float).tobytes())
+
     @cached_property
     def grid(self) -> RodGrid:
-        """The integration grid: ``n_segments`` steps spread over the pieces, a node on every break."""
-        lengths = np.diff(self.breaks)
-        p = lengths.size
-        n = max(int(self.n_segments), p)
-        counts = np.maximum(1, np.round(lengths / self.length * n).astype(int))
-        while counts.sum() > n:  # keep exactly n steps: trim the coarsest-resolved... longest steps first
-            counts[np.argmax(counts)] -= 1
-        while counts.sum() < n:
-            counts[np.argmax(lengths / counts)] += 1
-        s = [0.0]
-        piece_of_step = []
-        for i in range(p):
-            nodes = np.linspace(self.breaks[i], self.breaks[i + 1], counts[i] + 1)[1:]
-            s.extend(nodes.tolist())
-            piece_of_step.extend([i] * counts[i])
-        s_arr = np.array(s)
-        s_arr[-1] = self.length
-        idx = np.array(piece_of_step)
-        f = (self.linear_density[idx, None] * self.gravity[None, :]).copy()
-        return RodGrid(
-            s=s_arr,
-            h=np.diff(s_arr),
-            kse_inv=np.ascontiguousarray(1.0 / self.shear_stiffness[idx]),
-            kbt_inv=np.ascontiguousarray(1.0 / self.bending_stiffness[idx]),
-            v_star=np.ascontiguousarray(self.rest_strain[idx]),
-            u_star=np.ascontiguousarray(self.rest_curvature[idx]),
-            f=np.ascontiguousarray(f),
-            l=np.ascontiguousarray(np.repeat(self.distributed_moment[None, :], idx.size, axis=0)),
-        )
+        """The integration grid: ``n_segments`` steps spread over the pieces, a node on every break; the
+        per-step properties are the per-piece ones gathered by the layout's piece index."""
+        rows = np.empty((self.breaks.size - 1, 18))
+        rows[:, 0:3] = 1.0 / self.shear_stiffness
+        rows[:, 3:6] = 1.0 / self.bending_stiffness
+        rows[:, 6:9] = self.rest_strain
+        rows[:, 9:12] = self.rest_curvature
+        rows[:, 12:15] = self.linear_density[:, None] * self.gravity[None, :]
+        rows[:, 15:18] = self.distributed_moment
+        layout = self.layout
+        return RodGrid(layout=layout, packed=rows[layout.piece])
