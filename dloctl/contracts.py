@@ -35,6 +35,7 @@ __all__ = [
     "JacobianResult",
     "EstimatorInput",
     "Perception",
+    "FrameWaiting",
     "Estimator",
     "Jacobian",
     "ObservingJacobian",
@@ -196,6 +197,20 @@ class Perception(Protocol):
 
     def close(self) -> None:
         """Release the sensor (idempotent, never raises)."""
+        ...
+
+
+@runtime_checkable
+class FrameWaiting(Perception, Protocol):
+    """A perception that can say when its next frame has arrived: what ``clock=frame`` paces the loop on
+    (:class:`dloctl.loop.progress.LoopClock`). Checked once with ``isinstance`` when the trial is built;
+    ``clock=frame`` with a perception that is not one is refused before anything connects."""
+
+    def wait_frame(self, timeout_s: float) -> bool:
+        """Block until a frame newer than the one the last :meth:`read` returned is available, or for at
+        most ``timeout_s`` [s] of wall time (0 or less: do not block). True: a new frame is there (the
+        next ``read`` returns it); False: none arrived in time. Called on the loop's thread only; never
+        raises (a fault surfaces in the next ``read``)."""
         ...
 
 

@@ -14,6 +14,15 @@ Two clocks (``clock=`` in the run config):
   goes into the trace (``period_s``) and the summary (overruns, period jitter). A simulating robot runs
   under it too, advanced by the measured period: hardware-in-the-loop runs.
 
+- ``frame``: a cycle starts when the perception's next frame has arrived
+  (:class:`dloctl.contracts.FrameWaiting`), so a frame does not wait for the loop's own schedule. Never
+  sooner than ``dt_s`` after the previous cycle's start (the supervisor limits every command for one
+  period ``dt_s``: cycles closer together would accelerate the arms faster than it allows), and at the
+  latest ``DEADLINE_PERIODS * dt_s`` after it: no frame by then and the cycle runs on the old one (its
+  age grows: the supervisor's staleness rules apply), counted in ``deadline_misses``. A cycle that ends
+  more than ``dt_s`` after its start is an overrun. Periods, overruns and jitter are recorded as under
+  ``realtime``; the jitter is measured from the median period (the frame stream's), not from ``dt_s``.
+
 ``auto`` (the default) is ``sim`` with a simulating robot and ``realtime`` otherwise.
 """
 
@@ -26,7 +35,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["LoopClock", "ProgressMonitor", "CosineWindow"]
+__all__ = ["LoopClock", "ProgressMonitor", "CosineWindow", "DEADLINE_PERIODS"]
+
+DEADLINE_PERIODS = 2.0  # clock=frame: a cycle starts at the latest this many dt_s after the previous one
 
 
 class LoopClock:
@@ -36,12 +47,20 @@ class LoopClock:
     paused, so a pause freezes it (and with it whatever is measured on it). Otherwise ``now`` is the wall
     time since ``t_wall0`` on ``wall`` (monotonic, ``time.perf_counter`` by default) and the time paused
     cycles took is accumulated in ``paused_s``. ``active`` is what the progress timers read.
+    ``frame_wait`` (a :meth:`FrameWaiting.wait_frame <dloctl.contracts.FrameWaiting.wait_frame>`): the
+    clock is ``frame``, paced on the perception's frames (see the module docstring); ``paced`` is then
+    implied.
     """
 
     def __init__(self, simulated: bool, dt_s: float, t_wall0: float, wall: Callable[[], float] = time.perf_counter,
-                 paced: bool = False, sleep: Callable[[float], None] = time.sleep) -> None:
+                 paced: bool = False, sleep: Callable[[float], None] = time.sleep,
+                 frame_wait: Callable[[float], bool] | None = None) -> None:
         self.simulated = simulated
-        self.paced = paced and not simulated
+        self.frame_wait = None if simulated else frame_wait
+        self.paced = (paced or self.frame_wait is not None) and not simulated
+        self.deadline_s = DEADLINE_PERIODS * dt_s  # frame: the longest a cycle waits for a frame, from the previous start [s]
+        self.deadline_misses = 0  # frame: cycles that started at the deadline, without a new frame
+        self.last_deadline = False  # frame: the cycle that just started had no new frame by the deadline
         self.dt_s = dt_s
         self.t_wall0 = t_wall0
         self.wall = wall
@@ -59,13 +78,16 @@ class LoopClock:
 
     @property
     def kind(self) -> str:
-        return "sim" if self.simulated else "realtime" if self.paced else "wall"
+        if self.simulated:
+            return "sim"
+        return "frame" if self.frame_wait is not None else "realtime" if self.paced else "wall"
 
     def wait(self, paused: bool = False) -> float:
         """Paced: sleep until the next cycle's scheduled start (an overrun does not sleep and restarts the
-        schedule); returns this cycle's measured period [s]. Unpaced clocks return at once — except a
-        simulated clock during a pause (``paused``: this cycle held for one), which paces the paused
-        cycles at ``dt_s`` on the wall clock (see :meth:`_pace_pause`)."""
+        schedule); frame: until the next frame, between ``dt_s`` and the deadline after this cycle's start
+        (:meth:`_await_frame`). Returns this cycle's measured period [s]. Unpaced clocks return at once —
+        except a simulated clock during a pause (``paused``: this cycle held for one), which paces the
+        paused cycles at ``dt_s`` on the wall clock (see :meth:`_pace_pause`)."""
         if self.simulated:  # every period is dt_s: nothing to record
             if paused:
                 self._pace_pause()
@@ -81,7 +103,9 @@ class LoopClock:
             self._next = now + self.dt_s
             self._cycle_start = now
             return self.first_cycle_s
-        if self.paced:
+        if self.frame_wait is not None:
+            now = self._await_frame(now)
+        elif self.paced:
             if now > self._next:
                 self.overruns += 1
                 self.last_overrun = True
@@ -95,6 +119,25 @@ class LoopClock:
         self.periods.append(period)
         return period
 
+    def _await_frame(self, now: float) -> float:
+        """clock=frame: ``now`` is this cycle's end (wall [s]). Not before ``dt_s`` after its start (a
+        cycle that ended later is an overrun: no sleep), then the next frame, waited for until the deadline
+        (``deadline_s`` after its start; none by then: ``deadline_misses``). Returns the next cycle's
+        start (wall [s])."""
+        assert self.frame_wait is not None
+        self.last_deadline = False
+        if now > self._next:
+            self.overruns += 1
+            self.last_overrun = True
+        elif now < self._next:
+            self.sleep(self._next - now)
+        if not self.frame_wait(self._cycle_start + self.deadline_s - self.wall()):
+            self.deadline_misses += 1
+            self.last_deadline = True
+        now = self.wall()
+        self._next = now + self.dt_s  # the schedule follows the frames: each start is a frame's arrival
+        return now
+
     def _pace_pause(self) -> None:
         """Simulated time stands still in a pause, so nothing would pace its cycles: paused cycles are
         kept ``dt_s`` apart on the wall clock (the first at once; one that took longer restarts the
@@ -107,11 +150,14 @@ class LoopClock:
         self._pause_next += self.dt_s
 
     def jitter_ms(self) -> tuple[float, float]:
-        """(standard deviation, largest deviation from dt_s) of the measured periods [ms]; NaN without cycles."""
+        """(standard deviation, largest deviation from dt_s) of the measured periods [ms]; NaN without
+        cycles. Under clock=frame the deviation is from the median period (the frame stream's: dt_s is
+        only the shortest period allowed)."""
         if not self.periods:
             return math.nan, math.nan
         p = np.asarray(self.periods)
-        return float(np.std(p) * 1e3), float(np.max(np.abs(p - self.dt_s)) * 1e3)
+        ref = float(np.median(p)) if self.frame_wait is not None else self.dt_s
+        return float(np.std(p) * 1e3), float(np.max(np.abs(p - ref)) * 1e3)
 
     @property
     def active(self) -> float:

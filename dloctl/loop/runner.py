@@ -12,7 +12,8 @@ the parts it composes are each testable alone —
 - the record builder (:func:`dloctl.loop.record.build_record`).
 
 Time is the :class:`LoopClock`'s: simulated time advances by ``dt_s`` per cycle that was not paused when
-the robot simulates (``robot.world``), else it is wall-clock time; the timers that measure progress
+the robot simulates (``robot.world``), else it is wall-clock time, paced at ``dt_s`` (``clock=realtime``)
+or on the perception's frames (``clock=frame``: a perception that is a :class:`FrameWaiting`); the timers that measure progress
 (timeout, stall, the fold guard's release) and the iteration limit run on its *active* time and cycles,
 which a pause does not advance.
 
@@ -46,6 +47,7 @@ from dloctl.contracts import (
     AdaptingEstimator,
     DescribingEstimator,
     Frame,
+    FrameWaiting,
     ObservingJacobian,
     Pose,
     ReportingRobot,
@@ -143,7 +145,8 @@ class Trial:
         self.world = ctx.world
         if cfg.clock == "sim" and not simulating:
             raise ConfigError(f"clock=sim needs a simulating robot (robot=sim_rod); robot={cfg.robot.name} drives real arms: use clock=realtime (or auto)")
-        self.clock_kind = "sim" if cfg.clock == "sim" or (cfg.clock == "auto" and simulating) else "realtime"
+        self.clock_kind = "sim" if cfg.clock == "sim" or (cfg.clock == "auto" and simulating) else \
+            "frame" if cfg.clock == "frame" else "realtime"
         if simulating:
             robot.open()  # a simulation: nothing to connect, and its world is needed to set the task up
             self._opened.append(robot)
@@ -151,7 +154,13 @@ class Trial:
         perception = registry.build("perception", cfg.perception.name, cfg.perception.params, ctx)
         estimator = registry.build("estimator", cfg.estimator.name, cfg.estimator.params, ctx)
         jacobian = registry.build("jacobian", cfg.jacobian.name, cfg.jacobian.params, ctx)
+        if self.clock_kind == "frame" and not isinstance(perception, FrameWaiting):
+            raise ConfigError(f"clock=frame needs a perception that signals its frames (optitrack, sim); perception="
+                              f"{cfg.perception.name} does not: use clock=realtime (or auto, or sim with a simulating robot)")
+        # capabilities, checked once here (never per cycle)
+        self.frame_waiting = self.clock_kind == "frame"
         self.adapting = isinstance(estimator, AdaptingEstimator)
+        self.describing = isinstance(estimator, DescribingEstimator)
         self.reporting = isinstance(robot, ReportingRobot)
         self.observing = isinstance(jacobian, ObservingJacobian)
         d = cfg.controller.divergence
@@ -184,7 +193,7 @@ class Trial:
     def _estimated_model(self) -> dict[str, Any] | None:
         """A DescribingEstimator's model unknowns for the summary (None: not one, or it cannot say now)."""
         est = self.plugins.estimator
-        if not isinstance(est, DescribingEstimator):
+        if not self.describing:
             return None
         try:
             return dict(est.model_unknowns())
@@ -193,7 +202,7 @@ class Trial:
 
     def _stiffness_scale(self) -> float:
         est = self.plugins.estimator
-        return float(est.stiffness_scale) if isinstance(est, AdaptingEstimator) else math.nan
+        return float(est.stiffness_scale) if self.adapting else math.nan
 
     # ------------------------------------------------------------------ run and clean-up
     def run(self) -> TrialSummary:
@@ -211,7 +220,8 @@ class Trial:
         c = self.cfg.controller
         self.monitor = StopMonitor(self.cfg.task, c, self.control, self._signals_at_start)
         self._state = st = LoopState(
-            clock=LoopClock(self.clock_kind == "sim", c.dt_s, t_wall0, paced=self.clock_kind == "realtime"),
+            clock=LoopClock(self.clock_kind == "sim", c.dt_s, t_wall0, paced=self.clock_kind == "realtime",
+                            frame_wait=self.plugins.perception.wait_frame if self.frame_waiting else None),
             progress=ProgressMonitor(self.cfg.task.tolerance_mm, self.cfg.task.window, self.cfg.task.stall_s,
                                      self.cfg.task.stall_ratio, c.fold_release_s),
             cosines=CosineWindow(c.cosine_window, c.cosine_min_motion_mm), guard=self.fold_guard, end_targets=c.end_targets,
@@ -395,7 +405,7 @@ class Trial:
     def _events(self, st: LoopState, frame: Frame, grippers: list[Pose]) -> str:
         """This cycle's event text: the operator's, the loop's pending one, the estimator's and the
         Jacobian's (an observing one learns here from the measured response since the last cycle)."""
-        found = estimator.take_events() if isinstance(estimator := self.plugins.estimator, DescribingEstimator) else ""
+        found = self.plugins.estimator.take_events() if self.describing else ""
         learned = ""
         if self.observing:
             if frame.complete:

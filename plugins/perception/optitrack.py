@@ -15,6 +15,10 @@ not seen, ``seq`` unchanged while no new frame has arrived (the supervisor's sta
 Latency: camera mid-exposure (Motive's stamp, mapped to our clock by NatNet echoes) to the moment the
 control points were available; each frame's ``stamp_s`` is its exposure time on the loop's clock, so
 the loop's frame age includes it, and :class:`OptiTrackFrame` carries it as ``latency_s``.
+
+New frames are signalled (:class:`dloctl.contracts.FrameWaiting`): :meth:`wait_frame` blocks until the
+receiver thread has stored a frame newer than the last :meth:`read`'s, the loop's cue under
+``clock=frame``.
 """
 
 from __future__ import annotations
@@ -164,8 +168,10 @@ class OptiTrackPerception:
         self.tracker = MarkerTracker(self.marker_s, config.tracker_config(), config_key="perception.params.tracker")
         self._client: NatNetClient | None = None
         self._lock = threading.Lock()
+        self._fresh = threading.Condition(self._lock)  # notified when a frame is stored (wait_frame)
         self._latest: _Latest | None = None
         self._seq = 0
+        self._read_seq = 0  # seq of the frame the last read() returned (wait_frame waits for a newer one)
         self._dropped_reported = 0
         self._last_number = -1
         self._rigid_ids: set[int] = set()
@@ -327,15 +333,28 @@ class OptiTrackPerception:
             self._seq += 1
             self._latest = _Latest(markers, self._seq, rec.received_s, rec.received_s - rec.latency_s,  # type: ignore[attr-defined]
                                    latency, frame.frame_number, rejected)
+            self._fresh.notify_all()
         self.frames_seen += 1
         self.processing_s.append(done - rec.received_s)  # type: ignore[attr-defined]
 
     # -- loop side ---------------------------------------------------------------------------------
+    def wait_frame(self, timeout_s: float) -> bool:
+        """Block until the receiver thread has stored a frame newer than the last :meth:`read`'s (True), or
+        for at most ``timeout_s`` [s] of wall time (False; 0 or less: no wait). Never raises."""
+        with self._fresh:
+            return self._fresh.wait_for(self._unread, timeout=max(0.0, float(timeout_s)))
+
+    def _unread(self) -> bool:
+        """A frame newer than the last read's is stored (called with the lock held)."""
+        return self._latest is not None and self._latest.seq != self._read_seq
+
     def read(self, now_s: float) -> Frame:
         """The newest control points (never blocks). ``stamp_s`` = ``now_s`` minus the frame's age
         (receipt to now, plus its latency when known)."""
         with self._lock:
             latest = self._latest
+            if latest is not None:
+                self._read_seq = latest.seq
         client = self._client
         dropped = 0
         if client is not None:

@@ -3,10 +3,16 @@
 Gaussian noise (default σ = 0.2 mm per axis, the paper's OptiTrack-class accuracy), optional dropout
 (a marker missing from a frame is a NaN row), latency (frames arrive ``latency_s`` after they were
 observed) and a frame rate (between frames the previous frame is returned with the same ``seq``).
+
+Under ``clock=frame`` (a wall clock) :meth:`wait_frame` sleeps until the next frame is due on the loop's
+clock, estimated from the last read (the loop's time then, advancing with the wall clock since), and
+captures it there (:class:`dloctl.contracts.FrameWaiting`).
 """
 
 from __future__ import annotations
 
+import math
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -52,6 +58,7 @@ class SimPerception:
         self._last: Frame | None = None
         self._seq = 0
         self._last_capture = -np.inf
+        self._read_at: tuple[float, float] | None = None  # (loop time [s], perf_counter [s]) of the last read
 
     def _capture(self, now_s: float) -> None:
         c = self.config
@@ -66,7 +73,33 @@ class SimPerception:
             pts[lost] = np.nan
         self._queue.append((now_s, pts))
 
+    def _due(self, now_s: float) -> float:
+        """Loop time [s] at which a frame can next be delivered: the oldest queued one's arrival, else the
+        next capture (inf once frozen)."""
+        c = self.config
+        if self._queue:
+            return self._queue[0][0] + c.latency_s
+        if c.freeze_after_s >= 0 and now_s > c.freeze_after_s:
+            return math.inf
+        return self._last_capture + 1.0 / c.rate_hz if c.rate_hz > 0 else now_s
+
+    def wait_frame(self, timeout_s: float) -> bool:
+        """Sleep until a frame newer than the last read's can be delivered (True), or ``timeout_s`` [s] of
+        wall time (False). The loop's time is the last read's plus the wall time since (a wall clock)."""
+        end = time.perf_counter() + max(0.0, float(timeout_s))
+        while self._read_at is not None:
+            now_s = self._read_at[0] + time.perf_counter() - self._read_at[1]
+            self._capture(now_s)
+            if self._queue and self._queue[0][0] + self.config.latency_s <= now_s + 1e-12:
+                return True
+            left = end - time.perf_counter()
+            if left <= 0:
+                return False
+            time.sleep(min(left, max(self._due(now_s) - now_s, 1e-4)))
+        return True  # nothing read yet: the first read has a frame to give
+
     def read(self, now_s: float) -> Frame:
+        self._read_at = (now_s, time.perf_counter())
         self._capture(now_s)
         newest = None
         while self._queue and self._queue[0][0] + self.config.latency_s <= now_s + 1e-12:
