@@ -138,3 +138,28 @@ def test_a_restart_solves_between_the_ends_the_slip_estimate_gives() -> None:
     assert moved.grippers[0] is START
     np.testing.assert_allclose(moved.grippers[1].p, END.p + 0.01 * END.R[:, 2])
     np.testing.assert_allclose(moved.grippers[1].R, END.R @ exp_so3(np.array([0.0, 0.0, 0.5])))
+
+
+def test_anchored_unknowns_relax_where_the_markers_do_not_pin_them_and_are_learnt_where_they_do() -> None:
+    """``anchor`` (docs/robustness.md, "Anchored unknowns"): the nearly unobservable uniform rest
+    curvature of the test above stays nearer neutral with the anchor than without, while the profile,
+    which the markers do see, is still learnt as in the first test (pieces near 1 : 2 : 4)."""
+    true = model().scaled(bending=2.0, torsion=2.0).with_options(rest_curvature=np.array([2.0, 0.0, 0.0]))
+    free, _ = track(true, {"adapt_rest_curvature": True})
+    anchored, misfit = track(true, {"adapt_rest_curvature": True, "anchor": 0.3})
+    u_free = np.abs(free.model_unknowns()["rest_curvature"]).max()
+    u_anchored = np.abs(anchored.model_unknowns()["rest_curvature"]).max()
+    assert u_anchored < 0.8 * u_free and misfit < 5e-4
+    profiled = model().scaled(bending=2.0, torsion=2.0).with_profile([0.0, 0.5 / 3, 1.0 / 3, 0.5], [0.5, 1.0, 2.0])
+    est, _ = track(profiled, {"anchor": 0.3})
+    prof = est.stiffness_profile
+    assert prof[1] / prof[0] == pytest.approx(2.0, rel=0.3) and prof[2] / prof[1] == pytest.approx(2.0, rel=0.3)
+
+
+def test_the_anchor_settings_reach_the_unknowns() -> None:
+    from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
+
+    specs = {s.name: s for s in fit_unknowns(FitConfig(anchor=0.1, slip_anchor=0.2), model())}
+    assert specs["stiffness_pieces"].anchor_m == pytest.approx(0.1 * FitConfig().profile_prior_m)
+    assert specs["slip_about_rad"].anchor_m == pytest.approx(0.2 * FitConfig().slip_prior * model().length)
+    assert all(s.anchor_m == 0 for s in fit_unknowns(FitConfig(), model()))  # off by default

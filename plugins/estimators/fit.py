@@ -112,6 +112,12 @@ class FitConfig(StiffnessConfig):
     slip_prior: float = spec(0.1, gt=0, le=1e6, why="residual [m] per metre (rotations: per L rad) of per-cycle slip change")
     slip_report_m: float = spec(0.005, gt=0, le=1.0, unit="m")
     slip_report_rad: float = spec(0.2, gt=0, le=2 * math.pi, unit="rad")
+    # priors anchored at the neutral values (docs/robustness.md, "Anchored unknowns"): a row of weight
+    # anchor x (the unknown's per-cycle prior) on its distance from neutral, so an unknown the markers do
+    # not constrain relaxes back (about anchor^2 of the way per cycle) instead of drifting. ``anchor``
+    # acts on the model unknowns (profile, anisotropy, rest curvature), ``slip_anchor`` on the slip.
+    anchor: float = spec(0.0, ge=0, le=100.0)
+    slip_anchor: float = spec(0.0, ge=0, le=100.0)
 
 
 def _piece_breaks(model: RodModel, pieces: int) -> list[float]:
@@ -134,22 +140,25 @@ def fit_unknowns(config: FitConfig, model: RodModel) -> tuple[Unknown, ...]:
         lo, hi = log_range("profile_range", config.profile_range)
         specs.append(Unknown(
             "stiffness_pieces", lo, hi, config.profile_prior_m, size=int(config.stiffness_pieces), step=LOG_STEP,
-            sum_weight=10.0 * config.profile_prior_m,
+            sum_weight=10.0 * config.profile_prior_m, anchor_m=config.anchor * config.profile_prior_m,
             apply=lambda p, v: dataclasses.replace(p, profile=(breaks, np.exp(v).tolist())),
         ))
     if config.adapt_anisotropy:  # η: EIx e^(-η/2), EIy e^(η/2)
         a = math.log(config.anisotropy_max)
         specs.append(Unknown("anisotropy", -a, a, config.profile_prior_m, step=LOG_STEP, apply=_anisotropic,
+                             anchor_m=config.anchor * config.profile_prior_m,
                              describe=lambda v: math.exp(float(v[0]))))
     if config.adapt_rest_curvature:  # u*: a uniform rest curvature [1/m], local frame
         u_max = config.rest_curvature_max
         specs.append(Unknown("rest_curvature", -u_max, u_max, config.rest_curvature_prior_m, size=3, step=0.05,
+                             anchor_m=config.anchor * config.rest_curvature_prior_m,
                              apply=lambda p, v: dataclasses.replace(p, rest_curvature=v.copy()), describe=lambda v: v.tolist()))
     if config.adapt_slip:  # the s = L end along [m] and about [rad] its gripper's z axis (moves the measured end)
         specs.append(Unknown("slip_along_m", -config.slip_max_m, config.slip_max_m, config.slip_prior, step=1.0,
+                             anchor_m=config.slip_anchor * config.slip_prior,
                              end=EndShift("along"), describe=lambda v: float(v[0])))
         specs.append(Unknown("slip_about_rad", -config.slip_max_rad, config.slip_max_rad, config.slip_prior * model.length,
-                             step=1.0, end=EndShift("about"), describe=lambda v: float(v[0])))
+                             anchor_m=config.slip_anchor * config.slip_prior * model.length, step=1.0, end=EndShift("about"), describe=lambda v: float(v[0])))
     return tuple(specs)
 
 
