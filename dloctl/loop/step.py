@@ -27,6 +27,7 @@ from dloctl.rod.so3 import exp_so3, log_so3
 __all__ = ["ShapeStep", "finite"]
 
 _T = TypeVar("_T")
+PLAN_CACHE_SIZE = 16  # grid layouts whose plans are kept (a trial meets a handful)
 
 
 def finite(*arrays: Any) -> bool:
@@ -47,20 +48,28 @@ class ShapeStep:
         self.c, self.model, self.marker_s, self.arms = controller, model, marker_s, arms
         self.target, self.target_poses = task.target, list(task.target_poses)
         self.estimator, self.jacobian, self.adapting = estimator, jacobian, adapting
-        self._planned: tuple[Any, Any, Any] = (model, task.plan, task.shape_plan)  # (model, its plans)
         self.plan, self.shape_plan = task.plan, task.shape_plan
+        # plans by grid layout (id -> (layout, plan, shape plan)); a layout is shared by every model of
+        # the same arclength structure, so an adapted model built each cycle finds its plans here
+        self._plans: dict[int, tuple[Any, Any, Any]] = {}
 
     def plans_for(self, model: Any) -> tuple[Any, Any]:
-        """The control-point and drawing plans for ``model``: the configured model's when its
-        integration grid is the same (an adapted copy usually is), else planned anew (a plan locates
-        arclengths on one grid; on another it would read the wrong points)."""
-        if model is not self._planned[0]:
-            g, g0 = model.grid, self.model.grid
-            if g.n == g0.n and np.array_equal(g.s, g0.s):
-                self._planned = (model, self.plan, self.shape_plan)
-            else:
-                self._planned = (model, plan_points(model, self.marker_s), plan_points(model, np.linspace(0.0, model.length, SHAPE_NODES)))
-        return self._planned[1], self._planned[2]
+        """The control-point and drawing plans for ``model``, cached per grid layout: the configured
+        model's when its integration grid is the same (an adapted copy usually is), else planned anew
+        once per layout (a plan locates arclengths on one grid; on another it would read the wrong points)."""
+        layout = model.grid.layout
+        hit = self._plans.get(id(layout))
+        if hit is not None and hit[0] is layout:
+            return hit[1], hit[2]
+        s0 = self.model.grid.s
+        if layout.s is s0 or (layout.s.shape == s0.shape and np.array_equal(layout.s, s0)):
+            plans = (self.plan, self.shape_plan)
+        else:
+            plans = (plan_points(model, self.marker_s), plan_points(model, np.linspace(0.0, model.length, SHAPE_NODES)))
+        if len(self._plans) >= PLAN_CACHE_SIZE:
+            self._plans.clear()
+        self._plans[id(layout)] = (layout, *plans)
+        return plans
 
     def grasped(self, ends: list[_T]) -> list[_T]:
         """Of the (s = 0, s = L) ends' increments or poses, those an arm holds: both, or only s = L with one arm."""

@@ -61,6 +61,25 @@ def check_count(name: str, value: object) -> int:
     return int(v)
 
 
+def _all_finite(arr: np.ndarray) -> bool:
+    """All entries finite: one sum decides unless it overflowed (then the exact elementwise test)."""
+    return math.isfinite(float(np.sum(arr))) or bool(np.all(np.isfinite(arr)))
+
+
+def _checked_options(changes: dict[str, object]) -> dict[str, np.ndarray]:
+    """``rest_curvature`` (already broadcast to the model's (P, 3)) and ``gravity`` of
+    :meth:`RodModel.with_options`, validated exactly as ``__post_init__`` would (same messages)."""
+    out: dict[str, np.ndarray] = {}
+    if "rest_curvature" in changes:
+        out["rest_curvature"] = check_finite("rest_curvature", changes["rest_curvature"])
+    if "gravity" in changes:
+        g = check_finite("gravity", changes["gravity"])
+        if g.shape != (3,):
+            raise ParameterError(f"gravity must be a 3-vector, got {changes['gravity']!r}")
+        out["gravity"] = g
+    return out
+
+
 def _shear_modulus(youngs_modulus: float, poisson_ratio: float | None, shear_modulus: float | None) -> float:
     if shear_modulus is not None:
         if poisson_ratio is not None:
@@ -431,7 +450,7 @@ class RodModel:
         new = object.__new__(type(self))
         for f in fields(self):
             value = changes[f.name] if f.name in changes else getattr(self, f.name)
-            if f.name in changes and not np.all(np.isfinite(value)):
+            if f.name in changes and not _all_finite(value):
                 raise ParameterError(f"{f.name} must be finite, got {value!r}")
             object.__setattr__(new, f.name, value)
         return new
@@ -465,6 +484,8 @@ class RodModel:
             changes["rest_curvature"] = uc.copy()
         if "gravity" in changes:
             changes["gravity"] = np.asarray(changes["gravity"], dtype=float)
+        if changes.keys() <= {"rest_curvature", "gravity"}:  # the estimator's per-cycle case: check only these
+            return self._derived(**_checked_options(changes))
         return replace(self, **changes)  # type: ignore[arg-type]  # fields are re-validated in __post_init__
 
     # ----------------------------------------------------------------- derived
