@@ -400,3 +400,85 @@ def test_answers_from_another_address_than_server_address_are_refused_and_counte
             assert perception.foreign_datagrams == 0
         finally:
             perception.close()
+
+
+POSE_ROBOT = '''
+"""A robot that only reports two fixed gripper poses (world frame, s = 0 first); it refuses to move."""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dloctl.contracts import Pose
+from dloctl.errors import HardwareError
+from dloctl.rod.so3 import exp_so3
+
+
+@dataclass
+class Config:
+    lift: float = 0.3
+
+
+class PoseRobot:
+    Config = Config
+
+    def __init__(self, config, context):
+        self.config, self.opened, self.closed = config, False, False
+
+    def open(self):
+        self.opened = True
+
+    def grippers(self):
+        if not self.opened:
+            raise HardwareError("posebot: not open")
+        return [Pose(np.array([0.0, 0.0, self.config.lift]), exp_so3(np.array([0.0, 1.5, 0.0]))),
+                Pose(np.array([0.6, 0.05, self.config.lift]), exp_so3(np.array([0.1, 1.6, 0.2])))]
+
+    def command(self, twists, dt_s):
+        raise HardwareError("posebot: capture-target must not move the arms")
+
+    def hold(self):
+        pass
+
+    def stop(self):
+        pass
+
+    def wrenches(self):
+        return None
+
+    def close(self):
+        self.closed = True
+'''
+
+
+def test_capture_target_with_a_robot_records_the_grippers_poses(tmp_path) -> None:
+    """`dloctl capture-target OUT robot=NAME ...` as a user types it: the markers from the Motive emulator
+    and the grippers' poses read once from the robot (nothing commanded: this robot raises on command),
+    written so that read_target gives them back; without robot= the line says the file is markers-only."""
+    import os
+    import subprocess
+    import sys
+
+    from loop_helpers import plugin_site
+
+    from dloctl.rod.so3 import exp_so3
+    from dloctl.targets import read_target
+
+    env = plugin_site(tmp_path, "posebot_pkg", POSE_ROBOT, "posebot = posebot_pkg:PoseRobot", dict(os.environ))
+    shape = np.column_stack([STEEL_S * 0.97, 0.01 * STEEL_S, 0.3 + 0.0 * STEEL_S])
+    with MotiveEmulator(lambda: shape, version=(4, 1), rate_hz=240) as emu:
+        args = ["object=steel_cable", f"perception.params.command_port={emu.command_port}", "perception.params.start_point=[0.0,0.0,0.3]",
+                "--duration", "0.3"]
+        out = tmp_path / "taught.json"
+        res = subprocess.run([sys.executable, "-m", "dloctl.cli", "capture-target", str(out), *args, "robot=posebot", "robot.params.lift=0.31"],
+                             capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+        plain = subprocess.run([sys.executable, "-m", "dloctl.cli", "capture-target", str(tmp_path / "plain.json"), *args],
+                               capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "2 grippers' poses from robot=posebot" in res.stdout
+    tf = read_target(str(out), "steel_cable", STEEL_S, arms=2)
+    assert tf.grippers is not None and len(tf.grippers) == 2
+    assert np.allclose(tf.grippers[1].p, [0.6, 0.05, 0.31]) and np.allclose(tf.grippers[1].R, exp_so3(np.array([0.1, 1.6, 0.2])))
+    assert np.abs(tf.points - shape).max() < 1e-6
+    assert plain.returncode == 0, plain.stderr
+    assert "markers only" in plain.stdout and read_target(str(tmp_path / "plain.json"), "steel_cable", STEEL_S).grippers is None

@@ -154,7 +154,8 @@ def capture_target_main(args: list[str]) -> int:
     from dloctl.targets import target_document
 
     if not args or args[0] in ("-h", "--help"):
-        print("usage: dloctl capture-target OUT.yaml [object=NAME] [perception.params.key=value ...] [--duration S]")
+        print("usage: dloctl capture-target OUT.json [object=NAME] [perception.params.key=value ...] [robot=NAME robot.params.key=value ...] [--duration S]\n"
+              "  with robot=NAME the grippers' poses are read once (nothing moves) and written with the markers")
         return 0 if args else 2
     out, rest = Path(args[0]), list(args[1:])
     duration = 1.0
@@ -187,13 +188,33 @@ def capture_target_main(args: list[str]) -> int:
         mean, spread, frames = capture_points(perception, len(marker_s), duration)
     finally:
         perception.close()
-    doc = target_document(rc.object.name, marker_s.tolist(), mean)
+    grippers = _gripper_poses(rc, ctx) if any(a.startswith("robot=") for a in rest) else None
+    doc = target_document(rc.object.name, marker_s.tolist(), mean, grippers=grippers)
     doc["spread_m"] = spread.tolist()
     doc["frames"] = frames
-    doc["captured_with"] = rc.perception.name
+    doc["captured_with"] = rc.perception.name if grippers is None else f"{rc.perception.name}, robot {rc.robot.name}"
     _write_atomic(out, json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {out}: {len(marker_s)} points from {frames} frames, spread max {spread.max() * 1e3:.3f} mm", file=sys.stdout)
+    ends = (f", and the {len(grippers)} grippers' poses from robot={rc.robot.name}" if grippers is not None
+            else " (markers only: give robot=NAME and its arms to record the grippers' poses too)")
+    print(f"wrote {out}: {len(marker_s)} points from {frames} frames, spread max {spread.max() * 1e3:.3f} mm{ends}", file=sys.stdout)
     return 0
+
+
+def _gripper_poses(rc: Any, ctx: Any) -> list[Any]:
+    """The grippers' poses (world frame, s = 0 first) read once from the configured robot, built as the
+    runner builds it and closed again; nothing is commanded. Raises HardwareError/ConfigError as the robot
+    does (one line) and ConfigError when it reports another number of grippers than the task's arms."""
+    from dloctl import registry
+
+    robot = registry.build("robot", rc.robot.name, rc.robot.params, ctx)
+    robot.open()
+    try:
+        poses = list(robot.grippers())
+    finally:
+        robot.close()
+    if len(poses) != rc.task.arms:
+        raise ConfigError(f"capture-target: robot={rc.robot.name} reports {len(poses)} grippers; task has {rc.task.arms} arms")
+    return poses
 
 
 def _write_atomic(path: Path, text: str) -> None:
