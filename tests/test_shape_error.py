@@ -87,3 +87,69 @@ def test_the_null_space_step_leaves_the_markers_and_moves_the_ends_as_far_as_the
     # without J_end there is no map to the ends
     no_end = JacobianResult(J, np.ones(12), np.ones(12, dtype=bool), np.zeros((3, 3)), Pose(np.zeros(3), np.eye(3)))
     assert not null_space_step(no_end, 2, e_u, 1.0).any()
+
+
+# ------------------------------------------------------------------- a discrete rod's shape (der_rod)
+def _der_scene() -> tuple[object, object]:
+    """A rubber band (conf/object/rubber_band.yaml, sim_rod's x2 true stiffness) clamped 0.4 m apart
+    with the far end tilted, solved by der_rod's minimiser on 20 edges, and the same rod with its far
+    clamp raised by 20 mm: two equilibria of the same discretisation."""
+    from dloctl_plugins.robots.der_rod import DerRod, solve
+
+    from dloctl.contracts import Pose
+    from dloctl.rod import RodModel
+
+    along_x = np.column_stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    model = RodModel.rectangular(0.5, 0.01, 0.01, 3.2e6, 0.5, 1100.0).scaled(bending=2.0, torsion=2.0)
+    start = Pose(np.zeros(3), along_x)
+    end = Pose(np.array([0.4, 0.05, 0.02]), exp_so3(np.array([0.2, 0.3, 0.1])) @ along_x)
+    rod = DerRod(model, 20)
+    return solve(rod, start, end), solve(rod, start, Pose(end.p + np.array([0.0, 0.0, 0.02]), end.R))
+
+
+def test_a_discrete_rod_shape_is_compared_by_its_clamp_poses() -> None:
+    """der_rod's DerShape has no per-node R, only its clamps' ``start`` and ``end`` poses: the end
+    angles come from those. Reference: a rigid turn by a about the s = 0 clamp point (applied here to
+    the points and both clamp poses) turns both ends by exactly a and leaves s = 0 in place; and the
+    moved equilibrium is off at s = L by exactly the 20 mm the clamp moved, not at all at s = 0."""
+    import dataclasses
+
+    from dloctl.contracts import Pose
+
+    shape, moved = _der_scene()
+    assert not hasattr(shape, "R")
+    a = 0.3
+    Q = exp_so3(np.array([0.0, a, 0.0]))
+    turned = dataclasses.replace(shape, p=shape.p @ Q.T, start=Pose(Q @ shape.start.p, Q @ shape.start.R),
+                                 end=Pose(Q @ shape.end.p, Q @ shape.end.R))
+    e = whole_shape_error(turned, shape)
+    assert e["end_angle_error_deg"] == pytest.approx([math.degrees(a)] * 2, rel=1e-9)
+    assert e["end_position_error_mm"][0] == pytest.approx(0.0, abs=1e-9)
+    # the s = L clamp point moves on a circle about the y axis: a chord 2 r sin(a / 2), r its distance
+    # from that axis (the x and z components of its offset from the s = 0 clamp, at the origin)
+    r = float(np.hypot(shape.end.p[0], shape.end.p[2]))
+    assert e["end_position_error_mm"][1] == pytest.approx(2 * r * math.sin(a / 2) * 1e3, rel=1e-9)
+    e = whole_shape_error(moved, shape)
+    assert e["end_position_error_mm"] == pytest.approx([0.0, 20.0], abs=1e-9)
+    assert e["end_angle_error_deg"] == pytest.approx([0.0, 0.0], abs=1e-9)
+    # the compared nodes include s = L, so the node-wise max is at least that end's 20 mm; s = 0 is 0
+    assert 0.0 < e["shape_error_mean_mm"] < e["shape_error_max_mm"] and e["shape_error_max_mm"] >= 20.0 - 1e-9
+
+
+def test_a_discrete_rod_against_a_cosserat_shape_of_the_same_clamps() -> None:
+    """Mixed shapes (one with R rows, one with end poses only) compare their ends alike: the Cosserat
+    solution between the same clamps has the same end poses (angles 0, positions 0 to round-off)."""
+    from dloctl.rod import solve_clamped_clamped
+
+    shape, _ = _der_scene()
+    from dloctl.rod import RodModel
+
+    model = RodModel.rectangular(0.5, 0.01, 0.01, 3.2e6, 0.5, 1100.0).scaled(bending=2.0, torsion=2.0)
+    cosserat = solve_clamped_clamped(model, (shape.start.p, shape.start.R), (shape.end.p, shape.end.R))
+    e = whole_shape_error(shape, cosserat)
+    # the solvers' end-pose residuals: shooting converges to 1e-9 relative, the clamps are exact
+    assert e["end_angle_error_deg"] == pytest.approx([0.0, 0.0], abs=1e-5)
+    assert e["end_position_error_mm"] == pytest.approx([0.0, 0.0], abs=1e-5)
+    # (the node-wise figures are not asserted here: a DerShape's rows sit at s = 0, (i - 1/2) l, L, so
+    # equal row fractions are not equal arclengths against a Cosserat grid; a der_rod trial compares two
+    # DerShapes of one discretisation, row for row)

@@ -5,6 +5,10 @@ shape is known; the markers reaching their targets does not mean the rest of the
 leave 3 of the 12 gripper coordinates free). Nodes are compared at the same relative arclength
 (``n`` evenly spaced grid nodes of each shape), world frame; end angles are the rotation angle of
 R_final R_targetᵀ at s = 0 and s = L (R maps the rod's local frame to the world, tangent local z).
+
+A shape is either a Cosserat :class:`~dloctl.rod.ivp.RodShape` (``R`` (N+1, 3, 3) at every node) or
+one that carries only its end poses, ``start`` and ``end`` (``p``, ``R``), as der_rod's ``DerShape``
+does (its rows are the clamp points and the interior nodes, evenly spaced in between).
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import numpy as np
 
 from dloctl.rod.so3 import log_so3
 
-__all__ = ["whole_shape_error", "SHAPE_ERROR_NODES"]
+__all__ = ["whole_shape_error", "end_rotations", "SHAPE_ERROR_NODES"]
 
 SHAPE_ERROR_NODES = 41
 
@@ -25,12 +29,23 @@ def _nodes(shape: Any, n: int) -> np.ndarray:
     return np.linspace(0, shape.p.shape[0] - 1, n).round().astype(int)
 
 
+def end_rotations(shape: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The (3, 3) local-to-world rotations of a shape's s = 0 and s = L ends: its ``R`` rows when it
+    has them (a Cosserat shape), else its ``start`` and ``end`` poses' ``R`` (a discrete rod's clamps)."""
+    R = getattr(shape, "R", None)
+    if R is not None:
+        return R[0], R[-1]
+    return shape.start.R, shape.end.R
+
+
 def whole_shape_error(final: Any, target: Any, n: int = SHAPE_ERROR_NODES) -> dict[str, Any]:
-    """Node-wise mean and max distance [mm] between two rod shapes (``p`` (N+1, 3), ``R`` (N+1, 3, 3)),
-    each end's position error [mm] and rotation angle [deg] (s = 0, s = L)."""
+    """Node-wise mean and max distance [mm] between two rod shapes (``p`` (N+1, 3); end rotations as
+    :func:`end_rotations` reads them), each end's position error [mm] and rotation angle [deg]
+    (s = 0, s = L)."""
     i, j = _nodes(final, n), _nodes(target, n)
     d = np.linalg.norm(final.p[i] - target.p[j], axis=1) * 1e3
     ends_p = [float(np.linalg.norm(final.p[a] - target.p[b]) * 1e3) for a, b in ((0, 0), (-1, -1))]
-    ends_r = [math.degrees(float(np.linalg.norm(log_so3(final.R[a] @ target.R[b].T)))) for a, b in ((0, 0), (-1, -1))]
+    ends_r = [math.degrees(float(np.linalg.norm(log_so3(Rf @ Rt.T))))
+              for Rf, Rt in zip(end_rotations(final), end_rotations(target), strict=True)]
     return {"shape_error_mean_mm": float(d.mean()), "shape_error_max_mm": float(d.max()),
             "end_position_error_mm": ends_p, "end_angle_error_deg": ends_r}
