@@ -353,3 +353,31 @@ def test_finite_markers_with_an_overflowing_error_hold_the_arms(tmp_path: Path) 
     bad = [r for r in rows if r["hold_reason"] == "non-finite marker error"]
     assert len(bad) == 1 and bad[0]["held"] and bad[0]["iteration"] == 4 and np.allclose(bad[0]["commands"], 0.0)
     assert summary.reason == "iteration limit 12 reached" and summary.held_cycles == 1
+
+
+def test_a_target_file_with_the_grippers_poses_gives_the_task_its_end_poses(tmp_path: Path) -> None:
+    """A target captured with the grippers (``capture-target ... robot=NAME``) carries their poses: the
+    task's target_poses are those (what controller.shape_gain and end_targets=absolute read); a
+    markers-only file gives none."""
+    import json
+
+    from dloctl.rod.so3 import exp_so3
+    from dloctl.targets import target_document
+
+    cfg = run_config(*SHORT)
+    marker_s = np.asarray(cfg.object.markers, dtype=float)
+    model = build_model(cfg.object)
+    pts = [[0.1 * i, 0.0, 0.3] for i in range(len(marker_s))]
+    ends = [Pose(np.array([0.0, 0.0, 0.3]), exp_so3(np.array([0.0, 1.5, 0.0]))), Pose(np.array([0.5, 0.02, 0.3]), exp_so3(np.array([0.1, 1.6, 0.0])))]
+    with_poses, markers_only = tmp_path / "t.json", tmp_path / "m.json"
+    with_poses.write_text(json.dumps(target_document(cfg.object.name, marker_s.tolist(), pts, grippers=ends)))
+    markers_only.write_text(json.dumps(target_document(cfg.object.name, marker_s.tolist(), pts)))
+    task = dataclasses.replace(cfg.task, target="file", target_file=str(with_poses), initial="current")
+    got = set_up_task(task, cfg.object.name, model, marker_s, np.random.default_rng(0), None, None)
+    assert np.allclose(got.target, pts) and len(got.target_poses) == 2
+    assert np.allclose(got.target_poses[1].p, ends[1].p) and np.allclose(got.target_poses[1].R, ends[1].R)
+    plain = set_up_task(dataclasses.replace(task, target_file=str(markers_only)), cfg.object.name, model, marker_s,
+                        np.random.default_rng(0), None, None)
+    assert plain.target_poses == ()
+    with pytest.raises(ConfigError, match="holds 2 gripper poses; the task has 1 arms"):
+        set_up_task(dataclasses.replace(task, arms=1, base_pose=[0.0] * 6), cfg.object.name, model, marker_s, np.random.default_rng(0), None, None)

@@ -26,7 +26,7 @@ from dloctl.contracts import Pose, SimulatedWorld
 from dloctl.errors import ConfigError, ConvergenceError
 from dloctl.rod.ivp import plan_points
 from dloctl.rod.so3 import exp_so3, log_so3
-from dloctl.targets import read_target_file
+from dloctl.targets import read_target
 
 __all__ = ["pose_from_list", "random_poses", "attainable_shape", "tangent_frame", "carry", "target_poses",
            "initial_error_mm", "TrialTask", "DrawnTarget", "PlacingRobot", "draw_target", "set_up_task",
@@ -220,13 +220,16 @@ def _frozen(a: Any) -> np.ndarray:
     return out
 
 
-def _given_target(task: TaskConfig, object_name: str, marker_s: np.ndarray) -> np.ndarray | None:
-    """``task.target=points`` or ``file``: the target points (n_c, 3) [m]; None for a random target."""
+def _given_target(task: TaskConfig, object_name: str, marker_s: np.ndarray) -> tuple[np.ndarray | None, tuple[Pose, ...]]:
+    """``task.target=points`` or ``file``: the target points (n_c, 3) [m] and, for a file captured with
+    them (``dloctl capture-target ... robot=NAME``), the grippers' poses (world frame, s = 0 first, checked
+    one per arm), else (); (None, ()) for a random target."""
     if task.target == "points":
-        return np.asarray(task.target_points, dtype=float)
+        return np.asarray(task.target_points, dtype=float), ()
     if task.target == "file":
-        return read_target_file(task.target_file, object_name, marker_s)
-    return None
+        tf = read_target(task.target_file, object_name, marker_s, task.arms)
+        return tf.points, tuple(tf.grippers or ())
+    return None, ()
 
 
 def _place_initial(task: TaskConfig, rng: np.random.Generator, length: float, base: Pose | None,
@@ -261,7 +264,7 @@ def set_up_task(task: TaskConfig, object_name: str, model: Any, marker_s: np.nda
     """The trial's task: the initial shape (``task.initial``, placed through ``sim``), the target
     (``task.target``; a random one drawn from the placed shape) and the model's plans. ``rng`` is the
     trial's generator (consumed in order: initial poses, then target draws). Raises ConfigError."""
-    given = _given_target(task, object_name, marker_s)
+    given, given_poses = _given_target(task, object_name, marker_s)
     approach_to = _place_initial(task, rng, model.length, base, sim)
     initial_shape = None if sim is None else sim.world.shape
     drawn = None
@@ -276,7 +279,7 @@ def set_up_task(task: TaskConfig, object_name: str, model: Any, marker_s: np.nda
     return TrialTask(
         target=_frozen(given if drawn is None else drawn.points),
         target_shape=None if drawn is None else drawn.shape,
-        target_poses=() if drawn is None else drawn.poses,
+        target_poses=given_poses if drawn is None else drawn.poses,
         initial_shape=initial_shape, approach_to=approach_to,
         plan=plan_points(model, marker_s),
         shape_plan=plan_points(model, np.linspace(0.0, model.length, SHAPE_NODES)),
