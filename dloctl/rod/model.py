@@ -30,10 +30,16 @@ DEFAULT_SEGMENTS = 100
 LAYOUT_CACHE_SIZE = 64  # distinct (length, breaks, n_segments) layouts kept: a trial uses a handful
 
 
+def _all_finite(arr: np.ndarray) -> bool:
+    """All entries finite: one sum decides (NaN or inf as soon as an entry is) unless it overflowed
+    (then the exact elementwise test); a third of ``np.all(np.isfinite(arr))`` on small arrays."""
+    return math.isfinite(float(arr.sum())) or bool(np.all(np.isfinite(arr)))
+
+
 def check_finite(name: str, value: object) -> np.ndarray:
     """Return ``value`` as a float array, or raise ParameterError naming ``name`` if any entry is NaN/inf."""
     arr = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(arr)):
+    if not _all_finite(arr):
         raise ParameterError(f"{name} must be finite, got {np.array2string(arr, precision=6)}")
     return arr
 
@@ -59,11 +65,6 @@ def check_count(name: str, value: object) -> int:
     if isinstance(value, bool) or not math.isfinite(v) or v != math.floor(v) or v < 1:
         raise ParameterError(f"{name} must be a positive integer, got {value!r}")
     return int(v)
-
-
-def _all_finite(arr: np.ndarray) -> bool:
-    """All entries finite: one sum decides unless it overflowed (then the exact elementwise test)."""
-    return math.isfinite(float(np.sum(arr))) or bool(np.all(np.isfinite(arr)))
 
 
 def _checked_options(changes: dict[str, object]) -> dict[str, np.ndarray]:
@@ -98,7 +99,7 @@ class GridLayout:
     """Where a model's integration steps lie: a pure function of (length, breaks, n_segments), shared by
     every model with that arclength structure (a scaled or profiled copy, the next cycle's rebuild).
 
-    Attributes (N = number of steps; all read-only, since models share them):
+    Attributes (N = number of steps; shared by models, so never written; ``piece`` is read-only):
         s: (N+1,) node arclengths [m]; h: (N,) step lengths [m]; piece: (N,) int64 index of the piece
         each step lies in.
     """
@@ -130,8 +131,9 @@ def _layout(length: float, n_segments: int, breaks: bytes) -> GridLayout:
     s_arr = np.array(s)
     s_arr[-1] = length
     layout = GridLayout(s=s_arr, h=np.diff(s_arr), piece=np.array(piece_of_step, dtype=np.int64))
-    for arr in (layout.s, layout.h, layout.piece):
-        arr.flags.writeable = False
+    # s and h stay writeable arrays: the kernels are compiled for those (a read-only h is another numba
+    # signature, compiled again); nothing writes them (a shape's s is its grid's s, as it always was)
+    layout.piece.flags.writeable = False
     return layout
 
 
@@ -139,7 +141,7 @@ def _layout(length: float, n_segments: int, breaks: bytes) -> GridLayout:
 class RodGrid:
     """Fixed integration grid of a model: ``n`` steps, constant properties within each step.
 
-    ``layout`` is the steps' placement (shared between models, read-only); ``packed`` (N, 18) the
+    ``layout`` is the steps' placement (shared between models, never written); ``packed`` (N, 18) the
     per-step properties the kernels read: [kse_inv, kbt_inv, v_star, u_star, f, l], where (N = number
     of steps) kse_inv, kbt_inv: (N, 3) inverse diagonal stiffnesses [1/N], [1/(N m^2)]; v_star, u_star:
     (N, 3) rest strains (local frame); f, l: (N, 3) distributed force [N/m] and moment [N] (world
@@ -151,12 +153,12 @@ class RodGrid:
 
     @property
     def s(self) -> np.ndarray:
-        """(N+1,) node arclengths [m] (read-only)."""
+        """(N+1,) node arclengths [m] (shared: never write it)."""
         return self.layout.s
 
     @property
     def h(self) -> np.ndarray:
-        """(N,) step lengths [m] (read-only)."""
+        """(N,) step lengths [m] (shared: never write it)."""
         return self.layout.h
 
     @property
@@ -429,12 +431,13 @@ class RodModel:
             raise ParameterError("with_profile applies to a homogeneous (one-piece) model")
         b = check_finite("profile breaks", breaks)
         fac = check_finite("profile factors", factors)
-        if fac.size != b.size - 1 or np.any(fac <= 0):
+        if fac.size != b.size - 1 or (fac <= 0).any():
             raise ParameterError(f"profile factors must be {b.size - 1} positive numbers, got {fac}")
         p = fac.size
-        if b.ndim != 1 or b[0] != 0.0 or np.any(np.diff(b) <= 0) or abs(b[-1] - self.length) > 1e-12 * self.length:
+        if b.ndim != 1 or b[0] != 0.0 or (b[1:] <= b[:-1]).any() or abs(b[-1] - self.length) > 1e-12 * self.length:
             raise ParameterError(f"profile breaks must increase strictly from 0 to length={self.length}, got {b}")
         return self._derived(
+            trusted=("breaks", "linear_density", "rest_strain", "rest_curvature"),  # checked, or valid ones repeated
             breaks=b,
             shear_stiffness=np.repeat(self.shear_stiffness, p, axis=0) * fac[:, None],
             bending_stiffness=np.repeat(self.bending_stiffness, p, axis=0) * fac[:, None],
@@ -443,14 +446,15 @@ class RodModel:
             rest_curvature=np.repeat(self.rest_curvature, p, axis=0),
         )
 
-    def _derived(self, **changes: np.ndarray) -> RodModel:
+    def _derived(self, *, trusted: tuple[str, ...] = (), **changes: np.ndarray) -> RodModel:
         """A copy with ``changes`` that the caller has already validated, built without ``__post_init__``
         (an estimator derives a few models per cycle; their numbers are those ``replace`` would give).
-        Raises ParameterError if a changed array is not finite (a product that overflowed)."""
+        Raises ParameterError if a changed array not named in ``trusted`` (known finite: checked by the
+        caller, or entries of this valid model rearranged) is not finite (a product that overflowed)."""
         new = object.__new__(type(self))
         for f in fields(self):
             value = changes[f.name] if f.name in changes else getattr(self, f.name)
-            if f.name in changes and not _all_finite(value):
+            if f.name in changes and f.name not in trusted and not _all_finite(value):
                 raise ParameterError(f"{f.name} must be finite, got {value!r}")
             object.__setattr__(new, f.name, value)
         return new
@@ -485,7 +489,8 @@ class RodModel:
         if "gravity" in changes:
             changes["gravity"] = np.asarray(changes["gravity"], dtype=float)
         if changes.keys() <= {"rest_curvature", "gravity"}:  # the estimator's per-cycle case: check only these
-            return self._derived(**_checked_options(changes))
+            checked = _checked_options(changes)
+            return self._derived(trusted=tuple(checked), **checked)
         return replace(self, **changes)  # type: ignore[arg-type]  # fields are re-validated in __post_init__
 
     # ----------------------------------------------------------------- derived
