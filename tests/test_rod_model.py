@@ -127,6 +127,65 @@ def test_grid_packs_gravity_per_piece() -> None:
     )
 
 
+def _grid_from_scratch(model: RodModel) -> np.ndarray:
+    """The per-step properties [Kse^-1, Kbt^-1, v*, u*, f, l] of each grid step, read from the piece its
+    midpoint lies in (the definition of the grid's constant-per-step properties), (N, 18)."""
+    g = model.grid
+    piece = np.searchsorted(model.breaks, 0.5 * (g.s[:-1] + g.s[1:])) - 1
+    f = model.linear_density[piece, None] * model.gravity[None, :]
+    l_ = np.repeat(model.distributed_moment[None, :], piece.size, axis=0)
+    return np.hstack([1.0 / model.shear_stiffness[piece], 1.0 / model.bending_stiffness[piece],
+                      model.rest_strain[piece], model.rest_curvature[piece], f, l_])
+
+
+def test_copies_of_one_arclength_structure_share_one_layout_and_keep_their_own_properties() -> None:
+    """A scaled, re-curved or re-weighted copy, and a second profile with the same breaks, share the
+    layout (s, h, piece index) object; each grid's properties are its own model's, bit for bit."""
+    base = rubber_band()
+    breaks, factors = [0.0, 0.1, 0.35, 0.5], [1.0, 2.0, 0.5]
+    profiled = base.with_profile(breaks, factors)
+    copies = [base.scaled(bending=(1.5, 0.7), torsion=2.0), base.with_options(rest_curvature=[1.0, 0.0, 0.0]),
+              base.with_options(gravity=[0.0, 9.81, 0.0])]
+    for m in copies:
+        assert m.grid.layout is base.grid.layout and m.grid.s is base.grid.s
+    again = base.scaled(bending=1.2).with_profile(breaks, [0.5, 1.0, 2.0])
+    assert again.grid.layout is profiled.grid.layout and profiled.grid.layout is not base.grid.layout
+    assert base.with_options(n_segments=50).grid.n == 50  # another structure, another layout
+    for m in (base, profiled, again, *copies, again.with_options(rest_curvature=[0.0, 2.0, 0.1])):
+        np.testing.assert_array_equal(m.grid.packed, _grid_from_scratch(m))
+        for k, block in enumerate(("kse_inv", "kbt_inv", "v_star", "u_star", "f", "l")):
+            arr = getattr(m.grid, block)
+            assert arr.flags.c_contiguous
+            np.testing.assert_array_equal(arr, m.grid.packed[:, 3 * k:3 * k + 3])
+
+
+def test_with_options_checks_a_new_rest_curvature_and_gravity_as_construction_does() -> None:
+    base = rubber_band()
+    with pytest.raises(ParameterError, match="rest_curvature must be finite, got"):
+        base.with_options(rest_curvature=[np.nan, 0.0, 0.0])
+    with pytest.raises(ParameterError, match="gravity must be finite, got"):
+        base.with_options(gravity=[0.0, 0.0, np.inf])
+    with pytest.raises(ParameterError, match=r"gravity must be a 3-vector, got array\(\[0., 0.\]\)"):
+        base.with_options(gravity=[0.0, 0.0])
+    m = base.with_options(rest_curvature=[2.0, 0.0, 0.0], gravity=[0.0, 0.0, -1.0])
+    np.testing.assert_array_equal(m.rest_curvature, [[2.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(m.weight, base.weight / 9.81)
+
+
+def test_finite_checks_do_not_mistake_an_overflowing_sum_for_a_non_finite_entry() -> None:
+    """The finite test sums the entries; 1e308 + 1e308 overflows though both are finite (the exact
+    elementwise test decides then), while a product that overflows is refused."""
+    from dloctl.rod.model import check_finite
+
+    with np.errstate(over="ignore"):  # the sum's overflow is the case under test
+        np.testing.assert_array_equal(check_finite("x", [1e308, 1e308]), [1e308, 1e308])
+        with pytest.raises(ParameterError, match="x must be finite"):
+            check_finite("x", [1e308, np.nan])
+        stiff = RodModel.from_stiffness(1.0, bending_stiffness=10.0, torsional_stiffness=10.0, axial_stiffness=1e6)
+        with pytest.raises(ParameterError, match="bending_stiffness must be finite"):
+            stiff.scaled(bending=1e308)  # EI = 1e309: inf
+
+
 def test_with_options_revalidates() -> None:
     with pytest.raises(ParameterError, match="n_segments must be a positive integer, got 0"):
         rubber_band().with_options(n_segments=0)
