@@ -17,9 +17,17 @@ issue #16's goals:
 ``--mocap-rate`` in its ``twin_args``): the wait of a frame for the next 100 Hz cycle is up to one mocap
 period.
 
+``--clock frame`` runs the same trials under ``clock=frame`` (a cycle starts when a mocap frame arrives,
+docs/clock.md) with ``controller.dt_s`` = ``--dt-fraction`` (0.9) of the mocap period: the twin's run
+overrides say ``clock=realtime`` and a battery's overrides cannot replace the twin's, so this driver starts
+each trial's twin itself (:func:`dloctl.twin.process.start_twin`, the battery's ``twin_args``), runs
+``dloctl run`` with the battery's overrides, the twin's with ``clock=frame``, and reads the trial and
+the twin's send stamps exactly as a sweep lays them out. Under ``clock=frame`` the period jitter is
+measured from the median period (the frame stream's; dt_s is only the shortest period allowed).
+
 The reference measured in the same run: the twin's own send period (its stamps' spacing against
 1 / mocap rate), i.e. how regular the stream the loop samples is. Results: printed, and written to
-benchmarks/results/hil.json (hil_<HZ>hz.json with --mocap-rate).
+benchmarks/results/hil.json (hil_<HZ>hz.json with --mocap-rate, hil_frame_<HZ>hz[_dt<F>].json with --clock frame).
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ def trial_figures(trial: Path, twin: Path) -> dict[str, Any]:
     summary = json.loads((trial / "summary.json").read_text())
     setup = json.loads((trial / "setup.json").read_text())
     dt = float(setup.get("dt_s") or 0.01)
+    frame_clock = setup.get("clock") == "frame"
     sends_path = twin / "mocap_sends.csv"
     sends_arr = np.loadtxt(sends_path, delimiter=",", skiprows=1, ndmin=2) if sends_path.is_file() else np.zeros((0, 2))
     sends = {int(n): float(t) for n, t in sends_arr}
@@ -67,6 +76,7 @@ def trial_figures(trial: Path, twin: Path) -> dict[str, Any]:
     twin_sent = np.array([(r["command_sent_s"] - sends[r["frame_number"]]) * 1e3 for r in first
                           if r.get("command_sent_s") is not None and r.get("frame_number") in sends])
     periods = col("period_s")
+    ref_period = float(np.median(periods)) if frame_clock and periods.size else dt  # frame: the stream's period
     send_gaps = np.diff(sends_arr[:, 1]) * 1e3 if len(sends_arr) > 2 else np.zeros(0)
     rate = 1e3 / float(np.median(send_gaps)) if send_gaps.size else float("nan")
     skew = np.array([r["robot_status"].get("command_skew_ms") for r in rows
@@ -76,7 +86,8 @@ def trial_figures(trial: Path, twin: Path) -> dict[str, Any]:
         "status": summary["status"], "final_mean_error_mm": float(final) if isinstance(final, int | float) else float("nan"),
         "initial_mean_error_mm": summary["initial_mean_error_mm"], "wall_s": summary["wall_s"], "cycles": len(rows) + 1,
         "overruns": int(sum(bool(r.get("overrun")) for r in rows)),
-        "period_jitter_p99_ms": _p(np.abs(periods - dt) * 1e3, 99),
+        "period_jitter_p99_ms": _p(np.abs(periods - ref_period) * 1e3, 99), "period_median_ms": ref_period * 1e3,
+        "new_frame_cycles": len(first), "frame_clock": frame_clock,
         "frame_to_command_from_exposure_p50_ms": _p(exposure, 50), "frame_to_command_from_exposure_p99_ms": _p(exposure, 99),
         "frame_to_command_from_twin_send_p50_ms": _p(twin_sent, 50), "frame_to_command_from_twin_send_p99_ms": _p(twin_sent, 99),
         "frame_to_command_from_read_p99_ms": _p(read, 99), "joined_cycles": int(twin_sent.size),
@@ -86,13 +97,55 @@ def trial_figures(trial: Path, twin: Path) -> dict[str, Any]:
     }
 
 
+def _key(override: str) -> str:
+    return override.partition("=")[0].lstrip("+~")
+
+
+def run_frame_trials(work: Path, seeds: list[int], mocap_rate: float, dt_fraction: float) -> Path:
+    """battery=hil's trials under clock=frame (see the module docstring); returns the sweep-like directory."""
+    from omegaconf import OmegaConf
+
+    from dloctl.twin.process import start_twin
+
+    conf = OmegaConf.load(ROOT / "conf" / "battery" / "hil.yaml")
+    obj = str(conf.objects[0])
+    sweep = work / "runs" / "sweeps" / f"hil_frame_{mocap_rate:g}hz_{obj}"
+    dt_s = dt_fraction / mocap_rate
+    for seed in seeds:
+        name = f"trial_s{seed}"
+        task = next(o.partition("=")[2] for o in conf.overrides if _key(o) == "task")
+        twin_args = [f"object={obj}", f"task={task}", f"seed={seed}", *conf.twin_args, "--mocap-rate", f"{mocap_rate:g}"]
+        print(f"{name}: starting dloctl twin {' '.join(twin_args)}", flush=True)
+        twin = start_twin(twin_args, sweep / "twins" / name)
+        try:
+            theirs = ["clock=frame" if _key(o) == "clock" else str(o) for o in twin.info["overrides"]]
+            keys = {_key(o) for o in theirs}
+            ours = [str(o) for o in conf.overrides if _key(o) not in keys]  # the twin's win, as in a sweep
+            cmd = [sys.executable, "-m", "dloctl.cli", "run", *ours, f"seed={seed}", *theirs, f"controller.dt_s={dt_s:.6g}",
+                   f"hydra.run.dir={sweep / name}"]
+            res = subprocess.run(cmd, cwd=work, env=dict(os.environ, MUJOCO_GL="disable"))
+            print(f"{name}: dloctl run exit {res.returncode}", flush=True)
+        finally:
+            twin.stop()
+    return sweep
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sweep", type=Path, help="an existing battery=hil sweep directory (else one is run)")
     ap.add_argument("--seeds", default=None, help="seeds for the battery (default: the battery's)")
     ap.add_argument("--mocap-rate", type=float, default=None, help="the twins' Motive frame rate [Hz] (default: the twin's, 120)")
+    ap.add_argument("--clock", choices=("realtime", "frame"), default="realtime",
+                    help="the loop's clock: realtime (the battery, 100 Hz) or frame (a cycle per mocap frame)")
+    ap.add_argument("--dt-fraction", type=float, default=0.9, help="--clock frame: controller.dt_s as a fraction of the mocap period")
     args = ap.parse_args()
     sweep = args.sweep
+    if sweep is None and args.clock == "frame":
+        from omegaconf import OmegaConf
+
+        work = Path(tempfile.mkdtemp(prefix="bench_hil_frame_"))
+        seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else [int(s) for s in OmegaConf.load(ROOT / "conf" / "battery" / "hil.yaml").seeds]
+        sweep = run_frame_trials(work, seeds, args.mocap_rate or 120.0, args.dt_fraction)
     if sweep is None:
         work = Path(tempfile.mkdtemp(prefix="bench_hil_"))
         battery = "hil"
@@ -147,7 +200,11 @@ def main() -> int:
     print(f"{'trials below 1 mm':55s} {below}/{total}  goal all: {'met' if below == total else 'MISSED'}")
     print(f"reference: the twin's Motive stream at {worst['twin_send_rate_hz']:.1f} Hz, send period deviation p99 "
           f"{worst['twin_send_period_deviation_p99_ms']:.3f} ms (its own stamps)")
-    out = ROOT / "benchmarks" / "results" / (f"hil_{args.mocap_rate:g}hz.json" if args.mocap_rate else "hil.json")
+    if args.clock == "frame":
+        fraction = "" if args.dt_fraction == 0.9 else f"_dt{args.dt_fraction:g}"
+        out = ROOT / "benchmarks" / "results" / f"hil_frame_{args.mocap_rate or 120.0:g}hz{fraction}.json"
+    else:
+        out = ROOT / "benchmarks" / "results" / (f"hil_{args.mocap_rate:g}hz.json" if args.mocap_rate else "hil.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"sweep": str(sweep), "goals": GOALS, "trials": trials,
                                "verdicts": {k: {"value": v, "goal": g, "met": v <= g} for k, (v, g) in verdicts.items()},

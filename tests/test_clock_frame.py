@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_hardware_setup import LOG, POINTS, Bot, Cam, _cfg, fakes  # noqa: F401  # fakes: a fixture
+from test_hardware_setup import LOG, POINTS, Bot, Cam, _cfg
 from test_natnet_client import wait_for
-from test_optitrack_perception import START, build, cable
+from test_optitrack_perception import build, cable
 
 from dloctl import registry
 from dloctl.contracts import Frame, FrameWaiting
@@ -92,7 +92,15 @@ def test_frame_clock_jitter_is_measured_from_the_median_period() -> None:
     assert std > 0
 
 
-def test_clock_frame_is_refused_for_a_perception_that_does_not_signal_frames(fakes: None) -> None:
+def _fakes(monkeypatch: pytest.MonkeyPatch, cam: type) -> None:
+    """The robot ``bot`` and the perception ``cam`` are test_hardware_setup's fakes (``cam``: given)."""
+    real = registry.load_class
+    monkeypatch.setattr(registry, "load_class", lambda group, name: {"bot": Bot, "cam": cam}.get(name) or real(group, name))
+    LOG.clear()
+
+
+def test_clock_frame_is_refused_for_a_perception_that_does_not_signal_frames(monkeypatch: pytest.MonkeyPatch) -> None:
+    _fakes(monkeypatch, Cam)
     assert not isinstance(Cam.__new__(Cam), FrameWaiting)
     rc = _cfg("task.target=points", POINTS, "clock=frame")
     with pytest.raises(ConfigError, match=r"clock=frame needs a perception that signals its frames.*perception=cam.*clock=realtime"):
@@ -141,10 +149,8 @@ class TickCam(Cam):
         self.stop_event.set()
 
 
-def test_a_trial_under_clock_frame_runs_a_cycle_per_frame(monkeypatch: pytest.MonkeyPatch, tmp_path: Any) -> None:
-    real = registry.load_class
-    monkeypatch.setattr(registry, "load_class", lambda group, name: {"bot": Bot, "cam": TickCam}.get(name) or real(group, name))
-    LOG.clear()
+def test_a_trial_under_clock_frame_runs_a_cycle_per_frame(monkeypatch: pytest.MonkeyPatch) -> None:
+    _fakes(monkeypatch, TickCam)
     rc = _cfg("task.target=points", POINTS, "task.max_iterations=25", "clock=frame")
     rows: list[Any] = []
 
@@ -209,4 +215,3 @@ def test_optitrack_paces_cycles_on_frames_and_the_deadline_when_the_stream_stops
             assert p.read(0.0).seq > last.seq
         finally:
             p.close()
-    assert START  # the plugin's s = 0 hint (test_optitrack_perception's cable starts there)
