@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dloctl import commands
+from dloctl.commands import Command
 from dloctl.services import (  # re-exported: the CLI's public names
     _RESULT,
     CONF_PACKAGE,
@@ -50,7 +52,6 @@ commands:
   capture-target  teach a target shape   dloctl capture-target OUT.json [perception.params.key=value ...] (writes dloctl.target/1 JSON)
   export    a run's trace as a ROS bag    dloctl export RUN_DIR [--storage mcap|sqlite3|rosbag1]
   replay    re-run the loop on a record   dloctl replay BAG_OR_RUN [estimator=... jacobian=... controller...]
-  recover   clear a Franka arm's reflex   dloctl recover robot.params.arms=... (asks for confirmation)
   twin      a simulated cell on loopback  dloctl twin object=steel_cable task=biarm seed=3 [faults]
   calibrate robot-world / hand-eye        dloctl calibrate robot=franka perception=optitrack ... OUT.yaml
 
@@ -329,45 +330,48 @@ def _check_plugin_args(spec: str, extra: list[str]) -> None:
     registry.validate_params(group, name, cls, params)
 
 
-def _lazy(module: str, func: str):
-    def runner(args: list[str]) -> int:
-        import importlib
-
-        mod = importlib.import_module(module)
-        return int(getattr(mod, func)(args))
-
-    return runner
-
-
-COMMANDS = {
+# the commands that live in this module; the others are found by dloctl.commands (built-ins, then plugins)
+OWN_COMMANDS: dict[str, Command] = {
     "run": cmd_run,
     "plugins": cmd_plugins,
     "check-plugin": cmd_check_plugin,
-    "sweep": _lazy("dloctl.sweep.cli", "main"),
-    "report": _lazy("dloctl.sweep.report_cli", "main"),
-    "monitor": _lazy("dloctl.tui.monitor", "main"),
-    "mocap": _lazy("dloctl.natnet.cli", "mocap_main"),
-    "capture-target": _lazy("dloctl.natnet.cli", "capture_target_main"),
-    "export": _lazy("dloctl.bag.cli", "export_main"),
-    "replay": _lazy("dloctl.bag.cli", "replay_main"),
-    "recover": _lazy("dloctl_plugins.robots.franka_cli", "recover_main"),
-    "twin": _lazy("dloctl.twin.cli", "twin_main"),
-    "calibrate": _lazy("dloctl.twin.calibrate", "calibrate_main"),
 }
+
+
+def command_names() -> list[str]:
+    """Every command ``dloctl`` takes: its own, the built-ins, then the installed plugin commands."""
+    return [*OWN_COMMANDS, *commands.BUILTIN, *commands.plugin_commands(tuple(OWN_COMMANDS))]
+
+
+def usage() -> str:
+    """The text of ``dloctl --help``: :data:`USAGE`, with the installed plugin commands (entry-point group
+    ``dloctl.command``, listed from metadata: none is imported) after the built-in ones."""
+    plugins = commands.plugin_commands(tuple(OWN_COMMANDS))
+    if not plugins:
+        return USAGE
+    lines = [f"  {name:9s} plugin command {info.value} [{info.distribution} {info.version}]   dloctl {name} --help"
+             for name, info in plugins.items()]
+    head, sep, tail = USAGE.partition("\n\noptions:")
+    return "\n".join([head, *lines]) + sep + tail
+
+
+def _command(name: str) -> Command:
+    return OWN_COMMANDS[name] if name in OWN_COMMANDS else commands.load(name)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     os.environ.setdefault("HYDRA_FULL_ERROR", "0")
     if not args or args[0] in ("-h", "--help", "help"):
-        print(USAGE)
+        print(usage())
         return EXIT_OK if args else EXIT_USAGE
     if args[0] in ("--version", "-V"):
         print(f"dloctl {version()}")
         return EXIT_OK
     cmd, rest = args[0], args[1:]
-    if cmd not in COMMANDS:
-        return fail(f"unknown command {cmd!r}; valid: {', '.join(COMMANDS)}")
+    names = command_names()
+    if cmd not in names:
+        return fail(f"unknown command {cmd!r}; valid: {', '.join(names)}")
     from dloctl.errors import DloctlError
     from dloctl.loop.rundir import signals_as_interrupt
 
@@ -375,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
     # (the other commands keep their own signal handling)
     with signals_as_interrupt() if cmd == "run" else contextlib.nullcontext():
         try:
-            return COMMANDS[cmd](rest)
+            return _command(cmd)(rest)
         except DloctlError as err:
             return fail(str(err))
         except KeyboardInterrupt:
