@@ -11,6 +11,7 @@ import numpy as np
 
 from dloctl.contracts import Pose
 from dloctl.loop.records import IterationRecord
+from dloctl.loop.shape_error import node_rows
 from dloctl.loop.state import Acted, LoopState, Sensed
 from dloctl.loop.task import SHAPE_NODES
 from dloctl.rod import Gamma0
@@ -31,8 +32,12 @@ def gamma_list(g: Gamma0) -> list[float]:
 
 def shape_points(shape: Any, n: int = 41) -> list[list[float]]:
     """``n`` evenly spaced node positions of a rod shape (for setup.json / shapes.json and plots) [m]."""
-    idx = np.linspace(0, shape.p.shape[0] - 1, n).round().astype(int)
-    return shape.p[idx].tolist()
+    return shape.p[node_rows(int(shape.p.shape[0]), n)].tolist()
+
+
+def _rounded_nodes(shape: Any, n: int) -> list[list[float]]:
+    """:func:`shape_points` rounded to 7 decimals (0.1 µm: a record's true shape) [m], world frame."""
+    return np.round(shape.p[node_rows(int(shape.p.shape[0]), n)], 7).tolist()
 
 
 def build_record(st: LoopState, seen: Sensed, done: Acted, *, wall_s: float, simulated: bool, world_shape: Any,
@@ -50,7 +55,7 @@ def build_record(st: LoopState, seen: Sensed, done: Acted, *, wall_s: float, sim
         grippers=[pose_list(g) for g in seen.grippers], targets=[pose_list(t) for t in st.targets_out],
         gripper_rotations=[np.asarray(g.R, dtype=float).reshape(-1).tolist() for g in seen.grippers],
         model_shape=[] if step.model_shape is None else np.round(step.model_shape, 7).tolist(),
-        true_shape=np.round(shape_points(world_shape, SHAPE_NODES), 7).tolist() if world_shape is not None else [],
+        true_shape=_rounded_nodes(world_shape, SHAPE_NODES) if world_shape is not None else [],
         commands=np.asarray(done.twists).tolist(), sigma_min=done.sigma_min, cosine=done.cosine, gain=seen.gain,
         held=held, hold_reason=seen.hold_reason, frames_dropped=frame.dropped, timing_ms=done.timing,
         markers=frame.markers.tolist(), model_points=np.asarray(step.model_pts).tolist(), event=done.event,

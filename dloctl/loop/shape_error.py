@@ -14,19 +14,29 @@ does (its rows are the clamp points and the interior nodes, evenly spaced in bet
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
 from dloctl.rod.so3 import log_so3
 
-__all__ = ["whole_shape_error", "end_rotations", "SHAPE_ERROR_NODES"]
+__all__ = ["whole_shape_error", "end_rotations", "node_rows", "SHAPE_ERROR_NODES"]
 
 SHAPE_ERROR_NODES = 41
 
 
+@lru_cache(maxsize=32)
+def node_rows(rows: int, n: int) -> np.ndarray:
+    """Indices (n,) of ``n`` evenly spaced rows of ``rows`` (first and last included), read-only: the
+    same relative arclength on two grids of different sizes (a shape's p has one row per node)."""
+    idx = np.linspace(0, rows - 1, n).round().astype(int)
+    idx.flags.writeable = False
+    return idx
+
+
 def _nodes(shape: Any, n: int) -> np.ndarray:
-    return np.linspace(0, shape.p.shape[0] - 1, n).round().astype(int)
+    return node_rows(int(shape.p.shape[0]), n)
 
 
 def end_rotations(shape: Any) -> tuple[np.ndarray, np.ndarray]:
