@@ -18,6 +18,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 from importlib import metadata
+from typing import Any
 
 from dloctl.errors import PluginError
 from dloctl.registry import PluginInfo
@@ -59,9 +60,10 @@ def plugin_commands(reserved: tuple[str, ...] = ()) -> dict[str, PluginInfo]:
     return dict(sorted(out.items()))
 
 
-def _import(value: str) -> Callable[..., object]:
+def _import(value: str) -> Callable[..., Any]:
+    """The object ``value`` (``"module:attr.path"``) names; TypeError when it is not callable."""
     module, _, attr = value.partition(":")
-    obj: object = importlib.import_module(module)
+    obj: Any = importlib.import_module(module)
     for part in attr.split("."):
         obj = getattr(obj, part)
     if not callable(obj):
@@ -86,6 +88,6 @@ def load(name: str) -> Command:
             raise PluginError(f"command {name!r} ({info.value}, from {info.distribution}) failed to import: {err}") from None
 
     def command(args: list[str]) -> int:
-        return int(func(args))  # type: ignore[call-overload]  # commands return their exit code
+        return int(func(args))  # a command returns its exit code
 
     return command
