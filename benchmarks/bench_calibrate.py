@@ -4,7 +4,9 @@ Each run starts a fresh twin (``dloctl twin object=steel_cable task=biarm seed=S
 base poses and rigid bodies), calibrates it from the nominal base poses (``--poses P``), and compares the
 calibrated base poses and flange-to-body transforms with the twin's truth. Printed per run: pass/fail,
 the wall time, the largest base error [mm, mrad] and, for a failure, the last lines of the output (e.g.
-franky's "Motion planner failed with error code -110"). Issue 26: 1 of 4 to 1 of 6 runs failed that way.
+franky's "Motion planner failed with error code -110"). Issue 26: 1 of 4 to 1 of 6 runs failed that way
+before; measured after its fixes (2026-12-23, a loaded 2-core machine): 19/20 passed, 29-236 s a run,
+base errors 0.24-0.35 mm / 0.96-1.18 mrad; run 9 failed on the planner's -110 after 25 s.
 
 Run: ``python benchmarks/bench_calibrate.py [--runs 20] [--poses 6] [--seed 3]`` (needs the dev extra).
 """

@@ -128,8 +128,13 @@ def test_bad_calibrate_arguments_are_one_line_exit_2(capsys: pytest.CaptureFixtu
 @pytest.mark.slow
 @pytest.mark.twin
 # opt-in (-m calibration): franky's motion planner refuses a calibration pose move now and then (error -110
-# or -111: 1 of 4 runs in one session, 1 of 6 in another; the plugin then stops both arms, as it must);
-# the cause is not found yet, and a failure of unknown cause must not gate every commit
+# or -111: 1 of 4 runs in one session, 1 of 6 in another; the plugin then stops both arms, as it must).
+# Issue 26 removed two other ways a pose move could stop both arms: a move issued while the last motion was
+# ending (a success rate of 0.0 judged as the old motion's: franka._new_motion; seen in a calibrate-like
+# repro, 1 of 40 moves) and the emulated FR3's commanded fields between motions (a creeping arm's finite
+# differences, from which franky plans: dloctl.twin.fr3 RobotSide.idle_command). The planner's -110 remains:
+# 19 of 20 runs passed after both (benchmarks/bench_calibrate.py; the failure 25 s into run 9); its cause
+# is not found, and a failure of unknown cause must not gate every commit
 @pytest.mark.calibration
 def test_calibrate_against_the_twin_recovers_its_hidden_bases_and_rigid_bodies(tmp_path) -> None:  # type: ignore[no-untyped-def]
     import subprocess
