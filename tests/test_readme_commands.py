@@ -1,18 +1,38 @@
 """The README's code, run as written (issue 28): every ```python block executes (the run directory it
-reads is a recorded run), and the Plugins section's `dloctl run robot=myrobot ...` line is accepted for a
-robot that drives real arms (a third-party distribution on PYTHONPATH) and gets as far as opening it."""
+reads is a recorded run), and every command line of its ```bash blocks is typed as a user types it (a
+subprocess of the installed `dloctl`, cwd a tmp dir), cheaply:
+
+- a simulated `dloctl run ...` with `task.max_iterations=2 ui=none` appended: exit 3 (the iteration
+  limit), a run directory whose trace has >= 1 row and whose summary is checked by `check_trial_dir`;
+- `ui=tui` without a terminal: refused in one line (exit 2); a line that needs hardware (`robot=franka`,
+  an OptiTrack at 10.0.0.5, a real-arm plugin): accepted up to the device, whose one line names what it
+  could not reach; the OptiTrack rehearsal runs against the in-process Motive emulator;
+- `dloctl sweep ...` with `--dry-run` (the plan, nothing runs): exit 0;
+- the other subcommands run for real where that is cheap (`plugins`, `check-plugin`, `export` and
+  `replay` of a run made here, `recover` of a simulated run, `mocap serve` until its banner), else
+  `--help` exits 0 (`monitor` and `report`: a TUI, and sweeps that would take minutes to make);
+- installation, cloning, the whole test suite and benchmarks are skipped by the explicit `SKIPPED` list.
+
+A line that fails is a README bug: it is listed in `README_BUGS` (strict xfail, with what happens), not
+edited here. `test_every_readme_bash_command_has_a_check` fails for a new line nobody classified."""
 
 from __future__ import annotations
 
 import json
 import os
 import re
+import shlex
 import shutil
+import signal
 import subprocess
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+from dloctl.loop.runfiles import check_trial_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")
@@ -97,36 +117,323 @@ class MyRobot:
 '''
 
 
-def _readme_plugin_command() -> list[str]:
-    lines = [ln for b in code_blocks(section(README, "Plugins"), "bash") for ln in b.splitlines() if "robot=myrobot" in ln]
-    assert len(lines) == 1, lines
-    words = lines[0].split("#", 1)[0].split()
-    assert words[:2] == ["dloctl", "run"]
-    return words[2:]
 
 
-def test_plugins_section_run_line_is_accepted_for_a_real_arm_robot(tmp_path):
-    from loop_helpers import plugin_site
+# ---- the ```bash blocks, one case per command ------------------------------------------------------
 
-    env = plugin_site(tmp_path, "myrobot_pkg", ARM_MODULE, "myrobot = myrobot_pkg:MyRobot", ENV)
-    args = _readme_plugin_command()
-    target_file = next(a.split("=", 1)[1] for a in args if a.startswith("task.target_file="))
+DLOCTL_EXE = Path(sys.executable).with_name("dloctl")  # the console script `pip install` puts on PATH
+DLOCTL = [str(DLOCTL_EXE)] if DLOCTL_EXE.exists() else [sys.executable, "-m", "dloctl.cli"]
+CUTOFF = ["task.max_iterations=2", "ui=none"]  # a simulated run stops after its first cycles (exit 3)
+PLAN_ONLY = "--dry-run"  # dloctl sweep: print the plan, run nothing
+
+# Not run, and why (a prefix of the command as the README writes it):
+SKIPPED = {
+    "python3.11 -m venv": "creates a virtualenv: the test runs inside the installed one (tests/test_install.py builds the wheel)",
+    ". .venv/bin/activate": "activates the virtualenv the test already runs in",
+    "pip install": "installs from an index (network, minutes); tests/test_install.py checks the package's install",
+    "python -m pytest": "the whole test suite, of which this file is a part",
+    "git clone": "network",
+    "python benchmarks/": "benchmarks take minutes; their results are in benchmarks/results/",
+}
+
+# README lines that fail as written (README.md is not edited here): command prefix -> what happens.
+README_BUGS = {
+    "dloctl run robot=franka perception=optitrack": (
+        "README's hardware line has no robot.params.arms: it is refused at once (exit 2, 'robot=franka needs "
+        "robot.params.arms: ...') before anything reaches an arm or the OptiTrack at 10.0.0.5"),
+}
+
+
+@dataclass(frozen=True)
+class BashLine:
+    """One command of a README ```bash block: ``lineno`` the README line it starts on (1-based),
+    ``text`` with backslash continuations joined, its trailing comment and `&&` neighbours split off."""
+
+    lineno: int
+    text: str
+
+    @property
+    def words(self) -> list[str]:
+        return shlex.split(self.text)
+
+    @property
+    def case_id(self) -> str:
+        return f"L{self.lineno}-" + "-".join(self.words[:6])[:80]
+
+
+def bash_lines(text: str) -> list[BashLine]:
+    """Every command of every ```bash block of ``text``, in README order."""
+    out: list[BashLine] = []
+    inside, pending, start = False, "", 0
+    for n, raw in enumerate(text.splitlines(), start=1):
+        if raw.startswith("```"):
+            inside = raw == "```bash"
+            continue
+        if not inside or not raw.strip():
+            continue
+        start = start or n
+        if raw.rstrip().endswith("\\"):
+            pending += raw.rstrip()[:-1] + " "
+            continue
+        command = re.sub(r"\s+#.*$", "", pending + raw).strip()
+        out.extend(BashLine(start, part.strip()) for part in command.split(" && "))
+        pending, start = "", 0
+    return out
+
+
+BASH_LINES = bash_lines(README)
+
+
+def dloctl(args: list[str], cwd: Path, env: dict[str, str] = ENV, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    """``dloctl ARGS`` typed in ``cwd`` (no terminal: stdin is /dev/null)."""
+    return subprocess.run([*DLOCTL, *args], cwd=cwd, env=env, stdin=subprocess.DEVNULL, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def write_target(path: Path) -> None:
+    """A dloctl.target/1 file for the default object: a straight cable with 10 % slack [m, world frame]."""
     from dloctl.config import compose_config
     from dloctl.targets import target_document
 
     _, rc = compose_config([])
     markers = list(rc.object.markers)
-    points = [[0.9 * s, 0.0, 0.3] for s in markers]  # a straight cable, 10 % slack: what a target file holds
-    (tmp_path / target_file).write_text(json.dumps(target_document(rc.object.name, markers, points)), encoding="utf-8")
+    points = [[0.9 * s, 0.0, 0.3] for s in markers]
+    path.write_text(json.dumps(target_document(rc.object.name, markers, points)), encoding="utf-8")
 
-    def run(*overrides: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "dloctl.cli", "run", *overrides, "ui=none"], cwd=tmp_path,
-                              capture_output=True, text=True, timeout=300, env=env)
 
-    res = run(*args)
+def trial_dirs(cwd: Path) -> list[Path]:
+    """Run directories (a summary.json or a trace.jsonl) under ``cwd``/runs, oldest first."""
+    found = {p.parent for pattern in ("summary.json", "trace.jsonl") for p in (cwd / "runs").rglob(pattern)}
+    return sorted(found, key=lambda p: p.stat().st_mtime_ns)
+
+
+def assert_first_cycles(run: Path, res: subprocess.CompletedProcess[str]) -> None:
+    """``run`` stopped by CUTOFF: exit 3, a checked summary and a trace with 1-2 rows."""
+    check = check_trial_dir(run)
+    assert not check.problems, check.problems
+    assert check.summary is not None and check.summary["status"] == "not_converged", check.summary
+    assert 1 <= len(check.rows) <= 2 and check.summary["iterations"] == len(check.rows)
+    assert res.returncode == 3, (res.returncode, res.stderr[-2000:])
+
+
+FIRST_RUN = next(ln for ln in BASH_LINES if ln.words[:2] == ["dloctl", "run"])  # the Install section's run
+
+
+@pytest.fixture(scope="module")
+def made_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subprocess.CompletedProcess[str]]:
+    """The README's first `dloctl run` line, stopped after its first cycles: its case checks it, and the
+    lines that read `runs/<date>/<run>` read a copy of it."""
+    cwd = tmp_path_factory.mktemp("made_run")
+    res = dloctl(FIRST_RUN.words[1:] + CUTOFF, cwd)
+    runs = trial_dirs(cwd)
+    assert len(runs) == 1, (runs, res.stderr[-2000:])
+    return runs[0], res
+
+
+class Case:
+    """What a command line needs: ``words`` as typed (placeholders filled), ``cwd`` a fresh tmp dir."""
+
+    def __init__(self, line: BashLine, cwd: Path, made: tuple[Path, subprocess.CompletedProcess[str]]):
+        self.line, self.cwd, self.made = line, cwd, made
+        self.words = line.words
+        if any(RUN_PLACEHOLDER in w for w in self.words):
+            self.run_copy = cwd / "runs" / "2026-01-01" / "made"
+            shutil.copytree(made[0], self.run_copy)
+            rel = str(self.run_copy.relative_to(cwd))
+            self.words = [w.replace(RUN_PLACEHOLDER, rel) for w in self.words]
+        if "task.target_file=shape.json" in self.words:
+            write_target(cwd / "shape.json")
+
+    def type(self, *extra: str, env: dict[str, str] = ENV) -> subprocess.CompletedProcess[str]:
+        return dloctl([*self.words[1:], *extra], self.cwd, env)
+
+
+def check_sim_run(case: Case) -> None:
+    """A simulated run (the OptiTrack rehearsal too: its emulator is in-process) to its first cycles."""
+    if case.line == FIRST_RUN:
+        assert_first_cycles(*case.made)
+        return
+    before = set(trial_dirs(case.cwd))
+    res = case.type(*CUTOFF)
+    new = [d for d in trial_dirs(case.cwd) if d not in before]
+    assert len(new) == 1, (new, res.returncode, res.stderr[-2000:])
+    assert_first_cycles(new[0], res)
+
+
+def check_tui_without_terminal(case: Case) -> None:
+    res = case.type()
+    assert res.returncode == 2 and "needs a terminal" in res.stderr, (res.returncode, res.stderr[-2000:])
+    assert not trial_dirs(case.cwd)  # refused before a run directory is made
+
+
+def check_one_line_refusal(res: subprocess.CompletedProcess[str], *needles: str) -> str:
+    """Exit 2, no traceback, one `dloctl: error:` line holding every needle; returns that line."""
+    errors = [ln for ln in res.stderr.splitlines() if ln.startswith("dloctl: error:")]
+    assert res.returncode == 2 and len(errors) == 1, (res.returncode, res.stderr[-2000:])
+    assert "Traceback" not in res.stderr
+    assert all(n in errors[0] for n in needles), errors[0]
+    return errors[0]
+
+
+def check_franka(case: Case) -> None:
+    """No arm answers here: the config must be accepted and the one line name the arm or server it could
+    not reach (not a missing key)."""
+    res = case.type("ui=none")
+    line = check_one_line_refusal(res)
+    assert "needs robot.params" not in line and "franka" in line, line
+
+
+def check_real_arm_plugin(case: Case) -> None:
+    from loop_helpers import plugin_site
+
+    env = plugin_site(case.cwd, "myrobot_pkg", ARM_MODULE, "myrobot = myrobot_pkg:MyRobot", ENV)
+    res = case.type("ui=none", env=env)
     assert "needs a simulating robot" not in res.stderr, res.stderr[-2000:]
     assert "myrobot: no arm answers on /dev/ttyUSB0" in res.stderr, (res.returncode, res.stderr[-2000:])  # it got to open()
     assert "Traceback" not in res.stderr
     # without the three overrides the README names, the same robot is refused before anything moves
-    res = run("robot=myrobot", "robot.params.port=/dev/ttyUSB0")
+    res = dloctl(["run", "robot=myrobot", "robot.params.port=/dev/ttyUSB0", "ui=none"], case.cwd, env)
     assert res.returncode == 2 and "needs a simulating robot" in res.stderr, res.stderr[-2000:]
+
+
+def check_sweep_plan(case: Case) -> None:
+    res = case.type(PLAN_ONLY)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert re.search(r"\d+ trials", res.stdout + res.stderr), res.stdout[-2000:]
+    assert not list(case.cwd.rglob("summary.json"))  # the plan only: nothing ran
+
+
+def check_help(case: Case) -> None:
+    """A command too costly to run here (a live TUI, sweeps that take minutes): its --help."""
+    res = dloctl([case.words[1], "--help"], case.cwd)
+    assert res.returncode == 0 and f"dloctl {case.words[1]}" in res.stdout, (res.returncode, res.stderr[-2000:])
+
+
+def check_run_help(case: Case) -> None:
+    res = case.type()
+    assert res.returncode == 0 and "exit codes" in res.stdout and "task.target_file" in res.stdout, res.stdout[-2000:]
+
+
+def check_version(case: Case) -> None:
+    from dloctl import __version__
+
+    res = case.type()
+    assert res.returncode == 0 and res.stdout.strip() == f"dloctl {__version__}", res.stdout + res.stderr
+
+
+def check_plugins(case: Case) -> None:
+    res = case.type()
+    assert res.returncode == 0, res.stderr[-2000:]
+    for group in ("dloctl.robot", "dloctl.perception", "dloctl.estimator", "dloctl.jacobian"):
+        assert group in res.stdout, res.stdout
+    assert "sim_rod" in res.stdout and "franka" in res.stdout
+
+
+def check_check_plugin(case: Case) -> None:
+    """`check-plugin robot=myrobot` against the Plugins section's real-arm plugin (no I/O in checks)."""
+    from loop_helpers import plugin_site
+
+    env = plugin_site(case.cwd, "myrobot_pkg", ARM_MODULE, "myrobot = myrobot_pkg:MyRobot", ENV)
+    res = case.type(env=env)
+    assert res.returncode == 0 and "'myrobot': conformant" in res.stdout, (res.returncode, res.stdout, res.stderr[-2000:])
+
+
+def check_capture_unreachable(case: Case) -> None:
+    """No OptiTrack at 10.0.0.5 here: one line naming the server it could not reach, no file written."""
+    res = case.type()
+    check_one_line_refusal(res, "10.0.0.5")
+    assert not (case.cwd / case.words[2]).exists()
+
+
+def check_recover_of_sim_run(case: Case) -> None:
+    """A simulated run's config: refused in one line (recover clears a Franka's reflex), nothing asked."""
+    check_one_line_refusal(case.type(), "robot=sim_rod", "robot=franka")
+
+
+def check_export(case: Case) -> None:
+    res = case.type()
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (case.run_copy / "rosbag").is_dir() and "rosbag" in res.stderr
+
+
+def check_replay(case: Case) -> None:
+    """The bag is the made run's, exported first (the README's line before)."""
+    res = dloctl(["export", str(case.run_copy.relative_to(case.cwd))], case.cwd)
+    assert res.returncode == 0, res.stderr[-2000:]
+    res = case.type()
+    assert res.returncode == 0 and "replayed" in res.stderr, (res.returncode, res.stderr[-2000:])
+    replays = [d for d in trial_dirs(case.cwd) if "replay" in d.name]
+    assert len(replays) == 1 and check_trial_dir(replays[0]).rows
+
+
+def check_mocap_serve(case: Case) -> None:
+    """The emulator prints its banner with the version and rate asked, streams, and stops on Ctrl-C."""
+    proc = subprocess.Popen([*DLOCTL, *case.words[1:]], cwd=case.cwd, env=ENV, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        banner = proc.stdout.readline() if proc.stdout else ""
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    assert "NatNet 4.1" in banner and "240 Hz" in banner, (banner, out, err[-2000:])
+    assert "Traceback" not in err and proc.returncode in (0, 130), (proc.returncode, err[-2000:])
+
+
+def check_for(line: BashLine) -> Callable[[Case], None]:
+    """The check of one README command (LookupError: nobody classified it)."""
+    w = line.words
+    if w[:1] != ["dloctl"] or len(w) < 2:
+        raise LookupError(line.text)
+    by_command: dict[str, Callable[[Case], None]] = {
+        "--version": check_version, "sweep": check_sweep_plan, "plugins": check_plugins,
+        "check-plugin": check_check_plugin, "capture-target": check_capture_unreachable,
+        "recover": check_recover_of_sim_run, "mocap": check_mocap_serve, "export": check_export,
+        "replay": check_replay, "monitor": check_help, "report": check_help,
+    }
+    if w[1] != "run":
+        return by_command[w[1]]
+    if "--help" in w:
+        return check_run_help
+    if "ui=tui" in w:
+        return check_tui_without_terminal
+    if "robot=franka" in w:
+        return check_franka
+    if "robot=myrobot" in w:
+        return check_real_arm_plugin
+    if "perception=optitrack" in w and "robot.params.mocap.serve=true" not in w:
+        raise LookupError(line.text)  # an OptiTrack line without the emulator: needs a check of its own
+    return check_sim_run
+
+
+def skip_reason(line: BashLine) -> str | None:
+    return next((why for prefix, why in SKIPPED.items() if line.text.startswith(prefix)), None)
+
+
+def _param(line: BashLine) -> object:
+    marks: list[pytest.MarkDecorator] = []
+    why = skip_reason(line)
+    if why:
+        marks.append(pytest.mark.skip(reason=f"README line {line.lineno} not run: {why}"))
+    bug = next((r for prefix, r in README_BUGS.items() if line.text.startswith(prefix)), None)
+    if bug:
+        marks.append(pytest.mark.xfail(strict=True, reason=f"README line {line.lineno}: {bug}"))
+    return pytest.param(line, id=line.case_id, marks=marks)
+
+
+def test_every_readme_bash_command_has_a_check():
+    """Each command is skipped by name (SKIPPED) or has a check: a new README line cannot go untried."""
+    assert len(BASH_LINES) >= 30
+    unclassified = []
+    for line in BASH_LINES:
+        if skip_reason(line) is None:
+            try:
+                check_for(line)
+            except (LookupError, KeyError):
+                unclassified.append(f"L{line.lineno}: {line.text}")
+    assert not unclassified, unclassified
+    assert all(any(ln.text.startswith(p) for ln in BASH_LINES) for p in README_BUGS), "a README_BUGS entry matches no line"
+
+
+@pytest.mark.parametrize("line", [_param(ln) for ln in BASH_LINES])
+def test_readme_bash_command(line: BashLine, tmp_path: Path, made_run: tuple[Path, subprocess.CompletedProcess[str]]) -> None:
+    check_for(line)(Case(line, tmp_path, made_run))
