@@ -106,3 +106,16 @@ def test_install_run_then_editable_in_one_venv(tmp_path: Path) -> None:
     imported = _run([str(venv / "bin" / "python"), "-c", probe], work, env, timeout=120)
     assert imported.returncode == 0, f"import after the editable reinstall failed:\n{imported.stderr}"
     assert Path(imported.stdout.strip()).resolve() == (src / "dloctl" / "__init__.py").resolve(), imported.stdout
+
+
+def test_every_package_of_the_source_tree_is_in_the_install_list() -> None:
+    """A non-editable install ships only pyproject.toml's ``packages``: a package missing there imports in
+    the checkout (and the editable install) and fails everywhere else."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(root).parts) for p in (root / "dloctl").rglob("__init__.py")}
+    found |= {"dloctl_plugins" + "".join("." + x for x in p.parent.relative_to(root / "plugins").parts)
+              for p in (root / "plugins").rglob("__init__.py")}
+    assert found - listed == set()
