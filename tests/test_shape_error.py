@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -90,7 +91,7 @@ def test_the_null_space_step_leaves_the_markers_and_moves_the_ends_as_far_as_the
 
 
 # ------------------------------------------------------------------- a discrete rod's shape (der_rod)
-def _der_scene() -> tuple[object, object]:
+def _der_scene() -> tuple[Any, Any]:
     """A rubber band (conf/object/rubber_band.yaml, sim_rod's x2 true stiffness) clamped 0.4 m apart
     with the far end tilted, solved by der_rod's minimiser on 20 edges, and the same rod with its far
     clamp raised by 20 mm: two equilibria of the same discretisation."""
