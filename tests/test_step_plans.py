@@ -10,7 +10,7 @@ from dloctl.config import ControllerConfig
 from dloctl.loop.step import ShapeStep
 from dloctl.loop.task import SHAPE_NODES, TrialTask
 from dloctl.rod import Gamma0, RodModel
-from dloctl.rod.ivp import plan_points, positions_at
+from dloctl.rod.ivp import PointPlan, plan_points, positions_at
 from dloctl.rod.so3 import exp_so3
 
 MARKERS = np.array([0.12, 0.25, 0.38])
@@ -22,8 +22,8 @@ def _step(model: RodModel) -> ShapeStep:
     return ShapeStep(ControllerConfig(), model, MARKERS, 2, task, estimator=None, jacobian=None, adapting=True)
 
 
-def _same_plan(a: object, b: object) -> None:
-    for x, y in zip(a, b, strict=True):  # type: ignore[call-overload]  # PointPlan is a NamedTuple
+def _same_plan(a: PointPlan, b: PointPlan) -> None:
+    for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x, y)
 
 
