@@ -128,9 +128,10 @@ PLAN_ONLY = "--dry-run"  # dloctl sweep: print the plan, run nothing
 
 # Not run, and why (a prefix of the command as the README writes it):
 SKIPPED = {
-    "python3.11 -m venv": "creates a virtualenv: the test runs inside the installed one (tests/test_install.py builds the wheel)",
-    ". .venv/bin/activate": "activates the virtualenv the test already runs in",
-    "pip install": "installs from an index (network, minutes); tests/test_install.py checks the package's install",
+    "python3.11 -m venv": "creates a virtualenv: this test runs inside the installed one; tests/test_install.py makes a fresh one",
+    ". .venv/bin/activate": "activates the virtualenv this test already runs in",
+    "pip install": ("downloads from an index (network, minutes); tests/test_install.py does the README's `pip install .` + "
+                    "`dloctl run` and `pip install -e .` offline; the [franka] extra is test_franka_plugin.py's"),
     "python -m pytest": "the whole test suite, of which this file is a part",
     "git clone": "network",
     "python benchmarks/": "benchmarks take minutes; their results are in benchmarks/results/",
@@ -353,7 +354,7 @@ def check_recover_of_sim_run(case: Case) -> None:
 def check_export(case: Case) -> None:
     res = case.type()
     assert res.returncode == 0, res.stderr[-2000:]
-    assert (case.run_copy / "rosbag").is_dir() and "rosbag" in res.stderr
+    assert (case.run_copy / "rosbag").is_dir() and "rosbag" in res.stdout, res.stdout
 
 
 def check_replay(case: Case) -> None:
@@ -361,7 +362,7 @@ def check_replay(case: Case) -> None:
     res = dloctl(["export", str(case.run_copy.relative_to(case.cwd))], case.cwd)
     assert res.returncode == 0, res.stderr[-2000:]
     res = case.type()
-    assert res.returncode == 0 and "replayed" in res.stderr, (res.returncode, res.stderr[-2000:])
+    assert res.returncode == 0 and "replayed" in res.stdout, (res.returncode, res.stdout[-2000:], res.stderr[-2000:])
     replays = [d for d in trial_dirs(case.cwd) if "replay" in d.name]
     assert len(replays) == 1 and check_trial_dir(replays[0]).rows
 
