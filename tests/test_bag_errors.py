@@ -220,7 +220,7 @@ def test_mcap_messages_carry_increasing_sequence_numbers_per_channel(tmp_path: P
 def test_the_replay_of_a_cut_bag_says_it_ended_at_the_cut(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from omegaconf import OmegaConf
 
-    from dloctl.bag.cli import replay_main
+    from dloctl.commands.bag import replay_main
     from dloctl.config import compose_config
     from dloctl.loop.runner import build_trial
 

@@ -185,7 +185,7 @@ def test_replay_reproduces_a_recorded_simulated_run_bit_for_bit(tmp_path: Path) 
     each record, as the loop would record them: see docs/bags.md), replayed with its own config."""
     from omegaconf import OmegaConf
 
-    from dloctl.bag.cli import replay_main
+    from dloctl.commands.bag import replay_main
     from dloctl.bag.sink import BagSink
     from dloctl.config import compose_config
     from dloctl.loop.records import to_row
@@ -252,7 +252,7 @@ def test_compare_per_cycle_differences_follow_their_definition(ragged: bool) -> 
     """``compare`` works on all cycles at once when their values stack and cycle by cycle when they do
     not (a cycle without commands): both give the per-cycle definition exactly, nulls and infinities
     included, and the replayed - recorded twists."""
-    from dloctl.bag.cli import compare
+    from dloctl.commands.bag import compare
 
     rng = np.random.default_rng(5)
     recorded, replayed = [], []

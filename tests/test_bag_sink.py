@@ -95,7 +95,7 @@ def test_a_run_killed_mid_recording_leaves_a_bag_that_opens(tmp_path: Path) -> N
     MCAP whose complete chunks are read and recovered: tests/test_bag_errors.py)."""
     from mcap.reader import make_reader
 
-    from dloctl.bag.cli import replay_main
+    from dloctl.commands.bag import replay_main
 
     run = tmp_path / "run"
     env = {**os.environ, "NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR", "/tmp/numba-cache")}

@@ -289,7 +289,7 @@ STEEL_S = np.array([0.16, 0.32, 0.48, 0.64])  # conf/object/steel_cable.yaml
 def test_capture_target_writes_a_target_file_the_task_can_read(tmp_path) -> None:
     import json
 
-    from dloctl.natnet.cli import capture_target_main
+    from dloctl.commands.mocap import capture_target_main
     from dloctl.targets import read_target_file
 
     rng = np.random.default_rng(4)
@@ -311,7 +311,7 @@ def test_capture_target_writes_a_target_file_the_task_can_read(tmp_path) -> None
 
 
 def test_capture_target_errors(tmp_path) -> None:
-    from dloctl.natnet.cli import capture_target_main
+    from dloctl.commands.mocap import capture_target_main
 
     with pytest.raises(ConfigError, match="does not exist"):
         capture_target_main([str(tmp_path / "no" / "x.yaml")])
@@ -350,7 +350,7 @@ def test_mocap_serve_streams_and_stops(tmp_path) -> None:
 
 
 def test_mocap_serve_bad_options() -> None:
-    from dloctl.natnet.cli import mocap_main
+    from dloctl.commands.mocap import mocap_main
 
     with pytest.raises(ConfigError, match=r"--version: NatNet version 2\.5 is not supported"):
         mocap_main(["serve", "--version", "2.5"])

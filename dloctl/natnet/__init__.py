@@ -4,7 +4,7 @@
   dataclasses, ``NatNetError``) for NatNet 3.0, 3.1, 4.0, 4.1 and 4.2;
 - :mod:`dloctl.natnet.client`: ``NatNetClient`` (command and data channels, receiver thread);
 - :mod:`dloctl.natnet.server`: ``MotiveEmulator`` (a NatNet server in-process, with faults);
-- :mod:`dloctl.natnet.cli`: ``dloctl mocap serve`` and ``dloctl capture-target``.
+- :mod:`dloctl.commands.mocap` (the commands layer): ``dloctl mocap serve`` and ``dloctl capture-target``.
 
 Nothing is imported here, so ``import dloctl.natnet`` stays free of numpy and sockets.
 The protocol as implemented: ``docs/natnet.md``.
