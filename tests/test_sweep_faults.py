@@ -334,7 +334,7 @@ def test_children_die_with_a_sigkilled_parent(tmp_path: Path) -> None:
     if not sys.platform.startswith("linux"):
         pytest.skip("the parent-death signal is Linux's")
     pidfile = tmp_path / "child.pid"
-    child = ("import os, sys, time; from dloctl.sweep.lifeline import die_with_parent; die_with_parent(); "
+    child = ("import os, sys, time; from dloctl.lifeline import die_with_parent; die_with_parent(); "
              f"open({str(pidfile)!r}, 'w').write(str(os.getpid())); time.sleep(120)")
     parent = ("import os, subprocess, sys, time; "
               f"subprocess.Popen([sys.executable, '-c', {child!r}], env=dict(os.environ, DLOCTL_SWEEP_PARENT=str(os.getpid()))); "

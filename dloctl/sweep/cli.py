@@ -10,7 +10,7 @@ Exit codes: 0 every trial has a final summary (whatever its outcome), 3 some tri
 (Ctrl-C / SIGINT or SIGTERM: the multirun and its workers are stopped; re-run to resume).
 
 Faults: the multirun and its workers die with this process, even when it is SIGKILLed
-(:mod:`dloctl.sweep.lifeline`); a worker that dies costs its own trial only (:mod:`dloctl.sweep.supervise`);
+(:mod:`dloctl.lifeline`); a worker that dies costs its own trial only (:mod:`dloctl.sweep.supervise`);
 a resume never appends to what an earlier run wrote: an unfinished trial's directory is moved aside as
 ``<trial>.partial-<n>`` and the trial starts again in an empty one, and a directory that a live process
 still owns stops the sweep with one line. A finished trial whose summary or trace does not check

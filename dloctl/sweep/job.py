@@ -6,7 +6,7 @@ Hydra abort the remaining batch, so every exception is caught here and written t
 ``summary.json`` (status ``error``, with the traceback), and the battery goes on. A job whose process
 dies outright (SIGKILL, the OOM killer) cannot write anything; ``dloctl sweep`` finds that trial from
 outside (:mod:`dloctl.sweep.supervise`). The multirun and the joblib workers die with their parent
-(:mod:`dloctl.sweep.lifeline`).
+(:mod:`dloctl.lifeline`).
 
 Test hooks, for the test suite only; unset (as always outside it) they do nothing:
 ``DLOCTL_TEST_SIGKILL_SEED=N``: the job of the trial with seed N SIGKILLs its own process as soon as that
@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from dloctl.config import register_schemas
-from dloctl.sweep.lifeline import die_with_parent, pass_on_to_workers, stop_group_on_sigterm
+from dloctl.lifeline import die_with_parent, pass_on_to_workers, stop_group_on_sigterm
 
 __all__ = ["trial_job", "main", "KILL_SEED_ENV", "RAISE_SEED_ENV"]
 

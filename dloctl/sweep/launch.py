@@ -2,7 +2,7 @@
 
 The multirun runs as a child process (``python -m dloctl.sweep``) whose output goes to ``sweep.log``,
 so whatever the launcher prints never garbles the progress bar; the parent only watches files. The
-child and the launcher's workers die with the parent (:mod:`dloctl.sweep.lifeline`).
+child and the launcher's workers die with the parent (:mod:`dloctl.lifeline`).
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def sweep_lock(sweep_dir: Path) -> Iterator[None]:
     """Own ``sweep_dir`` while a sweep runs there (``dloctl.loop.rundir.RunDirLock`` on the sweep
     directory: ``.lock`` names this process): a second ``dloctl sweep`` of the same directory would
     clear the first one's running trials. A lock whose owner died is taken over once the processes it
-    started have ended (they die with it, see :mod:`dloctl.sweep.lifeline`; they are waited for up to
+    started have ended (they die with it, see :mod:`dloctl.lifeline`; they are waited for up to
     LOCK_WAIT_S); until then, and while the owner lives, one-line ConfigError."""
     from dloctl.loop.rundir import RunDirBusy, RunDirLock, owner
 
@@ -130,7 +130,7 @@ def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], N
     """Run the multirun child until it exits, calling ``on_poll`` every POLL_S; returns its exit code
     (negative: killed by that signal). SIGINT and SIGTERM stop it (and its workers) and re-raise as
     KeyboardInterrupt. The child dies with this process even if this one is SIGKILLed (lifeline)."""
-    from dloctl.sweep.lifeline import PARENT_ENV
+    from dloctl.lifeline import PARENT_ENV
 
     log_path = sweep_dir / "sweep.log"
     env = dict(os.environ, HYDRA_FULL_ERROR="1", **(extra_env or {}))

@@ -195,7 +195,7 @@ def twin_main(args: list[str]) -> int:
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    from dloctl.sweep.lifeline import die_with_parent
+    from dloctl.lifeline import die_with_parent
 
     die_with_parent()  # started by a sweep (DLOCTL_SWEEP_PARENT): SIGTERM (a clean stop) when it dies
     try:

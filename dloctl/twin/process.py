@@ -68,7 +68,7 @@ def start_twin(args: list[str], out_dir: Path, timeout_s: float = 180.0) -> Twin
     this process (the sweep's lifeline: SIGTERM when it dies, even by SIGKILL). Raises HardwareError
     when it exits or has not printed READY within ``timeout_s``; on that, and on any exception here (an
     interrupt while it starts), the twin is stopped."""
-    from dloctl.sweep.lifeline import PARENT_ENV
+    from dloctl.lifeline import PARENT_ENV
 
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "disable")
