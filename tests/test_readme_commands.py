@@ -443,14 +443,17 @@ def test_readme_bash_command(line: BashLine, tmp_path: Path, made_run: tuple[Pat
 def test_readme_franka_line_with_the_arms_its_refusal_suggests_reaches_the_first_arm(tmp_path: Path) -> None:
     """The README's hardware line (README_BUGS: refused for its missing robot.params.arms) plus the
     example override that refusal prints: accepted up to the first arm, which does not answer here (no
-    FCI at 172.16.0.2, or no real-time kernel) -- the one line names that arm."""
+    FCI at 172.16.0.2, or no real-time kernel) -- the one line names that arm. Once the README's line
+    carries its arms, it is run as it stands (172.16.0.2 is the example host of conf/robot/franka.yaml)."""
     line = next(ln for ln in BASH_LINES if ln.text.startswith("dloctl run robot=franka"))
     write_target(tmp_path / "shape.json")
-    refusal = check_one_line_refusal(dloctl([*line.words[1:], "ui=none"], tmp_path), "robot.params.arms")
-    m = re.search(r"e\.g\. (robot\.params\.arms='\[.*\]')", refusal)
-    assert m, refusal
-    suggested = shlex.split(m.group(1))
-    assert len(suggested) == 1
+    suggested: list[str] = []
+    if not any(w.startswith("robot.params.arms=") for w in line.words):  # the README's line today
+        refusal = check_one_line_refusal(dloctl([*line.words[1:], "ui=none"], tmp_path), "robot.params.arms")
+        m = re.search(r"e\.g\. (robot\.params\.arms='\[.*\]')", refusal)
+        assert m, refusal
+        suggested = shlex.split(m.group(1))
+        assert len(suggested) == 1
     reached = check_one_line_refusal(dloctl([*line.words[1:], *suggested, "ui=none"], tmp_path), "arm 0 (172.16.0.2")
     assert "needs robot.params" not in reached
     assert not list(tmp_path.rglob("trace.jsonl"))  # no cycle ran
