@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dloctl import commands
+from dloctl import commands, services
 from dloctl.commands import Command
 from dloctl.services import (  # re-exported: the CLI's public names
     _RESULT,
@@ -35,6 +35,16 @@ from dloctl.services import (  # re-exported: the CLI's public names
     rewrite_overrides,
     run_job,
 )
+
+
+def _tui_runner(trial: Any) -> Any:
+    """``ui=tui``: the trial under the Textual app (imported only when a trial uses it)."""
+    from dloctl.tui.app import run_trial_with_tui
+
+    return run_trial_with_tui(trial)
+
+
+services.UI_RUNNERS.setdefault("tui", _tui_runner)
 
 __all__ = ["main", "run_job", "run_help", "EXIT_OK", "EXIT_NOT_CONVERGED", "EXIT_USAGE", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "TUI_KEYS", "COMMON_KEYS"]
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -192,6 +193,11 @@ def _exit_code(status: str, has_traceback: bool) -> int:
     return EXIT_OK if status == "converged" else EXIT_NOT_CONVERGED
 
 
+# How a trial with a user interface runs: ui name -> callable(trial) -> TrialSummary. The layers above
+# register theirs (dloctl.cli: ``tui``, the Textual app), so services never imports the TUI.
+UI_RUNNERS: dict[str, Callable[[Any], Any]] = {}
+
+
 def run_job(cfg: Any) -> int:
     """Hydra task function body: one trial in the Hydra run dir (public: the sweep jobs call it).
 
@@ -261,6 +267,8 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
                 sinks.append(ConsoleSink())
             elif rc.ui not in ("tui", "none"):
                 raise DloctlError(f"ui must be console, tui or none, got {rc.ui!r}")
+            elif rc.ui == "tui" and "tui" not in UI_RUNNERS:
+                raise DloctlError("ui=tui: no terminal UI registered in this process (the dloctl command registers it); use ui=console or ui=none")
             if rc.viz.kind != "none":  # the server starts here: a port in use is one line and exit 2, before anything moves
                 from dloctl.viz.sink import sink_for_run as viz_for_run
 
@@ -283,9 +291,7 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
                 writer.on_end(TrialSummary("error", str(err), 0, nan, nan, nan, None, 0.0, 0.0))
             return fail(str(err))
         if rc.ui == "tui":
-            from dloctl.tui.app import run_trial_with_tui
-
-            summary = run_trial_with_tui(trial)
+            summary = UI_RUNNERS["tui"](trial)
             if last_signal() is not None and summary.status != "interrupted" and not ended_before_signal(signals0):
                 # a signal before the app's event loop took them over (or after it gave them back) raised
                 # KeyboardInterrupt into Textual, which closed the app and so ended the trial as "the
