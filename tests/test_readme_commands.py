@@ -259,6 +259,17 @@ def check_sim_run(case: Case) -> None:
     new = [d for d in trial_dirs(case.cwd) if d not in before]
     assert len(new) == 1, (new, res.returncode, res.stderr[-2000:])
     assert_first_cycles(new[0], res)
+    assert_config_took(new[0], case.words[2:])
+
+
+def assert_config_took(run: Path, overrides: list[str]) -> None:
+    """Every dotted ``key=value`` the line types is the value in the run's config.yaml (what ran)."""
+    import yaml
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(run / "config.yaml")
+    for key, value in (o.split("=", 1) for o in overrides if "=" in o and "." in o.split("=", 1)[0]):
+        assert OmegaConf.select(cfg, key) == yaml.safe_load(value), (key, value, OmegaConf.select(cfg, key))
 
 
 def check_tui_without_terminal(case: Case) -> None:
