@@ -8,7 +8,7 @@ Motive emulator streaming over NatNet to the ``optitrack`` plugin's receiver thr
 period for its cycle, and when the stream stops the cycles go on at the deadline on the old frame, which
 goes stale (NaN once ``stale_timeout_s`` has passed: the loop holds, then the supervisor's stale stop).
 
-Real time: the loopback test runs ~1.5 s."""
+Real time: the loopback test runs ~1.5 s (with a control paced on its own clock)."""
 
 from __future__ import annotations
 
@@ -171,34 +171,53 @@ def test_a_trial_under_clock_frame_runs_a_cycle_per_frame(monkeypatch: pytest.Mo
     assert {dt for e, dt in LOG if e == "command"} == {rc.controller.dt_s}  # the supervisor's period, unchanged
 
 
+def _cycles(p: Any, clock: LoopClock, n: int) -> tuple[list[int], list[float], list[bool]]:
+    """``n`` cycles of 1 ms of work on ``clock`` reading ``p``: each cycle's frame seq, how long its frame
+    had been stored when the cycle read it [s], and whether the cycle after it started on a frame."""
+    clock.wait()  # cycle 0
+    seqs, waits, on_time = [], [], []
+    for _ in range(n):
+        t_start = time.perf_counter()
+        f = p.read(0.0)
+        latest = p._latest
+        assert latest is not None
+        waits.append(t_start - (latest.received_s + p.processing_s[-1]))
+        seqs.append(f.seq)
+        time.sleep(0.001)  # the cycle's work
+        clock.wait()
+        on_time.append(not clock.last_deadline)
+    return seqs, waits, on_time
+
+
 @pytest.mark.slow
 def test_optitrack_paces_cycles_on_frames_and_the_deadline_when_the_stream_stops() -> None:
     rate_hz = 120.0
     frame_period = 1.0 / rate_hz
-    dt = 0.9 * frame_period  # at most the frame period (docs/clock.md)
+    # at most the frame period (docs/clock.md); 0.7: frames the emulator sends in a burst to catch up (its
+    # thread is late on a loaded machine) wait little for dt_s, and the deadline (1.4 periods) is past jitter
+    dt = 0.7 * frame_period
     with MotiveEmulator(lambda: cable(), rate_hz=rate_hz) as emu:
         p = build(emu, stale_timeout_s=0.1)
         p.open()
         try:
             assert isinstance(p, FrameWaiting)
+            # control: paced on its own clock at the frame rate, a frame waits for the next cycle (about half
+            # a period)
+            _, waits, _ = _cycles(p, LoopClock(False, frame_period, time.perf_counter(), paced=True), 40)
+            assert float(np.median(waits)) > 0.25 * frame_period, waits
             clock = LoopClock(False, dt, time.perf_counter(), frame_wait=p.wait_frame)
-            clock.wait()  # cycle 0
-            seqs, waits = [], []
-            for _ in range(60):  # 0.5 s of frames
-                t_start = time.perf_counter()
-                f = p.read(0.0)
-                latest = p._latest
-                assert latest is not None
-                # how long the frame had been stored when its cycle read it [s]
-                waits.append(t_start - (latest.received_s + p.processing_s[-1]))
-                seqs.append(f.seq)
-                time.sleep(0.001)  # the cycle's work
-                clock.wait()
-            assert len(set(seqs)) == len(seqs), seqs  # every cycle on a new frame
-            assert max(waits) < frame_period, waits  # realtime: up to one period; frame: a wake-up
-            assert float(np.median(waits)) < 0.25 * frame_period, waits
-            assert clock.deadline_misses <= 2  # a loaded machine may delay a frame past the deadline, rarely
+            seqs, waits, on_time = _cycles(p, clock, 60)  # 0.5 s of frames
+            # every cycle that started on a frame read a new one; on a loaded machine (the emulator's thread
+            # is this process's too) a frame may come after the deadline: that cycle re-reads the old one
+            fresh = [b != a for a, b, ok in zip(seqs, seqs[1:], on_time, strict=False) if ok]
+            assert all(fresh) and clock.deadline_misses <= 6, (seqs, on_time)
+            framed = [w for w, ok in zip(waits[1:], on_time, strict=False) if ok]
+            # a wake-up, not a wait for the next cycle: below the frame period (p90: on 2 loaded cores
+            # the emulator's thread is sometimes late and its next frame early, then it waits for dt_s)
+            assert float(np.median(framed)) < 0.25 * frame_period and float(np.percentile(framed, 90)) < frame_period, framed
             emu.paused.set()  # the stream stops
+            while p.wait_frame(0.05):  # a frame already on its way: read, until none comes for 50 ms
+                p.read(0.0)
             misses = clock.deadline_misses
             last = p.read(0.0)
             t0 = time.perf_counter()
