@@ -131,7 +131,7 @@ SKIPPED = {
     "python3.11 -m venv": "creates a virtualenv: this test runs inside the installed one; tests/test_install.py makes a fresh one",
     ". .venv/bin/activate": "activates the virtualenv this test already runs in",
     "pip install": ("downloads from an index (network, minutes); tests/test_install.py does the README's `pip install .` + "
-                    "`dloctl run` and `pip install -e .` offline; the [franka] extra is test_franka_plugin.py's"),
+                    "`dloctl run` and `pip install -e .` offline; the plugin on the [franka] extra's SDK is tests/test_franka_sim.py's"),
     "python -m pytest": "the whole test suite, of which this file is a part",
     "git clone": "network",
     "python benchmarks/": "benchmarks take minutes; their results are in benchmarks/results/",
