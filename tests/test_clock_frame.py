@@ -234,3 +234,31 @@ def test_optitrack_paces_cycles_on_frames_and_the_deadline_when_the_stream_stops
             assert p.read(0.0).seq > last.seq
         finally:
             p.close()
+
+
+class _World:
+    """A fixed simulated object: what the ``sim`` perception reads."""
+
+    marker_s = np.array([0.1, 0.2])
+
+    def markers(self) -> np.ndarray:
+        return np.zeros((2, 3))
+
+
+def test_sim_perception_waits_for_its_next_frame_on_the_wall_clock() -> None:
+    from dloctl_plugins.perception.sim import SimPerception, SimPerceptionConfig
+
+    from dloctl.contracts import PluginContext
+
+    ctx = PluginContext(model=None, marker_s=_World.marker_s, arms=2, rng=np.random.default_rng(0), world=_World())  # type: ignore[arg-type]
+    cam = SimPerception(SimPerceptionConfig(rate_hz=50.0, freeze_after_s=0.1), ctx)
+    assert isinstance(cam, FrameWaiting)
+    t0 = time.perf_counter()
+    first = cam.read(0.0)
+    assert not cam.wait_frame(0.0)  # the next frame is due 20 ms later (50 Hz)
+    assert cam.wait_frame(1.0)
+    waited = time.perf_counter() - t0
+    assert waited >= 0.02 - 1e-3  # not before it was due (its loop time: the last read's + the wall time since)
+    assert cam.read(waited).seq == first.seq + 1
+    last = cam.read(0.15)  # past freeze_after_s: no frame will come
+    assert not cam.wait_frame(0.05) and cam.read(0.2).seq == last.seq
