@@ -138,11 +138,7 @@ SKIPPED = {
 }
 
 # README lines that fail as written (README.md is not edited here): command prefix -> what happens.
-README_BUGS = {
-    "dloctl run robot=franka perception=optitrack": (
-        "README's hardware line has no robot.params.arms: it is refused at once (exit 2, 'robot=franka needs "
-        "robot.params.arms: ...') before anything reaches an arm or the OptiTrack at 10.0.0.5"),
-}
+README_BUGS: dict[str, str] = {}  # line prefix -> what happens (strict xfail); none known
 
 
 @dataclass(frozen=True)
@@ -452,7 +448,7 @@ def test_readme_bash_command(line: BashLine, tmp_path: Path, made_run: tuple[Pat
 
 
 def test_readme_franka_line_with_the_arms_its_refusal_suggests_reaches_the_first_arm(tmp_path: Path) -> None:
-    """The README's hardware line (README_BUGS: refused for its missing robot.params.arms) plus the
+    """The README's hardware line (refused at once when it lacks robot.params.arms) plus the
     example override that refusal prints: accepted up to the first arm, which does not answer here (no
     FCI at 172.16.0.2, or no real-time kernel) -- the one line names that arm. Once the README's line
     carries its arms, it is run as it stands (172.16.0.2 is the example host of conf/robot/franka.yaml)."""
