@@ -37,7 +37,7 @@ def needs_warm_up(rc: Any) -> bool:
     """True when ``rc`` (a RunConfig) runs on the real-time clock: ``clock=realtime``, or ``auto`` with a
     robot that does not simulate."""
     clock = str(getattr(rc.clock, "value", rc.clock))
-    return clock == "realtime" or (clock == "auto" and rc.robot.name not in _SIMULATING)
+    return clock in ("realtime", "frame") or (clock == "auto" and rc.robot.name not in _SIMULATING)
 
 
 def cache_is_warm() -> bool:

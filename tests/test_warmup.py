@@ -24,6 +24,7 @@ def config(*overrides: str) -> Any:
 @pytest.mark.parametrize(("overrides", "needed"), [
     ((), False),  # the default: sim_rod on the simulated clock
     (("clock=realtime",), True),
+    (("clock=frame",), True),  # paced on mocap frames: a real-time trial too
     (("robot=franka", "perception=optitrack"), True),  # auto with real arms: realtime
     (("robot=der_rod",), False),
 ])

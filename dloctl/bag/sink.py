@@ -234,7 +234,7 @@ def sink_for_run(record: str, clock_kind: str, run_dir: Path, config_yaml: str) 
 
     kind = str(record)
     if kind == "auto":
-        kind = "mcap" if clock_kind == "realtime" and not _in_sweep() else "none"
+        kind = "mcap" if clock_kind in ("realtime", "frame") and not _in_sweep() else "none"
     if kind == "none":
         return None
     return BagSink(bag_path(run_dir, kind), kind, config_yaml, process=True)

@@ -306,7 +306,7 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
     pooled: dict[str, list[np.ndarray]] = {k: [] for k in ("dev", "mocap", "cmd", "skew", "rate")}
     for t in sweep.trials:
         summ = t.summary or {}
-        if summ.get("clock") != "realtime":  # a real-time trial without a trace (its set-up failed) still counts
+        if summ.get("clock") not in ("realtime", "frame"):  # a real-time trial without a trace (its set-up failed) still counts
             continue
         tr = t.trace
         dt = float((t.setup or {}).get("dt_s") or 0.01)
