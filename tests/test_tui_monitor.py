@@ -276,3 +276,20 @@ def test_monitor_bad_arguments(tmp_path: Path, monkeypatch, capsys, args: list[s
     assert dloctl_main(["monitor", *args]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err
+
+
+def test_monitor_without_a_terminal_is_refused_in_one_line(tmp_path: Path) -> None:
+    """`dloctl monitor RUN` with stdout a pipe (as a script or CI would run it): one line, exit 2, instead of
+    a TUI drawn into the pipe that never ends."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    shutil.copytree(Path(__file__).parent / "data" / "tui_run", run)
+    res = subprocess.run([sys.executable, "-m", "dloctl.cli", "monitor", str(run)], capture_output=True, text=True, timeout=120,
+                         stdin=subprocess.DEVNULL, cwd=tmp_path, env=dict(os.environ))
+    assert res.returncode == 2, res.stdout[-500:] + res.stderr[-500:]
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "monitor needs a terminal" in lines[0]

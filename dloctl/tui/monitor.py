@@ -127,6 +127,11 @@ def main(args: list[str]) -> int:
     else:
         return _fail(f"{path} is neither a run directory (setup.json, trace.jsonl or summary.json) "
                      "nor a battery (a directory of run directories)")
+    if not (sys.stdin.isatty() and sys.stdout.isatty()):  # a TUI on a pipe would draw escape codes and never end
+        if bag_view is not None:
+            shutil.rmtree(bag_view.parent, ignore_errors=True)
+        return _fail("monitor needs a terminal on stdin and stdout (this is a pipe or a file); read the run with "
+                     "`dloctl report`, `dloctl export` or the run directory's files instead")
     try:
         app.run()
     finally:
