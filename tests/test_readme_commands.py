@@ -419,9 +419,6 @@ def skip_reason(line: BashLine) -> str | None:
 
 def _param(line: BashLine) -> object:
     marks: list[pytest.MarkDecorator] = []
-    why = skip_reason(line)
-    if why:
-        marks.append(pytest.mark.skip(reason=f"README line {line.lineno} not run: {why}"))
     bug = next((r for prefix, r in README_BUGS.items() if line.text.startswith(prefix)), None)
     if bug:
         marks.append(pytest.mark.xfail(strict=True, reason=f"README line {line.lineno}: {bug}"))
@@ -442,7 +439,16 @@ def test_every_readme_bash_command_has_a_check():
     assert all(any(ln.text.startswith(p) for ln in BASH_LINES) for p in README_BUGS), "a README_BUGS entry matches no line"
 
 
-@pytest.mark.parametrize("line", [_param(ln) for ln in BASH_LINES])
+def test_the_lines_not_run_here_are_the_ones_other_tests_run():
+    """The lines SKIPPED names are not parametrized here (no skipped cases): they are the Quickstart's
+    venv/install/suite commands and the benchmarks, and the Quickstart's two install commands are exactly
+    the ones tests/test_install.py performs (`pip install .` then `pip install -e '.[dev]'`)."""
+    not_run = [ln.text for ln in BASH_LINES if skip_reason(ln) is not None]
+    assert "pip install ." in not_run and "pip install -e '.[dev]'" in not_run and "python -m pytest -n 2 -q" in not_run, not_run
+    assert all(skip_reason(ln) is None for ln in BASH_LINES if ln.text.startswith("dloctl "))  # every dloctl line is run
+
+
+@pytest.mark.parametrize("line", [_param(ln) for ln in BASH_LINES if skip_reason(ln) is None])
 def test_readme_bash_command(line: BashLine, tmp_path: Path, made_run: tuple[Path, subprocess.CompletedProcess[str]]) -> None:
     check_for(line)(Case(line, tmp_path, made_run))
 
