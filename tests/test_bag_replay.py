@@ -185,8 +185,8 @@ def test_replay_reproduces_a_recorded_simulated_run_bit_for_bit(tmp_path: Path) 
     each record, as the loop would record them: see docs/bags.md), replayed with its own config."""
     from omegaconf import OmegaConf
 
-    from dloctl.commands.bag import replay_main
     from dloctl.bag.sink import BagSink
+    from dloctl.commands.bag import replay_main
     from dloctl.config import compose_config
     from dloctl.loop.records import to_row
     from dloctl.loop.runner import build_trial
