@@ -37,10 +37,11 @@ def processes_in(cwd: Path) -> list[int]:
     return pids
 
 
-def plugin_site(root: Path, module: str, source: str, entry: str, env: dict[str, str]) -> dict[str, str]:
+def plugin_site(root: Path, module: str, source: str, entry: str, env: dict[str, str], group: str = "dloctl.robot") -> dict[str, str]:
     """An installed plugin without pip: ``module``.py holding ``source`` and a dist-info declaring
-    ``entry`` (e.g. ``"myrobot = myrobot_pkg:MyRobot"``) in the ``dloctl.robot`` group, in ``root/site``;
-    returns ``env`` with that folder first on PYTHONPATH (importlib.metadata finds the entry point)."""
+    ``entry`` (e.g. ``"myrobot = myrobot_pkg:MyRobot"``; several separated by newlines) in the entry-point
+    ``group``, in ``root/site``; returns ``env`` with that folder first on PYTHONPATH (importlib.metadata
+    finds the entry point)."""
     import os
 
     site = root / "site"
@@ -49,5 +50,5 @@ def plugin_site(root: Path, module: str, source: str, entry: str, env: dict[str,
     info = site / f"{module}-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module.replace('_', '-')}\nVersion: 0.1\n", encoding="utf-8")
-    (info / "entry_points.txt").write_text(f"[dloctl.robot]\n{entry}\n", encoding="utf-8")
+    (info / "entry_points.txt").write_text(f"[{group}]\n{entry}\n", encoding="utf-8")
     return {**env, "PYTHONPATH": os.pathsep.join([str(site), *filter(None, [env.get("PYTHONPATH")])])}

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import grimp
 import pytest
+from loop_helpers import plugin_site
 
 from dloctl import cli, commands
 
@@ -32,18 +33,9 @@ def main(args):
 
 
 def command_site(root: Path, module: str, source: str, entries: list[str]) -> dict[str, str]:
-    """An installed distribution without pip: ``module``.py holding ``source`` and a dist-info whose
-    ``[dloctl.command]`` group declares ``entries`` (e.g. ``"hello = hello_cmd:main"``), in ``root/site``;
-    returns the environment with that folder first on PYTHONPATH (importlib.metadata finds it there).
-    tests/loop_helpers.py's plugin_site does the same for ``[dloctl.robot]``."""
-    site = root / "site"
-    site.mkdir()
-    (site / f"{module}.py").write_text(source, encoding="utf-8")
-    info = site / f"{module}-0.1.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module.replace('_', '-')}\nVersion: 0.1\n", encoding="utf-8")
-    (info / "entry_points.txt").write_text("[dloctl.command]\n" + "\n".join(entries) + "\n", encoding="utf-8")
-    return {**ENV, "PYTHONPATH": os.pathsep.join([str(site), *filter(None, [ENV.get("PYTHONPATH")])])}
+    """An installed distribution without pip whose ``[dloctl.command]`` group declares ``entries`` (e.g.
+    ``"hello = hello_cmd:main"``): tests/loop_helpers.py's plugin_site for that group."""
+    return plugin_site(root, module, source, "\n".join(entries), ENV, group="dloctl.command")
 
 
 def dloctl(*args: str, cwd: Path, env: dict[str, str] = ENV) -> subprocess.CompletedProcess[str]:
