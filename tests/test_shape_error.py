@@ -57,6 +57,16 @@ def test_the_null_space_brings_the_whole_shape_where_the_markers_alone_do_not(tm
     assert off.shape_error_max_mm > 10.0 and max(off.end_angle_error_deg) > 90.0
     assert len(off.end_position_error_mm) == 2 and max(off.end_position_error_mm) <= off.shape_error_max_mm + 1e-9
     assert off.best_mean_error_mm <= off.final_mean_error_mm
+    # the trace's per-cycle whole-shape error: the node-wise max of the row's true shape (21 nodes) from the
+    # target's same nodes (shapes.json's 41 target nodes, every other one), recomputed from the files
+    import json
+
+    rows = [json.loads(ln) for ln in (tmp_path / "off" / "trace.jsonl").read_text().splitlines() if ln.strip()]
+    target = np.asarray(json.loads((tmp_path / "off" / "shapes.json").read_text())["target"])[::2]
+    for row in (rows[0], rows[len(rows) // 2], rows[-1]):
+        want = float(np.max(np.linalg.norm(np.asarray(row["true_shape"]) - target, axis=1))) * 1e3
+        assert row["shape_error_max_mm"] == pytest.approx(want, abs=1e-3)  # true_shape is rounded to 0.1 µm
+    assert rows[-1]["shape_error_max_mm"] <= off.shape_error_max_mm + 1e-6  # 21 of the summary's 41 nodes
     _, on = run_trial(tmp_path / "on", f"object={obj}", "seed=0", "controller.shape_gain=1")
     assert on.status == "converged" and on.final_mean_error_mm < 1.0
     assert on.shape_error_max_mm < 5.0 and max(on.end_angle_error_deg) < 5.0

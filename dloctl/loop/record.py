@@ -17,7 +17,7 @@ from dloctl.loop.task import SHAPE_NODES
 from dloctl.rod import Gamma0
 from dloctl.rod.so3 import log_so3
 
-__all__ = ["pose_list", "gamma_list", "shape_points", "build_record"]
+__all__ = ["pose_list", "gamma_list", "shape_points", "build_record", "target_nodes"]
 
 
 def pose_list(p: Pose) -> list[float]:
@@ -35,18 +35,23 @@ def shape_points(shape: Any, n: int = 41) -> list[list[float]]:
     return shape.p[node_rows(int(shape.p.shape[0]), n)].tolist()
 
 
-def _rounded_nodes(shape: Any, n: int) -> list[list[float]]:
-    """:func:`shape_points` rounded to 7 decimals (0.1 µm: a record's true shape) [m], world frame."""
-    return np.round(shape.p[node_rows(int(shape.p.shape[0]), n)], 7).tolist()
+def target_nodes(target_shape: Any) -> np.ndarray | None:
+    """The target shape's ``SHAPE_NODES`` nodes (the rows a record's true shape has) [m], or None when the
+    target shape is not known (a target given by points or a file)."""
+    return None if target_shape is None else np.asarray(target_shape.p[node_rows(int(target_shape.p.shape[0]), SHAPE_NODES)], dtype=float)
 
 
 def build_record(st: LoopState, seen: Sensed, done: Acted, *, wall_s: float, simulated: bool, world_shape: Any,
-                 stiffness_scale: float, jacobian_status: dict[str, Any]) -> IterationRecord:
+                 stiffness_scale: float, jacobian_status: dict[str, Any], target: np.ndarray | None = None) -> IterationRecord:
     """The record of cycle ``st.k``. ``wall_s``: wall time since the run started [s]; ``simulated``: the
     loop's clock is simulated (no wall-clock command stamp); ``world_shape``: the simulated object's
-    shape after the command (None on hardware)."""
+    shape after the command (None on hardware); ``target``: :func:`target_nodes` of the target shape
+    (None: unknown), for the cycle's whole-shape error."""
     held = bool(seen.hold_reason)
     frame, step = seen.frame, done.step
+    true_nodes = None if world_shape is None else world_shape.p[node_rows(int(world_shape.p.shape[0]), SHAPE_NODES)]
+    shape_max = (float(np.max(np.linalg.norm(true_nodes - target, axis=1))) * 1e3
+                 if true_nodes is not None and target is not None else math.nan)
     return IterationRecord(
         iteration=st.k, time_s=seen.now, wall_s=wall_s, errors_mm=seen.errors.tolist(),
         mean_error_mm=st.mean, max_error_mm=st.maxe,
@@ -55,7 +60,7 @@ def build_record(st: LoopState, seen: Sensed, done: Acted, *, wall_s: float, sim
         grippers=[pose_list(g) for g in seen.grippers], targets=[pose_list(t) for t in st.targets_out],
         gripper_rotations=[np.asarray(g.R, dtype=float).reshape(-1).tolist() for g in seen.grippers],
         model_shape=[] if step.model_shape is None else np.round(step.model_shape, 7).tolist(),
-        true_shape=_rounded_nodes(world_shape, SHAPE_NODES) if world_shape is not None else [],
+        true_shape=np.round(true_nodes, 7).tolist() if true_nodes is not None else [], shape_error_max_mm=shape_max,
         commands=np.asarray(done.twists).tolist(), sigma_min=done.sigma_min, cosine=done.cosine, gain=seen.gain,
         held=held, hold_reason=seen.hold_reason, frames_dropped=frame.dropped, timing_ms=done.timing,
         markers=frame.markers.tolist(), model_points=np.asarray(step.model_pts).tolist(), event=done.event,

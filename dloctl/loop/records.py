@@ -82,6 +82,7 @@ class IterationRecord:
     gripper_rotations: list[list[float]] = field(default_factory=list)  # per arm R row-major (9): exact, for bit-for-bit replay
     model_shape: list[list[float]] = field(default_factory=list)  # the model's rod at Γ̂0, 21 nodes evenly in s [m], world (0.1 µm); [] without a shape step
     true_shape: list[list[float]] = field(default_factory=list)  # simulation only: the object's equilibrium after this cycle, 21 nodes [m]
+    shape_error_max_mm: float = math.nan  # simulation with a known target shape: node-wise max of true_shape from the target's same nodes [mm]
     robot_status: dict[str, Any] = field(default_factory=dict)  # a ReportingRobot's status() (e.g. Franka success rates)
     jacobian_status: dict[str, Any] = field(default_factory=dict)  # an ObservingJacobian's status() (prediction errors, weight, trust)
     frame_latency_ms: float = math.nan  # the perception's own latency of this frame (exposure to receipt), if it measures one

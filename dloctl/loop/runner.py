@@ -64,7 +64,7 @@ from dloctl.loop.control import LoopControl
 from dloctl.loop.fanout import CLEANUP_ATTEMPTS, Fanout, WriteFailed, retry_interrupted, write_failure
 from dloctl.loop.policy import HOLD, RETREAT, UPDATE, HoldPolicy
 from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor
-from dloctl.loop.record import build_record, shape_points
+from dloctl.loop.record import build_record, shape_points, target_nodes
 from dloctl.loop.records import (
     STATUS_ERROR,
     STATUS_INTERRUPTED,
@@ -172,6 +172,7 @@ class Trial:
         """Set the task up (:func:`set_up_task`; ``sim``: the simulating robot, None on hardware)."""
         self.task = task = set_up_task(self.cfg.task, self.cfg.object.name, self.model, self.marker_s, self.rng, self.base, sim)
         self.target, self.target_shape = task.target, task.target_shape
+        self._target_nodes = target_nodes(task.target_shape)  # the trace's per-cycle whole-shape error
         self.target_poses: list[Pose] = list(task.target_poses)
         self.initial_shape = task.initial_shape
         self.plan, self.shape_plan = task.plan, task.shape_plan
@@ -516,7 +517,8 @@ class Trial:
         world_shape = self.world.shape if self.world is not None else None
         return build_record(st, seen, done, wall_s=wall_s, simulated=st.clock.simulated, world_shape=world_shape,
                             stiffness_scale=self._stiffness_scale(),
-                            jacobian_status=self.plugins.jacobian.status() if self.observing else {})
+                            jacobian_status=self.plugins.jacobian.status() if self.observing else {},
+                            target=self._target_nodes)
 
     def _after_cycle(self, st: LoopState, seen: Sensed, done: Acted) -> End | None:
         """The monitors after the command: a stop, the retreat's progress, the best error, the
