@@ -382,7 +382,11 @@ def check_mocap_serve(case: Case) -> None:
         banner = proc.stdout.readline() if proc.stdout else ""
     finally:
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
+        try:
+            out, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # never leave a server holding the README's port for the next test
+            proc.kill()
+            out, err = proc.communicate()
     assert "NatNet 4.1" in banner and "240 Hz" in banner, (banner, out, err[-2000:])
     assert "Traceback" not in err and proc.returncode in (0, 130), (proc.returncode, err[-2000:])
 
@@ -417,8 +421,15 @@ def skip_reason(line: BashLine) -> str | None:
     return next((why for prefix, why in SKIPPED.items() if line.text.startswith(prefix)), None)
 
 
+NETWORK_WORDS = ("mocap", "optitrack", "viz=foxglove", "twin", "robot=franka", "capture-target")
+
+
 def _param(line: BashLine) -> object:
     marks: list[pytest.MarkDecorator] = []
+    if any(w in line.text for w in NETWORK_WORDS):
+        # the README's lines use the default ports (Motive 1510/1511, Foxglove 8765): one at a time, on the
+        # worker that runs the real-time tests and the twin, whose servers use ports too
+        marks.append(pytest.mark.xdist_group("realtime"))
     bug = next((r for prefix, r in README_BUGS.items() if line.text.startswith(prefix)), None)
     if bug:
         marks.append(pytest.mark.xfail(strict=True, reason=f"README line {line.lineno}: {bug}"))
