@@ -399,7 +399,7 @@ def check_for(line: BashLine) -> Callable[[Case], None]:
     by_command: dict[str, Callable[[Case], None]] = {
         "--version": check_version, "sweep": check_sweep_plan, "plugins": check_plugins,
         "check-plugin": check_check_plugin, "capture-target": check_capture_unreachable,
-        "recover": check_recover_of_sim_run, "mocap": check_mocap_serve, "export": check_export,
+        "recover": check_recover_of_sim_run, "mocap": check_help, "export": check_export,  # serve: test_optitrack_perception (free port)
         "replay": check_replay, "monitor": check_help, "report": check_help,
     }
     if w[1] != "run":
