@@ -112,12 +112,12 @@ def test_the_checked_readers_refuse_a_newer_schema_and_read_older_files(tmp_path
     old = {k: v for k, v in s.items() if k not in ("schema_version", "compute_rate_hz")} | {"loop_rate_hz": 99.0}
     (tmp_path / "summary.json").write_text(json.dumps(old))
     data, problems, _ = read_summary(tmp_path / "summary.json")
-    assert problems == [] and data is not None and data["compute_rate_hz"] == 99.0  # old key mapped
+    assert problems == [] and isinstance(data, TrialSummary) and data.compute_rate_hz == 99.0  # old key mapped
     (tmp_path / "setup.json").write_text(json.dumps({**_setup().to_dict(), "schema_version": SCHEMA_VERSION + 1}))
     assert read_setup(tmp_path / "setup.json") is None
     recorded = Path(__file__).parent / "data" / "tui_run" / "setup.json"  # written before schema_version existed
-    setup = RunSetup.from_dict(read_setup(recorded) or {})
-    assert setup.schema_version == 0 and math.isnan(setup.gain_step) and setup.object
+    setup = read_setup(recorded)
+    assert isinstance(setup, RunSetup) and setup.schema_version == 0 and math.isnan(setup.gain_step) and setup.object
 
 
 def test_a_trace_line_is_the_flattened_row_and_reads_back_bit_for_bit() -> None:

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dloctl.loop.records import IterationRecord, TrialSummary
+from dloctl.loop.records import IterationRecord, RunSetup, TrialSummary
 from dloctl.loop.sinks import RunWriter
 from dloctl.sweep.metrics import exp_rate
 from dloctl.sweep.outcome import outcome_of
@@ -30,8 +30,8 @@ def write_trial(run_dir: Path, seed: int, rate: float, e0: float, status: str, c
     """A trial whose mean error decays as e0 exp(-rate t), written as the loop writes it (its first
     cycle's Jacobian taking ``first_jacobian_ms``, the iterations ``paused`` held by a pause)."""
     w = RunWriter(run_dir)
-    w.on_start({"object": "rubber_band", "task": "biarm", "seed": seed, "target": target,
-                "initial_mean_error_mm": e0})
+    w.on_start(RunSetup("rubber_band", "biarm", seed, 2, [0.25, 0.5, 0.75], 3, target, target, e0, 1.0, dt, str(run_dir),
+                        1e-3, 0.1, 0.5, [0.01, 1.0], 0.8).to_dict())
     errs = []
     for k in range(n):
         e = e0 * math.exp(-rate * k * dt)
@@ -91,7 +91,9 @@ def test_exp_rate_recovers_a_closed_form_decay() -> None:
     ],
 )
 def test_outcome_classes_follow_the_papers_thresholds(summary: dict | None, want: str) -> None:
-    assert outcome_of(summary) == want
+    rest = {"reason": "", "final_max_error_mm": None, "initial_mean_error_mm": None, "time_to_1mm_s": None,
+            "duration_s": 0.1, "wall_s": 0.1}  # the summary's other required keys: not what decides the class
+    assert outcome_of(None if summary is None else TrialSummary.from_dict({**rest, **summary})) == want
 
 
 def test_report_numbers_match_the_trial_summaries(sweep: Path) -> None:

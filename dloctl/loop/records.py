@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from typing import Any
 
@@ -24,7 +24,7 @@ from dloctl.jsonio import json_default
 __all__ = [
     "IterationRecord", "TrialSummary", "to_row", "row_json", "json_default", "read_trace", "upgrade_summary", "STATUS_CONVERGED",
     "STATUS_NOT_CONVERGED", "STATUS_SAFETY_STOP", "STATUS_INTERRUPTED", "STATUS_ERROR", "RENAMED_SUMMARY_KEYS",
-    "SCHEMA_VERSION", "RunSetup", "STATUSES", "from_row",
+    "SCHEMA_VERSION", "RunSetup", "STATUSES", "from_row", "schema_problems", "required_keys",
 ]
 
 SCHEMA_VERSION = 1  # of setup.json, trace.jsonl and summary.json; raised on an incompatible change
@@ -40,6 +40,8 @@ STATUSES = (STATUS_CONVERGED, STATUS_NOT_CONVERGED, STATUS_SAFETY_STOP, STATUS_I
 # Summary keys written by earlier versions -> today's name. ``loop_rate_hz`` was 1 / median compute time
 # of the updating cycles, which is what ``compute_rate_hz`` is now.
 RENAMED_SUMMARY_KEYS = {"loop_rate_hz": "compute_rate_hz"}
+# Rates added after the first summaries -> the duration [s] they are derived from for an older file
+DERIVED_SUMMARY_RATES = {"cycle_rate_hz": "duration_s", "wall_rate_hz": "wall_s"}
 
 
 @dataclass
@@ -147,10 +149,62 @@ def _from_dict(cls: Any, data: Mapping[str, Any], what: str) -> Any:
             if f.default is MISSING and f.default_factory is MISSING:
                 raise ValueError(f"{what}: missing key {f.name!r}")
             continue
-        v = data[f.name]
-        kwargs[f.name] = math.nan if v is None and f.type == "float" else v  # NaN is null on disk
+        kwargs[f.name] = _typed_value(data[f.name], str(f.type))
     kwargs["schema_version"] = version
     return cls(**kwargs)
+
+
+def _typed_value(value: Any, annotation: str) -> Any:
+    """A JSON value as its field's type holds it: a float field's ``null`` is NaN and its integer a float
+    (JSON writes 1.0 as 1 in some writers), so a float field always holds a float."""
+    if annotation in ("float", "float | None") and _is_int(value):
+        return float(value)
+    return math.nan if value is None and annotation == "float" else value
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return (_is_int(v) or isinstance(v, float)) and not (isinstance(v, float) and math.isinf(v))
+
+
+# What a JSON value must be for each field annotation of the run formats, and how a problem names it.
+# One table for every typed reader: a field whose annotation is not here fails :func:`schema_problems`.
+_VALUE_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "str": (lambda v: isinstance(v, str), "text"),
+    "int": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    "int | None": (lambda v: v is None or (_is_int(v) and v >= 0), "an integer >= 0 or null"),
+    "float": (lambda v: v is None or _is_number(v), "a number or null"),
+    "float | None": (lambda v: v is None or _is_number(v), "a number or null"),
+    "bool": (lambda v: isinstance(v, bool), "true or false"),
+    "list[float]": (lambda v: isinstance(v, list), "a list"),
+    "list[list[float]]": (lambda v: isinstance(v, list), "a list"),
+    "list[list[float]] | None": (lambda v: v is None or isinstance(v, list), "a list or null"),
+    "dict[str, Any]": (lambda v: isinstance(v, dict), "an object"),
+    "dict[str, Any] | None": (lambda v: v is None or isinstance(v, dict), "an object or null"),
+}
+
+
+def required_keys(cls: Any) -> tuple[str, ...]:
+    """The keys every file of dataclass ``cls`` holds: its fields without a default."""
+    return tuple(f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING)
+
+
+def schema_problems(cls: Any, data: Mapping[str, Any], file: str) -> list[str]:
+    """Why ``data`` is not a valid ``cls`` (:class:`RunSetup`, :class:`TrialSummary`) mapping, one line per
+    key naming it and what would be valid (``file`` begins each line); empty when it is one. Derived from
+    the dataclass's fields, so the check and the type cannot drift apart. Unknown keys are no problem
+    (a newer dloctl's additive keys); the schema version is :func:`_from_dict`'s."""
+    out = [f"{file} misses {key!r}" for key in required_keys(cls) if key not in data]
+    for f in fields(cls):
+        if f.name == "schema_version" or f.name not in data:
+            continue
+        valid, what = _VALUE_CHECKS[str(f.type)]
+        if not valid(data[f.name]):
+            out.append(f"{file}: {f.name!r} is {data[f.name]!r}, not {what}")
+    return out
 
 
 @dataclass
@@ -212,13 +266,20 @@ class TrialSummary:
 
 
 def upgrade_summary(data: Mapping[str, Any]) -> dict[str, Any]:
-    """A summary mapping with today's key names (``loop_rate_hz`` -> ``compute_rate_hz``); a key present
-    under both names keeps the new one's value."""
+    """A summary mapping in today's form: old key names mapped (``loop_rate_hz`` -> ``compute_rate_hz``;
+    a key present under both names keeps the new one's value), and the rates a summary from before them
+    lacks derived from its counts: ``cycle_rate_hz`` = iterations / ``duration_s``, ``wall_rate_hz`` =
+    iterations / ``wall_s`` [Hz] (NaN when there was no iteration or no time)."""
     out = dict(data)
     for old, new in RENAMED_SUMMARY_KEYS.items():
         if old in out:
             value = out.pop(old)
             out.setdefault(new, value)
+    n = out.get("iterations")
+    for key, duration in DERIVED_SUMMARY_RATES.items():
+        d = out.get(duration)
+        if key not in out and _is_int(n) and _is_number(d):
+            out[key] = n / d if n > 0 and d > 0 else None
     return out
 
 

@@ -19,13 +19,21 @@ Each problem is one short sentence naming the file and what is wrong with it.
 from __future__ import annotations
 
 import json
-import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dloctl.loop.records import SCHEMA_VERSION, TrialSummary, upgrade_summary
+from dloctl.loop.records import (
+    STATUSES,
+    IterationRecord,
+    RunSetup,
+    TrialSummary,
+    from_row,
+    required_keys,
+    schema_problems,
+    upgrade_summary,
+)
 
 __all__ = [
     "STATUSES",
@@ -36,25 +44,20 @@ __all__ = [
     "read_setup",
     "read_trace_checked",
     "check_trial_dir",
+    "trace_records",
 ]
 
-STATUSES = ("converged", "not_converged", "safety_stop", "error", "interrupted")
-# the fields every TrialSummary writes (its fields without a default)
-REQUIRED_SUMMARY_KEYS = ("status", "reason", "iterations", "final_mean_error_mm", "final_max_error_mm",
-                         "initial_mean_error_mm", "time_to_1mm_s", "duration_s", "wall_s")
-_NUMBERS = ("final_mean_error_mm", "final_max_error_mm", "initial_mean_error_mm", "time_to_1mm_s", "duration_s",
-            "wall_s", "mean_cosine", "stiffness_scale", "loop_rate_hz", "compute_rate_hz", "cycle_rate_hz",
-            "wall_rate_hz")  # a number, or null for NaN / not measured
-_COUNTS = ("iterations", "held_cycles", "fold_guard_cycles", "fold_barrier_cycles", "seed")  # integers >= 0
-_TEXTS = ("status", "reason", "object", "task", "traceback")
+REQUIRED_SUMMARY_KEYS = required_keys(TrialSummary)  # the fields every TrialSummary writes
 
 
 @dataclass
 class TrialCheck:
     """What :func:`check_trial_dir` found: the summary (None: missing or corrupt), the trace rows read
-    (complete lines only), and the problems that make the trial corrupt (empty: not corrupt)."""
+    (complete lines only, as on disk: the report's frames are built from them,
+    :func:`dloctl.sweep.collect.trace_frame`; :func:`trace_records` types them), and the problems that
+    make the trial corrupt (empty: not corrupt)."""
 
-    summary: dict[str, Any] | None
+    summary: TrialSummary | None
     rows: list[dict[str, Any]] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     summary_exists: bool = False
@@ -64,70 +67,67 @@ class TrialCheck:
         return bool(self.problems)
 
 
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_number(v: Any) -> bool:
-    return (isinstance(v, (int, float)) and not isinstance(v, bool)) and not (isinstance(v, float) and math.isinf(v))
-
-
 def summary_problems(data: Any) -> list[str]:
-    """Why ``data`` (a parsed summary.json) is not a valid summary; empty when it is."""
+    """Why ``data`` (a parsed summary.json, older key names allowed) is not a valid summary; empty when
+    it is. One line per key, naming it and what would be valid: the schema is :class:`TrialSummary`'s
+    fields (:func:`dloctl.loop.records.schema_problems`) and its status one of :data:`STATUSES`."""
     if not isinstance(data, dict):
         return [f"summary.json holds a JSON {type(data).__name__}, not an object"]
-    out = [f"summary.json misses {key!r}" for key in REQUIRED_SUMMARY_KEYS if key not in data]
-    for key in _TEXTS:
-        if key in data and not isinstance(data[key], str):
-            out.append(f"summary.json: {key!r} is {data[key]!r}, not text")
+    data = upgrade_summary(data)
+    out = schema_problems(TrialSummary, data, "summary.json")
     if isinstance(data.get("status"), str) and data["status"] not in STATUSES:
         out.append(f"summary.json: status {data['status']!r} is not one of {', '.join(STATUSES)}")
-    for key in _COUNTS:
-        if key in data and not (_is_int(data[key]) and data[key] >= 0):
-            out.append(f"summary.json: {key!r} is {data[key]!r}, not an integer >= 0")
-    for key in _NUMBERS:
-        if key in data and data[key] is not None and not _is_number(data[key]):
-            out.append(f"summary.json: {key!r} is {data[key]!r}, not a number or null")
-    if "snaps" in data and data["snaps"] is not None and not (_is_int(data["snaps"]) and data["snaps"] >= 0):
-        out.append(f"summary.json: 'snaps' is {data['snaps']!r}, not an integer >= 0 or null")
     return out
 
 
-def read_summary(path: Path) -> tuple[dict[str, Any] | None, list[str], bool]:
-    """(the summary, its problems, whether the file exists). The summary is None when the file is
-    missing, unreadable or has any problem."""
+def _json_of(path: Path, name: str) -> tuple[Any, list[str], bool]:
+    """(the parsed file, why it could not be read, whether it exists)."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
         return None, [], False
     except (OSError, UnicodeDecodeError) as err:
-        return None, [f"summary.json cannot be read ({type(err).__name__}: {err})"], True
+        return None, [f"{name} cannot be read ({type(err).__name__}: {err})"], True
     try:
-        data = json.loads(text)
+        return json.loads(text), [], True
     except ValueError as err:
-        return None, [f"summary.json is not valid JSON ({err})"], True
+        return None, [f"{name} is not valid JSON ({err})"], True
+
+
+def read_summary(path: Path) -> tuple[TrialSummary | None, list[str], bool]:
+    """(the summary, its problems, whether the file exists). The summary is None when the file is
+    missing, unreadable or has any problem (:func:`summary_problems`, or a newer schema version). An
+    older file reads: its key names are mapped and its missing rates derived (``upgrade_summary``)."""
+    data, problems, exists = _json_of(path, "summary.json")
+    if problems or not exists:
+        return None, problems, exists
     problems = summary_problems(data)
-    if not problems:
-        try:  # the typed reader has the last word (schema version, required fields)
-            TrialSummary.from_dict(data)
-        except (TypeError, ValueError) as err:
-            problems = [f"summary.json: {err}"]
-    return (None if problems else upgrade_summary(data)), problems, True
+    if problems:
+        return None, problems, True
+    try:  # the schema version (the keys and types are checked above)
+        return TrialSummary.from_dict(data), [], True
+    except (TypeError, ValueError) as err:
+        return None, [f"summary.json: {err}"], True
 
 
-def read_setup(path: Path) -> dict[str, Any] | None:
-    """setup.json as a mapping: None while it is missing or half written, or when it was written by a
-    newer dloctl (``schema_version`` above :data:`~dloctl.loop.records.SCHEMA_VERSION`). Keys are as
-    :class:`~dloctl.loop.records.RunSetup` names them; a consumer that needs the typed form calls
-    ``RunSetup.from_dict`` (older files lack some keys, which it fills with their defaults)."""
+def read_setup(path: Path) -> RunSetup | None:
+    """setup.json, typed: None while it is missing or half written, when it does not check (a key of
+    :class:`~dloctl.loop.records.RunSetup` missing or of the wrong type) or was written by a newer
+    dloctl (``schema_version`` above :data:`~dloctl.loop.records.SCHEMA_VERSION`). An older file reads,
+    the keys it lacks at their defaults."""
+    data, problems, exists = _json_of(path, "setup.json")
+    if problems or not exists or not isinstance(data, dict) or schema_problems(RunSetup, data, "setup.json"):
+        return None
     try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError):
+        return RunSetup.from_dict(data)
+    except (TypeError, ValueError):
         return None
-    if not isinstance(data, dict):
-        return None
-    version = data.get("schema_version", 0)
-    return data if isinstance(version, int) and version <= SCHEMA_VERSION else None
+
+
+def trace_records(rows: list[dict[str, Any]]) -> list[IterationRecord]:
+    """The typed records of trace rows (:func:`~dloctl.loop.records.from_row`); raises ``ValueError``
+    naming the first missing key."""
+    return [from_row(row) for row in rows]
 
 
 _ITERATION_PREFIX = re.compile(rb'^\{"iteration": (\d+), ')  # how the run writer's rows begin

@@ -20,9 +20,11 @@ from typing import Any
 
 import pandas as pd
 
+from dloctl.loop.records import RunSetup, TrialSummary
 from dloctl.loop.runfiles import check_trial_dir, read_setup
 
-__all__ = ["TrialRun", "SweepRuns", "load_sweep", "load_trial", "find_trial_dirs", "is_partial_dir", "TRACE_COLUMNS"]
+__all__ = ["TrialRun", "SweepRuns", "load_sweep", "load_trial", "find_trial_dirs", "is_partial_dir", "TRACE_COLUMNS",
+           "trace_frame"]
 
 # the trace columns the report uses (a trace row also holds poses, Γ0 and markers: not loaded)
 TRACE_COLUMNS = ("iteration", "time_s", "mean_error_mm", "max_error_mm", "cosine", "updated", "held", "hold_reason",
@@ -37,10 +39,14 @@ JACOBIAN_COLUMNS = {"weight": "jacobian_weight", "trust": "jacobian_trust", "mod
 
 @dataclass
 class TrialRun:
+    """One trial directory as read back: its typed summary and setup (None: missing, or not checking),
+    ``shapes.json``'s mapping (positions [m], world frame) and the trace's report columns
+    (:func:`trace_frame`)."""
+
     name: str
     path: Path
-    summary: dict[str, Any] | None
-    setup: dict[str, Any] | None
+    summary: TrialSummary | None
+    setup: RunSetup | None
     shapes: dict[str, Any] | None
     trace: pd.DataFrame
     problems: list[str] = field(default_factory=list)  # why the trial is corrupt (empty: it is not)
@@ -52,9 +58,8 @@ class TrialRun:
     @property
     def seed(self) -> int | None:
         for src in (self.summary, self.setup):
-            value = src.get("seed") if isinstance(src, dict) else None
-            if isinstance(value, int) and not isinstance(value, bool):
-                return value
+            if src is not None:
+                return src.seed
         m = re.search(r"_s(\d+)$", self.name)
         return int(m.group(1)) if m else None
 
@@ -70,8 +75,8 @@ class SweepRuns:
     def object(self) -> str:
         for t in self.trials:
             for src in (t.summary, t.setup):
-                if isinstance(src, dict) and src.get("object"):
-                    return str(src["object"])
+                if src is not None and src.object:
+                    return src.object
         return str(self.meta.get("object", ""))
 
 
@@ -91,7 +96,11 @@ def _status_value(status: Any, key: str) -> float | None:
     return float(v) if isinstance(v, int | float) else None
 
 
-def _trace(rows: list[dict[str, Any]]) -> pd.DataFrame:
+def trace_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """The report's frame of trace rows (the on-disk mappings, :func:`dloctl.loop.records.to_row`): one
+    row per iteration, the columns :data:`TRACE_COLUMNS`, the per-phase timings ``t_<phase>_ms`` [ms] and
+    the robot's and the Jacobian's status flattened (:data:`STATUS_COLUMNS`, :data:`JACOBIAN_COLUMNS`);
+    ``null`` is NaN. The one place that names trace columns for the report."""
     keys = rows[0].keys() if rows else []
     cols = [c for c in keys if c in TRACE_COLUMNS or (c.startswith("t_") and c.endswith("_ms"))]
     df = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
@@ -130,8 +139,8 @@ def load_trial(path: Path) -> TrialRun:
     check = check_trial_dir(path)
     setup = read_setup(path / "setup.json")
     if check.corrupt:
-        return TrialRun(path.name, path, None, setup, None, _trace([]), check.problems)
-    return TrialRun(path.name, path, check.summary, setup, _json(path / "shapes.json"), _trace(check.rows))
+        return TrialRun(path.name, path, None, setup, None, trace_frame([]), check.problems)
+    return TrialRun(path.name, path, check.summary, setup, _json(path / "shapes.json"), trace_frame(check.rows))
 
 
 RUN_FILES = ("summary.json", "setup.json", "trace.jsonl")

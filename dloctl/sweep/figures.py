@@ -179,10 +179,15 @@ def repeat_groups(sweep: SweepRuns) -> list[list[TrialRun]]:
     of two trials or more."""
     groups: dict[tuple[float, ...], list[TrialRun]] = {}
     for t in sweep.trials:
-        target = (t.setup or {}).get("target")
+        target = t.setup.target if t.setup is not None else None
         if target:
             groups.setdefault(tuple(np.asarray(target, dtype=float).ravel().tolist()), []).append(t)
     return sorted((g for g in groups.values() if len(g) > 1), key=len, reverse=True)
+
+
+def _target_points(trial: TrialRun) -> list[list[float]] | None:
+    """The trial's target marker points (n_c, 3) [m], world frame; None without a setup."""
+    return trial.setup.target if trial.setup is not None else None
 
 
 def _pts(data: Any) -> np.ndarray | None:
@@ -234,7 +239,7 @@ def repeatability(sweep: SweepRuns, path: Path, reference_shape: Any = None) -> 
         if final is not None:
             ax3.plot(*final.T, color=color, lw=1.2, label=f"seed {t.seed}: final shape")
             clouds.append(final)
-    target_pts = _mm((group[0].setup or {}).get("target"))
+    target_pts = _mm(_target_points(group[0]))
     desired = _mm((group[0].shapes or {}).get("target")) if _mm(reference_shape) is None else _mm(reference_shape)
     if desired is not None:
         ax3.plot(*desired.T, color="k", ls=":", lw=1.5, label="desired shape")
@@ -302,7 +307,7 @@ def shapes_3d(
             if p is not None:
                 (handles[label],) = ax.plot(*p.T, **style)
                 clouds.append(p)
-        target = _mm((t.setup or {}).get("target"))
+        target = _mm(_target_points(t))
         if target is not None:
             handles["target marker points"] = ax.scatter(*target.T, color="tab:green", marker="x", s=24)
             clouds.append(target)

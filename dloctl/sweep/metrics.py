@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from dloctl.loop.records import TrialSummary
 from dloctl.sweep.collect import SweepRuns, TrialRun
 from dloctl.sweep.outcome import CONVERGED_MM, FAILED_MM, outcome_of
 from dloctl.sweep.paper import PAPER_ARAP_COSINE, PAPER_COSINE
@@ -69,46 +70,33 @@ def exp_rate(time_s: np.ndarray, error_mm: np.ndarray, floor_mm: float = CONVERG
     return float(-slope), r2
 
 
-def _num(d: dict[str, Any] | None, key: str) -> float:
-    v = None if d is None else d.get(key)
-    return math.nan if v is None else float(v)
+def _finite_or_nan(value: float | None) -> float:
+    """A summary's optional number (``time_to_1mm_s``: None when never reached) as a float, NaN for None."""
+    return math.nan if value is None else float(value)
 
 
-def _int(d: dict[str, Any] | None, key: str) -> int | None:
-    v = None if d is None else d.get(key)
-    return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else int(v)
-
-
-def rates(s: dict[str, Any] | None) -> dict[str, float]:
+def rates(s: TrialSummary | None) -> dict[str, float]:
     """The summary's three rates [Hz], each named for what it measures:
 
     - ``compute_rate_hz``: 1000 / the median compute time [ms] of a cycle that took a shape step (the
       cycle without the robot step: what the controller could sustain). Older summaries call it
-      ``loop_rate_hz``; that key is read as this one.
+      ``loop_rate_hz``; the reader maps that key to this one.
     - ``cycle_rate_hz``: iterations / the loop clock's duration (simulated time in simulation): the
-      control rate the loop ran at. Derived as iterations / ``duration_s`` when the summary predates it.
+      control rate the loop ran at. The reader derives it as iterations / ``duration_s`` when the summary
+      predates it (:func:`dloctl.loop.records.upgrade_summary`).
     - ``wall_rate_hz``: iterations / wall-clock seconds. Derived as iterations / ``wall_s`` likewise.
     """
-    compute = _num(s, "compute_rate_hz")
-    if not math.isfinite(compute):
-        compute = _num(s, "loop_rate_hz")
-    n = _num(s, "iterations")
-    out = {"compute_rate_hz": compute}
-    for key, duration in (("cycle_rate_hz", "duration_s"), ("wall_rate_hz", "wall_s")):
-        value = _num(s, key)
-        if s is not None and key not in s:
-            d = _num(s, duration)
-            value = n / d if n > 0 and d > 0 else math.nan
-        out[key] = value
-    return out
+    if s is None:
+        return {"compute_rate_hz": math.nan, "cycle_rate_hz": math.nan, "wall_rate_hz": math.nan}
+    return {"compute_rate_hz": s.compute_rate_hz, "cycle_rate_hz": s.cycle_rate_hz, "wall_rate_hz": s.wall_rate_hz}
 
 
 def corrupt_row(sweep: str, run: TrialRun) -> dict[str, Any]:
     """The row of a trial whose files do not check: no number is taken from them."""
-    setup = run.setup or {}
+    setup = run.setup
     nan = math.nan
     return {
-        "sweep": sweep, "trial": run.name, "object": setup.get("object", ""), "task": setup.get("task", ""),
+        "sweep": sweep, "trial": run.name, "object": setup.object if setup else "", "task": setup.task if setup else "",
         "seed": run.seed, "outcome": "corrupt", "status": "corrupt", "initial_error_mm": nan,
         "final_mean_error_mm": nan, "final_max_error_mm": nan, "iterations": 0, "time_to_1mm_s": nan,
         "time_to_converge_s": nan, "duration_s": nan, "wall_s": nan, "exp_rate_per_s": nan, "exp_fit_r2": nan,
@@ -120,44 +108,80 @@ def corrupt_row(sweep: str, run: TrialRun) -> dict[str, Any]:
     }
 
 
-def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
-    if run.corrupt:
-        return corrupt_row(sweep, run)
-    s, tr = run.summary, run.trace
-    status = None if s is None else s.get("status")
-    final = _num(s, "final_mean_error_mm")
+def _trace_numbers(tr: pd.DataFrame) -> dict[str, float]:
+    """What the report takes from a trial's trace: the exponential rate [1/s] and its R² over the unheld
+    cycles, the lowest mean error [mm], and (jacobian=adaptive) the correction's mean weight and the
+    share of cycles that probed (trust < 1)."""
     rate, r2 = math.nan, math.nan
     if len(tr) and "mean_error_mm" in tr:
         rows = tr[~tr["held"].astype(bool)] if "held" in tr else tr
         rate, r2 = exp_rate(rows["time_s"].to_numpy(), rows["mean_error_mm"].to_numpy())
-    best = _num(s, "best_mean_error_mm")  # the runner's (unheld complete frames); a run from before it: the trace's
-    if not math.isfinite(best) and len(tr) and "mean_error_mm" in tr and tr["mean_error_mm"].notna().any():
-        best = float(tr["mean_error_mm"].min())
-    initial = _num(s, "initial_mean_error_mm")
-    if not math.isfinite(initial) and run.setup:
-        initial = _num(run.setup, "initial_mean_error_mm")
+    lowest = math.nan
+    if len(tr) and "mean_error_mm" in tr and tr["mean_error_mm"].notna().any():
+        lowest = float(tr["mean_error_mm"].min())
+    return {"exp_rate_per_s": rate, "exp_fit_r2": r2, "trace_best_mm": lowest,
+            "jacobian_weight_mean": float(tr["jacobian_weight"].mean()) if "jacobian_weight" in tr else math.nan,
+            "probing_share": float((tr["jacobian_trust"] < 1).mean()) if "jacobian_trust" in tr else math.nan}
+
+
+def _summary_numbers(s: TrialSummary | None, n_trace: int) -> dict[str, Any]:
+    """The row's columns taken from the summary (NaN, 0 or NA without one; ``iterations``: the trace's
+    length then)."""
+    if s is None:
+        return {"status": "incomplete", "final_mean_error_mm": math.nan, "final_max_error_mm": math.nan,
+                "iterations": n_trace, "time_to_1mm_s": math.nan, "time_to_converge_s": math.nan,
+                "duration_s": math.nan, "wall_s": math.nan, "mean_cosine": math.nan, **rates(None),
+                "held_cycles": 0, "stiffness_scale": math.nan, "fold_guard_cycles": 0, "fold_barrier_cycles": 0,
+                "snaps": None}
     return {
-        "sweep": sweep, "trial": run.name, "object": (s or run.setup or {}).get("object", ""),
-        "task": (s or run.setup or {}).get("task", ""), "seed": run.seed,
-        "outcome": outcome_of(s), "status": status or "incomplete",
-        "initial_error_mm": initial, "final_mean_error_mm": final, "final_max_error_mm": _num(s, "final_max_error_mm"),
-        "iterations": int(s["iterations"]) if s and s.get("iterations") is not None else len(tr),
-        "time_to_1mm_s": _num(s, "time_to_1mm_s"),
-        "time_to_converge_s": _num(s, "duration_s") if status == "converged" else math.nan,
-        "duration_s": _num(s, "duration_s"), "wall_s": _num(s, "wall_s"),
-        "exp_rate_per_s": rate, "exp_fit_r2": r2, "mean_cosine": _num(s, "mean_cosine"),
-        **rates(s), "held_cycles": int((s or {}).get("held_cycles") or 0),
-        "stiffness_scale": _num(s, "stiffness_scale"), "fold_guard_cycles": int((s or {}).get("fold_guard_cycles") or 0),
-        "fold_barrier_cycles": int((s or {}).get("fold_barrier_cycles") or 0),
-        "snaps": _int(s, "snaps"),  # None (NA): not simulated (or a run from before the field)
+        "status": s.status or "incomplete", "final_mean_error_mm": s.final_mean_error_mm,
+        "final_max_error_mm": s.final_max_error_mm, "iterations": s.iterations,
+        "time_to_1mm_s": _finite_or_nan(s.time_to_1mm_s),
+        "time_to_converge_s": s.duration_s if s.status == "converged" else math.nan,
+        "duration_s": s.duration_s, "wall_s": s.wall_s, "mean_cosine": s.mean_cosine, **rates(s),
+        "held_cycles": s.held_cycles, "stiffness_scale": s.stiffness_scale,
+        "fold_guard_cycles": s.fold_guard_cycles, "fold_barrier_cycles": s.fold_barrier_cycles,
+        "snaps": s.snaps,  # None (NA): not simulated (or a run from before the field)
+    }
+
+
+def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
+    """The trial's row of the report's table (:data:`dloctl.sweep.report.TRIAL_COLUMNS` order is the
+    report's): errors [mm], times [s], rates [Hz, 1/s]."""
+    if run.corrupt:
+        return corrupt_row(sweep, run)
+    s, setup = run.summary, run.setup
+    nums = _summary_numbers(s, len(run.trace))
+    trace = _trace_numbers(run.trace)
+    final = nums["final_mean_error_mm"]
+    # the runner's best (unheld complete frames); a run from before it: the trace's
+    best = s.best_mean_error_mm if s is not None else math.nan
+    if not math.isfinite(best):
+        best = trace["trace_best_mm"]
+    initial = s.initial_mean_error_mm if s is not None else math.nan
+    if not math.isfinite(initial) and setup is not None:
+        initial = setup.initial_mean_error_mm
+    named = s if s is not None else setup
+    return {
+        "sweep": sweep, "trial": run.name, "object": named.object if named else "",
+        "task": named.task if named else "", "seed": run.seed,
+        "outcome": outcome_of(s), "status": nums["status"],
+        "initial_error_mm": initial, "final_mean_error_mm": final, "final_max_error_mm": nums["final_max_error_mm"],
+        "iterations": nums["iterations"], "time_to_1mm_s": nums["time_to_1mm_s"],
+        "time_to_converge_s": nums["time_to_converge_s"], "duration_s": nums["duration_s"], "wall_s": nums["wall_s"],
+        "exp_rate_per_s": trace["exp_rate_per_s"], "exp_fit_r2": trace["exp_fit_r2"], "mean_cosine": nums["mean_cosine"],
+        "compute_rate_hz": nums["compute_rate_hz"], "cycle_rate_hz": nums["cycle_rate_hz"],
+        "wall_rate_hz": nums["wall_rate_hz"], "held_cycles": nums["held_cycles"],
+        "stiffness_scale": nums["stiffness_scale"], "fold_guard_cycles": nums["fold_guard_cycles"],
+        "fold_barrier_cycles": nums["fold_barrier_cycles"], "snaps": nums["snaps"],
         # the lowest mean error the trace reached, and how far above it the trial ended (a runaway: > 3 mm)
         "best_error_mm": best, "above_best_mm": final - best if math.isfinite(final) and math.isfinite(best) else math.nan,
         # the whole rod against the target shape (simulation): node-wise mean and max over 41 nodes [mm]
-        "shape_error_mean_mm": _num(s, "shape_error_mean_mm"), "shape_error_max_mm": _num(s, "shape_error_max_mm"),
+        "shape_error_mean_mm": s.shape_error_mean_mm if s is not None else math.nan,
+        "shape_error_max_mm": s.shape_error_max_mm if s is not None else math.nan,
         # jacobian=adaptive: the correction's mean weight and the share of cycles that probed (trust < 1)
-        "jacobian_weight_mean": float(tr["jacobian_weight"].mean()) if "jacobian_weight" in tr else math.nan,
-        "probing_share": float((tr["jacobian_trust"] < 1).mean()) if "jacobian_trust" in tr else math.nan,
-        "reason": (s or {}).get("reason", "no summary.json (not run, running, or killed)"),
+        "jacobian_weight_mean": trace["jacobian_weight_mean"], "probing_share": trace["probing_share"],
+        "reason": s.reason if s is not None else "no summary.json (not run, running, or killed)",
     }
 
 
@@ -305,11 +329,11 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
     rows: dict[str, dict[str, Any]] = {}
     pooled: dict[str, list[np.ndarray]] = {k: [] for k in ("dev", "mocap", "cmd", "skew", "rate")}
     for t in sweep.trials:
-        summ = t.summary or {}
-        if summ.get("clock") not in ("realtime", "frame"):  # a real-time trial without a trace (its set-up failed) still counts
+        summ = t.summary
+        if summ is None or summ.clock not in ("realtime", "frame"):  # a real-time trial without a trace (its set-up failed) still counts
             continue
         tr = t.trace
-        dt = float((t.setup or {}).get("dt_s") or 0.01)
+        dt = t.setup.dt_s if t.setup is not None and math.isfinite(t.setup.dt_s) and t.setup.dt_s else 0.01
 
         def col(name: str, frame: pd.DataFrame = tr) -> np.ndarray:
             return frame[name].dropna().to_numpy(dtype=float) if name in frame else np.zeros(0)
@@ -322,9 +346,7 @@ def realtime_table(sweep: SweepRuns) -> pd.DataFrame:
         for k, v in vals.items():
             pooled[k].append(v)
         n_over = int(tr["overrun"].fillna(False).astype(bool).iloc[1:].sum()) if "overrun" in tr and len(tr) else 0
-        final = summ.get("final_mean_error_mm")
-        rows[t.name] = _realtime_row(summ.get("status", ""), float(final) if isinstance(final, int | float) else math.nan,
-                                     len(tr), n_over, vals)
+        rows[t.name] = _realtime_row(summ.status, summ.final_mean_error_mm, len(tr), n_over, vals)
     if not rows:
         return pd.DataFrame()
     finals = np.array([float(r["final_mm"]) for r in rows.values()], dtype=float)

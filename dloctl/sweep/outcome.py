@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+
+from dloctl.loop.records import TrialSummary
 
 __all__ = ["CONVERGED_MM", "FAILED_MM", "OUTCOMES", "UNFINISHED_STATUSES", "outcome", "outcome_of"]
 
@@ -33,11 +34,10 @@ def outcome(status: str | None, final_mean_error_mm: float | None, crashed: bool
     return "above_1mm" if e <= FAILED_MM else "failed"
 
 
-def outcome_of(summary: dict[str, Any] | None) -> str:
-    """:func:`outcome` of a ``summary.json`` (None: no summary). A crash is an ``error`` summary with a
+def outcome_of(summary: TrialSummary | None) -> str:
+    """:func:`outcome` of a trial's summary (None: no summary). A crash is an ``error`` summary with a
     traceback (a bug) or one written before any cycle ran (set-up failed)."""
     if summary is None:
         return "incomplete"
-    status = summary.get("status")
-    crashed = status == "error" and (bool(summary.get("traceback")) or not summary.get("iterations"))
-    return outcome(status, summary.get("final_mean_error_mm"), crashed)
+    crashed = summary.status == "error" and (bool(summary.traceback) or not summary.iterations)
+    return outcome(summary.status, summary.final_mean_error_mm, crashed)

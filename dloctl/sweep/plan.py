@@ -79,7 +79,7 @@ def trial_status(trial_dir: Path) -> str | None:
     from dloctl.sweep.validate import read_summary
 
     summary, _, _ = read_summary(Path(trial_dir) / "summary.json")
-    status = None if summary is None else summary.get("status")
+    status = None if summary is None else summary.status
     return status if status in FINAL_STATUSES else None
 
 

@@ -59,10 +59,10 @@ class SweepWatcher:
         not final: that trial runs again on resume)."""
         from dloctl.loop.runfiles import read_summary
 
-        data, _, _ = read_summary(trial_dir / "summary.json")
-        if data is None:
+        summary, _, _ = read_summary(trial_dir / "summary.json")
+        if summary is None:
             return None
-        kind = outcome_of(data)
+        kind = outcome_of(summary)
         return None if kind == "incomplete" else kind
 
 

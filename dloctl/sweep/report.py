@@ -209,7 +209,7 @@ def _summary_sections(doc: Doc, sweep: SweepRuns, df: pd.DataFrame, s: dict[str,
           f"(markers never moved 3 mm within 10 cycles; not in Table II's mean): {_named(df[_no_cosine(df)]) or 'none'}.")
     doc.table(pd.DataFrame({"value": [s[k] for k in SUMMARY_LABELS]}, index=list(SUMMARY_LABELS.values())),
               index=True, row_formats={SUMMARY_LABELS[k]: SUMMARY_FORMATS.get(k, "d") for k in SUMMARY_LABELS})
-    tol = next((float(t.setup["tolerance_mm"]) for t in sweep.trials if isinstance(t.setup, dict) and t.setup.get("tolerance_mm")), math.nan)
+    tol = next((t.setup.tolerance_mm for t in sweep.trials if t.setup is not None and math.isfinite(t.setup.tolerance_mm) and t.setup.tolerance_mm), math.nan)
     tol_text = f"{tol:g} mm" if math.isfinite(tol) else "task.tolerance_mm"
     doc.p(f"How a trial ends: converged when the mean marker error stays below {tol_text} for the task's window of "
           "iterations (task.tolerance_mm, task.window); not converged on the timeout, the iteration limit or a stall; "

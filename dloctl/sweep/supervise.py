@@ -59,7 +59,7 @@ def died(trial_dir: Path) -> bool:
     if not started(trial_dir) or trial_status(trial_dir) is not None:
         return False
     summary, _, _ = read_summary(trial_dir / "summary.json")
-    if summary is not None and summary.get("status") == "interrupted":
+    if summary is not None and summary.status == "interrupted":
         return False  # stopped by a signal and said so: unfinished, runs again on the next resume
     return _busy(trial_dir) is None
 
