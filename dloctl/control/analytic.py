@@ -22,6 +22,10 @@ from dloctl.rod.ivp import PointPlan
 
 __all__ = ["AnalyticJacobian", "AnalyticConfig"]
 
+# an empty control-point plan and its outputs (the kernel's argument types, so no new specialisation)
+_NO_IDX, _NO_OFF = np.empty(0, dtype=np.int64), np.empty(0)
+_NO_ROWS, _NO_PTS = np.empty((0, 12)), np.empty((0, 3))
+
 
 @dataclass
 class AnalyticConfig:
@@ -47,6 +51,7 @@ class AnalyticJacobian:
         self._identity = True
 
     def _scales(self, model: RodModel) -> np.ndarray:
+        """(12,) column scales of ``model`` (:func:`characteristic_scales`), cached per model: do not modify."""
         if model is not self._scale_model:
             self._scale = characteristic_scales(model.length, model.characteristic_bending)
             self._scale_model = model
@@ -70,3 +75,17 @@ class AnalyticJacobian:
             J.reshape(k, 3, 12)[order] = J_sorted.reshape(k, 3, 12)
             pts[order] = pts_sorted
         return JacobianResult(J, self._scales(model).copy(), self.mask.copy(), pts, Pose(pe, Re), Je)
+
+    def end_block(self, model: RodModel, gamma0: Gamma0, columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J_end (6, 12), column scales (12,)) of :meth:`compute` at ``gamma0``, but only the columns
+        ``columns`` (12,) bool allows (within the plugin's mask; the others zero) and no control points.
+        The columns it does compute are bit-identical to :meth:`compute`'s: the control points are side
+        steps off the grid's integration, and each direction's tangent is its own arithmetic (tested in
+        tests/test_cycle_cost.py). The scales are the cached array: read only."""
+        g = model.grid
+        Je, pe, Re = np.empty((6, 12)), np.empty(3), np.empty((3, 3))
+        variational_jacobian(
+            gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, _NO_IDX, _NO_OFF, self.mask & columns,
+            _NO_ROWS, Je, _NO_PTS, pe, Re,
+        )
+        return Je, self._scales(model)

@@ -31,27 +31,38 @@ trials the barrier alone let snap now converge without a snap.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from dloctl.contracts import Jacobian, JacobianResult
+from dloctl.control.analytic import AnalyticJacobian
 from dloctl.control.linalg import singular_values_into
 from dloctl.rod import Gamma0, RodModel
 from dloctl.rod.ivp import PointPlan
 
-__all__ = ["fold_margin", "FoldGuard", "GuardResult"]
+__all__ = ["fold_margin", "end_block_margin", "FoldGuard", "GuardResult"]
 
 
 def fold_margin(jac: JacobianResult, length: float) -> float:
     """h = σ_min of the scaled (n0, m0) block of ``jac.J_end`` (NaN without J_end)."""
     if jac.J_end is None:
         return float("nan")
-    Y = jac.J_end[:, 6:] * jac.scale[6:]
+    return end_block_margin(jac.J_end, jac.scale, length)
+
+
+def end_block_margin(J_end: np.ndarray, scale: np.ndarray, length: float) -> float:
+    """h of :func:`fold_margin` from ``J_end`` (6, 12) and the column scales ``scale`` (12,); ``length`` [m]."""
+    Y = J_end[:, 6:] * scale[6:]
     Y[:3] /= length
     sig = np.empty(6)
     singular_values_into(Y, sig)  # compiled one-sided Jacobi (LAPACK's SVD costs ~8 us of overhead here)
     return float(sig[-1])
+
+
+# the Γ0 columns h depends on: (n0, m0); the exact path below differentiates only those
+_WRENCH_COLUMNS = np.arange(12) >= 6
 
 
 @dataclass
@@ -79,6 +90,9 @@ class FoldGuard:
         self.mask = mask.copy()
         self.rel_step = rel_step
         self._jac = jacobian  # the loop's own Jacobian plugin (it must provide J_end): the margin's derivatives
+        # the exact (analytic) Jacobian's h needs only its (n0, m0) columns of J_end, without control points:
+        # the same numbers for a third of the work (tests/test_cycle_cost.py checks them bit for bit)
+        self._exact = jacobian if type(jacobian) is AnalyticJacobian else None
         self.activations = 0
 
     def gradient(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray) -> np.ndarray:
@@ -93,13 +107,26 @@ class FoldGuard:
         coordinates: forward differences of h from the guard's own exact (analytic) Jacobians, k + 1 in
         all. The truncation error is ~ rel_step x h'' (1e-5 relative), the rounding error ~1e-10: the
         analytic Jacobian is exact to rounding, so central differences would buy nothing but cost."""
-        L = model.length
-        h0 = fold_margin(self._jac.compute(model, gamma, plan), L)
+        margin = self._margin_function(model, plan)
+        h0 = margin(gamma)
         out = np.empty(dirs.shape[1])
         for i in range(dirs.shape[1]):
             d = self.rel_step * dirs[:, i] * scale
-            out[i] = (fold_margin(self._jac.compute(model, gamma.perturbed(d), plan), L) - h0) / self.rel_step
+            if self._exact is not None and not d[3:].any():
+                # h does not depend on p0 (p feeds nothing back: the analytic J_end's (n0, m0) block is the
+                # same to the last bit), so the difference is h0 - h0: 0, or NaN as the old quotient was
+                out[i] = (h0 - h0) / self.rel_step
+            else:
+                out[i] = (margin(gamma.perturbed(d)) - h0) / self.rel_step
         return out
+
+    def _margin_function(self, model: RodModel, plan: PointPlan) -> Callable[[Gamma0], float]:
+        """Γ0 -> h from the guard's Jacobian: its (n0, m0) end block alone when it is the exact one, else
+        the whole Jacobian at ``plan``."""
+        L, exact = model.length, self._exact
+        if exact is not None:
+            return lambda g: end_block_margin(*exact.end_block(model, g, _WRENCH_COLUMNS), L)
+        return lambda g: fold_margin(self._jac.compute(model, g, plan), L)
 
     def apply(self, step: np.ndarray, jac: JacobianResult, model: RodModel, gamma: Gamma0, plan: PointPlan) -> GuardResult:
         h = fold_margin(jac, model.length)

@@ -1,0 +1,108 @@
+"""The control cycle's shortcuts give the same numbers as the work they replace, to the last bit.
+
+Each shortcut of issue 24 (fewer IVPs per cycle) is checked against the code path it stands in for, on
+the same inputs, with ``np.array_equal`` / ``==``: no tolerance, since the loop's trials must stay
+bit-identical (the golden check of a refactor compares every trace row)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dloctl.contracts import JacobianResult
+from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
+from dloctl.control.fold import FoldGuard, end_block_margin, fold_margin
+from dloctl.loop.task import tangent_frame
+from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
+from dloctl.rod.ivp import PointPlan, plan_points
+from dloctl.rod.so3 import exp_so3
+
+H = tangent_frame(np.array([1.0, 0.0, 0.0]))
+MARKERS = np.array([0.125, 0.25, 0.375])
+
+
+class WrappedAnalytic:
+    """The analytic Jacobian behind another type: the fold guard then takes its general path (whole
+    Jacobians at the plan), the reference for its exact shortcut."""
+
+    def __init__(self, inner: AnalyticJacobian) -> None:
+        self.inner, self.mask = inner, inner.mask
+
+    def compute(self, model: RodModel, gamma0: Gamma0, plan: PointPlan) -> JacobianResult:
+        return self.inner.compute(model, gamma0, plan)
+
+
+@pytest.fixture(scope="module")
+def near_fold() -> tuple[RodModel, Gamma0, PointPlan]:
+    """A soft strip bent between two grasped ends (h ~ 0.1), three markers: the ascent has a null space."""
+    model = RodModel.rectangular(0.5, 0.01, 0.01, 6.4e6, 0.5, 1100.0, n_segments=50)
+    end = (np.array([0.38, 0.03, 0.02]), exp_so3(np.array([0.1, 0.5, 0.2])) @ H)
+    shape = solve_clamped_clamped(model, (np.zeros(3), H), end)
+    return model, shape.gamma0, plan_points(model, MARKERS)
+
+
+def random_gammas(n: int, seed: int) -> list[Gamma0]:
+    rng = np.random.default_rng(seed)
+    return [Gamma0(0.1 * rng.normal(size=3), exp_so3(rng.normal(size=3)), 0.5 * rng.normal(size=3), 0.05 * rng.normal(size=3))
+            for _ in range(n)]
+
+
+@pytest.mark.parametrize("fixed", [[], ["n0.y", "m0.z"], ["p0", "R0"]])
+def test_end_block_equals_the_whole_jacobians_end_block(fixed: list[str]) -> None:
+    """J_end's (n0, m0) columns without control points and without the θ0 directions are the whole
+    Jacobian's to the last bit (control points are side steps; each direction's tangent is its own
+    arithmetic), for 8 points and for a mask with holes."""
+    model = RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0)
+    plan = plan_points(model, np.array([0.1, 0.2, 0.33, 0.4, 0.5, 0.55, 0.6, 0.7]))
+    jac = AnalyticJacobian(AnalyticConfig(fixed=fixed))
+    wrench = np.arange(12) >= 6
+    for g in random_gammas(40, seed=1):
+        full = jac.compute(model, g, plan)
+        Je, scale = jac.end_block(model, g, wrench)
+        assert full.J_end is not None
+        assert np.array_equal(Je[:, 6:], full.J_end[:, 6:])
+        assert not Je[:, :6].any()  # the columns not asked for are zero
+        assert np.array_equal(scale, full.scale)
+        assert end_block_margin(Je, scale, model.length) == fold_margin(full, model.length)
+
+
+def test_margin_does_not_depend_on_p0() -> None:
+    """The exact guard skips the p0 directions: h at p0 + d is h at p0 to the last bit (p feeds nothing back)."""
+    model = RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0)
+    plan = plan_points(model, np.array([0.2, 0.4]))
+    jac = AnalyticJacobian(AnalyticConfig())
+    for i, g in enumerate(random_gammas(20, seed=2)):
+        d = np.zeros(12)
+        d[i % 3] = 10.0 ** (-3 - i % 4)
+        assert fold_margin(jac.compute(model, g.perturbed(d), plan), model.length) == fold_margin(jac.compute(model, g, plan), model.length)
+
+
+def guards(zone: float, ascent_zone: float) -> tuple[FoldGuard, FoldGuard]:
+    exact = AnalyticJacobian(AnalyticConfig())
+    make: Any = lambda j: FoldGuard(zone, 0.0, 0.5, exact.mask, j, damping=1e-3, ascent_zone=ascent_zone,  # noqa: E731
+                                    ascent_rate=0.5, ascent_cap=1.0)
+    return make(exact), make(WrappedAnalytic(exact))
+
+
+@pytest.mark.parametrize(("zone", "ascent_zone"), [(10.0, 10.0), (0.0, 10.0), (10.0, 0.0)])
+def test_exact_guard_equals_the_general_guard(near_fold: tuple[RodModel, Gamma0, PointPlan], zone: float, ascent_zone: float) -> None:
+    """Barrier (full gradient), ascent alone (null space + the step's direction) and barrier alone: the
+    corrected step, margin and verdicts of the exact shortcut are the general path's, bit for bit."""
+    model, gamma, plan = near_fold
+    fast, slow = guards(zone, ascent_zone)
+    jac = AnalyticJacobian(AnalyticConfig()).compute(model, gamma, plan)
+    grad = slow.gradient(model, gamma, plan, jac.scale)
+    assert np.array_equal(fast.gradient(model, gamma, plan, jac.scale), grad)
+    h = fold_margin(jac, model.length)
+    rng = np.random.default_rng(3)
+    acted = []
+    for i in range(6):  # random steps, and steps down the margin's gradient (which the barrier must bend)
+        # a step down the gradient by twice the margin: the barrier's condition needs it bent
+        step = (1e-3 * rng.normal(size=12) if i % 2 else -2.0 * h / float(grad @ grad) * grad) * jac.scale
+        a, b = fast.apply(step, jac, model, gamma, plan), slow.apply(step, jac, model, gamma, plan)
+        assert np.array_equal(a.step, b.step)
+        assert (a.margin, a.active, a.barrier) == (b.margin, b.active, b.barrier)
+        acted.append(a.active)
+    assert any(acted)  # the zones contain h: the guard really acted
