@@ -383,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     if cmd not in names:
         return fail(f"unknown command {cmd!r}; valid: {', '.join(names)}")
     from dloctl.errors import DloctlError
-    from dloctl.loop.rundir import signals_as_interrupt
+    from dloctl.signals import signals_as_interrupt
 
     # for `run`, SIGTERM is Ctrl-C from here: an interrupt while starting up is one line and exit 130
     # (the other commands keep their own signal handling)

@@ -19,6 +19,10 @@ starts again. So:
 
 A job that receives SIGTERM ends its trial as ``interrupted`` (``dloctl.cli.run_job``). Elsewhere than on
 Linux there is no parent-death signal: only the group handling and the resume's lock checks protect.
+
+``stop_process`` is the bounded stop of a child (a signal, a wait, then SIGKILL) that the sweep's driver
+uses for its multirun's group and the twin battery for a twin. Signal *handlers* are
+``dloctl.signals``' (this module installs its SIGTERM handler through it).
 """
 
 from __future__ import annotations
@@ -28,13 +32,18 @@ import ctypes
 import ctypes.util
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
-__all__ = ["PARENT_ENV", "set_parent_death_signal", "die_with_parent", "stop_group_on_sigterm", "pass_on_to_workers"]
+from dloctl.signals import ignore, install
+
+__all__ = ["PARENT_ENV", "set_parent_death_signal", "die_with_parent", "stop_group_on_sigterm", "pass_on_to_workers",
+           "stop_process"]
 
 PARENT_ENV = "DLOCTL_SWEEP_PARENT"
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
@@ -116,7 +125,7 @@ def _others_in_group(pgrp: int) -> list[int]:
 def _stop_group(signum: int, frame: FrameType | None) -> None:
     """SIGTERM to the group (the workers end their trials as interrupted), wait for them up to
     GROUP_GRACE_S, then SIGKILL whatever is left of the group, this process last."""
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the group's signal reaches this process too
+    ignore(signal.SIGTERM)  # the group's signal reaches this process too
     pgrp = os.getpgrp()
     with contextlib.suppress(OSError):
         os.killpg(pgrp, signal.SIGTERM)
@@ -134,7 +143,7 @@ def stop_group_on_sigterm() -> bool:
     lead its group: that group is a shell's job, whose other members are not ours)."""
     if os.getpgrp() != os.getpid():
         return False
-    signal.signal(signal.SIGTERM, _stop_group)
+    install(signal.SIGTERM, _stop_group)
     return True
 
 
@@ -145,3 +154,29 @@ def pass_on_to_workers(local_children: bool) -> None:
         os.environ[PARENT_ENV] = str(os.getpid())
     else:
         os.environ.pop(PARENT_ENV, None)
+
+
+def stop_process(proc: subprocess.Popen[Any], sig: int, wait_s: float, group: bool = False,
+                 kill_wait_s: float | None = None) -> int:
+    """Stop a child within a bound: ``sig`` to it (``group``: to its whole process group, which it leads,
+    even if the child itself has ended: its group's other members may not have), wait up to ``wait_s``
+    [s] for it to end, then SIGKILL (the group) and wait up to ``kill_wait_s`` [s] (None: as long as it
+    takes). A child (group) that is already gone is not an error. Returns its exit code (negative: ended
+    by that signal); raises ``subprocess.TimeoutExpired`` only if it outlives the SIGKILL's wait."""
+    if not group and proc.poll() is not None:
+        return int(proc.returncode)
+    _send(proc, sig, group)
+    try:
+        proc.wait(timeout=wait_s)
+    except subprocess.TimeoutExpired:
+        _send(proc, signal.SIGKILL, group)
+        proc.wait(timeout=kill_wait_s)
+    return int(proc.returncode)
+
+
+def _send(proc: subprocess.Popen[Any], sig: int, group: bool) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        if group:
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)

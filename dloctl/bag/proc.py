@@ -16,11 +16,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dloctl.signals import ignore
+
 __all__ = ["main"]
 
 
 def main() -> int:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    ignore(signal.SIGINT)
     from dloctl.bag.sink import Recorder
 
     stream = sys.stdin.buffer

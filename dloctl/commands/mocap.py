@@ -10,10 +10,8 @@ import argparse
 import json
 import math
 import os
-import signal
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any, NoReturn
@@ -21,6 +19,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from dloctl.errors import ConfigError, HardwareError
+from dloctl.signals import sigterm_as_interrupt
 
 __all__ = ["mocap_main", "capture_target_main", "capture_points"]
 
@@ -92,24 +91,19 @@ def mocap_main(args: list[str]) -> int:
         source, what = _object_source(ns.object)
     emu = MotiveEmulator(source, version, ns.rate, ns.host, ns.command_port, ns.data_port, ns.multicast, faults=faults)
     emu.start()
-    if threading.current_thread() is threading.main_thread():  # SIGTERM stops the server like Ctrl-C
-
-        def _term(signum: int, _frame: object) -> None:
-            raise KeyboardInterrupt
-
-        signal.signal(signal.SIGTERM, _term)
     how = f"multicast {ns.multicast}:{emu.data_port}" if ns.multicast else "unicast"
     print(f"Motive emulator: NatNet {version[0]}.{version[1]} on {ns.host}:{emu.command_port}, {ns.rate:g} Hz, {how}, {what}; "
           "Ctrl-C stops", flush=True)
-    try:
-        end = time.perf_counter() + ns.duration if ns.duration > 0 else math.inf
-        while time.perf_counter() < end:
-            time.sleep(min(0.2, max(0.0, end - time.perf_counter())))
-    except KeyboardInterrupt:
-        pass
-    finally:
-        emu.stop()
-    print(f"sent {emu.frames_sent} frames ({emu.frames_dropped} dropped on purpose)", flush=True)
+    with sigterm_as_interrupt():  # SIGTERM stops the server like Ctrl-C
+        try:
+            end = time.perf_counter() + ns.duration if ns.duration > 0 else math.inf
+            while time.perf_counter() < end:
+                time.sleep(min(0.2, max(0.0, end - time.perf_counter())))
+        except KeyboardInterrupt:
+            pass
+        finally:
+            emu.stop()
+        print(f"sent {emu.frames_sent} frames ({emu.frames_dropped} dropped on purpose)", flush=True)
     return 0
 
 

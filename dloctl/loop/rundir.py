@@ -10,9 +10,8 @@
   once none of its descendants is alive; see ``live_descendants`` for how they are found.
 - ``check_writable``: before anything is built, the run directory can be created and written, and no
   component of its path is longer than the filesystem allows; otherwise one-line ``ConfigError``.
-- ``signals_as_interrupt``: SIGINT and SIGTERM both raise ``KeyboardInterrupt`` in the main thread;
-  ``last_signal()`` says which one it was ("SIGINT"/"SIGTERM", ``None`` if none since the handlers were
-  installed), so whoever catches the interrupt can write the reason (``interrupt_reason()``).
+- ``signals_as_interrupt`` and its companions (``last_signal``, ``interrupt_reason``, ...) are
+  ``dloctl.signals``' and re-exported here for the callers that import them from the run directory.
 """
 
 from __future__ import annotations
@@ -22,18 +21,30 @@ import errno
 import json
 import os
 import secrets
-import signal
 import socket
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+import types
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from types import FrameType, TracebackType
+from types import TracebackType
 from typing import Any
 
+from dloctl import signals as _signals
 from dloctl.errors import ConfigError, DloctlError
+from dloctl.signals import (
+    ended_before_signal,
+    interrupt_reason,
+    interrupted_by,
+    last_signal,
+    note_signal,
+    note_trial_ended,
+    signal_count,
+    signals_as_interrupt,
+    uses_interrupt_handler,
+)
 
 __all__ = [
     "LOCK_NAME",
@@ -502,124 +513,27 @@ def check_creatable(directory: str | os.PathLike[str]) -> Path:
 
 
 # ---------------------------------------------------------------------------------------------- signals
-
-_last_signal: str | None = None
-_signal_count = 0
-_signals_at_end: int | None = None  # signal_count() when the trial's summary was written; None: not yet
-
-
-def signal_count() -> int:
-    """Signals taken by ``signals_as_interrupt``'s handler since it was last entered (a loop compares two
-    readings: an increase is a signal during its run, whatever an earlier run left behind)."""
-    return _signal_count
+# The signal handling lives in dloctl.signals (one module for every process); its names are re-exported
+# above for the callers that still import them from here (dloctl.services, dloctl.commands.bag, tests).
+# dloctl.signals' counters and handler, read and set through this module by tests/test_run_faults.py
+_SIGNAL_STATE = ("_signal_count", "_last_signal", "_handler")
 
 
-def interrupted_by(err: BaseException, signals_before: int) -> bool:
-    """True if ``err`` is really an interrupt: a KeyboardInterrupt in its cause/context chain (one raised
-    inside compiled code surfaces as SystemError), or a signal taken since ``signal_count()`` read
-    ``signals_before``."""
-    seen: set[int] = set()
-    e: BaseException | None = err
-    while e is not None and id(e) not in seen:
-        if isinstance(e, KeyboardInterrupt):
-            return True
-        seen.add(id(e))
-        e = e.__cause__ or e.__context__
-    return _signal_count > signals_before
+class _RunDirModule(types.ModuleType):
+    """``rundir._signal_count`` / ``_last_signal`` / ``_handler`` read and set ``dloctl.signals``' own
+    (a test resets the counters here with ``monkeypatch.setattr``); to be dropped once nothing addresses
+    them here."""
+
+    def __getattr__(self, name: str) -> Any:
+        if name in _SIGNAL_STATE:
+            return getattr(_signals, name)
+        raise AttributeError(f"module {self.__name__!r} has no attribute {name!r}")
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in _SIGNAL_STATE:
+            setattr(_signals, name, value)
+        else:
+            super().__setattr__(name, value)
 
 
-def last_signal() -> str | None:
-    """Name of the signal ("SIGINT" or "SIGTERM") that interrupted the run, None if none did.
-
-    Reset when ``signals_as_interrupt`` is entered. A ``KeyboardInterrupt`` with ``last_signal() is None``
-    came from elsewhere (Python's own SIGINT handling outside the context, or raised by code).
-    """
-    return _last_signal
-
-
-def interrupt_reason() -> str:
-    """The summary's reason for an interrupted run: ``"interrupted by SIGTERM"`` etc."""
-    return f"interrupted by {_last_signal or 'SIGINT'}"
-
-
-def note_signal(signum: int) -> int:
-    """Count a SIGINT/SIGTERM taken for the current run (the first one names ``last_signal()``); returns
-    how many have been taken. ``_handler`` calls it, and so does a UI that takes the signals in its own
-    event loop instead (the terminal UI: no ``KeyboardInterrupt`` then, see ``uses_interrupt_handler``)."""
-    global _last_signal, _signal_count
-    _signal_count += 1
-    if _signal_count == 1:
-        _last_signal = signal.Signals(signum).name
-    return _signal_count
-
-
-def note_trial_ended() -> None:
-    """The trial has ended and its summary is written (the run writer calls this once it is): from now on
-    a signal is not the trial's. Under ``signals_as_interrupt`` the first one after this only prints a note
-    (closing the plugins and the bag finishes, and the summary stays as written) if no signal had come
-    before; another raises."""
-    global _signals_at_end
-    if _signals_at_end is None:
-        _signals_at_end = _signal_count
-
-
-def ended_before_signal(signals_before: int) -> bool:
-    """True if the trial's summary was written (:func:`note_trial_ended`) before any signal since
-    ``signal_count()`` read ``signals_before``: a signal that came afterwards must not rewrite it."""
-    return _signals_at_end is not None and _signals_at_end <= signals_before
-
-
-def uses_interrupt_handler(signum: int) -> bool:
-    """True if ``signals_as_interrupt`` currently handles ``signum`` in this process (so a UI may take it
-    over for the run and must hand it back afterwards)."""
-    return signal.getsignal(signum) is _handler
-
-
-def _handler(signum: int, frame: FrameType | None) -> None:
-    count = note_signal(signum)
-    if _signals_at_end == 0:  # the trial had ended by itself before this signal: its summary is kept either way
-        if count == 1:  # let its clean-up (closing the plugins, the bag) finish
-            print(f"dloctl: {signal.Signals(signum).name} after the trial had ended: finishing the clean-up, the summary "
-                  "stays as written; signal again to abort at once", file=sys.stderr, flush=True)
-            return
-        raise KeyboardInterrupt(f"interrupted again by {signal.Signals(signum).name}")
-    if count == 1:
-        raise KeyboardInterrupt(interrupt_reason())
-    if count == 2:
-        # the first one is still being handled (arms stopping, summary being written): let it finish
-        print("dloctl: stopping the arms and writing the summary; signal again to abort at once", file=sys.stderr, flush=True)
-        return
-    raise KeyboardInterrupt(f"interrupted again by {signal.Signals(signum).name}")
-
-
-@contextlib.contextmanager
-def signals_as_interrupt(signals: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)) -> Iterator[Callable[[], str | None]]:
-    """While inside, each of ``signals`` raises ``KeyboardInterrupt`` in the main thread (Ctrl-C's way).
-
-    The first signal raises; a second one while the first is being handled only prints a note (so the arms'
-    stop and the summary are not themselves interrupted); a third raises again. Once the trial has ended by
-    itself (:func:`note_trial_ended` before any signal), the first signal only prints a note and the next
-    raises. The previous
-    handlers are restored on exit. Outside the main thread (where handlers cannot be installed) this does
-    nothing. Yields ``last_signal``.
-    """
-    global _last_signal, _signal_count, _signals_at_end
-    if not _is_main_thread():
-        yield last_signal
-        return
-    _last_signal, _signal_count, _signals_at_end = None, 0, None
-    previous = {s: signal.getsignal(s) for s in signals}
-    for s in signals:
-        signal.signal(s, _handler)
-    try:
-        yield last_signal
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h if h is not None else signal.SIG_DFL)
-        _last_signal = None  # a later Ctrl-C outside the context is not this run's signal
-
-
-def _is_main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
+sys.modules[__name__].__class__ = _RunDirModule

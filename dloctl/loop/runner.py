@@ -74,7 +74,6 @@ from dloctl.loop.records import (
     TrialSummary,
 )
 from dloctl.loop.retreat import record_path, retreat_done, return_to_best, start_retreat
-from dloctl.loop.rundir import interrupt_reason, interrupted_by, signal_count
 from dloctl.loop.setup import build_robot, trial_context
 from dloctl.loop.sinks import Sink
 from dloctl.loop.state import Acted, LoopState, Sensed, StepResult
@@ -82,6 +81,7 @@ from dloctl.loop.step import ShapeStep
 from dloctl.loop.stop import Decision, End, StopMonitor
 from dloctl.loop.summary import setup_document, shape_error_of, trial_summary
 from dloctl.loop.task import SHAPE_NODES, initial_error_mm, set_up_task
+from dloctl.signals import interrupt_reason, interrupted_by, signal_count
 from dloctl.targets import target_document
 
 __all__ = ["Trial", "build_trial", "LoopClock", "ProgressMonitor", "CosineWindow", "CLEANUP_ATTEMPTS",
@@ -210,7 +210,7 @@ class Trial:
         """Run the trial to its end and return its summary; never raises for the trial's outcome.
 
         Ends: converged / not_converged / safety_stop from the loop; ``interrupted`` on a
-        ``KeyboardInterrupt`` anywhere in it (reason from :func:`dloctl.loop.rundir.interrupt_reason`,
+        ``KeyboardInterrupt`` anywhere in it (reason from :func:`dloctl.signals.interrupt_reason`,
         e.g. "interrupted by SIGTERM") or a :meth:`LoopControl.request_interrupt`; ``error`` when the
         run directory cannot be written (the reason names the file and the OS error, no traceback) or
         anything else raised (with its traceback unless it is a ``DloctlError``). In every case the
@@ -291,7 +291,7 @@ class Trial:
         A write that fails here turns the outcome into ``error`` (the run directory is incomplete) with the
         file and the OS error in the reason; if summary.json itself cannot be written, one line on stderr
         says so. Interrupts during the clean-up: under ``dloctl run`` a second SIGINT/SIGTERM only prints
-        a note (``dloctl.loop.rundir.signals_as_interrupt``); any ``KeyboardInterrupt`` that does arrive
+        a note (``dloctl.signals.signals_as_interrupt``); any ``KeyboardInterrupt`` that does arrive
         restarts the step it hit (stopping the arms, writing summary.json) up to ``CLEANUP_ATTEMPTS``
         times in all and skips shapes.json, so the summary is written unless interrupts keep coming.
         """

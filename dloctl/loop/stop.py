@@ -24,7 +24,7 @@ from dloctl.config import ControllerConfig, TaskConfig
 from dloctl.loop.control import LoopControl
 from dloctl.loop.progress import DivergenceGuard, ProgressMonitor
 from dloctl.loop.records import STATUS_CONVERGED, STATUS_INTERRUPTED, STATUS_NOT_CONVERGED, STATUS_SAFETY_STOP
-from dloctl.loop.rundir import interrupt_reason, signal_count
+from dloctl.signals import interrupt_reason, signal_count
 
 __all__ = ["End", "Decision", "StopMonitor"]
 
@@ -59,7 +59,7 @@ NOTHING = Decision()
 
 class StopMonitor:
     """Decides when a trial ends (see the module docstring). ``signals_at_start``: the process's signal
-    count when the trial started (:func:`dloctl.loop.rundir.signal_count`)."""
+    count when the trial started (:func:`dloctl.signals.signal_count`)."""
 
     def __init__(self, task: TaskConfig, controller: ControllerConfig, control: LoopControl, signals_at_start: int) -> None:
         self.task = task

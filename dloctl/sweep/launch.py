@@ -13,13 +13,14 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager, suppress
+from contextlib import contextmanager
 from pathlib import Path
 
 from dloctl.errors import ConfigError
+from dloctl.signals import sigterm_as_interrupt
 
 __all__ = ["hydra_quote", "launcher_overrides", "installed_launchers", "cores", "sweep_lock", "run_multirun", "log_tail",
-           "POLL_S", "interrupt_on_signal"]
+           "POLL_S"]
 
 # the extras that install each launcher (pyproject's optional dependencies)
 LAUNCHER_EXTRAS = {"ray": "ray", "submitit_slurm": "slurm", "submitit_local": "slurm"}
@@ -102,27 +103,14 @@ def sweep_lock(sweep_dir: Path) -> Iterator[None]:
         lock.release()
 
 
-def interrupt_on_signal(signum: int, frame: object) -> None:
-    """A signal handler: note the signal (the exit line names it) and raise KeyboardInterrupt, Ctrl-C's way."""
-    from dloctl.loop.rundir import interrupt_reason, note_signal
-
-    note_signal(signum)  # the one line at exit names the signal that came (SIGTERM, not "SIGINT")
-    raise KeyboardInterrupt(interrupt_reason())
-
-
 def _stop(child: subprocess.Popen[bytes]) -> None:
     """SIGTERM to the multirun's group (it stops its workers within GROUP_GRACE_S, then SIGKILLs them);
     if it is not gone within STOP_WAIT_S (a process that cannot run its handler: a loaded machine, a
     native call), SIGKILL the group: a stop is bounded whatever state the multirun is in. Workers outside
     the group still die with it (lifeline)."""
-    with suppress(ProcessLookupError):
-        os.killpg(child.pid, signal.SIGTERM)
-    try:
-        child.wait(timeout=STOP_WAIT_S)
-    except subprocess.TimeoutExpired:
-        with suppress(ProcessLookupError):
-            os.killpg(child.pid, signal.SIGKILL)
-        child.wait()
+    from dloctl.lifeline import stop_process
+
+    stop_process(child, signal.SIGTERM, STOP_WAIT_S, group=True)
 
 
 def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], None] | None = None,
@@ -146,17 +134,17 @@ def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], N
         child = subprocess.Popen([sys.executable, "-m", "dloctl.sweep", *hydra_args], stdout=log,
                                  stderr=subprocess.STDOUT, env=env, start_new_session=True)
     # SIGTERM (kill, a cancelled batch job) stops the multirun too, as Ctrl-C does
-    previous = signal.signal(signal.SIGTERM, interrupt_on_signal)
     try:
-        while child.poll() is None:
-            if on_poll:
-                on_poll()
-            time.sleep(POLL_S)
-    except BaseException:
-        _stop(child)
-        raise
+        with sigterm_as_interrupt():
+            try:
+                while child.poll() is None:
+                    if on_poll:
+                        on_poll()
+                    time.sleep(POLL_S)
+            except BaseException:
+                _stop(child)
+                raise
     finally:
-        signal.signal(signal.SIGTERM, previous)
         if on_poll:
             on_poll()
     return child.returncode

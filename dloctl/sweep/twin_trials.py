@@ -24,7 +24,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from dloctl.errors import ConfigError, HardwareError
-from dloctl.sweep.launch import interrupt_on_signal
+from dloctl.signals import sigterm_as_interrupt
 from dloctl.sweep.plan import TrialSpec, trial_status
 from dloctl.sweep.supervise import record_error, run_trials, say
 
@@ -47,17 +47,12 @@ def run_twin_trials(sweep_dir: Path, specs: list[TrialSpec], obj: str, task: str
     """Run ``specs`` one after the other, each against a fresh twin; returns the largest exit code of
     their multiruns (0 when all ran to an end). SIGTERM is Ctrl-C for the whole of it (while a twin starts
     or stops too): the twin is stopped, and a twin whose parent dies anyway dies with it (lifeline)."""
-    import signal
-
     require_twin()
-    previous = signal.signal(signal.SIGTERM, interrupt_on_signal)
-    try:
+    with sigterm_as_interrupt():
         code = 0
         for i, spec in enumerate(specs, 1):
             code = max(code, _one_trial(sweep_dir, spec, i, len(specs), obj, task, twin_args, args_with, quiet))
         return code
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _one_trial(sweep_dir: Path, spec: TrialSpec, i: int, n: int, obj: str, task: str, twin_args: list[str],

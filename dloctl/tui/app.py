@@ -26,10 +26,10 @@ from textual.timer import Timer
 from textual.widgets import Footer, Static
 from textual.worker import Worker, WorkerState
 
-from dloctl.loop import rundir
+from dloctl import signals as interrupts
 from dloctl.loop.control import LoopControl
 from dloctl.loop.records import STATUS_ERROR, IterationRecord, TrialSummary
-from dloctl.loop.rundir import interrupt_reason, signal_count
+from dloctl.signals import interrupt_reason, signal_count
 from dloctl.tui.confirm import ConfirmScreen
 from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
 from dloctl.tui.help import HelpScreen
@@ -169,7 +169,7 @@ class TrialApp(App[TrialSummary | None]):
         app), and they are handed back to it when the app unmounts."""
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
-            if rundir.uses_interrupt_handler(sig):
+            if interrupts.uses_interrupt_handler(sig):
                 previous = signal.getsignal(sig)
                 try:
                     loop.add_signal_handler(sig, self._on_signal, sig)
@@ -185,7 +185,7 @@ class TrialApp(App[TrialSummary | None]):
             signal.signal(sig, previous)
 
     def _on_signal(self, sig: signal.Signals) -> None:
-        count = rundir.note_signal(sig)
+        count = interrupts.note_signal(sig)
         if count == 1:
             if self.finished.is_set():
                 self.exit(self.summary)

@@ -27,7 +27,6 @@ from __future__ import annotations
 import math
 import select
 import shlex
-import signal
 import sys
 import textwrap
 import threading
@@ -194,24 +193,23 @@ def twin_main(args: list[str]) -> int:
     def on_signal(_sig: int, _frame: object) -> None:
         stop.set()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     from dloctl.lifeline import die_with_parent
+    from dloctl.signals import handling
 
-    die_with_parent()  # started by a sweep (DLOCTL_SWEEP_PARENT): SIGTERM (a clean stop) when it dies
-    try:
-        twin.start()
-        target, info = twin.write_files(out)
-        _announce(twin, target, info, nominal)
-        return _serve(twin, timed, stop)
-    except DloctlError as err:
-        print(f"dloctl twin: {err}", file=sys.stderr)
-        return 3
-    finally:
-        twin.stop()
-        if twin.options.record_sends and out.is_dir():
-            twin.write_sends(out)
-        for s, h in old.items():
-            signal.signal(s, h)
+    with handling(on_signal):  # SIGINT/SIGTERM: a clean stop of the twin's servers
+        die_with_parent()  # started by a sweep (DLOCTL_SWEEP_PARENT): SIGTERM (a clean stop) when it dies
+        try:
+            twin.start()
+            target, info = twin.write_files(out)
+            _announce(twin, target, info, nominal)
+            return _serve(twin, timed, stop)
+        except DloctlError as err:
+            print(f"dloctl twin: {err}", file=sys.stderr)
+            return 3
+        finally:
+            twin.stop()
+            if twin.options.record_sends and out.is_dir():
+                twin.write_sends(out)
 
 
 def _announce(twin: Any, target: Path, info: Path, nominal: bool) -> None:

@@ -53,14 +53,9 @@ class TwinProcess:
 
     def stop(self) -> int:
         """SIGINT, then wait (kill after 20 s). Returns the exit code."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-        return int(self.proc.returncode)
+        from dloctl.lifeline import stop_process
+
+        return stop_process(self.proc, signal.SIGINT, 20.0, kill_wait_s=10.0)
 
 
 def start_twin(args: list[str], out_dir: Path, timeout_s: float = 180.0) -> TwinProcess:
