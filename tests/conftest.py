@@ -17,3 +17,49 @@ def sim() -> Iterator[object]:
         yield server
     finally:
         server.close()
+
+
+# --- the digital-twin tests have the machine to themselves --------------------------------------------
+# A twin trial runs franky-sim's two arms at 1 kHz, the Motive emulator and the loop's libfranka threads on
+# the same two cores as the rest of the suite. Beside a CPU-heavy test on the other xdist worker, libfranka
+# measured a control_command_success_rate of 0.53 (the plugin's limit is 0.8) and the trial stopped: the
+# limit is right, the machine was busy. So a test marked ``twin`` runs alone: it takes a file lock
+# exclusively, every other test takes it shared for its whole protocol (setup, call, teardown), and a gate
+# lock keeps a waiting twin test from being starved by the other worker's next tests. The twin tests are
+# also moved to the end of the collection, where the other worker has usually finished its share.
+
+import fcntl  # noqa: E402
+import os  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+
+def _lock_dir() -> Path:
+    """One directory per pytest session, shared by its xdist workers (their parent is the controller)."""
+    session = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
+    d = Path(tempfile.gettempdir()) / f"dloctl-tests-{session}"
+    d.mkdir(exist_ok=True)
+    return d
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    items.sort(key=lambda item: item.get_closest_marker("twin") is not None)  # stable: twin tests last
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    exclusive = item.get_closest_marker("twin") is not None
+    d = _lock_dir()
+    with open(d / "gate", "a+") as gate, open(d / "machine", "a+") as machine:
+        if exclusive:
+            fcntl.flock(gate, fcntl.LOCK_EX)  # no new test starts on the other worker ...
+            fcntl.flock(machine, fcntl.LOCK_EX)  # ... and the one running there finishes first
+        else:
+            fcntl.flock(gate, fcntl.LOCK_SH)
+            fcntl.flock(machine, fcntl.LOCK_SH)
+            fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(machine, fcntl.LOCK_UN)
+            fcntl.flock(gate, fcntl.LOCK_UN)

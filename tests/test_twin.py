@@ -28,6 +28,10 @@ from dloctl.twin.mocap import quaternion, rotation
 from dloctl.twin.process import TwinProcess, start_twin
 from dloctl.twin.truth import HAND_TCP_T, from_pose6
 
+# the module's twin (franky-sim arms at 1 kHz: 0.6 of a core measured while idle) lives as long as the module: on the
+# worker that runs the real-time tests and the twin trials, never beside them on the other one
+pytestmark = pytest.mark.xdist_group("realtime")
+
 pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 from dloctl_plugins.robots.sim_rod import SimRodConfig, true_model  # noqa: E402  # the true cable's model, as the twin builds it
