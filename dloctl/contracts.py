@@ -33,6 +33,7 @@ __all__ = [
     "SimulationTruth",
     "DescribingEstimator",
     "JacobianResult",
+    "EquilibriumShape",
     "EstimatorInput",
     "Perception",
     "FrameWaiting",
@@ -155,12 +156,19 @@ class EstimatorInput:
     """What an estimator sees each cycle.
 
     Attributes:
-        frame: the current perception frame; error: (3 n_c,) p_obj - p_mes [m].
+        frame: the current perception frame; error: (3 n_c,) p_obj - p_mes [m] (world frame).
         grippers: current gripper poses (index 0 holds s = 0 when two arms, else the single arm holds
             s = L); previous: Γ̂0 of the previous cycle (None at t = 0); commanded: Γ0,k+1 of the previous
-            cycle; pinv: the previous cycle's K J^† in physical units (12, 3 n_c) or None.
+            cycle (None at t = 0).
+        step: (12,) the previous cycle's gain-scaled pseudo-inverse applied to this cycle's error,
+            (K J^†)_{k-1} ε_k, in Γ0's physical units (p0 [m], θ0 [rad], n0 [N], m0 [N m]): the step
+            eq. (2) would take from ``previous`` on the previous Jacobian (without the null-space term, fold
+            guard or trust region); None before the first step.
+        extra: plugin-specific data (nothing in the core writes it).
         wrenches: (n_arms, 6) what ``Robot.wrenches()`` read at the same instant as ``grippers`` (force [N]
             and moment [N m] the object exerts on each gripper, world frame), None if it measures none.
+        jacobian: the Jacobian the loop computed last cycle (at the Γ̂0 it then estimated, ``previous``),
+            None before the first one.
     """
 
     frame: Frame
@@ -171,6 +179,7 @@ class EstimatorInput:
     step: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     wrenches: np.ndarray | None = None
+    jacobian: JacobianResult | None = None
 
 
 @runtime_checkable
@@ -324,6 +333,20 @@ class Robot(Protocol):
         ...
 
 
+class EquilibriumShape(Protocol):
+    """An equilibrium of the simulated object as the core reads it (world frame, SI): ``p`` (k, 3) its
+    points [m] from s = 0 to s = L (the same k for every shape of one object: the Cosserat rod's grid
+    nodes, the discrete rod's clamp points and nodes, a recording's nodes); ``stable`` the stability
+    verdict (False: an unstable equilibrium the real object would snap away from; None: not checked).
+    ``dloctl.rod.ivp.RodShape``, ``sim_rod``/``der_rod``'s shapes and ``replay``'s recorded one have both."""
+
+    @property
+    def p(self) -> np.ndarray: ...
+
+    @property
+    def stable(self) -> bool | None: ...
+
+
 @runtime_checkable
 class SimulatedWorld(Protocol):
     """The simulated object a simulating robot moves (world frame, SI). ``shape`` is the current
@@ -331,8 +354,12 @@ class SimulatedWorld(Protocol):
     model error may put them off the configured ones), ``snaps`` the count of snap-throughs so far. ``equilibrium`` may raise ConvergenceError."""
 
     marker_s: np.ndarray
-    shape: Any
     snaps: int
+
+    @property
+    def shape(self) -> EquilibriumShape | None:
+        """The current equilibrium; None before the object is placed."""
+        ...
 
     def markers(self) -> np.ndarray:
         """(n_c, 3) true marker positions [m]."""
@@ -342,8 +369,9 @@ class SimulatedWorld(Protocol):
         """(s = 0 pose, s = L pose) of the object held by ``grippers`` (the clamp for s = 0 with one arm)."""
         ...
 
-    def equilibrium(self, start: Pose, end: Pose, guess: Any = None) -> Any:
-        """The object's stable equilibrium between two end poses (a RodShape)."""
+    def equilibrium(self, start: Pose, end: Pose, guess: Any = None) -> EquilibriumShape:
+        """The object's stable equilibrium between two end poses, warm-started from ``guess`` (a shape of
+        this world's own type) or from scratch with None."""
         ...
 
 

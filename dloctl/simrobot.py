@@ -19,11 +19,11 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import ClassVar, Generic, Protocol, TypeVar
+from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
 
-from dloctl.contracts import Pose
+from dloctl.contracts import EquilibriumShape, Pose  # EquilibriumShape: re-exported (branch following reads its p)
 from dloctl.errors import ConfigError, ConvergenceError, HardwareError
 from dloctl.rod import RodModel
 from dloctl.rod.so3 import exp_so3, log_so3
@@ -201,14 +201,6 @@ class SimulatedGrippers:
 
 
 # ---------------------------------------------------------------------------------------------- the branch
-class EquilibriumShape(Protocol):
-    """What branch following reads of an equilibrium: its points p (k, 3) [m], world frame (the same
-    k for every shape of one object)."""
-
-    @property
-    def p(self) -> np.ndarray: ...
-
-
 ShapeT = TypeVar("ShapeT", bound=EquilibriumShape)
 
 

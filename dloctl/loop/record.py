@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from dloctl.contracts import Pose
+from dloctl.contracts import EquilibriumShape, Pose
 from dloctl.loop.records import IterationRecord
 from dloctl.loop.shape_error import node_rows
 from dloctl.loop.state import Acted, LoopState, Sensed
@@ -30,7 +30,7 @@ def gamma_list(g: Gamma0) -> list[float]:
     return [*g.p0.tolist(), *log_so3(g.R0).tolist(), *g.n0.tolist(), *g.m0.tolist()]
 
 
-def shape_points(shape: Any, n: int = 41) -> list[list[float]]:
+def shape_points(shape: EquilibriumShape, n: int = 41) -> list[list[float]]:
     """``n`` evenly spaced node positions of a rod shape (for setup.json / shapes.json and plots) [m]."""
     return shape.p[node_rows(int(shape.p.shape[0]), n)].tolist()
 
@@ -41,7 +41,7 @@ def target_nodes(target_shape: Any) -> np.ndarray | None:
     return None if target_shape is None else np.asarray(target_shape.p[node_rows(int(target_shape.p.shape[0]), SHAPE_NODES)], dtype=float)
 
 
-def build_record(st: LoopState, seen: Sensed, done: Acted, *, wall_s: float, simulated: bool, world_shape: Any,
+def build_record(st: LoopState, seen: Sensed, done: Acted, *, wall_s: float, simulated: bool, world_shape: EquilibriumShape | None,
                  stiffness_scale: float, jacobian_status: dict[str, Any], target: np.ndarray | None = None) -> IterationRecord:
     """The record of cycle ``st.k``. ``wall_s``: wall time since the run started [s]; ``simulated``: the
     loop's clock is simulated (no wall-clock command stamp); ``world_shape``: the simulated object's

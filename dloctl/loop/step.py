@@ -138,8 +138,8 @@ class ShapeStep:
         it holds for (an adapting estimator's adapted copy, else the configured one)."""
         data = EstimatorInput(frame, eps, grippers, st.gamma_hat, st.gamma_next,
                               None if st.gain_pinv_prev is None else st.gain_pinv_prev @ eps,
-                              extra={"jacobian": st.jac_prev},
-                              wrenches=None if st.wrenches is None else np.asarray(st.wrenches, dtype=float))
+                              wrenches=None if st.wrenches is None else np.asarray(st.wrenches, dtype=float),
+                              jacobian=st.jac_prev)
         gamma_hat = self.estimator.initialize(data) if st.gamma_hat is None else self.estimator.update(data)
         return gamma_hat, (self.estimator.model if self.adapting else self.model)
 
