@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import math
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -89,7 +90,7 @@ def _one_trial(sweep_dir: Path, spec: TrialSpec, i: int, n: int, obj: str, task:
             (twin_dir / "twin.log").write_text("\n".join(twin.lines) + "\n", encoding="utf-8")
     summary, _, _ = read_summary(sweep_dir / spec.name / "summary.json")
     if summary is not None and trial_status(sweep_dir / spec.name) is not None:
-        final = summary.get("final_mean_error_mm")
-        shown = f"{float(final):.3f} mm" if isinstance(final, int | float) else "none"
-        say(f"{spec.name}: {summary.get('status')}, final mean error {shown}")
+        final = summary.final_mean_error_mm  # a typed summary: a null on disk reads as NaN
+        shown = "none" if math.isnan(final) else f"{final:.3f} mm"
+        say(f"{spec.name}: {summary.status}, final mean error {shown}")
     return code
