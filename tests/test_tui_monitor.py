@@ -83,10 +83,10 @@ def test_follower_reads_only_complete_lines(tmp_path: Path) -> None:
     a, b = _lines(rows[:2])
     trace.write_bytes(a + b[:10])
     f = TraceFollower(tmp_path)
-    assert [r["iteration"] for r in f.poll()] == [rows[0]["iteration"]]
+    assert [r.iteration for r in f.poll()] == [rows[0]["iteration"]]
     with open(trace, "ab") as fh:
         fh.write(b[10:])
-    assert [r["iteration"] for r in f.poll()] == [rows[1]["iteration"]]
+    assert [r.iteration for r in f.poll()] == [rows[1]["iteration"]]
     assert f.poll() == [] and f.rows_read == 2 and f.summary is None and f.setup is None
 
 

@@ -222,8 +222,8 @@ def test_rates_are_named_for_what_they_measure_and_old_summaries_still_read() ->
     summary = TrialSummary.from_dict(old)
     assert summary.compute_rate_hz == old["loop_rate_hz"] and summary.loop_rate_hz == old["loop_rate_hz"]
     assert math.isnan(summary.cycle_rate_hz) and summary.status == old["status"]
-    view.end(old)
-    assert view.summary is not None and view.summary["compute_rate_hz"] == old["loop_rate_hz"]
+    view.end(summary)
+    assert view.summary is summary and view.status() == (old["status"].replace("_", " "), old["reason"])
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ __all__ = [
     "IterationRecord", "TrialSummary", "to_row", "row_json", "json_default", "read_trace", "upgrade_summary", "STATUS_CONVERGED",
     "STATUS_NOT_CONVERGED", "STATUS_SAFETY_STOP", "STATUS_INTERRUPTED", "STATUS_ERROR", "RENAMED_SUMMARY_KEYS",
     "SCHEMA_VERSION", "RunSetup", "STATUSES", "from_row", "schema_problems", "required_keys",
+    "derive_summary_rates", "DERIVED_SUMMARY_RATES",
 ]
 
 SCHEMA_VERSION = 1  # of setup.json, trace.jsonl and summary.json; raised on an incompatible change
@@ -266,15 +267,21 @@ class TrialSummary:
 
 
 def upgrade_summary(data: Mapping[str, Any]) -> dict[str, Any]:
-    """A summary mapping in today's form: old key names mapped (``loop_rate_hz`` -> ``compute_rate_hz``;
-    a key present under both names keeps the new one's value), and the rates a summary from before them
-    lacks derived from its counts: ``cycle_rate_hz`` = iterations / ``duration_s``, ``wall_rate_hz`` =
-    iterations / ``wall_s`` [Hz] (NaN when there was no iteration or no time)."""
+    """A summary mapping with today's key names (``loop_rate_hz`` -> ``compute_rate_hz``); a key present
+    under both names keeps the new one's value."""
     out = dict(data)
     for old, new in RENAMED_SUMMARY_KEYS.items():
         if old in out:
             value = out.pop(old)
             out.setdefault(new, value)
+    return out
+
+
+def derive_summary_rates(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A summary mapping with the rates a summary from before them lacks derived from its counts:
+    ``cycle_rate_hz`` = iterations / ``duration_s``, ``wall_rate_hz`` = iterations / ``wall_s`` [Hz]
+    (null: no iteration or no time); a rate the file has, or one that cannot be derived, is left as it is."""
+    out = dict(data)
     n = out.get("iterations")
     for key, duration in DERIVED_SUMMARY_RATES.items():
         d = out.get(duration)
@@ -328,18 +335,29 @@ def row_json(record: IterationRecord) -> bytes:
     return orjson.dumps(row, default=json_default, option=_ORJSON_OPTIONS)
 
 
-def from_row(row: Mapping[str, Any]) -> IterationRecord:
+def from_row(row: Mapping[str, Any], partial: bool = False) -> IterationRecord:
     """The IterationRecord of an on-disk trace row (:func:`to_row`'s inverse: the flattened
-    ``error_i_mm`` / ``t_*_ms`` columns are dropped, ``null`` floats become NaN)."""
-    names = {f.name: f for f in fields(IterationRecord)}
+    ``error_i_mm`` / ``t_*_ms`` columns are dropped, ``null`` floats become NaN). Raises ``ValueError``
+    naming the first missing key; ``partial``: a row that lacks keys every record has (a hand-written or
+    trimmed trace) reads with them unknown instead: NaN, ``[]``, or -1 for ``iteration``."""
     kwargs: dict[str, Any] = {}
     for k, v in row.items():
-        if k in names:
-            kwargs[k] = math.nan if v is None and names[k].type == "float" else v
-    missing = [n for n, f in names.items() if n not in kwargs and f.default is MISSING and f.default_factory is MISSING]
-    if missing:
-        raise ValueError(f"trace row: missing key {missing[0]!r}")
+        f = _RECORD_FIELD_TYPES.get(k)
+        if f is not None:
+            kwargs[k] = math.nan if v is None and f == "float" else v
+    for name in _REQUIRED_RECORD_FIELDS:
+        if name not in kwargs:
+            if not partial:
+                raise ValueError(f"trace row: missing key {name!r}")
+            kwargs[name] = _UNKNOWN[_RECORD_FIELD_TYPES[name]]()
     return IterationRecord(**kwargs)
+
+
+_RECORD_FIELD_TYPES = {f.name: str(f.type) for f in fields(IterationRecord)}
+_REQUIRED_RECORD_FIELDS = required_keys(IterationRecord)
+# a partial row's missing required field, by annotation (iteration -1: not numbered)
+_UNKNOWN: dict[str, Callable[[], Any]] = {"int": lambda: -1, "float": lambda: math.nan, "list[float]": list,
+                                          "list[list[float]]": list}
 
 
 def read_trace(path: str) -> list[dict[str, Any]]:

@@ -29,6 +29,7 @@ from dloctl.loop.records import (
     IterationRecord,
     RunSetup,
     TrialSummary,
+    derive_summary_rates,
     from_row,
     required_keys,
     schema_problems,
@@ -97,7 +98,8 @@ def _json_of(path: Path, name: str) -> tuple[Any, list[str], bool]:
 def read_summary(path: Path) -> tuple[TrialSummary | None, list[str], bool]:
     """(the summary, its problems, whether the file exists). The summary is None when the file is
     missing, unreadable or has any problem (:func:`summary_problems`, or a newer schema version). An
-    older file reads: its key names are mapped and its missing rates derived (``upgrade_summary``)."""
+    older file reads: its key names are mapped (``upgrade_summary``) and the rates it lacks derived
+    (:func:`~dloctl.loop.records.derive_summary_rates`)."""
     data, problems, exists = _json_of(path, "summary.json")
     if problems or not exists:
         return None, problems, exists
@@ -105,7 +107,7 @@ def read_summary(path: Path) -> tuple[TrialSummary | None, list[str], bool]:
     if problems:
         return None, problems, True
     try:  # the schema version (the keys and types are checked above)
-        return TrialSummary.from_dict(data), [], True
+        return TrialSummary.from_dict(derive_summary_rates(data)), [], True
     except (TypeError, ValueError) as err:
         return None, [f"summary.json: {err}"], True
 

@@ -21,7 +21,7 @@ from dloctl.tui.help import HelpScreen
 from dloctl.tui.plots import ErrorPlot
 from dloctl.tui.runstatus import DIED, MONITOR_HELP, died_detail, display_path, run_status
 from dloctl.tui.text import STATE_STYLES, errors_text, fmt, status_text
-from dloctl.tui.view import TrialView, num
+from dloctl.tui.view import TrialView
 
 __all__ = ["BatteryApp", "trial_row", "COLUMNS"]
 
@@ -36,9 +36,8 @@ def trial_row(follower: TraceFollower) -> tuple[str, str, str, str, str, str]:
     so far, as ``running`` or, when the trial's owning process is gone, ``died``."""
     s = follower.summary
     if s is not None:
-        status = str(s.get("status", "?")).replace("_", " ")
-        return (follower.run_dir.name, status, fmt(s.get("final_mean_error_mm")), fmt(s.get("final_max_error_mm")),
-                str(s.get("iterations", "-")), str(s.get("reason") or ""))
+        return (follower.run_dir.name, s.status.replace("_", " "), fmt(s.final_mean_error_mm), fmt(s.final_max_error_mm),
+                str(s.iterations), s.reason)
     owner = follower.owner()
     dead = owner is not None and not owner.alive
     r = follower.last_row
@@ -46,10 +45,10 @@ def trial_row(follower: TraceFollower) -> tuple[str, str, str, str, str, str]:
         if dead:
             return follower.run_dir.name, DIED, "-", "-", "0", died_detail(owner.pid)  # type: ignore[union-attr]  # dead: not None
         return follower.run_dir.name, "waiting", "-", "-", "0", ""
-    held = str(r.get("hold_reason") or "")
+    held = r.hold_reason or ""
     detail = died_detail(owner.pid) if dead else f"holding: {held}" if held else ""  # type: ignore[union-attr]  # dead: not None
-    return (follower.run_dir.name, DIED if dead else "running", fmt(r.get("mean_error_mm")), fmt(r.get("max_error_mm")),
-            str(int(num(r.get("iteration", -1))) + 1), detail)
+    return (follower.run_dir.name, DIED if dead else "running", fmt(r.mean_error_mm), fmt(r.max_error_mm),
+            str(r.iteration + 1), detail)
 
 
 def _natural_key(name: Any) -> list[Any]:
@@ -178,8 +177,7 @@ class BatteryApp(App[None]):
             status.append(f"   {self.selected}", "grey70")
             self.query_one("#sel-status", Static).update(status)
         self.query_one(ErrorPlot).border_subtitle = (
-            f"{self.selected}: {view.setup.get('object', '?')} seed {view.setup.get('seed', '?')}"
-            if view.setup else str(self.selected))
+            f"{self.selected}: {f.setup.object} seed {f.setup.seed}" if f.setup is not None else str(self.selected))
 
     def action_help(self) -> None:
         self.push_screen(HelpScreen(MONITOR_HELP))

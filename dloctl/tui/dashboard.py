@@ -30,7 +30,7 @@ PLOTS_MIN_SIZE = (SIDE_WIDTH + 36, 17)
 
 def side_lines(view: TrialView, compact: bool) -> int:
     """Rows the four text panels take (borders included), full or ``compact``."""
-    arms = len((view.latest or {}).get("grippers") or []) or int(view.setup.get("arms") or 2)
+    arms = (len(view.record.grippers or []) if view.record is not None else 0) or int(view.setup.get("arms") or 2)
     errors = view.n_points + 4
     timing = 1 + len(period_lines(view)) + (3 if compact else 6)
     stability = 5 + (jacobian_line(view) is not None)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dloctl.loop.records import IterationRecord, RunSetup, TrialSummary, from_row
 from dloctl.loop.runfiles import read_setup, read_summary
 
 __all__ = ["TraceFollower", "OwnerState", "is_run_dir", "is_battery", "battery_trials", "newest_run", "config_timeout_s"]
@@ -94,22 +95,25 @@ class TraceFollower:
     """Incremental reader of one run directory.
 
     Each :meth:`poll` reads only the bytes appended to ``trace.jsonl`` since the last one; a line not yet
-    terminated by a newline (being written, or torn by a killed run) waits for the next poll.
+    terminated by a newline (being written, or torn by a killed run) waits for the next poll. What it
+    reads is typed: the setup a :class:`RunSetup`, the rows :class:`IterationRecord` (a row lacking keys
+    reads with them unknown: :func:`~dloctl.loop.records.from_row`'s ``partial``), the summary a
+    :class:`TrialSummary`.
     """
 
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = Path(run_dir)
-        self.setup: dict[str, Any] | None = None
-        self.summary: dict[str, Any] | None = None
+        self.setup: RunSetup | None = None
+        self.summary: TrialSummary | None = None
         self.summary_problems: list[str] = []  # why an existing summary.json was not taken (corrupt)
         self.rows_read = 0
-        self.last_row: dict[str, Any] | None = None
+        self.last_row: IterationRecord | None = None
         self.trace_mtime: float | None = None  # wall-clock time of the last write to the trace [s]
         self.timeout_s = math.nan  # task.timeout_s of the run's config.yaml [s], read with the setup
         self._offset = 0
         self._partial = b""
 
-    def poll(self, parse: bool = True) -> list[dict[str, Any]]:
+    def poll(self, parse: bool = True) -> list[IterationRecord]:
         """New trace rows since the last poll (``parse=False``: only the last one is parsed, into
         ``last_row``, and none are returned; cheap for a table of many trials)."""
         if self.setup is None:
@@ -128,13 +132,13 @@ class TraceFollower:
         info = owner(self.run_dir)
         return None if info is None else OwnerState(info.pid, info.is_alive())
 
-    def refresh_summary(self) -> dict[str, Any] | None:
+    def refresh_summary(self) -> TrialSummary | None:
         """Load ``summary.json`` if it has appeared (it is written atomically, at the very end)."""
         if self.summary is None:
             self.summary, self.summary_problems, _ = read_summary(self.run_dir / "summary.json")
         return self.summary
 
-    def _read_trace(self, parse: bool) -> list[dict[str, Any]]:
+    def _read_trace(self, parse: bool) -> list[IterationRecord]:
         path = self.run_dir / "trace.jsonl"
         try:
             st = path.stat()
@@ -159,10 +163,10 @@ class TraceFollower:
         for ln in todo:
             try:
                 row = json.loads(ln)
-            except ValueError:  # a corrupt line: skip it, keep following
+                if isinstance(row, dict):
+                    rows.append(from_row(row, partial=True))
+            except (ValueError, TypeError):  # a corrupt line: skip it, keep following
                 continue
-            if isinstance(row, dict):
-                rows.append(row)
         if rows:
             self.last_row = rows[-1]
         return rows if parse else []

@@ -1,8 +1,10 @@
 """What the TUI shows of one trial, folded from its records; no Textual here.
 
-The same :class:`TrialView` is fed by the live sink (``IterationRecord`` objects) and by the monitor
-(trace rows read from disk): :meth:`TrialView.add` reads a record's fields by name from either. On disk
-a NaN is ``null``, so every number goes through :func:`num`.
+The same :class:`TrialView` is fed by the live sink and by the monitor (trace rows read from disk, typed
+by :class:`dloctl.tui.follow.TraceFollower`): :meth:`TrialView.add` takes an ``IterationRecord`` (a row
+mapping is typed first, :func:`dloctl.loop.records.from_row`), so its fields are read by attribute.
+A hand-written row may hold ``null`` or an integer where the record has a float, so numbers still go
+through :func:`num`.
 """
 
 from __future__ import annotations
@@ -10,15 +12,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import asdict, is_dataclass
 from typing import Any
 
 import numpy as np
 
-from dloctl.loop.records import upgrade_summary
+from dloctl.loop.records import IterationRecord, RunSetup, TrialSummary, from_row
 from dloctl.tui.cycles import PAUSED, PauseLog, PeriodWatch
 
-__all__ = ["TrialView", "Series", "num", "fields_of", "print_summary", "STALE_AFTER_S", "PHASES", "OVERRUN_FLAG"]
+__all__ = ["TrialView", "Series", "num", "record_of", "print_summary", "STALE_AFTER_S", "PHASES", "OVERRUN_FLAG"]
 
 PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")
 # The records carry no frame age, so staleness is inferred from markers that repeat bit for bit (the
@@ -40,12 +41,13 @@ def num(value: Any) -> float:
         return math.nan
 
 
-def fields_of(record: Any) -> Mapping[str, Any]:
-    """Field access for an ``IterationRecord`` (no copy) or a trace row (already a mapping)."""
-    if isinstance(record, Mapping):
+def record_of(record: IterationRecord | Mapping[str, Any]) -> IterationRecord:
+    """An ``IterationRecord`` as it is, a trace row (a mapping) typed (keys it lacks unknown:
+    :func:`~dloctl.loop.records.from_row`'s ``partial``). Raises ``TypeError`` for anything else."""
+    if isinstance(record, IterationRecord):
         return record
-    if is_dataclass(record) and not isinstance(record, type):
-        return vars(record) if hasattr(record, "__dict__") else asdict(record)
+    if isinstance(record, Mapping):
+        return from_row(record, partial=True)
     raise TypeError(f"not a record: {type(record).__name__}")
 
 
@@ -88,7 +90,7 @@ class TrialView:
 
     def __init__(self, setup: Mapping[str, Any] | None = None) -> None:
         self.setup: dict[str, Any] = dict(setup or {})
-        self.summary: dict[str, Any] | None = None
+        self.summary: TrialSummary | None = None
         self.time_s = Series()
         self.mean_mm = Series()
         self.max_mm = Series()
@@ -96,7 +98,8 @@ class TrialView:
         self.fold_margin = Series()  # h of the fold guard (NaN in traces written before it existed)
         self.fold_state = ""  # what the guard did in the record of the last finite h: free, ascent, barrier
         self.point_mm: list[Series] = []
-        self.latest: dict[str, Any] | None = None
+        self.record: IterationRecord | None = None  # the latest record
+        self.latest: dict[str, Any] | None = None  # ... as a mapping of its fields (the panels' text reads it so)
         self.model_points: list[list[float]] | None = None  # last model control points at Γ̂0 [m]
         # the rods as node positions [m], world frame, when the records carry them: the model's shape at
         # Γ̂0 (``model_shape``) and, in simulation, the object's true shape (``true_shape``)
@@ -122,20 +125,22 @@ class TrialView:
         self._compute_ms: deque[float] = deque(maxlen=_WINDOW)  # compute time of the updating cycles
 
     # ------------------------------------------------------------------ feeding
-    def start(self, setup: Mapping[str, Any], timeout_s: float = math.nan) -> None:
-        """The trial's setup (setup.json's mapping); ``timeout_s`` [s]: the task's timeout from the run's
-        config, for a setup that does not carry it."""
-        self.setup = dict(setup)
+    def start(self, setup: RunSetup | Mapping[str, Any], timeout_s: float = math.nan) -> None:
+        """The trial's setup (read back: a ``RunSetup``; live: the mapping the sinks get); ``timeout_s``
+        [s]: the task's timeout from the run's config, for a setup that does not carry it. The panels
+        read :attr:`setup` as setup.json's mapping."""
+        self.setup = setup.to_dict() if isinstance(setup, RunSetup) else dict(setup)
         self.timeout_s = num(self.setup.get("timeout_s", timeout_s))
 
-    def end(self, summary: Any) -> None:
-        """The trial's summary: a ``TrialSummary`` or a summary.json mapping (old key names are mapped)."""
-        self.summary = upgrade_summary(summary) if isinstance(summary, Mapping) else asdict(summary)
+    def end(self, summary: TrialSummary) -> None:
+        """The trial's summary (live, or read back by :func:`dloctl.loop.runfiles.read_summary`)."""
+        self.summary = summary
 
-    def add(self, record: Any) -> None:
-        r = fields_of(record)
-        t = num(r.get("time_s"))
-        errors = [num(e) for e in r.get("errors_mm") or []]
+    def add(self, record: IterationRecord | Mapping[str, Any]) -> None:
+        """Fold one cycle's record into the history (see :func:`record_of`)."""
+        r = record_of(record)
+        t = num(r.time_s)
+        errors = [num(e) for e in r.errors_mm or []]
         while len(self.point_mm) < len(errors):
             self.point_mm.append(Series())
             for _ in range(len(self.time_s)):
@@ -143,46 +148,54 @@ class TrialView:
         self.time_s.append(t)
         for i, s in enumerate(self.point_mm):
             s.append(errors[i] if i < len(errors) else math.nan)
-        mean = num(r.get("mean_error_mm")) if errors and all(e == e for e in errors) else math.nan
+        mean = num(r.mean_error_mm) if errors and all(e == e for e in errors) else math.nan
         self.mean_mm.append(mean)
-        self.max_mm.append(num(r.get("max_error_mm")) if mean == mean else math.nan)
-        self.sigma_min.append(num(r.get("sigma_min")))
-        h = num(r.get("fold_margin"))
-        self.fold_margin.append(h)
-        if math.isfinite(h):  # held / tracking cycles record NaN and no guard state: keep the last
-            self.fold_state = "barrier" if r.get("fold_barrier") else "ascent" if r.get("fold_guarded") else "free"
-        self.iterations = int(r.get("iteration", self.iterations)) + 1
-        paused = r.get("hold_reason") == PAUSED
+        self.max_mm.append(num(r.max_error_mm) if mean == mean else math.nan)
+        self.sigma_min.append(num(r.sigma_min))
+        self._fold(r)
+        # a row without its number (hand-written) is the next one
+        self.iterations = (r.iteration if r.iteration >= 0 else self.iterations) + 1
+        paused = r.hold_reason == PAUSED
         self.pauses.add(t, paused)
-        self.held_cycles += bool(r.get("held")) and not paused
-        self.periods.add(self.iterations - 1, num(r.get("period_s")), bool(r.get("overrun")))
-        self.cosine = num(r.get("cosine"))
+        self.held_cycles += bool(r.held) and not paused
+        self.periods.add(self.iterations - 1, num(r.period_s), bool(r.overrun))
+        self.cosine = num(r.cosine)
         if math.isfinite(self.cosine):
             self.last_cosine = (self.cosine, self.iterations - 1)
-        self.frames_dropped += int(r.get("frames_dropped") or 0)
-        self.gain = num(r.get("gain"))
-        if r.get("event"):
-            self.events.append(f"it {self.iterations - 1}: {r['event']}")
-        markers = r.get("markers")
-        if markers != self._last_markers:
-            self._last_markers = markers
-            self._last_new_frame_t = t
-        self.frame_age_s = t - self._last_new_frame_t
-        model = r.get("model_points")
-        if model and all(v is not None and v == v for p in model for v in p):
-            self.model_points = model
-        for key in ("model_shape", "true_shape"):
-            shape = r.get(key)
-            if shape and all(v is not None and v == v for p in shape for v in p):
-                setattr(self, key, shape)
-        self._wall.append((self.iterations, num(r.get("wall_s"))))
-        timing = r.get("timing_ms") or {}
+        self.frames_dropped += int(r.frames_dropped or 0)
+        self.gain = num(r.gain)
+        if r.event:
+            self.events.append(f"it {self.iterations - 1}: {r.event}")
+        self._frame(r, t)
+        self._wall.append((self.iterations, num(r.wall_s)))
+        timing = r.timing_ms or {}
         self._timing.append(timing)
-        if r.get("updated", True) and not r.get("held"):
+        if r.updated and not r.held:
             compute = num(timing.get("cycle")) - num(timing.get("robot", 0.0))
             if compute > 0:
                 self._compute_ms.append(compute)
-        self.latest = dict(r)
+        self.record = r
+        self.latest = dict(vars(r))
+
+    def _fold(self, r: IterationRecord) -> None:
+        """The fold guard's margin h and state (free, ascent, barrier) of record ``r``."""
+        h = num(r.fold_margin)
+        self.fold_margin.append(h)
+        if math.isfinite(h):  # held / tracking cycles record NaN and no guard state: keep the last
+            self.fold_state = "barrier" if r.fold_barrier else "ascent" if r.fold_guarded else "free"
+
+    def _frame(self, r: IterationRecord, t: float) -> None:
+        """The perception's frame age (markers repeated bit for bit: no new frame) and the rods of record
+        ``r`` at time ``t`` [s]: model control points, model and true shape [m], world frame."""
+        if r.markers != self._last_markers:
+            self._last_markers = r.markers
+            self._last_new_frame_t = t
+        self.frame_age_s = t - self._last_new_frame_t
+        if r.model_points and all(v is not None and v == v for p in r.model_points for v in p):
+            self.model_points = r.model_points
+        for shape, key in ((r.model_shape, "model_shape"), (r.true_shape, "true_shape")):
+            if shape and all(v is not None and v == v for p in shape for v in p):
+                setattr(self, key, shape)
 
     # ------------------------------------------------------------------ derived
     @property
@@ -206,7 +219,7 @@ class TrialView:
     def jacobian_status(self) -> dict[str, Any]:
         """The latest record's ``jacobian_status`` (an observing Jacobian's weight, trust, probing, ...),
         ``{}`` when the Jacobian does not observe."""
-        status = (self.latest or {}).get("jacobian_status")
+        status = self.record.jacobian_status if self.record is not None else None
         return dict(status) if isinstance(status, Mapping) else {}
 
     def current_errors_mm(self) -> list[float]:
@@ -249,14 +262,13 @@ class TrialView:
         """(state, detail): state is waiting, running, paused, holding, converged, not converged,
         safety stop, interrupted or error; detail says why."""
         if self.summary is not None:
-            state = str(self.summary.get("status", "?")).replace("_", " ")
-            return state, str(self.summary.get("reason") or "")
-        if self.latest is None:
+            return self.summary.status.replace("_", " "), self.summary.reason
+        if self.record is None:
             return "waiting", "no iteration yet"
-        reason = str(self.latest.get("hold_reason") or "")
+        reason = str(self.record.hold_reason or "")
         if reason == PAUSED:
             return "paused", "arms holding"
-        if self.latest.get("held"):
+        if self.record.held:
             return "holding", reason
         return "running", ""
 
@@ -269,7 +281,7 @@ class TrialView:
         if self.periods.jitter_flagged(self.dt_s):
             _, std, dev = self.periods.spread_ms(self.dt_s)
             out.append(f"period jitter ±{std:.2f} ms (max {dev:.1f} ms off {self.dt_s * 1e3:g} ms)")
-        if self.latest is not None and self.frame_age_s > STALE_AFTER_S:
+        if self.record is not None and self.frame_age_s > STALE_AFTER_S:
             out.append(f"perception stale {self.frame_age_s:.2f} s")
         if self.frames_dropped:
             out.append(f"frames dropped {self.frames_dropped}")
