@@ -141,13 +141,31 @@ def _acc(m, i, v):
 @njit(cache=True)
 def _energy_kernel(q, aa, at, l, EA, EIx, EIy, GJ, us, wt, grad, g):
     """E at q (module doc); with ``grad`` its gradient into g (4N+3,). aa, at (N, 3): anchors; EA (N,);
-    EIx, EIy, GJ (N-1,); us (N-1, 3); wt (N+1, 3) node weights [N]."""
+    EIx, EIy, GJ (N-1,); us (N-1, 3); wt (N+1, 3) node weights [N]. The terms in the order they are
+    summed: stretching (:func:`_edge_frames`), gravity, bending and twist (:func:`_bend_twist`)."""
     N = aa.shape[0]
     t = np.empty((N, 3))
     ref = np.empty((N, 3))
     d1 = np.empty((N, 3))
     d2 = np.empty((N, 3))
     le = np.empty(N)
+    E = _edge_frames(q, aa, at, l, EA, t, ref, d1, d2, le)
+    for i in range(N + 1):
+        E -= wt[i, 0] * q[4 * i] + wt[i, 1] * q[4 * i + 1] + wt[i, 2] * q[4 * i + 2]
+    gd = np.zeros((N, 3))
+    gt = np.zeros((N, 3))
+    E = _bend_twist(E, l, EIx, EIy, GJ, us, t, d1, d2, grad, gd, gt)
+    if grad:
+        _assemble_gradient(q, aa, at, l, EA, wt, t, ref, d2, le, gd, gt, g)
+    return E
+
+
+@njit(cache=True)
+def _edge_frames(q, aa, at, l, EA, t, ref, d1, d2, le):
+    """Each edge's unit tangent t, its reference director ref (the anchor a parallel-transported from the
+    anchor tangent onto t), its material directors d1, d2 (ref turned by the edge's angle q[4j+3]) into
+    (N, 3) rows and its length le (N,) [m], at q; returns the stretching energy Σ ½ l EA (|e|/l - 1)² [J]."""
+    N = aa.shape[0]
     E = 0.0
     for j in range(N):
         e = (q[4 * j + 4] - q[4 * j], q[4 * j + 5] - q[4 * j + 1], q[4 * j + 6] - q[4 * j + 2])
@@ -166,10 +184,14 @@ def _energy_kernel(q, aa, at, l, EA, EIx, EIy, GJ, us, wt, grad, g):
             t[j, k], ref[j, k], d1[j, k], d2[j, k] = tj[k], r[k], v1[k], v2[k]
         strain = n / l - 1.0
         E += 0.5 * l * EA[j] * strain * strain
-    for i in range(N + 1):
-        E -= wt[i, 0] * q[4 * i] + wt[i, 1] * q[4 * i + 1] + wt[i, 2] * q[4 * i + 2]
-    gd = np.zeros((N, 3))
-    gt = np.zeros((N, 3))
+    return E
+
+
+@njit(cache=True)
+def _bend_twist(E, l, EIx, EIy, GJ, us, t, d1, d2, grad, gd, gt):
+    """``E`` plus the bending and twist energies of the N - 1 interior nodes [J] (returned); with ``grad``
+    their gradients with respect to the edges' directors d1 (into gd) and tangents (into gt), (N, 3)."""
+    N = t.shape[0]
     h = 1.0 / (2.0 * l)
     for i in range(1, N):
         k = i - 1
@@ -209,28 +231,35 @@ def _energy_kernel(q, aa, at, l, EA, EIx, EIy, GJ, us, wt, grad, g):
         _acc(gd, i, gF)
         _acc(gt, k, gA)
         _acc(gt, i, gB)
-    if grad:
-        g[:] = 0.0
-        for i in range(N + 1):
-            for c3 in range(3):
-                g[4 * i + c3] = -wt[i, c3]
-        for j in range(N):
-            tj, r, gdj, a, a0 = _row(t, j), _row(ref, j), _row(gd, j), _row(aa, j), _row(at, j)
-            g[4 * j + 3] = _d(gdj, _row(d2, j))
-            cs, sn = math.cos(q[4 * j + 3]), math.sin(q[4 * j + 3])
-            hv = _lin(cs, gdj, sn, _c(gdj, tj))  # through a(t): J_a^T hv, and the direct t × a term
-            w = _d(a, tj)
-            c = 1.0 + _d(a0, tj)
-            vh = _d(_lin(1.0, a0, 1.0, tj), hv)
-            gtot = _lin(1.0, _row(gt, j), 1.0, _lin(-vh / c, a, w * vh / (c * c), a0))
-            gtot = _lin(1.0, gtot, 1.0, _lin(-w / c, hv, sn, _c(r, gdj)))
-            pt = _d(tj, gtot)
-            sE = EA[j] * (le[j] / l - 1.0)
-            for c3 in range(3):
-                ge = (gtot[c3] - tj[c3] * pt) / le[j] + sE * tj[c3]
-                g[4 * j + 4 + c3] += ge
-                g[4 * j + c3] -= ge
     return E
+
+
+@njit(cache=True)
+def _assemble_gradient(q, aa, at, l, EA, wt, t, ref, d2, le, gd, gt, g):
+    """The gradient of E with respect to q into g (4N+3,): gravity's, and per edge the director and
+    tangent gradients gd, gt (:func:`_bend_twist`) carried through the frames of :func:`_edge_frames`
+    onto the edge's angle and end nodes, plus its stretching."""
+    N = t.shape[0]
+    g[:] = 0.0
+    for i in range(N + 1):
+        for c3 in range(3):
+            g[4 * i + c3] = -wt[i, c3]
+    for j in range(N):
+        tj, r, gdj, a, a0 = _row(t, j), _row(ref, j), _row(gd, j), _row(aa, j), _row(at, j)
+        g[4 * j + 3] = _d(gdj, _row(d2, j))
+        cs, sn = math.cos(q[4 * j + 3]), math.sin(q[4 * j + 3])
+        hv = _lin(cs, gdj, sn, _c(gdj, tj))  # through a(t): J_a^T hv, and the direct t × a term
+        w = _d(a, tj)
+        c = 1.0 + _d(a0, tj)
+        vh = _d(_lin(1.0, a0, 1.0, tj), hv)
+        gtot = _lin(1.0, _row(gt, j), 1.0, _lin(-vh / c, a, w * vh / (c * c), a0))
+        gtot = _lin(1.0, gtot, 1.0, _lin(-w / c, hv, sn, _c(r, gdj)))
+        pt = _d(tj, gtot)
+        sE = EA[j] * (le[j] / l - 1.0)
+        for c3 in range(3):
+            ge = (gtot[c3] - tj[c3] * pt) / le[j] + sE * tj[c3]
+            g[4 * j + 4 + c3] += ge
+            g[4 * j + c3] -= ge
 
 
 @njit(cache=True)
