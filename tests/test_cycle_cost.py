@@ -106,3 +106,50 @@ def test_exact_guard_equals_the_general_guard(near_fold: tuple[RodModel, Gamma0,
         assert (a.margin, a.active, a.barrier) == (b.margin, b.active, b.barrier)
         acted.append(a.active)
     assert any(acted)  # the zones contain h: the guard really acted
+
+
+def reference_profile(model: RodModel, breaks: list[float], factors: list[float]) -> dict[str, np.ndarray]:
+    """What RodModel.with_profile built before its checks and products went to Python floats and
+    broadcasting: each array np.repeat-ed over the pieces, stiffness times the piece's factor."""
+    p, fac = len(factors), np.asarray(factors)[:, None]
+    return {"breaks": np.asarray(breaks), "shear_stiffness": np.repeat(model.shear_stiffness, p, axis=0) * fac,
+            "bending_stiffness": np.repeat(model.bending_stiffness, p, axis=0) * fac,
+            "linear_density": np.repeat(model.linear_density, p), "rest_strain": np.repeat(model.rest_strain, p, axis=0),
+            "rest_curvature": np.repeat(model.rest_curvature, p, axis=0)}
+
+
+def test_scaled_and_profiled_models_hold_the_same_numbers() -> None:
+    """The estimator's per-cycle model copies (scaled by a tuple of factors, then profiled) carry the
+    numbers the numpy formulation gave, and so the same integration grid, bit for bit."""
+    base = RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        a, e = float(np.exp(rng.normal())), float(np.exp(0.3 * rng.normal()))
+        scaled = base.scaled(bending=(a / e, a * e), torsion=a)
+        assert np.array_equal(scaled.bending_stiffness, base.bending_stiffness * np.array([a / e, a * e, a]))
+        assert np.array_equal(scaled.shear_stiffness, base.shear_stiffness * np.ones(3))
+        breaks, factors = [0.0, 0.264, 0.536, 0.8], np.exp(rng.normal(size=3)).tolist()
+        profiled = scaled.with_profile(breaks, factors)
+        for name, want in reference_profile(scaled, breaks, factors).items():
+            got = getattr(profiled, name)
+            assert got.shape == want.shape and np.array_equal(got, want), name
+        rebuilt = RodModel(**{n: getattr(profiled, n) for n in ("length", "breaks", "shear_stiffness", "bending_stiffness",
+                                                                 "linear_density", "rest_strain", "rest_curvature", "gravity",
+                                                                 "distributed_moment", "n_segments")})
+        assert np.array_equal(profiled.grid.packed, rebuilt.grid.packed)
+
+
+@pytest.mark.parametrize(("breaks", "factors", "match"), [
+    ([0.0, 0.4, 0.4, 0.8], [1.0, 1.0, 1.0], "breaks must increase"),
+    ([0.0, 0.4, 0.7], [1.0, 1.0], "breaks must increase strictly from 0 to length"),
+    ([0.1, 0.4, 0.8], [1.0, 1.0], "breaks must increase"),
+    ([0.0, 0.4, 0.8], [1.0, 0.0], "positive numbers"),
+    ([0.0, 0.4, 0.8], [1.0], "2 positive numbers"),
+    ([0.0, 0.4, 0.8], [1.0, float("nan")], "must be finite"),
+])
+def test_profile_checks_still_refuse(breaks: list[float], factors: list[float], match: str) -> None:
+    """The Python-float checks of with_profile refuse what the numpy ones did, with the same messages."""
+    from dloctl.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=match):
+        RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0).with_profile(breaks, factors)

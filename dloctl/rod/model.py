@@ -414,8 +414,11 @@ class RodModel:
     ) -> RodModel:
         """A copy with stiffness multiplied: ``bending`` scales EIx and EIy (or (fx, fy) each), ``torsion``
         GJ, ``axial`` EA, ``shear`` GA."""
-        fb = np.atleast_1d(np.asarray(bending, dtype=float))
-        fb = np.repeat(fb, 2) if fb.size == 1 else fb
+        if isinstance(bending, tuple) and len(bending) == 2:  # the estimators' per-cycle case, without numpy
+            fb: Sequence[float] | np.ndarray = (float(bending[0]), float(bending[1]))
+        else:
+            fb = np.atleast_1d(np.asarray(bending, dtype=float))
+            fb = np.repeat(fb, 2) if fb.size == 1 else fb
         factors_bt = np.array([fb[0], fb[1], float(torsion)])
         factors_se = np.array([float(shear), float(shear), float(axial)])
         for name, val in zip(("bending_x", "bending_y", "torsion"), factors_bt, strict=False):
@@ -431,16 +434,21 @@ class RodModel:
             raise ParameterError("with_profile applies to a homogeneous (one-piece) model")
         b = check_finite("profile breaks", breaks)
         fac = check_finite("profile factors", factors)
-        if fac.size != b.size - 1 or (fac <= 0).any():
+        # the checks on Python floats: these arrays hold a handful of numbers (numpy's per-call cost dominates)
+        fl = fac.tolist() if fac.ndim == 1 else None
+        if fac.size != b.size - 1 or fl is None or min(fl, default=1.0) <= 0:
             raise ParameterError(f"profile factors must be {b.size - 1} positive numbers, got {fac}")
         p = fac.size
-        if b.ndim != 1 or b[0] != 0.0 or (b[1:] <= b[:-1]).any() or abs(b[-1] - self.length) > 1e-12 * self.length:
+        bl = b.tolist() if b.ndim == 1 else None
+        if bl is None or bl[0] != 0.0 or any(bl[i + 1] <= bl[i] for i in range(len(bl) - 1)) or abs(bl[-1] - self.length) > 1e-12 * self.length:
             raise ParameterError(f"profile breaks must increase strictly from 0 to length={self.length}, got {b}")
+        column = fac[:, None]
         return self._derived(
             trusted=("breaks", "linear_density", "rest_strain", "rest_curvature"),  # checked, or valid ones repeated
             breaks=b,
-            shear_stiffness=np.repeat(self.shear_stiffness, p, axis=0) * fac[:, None],
-            bending_stiffness=np.repeat(self.bending_stiffness, p, axis=0) * fac[:, None],
+            # one piece (1, 3) broadcast over the p rows: the products np.repeat(...) * column gives
+            shear_stiffness=self.shear_stiffness * column,
+            bending_stiffness=self.bending_stiffness * column,
             linear_density=np.repeat(self.linear_density, p),
             rest_strain=np.repeat(self.rest_strain, p, axis=0),
             rest_curvature=np.repeat(self.rest_curvature, p, axis=0),
@@ -452,11 +460,14 @@ class RodModel:
         Raises ParameterError if a changed array not named in ``trusted`` (known finite: checked by the
         caller, or entries of this valid model rearranged) is not finite (a product that overflowed)."""
         new = object.__new__(type(self))
-        for f in fields(self):
-            value = changes[f.name] if f.name in changes else getattr(self, f.name)
-            if f.name in changes and f.name not in trusted and not _all_finite(value):
-                raise ParameterError(f"{f.name} must be finite, got {value!r}")
-            object.__setattr__(new, f.name, value)
+        for name in _FIELD_NAMES:
+            if name in changes:
+                value = changes[name]
+                if name not in trusted and not _all_finite(value):
+                    raise ParameterError(f"{name} must be finite, got {value!r}")
+            else:
+                value = getattr(self, name)
+            object.__setattr__(new, name, value)
         return new
 
     def refined(self, pieces: int) -> RodModel:
@@ -523,3 +534,6 @@ class RodModel:
         rows[:, 15:18] = self.distributed_moment
         layout = self.layout
         return RodGrid(layout=layout, packed=rows[layout.piece])
+
+
+_FIELD_NAMES = tuple(f.name for f in fields(RodModel))  # what RodModel._derived copies, in order
