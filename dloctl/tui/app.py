@@ -182,7 +182,7 @@ class TrialApp(App[TrialSummary | None]):
         while self._signals_taken:
             sig, previous = self._signals_taken.popitem()
             loop.remove_signal_handler(sig)
-            signal.signal(sig, previous)
+            interrupts.install(sig, previous)
 
     def _on_signal(self, sig: signal.Signals) -> None:
         count = interrupts.note_signal(sig)
