@@ -16,6 +16,7 @@ from dloctl.bag.reader import EndOfRecording, marker_frames
 from dloctl.bag.writer import write_recording
 from dloctl.contracts import PluginContext, Pose
 from dloctl.errors import HardwareError
+from dloctl.loop.records import from_row
 
 MOCAP_MSGS = Path(__file__).parent / "data" / "mocap4r2_msgs"  # definitions from mocap4ros2 (see its README.md)
 EPOCH_NS = 1_700_000_000_000_000_000
@@ -271,7 +272,7 @@ def test_compare_per_cycle_differences_follow_their_definition(ragged: bool) -> 
         replayed.append(rep)
     if ragged:
         replayed[3]["commands"] = []
-    per_cycle, total = compare(recorded, replayed)
+    per_cycle, total = compare([from_row(r, partial=True) for r in recorded], [from_row(r, partial=True) for r in replayed])
     for rec, rep, row in zip(recorded, replayed, per_cycle, strict=True):
         for key, column in (("commands", "command_diff_max"), ("gamma_hat", "gamma_hat_diff_max"), ("gamma_next", "gamma_next_diff_max")):
             assert row[column] == _per_row_reference(rec, rep, key)

@@ -141,7 +141,7 @@ def test_a_bag_becomes_the_run_directory_it_records(tmp_path: Path) -> None:
     path, setup, rows, summary = _write(tmp_path)
     view = as_run_dir(load_rows(path), tmp_path / "view")
     check = check_trial_dir(view)
-    assert not check.problems and check.rows == rows and check.summary is not None and check.summary["status"] == summary["status"]
+    assert not check.problems and check.rows == rows and check.summary is not None and check.summary.status == summary["status"]
 
 
 def test_the_writer_refuses_to_overwrite(tmp_path: Path) -> None:

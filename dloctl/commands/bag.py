@@ -21,11 +21,15 @@ from __future__ import annotations
 import json
 import math
 import sys
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dloctl.errors import ConfigError, DloctlError
+
+if TYPE_CHECKING:
+    from dloctl.loop.records import IterationRecord
 
 __all__ = ["export_main", "replay_main", "compare", "EXPORT_USAGE", "REPLAY_USAGE"]
 
@@ -177,7 +181,7 @@ def replay_config(rec: Any, overrides: list[str]) -> tuple[Any, Any, Path | None
         base.clock = "sim"
         base.task.initial = "current"
         base.task.target = "points"
-        base.task.target_points = rec.setup["target"]
+        base.task.target_points = rec.run_setup().target
         base.task.max_iterations = len(rec.rows)
         base.task.timeout_s = DAY_S
         base.task.stall_s = DAY_S
@@ -215,24 +219,31 @@ def _abs_diff(x: Any, y: Any) -> Any:
     return np.where(np.isnan(d), np.inf, d)
 
 
-def _stacked(rows: list[dict[str, Any]], key: str) -> Any:
+# The record fields a replay compares, read by attribute (a renamed field is a type error here)
+_COMPARED: dict[str, Callable[[IterationRecord], list[Any]]] = {
+    "gamma_hat": lambda r: r.gamma_hat, "gamma_next": lambda r: r.gamma_next, "commands": lambda r: r.commands}
+
+
+def _stacked(rows: list[IterationRecord], key: str) -> Any:
     """``rows``' ``key`` values as one array (n_rows, ...), or None when they do not stack (ragged)."""
     import numpy as np
 
+    value = _COMPARED[key]
     try:
-        return np.array([r.get(key) or [] for r in rows], dtype=float)
+        return np.array([value(r) or [] for r in rows], dtype=float)
     except (ValueError, TypeError):
         return None
 
 
-def _column_diffs(recorded: list[dict[str, Any]], replayed: list[dict[str, Any]], key: str) -> tuple[list[float], Any]:
+def _column_diffs(recorded: list[IterationRecord], replayed: list[IterationRecord], key: str) -> tuple[list[float], Any]:
     """(per cycle: :func:`_max_diff` of ``key``, replayed - recorded as one array or None), in one array
     operation over all cycles when every cycle's values have one shape (the usual case: per-row numpy
     costs ~20 us a row), else cycle by cycle."""
     n = min(len(recorded), len(replayed))
     x, y = _stacked(recorded[:n], key), _stacked(replayed[:n], key)
+    value = _COMPARED[key]
     if x is None or y is None or x.shape != y.shape:
-        return [_max_diff(a.get(key), b.get(key)) for a, b in zip(recorded, replayed, strict=False)], None
+        return [_max_diff(value(a), value(b)) for a, b in zip(recorded, replayed, strict=False)], None
     if x.size == 0:
         return [0.0] * n, y - x
     import numpy as np
@@ -251,24 +262,24 @@ def _command_diff(rec: list[Any] | None, rep: list[Any] | None) -> list[Any]:
     return (c_rep - c_rec).tolist() if c_rec.shape == c_rep.shape else []
 
 
-def compare(recorded: list[dict[str, Any]], replayed: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def compare(recorded: list[IterationRecord], replayed: list[IterationRecord]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Per cycle and in total: recorded vs replayed twists (``command_diff``: replayed - recorded, per arm
-    v [m/s], ω [rad/s]), Γ̂0, Γ0,k+1, and the cosine of predicted vs measured marker motion."""
+    v [m/s], ω [rad/s]), Γ̂0, Γ0,k+1, and the cosine of predicted vs measured marker motion (NaN: undefined;
+    written as null)."""
     import numpy as np
 
-    keys = ("gamma_hat", "gamma_next", "commands")
-    diff_max = {k: _column_diffs(recorded, replayed, k) for k in keys}
+    diff_max = {k: _column_diffs(recorded, replayed, k) for k in _COMPARED}
     commands = diff_max["commands"][1]
     command_diffs = commands.tolist() if commands is not None else [
-        _command_diff(a.get("commands"), b.get("commands")) for a, b in zip(recorded, replayed, strict=False)]
+        _command_diff(a.commands, b.commands) for a, b in zip(recorded, replayed, strict=False)]
     out = []
     for i, (rec, rep) in enumerate(zip(recorded, replayed, strict=False)):
-        exact = all((rec.get(k) or []) == (rep.get(k) or []) for k in keys)
+        exact = all((value(rec) or []) == (value(rep) or []) for value in _COMPARED.values())
         out.append({
-            "iteration": rep["iteration"], "commands_recorded": rec.get("commands"), "commands_replayed": rep.get("commands"),
+            "iteration": rep.iteration, "commands_recorded": rec.commands, "commands_replayed": rep.commands,
             "command_diff": command_diffs[i], "command_diff_max": diff_max["commands"][0][i],
             "gamma_hat_diff_max": diff_max["gamma_hat"][0][i], "gamma_next_diff_max": diff_max["gamma_next"][0][i],
-            "identical": exact, "cosine": rep.get("cosine"), "cosine_recorded": rec.get("cosine"),
+            "identical": exact, "cosine": rep.cosine, "cosine_recorded": rec.cosine,
         })
 
     def mx(key: str) -> float:
@@ -333,21 +344,22 @@ def replay_main(args: list[str]) -> int:
         finally:
             lock.release()
     from dloctl.loop.records import read_trace
+    from dloctl.loop.runfiles import trace_records
 
-    replayed = read_trace(str(run_dir / "trace.jsonl")) if (run_dir / "trace.jsonl").exists() else []
-    per_cycle, total = compare(rec.rows, replayed)
+    replayed = trace_records(read_trace(str(run_dir / "trace.jsonl"))) if (run_dir / "trace.jsonl").exists() else []
+    recorded = rec.records()
+    per_cycle, total = compare(recorded, replayed)
     import orjson
 
     with open(run_dir / "replay.jsonl", "wb") as fh:  # orjson writes NaN and inf as null, as _finite_json does
         fh.writelines(orjson.dumps(row, option=orjson.OPT_APPEND_NEWLINE) for row in per_cycle)
     total["source"] = str(rec.path)
     if rec.truncated:  # a recording cut short (a killed writer): the replay could only go as far as the cut
-        last = rec.rows[-1]
+        last = recorded[-1]
         total["truncated"] = rec.truncated
-        total["cut_after_iteration"] = last.get("iteration")
-        t_last = last.get("time_s")
-        at = f" (t = {t_last:.3f} s)" if isinstance(t_last, (int, float)) else ""
-        print(f"dloctl: {rec.truncated}: the replay ended at the cut, after recorded cycle {last.get('iteration')}{at}")
+        total["cut_after_iteration"] = last.iteration
+        at = f" (t = {last.time_s:.3f} s)" if math.isfinite(last.time_s) else ""
+        print(f"dloctl: {rec.truncated}: the replay ended at the cut, after recorded cycle {last.iteration}{at}")
     (run_dir / "replay.json").write_text(json.dumps(_finite_json(total), indent=2), encoding="utf-8")
     print(f"dloctl: replayed {total['cycles_replayed']} of {total['cycles_recorded']} recorded cycles -> {run_dir}: "
           f"{total['identical_cycles']} identical (Γ̂0, Γ0,k+1, twists); largest differences: twist {total['command_diff_max']:.3g}, "
