@@ -34,6 +34,9 @@ from typing import Any
 
 import numpy as np
 
+from dloctl.loop.records import TrialSummary
+from dloctl.loop.runfiles import read_summary
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -160,6 +163,14 @@ def bench_recording(quick: bool) -> dict[str, Any]:
     return out
 
 
+def _summary(run_dir: Path) -> TrialSummary:
+    """``run_dir``'s summary, typed (:func:`dloctl.loop.runfiles.read_summary`); exits naming what is wrong."""
+    summary, problems, _ = read_summary(run_dir / "summary.json")
+    if summary is None:
+        raise SystemExit(f"{run_dir}: {'; '.join(problems) or 'no summary.json'}")
+    return summary
+
+
 def bench_replay(quick: bool) -> dict[str, Any]:
     """Record a simulated run of 60 s loop time with record=mcap, replay it, sizes per minute."""
     duration = 10.0 if quick else 60.0
@@ -172,10 +183,10 @@ def bench_replay(quick: bool) -> dict[str, Any]:
         t0 = time.perf_counter()
         subprocess.run(cmd, cwd=ROOT, env=env, check=False, stdout=subprocess.DEVNULL)
         record_wall = time.perf_counter() - t0
-        summary = json.loads((run / "summary.json").read_text())
+        summary = _summary(run)
         bag_bytes = sum(f.stat().st_size for f in (run / "rosbag").iterdir())
         trace_bytes = (run / "trace.jsonl").stat().st_size
-        minutes = summary["duration_s"] / 60.0
+        minutes = summary.duration_s / 60.0
         t0 = time.perf_counter()
         cpu0 = _children_cpu()
         proc = subprocess.run([sys.executable, "-m", "dloctl.cli", "replay", str(run / "rosbag"), "ui=none",
@@ -183,19 +194,20 @@ def bench_replay(quick: bool) -> dict[str, Any]:
                               capture_output=True, text=True)
         replay_wall = time.perf_counter() - t0
         replay_cpu = _children_cpu() - cpu0
-        rsum = json.loads((Path(tmp) / "replay" / "summary.json").read_text())
-        r_cycles = rsum["iterations"]
+        rsum = _summary(Path(tmp) / "replay")
+        r_cycles = rsum.iterations
+        compute_hz = rsum.compute_rate_hz if math.isfinite(rsum.compute_rate_hz) else None  # null in the results when unmeasured
         total = json.loads((Path(tmp) / "replay" / "replay.json").read_text())
     return {
-        "recording": {"loop_time_s": summary["duration_s"], "iterations": summary["iterations"], "wall_s": summary["wall_s"],
-                      "command_wall_s": record_wall, "status": summary["status"]},
-        "replay": {"loop_wall_s": rsum["wall_s"], "command_wall_s": replay_wall, "cycles": total["cycles_replayed"],
-                   "speed_vs_real_time_loop": summary["duration_s"] / rsum["wall_s"],
-                   "speed_vs_real_time_command": summary["duration_s"] / replay_wall, "exit": proc.returncode,
+        "recording": {"loop_time_s": summary.duration_s, "iterations": summary.iterations, "wall_s": summary.wall_s,
+                      "command_wall_s": record_wall, "status": summary.status},
+        "replay": {"loop_wall_s": rsum.wall_s, "command_wall_s": replay_wall, "cycles": total["cycles_replayed"],
+                   "speed_vs_real_time_loop": summary.duration_s / rsum.wall_s,
+                   "speed_vs_real_time_command": summary.duration_s / replay_wall, "exit": proc.returncode,
                    "command_diff_max": total["command_diff_max"], "identical_cycles": total["identical_cycles"],
-                   "compute_rate_hz": rsum.get("compute_rate_hz"), "load_average_1min": os.getloadavg()[0],
-                   "command_cpu_s": replay_cpu, "speed_vs_real_time_cpu": summary["duration_s"] / replay_cpu,
-                   "loop_cpu_estimate_s": r_cycles / rsum["compute_rate_hz"] if rsum.get("compute_rate_hz") else None},
+                   "compute_rate_hz": compute_hz, "load_average_1min": os.getloadavg()[0],
+                   "command_cpu_s": replay_cpu, "speed_vs_real_time_cpu": summary.duration_s / replay_cpu,
+                   "loop_cpu_estimate_s": r_cycles / compute_hz if compute_hz else None},
         "size": {"bag_mb_per_min": bag_bytes / 1e6 / minutes, "trace_jsonl_mb_per_min": trace_bytes / 1e6 / minutes,
                  "bag_bytes": bag_bytes, "trace_bytes": trace_bytes},
     }
