@@ -160,3 +160,22 @@ def _alive(pid: int) -> bool:
     except OSError:
         return False
     return stat[stat.rfind(")") + 2] not in "ZX"
+
+
+def test_the_motive_emulator_stops_on_sigterm_like_ctrl_c() -> None:
+    """``dloctl mocap serve`` under ``sigterm_as_interrupt``: SIGTERM ends the server's wait, it stops and
+    says how many frames it sent, exit 0 (as Ctrl-C does), not the default death by SIGTERM (-15)."""
+    from test_natnet_client import free_port
+
+    proc = subprocess.Popen([sys.executable, "-m", "dloctl.cli", "mocap", "serve", "--command-port", str(free_port()),
+                             "--duration", "60", "--object", "steel_cable"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and "Ctrl-C stops" in proc.stdout.readline()
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and out.startswith("sent ") and "Traceback" not in err, (proc.returncode, out, err)

@@ -27,7 +27,6 @@ import orjson
 
 from dloctl.bag.types import typestore
 from dloctl.errors import ConfigError, EndOfStream
-from dloctl.loop.records import IterationRecord, RunSetup, TrialSummary, from_row
 
 __all__ = [
     "BagReadError", "read_messages", "scan_mcap", "recover", "is_bag", "RecordingRows", "load_rows", "MarkerFrames",
@@ -272,20 +271,6 @@ class RecordingRows:
     summary: dict[str, Any] | None
     epoch_ns: int = 0  # bag time of the recording's start [ns]
     truncated: str = ""  # a bag read from a file cut short: what was cut (_Scan.truncation); "" when complete
-
-    def run_setup(self) -> RunSetup:
-        """The setup, typed (:class:`~dloctl.loop.records.RunSetup`). Raises ``ValueError`` naming the
-        first key it misses (a recording of no dloctl run)."""
-        return RunSetup.from_dict(self.setup)
-
-    def records(self) -> list[IterationRecord]:
-        """The trace rows, typed (a row of an earlier version lacking keys reads with them unknown,
-        :func:`~dloctl.loop.records.from_row`'s ``partial``)."""
-        return [from_row(row, partial=True) for row in self.rows]
-
-    def trial_summary(self) -> TrialSummary | None:
-        """The summary, typed (None: the recording has none). Raises ``ValueError`` naming a missing key."""
-        return None if self.summary is None else TrialSummary.from_dict(self.summary)
 
 
 def _nan_to_none(v: Any) -> Any:
