@@ -261,7 +261,10 @@ def recover(path: Path, out: Path | None = None) -> Path:
 @dataclass
 class RecordingRows:
     """A dloctl recording as on disk: the resolved config (YAML text), setup.json, the trace rows
-    (``to_row`` mappings, complete lines only), summary.json (None: none, e.g. killed), where from."""
+    (``to_row`` mappings, complete lines only), summary.json (None: none, e.g. killed), where from. The
+    on-disk forms, as the bag writer and the run directory take them (plugins read recordings, and may
+    not import the loop's types); a command types them with :mod:`dloctl.loop.records`
+    (``RunSetup.from_dict``, ``from_row``, ``TrialSummary.from_dict``)."""
 
     path: Path
     kind: str  # "bag" or "run"

@@ -147,6 +147,7 @@ def replay_config(rec: Any, overrides: list[str]) -> tuple[Any, Any, Path | None
     from omegaconf.errors import OmegaConfBaseException
 
     from dloctl.config import DAY_S, RunConfig, register_schemas, validate_run
+    from dloctl.loop.records import RunSetup
 
     if not rec.config_yaml.strip():
         raise ConfigError(f"{rec.path}: the recording carries no config (/dloctl/config or config.yaml); it cannot be replayed")
@@ -181,7 +182,7 @@ def replay_config(rec: Any, overrides: list[str]) -> tuple[Any, Any, Path | None
         base.clock = "sim"
         base.task.initial = "current"
         base.task.target = "points"
-        base.task.target_points = rec.run_setup().target
+        base.task.target_points = RunSetup.from_dict(rec.setup).target
         base.task.max_iterations = len(rec.rows)
         base.task.timeout_s = DAY_S
         base.task.stall_s = DAY_S
@@ -343,11 +344,11 @@ def replay_main(args: list[str]) -> int:
             code = _run_locked(cfg, run_dir)
         finally:
             lock.release()
-    from dloctl.loop.records import read_trace
+    from dloctl.loop.records import from_row, read_trace
     from dloctl.loop.runfiles import trace_records
 
     replayed = trace_records(read_trace(str(run_dir / "trace.jsonl"))) if (run_dir / "trace.jsonl").exists() else []
-    recorded = rec.records()
+    recorded = [from_row(row, partial=True) for row in rec.rows]  # a bag of an earlier version may lack keys
     per_cycle, total = compare(recorded, replayed)
     import orjson
 
