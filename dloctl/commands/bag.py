@@ -273,7 +273,7 @@ def compare(recorded: list[IterationRecord], replayed: list[IterationRecord]) ->
     commands = diff_max["commands"][1]
     command_diffs = commands.tolist() if commands is not None else [
         _command_diff(a.commands, b.commands) for a, b in zip(recorded, replayed, strict=False)]
-    out = []
+    out: list[dict[str, Any]] = []
     for i, (rec, rep) in enumerate(zip(recorded, replayed, strict=False)):
         exact = all((value(rec) or []) == (value(rep) or []) for value in _COMPARED.values())
         out.append({

@@ -285,7 +285,7 @@ def derive_summary_rates(data: Mapping[str, Any]) -> dict[str, Any]:
     n = out.get("iterations")
     for key, duration in DERIVED_SUMMARY_RATES.items():
         d = out.get(duration)
-        if key not in out and _is_int(n) and _is_number(d):
+        if key not in out and isinstance(n, int) and _is_int(n) and isinstance(d, int | float) and _is_number(d):
             out[key] = n / d if n > 0 and d > 0 else None
     return out
 
