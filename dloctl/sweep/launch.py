@@ -17,6 +17,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from dloctl.errors import ConfigError
+from dloctl.lifeline import PARENT_ENV, stop_process
 from dloctl.signals import sigterm_as_interrupt
 
 __all__ = ["hydra_quote", "launcher_overrides", "installed_launchers", "cores", "sweep_lock", "run_multirun", "log_tail",
@@ -108,8 +109,6 @@ def _stop(child: subprocess.Popen[bytes]) -> None:
     if it is not gone within STOP_WAIT_S (a process that cannot run its handler: a loaded machine, a
     native call), SIGKILL the group: a stop is bounded whatever state the multirun is in. Workers outside
     the group still die with it (lifeline)."""
-    from dloctl.lifeline import stop_process
-
     stop_process(child, signal.SIGTERM, STOP_WAIT_S, group=True)
 
 
@@ -118,8 +117,6 @@ def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], N
     """Run the multirun child until it exits, calling ``on_poll`` every POLL_S; returns its exit code
     (negative: killed by that signal). SIGINT and SIGTERM stop it (and its workers) and re-raise as
     KeyboardInterrupt. The child dies with this process even if this one is SIGKILLed (lifeline)."""
-    from dloctl.lifeline import PARENT_ENV
-
     log_path = sweep_dir / "sweep.log"
     env = dict(os.environ, HYDRA_FULL_ERROR="1", **(extra_env or {}))
     env[PARENT_ENV] = str(os.getpid())
