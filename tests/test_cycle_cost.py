@@ -153,3 +153,40 @@ def test_profile_checks_still_refuse(breaks: list[float], factors: list[float], 
 
     with pytest.raises(ParameterError, match=match):
         RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0).with_profile(breaks, factors)
+
+
+def reference_prior_rows(u: Any, A: np.ndarray, row: int, col: int) -> None:
+    """Unknowns.fill_prior_rows as it was written before its index arrays were built once."""
+    n = u.size
+    A[row + np.arange(n), col + np.arange(n)] = u.prior
+    row += n
+    for s in u.anchored:
+        sl = u.slices[s.name]
+        A[row + np.arange(s.size), col + np.arange(sl.start, sl.stop)] = s.anchor_m
+        row += s.size
+    for s in u.summed:
+        sl = u.slices[s.name]
+        A[row, col + sl.start : col + sl.stop] = s.sum_weight
+        row += 1
+
+
+@pytest.mark.parametrize("options", [
+    {},
+    {"anchor": 0.5, "slip_anchor": 0.3, "adapt_anisotropy": True, "adapt_rest_curvature": True},
+    {"stiffness_pieces": 1, "adapt_slip": False},
+])
+def test_prior_rows_are_the_same(options: dict[str, Any]) -> None:
+    """The fit's prior rows (random walk, anchors, the profile's sum) land on the same entries with the
+    same weights as the per-cycle loops they replace, for the default unknowns and with every unknown on."""
+    from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
+
+    from dloctl.estimation import Unknowns
+
+    model = RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0)
+    u = Unknowns(fit_unknowns(FitConfig(**options), model))
+    rows = 25 + u.extra_rows
+    got, want = np.zeros((rows, 14 + u.size)), np.zeros((rows, 14 + u.size))
+    u.fill_prior_rows(got, 25, 13)
+    reference_prior_rows(u, want, 25, 13)
+    assert np.array_equal(got, want)
+    assert np.count_nonzero(got) >= u.size  # at least the random-walk rows were written

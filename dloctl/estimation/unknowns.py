@@ -144,6 +144,25 @@ class Unknowns:
         self.extra_rows = self.size + sum(s.size for s in self.anchored) + len(self.summed)
         self.values = self.neutral.copy()
         self.model_values = self.neutral.copy()
+        self._step_limited = bool(np.isfinite(self.max_step).any())  # fixed by the specs: decided once
+        # the prior rows' (row, column) offsets from fill_prior_rows' ``row``, ``col`` and their weights
+        # (fixed by the specs, so built once; every cycle writes them into its Gauss-Newton matrix)
+        rows, cols, vals = [np.arange(self.size)], [np.arange(self.size)], [self.prior]
+        r = self.size
+        for s in self.anchored:
+            sl = self.slices[s.name]
+            rows.append(r + np.arange(s.size))
+            cols.append(np.arange(sl.start, sl.stop))
+            vals.append(np.full(s.size, s.anchor_m))
+            r += s.size
+        for s in self.summed:
+            sl = self.slices[s.name]
+            rows.append(np.full(s.size, r))
+            cols.append(np.arange(sl.start, sl.stop))
+            vals.append(np.full(s.size, s.sum_weight))
+            r += 1
+        self._prior_rows, self._prior_cols = np.concatenate(rows).astype(int), np.concatenate(cols).astype(int)
+        self._prior_weights = np.concatenate(vals).astype(float)
 
     def get(self, name: str, vector: np.ndarray | None = None) -> np.ndarray:
         """The components of unknown ``name`` in ``vector`` (default: the estimate), a view."""
@@ -187,17 +206,7 @@ class Unknowns:
     def fill_prior_rows(self, A: np.ndarray, row: int, col: int) -> None:
         """The prior rows' entries of ``A``: random walk (one per component), anchors, then sums, from
         ``row``; the unknowns' columns start at ``col``."""
-        n = self.size
-        A[row + np.arange(n), col + np.arange(n)] = self.prior
-        row += n
-        for s in self.anchored:
-            sl = self.slices[s.name]
-            A[row + np.arange(s.size), col + np.arange(sl.start, sl.stop)] = s.anchor_m
-            row += s.size
-        for s in self.summed:
-            sl = self.slices[s.name]
-            A[row, col + sl.start : col + sl.stop] = s.sum_weight
-            row += 1
+        A[row + self._prior_rows, col + self._prior_cols] = self._prior_weights
 
     def prior_residuals(self, r: np.ndarray, row: int, at: np.ndarray) -> None:
         """The prior rows' residuals linearised at ``at`` (random walk to the estimate, anchors to
@@ -217,7 +226,7 @@ class Unknowns:
         """The estimate after the step ``dx`` from ``at``: within each component's per-cycle step of the
         current estimate (where one is set) and within the bounds."""
         new = at + dx
-        if np.isfinite(self.max_step).any():
+        if self._step_limited:
             new = np.clip(new, self.values - self.max_step, self.values + self.max_step)
         return np.clip(new, self.lower, self.upper)
 
