@@ -11,8 +11,11 @@ measures, with the reference measured in the same run and the ratio reference / 
   ``fit`` (the default), Jacobian, damped pseudo-inverse and eq. 2, Γ0 step, IVP to the gripper targets,
   eq. 3 twists, supervisor) for 3, 4 and 8 control points, on a loop state taken mid-run from a closed
   loop with the simulated plant; vs the same cycle with every IVP and the Jacobian on the scipy IVP;
-  and the cycle's stages one by one (4 control points); the fold guard's margin and its ascent and
-  barrier regimes (3 control points, where the ascent has a null space);
+  and the cycle's stages one by one (4 control points; with the ``fit`` estimator's model rebuild, which
+  a cycle pays when its estimate moved past the refresh); the fold guard's margin and its ascent and
+  barrier regimes (3 control points, where the ascent has a null space); and, for the runner's own
+  step, what one cycle calls (:func:`count_calls`: IVPs, analytic Jacobians and the fold guard's end
+  blocks, model copies; counts do not depend on the machine's load, timings do);
 - one simulated-plant step (``sim_rod`` ``command``: warm-started clamped–clamped solve of the true
   object), vs a scipy LM shooting solve (``least_squares``) of the same move from the same warm start;
 - first-call compile cost (a fresh process with an empty NUMBA_CACHE_DIR vs the same, warm) and the
@@ -96,6 +99,52 @@ def measure(fn: Callable[[], Any], reps: int, warmup: int = 3) -> dict[str, floa
     t *= 1e-3
     return {"median_us": float(np.median(t)), "p10_us": float(np.percentile(t, 10)),
             "p90_us": float(np.percentile(t, 90)), "reps": reps}
+
+
+# What one cycle calls, counted (deterministic, unlike timings on a shared machine): compiled IVPs
+# (positions_at's kernel and the shooting solver's end-only one), analytic Jacobians (whole, and the
+# fold guard's end blocks without control points) and model copies (RodModel._derived: the estimator's
+# rebuilds and the scaled copies behind them).
+COUNTED = (
+    ("ivp", "dloctl.rod.kernels", "integrate_points"),
+    ("ivp_end", "dloctl.rod.kernels", "integrate_end"),
+    ("jacobian", "dloctl.control.analytic", "variational_jacobian"),
+    ("model_copy", "dloctl.rod.model", "RodModel._derived"),
+)
+
+
+def count_calls(fn: Callable[[], Any], reps: int) -> dict[str, float]:
+    """Calls per ``fn()`` of each :data:`COUNTED` function over ``reps`` calls; ``jacobian`` counts
+    whole Jacobians, ``jacobian_end_block`` the fold guard's end blocks (no control points)."""
+    import importlib
+
+    counts = dict.fromkeys([k for k, _, _ in COUNTED] + ["jacobian_end_block"], 0)
+    patches = []
+    for key, module, name in COUNTED:
+        owner: Any = importlib.import_module(module)
+        attr = name
+        if "." in name:
+            cls, attr = name.split(".")
+            owner = getattr(owner, cls)
+        original = getattr(owner, attr)
+
+        def counted(*args: Any, _key: str = key, _orig: Any = original, **kw: Any) -> Any:
+            if _key == "jacobian" and args[6].shape[0] == 0:  # pt_idx empty: an end block
+                counts["jacobian_end_block"] += 1
+            else:
+                counts[_key] += 1
+            return _orig(*args, **kw)
+
+        patches.append(mock.patch.object(owner, attr, counted))
+    for ptc in patches:
+        ptc.start()
+    try:
+        for _ in range(reps):
+            fn()
+    finally:
+        for ptc in patches:
+            ptc.stop()
+    return {k: v / reps for k, v in counts.items()}
 
 
 @dataclass
@@ -322,12 +371,13 @@ def bench_cycle(sc: Scene, reps: int, ref_reps: int, stages: bool) -> list[Row]:
         ref = measure(lambda: control_cycle(sc, st, ref_est, ref_jac, scipy_positions_at), ref_reps, warmup=1)
     real = real_step(sc)
     fig_real = measure(real, reps)
+    calls = count_calls(real, max(reps // 4, 20))
     goals, ratio_goal = [], []
     if nc == 4 and sc.model.grid.n == 100:
         goals = [(f"cycle <= {GOAL_CYCLE_US:.0f} us", fig_real["median_us"] <= GOAL_CYCLE_US)]
         ratio_goal = [(f"ratio >= {GOAL_CYCLE_RATIO:.0f}x", ref["median_us"] / fig["median_us"] >= GOAL_CYCLE_RATIO)]
     rows = [Row("cycle", sc.name, f"{nc} points, the runner's shape step + supervisor", fig_real,
-                "same cycle, scipy IVP + FD", ref, goals),
+                "same cycle, scipy IVP + FD", ref, goals, {"calls_per_cycle": calls}),
             Row("cycle", sc.name, f"{nc} points, analytic (replica on swappable IVPs)", fig, "same cycle, scipy IVP + FD", ref,
                 ratio_goal, {"fit_misfit_m": sc.estimator.last_misfit_m}),
             Row("cycle", sc.name, f"{nc} points, fd forward (replica)", fig_fd, "same cycle, scipy IVP + FD", ref)]
@@ -468,8 +518,27 @@ def bench_stages(sc: Scene, reps: int) -> list[Row]:
         ("relative targets (2 arms)", lambda: relative_targets(st.grippers, gh, jac.end_pose, gn, Pose(pe, Re))),
         ("pose_twist x 2", twists),
         ("supervisor.filter", lambda: sc.sup.filter(raw, st.grippers, c.dt_s)),
+        ("fit model rebuild (5 models + grids)", model_rebuild(sc.estimator)),
     ]
     return [Row("stage", sc.name, name, measure(fn, reps)) for name, fn in stages]
+
+
+def model_rebuild(estimator: Any) -> Callable[[], None]:
+    """One rebuild of the ``fit`` estimator's models on a copy of its adapted model (the estimator's own
+    state is left alone): the model at θ, at θ + h and each profile column's, then their integration
+    grids (built on first use, in the next IVP), as a cycle whose estimate moved past the refresh pays."""
+    import copy
+
+    adapted = copy.deepcopy(estimator.adapted)
+    theta = [adapted.log_stiffness]
+
+    def rebuild() -> None:
+        theta[0] += 1e-4  # a new θ each time: no cache can hide the work
+        adapted.set(theta[0], force=True)
+        for m in (adapted.model, adapted.model_h, *adapted.column_models):
+            _ = m.grid
+
+    return rebuild
 
 
 def bench_guard(sc: Scene, reps: int) -> list[Row]:
@@ -674,6 +743,10 @@ def main(argv: list[str] | None = None) -> int:
     add_ivp_units(rows)
     print()
     print_table(rows)
+    print("\ncalls per cycle (the runner's shape step + supervisor, frozen state):")
+    for r in rows:
+        if "calls_per_cycle" in r.extra:
+            print(f"  {r.obj} {r.case[:9]}: " + ", ".join(f"{k} {v:.2f}" for k, v in r.extra["calls_per_cycle"].items()))
     if hasattr(os, "getloadavg"):  # other processes on the same core show up as the p90 tail
         print(f"\nload average during the run: {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
