@@ -14,7 +14,7 @@ import json
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING, asdict, dataclass, field, fields
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 import orjson
@@ -163,11 +163,11 @@ def _typed_value(value: Any, annotation: str) -> Any:
     return math.nan if value is None and annotation == "float" else value
 
 
-def _is_int(v: Any) -> bool:
+def _is_int(v: Any) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _is_number(v: Any) -> bool:
+def _is_number(v: Any) -> TypeGuard[float]:
     return (_is_int(v) or isinstance(v, float)) and not (isinstance(v, float) and math.isinf(v))
 
 
@@ -285,7 +285,7 @@ def derive_summary_rates(data: Mapping[str, Any]) -> dict[str, Any]:
     n = out.get("iterations")
     for key, duration in DERIVED_SUMMARY_RATES.items():
         d = out.get(duration)
-        if key not in out and isinstance(n, int) and _is_int(n) and isinstance(d, int | float) and _is_number(d):
+        if key not in out and _is_int(n) and _is_number(d):
             out[key] = n / d if n > 0 and d > 0 else None
     return out
 
