@@ -14,7 +14,7 @@
   take the terminal's Ctrl-C (the bag writer).
 
 The process side (a sweep's processes dying with their parent, process groups) is ``dloctl.lifeline``,
-which installs its SIGTERM handler through ``handling``/``install`` from here.
+which installs and ignores its SIGTERM through ``install``/``ignore`` from here.
 """
 
 from __future__ import annotations
