@@ -203,14 +203,15 @@ def run_job(cfg: Any) -> int:
 
     Before anything is built: the run dir must be writable and not owned by another live process
     (``RunDirLock``, held until the trial has ended), else one line and exit 2. SIGINT and SIGTERM raise
-    ``KeyboardInterrupt`` while it runs (``dloctl.loop.rundir.signals_as_interrupt``); the trial turns it
+    ``KeyboardInterrupt`` while it runs (``dloctl.signals.signals_as_interrupt``); the trial turns it
     into an ``interrupted`` summary, and if the interrupt escapes anyway (during set-up, or from the TUI's
     thread) this writes summary.json with status ``interrupted`` itself. Returns the exit code.
     """
     from hydra.core.hydra_config import HydraConfig
 
     from dloctl.errors import DloctlError
-    from dloctl.loop.rundir import RunDirLock, check_writable, signals_as_interrupt
+    from dloctl.loop.rundir import RunDirLock, check_writable
+    from dloctl.signals import signals_as_interrupt
 
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     with signals_as_interrupt():
@@ -233,7 +234,7 @@ def run_job(cfg: Any) -> int:
 
 
 def _interrupt_reason() -> str:
-    from dloctl.loop.rundir import interrupt_reason
+    from dloctl.signals import interrupt_reason
 
     return interrupt_reason()
 
@@ -245,8 +246,9 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
     from dloctl.config import RunConfig
     from dloctl.errors import DloctlError
     from dloctl.loop.records import TrialSummary
-    from dloctl.loop.rundir import atomic_write_text, ended_before_signal, interrupted_by, last_signal, signal_count
+    from dloctl.loop.rundir import atomic_write_text
     from dloctl.loop.sinks import ConsoleSink, RunWriter
+    from dloctl.signals import ended_before_signal, interrupted_by, last_signal, signal_count
 
     signals0 = signal_count()
     nan = float("nan")
@@ -342,10 +344,10 @@ def _ended_then_interrupted(summary: Any) -> int:
 
 
 def _ending_run_writer(run_dir: Path) -> Any:
-    """A ``RunWriter`` that tells :func:`dloctl.loop.rundir.note_trial_ended` once the trial's summary is
+    """A ``RunWriter`` that tells :func:`dloctl.signals.note_trial_ended` once the trial's summary is
     written, so that a signal from then on does not rewrite it as ``interrupted``."""
-    from dloctl.loop.rundir import note_trial_ended
     from dloctl.loop.sinks import RunWriter
+    from dloctl.signals import note_trial_ended
 
     class EndingRunWriter(RunWriter):
         def on_end(self, summary: Any) -> None:

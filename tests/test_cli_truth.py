@@ -125,20 +125,20 @@ def test_after_the_trial_ended_the_first_signal_only_notes_and_the_next_aborts(c
     import signal
     import time
 
-    from dloctl.loop import rundir
+    from dloctl import signals
 
-    with rundir.signals_as_interrupt():
-        assert not rundir.ended_before_signal(0)
-        rundir.note_trial_ended()
+    with signals.signals_as_interrupt():
+        assert not signals.ended_before_signal(0)
+        signals.note_trial_ended()
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(0.01)  # the handler runs here: a note, no KeyboardInterrupt
-        assert rundir.signal_count() == 1 and rundir.ended_before_signal(0)
+        assert signals.signal_count() == 1 and signals.ended_before_signal(0)
         assert "SIGTERM after the trial had ended" in capsys.readouterr().err
         with pytest.raises(KeyboardInterrupt, match="interrupted again by SIGTERM"):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(1)
-    with rundir.signals_as_interrupt():  # a new run: its trial has not ended, a signal interrupts it
-        assert not rundir.ended_before_signal(0)
+    with signals.signals_as_interrupt():  # a new run: its trial has not ended, a signal interrupts it
+        assert not signals.ended_before_signal(0)
         with pytest.raises(KeyboardInterrupt, match="interrupted by SIGTERM"):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(1)

@@ -50,7 +50,7 @@ def test_kinematic_puts_the_model_far_end_on_the_measured_gripper(setup):
     # the far gripper moved 5 mm and 0.02 rad since the previous estimate
     far = Pose(grippers[1].p + np.array([0.005, -0.002, 0.003]), exp_so3(np.array([0.02, 0.0, -0.01])) @ grippers[1].R)
     data = EstimatorInput(Frame(0.0, np.zeros((3, 3)), 1), np.zeros(9), [grippers[0], far], previous=g0,
-                          extra={"jacobian": jac.compute(model, g0, plan)})
+                          jacobian=jac.compute(model, g0, plan))
     out = est.update(data)
     _, pe, Re = positions_at(model, out, plan_points(model, np.array([model.length])))
     # chord steps (the previous cycle's Jacobian, not re-evaluated) converge linearly; each shrinks the
@@ -72,7 +72,7 @@ def test_fit_follows_the_measured_markers(setup):
     misfits = []
     for _ in range(4):
         data = EstimatorInput(Frame(0.0, target, 1), np.zeros(9), grippers, previous=gam,
-                              extra={"jacobian": jac.compute(model, gam, plan)})
+                              jacobian=jac.compute(model, gam, plan))
         gam = est.update(data)
         pts, _, _ = positions_at(model, gam, plan)
         misfits.append(float(np.sqrt(np.mean(np.sum((pts - target) ** 2, axis=1)))))
@@ -87,7 +87,7 @@ def test_fit_follows_the_measured_markers(setup):
     gam = g0
     for _ in range(4):
         data = EstimatorInput(Frame(0.0, target, 1), np.zeros(9), grippers, previous=gam,
-                              extra={"jacobian": jac.compute(model, gam, plan)})
+                              jacobian=jac.compute(model, gam, plan))
         gam = pure.update(data)
     pts, _, _ = positions_at(model, gam, plan)
     pure_misfit = float(np.sqrt(np.mean(np.sum((pts - target) ** 2, axis=1))))
@@ -140,7 +140,7 @@ def test_fit_tracks_the_stiffness_while_the_grippers_move(setup):
         ends = [grippers[0], end]
         truth = solve_clamped_clamped(true, (ends[0].p, ends[0].R), (end.p, end.R), guess=None if truth is None else truth.gamma0)
         data = EstimatorInput(_frame_of(true, truth.gamma0, plan), np.zeros(9), ends, previous=gam,
-                              extra={"jacobian": jac.compute(est.model, gam, plan)})
+                              jacobian=jac.compute(est.model, gam, plan))
         gam = est.update(data)
     assert est.stiffness_scale == pytest.approx(2.0, rel=0.01)
 
@@ -162,7 +162,7 @@ def test_fit_lapack_fallback_gives_the_compiled_step(setup, monkeypatch):
     other = Gamma0(g0.p0, g0.R0, g0.n0 * 1.05, g0.m0 + np.array([0.0, 2e-4, 0.0]))
     target, _, _ = positions_at(model, other, plan)
     data = EstimatorInput(Frame(0.0, target, 1), np.zeros(9), grippers, previous=g0,
-                          extra={"jacobian": jac.compute(model, g0, plan)})
+                          jacobian=jac.compute(model, g0, plan))
     params = {"max_steps": 3}
     compiled = registry.build("estimator", "fit", params, ctx)
     fast = compiled.update(data)

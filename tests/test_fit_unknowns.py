@@ -53,7 +53,7 @@ def track(true: RodModel, params: dict, cycles: int = 150, slip: tuple[float, fl
             gam = est.initialize(EstimatorInput(frame, np.zeros(9), [START, g]))
         else:
             gam = est.update(EstimatorInput(frame, np.zeros(9), [START, g], previous=gam,
-                                            extra={"jacobian": jac.compute(est.model, gam, plan)}))
+                                            jacobian=jac.compute(est.model, gam, plan)))
         model_pts, _, _ = positions_at(est.model, gam, plan)
         misfit = float(np.sqrt(np.mean(np.sum((model_pts - pts) ** 2, axis=1))))
     return est, misfit

@@ -137,7 +137,7 @@ def check_estimator(est: Any, ctx: PluginContext, sim: dict[str, Any]) -> None:
         assert np.linalg.norm(shape.p[k] - g.p) < END_POSE_TOL_M
         assert np.linalg.norm(log_so3(shape.R[k] @ g.R.T)) < END_POSE_TOL_RAD
     jac = registry.build("jacobian", "fd", {}, ctx).compute(sim["model"], gamma0, plan_points(sim["model"], MARKERS))
-    nxt = est.update(dataclasses.replace(data, previous=gamma0, extra={"jacobian": jac}))
+    nxt = est.update(dataclasses.replace(data, previous=gamma0, jacobian=jac))
     assert isinstance(nxt, Gamma0)
     assert all(np.all(np.isfinite(a)) for a in (nxt.p0, nxt.R0, nxt.n0, nxt.m0))
 

@@ -208,8 +208,8 @@ def assert_first_cycles(run: Path, res: subprocess.CompletedProcess[str]) -> Non
     """``run`` stopped by CUTOFF: exit 3, a checked summary and a trace with 1-2 rows."""
     check = check_trial_dir(run)
     assert not check.problems, check.problems
-    assert check.summary is not None and check.summary["status"] == "not_converged", check.summary
-    assert 1 <= len(check.rows) <= 2 and check.summary["iterations"] == len(check.rows)
+    assert check.summary is not None and check.summary.status == "not_converged", check.summary
+    assert 1 <= len(check.rows) <= 2 and check.summary.iterations == len(check.rows)
     assert res.returncode == 3, (res.returncode, res.stderr[-2000:])
 
 

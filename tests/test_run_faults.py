@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from dloctl import signals
 from dloctl.errors import ConfigError, DloctlError
 from dloctl.loop import rundir
 from dloctl.loop.records import IterationRecord, TrialSummary, read_trace
@@ -452,12 +453,12 @@ def test_sigterm_becomes_keyboard_interrupt_and_handlers_are_restored():
 
     assert threading.current_thread() is threading.main_thread()  # pytest (and xdist's workers) run tests there
     before = signal.getsignal(signal.SIGTERM)
-    with rundir.signals_as_interrupt():
-        assert rundir.last_signal() is None
+    with signals.signals_as_interrupt():
+        assert signals.last_signal() is None
         with pytest.raises(KeyboardInterrupt, match="interrupted by SIGTERM"):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(5)  # the handler runs at the next bytecode; never reached
-        assert rundir.last_signal() == "SIGTERM" and rundir.interrupt_reason() == "interrupted by SIGTERM"
+        assert signals.last_signal() == "SIGTERM" and signals.interrupt_reason() == "interrupted by SIGTERM"
         os.kill(os.getpid(), signal.SIGINT)  # a second signal while the first is handled: a note only
     assert signal.getsignal(signal.SIGTERM) is before
 
@@ -468,11 +469,11 @@ def test_interrupt_during_setup_writes_an_interrupted_summary(tmp_path, monkeypa
     from dloctl.loop import runner
 
     cfg, _ = compose_config(["ui=none", "object=rubber_band", "seed=4"])
-    monkeypatch.setattr(rundir, "_signal_count", 0)
-    monkeypatch.setattr(rundir, "_last_signal", None)
+    monkeypatch.setattr(signals, "_signal_count", 0)
+    monkeypatch.setattr(signals, "_last_signal", None)
 
     def signal_while_building(rc, sinks):
-        rundir._handler(signal.SIGTERM, None)  # what a SIGTERM does in the main thread
+        signals._handler(signal.SIGTERM, None)  # what a SIGTERM does in the main thread
 
     monkeypatch.setattr(runner, "build_trial", signal_while_building)
     assert cli._run_locked(cfg, tmp_path) == cli.EXIT_INTERRUPTED

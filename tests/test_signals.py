@@ -16,7 +16,6 @@ import time
 import pytest
 
 from dloctl import lifeline, signals
-from dloctl.loop import rundir
 
 
 def _raise_soon(sig: int) -> None:
@@ -100,17 +99,6 @@ def test_interrupted_by_follows_the_cause_chain_and_the_count() -> None:
         signals.note_signal(signal.SIGTERM)
         assert signals.interrupted_by(ValueError("after a swallowed signal"), 0)
         assert signals.interrupt_reason() == "interrupted by SIGTERM"
-
-
-def test_rundir_re_exports_and_forwards_the_state() -> None:
-    assert rundir.signals_as_interrupt is signals.signals_as_interrupt and rundir._handler is signals._handler
-    with signals.signals_as_interrupt():
-        rundir._signal_count = 7  # what a test's monkeypatch.setattr(rundir, ...) does
-        assert signals.signal_count() == 7 and rundir._signal_count == 7
-        rundir._last_signal = "SIGTERM"
-        assert signals.last_signal() == "SIGTERM"
-    with pytest.raises(AttributeError):
-        _ = rundir.no_such_name  # type: ignore[attr-defined]
 
 
 def test_ignore_in_a_child_keeps_it_running_through_sigint() -> None:

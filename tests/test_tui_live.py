@@ -179,7 +179,7 @@ def test_a_signal_during_the_cli_run_ends_the_trial_interrupted_and_closes_the_a
     import os
     import signal as sig
 
-    from dloctl.loop import rundir
+    from dloctl import signals as dsignals
 
     trial = build_trial(tmp_path, *ENDLESS)
     notices: list[str] = []
@@ -189,16 +189,16 @@ def test_a_signal_during_the_cli_run_ends_the_trial_interrupted_and_closes_the_a
         app.notify = lambda message, **_: notices.append(str(message))  # type: ignore[method-assign]
         async with app.run_test(size=SIZE) as pilot:
             await until(pilot, lambda: app.view.iterations > 0, what="the first iteration")
-            assert rundir.uses_interrupt_handler(sig.SIGTERM) is False  # the app's loop holds it now
+            assert dsignals.uses_interrupt_handler(sig.SIGTERM) is False  # the app's loop holds it now
             for name in signals:
                 os.kill(os.getpid(), getattr(sig, name))
             await until(pilot, lambda: not app.is_running, what="the app to exit")
         assert app.return_value is not None and app.return_value.status == "interrupted"
 
-    with rundir.signals_as_interrupt():
+    with dsignals.signals_as_interrupt():
         run(scenario())
-        assert rundir.uses_interrupt_handler(sig.SIGTERM) and rundir.uses_interrupt_handler(sig.SIGINT)
-        assert rundir.last_signal() == signals[0] and rundir.signal_count() == len(signals)
+        assert dsignals.uses_interrupt_handler(sig.SIGTERM) and dsignals.uses_interrupt_handler(sig.SIGINT)
+        assert dsignals.last_signal() == signals[0] and dsignals.signal_count() == len(signals)
     summary = _summary(tmp_path)
     assert summary["status"] == "interrupted" and summary["reason"] == f"interrupted by {signals[0]}"
     assert trial.plugins.robot.stopped

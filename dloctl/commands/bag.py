@@ -318,8 +318,9 @@ def replay_main(args: list[str]) -> int:
     if flags or args[0].startswith("-"):
         return _fail(f"dloctl replay takes BAG_OR_RUN and key=value arguments only, not {(flags or args)[0]!r}")
     from dloctl.bag.reader import load_rows
-    from dloctl.loop.rundir import RunDirLock, check_creatable, check_free, signals_as_interrupt
+    from dloctl.loop.rundir import RunDirLock, check_creatable, check_free
     from dloctl.services import EXIT_INTERRUPTED, _run_locked
+    from dloctl.signals import signals_as_interrupt
 
     try:
         rec = load_rows(Path(args[0]))

@@ -10,8 +10,8 @@
   once none of its descendants is alive; see ``live_descendants`` for how they are found.
 - ``check_writable``: before anything is built, the run directory can be created and written, and no
   component of its path is longer than the filesystem allows; otherwise one-line ``ConfigError``.
-- ``signals_as_interrupt`` and its companions (``last_signal``, ``interrupt_reason``, ...) are
-  ``dloctl.signals``' and re-exported here for the callers that import them from the run directory.
+
+Signal handling (``signals_as_interrupt`` and its companions) is :mod:`dloctl.signals`'.
 """
 
 from __future__ import annotations
@@ -22,29 +22,15 @@ import json
 import os
 import secrets
 import socket
-import sys
 import tempfile
 import time
-import types
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from dloctl import signals as _signals
 from dloctl.errors import ConfigError, DloctlError
-from dloctl.signals import (
-    ended_before_signal,
-    interrupt_reason,
-    interrupted_by,
-    last_signal,
-    note_signal,
-    note_trial_ended,
-    signal_count,
-    signals_as_interrupt,
-    uses_interrupt_handler,
-)
 
 __all__ = [
     "LOCK_NAME",
@@ -61,15 +47,6 @@ __all__ = [
     "atomic_write_json",
     "check_writable",
     "check_creatable",
-    "signals_as_interrupt",
-    "last_signal",
-    "signal_count",
-    "note_signal",
-    "note_trial_ended",
-    "ended_before_signal",
-    "uses_interrupt_handler",
-    "interrupted_by",
-    "interrupt_reason",
 ]
 
 LOCK_NAME = ".lock"
@@ -510,30 +487,3 @@ def check_creatable(directory: str | os.PathLike[str]) -> Path:
         return check_writable(path)
     check_writable(path.absolute().parent)
     return path
-
-
-# ---------------------------------------------------------------------------------------------- signals
-# The signal handling lives in dloctl.signals (one module for every process); its names are re-exported
-# above for the callers that still import them from here (dloctl.services, dloctl.commands.bag, tests).
-# dloctl.signals' counters and handler, read and set through this module by tests/test_run_faults.py
-_SIGNAL_STATE = ("_signal_count", "_last_signal", "_handler")
-
-
-class _RunDirModule(types.ModuleType):
-    """``rundir._signal_count`` / ``_last_signal`` / ``_handler`` read and set ``dloctl.signals``' own
-    (a test resets the counters here with ``monkeypatch.setattr``); to be dropped once nothing addresses
-    them here."""
-
-    def __getattr__(self, name: str) -> Any:
-        if name in _SIGNAL_STATE:
-            return getattr(_signals, name)
-        raise AttributeError(f"module {self.__name__!r} has no attribute {name!r}")
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name in _SIGNAL_STATE:
-            setattr(_signals, name, value)
-        else:
-            super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _RunDirModule
