@@ -29,6 +29,7 @@ from dloctl.errors import ConfigError
 from dloctl.loop.progress import DEADLINE_PERIODS, LoopClock
 from dloctl.loop.runner import build_trial
 from dloctl.natnet.server import MotiveEmulator
+from dloctl.warmup import warm_up
 
 pytestmark = pytest.mark.xdist_group("realtime")  # the loopback test is real time: one worker
 
@@ -160,9 +161,13 @@ def test_a_trial_under_clock_frame_runs_a_cycle_per_frame(monkeypatch: pytest.Mo
             rows.append(rec)
         def on_end(self, summary: Any) -> None: ...
 
+    # as `dloctl run` does before a real-time trial opens its devices (dloctl.services): on a fresh clone the
+    # numba kernels compile here, not in cycle 0, where the frames would go stale meanwhile
+    warm_up(rc, say=lambda line: None)
     trial = build_trial(rc, [Rows()])  # type: ignore[list-item]
     summary = trial.run()
     assert summary.clock == "frame", summary
+    assert len(rows) == 25, (summary.status, summary.reason)
     periods = [r.period_s for r in rows[1:-1]]
     dt = rc.controller.dt_s
     # never sooner than dt_s; a cycle that did not overrun started on a frame (~12 ms here) or at its
