@@ -133,6 +133,28 @@ class ShapeStep:
         st.cosines.predict((jac.J @ law.step).reshape(-1, 3))
         return out
 
+    def prepare(self, st: LoopState, frame: Frame, grippers: list[Pose], wrenches: Any = None) -> bool:
+        """Γ̂0 at t = 0 on the frame read before the loop starts (``frame``, world-frame markers [m];
+        ``grippers`` world-frame poses and their ``wrenches`` [N, N m] read with it), and the Jacobian
+        there, put in ``st`` as if a cycle -1 had estimated them: cycle 0 then refines Γ̂0 with one
+        ordinary estimator ``update`` instead of running its t = 0 search (~0.5 s: many shooting
+        solves) inside a real-time period. For real-time trials only: a simulated trial's cycle 0 reads
+        its own frame and keeps its t = 0 search, so its results stay the same bit for bit.
+
+        Returns False, leaving ``st`` unchanged, for an incomplete frame or a non-finite estimate (cycle
+        0 then searches, as without this). Raises what the estimator or Jacobian raises."""
+        if not frame.complete:
+            return False
+        st.wrenches = wrenches
+        eps = (self.target - frame.markers).reshape(-1)
+        gamma_hat, model = self._estimate(st, frame, grippers, eps)
+        if not finite(gamma_hat.p0, gamma_hat.R0, gamma_hat.n0, gamma_hat.m0):
+            return False
+        plan, _ = self.plans_for(model)
+        st.jac_prev = self.jacobian.compute(model, gamma_hat, plan)
+        st.gamma_hat = gamma_hat
+        return True
+
     def _estimate(self, st: LoopState, frame: Frame, grippers: list[Pose], eps: np.ndarray) -> tuple[Gamma0, Any]:
         """Γ̂0 (the estimator's initialize at the start or after a reset, else its update) and the model
         it holds for (an adapting estimator's adapted copy, else the configured one)."""
