@@ -140,7 +140,7 @@ def test_view_reads_records_and_rows_alike() -> None:
     b.add(to_row(rec) | {"cosine": None})
     assert a.current_errors_mm() == b.current_errors_mm() and a.iterations == b.iterations == 1
     assert a.last_good(a.sigma_min) == b.last_good(b.sigma_min) == rows[0]["sigma_min"]
-    assert a.latest is not None and b.latest is not None and a.latest["markers"] == b.latest["markers"]
+    assert a.record is not None and b.record is not None and a.record.markers == b.record.markers
 
 
 def test_stale_frames_and_missing_markers_show_on_the_status_line() -> None:

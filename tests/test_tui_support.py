@@ -132,11 +132,12 @@ class ReplayTrial:
         import dataclasses
         import math
 
-        from dloctl.loop.records import IterationRecord, TrialSummary
+        from dloctl.loop.records import IterationRecord, RunSetup, TrialSummary
 
         names = {f.name for f in dataclasses.fields(IterationRecord)}
+        setup = RunSetup.from_dict(self.setup)  # typed, as the loop hands it to its sinks
         for sink in self.sinks:
-            sink.on_start(self.setup)
+            sink.on_start(setup)
         k = i = held = 0
         status, reason = self.summary["status"], self.summary["reason"]
         last = self.rows[0]

@@ -561,12 +561,14 @@ def test_viz_shorthand_and_default() -> None:
 def test_loop_cost_in_process() -> None:
     """The loop thread's cost of on_iteration at 100 Hz with a client subscribed to everything: wall
     time and the thread's CPU time per call (the wall time also holds what the OS and the GIL take)."""
-    from dloctl.loop.records import from_row
+    from dloctl.loop.records import RunSetup, from_row
     from dloctl.viz.sink import FoxgloveSink
 
     rows = _any_trace_rows()
     sink = FoxgloveSink(port=0, rate_hz=30)
-    sink.on_start({"target": rows[0]["markers"], "target_shape": None, "tolerance_mm": 1.0})
+    pts = rows[0]["markers"]
+    sink.on_start(RunSetup("steel_cable", "biarm", 0, 2, [0.2, 0.4, 0.6, 0.8], len(pts), pts, pts, 1.0, 1.0, 0.01, "",
+                           1e-3, 0.1, 0.5, [0.01, 1.0], 0.8))
 
     async def client() -> None:
         ws = await connect(sink.port)

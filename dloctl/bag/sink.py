@@ -15,13 +15,14 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from dloctl.bag.topics import cycle_messages, end_messages, stamp_ns, start_messages
+from dloctl.bag.topics import cycle_messages, end_messages, setup_target, stamp_ns, start_messages
 from dloctl.bag.writer import BagWriteError, BagWriter
-from dloctl.loop.records import _clean
+from dloctl.loop.records import RunSetup, _clean
 
 __all__ = ["BagSink", "Recorder", "sink_for_run"]
 
@@ -50,7 +51,7 @@ class Recorder:
 
     def handle(self, item: Any) -> None:
         if isinstance(item, tuple) and item[0] == "start":
-            self.target = item[1].get("target") or []
+            self.target = setup_target(item[1])
             self.writer.write_all(start_messages(self.config_yaml, item[1], self.epoch_ns), self.epoch_ns)
         elif isinstance(item, tuple) and item[0] == "end":
             if item[1] is not None:
@@ -106,7 +107,17 @@ class BagSink:
         self._closed = False
 
     # ---------------------------------------------------------------- the loop's side
-    def on_start(self, info: dict[str, Any]) -> None:
+    def on_start(self, setup: RunSetup | Mapping[str, Any]) -> None:
+        """Start recording: the writer (process or thread) opens the bag and writes the start messages.
+
+        Decision (issue 25): the loop hands a ``RunSetup``; the bag records its on-disk form
+        (``to_dict()``, setup.json's mapping), which is what the writer process is sent and what
+        :mod:`dloctl.bag.topics` / :mod:`dloctl.bag.writer` take. Those two stay on mappings: the
+        replay plugins import :mod:`dloctl.bag.reader`, which reaches the writer, and plugins may not
+        import the loop (``lint-imports``); and ``/dloctl/setup`` is setup.json as written. So a
+        setup.json mapping as read (a run exported, a test) is taken as it is: nothing here reads a field
+        of it but the target (:func:`~dloctl.bag.topics.setup_target`). Raises BagWriteError."""
+        doc = setup.to_dict() if isinstance(setup, RunSetup) else dict(setup)
         self.epoch_ns = self.recorder.epoch_ns = self.recorder._last_ns = time.time_ns()
         if self.process:
             if self.path.exists():
@@ -119,7 +130,7 @@ class BagSink:
             target = self._work
         self._thread = threading.Thread(target=target, name="dloctl-bag", daemon=True)
         self._thread.start()
-        self.queue.put(("start", info))
+        self.queue.put(("start", doc))
 
     def on_iteration(self, record: Any) -> None:
         if self._error is not None:

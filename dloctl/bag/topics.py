@@ -34,7 +34,7 @@ from __future__ import annotations
 import json
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -47,7 +47,7 @@ from dloctl.jsonio import json_default
 __all__ = [
     "WORLD", "T_CONFIG", "T_SETUP", "T_TARGET", "T_SUMMARY", "T_RECORD", "T_TF", "T_MARKERS", "T_SHAPES",
     "T_GAMMA_HAT", "T_GAMMA_NEXT", "T_ERRORS", "T_STABILITY", "T_TIMING", "T_EVENTS", "gripper_topic",
-    "stamp_ns", "start_messages", "cycle_messages", "end_messages", "rotvec_to_quaternion", "Message", "record_json",
+    "stamp_ns", "setup_target", "start_messages", "cycle_messages", "end_messages", "rotvec_to_quaternion", "Message", "record_json",
 ]
 
 WORLD = "world"
@@ -133,12 +133,23 @@ def _f(v: Any) -> float:
     return math.nan if v is None else float(v)
 
 
-def start_messages(config_yaml: str, setup: dict[str, Any], epoch_ns: int) -> list[Message]:
-    """The messages of a recording's start: config, setup and target (stamped ``epoch_ns``)."""
+def setup_target(setup: Mapping[str, Any]) -> list[list[float]]:
+    """The target marker positions (n_c, 3) [m], world frame, of setup.json's mapping (``RunSetup.target``;
+    [] when it has none). The bag's modules read setup.json as its mapping, not as the loop's
+    ``RunSetup``: plugins reach them through :mod:`dloctl.bag.reader` and may not import the loop
+    (import contract), and ``/dloctl/setup`` is the file as written. This is the one place they read a
+    key of it."""
+    target = setup.get("target")
+    return list(target) if target else []
+
+
+def start_messages(config_yaml: str, setup: Mapping[str, Any], epoch_ns: int) -> list[Message]:
+    """The messages of a recording's start: config, setup (setup.json's mapping, see
+    :func:`setup_target`) and target (stamped ``epoch_ns``)."""
     T = _types()
     header = T.header(epoch_ns)
     out: list[Message] = [(T_CONFIG, _STRING, T.String(config_yaml)), (T_SETUP, _STRING, T.String(json.dumps(setup)))]
-    target = setup.get("target") or []
+    target = setup_target(setup)
     out.append((T_TARGET, _POSE_ARRAY, T.PoseArray(header, T.point_poses(target))))
     return out
 

@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from dloctl.bag.topics import Message, cycle_messages, end_messages, stamp_ns, start_messages
+from dloctl.bag.topics import Message, cycle_messages, end_messages, setup_target, stamp_ns, start_messages
 from dloctl.bag.types import typestore
 
 __all__ = ["STORAGES", "BagWriter", "bag_path", "BagWriteError", "write_recording"]
@@ -147,14 +148,17 @@ def _write_sequenced(writer: Any, conn: Any, ns: int, data: bytes, seq: int) -> 
                 _SEQ.pack_into(view, at + 11, seq)
 
 
-def write_recording(path: Path, storage: str, config_yaml: str, setup: dict[str, Any], rows: list[dict[str, Any]],
+def write_recording(path: Path, storage: str, config_yaml: str, setup: Mapping[str, Any], rows: list[dict[str, Any]],
                     summary: dict[str, Any] | None, epoch_ns: int, shapes_period_s: float = 1 / 30) -> int:
-    """Write a whole recording at once (``dloctl export``); returns the number of messages."""
+    """Write a whole recording at once (``dloctl export``); returns the number of messages. The
+    recording's on-disk forms (setup.json's mapping, trace rows, summary.json's mapping), as
+    :class:`dloctl.bag.reader.RecordingRows` holds them: the bag modules do not import the loop's types
+    (see :func:`dloctl.bag.topics.setup_target`)."""
     w = BagWriter(path, storage).open()
     try:
         w.write_all(start_messages(config_yaml, setup, epoch_ns), epoch_ns)
         next_shapes, ns = -math.inf, epoch_ns
-        target = setup.get("target") or []
+        target = setup_target(setup)
         for row in rows:
             t = float(row["time_s"]) if row.get("time_s") is not None else 0.0
             shapes = t >= next_shapes

@@ -71,6 +71,7 @@ from dloctl.loop.records import (
     STATUS_NOT_CONVERGED,
     STATUS_SAFETY_STOP,
     IterationRecord,
+    RunSetup,
     TrialSummary,
 )
 from dloctl.loop.retreat import record_path, retreat_done, return_to_best, start_retreat
@@ -229,7 +230,7 @@ class Trial:
             divergence=DivergenceGuard(d.margin_mm, d.margin_ratio, d.cosine_below, d.cosine_cycles, d.recover_s,
                                        d.slow_factor, d.hold_s) if (d := c.divergence).enabled else None,
         )
-        self._info: dict[str, Any] | None = None
+        self._setup: RunSetup | None = None
         writer_ok = True
         try:
             try:
@@ -299,9 +300,9 @@ class Trial:
         st = self._state
         if self.world is not None and self.world.shape is not None:
             self.extra["final_shape"] = shape_points(self.world.shape)
-        if writer_ok and self._info is not None:
+        if writer_ok and self._setup is not None:
             files: list[tuple[str, Any]] = [("shapes.json", {
-                "target": self._info["target_shape"], "initial": self._info["initial_shape"],
+                "target": self._setup.target_shape, "initial": self._setup.initial_shape,
                 "final": self.extra.get("final_shape"), "final_markers": None if st.markers is None else st.markers.tolist(),
             })]
             if st.markers is not None and np.all(np.isfinite(st.markers)):
@@ -316,12 +317,15 @@ class Trial:
         """The shape step (:class:`ShapeStep`) on this trial's state."""
         return self.stepper(st, frame, grippers, gain, timing, t1)
 
-    def _setup_info(self, st: LoopState, frame: Any) -> dict[str, Any]:
-        """setup.json's content (:func:`setup_document`)."""
+    def _setup_of(self, st: LoopState, frame: Any) -> RunSetup:
+        """setup.json's content (:func:`setup_document`), typed as a reader of the file gets it
+        (``RunSetup.from_dict`` of its on-disk mapping: NaN for null), so live and replayed sinks see
+        the same setup."""
         robot = self.plugins.robot
         grippers = robot.grippers()
-        return setup_document(self.cfg, self.task, self.marker_s, self.arms, self.model.length, self.clock_kind, st,
-                              frame.markers, grippers, robot.truth() if isinstance(robot, SimulationTruth) else None)
+        truth = robot.truth() if isinstance(robot, SimulationTruth) else None
+        return RunSetup.from_dict(setup_document(self.cfg, self.task, self.marker_s, self.arms, self.model.length,
+                                                 self.clock_kind, st, frame.markers, grippers, truth))
 
     def _run(self, st: LoopState, t_wall0: float) -> tuple[str, str]:
         """The loop, Algorithm 1's cycle once per period: read (frame, grippers), update (hold / retreat /
@@ -353,8 +357,8 @@ class Trial:
         frame = self.plugins.perception.read(st.clock.now)
         st.markers = frame.markers
         st.init_mean = initial_error_mm(self.target, frame.markers) if frame.complete else math.nan
-        self._info = self._setup_info(st, frame)
-        self.fanout.emit("on_start", self._info)
+        self._setup = self._setup_of(st, frame)
+        self.fanout.emit("on_start", self._setup)
         st.last_seq, st.last_new_frame_t = -1, st.clock.now
 
     def _before_cycle(self, st: LoopState) -> End | None:

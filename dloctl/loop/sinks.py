@@ -1,7 +1,9 @@
 """Sinks of the loop: the run directory writer and the console progress printer.
 
-The loop calls ``on_start(info)``, ``on_iteration(record)`` and ``on_end(summary)`` and never waits on a
-sink for more than a write; slow displays drop frames, never cycles.
+The loop calls ``on_start(setup)`` (a :class:`~dloctl.loop.records.RunSetup`), ``on_iteration(record)``
+(an :class:`~dloctl.loop.records.IterationRecord`) and ``on_end(summary)`` (a
+:class:`~dloctl.loop.records.TrialSummary`), all typed, so a sink that reads a renamed field is a type
+error; it never waits on a sink for more than a write; slow displays drop frames, never cycles.
 """
 
 from __future__ import annotations
@@ -11,17 +13,20 @@ import errno
 import os
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, BinaryIO, Protocol, TextIO
 
-from dloctl.loop.records import IterationRecord, TrialSummary, _clean, row_json
+from dloctl.loop.records import IterationRecord, RunSetup, TrialSummary, _clean, row_json
 from dloctl.loop.rundir import RunWriteError, atomic_write_json, atomic_write_text
 
 __all__ = ["Sink", "RunWriter", "ConsoleSink"]
 
 
 class Sink(Protocol):
-    def on_start(self, info: dict[str, Any]) -> None: ...
+    """What the loop feeds: the trial's setup once, every cycle's record, the summary once."""
+
+    def on_start(self, setup: RunSetup) -> None: ...
 
     def on_iteration(self, record: IterationRecord) -> None: ...
 
@@ -53,8 +58,13 @@ class RunWriter:
         """Complete lines (iterations) in this run's trace so far."""
         return self._lines
 
-    def on_start(self, info: dict[str, Any]) -> None:
-        atomic_write_json(self.run_dir / "setup.json", _clean(info))
+    def on_start(self, setup: RunSetup | Mapping[str, Any]) -> None:
+        """Write ``setup.json`` (``setup.to_dict()``), remove a stale summary, open an empty trace.
+        The writer reads no field of the setup, so it also takes setup.json's mapping as it is (a tool
+        or test that writes a run directory by hand); the loop passes a ``RunSetup``. Raises
+        RunWriteError."""
+        doc = setup.to_dict() if isinstance(setup, RunSetup) else _clean(dict(setup))
+        atomic_write_json(self.run_dir / "setup.json", doc)
         with contextlib.suppress(FileNotFoundError):
             (self.run_dir / "summary.json").unlink()
         try:
@@ -115,11 +125,11 @@ class ConsoleSink:
         self.period_s = period_s
         self._last = -1e9
 
-    def on_start(self, info: dict[str, Any]) -> None:
+    def on_start(self, setup: RunSetup) -> None:
         print(
-            f"dloctl: {info.get('object')} / {info.get('task')} seed {info.get('seed')}: "
-            f"{info.get('n_markers')} markers, initial mean error {info.get('initial_mean_error_mm', float('nan')):.1f} mm"
-            f" -> run dir {info.get('run_dir', '-')}",
+            f"dloctl: {setup.object} / {setup.task} seed {setup.seed}: "
+            f"{setup.n_markers} markers, initial mean error {setup.initial_mean_error_mm:.1f} mm"
+            f" -> run dir {setup.run_dir}",
             file=self.stream,
             flush=True,
         )

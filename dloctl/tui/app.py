@@ -28,7 +28,7 @@ from textual.worker import Worker, WorkerState
 
 from dloctl import signals as interrupts
 from dloctl.loop.control import LoopControl
-from dloctl.loop.records import STATUS_ERROR, IterationRecord, TrialSummary
+from dloctl.loop.records import STATUS_ERROR, IterationRecord, RunSetup, TrialSummary
 from dloctl.signals import interrupt_reason, signal_count
 from dloctl.tui.confirm import ConfirmScreen
 from dloctl.tui.dashboard import HELP_TEXT, TrialDashboard, title_of
@@ -55,9 +55,11 @@ class SteerableTrial(Protocol):
 
 
 class TrialStarted(Message):
-    def __init__(self, info: dict[str, Any]) -> None:
+    """The trial's setup (setup.json, typed), posted once by :meth:`TuiSink.on_start`."""
+
+    def __init__(self, setup: RunSetup) -> None:
         super().__init__()
-        self.info = info
+        self.setup = setup
 
 
 class RecordsPending(Message):
@@ -84,8 +86,8 @@ class TuiSink:
         with contextlib.suppress(RuntimeError):
             self._app.post_message(message)
 
-    def on_start(self, info: dict[str, Any]) -> None:
-        self._post(TrialStarted(dict(info)))
+    def on_start(self, setup: RunSetup) -> None:
+        self._post(TrialStarted(setup))
 
     def on_iteration(self, record: IterationRecord) -> None:
         with self._lock:
@@ -226,8 +228,8 @@ class TrialApp(App[TrialSummary | None]):
     @on(TrialStarted)
     def _started(self, message: TrialStarted) -> None:
         # the setup does not carry the timeout: the trial's config does
-        self.view.start(message.info, num(getattr(getattr(getattr(self.trial, "cfg", None), "task", None), "timeout_s", None)))
-        run_dir = str(message.info.get("run_dir") or "")
+        self.view.start(message.setup, num(getattr(getattr(getattr(self.trial, "cfg", None), "task", None), "timeout_s", None)))
+        run_dir = message.setup.run_dir
         if run_dir:
             with contextlib.suppress(ValueError):  # another drive (Windows): keep it absolute
                 run_dir = os.path.relpath(run_dir)

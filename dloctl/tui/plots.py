@@ -278,7 +278,7 @@ class ShapePlot(_PlotWidget):
         view = self.view
         if view is None:
             return []
-        r = view.latest or {}
+        r = view.record  # the latest record (None before the first)
         model_shape = _points(view.model_shape)
         layers = [
             ("target_shape", _points(view.setup.get("target_shape"))),
@@ -286,8 +286,8 @@ class ShapePlot(_PlotWidget):
             ("true_shape", _points(view.true_shape)),
             ("target", _points(view.setup.get("target"))),
             ("model", np.empty((0, 3)) if len(model_shape) else _points(view.model_points)),
-            ("grippers", _points(r.get("grippers"))),
-            ("markers", _points(r.get("markers"))),
+            ("grippers", _points(r.grippers if r is not None else None)),
+            ("markers", _points(r.markers if r is not None else None)),
         ]
         return [(k, p) for k, p in layers if len(p)]
 

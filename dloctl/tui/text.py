@@ -162,7 +162,7 @@ def stability_text(view: TrialView) -> Text:
     t = Text(no_wrap=True, overflow="ellipsis")
     threshold = num(view.setup.get("sigma_threshold"))
     sigma = view.last_good(view.sigma_min)
-    held = "" if view.latest is None or not view.latest.get("held") else \
+    held = "" if view.record is None or not view.record.held else \
         "  (paused)" if view.status()[0] == "paused" else "  (held)"
     t.append(f"σ_min      {fmt(sigma, '.3e')}{held}\n")
     t.append(f"threshold  {fmt(threshold, '.3e')}\n")
@@ -190,11 +190,11 @@ def grippers_text(view: TrialView, compact: bool = False) -> Text:
     """Per arm: position [mm] and commanded |v| [mm/s], |ω| [rad/s] against the supervisor's limits
     (``compact``: two lines per arm, the fill bars left out)."""
     t = Text(no_wrap=True, overflow="ellipsis")
-    r = view.latest or {}
+    r = view.record
     vmax = num(view.setup.get("max_speed_m_s"))
     wmax = num(view.setup.get("max_angular_speed_rad_s"))
-    grippers = r.get("grippers") or []
-    commands = r.get("commands") or []
+    grippers = (r.grippers if r is not None else None) or []
+    commands = (r.commands if r is not None else None) or []
     if not grippers:
         t.append("-")
     for i, g in enumerate(grippers):

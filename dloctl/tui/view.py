@@ -98,8 +98,7 @@ class TrialView:
         self.fold_margin = Series()  # h of the fold guard (NaN in traces written before it existed)
         self.fold_state = ""  # what the guard did in the record of the last finite h: free, ascent, barrier
         self.point_mm: list[Series] = []
-        self.record: IterationRecord | None = None  # the latest record
-        self.latest: dict[str, Any] | None = None  # ... as a mapping of its fields (the panels' text reads it so)
+        self.record: IterationRecord | None = None  # the latest record (the panels read its attributes)
         self.model_points: list[list[float]] | None = None  # last model control points at Γ̂0 [m]
         # the rods as node positions [m], world frame, when the records carry them: the model's shape at
         # Γ̂0 (``model_shape``) and, in simulation, the object's true shape (``true_shape``)
@@ -125,11 +124,12 @@ class TrialView:
         self._compute_ms: deque[float] = deque(maxlen=_WINDOW)  # compute time of the updating cycles
 
     # ------------------------------------------------------------------ feeding
-    def start(self, setup: RunSetup | Mapping[str, Any], timeout_s: float = math.nan) -> None:
-        """The trial's setup (read back: a ``RunSetup``; live: the mapping the sinks get); ``timeout_s``
-        [s]: the task's timeout from the run's config, for a setup that does not carry it. The panels
-        read :attr:`setup` as setup.json's mapping."""
-        self.setup = setup.to_dict() if isinstance(setup, RunSetup) else dict(setup)
+    def start(self, setup: RunSetup, timeout_s: float = math.nan) -> None:
+        """The trial's setup (live: what the loop hands its sinks; read back: :func:`read_setup`'s);
+        ``timeout_s`` [s]: the task's timeout from the run's config, for a setup that does not carry it.
+        The panels read :attr:`setup` as setup.json's mapping (``RunSetup.to_dict``: a partial one
+        in tests, which build a view from a hand-written mapping)."""
+        self.setup = setup.to_dict()
         self.timeout_s = num(self.setup.get("timeout_s", timeout_s))
 
     def end(self, summary: TrialSummary) -> None:
@@ -175,7 +175,6 @@ class TrialView:
             if compute > 0:
                 self._compute_ms.append(compute)
         self.record = r
-        self.latest = dict(vars(r))
 
     def _fold(self, r: IterationRecord) -> None:
         """The fold guard's margin h and state (free, ascent, barrier) of record ``r``."""

@@ -24,7 +24,6 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -32,7 +31,7 @@ from typing import Any
 import orjson
 
 from dloctl.errors import ConfigError
-from dloctl.loop.records import _clean
+from dloctl.loop.records import IterationRecord, RunSetup, TrialSummary, _clean
 from dloctl.loop.rundir import atomic_write_json
 
 __all__ = ["FoxgloveSink", "sink_for_run", "TOPICS", "layout_path", "SUBPROTOCOL"]
@@ -96,7 +95,8 @@ class FoxgloveSink:
         self.cycles = self.skipped = self.dropped = 0  # written by the loop's thread only
         self.streamed = self.failed = 0  # written by the publisher thread only
         self.first_error = ""
-        self.setup: dict[str, Any] = {}
+        self.setup: RunSetup | None = None  # the trial's, once the publisher has taken it from the queue
+        self._numbers_setup: dict[str, Any] = {}  # ... as setup.json's mapping, which the number messages read
         self._due = 0
         self._cost_hist = [0] * (_COST_BINS_US + 1)
         self._cost_total_ns = self._cost_max_ns = 0
@@ -132,11 +132,12 @@ class FoxgloveSink:
         return f"ws://{host}:{self.port}"
 
     # ---------------------------------------------------------------- the loop's side
-    def on_start(self, info: dict[str, Any]) -> None:
+    def on_start(self, setup: RunSetup) -> None:
+        """The trial's setup: queued for the publisher (the target and goal shape of every scene)."""
         self._started = True
-        self._queue.append(("start", info))
+        self._queue.append(("start", setup))
 
-    def on_iteration(self, record: Any) -> None:
+    def on_iteration(self, record: IterationRecord) -> None:
         t = time.perf_counter_ns()
         self.cycles += 1
         if t < self._due:
@@ -152,8 +153,8 @@ class FoxgloveSink:
         self._cost_max_ns = max(self._cost_max_ns, cost)
         self._cost_hist[min(cost // 1000, _COST_BINS_US)] += 1
 
-    def on_end(self, summary: Any) -> None:
-        self._ended_status = str(getattr(summary, "status", "") or (summary.get("status", "") if isinstance(summary, Mapping) else ""))
+    def on_end(self, summary: TrialSummary) -> None:
+        self._ended_status = summary.status
         self._stop()
 
     def close(self) -> None:
@@ -236,7 +237,7 @@ class FoxgloveSink:
             if item is _END:
                 return
             if isinstance(item, tuple) and len(item) == 2 and item[0] == "start":
-                self.setup = dict(item[1])
+                self.setup, self._numbers_setup = item[1], item[1].to_dict()
                 continue
             t_ns, rec = item
             t0 = time.perf_counter_ns()
@@ -254,13 +255,14 @@ class FoxgloveSink:
         from dloctl.viz.scene import frame_transforms, json_number, numbers, scene_update
 
         stamp = t_ns + self._offset_ns  # the cycle's hand-over on the Unix clock: every channel's log time
-        setup = self.setup
+        target = self.setup.target if self.setup is not None else []
+        goal_shape = self.setup.target_shape if self.setup is not None else None
         if self.scene.has_sinks():
-            self.scene.log(scene_update(rec, setup.get("target") or [], setup.get("target_shape"), stamp), log_time=stamp)
+            self.scene.log(scene_update(rec, target, goal_shape, stamp), log_time=stamp)
             time.sleep(0)  # let the loop's thread have the GIL between messages
         if self.tf.has_sinks():
             self.tf.log(frame_transforms(rec, stamp), log_time=stamp)
-        for key, msg in numbers(rec, setup).items():
+        for key, msg in numbers(rec, self._numbers_setup).items():
             channel = self.json[key]
             if channel.has_sinks():
                 channel.log(orjson.dumps(msg), log_time=stamp)
