@@ -190,3 +190,35 @@ def test_prior_rows_are_the_same(options: dict[str, Any]) -> None:
     reference_prior_rows(u, want, 25, 13)
     assert np.array_equal(got, want)
     assert np.count_nonzero(got) >= u.size  # at least the random-walk rows were written
+
+
+def reference_packed(model: RodModel) -> np.ndarray:
+    """RodModel.grid's packed rows as numpy built them before the compiled packer."""
+    rows = np.empty((model.breaks.size - 1, 18))
+    rows[:, 0:3] = 1.0 / model.shear_stiffness
+    rows[:, 3:6] = 1.0 / model.bending_stiffness
+    rows[:, 6:9] = model.rest_strain
+    rows[:, 9:12] = model.rest_curvature
+    rows[:, 12:15] = model.linear_density[:, None] * model.gravity[None, :]
+    rows[:, 15:18] = model.distributed_moment
+    return np.asarray(rows[model.layout.piece])
+
+
+def test_compiled_grid_packing_is_numpys() -> None:
+    """The compiled packer writes numpy's numbers: homogeneous, profiled, scaled, concatenated (three
+    pieces of different properties, a rest curvature and a distributed moment) and, through the numpy
+    fallback, a model whose arrays are not C-contiguous float64."""
+    base = RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0)
+    other = RodModel.rectangular(0.5, 0.01, 0.01, 6.4e6, 0.5, 1100.0, n_segments=50).with_options(
+        rest_curvature=[1.0, -0.5, 0.25])
+    pieces = RodModel.concatenate([base, other, base.scaled(bending=0.5)], n_segments=77)
+    fortran = np.asfortranarray(pieces.shear_stiffness)
+    assert not fortran.flags.c_contiguous  # (3, 3) in Fortran order: the numpy path
+    models = [base, base.scaled(bending=(1.3, 0.7), torsion=2.0).with_profile([0.0, 0.264, 0.536, 0.8], [1.0, 1.7, 0.3]),
+              pieces, base.with_options(gravity=[0.3, -9.0, 1.0]),
+              RodModel(**{**{n: getattr(pieces, n) for n in ("length", "breaks", "bending_stiffness", "linear_density", "rest_strain",
+                                                             "rest_curvature", "gravity", "distributed_moment", "n_segments")},
+                          "shear_stiffness": fortran})]
+    for m in models:
+        assert np.array_equal(m.grid.packed, reference_packed(m))
+        assert m.grid.packed.shape == (m.layout.h.shape[0], 18)

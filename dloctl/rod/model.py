@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, fields, replace
 from functools import cached_property, lru_cache
 
 import numpy as np
+from numba import njit
 
 from dloctl.errors import ParameterError
 
@@ -525,6 +526,15 @@ class RodModel:
     def grid(self) -> RodGrid:
         """The integration grid: ``n_segments`` steps spread over the pieces, a node on every break; the
         per-step properties are the per-piece ones gathered by the layout's piece index."""
+        layout = self.layout
+        arrays = (self.shear_stiffness, self.bending_stiffness, self.rest_strain, self.rest_curvature,
+                  self.linear_density, self.gravity, self.distributed_moment)
+        if all(type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous for a in arrays):
+            # compiled: the same divisions and products per step, without numpy's per-call cost (an
+            # estimator builds a few grids per cycle); any other input takes the numpy path below
+            packed = np.empty((layout.piece.shape[0], 18))
+            _pack_steps(*arrays, layout.piece, packed)
+            return RodGrid(layout=layout, packed=packed)
         rows = np.empty((self.breaks.size - 1, 18))
         rows[:, 0:3] = 1.0 / self.shear_stiffness
         rows[:, 3:6] = 1.0 / self.bending_stiffness
@@ -532,8 +542,22 @@ class RodModel:
         rows[:, 9:12] = self.rest_curvature
         rows[:, 12:15] = self.linear_density[:, None] * self.gravity[None, :]
         rows[:, 15:18] = self.distributed_moment
-        layout = self.layout
         return RodGrid(layout=layout, packed=rows[layout.piece])
+
+
+@njit(cache=True)
+def _pack_steps(shear, bending, rest_strain, rest_curvature, density, gravity, moment, piece, out):
+    """``out`` (N, 18) <- RodGrid.packed: per step k of piece i = ``piece[k]``, [1 / shear[i] (3),
+    1 / bending[i] (3), rest_strain[i], rest_curvature[i], density[i] x gravity (world) [N/m], moment]."""
+    for k in range(piece.shape[0]):
+        i = piece[k]
+        for c in range(3):
+            out[k, c] = 1.0 / shear[i, c]
+            out[k, 3 + c] = 1.0 / bending[i, c]
+            out[k, 6 + c] = rest_strain[i, c]
+            out[k, 9 + c] = rest_curvature[i, c]
+            out[k, 12 + c] = density[i] * gravity[c]
+            out[k, 15 + c] = moment[c]
 
 
 _FIELD_NAMES = tuple(f.name for f in fields(RodModel))  # what RodModel._derived copies, in order
