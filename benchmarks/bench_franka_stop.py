@@ -8,7 +8,10 @@ before the last command (tests/franky_sim_support.py ``measure_stop``): when the
 reached zero, when the EE was within 0.1 mm of where it rests, and the distance it travelled. The
 emulator (franky-sim 1.0.4 + dloctl.twin.fr3) aborts any stop that breaks the FR3's joint limits.
 
-Run: ``python benchmarks/bench_franka_stop.py [--runs 3] [--speed 0.1] [--factors 0.2,1]``.
+``--watchdog-periods`` sets the plugin's ``watchdog_periods`` (default: the plugin's own), the hold before
+the watchdog's brake.
+
+Run: ``python benchmarks/bench_franka_stop.py [--runs 3] [--speed 0.1] [--factors 0.2,1] [--watchdog-periods 3] [--how watchdog,stop]``.
 """
 
 from __future__ import annotations
@@ -33,17 +36,22 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--speed", type=float, default=0.1)
     ap.add_argument("--factors", default="0.2,1")
+    ap.add_argument("--watchdog-periods", type=float, default=None, help="the plugin's watchdog_periods (default: its own)")
+    ap.add_argument("--how", default="watchdog,stop", help="which stops to measure: watchdog, stop or both")
     args = ap.parse_args()
+    hold = {} if args.watchdog_periods is None else {"watchdog_periods": args.watchdog_periods}
     server = start_sim(2)
     try:
         for factor in (float(f) for f in args.factors.split(",")):
-            params = {"realtime": "ignore", "arms": [
+            params = {"realtime": "ignore", **hold, "arms": [
                 {"host": server.hosts[0], "holds": "s0", "relative_dynamics_factor": factor},
                 {"host": server.hosts[1], "holds": "sL", "base_pose": [0.0, ARM_SPACING_M, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": factor}]}
-            for how in ("watchdog", "stop"):
+            for how in args.how.split(","):
                 for run in range(args.runs):
                     robot: Any = registry.build("robot", "franka", params, scene_context(2)[0])
                     robot.open()
+                    if run == 0 and how == "watchdog":
+                        print(f"watchdog_periods: hold {robot.watchdog_s * 1e3:.0f} ms before the brake", flush=True)
                     try:
                         tw = np.zeros((2, 6))
                         tw[0, 0] = args.speed * (1 if run % 2 == 0 else -1)  # back and forth: the arm stays in its workspace

@@ -3,10 +3,13 @@ from the cache, before any device opens — also on a fresh install (an empty nu
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
+import types
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +17,10 @@ import pytest
 
 from dloctl import warmup
 from dloctl.config import compose_config
+from dloctl.estimation.start import CandidateSearch
+from dloctl.loop import runner
+from dloctl.loop.runner import build_trial
+from dloctl.loop.step import ShapeStep
 from dloctl.services import rewrite_overrides
 
 
@@ -73,12 +80,27 @@ def marked(self):
         opened.append(True)
     return original(self)
 runner.Trial._open_plugins = marked
+from dloctl.estimation.start import CandidateSearch
+from dloctl.loop.step import ShapeStep
+searches, cycle0 = [0], []
+search, step = CandidateSearch.initialize, ShapeStep.__call__
+def counted(self, *a, **k):
+    searches[0] += 1
+    return search(self, *a, **k)
+def stepped(self, st, *a, **k):
+    n = searches[0]
+    out = step(self, st, *a, **k)
+    if st.k == 0 and opened:
+        cycle0.append(searches[0] - n)
+    return out
+CandidateSearch.initialize, ShapeStep.__call__ = counted, stepped
 from dloctl.cli import main
 try:
     code = main(sys.argv[2:])
 except SystemExit as e:
     code = e.code
-json.dump({"code": code, "before": [d for d, o in seen if not o], "after": [d for d, o in seen if o], "opened": bool(opened)}, open(sys.argv[1], "w"))
+json.dump({"code": code, "before": [d for d, o in seen if not o], "after": [d for d, o in seen if o], "opened": bool(opened),
+           "cycle0_searches": cycle0}, open(sys.argv[1], "w"))
 """
 
 
@@ -88,9 +110,10 @@ def test_a_fresh_install_compiles_everything_before_a_real_time_trial_opens_its_
     same estimator, Jacobian and law kernels as on real arms, without them): numba compiles nothing once the
     trial opens its devices. Measured on this (loaded) machine: without the warm-up 27 of 96 compilations came
     after the devices opened (the Jacobian's, the law's, the linear algebra's: the simulated rod's set-up
-    compiles the rest before) and the first cycle took 56.1 s; with it 0 of 97, first cycle 0.54 s. The
-    first cycle is printed, not bounded: what it still holds is the estimator's t = 0 search (0.67-0.71 s
-    measured with a warm cache), which needs the first frame (dloctl.loop: not a compilation)."""
+    compiles the rest before) and the first cycle took 56.1 s; with it 0 of 97, first cycle 0.54 s. What
+    cycle 0 held then, the estimator's t = 0 search (177 ms of a 179 ms cycle 0 with this empty cache), runs
+    before the loop on the set-up's frame (ShapeStep.prepare): counted here, not timed (no load-flaky
+    bound); cycle 0's compute measured 2.7 ms after it (docs/franka.md)."""
     cache = tmp_path / "numba"
     cache.mkdir()
     out, run_dir = tmp_path / "probe.json", tmp_path / "run"
@@ -101,6 +124,7 @@ def test_a_fresh_install_compiles_everything_before_a_real_time_trial_opens_its_
     probe = json.loads(out.read_text())
     assert probe["opened"] and len(probe["before"]) > 10, probe  # it did compile (the cache was empty), and the trial opened
     assert probe["after"] == [], probe["after"]
+    assert probe["cycle0_searches"] == [0], probe  # cycle 0 of the real trial ran no t = 0 search (ShapeStep.prepare)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["iterations"] == 5, summary
     print(f"first cycle {summary['first_cycle_s']:.3f} s (period 0.01 s); {len(probe['before'])} compilations, all before the devices opened")
@@ -108,13 +132,102 @@ def test_a_fresh_install_compiles_everything_before_a_real_time_trial_opens_its_
 
 def test_an_interrupt_during_the_warm_up_is_raised_so_the_trial_does_not_start(monkeypatch: pytest.MonkeyPatch) -> None:
     """Trial.run turns a KeyboardInterrupt into an ``interrupted`` summary; the warm-up must not swallow it."""
-    import types
-
-    import dloctl.loop.runner as runner
-
     trial = types.SimpleNamespace(run=lambda: types.SimpleNamespace(status="interrupted", reason="interrupted by SIGINT"),
                                   plugins=types.SimpleNamespace(robot=types.SimpleNamespace(close=lambda: None)))
     monkeypatch.setattr(runner, "build_trial", lambda cfg, sinks: trial)
     with pytest.raises(KeyboardInterrupt, match="SIGINT"):
         warmup.warm_up(config("clock=realtime"), say=lambda line: None)
     assert warmup.warm_up(config(), say=lambda line: None) == 0.0  # simulated clock: nothing to warm
+
+
+# ---------------------------------------------------------------- cycle 0 of a real-time trial
+# What cycle 0 does is counted, not timed (a timed bound would be load-flaky on a shared machine): the
+# estimator's t = 0 search (CandidateSearch.initialize: 3 + initial_candidates shooting solves, 0.33 s of
+# the 0.34 s first cycle measured with a warm cache) is the only part of cycle 0 that is not an ordinary
+# cycle's work; without it cycle 0 computed in 3.1 ms (period 10 ms).
+
+def _count_searches(monkeypatch: pytest.MonkeyPatch) -> tuple[dict[str, int], dict[int, int]]:
+    """Counts t = 0 searches: in all, and per cycle k during the shape step of cycle k."""
+    total = {"n": 0}
+    per_cycle: dict[int, int] = {}
+    search, step = CandidateSearch.initialize, ShapeStep.__call__
+
+    def counted(self: CandidateSearch, *args: Any, **kwargs: Any) -> Any:
+        total["n"] += 1
+        return search(self, *args, **kwargs)
+
+    def stepped(self: ShapeStep, st: Any, *args: Any, **kwargs: Any) -> Any:
+        before = total["n"]
+        out = step(self, st, *args, **kwargs)
+        per_cycle[st.k] = total["n"] - before
+        return out
+
+    monkeypatch.setattr(CandidateSearch, "initialize", counted)
+    monkeypatch.setattr(ShapeStep, "__call__", stepped)
+    return total, per_cycle
+
+
+def _trial(*overrides: str) -> Any:
+    return build_trial(config("ui=none", "record=none", "task.max_iterations=4", *overrides), [])
+
+
+def _prepare_in_begin(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The runner's set-up calling ShapeStep.prepare on the frame it reads before the loop (the change
+    proposed for dloctl/loop/runner.py's _begin), applied here so the step's part is tested alone."""
+    begin = runner.Trial._begin
+
+    def prepared(self: Any, st: Any) -> None:
+        read, frames = self.plugins.perception.read, []
+        self.plugins.perception.read = lambda now: frames.append(read(now)) or frames[-1]
+        try:
+            begin(self, st)
+        finally:
+            self.plugins.perception.read = read
+        assert self.stepper.prepare(st, frames[0], self.plugins.robot.grippers(), self.plugins.robot.wrenches())
+
+    monkeypatch.setattr(runner.Trial, "_begin", prepared)
+
+
+@pytest.mark.parametrize("estimator", ["fit", "shooting", "kinematic"])
+def test_a_prepared_estimate_leaves_cycle_0_an_ordinary_update(monkeypatch: pytest.MonkeyPatch, estimator: str) -> None:
+    """ShapeStep.prepare runs the t = 0 search once, before the loop; every cycle, 0 included, then
+    refines with the estimator's update (no search), and the trial steps normally."""
+    total, per_cycle = _count_searches(monkeypatch)
+    _prepare_in_begin(monkeypatch)
+    trial = _trial("clock=realtime", f"estimator={estimator}")
+    summary = trial.run()
+    assert summary.iterations == 4 and summary.status != "error", summary
+    assert per_cycle == {0: 0, 1: 0, 2: 0, 3: 0} and total["n"] == 1, (per_cycle, total)
+
+
+def test_prepare_refuses_an_incomplete_frame_and_leaves_the_search_to_cycle_0() -> None:
+    trial = _trial("clock=realtime")
+    try:
+        frame = trial.plugins.perception.read(0.0)
+        holed = dataclasses.replace(frame, markers=frame.markers.copy())
+        holed.markers[1] = math.nan  # an occluded marker
+        assert frame.complete and not holed.complete
+        st = types.SimpleNamespace(gamma_hat=None, jac_prev=None, wrenches=None)
+        assert trial.stepper.prepare(st, holed, trial.plugins.robot.grippers()) is False
+        assert st.gamma_hat is None and st.jac_prev is None  # cycle 0 will search, as without prepare
+    finally:
+        trial.plugins.robot.close()
+
+
+def test_a_simulated_trial_keeps_its_t0_search_in_cycle_0(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The simulated clock (the golden recordings): cycle 0 searches on its own frame, as before, so
+    simulated results are unchanged bit for bit."""
+    total, per_cycle = _count_searches(monkeypatch)
+    summary = _trial().run()
+    assert summary.iterations == 4, summary
+    assert per_cycle[0] == 1 and total["n"] == 1, (per_cycle, total)
+
+
+def test_a_real_time_trial_runs_no_t0_search_inside_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loop as built (no patch): a real-time trial's set-up prepares Γ̂0 on the frame it reads before
+    the loop, so cycle 0 is an ordinary cycle. Fails while dloctl/loop/runner.py's _begin does not call
+    ShapeStep.prepare (see docs/franka.md, "First cycle")."""
+    total, per_cycle = _count_searches(monkeypatch)
+    summary = _trial("clock=realtime").run()
+    assert summary.iterations == 4, summary
+    assert per_cycle.get(0) == 0 and total["n"] == 1, (per_cycle, total)
