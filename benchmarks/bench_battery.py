@@ -32,7 +32,8 @@ from typing import Any
 
 import pandas as pd
 
-from dloctl.sweep.metrics import PAPER_COSINE, PAPER_EXP1, paper_summary
+from dloctl.sweep.metrics import PAPER_COSINE, paper_summary
+from dloctl.sweep.paper import EXPERIMENTS
 from dloctl.sweep.render import md_table
 from dloctl.sweep.report import build_report, compare
 
@@ -42,6 +43,8 @@ GOAL_COSINE = 0.98
 PER_TRIAL = ["seed", "outcome", "status", "initial_error_mm", "final_mean_error_mm", "time_to_1mm_s",
              "exp_rate_per_s", "mean_cosine", "wall_s"]
 RESULTS = Path(__file__).resolve().parent / "results" / "battery.json"
+_EXP1 = EXPERIMENTS[1]  # the paper's experiment 1 (V-A), the counts its results file records
+PAPER_EXP1 = {"trials": _EXP1.trials, "above_1mm": _EXP1.above_1mm, "failed": _EXP1.failed}
 
 
 def cores() -> int:
@@ -67,10 +70,16 @@ def sweep(obj: str, trials: int, jobs: int, out: Path, report: bool) -> float:
 
 
 def finals(out: Path) -> dict[str, Any]:
+    """Each trial's final mean error [mm] (None for NaN, so two sweeps compare with ==), read through
+    the checked reader (:func:`dloctl.loop.runfiles.read_summary`)."""
+    from dloctl.loop.runfiles import read_summary
+
     res = {}
     for d in sorted(out.glob("trial_s*")):
-        s = json.loads((d / "summary.json").read_text())
-        res[d.name] = s["final_mean_error_mm"]
+        s, problems, _ = read_summary(d / "summary.json")
+        if s is None:
+            raise SystemExit(f"{d}: no valid summary.json ({'; '.join(problems) or 'missing'})")
+        res[d.name] = nan_none(s.final_mean_error_mm)
     return res
 
 

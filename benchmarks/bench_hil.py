@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -43,6 +44,9 @@ from typing import Any
 
 import numpy as np
 
+from dloctl.loop.records import IterationRecord, RunSetup, TrialSummary
+from dloctl.loop.runfiles import check_trial_dir, read_setup, trace_records
+
 ROOT = Path(__file__).resolve().parents[1]
 GOALS = {"frame_to_command_p99_ms": 5.0, "period_jitter_p99_ms": 2.0, "overruns": 0}
 
@@ -51,47 +55,56 @@ def _p(v: np.ndarray, q: float) -> float:
     return float(np.percentile(v, q)) if v.size else float("nan")
 
 
+def _finite(values: list[float]) -> np.ndarray:
+    """``values`` without their NaNs (a record's "not measured"), as an array."""
+    return np.array([v for v in values if not math.isnan(v)], dtype=float)
+
+
+def read_trial(trial: Path) -> tuple[TrialSummary, RunSetup, list[IterationRecord]]:
+    """The trial's summary, setup and records (cycle 0 left out: the set-up's tail), through the checked
+    readers (:mod:`dloctl.loop.runfiles`). Raises SystemExit naming what is wrong."""
+    check = check_trial_dir(trial)
+    setup = read_setup(trial / "setup.json")
+    if check.summary is None or setup is None:
+        raise SystemExit(f"{trial}: cannot read its run files ({'; '.join(check.problems) or 'setup.json does not check'})")
+    return check.summary, setup, trace_records(check.rows)[1:]
+
+
 def trial_figures(trial: Path, twin: Path) -> dict[str, Any]:
-    rows = [json.loads(line) for line in (trial / "trace.jsonl").read_text().splitlines()][1:]  # cycle 0: set-up's tail
-    summary = json.loads((trial / "summary.json").read_text())
-    setup = json.loads((trial / "setup.json").read_text())
-    dt = float(setup.get("dt_s") or 0.01)
-    frame_clock = setup.get("clock") == "frame"
+    summary, setup, rows = read_trial(trial)
+    dt = setup.dt_s if setup.dt_s and not math.isnan(setup.dt_s) else 0.01
+    frame_clock = setup.clock == "frame"
     sends_path = twin / "mocap_sends.csv"
     sends_arr = np.loadtxt(sends_path, delimiter=",", skiprows=1, ndmin=2) if sends_path.is_file() else np.zeros((0, 2))
     sends = {int(n): float(t) for n, t in sends_arr}
 
-    def col(key: str) -> np.ndarray:
-        return np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
-
     # a frame counts once, in the first cycle that read it (a cycle re-reading it adds no new latency)
     first, seen = [], set()
     for r in rows:
-        if r.get("frame_seq") not in seen:
-            seen.add(r.get("frame_seq"))
+        if r.frame_seq not in seen:
+            seen.add(r.frame_seq)
             first.append(r)
-    cyc = [r for r in first if r.get("command_latency_ms") is not None and r.get("frame_age_s") is not None]
-    exposure = np.array([r["command_latency_ms"] for r in cyc])
-    read = np.array([r["command_latency_ms"] - r["frame_age_s"] * 1e3 for r in cyc])
-    twin_sent = np.array([(r["command_sent_s"] - sends[r["frame_number"]]) * 1e3 for r in first
-                          if r.get("command_sent_s") is not None and r.get("frame_number") in sends])
-    periods = col("period_s")
+    cyc = [r for r in first if not math.isnan(r.command_latency_ms) and not math.isnan(r.frame_age_s)]
+    exposure = np.array([r.command_latency_ms for r in cyc])
+    read = np.array([r.command_latency_ms - r.frame_age_s * 1e3 for r in cyc])
+    twin_sent = np.array([(r.command_sent_s - sends[r.frame_number]) * 1e3 for r in first
+                          if not math.isnan(r.command_sent_s) and r.frame_number in sends])
+    periods = _finite([r.period_s for r in rows])
     ref_period = float(np.median(periods)) if frame_clock and periods.size else dt  # frame: the stream's period
     send_gaps = np.diff(sends_arr[:, 1]) * 1e3 if len(sends_arr) > 2 else np.zeros(0)
     rate = 1e3 / float(np.median(send_gaps)) if send_gaps.size else float("nan")
-    skew = np.array([r["robot_status"].get("command_skew_ms") for r in rows
-                     if isinstance(r.get("robot_status"), dict) and r["robot_status"].get("command_skew_ms") is not None], dtype=float)
-    final = summary.get("final_mean_error_mm")
+    skew = np.array([r.robot_status["command_skew_ms"] for r in rows
+                     if r.robot_status.get("command_skew_ms") is not None], dtype=float)
     return {
-        "status": summary["status"], "final_mean_error_mm": float(final) if isinstance(final, int | float) else float("nan"),
-        "initial_mean_error_mm": summary["initial_mean_error_mm"], "wall_s": summary["wall_s"], "cycles": len(rows) + 1,
-        "overruns": int(sum(bool(r.get("overrun")) for r in rows)),
+        "status": summary.status, "final_mean_error_mm": summary.final_mean_error_mm,
+        "initial_mean_error_mm": summary.initial_mean_error_mm, "wall_s": summary.wall_s, "cycles": len(rows) + 1,
+        "overruns": int(sum(r.overrun for r in rows)),
         "period_jitter_p99_ms": _p(np.abs(periods - ref_period) * 1e3, 99), "period_median_ms": ref_period * 1e3,
         "new_frame_cycles": len(first), "frame_clock": frame_clock,
         "frame_to_command_from_exposure_p50_ms": _p(exposure, 50), "frame_to_command_from_exposure_p99_ms": _p(exposure, 99),
         "frame_to_command_from_twin_send_p50_ms": _p(twin_sent, 50), "frame_to_command_from_twin_send_p99_ms": _p(twin_sent, 99),
         "frame_to_command_from_read_p99_ms": _p(read, 99), "joined_cycles": int(twin_sent.size),
-        "mocap_latency_p99_ms": _p(col("frame_latency_ms"), 99), "command_skew_p99_ms": _p(skew, 99),
+        "mocap_latency_p99_ms": _p(_finite([r.frame_latency_ms for r in rows]), 99), "command_skew_p99_ms": _p(skew, 99),
         "twin_send_rate_hz": rate,
         "twin_send_period_deviation_p99_ms": _p(np.abs(send_gaps - 1e3 / rate), 99) if send_gaps.size else float("nan"),
     }

@@ -47,21 +47,26 @@ def sweep_dir(workdir: Path, obj: str, case: str) -> Path | None:
 
 
 def figures(d: Path) -> dict[str, Any]:
+    from dloctl.loop.runfiles import read_summary
+
     rows = []
     for f in sorted(d.glob("trial_s*/summary.json")):
-        s = json.loads(f.read_text())
+        s, problems, _ = read_summary(f)  # checked and typed: a corrupt one is named and left out
+        if s is None:
+            print(f"skipped {f}: {'; '.join(problems)}")
+            continue
         rows.append(s)
-    err = [s["final_mean_error_mm"] for s in rows if s.get("final_mean_error_mm") is not None]
-    cos = [s["mean_cosine"] for s in rows if isinstance(s.get("mean_cosine"), float) and math.isfinite(s["mean_cosine"])]
-    t1 = [s["time_to_1mm_s"] for s in rows if s.get("time_to_1mm_s") is not None]
-    reasons = [s.get("reason") or "" for s in rows]
+    err = [s.final_mean_error_mm for s in rows if not math.isnan(s.final_mean_error_mm)]
+    cos = [s.mean_cosine for s in rows if math.isfinite(s.mean_cosine)]
+    t1 = [s.time_to_1mm_s for s in rows if s.time_to_1mm_s is not None]
+    reasons = [s.reason for s in rows]
     return {
         "trials": len(rows), "below_1mm": sum(e < 1.0 for e in err), "failed": sum(e > 3.0 for e in err),
         "cosine_mean": statistics.fmean(cos) if cos else math.nan, "cosine_std": statistics.pstdev(cos) if len(cos) > 1 else math.nan,
         "median_time_to_1mm_s": statistics.median(t1) if t1 else math.nan,
         "worst_final_mm": max(err) if err else math.nan,
         "divergence_stops": sum("divergence guard" in r for r in reasons), "slip_stops": sum("slip" in r for r in reasons),
-        "snaps": sum(int(s.get("snaps") or 0) for s in rows),
+        "snaps": sum(s.snaps or 0 for s in rows),
     }
 
 

@@ -12,11 +12,13 @@ motion, and how it stopped. Prints one table per sweep directory and a line per 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 from pathlib import Path
 from typing import Any
+
+from dloctl.loop.records import TrialSummary
+from dloctl.loop.runfiles import read_summary
 
 BOUNDS = {"stiffness_scale": (0.25, 4.0), "stiffness_profile": (0.25, 4.0), "slip_along_m": (-0.05, 0.05),
           "slip_about_rad": (-math.pi, math.pi), "anisotropy": (0.5, 2.0)}
@@ -37,24 +39,29 @@ def at_bounds(model: dict[str, Any] | None) -> list[str]:
     return out
 
 
-def why(s: dict[str, Any]) -> str:
+def why(s: TrialSummary) -> str:
     """A short classification of a trial that did not reach 1 mm, from its summary."""
     parts = []
-    if s.get("snaps"):
-        parts.append(f"snapped x{s['snaps']}")
-    b = at_bounds(s.get("estimated_model"))
+    if s.snaps:
+        parts.append(f"snapped x{s.snaps}")
+    b = at_bounds(s.estimated_model)
     if b:
         parts.append("at bound: " + ",".join(b))
-    cos = s.get("mean_cosine")
-    if cos is not None and math.isfinite(cos) and cos < 0.5:
+    cos = s.mean_cosine
+    if math.isfinite(cos) and cos < 0.5:
         parts.append(f"cosine {cos:.2f}")
     return "; ".join(parts) or "slow (no snap, estimates inside bounds)"
 
 
-def sweep_rows(d: Path) -> list[dict[str, Any]]:
+def sweep_rows(d: Path) -> list[TrialSummary]:
+    """The sweep's trial summaries in name order, read and checked by :func:`read_summary` (an
+    unreadable one is left out and named)."""
     rows = []
     for f in sorted(d.glob("trial_s*/summary.json")):
-        s = json.loads(f.read_text())
+        s, problems, _ = read_summary(f)
+        if s is None:
+            print(f"skipped {f}: {'; '.join(problems)}")
+            continue
         rows.append(s)
     return rows
 
@@ -65,15 +72,15 @@ def main() -> None:
     args = ap.parse_args()
     for d in args.dirs:
         rows = sweep_rows(d)
-        bad = [s for s in rows if not (s.get("final_mean_error_mm") or math.inf) < 1.0]
-        snapped = sum(1 for s in bad if s.get("snaps"))
-        bounded = sum(1 for s in bad if at_bounds(s.get("estimated_model")))
-        best = [s.get("best_mean_error_mm") for s in bad if s.get("best_mean_error_mm") is not None]
+        bad = [s for s in rows if not s.final_mean_error_mm < 1.0]  # NaN (no error known) counts as not below
+        snapped = sum(1 for s in bad if s.snaps)
+        bounded = sum(1 for s in bad if at_bounds(s.estimated_model))
+        best = [s.best_mean_error_mm for s in bad if not math.isnan(s.best_mean_error_mm)]
         med = statistics.median(best) if best else math.nan
         print(f"{d.name}: {len(rows)} trials, {len(bad)} not below 1 mm; of those {snapped} snapped, "
               f"{bounded} with an estimate at a bound; median best error {med:.1f} mm")
         for s in bad:
-            print(f"  seed {s['seed']}: final {s['final_mean_error_mm']:.2f} mm, best {s.get('best_mean_error_mm') or math.nan:.2f} mm — {why(s)}")
+            print(f"  seed {s.seed}: final {s.final_mean_error_mm:.2f} mm, best {s.best_mean_error_mm:.2f} mm — {why(s)}")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ trials in seed order, a log axis with the 5 mm line (the issue's goal) and the m
 from __future__ import annotations
 
 import argparse
-import json
+import math
 from pathlib import Path
 
 import matplotlib
@@ -19,10 +19,26 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from dloctl.loop.records import TrialSummary  # noqa: E402
+from dloctl.loop.runfiles import read_summary  # noqa: E402
 
-def trials(sweep: Path) -> list[dict]:
-    out = [json.loads(f.read_text()) for f in sweep.glob("trial_s*/summary.json")]
-    return sorted(out, key=lambda s: s["seed"])
+
+def trials(sweep: Path) -> list[TrialSummary]:
+    """The sweep's trial summaries (read and checked by :func:`read_summary`; an unreadable one is left
+    out and named), in seed order."""
+    out = []
+    for f in sweep.glob("trial_s*/summary.json"):
+        s, problems, _ = read_summary(f)
+        if s is None:
+            print(f"skipped {f}: {'; '.join(problems)}")
+            continue
+        out.append(s)
+    return sorted(out, key=lambda s: s.seed)
+
+
+def _or_nan(v: float) -> float:
+    """``v``, NaN for 0 as well (the figure's log axis has no 0; the old ``or nan`` of a null or 0)."""
+    return v if v and not math.isnan(v) else math.nan
 
 
 def main() -> None:
@@ -35,9 +51,9 @@ def main() -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
     for ax, d, name in zip(axes, (a.default, a.shape_gain), ("markers only (default)", "controller.shape_gain=1"), strict=True):
         rows = trials(d)
-        seeds = [s["seed"] for s in rows]
-        shape = [s.get("shape_error_max_mm") or float("nan") for s in rows]
-        marks = [s.get("final_mean_error_mm") or float("nan") for s in rows]
+        seeds = [s.seed for s in rows]
+        shape = [_or_nan(s.shape_error_max_mm) for s in rows]
+        marks = [_or_nan(s.final_mean_error_mm) for s in rows]
         within = sum(1 for v in shape if v <= 5.0)
         below = sum(1 for v in marks if v < 1.0)
         ax.bar(range(len(seeds)), shape, color="tab:blue", label="whole shape: node-wise max [mm]")
