@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -239,93 +240,138 @@ def _interrupt_reason() -> str:
     return interrupt_reason()
 
 
-def _run_locked(cfg: Any, run_dir: Path) -> int:
-    """``run_job`` once the run dir is ours: build, run, map the summary to an exit code."""
-    from omegaconf import OmegaConf
+@dataclass
+class _RunParts:
+    """What :func:`_run_locked` has built so far, so that its clean-up closes whatever exists however
+    the run ends: the run writer (a ``RunWriter`` that notes the trial's end), the trial, the bag sink
+    (closed so nothing recorded is lost) and the viewer (its server stopped)."""
 
-    from dloctl.config import RunConfig
+    writer: Any = None
+    trial: Any = None
+    bag: Any = None  # dloctl.bag.sink.BagSink
+    viz: Any = None  # dloctl.viz.sink.FoxgloveSink (viz=foxglove)
+
+
+def _run_locked(cfg: Any, run_dir: Path) -> int:
+    """``run_job`` once the run dir is ours: build (:func:`_build`), run (:func:`_run_trial`), map the
+    summary to an exit code (:func:`_report_end`). An interrupt or an error the trial could not record
+    becomes an ``interrupted`` summary or one line and its exit code."""
     from dloctl.errors import DloctlError
-    from dloctl.loop.records import TrialSummary
-    from dloctl.loop.rundir import atomic_write_text
-    from dloctl.loop.sinks import ConsoleSink, RunWriter
-    from dloctl.signals import ended_before_signal, interrupted_by, last_signal, signal_count
+    from dloctl.signals import ended_before_signal, interrupted_by, signal_count
 
     signals0 = signal_count()
-    nan = float("nan")
-    writer: RunWriter | None = None
-    trial: Any = None
-    bag: Any = None  # dloctl.bag.sink.BagSink: closed below whatever happens, so nothing recorded is lost
-    viz: Any = None  # dloctl.viz.sink.FoxgloveSink (viz=foxglove): its server is stopped below however the run ends
+    parts = _RunParts()
     try:
         cfg.run_dir = str(run_dir)
-        writer = _ending_run_writer(run_dir)
+        parts.writer = _ending_run_writer(run_dir)
         try:
-            atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-            from dloctl.loop.runner import build_trial
-
-            rc: RunConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]  # schema is RunConfig
-            sinks: list[Any] = [writer]
-            if rc.ui == "console":
-                sinks.append(ConsoleSink())
-            elif rc.ui not in ("tui", "none"):
-                raise DloctlError(f"ui must be console, tui or none, got {rc.ui!r}")
-            elif rc.ui == "tui" and "tui" not in UI_RUNNERS:
-                raise DloctlError("ui=tui: no terminal UI registered in this process (the dloctl command registers it); use ui=console or ui=none")
-            if rc.viz.kind != "none":  # the server starts here: a port in use is one line and exit 2, before anything moves
-                from dloctl.viz.sink import sink_for_run as viz_for_run
-
-                viz = viz_for_run(rc.viz, run_dir)
-                if viz is not None:
-                    sinks.append(viz)
-            from dloctl.warmup import warm_up
-
-            warm_up(rc)  # real-time trials: every numba kernel compiled or loaded before any device opens (one line on stderr)
-            trial = build_trial(rc, sinks)
-            from dloctl.bag.sink import sink_for_run
-
-            bag = sink_for_run(rc.record, trial.clock_kind, run_dir, OmegaConf.to_yaml(cfg, resolve=True))
-            if bag is not None:  # the trial's sinks are this list: the bag records from on_start on
-                sinks.append(bag)
+            rc = _build(cfg, run_dir, parts)
         except DloctlError as err:
-            if interrupted_by(err, signals0):  # e.g. a search cut short by the signal: an interrupt
-                raise KeyboardInterrupt from err
-            with contextlib.suppress(DloctlError):  # the disk may be what failed; the line below says why
-                writer.on_end(TrialSummary("error", str(err), 0, nan, nan, nan, None, 0.0, 0.0))
-            return fail(str(err))
-        if rc.ui == "tui":
-            summary = UI_RUNNERS["tui"](trial)
-            if last_signal() is not None and summary.status != "interrupted" and not ended_before_signal(signals0):
-                # a signal before the app's event loop took them over (or after it gave them back) raised
-                # KeyboardInterrupt into Textual, which closed the app and so ended the trial as "the
-                # terminal UI closed": it was an interrupt
-                summary = _write_interrupted(writer, cfg, run_dir)
-            ConsoleSink().on_end(summary)  # the same line a console run ends with, once the UI has gone
-        else:
-            summary = trial.run()
+            return _set_up_failed(err, parts.writer, signals0)
+        summary = _run_trial(rc, cfg, run_dir, parts, signals0)
     except KeyboardInterrupt:
-        _stop_arms(trial)
+        _stop_arms(parts.trial)
+        writer = parts.writer
         if writer is not None and writer.last_summary is not None and ended_before_signal(signals0):
             return _ended_then_interrupted(writer.last_summary)
         _write_interrupted(writer, cfg, run_dir)
         return fail(_interrupt_reason(), EXIT_INTERRUPTED)
     except DloctlError as err:  # e.g. a RunWriteError the trial could not record (disk full mid-run)
-        _stop_arms(trial)
+        _stop_arms(parts.trial)
         if interrupted_by(err, signals0):
-            _write_interrupted(writer, cfg, run_dir)
+            _write_interrupted(parts.writer, cfg, run_dir)
             return fail(_interrupt_reason(), EXIT_INTERRUPTED)
         return fail(str(err), EXIT_NOT_CONVERGED)
     except Exception as err:
         # an interrupt raised inside compiled code surfaces as SystemError: still an interrupt
         if not interrupted_by(err, signals0):
             raise
-        _stop_arms(trial)
-        _write_interrupted(writer, cfg, run_dir)
+        _stop_arms(parts.trial)
+        _write_interrupted(parts.writer, cfg, run_dir)
         return fail(_interrupt_reason(), EXIT_INTERRUPTED)
     finally:
-        if bag is not None:
-            bag.close()  # idempotent (the trial's end already closed it); drains what the loop queued
-        if viz is not None:
-            viz.close()  # idempotent: stops the server if the trial's end has not, prints what was streamed
+        if parts.bag is not None:
+            parts.bag.close()  # idempotent (the trial's end already closed it); drains what the loop queued
+        if parts.viz is not None:
+            parts.viz.close()  # idempotent: stops the server if the trial's end has not, prints what was streamed
+    return _report_end(summary)
+
+
+def _build(cfg: Any, run_dir: Path, parts: _RunParts) -> Any:
+    """Write config.yaml, choose the sinks (run writer, console, viewer, bag), warm up and build the
+    trial into ``parts`` as each comes to exist. Returns the typed ``RunConfig``. Raises DloctlError
+    (a bad ``ui``, a port in use, a failed build)."""
+    from omegaconf import OmegaConf
+
+    from dloctl.config import RunConfig
+    from dloctl.errors import DloctlError
+    from dloctl.loop.rundir import atomic_write_text
+    from dloctl.loop.sinks import ConsoleSink
+
+    atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    from dloctl.loop.runner import build_trial
+
+    rc: RunConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]  # schema is RunConfig
+    sinks: list[Any] = [parts.writer]
+    if rc.ui == "console":
+        sinks.append(ConsoleSink())
+    elif rc.ui not in ("tui", "none"):
+        raise DloctlError(f"ui must be console, tui or none, got {rc.ui!r}")
+    elif rc.ui == "tui" and "tui" not in UI_RUNNERS:
+        raise DloctlError("ui=tui: no terminal UI registered in this process (the dloctl command registers it); use ui=console or ui=none")
+    if rc.viz.kind != "none":  # the server starts here: a port in use is one line and exit 2, before anything moves
+        from dloctl.viz.sink import sink_for_run as viz_for_run
+
+        parts.viz = viz_for_run(rc.viz, run_dir)
+        if parts.viz is not None:
+            sinks.append(parts.viz)
+    from dloctl.warmup import warm_up
+
+    warm_up(rc)  # real-time trials: every numba kernel compiled or loaded before any device opens (one line on stderr)
+    parts.trial = build_trial(rc, sinks)
+    from dloctl.bag.sink import sink_for_run
+
+    parts.bag = sink_for_run(rc.record, parts.trial.clock_kind, run_dir, OmegaConf.to_yaml(cfg, resolve=True))
+    if parts.bag is not None:  # the trial's sinks are this list: the bag records from on_start on
+        sinks.append(parts.bag)
+    return rc
+
+
+def _set_up_failed(err: Exception, writer: Any, signals0: int) -> int:
+    """A DloctlError while building: an interrupt if the signal caused it (raises KeyboardInterrupt, e.g.
+    a search cut short), else summary.json with status ``error`` (best effort) and one line, exit 2."""
+    from dloctl.errors import DloctlError
+    from dloctl.loop.records import TrialSummary
+    from dloctl.signals import interrupted_by
+
+    if interrupted_by(err, signals0):
+        raise KeyboardInterrupt from err
+    nan = float("nan")
+    with contextlib.suppress(DloctlError):  # the disk may be what failed; the line below says why
+        writer.on_end(TrialSummary("error", str(err), 0, nan, nan, nan, None, 0.0, 0.0))
+    return fail(str(err))
+
+
+def _run_trial(rc: Any, cfg: Any, run_dir: Path, parts: _RunParts, signals0: int) -> Any:
+    """Run the built trial, in the terminal UI (``ui=tui``, then the console's summary line) or here.
+    Returns its ``TrialSummary``."""
+    from dloctl.loop.sinks import ConsoleSink
+    from dloctl.signals import ended_before_signal, last_signal
+
+    if rc.ui != "tui":
+        return parts.trial.run()
+    summary = UI_RUNNERS["tui"](parts.trial)
+    if last_signal() is not None and summary.status != "interrupted" and not ended_before_signal(signals0):
+        # a signal before the app's event loop took them over (or after it gave them back) raised
+        # KeyboardInterrupt into Textual, which closed the app and so ended the trial as "the
+        # terminal UI closed": it was an interrupt
+        summary = _write_interrupted(parts.writer, cfg, run_dir)
+    ConsoleSink().on_end(summary)  # the same line a console run ends with, once the UI has gone
+    return summary
+
+
+def _report_end(summary: Any) -> int:
+    """The line an erroneous or interrupted trial ends with (stderr), and the exit code of its status."""
     if summary.status == "error" and summary.traceback:
         print(summary.traceback, file=sys.stderr)
     elif summary.status == "error":

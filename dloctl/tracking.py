@@ -368,36 +368,54 @@ class MarkerTracker:
 
     def _track(self, cand: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndarray, list[int], list[int], str, int, int]:
         """One tracking frame: (index into cand per control point or -1, measured points with NaN rows,
-        re-acquired, lost, reason, ghosts, number assigned)."""
-        cfg = self.config
-        n = self._n
-        m = cand.shape[0]
+        re-acquired, lost, reason, ghosts, number assigned). The usual frame (:meth:`_track_usual`),
+        else the tracked points matched (:meth:`_match_tracked`), the hidden ones re-acquired
+        (:meth:`_reacquire`) and the frame's outcome (:meth:`_track_outcome`)."""
         gate2 = self._gate(frames) ** 2
-        x = self._x
         # Expected positions: tracked points moved by their velocity, hidden ones where they were carried
         # (their velocity is zero).
-        pred = x + self._v * frames if cfg.predict_velocity else x
-        if m == 0:
-            d2 = np.zeros((n, 0))
-        else:
-            diff = pred[:, None, :] - cand[None, :, :]
-            d2 = np.einsum("ijk,ijk->ij", diff, diff)
-        if self._all_seen and m >= n:
-            # The usual frame: every point tracked, exactly one marker in each gate, no marker in two.
-            ok = d2 <= gate2
-            cols = ok.sum(axis=0)
-            if cols.max() <= 1 and (ok.sum(axis=1) == 1).all():
-                c = ok.argmax(axis=1)
-                new_x = cand[c]
-                self._v = new_x - x if frames == 1 else (new_x - x) / frames
-                self._x = new_x
-                self._idle = 0
-                ghosts = self._ghosts(d2, cols > 0) if m > n else 0
-                return c, new_x.copy(), [], [], "", ghosts, n
+        pred = self._x + self._v * frames if self.config.predict_velocity else self._x
+        d2 = _squared_distances(pred, cand)
+        if self._all_seen and cand.shape[0] >= self._n:
+            usual = self._track_usual(cand, d2, gate2, frames)
+            if usual is not None:
+                return usual
         seen = self._seen
+        assign_c, used, matched, new_x = self._match_tracked(cand, d2, gate2, frames)
+        lost = [int(i) for i in np.flatnonzero(seen & ~matched)]
+        reacq = self._reacquire(cand, gate2, assign_c, used, matched, new_x)
+        self._x = new_x
+        return self._track_outcome(assign_c, used, d2, cand.shape[0], reacq, lost)
+
+    def _track_usual(self, cand: np.ndarray, d2: np.ndarray, gate2: float,
+                     frames: int) -> tuple[np.ndarray, np.ndarray, list[int], list[int], str, int, int] | None:
+        """The usual frame: every point tracked, exactly one marker in each gate, no marker in two
+        (``d2`` (n_c, m) squared distances [m^2] to the expected positions, ``gate2`` the gate's square).
+        :meth:`_track`'s result, or None when this frame is not one."""
+        ok = d2 <= gate2
+        cols = ok.sum(axis=0)
+        if not (cols.max() <= 1 and (ok.sum(axis=1) == 1).all()):
+            return None
+        n, m = self._n, cand.shape[0]
+        c = ok.argmax(axis=1)
+        new_x = cand[c]
+        x = self._x
+        self._v = new_x - x if frames == 1 else (new_x - x) / frames
+        self._x = new_x
+        self._idle = 0
+        ghosts = self._ghosts(d2, cols > 0) if m > n else 0
+        return c, new_x.copy(), [], [], "", ghosts, n
+
+    def _match_tracked(self, cand: np.ndarray, d2: np.ndarray, gate2: float,
+                       frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The tracked (seen) points matched to candidates inside their gates; their velocities [m per
+        frame] updated (zero for the rest), the unmatched carried along (:meth:`_carried`). Returns
+        (index into cand per point or -1, candidates used, matched, the points' new positions [m])."""
+        n, m = self._n, cand.shape[0]
+        x = self._x
         assign_c = np.full(n, -1, dtype=np.int64)  # into cand
         used = np.zeros(m, dtype=bool)
-        rows = np.flatnonzero(seen)
+        rows = np.flatnonzero(self._seen)
         if rows.size and m:
             r, c = _gated_assignment(d2[rows], gate2)
             assign_c[rows[r]] = c
@@ -413,38 +431,51 @@ class MarkerTracker:
             self._v[matched] = delta[matched] / frames
         if not matched.all():
             new_x[~matched] += self._carried(matched, delta)[~matched]
-        lost = [int(i) for i in np.flatnonzero(seen & ~matched)]
+        return assign_c, used, matched, new_x
+
+    def _reacquire(self, cand: np.ndarray, gate2: float, assign_c: np.ndarray, used: np.ndarray, matched: np.ndarray,
+                   new_x: np.ndarray) -> list[int]:
+        """Hidden points re-acquired: a free candidate in the gate of a hidden point's carried position
+        that fits its neighbours, seen there for ``confirm_frames`` frames in a row. Updates
+        ``assign_c``, ``used`` and ``new_x`` in place; returns the points re-acquired this frame."""
+        seen = self._seen
         reacq: list[int] = []
         hidden = np.flatnonzero(~seen)
-        if hidden.size and not used.all():
-            free = np.flatnonzero(~used)
-            diff = new_x[hidden][:, None, :] - cand[free][None, :, :]
-            r, c = _gated_assignment(np.einsum("ijk,ijk->ij", diff, diff), gate2)
-            hit = np.zeros(n, dtype=bool)
-            for i, j in zip(hidden[r].tolist(), free[c].tolist(), strict=True):
-                p = cand[j]
-                if not self._fits_neighbours(i, p, matched, new_x):
-                    continue
-                hit[i] = True
-                if self._pending[i] and float(((p - self._pending_p[i]) ** 2).sum()) <= gate2:
-                    self._pending[i] += 1
-                else:
-                    self._pending[i] = 1
-                self._pending_p[i] = p
-                if self._pending[i] >= cfg.confirm_frames:
-                    self._pending[i] = 0
-                    assign_c[i] = j
-                    used[j] = True
-                    new_x[i] = p
-                    reacq.append(i)
-            self._pending[~hit & ~seen] = 0
-        else:
+        if not (hidden.size and not used.all()):
             self._pending[~seen] = 0
-        self._x = new_x
+            return reacq
+        free = np.flatnonzero(~used)
+        diff = new_x[hidden][:, None, :] - cand[free][None, :, :]
+        r, c = _gated_assignment(np.einsum("ijk,ijk->ij", diff, diff), gate2)
+        hit = np.zeros(self._n, dtype=bool)
+        for i, j in zip(hidden[r].tolist(), free[c].tolist(), strict=True):
+            p = cand[j]
+            if not self._fits_neighbours(i, p, matched, new_x):
+                continue
+            hit[i] = True
+            if self._pending[i] and float(((p - self._pending_p[i]) ** 2).sum()) <= gate2:
+                self._pending[i] += 1
+            else:
+                self._pending[i] = 1
+            self._pending_p[i] = p
+            if self._pending[i] >= self.config.confirm_frames:
+                self._pending[i] = 0
+                assign_c[i] = j
+                used[j] = True
+                new_x[i] = p
+                reacq.append(i)
+        self._pending[~hit & ~seen] = 0
+        return reacq
+
+    def _track_outcome(self, assign_c: np.ndarray, used: np.ndarray, d2: np.ndarray, m: int, reacq: list[int],
+                       lost: list[int]) -> tuple[np.ndarray, np.ndarray, list[int], list[int], str, int, int]:
+        """The frame's result once assigned (see :meth:`_track`): which points are seen now, and after
+        ``lost_reset_frames`` frames without any, the ordering acquired again."""
+        cfg = self.config
         got = assign_c >= 0
         self._seen = got
         self._all_seen = bool(got.all())
-        out = np.where(got[:, None], new_x, np.nan)
+        out = np.where(got[:, None], self._x, np.nan)
         ghosts = self._ghosts(d2, used) if m else 0
         n_got = int(np.count_nonzero(got))
         if n_got:
@@ -748,6 +779,14 @@ def _usual_frame_kernel(pts: np.ndarray, ex: np.ndarray, pred: np.ndarray, gate2
             c[0] = -1
             return c, counts
     return c, counts
+
+
+def _squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, m) squared distances [m^2] between points ``a`` (n, 3) and ``b`` (m, 3); (n, 0) for no ``b``."""
+    if b.shape[0] == 0:
+        return np.zeros((a.shape[0], 0))
+    diff = a[:, None, :] - b[None, :, :]
+    return np.einsum("ijk,ijk->ij", diff, diff)
 
 
 def _gated_assignment(d2: np.ndarray, gate2: float) -> tuple[np.ndarray, np.ndarray]:
