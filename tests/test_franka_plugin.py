@@ -113,6 +113,7 @@ class _Fake(types.ModuleType):
         fake = self
         self.calls: list[tuple[str, str]] = []
         self.fail_move: set[str] = set()
+        self.fail_message = 'libfranka: Move command aborted: motion aborted by reflex! ["joint_reflex"]'
 
         class Exception_(Exception):  # noqa: N801  # franky.Exception
             pass
@@ -160,7 +161,7 @@ class _Fake(types.ModuleType):
             def move(self, motion: Any, asynchronous: bool = False) -> None:
                 fake.calls.append(("move", self.host))
                 if self.host in fake.fail_move:
-                    raise ControlException('libfranka: Move command aborted: motion aborted by reflex! ["joint_reflex"]')
+                    raise ControlException(fake.fail_message)
 
             def stop(self) -> None:
                 fake.calls.append(("stop", self.host))
@@ -200,6 +201,28 @@ def test_a_fault_on_one_arm_stops_both_and_the_plugin_refuses_until_recovered(fa
     assert len(fake.calls) == n  # nothing sent while faulted
     r.stop()
     r.stop()  # idempotent after a fault
+
+
+def test_a_planner_failure_says_what_its_code_means_and_from_which_commanded_motion(fake: _Fake) -> None:
+    """franky's "Motion planner failed with error code -110" (seen now and then in calibration pose moves
+    on the twin): the fault names ruckig's meaning (ruckig/result.hpp: -110 ErrorExecutionTimeCalculation)
+    and the planner's inputs at the last command, so the next one found can be traced."""
+    r = build({"arms": TWO})
+    r.open()
+    state = r._arms[1].robot.state
+    state.O_dP_EE_c = types.SimpleNamespace(linear=[0.01, 0.0, 0.0], angular=[0.0, 0.0, 0.2])
+    state.O_ddP_EE_c = types.SimpleNamespace(linear=[0.5, 0.0, 0.0], angular=[0.0, 0.0, -3.0])
+    tw = np.zeros((2, 6))
+    tw[1, 0] = 0.02
+    r.command(tw, 0.01)  # a command goes out: its twist and factors are what the planner started from
+    fake.fail_move.add("10.0.0.3")
+    fake.fail_message = "Motion planner failed with error code -110"
+    with pytest.raises(HardwareError, match=r"arm 1 .*error code -110 \(planner error -110: no time-optimal profile found for a component, "
+                       r"step 1 \(ruckig ErrorExecutionTimeCalculation\); from commanded velocity \[0\.01, 0\.0, 0\.0, 0\.0, 0\.0, 0\.2\], "
+                       r"acceleration \[0\.5, 0\.0, 0\.0, 0\.0, 0\.0, -3\.0\]; last command: twist \[.*\], scale/acceleration/jerk factors"):
+        r.command(tw, 0.01)
+    assert franka.planner_detail("libfranka: reflex", state, (1.0, 1.0, 1.0), np.zeros(6)) == ""  # other faults: unchanged
+    assert "unknown code" in franka.planner_detail("Motion planner failed with error code -7", None, (1.0, 1.0, 1.0), np.zeros(6))
 
 
 def test_limits_above_the_connected_robots_are_refused_at_open(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -332,6 +332,36 @@ def _names_in(message: str) -> list[str]:
     return re.findall(r'"([a-z_]+)"', message)
 
 
+# franky's "Motion planner failed with error code N": N is ruckig's Result (ruckig/result.hpp), the
+# online trajectory generator franky plans every waypoint motion with
+PLANNER_ERRORS = {
+    -1: "unclassified error",
+    -100: "invalid input (ruckig ErrorInvalidInput)",
+    -101: "trajectory duration beyond the numerical limits (ruckig ErrorTrajectoryDuration)",
+    -110: "no time-optimal profile found for a component, step 1 (ruckig ErrorExecutionTimeCalculation)",
+    -111: "the components' profiles could not be synchronised, step 2 (ruckig ErrorSynchronizationCalculation)",
+}
+
+
+def planner_detail(text: str, state: Any, dynamics: tuple[float, float, float], twist: np.ndarray) -> str:
+    """For franky's planner failure ``text`` ("Motion planner failed with error code N"): what N means
+    (:data:`PLANNER_ERRORS`) and the planner's inputs at the last command — the commanded EE velocity and
+    acceleration the robot reported (``state`` O_dP_EE_c [m/s, rad/s], O_ddP_EE_c [m/s^2, rad/s^2], base
+    frame O), the (speed scale, acceleration, jerk factor) and EE ``twist`` (O) sent. "" for other text."""
+    m = re.search(r"Motion planner failed with error code (-?\d+)", text)
+    if m is None:
+        return ""
+    code = int(m.group(1))
+    parts = [f"planner error {code}: {PLANNER_ERRORS.get(code, 'unknown code')}"]
+    with contextlib.suppress(Exception):  # a state cut by the fault: the meaning alone
+        v = np.r_[np.asarray(state.O_dP_EE_c.linear, dtype=float), np.asarray(state.O_dP_EE_c.angular, dtype=float)]
+        a = np.r_[np.asarray(state.O_ddP_EE_c.linear, dtype=float), np.asarray(state.O_ddP_EE_c.angular, dtype=float)]
+        parts.append(f"from commanded velocity {np.round(v, 6).tolist()}, acceleration {np.round(a, 6).tolist()}")
+    parts.append(f"last command: twist {np.round(np.asarray(twist, dtype=float), 6).tolist()}, "
+                 f"scale/acceleration/jerk factors {[round(float(x), 6) for x in dynamics]}")
+    return "; ".join(parts)
+
+
 # ---------------------------------------------------------------------------------------------- the plugin
 @dataclass
 class _Arm:
@@ -754,6 +784,9 @@ class FrankaRobot:
                 names = []
         kind = "reflex" if isinstance(err, franky.ControlException) and names else "network error" if network else type(err).__name__
         detail = ", ".join(names) if names else text
+        planner = planner_detail(text, arm.state, arm.dynamics, arm.twist)
+        if planner:
+            detail = f"{detail} ({planner})"
         self._halt(f"{self._where(arm)}: {kind}: {detail}; both arms stopped; check the cell, then `dloctl recover`")
 
     # ------------------------------------------------------------------ recovery (operator action only)
