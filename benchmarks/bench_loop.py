@@ -253,7 +253,7 @@ def control_cycle(
     model, plan = sc.model, sc.plan
     eps = (st.target - st.frame.markers).reshape(-1)
     data = EstimatorInput(st.frame, eps, st.grippers, st.gamma_hat, st.gamma_next,
-                          None if st.gain_pinv is None else st.gain_pinv @ eps, extra={"jacobian": st.jac})
+                          None if st.gain_pinv is None else st.gain_pinv @ eps, jacobian=st.jac)
     gamma_hat = estimator.initialize(data) if st.gamma_hat is None else estimator.update(data)
     jac = jacobian.compute(model, gamma_hat, plan)
     law = shape_step(jac, eps, c.gain, c.damping)
@@ -490,7 +490,7 @@ def _one_step(sc: Scene) -> tuple[np.ndarray, EstimatorInput, Gamma0, JacobianRe
     assert st.gamma_hat is not None and st.jac is not None
     eps = (st.target - st.frame.markers).reshape(-1)
     data = EstimatorInput(st.frame, eps, st.grippers, st.gamma_hat, st.gamma_next,
-                          None if st.gain_pinv is None else st.gain_pinv @ eps, extra={"jacobian": st.jac})
+                          None if st.gain_pinv is None else st.gain_pinv @ eps, jacobian=st.jac)
     gh = sc.estimator.update(data)
     jac = sc.jacobian.compute(sc.model, gh, sc.plan)
     return eps, data, gh, jac, shape_step(jac, eps, c.gain, c.damping)
