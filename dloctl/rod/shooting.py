@@ -85,6 +85,35 @@ def _fd_jacobian(mode, x, r, scale, p0, R0, h, par, tp, tR, L, fs, ms, J, xt, rt
 
 
 @njit(cache=True)
+def _normal_equations(J, r, A, g):
+    """A = J^T J and g = J^T r (6 x 6, in place), summed in index order."""
+    for i in range(6):
+        s = 0.0
+        for k in range(6):
+            s += J[k, i] * r[k]
+        g[i] = s
+        for j in range(6):
+            s = 0.0
+            for k in range(6):
+                s += J[k, i] * J[k, j]
+            A[i, j] = s
+
+
+@njit(cache=True)
+def _broyden_update(J, r, rt, step, hh, jh):
+    """Broyden's rank-1 secant update in place: J += (r(x+h) - r(x) - J h) h^T / h^T h (``hh`` = h^T h),
+    the secant information along the step h; ``jh`` is scratch."""
+    for i in range(6):
+        s = 0.0
+        for k in range(6):
+            s += J[i, k] * step[k]
+        jh[i] = (rt[i] - r[i] - s) / hh
+    for i in range(6):
+        for k in range(6):
+            J[i, k] += jh[i] * step[k]
+
+
+@njit(cache=True)
 def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):
     """Levenberg–Marquardt on the 6 scaled unknowns. Returns (x, residual norm, iterations).
 
@@ -130,16 +159,7 @@ def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):
             )
             fresh = True
             need_fd = False
-        for i in range(6):
-            s = 0.0
-            for k in range(6):
-                s += J[k, i] * r[k]
-            g[i] = s
-            for j in range(6):
-                s = 0.0
-                for k in range(6):
-                    s += J[k, i] * J[k, j]
-                A[i, j] = s
+        _normal_equations(J, r, A, g)
         for i in range(6):
             d[i] = A[i, i] + 1e-12
             A[i, i] += mu * d[i]
@@ -153,15 +173,7 @@ def _lm(mode, x0, scale, p0, R0, h, par, tp, tR, L, fs, ms, tol, maxit, secant):
         nt = _residual(mode, xt, scale, p0, R0, h, par, tp, tR, L, fs, ms, rt, n0, m0, pe, Re, ne, me, tmp, rv)
         stepped_on_fd = fresh
         if secant and math.isfinite(nt) and hh > 0.0:
-            # Broyden: J += (r(x+h) - r(x) - J h) h^T / h^T h, the secant information along h
-            for i in range(6):
-                s = 0.0
-                for k in range(6):
-                    s += J[i, k] * step[k]
-                jh[i] = (rt[i] - r[i] - s) / hh
-            for i in range(6):
-                for k in range(6):
-                    J[i, k] += jh[i] * step[k]
+            _broyden_update(J, r, rt, step, hh, jh)
             fresh = False
         if math.isfinite(nt) and nt < norm:
             gain = (norm * norm - nt * nt) / pred if pred > 0.0 else 0.0
@@ -359,6 +371,16 @@ def elastic_energy(shape: RodShape) -> float:
     return float(np.trapezoid(e, shape.s))
 
 
+def _buckling_seed(model: RodModel, problem: _Problem) -> np.ndarray:
+    """The scaled (n0, m0) of the first clamped-clamped buckling mode (w ~ 1 - cos 2 pi s / L) bent
+    towards gravity: axial force -4 pi^2 EI / L^2 along the base tangent, no shear, base moment along
+    t0 x g (scaled units, as ``_Problem`` takes them)."""
+    t0 = problem.R0[:, 2]
+    gnorm = float(np.linalg.norm(model.gravity))
+    gdir = model.gravity / gnorm if gnorm > 0 else -problem.R0[:, 0]
+    return np.concatenate([-4.0 * math.pi**2 * t0, 4.0 * np.cross(t0, gdir)])
+
+
 def _physical_path(
     model: RodModel, problem: _Problem, pL: np.ndarray, RL: np.ndarray, tol: float, maxit: int
 ) -> tuple[np.ndarray, int]:
@@ -410,12 +432,7 @@ def _physical_path(
         total += it
         return x
 
-    # The first clamped-clamped buckling mode (w ~ 1 - cos 2 pi s / L) bent towards gravity: axial force
-    # -4 pi^2 EI / L^2 along the tangent, no shear, base moment along t0 x g.
-    t0 = problem.R0[:, 2]
-    gnorm = float(np.linalg.norm(model.gravity))
-    gdir = model.gravity / gnorm if gnorm > 0 else -problem.R0[:, 0]
-    seed = np.concatenate([-4.0 * math.pi**2 * t0, 4.0 * np.cross(t0, gdir)])
+    seed = _buckling_seed(model, problem)
 
     def path_b() -> np.ndarray:
         return weightless_then_loads(seed, direct=True)
