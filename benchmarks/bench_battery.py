@@ -133,6 +133,7 @@ def main() -> int:
     args = ap.parse_args()
     objects = [o for o in args.objects.split(",") if o]
     n = cores()
+    results: dict[str, Any]
     if args.summarize_only:
         if args.workdir is None:
             raise SystemExit("--summarize-only needs the --workdir of the run")
@@ -147,7 +148,7 @@ def main() -> int:
         print(md_table(table), "", md_table(cos, index=True), f"wrote {RESULTS}", sep="\n")
         return 0
     work = args.workdir or Path(tempfile.mkdtemp(prefix="dloctl_bench_battery_"))
-    results: dict[str, Any] = {
+    results = {
         "benchmark": "biarm35 battery per object through dloctl sweep (joblib launcher)",
         "trials": args.trials, "cores": n, "python": platform.python_version(), "machine": platform.machine(),
         "date": time.strftime("%Y-%m-%dT%H:%M:%S"), "workdir": str(work),
