@@ -183,7 +183,8 @@ def _prepare_in_begin(monkeypatch: pytest.MonkeyPatch) -> None:
             begin(self, st)
         finally:
             self.plugins.perception.read = read
-        assert self.stepper.prepare(st, frames[0], self.plugins.robot.grippers(), self.plugins.robot.wrenches())
+        if st.gamma_hat is None:  # (once the runner prepares it itself, this adds nothing)
+            assert self.stepper.prepare(st, frames[0], self.plugins.robot.grippers(), self.plugins.robot.wrenches())
 
     monkeypatch.setattr(runner.Trial, "_begin", prepared)
 
