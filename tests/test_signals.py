@@ -156,7 +156,7 @@ def test_the_motive_emulator_stops_on_sigterm_like_ctrl_c() -> None:
     from test_natnet_client import free_port
 
     proc = subprocess.Popen([sys.executable, "-m", "dloctl.cli", "mocap", "serve", "--command-port", str(free_port()),
-                             "--duration", "60", "--object", "steel_cable"],
+                             "--data-port", str(free_port()), "--duration", "60", "--object", "steel_cable"],  # no default port
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None and "Ctrl-C stops" in proc.stdout.readline()

@@ -168,9 +168,10 @@ def test_an_older_summary_gets_the_rates_it_lacks_derived_from_its_counts(tmp_pa
     (tmp_path / "summary.json").write_text(json.dumps(old))
     summary, _, _ = read_summary(tmp_path / "summary.json")
     assert summary is not None and summary.cycle_rate_hz == 40 / 0.4 and summary.wall_rate_hz == 40 / 1.2
-    (tmp_path / "summary.json").write_text(json.dumps(old | {"cycle_rate_hz": None, "iterations": 0}))
+    # iterations > 0, so a derived rate would be a number: the file's null is kept as NaN, the absent one derived
+    (tmp_path / "summary.json").write_text(json.dumps(old | {"cycle_rate_hz": None}))
     summary, _, _ = read_summary(tmp_path / "summary.json")
-    assert summary is not None and math.isnan(summary.cycle_rate_hz) and math.isnan(summary.wall_rate_hz)
+    assert summary is not None and math.isnan(summary.cycle_rate_hz) and summary.wall_rate_hz == 40 / 1.2
 
 
 def test_a_partial_trace_row_reads_with_its_missing_keys_unknown() -> None:

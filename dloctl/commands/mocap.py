@@ -92,9 +92,9 @@ def mocap_main(args: list[str]) -> int:
     emu = MotiveEmulator(source, version, ns.rate, ns.host, ns.command_port, ns.data_port, ns.multicast, faults=faults)
     emu.start()
     how = f"multicast {ns.multicast}:{emu.data_port}" if ns.multicast else "unicast"
-    print(f"Motive emulator: NatNet {version[0]}.{version[1]} on {ns.host}:{emu.command_port}, {ns.rate:g} Hz, {how}, {what}; "
-          "Ctrl-C stops", flush=True)
-    with sigterm_as_interrupt():  # SIGTERM stops the server like Ctrl-C
+    with sigterm_as_interrupt():  # SIGTERM stops the server like Ctrl-C (installed before the line says it runs)
+        print(f"Motive emulator: NatNet {version[0]}.{version[1]} on {ns.host}:{emu.command_port}, {ns.rate:g} Hz, {how}, {what}; "
+              "Ctrl-C stops", flush=True)
         try:
             end = time.perf_counter() + ns.duration if ns.duration > 0 else math.inf
             while time.perf_counter() < end:

@@ -31,14 +31,12 @@ from dloctl.loop.records import (
     TrialSummary,
     derive_summary_rates,
     from_row,
-    required_keys,
     schema_problems,
     upgrade_summary,
 )
 
 __all__ = [
     "STATUSES",
-    "REQUIRED_SUMMARY_KEYS",
     "TrialCheck",
     "summary_problems",
     "read_summary",
@@ -48,7 +46,6 @@ __all__ = [
     "trace_records",
 ]
 
-REQUIRED_SUMMARY_KEYS = required_keys(TrialSummary)  # the fields every TrialSummary writes
 
 
 @dataclass

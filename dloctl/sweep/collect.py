@@ -57,11 +57,14 @@ class TrialRun:
 
     @property
     def seed(self) -> int | None:
-        for src in (self.summary, self.setup):
-            if src is not None:
-                return src.seed
+        """The trial's seed: setup.json's (a key every setup has), else the directory's ``_s<seed>``, else the
+        summary's (a field with a default: a summary written without it reads as seed 0)."""
+        if self.setup is not None:
+            return self.setup.seed
         m = re.search(r"_s(\d+)$", self.name)
-        return int(m.group(1)) if m else None
+        if m:
+            return int(m.group(1))
+        return None if self.summary is None else self.summary.seed
 
 
 @dataclass

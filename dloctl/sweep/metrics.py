@@ -83,7 +83,7 @@ def rates(s: TrialSummary | None) -> dict[str, float]:
       ``loop_rate_hz``; the reader maps that key to this one.
     - ``cycle_rate_hz``: iterations / the loop clock's duration (simulated time in simulation): the
       control rate the loop ran at. The reader derives it as iterations / ``duration_s`` when the summary
-      predates it (:func:`dloctl.loop.records.upgrade_summary`).
+      predates it (:func:`dloctl.loop.records.derive_summary_rates`).
     - ``wall_rate_hz``: iterations / wall-clock seconds. Derived as iterations / ``wall_s`` likewise.
     """
     if s is None:

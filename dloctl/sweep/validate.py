@@ -2,7 +2,6 @@
 :mod:`dloctl.loop.runfiles`, so the monitor reads runs through the same code)."""
 
 from dloctl.loop.runfiles import (
-    REQUIRED_SUMMARY_KEYS,
     STATUSES,
     TrialCheck,
     check_trial_dir,
@@ -11,4 +10,4 @@ from dloctl.loop.runfiles import (
     summary_problems,
 )
 
-__all__ = ["STATUSES", "REQUIRED_SUMMARY_KEYS", "TrialCheck", "summary_problems", "read_summary", "read_trace_checked", "check_trial_dir"]
+__all__ = ["STATUSES", "TrialCheck", "summary_problems", "read_summary", "read_trace_checked", "check_trial_dir"]
