@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from dloctl.cli import rewrite_overrides
 from dloctl.config import RunConfig, compose_config
-from dloctl.loop.records import TrialSummary
+from dloctl.loop.records import RunSetup, TrialSummary
 from dloctl.loop.runner import Trial, build_trial
 from dloctl.loop.sinks import RunWriter
 
@@ -52,3 +53,15 @@ def plugin_site(root: Path, module: str, source: str, entry: str, env: dict[str,
     (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module.replace('_', '-')}\nVersion: 0.1\n", encoding="utf-8")
     (info / "entry_points.txt").write_text(f"[{group}]\n{entry}\n", encoding="utf-8")
     return {**env, "PYTHONPATH": os.pathsep.join([str(site), *filter(None, [env.get("PYTHONPATH")])])}
+
+
+def full_setup(**overrides: Any) -> RunSetup:
+    """A complete :class:`RunSetup` (every required field: a steel cable's bi-arm task, 3 markers, world
+    frame [m]) with ``overrides`` replacing fields by name, for a test that needs only a few of them."""
+    fields = {
+        "object": "steel_cable", "task": "biarm", "seed": 3, "arms": 2, "marker_s": [0.25, 0.5, 0.75], "n_markers": 3,
+        "target": [[0.1, 0.0, 0.0]] * 3, "initial_markers": [[0.1, 0.0, 0.01]] * 3, "initial_mean_error_mm": 12.5,
+        "tolerance_mm": 1.0, "dt_s": 0.01, "run_dir": "/tmp/run", "sigma_threshold": 1e-3, "max_speed_m_s": 0.1,
+        "max_angular_speed_rad_s": 0.5, "gain_bounds": [0.01, 1.0], "length": 0.8,
+    }
+    return RunSetup(**(fields | overrides))

@@ -6,8 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from loop_helpers import full_setup
 from test_tui_support import DATA, SIZE, ReplayTrial, press, recorded, run, text_of, until
 
+from dloctl.loop.records import RunSetup
 from dloctl.tui.app import TrialApp
 from dloctl.tui.braille import BrailleCanvas
 from dloctl.tui.monitor import MonitorApp
@@ -135,7 +137,7 @@ def test_view_reads_records_and_rows_alike() -> None:
     setup, rows, _ = recorded()
     names = set(IterationRecord.__dataclass_fields__)
     rec = IterationRecord(**{k: (math.nan if v is None else v) for k, v in rows[0].items() if k in names})
-    a, b = TrialView(setup), TrialView(setup)
+    a, b = TrialView(RunSetup.from_dict(setup)), TrialView(RunSetup.from_dict(setup))
     a.add(rec)
     b.add(to_row(rec) | {"cosine": None})
     assert a.current_errors_mm() == b.current_errors_mm() and a.iterations == b.iterations == 1
@@ -145,7 +147,7 @@ def test_view_reads_records_and_rows_alike() -> None:
 
 def test_stale_frames_and_missing_markers_show_on_the_status_line() -> None:
     setup, rows, _ = recorded()
-    view = TrialView(setup)
+    view = TrialView(RunSetup.from_dict(setup))
     for k, row in enumerate(rows[:20]):
         # the same frame (same markers) for 20 cycles: perception has stopped delivering
         view.add({**row, "time_s": 0.01 * k, "markers": rows[0]["markers"], "frames_dropped": 1})
@@ -185,7 +187,7 @@ def test_braille_canvas_sets_the_right_dots() -> None:
 def test_stability_panel_shows_the_fold_margin_and_what_the_guard_did() -> None:
     from dloctl.tui.text import stability_text
 
-    view = TrialView({"sigma_threshold": 1e-6})
+    view = TrialView(full_setup(sigma_threshold=1e-6))
     base = {"iteration": 0, "time_s": 0.0, "errors_mm": [5.0], "mean_error_mm": 5.0, "max_error_mm": 5.0,
             "sigma_min": 1e-3}
     view.add(base)  # a trace from before the fold guard: no margin, no guard state
@@ -238,7 +240,7 @@ def test_shape_plot_draws_the_model_and_true_rods_and_names_each() -> None:
     colour) and named; the model's control points are then not drawn separately."""
     from dloctl.tui.plots import MODEL_STYLE, TRUE_STYLE, ShapePlot
 
-    view = TrialView({"target": [[0.1, 0.0, 0.0]], "target_shape": _line(11, 0.0, 0.3, 0.0)})
+    view = TrialView(full_setup(target=[[0.1, 0.0, 0.0]], target_shape=_line(11, 0.0, 0.3, 0.0)))
     view.add({"iteration": 0, "time_s": 0.0, "errors_mm": [5.0], "mean_error_mm": 5.0, "markers": [[0.1, 0.0, -0.05]],
               "model_points": [[0.1, 0.0, -0.05]], "grippers": [[0.0, 0.0, -0.05, 0, 0, 0], [0.3, 0.0, -0.05, 0, 0, 0]],
               "model_shape": _line(21, 0.0, 0.3, -0.05), "true_shape": _line(21, 0.0, 0.3, -0.1)})
@@ -262,7 +264,7 @@ def test_error_plot_max_leaves_the_worst_points_curve_visible() -> None:
     from dloctl.tui.plots import ErrorPlot
     from dloctl.tui.text import MAX_STYLE, MEAN_STYLE, point_style
 
-    view = TrialView({"tolerance_mm": 1.0})
+    view = TrialView(full_setup(tolerance_mm=1.0))
     for k in range(200):
         e = [10.0 * math.exp(-k / 50), 80.0 * math.exp(-k / 50)]
         view.add({"iteration": k, "time_s": 0.01 * k, "errors_mm": e, "mean_error_mm": sum(e) / 2, "max_error_mm": e[1]})
@@ -283,7 +285,7 @@ def test_plots_say_when_they_are_too_small() -> None:
     from dloctl.tui.plots import ErrorPlot, ShapePlot
 
     _, rows, _ = recorded()
-    view = TrialView(recorded()[0])
+    view = TrialView(RunSetup.from_dict(recorded()[0]))
     for row in rows:
         view.add(row)
     plot = ErrorPlot()
@@ -361,3 +363,44 @@ def test_console_summary_line_after_the_tui_is_the_console_runs() -> None:
     print_summary(summary, a)
     ConsoleSink(b).on_end(summary)
     assert a.getvalue() == b.getvalue() and a.getvalue().startswith("dloctl: converged after")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the setup, typed (issue 25): the panels read RunSetup's attributes, with the fallbacks of a view that has
+# no setup yet (the monitor before setup.json exists)
+
+def test_panels_fall_back_before_the_setup_is_known() -> None:
+    from dloctl.tui.dashboard import side_lines, title_of
+    from dloctl.tui.text import errors_text, period_lines, stability_text
+
+    view = TrialView()
+    assert view.setup is None and title_of(view) == "dloctl  ? / ?  seed ?"
+    assert view.tolerance_mm == 1.0 and math.isnan(view.dt_s) and math.isnan(view.timeout_s)
+    view.add({"iteration": 0, "time_s": 0.0, "errors_mm": [5.0, 6.0], "mean_error_mm": 5.5, "max_error_mm": 6.0})
+    errors = errors_text(view).plain
+    assert "initial - mm  tol 1 mm" in errors and "K -  [-, -]" in errors and " s 0." not in errors
+    assert "threshold  -" in stability_text(view).plain and period_lines(view) == []
+    # no record with grippers and no setup: two arms (3 rows each in full, 2 compact)
+    three_arms = TrialView(full_setup(arms=3))
+    three_arms.add({"iteration": 0, "time_s": 0.0, "errors_mm": [5.0, 6.0], "mean_error_mm": 5.5, "max_error_mm": 6.0})
+    assert side_lines(three_arms, False) - side_lines(view, False) == 3
+    assert side_lines(three_arms, True) - side_lines(view, True) == 2
+
+
+def test_panels_read_the_typed_setup() -> None:
+    from dloctl.tui.dashboard import title_of
+    from dloctl.tui.text import errors_text, stability_text
+
+    view = TrialView()
+    view.start(full_setup(object="rubber_band", seed=7, gain_bounds=[0.05, 2.0], initial_mean_error_mm=12.5,
+                          tolerance_mm=0.5, sigma_threshold=2e-3, dt_s=0.02), timeout_s=30.0)
+    assert title_of(view, "live") == "dloctl  rubber_band / biarm  seed 7   live"
+    assert view.tolerance_mm == 0.5 and view.dt_s == 0.02 and view.timeout_s == 30.0
+    view.add({"iteration": 0, "time_s": 1.0, "errors_mm": [5.0, 6.0, 7.0], "mean_error_mm": 6.0, "max_error_mm": 7.0,
+              "sigma_min": 4e-3})
+    assert view.remaining_s() == 29.0
+    errors = errors_text(view).plain
+    assert "p0  s 0.250 m" in errors and "p2  s 0.750 m" in errors
+    assert "initial 12.5 mm  tol 0.5 mm" in errors and "[0.05, 2]" in errors
+    stability = stability_text(view).plain
+    assert "threshold  2.000e-03" in stability and "margin     ×2  LOW" in stability

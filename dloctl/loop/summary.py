@@ -16,7 +16,7 @@ from dloctl.loop.shape_error import whole_shape_error
 from dloctl.loop.state import LoopState
 from dloctl.loop.task import TrialTask
 
-__all__ = ["setup_document", "shape_error_of", "trial_summary"]
+__all__ = ["run_setup", "setup_document", "shape_error_of", "trial_summary"]
 
 
 def setup_document(cfg: RunConfig, task: TrialTask, marker_s: np.ndarray, arms: int, length: float, clock_kind: str,
@@ -44,6 +44,15 @@ def setup_document(cfg: RunConfig, task: TrialTask, marker_s: np.ndarray, arms: 
         "clock": clock_kind,
         "object_truth": truth,
     }).to_dict()
+
+
+def run_setup(cfg: RunConfig, task: TrialTask, marker_s: np.ndarray, arms: int, length: float, clock_kind: str,
+              st: LoopState, initial_markers: np.ndarray, initial_grippers: list[Pose], truth: Any) -> RunSetup:
+    """The trial's :class:`RunSetup` (arguments as :func:`setup_document`'s) typed as a reader of setup.json
+    gets it: ``RunSetup.from_dict`` of the on-disk mapping (NaN for ``null``, plain floats and lists),
+    so the sinks of a live trial and of a replayed one see the same setup."""
+    return RunSetup.from_dict(setup_document(cfg, task, marker_s, arms, length, clock_kind, st, initial_markers,
+                                             initial_grippers, truth))
 
 
 def shape_error_of(world_shape: Any, target_shape: Any) -> dict[str, Any]:

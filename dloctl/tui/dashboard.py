@@ -30,7 +30,7 @@ PLOTS_MIN_SIZE = (SIDE_WIDTH + 36, 17)
 
 def side_lines(view: TrialView, compact: bool) -> int:
     """Rows the four text panels take (borders included), full or ``compact``."""
-    arms = (len(view.record.grippers or []) if view.record is not None else 0) or int(view.setup.get("arms") or 2)
+    arms = (len(view.record.grippers or []) if view.record is not None else 0) or ((view.setup.arms if view.setup is not None else 0) or 2)
     errors = view.n_points + 4
     timing = 1 + len(period_lines(view)) + (3 if compact else 6)
     stability = 5 + (jacobian_line(view) is not None)
@@ -58,8 +58,9 @@ trial runs.
 
 
 def title_of(view: TrialView, where: str = "") -> str:
+    """The dashboard's title: object / task and seed of the trial, ``?`` before its setup is known."""
     s = view.setup
-    head = f"dloctl  {s.get('object', '?')} / {s.get('task', '?')}  seed {s.get('seed', '?')}"
+    head = f"dloctl  {s.object} / {s.task}  seed {s.seed}" if s is not None else "dloctl  ? / ?  seed ?"
     return head + (f"   {where}" if where else "")
 
 

@@ -278,13 +278,13 @@ class ShapePlot(_PlotWidget):
         view = self.view
         if view is None:
             return []
-        r = view.record  # the latest record (None before the first)
+        r, setup = view.record, view.setup  # the latest record (None before the first) and the setup (None before it)
         model_shape = _points(view.model_shape)
         layers = [
-            ("target_shape", _points(view.setup.get("target_shape"))),
+            ("target_shape", _points(setup.target_shape if setup is not None else None)),
             ("model_shape", model_shape),
             ("true_shape", _points(view.true_shape)),
-            ("target", _points(view.setup.get("target"))),
+            ("target", _points(setup.target if setup is not None else None)),
             ("model", np.empty((0, 3)) if len(model_shape) else _points(view.model_points)),
             ("grippers", _points(r.grippers if r is not None else None)),
             ("markers", _points(r.markers if r is not None else None)),

@@ -79,7 +79,8 @@ def _bar(value: float, limit: float, width: int = 10) -> Text:
 def errors_text(view: TrialView) -> Text:
     """Current error per control point [mm], mean, max, initial mean and the gain K."""
     t = Text(no_wrap=True, overflow="ellipsis")
-    marker_s = view.setup.get("marker_s") or []
+    setup = view.setup
+    marker_s = (setup.marker_s if setup is not None else None) or []
     for i, e in enumerate(view.current_errors_mm()):
         s = f"s {marker_s[i]:.3f} m" if i < len(marker_s) else ""
         t.append(f"p{i:<2d}", point_style(i))
@@ -88,9 +89,9 @@ def errors_text(view: TrialView) -> Text:
     t.append(f" {fmt(view.last_good(view.mean_mm), '8.3f')} mm ")
     t.append("max", MAX_STYLE)
     t.append(f" {fmt(view.last_good(view.max_mm), '8.3f')} mm\n")
-    initial = fmt(view.setup.get("initial_mean_error_mm"), ".1f")
+    initial = fmt(setup.initial_mean_error_mm if setup is not None else None, ".1f")
     t.append(f"initial {initial} mm  tol {fmt(view.tolerance_mm, '.3g')} mm\n")
-    bounds = view.setup.get("gain_bounds") or [math.nan, math.nan]
+    bounds = (setup.gain_bounds if setup is not None else None) or [math.nan, math.nan]
     t.append(f"K {fmt(view.gain, '.3g')}  [{fmt(bounds[0], '.3g')}, {fmt(bounds[1], '.3g')}]")
     return t
 
@@ -132,7 +133,7 @@ def period_lines(view: TrialView) -> list[Text]:
     deviation, largest deviation from dt_s) and the overruns of the whole trial, red while they occur
     (within the window), yellow once they have; nothing under ``clock=sim`` (every period is dt_s)."""
     watch = view.periods
-    if watch.cycles == 0 or str(view.setup.get("clock", "sim")) == "sim":
+    if watch.cycles == 0 or (view.setup.clock if view.setup is not None else "sim") == "sim":
         return []
     mean, std, dev = watch.spread_ms(view.dt_s)
     period = Text(f"period {fmt(mean, '.2f')} ± {fmt(std, '.2f')} ms  max off {fmt(dev, '.1f')} ms",
@@ -160,7 +161,7 @@ def stability_text(view: TrialView) -> Text:
     fold margin h with what the fold guard did to the last step (free, ascent, barrier); the live cosine
     of the predicted and measured marker motion; the adaptive Jacobian's status when it observes."""
     t = Text(no_wrap=True, overflow="ellipsis")
-    threshold = num(view.setup.get("sigma_threshold"))
+    threshold = num(view.setup.sigma_threshold if view.setup is not None else None)
     sigma = view.last_good(view.sigma_min)
     held = "" if view.record is None or not view.record.held else \
         "  (paused)" if view.status()[0] == "paused" else "  (held)"
@@ -191,8 +192,9 @@ def grippers_text(view: TrialView, compact: bool = False) -> Text:
     (``compact``: two lines per arm, the fill bars left out)."""
     t = Text(no_wrap=True, overflow="ellipsis")
     r = view.record
-    vmax = num(view.setup.get("max_speed_m_s"))
-    wmax = num(view.setup.get("max_angular_speed_rad_s"))
+    setup = view.setup
+    vmax = num(setup.max_speed_m_s if setup is not None else None)
+    wmax = num(setup.max_angular_speed_rad_s if setup is not None else None)
     grippers = (r.grippers if r is not None else None) or []
     commands = (r.commands if r is not None else None) or []
     if not grippers:

@@ -84,12 +84,13 @@ class TrialView:
     """Setup, per-iteration history (time, per-point/mean/max error, σ_min) and the latest record.
 
     Units as in the trace: time [s], errors [mm], positions [m], twists [m/s, rad/s], timing [ms].
-    ``timeout_s`` is the task's limit on active (unpaused) loop time [s], from ``setup["timeout_s"]``
-    when the setup carries it, else as :meth:`start` is given it from the run's config; NaN when unknown.
+    :attr:`setup` is the trial's :class:`RunSetup` (None until :meth:`start`: the panels then show their
+    fallbacks). ``timeout_s`` is the task's limit on active (unpaused) loop time [s], as :meth:`start` is
+    given it from the run's config (setup.json does not carry it); NaN when unknown.
     """
 
-    def __init__(self, setup: Mapping[str, Any] | None = None) -> None:
-        self.setup: dict[str, Any] = dict(setup or {})
+    def __init__(self, setup: RunSetup | None = None) -> None:
+        self.setup: RunSetup | None = setup
         self.summary: TrialSummary | None = None
         self.time_s = Series()
         self.mean_mm = Series()
@@ -125,12 +126,11 @@ class TrialView:
 
     # ------------------------------------------------------------------ feeding
     def start(self, setup: RunSetup, timeout_s: float = math.nan) -> None:
-        """The trial's setup (live: what the loop hands its sinks; read back: :func:`read_setup`'s);
-        ``timeout_s`` [s]: the task's timeout from the run's config, for a setup that does not carry it.
-        The panels read :attr:`setup` as setup.json's mapping (``RunSetup.to_dict``: a partial one
-        in tests, which build a view from a hand-written mapping)."""
-        self.setup = setup.to_dict()
-        self.timeout_s = num(self.setup.get("timeout_s", timeout_s))
+        """The trial's setup (live: what the loop hands its sinks; read back: :func:`read_setup`'s), read
+        by the panels through its attributes; ``timeout_s`` [s]: the task's timeout from the run's config
+        (NaN when unknown)."""
+        self.setup = setup
+        self.timeout_s = num(timeout_s)
 
     def end(self, summary: TrialSummary) -> None:
         """The trial's summary (live, or read back by :func:`dloctl.loop.runfiles.read_summary`)."""
@@ -203,11 +203,13 @@ class TrialView:
 
     @property
     def tolerance_mm(self) -> float:
-        return num(self.setup.get("tolerance_mm", 1.0))
+        """The task's tolerance [mm]; 1.0 before the setup is known."""
+        return num(self.setup.tolerance_mm) if self.setup is not None else 1.0
 
     @property
     def dt_s(self) -> float:
-        return num(self.setup.get("dt_s"))
+        """The control period [s]; NaN before the setup is known."""
+        return num(self.setup.dt_s) if self.setup is not None else math.nan
 
     def remaining_s(self) -> float:
         """Active loop time left before the task's timeout [s] (negative past it); NaN when unknown."""

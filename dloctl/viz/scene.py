@@ -12,7 +12,7 @@ metadata (``iteration``) so a client can match a message with its trace row.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from foxglove.messages import (
@@ -31,6 +31,8 @@ from foxglove.messages import (
     Timestamp,
     Vector3,
 )
+
+from dloctl.loop.records import RunSetup
 
 __all__ = [
     "WORLD", "ENTITY_IDS", "json_number", "scene_update", "frame_transforms", "numbers", "rotvec_quaternion", "gripper_frame", "target_frame",
@@ -149,17 +151,19 @@ def json_number(v: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def numbers(rec: Any, setup: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+def numbers(rec: Any, setup: RunSetup | None) -> dict[str, dict[str, Any]]:
     """The plottable channels' messages of cycle ``rec`` (topic suffix -> JSON object): the errors
     [mm], the stability monitor and the supervisor (what the TUI shows), and the adaptive Jacobian's
-    status (its prediction errors; ``{}`` for a Jacobian that does not report one)."""
+    status (its prediction errors; ``{}`` for a Jacobian that does not report one). The tolerance [mm]
+    and σ_min threshold come from the trial's ``setup`` (``null`` while it is not known yet)."""
+    tolerance_mm, threshold = (setup.tolerance_mm, setup.sigma_threshold) if setup is not None else (None, None)
     head = {"iteration": int(rec.iteration), "time_s": json_number(rec.time_s)}
     jac = {k: (json_number(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v)
            for k, v in dict(rec.jacobian_status).items() if isinstance(v, (int, float, bool, str))}
     return {
         "errors": {**head, "mean_mm": json_number(rec.mean_error_mm), "max_mm": json_number(rec.max_error_mm),
-                   "tolerance_mm": json_number(setup.get("tolerance_mm")), "errors_mm": [json_number(e) for e in rec.errors_mm]},
-        "stability": {**head, "sigma_min": json_number(rec.sigma_min), "sigma_threshold": json_number(setup.get("sigma_threshold")),
+                   "tolerance_mm": json_number(tolerance_mm), "errors_mm": [json_number(e) for e in rec.errors_mm]},
+        "stability": {**head, "sigma_min": json_number(rec.sigma_min), "sigma_threshold": json_number(threshold),
                       "fold_margin": json_number(rec.fold_margin), "fold_guarded": bool(rec.fold_guarded), "fold_barrier": bool(rec.fold_barrier),
                       "cosine": json_number(rec.cosine), "speed_scale": json_number(rec.speed_scale), "gain": json_number(rec.gain),
                       "held": bool(rec.held), "hold_reason": str(rec.hold_reason), "supervisor": str(rec.supervisor), "event": str(rec.event)},

@@ -96,7 +96,6 @@ class FoxgloveSink:
         self.streamed = self.failed = 0  # written by the publisher thread only
         self.first_error = ""
         self.setup: RunSetup | None = None  # the trial's, once the publisher has taken it from the queue
-        self._numbers_setup: dict[str, Any] = {}  # ... as setup.json's mapping, which the number messages read
         self._due = 0
         self._cost_hist = [0] * (_COST_BINS_US + 1)
         self._cost_total_ns = self._cost_max_ns = 0
@@ -237,7 +236,7 @@ class FoxgloveSink:
             if item is _END:
                 return
             if isinstance(item, tuple) and len(item) == 2 and item[0] == "start":
-                self.setup, self._numbers_setup = item[1], item[1].to_dict()
+                self.setup = item[1]
                 continue
             t_ns, rec = item
             t0 = time.perf_counter_ns()
@@ -262,7 +261,7 @@ class FoxgloveSink:
             time.sleep(0)  # let the loop's thread have the GIL between messages
         if self.tf.has_sinks():
             self.tf.log(frame_transforms(rec, stamp), log_time=stamp)
-        for key, msg in numbers(rec, self._numbers_setup).items():
+        for key, msg in numbers(rec, self.setup).items():
             channel = self.json[key]
             if channel.has_sinks():
                 channel.log(orjson.dumps(msg), log_time=stamp)
