@@ -662,3 +662,21 @@ def test_tui_title_shows_the_viewer(tmp_path: Path) -> None:
         viz.close()
     counts = json.loads((tmp_path / "viz.json").read_text())
     assert counts["cycles"] == counts["streamed"] + counts["skipped"] + counts["dropped"] + counts["failed"] > 0
+
+
+def test_numbers_read_the_typed_setup() -> None:
+    """numbers() takes the trial's RunSetup (issue 25): its tolerance [mm] and σ_min threshold go into the
+    errors and stability messages; before the setup is known (None) both are null, as a NaN would be."""
+    from loop_helpers import full_setup
+
+    from dloctl.loop.records import from_row
+    from dloctl.viz.scene import numbers
+
+    rec = from_row({"iteration": 4, "time_s": 0.04, "errors_mm": [2.0, 3.0], "mean_error_mm": 2.5, "max_error_mm": 3.0,
+                    "sigma_min": 4e-3}, partial=True)
+    msgs = numbers(rec, full_setup(tolerance_mm=0.5, sigma_threshold=2e-3))
+    assert msgs["errors"]["tolerance_mm"] == 0.5 and msgs["errors"]["errors_mm"] == [2.0, 3.0]
+    assert msgs["stability"]["sigma_threshold"] == 2e-3 and msgs["stability"]["sigma_min"] == 4e-3
+    before = numbers(rec, None)
+    assert before["errors"]["tolerance_mm"] is None and before["stability"]["sigma_threshold"] is None
+    assert numbers(rec, full_setup(tolerance_mm=math.nan))["errors"]["tolerance_mm"] is None
