@@ -212,7 +212,9 @@ def test_after_the_end_the_footer_stops_offering_the_steering_keys() -> None:
             trial.control.request_stop()
             trial.release(1)
             await until(pilot, lambda: app.view.finished, what="the end")
-            await until(pilot, lambda: "pause/resume" not in _footer_descriptions(app), what="the footer to change")
+            # the footer is recomposed at the end: empty for a moment, which is not yet "changed"
+            await until(pilot, lambda: "pause/resume" not in (keys := _footer_descriptions(app)) and bool(keys),
+                        what="the footer to change")
             assert set(_footer_descriptions(app)) == {"quit", "keys"}
             for key in ("space", "s", "plus", "minus"):  # pressed anyway, they say the trial has ended
                 press(app, key)
