@@ -6,7 +6,9 @@ calibrated base poses and flange-to-body transforms with the twin's truth. Print
 the wall time, the largest base error [mm, mrad] and, for a failure, the last lines of the output (e.g.
 franky's "Motion planner failed with error code -110"). Issue 26: 1 of 4 to 1 of 6 runs failed that way
 before; measured after its fixes (2026-12-23, a loaded 2-core machine): 19/20 passed, 29-236 s a run,
-base errors 0.24-0.35 mm / 0.96-1.18 mrad; run 9 failed on the planner's -110 after 25 s.
+base errors 0.24-0.35 mm / 0.96-1.18 mrad; run 9 failed on the planner's -110 after 25 s. Again with the
+planner's inputs in the fault line (2026-12-23 20:00): 18/20, both -110 on arm 0 from a commanded velocity
+and acceleration of zero while the twist sent was well above zero (docs/twin.md).
 
 Run: ``python benchmarks/bench_calibrate.py [--runs 20] [--poses 6] [--seed 3]`` (needs the dev extra).
 """
