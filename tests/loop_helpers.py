@@ -58,7 +58,7 @@ def plugin_site(root: Path, module: str, source: str, entry: str, env: dict[str,
 def full_setup(**overrides: Any) -> RunSetup:
     """A complete :class:`RunSetup` (every required field: a steel cable's bi-arm task, 3 markers, world
     frame [m]) with ``overrides`` replacing fields by name, for a test that needs only a few of them."""
-    fields = {
+    fields: dict[str, Any] = {
         "object": "steel_cable", "task": "biarm", "seed": 3, "arms": 2, "marker_s": [0.25, 0.5, 0.75], "n_markers": 3,
         "target": [[0.1, 0.0, 0.0]] * 3, "initial_markers": [[0.1, 0.0, 0.01]] * 3, "initial_mean_error_mm": 12.5,
         "tolerance_mm": 1.0, "dt_s": 0.01, "run_dir": "/tmp/run", "sigma_threshold": 1e-3, "max_speed_m_s": 0.1,
