@@ -68,6 +68,14 @@ class InitialKind(StrEnum):
     current = "current"
 
 
+class T0Search(StrEnum):
+    """Where the estimator's t = 0 search (Γ̂0 from nothing: many shooting solves) runs."""
+
+    auto = "auto"  # before the loop for a real-time or frame-paced trial, in cycle 0 for a simulated one
+    before_loop = "before_loop"  # on the frame read before the loop (ShapeStep.prepare): cycle 0 is an ordinary update
+    in_loop = "in_loop"  # in cycle 0, on cycle 0's frame
+
+
 class EndTargets(StrEnum):
     tangent = "tangent"
     integrated = "integrated"
@@ -206,6 +214,9 @@ class TaskConfig:
     # best mean error it reached first drives the arms back to the gripper poses of that best error (through
     # the supervisor, at most return_timeout_s): it ends near its best shape, not where it ran away to
     return_to_best: bool = False
+    # the estimator's t = 0 search: before the loop on a real-time clock, so that cycle 0 fits its period
+    # (docs/franka.md, "First cycle"); `dloctl replay` sets it as the recording had it
+    t0_search: T0Search = T0Search.auto
     return_margin_mm: float = spec(1.0, gt=0, le=1000.0, unit="mm", why="how far above its best error a not-converged trial returns to the best poses")
     return_timeout_s: float = spec(10.0, gt=0, le=600.0, unit="s", why="longest the return to the best poses may take")
     min_initial_error_mm: float = spec(20.0, ge=0, le=10000.0, unit="mm", why="random tasks: resample targets closer than this")

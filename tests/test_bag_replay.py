@@ -15,7 +15,7 @@ from test_tui_support import recorded
 from dloctl.bag.reader import EndOfRecording, marker_frames
 from dloctl.bag.writer import write_recording
 from dloctl.contracts import PluginContext, Pose
-from dloctl.errors import HardwareError
+from dloctl.errors import ConfigError, HardwareError
 from dloctl.loop.records import from_row
 
 MOCAP_MSGS = Path(__file__).parent / "data" / "mocap4r2_msgs"  # definitions from mocap4ros2 (see its README.md)
@@ -146,6 +146,28 @@ def test_our_bag_and_run_directory_replay_cycle_by_cycle(tmp_path: Path) -> None
             perception.read(1e6)
         with pytest.raises(HardwareError, match="end of recording"):
             robot.grippers()
+
+
+def test_the_frame_before_the_loop_is_served_once_before_the_recorded_cycles(tmp_path: Path) -> None:
+    """perception.params.pre_loop_markers (what `dloctl replay` sets from setup.json's initial_markers when
+    the recorded t = 0 search ran before the loop): the first read returns it, then cycle 0, 1, ... as
+    without it; a list that is not x y z per marker is refused naming the key."""
+    from dloctl_plugins.perception.replay import ReplayPerception, ReplayPerceptionConfig
+
+    from dloctl.bag.reader import as_run_dir, load_rows
+
+    setup, rows, summary = _rows()
+    write_recording(tmp_path / "bag", "mcap", "seed: 0\n", setup, rows, summary, EPOCH_NS)
+    run_dir = as_run_dir(load_rows(tmp_path / "bag"), tmp_path / "run")
+    n = len(rows[0]["markers"])
+    pre = np.arange(3.0 * n) * 1e-3
+    perception = ReplayPerception(ReplayPerceptionConfig(source=str(run_dir), pre_loop_markers=pre.tolist()), _context(n))
+    perception.open()
+    assert np.array_equal(perception.read(0.0).markers, pre.reshape(n, 3))
+    for k, row in enumerate(rows[:3]):
+        assert np.array_equal(perception.read(0.01 * k).markers, np.array(row["markers"], dtype=float), equal_nan=True)
+    with pytest.raises(ConfigError, match="pre_loop_markers has 2 numbers"):
+        ReplayPerception(ReplayPerceptionConfig(source=str(run_dir), pre_loop_markers=[0.0, 1.0]), _context(n))
 
 
 def test_the_replay_robot_refuses_what_a_recording_cannot_do(tmp_path: Path) -> None:

@@ -51,7 +51,7 @@ A recording cut short (a killed writer's MCAP) is replayed to its cut, which is 
 Exit 0: every recorded cycle replayed; 3: the replay ended early; 2: usage or config error."""
 
 PLUGIN_GROUPS = ("perception", "estimator", "jacobian", "robot")
-FORCED = ("perception", "robot", "clock", "task.initial", "task.target", "task.target_points", "task.max_iterations")
+FORCED = ("perception", "robot", "clock", "task.initial", "task.target", "task.target_points", "task.max_iterations", "task.t0_search")
 
 
 def _fail(message: str, code: int = EXIT_USAGE) -> int:
@@ -177,12 +177,16 @@ def replay_config(rec: Any, overrides: list[str]) -> tuple[Any, Any, Path | None
             else:
                 base = OmegaConf.merge(base, OmegaConf.from_dotlist([f"{key}={value}"]))
         src = str(Path(rec.path).resolve())
-        base.perception = {"name": "replay", "params": {"source": src, "time_base": "cycle"}}
+        setup = RunSetup.from_dict(rec.setup)
+        # a recording whose t = 0 search ran before its loop: the replay searches on that same frame
+        pre = [float(v) for m in setup.initial_markers for v in m] if setup.t0_before_loop else []
+        base.perception = {"name": "replay", "params": {"source": src, "time_base": "cycle", "pre_loop_markers": pre}}
         base.robot = {"name": "replay", "params": {"source": src}}
         base.clock = "sim"
         base.task.initial = "current"
         base.task.target = "points"
-        base.task.target_points = RunSetup.from_dict(rec.setup).target
+        base.task.target_points = setup.target
+        base.task.t0_search = "before_loop" if setup.t0_before_loop else "in_loop"
         base.task.max_iterations = len(rec.rows)
         base.task.timeout_s = DAY_S
         base.task.stall_s = DAY_S

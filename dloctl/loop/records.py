@@ -128,6 +128,8 @@ class RunSetup:
     target_grippers: list[list[float]] | None = None
     clock: str = "sim"
     object_truth: dict[str, Any] | None = None  # simulation: how the true object differs (SimulationTruth.truth())
+    # the estimator's t = 0 search ran before the loop, on the frame of initial_markers (ShapeStep.prepare)
+    t0_before_loop: bool = False
     schema_version: int = SCHEMA_VERSION
 
     def to_dict(self) -> dict[str, Any]:

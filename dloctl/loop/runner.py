@@ -32,6 +32,7 @@ directory, ``error`` with the file and the OS error; nothing here re-raises.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import sys
 import time
@@ -80,7 +81,7 @@ from dloctl.loop.sinks import Sink
 from dloctl.loop.state import Acted, LoopState, Sensed, StepResult
 from dloctl.loop.step import ShapeStep
 from dloctl.loop.stop import Decision, End, StopMonitor
-from dloctl.loop.summary import setup_document, shape_error_of, trial_summary
+from dloctl.loop.summary import run_setup, shape_error_of, trial_summary
 from dloctl.loop.task import SHAPE_NODES, initial_error_mm, set_up_task
 from dloctl.signals import interrupt_reason, interrupted_by, signal_count
 from dloctl.targets import target_document
@@ -160,6 +161,7 @@ class Trial:
                               f"{cfg.perception.name} does not: use clock=realtime (or auto, or sim with a simulating robot)")
         # capabilities, checked once here (never per cycle)
         self.frame_waiting = self.clock_kind == "frame"
+        self.t0_search = str(cfg.task.t0_search)  # auto | before_loop | in_loop (dloctl.config.T0Search)
         self.adapting = isinstance(estimator, AdaptingEstimator)
         self.describing = isinstance(estimator, DescribingEstimator)
         self.reporting = isinstance(robot, ReportingRobot)
@@ -318,14 +320,14 @@ class Trial:
         return self.stepper(st, frame, grippers, gain, timing, t1)
 
     def _setup_of(self, st: LoopState, frame: Any) -> RunSetup:
-        """setup.json's content (:func:`setup_document`), typed as a reader of the file gets it
+        """setup.json's content (:func:`~dloctl.loop.summary.run_setup`), typed as a reader of the file gets it
         (``RunSetup.from_dict`` of its on-disk mapping: NaN for null), so live and replayed sinks see
         the same setup."""
         robot = self.plugins.robot
         grippers = robot.grippers()
         truth = robot.truth() if isinstance(robot, SimulationTruth) else None
-        return RunSetup.from_dict(setup_document(self.cfg, self.task, self.marker_s, self.arms, self.model.length,
-                                                 self.clock_kind, st, frame.markers, grippers, truth))
+        return run_setup(self.cfg, self.task, self.marker_s, self.arms, self.model.length, self.clock_kind, st,
+                         frame.markers, grippers, truth)
 
     def _run(self, st: LoopState, t_wall0: float) -> tuple[str, str]:
         """The loop, Algorithm 1's cycle once per period: read (frame, grippers), update (hold / retreat /
@@ -357,7 +359,10 @@ class Trial:
         frame = self.plugins.perception.read(st.clock.now)
         st.markers = frame.markers
         st.init_mean = initial_error_mm(self.target, frame.markers) if frame.complete else math.nan
-        self._setup = self._setup_of(st, frame)
+        # a real-time cycle 0 finds Γ̂0 ready (ShapeStep.prepare on this frame); a simulated one keeps its search
+        before = self.t0_search == "before_loop" or (self.t0_search == "auto" and self.clock_kind != "sim")
+        prepared = before and self.stepper.prepare(st, frame, self.plugins.robot.grippers(), self.plugins.robot.wrenches())
+        self._setup = dataclasses.replace(self._setup_of(st, frame), t0_before_loop=prepared)
         self.fanout.emit("on_start", self._setup)
         st.last_seq, st.last_new_frame_t = -1, st.clock.now
 

@@ -64,6 +64,10 @@ class ReplayPerceptionConfig:
                                    why="the recording's frame in the world: x y z [m], rotation vector [rad]")
     time_base: TimeBase = TimeBase.auto
     start_s: float = spec(0.0, ge=0, le=86400.0, unit="s", why="time base stamp: skip the recording's first seconds")
+    # the markers the recorded trial read before its loop (its setup's initial_markers, x y z per marker [m],
+    # world frame), served by the first read only: `dloctl replay` sets them for a recording whose t = 0
+    # search ran before the loop (setup t0_before_loop), so the replayed search sees the same frame
+    pre_loop_markers: list[float] = spec([], ge=-1e3, le=1e3, max_length=3000, why="x y z per marker [m], the frame before the loop")
 
 
 class ReplayPerception:
@@ -82,6 +86,10 @@ class ReplayPerception:
         self._idx = -1
         self._last_now = -np.inf
         self._period = 0.0
+        pre = np.asarray(config.pre_loop_markers, dtype=float)
+        if pre.size and pre.size != 3 * self.n:
+            raise ConfigError(f"perception.params.pre_loop_markers has {pre.size} numbers; x y z for each of the {self.n} markers would be {3 * self.n}")
+        self._pre_loop: np.ndarray | None = pre.reshape(self.n, 3) if pre.size else None
 
     def open(self) -> None:
         """Read the recording (raises BagReadError, a ConfigError, naming the file or topic)."""
@@ -99,6 +107,9 @@ class ReplayPerception:
         self._period = float(np.median(dt)) if dt.size else 0.0
 
     def read(self, now_s: float) -> Frame:
+        if self._pre_loop is not None:  # the recorded trial's frame before its loop, once
+            pre, self._pre_loop = self._pre_loop, None
+            return Frame(now_s, pre, 0)
         f = self.frames
         if f is None:  # no source: the world's markers, noise-free
             return Frame(now_s, np.asarray(self.world.markers(), dtype=float).copy(), int(round(now_s * 1e6)) + 1)
