@@ -39,8 +39,8 @@ def test_previous_jacobian_is_the_typed_field_only_with_a_previous_estimate_and_
     assert ShootingStart.previous_jacobian(_input(jacobian=jac)) is None  # t = 0: nothing to refine
     assert ShootingStart.previous_jacobian(_input(previous=_gamma(), jacobian=_jacobian(with_end=False))) is None
     assert ShootingStart.previous_jacobian(_input(previous=_gamma())) is None
-    # the field's earlier home is still read (callers not yet moved to the field)
-    assert ShootingStart.previous_jacobian(_input(previous=_gamma(), extra={"jacobian": jac})) is jac
+    # extra is plugin-specific data: a Jacobian left there is not the loop's previous one
+    assert ShootingStart.previous_jacobian(_input(previous=_gamma(), extra={"jacobian": jac})) is None
 
 
 class _Spy:

@@ -133,9 +133,7 @@ class ShootingStart:
     @staticmethod
     def previous_jacobian(data: EstimatorInput) -> JacobianResult | None:
         """The previous cycle's Jacobian (with its s = L block), or None when there is nothing to refine."""
-        # extra["jacobian"] was the field's earlier home: callers that still pass it there (tests, the
-        # loop benchmark) are read the same way
-        jac = data.jacobian if data.jacobian is not None else data.extra.get("jacobian")
+        jac = data.jacobian
         if data.previous is None or jac is None or jac.J_end is None:
             return None
         return jac

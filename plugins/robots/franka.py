@@ -784,7 +784,9 @@ class FrankaRobot:
                 names = []
         kind = "reflex" if isinstance(err, franky.ControlException) and names else "network error" if network else type(err).__name__
         detail = ", ".join(names) if names else text
-        planner = planner_detail(text, arm.state, arm.dynamics, arm.twist)
+        planner = ""
+        with contextlib.suppress(Exception):  # a diagnostic: it must never keep the arms from stopping
+            planner = planner_detail(text, arm.state, arm.dynamics, arm.twist)
         if planner:
             detail = f"{detail} ({planner})"
         self._halt(f"{self._where(arm)}: {kind}: {detail}; both arms stopped; check the cell, then `dloctl recover`")
