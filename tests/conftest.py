@@ -26,20 +26,27 @@ def sim() -> Iterator[object]:
 # limit is right, the machine was busy. So a test marked ``twin`` runs alone: it takes a file lock
 # exclusively, every other test takes it shared for its whole protocol (setup, call, teardown), and a gate
 # lock keeps a waiting twin test from being starved by the other worker's next tests. The twin tests are
-# also moved to the end of the collection, where the other worker has usually finished its share.
+# collected last, so they run together at the end of the real-time group's worker (xdist dispatches that
+# group, the largest scope, first): the other worker waits once, for their 1.5-3 min, not between each.
+# A pytest started inside a test would inherit PYTEST_XDIST_TESTRUNUID and share these locks: none does.
 
 import fcntl  # noqa: E402
 import os  # noqa: E402
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+_LOCKS: list[Path] = []
+
 
 def _lock_dir() -> Path:
-    """One directory per pytest session, shared by its xdist workers (their parent is the controller)."""
-    session = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
-    d = Path(tempfile.gettempdir()) / f"dloctl-tests-{session}"
-    d.mkdir(exist_ok=True)
-    return d
+    """One directory per pytest session, shared by its xdist workers (the controller's run id), decided
+    once per process (a test that changes TMPDIR does not split the lock)."""
+    if not _LOCKS:
+        session = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
+        d = Path(tempfile.gettempdir()) / f"dloctl-tests-{session}"
+        d.mkdir(exist_ok=True)
+        _LOCKS.append(d)
+    return _LOCKS[0]
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
