@@ -214,9 +214,10 @@ class TaskConfig:
     # best mean error it reached first drives the arms back to the gripper poses of that best error (through
     # the supervisor, at most return_timeout_s): it ends near its best shape, not where it ran away to
     return_to_best: bool = False
-    # the estimator's t = 0 search: before the loop on a real-time clock, so that cycle 0 fits its period
-    # (docs/franka.md, "First cycle"); `dloctl replay` sets it as the recording had it
-    t0_search: T0Search = T0Search.auto
+    # the estimator's t = 0 search: in cycle 0 (default), or before the loop on a real-time clock (auto) so
+    # that cycle 0 fits its period (docs/franka.md, "First cycle": opt-in while the loop's stale-frame timer
+    # counts the search's time); `dloctl replay` sets it as the recording had it
+    t0_search: T0Search = T0Search.in_loop
     return_margin_mm: float = spec(1.0, gt=0, le=1000.0, unit="mm", why="how far above its best error a not-converged trial returns to the best poses")
     return_timeout_s: float = spec(10.0, gt=0, le=600.0, unit="s", why="longest the return to the best poses may take")
     min_initial_error_mm: float = spec(20.0, ge=0, le=10000.0, unit="mm", why="random tasks: resample targets closer than this")

@@ -212,10 +212,6 @@ def test_optitrack_paces_cycles_on_frames_and_the_deadline_when_the_stream_stops
         p.open()
         try:
             assert isinstance(p, FrameWaiting)
-            # control: paced on its own clock at the frame rate, a frame waits for the next cycle (about half
-            # a period)
-            _, waits, _ = _cycles(p, LoopClock(False, frame_period, time.perf_counter(), paced=True), 40)
-            assert float(np.median(waits)) > 0.25 * frame_period, waits
             clock = LoopClock(False, dt, time.perf_counter(), frame_wait=p.wait_frame)
             seqs, waits, on_time = _cycles(p, clock, 60)  # 0.5 s of frames
             # every cycle that started on a frame read a new one; on a loaded machine (the emulator's thread

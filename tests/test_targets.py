@@ -74,3 +74,20 @@ def test_validate_task_checks_the_grippers_against_the_tasks_arms(tmp_path: Path
     validate_task(ObjectConfig(), TaskConfig(arms=1, target="file", target_file=path))
     with pytest.raises(ConfigError, match="holds 1 gripper poses; the task has 2 arms"):
         validate_task(ObjectConfig(), TaskConfig(arms=2, target="file", target_file=path))
+
+
+def test_a_runs_final_target_carries_the_grippers_read_with_its_last_markers(tmp_path: Path) -> None:
+    """final_target.json: the last cycle's markers and the gripper poses read in that same cycle (the
+    trace's last row holds both), so `task.target=file` of it knows its end poses."""
+    from loop_helpers import run_trial
+
+    from dloctl.loop.records import read_trace
+
+    _, summary = run_trial(tmp_path, "object=steel_cable", "task=biarm", "seed=2", "task.max_iterations=12")
+    assert summary.iterations == 12
+    last = read_trace(str(tmp_path / "trace.jsonl"))[-1]
+    doc = json.loads((tmp_path / "final_target.json").read_text(encoding="utf-8"))
+    np.testing.assert_array_equal(np.asarray(doc["points"]), np.asarray(last["markers"]))
+    np.testing.assert_allclose(np.asarray(doc["grippers"]), np.asarray(last["grippers"]), rtol=0, atol=1e-12)  # both rounded from one pose
+    back = read_target(str(tmp_path / "final_target.json"), "steel_cable", np.asarray(doc["marker_s"]), arms=2)
+    assert back.grippers is not None and len(back.grippers) == 2

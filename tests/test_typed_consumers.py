@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from dloctl.commands.mocap import run_source
 from dloctl.errors import ConfigError
 from dloctl.loop.records import IterationRecord, RunSetup, TrialSummary
 from dloctl.loop.runfiles import check_trial_dir, trace_records
@@ -71,13 +72,14 @@ class _Clock:
 
 
 def test_the_replay_of_a_run_plays_its_records_markers_at_their_times(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """trace_source (the file) and replay_source (typed records) give the same frames: the records'
-    markers at time_s from the first call, linear in between (records 0.5 s apart), looping."""
+    """run_source (the file, as `dloctl mocap serve --run` reads it) and replay_source (typed records) give
+    the same frames: the records' markers at time_s from the first call, linear in between (records 0.5 s
+    apart), looping."""
     run = _write_trial(tmp_path / "run", 0, 0.5)
     records = trace_records(check_trial_dir(run).rows)
     clock = _Clock()
     monkeypatch.setattr(server.time, "perf_counter", clock)
-    from_file, typed = server.trace_source(run), server.replay_source(records, "run")
+    from_file, typed = run_source(run), server.replay_source(records, "run")
     for dt, k in ((0.0, 0.0), (0.25, 0.5), (1.0, 2.0), (1.5 + 0.5, 1.0)):  # 1.5 s is the span: 2.0 s loops to 0.5 s
         clock.t = 100.0 + dt
         want = (1 - k % 1) * np.array(_record(int(k)).markers) + (k % 1) * np.array(_record(int(k) + 1).markers)
@@ -92,7 +94,7 @@ def test_a_replay_without_markers_names_the_source(tmp_path: Path) -> None:
         server.replay_source([rec], "run x")
     (tmp_path / "trace.jsonl").write_text('{"iteration": 0, "time_s": 0.0, "markers": [[0, 0]]}\n[1, 2]\n')
     with pytest.raises(ConfigError, match=r"trace.jsonl is not a dloctl trace"):
-        server.trace_source(tmp_path)
+        run_source(tmp_path)
 
 
 def test_the_console_sink_prints_the_typed_setup() -> None:

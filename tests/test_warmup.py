@@ -118,7 +118,8 @@ def test_a_fresh_install_compiles_everything_before_a_real_time_trial_opens_its_
     cache.mkdir()
     out, run_dir = tmp_path / "probe.json", tmp_path / "run"
     env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.run([sys.executable, "-c", PROBE, str(out), "run", "clock=realtime", "task.max_iterations=5", "ui=none", "record=none",
+    proc = subprocess.run([sys.executable, "-c", PROBE, str(out), "run", "clock=realtime", "task.t0_search=auto",
+                           "task.max_iterations=5", "ui=none", "record=none",
                            f"hydra.run.dir={run_dir}"], capture_output=True, text=True, timeout=1800, env=env)
     assert "dloctl: compiling the rod kernels before the devices open (first run, ~30 s)..." in proc.stderr, proc.stderr[-2000:]
     probe = json.loads(out.read_text())
@@ -225,10 +226,14 @@ def test_a_simulated_trial_keeps_its_t0_search_in_cycle_0(monkeypatch: pytest.Mo
 
 
 def test_a_real_time_trial_runs_no_t0_search_inside_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The loop as built (no patch): a real-time trial's set-up prepares Γ̂0 on the frame it reads before
-    the loop, so cycle 0 is an ordinary cycle. Fails while dloctl/loop/runner.py's _begin does not call
-    ShapeStep.prepare (see docs/franka.md, "First cycle")."""
+    """The loop as built (no patch), task.t0_search=auto: a real-time trial's set-up prepares Γ̂0 on the
+    frame it reads before the loop, so cycle 0 is an ordinary cycle; with the default (in_loop) cycle 0
+    searches (docs/franka.md, "First cycle")."""
     total, per_cycle = _count_searches(monkeypatch)
-    summary = _trial("clock=realtime").run()
+    summary = _trial("clock=realtime", "task.t0_search=auto").run()
     assert summary.iterations == 4, summary
     assert per_cycle.get(0) == 0 and total["n"] == 1, (per_cycle, total)
+    per_cycle.clear()
+    total["n"] = 0
+    summary = _trial("clock=realtime").run()
+    assert summary.iterations == 4 and per_cycle.get(0) == 1 and total["n"] == 1, (per_cycle, total)

@@ -13,6 +13,7 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -63,10 +64,36 @@ def _object_source(name: str | None) -> tuple[Any, str]:
     return synthetic_source(marker_s, rc.object.length), f"object {rc.object.name} ({len(marker_s)} markers, synthetic sway)"
 
 
+def run_source(run: str | Path, loop: bool = True) -> Callable[[], np.ndarray]:
+    """The measured markers of recorded run ``run`` (its trace.jsonl through the run directory's checked
+    reader, typed records) replayed at their ``time_s`` in real time, interpolated, looping
+    (:func:`dloctl.natnet.server.replay_source`). A row without ``time_s`` is at its index [s]. Raises
+    ConfigError naming the file."""
+    import dataclasses
+
+    from dloctl.loop.records import from_row
+    from dloctl.loop.runfiles import read_trace_checked
+    from dloctl.natnet.server import replay_source
+
+    path = Path(run) / "trace.jsonl"
+    what = f"mocap --run {str(run)!r}: {path.name}"
+    if not path.is_file():
+        raise ConfigError(f"mocap --run {str(run)!r}: cannot read {path.name}: no such file")
+    rows, problems = read_trace_checked(path, finished=False)
+    if problems:
+        raise ConfigError(f"{what} is not a dloctl trace: {problems[0]}")
+    try:
+        records = [from_row(row, partial=True) for row in rows]
+    except (ValueError, TypeError, AttributeError) as err:
+        raise ConfigError(f"{what} is not a dloctl trace: {err}") from None
+    timed = [r if math.isfinite(r.time_s) else dataclasses.replace(r, time_s=float(k)) for k, r in enumerate(records)]
+    return replay_source(timed, what, loop)
+
+
 def mocap_main(args: list[str]) -> int:
     """``dloctl mocap serve [options]``: run the emulator until Ctrl-C (or ``--duration``)."""
     from dloctl.natnet.protocol import NatNetError, parse_version
-    from dloctl.natnet.server import Faults, MotiveEmulator, trace_source
+    from dloctl.natnet.server import Faults, MotiveEmulator
 
     if not args or args[0] in ("-h", "--help"):
         print("usage: dloctl mocap serve [options]   (dloctl mocap serve --help)")
@@ -86,7 +113,7 @@ def mocap_main(args: list[str]) -> int:
     faults = Faults(ns.occlusion_rate, ns.occlusion_frames, ns.ghosts, ns.ghost_spread, ns.reshuffle_rate, ns.drop, ns.latency,
                     ns.jitter, ns.seed)
     if ns.run:
-        source, what = trace_source(ns.run), f"run {ns.run}"
+        source, what = run_source(ns.run), f"run {ns.run}"
     else:
         source, what = _object_source(ns.object)
     emu = MotiveEmulator(source, version, ns.rate, ns.host, ns.command_port, ns.data_port, ns.multicast, faults=faults)

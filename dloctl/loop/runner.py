@@ -309,7 +309,9 @@ class Trial:
             })]
             if st.markers is not None and np.all(np.isfinite(st.markers)):
                 # the shape this run ended in, as a target file another run can reach again
-                files.append(("final_target.json", target_document(self.cfg.object.name, self.marker_s.tolist(), st.markers)))
+                # with the grippers' poses read in the same cycle (a task.target=file run then knows its end poses)
+                ends = st.grippers if st.grippers and all(np.all(np.isfinite(g.p)) and np.all(np.isfinite(g.R)) for g in st.grippers) else None
+                files.append(("final_target.json", target_document(self.cfg.object.name, self.marker_s.tolist(), st.markers, ends)))
             summary = self.fanout.write_files(summary, files)
         return self.fanout.end(summary)
 
@@ -384,7 +386,7 @@ class Trial:
         frame = P.perception.read(now)
         st.markers = frame.markers
         t1 = time.perf_counter()
-        grippers = P.robot.grippers()
+        grippers = st.grippers = P.robot.grippers()
         st.wrenches = P.robot.wrenches()  # the same instant as the poses: what a force-torque estimator reads
         stale = self._frame_age(st, frame, now)
         event = self._events(st, frame, grippers)

@@ -40,6 +40,7 @@ class LoopState:
     retreat_end: str = ""  # non-empty: the trial ends not_converged with this reason once back there
     retreat_until: float = math.inf  # active time by which the retreat gives up [s]
     retreats: int = 0
+    grippers: list[Pose] | None = None  # the gripper poses read this cycle (world frame, s = 0 first)
     wrenches: Any = None  # the robot's wrenches read with this cycle's gripper poses
     k: int = 0
     mean: float = math.nan

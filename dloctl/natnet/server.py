@@ -21,7 +21,6 @@ derived from ``time.perf_counter_ns`` (so a client on the same machine can check
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import select
 import socket
@@ -30,7 +29,6 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -61,7 +59,7 @@ from dloctl.natnet.protocol import (
 )
 from dloctl.natnet.wire import SUPPORTED_VERSIONS
 
-__all__ = ["Faults", "MotiveEmulator", "Y_UP_TO_Z_UP", "MarkerSample", "replay_source", "trace_source", "synthetic_source"]
+__all__ = ["Faults", "MotiveEmulator", "Y_UP_TO_Z_UP", "MarkerSample", "replay_source", "synthetic_source"]
 
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 """Rotation mapping Motive's y-up axes to a z-up world: world (x, y, z) = (x_m, -z_m, y_m)."""
@@ -493,10 +491,10 @@ class MotiveEmulator:
 # --- sources --------------------------------------------------------------------------------------------
 
 class MarkerSample(Protocol):
-    """What a replay reads of one recorded cycle: an :class:`~dloctl.loop.records.IterationRecord` has
-    it (``dloctl.loop.runfiles.trace_records`` of a run's trace). A Protocol, not the record's class:
-    natnet sits below the loop in the import layers (``.importlinter``), yet a renamed field is still
-    a type error here."""
+    """What a replay reads of one recorded cycle: an :class:`~dloctl.loop.records.IterationRecord` has it
+    (``dloctl mocap serve --run`` reads a run's trace through ``dloctl.loop.runfiles``:
+    ``dloctl.commands.mocap.run_source``). A Protocol, not the record's class: natnet sits below the loop
+    in the import layers (``.importlinter``), yet a renamed field is still a type error here."""
 
     time_s: float  # the loop's time of the cycle [s]
     markers: list[list[float]]  # measured (n_c, 3) [m], world frame; [] when the cycle has none
@@ -539,37 +537,6 @@ def _interpolating(t: np.ndarray, data: np.ndarray, loop: bool) -> Callable[[], 
         return (1 - w) * data[i] + w * data[i + 1]
 
     return source
-
-
-def trace_source(run_dir: str | Path, loop: bool = True) -> Callable[[], np.ndarray]:
-    """Replays the measured markers of a recorded run (``trace.jsonl``'s ``markers`` at ``time_s``),
-    in real time from the first call, linearly interpolated, looping. Raises ConfigError.
-
-    Reads the trace itself because natnet may not import the loop's readers (import layers); a caller
-    above the loop should read it with ``dloctl.loop.runfiles`` and call :func:`replay_source`. A row
-    without ``time_s`` is at its index [s], as before."""
-    path = Path(run_dir) / "trace.jsonl"
-    what = f"mocap --run {str(run_dir)!r}: {path.name}"
-    samples: list[_Sample] = []
-    try:
-        with path.open(encoding="utf-8") as fh:
-            for line in fh:
-                rec = json.loads(line)
-                if rec.get("markers"):
-                    samples.append(_Sample(float(rec.get("time_s", len(samples))), rec["markers"]))
-    except OSError as err:
-        raise ConfigError(f"mocap --run {str(run_dir)!r}: cannot read {path.name}: {err.strerror or err}") from None
-    except (ValueError, TypeError, AttributeError) as err:
-        raise ConfigError(f"{what} is not a dloctl trace: {err}") from None
-    return replay_source(samples, what, loop)
-
-
-@dataclass
-class _Sample:
-    """A trace row's markers at its time (see :class:`MarkerSample`)."""
-
-    time_s: float
-    markers: list[list[float]]
 
 
 def synthetic_source(marker_s: np.ndarray, length_m: float, sway_m: float = 0.02, period_s: float = 4.0,
