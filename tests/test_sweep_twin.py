@@ -105,9 +105,7 @@ def test_a_sweep_without_real_time_trials_has_no_real_time_table(tmp_path: Path)
 def test_battery_hil_runs_a_trial_on_the_hardware_path_against_its_twin(tmp_path: Path) -> None:
     pytest.importorskip("franky")
     pytest.importorskip("franky_sim")
-    # a tighter angular speed limit than the default 0.6 rad/s: see test_twin_run's bi-arm trial (the same seed)
-    res = subprocess.run([sys.executable, "-m", "dloctl.cli", "sweep", "battery=hil", "seeds=6",
-                          "controller.safety.max_angular_speed_rad_s=0.3"], cwd=tmp_path,
+    res = subprocess.run([sys.executable, "-m", "dloctl.cli", "sweep", "battery=hil", "seeds=6"], cwd=tmp_path,
                          capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     sweep = tmp_path / "runs" / "sweeps" / "hil_steel_cable"

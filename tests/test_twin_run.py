@@ -88,11 +88,8 @@ def test_biarm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None
     # seed 6: a target whose approach crosses no fold (in simulation that trial never needs the fold guard);
     # seed 3's does (docs/twin.md, "Seed 3: a target beyond a fold"): it converges when franky-sim keeps up, it
     # snapped through when franky-sim ran at 6 % of real time
-    # at the default 0.6 rad/s the s = L arm's saturated rotation met the twin's joint-velocity reflex in 3
-    # full-suite runs of 3 (never in 8 runs of this file alone; cause not found, docs/twin.md): a tighter
-    # limit, as a cell may set, leaves the convergence on the hardware path to be shown
     with running_twin(["object=steel_cable", "task=biarm", "seed=6"], tmp_path / "twin") as twin:
-        proc = run_against(twin, tmp_path / "run", "controller.safety.max_angular_speed_rad_s=0.3")
+        proc = run_against(twin, tmp_path / "run")
     s = summary(tmp_path / "run")
     assert proc.returncode == 0 and s["status"] == "converged", s["reason"]
     assert s["final_mean_error_mm"] < 1.0 and s["initial_mean_error_mm"] > 20.0
