@@ -84,6 +84,7 @@ def test_single_arm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) ->
 
 
 @pytest.mark.slow
+@pytest.mark.twin_biarm  # opt-in (-m twin_biarm): the s = L arm's joint-velocity reflex in full-suite runs (README)
 def test_biarm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None:
     # seed 6: a target whose approach crosses no fold (in simulation that trial never needs the fold guard);
     # seed 3's does (docs/twin.md, "Seed 3: a target beyond a fold"): it converges when franky-sim keeps up, it
