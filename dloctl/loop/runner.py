@@ -224,8 +224,7 @@ class Trial:
         c = self.cfg.controller
         self.monitor = StopMonitor(self.cfg.task, c, self.control, self._signals_at_start)
         self._state = st = LoopState(
-            clock=LoopClock(self.clock_kind == "sim", c.dt_s, t_wall0, paced=self.clock_kind == "realtime",
-                            frame_wait=self.plugins.perception.wait_frame if self.frame_waiting else None),
+            clock=self._loop_clock(t_wall0),
             progress=ProgressMonitor(self.cfg.task.tolerance_mm, self.cfg.task.window, self.cfg.task.stall_s,
                                      self.cfg.task.stall_ratio, c.fold_release_s),
             cosines=CosineWindow(c.cosine_window, c.cosine_min_motion_mm), guard=self.fold_guard, end_targets=c.end_targets,
@@ -356,17 +355,49 @@ class Trial:
             if end is not None:
                 return end.status, end.reason
 
+    def _loop_clock(self, t_wall0: float) -> LoopClock:
+        """The loop's clock (``clock_kind``: sim / realtime / frame), started at ``t_wall0``
+        (``time.perf_counter`` [s]; a wall clock's loop time 0)."""
+        return LoopClock(self.clock_kind == "sim", self.cfg.controller.dt_s, t_wall0, paced=self.clock_kind == "realtime",
+                         frame_wait=self.plugins.perception.wait_frame if self.frame_waiting else None)
+
     def _begin(self, st: LoopState) -> None:
-        """The first frame: the initial error, setup.json (to the sinks' ``on_start``)."""
-        frame = self.plugins.perception.read(st.clock.now)
+        """The set-up's frame: the initial error, the t = 0 search on it if that runs before the loop
+        (``task.t0_search``), setup.json (to the sinks' ``on_start``); then the loop's clock starts
+        (:meth:`_start_clock`)."""
+        clock = st.clock
+        frame = self.plugins.perception.read(clock.now)
+        read_at = math.nan if clock.simulated else clock.wall()  # wall [s] of the set-up's read
         st.markers = frame.markers
         st.init_mean = initial_error_mm(self.target, frame.markers) if frame.complete else math.nan
         # a real-time cycle 0 finds Γ̂0 ready (ShapeStep.prepare on this frame); a simulated one keeps its search
         before = self.t0_search == "before_loop" or (self.t0_search == "auto" and self.clock_kind != "sim")
         prepared = before and self.stepper.prepare(st, frame, self.plugins.robot.grippers(), self.plugins.robot.wrenches())
+        search_s = clock.wall() - read_at if prepared and not clock.simulated else math.nan
         self._setup = dataclasses.replace(self._setup_of(st, frame), t0_before_loop=prepared)
         self.fanout.emit("on_start", self._setup)
-        st.last_seq, st.last_new_frame_t = -1, st.clock.now
+        self._start_clock(st, frame, read_at, search_s)
+
+    def _start_clock(self, st: LoopState, frame: Frame, read_at: float, search_s: float) -> None:
+        """Cycle 0 starts now. A wall clock is restarted here, so what came before — the approach to the
+        initial poses, the t = 0 search before the loop (``search_s`` [s], NaN if it did not run there), the
+        sinks' start — is on none of the loop's timers: not the frame age the supervisor stops on, nor the
+        timeout, stall and hold timers, nor cycle 0's time (``first_cycle_s``) and the periods.
+
+        The set-up's frame (read at wall time ``read_at`` [s]) stays the newest seen, at its read time on
+        the new clock (before 0): cycle 0 reads a frame as every cycle does; a new one is new at 0, and
+        one the perception serves again (no newer frame came during the search) is as old as it is — past
+        ``controller.safety.stale_timeout_s``, the supervisor stops the arms in cycle 0. The search's frame
+        only seeds Γ̂0. The simulated clock is left as it was (its time is not the wall's): cycle 0's frame
+        counts as new, and simulated trials stay the same bit for bit."""
+        if st.clock.simulated:
+            st.last_seq, st.last_new_frame_t = -1, st.clock.now
+            return
+        start = st.clock.wall()
+        st.clock = self._loop_clock(start)
+        st.last_seq, st.last_new_frame_t = frame.seq, read_at - start
+        if math.isfinite(search_s):
+            st.pending_event = f"t = 0 search before the loop: {search_s:.3f} s (the loop's clock started after it)"
 
     def _before_cycle(self, st: LoopState) -> End | None:
         """The limits (which wait while the arms return to the best poses to end there), then the
