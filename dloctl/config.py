@@ -29,6 +29,7 @@ __all__ = [
     "ControllerConfig",
     "SafetyConfig",
     "DivergenceConfig",
+    "ServoConfig",
     "PluginChoice",
     "VizConfig",
     "VizKind",
@@ -272,6 +273,27 @@ class DivergenceConfig:
 
 
 @dataclass
+class ServoConfig:
+    """The measured-response servo (dloctl.control.servo, docs/robustness.md "The measured-response
+    servo"): when the model's law makes no progress near the target, probe the object's Jacobian
+    (each gripper coordinate moved by ±probe_m / ±probe_rad) and step with it."""
+
+    enabled: bool = False
+    engage_mm: float = spec(30.0, gt=0, le=1e4, unit="mm", why="probing starts only below this mean marker error")
+    leave_mm: float = spec(60.0, gt=0, le=1e4, unit="mm", why="above this the servo hands back to the model's law")
+    window_s: float = spec(1.0, gt=0, le=3600.0, unit="s", why="the progress test's window of active time")
+    min_progress: float = spec(0.2, gt=0, lt=1.0, why="share of itself the error must fall by within window_s")
+    probe_m: float = spec(0.004, gt=0, le=0.05, unit="m", why="probe translation per axis")
+    probe_rad: float = spec(0.04, gt=0, le=0.5, unit="rad", why="probe rotation per axis")
+    probe_cycles: int = spec(8, ge=1, le=10000, why="cycles each probe pose is tracked before it is measured")
+    max_probes: int = spec(4, ge=0, le=1000, why="probing rounds per trial")
+    damping: float = spec(0.05, gt=0, le=10.0, why="of the pseudo-inverse, relative to the largest singular value")
+    step_m: float = spec(0.002, gt=0, le=0.05, unit="m", why="largest gripper translation per cycle in servo mode")
+    step_rad: float = spec(0.02, gt=0, le=0.5, unit="rad", why="largest gripper rotation per cycle in servo mode")
+    update_m: float = spec(0.002, gt=0, le=0.1, unit="m", why="gripper motion between Broyden updates (rotations x L)")
+
+
+@dataclass
 class ControllerConfig:
     """Paper eqs. (2)-(3): Γ0,k+1 = Γ̂0,k + K J^† ε, then v_t = -K_t e_t, v_a = -K_a e_a."""
 
@@ -327,6 +349,7 @@ class ControllerConfig:
     cosine_min_motion_mm: float = spec(3.0, ge=0, le=10000.0, unit="mm", why="below this measured motion the cosine is not defined")
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     divergence: DivergenceConfig = field(default_factory=DivergenceConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
 
 
 # A host to listen on: an IPv4 or IPv6 address or a host name (letters, digits, '.', '-', ':'; no scheme,
@@ -434,6 +457,10 @@ def validate_controller(c: ControllerConfig) -> None:
                 f"controller.{key} x controller.dt_s must be <= 1 (a proportional step beyond the target "
                 f"oscillates), got {k!r} x {c.dt_s!r}"
             )
+    if c.servo.engage_mm > c.servo.leave_mm:
+        raise ConfigError(
+            f"controller.servo.engage_mm must be <= controller.servo.leave_mm ({c.servo.leave_mm!r}), got {c.servo.engage_mm!r}"
+        )
     if c.fold_zone > 0 and c.fold_floor > c.fold_zone:
         raise ConfigError(
             f"controller.fold_floor must be <= controller.fold_zone ({c.fold_zone!r}), got {c.fold_floor!r}"

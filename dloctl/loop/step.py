@@ -16,8 +16,10 @@ import numpy as np
 
 from dloctl.config import ControllerConfig
 from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose
+from dloctl.control.adaptive import gripper_map
 from dloctl.control.fold import fold_margin
 from dloctl.control.law import LawStep, null_space_step, shape_step
+from dloctl.control.servo import MeasuredServo
 from dloctl.loop.state import LoopState, StepResult
 from dloctl.loop.task import SHAPE_NODES, TrialTask
 from dloctl.rod import Gamma0
@@ -52,6 +54,8 @@ class ShapeStep:
         # plans by grid layout (id -> (layout, plan, shape plan)); a layout is shared by every model of
         # the same arclength structure, so an adapted model built each cycle finds its plans here
         self._plans: dict[int, tuple[Any, Any, Any]] = {}
+        # the measured-response servo (controller.servo): near the target, a stalled model law hands over
+        self.servo = MeasuredServo(controller.servo, arms, len(marker_s), model.length) if controller.servo.enabled else None
 
     def plans_for(self, model: Any) -> tuple[Any, Any]:
         """The control-point and drawing plans for ``model``, cached per grid layout: the configured
@@ -123,6 +127,9 @@ class ShapeStep:
             return out
         gamma_next = gamma_hat.perturbed(law.step)
         targets = self._targets(st, jac, gamma_hat, gamma_next, grippers, incs, model, plan)
+        predicted = jac.J @ law.step
+        if self.servo is not None and (measured := self._servo(st, frame, grippers, eps, gain, jac)) is not None:
+            targets, gamma_next, predicted = measured, gamma_hat, self.servo.predicted
         if not finite(*(t.p for t in targets), *(t.R for t in targets)):
             out.fault = "non-finite gripper target"
             return out
@@ -130,8 +137,31 @@ class ShapeStep:
         st.targets_out = targets
         st.last_sigma = law.sigma_min
         st.gain_pinv_prev = law.gain_pinv
-        st.cosines.predict((jac.J @ law.step).reshape(-1, 3))
+        st.cosines.predict(predicted.reshape(-1, 3))
         return out
+
+    def _servo(self, st: LoopState, frame: Frame, grippers: list[Pose], eps: np.ndarray, gain: float,
+               jac: JacobianResult) -> list[Pose] | None:
+        """The measured-response servo's targets this cycle (None: the model law's stand); its event
+        (with, once a probe has measured the object's Jacobian, how far the model's map is from it)
+        goes to the next record."""
+        servo = self.servo
+        assert servo is not None
+        probes = servo.probes
+        was_probing = servo.mode == "probe"
+        targets = servo.targets(st.clock.active, st.mean, grippers, frame.markers, eps, gain)
+        event = servo.event
+        if was_probing and servo.mode == "servo" and servo.probes == probes and servo.J is not None:
+            J_model = gripper_map(jac.J, jac, self.arms)
+            if J_model is not None:
+                Ju = servo.J
+                rel = float(np.linalg.norm(J_model - Ju) / max(float(np.linalg.norm(Ju)), 1e-300))
+                cos = float(np.sum(J_model * Ju) / max(float(np.linalg.norm(J_model) * np.linalg.norm(Ju)), 1e-300))
+                servo.model_disagreement = rel
+                event += f" (the model's map differs by {rel:.0%}, cosine {cos:.2f})"
+        if event:
+            st.pending_event = "; ".join(e for e in (st.pending_event, event) if e)
+        return targets
 
     def prepare(self, st: LoopState, frame: Frame, grippers: list[Pose], wrenches: Any = None) -> bool:
         """Γ̂0 at t = 0 on the frame read before the loop starts (``frame``, world-frame markers [m];

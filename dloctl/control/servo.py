@@ -1,0 +1,218 @@
+"""The measured-response servo: when the model's law stops making progress near the target, measure
+the object's Jacobian by probing and step with it (``controller.servo``).
+
+The model law (eq. 2) steps with the model's Jacobian. On a cable whose structure the model does not
+have (a stiffness profile off the estimator's pieces, anisotropy, a set curvature, a slip), that
+Jacobian can point the step the wrong way: the error stalls or grows while the law predicts it falls
+(docs/robustness.md). Near the target the object's response is nearly linear over a few millimetres,
+and it can be *measured*: this module does that, in three modes.
+
+* ``model``: the loop steps with the model's law. The servo watches the mean marker error: below
+  ``engage_mm``, when the error has not fallen by ``min_progress`` of itself for ``window_s`` of
+  active time (the model law converges far faster: a 20 mm error is at 1 mm in ~0.6 s at the
+  default gain), it starts probing.
+* ``probe``: the arms hold their poses u0 and then move each gripper coordinate in turn by +δ and
+  −δ (``probe_m`` along the world axes, ``probe_rad`` about them), each for ``probe_cycles`` cycles
+  of tracking; the measured gripper poses and markers at the end of each probe (and at u0) give, by
+  least squares with an intercept, the map J_u from the grippers' motion to the markers' motion:
+  the object's own Jacobian, whatever its structure. The arms then return to u0.
+* ``servo``: each cycle Δu = K J_u^† ε (damped pseudo-inverse, scaled coordinates), applied to the
+  measured grippers, at most ``step_m`` / ``step_rad`` per cycle. A Broyden rank-one update keeps
+  J_u current from the loop's own motion (each time the grippers have moved ``update_m`` since the
+  last update). Stalling again (the same progress test) probes again, at most ``max_probes`` times
+  per trial; above ``leave_mm`` the servo hands back to the model law.
+
+Coordinates (world frame, SI): u stacks per arm (s = 0 first with two arms) the gripper position [m]
+and the world-frame rotation vector of its orientation change [rad]; y stacks the markers [m]. In the
+pseudo-inverse both are scaled dimensionless: positions by 1/L, rotations by 1 rad. The module is
+pure numerics on poses and markers (no rod model): unit-tested on linear plants
+(tests/test_servo.py).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from dloctl.contracts import Pose
+from dloctl.rod.so3 import exp_so3, log_so3
+
+if TYPE_CHECKING:
+    from dloctl.config import ServoConfig  # config and control are sibling layers: the type only
+
+__all__ = ["MeasuredServo", "MODEL", "PROBE", "SERVO", "displacement"]
+
+MODEL, PROBE, SERVO = "model", "probe", "servo"
+
+
+def displacement(poses: list[Pose], ref: list[Pose]) -> np.ndarray:
+    """u(poses) − u(ref): per arm (p − p_ref [m], log(R R_refᵀ) [rad], world frame), stacked."""
+    return np.concatenate([np.concatenate([g.p - r.p, log_so3(g.R @ r.R.T)]) for g, r in zip(poses, ref, strict=True)])
+
+
+def moved(poses: list[Pose], du: np.ndarray) -> list[Pose]:
+    """``poses`` moved by ``du`` (the layout of :func:`displacement`)."""
+    return [Pose(g.p + du[6 * i:6 * i + 3], exp_so3(du[6 * i + 3:6 * i + 6]) @ g.R) for i, g in enumerate(poses)]
+
+
+class _Progress:
+    """Has the mean error fallen by ``share`` of itself within ``window_s``? (reset at every such fall)"""
+
+    def __init__(self, window_s: float, share: float) -> None:
+        self.window_s, self.share = window_s, share
+        self.ref_mm, self.ref_t = math.inf, math.nan
+
+    def reset(self, mean_mm: float, t: float) -> None:
+        self.ref_mm, self.ref_t = mean_mm, t
+
+    def stalled(self, mean_mm: float, t: float) -> bool:
+        if not math.isfinite(self.ref_t) or mean_mm <= (1.0 - self.share) * self.ref_mm:
+            self.reset(mean_mm, t)
+            return False
+        return t - self.ref_t >= self.window_s
+
+
+class MeasuredServo:
+    """The three modes of the module docstring for one trial with ``arms`` arms and ``n_markers``
+    markers on an object of length ``length`` [m]. The shape step calls :meth:`targets` once per
+    updating cycle with a complete frame; it returns the grippers' targets (None: the model law's
+    stand) and leaves what it did in :attr:`event` and :meth:`status`."""
+
+    def __init__(self, config: ServoConfig, arms: int, n_markers: int, length: float) -> None:
+        self.c = config
+        self.arms, self.n_y, self.length = arms, 3 * n_markers, float(length)
+        self.n_u = 6 * arms
+        self.su = np.tile(np.array([self.length] * 3 + [1.0] * 3), arms)  # u's scales [m, rad]
+        self.mode = MODEL
+        self.J: np.ndarray | None = None  # measured J_u (n_y, n_u), physical units
+        self.probes = 0
+        self.updates = 0
+        self.event = ""
+        self.predicted = np.zeros(self.n_y)  # the marker motion [m] this cycle's step predicts
+        self._progress = _Progress(config.window_s, config.min_progress)
+        self._plan: list[np.ndarray] = []  # probe offsets still to visit (the last is back to u0)
+        self._u0: list[Pose] = []
+        self._samples: list[tuple[np.ndarray, np.ndarray]] = []
+        self._cycles = 0
+        self._anchor: tuple[list[Pose], np.ndarray] | None = None
+        self.model_disagreement = math.nan  # |J_u,model − J_u| / |J_u| at the last probe (set by the caller)
+
+    # ------------------------------------------------------------------ per cycle
+    def targets(self, t: float, mean_mm: float, grippers: list[Pose], markers: np.ndarray, error: np.ndarray,
+                gain: float) -> list[Pose] | None:
+        """This cycle's targets: ``t`` active time [s], ``mean_mm`` the mean marker error [mm],
+        ``grippers`` the measured poses, ``markers`` (n_c, 3) [m], ``error`` (3 n_c,) target − markers
+        [m], ``gain`` the law's K. None in ``model`` mode (the model law's targets stand)."""
+        self.event = ""
+        self.predicted = np.zeros(self.n_y)
+        y = np.asarray(markers, dtype=float).reshape(-1)
+        if self.mode == MODEL:
+            stalled = self._progress.stalled(mean_mm, t)  # fed every cycle: the window follows the error
+            if stalled and mean_mm < self.c.engage_mm and self.probes < self.c.max_probes:
+                self._start_probe(grippers, y, mean_mm)
+            else:
+                return None
+        elif self.mode == SERVO:
+            if mean_mm > self.c.leave_mm:
+                self.mode = MODEL
+                self._progress.reset(mean_mm, t)
+                self.event = f"servo: mean error {mean_mm:.1f} mm above {self.c.leave_mm:g} mm, back to the model's law"
+                return None
+            if self._progress.stalled(mean_mm, t) and self.probes < self.c.max_probes:
+                self._start_probe(grippers, y, mean_mm)
+        if self.mode == PROBE:
+            out = self._probe_step(grippers, y)
+            if out is not None:
+                return out
+            self._progress.reset(mean_mm, t)
+        return self._servo_step(grippers, y, error, gain)
+
+    # ------------------------------------------------------------------ probing
+    def _start_probe(self, grippers: list[Pose], y: np.ndarray, mean_mm: float) -> None:
+        self.mode = PROBE
+        self.probes += 1
+        self._u0 = list(grippers)
+        self._samples = [(np.zeros(self.n_u), y.copy())]
+        plan = []
+        for i in range(self.n_u):
+            d = np.zeros(self.n_u)
+            d[i] = self.c.probe_m if i % 6 < 3 else self.c.probe_rad
+            plan += [d, -d]
+        self._plan = [*plan, np.zeros(self.n_u)]
+        self._cycles = 0
+        self.event = (f"servo: no progress at {mean_mm:.2f} mm; probing the object's response ({len(plan)} motions of "
+                      f"{self.c.probe_m * 1e3:g} mm / {self.c.probe_rad:g} rad), round {self.probes}")
+
+    def _probe_step(self, grippers: list[Pose], y: np.ndarray) -> list[Pose] | None:
+        """The current probe pose (tracked ``probe_cycles`` cycles, then measured); None once the
+        probes are done and J_u was fitted (the arms are back at u0)."""
+        self._cycles += 1
+        if self._cycles > self.c.probe_cycles:
+            self._cycles = 1
+            done = self._plan.pop(0)
+            if self._plan:  # a probe pose reached: measure (the return to u0 is not a sample)
+                self._samples.append((displacement(grippers, self._u0), y.copy()))
+            elif not np.any(done):
+                self._fit()
+                return None
+        return moved(self._u0, self._plan[0])
+
+    def _fit(self) -> None:
+        """J_u by least squares with an intercept on the probe samples: y − ȳ = J_u (u − ū)."""
+        U = np.array([s[0] for s in self._samples])
+        Y = np.array([s[1] for s in self._samples])
+        Uc, Yc = U - U.mean(axis=0), Y - Y.mean(axis=0)
+        sol, *_ = np.linalg.lstsq(Uc / self.su, Yc, rcond=None)
+        self.J = sol.T / self.su
+        self.mode = SERVO
+        self._anchor = None
+        s = np.linalg.svd(self._scaled(self.J), compute_uv=False)
+        self.event = (f"servo: measured the object's Jacobian from {len(self._samples)} poses (scaled singular values "
+                      f"{s[0]:.3g} … {s[-1]:.3g}); stepping with it")
+
+    # ------------------------------------------------------------------ stepping
+    def _scaled(self, J: np.ndarray) -> np.ndarray:
+        return J * self.su / self.length
+
+    def _servo_step(self, grippers: list[Pose], y: np.ndarray, error: np.ndarray, gain: float) -> list[Pose]:
+        assert self.J is not None
+        self._broyden(grippers, y)
+        A = self._scaled(self.J)
+        U, s, Vt = np.linalg.svd(A, full_matrices=False)
+        lam = self.c.damping * (s[0] if s.size else 1.0)
+        w = s / (s * s + lam * lam)
+        du_s = gain * ((Vt.T * w) @ (U.T @ (error / self.length)))
+        du = du_s * self.su
+        du *= self._limit(du)
+        self.predicted = self.J @ du
+        return moved(grippers, du)
+
+    def _limit(self, du: np.ndarray) -> float:
+        """The factor (≤ 1) that keeps every arm's step within ``step_m`` and ``step_rad``."""
+        f = 1.0
+        for i in range(self.arms):
+            t, r = float(np.linalg.norm(du[6 * i:6 * i + 3])), float(np.linalg.norm(du[6 * i + 3:6 * i + 6]))
+            f = min(f, self.c.step_m / max(t, 1e-300), self.c.step_rad / max(r, 1e-300))
+        return f
+
+    def _broyden(self, grippers: list[Pose], y: np.ndarray) -> None:
+        """J_u += (Δy − J_u Δu) Δuᵀ / |Δu|² (scaled) once the grippers moved ``update_m`` since the last update."""
+        assert self.J is not None
+        if self._anchor is None:
+            self._anchor = (list(grippers), y.copy())
+            return
+        du = displacement(grippers, self._anchor[0])
+        du_s = du / self.su
+        if float(np.linalg.norm(du_s)) * self.length < self.c.update_m:
+            return
+        dy = y - self._anchor[1]
+        n2 = float(du_s @ du_s)
+        self.J = self.J + np.outer(dy - self.J @ du, du_s / self.su) / n2
+        self._anchor = (list(grippers), y.copy())
+        self.updates += 1
+
+    def status(self) -> dict[str, object]:
+        """For the trace: the mode, probing rounds and Broyden updates so far."""
+        return {"mode": self.mode, "probes": self.probes, "updates": self.updates}

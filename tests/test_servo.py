@@ -1,0 +1,164 @@
+"""The measured-response servo (dloctl.control.servo) on plants whose true Jacobian is known.
+
+Reference values: the plants are y = y0 + A u(grippers) with A chosen here (u: the grippers'
+displacement from a reference, dloctl.control.servo.displacement), so the Jacobian the probes must
+measure is exactly A; nothing is taken from the rod model. The "arms" reach each target within the
+cycle (the servo's logic does not depend on how fast they get there: it measures where they are).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dloctl.config import ControllerConfig, ServoConfig, validate_controller
+from dloctl.contracts import Pose
+from dloctl.control.servo import MODEL, PROBE, SERVO, MeasuredServo, displacement, moved
+from dloctl.errors import ConfigError
+
+L = 0.8  # object length [m]
+DT = 0.01  # cycle [s]
+
+
+def _plant(seed: int, arms: int = 2, n_c: int = 4) -> tuple[np.ndarray, list[Pose], np.ndarray]:
+    """A (3 n_c, 6 arms) in physical units (markers [m] per gripper m / rad), the reference poses, y0."""
+    rng = np.random.default_rng(seed)
+    su = np.tile([1.0, 1.0, 1.0, L, L, L], arms)  # a marker moves ~ as far as a gripper, or L per rad
+    A = rng.normal(size=(3 * n_c, 6 * arms)) * su / 3.0
+    ref = [Pose(rng.normal(size=3) * 0.3, np.eye(3)) for _ in range(arms)]
+    y0 = rng.normal(size=3 * n_c) * 0.1
+    return A, ref, y0
+
+
+def _markers(A: np.ndarray, ref: list[Pose], y0: np.ndarray, grippers: list[Pose], noise: float, rng) -> np.ndarray:
+    y = y0 + A @ displacement(grippers, ref)
+    return (y + rng.normal(size=y.shape) * noise).reshape(-1, 3)
+
+
+def _run(servo: MeasuredServo, A, ref, y0, target_u: np.ndarray, cycles: int, noise: float = 0.0,
+         gain: float = 0.05, seed: int = 0):
+    """Close the loop for ``cycles``: the model law (servo returns None) does not move the arms at all
+    (a model whose step makes no progress); the servo's targets are reached at once. Returns the mean
+    marker errors [mm] per cycle and the modes."""
+    rng = np.random.default_rng(seed)
+    target = (y0 + A @ target_u).reshape(-1, 3)
+    grippers = list(ref)
+    errors, modes = [], []
+    for k in range(cycles):
+        markers = _markers(A, ref, y0, grippers, noise, rng)
+        eps = (target - markers).reshape(-1)
+        mean_mm = float(np.linalg.norm(target - markers, axis=1).mean() * 1e3)
+        errors.append(mean_mm)
+        out = servo.targets(k * DT, mean_mm, grippers, markers, eps, gain)
+        modes.append(servo.mode)
+        if out is not None:
+            grippers = out
+    return errors, modes
+
+
+def test_probes_measure_the_true_jacobian_and_the_servo_converges() -> None:
+    """A stalled model law below engage_mm: after window_s the servo probes, fits J_u = A exactly
+    (noise-free, a linear plant: least squares on 25 poses of 12 unknowns per row), then converges."""
+    A, ref, y0 = _plant(1)
+    cfg = ServoConfig(enabled=True)
+    servo = MeasuredServo(cfg, 2, 4, L)
+    target_u = np.r_[0.004, -0.003, 0.002, 0.01, -0.02, 0.0, -0.002, 0.001, 0.003, 0.0, 0.01, 0.02]
+    errors, modes = _run(servo, A, ref, y0, target_u, 2000)
+    assert modes[0] == MODEL and PROBE in modes and modes[-1] == SERVO
+    first_probe = modes.index(PROBE)
+    assert first_probe * DT == pytest.approx(cfg.window_s, abs=2 * DT)  # no progress for window_s, then probing
+    assert servo.J is not None
+    assert servo.probes == 1
+    assert errors[-1] < 1e-3 * errors[first_probe]  # the measured map takes it to the target
+    # the Broyden updates keep J exact on an exactly linear plant (to the nonlinearity of rotations)
+    assert np.linalg.norm(servo.J - A) / np.linalg.norm(A) < 0.05
+
+
+def test_the_fit_is_exact_on_the_probe_poses() -> None:
+    """The probe fit alone (no Broyden update yet): J_u equals A to rounding on a linear plant."""
+    A, ref, y0 = _plant(2)
+    servo = MeasuredServo(ServoConfig(enabled=True, update_m=1.0), 2, 4, L)  # Broyden never updates
+    _run(servo, A, ref, y0, np.full(12, 0.003), 400)
+    assert servo.mode == SERVO and servo.updates == 0
+    assert np.allclose(servo.J, A, rtol=0, atol=1e-9 * np.abs(A).max())
+
+
+def test_probing_under_marker_noise_gives_a_jacobian_that_points_the_right_way() -> None:
+    """0.2 mm marker noise (the batteries'): the measured map is within 30 % of A, and the servo brings
+    an error of a few mm below 1 mm."""
+    A, ref, y0 = _plant(3)
+    servo = MeasuredServo(ServoConfig(enabled=True, update_m=1.0), 2, 4, L)
+    target_u = np.r_[0.004, -0.003, 0.002, 0.01, -0.02, 0.0, -0.002, 0.001, 0.003, 0.0, 0.01, 0.02]
+    errors, modes = _run(servo, A, ref, y0, target_u, 1500, noise=2e-4)
+    assert SERVO in modes
+    rel = np.linalg.norm(servo.J - A) / np.linalg.norm(A)
+    assert rel < 0.3, rel
+    assert np.mean(errors[-50:]) < 1.0
+
+
+def test_a_law_that_makes_progress_never_probes() -> None:
+    """An error halving every 0.2 s (slower than the model law's converging trials) never stalls."""
+    servo = MeasuredServo(ServoConfig(enabled=True), 2, 4, L)
+    g = [Pose(np.zeros(3), np.eye(3))] * 2
+    for k in range(1000):
+        mean = 20.0 * 0.5 ** (k * DT / 0.2)
+        assert servo.targets(k * DT, mean, g, np.zeros((4, 3)), np.zeros(12), 0.05) is None
+    assert servo.mode == MODEL and servo.probes == 0
+
+
+def test_no_probing_above_engage_mm_and_back_to_the_model_above_leave_mm() -> None:
+    cfg = ServoConfig(enabled=True, engage_mm=10.0, leave_mm=20.0)
+    servo = MeasuredServo(cfg, 2, 4, L)
+    g = [Pose(np.zeros(3), np.eye(3))] * 2
+    for k in range(500):  # stalled at 15 mm: above engage_mm
+        assert servo.targets(k * DT, 15.0, g, np.zeros((4, 3)), np.zeros(12), 0.05) is None
+    assert servo.probes == 0
+    A, ref, y0 = _plant(4)
+    servo = MeasuredServo(cfg, 2, 4, L)
+    _run(servo, A, ref, y0, np.full(12, 0.002), 400)
+    assert servo.mode == SERVO
+    out = servo.targets(10.0, 25.0, ref, np.zeros((4, 3)), np.zeros(12), 0.05)
+    assert out is None and servo.mode == MODEL and "back to the model" in servo.event
+
+
+def test_the_step_stays_inside_its_per_cycle_limits() -> None:
+    A, ref, y0 = _plant(5)
+    cfg = ServoConfig(enabled=True, step_m=0.001, step_rad=0.01)
+    servo = MeasuredServo(cfg, 2, 4, L)
+    _run(servo, A, ref, y0, np.full(12, 0.002), 400)
+    assert servo.mode == SERVO
+    markers = _markers(A, ref, y0, ref, 0.0, np.random.default_rng(0))
+    far = np.full(12, 0.5)  # a 0.5 m error: the step must still be within the limits
+    out = servo.targets(4.0, 1e-6, ref, markers, far, 1.0)  # (an error that counts as progress: no new probe)
+    du = displacement(out, ref)
+    for i in range(2):
+        assert np.linalg.norm(du[6 * i:6 * i + 3]) <= 0.001 + 1e-12
+        assert np.linalg.norm(du[6 * i + 3:6 * i + 6]) <= 0.01 + 1e-12
+
+
+def test_displacement_and_moved_are_inverse() -> None:
+    rng = np.random.default_rng(6)
+    ref = [Pose(rng.normal(size=3), np.eye(3)), Pose(rng.normal(size=3), np.eye(3))]
+    d = rng.normal(size=12) * 0.1
+    assert np.allclose(displacement(moved(ref, d), ref), d, atol=1e-12)
+
+
+def test_one_arm() -> None:
+    """One arm (6 gripper coordinates, three markers)."""
+    A, ref, y0 = _plant(7, arms=1, n_c=3)
+    servo = MeasuredServo(ServoConfig(enabled=True), 1, 3, L)
+    errors, modes = _run(servo, A, ref, y0, np.r_[0.003, -0.002, 0.001, 0.01, 0.0, -0.01], 1500)
+    assert servo.mode == SERVO and errors[-1] < 1e-3 * max(errors)
+
+
+def test_config_relations_are_checked() -> None:
+    c = ControllerConfig()
+    c.servo = ServoConfig(enabled=True, engage_mm=50.0, leave_mm=40.0)
+    with pytest.raises(ConfigError, match="controller.servo.engage_mm"):
+        validate_controller(c)
+    c.servo = ServoConfig(probe_m=-1.0)
+    with pytest.raises(ConfigError, match="controller.servo.probe_m"):
+        validate_controller(c)
+    assert math.isfinite(ServoConfig().engage_mm)
