@@ -173,8 +173,8 @@ def _trial(*overrides: str) -> Any:
 
 
 def _prepare_in_begin(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The runner's set-up calling ShapeStep.prepare on the frame it reads before the loop (the change
-    proposed for dloctl/loop/runner.py's _begin), applied here so the step's part is tested alone."""
+    """ShapeStep.prepare on the frame the runner's set-up reads before the loop, whatever task.t0_search
+    says (the runner's _begin does it for auto / before_loop), so the step's part is tested alone."""
     begin = runner.Trial._begin
 
     def prepared(self: Any, st: Any) -> None:
@@ -227,13 +227,13 @@ def test_a_simulated_trial_keeps_its_t0_search_in_cycle_0(monkeypatch: pytest.Mo
 
 def test_a_real_time_trial_runs_no_t0_search_inside_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
     """The loop as built (no patch), task.t0_search=auto: a real-time trial's set-up prepares Γ̂0 on the
-    frame it reads before the loop, so cycle 0 is an ordinary cycle; with the default (in_loop) cycle 0
-    searches (docs/franka.md, "First cycle")."""
+    frame it reads before the loop, so cycle 0 is an ordinary cycle; with in_loop cycle 0 searches
+    (docs/franka.md, "First cycle"). Both set explicitly: the result does not depend on the default."""
     total, per_cycle = _count_searches(monkeypatch)
     summary = _trial("clock=realtime", "task.t0_search=auto").run()
     assert summary.iterations == 4, summary
     assert per_cycle.get(0) == 0 and total["n"] == 1, (per_cycle, total)
     per_cycle.clear()
     total["n"] = 0
-    summary = _trial("clock=realtime").run()
+    summary = _trial("clock=realtime", "task.t0_search=in_loop").run()
     assert summary.iterations == 4 and per_cycle.get(0) == 1 and total["n"] == 1, (per_cycle, total)
