@@ -88,6 +88,7 @@ class IterationRecord:
     shape_error_max_mm: float = math.nan  # simulation with a known target shape: node-wise max of true_shape from the target's same nodes [mm]
     robot_status: dict[str, Any] = field(default_factory=dict)  # a ReportingRobot's status() (e.g. Franka success rates)
     jacobian_status: dict[str, Any] = field(default_factory=dict)  # an ObservingJacobian's status() (prediction errors, weight, trust)
+    servo: str = ""  # controller.servo's mode this cycle: model | probe | servo ("" off, or no shape step)
     frame_latency_ms: float = math.nan  # the perception's own latency of this frame (exposure to receipt), if it measures one
     command_latency_ms: float = math.nan  # clock=realtime: the frame's capture (stamp_s) to this cycle's command sent [ms]
     frame_number: int = -1  # the sensor's own number of the frame this cycle read (Motive's), -1 if none
@@ -236,6 +237,7 @@ class TrialSummary:
     estimated_model: dict[str, Any] | None = None  # a DescribingEstimator's final model_unknowns()
     fold_guard_cycles: int = 0  # cycles whose step the fold guard changed (ascent or barrier)
     fold_barrier_cycles: int = 0  # ... of which its barrier bent the step
+    servo_probes: int = 0  # probing rounds of the measured-response servo (controller.servo)
     snaps: int | None = None  # simulated object's snap-throughs to another branch (None: not simulated)
     clock: str = "sim"  # the loop's time base: sim (dt_s per cycle) or realtime (paced on the monotonic clock)
     schema_version: int = SCHEMA_VERSION

@@ -57,6 +57,7 @@ class LoopState:
     held_cycles: int = 0
     guard_cycles: int = 0
     barrier_cycles: int = 0
+    servo_probes: int = 0  # probing rounds of the measured-response servo (controller.servo)
     cycle_ms: list[float] = field(default_factory=list)  # compute time of the updating cycles [ms]
     last_seq: int = -1  # the newest frame's sequence number seen so far
     last_new_frame_t: float = 0.0  # loop time at which it arrived [s]
@@ -98,6 +99,7 @@ class StepResult:
     fold_barrier: bool = False
     fault: str = ""  # non-empty: a non-finite Γ̂0, step or target; nothing was commanded from it
     model_shape: np.ndarray | None = None  # (SHAPE_NODES, 3) the model's rod at Γ̂0 [m], world
+    servo: str = ""  # the measured-response servo's mode (model | probe | servo; "" when it is off)
 
 
 @dataclass

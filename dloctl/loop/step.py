@@ -128,8 +128,11 @@ class ShapeStep:
         gamma_next = gamma_hat.perturbed(law.step)
         targets = self._targets(st, jac, gamma_hat, gamma_next, grippers, incs, model, plan)
         predicted = jac.J @ law.step
-        if self.servo is not None and (measured := self._servo(st, frame, grippers, eps, gain, jac)) is not None:
-            targets, gamma_next, predicted = measured, gamma_hat, self.servo.predicted
+        if self.servo is not None:
+            measured = self._servo(st, frame, grippers, eps, gain, jac)
+            out.servo, st.servo_probes = self.servo.mode, self.servo.probes
+            if measured is not None:
+                targets, gamma_next, predicted = measured, gamma_hat, self.servo.predicted
         if not finite(*(t.p for t in targets), *(t.R for t in targets)):
             out.fault = "non-finite gripper target"
             return out
