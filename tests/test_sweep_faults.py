@@ -387,19 +387,30 @@ def _processes_in(cwd: Path) -> list[int]:
     return pids
 
 
-def _battery(timeout_s: float) -> str:
-    return (f"overrides: [task=biarm, ui=none, task.stall_s=600]\nobjects: [rubber_band]\nseeds: [0, 1]\n"
-            f"trial_settings:\n  - seed: 0\n    values: {{task.timeout_s: {timeout_s}}}\n"
-            f"  - seed: 1\n    values: {{task.timeout_s: {timeout_s}}}\n")
+# A trial that cannot end by itself, so that a kill observed to land "while it runs" does: no convergence
+# (100000 iterations in a row below the tolerance, the schema's largest window: >= 1000 s of simulated time,
+# far beyond what the fixture waits), no timeout, no iteration limit, no stall. With the defaults a "long"
+# trial is not long: seed 1 converges after 888 iterations (about 5 s of wall time on an idle machine), and
+# under load the first sweep's two workers were seen to start 269 iterations apart.
+ENDLESS = {"task.window": 100000, "task.timeout_s": 86400.0, "task.max_iterations": 100_000_000, "task.stall_s": 86400.0}
+SHORT = {"task.timeout_s": 0.5}  # ends not_converged after 50 iterations
+
+
+def _battery(values: dict[int, dict[str, float]]) -> str:
+    """A battery of seeds 0 and 1 of the rubber band, bi-arm, with ``values[seed]`` as each one's settings."""
+    settings = "".join(f"  - seed: {seed}\n    values: {json.dumps(v)}\n" for seed, v in values.items())
+    return f"overrides: [task=biarm, ui=none]\nobjects: [rubber_band]\nseeds: [0, 1]\ntrial_settings:\n{settings}"
 
 
 @pytest.fixture(scope="module")
 def killed_then_resumed(tmp_path_factory: pytest.TempPathFactory):
-    """A sweep of two long trials SIGKILLed once both trials write their traces; then the same command
-    re-run with short trials and the test hook that SIGKILLs the worker running seed 1."""
+    """A sweep of two endless trials SIGKILLed once both trials write their traces (both are still running
+    then: neither can end by itself); then the same command re-run with a short seed 0 and the test hook
+    that SIGKILLs the worker running seed 1 once its trace has a line. Seed 1 stays endless, so however
+    late the hook's kill lands, it lands while that trial runs: it cannot finish first."""
     cwd = tmp_path_factory.mktemp("faults")
     sweep = cwd / "runs" / "sweeps" / "two_rubber_band"
-    (cwd / "two.yaml").write_text(_battery(600.0))
+    (cwd / "two.yaml").write_text(_battery({0: ENDLESS, 1: ENDLESS}))
     parent = subprocess.Popen([DLOCTL, "sweep", "battery=two.yaml", "-j", "2", "--no-report", "-q"], cwd=cwd,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 240
@@ -418,7 +429,7 @@ def killed_then_resumed(tmp_path_factory: pytest.TempPathFactory):
         time.sleep(0.1)
     first = {t: trace_lines(sweep / t) for t in ("trial_s0", "trial_s1")}
     first_status = {t: trial_status(sweep / t) for t in first}
-    (cwd / "two.yaml").write_text(_battery(0.5))
+    (cwd / "two.yaml").write_text(_battery({0: SHORT, 1: ENDLESS}))
     resumed = dloctl(cwd, "sweep", "battery=two.yaml", "-j", "2", env={"DLOCTL_TEST_SIGKILL_SEED": "1"})
     return {"cwd": cwd, "sweep": sweep, "running": running, "left": left, "first": first, "first_status": first_status,
             "resumed": resumed}
@@ -431,9 +442,9 @@ def test_a_sigkilled_sweep_leaves_no_process_and_the_rerun_never_appends(killed_
     assert r["left"] == [], "processes of the SIGKILLed sweep were still running after 60 s"
     assert r["resumed"].returncode == 0, r["resumed"].stderr
     sweep = r["sweep"]
-    for t, lines in r["first"].items():
-        if r["first_status"][t] is None:  # cut short (interrupted or no summary): moved aside, run again
-            assert trace_lines(sweep / f"{t}.partial-1") == lines
+    assert r["first_status"] == {"trial_s0": None, "trial_s1": None}  # both were cut short by the kill
+    for t, lines in r["first"].items():  # moved aside, run again
+        assert len(lines) > 0 and trace_lines(sweep / f"{t}.partial-1") == lines
     for d in [*sweep.glob("trial_s*")]:
         check = check_trial_dir(d)
         assert not check.problems, (d.name, check.problems)  # no trace holds any iteration twice
@@ -444,6 +455,7 @@ def test_a_sigkilled_sweep_leaves_no_process_and_the_rerun_never_appends(killed_
 def test_a_worker_killed_by_sigkill_costs_one_trial_not_the_battery(killed_then_resumed) -> None:
     r = killed_then_resumed
     sweep, proc = r["sweep"], r["resumed"]
+    assert r["first_status"]["trial_s1"] is None  # the first sweep left seed 1 unfinished: the re-run runs it
     assert proc.returncode == 0, proc.stderr
     s0, s1 = _summary(sweep / "trial_s0"), _summary(sweep / "trial_s1")
     assert s0["status"] != "error" and s0["iterations"] > 0
