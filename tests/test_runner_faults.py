@@ -333,3 +333,34 @@ def test_simulated_clock_freezes_while_paused() -> None:
     for k in range(30):
         clock.tick(paused=10 <= k < 25)
     assert clock.now == clock.active == pytest.approx(0.15) and clock.paused_s == 0.0 and clock.active_cycles == 15
+
+
+def test_a_non_finite_jacobian_or_a_failed_pseudo_inverse_stops_the_arms(tmp_path: Path, monkeypatch) -> None:
+    """A Jacobian with a NaN (a model integrated into overflow) and one on which LAPACK's SVD does not
+    converge both end the trial safety_stop with the reason, the arms stopped, nothing commanded from
+    them (before: the NaN reached the law, whose SVD raised LinAlgError and the trial crashed)."""
+    import dataclasses
+
+    trial = _trial(tmp_path / "nan", "task.timeout_s=10")
+    jac = trial.plugins.jacobian
+    compute, calls = jac.compute, []
+
+    def nan_at_4(*args: Any) -> Any:
+        res = compute(*args)
+        calls.append(1)
+        return dataclasses.replace(res, J=res.J * np.nan) if len(calls) == 4 else res
+
+    jac.compute = nan_at_4
+    summary = trial.run()
+    assert summary.status == "safety_stop" and "non-finite Jacobian" in summary.reason and trial.plugins.robot.stopped
+    rows = read_trace(str(tmp_path / "nan" / "trace.jsonl"))
+    assert np.allclose(rows[-1]["commands"], 0.0)
+
+    def no_convergence(*args: Any) -> LawStep:
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(shape_stepping, "shape_step", no_convergence)
+    trial = _trial(tmp_path / "svd", "task.timeout_s=10")
+    summary = trial.run()
+    assert summary.status == "safety_stop" and "pseudo-inverse failed (SVD did not converge)" in summary.reason
+    assert trial.plugins.robot.stopped

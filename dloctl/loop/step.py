@@ -121,7 +121,14 @@ class ShapeStep:
         timing["jacobian"] = (t3 - t2) * 1e3
         out = StepResult(jac.points, t3)
         out.model_shape, _, _ = positions_at(model, gamma_hat, shape_plan)
-        law, incs = self._law(st, jac, eps, grippers, gain, model, gamma_hat, plan, out)
+        if not finite(jac.J):
+            out.fault = "non-finite Jacobian from the model at the estimate Γ̂0"
+            return out
+        try:
+            law, incs = self._law(st, jac, eps, grippers, gain, model, gamma_hat, plan, out)
+        except np.linalg.LinAlgError as err:  # LAPACK's SVD gave up on a degenerate (finite) Jacobian
+            out.fault = f"the law's pseudo-inverse failed ({err})"
+            return out
         if not finite(law.step):
             out.fault = "non-finite shape step ΔΓ0 (Jacobian or law)"
             return out
