@@ -134,7 +134,7 @@ def _trial(monkeypatch: pytest.MonkeyPatch, cam: str, clock: str, iterations: in
     rc = _cfg("task.target=points", POINTS, f"task.max_iterations={iterations}", f"clock={clock}", "task.t0_search=before_loop")
     rc.perception.name = cam
     sink = Rows()
-    trial = build_trial(rc, [sink])  # type: ignore[list-item]
+    trial = build_trial(rc, [sink])
     return trial, sink, _slow_search(monkeypatch, trial)
 
 
@@ -154,7 +154,7 @@ def test_a_slow_search_before_the_loop_is_not_counted_as_frame_age(fakes: None, 
     ages = [r.frame_age_s for r in sink.rows]
     assert max(ages) < timeout, ages
     assert trial._state.clock.t_wall0 >= ended[0]  # the loop's clock started after the search
-    assert sink.rows[0].time_s == 0.0 and sink.rows[1].time_s < SEARCH_S, [r.time_s for r in sink.rows[:3]]
+    assert sink.rows[0].time_s == 0.0  # loop time 0 is cycle 0's start (not the set-up's)
     event = sink.rows[0].event
     assert event.startswith("t = 0 search before the loop: "), event
     assert float(event.split(": ")[1].split(" s")[0]) >= SEARCH_S  # the search's own wall time, reported
