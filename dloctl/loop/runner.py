@@ -15,7 +15,8 @@ Time is the :class:`LoopClock`'s: simulated time advances by ``dt_s`` per cycle 
 the robot simulates (``robot.world``), else it is wall-clock time, paced at ``dt_s`` (``clock=realtime``)
 or on the perception's frames (``clock=frame``: a perception that is a :class:`FrameWaiting`); the timers that measure progress
 (timeout, stall, the fold guard's release) and the iteration limit run on its *active* time and cycles,
-which a pause does not advance.
+which a pause does not advance. A wall clock starts when cycle 0 does (:meth:`Trial._start_clock`): the
+set-up before it (the approach, a t = 0 search before the loop) is on none of its timers.
 
 A pause holds the arms and writes one row per cycle marked ``held``/``hold_reason="paused"``. Under the
 simulated clock those cycles are paced at ``dt_s`` on the wall clock (:meth:`LoopClock.wait`): a pause
