@@ -387,12 +387,13 @@ def _processes_in(cwd: Path) -> list[int]:
     return pids
 
 
-# A trial that cannot end by itself, so that a kill observed to land "while it runs" does: no convergence
-# (100000 iterations in a row below the tolerance, the schema's largest window: >= 1000 s of simulated time,
-# far beyond what the fixture waits), no timeout, no iteration limit, no stall. With the defaults a "long"
-# trial is not long: seed 1 converges after 888 iterations (about 5 s of wall time on an idle machine), and
-# under load the first sweep's two workers were seen to start 269 iterations apart.
-ENDLESS = {"task.window": 100000, "task.timeout_s": 86400.0, "task.max_iterations": 100_000_000, "task.stall_s": 86400.0}
+# Trials that cannot end by themselves (test_sweep_e2e's SIGTERM test uses the same): no tolerance reached,
+# no iteration cap, a day of loop time, no stall. A kill the fixture means to land while a trial runs then
+# does, however late it comes. With the defaults it need not: seed 1 converges after 888 iterations (about
+# 5 s on an idle machine) and the re-run's 0.5 s trial ends after 50, while the first sweep's two workers
+# were seen to start up to 269 iterations apart under load, and the kill hook is a thread that polls the
+# trace (a late kill finds the trial finished, and the finished trial is recorded as it ended).
+ENDLESS = {"task.tolerance_mm": 1e-9, "task.max_iterations": 100_000_000, "task.timeout_s": 86400.0, "task.stall_s": 86400.0}
 SHORT = {"task.timeout_s": 0.5}  # ends not_converged after 50 iterations
 
 
@@ -413,7 +414,7 @@ def killed_then_resumed(tmp_path_factory: pytest.TempPathFactory):
     (cwd / "two.yaml").write_text(_battery({0: ENDLESS, 1: ENDLESS}))
     parent = subprocess.Popen([DLOCTL, "sweep", "battery=two.yaml", "-j", "2", "--no-report", "-q"], cwd=cwd,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 240
+    deadline = time.monotonic() + 400  # a cold numba cache: both workers compile first (227 s seen, 2 loaded cores)
     while len([p for p in sweep.glob("trial_s*/trace.jsonl") if p.stat().st_size]) < 2:
         assert time.monotonic() < deadline and parent.poll() is None
         time.sleep(0.1)
