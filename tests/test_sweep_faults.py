@@ -294,6 +294,37 @@ def test_a_dead_worker_costs_its_own_trial_only(tmp_path: Path, monkeypatch: pyt
     assert df.loc[1, "outcome"] == "error" and list(df["outcome"]).count("error") == 1
 
 
+def test_a_kill_that_lands_after_its_trial_ended_costs_only_the_trial_it_cuts_short(tmp_path: Path,
+                                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """The late kill, with a fake multirun: the worker that ran trial_s1 is SIGKILLed only after trial_s1 wrote
+    its summary, while it ran trial_s0 (loky gives a free worker the next job). trial_s1 keeps the result it
+    ended with; trial_s0, cut short, runs again alone and finishes: a death its rerun does not repeat is no
+    trial's error. (This is why the SIGKILL fixture below keeps seed 1 running until its kill.)"""
+    from dloctl.sweep import supervise
+
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    rounds: list[list[str]] = []
+
+    def fake_multirun(sweep_dir: Path, args: list[str], on_poll=None) -> int:
+        names = args[0].split(",")
+        rounds.append(names)
+        if len(names) == 2:
+            write_trial(sweep / "trial_s1", 1, 4.0, 50.0, "not_converged", 0.97)  # ended before the kill came
+            (sweep / "trial_s0" / ".hydra").mkdir(parents=True)  # started, then its worker was killed
+            dead_lock(sweep / "trial_s0")
+            return 1  # TerminatedWorkerError
+        _finished(sweep / "trial_s0", 0)
+        return 0
+
+    monkeypatch.setattr(supervise, "run_multirun", fake_multirun)
+    specs = [TrialSpec(0), TrialSpec(1)]
+    assert supervise.run_trials(sweep, specs, lambda batch: [",".join(s.name for s in batch)], "rubber_band", quiet=True) == 0
+    assert rounds == [["trial_s0", "trial_s1"], ["trial_s0"]]
+    assert trial_status(sweep / "trial_s1") == "not_converged" and trial_status(sweep / "trial_s0") == "converged"
+    assert sorted(p.name for p in sweep.glob("*.partial-*")) == ["trial_s0.partial-1"]
+
+
 def test_a_launcher_failure_without_a_dead_worker_stops_the_rounds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                                    capsys: pytest.CaptureFixture[str]) -> None:
     from dloctl.sweep import supervise
