@@ -30,6 +30,7 @@ __all__ = [
     "SafetyConfig",
     "DivergenceConfig",
     "ServoConfig",
+    "ServoLaw",
     "PluginChoice",
     "VizConfig",
     "VizKind",
@@ -215,10 +216,10 @@ class TaskConfig:
     # best mean error it reached first drives the arms back to the gripper poses of that best error (through
     # the supervisor, at most return_timeout_s): it ends near its best shape, not where it ran away to
     return_to_best: bool = False
-    # the estimator's t = 0 search: in cycle 0 (default), or before the loop on a real-time clock (auto) so
-    # that cycle 0 fits its period (docs/franka.md, "First cycle": opt-in while the loop's stale-frame timer
-    # counts the search's time); `dloctl replay` sets it as the recording had it
-    t0_search: T0Search = T0Search.in_loop
+    # the estimator's t = 0 search: before the loop on a wall clock (auto, the default: cycle 0 fits its
+    # period), in cycle 0 on the simulated one; a wall clock starts after it (docs/franka.md, "First cycle");
+    # `dloctl replay` sets it as the recording had it
+    t0_search: T0Search = T0Search.auto
     return_margin_mm: float = spec(1.0, gt=0, le=1000.0, unit="mm", why="how far above its best error a not-converged trial returns to the best poses")
     return_timeout_s: float = spec(10.0, gt=0, le=600.0, unit="s", why="longest the return to the best poses may take")
     min_initial_error_mm: float = spec(20.0, ge=0, le=10000.0, unit="mm", why="random tasks: resample targets closer than this")
@@ -272,6 +273,11 @@ class DivergenceConfig:
     retreat_timeout_s: float = spec(10.0, gt=0, le=600.0, unit="s", why="longest a retreat may take before the loop goes on")
 
 
+class ServoLaw(StrEnum):
+    gamma = "gamma"  # eq. (2) on J = J_u G: the measured map through the model's end map, in Γ0 (the law's scaling, fold guard, trust region)
+    gripper = "gripper"  # Δu = K J_u^† ε in the grippers' coordinates directly
+
+
 @dataclass
 class ServoConfig:
     """The measured-response servo (dloctl.control.servo, docs/robustness.md "The measured-response
@@ -279,6 +285,7 @@ class ServoConfig:
     (each gripper coordinate moved by ±probe_m / ±probe_rad) and step with it."""
 
     enabled: bool = False
+    law: ServoLaw = ServoLaw.gamma
     engage_mm: float = spec(30.0, gt=0, le=1e4, unit="mm", why="probing starts only below this mean marker error")
     leave_mm: float = spec(60.0, gt=0, le=1e4, unit="mm", why="above this the servo hands back to the model's law")
     window_s: float = spec(1.0, gt=0, le=3600.0, unit="s", why="the progress test's window of active time")
