@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from dloctl.config import ControllerConfig, ServoConfig, validate_controller
+from dloctl.config import ControllerConfig, ServoConfig, ServoLaw, validate_controller
 from dloctl.contracts import Pose
 from dloctl.control.servo import MODEL, PROBE, SERVO, MeasuredServo, displacement, moved
 from dloctl.errors import ConfigError
@@ -62,7 +62,7 @@ def test_probes_measure_the_true_jacobian_and_the_servo_converges() -> None:
     """A stalled model law below engage_mm: after window_s the servo probes, fits J_u = A exactly
     (noise-free, a linear plant: least squares on 25 poses of 12 unknowns per row), then converges."""
     A, ref, y0 = _plant(1)
-    cfg = ServoConfig(enabled=True)
+    cfg = ServoConfig(law=ServoLaw.gripper, enabled=True)
     servo = MeasuredServo(cfg, 2, 4, L)
     target_u = np.r_[0.004, -0.003, 0.002, 0.01, -0.02, 0.0, -0.002, 0.001, 0.003, 0.0, 0.01, 0.02]
     errors, modes = _run(servo, A, ref, y0, target_u, 2000)
@@ -79,7 +79,7 @@ def test_probes_measure_the_true_jacobian_and_the_servo_converges() -> None:
 def test_the_fit_is_exact_on_the_probe_poses() -> None:
     """The probe fit alone (no Broyden update yet): J_u equals A to rounding on a linear plant."""
     A, ref, y0 = _plant(2)
-    servo = MeasuredServo(ServoConfig(enabled=True, update_m=1.0), 2, 4, L)  # Broyden never updates
+    servo = MeasuredServo(ServoConfig(law=ServoLaw.gripper, enabled=True, update_m=1.0), 2, 4, L)  # Broyden never updates
     _run(servo, A, ref, y0, np.full(12, 0.003), 400)
     assert servo.mode == SERVO and servo.updates == 0
     assert np.allclose(servo.J, A, rtol=0, atol=1e-9 * np.abs(A).max())
@@ -89,7 +89,7 @@ def test_probing_under_marker_noise_gives_a_jacobian_that_points_the_right_way()
     """0.2 mm marker noise (the batteries'): the measured map is within 30 % of A, and the servo brings
     an error of a few mm below 1 mm."""
     A, ref, y0 = _plant(3)
-    servo = MeasuredServo(ServoConfig(enabled=True, update_m=1.0), 2, 4, L)
+    servo = MeasuredServo(ServoConfig(law=ServoLaw.gripper, enabled=True, update_m=1.0), 2, 4, L)
     target_u = np.r_[0.004, -0.003, 0.002, 0.01, -0.02, 0.0, -0.002, 0.001, 0.003, 0.0, 0.01, 0.02]
     errors, modes = _run(servo, A, ref, y0, target_u, 1500, noise=2e-4)
     assert SERVO in modes
@@ -100,7 +100,7 @@ def test_probing_under_marker_noise_gives_a_jacobian_that_points_the_right_way()
 
 def test_a_law_that_makes_progress_never_probes() -> None:
     """An error halving every 0.2 s (slower than the model law's converging trials) never stalls."""
-    servo = MeasuredServo(ServoConfig(enabled=True), 2, 4, L)
+    servo = MeasuredServo(ServoConfig(law=ServoLaw.gripper, enabled=True), 2, 4, L)
     g = [Pose(np.zeros(3), np.eye(3))] * 2
     for k in range(1000):
         mean = 20.0 * 0.5 ** (k * DT / 0.2)
@@ -109,7 +109,7 @@ def test_a_law_that_makes_progress_never_probes() -> None:
 
 
 def test_no_probing_above_engage_mm_and_back_to_the_model_above_leave_mm() -> None:
-    cfg = ServoConfig(enabled=True, engage_mm=10.0, leave_mm=20.0)
+    cfg = ServoConfig(law=ServoLaw.gripper, enabled=True, engage_mm=10.0, leave_mm=20.0)
     servo = MeasuredServo(cfg, 2, 4, L)
     g = [Pose(np.zeros(3), np.eye(3))] * 2
     for k in range(500):  # stalled at 15 mm: above engage_mm
@@ -125,7 +125,7 @@ def test_no_probing_above_engage_mm_and_back_to_the_model_above_leave_mm() -> No
 
 def test_the_step_stays_inside_its_per_cycle_limits() -> None:
     A, ref, y0 = _plant(5)
-    cfg = ServoConfig(enabled=True, step_m=0.001, step_rad=0.01)
+    cfg = ServoConfig(law=ServoLaw.gripper, enabled=True, step_m=0.001, step_rad=0.01)
     servo = MeasuredServo(cfg, 2, 4, L)
     _run(servo, A, ref, y0, np.full(12, 0.002), 400)
     assert servo.mode == SERVO
@@ -148,14 +148,27 @@ def test_displacement_and_moved_are_inverse() -> None:
 def test_one_arm() -> None:
     """One arm (6 gripper coordinates, three markers)."""
     A, ref, y0 = _plant(7, arms=1, n_c=3)
-    servo = MeasuredServo(ServoConfig(enabled=True), 1, 3, L)
+    servo = MeasuredServo(ServoConfig(law=ServoLaw.gripper, enabled=True), 1, 3, L)
     errors, modes = _run(servo, A, ref, y0, np.r_[0.003, -0.002, 0.001, 0.01, 0.0, -0.01], 1500)
     assert servo.mode == SERVO and errors[-1] < 1e-3 * max(errors)
 
 
+def test_with_law_gamma_the_servo_hands_eq_2_the_measured_map_through_g() -> None:
+    """law=gamma: in servo mode no targets of its own; measured_jacobian(G) = J_u G (the chain rule
+    y = J_u u, u = G Γ0), None while the model's law or the probes drive."""
+    A, ref, y0 = _plant(8)
+    servo = MeasuredServo(ServoConfig(enabled=True, update_m=1.0), 2, 4, L)
+    G = np.random.default_rng(8).normal(size=(12, 12))
+    assert servo.measured_jacobian(G) is None
+    _run(servo, A, ref, y0, np.full(12, 0.002), 400)
+    assert servo.mode == SERVO
+    assert servo.targets(4.0, 1e-6, ref, np.zeros((4, 3)), np.zeros(12), 0.05) is None
+    assert np.allclose(servo.measured_jacobian(G), A @ G, atol=1e-9 * np.abs(A @ G).max())
+
+
 def test_config_relations_are_checked() -> None:
     c = ControllerConfig()
-    c.servo = ServoConfig(enabled=True, engage_mm=50.0, leave_mm=40.0)
+    c.servo = ServoConfig(law=ServoLaw.gripper, enabled=True, engage_mm=50.0, leave_mm=40.0)
     with pytest.raises(ConfigError, match="controller.servo.engage_mm"):
         validate_controller(c)
     c.servo = ServoConfig(probe_m=-1.0)

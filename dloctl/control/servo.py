@@ -127,7 +127,18 @@ class MeasuredServo:
             if out is not None:
                 return out
             self._progress.reset(mean_mm, t)
+        if self.c.law == "gamma":  # the caller steps eq. (2) with J_u G (measured_jacobian)
+            self._broyden(grippers, y)
+            return None
         return self._servo_step(grippers, y, error, gain)
+
+    def measured_jacobian(self, G: np.ndarray) -> np.ndarray | None:
+        """In ``servo`` mode with ``law=gamma``: J_u G (3 n_c, 12), the measured map from the grippers'
+        motion to the markers' composed with the model's G = ∂u/∂Γ0 (6 arms, 12): the markers' Jacobian
+        in Γ0 that eq. (2) steps with. None otherwise."""
+        if self.mode != SERVO or self.c.law != "gamma" or self.J is None:
+            return None
+        return self.J @ G
 
     # ------------------------------------------------------------------ probing
     def _start_probe(self, grippers: list[Pose], y: np.ndarray, mean_mm: float) -> None:

@@ -8,6 +8,7 @@ R0, n0 [N], m0 [N m]); gripper targets are world-frame poses. Times in ``timing`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Any, TypeVar
@@ -18,7 +19,7 @@ from dloctl.config import ControllerConfig
 from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose
 from dloctl.control.adaptive import gripper_map
 from dloctl.control.fold import fold_margin
-from dloctl.control.law import LawStep, null_space_step, shape_step
+from dloctl.control.law import LawStep, end_rows, null_space_step, shape_step
 from dloctl.control.servo import MeasuredServo
 from dloctl.loop.state import LoopState, StepResult
 from dloctl.loop.task import SHAPE_NODES, TrialTask
@@ -117,6 +118,11 @@ class ShapeStep:
         plan, shape_plan = self.plans_for(model)
         jac = self.jacobian.compute(model, gamma_hat, plan)
         st.jac_prev = jac
+        servo_targets = None
+        if self.servo is not None:
+            servo_targets = self._servo(st, frame, grippers, eps, gain, jac)
+            if jac.J_end is not None and (J_m := self.servo.measured_jacobian(end_rows(jac.J_end, self.arms))) is not None:
+                jac = dataclasses.replace(jac, J=J_m, J_model=jac.J)  # eq. (2) on the object's measured response
         t3 = time.perf_counter()
         timing["jacobian"] = (t3 - t2) * 1e3
         out = StepResult(jac.points, t3)
@@ -136,10 +142,9 @@ class ShapeStep:
         targets = self._targets(st, jac, gamma_hat, gamma_next, grippers, incs, model, plan)
         predicted = jac.J @ law.step
         if self.servo is not None:
-            measured = self._servo(st, frame, grippers, eps, gain, jac)
             out.servo, st.servo_probes = self.servo.mode, self.servo.probes
-            if measured is not None:
-                targets, gamma_next, predicted = measured, gamma_hat, self.servo.predicted
+            if servo_targets is not None:  # probing, or the servo's own step in the grippers' coordinates
+                targets, gamma_next, predicted = servo_targets, gamma_hat, self.servo.predicted
         if not finite(*(t.p for t in targets), *(t.R for t in targets)):
             out.fault = "non-finite gripper target"
             return out
