@@ -175,3 +175,20 @@ def test_config_relations_are_checked() -> None:
     with pytest.raises(ConfigError, match="controller.servo.probe_m"):
         validate_controller(c)
     assert math.isfinite(ServoConfig().engage_mm)
+
+
+def test_a_measured_map_that_agrees_with_the_model_hands_back_to_the_model() -> None:
+    """After a probe: the model's map within agree_below of the measured one → the stall was not the
+    Jacobian: model mode, and the next probe waits twice window_s; a wrong model's map keeps the servo."""
+    A, ref, y0 = _plant(9)
+    for J_model, mode in ((A * 1.1, MODEL), (-A, SERVO)):
+        servo = MeasuredServo(ServoConfig(enabled=True), 2, 4, L)
+        _run(servo, A, ref, y0, np.full(12, 0.002), 400)
+        assert servo.mode == SERVO
+        servo.compare(J_model)
+        assert servo.mode == mode and "the model's map differs by" in servo.event
+        if mode == MODEL:
+            assert servo.handbacks == 1 and servo._progress.window_s == 2 * ServoConfig().window_s
+            assert "back to the model's law" in servo.event
+        else:
+            assert servo.model_disagreement == pytest.approx(2.0)

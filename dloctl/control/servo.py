@@ -97,7 +97,9 @@ class MeasuredServo:
         self._samples: list[tuple[np.ndarray, np.ndarray]] = []
         self._cycles = 0
         self._anchor: tuple[list[Pose], np.ndarray] | None = None
-        self.model_disagreement = math.nan  # |J_u,model − J_u| / |J_u| at the last probe (set by the caller)
+        self.model_disagreement = math.nan  # |J_u,model − J_u| / |J_u| at the last probe (compare())
+        self.handbacks = 0
+        self._last = (math.nan, math.nan)  # (t [s], mean [mm]) of the last call
 
     # ------------------------------------------------------------------ per cycle
     def targets(self, t: float, mean_mm: float, grippers: list[Pose], markers: np.ndarray, error: np.ndarray,
@@ -107,6 +109,7 @@ class MeasuredServo:
         [m], ``gain`` the law's K. None in ``model`` mode (the model law's targets stand)."""
         self.event = ""
         self.predicted = np.zeros(self.n_y)
+        self._last = (t, mean_mm)
         y = np.asarray(markers, dtype=float).reshape(-1)
         if self.mode == MODEL:
             stalled = self._progress.stalled(mean_mm, t)  # fed every cycle: the window follows the error
@@ -182,6 +185,25 @@ class MeasuredServo:
         s = np.linalg.svd(self._scaled(self.J), compute_uv=False)
         self.event = (f"servo: measured the object's Jacobian from {len(self._samples)} poses (scaled singular values "
                       f"{s[0]:.3g} … {s[-1]:.3g}); stepping with it")
+
+    def compare(self, J_model: np.ndarray | None) -> None:
+        """Right after a probe: the model's map ``J_model`` (3 n_c, 6 arms; physical units, None at a
+        fold) against the measured one. Within ``agree_below`` (relative Frobenius distance) the stall
+        was not the model's Jacobian: back to the model's law, and the next probe waits twice as long
+        for progress (each hand-back doubles the window)."""
+        if self.J is None or J_model is None:
+            return
+        rel = float(np.linalg.norm(J_model - self.J) / max(float(np.linalg.norm(self.J)), 1e-300))
+        cos = float(np.sum(J_model * self.J) / max(float(np.linalg.norm(J_model) * np.linalg.norm(self.J)), 1e-300))
+        self.model_disagreement = rel
+        self.event += f" (the model's map differs by {rel:.0%}, cosine {cos:.2f})"
+        if rel < self.c.agree_below:
+            self.mode = MODEL
+            self.handbacks += 1
+            self._progress.window_s = self.c.window_s * 2.0 ** self.handbacks
+            self._progress.reset(self._last[1], self._last[0])
+            self.event += (f"; it agrees with the measured one: back to the model's law (next probe after "
+                           f"{self._progress.window_s:g} s without progress)")
 
     # ------------------------------------------------------------------ stepping
     def _scaled(self, J: np.ndarray) -> np.ndarray:

@@ -165,15 +165,11 @@ class ShapeStep:
         probes = servo.probes
         was_probing = servo.mode == "probe"
         targets = servo.targets(st.clock.active, st.mean, grippers, frame.markers, eps, gain)
+        if was_probing and servo.mode == "servo" and servo.probes == probes:
+            servo.compare(gripper_map(jac.J, jac, self.arms))  # may hand back to the model's law
+            if servo.mode == "model":
+                targets = None
         event = servo.event
-        if was_probing and servo.mode == "servo" and servo.probes == probes and servo.J is not None:
-            J_model = gripper_map(jac.J, jac, self.arms)
-            if J_model is not None:
-                Ju = servo.J
-                rel = float(np.linalg.norm(J_model - Ju) / max(float(np.linalg.norm(Ju)), 1e-300))
-                cos = float(np.sum(J_model * Ju) / max(float(np.linalg.norm(J_model) * np.linalg.norm(Ju)), 1e-300))
-                servo.model_disagreement = rel
-                event += f" (the model's map differs by {rel:.0%}, cosine {cos:.2f})"
         if event:
             st.pending_event = "; ".join(e for e in (st.pending_event, event) if e)
         return targets
