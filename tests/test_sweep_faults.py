@@ -422,8 +422,9 @@ def _processes_in(cwd: Path) -> list[int]:
 # no iteration cap, a day of loop time, no stall. A kill the fixture means to land while a trial runs then
 # does, however late it comes. With the defaults it need not: seed 1 converges after 888 iterations (about
 # 5 s on an idle machine) and the re-run's 0.5 s trial ends after 50, while the first sweep's two workers
-# were seen to start up to 269 iterations apart under load, and the kill hook is a thread that polls the
-# trace (a late kill finds the trial finished, and the finished trial is recorded as it ended).
+# were seen to start up to 359 iterations apart under load, and the kill hook is a thread that polls the
+# trace (a late kill finds the trial finished, and the finished trial is recorded as it ended). Seed 1 has
+# the same settings in both sweeps, so a first run of it that had finished would be kept, not re-run.
 ENDLESS = {"task.tolerance_mm": 1e-9, "task.max_iterations": 100_000_000, "task.timeout_s": 86400.0, "task.stall_s": 86400.0}
 SHORT = {"task.timeout_s": 0.5}  # ends not_converged after 50 iterations
 
