@@ -192,3 +192,20 @@ def test_a_measured_map_that_agrees_with_the_model_hands_back_to_the_model() -> 
             assert "back to the model's law" in servo.event
         else:
             assert servo.model_disagreement == pytest.approx(2.0)
+
+
+def test_the_stability_monitor_reads_the_model_s_rigidity_while_the_law_steps_with_the_measured_map() -> None:
+    """The measured map drops its noise directions (rank < 12), so J_u G has zero singular values: the
+    stability monitor (sigma_min, the paper's) must read the model's force/moment block — the same
+    number eq. (2) reports on the model's own Jacobian (the servo's first steps on the robustness
+    battery stopped on 'sigma_min 1.5e-18' before)."""
+    from dloctl.contracts import JacobianResult
+    from dloctl.control.law import shape_step
+    from dloctl.loop.step import ShapeStep
+
+    rng = np.random.default_rng(10)
+    J = rng.normal(size=(12, 12))
+    scale = np.abs(rng.normal(size=12)) + 0.5
+    jac = JacobianResult(J=J, points=np.zeros((4, 3)), scale=scale, mask=np.ones(12, bool),
+                         end_pose=Pose(np.zeros(3), np.eye(3)), J_model=J)
+    assert ShapeStep._model_sigma(jac) == pytest.approx(shape_step(jac, np.zeros(12), 0.05, 1e-3).sigma_min, rel=1e-12)

@@ -20,6 +20,7 @@ from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose
 from dloctl.control.adaptive import gripper_map
 from dloctl.control.fold import fold_margin
 from dloctl.control.law import LawStep, end_rows, null_space_step, shape_step
+from dloctl.control.linalg import force_moment_sigmas
 from dloctl.control.servo import MeasuredServo
 from dloctl.loop.state import LoopState, StepResult
 from dloctl.loop.task import SHAPE_NODES, TrialTask
@@ -150,10 +151,19 @@ class ShapeStep:
             return out
         st.gamma_next = gamma_next
         st.targets_out = targets
-        st.last_sigma = law.sigma_min
+        # the stability monitor reads the model's rigidity (its equilibrium's), also while eq. (2) steps
+        # with the measured map (whose dropped noise directions are no instability)
+        st.last_sigma = law.sigma_min if jac.J_model is None or self.servo is None else self._model_sigma(jac)
         st.gain_pinv_prev = law.gain_pinv
         st.cosines.predict(predicted.reshape(-1, 3))
         return out
+
+    @staticmethod
+    def _model_sigma(jac: JacobianResult) -> float:
+        """σ_min of the model's own force/moment block (scaled as the law scales it)."""
+        assert jac.J_model is not None
+        s = force_moment_sigmas(jac.J_model * (jac.scale / jac.scale[0]), jac.mask)
+        return float(s.min()) if s.size else float("nan")
 
     def _servo(self, st: LoopState, frame: Frame, grippers: list[Pose], eps: np.ndarray, gain: float,
                jac: JacobianResult) -> list[Pose] | None:
