@@ -178,22 +178,16 @@ class MeasuredServo:
         U = np.array([s[0] for s in self._samples])
         Y = np.array([s[1] for s in self._samples])
         Uc, Yc = U - U.mean(axis=0), Y - Y.mean(axis=0)
-        M = Uc / self.su
-        sol, *_ = np.linalg.lstsq(M, Yc, rcond=None)
-        # the noise floor of the fit: residual per element r [m] (n_s - n_u - 1 degrees of freedom) through
-        # the probes' excitation, ~ r ||M⁺|| (√n_u + √n_y) / L on the scaled map's spectrum; directions
-        # below it are the markers' noise, not the object's response: dropped (the law does not move there)
-        dof = max(M.shape[0] - self.n_u - 1, 1)
-        r = float(np.sqrt(np.sum((Yc - M @ sol) ** 2) / (dof * self.n_y)))
-        m_sig = np.linalg.svd(M, compute_uv=False)
-        floor = r / max(float(m_sig[-1]), 1e-300) * (math.sqrt(self.n_u) + math.sqrt(self.n_y)) / self.length
-        Us, s, Vt = np.linalg.svd(sol.T / self.length, full_matrices=False)  # the scaled map A_s
-        kept = s > floor
-        self.J = ((Us[:, kept] * s[kept]) @ Vt[kept]) * self.length / self.su
+        # (dropping the directions below a noise floor estimated from the fit's residual was tried: the
+        # residual holds the response's nonlinearity and the object's change during the probes, the floor
+        # came out at 1-4 of 12 directions kept, and the heterogeneous battery lost 3 of 10 trials)
+        sol, *_ = np.linalg.lstsq(Uc / self.su, Yc, rcond=None)
+        self.J = sol.T / self.su
         self.mode = SERVO
         self._anchor = None
+        s = np.linalg.svd(self._scaled(self.J), compute_uv=False)
         self.event = (f"servo: measured the object's Jacobian from {len(self._samples)} poses (scaled singular values "
-                      f"{s[0]:.3g} … {s[-1]:.3g}; {int(kept.sum())} above the noise floor {floor:.2g}); stepping with it")
+                      f"{s[0]:.3g} … {s[-1]:.3g}); stepping with it")
 
     def compare(self, J_model: np.ndarray | None) -> None:
         """Right after a probe: the model's map ``J_model`` (3 n_c, 6 arms; physical units, None at a
