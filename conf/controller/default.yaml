@@ -16,3 +16,7 @@ safety:
   max_angular_speed_rad_s: 0.6
   sigma_min: 1.0e-6
   stale_timeout_s: 0.5
+# the measured-response servo (docs/robustness.md): near the target, a stalled model law probes the
+# object's Jacobian and steps with it; off by default (measured there)
+servo:
+  enabled: false

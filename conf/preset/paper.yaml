@@ -20,5 +20,7 @@ controller:
   shape_gain: 0.0         # no null-space step towards the target's end poses (not in the paper; simulation knowledge)
   divergence:
     enabled: false        # no divergence guard (not in the paper)
+  servo:
+    enabled: false        # no measured-response servo (not in the paper)
 task:
   return_to_best: false   # a trial ends where the method left it (the paper reports the final error)
