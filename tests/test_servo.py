@@ -109,7 +109,7 @@ def test_a_law_that_makes_progress_never_probes() -> None:
 
 
 def test_no_probing_above_engage_mm_and_back_to_the_model_above_leave_mm() -> None:
-    cfg = ServoConfig(law=ServoLaw.gripper, enabled=True, engage_mm=10.0, leave_mm=20.0)
+    cfg = ServoConfig(law=ServoLaw.gripper, enabled=True, engage_mm=10.0, leave_mm=40.0)
     servo = MeasuredServo(cfg, 2, 4, L)
     g = [Pose(np.zeros(3), np.eye(3))] * 2
     for k in range(500):  # stalled at 15 mm: above engage_mm
@@ -119,8 +119,44 @@ def test_no_probing_above_engage_mm_and_back_to_the_model_above_leave_mm() -> No
     servo = MeasuredServo(cfg, 2, 4, L)
     _run(servo, A, ref, y0, np.full(12, 0.002), 400)
     assert servo.mode == SERVO
-    out = servo.targets(10.0, 25.0, ref, np.zeros((4, 3)), np.zeros(12), 0.05)
-    assert out is None and servo.mode == MODEL and "back to the model" in servo.event
+    out = servo.targets(10.0, 45.0, ref, np.zeros((4, 3)), np.zeros(12), 0.05)
+    assert out is None and servo.mode == MODEL and "back to the model" in servo.event and servo.J is None
+
+
+def test_a_probe_that_snaps_the_object_is_abandoned() -> None:
+    """A mean error above leave_mm while probing (a probe pushed the object across a fold): the probe
+    stops, nothing is fitted, the model's law drives again."""
+    A, ref, y0 = _plant(4)
+    servo = MeasuredServo(ServoConfig(enabled=True), 2, 4, L)
+    _, modes = _run(servo, A, ref, y0, np.full(12, 0.002), 120)
+    assert servo.mode == PROBE
+    assert servo.targets(1.3, 100.0, ref, np.zeros((4, 3)), np.zeros(12), 0.05) is None
+    assert servo.mode == MODEL and servo.J is None and "while probing" in servo.event
+
+
+def test_no_probe_next_to_a_fold() -> None:
+    """The model's fold margin below min_fold_margin (or unknown): a stalled law is left to itself."""
+    servo = MeasuredServo(ServoConfig(enabled=True), 2, 4, L)
+    g = [Pose(np.zeros(3), np.eye(3))] * 2
+    for k in range(300):
+        h = 0.002 if k < 200 else math.nan
+        assert servo.targets(k * DT, 5.0, g, np.zeros((4, 3)), np.zeros(12), 0.05, fold_h=h) is None
+    assert servo.probes == 0
+    assert servo.targets(3.0, 5.0, g, np.zeros((4, 3)), np.zeros(12), 0.05, fold_h=0.02) is not None
+    assert servo.mode == PROBE
+
+
+def test_a_jump_between_cycles_is_not_learned() -> None:
+    """A gripper displacement 10 x update_m since the last anchor (a hold, a retreat): re-anchored, no update."""
+    A, ref, y0 = _plant(11)
+    servo = MeasuredServo(ServoConfig(enabled=True, law=ServoLaw.gripper), 2, 4, L)
+    _run(servo, A, ref, y0, np.full(12, 0.002), 400)
+    assert servo.mode == SERVO
+    J, n = servo.J.copy(), servo.updates
+    far = moved(ref, np.r_[0.05, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0])
+    servo._anchor = (list(ref), (y0 + A @ displacement(ref, ref)))
+    servo._broyden(far, np.zeros(12))  # markers inconsistent with A: would corrupt J if learned
+    assert servo.updates == n and np.array_equal(servo.J, J)
 
 
 def test_the_step_stays_inside_its_per_cycle_limits() -> None:
@@ -209,3 +245,27 @@ def test_the_stability_monitor_reads_the_model_s_rigidity_while_the_law_steps_wi
     jac = JacobianResult(J=J, points=np.zeros((4, 3)), scale=scale, mask=np.ones(12, bool),
                          end_pose=Pose(np.zeros(3), np.eye(3)), J_model=J)
     assert ShapeStep._model_sigma(jac) == pytest.approx(shape_step(jac, np.zeros(12), 0.05, 1e-3).sigma_min, rel=1e-12)
+
+
+def test_on_the_simulated_rod_a_probe_measures_the_model_s_own_map_and_hands_back(tmp_path) -> None:
+    """The shape step with the servo on a cable the model describes (the default x2 stiffness, which the
+    fit learns): a probe forced early (min_progress 0.99: every window counts as a stall) measures the
+    object's map; the model's map J_d G⁻¹ agrees with it (the layout of u in G and in the probes is the
+    same), so the servo hands back to the model's law. The trace carries the modes, the summary the
+    probing round; the arms never leave the supervisor's limits (the trial does not stop). Measured
+    here: differs by 17 %, cosine 0.98."""
+    import json
+
+    from loop_helpers import run_trial
+
+    _, s = run_trial(tmp_path, "object=steel_cable", "seed=5", "task.max_iterations=700", "controller.servo.enabled=true",
+                     "controller.servo.min_progress=0.99", "controller.servo.max_probes=1", "controller.servo.engage_mm=5")
+    rows = [json.loads(line) for line in (tmp_path / "trace.jsonl").read_text().splitlines()]
+    modes = [r["servo"] for r in rows if r["servo"]]
+    assert "probe" in modes and s.servo_probes == 1 and s.status in ("converged", "not_converged")
+    events = [r["event"] for r in rows if "differs by" in (r["event"] or "")]
+    assert len(events) == 1 and "back to the model's law" in events[0], events
+    pct = float(events[0].split("differs by ")[1].split("%")[0])
+    assert pct < 30.0
+    after = modes[modes.index("probe"):]
+    assert after[-1] == "model" and "servo" not in after  # handed back at once: never stepped with it

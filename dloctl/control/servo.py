@@ -16,11 +16,17 @@ and it can be *measured*: this module does that, in three modes.
   of tracking; the measured gripper poses and markers at the end of each probe (and at u0) give, by
   least squares with an intercept, the map J_u from the grippers' motion to the markers' motion:
   the object's own Jacobian, whatever its structure. The arms then return to u0.
-* ``servo``: each cycle Δu = K J_u^† ε (damped pseudo-inverse, scaled coordinates), applied to the
-  measured grippers, at most ``step_m`` / ``step_rad`` per cycle. A Broyden rank-one update keeps
-  J_u current from the loop's own motion (each time the grippers have moved ``update_m`` since the
-  last update). Stalling again (the same progress test) probes again, at most ``max_probes`` times
-  per trial; above ``leave_mm`` the servo hands back to the model law.
+* ``servo``: with ``law=gamma`` (default) the shape step takes eq. (2) with J = J_u G, G = ∂u/∂Γ0 the
+  model's end map (:meth:`MeasuredServo.measured_jacobian`), so the law's scaling, fold guard and trust
+  region apply; with ``law=gripper`` each cycle Δu = K J_u^† ε (damped pseudo-inverse, scaled
+  coordinates) is applied to the measured grippers, at most ``step_m`` / ``step_rad`` per cycle. A
+  Broyden rank-one update keeps J_u current from the loop's own motion (each time the grippers have
+  moved ``update_m`` since the last update; a jump of more than 10 × that only re-anchors). A probe
+  whose map agrees with the model's hands back to the model law (:meth:`MeasuredServo.compare`).
+  Stalling again (the same progress test) probes again, at most ``max_probes`` times per trial; above
+  ``leave_mm`` (also while probing: a probe that snapped the object) it hands back to the model law.
+
+``probe_cycles`` counts the shape step's calls (every cycle without a settle gate or a hold).
 
 Coordinates (world frame, SI): u stacks per arm (s = 0 first with two arms) the gripper position [m]
 and the world-frame rotation vector of its orientation change [rad]; y stacks the markers [m]. In the
@@ -97,34 +103,43 @@ class MeasuredServo:
         self._samples: list[tuple[np.ndarray, np.ndarray]] = []
         self._cycles = 0
         self._anchor: tuple[list[Pose], np.ndarray] | None = None
-        self.model_disagreement = math.nan  # |J_u,model − J_u| / |J_u| at the last probe (compare())
+        self.model_disagreement = math.nan  # scaled |J_u,model − J_u| / |J_u| at the last probe (compare())
         self.handbacks = 0
         self._last = (math.nan, math.nan)  # (t [s], mean [mm]) of the last call
 
+    def reset(self) -> None:
+        """Back to the model's mode with nothing measured (a re-estimation: the object may have moved on
+        another path than the grippers' since)."""
+        self.mode, self.J, self._anchor, self._plan, self._samples = MODEL, None, None, [], []
+        self._progress.reset(math.inf, math.nan)
+
     # ------------------------------------------------------------------ per cycle
     def targets(self, t: float, mean_mm: float, grippers: list[Pose], markers: np.ndarray, error: np.ndarray,
-                gain: float) -> list[Pose] | None:
+                gain: float, fold_h: float = math.inf) -> list[Pose] | None:
         """This cycle's targets: ``t`` active time [s], ``mean_mm`` the mean marker error [mm],
         ``grippers`` the measured poses, ``markers`` (n_c, 3) [m], ``error`` (3 n_c,) target − markers
-        [m], ``gain`` the law's K. None in ``model`` mode (the model law's targets stand)."""
+        [m], ``gain`` the law's K, ``fold_h`` the model's fold margin (dloctl.control.fold; a probe
+        starts only at ``min_fold_margin`` or more: next to a fold a probe can snap the object). None
+        in ``model`` mode (the model law's targets stand)."""
         self.event = ""
         self.predicted = np.zeros(self.n_y)
         self._last = (t, mean_mm)
         y = np.asarray(markers, dtype=float).reshape(-1)
+        near_fold = not fold_h >= self.c.min_fold_margin  # NaN (no J_end): no probe either
         if self.mode == MODEL:
             stalled = self._progress.stalled(mean_mm, t)  # fed every cycle: the window follows the error
-            if stalled and mean_mm < self.c.engage_mm and self.probes < self.c.max_probes:
+            if stalled and mean_mm < self.c.engage_mm and self.probes < self.c.max_probes and not near_fold:
                 self._start_probe(grippers, y, mean_mm)
             else:
                 return None
-        elif self.mode == SERVO:
-            if mean_mm > self.c.leave_mm:
-                self.mode = MODEL
-                self._progress.reset(mean_mm, t)
-                self.event = f"servo: mean error {mean_mm:.1f} mm above {self.c.leave_mm:g} mm, back to the model's law"
-                return None
-            if self._progress.stalled(mean_mm, t) and self.probes < self.c.max_probes:
-                self._start_probe(grippers, y, mean_mm)
+        elif mean_mm > self.c.leave_mm:  # probing or stepping: too far for one linear map (a snap-through)
+            what = "probing" if self.mode == PROBE else "stepping"
+            self.reset()
+            self._progress.reset(mean_mm, t)
+            self.event = f"servo: mean error {mean_mm:.1f} mm above {self.c.leave_mm:g} mm while {what}, back to the model's law"
+            return None
+        elif self.mode == SERVO and self._progress.stalled(mean_mm, t) and self.probes < self.c.max_probes and not near_fold:
+            self._start_probe(grippers, y, mean_mm)
         if self.mode == PROBE:
             out = self._probe_step(grippers, y)
             if out is not None:
@@ -168,7 +183,8 @@ class MeasuredServo:
             done = self._plan.pop(0)
             if self._plan:  # a probe pose reached: measure (the return to u0 is not a sample)
                 self._samples.append((displacement(grippers, self._u0), y.copy()))
-            elif not np.any(done):
+            else:  # back at u0 (the plan's last entry): fit
+                assert not np.any(done)
                 self._fit()
                 return None
         return moved(self._u0, self._plan[0])
@@ -196,8 +212,9 @@ class MeasuredServo:
         for progress (each hand-back doubles the window)."""
         if self.J is None or J_model is None:
             return
-        rel = float(np.linalg.norm(J_model - self.J) / max(float(np.linalg.norm(self.J)), 1e-300))
-        cos = float(np.sum(J_model * self.J) / max(float(np.linalg.norm(J_model) * np.linalg.norm(self.J)), 1e-300))
+        Jm, Js = self._scaled(J_model), self._scaled(self.J)  # dimensionless: independent of the length
+        rel = float(np.linalg.norm(Jm - Js) / max(float(np.linalg.norm(Js)), 1e-300))
+        cos = float(np.sum(Jm * Js) / max(float(np.linalg.norm(Jm) * np.linalg.norm(Js)), 1e-300))
         self.model_disagreement = rel
         self.event += f" (the model's map differs by {rel:.0%}, cosine {cos:.2f})"
         if rel < self.c.agree_below:
@@ -241,14 +258,14 @@ class MeasuredServo:
             return
         du = displacement(grippers, self._anchor[0])
         du_s = du / self.su
-        if float(np.linalg.norm(du_s)) * self.length < self.c.update_m:
+        motion = float(np.linalg.norm(du_s)) * self.length
+        if motion < self.c.update_m:
+            return
+        if motion > 10.0 * self.c.update_m:  # not one small step (a hold, a jump): re-anchor, learn nothing
+            self._anchor = (list(grippers), y.copy())
             return
         dy = y - self._anchor[1]
         n2 = float(du_s @ du_s)
         self.J = self.J + np.outer(dy - self.J @ du, du_s / self.su) / n2
         self._anchor = (list(grippers), y.copy())
         self.updates += 1
-
-    def status(self) -> dict[str, object]:
-        """For the trace: the mode, probing rounds and Broyden updates so far."""
-        return {"mode": self.mode, "probes": self.probes, "updates": self.updates}

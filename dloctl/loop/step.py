@@ -15,13 +15,13 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from dloctl.config import ControllerConfig
+from dloctl.config import ControllerConfig, ServoLaw
 from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose
 from dloctl.control.adaptive import gripper_map
 from dloctl.control.fold import fold_margin
 from dloctl.control.law import LawStep, end_rows, null_space_step, shape_step
 from dloctl.control.linalg import force_moment_sigmas
-from dloctl.control.servo import MeasuredServo
+from dloctl.control.servo import MODEL, PROBE, SERVO, MeasuredServo
 from dloctl.loop.state import LoopState, StepResult
 from dloctl.loop.task import SHAPE_NODES, TrialTask
 from dloctl.rod import Gamma0
@@ -108,6 +108,7 @@ class ShapeStep:
         non-finite Γ̂0, step or target leaves Γ0,k+1 and the targets as they were and is returned as the
         step's ``fault``."""
         st.since_update = 0
+        fresh = st.gamma_hat is None  # the estimator initialises: at the start, or re-estimating
         eps = (self.target - frame.markers).reshape(-1)
         gamma_hat, model = self._estimate(st, frame, grippers, eps)
         t2 = time.perf_counter()
@@ -119,20 +120,30 @@ class ShapeStep:
         plan, shape_plan = self.plans_for(model)
         jac = self.jacobian.compute(model, gamma_hat, plan)
         st.jac_prev = jac
-        servo_targets = None
-        if self.servo is not None:
-            servo_targets = self._servo(st, frame, grippers, eps, gain, jac)
-            if jac.J_end is not None and (J_m := self.servo.measured_jacobian(end_rows(jac.J_end, self.arms))) is not None:
-                jac = dataclasses.replace(jac, J=J_m, J_model=jac.J)  # eq. (2) on the object's measured response
         t3 = time.perf_counter()
         timing["jacobian"] = (t3 - t2) * 1e3
         out = StepResult(jac.points, t3)
         out.model_shape, _, _ = positions_at(model, gamma_hat, shape_plan)
-        if not finite(jac.J):
+        if not finite(jac.J) or (jac.J_end is not None and not finite(jac.J_end)):
             out.fault = "non-finite Jacobian from the model at the estimate Γ̂0"
             return out
+        law_jac = jac
+        if self.servo is not None:
+            try:
+                servo_targets = self._servo(st, frame, grippers, eps, gain, jac, fresh)
+            except np.linalg.LinAlgError as err:
+                out.fault = f"the servo's least squares failed ({err})"
+                return out
+            out.servo, st.servo_probes = self.servo.mode, self.servo.probes
+            if servo_targets is not None:  # probing, or the servo's own step in the grippers' coordinates
+                return self._servo_drives(st, out, jac, gamma_hat, servo_targets)
+            if jac.J_end is not None and (J_m := self.servo.measured_jacobian(end_rows(jac.J_end, self.arms))) is not None:
+                if not finite(J_m):
+                    out.fault = "non-finite measured Jacobian (the servo's probes and updates)"
+                    return out
+                law_jac = dataclasses.replace(jac, J=J_m, J_model=jac.J)  # eq. (2) on the object's measured response
         try:
-            law, incs = self._law(st, jac, eps, grippers, gain, model, gamma_hat, plan, out)
+            law, incs = self._law(st, law_jac, eps, grippers, gain, model, gamma_hat, plan, out)
         except np.linalg.LinAlgError as err:  # LAPACK's SVD gave up on a degenerate (finite) Jacobian
             out.fault = f"the law's pseudo-inverse failed ({err})"
             return out
@@ -140,44 +151,60 @@ class ShapeStep:
             out.fault = "non-finite shape step ΔΓ0 (Jacobian or law)"
             return out
         gamma_next = gamma_hat.perturbed(law.step)
-        targets = self._targets(st, jac, gamma_hat, gamma_next, grippers, incs, model, plan)
-        predicted = jac.J @ law.step
-        if self.servo is not None:
-            out.servo, st.servo_probes = self.servo.mode, self.servo.probes
-            if servo_targets is not None:  # probing, or the servo's own step in the grippers' coordinates
-                targets, gamma_next, predicted = servo_targets, gamma_hat, self.servo.predicted
+        targets = self._targets(st, law_jac, gamma_hat, gamma_next, grippers, incs, model, plan)
         if not finite(*(t.p for t in targets), *(t.R for t in targets)):
             out.fault = "non-finite gripper target"
             return out
         st.gamma_next = gamma_next
         st.targets_out = targets
         # the stability monitor reads the model's rigidity (its equilibrium's), also while eq. (2) steps
-        # with the measured map (whose dropped noise directions are no instability)
-        st.last_sigma = law.sigma_min if jac.J_model is None or self.servo is None else self._model_sigma(jac)
+        # with the measured map
+        st.last_sigma = law.sigma_min if law_jac is jac else self._model_sigma(jac)
         st.gain_pinv_prev = law.gain_pinv
-        st.cosines.predict(predicted.reshape(-1, 3))
+        st.cosines.predict((law_jac.J @ law.step).reshape(-1, 3))
+        return out
+
+    def _servo_drives(self, st: LoopState, out: StepResult, jac: JacobianResult, gamma_hat: Gamma0,
+                      targets: list[Pose]) -> StepResult:
+        """A cycle whose targets are the servo's (a probe pose, or its step in the grippers' coordinates):
+        no model step is taken (nothing for the fold guard to count or an estimator to integrate: Γ0,k+1
+        is Γ̂0 and no law gain is handed on); the stability monitor reads the model's rigidity."""
+        assert self.servo is not None
+        if not finite(*(t.p for t in targets), *(t.R for t in targets)):
+            out.fault = "non-finite gripper target (the servo)"
+            return out
+        out.fold_h = fold_margin(jac, self.model.length)
+        st.gamma_next, st.targets_out = gamma_hat, targets
+        st.last_sigma = self._model_sigma(jac)
+        st.gain_pinv_prev = None
+        st.cosines.predict(self.servo.predicted.reshape(-1, 3))
         return out
 
     @staticmethod
     def _model_sigma(jac: JacobianResult) -> float:
-        """σ_min of the model's own force/moment block (scaled as the law scales it)."""
-        assert jac.J_model is not None
-        s = force_moment_sigmas(jac.J_model * (jac.scale / jac.scale[0]), jac.mask)
+        """σ_min of ``jac.J``'s force/moment block, scaled as the law scales it (the number eq. (2)
+        reports as ``LawStep.sigma_min`` on that Jacobian)."""
+        s = force_moment_sigmas(jac.J * (jac.scale / jac.scale[0]), jac.mask)
         return float(s.min()) if s.size else float("nan")
 
     def _servo(self, st: LoopState, frame: Frame, grippers: list[Pose], eps: np.ndarray, gain: float,
-               jac: JacobianResult) -> list[Pose] | None:
+               jac: JacobianResult, fresh: bool) -> list[Pose] | None:
         """The measured-response servo's targets this cycle (None: the model law's stand); its event
         (with, once a probe has measured the object's Jacobian, how far the model's map is from it)
-        goes to the next record."""
+        goes to the next record. ``fresh``: the estimator initialised this cycle (a re-estimation after
+        the divergence guard or a retreat): the servo starts over. Without ``J_end`` (a Jacobian plugin
+        that gives none) ``law=gamma`` cannot step and the servo stays in the model's mode."""
         servo = self.servo
         assert servo is not None
+        if fresh or (jac.J_end is None and servo.c.law == ServoLaw.gamma):
+            servo.reset()
+            return None
         probes = servo.probes
-        was_probing = servo.mode == "probe"
-        targets = servo.targets(st.clock.active, st.mean, grippers, frame.markers, eps, gain)
-        if was_probing and servo.mode == "servo" and servo.probes == probes:
+        was_probing = servo.mode == PROBE
+        targets = servo.targets(st.clock.active, st.mean, grippers, frame.markers, eps, gain, fold_margin(jac, self.model.length))
+        if was_probing and servo.mode == SERVO and servo.probes == probes:
             servo.compare(gripper_map(jac.J, jac, self.arms))  # may hand back to the model's law
-            if servo.mode == "model":
+            if servo.mode == MODEL:
                 targets = None
         event = servo.event
         if event:
