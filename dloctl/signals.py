@@ -30,6 +30,7 @@ from typing import Any
 __all__ = [
     "Handler",
     "signals_as_interrupt",
+    "deferred",
     "last_signal",
     "signal_count",
     "note_signal",
@@ -51,6 +52,8 @@ INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _last_signal: str | None = None
 _signal_count = 0
 _signals_at_end: int | None = None  # signal_count() when the trial's summary was written; None: not yet
+_defer_depth = 0  # > 0: inside deferred(): an interrupt waits for its end
+_pending: KeyboardInterrupt | None = None
 
 
 def signal_count() -> int:
@@ -121,6 +124,33 @@ def uses_interrupt_handler(signum: int) -> bool:
 
 
 def _handler(signum: int, frame: FrameType | None) -> None:
+    try:
+        _decide(signum)
+    except KeyboardInterrupt as err:
+        global _pending
+        if _defer_depth > 0:
+            _pending = _pending or err  # raised at the end of the deferred section
+            return
+        raise
+
+
+@contextlib.contextmanager
+def deferred() -> Iterator[None]:
+    """A section an interrupt does not cut in two: a signal that would raise inside it raises when it
+    ends (the loop emits a cycle's record and counts it here, so the summary's iteration count and the
+    trace's rows agree whenever a SIGTERM lands). Nestable; only ``signals_as_interrupt``'s handler defers."""
+    global _defer_depth, _pending
+    _defer_depth += 1
+    try:
+        yield
+    finally:
+        _defer_depth -= 1
+        if _defer_depth == 0 and _pending is not None:
+            err, _pending = _pending, None
+            raise err
+
+
+def _decide(signum: int) -> None:
     count = note_signal(signum)
     if _signals_at_end == 0:  # the trial had ended by itself before this signal: its summary is kept either way
         if count == 1:  # let its clean-up (closing the plugins, the bag) finish
@@ -147,11 +177,11 @@ def signals_as_interrupt(signals: tuple[signal.Signals, ...] = INTERRUPT_SIGNALS
     raises. The previous handlers are restored on exit (:func:`handling`). Outside the main thread (where
     handlers cannot be installed) this does nothing. Yields ``last_signal``.
     """
-    global _last_signal, _signal_count, _signals_at_end
+    global _last_signal, _signal_count, _signals_at_end, _pending
     if not _is_main_thread():
         yield last_signal
         return
-    _last_signal, _signal_count, _signals_at_end = None, 0, None
+    _last_signal, _signal_count, _signals_at_end, _pending = None, 0, None, None
     try:
         with handling(_handler, signals):
             yield last_signal

@@ -167,3 +167,29 @@ def test_the_motive_emulator_stops_on_sigterm_like_ctrl_c() -> None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0 and out.startswith("sent ") and "Traceback" not in err, (proc.returncode, out, err)
+
+
+def test_a_signal_inside_a_deferred_section_raises_at_its_end() -> None:
+    """signals_as_interrupt + deferred(): a SIGTERM that lands between a cycle's record and its count
+    waits for the section's end (the summary's iterations equal the trace's rows: a full-suite run
+    once saw 726 against 727); outside the section it raises at once."""
+    import os
+    import signal as sig
+
+    from dloctl.signals import deferred, signals_as_interrupt
+
+    done = []
+    with signals_as_interrupt():
+        with pytest.raises(KeyboardInterrupt, match="SIGTERM"), deferred():
+            os.kill(os.getpid(), sig.SIGTERM)
+            for _ in range(1000):  # the handler runs between bytecodes: give it some
+                pass
+            done.append("record")
+            done.append("count")
+        assert done == ["record", "count"]
+    with signals_as_interrupt(), pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), sig.SIGTERM)
+        for _ in range(100000):
+            pass
+        done.append("never")
+    assert "never" not in done

@@ -84,7 +84,7 @@ from dloctl.loop.step import ShapeStep
 from dloctl.loop.stop import Decision, End, StopMonitor
 from dloctl.loop.summary import run_setup, shape_error_of, trial_summary
 from dloctl.loop.task import SHAPE_NODES, initial_error_mm, set_up_task
-from dloctl.signals import interrupt_reason, interrupted_by, signal_count
+from dloctl.signals import deferred, interrupt_reason, interrupted_by, signal_count
 from dloctl.targets import target_document
 
 __all__ = ["Trial", "build_trial", "LoopClock", "ProgressMonitor", "CosineWindow", "CLEANUP_ATTEMPTS",
@@ -349,8 +349,9 @@ class Trial:
             rec = self._record(st, seen, done, t_wall0)
             rec.period_s = st.clock.wait(seen.paused)  # realtime: sleeps to the next period's start
             rec.overrun = st.clock.last_overrun
-            self.fanout.emit("on_iteration", rec)
-            st.k += 1
+            with deferred():  # the record and its count together: a signal lands before or after both
+                self.fanout.emit("on_iteration", rec)
+                st.k += 1
             st.clock.tick(seen.paused)
             end = self._after_cycle(st, seen, done)
             if end is not None:
