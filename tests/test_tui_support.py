@@ -58,8 +58,10 @@ def text_of(app: Any, selector: str) -> str:
     return content.plain if hasattr(content, "plain") else str(content)
 
 
-async def until(pilot: Any, condition: Callable[[], bool], timeout_s: float = 15.0, what: str = "") -> None:
-    """Let the app run until ``condition()`` holds (fails the test after ``timeout_s`` of wall time)."""
+async def until(pilot: Any, condition: Callable[[], bool], timeout_s: float = 60.0, what: str = "") -> None:
+    """Let the app run until ``condition()`` holds (fails the test after ``timeout_s`` of wall time: a
+    liveness bound, not a speed check — 15 s ran out once in a cold-cache full-suite run, where a trial's
+    first cycle may compile the rod kernels)."""
     t_end = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > t_end:
