@@ -120,9 +120,9 @@ def mocap_main(args: list[str]) -> int:
     emu.start()
     how = f"multicast {ns.multicast}:{emu.data_port}" if ns.multicast else "unicast"
     with sigterm_as_interrupt():  # SIGTERM stops the server like Ctrl-C (installed before the line says it runs)
-        print(f"Motive emulator: NatNet {version[0]}.{version[1]} on {ns.host}:{emu.command_port}, {ns.rate:g} Hz, {how}, {what}; "
-              "Ctrl-C stops", flush=True)
-        try:
+        try:  # the line inside: a signal sent as soon as it is read may land before the next statement
+            print(f"Motive emulator: NatNet {version[0]}.{version[1]} on {ns.host}:{emu.command_port}, {ns.rate:g} Hz, {how}, "
+                  f"{what}; Ctrl-C stops", flush=True)
             end = time.perf_counter() + ns.duration if ns.duration > 0 else math.inf
             while time.perf_counter() < end:
                 time.sleep(min(0.2, max(0.0, end - time.perf_counter())))
