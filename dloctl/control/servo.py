@@ -43,6 +43,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dloctl.contracts import Pose
+from dloctl.control.linalg import damped_pinv
 from dloctl.rod.so3 import exp_so3, log_so3
 
 if TYPE_CHECKING:
@@ -233,10 +234,9 @@ class MeasuredServo:
         assert self.J is not None
         self._broyden(grippers, y)
         A = self._scaled(self.J)
-        U, s, Vt = np.linalg.svd(A, full_matrices=False)
-        lam = self.c.damping * (s[0] if s.size else 1.0)
-        w = s / (s * s + lam * lam)
-        du_s = gain * ((Vt.T * w) @ (U.T @ (error / self.length)))
+        sigma_max = float(np.linalg.norm(A, 2)) if A.size else 1.0
+        pinv, _ = damped_pinv(A, self.c.damping * sigma_max)  # the project's damped pseudo-inverse, damping relative to σ_max
+        du_s = gain * (pinv @ (error / self.length))
         du = du_s * self.su
         du *= self._limit(du)
         self.predicted = self.J @ du
