@@ -17,7 +17,8 @@ the wire exactly as a robot reports them; the client side is the unmodified libf
   state's ``errors`` and ``reflex_reason`` (libfranka's ``current_errors`` / ``last_motion_errors``),
   robot mode ``kReflex``, and the running Move command answered ``kReflexAborted``; the arm holds its
   joints. The flags stay until the client's ``automatic_error_recovery`` command clears them.
-- ``rate I X``: arm I reports ``control_command_success_rate`` = X (instead of the FR3's own, below).
+- ``rate I X``: arm I reports ``control_command_success_rate`` = X (instead of the FR3's own, below);
+  ``rate I off`` gives it back its own.
 - ``limits I``: answers ``OK {json}``: arm I's joint-limit violations and peak shares (see ``SimServer.limits``).
 
 Beyond franky-sim, every arm behaves as an FR3 does on its side (``dloctl.twin.fr3.RobotSide``): its
@@ -296,9 +297,12 @@ def _serve(hosts: list[str], enforce_limits: bool = True) -> None:  # pragma: no
                     proto.BaseCommand.send_response(rs._tcp_socket, proto.RobotCommand.kMove, motion, proto.MoveStatus.kReflexAborted)
                     rs.reset_current_motion_id()
 
-            def rate(i: int, value: float) -> None:
+            def rate(i: int, value: str) -> None:
                 with lock:
-                    faults.setdefault(i, {})["rate"] = value
+                    if value == "off":
+                        faults.get(i, {}).pop("rate", None)
+                    else:
+                        faults.setdefault(i, {})["rate"] = float(value)
 
             refuse_version: list[int] = []
 
@@ -330,7 +334,7 @@ def _serve(hosts: list[str], enforce_limits: bool = True) -> None:  # pragma: no
                     break
                 w = list(words)
                 reply: list[str] = []
-                actions = {"reflex": lambda w=w: reflex(int(w[1]), w[2]), "rate": lambda w=w: rate(int(w[1]), float(w[2])),
+                actions = {"reflex": lambda w=w: reflex(int(w[1]), w[2]), "rate": lambda w=w: rate(int(w[1]), w[2]),
                            "version": lambda w=w: version(int(w[1])),
                            "limits": lambda w=w, reply=reply: reply.append(json.dumps({"violations": sides[int(w[1])].violations,
                                                                                        "peak": sides[int(w[1])].peak}))}

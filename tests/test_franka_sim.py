@@ -249,17 +249,23 @@ def test_a_motion_start_is_not_a_low_success_rate(robot: object) -> None:
 def test_a_success_rate_below_the_thresholds_warns_then_stops(sim: SimServer, robot: object) -> None:
     v = np.zeros((2, 6))
     v[:, 0] = 0.01
-    drive_for(robot, v, 0.12)  # past the robot's 100-tick window (before it, the rate is not judged)
-    # the injected rate jumps (a real one falls by at most 0.01 a tick): the plugin takes a fall that fast for
-    # a new motion's window (FrankaRobot._read) and judges it once that window is full again
-    sim.send("rate 0 0.9")
-    drive_for(robot, v, 0.12)
-    assert any("arm 0" in w and "0.900" in w for w in robot.status()["warnings"])  # type: ignore[attr-defined]
-    assert robot.fault is None  # type: ignore[attr-defined]
-    sim.send("rate 0 0.5")
-    with pytest.raises(HardwareError, match=r"arm 0 .*control_command_success_rate 0\.500 below 0\.8"):
-        drive_for(robot, v, 0.3)
-    sim.send("rate 0 1.0")
+    # arm 1 reports 1.0 throughout: the test is about arm 0's injected rate, and arm 1's own (the share of the
+    # last 100 ticks its commands arrived in) can fall below 0.8 on a machine busy with parallel tests
+    sim.send("rate 1 1.0")
+    try:
+        drive_for(robot, v, 0.12)  # past the robot's 100-tick window (before it, the rate is not judged)
+        # the injected rate jumps (a real one falls by at most 0.01 a tick): the plugin takes a fall that fast for
+        # a new motion's window (FrankaRobot._read) and judges it once that window is full again
+        sim.send("rate 0 0.9")
+        drive_for(robot, v, 0.12)
+        assert any("arm 0" in w and "0.900" in w for w in robot.status()["warnings"])  # type: ignore[attr-defined]
+        assert robot.fault is None  # type: ignore[attr-defined]
+        sim.send("rate 0 0.5")
+        with pytest.raises(HardwareError, match=r"arm 0 .*control_command_success_rate 0\.500 below 0\.8"):
+            drive_for(robot, v, 0.3)
+    finally:
+        sim.send("rate 0 off")
+        sim.send("rate 1 off")
 
 
 @pytest.mark.slow
