@@ -85,6 +85,45 @@ def test_the_fit_is_exact_on_the_probe_poses() -> None:
     assert np.allclose(servo.J, A, rtol=0, atol=1e-9 * np.abs(A).max())
 
 
+def test_an_object_that_drifts_while_probed_gives_its_drift_to_the_time_column_not_to_the_jacobian() -> None:
+    """A plant that changes by itself at a constant rate while it is probed, y = y0 + A u + v t (a slip or
+    creep: v = 5 mm/s per marker, the slip case's 15 mm over its first seconds): the fit's time column
+    takes v (reported as drift_mm_s), J_u is still A to rounding. Without the time column the same
+    samples give a map off by the drift read as response (v Δt / 2δ per ± pair), checked here too."""
+    A, ref, y0 = _plant(2)
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=A.shape[0])
+    v *= 0.005 / np.sqrt(np.mean(v.reshape(-1, 3) ** 2 * 3))  # rms 5 mm/s per marker
+    def probe(max_drift_mm_s: float) -> tuple[MeasuredServo, list[str]]:
+        servo = MeasuredServo(ServoConfig(law=ServoLaw.gripper, enabled=True, update_m=1.0, max_drift_mm_s=max_drift_mm_s), 2, 4, L)
+        grippers, events = list(ref), []
+        for k in range(400):
+            t = k * DT
+            markers = (y0 + A @ displacement(grippers, ref) + v * t).reshape(-1, 3)
+            out = servo.targets(t, 5.0, grippers, markers, np.zeros(12), 0.05)  # 5 mm, stalled
+            events.append(servo.event)
+            if out is not None:
+                grippers = out
+            if servo.probes and servo.mode != PROBE:
+                break
+        return servo, events
+
+    # the default bound (1 mm/s): an object changing this fast by itself loses its map at once
+    servo, events = probe(1.0)
+    assert servo.mode == MODEL and servo.J is None and servo.handbacks == 1
+    assert servo.drift_mm_s == pytest.approx(5.0, rel=1e-6)
+    assert any("drifted 5.00 mm/s" in e and "map discarded" in e for e in events)
+    servo, _ = probe(10.0)  # allowed: the map is measured, the drift apart
+    assert servo.mode == SERVO and servo.J is not None
+    assert np.allclose(servo.J, A, rtol=0, atol=1e-9 * np.abs(A).max())
+    assert servo.drift_mm_s == pytest.approx(5.0, rel=1e-6)
+    U = np.array([q[0] for q in servo._samples])
+    Y = np.array([q[1] for q in servo._samples])
+    sol, *_ = np.linalg.lstsq((U - U.mean(0)) / servo.su, Y - Y.mean(0), rcond=None)
+    off = np.linalg.norm(sol.T / servo.su - A) / np.linalg.norm(A)
+    assert off > 0.05, off  # what the time column removes
+
+
 def test_probing_under_marker_noise_gives_a_jacobian_that_points_the_right_way() -> None:
     """0.2 mm marker noise (the batteries'): the measured map is within 30 % of A, and the servo brings
     an error of a few mm below 1 mm."""

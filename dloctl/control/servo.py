@@ -15,7 +15,13 @@ and it can be *measured*: this module does that, in three modes.
   −δ (``probe_m`` along the world axes, ``probe_rad`` about them), each for ``probe_cycles`` cycles
   of tracking; the measured gripper poses and markers at the end of each probe (and at u0) give, by
   least squares with an intercept, the map J_u from the grippers' motion to the markers' motion:
-  the object's own Jacobian, whatever its structure. The arms then return to u0.
+  the object's own Jacobian, whatever its structure. The arms return to u0 after every
+  ``revisit`` probe poses and at the end, and the fit has a time column: y = ȳ + J_u (u − ū) + v (t − t̄),
+  so an object that changes by itself while it is probed (a slip, creep) gives its drift v [m/s] to
+  that column, not to J_u (a ± pair taken 2 ``probe_cycles`` apart would otherwise read v Δt / 2δ as
+  response). A drift above ``max_drift_mm_s`` discards the map (an object that changes by itself,
+  a slip or creep, will not keep the map it had while probed): back to the model's law, whose
+  estimator follows such a change, and the next probe waits twice as long.
 * ``servo``: with ``law=gamma`` (default) the shape step takes eq. (2) with J = J_u G, G = ∂u/∂Γ0 the
   model's end map (:meth:`MeasuredServo.measured_jacobian`), so the law's scaling, fold guard and trust
   region apply; with ``law=gripper`` each cycle Δu = K J_u^† ε (damped pseudo-inverse, scaled
@@ -87,6 +93,8 @@ class MeasuredServo:
     updating cycle with a complete frame; it returns the grippers' targets (None: the model law's
     stand) and leaves what it did in :attr:`event` and :meth:`status`."""
 
+    REVISIT = 8  # probe poses between two returns to u0 (each return is a sample for the time column)
+
     def __init__(self, config: ServoConfig, arms: int, n_markers: int, length: float) -> None:
         self.c = config
         self.arms, self.n_y, self.length = arms, 3 * n_markers, float(length)
@@ -101,7 +109,8 @@ class MeasuredServo:
         self._progress = _Progress(config.window_s, config.min_progress)
         self._plan: list[np.ndarray] = []  # probe offsets still to visit (the last is back to u0)
         self._u0: list[Pose] = []
-        self._samples: list[tuple[np.ndarray, np.ndarray]] = []
+        self._samples: list[tuple[np.ndarray, np.ndarray, float]] = []  # (u − u0, y, t)
+        self.drift_mm_s = math.nan  # |v| of the last fit: the markers' own motion while probed [mm/s]
         self._cycles = 0
         self._anchor: tuple[list[Pose], np.ndarray] | None = None
         self.model_disagreement = math.nan  # scaled |J_u,model − J_u| / |J_u| at the last probe (compare())
@@ -142,10 +151,12 @@ class MeasuredServo:
         elif self.mode == SERVO and self._progress.stalled(mean_mm, t) and self.probes < self.c.max_probes and not near_fold:
             self._start_probe(grippers, y, mean_mm)
         if self.mode == PROBE:
-            out = self._probe_step(grippers, y)
+            out = self._probe_step(grippers, y, t)
             if out is not None:
                 return out
             self._progress.reset(mean_mm, t)
+            if self.mode == MODEL:  # the fit discarded a drifting object's map
+                return None
         if self.c.law == "gamma":  # the caller steps eq. (2) with J_u G (measured_jacobian)
             self._broyden(grippers, y)
             return None
@@ -164,47 +175,63 @@ class MeasuredServo:
         self.mode = PROBE
         self.probes += 1
         self._u0 = list(grippers)
-        self._samples = [(np.zeros(self.n_u), y.copy())]
-        plan = []
+        self._samples = [(np.zeros(self.n_u), y.copy(), float(self._last[0]))]
+        plan: list[np.ndarray] = []
         for i in range(self.n_u):
             d = np.zeros(self.n_u)
             d[i] = self.c.probe_m if i % 6 < 3 else self.c.probe_rad
             plan += [d, -d]
+            if len(plan) % (self.REVISIT + 1) == self.REVISIT and i < self.n_u - 1:
+                plan.append(np.zeros(self.n_u))  # back at u0 for a sample: the time column's support
         self._plan = [*plan, np.zeros(self.n_u)]
+        moves = sum(1 for d in plan if np.any(d))
         self._cycles = 0
-        self.event = (f"servo: no progress at {mean_mm:.2f} mm; probing the object's response ({len(plan)} motions of "
+        self.event = (f"servo: no progress at {mean_mm:.2f} mm; probing the object's response ({moves} motions of "
                       f"{self.c.probe_m * 1e3:g} mm / {self.c.probe_rad:g} rad), round {self.probes}")
 
-    def _probe_step(self, grippers: list[Pose], y: np.ndarray) -> list[Pose] | None:
+    def _probe_step(self, grippers: list[Pose], y: np.ndarray, t: float) -> list[Pose] | None:
         """The current probe pose (tracked ``probe_cycles`` cycles, then measured); None once the
         probes are done and J_u was fitted (the arms are back at u0)."""
         self._cycles += 1
         if self._cycles > self.c.probe_cycles:
             self._cycles = 1
             done = self._plan.pop(0)
-            if self._plan:  # a probe pose reached: measure (the return to u0 is not a sample)
-                self._samples.append((displacement(grippers, self._u0), y.copy()))
-            else:  # back at u0 (the plan's last entry): fit
+            self._samples.append((displacement(grippers, self._u0), y.copy(), float(t)))  # a pose reached (u0 too)
+            if not self._plan:  # back at u0 (the plan's last entry): fit
                 assert not np.any(done)
                 self._fit()
                 return None
         return moved(self._u0, self._plan[0])
 
     def _fit(self) -> None:
-        """J_u by least squares with an intercept on the probe samples: y − ȳ = J_u (u − ū)."""
+        """J_u by least squares with an intercept and a time column on the probe samples:
+        y − ȳ = J_u (u − ū) + v (t − t̄)."""
         U = np.array([s[0] for s in self._samples])
         Y = np.array([s[1] for s in self._samples])
-        Uc, Yc = U - U.mean(axis=0), Y - Y.mean(axis=0)
+        T = np.array([s[2] for s in self._samples])
+        Uc, Yc, Tc = U - U.mean(axis=0), Y - Y.mean(axis=0), T - T.mean()
         # (dropping the directions below a noise floor estimated from the fit's residual was tried: the
         # residual holds the response's nonlinearity and the object's change during the probes, the floor
         # came out at 1-4 of 12 directions kept, and the heterogeneous battery lost 3 of 10 trials)
-        sol, *_ = np.linalg.lstsq(Uc / self.su, Yc, rcond=None)
-        self.J = sol.T / self.su
+        X = np.column_stack([Uc / self.su, Tc]) if float(np.ptp(T)) > 0 else Uc / self.su
+        sol, *_ = np.linalg.lstsq(X, Yc, rcond=None)
+        self.J = sol[: self.n_u].T / self.su
+        v = sol[self.n_u] if sol.shape[0] > self.n_u else np.zeros(self.n_y)
+        self.drift_mm_s = float(np.sqrt(np.mean(v.reshape(-1, 3) ** 2 * 3))) * 1e3  # rms per marker
         self.mode = SERVO
         self._anchor = None
+        if self.drift_mm_s > self.c.max_drift_mm_s:  # the object changes by itself: its map will not hold
+            self.J, self.mode = None, MODEL
+            self.handbacks += 1
+            self._progress.window_s = self.c.window_s * 2.0 ** self.handbacks
+            self._progress.reset(self._last[1], self._last[0])
+            self.event = (f"servo: the markers drifted {self.drift_mm_s:.2f} mm/s by themselves while probed (above "
+                          f"{self.c.max_drift_mm_s:g}): the object is changing, map discarded; back to the model's law "
+                          f"(next probe after {self._progress.window_s:g} s without progress)")
+            return
         s = np.linalg.svd(self._scaled(self.J), compute_uv=False)
         self.event = (f"servo: measured the object's Jacobian from {len(self._samples)} poses (scaled singular values "
-                      f"{s[0]:.3g} … {s[-1]:.3g}); stepping with it")
+                      f"{s[0]:.3g} … {s[-1]:.3g}; the markers' own drift {self.drift_mm_s:.2f} mm/s); stepping with it")
 
     def compare(self, J_model: np.ndarray | None) -> None:
         """Right after a probe: the model's map ``J_model`` (3 n_c, 6 arms; physical units, None at a
