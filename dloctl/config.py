@@ -300,7 +300,7 @@ class ServoConfig:
     update_m: float = spec(0.002, gt=0, le=0.1, unit="m", why="gripper motion between Broyden updates (rotations x L)")
     min_fold_margin: float = spec(0.005, ge=0, le=1.0, why="no probe while the model's fold margin is below this (a probe next to a fold snapped the object)")
     agree_below: float = spec(0.3, ge=0, le=100.0, why="a measured map within this relative distance of the model's hands back to the model's law")
-    max_drift_mm_s: float = spec(1.0, gt=0, le=1e4, unit="mm/s", why="a probe whose markers drifted faster than this by themselves (slip, creep) is discarded: back to the model's law")
+    max_drift_mm_s: float = spec(1.0, gt=0, le=1e4, unit="mm/s", why="a probe whose markers drifted faster by themselves (slip, creep) is discarded")
 
 
 @dataclass
