@@ -179,6 +179,33 @@ def test_the_stop_monitor_reacts_to_divergence_and_progress() -> None:
     assert m.progress("", 3.0).end is None and not m.progress("", 3.0).release_guard
 
 
+def test_with_an_end_tolerance_convergence_waits_for_the_ends_or_their_stall() -> None:
+    """The markers below tolerance for the window: without an end tolerance (NaN, the default: no
+    null-space step) that is convergence; with one, the monitor waits while the grippers' distance to
+    the target's end poses falls, converges once it is within, or once it has not fallen by
+    stall_ratio for stall_s (flagged); the markers' own stall clock does not run meanwhile."""
+    plain = ProgressMonitor(1.0, 3, 5.0, 0.02, 0.0)
+    assert [plain.observe(0.5, 0.01 * k, False, 8.0) for k in range(3)] == ["", "", ProgressMonitor.CONVERGED]
+    m = ProgressMonitor(1.0, 3, 5.0, 0.02, 0.0, end_tolerance_mm=2.0)
+    t, verdicts = 0.0, []
+    for ends in [8.0] * 3 + list(np.linspace(8.0, 2.5, 800)) + [1.9]:  # 8 s of the ends closing in, the markers at 0.5 mm
+        verdicts.append(m.observe(0.5, t, False, ends))
+        t += 0.01
+    assert verdicts[:-1] == [""] * (len(verdicts) - 1) and verdicts[-1] == ProgressMonitor.CONVERGED
+    assert not m.ends_stalled
+    m = ProgressMonitor(1.0, 3, 5.0, 0.02, 0.0, end_tolerance_mm=2.0)
+    verdicts = [m.observe(0.5, 0.01 * k, False, 6.0) for k in range(600)]  # ends stuck at 6 mm
+    first = verdicts.index(ProgressMonitor.CONVERGED)
+    assert m.ends_stalled and 0.01 * first == pytest.approx(5.0 + 0.03, abs=0.02)
+    assert ProgressMonitor.STALLED not in verdicts
+    mon = _monitor()
+    within = mon.progress(ProgressMonitor.CONVERGED, 0.5, 1.5, False).end
+    assert within is not None and within.reason.endswith("and the ends within 2 mm of the target's end poses (1.50 mm)")
+    stuck = mon.progress(ProgressMonitor.CONVERGED, 0.5, 6.0, True).end
+    assert stuck is not None and stuck.status == STATUS_CONVERGED and "the ends 6.00 mm from the target's end poses" in stuck.reason
+    assert mon.progress(ProgressMonitor.CONVERGED, 0.5).end.reason == "mean error below 1.0 mm for 10 iterations"  # type: ignore[union-attr]
+
+
 # ---------------------------------------------------------------------------------------------- hold policy
 
 

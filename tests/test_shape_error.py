@@ -70,6 +70,12 @@ def test_the_null_space_brings_the_whole_shape_where_the_markers_alone_do_not(tm
     _, on = run_trial(tmp_path / "on", f"object={obj}", "seed=0", "controller.shape_gain=1")
     assert on.status == "converged" and on.final_mean_error_mm < 1.0
     assert on.shape_error_max_mm < 5.0 and max(on.end_angle_error_deg) < 5.0
+    # it converged once the grippers were within task.end_tolerance_mm (2 mm) of the target's end poses,
+    # recomputed from the files: the last row's grippers against setup.json's target grippers
+    assert "the ends within 2 mm of the target's end poses" in on.reason
+    last = json.loads((tmp_path / "on" / "trace.jsonl").read_text().splitlines()[-1])
+    goal = json.loads((tmp_path / "on" / "setup.json").read_text())["target_grippers"]
+    assert max(float(np.linalg.norm(np.subtract(g[:3], t[:3]))) for g, t in zip(last["grippers"], goal, strict=True)) * 1e3 < 2.0
 
 
 def test_the_null_space_step_leaves_the_markers_and_moves_the_ends_as_far_as_they_are_free() -> None:

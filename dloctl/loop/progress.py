@@ -31,11 +31,13 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["LoopClock", "ProgressMonitor", "CosineWindow", "DEADLINE_PERIODS"]
+from dloctl.contracts import Pose
+
+__all__ = ["LoopClock", "ProgressMonitor", "CosineWindow", "DEADLINE_PERIODS", "ends_distance_mm"]
 
 DEADLINE_PERIODS = 2.0  # clock=frame: a cycle starts at the latest this many dt_s after the previous one
 
@@ -187,30 +189,53 @@ class LoopClock:
         return n / t if n > 0 and t > 0 else math.nan
 
 
+def ends_distance_mm(grippers: Sequence[Pose], target_poses: Sequence[Pose]) -> float:
+    """The larger of the grippers' position distances [mm] to the target's end poses (world frame)."""
+    return max(float(np.linalg.norm(g.p - t.p)) for g, t in zip(grippers, target_poses, strict=True)) * 1e3
+
+
 class ProgressMonitor:
     """Convergence, time to 1 mm, stall and the fold guard's release, measured on active time [s].
 
     Fed once per cycle with a complete, unheld measurement; :meth:`observe` says what the loop must do.
+    With ``end_tolerance_mm`` (the null-space step bringing the ends to known target poses, see
+    :meth:`observe`), convergence also waits for the ends: the markers below ``tolerance_mm`` for
+    ``window`` iterations *and* the grippers within ``end_tolerance_mm`` of the target's end poses, or the
+    ends' error stalled (not ``stall_ratio`` lower for ``stall_s``) while the markers are there.
     """
 
     CONVERGED, STALLED, RELEASE = "converged", "stalled", "release"
 
-    def __init__(self, tolerance_mm: float, window: int, stall_s: float, stall_ratio: float, fold_release_s: float) -> None:
+    def __init__(self, tolerance_mm: float, window: int, stall_s: float, stall_ratio: float, fold_release_s: float,
+                 end_tolerance_mm: float = math.nan) -> None:
         self.tolerance_mm, self.window = tolerance_mm, window
         self.stall_s, self.stall_ratio, self.fold_release_s = stall_s, stall_ratio, fold_release_s
+        self.end_tolerance_mm = end_tolerance_mm
         self.below = 0
         self.time_to_1mm: float | None = None
         self.best, self.best_t = math.inf, 0.0
+        self.ends_best, self.ends_best_t = math.inf, 0.0
+        self.ends_stalled = False  # converged with the ends' error stalled above end_tolerance_mm
 
-    def observe(self, mean_mm: float, t: float, barrier: bool) -> str:
+    def observe(self, mean_mm: float, t: float, barrier: bool, ends_mm: float = math.nan) -> str:
         """``mean_mm`` measured at active time ``t``; ``barrier``: a fold guard is on and its barrier bent
-        this cycle's step. Returns CONVERGED, STALLED, RELEASE (release the guard: the stall clock has
-        restarted) or ''."""
+        this cycle's step; ``ends_mm``: the larger of the grippers' distances to the target's end poses
+        [mm] (NaN: not judged — no end tolerance, or no target poses). Returns CONVERGED, STALLED, RELEASE
+        (release the guard: the stall clock has restarted) or ''."""
         if mean_mm < 1.0 and self.time_to_1mm is None:
             self.time_to_1mm = t
         self.below = self.below + 1 if mean_mm < self.tolerance_mm else 0
         if self.below >= self.window:
-            return self.CONVERGED
+            if not ends_mm >= self.end_tolerance_mm:  # within it, or not judged (NaN)
+                return self.CONVERGED
+            if ends_mm < self.ends_best * (1.0 - self.stall_ratio):
+                self.ends_best, self.ends_best_t = ends_mm, t
+            elif t - self.ends_best_t > self.stall_s:
+                self.ends_stalled = True
+                return self.CONVERGED
+            self.best_t = t  # the markers are there: their stall clock waits for the ends
+            return ""
+        self.ends_best, self.ends_best_t = math.inf, t
         if mean_mm < self.best * (1.0 - self.stall_ratio):
             self.best, self.best_t = mean_mm, t
         elif barrier and 0 < self.fold_release_s < t - self.best_t:

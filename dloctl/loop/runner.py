@@ -65,7 +65,7 @@ from dloctl.loop.approach import approach
 from dloctl.loop.control import LoopControl
 from dloctl.loop.fanout import CLEANUP_ATTEMPTS, Fanout, WriteFailed, retry_interrupted, write_failure
 from dloctl.loop.policy import HOLD, RETREAT, UPDATE, HoldPolicy
-from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor
+from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor, ends_distance_mm
 from dloctl.loop.record import build_record, shape_points, target_nodes
 from dloctl.loop.records import (
     STATUS_ERROR,
@@ -178,6 +178,8 @@ class Trial:
         self.target, self.target_shape = task.target, task.target_shape
         self._target_nodes = target_nodes(task.target_shape)  # the trace's per-cycle whole-shape error
         self.target_poses: list[Pose] = list(task.target_poses)
+        # convergence waits for the ends too when the null-space step drives them to the target's poses
+        self._judges_ends = self.cfg.controller.shape_gain > 0 and bool(self.target_poses)
         self.initial_shape = task.initial_shape
         self.plan, self.shape_plan = task.plan, task.shape_plan
         if task.approach_to is not None:
@@ -227,7 +229,8 @@ class Trial:
         self._state = st = LoopState(
             clock=self._loop_clock(t_wall0),
             progress=ProgressMonitor(self.cfg.task.tolerance_mm, self.cfg.task.window, self.cfg.task.stall_s,
-                                     self.cfg.task.stall_ratio, c.fold_release_s),
+                                     self.cfg.task.stall_ratio, c.fold_release_s,
+                                     self.cfg.task.end_tolerance_mm if self._judges_ends else math.nan),
             cosines=CosineWindow(c.cosine_window, c.cosine_min_motion_mm), guard=self.fold_guard, end_targets=c.end_targets,
             divergence=DivergenceGuard(d.margin_mm, d.margin_ratio, d.cosine_below, d.cosine_cycles, d.recover_s,
                                        d.slow_factor, d.hold_s) if (d := c.divergence).enabled else None,
@@ -586,8 +589,9 @@ class Trial:
                 return None
             if (end := self._apply(st, decision)) is not None:
                 return end
-        verdict = st.progress.observe(st.mean, st.clock.active, done.step.fold_barrier)
-        return self._apply(st, self.monitor.progress(verdict, st.mean))
+        ends_mm = ends_distance_mm(seen.grippers, self.target_poses) if self._judges_ends else math.nan
+        verdict = st.progress.observe(st.mean, st.clock.active, done.step.fold_barrier, ends_mm)
+        return self._apply(st, self.monitor.progress(verdict, st.mean, ends_mm, st.progress.ends_stalled))
 
     def _retreat_step(self, st: LoopState, grippers: list[Pose]) -> End | None:
         """A retreat's cycle: on to the next waypoint; once back (or out of time), end the trial if the

@@ -18,6 +18,7 @@ the divergence guard's and the progress monitor's verdicts): the runner applies 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from dloctl.config import ControllerConfig, TaskConfig
@@ -111,11 +112,18 @@ class StopMonitor:
             return Decision(event=f"divergence guard stood down: {dv.describe(mean_mm)}")
         return NOTHING
 
-    def progress(self, verdict: str, mean_mm: float) -> Decision:
-        """The progress monitor's ``verdict`` at mean error ``mean_mm`` [mm]."""
+    def progress(self, verdict: str, mean_mm: float, ends_mm: float = math.nan, ends_stalled: bool = False) -> Decision:
+        """The progress monitor's ``verdict`` at mean error ``mean_mm`` [mm]; ``ends_mm`` the grippers'
+        distance to the target's end poses (NaN: not judged), ``ends_stalled`` whether it stalled."""
         task = self.task
         if verdict == ProgressMonitor.CONVERGED:
-            return Decision(End(STATUS_CONVERGED, f"mean error below {task.tolerance_mm} mm for {task.window} iterations"))
+            why = f"mean error below {task.tolerance_mm} mm for {task.window} iterations"
+            if ends_stalled:
+                why += (f"; the ends {ends_mm:.2f} mm from the target's end poses (above {task.end_tolerance_mm:g} mm), "
+                        f"not {task.stall_ratio:.0%} closer for {task.stall_s:g} s")
+            elif ends_mm == ends_mm:
+                why += f" and the ends within {task.end_tolerance_mm:g} mm of the target's end poses ({ends_mm:.2f} mm)"
+            return Decision(End(STATUS_CONVERGED, why))
         if verdict == ProgressMonitor.RELEASE:
             # released for the rest of the trial, and back to the paper's integrated targets
             return Decision(release_guard=True,
