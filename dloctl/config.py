@@ -277,25 +277,6 @@ class DivergenceConfig:
     retreat_timeout_s: float = spec(10.0, gt=0, le=600.0, unit="s", why="longest a retreat may take before the loop goes on")
 
 
-@dataclass
-class TrustConfig:
-    """The response trust (:class:`dloctl.loop.progress.ResponseTrust`, docs/robustness.md "The response
-    trust"): a factor τ on eq. (2)'s step (after the trust region) that the measured response sets.
-    Each cycle with a windowed cosine of predicted against measured control-point motion: below ``low``
-    τ × ``shrink``, above ``high`` τ × ``grow``; without one (too little motion to tell) τ × ``creep``;
-    always within [``floor``, 1]. It starts at ``start``: until the object's response has confirmed the
-    model's, the loop moves slowly."""
-
-    enabled: bool = False
-    start: float = spec(0.3, gt=0, le=1.0, why="τ at the start (and after a re-estimation)")
-    floor: float = spec(0.05, gt=0, le=1.0, why="the smallest τ")
-    low: float = spec(0.5, ge=-1.0, le=1.0, why="a windowed cosine below this shrinks τ")
-    high: float = spec(0.8, ge=-1.0, le=1.0, why="a windowed cosine above this grows τ")
-    shrink: float = spec(0.85, gt=0, lt=1.0, why="τ's factor per cycle of a cosine below low")
-    grow: float = spec(1.1, gt=1.0, le=10.0, why="τ's factor per cycle of a cosine above high")
-    creep: float = spec(1.01, ge=1.0, le=10.0, why="τ's factor per cycle without a cosine")
-
-
 class ServoLaw(StrEnum):
     gamma = "gamma"  # eq. (2) on J = J_u G: the measured map through the model's end map, in Γ0 (the law's scaling, fold guard, trust region)
     gripper = "gripper"  # Δu = K J_u^† ε in the grippers' coordinates directly
@@ -383,7 +364,6 @@ class ControllerConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     divergence: DivergenceConfig = field(default_factory=DivergenceConfig)
     servo: ServoConfig = field(default_factory=ServoConfig)
-    trust: TrustConfig = field(default_factory=TrustConfig)
 
 
 # A host to listen on: an IPv4 or IPv6 address or a host name (letters, digits, '.', '-', ':'; no scheme,
@@ -491,10 +471,6 @@ def validate_controller(c: ControllerConfig) -> None:
                 f"controller.{key} x controller.dt_s must be <= 1 (a proportional step beyond the target "
                 f"oscillates), got {k!r} x {c.dt_s!r}"
             )
-    if c.trust.low > c.trust.high:
-        raise ConfigError(f"controller.trust.low must be <= controller.trust.high ({c.trust.high!r}), got {c.trust.low!r}")
-    if c.trust.floor > c.trust.start:
-        raise ConfigError(f"controller.trust.floor must be <= controller.trust.start ({c.trust.start!r}), got {c.trust.floor!r}")
     if c.servo.engage_mm > c.servo.leave_mm:
         raise ConfigError(
             f"controller.servo.engage_mm must be <= controller.servo.leave_mm ({c.servo.leave_mm!r}), got {c.servo.engage_mm!r}"

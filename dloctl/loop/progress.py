@@ -37,7 +37,7 @@ import numpy as np
 
 from dloctl.contracts import Pose
 
-__all__ = ["LoopClock", "ProgressMonitor", "CosineWindow", "ResponseTrust", "DEADLINE_PERIODS", "ends_distance_mm"]
+__all__ = ["LoopClock", "ProgressMonitor", "CosineWindow", "DEADLINE_PERIODS", "ends_distance_mm"]
 
 DEADLINE_PERIODS = 2.0  # clock=frame: a cycle starts at the latest this many dt_s after the previous one
 
@@ -247,32 +247,6 @@ class ProgressMonitor:
         elif t - self.best_t > self.stall_s:
             return self.STALLED
         return ""
-
-
-class ResponseTrust:
-    """τ ∈ [floor, 1], the factor on eq. (2)'s step the measured response sets (controller.trust,
-    :class:`dloctl.config.TrustConfig`): the model's step is taken at full length only while the
-    object's measured motion keeps confirming the prediction (windowed cosine above ``high``); a cosine
-    below ``low`` shrinks it, no cosine (too little motion to tell) lets it creep back up."""
-
-    def __init__(self, start: float, floor: float, low: float, high: float, shrink: float, grow: float, creep: float) -> None:
-        self.start, self.floor, self.low, self.high = start, floor, low, high
-        self.shrink, self.grow, self.creep = shrink, grow, creep
-        self.value = start
-
-    def reset(self) -> None:
-        """Back to ``start`` (a re-estimation: the model's prediction is new)."""
-        self.value = self.start
-
-    def observe(self, cosine: float) -> float:
-        """One updating cycle's windowed cosine (NaN: undefined); returns the new τ."""
-        if math.isnan(cosine):
-            self.value = min(1.0, self.value * self.creep)
-        elif cosine < self.low:
-            self.value = max(self.floor, self.value * self.shrink)
-        elif cosine > self.high:
-            self.value = min(1.0, self.value * self.grow)
-        return self.value
 
 
 class CosineWindow:

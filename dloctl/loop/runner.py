@@ -65,7 +65,7 @@ from dloctl.loop.approach import approach
 from dloctl.loop.control import LoopControl
 from dloctl.loop.fanout import CLEANUP_ATTEMPTS, Fanout, WriteFailed, retry_interrupted, write_failure
 from dloctl.loop.policy import HOLD, RETREAT, UPDATE, HoldPolicy
-from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor, ResponseTrust, ends_distance_mm
+from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor, ends_distance_mm
 from dloctl.loop.record import build_record, shape_points, target_nodes
 from dloctl.loop.records import (
     STATUS_ERROR,
@@ -234,7 +234,6 @@ class Trial:
             cosines=CosineWindow(c.cosine_window, c.cosine_min_motion_mm), guard=self.fold_guard, end_targets=c.end_targets,
             divergence=DivergenceGuard(d.margin_mm, d.margin_ratio, d.cosine_below, d.cosine_cycles, d.recover_s,
                                        d.slow_factor, d.hold_s) if (d := c.divergence).enabled else None,
-            trust=ResponseTrust(tr.start, tr.floor, tr.low, tr.high, tr.shrink, tr.grow, tr.creep) if (tr := c.trust).enabled else None,
         )
         self._setup: RunSetup | None = None
         writer_ok = True
@@ -494,8 +493,6 @@ class Trial:
             done.timing["law"] = (done.t_updated - done.step.t3) * 1e3  # law, fold guard, targets and supervisor
             if frame.complete and st.prev_markers is not None:
                 done.cosine = st.cosines.measure(frame.markers - st.prev_markers)
-                if st.trust is not None and done.updated:
-                    st.trust.observe(done.cosine)  # the next step's τ (controller.trust)
         if frame.complete:
             st.prev_markers = frame.markers.copy()
         return done

@@ -15,7 +15,7 @@ import numpy as np
 
 from dloctl.contracts import Frame, JacobianResult, Pose
 from dloctl.control.fold import FoldGuard
-from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor, ResponseTrust
+from dloctl.loop.progress import CosineWindow, DivergenceGuard, LoopClock, ProgressMonitor
 from dloctl.rod import Gamma0
 
 __all__ = ["LoopState", "Sensed", "StepResult", "Acted"]
@@ -31,7 +31,6 @@ class LoopState:
     guard: FoldGuard | None
     end_targets: str
     divergence: DivergenceGuard | None = None
-    trust: ResponseTrust | None = None  # controller.trust: τ on eq. (2)'s step
     hold_until: float = -math.inf  # active time until which the divergence guard holds the arms [s]
     best_mean: float = math.inf  # the smallest mean error measured on a complete frame [mm] ...
     best_grippers: list[Pose] | None = None  # ... and the gripper poses it was measured at
@@ -101,7 +100,6 @@ class StepResult:
     fault: str = ""  # non-empty: a non-finite Γ̂0, step or target; nothing was commanded from it
     model_shape: np.ndarray | None = None  # (SHAPE_NODES, 3) the model's rod at Γ̂0 [m], world
     servo: str = ""  # the measured-response servo's mode (model | probe | servo; "" when it is off)
-    trust: float | None = None  # the response trust's τ on this step (controller.trust; None off)
 
 
 @dataclass

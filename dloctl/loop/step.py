@@ -109,8 +109,6 @@ class ShapeStep:
         step's ``fault``."""
         st.since_update = 0
         fresh = st.gamma_hat is None  # the estimator initialises: at the start, or re-estimating
-        if fresh and st.trust is not None:
-            st.trust.reset()  # a new estimate: its prediction has yet to be confirmed
         eps = (self.target - frame.markers).reshape(-1)
         gamma_hat, model = self._estimate(st, frame, grippers, eps)
         t2 = time.perf_counter()
@@ -274,11 +272,6 @@ class ShapeStep:
             law, factor = self.limit_step(law, incs)
             if factor != 1.0:
                 incs = self.end_increments(law.step, jac)
-        if st.trust is not None and st.trust.value < 1.0:  # the measured response's trust (controller.trust)
-            tau = st.trust.value
-            law = LawStep(law.step * tau, law.gain_pinv * tau, law.sigmas)
-            incs = self.end_increments(law.step, jac) if incs is not None else None
-        out.trust = st.trust.value if st.trust is not None else None
         return law, incs
 
     def _targets(self, st: LoopState, jac: JacobianResult, gamma_hat: Gamma0, gamma_next: Gamma0, grippers: list[Pose],
