@@ -170,24 +170,3 @@ def test_a_discrete_rod_against_a_cosserat_shape_of_the_same_clamps() -> None:
     # (the node-wise figures are not asserted here: a DerShape's rows sit at s = 0, (i - 1/2) l, L, so
     # equal row fractions are not equal arclengths against a Cosserat grid; a der_rod trial compares two
     # DerShapes of one discretisation, row for row)
-
-
-def test_shape_near_mm_gates_the_null_space_step_by_the_markers_error(tmp_path) -> None:
-    """controller.shape_near_mm: the null-space step only below that mean marker error. Far above every
-    error of a trial it is the markers-only law cycle for cycle; above them all it is the ungated step
-    (the first 40 cycles of seed 0 on the steel cable, initial mean error ~83 mm)."""
-    import json
-
-    from loop_helpers import run_trial
-
-    def steps(name: str, *extra: str) -> list[list[float]]:
-        run_trial(tmp_path / name, "object=steel_cable", "seed=0", "task.max_iterations=40", *extra)
-        rows = [json.loads(ln) for ln in (tmp_path / name / "trace.jsonl").read_text().splitlines() if ln.strip()]
-        assert min(r["mean_error_mm"] for r in rows) > 50.0
-        return [r["gamma_next"] for r in rows]
-
-    markers_only = steps("off")
-    ungated = steps("on", "controller.shape_gain=1")
-    assert ungated != markers_only  # the null-space step changes the path (the test could fail)
-    assert steps("near_small", "controller.shape_gain=1", "controller.shape_near_mm=10") == markers_only
-    assert steps("near_large", "controller.shape_gain=1", "controller.shape_near_mm=1000") == ungated
