@@ -318,7 +318,6 @@ class ControllerConfig:
     damping: float = spec(1e-3, gt=0, le=1e3, why="ε_d of the damped pseudo-inverse (scaled, dimensionless)")
     shape_gain: float = spec(0.0, ge=0, le=10.0, why="x K on the null-space step that brings the ends to the target's end poses "
                              "(only when those are known: simulated targets); 0: off")
-    shape_near_mm: float = spec(0.0, ge=0, le=1e4, unit="mm", why="the null-space step only below this mean marker error (0: at any error)")
     translation_gain: float = spec(20.0, gt=0, le=1000.0, unit="1/s", why="K_t; K_t dt_s <= 1")
     rotation_gain: float = spec(20.0, gt=0, le=1000.0, unit="1/s", why="K_a; K_a dt_s <= 1")
     dt_s: float = spec(0.01, ge=1e-4, le=1.0, unit="s", why="control period")

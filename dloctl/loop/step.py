@@ -250,10 +250,8 @@ class ShapeStep:
         increments (None without J_end)."""
         c = self.c
         law = shape_step(jac, eps, gain, c.damping)
-        if c.shape_gain > 0 and self.target_poses and jac.J_end is not None and (c.shape_near_mm <= 0 or st.mean < c.shape_near_mm):
+        if c.shape_gain > 0 and self.target_poses and jac.J_end is not None:
             # the whole shape: what the markers leave free brings the ends towards the target's end poses
-            # (with shape_near_mm only once the markers are that close: far from the target a large motion
-            # in the free directions snapped trials through)
             e_u = np.concatenate([np.concatenate([t.p - g.p, log_so3(t.R @ g.R.T)])
                                   for g, t in zip(grippers, self.target_poses, strict=True)])  # per arm, as grippers
             law = LawStep(law.step + null_space_step(jac, self.arms, e_u, gain * c.shape_gain), law.gain_pinv, law.sigmas)
