@@ -10,8 +10,8 @@ and object: trials below 1 mm, failed (> 3 mm), the mean cosine of predicted vs 
 the median time to 1 mm, and the divergence-guard and slip stops. The reference is the ``baseline`` case
 (the uniform x2 stiffness error alone) measured in the same run. Goals (checked and printed): every
 single-error case >= 34/35 below 1 mm and none failed; ``combined`` >= 32/35; mean cosine >= 0.95.
-Writes benchmarks/results/robustness.json (the entries of objects not run this time are kept when they
-were measured with the same overrides) and prints the table as Markdown (the README's).
+Writes benchmarks/results/robustness.json (the (case, object) entries not measured this time are kept
+when they were measured with the same overrides) and prints the table as Markdown (the README's).
 """
 
 from __future__ import annotations
@@ -120,11 +120,15 @@ def main() -> int:
     print(f"\ngoals (>= {GOAL_SINGLE}/35 and none failed per error, combined >= {GOAL_COMBINED}/35, cosine >= {GOAL_COSINE}): "
           + ("all met" if not missed else f"missed for {', '.join(missed)}"))
     RESULTS.parent.mkdir(exist_ok=True)
-    # the objects not run now keep their entries (measured with the same overrides; else replaced)
-    old = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    if old.get("overrides") == overrides:
-        table = {**{k: v for k, v in old.get("cases", {}).items() if k.split("/")[1] not in objects}, **table}
-        goals = {**{k: v for k, v in old.get("goals", {}).items() if k.split("/")[1] not in objects}, **goals}
+    # the (case, object) entries not measured now are kept when they were measured with the same overrides
+    try:
+        old = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    except (OSError, ValueError) as err:
+        print(f"{RESULTS}: earlier results not kept ({err})")
+        old = {}
+    if isinstance(old, dict) and old.get("overrides") == overrides:
+        table = {**{k: v for k, v in old.get("cases", {}).items() if k not in table}, **table}
+        goals = {**{k: v for k, v in old.get("goals", {}).items() if k not in goals}, **goals}
     RESULTS.write_text(json.dumps({"overrides": overrides, "cases": table, "goals": goals}, indent=1))
     return 0
 

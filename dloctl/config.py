@@ -209,8 +209,9 @@ class TaskConfig:
     tolerance_mm: float = spec(1.0, gt=0, le=1000.0, unit="mm")
     window: int = spec(10, ge=1, le=100000, why="iterations the mean error must stay below tolerance")
     # with the null-space step on (controller.shape_gain > 0) and the target's end poses known, a trial
-    # converges once the markers have and the grippers are this close to those poses (or their distance
-    # has stalled for stall_s): the rest of the shape follows the ends (README, "The whole shape")
+    # converges once the markers have and the grippers' positions are this close to those poses' (or that
+    # distance has stalled for stall_s; orientations are not judged): the rest of the shape follows the
+    # ends (README, "The whole shape")
     end_tolerance_mm: float = spec(2.0, gt=0, le=1000.0, unit="mm", why="the grippers' distance to the target's end poses to converge (shape_gain > 0)")
     timeout_s: float = spec(30.0, gt=0, le=DAY_S, unit="s", why="simulated (or wall) seconds")
     max_iterations: int = spec(5000, ge=1, le=100_000_000)

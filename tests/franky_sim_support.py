@@ -96,7 +96,7 @@ class SimServer:
     log: list[str] = field(default_factory=list)
 
     def send(self, line: str) -> str:
-        """One control line (``reflex I NAME``, ``rate I X``, ``version N``, ``limits I``, ``vanish``,
+        """One control line (``reflex I NAME``, ``rate I X`` / ``rate I off``, ``version N``, ``limits I``, ``vanish``,
         ``quit``); returns the server's answer (``OK`` and, for ``limits``, its JSON)."""
         assert self.proc.stdin is not None
         self.proc.stdin.write(line + "\n")

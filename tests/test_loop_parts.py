@@ -194,16 +194,34 @@ def test_with_an_end_tolerance_convergence_waits_for_the_ends_or_their_stall() -
     assert verdicts[:-1] == [""] * (len(verdicts) - 1) and verdicts[-1] == ProgressMonitor.CONVERGED
     assert not m.ends_stalled
     m = ProgressMonitor(1.0, 3, 5.0, 0.02, 0.0, end_tolerance_mm=2.0)
-    verdicts = [m.observe(0.5, 0.01 * k, False, 6.0) for k in range(600)]  # ends stuck at 6 mm
+    verdicts = [m.observe(0.5, 0.01 * k, False, 6.0) for k in range(600)]  # ends stuck at 6 mm from t = 0
     first = verdicts.index(ProgressMonitor.CONVERGED)
-    assert m.ends_stalled and 0.01 * first == pytest.approx(5.0 + 0.03, abs=0.02)
-    assert ProgressMonitor.STALLED not in verdicts
+    assert m.ends_stalled and 0.01 * first == pytest.approx(5.01, abs=1e-9)  # the first cycle more than stall_s later
+    # the markers hovering at the tolerance (one cycle above it every 2 s) do not hold the ends' stall clock back
+    m = ProgressMonitor(1.0, 10, 5.0, 0.02, 0.0, end_tolerance_mm=2.0)
+    verdicts = [m.observe(1.05 if k % 200 == 150 else 0.9, 0.01 * k, False, 6.0) for k in range(3000)]
+    assert ProgressMonitor.CONVERGED in verdicts and m.ends_stalled
+    # while the loop waits for the ends the markers' own stall clock does not run: leaving the tolerance
+    # after 6 s of waiting is not a stall
+    m = ProgressMonitor(1.0, 3, 5.0, 0.02, 0.0, end_tolerance_mm=2.0)
+    t = 0.0
+    for e in np.linspace(8.0, 2.5, 600):
+        assert m.observe(0.5, t, False, float(e)) == ""
+        t += 0.01
+    assert m.waiting_for_ends
+    assert m.observe(1.5, t, False, 2.4) == "" and not m.waiting_for_ends
     mon = _monitor()
     within = mon.progress(ProgressMonitor.CONVERGED, 0.5, 1.5, False).end
     assert within is not None and within.reason.endswith("and the ends within 2 mm of the target's end poses (1.50 mm)")
     stuck = mon.progress(ProgressMonitor.CONVERGED, 0.5, 6.0, True).end
     assert stuck is not None and stuck.status == STATUS_CONVERGED and "the ends 6.00 mm from the target's end poses" in stuck.reason
     assert mon.progress(ProgressMonitor.CONVERGED, 0.5).end.reason == "mean error below 1.0 mm for 10 iterations"  # type: ignore[union-attr]
+    # a limit while the loop waits for the ends: converged (the markers are there), saying where the ends were
+    late = mon.limit(10, 31.0, 0.6, True, 4.25).end
+    assert late is not None and late.status == STATUS_CONVERGED and not mon.limit(10, 31.0, 0.6, True, 4.25).may_return
+    assert late.reason.startswith("mean error below 1.0 mm for 10 iterations; the ends 4.25 mm from the target's end poses at the timeout")
+    early = mon.limit(10, 31.0, 0.6).end
+    assert early is not None and early.status == STATUS_NOT_CONVERGED
 
 
 # ---------------------------------------------------------------------------------------------- hold policy

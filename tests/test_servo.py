@@ -93,7 +93,7 @@ def test_an_object_that_drifts_while_probed_gives_its_drift_to_the_time_column_n
     A, ref, y0 = _plant(2)
     rng = np.random.default_rng(7)
     v = rng.normal(size=A.shape[0])
-    v *= 0.005 / np.sqrt(np.mean(v.reshape(-1, 3) ** 2 * 3))  # rms 5 mm/s per marker
+    v *= 0.005 / np.sqrt(sum(float(v[3 * j:3 * j + 3] @ v[3 * j:3 * j + 3]) for j in range(4)) / 4)  # rms over the 4 markers' speeds: 5 mm/s
     def probe(max_drift_mm_s: float) -> tuple[MeasuredServo, list[str]]:
         servo = MeasuredServo(ServoConfig(law=ServoLaw.gripper, enabled=True, update_m=1.0, max_drift_mm_s=max_drift_mm_s), 2, 4, L)
         grippers, events = list(ref), []
@@ -122,6 +122,21 @@ def test_an_object_that_drifts_while_probed_gives_its_drift_to_the_time_column_n
     sol, *_ = np.linalg.lstsq((U - U.mean(0)) / servo.su, Y - Y.mean(0), rcond=None)
     off = np.linalg.norm(sol.T / servo.su - A) / np.linalg.norm(A)
     assert off > 0.05, off  # what the time column removes
+
+
+@pytest.mark.parametrize(("arms", "returns"), [(2, [8, 17, 26]), (1, [8, 13])])
+def test_the_probe_plan_returns_to_u0_after_every_eight_poses(arms: int, returns: list[int]) -> None:
+    """The plan: each of the 6 x arms coordinates +δ then −δ (a pair never split), back at u0 (a zero
+    entry, a sample for the time column) after every 8 probe poses and at the end."""
+    servo = MeasuredServo(ServoConfig(law=ServoLaw.gripper, enabled=True), arms, 4 if arms == 2 else 3, L)
+    g = [Pose(np.zeros(3), np.eye(3))] * arms
+    servo._start_probe(g, np.zeros(servo.n_y), 5.0)
+    zero = [k for k, d in enumerate(servo._plan) if not np.any(d)]
+    assert zero == returns and zero[-1] == len(servo._plan) - 1
+    moves = [d for d in servo._plan if np.any(d)]
+    assert len(moves) == 12 * arms
+    for i in range(6 * arms):
+        assert np.array_equal(moves[2 * i], -moves[2 * i + 1]) and np.flatnonzero(moves[2 * i]).tolist() == [i]
 
 
 def test_probing_under_marker_noise_gives_a_jacobian_that_points_the_right_way() -> None:

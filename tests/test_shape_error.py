@@ -170,3 +170,21 @@ def test_a_discrete_rod_against_a_cosserat_shape_of_the_same_clamps() -> None:
     # (the node-wise figures are not asserted here: a DerShape's rows sit at s = 0, (i - 1/2) l, L, so
     # equal row fractions are not equal arclengths against a Cosserat grid; a der_rod trial compares two
     # DerShapes of one discretisation, row for row)
+
+
+@pytest.mark.slow
+def test_the_servo_does_not_probe_while_the_loop_waits_for_the_ends(tmp_path) -> None:
+    """With the null-space step and the servo both on, once the markers have converged the loop waits
+    for the ends: the markers then stand still below tolerance, which the servo's progress test alone
+    would call a stall (it probed there before the shape step told it the loop was waiting). The
+    rubber band seed 24 (measured): the markers below 1 mm at ~6 s, the ends within 2 mm at ~10 s, no probe."""
+    import json
+
+    from loop_helpers import run_trial
+
+    _, s = run_trial(tmp_path, "object=rubber_band", "seed=24", "controller.shape_gain=1", "controller.servo.enabled=true")
+    rows = [json.loads(ln) for ln in (tmp_path / "trace.jsonl").read_text().splitlines() if ln.strip()]
+    first_below = next(i for i, r in enumerate(rows) if r["mean_error_mm"] < 1.0)
+    assert len(rows) - first_below > 150  # it waited more than the servo's 1 s window for the ends (the test could fail)
+    assert s.status == "converged" and "the ends within 2 mm" in s.reason
+    assert s.servo_probes == 0 and all(r["servo"] == "model" for r in rows)

@@ -16,12 +16,14 @@ and it can be *measured*: this module does that, in three modes.
   of tracking; the measured gripper poses and markers at the end of each probe (and at u0) give, by
   least squares with an intercept, the map J_u from the grippers' motion to the markers' motion:
   the object's own Jacobian, whatever its structure. The arms return to u0 after every
-  ``revisit`` probe poses and at the end, and the fit has a time column: y = ȳ + J_u (u − ū) + v (t − t̄),
-  so an object that changes by itself while it is probed (a slip, creep) gives its drift v [m/s] to
-  that column, not to J_u (a ± pair taken 2 ``probe_cycles`` apart would otherwise read v Δt / 2δ as
-  response). A drift above ``max_drift_mm_s`` discards the map (an object that changes by itself,
-  a slip or creep, will not keep the map it had while probed): back to the model's law, whose
-  estimator follows such a change, and the next probe waits twice as long.
+  ``MeasuredServo.REVISIT`` probe poses and at the end, and the fit has a time column:
+  y = ȳ + J_u (u − ū) + v (t − t̄), so an object that changes by itself while it is probed (a slip,
+  creep) gives its drift v [m/s] to that column, not to J_u (the two samples of a ± pair, taken
+  ``probe_cycles`` cycles apart, would otherwise read v Δt / 2δ as response). A drift above
+  ``max_drift_mm_s`` discards the map (an object that changes by itself, a slip or creep, will not
+  keep the map it had while probed): back to the model's law, whose estimator follows such a change,
+  and the next probe waits twice as long. (A response that is not linear over ±δ also reads partly
+  as drift, more with one arm, whose probe is half as long: measured with two arms only.)
 * ``servo``: with ``law=gamma`` (default) the shape step takes eq. (2) with J = J_u G, G = ∂u/∂Γ0 the
   model's end map (:meth:`MeasuredServo.measured_jacobian`), so the law's scaling, fold guard and trust
   region apply; with ``law=gripper`` each cycle Δu = K J_u^† ε (damped pseudo-inverse, scaled
@@ -177,14 +179,16 @@ class MeasuredServo:
         self._u0 = list(grippers)
         self._samples = [(np.zeros(self.n_u), y.copy(), float(self._last[0]))]
         plan: list[np.ndarray] = []
+        moves = 0
         for i in range(self.n_u):
             d = np.zeros(self.n_u)
             d[i] = self.c.probe_m if i % 6 < 3 else self.c.probe_rad
-            plan += [d, -d]
-            if len(plan) % (self.REVISIT + 1) == self.REVISIT and i < self.n_u - 1:
-                plan.append(np.zeros(self.n_u))  # back at u0 for a sample: the time column's support
+            for pose in (d, -d):
+                plan.append(pose)
+                moves += 1
+                if moves % self.REVISIT == 0 and moves < 2 * self.n_u:
+                    plan.append(np.zeros(self.n_u))  # back at u0 for a sample: the time column's support
         self._plan = [*plan, np.zeros(self.n_u)]
-        moves = sum(1 for d in plan if np.any(d))
         self._cycles = 0
         self.event = (f"servo: no progress at {mean_mm:.2f} mm; probing the object's response ({moves} motions of "
                       f"{self.c.probe_m * 1e3:g} mm / {self.c.probe_rad:g} rad), round {self.probes}")
@@ -217,17 +221,15 @@ class MeasuredServo:
         sol, *_ = np.linalg.lstsq(X, Yc, rcond=None)
         self.J = sol[: self.n_u].T / self.su
         v = sol[self.n_u] if sol.shape[0] > self.n_u else np.zeros(self.n_y)
-        self.drift_mm_s = float(np.sqrt(np.mean(v.reshape(-1, 3) ** 2 * 3))) * 1e3  # rms per marker
+        speeds = np.linalg.norm(v.reshape(-1, 3), axis=1)  # each marker's own drift [m/s]
+        self.drift_mm_s = float(np.sqrt(np.mean(speeds**2))) * 1e3  # rms over the markers
         self.mode = SERVO
         self._anchor = None
         if self.drift_mm_s > self.c.max_drift_mm_s:  # the object changes by itself: its map will not hold
-            self.J, self.mode = None, MODEL
-            self.handbacks += 1
-            self._progress.window_s = self.c.window_s * 2.0 ** self.handbacks
-            self._progress.reset(self._last[1], self._last[0])
+            self.J = None
             self.event = (f"servo: the markers drifted {self.drift_mm_s:.2f} mm/s by themselves while probed (above "
-                          f"{self.c.max_drift_mm_s:g}): the object is changing, map discarded; back to the model's law "
-                          f"(next probe after {self._progress.window_s:g} s without progress)")
+                          f"{self.c.max_drift_mm_s:g}): the object is changing, map discarded")
+            self._hand_back()
             return
         s = np.linalg.svd(self._scaled(self.J), compute_uv=False)
         self.event = (f"servo: measured the object's Jacobian from {len(self._samples)} poses (scaled singular values "
@@ -246,12 +248,19 @@ class MeasuredServo:
         self.model_disagreement = rel
         self.event += f" (the model's map differs by {rel:.0%}, cosine {cos:.2f})"
         if rel < self.c.agree_below:
-            self.mode = MODEL
-            self.handbacks += 1
-            self._progress.window_s = self.c.window_s * 2.0 ** self.handbacks
-            self._progress.reset(self._last[1], self._last[0])
-            self.event += (f"; it agrees with the measured one: back to the model's law (next probe after "
-                           f"{self._progress.window_s:g} s without progress)")
+            self.event += "; it agrees with the measured one"
+            self._hand_back()
+
+    def _hand_back(self) -> None:
+        """Back to the model's law after a probe; the next probe waits twice as long for progress (each
+        hand-back doubles the window). Says so at the end of :attr:`event`."""
+        self.mode = MODEL
+        self.handbacks += 1
+        self._progress.window_s = self.c.window_s * 2.0 ** self.handbacks
+        self._progress.reset(self._last[1], self._last[0])
+        more = (f"next probe after {self._progress.window_s:g} s without progress" if self.probes < self.c.max_probes
+                else f"no more probes ({self.c.max_probes} done)")
+        self.event += f"; back to the model's law ({more})"
 
     # ------------------------------------------------------------------ stepping
     def _scaled(self, J: np.ndarray) -> np.ndarray:

@@ -200,8 +200,9 @@ class ProgressMonitor:
     Fed once per cycle with a complete, unheld measurement; :meth:`observe` says what the loop must do.
     With ``end_tolerance_mm`` (the null-space step bringing the ends to known target poses, see
     :meth:`observe`), convergence also waits for the ends: the markers below ``tolerance_mm`` for
-    ``window`` iterations *and* the grippers within ``end_tolerance_mm`` of the target's end poses, or the
-    ends' error stalled (not ``stall_ratio`` lower for ``stall_s``) while the markers are there.
+    ``window`` iterations *and* the grippers' positions within ``end_tolerance_mm`` of the target's end
+    poses, or their distance stalled (not ``stall_ratio`` lower for ``stall_s``, tracked every cycle
+    whatever the markers do) while the markers are there.
     """
 
     CONVERGED, STALLED, RELEASE = "converged", "stalled", "release"
@@ -217,6 +218,11 @@ class ProgressMonitor:
         self.ends_best, self.ends_best_t = math.inf, 0.0
         self.ends_stalled = False  # converged with the ends' error stalled above end_tolerance_mm
 
+    @property
+    def waiting_for_ends(self) -> bool:
+        """The markers have converged (below tolerance for the window) and the ends are still closing in."""
+        return self.below >= self.window
+
     def observe(self, mean_mm: float, t: float, barrier: bool, ends_mm: float = math.nan) -> str:
         """``mean_mm`` measured at active time ``t``; ``barrier``: a fold guard is on and its barrier bent
         this cycle's step; ``ends_mm``: the larger of the grippers' distances to the target's end poses
@@ -225,17 +231,16 @@ class ProgressMonitor:
         if mean_mm < 1.0 and self.time_to_1mm is None:
             self.time_to_1mm = t
         self.below = self.below + 1 if mean_mm < self.tolerance_mm else 0
+        if ends_mm < self.ends_best * (1.0 - self.stall_ratio):  # NaN (not judged): never
+            self.ends_best, self.ends_best_t = ends_mm, t
         if self.below >= self.window:
             if not ends_mm >= self.end_tolerance_mm:  # within it, or not judged (NaN)
                 return self.CONVERGED
-            if ends_mm < self.ends_best * (1.0 - self.stall_ratio):
-                self.ends_best, self.ends_best_t = ends_mm, t
-            elif t - self.ends_best_t > self.stall_s:
+            if t - self.ends_best_t > self.stall_s:
                 self.ends_stalled = True
                 return self.CONVERGED
             self.best_t = t  # the markers are there: their stall clock waits for the ends
             return ""
-        self.ends_best, self.ends_best_t = math.inf, t
         if mean_mm < self.best * (1.0 - self.stall_ratio):
             self.best, self.best_t = mean_mm, t
         elif barrier and 0 < self.fold_release_s < t - self.best_t:

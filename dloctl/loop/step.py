@@ -199,6 +199,8 @@ class ShapeStep:
         if fresh or (jac.J_end is None and servo.c.law == ServoLaw.gamma):
             servo.reset()
             return None
+        if servo.mode == MODEL and st.progress.waiting_for_ends:
+            return None  # the markers have converged and the loop waits for the ends: no stall to probe
         probes = servo.probes
         was_probing = servo.mode == PROBE
         targets = servo.targets(st.clock.active, st.mean, grippers, frame.markers, eps, gain, fold_margin(jac, self.model.length))

@@ -68,8 +68,11 @@ class StopMonitor:
         self.control = control
         self.signals_at_start = signals_at_start
 
-    def limit(self, active_cycles: int, active_s: float, mean_mm: float) -> Decision:
-        """The iteration limit (over ``active_cycles``, unpaused) or the timeout (``active_s`` [s])."""
+    def limit(self, active_cycles: int, active_s: float, mean_mm: float, waiting_for_ends: bool = False,
+              ends_mm: float = math.nan) -> Decision:
+        """The iteration limit (over ``active_cycles``, unpaused) or the timeout (``active_s`` [s]).
+        ``waiting_for_ends``: the markers have converged and the loop waits for the ends (``ends_mm`` from
+        the target's end poses): a limit then ends the trial converged, saying where the ends were."""
         task = self.task
         if active_cycles >= task.max_iterations:
             reason = f"iteration limit {task.max_iterations} reached"
@@ -77,6 +80,9 @@ class StopMonitor:
             reason = f"timeout: {task.timeout_s:.1f} s elapsed with mean error {mean_mm:.3f} mm"
         else:
             return NOTHING
+        if waiting_for_ends:
+            return Decision(End(STATUS_CONVERGED, f"mean error below {task.tolerance_mm} mm for {task.window} iterations; the ends "
+                                                  f"{ends_mm:.2f} mm from the target's end poses at the {reason}"))
         return Decision(End(STATUS_NOT_CONVERGED, reason), may_return=True)
 
     def requested(self) -> End | None:
@@ -121,7 +127,7 @@ class StopMonitor:
             if ends_stalled:
                 why += (f"; the ends {ends_mm:.2f} mm from the target's end poses (above {task.end_tolerance_mm:g} mm), "
                         f"not {task.stall_ratio:.0%} closer for {task.stall_s:g} s")
-            elif ends_mm == ends_mm:
+            elif not math.isnan(ends_mm):
                 why += f" and the ends within {task.end_tolerance_mm:g} mm of the target's end poses ({ends_mm:.2f} mm)"
             return Decision(End(STATUS_CONVERGED, why))
         if verdict == ProgressMonitor.RELEASE:
