@@ -196,7 +196,8 @@ def test_with_an_end_tolerance_convergence_waits_for_the_ends_or_their_stall() -
     m = ProgressMonitor(1.0, 3, 5.0, 0.02, 0.0, end_tolerance_mm=2.0)
     verdicts = [m.observe(0.5, 0.01 * k, False, 6.0) for k in range(600)]  # ends stuck at 6 mm from t = 0
     first = verdicts.index(ProgressMonitor.CONVERGED)
-    assert m.ends_stalled and 0.01 * first == pytest.approx(5.01, abs=1e-9)  # the first cycle more than stall_s later
+    # the ends' clock starts when the markers have converged (cycle 2, t = 0.02 s): the first cycle more than stall_s later
+    assert m.ends_stalled and 0.01 * first == pytest.approx(5.025, abs=0.006)  # (5.02 or 5.03: the strict > on rounded sums)
     # the markers hovering at the tolerance (one cycle above it every 2 s) do not hold the ends' stall clock back
     m = ProgressMonitor(1.0, 10, 5.0, 0.02, 0.0, end_tolerance_mm=2.0)
     verdicts = [m.observe(1.05 if k % 200 == 150 else 0.9, 0.01 * k, False, 6.0) for k in range(3000)]

@@ -201,8 +201,9 @@ class ProgressMonitor:
     With ``end_tolerance_mm`` (the null-space step bringing the ends to known target poses, see
     :meth:`observe`), convergence also waits for the ends: the markers below ``tolerance_mm`` for
     ``window`` iterations *and* the grippers' positions within ``end_tolerance_mm`` of the target's end
-    poses, or their distance stalled (not ``stall_ratio`` lower for ``stall_s``, tracked every cycle
-    whatever the markers do) while the markers are there.
+    poses, or their distance stalled (not ``stall_ratio`` lower for ``stall_s``, on a clock that starts
+    when the markers first converge and then runs every cycle whatever the markers do) while the markers
+    are there.
     """
 
     CONVERGED, STALLED, RELEASE = "converged", "stalled", "release"
@@ -215,7 +216,7 @@ class ProgressMonitor:
         self.below = 0
         self.time_to_1mm: float | None = None
         self.best, self.best_t = math.inf, 0.0
-        self.ends_best, self.ends_best_t = math.inf, 0.0
+        self.ends_best, self.ends_best_t = math.inf, -math.inf  # -inf: the markers have not converged yet
         self.ends_stalled = False  # converged with the ends' error stalled above end_tolerance_mm
 
     @property
@@ -231,8 +232,9 @@ class ProgressMonitor:
         if mean_mm < 1.0 and self.time_to_1mm is None:
             self.time_to_1mm = t
         self.below = self.below + 1 if mean_mm < self.tolerance_mm else 0
-        if ends_mm < self.ends_best * (1.0 - self.stall_ratio):  # NaN (not judged): never
-            self.ends_best, self.ends_best_t = ends_mm, t
+        started = self.ends_best_t > -math.inf  # the ends' clock starts when the markers first converge
+        if (self.below >= self.window and not started) or (started and ends_mm < self.ends_best * (1.0 - self.stall_ratio)):
+            self.ends_best, self.ends_best_t = ends_mm, t  # (NaN, not judged: compares False, never closer)
         if self.below >= self.window:
             if not ends_mm >= self.end_tolerance_mm:  # within it, or not judged (NaN)
                 return self.CONVERGED
