@@ -186,6 +186,7 @@ def test_with_an_end_tolerance_convergence_waits_for_the_ends_or_their_stall() -
     stall_ratio for stall_s (flagged); the markers' own stall clock does not run meanwhile."""
     plain = ProgressMonitor(1.0, 3, 5.0, 0.02, 0.0)
     assert [plain.observe(0.5, 0.01 * k, False, 8.0) for k in range(3)] == ["", "", ProgressMonitor.CONVERGED]
+    assert not plain.waiting_for_ends  # nothing to wait for: the markers' convergence ends the trial
     m = ProgressMonitor(1.0, 3, 5.0, 0.02, 0.0, end_tolerance_mm=2.0)
     t, verdicts = 0.0, []
     for ends in [8.0] * 3 + list(np.linspace(8.0, 2.5, 800)) + [1.9]:  # 8 s of the ends closing in, the markers at 0.5 mm
@@ -197,7 +198,7 @@ def test_with_an_end_tolerance_convergence_waits_for_the_ends_or_their_stall() -
     verdicts = [m.observe(0.5, 0.01 * k, False, 6.0) for k in range(600)]  # ends stuck at 6 mm from t = 0
     first = verdicts.index(ProgressMonitor.CONVERGED)
     # the ends' clock starts when the markers have converged (cycle 2, t = 0.02 s): the first cycle more than stall_s later
-    assert m.ends_stalled and 0.01 * first == pytest.approx(5.025, abs=0.006)  # (5.02 or 5.03: the strict > on rounded sums)
+    assert m.ends_stalled and first == next(k for k in range(600) if 0.01 * k - 0.01 * 2 > 5.0)
     # the markers hovering at the tolerance (one cycle above it every 2 s) do not hold the ends' stall clock back
     m = ProgressMonitor(1.0, 10, 5.0, 0.02, 0.0, end_tolerance_mm=2.0)
     verdicts = [m.observe(1.05 if k % 200 == 150 else 0.9, 0.01 * k, False, 6.0) for k in range(3000)]

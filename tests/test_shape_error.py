@@ -182,9 +182,13 @@ def test_the_servo_does_not_probe_while_the_loop_waits_for_the_ends(tmp_path) ->
 
     from loop_helpers import run_trial
 
+    from dloctl.config import ControllerConfig
+
     _, s = run_trial(tmp_path, "object=rubber_band", "seed=24", "controller.shape_gain=1", "controller.servo.enabled=true")
     rows = [json.loads(ln) for ln in (tmp_path / "trace.jsonl").read_text().splitlines() if ln.strip()]
     first_below = next(i for i, r in enumerate(rows) if r["mean_error_mm"] < 1.0)
-    assert len(rows) - first_below > 150  # it waited more than the servo's 1 s window for the ends (the test could fail)
+    c = ControllerConfig()
+    # it waited longer than the servo's progress window (plus the convergence window) for the ends: the test could fail
+    assert (len(rows) - first_below) * c.dt_s > c.servo.window_s + 10 * c.dt_s
     assert s.status == "converged" and "the ends within 2 mm" in s.reason
     assert s.servo_probes == 0 and all(r["servo"] == "model" for r in rows)

@@ -217,10 +217,9 @@ class MeasuredServo:
         # (dropping the directions below a noise floor estimated from the fit's residual was tried: the
         # residual holds the response's nonlinearity and the object's change during the probes, the floor
         # came out at 1-4 of 12 directions kept, and the heterogeneous battery lost 3 of 10 trials)
-        X = np.column_stack([Uc / self.su, Tc]) if float(np.ptp(T)) > 0 else Uc / self.su
-        sol, *_ = np.linalg.lstsq(X, Yc, rcond=None)
-        self.J = sol[: self.n_u].T / self.su
-        v = sol[self.n_u] if sol.shape[0] > self.n_u else np.zeros(self.n_y)
+        # (the samples' times differ: each pose is tracked probe_cycles >= 1 cycles of active time)
+        sol, *_ = np.linalg.lstsq(np.column_stack([Uc / self.su, Tc]), Yc, rcond=None)
+        self.J, v = sol[: self.n_u].T / self.su, sol[self.n_u]
         speeds = np.linalg.norm(v.reshape(-1, 3), axis=1)  # each marker's own drift [m/s]
         self.drift_mm_s = float(np.sqrt(np.mean(speeds**2))) * 1e3  # rms over the markers
         self.mode = SERVO

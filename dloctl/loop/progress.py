@@ -216,13 +216,15 @@ class ProgressMonitor:
         self.below = 0
         self.time_to_1mm: float | None = None
         self.best, self.best_t = math.inf, 0.0
+        self.ends_mm = math.nan  # the last observed distance of the ends [mm] (NaN: not judged)
         self.ends_best, self.ends_best_t = math.inf, -math.inf  # -inf: the markers have not converged yet
         self.ends_stalled = False  # converged with the ends' error stalled above end_tolerance_mm
 
     @property
     def waiting_for_ends(self) -> bool:
-        """The markers have converged (below tolerance for the window) and the ends are still closing in."""
-        return self.below >= self.window
+        """The ends are judged, the markers have converged (below tolerance for the window) and the loop
+        waits for the ends (False without an end tolerance: the markers' convergence ends the trial)."""
+        return self.below >= self.window and not math.isnan(self.end_tolerance_mm)
 
     def observe(self, mean_mm: float, t: float, barrier: bool, ends_mm: float = math.nan) -> str:
         """``mean_mm`` measured at active time ``t``; ``barrier``: a fold guard is on and its barrier bent
@@ -232,6 +234,7 @@ class ProgressMonitor:
         if mean_mm < 1.0 and self.time_to_1mm is None:
             self.time_to_1mm = t
         self.below = self.below + 1 if mean_mm < self.tolerance_mm else 0
+        self.ends_mm = ends_mm
         started = self.ends_best_t > -math.inf  # the ends' clock starts when the markers first converge
         if (self.below >= self.window and not started) or (started and ends_mm < self.ends_best * (1.0 - self.stall_ratio)):
             self.ends_best, self.ends_best_t = ends_mm, t  # (NaN, not judged: compares False, never closer)

@@ -408,8 +408,8 @@ class Trial:
         """The limits (which wait while the arms return to the best poses to end there), then the
         operator's requests."""
         if not st.retreat_end:
-            waiting = st.progress.waiting_for_ends and self._judges_ends
-            end = self._apply(st, self.monitor.limit(st.clock.active_cycles, st.clock.active, st.mean, waiting, st.ends_mm))
+            p = st.progress
+            end = self._apply(st, self.monitor.limit(st.clock.active_cycles, st.clock.active, st.mean, p.waiting_for_ends, p.ends_mm))
             if end is not None:
                 return end
         return self.monitor.requested()
@@ -590,9 +590,9 @@ class Trial:
                 return None
             if (end := self._apply(st, decision)) is not None:
                 return end
-        st.ends_mm = ends_distance_mm(seen.grippers, self.target_poses) if self._judges_ends else math.nan
-        verdict = st.progress.observe(st.mean, st.clock.active, done.step.fold_barrier, st.ends_mm)
-        return self._apply(st, self.monitor.progress(verdict, st.mean, st.ends_mm, st.progress.ends_stalled))
+        ends_mm = ends_distance_mm(seen.grippers, self.target_poses) if self._judges_ends else math.nan
+        verdict = st.progress.observe(st.mean, st.clock.active, done.step.fold_barrier, ends_mm)
+        return self._apply(st, self.monitor.progress(verdict, st.mean, ends_mm, st.progress.ends_stalled))
 
     def _retreat_step(self, st: LoopState, grippers: list[Pose]) -> End | None:
         """A retreat's cycle: on to the next waypoint; once back (or out of time), end the trial if the

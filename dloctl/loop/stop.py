@@ -81,9 +81,12 @@ class StopMonitor:
         else:
             return NOTHING
         if waiting_for_ends:
-            return Decision(End(STATUS_CONVERGED, f"mean error below {task.tolerance_mm} mm for {task.window} iterations; the ends "
-                                                  f"{ends_mm:.2f} mm from the target's end poses at the {reason}"))
+            return Decision(End(STATUS_CONVERGED, f"{self._markers_converged()}; the ends {ends_mm:.2f} mm from the target's end poses "
+                                                  f"at the {reason}"))
         return Decision(End(STATUS_NOT_CONVERGED, reason), may_return=True)
+
+    def _markers_converged(self) -> str:
+        return f"mean error below {self.task.tolerance_mm} mm for {self.task.window} iterations"
 
     def requested(self) -> End | None:
         """An interrupt or a safe stop requested since the trial started, else None."""
@@ -123,7 +126,7 @@ class StopMonitor:
         distance to the target's end poses (NaN: not judged), ``ends_stalled`` whether it stalled."""
         task = self.task
         if verdict == ProgressMonitor.CONVERGED:
-            why = f"mean error below {task.tolerance_mm} mm for {task.window} iterations"
+            why = self._markers_converged()
             if ends_stalled:
                 why += (f"; the ends {ends_mm:.2f} mm from the target's end poses (above {task.end_tolerance_mm:g} mm), "
                         f"not {task.stall_ratio:.0%} closer for {task.stall_s:g} s")
