@@ -263,8 +263,14 @@ def test_a_success_rate_below_the_thresholds_warns_then_stops(sim: SimServer, ro
         # the injected rate jumps (a real one falls by at most 0.01 a tick): the plugin takes a fall that fast for
         # a new motion's window (FrankaRobot._read) and judges it once that window is full again
         sim.send("rate 0 0.9")
-        drive_for(robot, v, 0.12)
-        assert any("arm 0" in w and "0.900" in w for w in robot.status()["warnings"])  # type: ignore[attr-defined]
+        sim.send("rate 1 0.93")
+        drive_for(robot, v, 0.25)
+        warned = robot.status()["warnings"]  # type: ignore[attr-defined]
+        assert any("arm 0" in w and "0.900" in w for w in warned) and any("arm 1" in w and "0.930" in w for w in warned), warned
+        # one line per arm for a rate that stays low, not one per cycle (two arms' lines alternating passed the
+        # old check against the last line: ~25 lines here, and a trial on a loaded host logged two a cycle
+        # until a pipe nobody read filled and blocked its loop)
+        assert len(warned) == 2, warned
         assert robot.fault is None  # type: ignore[attr-defined]
         sim.send("rate 0 0.5")
         with pytest.raises(HardwareError, match=r"arm 0 .*control_command_success_rate 0\.500 below 0\.8"):

@@ -456,7 +456,7 @@ def test_the_lines_not_run_here_are_the_ones_other_tests_run():
     the ones tests/test_install.py performs (`pip install .` then `pip install -e '.[dev]'`)."""
     not_run = [ln.text for ln in BASH_LINES if skip_reason(ln) is not None]
     assert "pip install ." in not_run and "pip install -e '.[dev]'" in not_run and "python -m pytest -n 2 -q -m 'not twin'" in not_run \
-        and "python -m pytest -q -m 'twin and not twin_biarm'" in not_run, not_run
+        and "python -m pytest -q -m twin" in not_run, not_run
     assert all(skip_reason(ln) is None for ln in BASH_LINES if ln.text.startswith("dloctl "))  # every dloctl line is run
 
 

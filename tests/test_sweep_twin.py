@@ -100,7 +100,6 @@ def test_a_sweep_without_real_time_trials_has_no_real_time_table(tmp_path: Path)
 
 
 @pytest.mark.twin
-@pytest.mark.twin_biarm  # opt-in (-m twin_biarm): the same seed-6 bi-arm trial as test_twin_run's (README)
 @pytest.mark.xdist_group("realtime")
 @pytest.mark.slow
 def test_battery_hil_runs_a_trial_on_the_hardware_path_against_its_twin(tmp_path: Path) -> None:

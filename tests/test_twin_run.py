@@ -34,11 +34,19 @@ RUN_LIMITS = ["task.timeout_s=300", "task.stall_s=60", "task.max_iterations=3000
 
 
 def run_against(twin: TwinProcess, run_dir: Path, *extra: str, wait: bool = True) -> subprocess.Popen[str]:
+    """``dloctl run`` against the twin, its output in ``<run_dir>.out`` (a file, not a pipe: a pipe nobody
+    reads fills at 64 KB and blocks the run's next log line, the loop with it)."""
     cmd = [sys.executable, "-m", "dloctl.cli", "run", *twin.info["overrides"], *RUN_LIMITS, f"hydra.run.dir={run_dir}", *extra]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    with output_of(run_dir).open("w") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True)
     if wait:
         proc.wait(timeout=600)
     return proc
+
+
+def output_of(run_dir: Path) -> Path:
+    return run_dir.with_name(run_dir.name + ".out")
 
 
 def run_and_send(twin: TwinProcess, run_dir: Path, line: str, timeout_s: float) -> subprocess.Popen[str]:
@@ -71,7 +79,7 @@ def robot_speed_ratio(rows: list[dict]) -> float:
 def test_single_arm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None:
     with running_twin(["object=steel_cable", "task=single_arm", "seed=1"], tmp_path / "twin") as twin:
         proc = run_against(twin, tmp_path / "run")
-    out = proc.stdout.read() if proc.stdout else ""
+    out = output_of(tmp_path / "run").read_text()
     s = summary(tmp_path / "run")
     assert proc.returncode == 0 and s["status"] == "converged", (s["reason"], out[-2000:])
     assert s["final_mean_error_mm"] < 1.0 and s["initial_mean_error_mm"] > 20.0 and s["clock"] == "realtime"
@@ -84,7 +92,6 @@ def test_single_arm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) ->
 
 
 @pytest.mark.slow
-@pytest.mark.twin_biarm  # opt-in (-m twin_biarm): the s = L arm's joint-velocity reflex in full-suite runs (README)
 def test_biarm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None:
     # seed 6: a target whose approach crosses no fold (in simulation that trial never needs the fold guard);
     # seed 3's does (docs/twin.md, "Seed 3: a target beyond a fold"): it converges when franky-sim keeps up, it
@@ -92,7 +99,7 @@ def test_biarm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None
     with running_twin(["object=steel_cable", "task=biarm", "seed=6"], tmp_path / "twin") as twin:
         proc = run_against(twin, tmp_path / "run")
     s = summary(tmp_path / "run")
-    assert proc.returncode == 0 and s["status"] == "converged", s["reason"]
+    assert proc.returncode == 0 and s["status"] == "converged", (s["reason"], [line for line in twin.lines if "FR3 joint limit" in line])
     assert s["final_mean_error_mm"] < 1.0 and s["initial_mean_error_mm"] > 20.0
     rows = trace(tmp_path / "run")
     assert all(len(r["wrenches"]) == 2 for r in rows[-10:])

@@ -101,7 +101,7 @@ class SimArms:
         self._sim, self._server = sim, server
         self.hosts = [rs.hostname for rs in server.robot_servers]
         for i, rs in enumerate(server.robot_servers):
-            self.sides.append(RobotSide(rs, functools.partial(self._reflex_now, i)))
+            self.sides.append(RobotSide(rs, functools.partial(self._limit_reflex, i)))
             self._patch_state(i, rs)
         sim.register_pre_step_callback(self._tick)
         server.run_async()
@@ -211,6 +211,14 @@ class SimArms:
         if name not in ERROR_NAMES:
             raise HardwareError(f"twin: {name!r} is not a libfranka error name; e.g. {ERROR_NAMES[19]}")
         self._between_ticks(lambda: self._reflex_now(i, name))
+
+    def _limit_reflex(self, i: int, name: str) -> None:
+        """In the server's thread: arm i's commanded trajectory left an FR3 joint limit (dloctl.twin.fr3):
+        say which and how on stdout, then raise the reflex."""
+        side = self.sides[i]
+        t, _, k, value, limit = side.violations[-1]
+        print(f"twin: arm {i} FR3 joint limit: {name} at tick {t} (joint {k + 1}: {value:.4g} vs {limit:.4g}); {side.context}", flush=True)
+        self._reflex_now(i, name)
 
     def _reflex_now(self, i: int, name: str) -> None:
         """In the server's thread: arm i reports the reflex ``name`` and aborts its running motion."""

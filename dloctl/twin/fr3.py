@@ -19,8 +19,10 @@ module's own copy on purpose: the robot's limits are not the plugin's, and a tes
 How the commanded joint trajectory is judged: franky-sim resolves a Cartesian velocity command to joint
 velocities dq_c (its damped pseudo-inverse) every tick; the robot's check differentiates dq_c over the
 1 ms tick (acceleration, jerk) and integrates it (position). A tick without a new command is
-extrapolated at constant acceleration, as the FCI does for a lost packet (libfranka docs, "Under the
-hood"), so a late client is not mistaken for a discontinuity.
+extrapolated at constant acceleration, as the FCI does for a lost packet (libfranka's rate_limiting.h,
+``kTolNumberPacketsLost``: "When a packet is lost, FCI assumes a constant acceleration model"), so a late
+client is not mistaken for a discontinuity; the acceleration is that of the client's last two received
+commands (over the ticks between them).
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ _VEL_UPPER_END = np.array([2.75010, 1.79180, 2.90650, -0.1458, 2.81010, 4.52050,
 _VEL_LOWER_END = np.array([-2.750100, -1.791800, -2.906500, -3.048100, -2.810100, 0.54092, -3.019600])
 
 
+HISTORY_TICKS = 30  # judged ticks kept to explain a violation
 GAP_SETTLE_TICKS = 3  # received ticks after a lost packet before accelerations and jerks are judged again
 
 
@@ -105,6 +108,9 @@ class RobotSide:
         self._motion = 0
         self._dq_c: np.ndarray | None = None  # the joint velocities the robot was commanded this tick
         self._ticks = 0
+        # the last HISTORY_TICKS judged ticks (tick, received, dq_c, lower, upper): what led to a violation
+        self._history: deque[tuple[int, bool, np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=HISTORY_TICKS)
+        self.context = ""  # the history of the joint behind the latest violation (:meth:`explain`)
         self._reset_trajectory()
         original_udp = rs._handle_udp_command
         robot = rs.robot
@@ -126,6 +132,11 @@ class RobotSide:
         self._v: np.ndarray | None = None
         self._a = np.zeros(7)
         self._q = np.zeros(7)
+        # the client's own trajectory: its last received command, the tick it came, and the acceleration
+        # between its last two received commands (what a lost packet is extrapolated with)
+        self._v_rx = np.zeros(7)
+        self._rx_tick = 0
+        self._a_rx = np.zeros(7)
 
     def tick(self) -> None:
         """Advance one tick: the success-rate window, then the limit check of this tick's command."""
@@ -156,11 +167,18 @@ class RobotSide:
         if self._v is None:  # the motion's first command: it starts from rest where the arm is
             self._q = np.asarray(self.rs.robot.inner_state.q, dtype=float).copy()
             v_prev, a_prev = np.zeros(7), np.zeros(7)
+            self._v_rx, self._rx_tick, self._a_rx = np.zeros(7), self._ticks - 1, np.zeros(7)
         else:
             v_prev, a_prev = self._v, self._a
         if not received:
-            dq_c = v_prev + a_prev * TICK_S  # a lost packet: the FCI extrapolates at constant acceleration
+            # a lost packet: the FCI extrapolates at constant acceleration — the acceleration of the client's
+            # commands, not the difference between an extrapolated tick and the command after it (that jump,
+            # extrapolated over a second gap, ran away: 0.3 rad/s a tick, a false velocity reflex)
+            dq_c = v_prev + self._a_rx * TICK_S
             self._gap = GAP_SETTLE_TICKS
+        else:
+            self._a_rx = (dq_c - self._v_rx) / (max(1, self._ticks - self._rx_tick) * TICK_S)
+            self._v_rx, self._rx_tick = dq_c, self._ticks
         a = (dq_c - v_prev) / TICK_S
         j = (a - a_prev) / TICK_S
         skip = self._gap > 0
@@ -182,6 +200,7 @@ class RobotSide:
             self.peak["acceleration"] = max(self.peak["acceleration"], float(np.max(np.abs(a) / np.asarray(FR3.ddq_max))))
             self.peak["jerk"] = max(self.peak["jerk"], float(np.max(np.abs(j) / np.asarray(FR3.dddq_max))))
         self._v, self._a, self._q = dq_c, a, q
+        self._history.append((self._ticks, received, dq_c, lower, upper))
         for kind, excess, value in tests:
             bad = np.flatnonzero(excess > 0.0)
             if bad.size:
@@ -189,6 +208,7 @@ class RobotSide:
                 limit = {"position": FR3.q_max[k] if value[k] > 0 else FR3.q_min[k], "velocity": upper[k] if value[k] > 0 else lower[k],
                          "acceleration": FR3.ddq_max[k], "jerk": FR3.dddq_max[k]}[kind]
                 self.violations.append((self._ticks, names[kind], k, float(value[k]), float(limit)))
+                self.context = self.explain(k)
                 if self.enforce_limits:
                     self._reset_trajectory()
                     self.on_reflex(names[kind])
@@ -208,6 +228,15 @@ class RobotSide:
         if int(self.rs.current_motion_id) and self._window_started:
             return {}
         return {"O_dP_EE_c": (0.0,) * 6, "O_ddP_EE_c": (0.0,) * 6, "delbow_c": (0.0, 0.0), "ddelbow_c": (0.0, 0.0)}
+
+    def explain(self, k: int) -> str:
+        """Joint k (0-6) over the last judged ticks: per tick whether a command arrived (R) or the FCI
+        extrapolated (x), and the commanded velocity against its limits [rad/s]."""
+        rows = list(self._history)
+        flags = "".join("R" if r else "x" for _, r, _, _, _ in rows)
+        dq = " ".join(f"{d[k]:+.3f}" for _, _, d, _, _ in rows[-10:])
+        _, _, _, lo, up = rows[-1]
+        return f"joint {k + 1}, ticks {rows[0][0]}-{rows[-1][0]}: {flags}; dq_c of the last 10 {dq} (limits {lo[k]:+.3f} / {up[k]:+.3f})"
 
     def describe(self) -> str:
         """The violations so far, one per line (joint numbers 1-7, as Franka counts them)."""

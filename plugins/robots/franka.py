@@ -90,6 +90,9 @@ ROTATION_TOL = 1e-6  # |R^T R - I| and |det R - 1| for a configured matrix (a do
 # motion has run 100 ticks. It is judged only after that (robot time, 1 ms per state packet).
 SUCCESS_WINDOW_TICKS = 100
 _TICK_S = 0.001  # the FR3's control tick [s]
+RATE_WARN_STEP = 0.05  # a success-rate warning again only when the rate has fallen this much below the last one's ...
+RATE_RECOVERED = 0.02  # ... or after it rose this far above the warning level
+MAX_WARNINGS = 20  # the newest warnings kept (status()["warnings"]; every one goes to the log)
 SUCCESS_WINDOW_S = SUCCESS_WINDOW_TICKS * _TICK_S
 _RECOVERY_RETRIES = 10  # recover(): attempts after the first while an arm is not idle yet ...
 _RECOVERY_WAIT_S = 0.1  # ... this far apart [s]
@@ -427,6 +430,7 @@ class _Arm:
     smooth: float = 1.0  # the relative acceleration factor that gives the configured limits back (1/k, _configure)
     brake: tuple[float, float] = (1.0, 1.0)  # the last command's brake (acceleration, jerk factor), for stop()
     twist: np.ndarray = field(default_factory=lambda: np.zeros(6))  # the last EE twist sent (O) [m/s, rad/s]
+    warned_rate: float = math.nan  # the rate of this arm's last success-rate warning (NaN: none since it recovered)
 
 
 class FrankaRobot:
@@ -615,10 +619,17 @@ class FrankaRobot:
             if arm.success_rate < self.config.success_rate_stop:
                 self._halt(f"{self._where(arm)}: control_command_success_rate {arm.success_rate:.3f} below {self.config.success_rate_stop} "
                            "(network or real-time trouble); both arms stopped")
-            msg = f"{self._where(arm)}: control_command_success_rate {arm.success_rate:.3f} below {self.config.success_rate_warn}"
-            if not self.warnings or self.warnings[-1] != msg:
+            # one line when the rate falls below the warning level, another only when it falls on by
+            # RATE_WARN_STEP; none again until it has recovered by RATE_RECOVERED (a line per cycle filled
+            # the log and the trace, and blocked the loop on a pipe nobody read)
+            if math.isnan(arm.warned_rate) or arm.success_rate <= arm.warned_rate - RATE_WARN_STEP:
+                arm.warned_rate = arm.success_rate
+                msg = f"{self._where(arm)}: control_command_success_rate {arm.success_rate:.3f} below {self.config.success_rate_warn}"
                 self.warnings.append(msg)
+                del self.warnings[:-MAX_WARNINGS]
                 log.warning(msg)
+        elif window_full and arm.success_rate >= min(1.0, self.config.success_rate_warn + RATE_RECOVERED):
+            arm.warned_rate = math.nan
 
     def raw_state(self, i: int) -> Any:
         """Arm i's (in :meth:`grippers` order) current ``franky.RobotState``, for diagnostics and tests."""
@@ -675,7 +686,7 @@ class FrankaRobot:
 
     def status(self) -> dict[str, Any]:
         """What the trace/TUI may record: each arm's control_command_success_rate, robot time [s],
-        the fault (or None), the success-rate warnings so far, and the skew between the arms' last
+        the fault (or None), the newest success-rate warnings (up to MAX_WARNINGS), and the skew between the arms' last
         commands (the second arm's move went out this long after the first's) [ms] (NaN: one arm)."""
         t = self.command_times_s
         skew = float(np.ptp(t)) * 1e3 if len(t) > 1 and np.all(np.isfinite(t)) else math.nan
