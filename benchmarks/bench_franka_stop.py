@@ -9,7 +9,8 @@ reached zero, when the EE was within 0.1 mm of where it rests, and the distance 
 emulator (franky-sim 1.0.4 + dloctl.twin.fr3) aborts any stop that breaks the FR3's joint limits.
 
 ``--watchdog-periods`` sets the plugin's ``watchdog_periods`` (default: the plugin's own), the hold before
-the watchdog's brake.
+the watchdog's brake. Every run starts from franky-sim's start pose (arm 0 is driven back there first,
+within 0.2 mm): the brake is joint-limited, so how far it reaches depends on the pose.
 
 Run: ``python benchmarks/bench_franka_stop.py [--runs 3] [--speed 0.1] [--factors 0.2,1] [--watchdog-periods 3] [--how watchdog,stop]``.
 """
@@ -25,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from franky_sim_support import ARM_SPACING_M, measure_stop, start_sim  # noqa: E402  # the tests' franky-sim fixture
+from franky_sim_support import ARM_SPACING_M, _ee_state, measure_stop, return_to, start_sim  # noqa: E402  # the tests' franky-sim fixture
 
 from dloctl import registry  # noqa: E402
 from dloctl.conformance import scene_context  # noqa: E402
@@ -41,6 +42,7 @@ def main() -> None:
     args = ap.parse_args()
     hold = {} if args.watchdog_periods is None else {"watchdog_periods": args.watchdog_periods}
     server = start_sim(2)
+    home = None
     try:
         for factor in (float(f) for f in args.factors.split(",")):
             params = {"realtime": "ignore", **hold, "arms": [
@@ -50,6 +52,9 @@ def main() -> None:
                 for run in range(args.runs):
                     robot: Any = registry.build("robot", "franka", params, scene_context(2)[0])
                     robot.open()
+                    if home is None:
+                        home = _ee_state(robot, 0)[1]
+                    return_to(robot, home)  # every run from franky-sim's start pose: the brake's reach depends on the pose
                     if run == 0 and how == "watchdog":
                         print(f"watchdog_periods: hold {robot.watchdog_s * 1e3:.0f} ms before the brake", flush=True)
                     try:

@@ -228,6 +228,33 @@ def measure_stop(robot: Any, twists: Any, how: str, arm: int = 0, timeout_s: flo
     return StopMeasurement(speed, zero - t_last, rest - t_last, float(np.linalg.norm(p_end - p_last)))
 
 
+def return_to(robot: Any, p_goal: Any, arm: int = 0, tol_m: float = 2e-4, speed_m_s: float = 0.05, dt_s: float = 0.01,
+              timeout_s: float = 60.0) -> None:
+    """Drive arm ``arm``'s EE back to ``p_goal`` (its base frame, as :func:`_ee_state` reads it) with
+    translational twists (a proportional step, at most ``speed_m_s``), until within ``tol_m``; then let the
+    watchdog bring it to rest. Benchmarks use it so that every measurement starts from the same pose (the
+    brake is joint-limited, so its distance depends on the pose). The arm's base frame must be the world's
+    (no ``base_pose``), as for arm 0 in the benchmarks."""
+    deadline = time.monotonic() + timeout_s
+    n_arms = len(robot.grippers())
+    while time.monotonic() < deadline:
+        t0 = time.perf_counter()
+        robot.grippers()
+        _, p, _ = _ee_state(robot, arm)
+        err = np.asarray(p_goal, dtype=float) - p
+        if float(np.linalg.norm(err)) < tol_m:
+            break
+        v = err * 5.0
+        n = float(np.linalg.norm(v))
+        tw = np.zeros((n_arms, 6))
+        tw[arm, :3] = v * min(1.0, speed_m_s / n) if n > 0 else v
+        robot.command(tw, dt_s)
+        time.sleep(max(0.0, dt_s - (time.perf_counter() - t0)))
+    else:
+        raise AssertionError(f"arm {arm} did not return to {p_goal} within {timeout_s} s")
+    time.sleep(0.5)
+
+
 # ---------------------------------------------------------------------------------------- the server process
 def _serve(hosts: list[str], enforce_limits: bool = True) -> None:  # pragma: no cover - runs in the subprocess
     import struct

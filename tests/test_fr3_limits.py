@@ -117,11 +117,11 @@ def test_a_reflex_past_the_wire_orders_index_23_reaches_libfranka_by_its_name(si
 def test_the_arm_brakes_at_the_fr3s_deceleration_when_commands_stop(sim: SimServer, factor: float, how: str) -> None:
     """From 0.1 m/s (the default max_speed_m_s) the arm brakes at the deceleration its joints allow, up to the
     FR3's Cartesian limit, not at the smooth motions' share, within the emulated FR3's joint limits.
-    Measured (benchmarks/bench_franka_stop.py, franky-sim's start pose): stop() at rest after 55-62 ms, 3.1-3.4 mm;
-    the watchdog (the last motion's 30 ms hold, then the brake) 85-92 ms, 6.1-6.4 mm. Before (the configured
-    1 m/s^2 at the smooth factor): stop() 81-85 ms, 5.1-5.2 mm; the watchdog 223-224 ms, 13.5-13.6 mm.
-    Bounds: stop() the aim (0.1 s, 5 mm); the watchdog the same after its hold: 0.1 s + hold and
-    0.1 m/s x hold + 4 mm (the hold's 3 mm are the watchdog's by design, docs/franka.md "Stopping")."""
+    Measured (benchmarks/bench_franka_stop.py, from franky-sim's start pose): stop() at rest after 50-63 ms,
+    2.8-3.5 mm; the watchdog (the last motion's 12 ms hold, then the brake) 61-75 ms, 4.0-4.6 mm. Before (the
+    configured 1 m/s^2 at the smooth factor, a 30 ms hold): stop() 81-85 ms, 5.1-5.2 mm; the watchdog
+    223-224 ms, 13.5-13.6 mm; with the FR3's deceleration and the 30 ms hold the watchdog 80-93 ms,
+    5.8-6.4 mm. Bound, both ways: the aim (at rest within 0.1 s, <= 5 mm; docs/franka.md "Stopping")."""
     from franky_sim_support import measure_stop
 
     before = len(sim.limits(0)["violations"])
@@ -134,7 +134,7 @@ def test_the_arm_brakes_at_the_fr3s_deceleration_when_commands_stop(sim: SimServ
         hold = 0.0 if how == "stop" else r.watchdog_s  # type: ignore[attr-defined]
         assert r.fault is None, r.fault  # type: ignore[attr-defined]  # no reflex: the brake keeps the joints' limits
         assert len(sim.limits(0)["violations"]) == before, sim.limits(0)
-        assert m.rest_s <= 0.1 + hold and m.distance_m <= 0.1 * hold + 5e-3 - (1e-3 if hold else 0.0), m
+        assert m.rest_s <= 0.1 and m.distance_m <= 5e-3, m
         assert m.distance_m > 0.1 * hold  # it did run at speed until commands stopped (the test could fail)
     finally:
         if r.fault is not None:  # type: ignore[attr-defined]

@@ -54,7 +54,7 @@ def test_construction_imports_no_sdk_and_orders_grippers_s0_first() -> None:
     r = build({"arms": list(reversed(TWO))})
     assert "franky" not in sys.modules
     assert [a.cfg.holds for a in r._arms] == [franka.End.s0, franka.End.sL]
-    assert r.duration_ms == 30 and r.watchdog_s == pytest.approx(0.03)  # 3 periods of 10 ms
+    assert r.duration_ms == 12 and r.watchdog_s == pytest.approx(0.012)  # 1.2 periods of 10 ms
     single = build({"arms": [{"host": "10.0.0.3", "holds": "sL"}]}, arms=1)
     assert len(single._arms) == 1
 
