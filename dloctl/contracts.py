@@ -106,6 +106,10 @@ class PluginContext:
             ``max_angular_speed_rad_s``, ``max_accel_m_s2``, ``max_angular_accel_rad_s2``, ...), so that a
             robot can set them in its own controller too (they then hold even if the loop dies); None
             outside a trial.
+        command_gap_s: the longest gap between two commands the loop's clock schedules [s]: ``dt_s`` on a
+            paced clock, the deadline with ``clock=frame`` (a cycle waits for a frame up to
+            ``DEADLINE_PERIODS`` x ``dt_s``); None: ``dt_s``. A robot that holds a command for a while
+            (the franka plugin's watchdog) holds it at least this long.
     """
 
     model: RodModel
@@ -118,6 +122,7 @@ class PluginContext:
     target: np.ndarray | None = None
     dt_s: float = 0.01
     safety: Any = None
+    command_gap_s: float | None = None
 
 
 @dataclass

@@ -59,6 +59,21 @@ def test_construction_imports_no_sdk_and_orders_grippers_s0_first() -> None:
     assert len(single._arms) == 1
 
 
+def test_the_watchdog_holds_through_the_longest_gap_the_loops_clock_schedules() -> None:
+    """With clock=frame a cycle may wait for a frame up to its deadline (2 dt_s): the hold counts in that
+    gap, so a loop on a 60 Hz Motive stream (16.7 ms between frames) does not brake its arms every cycle."""
+    from dloctl.config import RunConfig
+    from dloctl.loop.progress import DEADLINE_PERIODS
+    from dloctl.loop.setup import trial_context
+
+    for clock, gap in (("realtime", 0.01), ("frame", DEADLINE_PERIODS * 0.01)):
+        ctx = trial_context(RunConfig(clock=clock))
+        assert ctx.command_gap_s == pytest.approx(gap)
+        r = registry.build("robot", "franka", {"arms": TWO}, ctx)
+        assert r.watchdog_s == pytest.approx(math.ceil(1.2 * gap * 1000.0) / 1000.0)
+    assert DEADLINE_PERIODS * 0.01 * 1.2 > 1 / 60  # the frame clock's hold outlasts a 60 Hz frame gap
+
+
 def test_the_world_twist_of_the_rod_end_becomes_the_ee_twist_in_the_base_frame() -> None:
     R = exp_so3(np.array([0.0, 0.0, math.pi / 2]))  # base rotated 90 deg about z
     p_ee, p_g = np.array([0.5, 0.0, 0.4]), np.array([0.5, 0.0, 0.35])  # rod end 5 cm below the EE

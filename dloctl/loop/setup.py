@@ -18,6 +18,7 @@ from dloctl import registry
 from dloctl.config import RunConfig, build_model, validate_task
 from dloctl.contracts import PluginContext, SimulatedWorld, SimulatingRobot
 from dloctl.errors import ConfigError
+from dloctl.loop.progress import DEADLINE_PERIODS
 from dloctl.loop.task import TrialTask, pose_from_list, set_up_task
 
 __all__ = ["trial_context", "build_robot", "SimulatedSetUp", "simulated_task"]
@@ -31,8 +32,10 @@ def trial_context(cfg: RunConfig) -> PluginContext:
     marker_s = validate_task(cfg.object, cfg.task)
     arms = cfg.task.arms
     base = pose_from_list(cfg.task.base_pose, "task.base_pose") if arms == 1 else None
+    dt = cfg.controller.dt_s
     return PluginContext(model=model, marker_s=marker_s, arms=arms, rng=np.random.default_rng(cfg.seed),
-                         base_pose=base, dt_s=cfg.controller.dt_s, safety=cfg.controller.safety)
+                         base_pose=base, dt_s=dt, safety=cfg.controller.safety,
+                         command_gap_s=DEADLINE_PERIODS * dt if cfg.clock == "frame" else dt)
 
 
 def build_robot(cfg: RunConfig, ctx: PluginContext) -> Any:
