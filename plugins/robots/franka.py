@@ -149,7 +149,8 @@ class FrankaConfig:
     arms: list[ArmConfig] = field(default_factory=_two_arms)
     realtime: Realtime = spec(Realtime.enforce)
     watchdog_periods: float = spec(1.2, ge=1.0, le=50.0,
-                                   why="motion duration in the loop's command gaps (dt_s; with clock=frame its deadline, 2 dt_s): the arm holds its last twist this long after the last command, then brakes")
+                                   why="motion duration in the loop's command gaps (dt_s; with clock=frame its deadline, 2 dt_s): "
+                                       "the arm holds its last twist this long after the last command, then brakes")
     max_speed_m_s: float = spec(0.10, gt=0, le=FR3_LIMITS["max_speed_m_s"], unit="m/s", why="rod end speed limit set in the robot")
     max_angular_speed_rad_s: float = spec(0.6, gt=0, le=FR3_LIMITS["max_angular_speed_rad_s"], unit="rad/s")
     max_accel_m_s2: float = spec(1.0, gt=0, le=FR3_LIMITS["max_accel_m_s2"], unit="m/s^2")
