@@ -175,3 +175,27 @@ def test_fit_lapack_fallback_gives_the_compiled_step(setup, monkeypatch):
     assert compiled.stiffness_scale == pytest.approx(lapack.stiffness_scale, rel=1e-9)
     assert compiled.last_misfit_m == pytest.approx(lapack.last_misfit_m, rel=1e-7)
     assert not np.allclose(fast.n0, g0.n0, rtol=1e-6)  # a real step was taken
+
+
+def test_a_gauss_newton_step_that_is_not_finite_is_no_step(setup, monkeypatch):
+    """A run-away trial (robustness battery, heterogeneous seed 102 with controller.damping=1e-2: forces of
+    300 N on the steel cable) overflowed the Gram matrix: the NaN step reached Gamma0 and the trial ended
+    as an error (ParameterError: p0 must be finite). A step that is not finite is now no step: fit and
+    force_torque keep the estimate they had."""
+    import dloctl.estimation.stiffness as gauss_newton
+
+    out = np.empty(3)
+    assert not gauss_newton.damped_step(np.full((6, 3), 1e200), np.ones(6), 1e-3, out) and np.all(out == 0.0)
+    assert gauss_newton.damped_step(np.eye(3), np.array([1.0, 2.0, 3.0]), 0.0, out) and np.allclose(out, [1.0, 2.0, 3.0])
+    model, grippers, ctx, g0, plan, jac = setup
+    other = Gamma0(g0.p0, g0.R0, g0.n0 * 1.05, g0.m0 + np.array([0.0, 2e-4, 0.0]))
+    target, _, _ = positions_at(model, other, plan)
+    data = EstimatorInput(Frame(0.0, target, 1), np.zeros(9), grippers, previous=g0, jacobian=jac.compute(model, g0, plan))
+
+    def overflowed(A, r, d, out):
+        out[:] = np.nan
+        return True
+
+    monkeypatch.setattr(gauss_newton, "normal_solve_into", overflowed)
+    est = registry.build("estimator", "fit", {"max_steps": 3}, ctx).update(data)
+    assert np.array_equal(est.n0, g0.n0) and np.array_equal(est.p0, g0.p0) and np.array_equal(est.R0, g0.R0)

@@ -152,14 +152,24 @@ def pose_residuals(
     r[row + 9 : row + 12] = weights[3:] * log_so3(stop.R @ end[1].T)
 
 
-def damped_step(A: np.ndarray, r: np.ndarray, damping: float, out: np.ndarray) -> None:
+def damped_step(A: np.ndarray, r: np.ndarray, damping: float, out: np.ndarray) -> bool:
     """``out`` <- the Levenberg step (A^T A + δ I)^-1 A^T r, δ = ``damping`` x mean diagonal: the
-    compiled Cholesky, LU when the damped Gram matrix is not numerically positive definite."""
+    compiled Cholesky, LU when the damped Gram matrix is not numerically positive definite. Returns
+    False, with ``out`` zero (no step), when the step is not finite: a Gram matrix that overflows or is
+    singular, as at the forces of a trial that has run away (hundreds of N on a steel cable)."""
     if not normal_solve_into(A, r, damping, out):
         n = A.shape[1]
-        AtA = A.T @ A
-        AtA.flat[:: n + 1] += damping * (np.trace(AtA) / n)
-        out[:] = np.linalg.solve(AtA, A.T @ r)
+        with np.errstate(over="ignore", invalid="ignore"):
+            AtA = A.T @ A
+            AtA.flat[:: n + 1] += damping * (np.trace(AtA) / n)
+            try:
+                out[:] = np.linalg.solve(AtA, A.T @ r)
+            except np.linalg.LinAlgError:
+                out[:] = np.nan
+    if np.all(np.isfinite(out)):
+        return True
+    out[:] = 0.0
+    return False
 
 
 def golden_section(

@@ -337,7 +337,8 @@ class FitEstimator(AdaptingStart):
                 end = u.end_pose(ends[1])
             r[:k3] = (markers - pts).reshape(-1)
             pose_residuals(r, k3, self._weights, (start, end), est, (pe, Re))
-            damped_step(A, r, self.config.damping, dx_s)
+            if not damped_step(A, r, self.config.damping, dx_s):
+                break  # no finite step from here (a run-away state): keep the estimate so far
             delta = np.zeros(12)
             delta[cols[:nj]] = dx_s[:nj] * sc[:nj]
             est = est.perturbed(delta)

@@ -358,7 +358,8 @@ class ForceTorqueEstimator(AdaptingStart):
         sc[:nj] = jac.scale[cols]
         A *= sc
         dx = np.empty(ncol)
-        damped_step(A, r, self.config.damping, dx)
+        if not damped_step(A, r, self.config.damping, dx):
+            return prev  # no finite step (a run-away state): the estimate stays
         delta = np.zeros(12)
         delta[cols] = dx[:nj] * sc[:nj]
         est = prev.perturbed(delta)
