@@ -4,7 +4,7 @@ Each motion the Franka plugin sends holds its twist for ``watchdog_periods`` con
 then brakes. A loop that is late by more than the hold therefore brakes its arms until the late command
 arrives, and that command ramps them back up: a dip in speed, and a switch from the brake to a twist
 that no normal cycle makes. This benchmark drives arm 0 at ``--speed`` along its base x (the loop's
-pattern, one command per period), and every ``--every`` cycles holds the next command back until the
+pattern, one command per period, from franky-sim's start pose each time), and every ``--every`` cycles holds the next command back until the
 robot's clock has passed the hold by each of ``--lates`` ms. Printed per late command: the lowest commanded
 EE speed the robot echoed (O_dP_EE_c) between that command and the arm's return to speed, and the dip
 below the speed; at the end, the emulator's joint-limit violations (franky-sim 1.0.4 + dloctl.twin.fr3
@@ -25,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from franky_sim_support import ARM_SPACING_M, start_sim  # noqa: E402  # the tests' franky-sim fixture
+from franky_sim_support import ARM_SPACING_M, _ee_state, return_to, start_sim  # noqa: E402  # the tests' franky-sim fixture
 
 from dloctl import registry  # noqa: E402
 from dloctl.conformance import scene_context  # noqa: E402
@@ -43,18 +43,20 @@ def _cycle(robot: Any, tw: np.ndarray, dt_s: float) -> None:
     time.sleep(max(0.0, dt_s - (time.perf_counter() - t0)))
 
 
-def late_commands(robot: Any, speed: float, lates_ms: list[float], every: int, direction: float, dt_s: float = 0.01,
+def late_commands(robot: Any, speed: float, lates_ms: list[float], every: int, direction: float, home: Any, dt_s: float = 0.01,
                   timeout_s: float = 120.0) -> list[tuple[float, float]]:
-    """(late [ms], lowest echoed commanded speed [m/s]) for each late command; the arm runs at ``speed``
-    along its base x (sign ``direction``) in between."""
+    """(late [ms], lowest echoed commanded speed [m/s]) for each late command; before each, the arm is
+    driven back to ``home`` (the brake's reach depends on the pose) and then runs at ``speed`` along its
+    base x (sign ``direction``)."""
     tw = np.zeros((2, 6))
     tw[0, 0] = direction * speed
     deadline = time.monotonic() + timeout_s
-    while abs(_state(robot)[1] - speed) > 1e-4 * speed and time.monotonic() < deadline:
-        _cycle(robot, tw, dt_s)
     out = []
     hold_s = robot.watchdog_s
     for late in lates_ms:
+        return_to(robot, home)
+        while abs(_state(robot)[1] - speed) > 1e-4 * speed and time.monotonic() < deadline:
+            _cycle(robot, tw, dt_s)
         for _ in range(every):
             _cycle(robot, tw, dt_s)
         t_c, _ = _state(robot)
@@ -83,13 +85,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--speed", type=float, default=0.1)
     ap.add_argument("--factors", default="0.2,1")
-    ap.add_argument("--lates", default="1,3,6,12", help="how late each held-back command is past the hold [ms, robot time]")
+    ap.add_argument("--lates", default="1,3,6,12,30,50,80", help="how late each held-back command is past the hold [ms, robot time]")
     ap.add_argument("--every", type=int, default=5, help="cycles on time between two late commands")
     ap.add_argument("--watchdog-periods", type=float, default=None, help="the plugin's watchdog_periods (default: its own)")
     args = ap.parse_args()
     hold = {} if args.watchdog_periods is None else {"watchdog_periods": args.watchdog_periods}
     lates = [float(x) for x in args.lates.split(",")]
     server = start_sim(2)
+    home = None
     try:
         for factor in (float(f) for f in args.factors.split(",")):
             params = {"realtime": "ignore", **hold, "arms": [
@@ -99,10 +102,12 @@ def main() -> None:
             for run, direction in enumerate((1.0, -1.0)):  # out and back: the arm stays in its workspace
                 robot: Any = registry.build("robot", "franka", params, scene_context(2)[0])
                 robot.open()
+                if home is None:
+                    home = _ee_state(robot, 0)[1]
                 try:
                     if run == 0:
                         print(f"factor {factor:3.1f}: hold {robot.watchdog_s * 1e3:.0f} ms", flush=True)
-                    for late, lowest in late_commands(robot, args.speed, lates, args.every, direction):
+                    for late, lowest in late_commands(robot, args.speed, lates, args.every, direction, home):
                         print(f"factor {factor:3.1f} run {run}: {late:5.1f} ms past the hold: lowest commanded speed "
                               f"{lowest * 1e3:6.1f} mm/s, dip {(args.speed - lowest) * 1e3:5.1f} mm/s; fault {robot.fault}", flush=True)
                 finally:

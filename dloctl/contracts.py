@@ -300,7 +300,7 @@ class Robot(Protocol):
     Lifecycle: constructed without I/O; :meth:`open` connects (SDK imported there; raises
     HardwareError); :meth:`close` releases (idempotent, never raises). :meth:`stop` is idempotent and
     must work whatever state the robot is in. Watchdog: a robot must come to rest by itself when no
-    :meth:`command` arrives for its documented watchdog period (a few control periods), so a loop that
+    :meth:`command` arrives for its documented watchdog period (e.g. the franka plugin's: 1.2 command gaps, then a brake), so a loop that
     dies cannot leave an arm moving. :meth:`command` and :meth:`grippers` raise HardwareError on a
     fault (reflex, lost connection): the loop then stops every arm and ends the trial ``safety_stop``.
     """

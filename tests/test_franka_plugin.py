@@ -70,7 +70,11 @@ def test_the_watchdog_holds_through_the_longest_gap_the_loops_clock_schedules() 
         ctx = trial_context(RunConfig(clock=clock))
         assert ctx.command_gap_s == pytest.approx(gap)
         r = registry.build("robot", "franka", {"arms": TWO}, ctx)
-        assert r.watchdog_s == pytest.approx(math.ceil(1.2 * gap * 1000.0) / 1000.0)
+        assert r.duration_ms == {"realtime": 12, "frame": 24}[clock]
+    for periods, dt, ms in ((1.1, 0.01, 11), (1.5, 0.006, 9), (1.2, 0.01, 12)):  # whole milliseconds up to rounding stay whole
+        ctx = trial_context(RunConfig())
+        ctx.dt_s = ctx.command_gap_s = dt
+        assert registry.build("robot", "franka", {"arms": TWO, "watchdog_periods": periods}, ctx).duration_ms == ms
     assert DEADLINE_PERIODS * 0.01 * 1.2 > 1 / 60  # the frame clock's hold outlasts a 60 Hz frame gap
 
 
@@ -424,6 +428,31 @@ def test_a_motion_that_ended_and_restarted_between_two_reads_is_not_a_low_succes
     assert r.fault is None and r.status()["warnings"] == []
     with pytest.raises(HardwareError, match=r"control_command_success_rate 0\.500 below 0\.8"):
         at(300, 0.5)  # the new motion past its window, half its commands lost: a fault, as before
+
+
+def test_a_low_success_rate_warns_once_per_fall_not_once_per_cycle(fake: _Fake) -> None:
+    """One line when an arm's rate falls below success_rate_warn (0.95), another each time it falls 0.05
+    below the highest rate since (a partial recovery to 0.96, then 0.90), a new first line once it has
+    recovered to 0.97; nothing for the cycles between. Per arm: 3 lines for these 7 states."""
+    r = build({"arms": TWO})
+    r.open()
+    states = [a.robot.state for a in r._arms]
+    for s in states:
+        s.robot_mode = "RobotMode.Move"
+
+    def at(ms: int, rate: float) -> None:
+        for s in states:
+            s.time, s.control_command_success_rate = fake.Duration(ms), rate
+        r.grippers()
+    at(10, 1.0)
+    r.command(np.zeros((2, 6)), 0.01)  # a new motion loop: its window is full 100 ms after its first state (150 ms)
+    seen = []
+    for ms, rate in ((150, 1.0), (260, 0.94), (300, 0.93), (350, 0.96), (400, 0.90), (405, 0.90), (450, 0.98), (500, 0.94)):
+        at(ms, rate)
+        seen.append(len(r.status()["warnings"]))
+    assert seen == [0, 2, 2, 2, 4, 4, 4, 6], seen
+    assert [w.split("rate ")[1].split()[0] for w in r.status()["warnings"][::2]] == ["0.940", "0.900", "0.940"]
+    assert r.fault is None
 
 
 def test_the_brake_uses_the_headroom_up_to_the_fr3s_acceleration_and_only_the_moving_components() -> None:

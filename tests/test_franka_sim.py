@@ -257,6 +257,7 @@ def test_a_success_rate_below_the_thresholds_warns_then_stops(sim: SimServer, ro
     v[:, 0] = 0.01
     # arm 1 reports 1.0 throughout: the test is about arm 0's injected rate, and arm 1's own (the share of the
     # last 100 ticks its commands arrived in) can fall below 0.8 on a machine busy with parallel tests
+    sim.send("rate 0 1.0")  # arm 0 too until the injected fall: its own rate may dip below 0.95 on a busy host
     sim.send("rate 1 1.0")
     try:
         drive_for(robot, v, 0.12)  # past the robot's 100-tick window (before it, the rate is not judged)

@@ -148,17 +148,23 @@ def test_a_sigterm_while_a_twin_battery_runs_stops_the_sweep_and_its_twin(tmp_pa
     import time
 
     pytest.importorskip("franky_sim")
+    # output to files, not pipes: nobody reads them until the end, and a full pipe would block the sweep
+    out, errf = (tmp_path / "sweep.out").open("w+"), (tmp_path / "sweep.err").open("w+")
     sweep = subprocess.Popen([sys.executable, "-m", "dloctl.cli", "sweep", "battery=hil", "seeds=6", "--no-report",
-                              "task.tolerance_mm=1e-9"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              "task.tolerance_mm=1e-9"], cwd=tmp_path, stdout=out, stderr=errf, text=True)
     deadline = time.monotonic() + 300
     # the sweep's directory is named for the battery, the object and the command line's overrides
     while not any(t.stat().st_size > 0 for t in (tmp_path / "runs" / "sweeps").glob("hil_steel_cable*/trial_s6/trace.jsonl")):
         if sweep.poll() is not None or time.monotonic() > deadline:
             sweep.kill()
-            pytest.fail(f"no trace within 300 s: {sweep.communicate()}")
+            sweep.wait(30)
+            pytest.fail(f"no trace within 300 s: {(tmp_path / 'sweep.out').read_text()[-2000:]} {(tmp_path / 'sweep.err').read_text()[-2000:]}")
         time.sleep(0.2)
     sweep.send_signal(signal.SIGTERM)
-    _, err = sweep.communicate(timeout=120)
+    sweep.wait(timeout=120)
+    out.close()
+    errf.close()
+    err = (tmp_path / "sweep.err").read_text()
     assert sweep.returncode == 130 and "interrupted by SIGTERM" in err, err[-2000:]
     deadline = time.monotonic() + 30
     while processes_in(tmp_path):  # the multirun, its worker and the twin are gone

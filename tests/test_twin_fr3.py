@@ -89,3 +89,57 @@ def test_a_command_beyond_the_velocity_limit_is_still_a_reflex() -> None:
     assert reflexes == ["cartesian_motion_generator_joint_velocity_limits_violation"]
     tick, name, k, value, limit = side.violations[0]
     assert k == 4 and value > 5.26 >= limit and "joint 5" in side.context
+
+
+def _step_after(lost: set[int], step_at: int, before: int = 0) -> list[str]:
+    """The ramp of :func:`_run` with a step of +0.5 rad/s (500 rad/s^2 in one tick) in the client's own
+    commands from tick ``step_at`` on; ``before`` ticks without a command before the motion's first (as
+    franky-sim ticks a motion before its first command arrives)."""
+    rs = _server()
+    reflexes: list[str] = []
+    side = fr3.RobotSide(rs, reflexes.append)
+    for _ in range(before):
+        rs.robot.joint_velocity_control(np.zeros(7), has_new_command=False)
+        side.tick()
+    v = ramp(1.6, 400) + np.where(np.arange(400) >= step_at, 0.5, 0.0)
+    target = np.zeros(7)
+    for t in range(400):
+        if t not in lost:
+            target = np.zeros(7)
+            target[4] = v[t]
+            rs._handle_udp_command(b"")
+            rs.robot.joint_velocity_control(target)
+        else:
+            rs.robot.joint_velocity_control(target, has_new_command=False)
+        side.tick()
+        if reflexes:
+            break
+    return reflexes
+
+
+def test_a_step_in_the_clients_commands_right_after_a_lost_packet_is_still_a_discontinuity() -> None:
+    """A real FR3 refuses a client whose commands jump, lost packets or not: right after a gap the client's
+    own received-to-received acceleration is judged (before, nothing was for three ticks; the review's
+    case: +0.5 rad/s one tick after a lost packet passed)."""
+    assert _step_after(set(), 100) == ["cartesian_motion_generator_joint_velocity_discontinuity"]
+    assert _step_after({99}, 100) == ["cartesian_motion_generator_joint_velocity_discontinuity"]
+    assert _step_after({99, 101, 102, 103, 104, 105}, 100) == ["cartesian_motion_generator_joint_velocity_discontinuity"]
+
+
+def test_the_first_command_of_a_motion_is_judged_from_rest() -> None:
+    """franky-sim ticks a motion before its first command arrives: those ticks are not lost packets (the arm
+    is at rest), so the first commands are judged like the others — a jump to 0.05 rad/s (50 rad/s^2) is
+    refused, the smooth ramp is not."""
+    assert _step_after(set(), 400, before=5) == []
+    rs = _server()
+    reflexes: list[str] = []
+    side = fr3.RobotSide(rs, reflexes.append)
+    for _ in range(5):
+        rs.robot.joint_velocity_control(np.zeros(7), has_new_command=False)
+        side.tick()
+    target = np.zeros(7)
+    target[4] = 0.05
+    rs._handle_udp_command(b"")
+    rs.robot.joint_velocity_control(target)
+    side.tick()
+    assert reflexes and reflexes[0].startswith("cartesian_motion_generator_joint_")

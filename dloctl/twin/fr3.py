@@ -20,9 +20,10 @@ How the commanded joint trajectory is judged: franky-sim resolves a Cartesian ve
 velocities dq_c (its damped pseudo-inverse) every tick; the robot's check differentiates dq_c over the
 1 ms tick (acceleration, jerk) and integrates it (position). A tick without a new command is
 extrapolated at constant acceleration, as the FCI does for a lost packet (libfranka's rate_limiting.h,
-``kTolNumberPacketsLost``: "When a packet is lost, FCI assumes a constant acceleration model"), so a late
-client is not mistaken for a discontinuity; the acceleration is that of the client's last two received
-commands (over the ticks between them).
+``kTolNumberPacketsLost``: "When a packet is lost, FCI assumes a constant acceleration model. For FR3
+there are no expected package loses. Therefore this number is set to 0."), so a late client is not
+mistaken for a discontinuity. Which acceleration is this emulator's choice (the header does not say): the
+client's own, between its last two received commands; a loaded host loses packets a real-time one would not.
 """
 
 from __future__ import annotations
@@ -137,6 +138,7 @@ class RobotSide:
         self._v_rx = np.zeros(7)
         self._rx_tick = 0
         self._a_rx = np.zeros(7)
+        self._any_rx = False  # a command of this motion has arrived (before the first, the arm is at rest)
 
     def tick(self) -> None:
         """Advance one tick: the success-rate window, then the limit check of this tick's command."""
@@ -164,36 +166,44 @@ class RobotSide:
     def _check(self, dq_c: np.ndarray, received: bool) -> None:
         mode = getattr(self.rs, "_FrankaRobotServer__control_mode", None)  # franky-sim's (private) ControlMode of the motion
         names = REFLEX_CARTESIAN if str(getattr(mode, "value", "")).startswith("cartesian") else REFLEX_JOINT
-        if self._v is None:  # the motion's first command: it starts from rest where the arm is
+        if self._v is None:  # the motion's first tick: it starts from rest where the arm is
             self._q = np.asarray(self.rs.robot.inner_state.q, dtype=float).copy()
             v_prev, a_prev = np.zeros(7), np.zeros(7)
-            self._v_rx, self._rx_tick, self._a_rx = np.zeros(7), self._ticks - 1, np.zeros(7)
         else:
             v_prev, a_prev = self._v, self._a
-        if not received:
-            # a lost packet: the FCI extrapolates at constant acceleration — the acceleration of the client's
-            # commands, not the difference between an extrapolated tick and the command after it (that jump,
-            # extrapolated over a second gap, ran away: 0.3 rad/s a tick, a false velocity reflex)
+        if not received and not self._any_rx:
+            # before the motion's first command (franky-sim ticks the motion meanwhile) the arm is at rest:
+            # no gap, so the first command is judged from rest like every other
+            dq_c, self._rx_tick = np.zeros(7), self._ticks
+        elif not received:
+            # a lost packet, extrapolated at constant acceleration (the FCI's model, libfranka
+            # rate_limiting.h); the acceleration is this emulator's choice: the client's own, between its
+            # last two received commands (the difference between an extrapolated tick and the command after
+            # it, extrapolated over a second gap, ran away: 0.3 rad/s a tick, a false velocity reflex)
             dq_c = v_prev + self._a_rx * TICK_S
             self._gap = GAP_SETTLE_TICKS
         else:
-            self._a_rx = (dq_c - self._v_rx) / (max(1, self._ticks - self._rx_tick) * TICK_S)
-            self._v_rx, self._rx_tick = dq_c, self._ticks
+            self._a_rx = (dq_c - self._v_rx) / ((self._ticks - self._rx_tick) * TICK_S)
+            self._v_rx, self._rx_tick, self._any_rx = dq_c, self._ticks, True
         a = (dq_c - v_prev) / TICK_S
         j = (a - a_prev) / TICK_S
         skip = self._gap > 0
         if received and self._gap:
             self._gap -= 1
+            # the client's own acceleration is judged in the settle window too: its received commands
+            # differenced over the ticks between them (a step right after a gap is a discontinuity)
+            a = self._a_rx
         # Across a lost packet the host's own scheduling (this emulator runs on a loaded, non-real-time
         # machine: a tick without a command, then the client's next one) reads as a discontinuity a
-        # real-time client never sends: for GAP_SETTLE_TICKS received ticks after one, accelerations and
-        # jerks are not judged (positions and velocities always are); the differences go on meanwhile, so
-        # the check resumes on a consistent trajectory.
+        # real-time client never sends: for GAP_SETTLE_TICKS received ticks after one, the acceleration
+        # judged is the client's own (received to received) and jerks are not judged (positions and
+        # velocities always are); the differences go on meanwhile, so the check resumes on a consistent
+        # trajectory.
         q = self._q + dq_c * TICK_S
         lower, upper = velocity_limits(q)
         tests = (("position", np.maximum(np.asarray(FR3.q_min) - q, q - np.asarray(FR3.q_max)), q),
                  ("velocity", np.maximum(dq_c - upper, lower - dq_c), dq_c),
-                 ("acceleration", np.abs(a) - np.asarray(FR3.ddq_max) - (np.inf if skip else 0.0), a),
+                 ("acceleration", np.abs(a) - np.asarray(FR3.ddq_max) - (np.inf if skip and not received else 0.0), a),
                  ("jerk", np.abs(j) - np.asarray(FR3.dddq_max) - (np.inf if skip else 0.0), j))
         self.peak["velocity"] = max(self.peak["velocity"], float(np.max(np.abs(dq_c) / np.maximum(np.maximum(upper, -lower), 1e-9))))
         if not skip:

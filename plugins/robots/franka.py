@@ -2,7 +2,8 @@
 
 One ``franky.Robot`` per arm. Every :meth:`FrankaRobot.command` re-issues, on each arm in turn within the
 same call, an asynchronous ``CartesianVelocityWaypointMotion``: the twist, held for ``watchdog_periods``
-loop periods (the robot's 1 kHz time), then a brake to rest. That is the watchdog: if the loop stops
+times the loop's longest scheduled command gap (``dt_s``; with ``clock=frame`` its deadline, 2 ``dt_s``; the
+robot's 1 kHz time), then a brake to rest. That is the watchdog: if the loop stops
 sending, each arm brakes by itself once the hold has run out, at the deceleration the FR3's joints allow
 (up to its Cartesian limit, not the smooth motions' share; :meth:`FrankaRobot.stop` brakes the same way
 at once; docs/franka.md "Stopping").
@@ -431,7 +432,7 @@ class _Arm:
     smooth: float = 1.0  # the relative acceleration factor that gives the configured limits back (1/k, _configure)
     brake: tuple[float, float] = (1.0, 1.0)  # the last command's brake (acceleration, jerk factor), for stop()
     twist: np.ndarray = field(default_factory=lambda: np.zeros(6))  # the last EE twist sent (O) [m/s, rad/s]
-    warned_rate: float = math.nan  # the rate of this arm's last success-rate warning (NaN: none since it recovered)
+    warned_rate: float = math.nan  # the highest rate since this arm's last success-rate warning (NaN: none since it recovered)
 
 
 class FrankaRobot:
@@ -482,7 +483,8 @@ class FrankaRobot:
                 self.limits[k] = min(self.limits[k], float(getattr(context.safety, k)))
         # the hold, in the loop's longest scheduled command gap (dt_s; the frame clock's deadline, 2 dt_s)
         gap_s = context.command_gap_s if context.command_gap_s is not None else self.dt_s
-        self.duration_ms = max(1, int(math.ceil(config.watchdog_periods * gap_s * 1000.0)))
+        # (- 1e-9 ms: a hold that is a whole number of milliseconds up to rounding stays that number)
+        self.duration_ms = max(1, int(math.ceil(config.watchdog_periods * gap_s * 1000.0 - 1e-9)))
         self._franky: Any = None
         self._fault: str | None = None
         self._stopped = False
@@ -611,6 +613,7 @@ class FrankaRobot:
             arm.motion_since_s = math.nan
         elif math.isnan(arm.motion_since_s) or _new_motion(rate_before, t_before, arm.success_rate, arm.time_s):
             arm.motion_since_s = now
+            arm.warned_rate = math.nan  # a new motion's window: its own first warning
         if self._fault is not None:
             return
         if mode.endswith("Reflex") or mode.endswith("UserStopped"):
@@ -622,17 +625,22 @@ class FrankaRobot:
             if arm.success_rate < self.config.success_rate_stop:
                 self._halt(f"{self._where(arm)}: control_command_success_rate {arm.success_rate:.3f} below {self.config.success_rate_stop} "
                            "(network or real-time trouble); both arms stopped")
-            # one line when the rate falls below the warning level, another only when it falls on by
-            # RATE_WARN_STEP; none again until it has recovered by RATE_RECOVERED (a line per cycle filled
-            # the log and the trace, and blocked the loop on a pipe nobody read)
+            # one line when the rate falls below the warning level, another each time it falls
+            # RATE_WARN_STEP below the highest rate since the last line; none again until it has recovered
+            # by RATE_RECOVERED (a line per cycle filled the log and the trace, and blocked the loop on a
+            # pipe nobody read)
             if math.isnan(arm.warned_rate) or arm.success_rate <= arm.warned_rate - RATE_WARN_STEP:
                 arm.warned_rate = arm.success_rate
                 msg = f"{self._where(arm)}: control_command_success_rate {arm.success_rate:.3f} below {self.config.success_rate_warn}"
                 self.warnings.append(msg)
                 del self.warnings[:-MAX_WARNINGS]
                 log.warning(msg)
+            else:
+                arm.warned_rate = max(arm.warned_rate, arm.success_rate)  # the high-water mark a new fall is measured from
         elif window_full and arm.success_rate >= min(1.0, self.config.success_rate_warn + RATE_RECOVERED):
             arm.warned_rate = math.nan
+        elif window_full and not math.isnan(arm.warned_rate):
+            arm.warned_rate = max(arm.warned_rate, arm.success_rate)
 
     def raw_state(self, i: int) -> Any:
         """Arm i's (in :meth:`grippers` order) current ``franky.RobotState``, for diagnostics and tests."""
@@ -770,9 +778,12 @@ class FrankaRobot:
         ee = ee * scale
         arm.twist = ee
         acc, jerk = min(f * arm.smooth, f_acc), planner_safe_jerk(min(f, f_jerk), arm.brake[1])
+        shortest = shortest_motion_ms(arm.accel, arm.jerk, acc, jerk)
+        # a waypoint cut before its minimum time would bring back the planner error that time avoids: at
+        # very low jerk factors (a joint-limited arm) the waypoint outlasts the watchdog's hold
         go = franky.CartesianVelocityWaypoint(franky.Twist(ee[:3], ee[3:]), relative_dynamics_factor=franky.RelativeDynamicsFactor(1.0, acc, jerk),
-                                              minimum_time=franky.Duration(shortest_motion_ms(arm.accel, arm.jerk, acc, jerk)),
-                                              hold_target_duration=franky.Duration(self.duration_ms), max_total_duration=franky.Duration(self.duration_ms))
+                                              minimum_time=franky.Duration(shortest), hold_target_duration=franky.Duration(self.duration_ms),
+                                              max_total_duration=franky.Duration(max(self.duration_ms, shortest)))
         return franky.CartesianVelocityWaypointMotion([go, self._brake(arm)])
 
     def hold(self) -> None:
