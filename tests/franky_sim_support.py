@@ -167,6 +167,9 @@ def running_sim(n_arms: int) -> Iterator[SimServer]:
 
 
 # ---------------------------------------------------------------------------------------- stopping
+# arm 0's EE position in its base frame in franky-sim 1.0.4's start pose (q = 0, 0, 0, -pi/2, 0, pi/2,
+# pi/4), read over the wire (float32) from a fresh server; tests/test_franka_sim.py checks it
+START_EE_POSITION_M = (0.55443, 0.0, 0.52137)
 REST_TOL_M = 1e-4  # "at rest": within 0.1 mm of where the arm ends (franky-sim's joint damper settles slowly below that)
 ZERO_SPEED_M_S = 1e-5  # the commanded velocity is "zero" below 10 um/s (float32 on the wire; franky-sim echoes its measured velocity once idle)
 

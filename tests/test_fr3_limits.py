@@ -122,12 +122,13 @@ def test_the_arm_brakes_at_the_fr3s_deceleration_when_commands_stop(sim: SimServ
     configured 1 m/s^2 at the smooth factor, a 30 ms hold): stop() 81-85 ms, 5.1-5.2 mm; the watchdog
     223-224 ms, 13.5-13.6 mm; with the FR3's deceleration and the 30 ms hold the watchdog 80-93 ms,
     5.8-6.4 mm. Bound, both ways: the aim (at rest within 0.1 s, <= 5 mm; docs/franka.md "Stopping")."""
-    from franky_sim_support import measure_stop
+    from franky_sim_support import START_EE_POSITION_M, measure_stop, return_to
 
     before = len(sim.limits(0)["violations"])
     r = build(sim, factor)
     r.open()  # type: ignore[attr-defined]
     try:
+        return_to(r, START_EE_POSITION_M)  # where the figures were measured: the brake's reach depends on the pose
         tw = np.zeros((2, 6))
         tw[0, 0] = 0.1 if how == "stop" else -0.1  # one way, then back: the arm stays where it started
         m = measure_stop(r, tw, how)

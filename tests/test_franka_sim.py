@@ -88,6 +88,9 @@ def test_connect_and_read_state(robot: object) -> None:
     assert len(g) == 2
     # both simulated arms start in the same joint configuration in their own base frames
     assert np.allclose(g[1].p - g[0].p, [0.0, ARM_SPACING_M, 0.0], atol=1e-4)
+    from franky_sim_support import START_EE_POSITION_M, _ee_state
+
+    assert np.allclose(_ee_state(robot, 0)[1], START_EE_POSITION_M, atol=1e-4)  # the benchmarks' and brake test's start
     for pose in g:
         assert np.allclose(pose.R.T @ pose.R, np.eye(3), atol=1e-6) and np.linalg.det(pose.R) == pytest.approx(1.0, abs=1e-6)
         assert pose.R[:, 2] @ np.array([0.0, 0.0, -1.0]) > 0.999  # franky-sim's start pose: the hand points down

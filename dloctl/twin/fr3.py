@@ -65,7 +65,7 @@ _VEL_LOWER_END = np.array([-2.750100, -1.791800, -2.906500, -3.048100, -2.810100
 
 
 HISTORY_TICKS = 30  # judged ticks kept to explain a violation
-GAP_SETTLE_TICKS = 3  # received ticks after a lost packet before accelerations and jerks are judged again
+GAP_SETTLE_TICKS = 3  # received ticks after a lost packet judged on the client's own acceleration, jerks not judged
 
 
 def velocity_limits(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
