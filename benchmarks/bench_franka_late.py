@@ -25,15 +25,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from franky_sim_support import ARM_SPACING_M, _ee_state, return_to, start_sim  # noqa: E402  # the tests' franky-sim fixture
+from franky_sim_support import START_EE_POSITION_M, arm_params, ee_state, return_to, start_sim  # noqa: E402  # the tests' franky-sim fixture
 
 from dloctl import registry  # noqa: E402
 from dloctl.conformance import scene_context  # noqa: E402
 
 
-def _state(robot: Any, i: int = 0) -> tuple[float, float]:
-    s = robot.raw_state(i)
-    return float(s.time.to_sec()), float(np.linalg.norm(s.O_dP_EE_c.linear))
+def _state(robot: Any) -> tuple[float, float]:
+    """Arm 0's (robot time [s], commanded EE speed [m/s])."""
+    t, _, c = ee_state(robot, 0)
+    return t, c
 
 
 def _cycle(robot: Any, tw: np.ndarray, dt_s: float) -> None:
@@ -92,22 +93,17 @@ def main() -> None:
     hold = {} if args.watchdog_periods is None else {"watchdog_periods": args.watchdog_periods}
     lates = [float(x) for x in args.lates.split(",")]
     server = start_sim(2)
-    home = None
     try:
         for factor in (float(f) for f in args.factors.split(",")):
-            params = {"realtime": "ignore", **hold, "arms": [
-                {"host": server.hosts[0], "holds": "s0", "relative_dynamics_factor": factor},
-                {"host": server.hosts[1], "holds": "sL", "base_pose": [0.0, ARM_SPACING_M, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": factor}]}
+            params = arm_params(server.hosts, factor, **hold)
             before = len(server.limits(0)["violations"])
             for run, direction in enumerate((1.0, -1.0)):  # out and back: the arm stays in its workspace
                 robot: Any = registry.build("robot", "franka", params, scene_context(2)[0])
                 robot.open()
-                if home is None:
-                    home = _ee_state(robot, 0)[1]
                 try:
                     if run == 0:
                         print(f"factor {factor:3.1f}: hold {robot.watchdog_s * 1e3:.0f} ms", flush=True)
-                    for late, lowest in late_commands(robot, args.speed, lates, args.every, direction, home):
+                    for late, lowest in late_commands(robot, args.speed, lates, args.every, direction, START_EE_POSITION_M):
                         print(f"factor {factor:3.1f} run {run}: {late:5.1f} ms past the hold: lowest commanded speed "
                               f"{lowest * 1e3:6.1f} mm/s, dip {(args.speed - lowest) * 1e3:5.1f} mm/s; fault {robot.fault}", flush=True)
                 finally:

@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from franky_sim_support import ARM_SPACING_M, _ee_state, measure_stop, return_to, start_sim  # noqa: E402  # the tests' franky-sim fixture
+from franky_sim_support import START_EE_POSITION_M, arm_params, measure_stop, return_to, start_sim  # noqa: E402  # the tests' franky-sim fixture
 
 from dloctl import registry  # noqa: E402
 from dloctl.conformance import scene_context  # noqa: E402
@@ -42,19 +42,14 @@ def main() -> None:
     args = ap.parse_args()
     hold = {} if args.watchdog_periods is None else {"watchdog_periods": args.watchdog_periods}
     server = start_sim(2)
-    home = None
     try:
         for factor in (float(f) for f in args.factors.split(",")):
-            params = {"realtime": "ignore", **hold, "arms": [
-                {"host": server.hosts[0], "holds": "s0", "relative_dynamics_factor": factor},
-                {"host": server.hosts[1], "holds": "sL", "base_pose": [0.0, ARM_SPACING_M, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": factor}]}
+            params = arm_params(server.hosts, factor, **hold)
             for how in args.how.split(","):
                 for run in range(args.runs):
                     robot: Any = registry.build("robot", "franka", params, scene_context(2)[0])
                     robot.open()
-                    if home is None:
-                        home = _ee_state(robot, 0)[1]
-                    return_to(robot, home)  # every run from franky-sim's start pose: the brake's reach depends on the pose
+                    return_to(robot, START_EE_POSITION_M)  # every run from franky-sim's start pose: the brake's reach depends on the pose
                     if run == 0 and how == "watchdog":
                         print(f"watchdog_periods: hold {robot.watchdog_s * 1e3:.0f} ms before the brake", flush=True)
                     try:

@@ -186,7 +186,16 @@ class StopMeasurement:
     distance_m: float
 
 
-def _ee_state(robot: Any, i: int) -> tuple[float, Any, float]:
+def arm_params(hosts: list[str], factor: float = 1.0, **extra: Any) -> dict[str, Any]:
+    """The franka plugin's params for two arms as the simulated scene has them (arm 1's base ARM_SPACING_M
+    along world y), both at ``relative_dynamics_factor`` ``factor``; ``extra``: further plugin params."""
+    arms = [{"host": hosts[0], "holds": "s0", "base_pose": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": factor},
+            {"host": hosts[1], "holds": "sL", "base_pose": [0.0, ARM_SPACING_M, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": factor}]
+    return {"realtime": "ignore", "arms": arms, **extra}
+
+
+def ee_state(robot: Any, i: int) -> tuple[float, Any, float]:
+    """Arm i's (robot time [s], EE position in its base frame [m], commanded EE speed |O_dP_EE_c| [m/s])."""
     s = robot.raw_state(i)
     return float(s.time.to_sec()), np.asarray(s.O_T_EE.matrix, dtype=float)[:3, 3], float(np.linalg.norm(s.O_dP_EE_c.linear))
 
@@ -202,19 +211,19 @@ def measure_stop(robot: Any, twists: Any, how: str, arm: int = 0, timeout_s: flo
     while True:
         t0 = time.perf_counter()
         robot.grippers()
-        if abs(_ee_state(robot, arm)[2] - speed) < 1e-4 * max(speed, 1e-3) or time.monotonic() > deadline:
+        if abs(ee_state(robot, arm)[2] - speed) < 1e-4 * max(speed, 1e-3) or time.monotonic() > deadline:
             break
         robot.command(twists, dt_s)
         time.sleep(max(0.0, dt_s - (time.perf_counter() - t0)))
     robot.command(twists, dt_s)  # the last command, at full speed
-    t_last, p_last, _ = _ee_state(robot, arm)  # read just before it went out
+    t_last, p_last, _ = ee_state(robot, arm)  # read just before it went out
     stopper = threading.Thread(target=robot.stop) if how == "stop" else None
     if stopper is not None:
         stopper.start()
     samples = [(t_last, p_last, speed)]
     while time.monotonic() < deadline:
         time.sleep(0.002)
-        t, p, c = _ee_state(robot, arm)
+        t, p, c = ee_state(robot, arm)
         if t != samples[-1][0]:
             samples.append((t, p, c))
         quiet = [x for x in samples if x[0] >= t - 0.1]
@@ -233,7 +242,7 @@ def measure_stop(robot: Any, twists: Any, how: str, arm: int = 0, timeout_s: flo
 
 def return_to(robot: Any, p_goal: Any, arm: int = 0, tol_m: float = 2e-4, speed_m_s: float = 0.05, dt_s: float = 0.01,
               timeout_s: float = 60.0) -> None:
-    """Drive arm ``arm``'s EE back to ``p_goal`` (its base frame, as :func:`_ee_state` reads it) with
+    """Drive arm ``arm``'s EE back to ``p_goal`` (its base frame, as :func:`ee_state` reads it) with
     translational twists (a proportional step, at most ``speed_m_s``), until within ``tol_m``; then let the
     watchdog bring it to rest. Benchmarks use it so that every measurement starts from the same pose (the
     brake is joint-limited, so its distance depends on the pose). The arm's base frame must be the world's
@@ -243,7 +252,7 @@ def return_to(robot: Any, p_goal: Any, arm: int = 0, tol_m: float = 2e-4, speed_
     while time.monotonic() < deadline:
         t0 = time.perf_counter()
         robot.grippers()
-        _, p, _ = _ee_state(robot, arm)
+        _, p, _ = ee_state(robot, arm)
         err = np.asarray(p_goal, dtype=float) - p
         if float(np.linalg.norm(err)) < tol_m:
             break

@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from dloctl_plugins.robots import franka
-from franky_sim_support import SimServer
-from test_franka_sim import arm_params, drive, drive_for, settle
+from franky_sim_support import SimServer, arm_params
+from test_franka_sim import drive, drive_for, settle
 
 from dloctl import registry
 from dloctl.conformance import scene_context
@@ -23,10 +23,7 @@ pytest.importorskip("franky_sim")
 
 
 def build(sim: SimServer, factor: float, **extra: object) -> object:
-    params = arm_params(sim.hosts, **extra)
-    for a in params["arms"]:  # type: ignore[attr-defined]
-        a["relative_dynamics_factor"] = factor
-    return registry.build("robot", "franka", params, scene_context(2)[0])
+    return registry.build("robot", "franka", arm_params(sim.hosts, factor, **extra), scene_context(2)[0])
 
 
 @pytest.mark.parametrize("factor", [0.2, 1.0])

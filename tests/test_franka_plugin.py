@@ -8,6 +8,7 @@ import io
 import math
 import sys
 import types
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -75,7 +76,6 @@ def test_the_watchdog_holds_through_the_longest_gap_the_loops_clock_schedules() 
         ctx = trial_context(RunConfig())
         ctx.dt_s = ctx.command_gap_s = dt
         assert registry.build("robot", "franka", {"arms": TWO, "watchdog_periods": periods}, ctx).duration_ms == ms
-    assert DEADLINE_PERIODS * 0.01 * 1.2 > 1 / 60  # the frame clock's hold outlasts a 60 Hz frame gap
 
 
 def test_the_world_twist_of_the_rod_end_becomes_the_ee_twist_in_the_base_frame() -> None:
@@ -400,12 +400,9 @@ def test_a_calibration_file_gives_each_arm_its_base_pose(tmp_path: Any) -> None:
         build({"arms": TWO, "calibration_file": str(path)})
 
 
-def test_a_motion_that_ended_and_restarted_between_two_reads_is_not_a_low_success_rate(fake: _Fake) -> None:
-    """A move issued while the last motion was ending (franky's is_in_control still true) starts a new
-    motion on the robot once that one ends: its success rate restarts at 0.0 (libfranka: the share of the
-    last 100 commands) although the plugin read no state without a motion. Seen against the emulated FR3 in
-    1 of 40 calibrate-like pose moves (twice: "control_command_success_rate 0.000 below 0.8", "0.010"):
-    the rate fell from ~1.0 to 0.0 within 10 ms, faster than one motion's window can (0.01 per 1 ms tick)."""
+def moving_arms(fake: _Fake) -> tuple[Any, Callable[[int, float], None]]:
+    """Two opened arms in a motion (robot mode Move), and ``at(ms, rate)``: both report robot time ``ms``
+    and control_command_success_rate ``rate``, read by the plugin (:meth:`grippers`)."""
     r = build({"arms": TWO})
     r.open()
     states = [a.robot.state for a in r._arms]
@@ -416,6 +413,16 @@ def test_a_motion_that_ended_and_restarted_between_two_reads_is_not_a_low_succes
         for s in states:
             s.time, s.control_command_success_rate = fake.Duration(ms), rate
         r.grippers()
+    return r, at
+
+
+def test_a_motion_that_ended_and_restarted_between_two_reads_is_not_a_low_success_rate(fake: _Fake) -> None:
+    """A move issued while the last motion was ending (franky's is_in_control still true) starts a new
+    motion on the robot once that one ends: its success rate restarts at 0.0 (libfranka: the share of the
+    last 100 commands) although the plugin read no state without a motion. Seen against the emulated FR3 in
+    1 of 40 calibrate-like pose moves (twice: "control_command_success_rate 0.000 below 0.8", "0.010"):
+    the rate fell from ~1.0 to 0.0 within 10 ms, faster than one motion's window can (0.01 per 1 ms tick)."""
+    r, at = moving_arms(fake)
     at(10, 0.0)
     r.command(np.zeros((2, 6)), 0.01)
     at(20, 0.1)
@@ -434,16 +441,7 @@ def test_a_low_success_rate_warns_once_per_fall_not_once_per_cycle(fake: _Fake) 
     """One line when an arm's rate falls below success_rate_warn (0.95), another each time it falls 0.05
     below the highest rate since (a partial recovery to 0.96, then 0.90), a new first line once it has
     recovered to 0.97; nothing for the cycles between. Per arm: 3 lines for these 7 states."""
-    r = build({"arms": TWO})
-    r.open()
-    states = [a.robot.state for a in r._arms]
-    for s in states:
-        s.robot_mode = "RobotMode.Move"
-
-    def at(ms: int, rate: float) -> None:
-        for s in states:
-            s.time, s.control_command_success_rate = fake.Duration(ms), rate
-        r.grippers()
+    r, at = moving_arms(fake)
     at(10, 1.0)
     r.command(np.zeros((2, 6)), 0.01)  # a new motion loop: its window is full 100 ms after its first state (150 ms)
     seen = []

@@ -17,7 +17,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from franky_sim_support import ARM_SPACING_M, SimServer, free_loopback_hosts, start_sim
+from franky_sim_support import ARM_SPACING_M, SimServer, arm_params, free_loopback_hosts, start_sim
 
 from dloctl import conformance, registry
 from dloctl.conformance import scene_context
@@ -31,13 +31,6 @@ pytest.importorskip("franky")  # in the dev extra; the import-time guard keeps a
 pytest.importorskip("franky_sim")
 
 REFLEX = "cartesian_motion_generator_velocity_discontinuity"
-
-
-def arm_params(hosts: list[str], **extra: object) -> dict[str, object]:
-    """Two arms as the simulated scene has them: arm 1's base ARM_SPACING_M along world y."""
-    arms = [{"host": hosts[0], "holds": "s0", "base_pose": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": 1.0},
-            {"host": hosts[1], "holds": "sL", "base_pose": [0.0, ARM_SPACING_M, 0.0, 0.0, 0.0, 0.0], "relative_dynamics_factor": 1.0}]
-    return {"realtime": "ignore", "arms": arms, **extra}
 
 
 def build(hosts: list[str], **extra: object) -> object:
@@ -88,9 +81,9 @@ def test_connect_and_read_state(robot: object) -> None:
     assert len(g) == 2
     # both simulated arms start in the same joint configuration in their own base frames
     assert np.allclose(g[1].p - g[0].p, [0.0, ARM_SPACING_M, 0.0], atol=1e-4)
-    from franky_sim_support import START_EE_POSITION_M, _ee_state
+    from franky_sim_support import START_EE_POSITION_M, ee_state
 
-    assert np.allclose(_ee_state(robot, 0)[1], START_EE_POSITION_M, atol=1e-4)  # the benchmarks' and brake test's start
+    assert np.allclose(ee_state(robot, 0)[1], START_EE_POSITION_M, atol=1e-4)  # the benchmarks' and brake test's start
     for pose in g:
         assert np.allclose(pose.R.T @ pose.R, np.eye(3), atol=1e-6) and np.linalg.det(pose.R) == pytest.approx(1.0, abs=1e-6)
         assert pose.R[:, 2] @ np.array([0.0, 0.0, -1.0]) > 0.999  # franky-sim's start pose: the hand points down

@@ -31,28 +31,34 @@ def ramp(v_end: float, ticks: int) -> np.ndarray:
     return np.concatenate([v, np.full(max(0, ticks - len(v)), v[-1])])
 
 
-def _run(lost: set[int], ticks: int = 400) -> tuple[fr3.RobotSide, list[str]]:
-    """Joint 5 ramps for 0.2 s to 1.6 rad/s (its cap 5.26; :func:`ramp`), then holds; the client's command
-    does not arrive on the ``lost`` ticks (the server then re-applies its last target, as franky-sim does)."""
+def _replay(v: np.ndarray, lost: frozenset[int] | set[int] = frozenset(), before: int = 0) -> tuple[fr3.RobotSide, list[str]]:
+    """Joint 5's commanded velocities ``v`` [rad/s], one per tick, through a RobotSide, up to its first
+    reflex; the client's command does not arrive on the ``lost`` ticks (the server then re-applies its last
+    target, as franky-sim does), and ``before`` ticks without a command come first (franky-sim ticks a
+    motion before its first command arrives). Returns the side and the reflexes it raised."""
     rs = _server()
     reflexes: list[str] = []
     side = fr3.RobotSide(rs, reflexes.append)
+    for _ in range(before):
+        rs.robot.joint_velocity_control(np.zeros(7), has_new_command=False)
+        side.tick()
     target = np.zeros(7)
-    v = ramp(1.6, ticks)
-    for t in range(ticks):
+    for t, vt in enumerate(v):
         if t not in lost:
             target = np.zeros(7)
-            target[4] = v[t]
+            target[4] = vt
             rs._handle_udp_command(b"")
             rs.robot.joint_velocity_control(target)
         else:
             rs.robot.joint_velocity_control(target, has_new_command=False)
         side.tick()
+        if reflexes:
+            break
     return side, reflexes
 
 
 def test_a_smooth_trajectory_with_every_packet_is_within_the_limits() -> None:
-    side, reflexes = _run(set())
+    side, reflexes = _replay(ramp(1.6, 400))  # to 1.6 rad/s in 0.2 s (its cap 5.26), then held
     assert reflexes == [] and side.violations == []
     assert 0.79 < side.peak["acceleration"] < 0.81  # 8 of 10 rad/s^2: the check did see the ramp
 
@@ -67,54 +73,23 @@ def test_lost_packets_around_the_ramps_end_are_extrapolated_with_the_clients_acc
     lost = set(range(198, 203))
     for start in range(204, 260, 6):
         lost |= set(range(start, start + 5))
-    side, reflexes = _run(lost)
+    side, reflexes = _replay(ramp(1.6, 400), lost)
     assert reflexes == [] and side.violations == [], side.describe()
     assert side.peak["velocity"] < 1.7 / 5.26  # the extrapolation stayed near the client's 1.6 rad/s
 
 
 def test_a_command_beyond_the_velocity_limit_is_still_a_reflex() -> None:
     """The judgement still bites: the same ramp to 6 rad/s passes joint 5's 5.26 rad/s."""
-    rs = _server()
-    reflexes: list[str] = []
-    side = fr3.RobotSide(rs, reflexes.append)
-    v = ramp(6.0, 800)
-    for t in range(800):
-        target = np.zeros(7)
-        target[4] = v[t]
-        rs._handle_udp_command(b"")
-        rs.robot.joint_velocity_control(target)
-        side.tick()
-        if reflexes:
-            break
+    side, reflexes = _replay(ramp(6.0, 800))
     assert reflexes == ["cartesian_motion_generator_joint_velocity_limits_violation"]
     tick, name, k, value, limit = side.violations[0]
     assert k == 4 and value > 5.26 >= limit and "joint 5" in side.context
 
 
-def _step_after(lost: set[int], step_at: int, before: int = 0) -> list[str]:
-    """The ramp of :func:`_run` with a step of +0.5 rad/s (500 rad/s^2 in one tick) in the client's own
-    commands from tick ``step_at`` on; ``before`` ticks without a command before the motion's first (as
-    franky-sim ticks a motion before its first command arrives)."""
-    rs = _server()
-    reflexes: list[str] = []
-    side = fr3.RobotSide(rs, reflexes.append)
-    for _ in range(before):
-        rs.robot.joint_velocity_control(np.zeros(7), has_new_command=False)
-        side.tick()
-    v = ramp(1.6, 400) + np.where(np.arange(400) >= step_at, 0.5, 0.0)
-    target = np.zeros(7)
-    for t in range(400):
-        if t not in lost:
-            target = np.zeros(7)
-            target[4] = v[t]
-            rs._handle_udp_command(b"")
-            rs.robot.joint_velocity_control(target)
-        else:
-            rs.robot.joint_velocity_control(target, has_new_command=False)
-        side.tick()
-        if reflexes:
-            break
-    return reflexes
+def _step_after(lost: set[int], step_at: int) -> list[str]:
+    """The reflexes for the 1.6 rad/s ramp with a step of +0.5 rad/s (500 rad/s^2 in one tick) in the
+    client's own commands from tick ``step_at`` on."""
+    return _replay(ramp(1.6, 400) + np.where(np.arange(400) >= step_at, 0.5, 0.0), lost)[1]
 
 
 def test_a_step_in_the_clients_commands_right_after_a_lost_packet_is_still_a_discontinuity() -> None:
@@ -130,16 +105,6 @@ def test_the_first_command_of_a_motion_is_judged_from_rest() -> None:
     """franky-sim ticks a motion before its first command arrives: those ticks are not lost packets (the arm
     is at rest), so the first commands are judged like the others — a jump to 0.05 rad/s (50 rad/s^2) is
     refused, the smooth ramp is not."""
-    assert _step_after(set(), 400, before=5) == []
-    rs = _server()
-    reflexes: list[str] = []
-    side = fr3.RobotSide(rs, reflexes.append)
-    for _ in range(5):
-        rs.robot.joint_velocity_control(np.zeros(7), has_new_command=False)
-        side.tick()
-    target = np.zeros(7)
-    target[4] = 0.05
-    rs._handle_udp_command(b"")
-    rs.robot.joint_velocity_control(target)
-    side.tick()
+    assert _replay(ramp(1.6, 400), before=5)[1] == []
+    reflexes = _replay(np.array([0.05]), before=5)[1]
     assert reflexes and reflexes[0].startswith("cartesian_motion_generator_joint_")

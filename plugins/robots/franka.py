@@ -635,12 +635,10 @@ class FrankaRobot:
                 self.warnings.append(msg)
                 del self.warnings[:-MAX_WARNINGS]
                 log.warning(msg)
-            else:
-                arm.warned_rate = max(arm.warned_rate, arm.success_rate)  # the high-water mark a new fall is measured from
         elif window_full and arm.success_rate >= min(1.0, self.config.success_rate_warn + RATE_RECOVERED):
             arm.warned_rate = math.nan
-        elif window_full and not math.isnan(arm.warned_rate):
-            arm.warned_rate = max(arm.warned_rate, arm.success_rate)
+        if window_full and not math.isnan(arm.warned_rate):
+            arm.warned_rate = max(arm.warned_rate, arm.success_rate)  # the high-water mark a new fall is measured from
 
     def raw_state(self, i: int) -> Any:
         """Arm i's (in :meth:`grippers` order) current ``franky.RobotState``, for diagnostics and tests."""
