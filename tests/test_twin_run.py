@@ -96,8 +96,11 @@ def test_biarm_converges_below_1_mm_on_the_hardware_path(tmp_path: Path) -> None
     # seed 6: a target whose approach crosses no fold (in simulation that trial never needs the fold guard);
     # seed 3's does (docs/twin.md, "Seed 3: a target beyond a fold"): it converges when franky-sim keeps up, it
     # snapped through when franky-sim ran at 6 % of real time
+    # success_rate_stop 0.5 here (0.8 by default, tested in test_franka_sim): the emulated arms share this
+    # non-real-time 2-core host, and libfranka measured 0.78 once in a fresh-clone suite's twin phase (the
+    # plugin then stopped both arms, correctly); the trial is about converging on the hardware path
     with running_twin(["object=steel_cable", "task=biarm", "seed=6"], tmp_path / "twin") as twin:
-        proc = run_against(twin, tmp_path / "run")
+        proc = run_against(twin, tmp_path / "run", "robot.params.success_rate_stop=0.5")
     s = summary(tmp_path / "run")
     assert proc.returncode == 0 and s["status"] == "converged", (s["reason"], [line for line in twin.lines if "FR3 joint limit" in line])
     assert s["final_mean_error_mm"] < 1.0 and s["initial_mean_error_mm"] > 20.0
