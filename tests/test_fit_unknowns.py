@@ -163,3 +163,85 @@ def test_the_anchor_settings_reach_the_unknowns() -> None:
     assert specs["stiffness_pieces"].anchor_m == pytest.approx(0.1 * FitConfig().profile_prior_m)
     assert specs["slip_about_rad"].anchor_m == pytest.approx(0.2 * FitConfig().slip_prior * model().length)
     assert all(s.anchor_m == 0 for s in fit_unknowns(FitConfig(), model()))  # off by default
+
+
+# --- exact columns (estimator.params.columns=exact): forward sensitivities instead of rebuilt models ---
+
+
+def _central(f, h: float = 1e-6) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Central finite difference of the columns' rows (markers, s = L position, s = L rotation vector)."""
+    from dloctl.rod.so3 import log_so3
+
+    a, b = f(h), f(-h)
+    return np.concatenate([((a[0] - b[0]) / (2 * h)).reshape(-1), (a[1] - b[1]) / (2 * h), log_so3(a[2] @ b[2].T) / (2 * h)])
+
+
+def test_the_exact_columns_are_the_derivatives_the_finite_difference_columns_approximate() -> None:
+    """Reference: central finite differences (step 1e-6) of the estimator's own models — built by
+    AdaptedModel.at at θ ± h, the unknowns ± h — integrated by the IVP kernel; the exact columns are the
+    discrete IVP's derivatives, so they agree to the differences' truncation (measured ~1e-9). Every kind
+    of model unknown (the profile's pieces, the anisotropy, the rest curvature) and θ with its wrench, at
+    control points off the grid's nodes and out of arclength order, on a bent, loaded rod."""
+    from dloctl.estimation.stiffness import AdaptedModel
+    from dloctl.estimation.unknowns import Unknowns
+    from dloctl.rod import Gamma0
+    from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
+
+    base = model()
+    config = FitConfig(adapt_anisotropy=True, adapt_rest_curvature=True)
+    values = np.array([0.3, -0.4, 0.1, 0.2, 0.5, -0.3, 0.2, 0.0, 0.0])  # 3 pieces, η, u* (3), then the slip's two
+    fd, exact = (AdaptedModel(base, Unknowns(fit_unknowns(config, base)), 0.002, exact=e) for e in (False, True))
+    for a in (fd, exact):
+        a.set(0.4, force=True, values=values.copy())
+    assert exact.model.bending_stiffness.tolist() == fd.model.bending_stiffness.tolist()
+    gamma = Gamma0(np.zeros(3), exp_so3(np.array([0.3, -0.2, 0.1])), np.array([0.3, -0.1, 0.2]), np.array([0.01, 0.02, -0.005]))
+    plan = plan_points(base, np.array([0.41, 0.13, 0.3371]))  # unsorted, between nodes
+    weights = np.array([0.1, 0.1, 0.1, 0.05, 0.05, 0.05])
+    pts, pos, rot = exact.exact_columns(gamma, plan, weights)
+    got = np.vstack([pts, pos / weights[:3, None], rot / weights[3:, None]])
+    u = exact.unknowns
+    assert got.shape == (9 + 6, 1 + u.model_index.size)
+
+    def rows(theta: float, vec: np.ndarray, scale: float = 1.0):  # type: ignore[no-untyped-def]
+        g = Gamma0(gamma.p0, gamma.R0, gamma.n0 * scale, gamma.m0 * scale)
+        return positions_at(fd.at(theta, vec), g, plan)
+
+    refs = [_central(lambda h: rows(0.4 + h, values, math.exp(h)))]
+    for i in u.model_index:
+        refs.append(_central(lambda h, i=i: rows(0.4, values + h * np.eye(values.size)[i])))
+    for j, ref in enumerate(refs):
+        assert np.abs(got[:, j] - ref).max() <= 1e-6 * np.abs(ref).max(), j
+    # the θ column of stiffness_column (what force_torque uses) is the same derivative
+    np.testing.assert_array_equal(exact.stiffness_column(gamma, plan, (None, None, None), weights)[0], pts[:, 0])  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("params", [{}, {"adapt_anisotropy": True, "stiffness_pieces": 1}])
+def test_the_unknowns_are_learnt_with_exact_columns_too(params: dict) -> None:
+    """The profile and anisotropy tests above with columns=exact: the same truths, learnt as well."""
+    if params:
+        est, misfit = track(model().scaled(bending=(2.0, 3.0), torsion=2.0), {**params, "columns": "exact"})
+        assert est.model_unknowns()["anisotropy"] == pytest.approx(1.5, rel=0.15) and misfit < 2e-4
+        return
+    true = model().scaled(bending=2.0, torsion=2.0).with_profile([0.0, 0.5 / 3, 1.0 / 3, 0.5], [0.5, 1.0, 2.0])
+    est, misfit = track(true, {"columns": "exact"})
+    prof = est.stiffness_profile
+    assert prof[1] / prof[0] == pytest.approx(2.0, rel=0.3) and prof[2] / prof[1] == pytest.approx(2.0, rel=0.3)
+    _, misfit_fd = track(true, {})
+    assert misfit < 2 * misfit_fd + 2e-5
+
+
+def test_exact_columns_need_every_model_unknown_to_have_a_sensitivity() -> None:
+    from dloctl.estimation import EndShift, Unknown
+    from dloctl.estimation.stiffness import AdaptedModel
+    from dloctl.estimation.unknowns import Unknowns
+
+    plain = Unknown("bend", -1.0, 1.0, 0.02, apply=lambda p, v: p)
+    with pytest.raises(ConfigError, match=r"columns=exact needs a sensitivity .*\['bend'\]"):
+        AdaptedModel(model(), Unknowns((plain,)), 0.002, exact=True)
+    AdaptedModel(model(), Unknowns((plain,)), 0.002)  # finite differences need none
+    with pytest.raises(ValueError, match="sensitivity is a model unknown's"):
+        Unknown("slip", -1.0, 1.0, 0.02, end=EndShift("along"), sensitivity=lambda m, v: v)
+    ctx = PluginContext(model=model(), marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="columns"):
+        registry.build("estimator", "fit", {"columns": "analytic"}, ctx)
+

@@ -31,7 +31,7 @@ from numba import njit
 from dloctl.control.linalg import singular_values_into
 from dloctl.rod.kernels import _dexpinv, _mul, _rhs
 
-__all__ = ["variational_jacobian", "end_margin", "end_block_margins"]
+__all__ = ["variational_jacobian", "end_margin", "end_block_margins", "parameter_sensitivities"]
 
 
 @njit(cache=True, inline="always")
@@ -66,13 +66,15 @@ def _exp_jr(w0, w1, w2):
 # array, so the loop over directions sees few distinct memory objects and LLVM vectorises it):
 # per stage s = 0..3 at 18 s: R_s (9), n_s (3), m_s (3), d_s = p' (3); R_i J_r(o_i) for stages 2, 3, 4
 # and the final update at _A; (o, u, w = o × u) of the dexp^-1 of stages 2, 3, 4 at _O; Kse^-1, Kbt^-1,
-# h, h/2, h/6 at _K.
+# h, h/2, h/6 at _K; the forced tangent's rotated stage wrenches at _X.
 _A = 72
 _O = 108
 _K = 135
-N_CONST = 144
+_X = 144  # the forced tangent's R_i^T n_i, R_i^T m_i per stage (24)
+N_CONST = 168
 ND = 12  # row stride of the tangent arrays: at most 9 directions (θ0, n0, m0), padded to 12 lanes
 _SIXTH = 1.0 / 6.0
+_NO_FORCING = np.zeros((9, 1))  # the forcing argument of the unforced tangent (never read)
 _TWELFTH = 1.0 / 12.0
 
 
@@ -90,8 +92,11 @@ def _put3(C, i, x0, x1, x2):
 
 
 @njit(cache=True, inline="always")
-def _rhs_t(C, s, t0, t1, t2, dn0, dn1, dn2, dm0, dm1, dm2):
-    """Tangent of kernels._rhs at stage ``s``: (δd, δu, δq) for (δθ = t, δn, δm)."""
+def _rhs_t(C, s, t0, t1, t2, dn0, dn1, dn2, dm0, dm1, dm2, forced, F, j):
+    """Tangent of kernels._rhs at stage ``s``: (δd, δu, δq) for (δθ = t, δn, δm); with ``forced`` (a
+    constant at each call site, so the branch compiles away) also for the change ``F[:, j]`` of the
+    step's properties: δ(Kse^-1) (3), δ(Kbt^-1) (3), δu* (3), which add δKse^-1 ∘ (R_i^T n_i) to δv and
+    δKbt^-1 ∘ (R_i^T m_i) + δu* to δu."""
     b = 18 * s
     n0, n1, n2 = C[b + 9], C[b + 10], C[b + 11]
     m0, m1, m2 = C[b + 12], C[b + 13], C[b + 14]
@@ -108,6 +113,14 @@ def _rhs_t(C, s, t0, t1, t2, dn0, dn1, dn2, dm0, dm1, dm2):
     u0 = C[_K + 3] * (C[b] * e0 + C[b + 3] * e1 + C[b + 6] * e2)
     u1 = C[_K + 4] * (C[b + 1] * e0 + C[b + 4] * e1 + C[b + 7] * e2)
     u2 = C[_K + 5] * (C[b + 2] * e0 + C[b + 5] * e1 + C[b + 8] * e2)
+    if forced:  # R_i^T n_i, R_i^T m_i of the stage at _X (written by _tangent_forced); F (9, lanes)
+        x = _X + 6 * s
+        v0 += F[0, j] * C[x]
+        v1 += F[1, j] * C[x + 1]
+        v2 += F[2, j] * C[x + 2]
+        u0 += F[3, j] * C[x + 3] + F[6, j]
+        u1 += F[4, j] * C[x + 4] + F[7, j]
+        u2 += F[5, j] * C[x + 5] + F[8, j]
     x0 = (t1 * d2 - t2 * d1) + (C[b] * v0 + C[b + 1] * v1 + C[b + 2] * v2)
     x1 = (t2 * d0 - t0 * d2) + (C[b + 3] * v0 + C[b + 4] * v1 + C[b + 5] * v2)
     x2 = (t0 * d1 - t1 * d0) + (C[b + 6] * v0 + C[b + 7] * v1 + C[b + 8] * v2)
@@ -153,56 +166,77 @@ def _mv(C, b, x0, x1, x2):
 def _tangent(C, Tin, Tout, nd):
     """Push ``nd`` tangent directions through one step: Tin, Tout flat (12 ND,), entry [r ND + j] is
     row r (δp, δθ, δn, δm) of direction j."""
+    for j in range(nd):
+        _tangent_dir(C, Tin, Tout, j, False, _NO_FORCING)
+
+
+@njit(cache=True, fastmath={"contract"})
+def _tangent_forced(C, Tin, Tout, nd, F):
+    """:func:`_tangent` with each direction j also a change ``F[:, j]`` (9,) of the step's properties
+    (see :func:`_rhs_t`): the forward sensitivity to a model parameter. First the stages' R_i^T n_i,
+    R_i^T m_i, which every direction reads."""
+    for s in range(4):
+        b = 18 * s
+        x = _X + 6 * s
+        for q in range(3):
+            C[x + q] = C[b + q] * C[b + 9] + C[b + 3 + q] * C[b + 10] + C[b + 6 + q] * C[b + 11]
+            C[x + 3 + q] = C[b + q] * C[b + 12] + C[b + 3 + q] * C[b + 13] + C[b + 6 + q] * C[b + 14]
+    for j in range(nd):
+        _tangent_dir(C, Tin, Tout, j, True, F)
+
+
+@njit(cache=True, inline="always", fastmath={"contract"})
+def _tangent_dir(C, Tin, Tout, j, forced, F):
+    """Direction ``j`` of :func:`_tangent` (``forced``, ``F``: :func:`_rhs_t`)."""
     h = C[_K + 6]
     c = C[_K + 7]
     s6 = C[_K + 8]
-    for j in range(nd):
-        dp0, dp1, dp2 = Tin[j], Tin[ND + j], Tin[2 * ND + j]
-        th0, th1, th2 = Tin[3 * ND + j], Tin[4 * ND + j], Tin[5 * ND + j]
-        dn0, dn1, dn2 = Tin[6 * ND + j], Tin[7 * ND + j], Tin[8 * ND + j]
-        dm0, dm1, dm2 = Tin[9 * ND + j], Tin[10 * ND + j], Tin[11 * ND + j]
-        # stage 1 (o = 0)
-        da0, da1, da2, du0, du1, du2, db0, db1, db2 = _rhs_t(C, 0, th0, th1, th2, dn0, dn1, dn2, dm0, dm1, dm2)
-        dK10, dK11, dK12 = h * du0, h * du1, h * du2
-        do0, do1, do2 = 0.5 * dK10, 0.5 * dK11, 0.5 * dK12
-        # stage 2
-        x0, x1, x2 = _mv(C, _A, do0, do1, do2)
-        dd0, dd1, dd2, du0, du1, du2, de0, de1, de2 = _rhs_t(
-            C, 1, th0 + x0, th1 + x1, th2 + x2, dn0, dn1, dn2, dm0 + c * db0, dm1 + c * db1, dm2 + c * db2
-        )
-        dK20, dK21, dK22 = _dexpinv_t(C, 0, do0, do1, do2, du0, du1, du2)
-        do0, do1, do2 = 0.5 * dK20, 0.5 * dK21, 0.5 * dK22
-        # stage 3
-        x0, x1, x2 = _mv(C, _A + 9, do0, do1, do2)
-        dg0, dg1, dg2, du0, du1, du2, dq0, dq1, dq2 = _rhs_t(
-            C, 2, th0 + x0, th1 + x1, th2 + x2, dn0, dn1, dn2, dm0 + c * de0, dm1 + c * de1, dm2 + c * de2
-        )
-        dK30, dK31, dK32 = _dexpinv_t(C, 1, do0, do1, do2, du0, du1, du2)
-        # stage 4 (o = K3)
-        x0, x1, x2 = _mv(C, _A + 18, dK30, dK31, dK32)
-        dr0, dr1, dr2, du0, du1, du2, dt0, dt1, dt2 = _rhs_t(
-            C, 3, th0 + x0, th1 + x1, th2 + x2, dn0, dn1, dn2, dm0 + h * dq0, dm1 + h * dq1, dm2 + h * dq2
-        )
-        dK40, dK41, dK42 = _dexpinv_t(C, 2, dK30, dK31, dK32, du0, du1, du2)
-        x0, x1, x2 = _mv(
-            C,
-            _A + 27,
-            _SIXTH * (dK10 + 2.0 * dK20 + 2.0 * dK30 + dK40),
-            _SIXTH * (dK11 + 2.0 * dK21 + 2.0 * dK31 + dK41),
-            _SIXTH * (dK12 + 2.0 * dK22 + 2.0 * dK32 + dK42),
-        )
-        Tout[j] = dp0 + s6 * (da0 + 2.0 * dd0 + 2.0 * dg0 + dr0)
-        Tout[ND + j] = dp1 + s6 * (da1 + 2.0 * dd1 + 2.0 * dg1 + dr1)
-        Tout[2 * ND + j] = dp2 + s6 * (da2 + 2.0 * dd2 + 2.0 * dg2 + dr2)
-        Tout[3 * ND + j] = th0 + x0
-        Tout[4 * ND + j] = th1 + x1
-        Tout[5 * ND + j] = th2 + x2
-        Tout[6 * ND + j] = dn0
-        Tout[7 * ND + j] = dn1
-        Tout[8 * ND + j] = dn2
-        Tout[9 * ND + j] = dm0 + s6 * (db0 + 2.0 * de0 + 2.0 * dq0 + dt0)
-        Tout[10 * ND + j] = dm1 + s6 * (db1 + 2.0 * de1 + 2.0 * dq1 + dt1)
-        Tout[11 * ND + j] = dm2 + s6 * (db2 + 2.0 * de2 + 2.0 * dq2 + dt2)
+    dp0, dp1, dp2 = Tin[j], Tin[ND + j], Tin[2 * ND + j]
+    th0, th1, th2 = Tin[3 * ND + j], Tin[4 * ND + j], Tin[5 * ND + j]
+    dn0, dn1, dn2 = Tin[6 * ND + j], Tin[7 * ND + j], Tin[8 * ND + j]
+    dm0, dm1, dm2 = Tin[9 * ND + j], Tin[10 * ND + j], Tin[11 * ND + j]
+    # stage 1 (o = 0)
+    da0, da1, da2, du0, du1, du2, db0, db1, db2 = _rhs_t(C, 0, th0, th1, th2, dn0, dn1, dn2, dm0, dm1, dm2, forced, F, j)
+    dK10, dK11, dK12 = h * du0, h * du1, h * du2
+    do0, do1, do2 = 0.5 * dK10, 0.5 * dK11, 0.5 * dK12
+    # stage 2
+    x0, x1, x2 = _mv(C, _A, do0, do1, do2)
+    dd0, dd1, dd2, du0, du1, du2, de0, de1, de2 = _rhs_t(
+        C, 1, th0 + x0, th1 + x1, th2 + x2, dn0, dn1, dn2, dm0 + c * db0, dm1 + c * db1, dm2 + c * db2, forced, F, j
+    )
+    dK20, dK21, dK22 = _dexpinv_t(C, 0, do0, do1, do2, du0, du1, du2)
+    do0, do1, do2 = 0.5 * dK20, 0.5 * dK21, 0.5 * dK22
+    # stage 3
+    x0, x1, x2 = _mv(C, _A + 9, do0, do1, do2)
+    dg0, dg1, dg2, du0, du1, du2, dq0, dq1, dq2 = _rhs_t(
+        C, 2, th0 + x0, th1 + x1, th2 + x2, dn0, dn1, dn2, dm0 + c * de0, dm1 + c * de1, dm2 + c * de2, forced, F, j
+    )
+    dK30, dK31, dK32 = _dexpinv_t(C, 1, do0, do1, do2, du0, du1, du2)
+    # stage 4 (o = K3)
+    x0, x1, x2 = _mv(C, _A + 18, dK30, dK31, dK32)
+    dr0, dr1, dr2, du0, du1, du2, dt0, dt1, dt2 = _rhs_t(
+        C, 3, th0 + x0, th1 + x1, th2 + x2, dn0, dn1, dn2, dm0 + h * dq0, dm1 + h * dq1, dm2 + h * dq2, forced, F, j
+    )
+    dK40, dK41, dK42 = _dexpinv_t(C, 2, dK30, dK31, dK32, du0, du1, du2)
+    x0, x1, x2 = _mv(
+        C,
+        _A + 27,
+        _SIXTH * (dK10 + 2.0 * dK20 + 2.0 * dK30 + dK40),
+        _SIXTH * (dK11 + 2.0 * dK21 + 2.0 * dK31 + dK41),
+        _SIXTH * (dK12 + 2.0 * dK22 + 2.0 * dK32 + dK42),
+    )
+    Tout[j] = dp0 + s6 * (da0 + 2.0 * dd0 + 2.0 * dg0 + dr0)
+    Tout[ND + j] = dp1 + s6 * (da1 + 2.0 * dd1 + 2.0 * dg1 + dr1)
+    Tout[2 * ND + j] = dp2 + s6 * (da2 + 2.0 * dd2 + 2.0 * dg2 + dr2)
+    Tout[3 * ND + j] = th0 + x0
+    Tout[4 * ND + j] = th1 + x1
+    Tout[5 * ND + j] = th2 + x2
+    Tout[6 * ND + j] = dn0
+    Tout[7 * ND + j] = dn1
+    Tout[8 * ND + j] = dn2
+    Tout[9 * ND + j] = dm0 + s6 * (db0 + 2.0 * de0 + 2.0 * dq0 + dt0)
+    Tout[10 * ND + j] = dm1 + s6 * (db1 + 2.0 * de1 + 2.0 * dq1 + dt1)
+    Tout[11 * ND + j] = dm2 + s6 * (db2 + 2.0 * de2 + 2.0 * dq2 + dt2)
 
 
 @njit(cache=True, inline="always")
@@ -231,6 +265,23 @@ def _dexpinv_c(C, i, o0, o1, o2, u0, u1, u2, h):
 def _step_t(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C, Tin, Tout, nd):
     """One RKMK4 step (the arithmetic of kernels._step) and its tangent (Tin -> Tout, see _tangent).
     Returns the new state (p0, p1, p2, R, n0, n1, n2, m0, m1, m2)."""
+    x = _step_c(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C)
+    _tangent(C, Tin, Tout, nd)
+    return x
+
+
+@njit(cache=True)
+def _step_forced(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C, Tin, Tout, nd, F):
+    """:func:`_step_t` with the property changes ``F`` (9, lanes) of this step (:func:`_tangent_forced`)."""
+    x = _step_c(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C)
+    _tangent_forced(C, Tin, Tout, nd, F)
+    return x
+
+
+@njit(cache=True, inline="always")
+def _step_c(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C):
+    """One RKMK4 step (the arithmetic of kernels._step), its stage constants recorded in C. Returns the
+    new state (p0, p1, p2, R, n0, n1, n2, m0, m1, m2)."""
     f0 = par[k, 12]
     f1 = par[k, 13]
     f2 = par[k, 14]
@@ -270,7 +321,6 @@ def _step_t(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C, Tin, Tout, nd):
     )
     Rn = _mul(R, E)
     _put9(C, _A + 27, _mul(Rn, Jr))
-    _tangent(C, Tin, Tout, nd)
     return (
         p0 + s6 * (a0 + 2.0 * d0 + 2.0 * g0 + r0),
         p1 + s6 * (a1 + 2.0 * d1 + 2.0 * g1 + r1),
@@ -389,3 +439,71 @@ def end_block_margins(p0, R0s, n0s, m0s, h, par, mask, scale, length, out):
     for i in range(R0s.shape[0]):
         variational_jacobian(p0, R0s[i], n0s[i], m0s[i], h, par, no_idx, no_off, mask, no_rows, Je, no_pts, pe, Re)
         out[i] = end_margin(Je, scale, length)
+
+
+@njit(cache=True)
+def parameter_sensitivities(p0, R0, n0, m0, h, par, piece, D, T0, pt_idx, pt_off, Jp, Jpe, pts, pe, Re):
+    """The IVP from Γ0 and its exact sensitivities to nd ≤ 12 model parameters φ in one pass (forward
+    mode through the same RKMK4 arithmetic as :func:`variational_jacobian`).
+
+    ``D`` (nd, n_pieces, 9): ∂(Kse^-1 (3), Kbt^-1 (3), u* (3))/∂φ_j on each piece (local frame; the
+    step's properties are its piece's, ``piece`` (N,) the step's piece index); ``T0`` (12, nd): each
+    direction's initial tangent (δp0, δθ0, δn0, δm0), e.g. the wrench that grows with a stiffness.
+    Control points as :func:`variational_jacobian`. Fills Jp (3k, nd) with ∂p_c/∂φ, Jpe (6, nd) with
+    ∂(p(L), θ(L))/∂φ (θ(L) a world-frame rotation increment), pts (k, 3) and (pe, Re) the control points
+    and s = L pose at Γ0 (the IVP kernel's numbers to the last bit)."""
+    nd = D.shape[0]
+    lanes = min(ND, (nd + 3) // 4 * 4)
+    T = np.zeros(12 * ND)
+    T2 = np.zeros(12 * ND)
+    Tp = np.zeros(12 * ND)
+    C = np.empty(N_CONST)
+    F = np.zeros((9, lanes))  # this step's property changes, a column per direction; padded lanes stay zero
+    for j in range(nd):
+        for r in range(12):
+            T[r * ND + j] = T0[r, j]
+    a0, a1, a2 = p0[0], p0[1], p0[2]
+    R = (R0[0, 0], R0[0, 1], R0[0, 2], R0[1, 0], R0[1, 1], R0[1, 2], R0[2, 0], R0[2, 1], R0[2, 2])
+    b0, b1, b2 = n0[0], n0[1], n0[2]
+    c0, c1, c2 = m0[0], m0[1], m0[2]
+    jp = 0
+    npts = pt_idx.shape[0]
+    last = -1
+    for k in range(h.shape[0]):
+        if piece[k] != last:
+            last = piece[k]
+            for j in range(nd):
+                for q in range(9):
+                    F[q, j] = D[j, last, q]
+        while jp < npts and pt_idx[jp] == k:
+            if pt_off[jp] == 0.0:
+                pts[jp, 0], pts[jp, 1], pts[jp, 2] = a0, a1, a2
+                _param_rows(Jp, jp, T, nd)
+            else:
+                x = _step_forced(par, k, pt_off[jp], a0, a1, a2, R, b0, b1, b2, c0, c1, c2, C, T, Tp, lanes, F)
+                pts[jp, 0], pts[jp, 1], pts[jp, 2] = x[0], x[1], x[2]
+                _param_rows(Jp, jp, Tp, nd)
+            jp += 1
+        a0, a1, a2, R, b0, b1, b2, c0, c1, c2 = _step_forced(
+            par, k, h[k], a0, a1, a2, R, b0, b1, b2, c0, c1, c2, C, T, T2, lanes, F
+        )
+        T, T2 = T2, T
+    while jp < npts:
+        pts[jp, 0], pts[jp, 1], pts[jp, 2] = a0, a1, a2
+        _param_rows(Jp, jp, T, nd)
+        jp += 1
+    pe[0], pe[1], pe[2] = a0, a1, a2
+    for i in range(3):
+        for q in range(3):
+            Re[i, q] = R[3 * i + q]
+    for j in range(nd):
+        for r in range(6):
+            Jpe[r, j] = T[r * ND + j]
+
+
+@njit(cache=True)
+def _param_rows(J, a, T, nd):
+    """Rows 3a..3a+2 of J (3k, nd) from the δp rows of the tangent T."""
+    for b in range(3):
+        for j in range(nd):
+            J[3 * a + b, j] = T[b * ND + j]

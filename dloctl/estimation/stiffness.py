@@ -23,6 +23,7 @@ import numpy as np
 
 from dloctl.contracts import PluginContext, Pose
 from dloctl.control.linalg import normal_solve_into
+from dloctl.control.variational import parameter_sensitivities
 from dloctl.errors import ConfigError, ConvergenceError, DloctlError
 from dloctl.estimation.start import DEFAULT_SEED_SCALE, CandidateSearch, ShootingStart, best_equilibrium, marker_misfit
 from dloctl.estimation.unknowns import ModelParameters, Unknowns
@@ -55,6 +56,10 @@ class StiffnessConfig:
     stiffness_refit_m: float = spec(0.002, gt=0, le=10.0, unit="m")  # t = 0: worse RMS marker fit than this along the start's branch -> new candidates
     stiffness_grid: int = spec(4, ge=1, le=100)  # ... at this many stiffnesses, log-spaced inside the range
     model_refresh: float = spec(0.002, gt=0, le=1.0)  # rebuild the model when log α moved by more than this
+    # the columns of θ and the model unknowns: "fd", finite differences of rebuilt models (a model per
+    # column, each integrated); "exact", their forward sensitivities in one compiled pass over the model
+    # in use (dloctl.control.variational.parameter_sensitivities; docs/estimation.md, "Exact columns")
+    columns: str = spec("fd", pattern="fd|exact", why="fd (finite differences of rebuilt models) or exact (forward sensitivities)")
 
 
 def log_range(key: str, values: list[float]) -> tuple[float, float]:
@@ -73,13 +78,17 @@ class AdaptedModel:
     more than ``refresh`` / :data:`LOG_STEP` of its step; ``model_h`` is it at θ + :data:`LOG_STEP`,
     ``column_models`` it with each model component grown by its step (the columns' models)."""
 
-    def __init__(self, base: RodModel, unknowns: Unknowns, refresh: float) -> None:
-        self.base, self.unknowns, self.refresh = base, unknowns, float(refresh)
+    def __init__(self, base: RodModel, unknowns: Unknowns, refresh: float, exact: bool = False) -> None:
+        missing = [s.name for s in unknowns.specs if s.apply is not None and s.sensitivity is None]
+        if exact and missing:
+            raise ConfigError(f"estimator.params.columns=exact needs a sensitivity for every model unknown; {missing} have none: use columns=fd")
+        self.base, self.unknowns, self.refresh, self.exact = base, unknowns, float(refresh), exact
         self.log_stiffness = 0.0  # θ = log α, α multiplies the configured (EIx, EIy, GJ)
         self.model_theta = 0.0  # θ of the model in use
         self.model = base
-        self.model_h = self.at(LOG_STEP)
-        self.column_models = self._column_models()
+        # the finite-difference columns' models (none with exact columns: those need the model alone)
+        self.model_h = base if exact else self.at(LOG_STEP)
+        self.column_models = [] if exact else self._column_models()
 
     @property
     def stiffness_scale(self) -> float:
@@ -113,8 +122,9 @@ class AdaptedModel:
         u.model_values = u.values.copy()
         scaled: dict[tuple[float, float, float], RodModel] = {}  # the profile's columns share the model's scaled copy
         self.model = self.at(theta, scaled=scaled)
-        self.model_h = self.at(theta + LOG_STEP, scaled=scaled)
-        self.column_models = self._column_models(scaled)
+        if not self.exact:
+            self.model_h = self.at(theta + LOG_STEP, scaled=scaled)
+            self.column_models = self._column_models(scaled)
         return factor
 
     def stiffness_column(
@@ -122,8 +132,43 @@ class AdaptedModel:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """θ's column at the model's θ: α and (n0, m0) of ``prev`` grown together by e^h (the pair that
         leaves the shape unchanged without gravity, so it measures only what the data can tell)."""
+        if self.exact:
+            pts, pos, rot = self.exact_columns(prev, plan, weights, theta=True, components=False)
+            return pts[:, 0], pos[:, 0], rot[:, 0]
         f = math.exp(LOG_STEP)
         return model_column(self.model_h, Gamma0(prev.p0, prev.R0, prev.n0 * f, prev.m0 * f), plan, at, weights, LOG_STEP)
+
+    def exact_columns(
+        self, prev: Gamma0, plan: PointPlan, weights: np.ndarray, theta: bool = True, components: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The exact columns at ``prev`` on the model in use, one per direction: θ first (with ``theta``:
+        α and (n0, m0) grown together, as :meth:`stiffness_column`), then each model component in
+        ``unknowns.model_index`` order (with ``components``). Returns (markers (3 n_c, nd) in the plan's
+        order, s = L position rows (3, nd), s = L rotation rows (3, nd)), the end rows weighted by
+        ``weights`` (6,), world frame: the derivatives the finite-difference columns approximate."""
+        model = self.model
+        g = model.grid
+        u = self.unknowns
+        specs = [s for s in u.specs if s.apply is not None] if components else []
+        nd = int(theta) + sum(s.size for s in specs)
+        D = np.zeros((nd, model.breaks.size - 1, 9))
+        T0 = np.zeros((12, nd))
+        if theta:  # Kbt^-1 x e^-θ, and the wrench x e^θ
+            D[0, :, 3:6] = -1.0 / model.bending_stiffness
+            T0[6:9, 0], T0[9:12, 0] = prev.n0, prev.m0
+        j = int(theta)
+        for s in specs:
+            assert s.sensitivity is not None  # checked when built
+            D[j : j + s.size] = s.sensitivity(model, u.get(s.name, u.model_values))
+            j += s.size
+        k = plan.idx.shape[0]
+        Jp, Je = np.empty((3 * k, nd)), np.empty((6, nd))
+        pts, pe, Re = np.empty((k, 3)), np.empty(3), np.empty((3, 3))
+        parameter_sensitivities(prev.p0, prev.R0, prev.n0, prev.m0, g.h, g.packed, g.layout.piece, D, T0,
+                                plan.idx, plan.off, Jp, Je, pts, pe, Re)
+        out = np.empty_like(Jp)  # the kernel works in arclength order; the plan's order
+        out.reshape(k, 3, nd)[plan.order] = Jp.reshape(k, 3, nd)
+        return out, weights[:3, None] * Je[:3], weights[3:, None] * Je[3:]
 
 
 def model_column(
@@ -293,10 +338,10 @@ class AdaptingStart(ShootingStart):
 
     def __init__(
         self, context: PluginContext, initial_candidates: int, unknowns: Unknowns, bounds: tuple[float, float],
-        refresh: float, refit_m: float, grid: int,
+        refresh: float, refit_m: float, grid: int, columns: str = "fd",
     ) -> None:
         super().__init__(context, initial_candidates)
-        self.adapted = AdaptedModel(context.model, unknowns, refresh)
+        self.adapted = AdaptedModel(context.model, unknowns, refresh, exact=columns == "exact")
         self.search = StiffnessSearch(context, self.adapted, bounds, refit_m, grid, self._initial)
 
     @property

@@ -87,7 +87,10 @@ class Unknown:
     ``max_step``: largest change of a component per Gauss–Newton step, one per cycle by default (inf: none); ``sum_weight``: weight of one row
     holding the components' sum at ``size`` x ``neutral`` (0: none; a profile's pieces, whose uniform
     part another unknown carries); ``step``: the finite-difference step of a model column;
-    ``describe``: the value reported by ``model_unknowns()`` under ``name`` (None: not reported)."""
+    ``describe``: the value reported by ``model_unknowns()`` under ``name`` (None: not reported);
+    ``sensitivity``: for a model unknown, (model in use, its values) -> (size, n_pieces, 9), the
+    derivative of each piece's (Kse^-1, Kbt^-1, u*) with respect to each component at the model's values
+    (local frame): what the exact columns integrate (``columns=exact``; None: finite differences only)."""
 
     name: str
     lower: float
@@ -102,8 +105,11 @@ class Unknown:
     apply: Callable[[ModelParameters, np.ndarray], ModelParameters] | None = field(default=None, repr=False)
     end: EndShift | None = None
     describe: Callable[[np.ndarray], Any] | None = field(default=None, repr=False)
+    sensitivity: Callable[[RodModel, np.ndarray], np.ndarray] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
+        if self.sensitivity is not None and self.apply is None:
+            raise ValueError(f"unknown {self.name!r}: a sensitivity is a model unknown's (it needs apply)")
         if (self.apply is None) == (self.end is None):
             raise ValueError(f"unknown {self.name!r}: needs exactly one of apply (the model) or end (the end pose)")
         if self.size < 1 or not self.lower <= self.neutral <= self.upper:

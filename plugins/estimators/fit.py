@@ -141,18 +141,19 @@ def fit_unknowns(config: FitConfig, model: RodModel) -> tuple[Unknown, ...]:
         specs.append(Unknown(
             "stiffness_pieces", lo, hi, config.profile_prior_m, size=int(config.stiffness_pieces), step=LOG_STEP,
             sum_weight=10.0 * config.profile_prior_m, anchor_m=config.anchor * config.profile_prior_m,
-            apply=lambda p, v: dataclasses.replace(p, profile=(breaks, np.exp(v).tolist())),
+            apply=lambda p, v: dataclasses.replace(p, profile=(breaks, np.exp(v).tolist())), sensitivity=_profile_sensitivity,
         ))
     if config.adapt_anisotropy:  # η: EIx e^(-η/2), EIy e^(η/2)
         a = math.log(config.anisotropy_max)
-        specs.append(Unknown("anisotropy", -a, a, config.profile_prior_m, step=LOG_STEP, apply=_anisotropic,
+        specs.append(Unknown("anisotropy", -a, a, config.profile_prior_m, step=LOG_STEP, apply=_anisotropic, sensitivity=_anisotropy_sensitivity,
                              anchor_m=config.anchor * config.profile_prior_m,
                              describe=lambda v: math.exp(float(v[0]))))
     if config.adapt_rest_curvature:  # u*: a uniform rest curvature [1/m], local frame
         u_max = config.rest_curvature_max
         specs.append(Unknown("rest_curvature", -u_max, u_max, config.rest_curvature_prior_m, size=3, step=0.05,
                              anchor_m=config.anchor * config.rest_curvature_prior_m,
-                             apply=lambda p, v: dataclasses.replace(p, rest_curvature=v.copy()), describe=lambda v: v.tolist()))
+                             apply=lambda p, v: dataclasses.replace(p, rest_curvature=v.copy()), describe=lambda v: v.tolist(),
+                             sensitivity=_rest_curvature_sensitivity))
     if config.adapt_slip:  # the s = L end along [m] and about [rad] its gripper's z axis (moves the measured end)
         specs.append(Unknown("slip_along_m", -config.slip_max_m, config.slip_max_m, config.slip_prior, step=1.0,
                              anchor_m=config.slip_anchor * config.slip_prior,
@@ -160,6 +161,34 @@ def fit_unknowns(config: FitConfig, model: RodModel) -> tuple[Unknown, ...]:
         specs.append(Unknown("slip_about_rad", -config.slip_max_rad, config.slip_max_rad, config.slip_prior * model.length,
                              anchor_m=config.slip_anchor * config.slip_prior * model.length, step=1.0, end=EndShift("about"), describe=lambda v: float(v[0])))
     return tuple(specs)
+
+
+# The unknowns' sensitivities (Unknown.sensitivity): d(Kse^-1, Kbt^-1, u*)/dφ per piece of the model in
+# use, (size, n_pieces, 9). A factor e^φ on a stiffness K makes K^-1 e^-φ: derivative -K^-1.
+def _profile_sensitivity(model: RodModel, values: np.ndarray) -> np.ndarray:
+    """δ_j multiplies every stiffness of piece j (the model's pieces are the profile's)."""
+    p = values.size
+    out = np.zeros((p, model.breaks.size - 1, 9))
+    for j in range(p):
+        out[j, j, 0:3] = -1.0 / model.shear_stiffness[j]
+        out[j, j, 3:6] = -1.0 / model.bending_stiffness[j]
+    return out
+
+
+def _anisotropy_sensitivity(model: RodModel, values: np.ndarray) -> np.ndarray:
+    """η: EIx e^(-η/2), EIy e^(η/2) on every piece."""
+    out = np.zeros((1, model.breaks.size - 1, 9))
+    out[0, :, 3] = 0.5 / model.bending_stiffness[:, 0]
+    out[0, :, 4] = -0.5 / model.bending_stiffness[:, 1]
+    return out
+
+
+def _rest_curvature_sensitivity(model: RodModel, values: np.ndarray) -> np.ndarray:
+    """u*_i adds to the rest curvature's component i on every piece."""
+    out = np.zeros((3, model.breaks.size - 1, 9))
+    for i in range(3):
+        out[i, :, 6 + i] = 1.0
+    return out
 
 
 def _anisotropic(params: ModelParameters, value: np.ndarray) -> ModelParameters:
@@ -184,7 +213,7 @@ class FitEstimator(AdaptingStart):
         if config.adapt_stiffness and config.stiffness_pieces > 1 and context.model.breaks.size != 2:
             raise ConfigError("estimator.params.stiffness_pieces > 1 needs a homogeneous object model (one piece)")
         super().__init__(context, config.initial_candidates, Unknowns(fit_unknowns(config, context.model)), bounds,
-                         config.model_refresh, config.stiffness_refit_m, config.stiffness_grid)
+                         config.model_refresh, config.stiffness_refit_m, config.stiffness_grid, config.columns)
         self.unknowns = self.adapted.unknowns
         self.config = config
         self._plan = plan_points(context.model, context.marker_s)
@@ -294,13 +323,18 @@ class FitEstimator(AdaptingStart):
         A[k3 : k3 + 6] = self._pose_rows[:, cols]
         assert jac.J_end is not None  # previous_jacobian returns only Jacobians with their s = L block
         A[k3 + 6 : k3 + 12, :nj] = self._weights[:, None] * jac.J_end[:, cols[:nj]]
-        if self._adapt:  # θ column at the model's θ (model at θ + h cached)
+        exact = self.adapted.exact and self._adapt
+        if exact:  # θ and the model unknowns' columns in one pass (exact; module doc)
+            c = nj + np.concatenate([[0], 1 + u.model_index]).astype(int)
+            A[:k3, c], A[k3 + 6 : k3 + 9, c], A[k3 + 9 : k3 + 12, c] = self.adapted.exact_columns(prev, self._plan, self._weights)
+        elif self._adapt:  # θ column at the model's θ (model at θ + h cached)
             A[:k3, nj], A[k3 + 6 : k3 + 9, nj], A[k3 + 9 : k3 + 12, nj] = self.adapted.stiffness_column(prev, self._plan, at, self._weights)
+        if self._adapt:
             A[k3 + 12, nj] = self.config.stiffness_prior_m
         if u.size:
             # model unknowns: columns at fixed Γ0 (where and how the rod bends); end-pose unknowns:
             # analytic columns of the measured s = L pose; then their prior rows
-            for i, model_i in zip(u.model_index, self.adapted.column_models, strict=True):
+            for i, model_i in zip(u.model_index, self.adapted.column_models, strict=not exact):  # exact: done above
                 c = nj + 1 + i
                 A[:k3, c], A[k3 + 6 : k3 + 9, c], A[k3 + 9 : k3 + 12, c] = model_column(
                     model_i, prev, self._plan, at, self._weights, u.step[i])

@@ -186,7 +186,7 @@ class ForceTorqueEstimator(AdaptingStart):
     def __init__(self, config: ForceTorqueConfig, context: PluginContext) -> None:
         bounds = log_range("stiffness_range", config.stiffness_range)
         super().__init__(context, config.initial_candidates, Unknowns(()), bounds, config.model_refresh,
-                         config.stiffness_refit_m, config.stiffness_grid)
+                         config.stiffness_refit_m, config.stiffness_grid, config.columns)
         self.config = config
         self.mode = FTMode(config.mode)
         self.geometry = WrenchGeometry.from_config(config, context.model.gravity)
