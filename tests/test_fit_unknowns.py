@@ -182,10 +182,11 @@ def test_the_exact_columns_are_the_derivatives_the_finite_difference_columns_app
     discrete IVP's derivatives, so they agree to the differences' truncation (measured ~1e-9). Every kind
     of model unknown (the profile's pieces, the anisotropy, the rest curvature) and θ with its wrench, at
     control points off the grid's nodes and out of arclength order, on a bent, loaded rod."""
+    from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
+
     from dloctl.estimation.stiffness import AdaptedModel
     from dloctl.estimation.unknowns import Unknowns
     from dloctl.rod import Gamma0
-    from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
 
     base = model()
     config = FitConfig(adapt_anisotropy=True, adapt_rest_curvature=True)
