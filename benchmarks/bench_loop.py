@@ -417,18 +417,19 @@ def real_step(sc: Scene, warmup_cycles: int = 150) -> Callable[[], Any]:
     return step
 
 
-def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int = 50) -> dict[str, Any]:
+def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int = 50, *overrides: str) -> dict[str, Any]:
     """The runner's own step timed cycle by cycle inside a closed-loop trial of the scene (same object,
     control points and target as :func:`real_step`, the simulated plant moving the object between
     cycles): :meth:`Trial.shape_step` plus the :meth:`Supervisor.filter` call of the same cycle, as
     :meth:`Trial._run` makes them, with ``jacobian`` (``analytic``: the default; ``adaptive``: the model
     Jacobian corrected by the measured response, which learns only from states that move). The first
-    ``warmup_cycles`` cycles are dropped. Figures [us] as :func:`measure` gives them."""
+    ``warmup_cycles`` cycles are dropped; ``overrides``: further run-config overrides (e.g. the fit's
+    ``estimator.params.columns=exact``). Figures [us] as :func:`measure` gives them."""
     import copy
 
     from dloctl.loop.runner import build_trial
 
-    rc = compose_run(f"object={sc.name}", "task=biarm", "estimator=fit", f"jacobian={jacobian}", "robot=sim_rod")
+    rc = compose_run(f"object={sc.name}", "task=biarm", "estimator=fit", f"jacobian={jacobian}", "robot=sim_rod", *overrides)
     rc.object.markers = copy.deepcopy(sc.rc.object.markers)
     L = rc.object.length
     rc.task.target, rc.task.target_points = "points", sc.state.target.tolist()
@@ -466,10 +467,13 @@ def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int =
 
 
 def bench_closed_loop(sc: Scene, cycles: int) -> list[Row]:
-    """:func:`closed_loop_step` with the default Jacobian and with ``jacobian=adaptive``."""
+    """:func:`closed_loop_step` with the default Jacobian, with the fit's exact columns
+    (``estimator.params.columns=exact``) and with ``jacobian=adaptive``."""
     nc = sc.plan.idx.shape[0]
-    return [Row("closed", sc.name, f"{nc} points, runner step in closed loop, {name}", closed_loop_step(sc, name, cycles))
-            for name in ("analytic", "adaptive")]
+    variants = (("analytic", "analytic", ()), ("analytic, columns=exact", "analytic", ("estimator.params.columns=exact",)),
+                ("adaptive", "adaptive", ()))
+    return [Row("closed", sc.name, f"{nc} points, runner step in closed loop, {label}", closed_loop_step(sc, name, cycles, 50, *extra))
+            for label, name, extra in variants]
 
 
 def add_ivp_units(rows: list[Row]) -> None:

@@ -231,18 +231,28 @@ def test_the_unknowns_are_learnt_with_exact_columns_too(params: dict) -> None:
     assert misfit < 2 * misfit_fd + 2e-5
 
 
-def test_exact_columns_need_every_model_unknown_to_have_a_sensitivity() -> None:
+def test_an_unknown_without_a_sensitivity_keeps_its_finite_difference_column() -> None:
+    """Adding an unknown stays one spec: without a sensitivity its column is the finite difference of its
+    own column model in either mode, while θ and the profile get exact columns."""
+    import dataclasses
+
     from dloctl.estimation import EndShift, Unknown
     from dloctl.estimation.stiffness import AdaptedModel
     from dloctl.estimation.unknowns import Unknowns
+    from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
 
-    plain = Unknown("bend", -1.0, 1.0, 0.02, apply=lambda p, v: p)
-    with pytest.raises(ConfigError, match=r"columns=exact needs a sensitivity .*\['bend'\]"):
-        AdaptedModel(model(), Unknowns((plain,)), 0.002, exact=True)
-    AdaptedModel(model(), Unknowns((plain,)), 0.002)  # finite differences need none
+    base = model()
+    torsion = Unknown("torsion", -1.0, 1.0, 0.02, step=0.05, apply=lambda p, v: dataclasses.replace(p, torsion=p.torsion * math.exp(float(v[0]))))
+    specs = (*fit_unknowns(FitConfig(adapt_slip=False), base), torsion)
+    exact, fd = AdaptedModel(base, Unknowns(specs), 0.002, exact=True), AdaptedModel(base, Unknowns(specs), 0.002)
+    assert exact.exact_index.tolist() == [0, 1, 2] and exact.fd_index.tolist() == [3] and fd.fd_index.tolist() == [0, 1, 2, 3]
+    values = np.array([0.2, -0.1, -0.1, 0.3])
+    for a in (exact, fd):
+        a.set(0.3, force=True, values=values.copy())
+    assert len(exact.column_models) == 1
+    np.testing.assert_array_equal(exact.column_models[0].bending_stiffness, fd.column_models[3].bending_stiffness)
     with pytest.raises(ValueError, match="sensitivity is a model unknown's"):
         Unknown("slip", -1.0, 1.0, 0.02, end=EndShift("along"), sensitivity=lambda m, v: v)
     ctx = PluginContext(model=model(), marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
     with pytest.raises(ConfigError, match="columns"):
         registry.build("estimator", "fit", {"columns": "analytic"}, ctx)
-

@@ -75,20 +75,24 @@ class AdaptedModel:
     """The configured model ``base`` with the estimate applied: its stiffness scaled by α = e^θ
     (``log_stiffness``) and the model unknowns of ``unknowns``. ``model`` is built at (``model_theta``,
     ``unknowns.model_values``) and rebuilt when θ moved by more than ``refresh`` or a model unknown by
-    more than ``refresh`` / :data:`LOG_STEP` of its step; ``model_h`` is it at θ + :data:`LOG_STEP`,
-    ``column_models`` it with each model component grown by its step (the columns' models)."""
+    more than ``refresh`` / :data:`LOG_STEP` of its step. With ``exact``, θ's column and those of the
+    model components whose spec has a sensitivity (``exact_index``) are forward sensitivities of
+    ``model`` (:meth:`exact_columns`); the others (``fd_index``; every model component without
+    ``exact``) are finite differences of ``column_models``, ``model`` with each grown by its step, and
+    without ``exact`` θ's of ``model_h``, ``model`` at θ + :data:`LOG_STEP`."""
 
     def __init__(self, base: RodModel, unknowns: Unknowns, refresh: float, exact: bool = False) -> None:
-        missing = [s.name for s in unknowns.specs if s.apply is not None and s.sensitivity is None]
-        if exact and missing:
-            raise ConfigError(f"estimator.params.columns=exact needs a sensitivity for every model unknown; {missing} have none: use columns=fd")
         self.base, self.unknowns, self.refresh, self.exact = base, unknowns, float(refresh), exact
+        has = {i for s in unknowns.specs if s.sensitivity is not None for i in range(unknowns.size)[unknowns.slices[s.name]]}
+        self.exact_index = np.array([i for i in unknowns.model_index if exact and i in has], dtype=int)
+        self.fd_index = np.array([i for i in unknowns.model_index if i not in set(self.exact_index.tolist())], dtype=int)
         self.log_stiffness = 0.0  # θ = log α, α multiplies the configured (EIx, EIy, GJ)
         self.model_theta = 0.0  # θ of the model in use
-        self.model = base
-        # the finite-difference columns' models (none with exact columns: those need the model alone)
+        # with exact columns the model in use has the unknowns' structure from the start (the profile's
+        # pieces: the sensitivities are per piece); at neutral values it is the configured rod
+        self.model = self.at(0.0) if exact else base
         self.model_h = base if exact else self.at(LOG_STEP)
-        self.column_models = [] if exact else self._column_models()
+        self.column_models = self._column_models()
 
     @property
     def stiffness_scale(self) -> float:
@@ -104,7 +108,8 @@ class AdaptedModel:
         return self.unknowns.parameters(ModelParameters((a, a), a), vector).build(self.base, scaled)
 
     def _column_models(self, scaled: dict[tuple[float, float, float], RodModel] | None = None) -> list[RodModel]:
-        return [self.at(self.model_theta, v, scaled) for v in self.unknowns.column_vectors()]
+        """The finite-difference columns' models, one per component of ``fd_index``."""
+        return [self.at(self.model_theta, v, scaled) for v in self.unknowns.column_vectors(self.fd_index)]
 
     def set(self, theta: float, force: bool = False, values: np.ndarray | None = None) -> float:
         """Set the estimate θ (and the unknowns' ``values``); rebuild the models when either moved past
@@ -124,7 +129,7 @@ class AdaptedModel:
         self.model = self.at(theta, scaled=scaled)
         if not self.exact:
             self.model_h = self.at(theta + LOG_STEP, scaled=scaled)
-            self.column_models = self._column_models(scaled)
+        self.column_models = self._column_models(scaled)
         return factor
 
     def stiffness_column(
@@ -142,14 +147,14 @@ class AdaptedModel:
         self, prev: Gamma0, plan: PointPlan, weights: np.ndarray, theta: bool = True, components: bool = True
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The exact columns at ``prev`` on the model in use, one per direction: θ first (with ``theta``:
-        α and (n0, m0) grown together, as :meth:`stiffness_column`), then each model component in
-        ``unknowns.model_index`` order (with ``components``). Returns (markers (3 n_c, nd) in the plan's
+        α and (n0, m0) grown together, as :meth:`stiffness_column`), then each component of
+        ``exact_index`` (with ``components``). Returns (markers (3 n_c, nd) in the plan's
         order, s = L position rows (3, nd), s = L rotation rows (3, nd)), the end rows weighted by
         ``weights`` (6,), world frame: the derivatives the finite-difference columns approximate."""
         model = self.model
         g = model.grid
         u = self.unknowns
-        specs = [s for s in u.specs if s.apply is not None] if components else []
+        specs = [s for s in u.specs if s.apply is not None and s.sensitivity is not None] if components else []
         nd = int(theta) + sum(s.size for s in specs)
         D = np.zeros((nd, model.breaks.size - 1, 9))
         T0 = np.zeros((12, nd))
@@ -158,7 +163,7 @@ class AdaptedModel:
             T0[6:9, 0], T0[9:12, 0] = prev.n0, prev.m0
         j = int(theta)
         for s in specs:
-            assert s.sensitivity is not None  # checked when built
+            assert s.sensitivity is not None  # filtered above
             D[j : j + s.size] = s.sensitivity(model, u.get(s.name, u.model_values))
             j += s.size
         k = plan.idx.shape[0]

@@ -90,7 +90,8 @@ class Unknown:
     ``describe``: the value reported by ``model_unknowns()`` under ``name`` (None: not reported);
     ``sensitivity``: for a model unknown, (model in use, its values) -> (size, n_pieces, 9), the
     derivative of each piece's (Kse^-1, Kbt^-1, u*) with respect to each component at the model's values
-    (local frame): what the exact columns integrate (``columns=exact``; None: finite differences only)."""
+    (local frame): what the exact columns integrate (``columns=exact``; None: its column is a finite
+    difference in either mode)."""
 
     name: str
     lower: float
@@ -182,10 +183,11 @@ class Unknowns:
                 params = s.apply(params, v[self.slices[s.name]])
         return params
 
-    def column_vectors(self) -> list[np.ndarray]:
-        """For each model component (``model_index`` order): the model's values with it grown by its step."""
+    def column_vectors(self, index: np.ndarray | None = None) -> list[np.ndarray]:
+        """For each model component of ``index`` (default ``model_index``): the model's values with it
+        grown by its step."""
         out = []
-        for i in self.model_index:
+        for i in self.model_index if index is None else index:
             v = self.model_values.copy()
             v[i] += self.step[i]
             out.append(v)

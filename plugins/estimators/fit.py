@@ -118,6 +118,10 @@ class FitConfig(StiffnessConfig):
     # acts on the model unknowns (profile, anisotropy, rest curvature), ``slip_anchor`` on the slip.
     anchor: float = spec(0.0, ge=0, le=100.0)
     slip_anchor: float = spec(0.0, ge=0, le=100.0)
+    # θ's and the model unknowns' columns (StiffnessConfig.columns): exact by default here. Measured
+    # (docs/estimation.md, "Exact columns"): the estimator's cycle ~35 % shorter, no model rebuilt per
+    # column; biarm35 (seeds 0-34, three objects) the same outcomes and cosines as with fd
+    columns: str = spec("exact", pattern="fd|exact", why="fd (finite differences of rebuilt models) or exact (forward sensitivities)")
 
 
 def _piece_breaks(model: RodModel, pieces: int) -> list[float]:
@@ -323,10 +327,10 @@ class FitEstimator(AdaptingStart):
         A[k3 : k3 + 6] = self._pose_rows[:, cols]
         assert jac.J_end is not None  # previous_jacobian returns only Jacobians with their s = L block
         A[k3 + 6 : k3 + 12, :nj] = self._weights[:, None] * jac.J_end[:, cols[:nj]]
-        exact = self.adapted.exact and self._adapt
-        if exact:  # θ and the model unknowns' columns in one pass (exact; module doc)
-            c = nj + np.concatenate([[0], 1 + u.model_index]).astype(int)
-            A[:k3, c], A[k3 + 6 : k3 + 9, c], A[k3 + 9 : k3 + 12, c] = self.adapted.exact_columns(prev, self._plan, self._weights)
+        ad = self.adapted
+        if ad.exact and self._adapt:  # θ and the model unknowns with a sensitivity in one pass (module doc)
+            c = nj + np.concatenate([[0], 1 + ad.exact_index]).astype(int)
+            A[:k3, c], A[k3 + 6 : k3 + 9, c], A[k3 + 9 : k3 + 12, c] = ad.exact_columns(prev, self._plan, self._weights)
         elif self._adapt:  # θ column at the model's θ (model at θ + h cached)
             A[:k3, nj], A[k3 + 6 : k3 + 9, nj], A[k3 + 9 : k3 + 12, nj] = self.adapted.stiffness_column(prev, self._plan, at, self._weights)
         if self._adapt:
@@ -334,7 +338,7 @@ class FitEstimator(AdaptingStart):
         if u.size:
             # model unknowns: columns at fixed Γ0 (where and how the rod bends); end-pose unknowns:
             # analytic columns of the measured s = L pose; then their prior rows
-            for i, model_i in zip(u.model_index, self.adapted.column_models, strict=not exact):  # exact: done above
+            for i, model_i in zip(ad.fd_index, ad.column_models, strict=True):  # the finite-difference ones
                 c = nj + 1 + i
                 A[:k3, c], A[k3 + 6 : k3 + 9, c], A[k3 + 9 : k3 + 12, c] = model_column(
                     model_i, prev, self._plan, at, self._weights, u.step[i])
