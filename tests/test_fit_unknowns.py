@@ -236,10 +236,11 @@ def test_an_unknown_without_a_sensitivity_keeps_its_finite_difference_column() -
     own column model in either mode, while θ and the profile get exact columns."""
     import dataclasses
 
+    from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
+
     from dloctl.estimation import EndShift, Unknown
     from dloctl.estimation.stiffness import AdaptedModel
     from dloctl.estimation.unknowns import Unknowns
-    from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
 
     base = model()
     torsion = Unknown("torsion", -1.0, 1.0, 0.02, step=0.05, apply=lambda p, v: dataclasses.replace(p, torsion=p.torsion * math.exp(float(v[0]))))
