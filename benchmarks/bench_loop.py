@@ -521,9 +521,16 @@ def bench_stages(sc: Scene, reps: int) -> list[Row]:
         ("relative targets (2 arms)", lambda: relative_targets(st.grippers, gh, jac.end_pose, gn, Pose(pe, Re))),
         ("pose_twist x 2", twists),
         ("supervisor.filter", lambda: sc.sup.filter(raw, st.grippers, c.dt_s)),
-        ("fit model rebuild (5 models + grids)", model_rebuild(sc.estimator)),
+        (f"fit model rebuild ({_rebuilt(sc.estimator)} models + grids)", model_rebuild(sc.estimator)),
     ]
     return [Row("stage", sc.name, name, measure(fn, reps)) for name, fn in stages]
+
+
+def _rebuilt(estimator: Any) -> int:
+    """How many models a refresh of the ``fit`` estimator builds: the model in use, with finite-difference
+    columns its θ + h copy, and one per finite-difference column."""
+    a = estimator.adapted
+    return 1 + (not a.exact) + len(a.column_models)
 
 
 def model_rebuild(estimator: Any) -> Callable[[], None]:
@@ -538,7 +545,7 @@ def model_rebuild(estimator: Any) -> Callable[[], None]:
     def rebuild() -> None:
         theta[0] += 1e-4  # a new θ each time: no cache can hide the work
         adapted.set(theta[0], force=True)
-        for m in (adapted.model, adapted.model_h, *adapted.column_models):
+        for m in (adapted.model, *([] if adapted.exact else [adapted.model_h]), *adapted.column_models):
             _ = m.grid
 
     return rebuild

@@ -2,7 +2,8 @@
 carry, and what they share to estimate it and the further unknowns (docs/estimation.md):
 
 - :class:`AdaptedModel`: the configured model with θ and the unknowns applied, rebuilt only when the
-  estimate moved past ``refresh``, with the models of the finite-difference columns;
+  estimate moved past ``refresh``, and the columns of θ and the model unknowns: forward sensitivities
+  (``columns=exact``) or finite differences of rebuilt models (``columns=fd``);
 - :class:`AdaptingStart`: the base of the estimators that adapt their model (both built-ins);
 - :class:`StiffnessSearch`: θ at t = 0 — continuation of an equilibrium's branch through the range
   (steps of :data:`SWEEP_STEP` in θ, the wrench scaled with α as the warm start: the same shape without

@@ -14,10 +14,12 @@ gravity the shape between two given end poses depends on the weight-to-stiffness
 measure one scale α of (EIx, EIy, GJ). The estimator carries θ = log α as a 13th unknown:
 - at t = 0 a 1-D search over α (continuation of the clamped–clamped equilibrium through the range, so
   the branch is kept) picks the α whose equilibrium between the measured grippers fits the markers best;
-- every cycle θ joins the Gauss–Newton step, its column the finite difference of markers and end pose
-  when α and the internal wrench (n0, m0) grow together by ``e^h`` (that pair leaves the shape unchanged
-  without gravity, so the column measures only what the data can tell), held back by a prior row of
-  weight ``stiffness_prior_m`` on the change from the previous cycle.
+- every cycle θ joins the Gauss–Newton step, its column the derivative of markers and end pose when α
+  and the internal wrench (n0, m0) grow together (that pair leaves the shape unchanged without gravity,
+  so the column measures only what the data can tell), held back by a prior row of weight
+  ``stiffness_prior_m`` on the change from the previous cycle. ``columns=exact`` (the default)
+  integrates it, and the model unknowns' columns, as forward sensitivities in one compiled pass;
+  ``columns=fd`` takes finite differences (step e^0.05) of rebuilt models (docs/estimation.md).
 The loop integrates and differentiates with :attr:`model` (the adapted copy), so the deformation
 Jacobian and the arms' targets use the estimated stiffness. Where the data do not constrain α (a stiff
 rod whose shape barely feels its weight) the shape does not depend on it either, and the prior keeps it.
@@ -172,7 +174,9 @@ def fit_unknowns(config: FitConfig, model: RodModel) -> tuple[Unknown, ...]:
 def _profile_sensitivity(model: RodModel, values: np.ndarray) -> np.ndarray:
     """δ_j multiplies every stiffness of piece j (the model's pieces are the profile's)."""
     p = values.size
-    out = np.zeros((p, model.breaks.size - 1, 9))
+    if model.breaks.size - 1 != p:
+        raise ValueError(f"the profile's sensitivity needs the model in use on its {p} pieces, got {model.breaks.size - 1}")
+    out = np.zeros((p, p, 9))
     for j in range(p):
         out[j, j, 0:3] = -1.0 / model.shear_stiffness[j]
         out[j, j, 3:6] = -1.0 / model.bending_stiffness[j]
