@@ -467,10 +467,10 @@ def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int =
 
 
 def bench_closed_loop(sc: Scene, cycles: int) -> list[Row]:
-    """:func:`closed_loop_step` with the default Jacobian, with the fit's exact columns
-    (``estimator.params.columns=exact``) and with ``jacobian=adaptive``."""
+    """:func:`closed_loop_step` with the defaults (the fit's exact columns), with its finite-difference
+    columns (``estimator.params.columns=fd``) and with ``jacobian=adaptive``."""
     nc = sc.plan.idx.shape[0]
-    variants = (("analytic", "analytic", ()), ("analytic, columns=exact", "analytic", ("estimator.params.columns=exact",)),
+    variants = (("analytic", "analytic", ()), ("analytic, columns=fd", "analytic", ("estimator.params.columns=fd",)),
                 ("adaptive", "adaptive", ()))
     return [Row("closed", sc.name, f"{nc} points, runner step in closed loop, {label}", closed_loop_step(sc, name, cycles, 50, *extra))
             for label, name, extra in variants]
