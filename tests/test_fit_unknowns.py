@@ -32,9 +32,10 @@ def model() -> RodModel:
     return RodModel.rectangular(0.5, 0.01, 0.01, 3.2e6, 0.5, 1100.0, n_segments=50)
 
 
-def track(true: RodModel, params: dict, cycles: int = 150, slip: tuple[float, float] = (0.0, 0.0)):  # type: ignore[no-untyped-def]
+def track(true: RodModel, params: dict, cycles: int = 150, slip: tuple[float, float] = (0.0, 0.0), last: dict | None = None):  # type: ignore[no-untyped-def]
     """Run the estimator over ``cycles`` cycles of a slow 3D motion of the s = L gripper; the true rod's
-    s = L end sits ``slip`` = (along [m], about [rad]) its gripper's z axis. Returns (estimator, misfit)."""
+    s = L end sits ``slip`` = (along [m], about [rad]) its gripper's z axis. Returns (estimator, misfit);
+    ``last`` (a dict) receives the last cycle's estimate, grippers and the Jacobian plugin."""
     base = model()
     plan = plan_points(base, MARKERS)
     ctx = PluginContext(model=base, marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
@@ -56,6 +57,8 @@ def track(true: RodModel, params: dict, cycles: int = 150, slip: tuple[float, fl
                                             jacobian=jac.compute(est.model, gam, plan)))
         model_pts, _, _ = positions_at(est.model, gam, plan)
         misfit = float(np.sqrt(np.mean(np.sum((model_pts - pts) ** 2, axis=1))))
+    if last is not None:
+        last.update(gamma=gam, grippers=[START, g], jacobian=jac, plan=plan)
     return est, misfit
 
 
@@ -176,12 +179,14 @@ def _central(f, h: float = 1e-6) -> np.ndarray:  # type: ignore[no-untyped-def]
     return np.concatenate([((a[0] - b[0]) / (2 * h)).reshape(-1), (a[1] - b[1]) / (2 * h), log_so3(a[2] @ b[2].T) / (2 * h)])
 
 
-def test_the_exact_columns_are_the_derivatives_the_finite_difference_columns_approximate() -> None:
+@pytest.mark.parametrize("pieces", [3, 8])
+def test_the_exact_columns_are_the_derivatives_the_finite_difference_columns_approximate(pieces: int) -> None:
     """Reference: central finite differences (step 1e-6) of the estimator's own models — built by
     AdaptedModel.at at θ ± h, the unknowns ± h — integrated by the IVP kernel; the exact columns are the
     discrete IVP's derivatives, so they agree to the differences' truncation (measured ~1e-9). Every kind
     of model unknown (the profile's pieces, the anisotropy, the rest curvature) and θ with its wrench, at
-    control points off the grid's nodes and out of arclength order, on a bent, loaded rod."""
+    control points off the grid's nodes and out of arclength order, on a bent, loaded rod; with 8 pieces
+    13 directions, more than one compiled pass carries (12): two passes."""
     from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
 
     from dloctl.estimation.stiffness import AdaptedModel
@@ -189,8 +194,9 @@ def test_the_exact_columns_are_the_derivatives_the_finite_difference_columns_app
     from dloctl.rod import Gamma0
 
     base = model()
-    config = FitConfig(adapt_anisotropy=True, adapt_rest_curvature=True)
-    values = np.array([0.3, -0.4, 0.1, 0.2, 0.5, -0.3, 0.2, 0.0, 0.0])  # 3 pieces, η, u* (3), then the slip's two
+    config = FitConfig(adapt_anisotropy=True, adapt_rest_curvature=True, stiffness_pieces=pieces)
+    profile = np.linspace(0.3, -0.4, pieces)  # then η, u* (3), the slip's two
+    values = np.concatenate([profile, [0.2, 0.5, -0.3, 0.2, 0.0, 0.0]])
     fd, exact = (AdaptedModel(base, Unknowns(fit_unknowns(config, base)), 0.002, exact=e) for e in (False, True))
     for a in (fd, exact):
         a.set(0.4, force=True, values=values.copy())
@@ -201,7 +207,7 @@ def test_the_exact_columns_are_the_derivatives_the_finite_difference_columns_app
     pts, pos, rot = exact.exact_columns(gamma, plan, weights)
     got = np.vstack([pts, pos / weights[:3, None], rot / weights[3:, None]])
     u = exact.unknowns
-    assert got.shape == (9 + 6, 1 + u.model_index.size)
+    assert got.shape == (9 + 6, 1 + u.model_index.size) and got.shape[1] == pieces + 5
 
     def rows(theta: float, vec: np.ndarray, scale: float = 1.0):  # type: ignore[no-untyped-def]
         g = Gamma0(gamma.p0, gamma.R0, gamma.n0 * scale, gamma.m0 * scale)
@@ -257,3 +263,42 @@ def test_an_unknown_without_a_sensitivity_keeps_its_finite_difference_column() -
     ctx = PluginContext(model=model(), marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
     with pytest.raises(ConfigError, match="columns"):
         registry.build("estimator", "fit", {"columns": "analytic"}, ctx)
+
+
+def test_the_exact_columns_take_the_finite_difference_columns_places_in_the_gauss_newton_system() -> None:
+    """The fit's Gauss–Newton matrix from the same state with both column kinds: every column but θ's and
+    the profile's identical (Γ0's, the slip's, the prior rows), those two within the finite
+    differences' truncation of the exact ones (a 5 % step: measured 1–10 %)."""
+    import copy
+
+    from dloctl.estimation.stiffness import AdaptedModel
+    from dloctl.estimation.unknowns import Unknowns
+
+    true = model().scaled(bending=2.0, torsion=2.0).with_profile([0.0, 0.5 / 3, 1.0 / 3, 0.5], [0.5, 1.0, 2.0])
+    last: dict = {}
+    fd, _ = track(true, {"columns": "fd"}, cycles=40, last=last)
+    ex = copy.deepcopy(fd)
+    a = fd.adapted
+    ex.adapted = AdaptedModel(a.base, Unknowns(a.unknowns.specs), a.refresh, exact=True)
+    ex.unknowns = ex.adapted.unknowns
+    ex.unknowns.values = a.unknowns.values.copy()
+    ex.adapted.log_stiffness = a.log_stiffness
+    ex.adapted.set(a.model_theta, force=True, values=a.unknowns.model_values.copy())
+    ex.unknowns.values = a.unknowns.values.copy()
+    assert ex.adapted.exact and not a.exact and ex.adapted.model_theta == a.model_theta
+    gam = last["gamma"]
+    jac = last["jacobian"].compute(fd.model, gam, last["plan"])
+    cols = fd._cols(jac)
+    nj = cols.size - 1 - fd.unknowns.size
+    A_fd, sc_fd = fd._system(jac, gam, cols, nj, last["grippers"][1])
+    A_ex, sc_ex = ex._system(jac, gam, cols, nj, last["grippers"][1])
+    np.testing.assert_array_equal(sc_fd, sc_ex)
+    moved = [nj] + [nj + 1 + int(i) for i in fd.unknowns.model_index]  # θ, then the three pieces
+    assert len(moved) == 4
+    same = [c for c in range(A_fd.shape[1]) if c not in moved]
+    np.testing.assert_array_equal(A_fd[:, same], A_ex[:, same])
+    k3 = jac.J.shape[0]
+    for c in moved:
+        ref, got = A_ex[: k3 + 12, c], A_fd[: k3 + 12, c]
+        assert np.abs(got - ref).max() <= 0.2 * np.abs(ref).max(), c
+        assert np.abs(got - ref).max() > 0.0  # a finite difference, not the derivative itself

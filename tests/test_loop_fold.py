@@ -49,7 +49,9 @@ def test_without_the_guard_the_same_trial_snaps_through():
     assert summary.fold_guard_cycles == 0
 
 
-SEED29 = ("task=biarm", "object=rubber_band", "seed=29")
+# measured with the fit estimator's finite-difference columns: with its exact columns (the default)
+# the barrier alone no longer snaps this seed, so the scene keeps the estimator it was found with
+SEED29 = ("task=biarm", "object=rubber_band", "seed=29", "estimator.params.columns=fd")
 
 
 def test_null_space_ascent_steers_around_a_fold_the_barrier_alone_cannot():

@@ -72,7 +72,7 @@ _O = 108
 _K = 135
 _X = 144  # the forced tangent's R_i^T n_i, R_i^T m_i per stage (24)
 N_CONST = 168
-ND = 12  # row stride of the tangent arrays: at most 9 directions (θ0, n0, m0), padded to 12 lanes
+ND = 12  # row stride of the tangent arrays: at most 12 directions (the Jacobian's 9: θ0, n0, m0), padded to 12 lanes
 _SIXTH = 1.0 / 6.0
 _NO_FORCING = np.zeros((9, 1))  # the forcing argument of the unforced tangent (never read)
 _TWELFTH = 1.0 / 12.0
@@ -453,6 +453,8 @@ def parameter_sensitivities(p0, R0, n0, m0, h, par, piece, D, T0, pt_idx, pt_off
     ∂(p(L), θ(L))/∂φ (θ(L) a world-frame rotation increment), pts (k, 3) and (pe, Re) the control points
     and s = L pose at Γ0 (the IVP kernel's numbers to the last bit)."""
     nd = D.shape[0]
+    if nd > ND or T0.shape[1] != nd or Jp.shape[1] != nd or Jpe.shape[1] != nd:
+        raise ValueError("parameter_sensitivities: at most 12 directions, and D, T0, Jp, Jpe for the same ones")
     lanes = min(ND, (nd + 3) // 4 * 4)
     T = np.zeros(12 * ND)
     T2 = np.zeros(12 * ND)

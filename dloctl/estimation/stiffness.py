@@ -39,6 +39,7 @@ __all__ = [
 ]
 
 LOG_STEP = 0.05  # θ step of the stiffness column's finite difference
+SENSITIVITY_LANES = 12  # directions per pass of variational.parameter_sensitivities
 SWEEP_STEP = 0.1  # θ step of the t = 0 continuation along a branch
 REFINE_ITERATIONS = 14  # golden-section steps (the bracket shrinks to 0.2 * 0.618^14 ~ 2e-4 in θ)
 
@@ -89,8 +90,9 @@ class AdaptedModel:
         self.fd_index = np.array([i for i in unknowns.model_index if i not in set(self.exact_index.tolist())], dtype=int)
         self.log_stiffness = 0.0  # θ = log α, α multiplies the configured (EIx, EIy, GJ)
         self.model_theta = 0.0  # θ of the model in use
-        # with exact columns the model in use has the unknowns' structure from the start (the profile's
-        # pieces: the sensitivities are per piece); at neutral values it is the configured rod
+        # with exact columns ``model`` has the unknowns' structure from the start (the profile's pieces:
+        # the sensitivities are per piece); at neutral values it is the configured rod. The estimator
+        # integrates with it from the t = 0 search on (which sets it with force=True)
         self.model = self.at(0.0) if exact else base
         self.model_h = base if exact else self.at(LOG_STEP)
         self.column_models = self._column_models()
@@ -170,8 +172,13 @@ class AdaptedModel:
         k = plan.idx.shape[0]
         Jp, Je = np.empty((3 * k, nd)), np.empty((6, nd))
         pts, pe, Re = np.empty((k, 3)), np.empty(3), np.empty((3, 3))
-        parameter_sensitivities(prev.p0, prev.R0, prev.n0, prev.m0, g.h, g.packed, g.layout.piece, D, T0,
-                                plan.idx, plan.off, Jp, Je, pts, pe, Re)
+        for a in range(0, nd, SENSITIVITY_LANES):  # a pass carries at most 12 directions (13 with 8 pieces + all)
+            b = min(nd, a + SENSITIVITY_LANES)
+            Jpc, Jec = np.empty((3 * k, b - a)), np.empty((6, b - a))
+            parameter_sensitivities(prev.p0, prev.R0, prev.n0, prev.m0, g.h, g.packed, g.layout.piece,
+                                    np.ascontiguousarray(D[a:b]), np.ascontiguousarray(T0[:, a:b]), plan.idx, plan.off,
+                                    Jpc, Jec, pts, pe, Re)
+            Jp[:, a:b], Je[:, a:b] = Jpc, Jec
         out = np.empty_like(Jp)  # the kernel works in arclength order; the plan's order
         out.reshape(k, 3, nd)[plan.order] = Jp.reshape(k, 3, nd)
         return out, weights[:3, None] * Je[:3], weights[3:, None] * Je[3:]

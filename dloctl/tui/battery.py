@@ -103,7 +103,10 @@ class BatteryApp(App[None]):
 
     # ------------------------------------------------------------------ polling
     def poll(self) -> None:
-        table = self.query_one(DataTable)
+        tables = self.query(DataTable)
+        if not tables:  # the interval fired while the screen is torn down (quitting): nothing to update
+            return
+        table = tables.first()
         added = False
         for path in battery_trials(self.battery_dir):
             if path.name not in self.trials:
