@@ -335,6 +335,22 @@ def _step_c(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C):
     )
 
 
+@njit(cache=True, inline="always")
+def _initial_state(p0, R0, n0, m0):
+    """Γ0 as the scalar state the steps carry: (p0 (3), R0 row-major (9-tuple), n0 (3), m0 (3))."""
+    R = (R0[0, 0], R0[0, 1], R0[0, 2], R0[1, 0], R0[1, 1], R0[1, 2], R0[2, 0], R0[2, 1], R0[2, 2])
+    return p0[0], p0[1], p0[2], R, n0[0], n0[1], n0[2], m0[0], m0[1], m0[2]
+
+
+@njit(cache=True, inline="always")
+def _store_end(a0, a1, a2, R, pe, Re):
+    """The s = L pose of the carried state into ``pe`` (3,), ``Re`` (3, 3)."""
+    pe[0], pe[1], pe[2] = a0, a1, a2
+    for i in range(3):
+        for q in range(3):
+            Re[i, q] = R[3 * i + q]
+
+
 @njit(cache=True)
 def _point_rows(J, a, T, cols, nd, mask):
     """Rows 3a..3a+2 of J from the δp rows of the tangent T; p0 columns are the identity."""
@@ -370,10 +386,7 @@ def variational_jacobian(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, Je, pt
         T[cols[j] * ND + j] = 1.0
     J[:, :] = 0.0
     Je[:, :] = 0.0
-    a0, a1, a2 = p0[0], p0[1], p0[2]
-    R = (R0[0, 0], R0[0, 1], R0[0, 2], R0[1, 0], R0[1, 1], R0[1, 2], R0[2, 0], R0[2, 1], R0[2, 2])
-    b0, b1, b2 = n0[0], n0[1], n0[2]
-    c0, c1, c2 = m0[0], m0[1], m0[2]
+    a0, a1, a2, R, b0, b1, b2, c0, c1, c2 = _initial_state(p0, R0, n0, m0)
     jp = 0
     npts = pt_idx.shape[0]
     for k in range(h.shape[0]):
@@ -394,10 +407,7 @@ def variational_jacobian(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, Je, pt
         pts[jp, 0], pts[jp, 1], pts[jp, 2] = a0, a1, a2
         _point_rows(J, jp, T, cols, nd, mask)
         jp += 1
-    pe[0], pe[1], pe[2] = a0, a1, a2
-    for i in range(3):
-        for q in range(3):
-            Re[i, q] = R[3 * i + q]
+    _store_end(a0, a1, a2, R, pe, Re)
     for c in range(3):
         if mask[c]:
             Je[c, c] = 1.0
@@ -464,10 +474,7 @@ def parameter_sensitivities(p0, R0, n0, m0, h, par, piece, D, T0, pt_idx, pt_off
     for j in range(nd):
         for r in range(12):
             T[r * ND + j] = T0[r, j]
-    a0, a1, a2 = p0[0], p0[1], p0[2]
-    R = (R0[0, 0], R0[0, 1], R0[0, 2], R0[1, 0], R0[1, 1], R0[1, 2], R0[2, 0], R0[2, 1], R0[2, 2])
-    b0, b1, b2 = n0[0], n0[1], n0[2]
-    c0, c1, c2 = m0[0], m0[1], m0[2]
+    a0, a1, a2, R, b0, b1, b2, c0, c1, c2 = _initial_state(p0, R0, n0, m0)
     jp = 0
     npts = pt_idx.shape[0]
     last = -1
@@ -494,10 +501,7 @@ def parameter_sensitivities(p0, R0, n0, m0, h, par, piece, D, T0, pt_idx, pt_off
         pts[jp, 0], pts[jp, 1], pts[jp, 2] = a0, a1, a2
         _param_rows(Jp, jp, T, nd)
         jp += 1
-    pe[0], pe[1], pe[2] = a0, a1, a2
-    for i in range(3):
-        for q in range(3):
-            Re[i, q] = R[3 * i + q]
+    _store_end(a0, a1, a2, R, pe, Re)
     for j in range(nd):
         for r in range(6):
             Jpe[r, j] = T[r * ND + j]

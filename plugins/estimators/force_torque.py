@@ -351,7 +351,7 @@ class ForceTorqueEstimator(AdaptingStart):
         if adapt:
             A[:k3, -1], A[k3 + 6:k3 + 9, -1], A[k3 + 9:k3 + 12, -1] = self.adapted.stiffness_column(prev, self._plan, at, pw)
             if use_w:  # the wrench grows with α (n0, m0 scaled together): its derivative, or its finite difference
-                A[k3 + 12:k3 + 18, -1] = ww * nm * (1.0 if self.adapted.exact else (math.exp(LOG_STEP) - 1.0) / LOG_STEP)
+                A[k3 + 12:k3 + 18, -1] = ww * nm if self.adapted.exact else ww * nm * (math.exp(LOG_STEP) - 1.0) / LOG_STEP
             A[-1, -1] = self.config.stiffness_prior_m
             r[-1] = self.config.stiffness_prior_m * (self.adapted.log_stiffness - self.adapted.model_theta)
         sc = np.ones(ncol)
