@@ -40,6 +40,10 @@ __all__ = [
     "Estimator",
     "Jacobian",
     "ObservingJacobian",
+    "ParameterDirections",
+    "ParameterColumns",
+    "SensitivityEstimator",
+    "SensitivityJacobian",
     "Robot",
     "AdaptingEstimator",
     "SimulatedWorld",
@@ -125,6 +129,33 @@ class PluginContext:
     command_gap_s: float | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class ParameterDirections:
+    """Model-parameter directions whose sensitivities an estimator asks the Jacobian's own pass to carry
+    (:class:`SensitivityEstimator`, :class:`SensitivityJacobian`; docs/estimation.md, "Exact columns").
+
+    Attributes:
+        forcing: (nd, n_pieces, 9) ∂(Kse⁻¹ (3), Kbt⁻¹ (3), u* (3))/∂φ_j on each piece of the model the
+            Jacobian is computed on (local frame), nd ≤ 12.
+        initial: (12, nd) each direction's initial tangent (δp0 [m], δθ0 [rad], δn0 [N], δm0 [N m]), e.g.
+            the wrench that grows with a stiffness factor.
+    """
+
+    forcing: np.ndarray
+    initial: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ParameterColumns:
+    """The sensitivities of :class:`ParameterDirections` ``directions`` at the Jacobian's Γ0 and model:
+    ``J`` (3 n_c, nd) ∂p_c/∂φ in the plan's order, ``J_end`` (6, nd) ∂(p(L) [m], θ(L) [rad, world-frame
+    rotation increment])/∂φ, unweighted."""
+
+    directions: ParameterDirections
+    J: np.ndarray
+    J_end: np.ndarray
+
+
 @dataclass
 class JacobianResult:
     """A deformation Jacobian at Γ0.
@@ -144,6 +175,8 @@ class JacobianResult:
            (:class:`ObservingJacobian`), else None (``J`` is the model's).
         trust: factor in (0, 1] the loop applies to eq. (2)'s step (below 1: the plugin asks for small
            probing steps, e.g. when no Jacobian has predicted the recent motion).
+        parameters: the model-parameter sensitivities an estimator asked for at the same Γ0 and model
+           (:class:`SensitivityJacobian`), else None.
     """
 
     J: np.ndarray
@@ -154,6 +187,7 @@ class JacobianResult:
     J_end: np.ndarray | None = None
     J_model: np.ndarray | None = None
     trust: float = 1.0
+    parameters: ParameterColumns | None = None
 
 
 @dataclass
@@ -277,6 +311,28 @@ class Jacobian(Protocol):
     mask: np.ndarray
 
     def compute(self, model: RodModel, gamma0: Gamma0, plan: PointPlan) -> JacobianResult: ...
+
+
+@runtime_checkable
+class SensitivityEstimator(Estimator, Protocol):
+    """An estimator whose next update reads model-parameter columns at the Γ̂0 it just estimated (the
+    ``fit`` estimator's exact columns). After each estimate the loop asks it for the directions, hands
+    them to a :class:`SensitivityJacobian` (the Jacobian's pass carries them) and passes that
+    Jacobian back as the next cycle's ``EstimatorInput.jacobian``. The estimator must check that the
+    columns it receives are for its own directions, Γ0 and model, and compute them itself otherwise."""
+
+    def parameter_directions(self, model: RodModel, gamma0: Gamma0) -> ParameterDirections | None:
+        """The directions to carry at (``model``, ``gamma0``), None for none this cycle."""
+        ...
+
+
+@runtime_checkable
+class SensitivityJacobian(Jacobian, Protocol):
+    """A Jacobian that can integrate model-parameter sensitivities in its own pass."""
+
+    def compute_with(self, model: RodModel, gamma0: Gamma0, plan: PointPlan, directions: ParameterDirections) -> JacobianResult:
+        """:meth:`Jacobian.compute`, with ``parameters`` the sensitivities to ``directions``."""
+        ...
 
 
 @runtime_checkable

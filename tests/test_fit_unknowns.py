@@ -32,10 +32,12 @@ def model() -> RodModel:
     return RodModel.rectangular(0.5, 0.01, 0.01, 3.2e6, 0.5, 1100.0, n_segments=50)
 
 
-def track(true: RodModel, params: dict, cycles: int = 150, slip: tuple[float, float] = (0.0, 0.0), last: dict | None = None):  # type: ignore[no-untyped-def]
+def track(true: RodModel, params: dict, cycles: int = 150, slip: tuple[float, float] = (0.0, 0.0), last: dict | None = None,  # type: ignore[no-untyped-def]
+          carry: bool = False):
     """Run the estimator over ``cycles`` cycles of a slow 3D motion of the s = L gripper; the true rod's
     s = L end sits ``slip`` = (along [m], about [rad]) its gripper's z axis. Returns (estimator, misfit);
-    ``last`` (a dict) receives the last cycle's estimate, grippers and the Jacobian plugin."""
+    ``last`` (a dict) receives the last cycle's estimate, grippers and the Jacobian plugin. ``carry``:
+    each Jacobian carries the directions the estimator asks for, as the loop's shape step does."""
     base = model()
     plan = plan_points(base, MARKERS)
     ctx = PluginContext(model=base, marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
@@ -53,8 +55,9 @@ def track(true: RodModel, params: dict, cycles: int = 150, slip: tuple[float, fl
         if gam is None:
             gam = est.initialize(EstimatorInput(frame, np.zeros(9), [START, g]))
         else:
-            gam = est.update(EstimatorInput(frame, np.zeros(9), [START, g], previous=gam,
-                                            jacobian=jac.compute(est.model, gam, plan)))
+            dirs = est.parameter_directions(est.model, gam) if carry else None
+            J = jac.compute(est.model, gam, plan) if dirs is None else jac.compute_with(est.model, gam, plan, dirs)
+            gam = est.update(EstimatorInput(frame, np.zeros(9), [START, g], previous=gam, jacobian=J))
         model_pts, _, _ = positions_at(est.model, gam, plan)
         misfit = float(np.sqrt(np.mean(np.sum((model_pts - pts) ** 2, axis=1))))
     if last is not None:
@@ -302,3 +305,70 @@ def test_the_exact_columns_take_the_finite_difference_columns_places_in_the_gaus
         ref, got = A_ex[: k3 + 12, c], A_fd[: k3 + 12, c]
         assert np.abs(got - ref).max() <= 0.2 * np.abs(ref).max(), c
         assert np.abs(got - ref).max() > 0.0  # a finite difference, not the derivative itself
+
+
+def test_the_jacobians_pass_carries_the_exact_columns_to_the_last_bit() -> None:
+    """The analytic Jacobian's pass with the fit's directions (θ, three profile pieces, η, u*: 8) gives
+    the Jacobian, points and end pose of its plain pass and the exact columns of the estimator's own pass,
+    bit for bit; the estimator takes them only for the directions it asked for at that Γ0 on that model;
+    it asks for nothing it could not take (a model not in use, finite-difference columns, more directions
+    than one pass carries)."""
+    from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
+
+    from dloctl.contracts import SensitivityEstimator, SensitivityJacobian
+    from dloctl.estimation.stiffness import AdaptedModel
+    from dloctl.estimation.unknowns import Unknowns
+    from dloctl.rod import Gamma0
+
+    base = model()
+    config = FitConfig(adapt_anisotropy=True, adapt_rest_curvature=True)
+    values = np.array([0.3, -0.1, -0.2, 0.2, 0.5, -0.3, 0.2, 0.0, 0.0])
+    ad = AdaptedModel(base, Unknowns(fit_unknowns(config, base)), 0.002, exact=True)
+    ad.set(0.4, force=True, values=values.copy())
+    gamma = Gamma0(np.zeros(3), exp_so3(np.array([0.3, -0.2, 0.1])), np.array([0.3, -0.1, 0.2]), np.array([0.01, 0.02, -0.005]))
+    plan = plan_points(base, np.array([0.41, 0.13, 0.3371]))  # unsorted, between nodes
+    weights = np.array([0.1, 0.1, 0.1, 0.05, 0.05, 0.05])
+    ctx = PluginContext(model=base, marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
+    jac = registry.build("jacobian", "analytic", {}, ctx)
+    assert isinstance(jac, SensitivityJacobian) and isinstance(registry.build("estimator", "fit", {}, ctx), SensitivityEstimator)
+    assert ad.ask(ad.at(0.4), gamma) is None  # the same numbers, another model: not the one in use
+    dirs = ad.ask(ad.model, gamma)
+    assert dirs is not None and dirs.forcing.shape[0] == 8
+    carried, plain = jac.compute_with(ad.model, gamma, plan, dirs), jac.compute(ad.model, gamma, plan)
+    for name in ("J", "J_end", "points", "scale", "mask"):
+        np.testing.assert_array_equal(getattr(carried, name), getattr(plain, name), err_msg=name)
+    np.testing.assert_array_equal(carried.end_pose.R, plain.end_pose.R)
+    adaptive = registry.build("jacobian", "adaptive", {}, ctx).compute_with(ad.model, gamma, plan, dirs)  # forwards to its model's pass
+    assert adaptive.parameters is not None and adaptive.parameters.directions is dirs
+    np.testing.assert_array_equal(adaptive.parameters.J, carried.parameters.J)  # type: ignore[union-attr]
+    own = ad.exact_columns(gamma, plan, weights)
+    assert carried.parameters is not None and ad.supplied_columns == 0
+    taken = ad.exact_columns(gamma, plan, weights, supplied=carried.parameters)
+    assert ad.supplied_columns == 1
+    for a, b in zip(own, taken, strict=True):
+        np.testing.assert_array_equal(a, b)
+    other = Gamma0(gamma.p0, gamma.R0, gamma.n0.copy(), gamma.m0)  # equal numbers, another estimate
+    ad.exact_columns(other, plan, weights, supplied=carried.parameters)
+    ad.set(0.5, force=True, values=values.copy())  # a refreshed model
+    ad.exact_columns(gamma, plan, weights, supplied=carried.parameters)
+    assert ad.supplied_columns == 1
+    fd = AdaptedModel(base, Unknowns(fit_unknowns(config, base)), 0.002)
+    many = AdaptedModel(base, Unknowns(fit_unknowns(FitConfig(adapt_anisotropy=True, adapt_rest_curvature=True, stiffness_pieces=8), base)), 0.002, exact=True)
+    assert fd.ask(fd.model, gamma) is None and many.ask(many.model, gamma) is None  # 13 directions
+
+
+def test_an_estimate_with_the_carried_columns_is_the_estimate_without_them() -> None:
+    """150 cycles of the profile case with each Jacobian carrying the estimator's directions: every
+    update after the first took its exact columns from the Jacobian (none integrated its own), and the
+    estimate, the model and the unknowns are those of the run without carrying, bit for bit."""
+    true = model().scaled(bending=2.0, torsion=2.0).with_profile([0.0, 0.5 / 3, 1.0 / 3, 0.5], [0.5, 1.0, 2.0])
+    runs = []
+    for carry in (False, True):
+        last: dict = {}
+        est, misfit = track(true, {}, last=last, carry=carry)
+        runs.append((est, misfit, last["gamma"]))
+    (plain, m0, g0), (carried, m1, g1) = runs
+    assert plain.adapted.supplied_columns == 0 and carried.adapted.supplied_columns == 149 - carried.reinits
+    assert m0 == m1 and plain.model_unknowns() == carried.model_unknowns()
+    for a, b in ((g0.p0, g1.p0), (g0.R0, g1.R0), (g0.n0, g1.n0), (g0.m0, g1.m0)):
+        np.testing.assert_array_equal(a, b)

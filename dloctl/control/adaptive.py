@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from dloctl.contracts import JacobianResult, PluginContext, Pose
+from dloctl.contracts import JacobianResult, ParameterDirections, PluginContext, Pose, SensitivityJacobian
 from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
 from dloctl.control.jacobians import FDConfig, FDJacobian, FDMaskedConfig, FDMaskedJacobian
 from dloctl.control.law import end_map_inverse, end_rows
@@ -228,7 +228,17 @@ class AdaptiveJacobian:
 
     # ------------------------------------------------------------------ the Jacobian
     def compute(self, model: RodModel, gamma0: Gamma0, plan: PointPlan) -> JacobianResult:
-        res = self.inner.compute(model, gamma0, plan)
+        return self._corrected(self.inner.compute(model, gamma0, plan))
+
+    def compute_with(self, model: RodModel, gamma0: Gamma0, plan: PointPlan, directions: ParameterDirections) -> JacobianResult:
+        """:meth:`compute` with the model's parameter sensitivities from the inner Jacobian's pass (an
+        inner Jacobian that cannot carry them leaves ``parameters`` None: the estimator computes its own)."""
+        inner = self.inner
+        res = inner.compute_with(model, gamma0, plan, directions) if isinstance(inner, SensitivityJacobian) else inner.compute(model, gamma0, plan)
+        return self._corrected(res)
+
+    def _corrected(self, res: JacobianResult) -> JacobianResult:
+        """The inner Jacobian's result with the learned correction and the trust factor."""
         rm = self.rm
         if rm is None or rm.n_y != res.J.shape[0] or res.J_end is None:
             return res

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dloctl.contracts import JacobianResult, PluginContext, Pose
+from dloctl.contracts import JacobianResult, ParameterColumns, ParameterDirections, PluginContext, Pose
 from dloctl.control.fd import characteristic_scales
 from dloctl.control.jacobians import parse_mask
-from dloctl.control.variational import end_block_margins, variational_jacobian
+from dloctl.control.variational import end_block_margins, jacobian_and_sensitivities, variational_jacobian
 from dloctl.rod import Gamma0, RodModel
 from dloctl.rod.ivp import PointPlan
 
@@ -64,6 +64,34 @@ class AnalyticJacobian:
             gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, plan.idx, plan.off, self.mask,
             J, Je, pts, pe, Re,
         )
+        return self._result(model, plan, J, Je, pts, pe, Re)
+
+    def compute_with(self, model: RodModel, gamma0: Gamma0, plan: PointPlan, directions: ParameterDirections) -> JacobianResult:
+        """:meth:`compute` and, in the same compiled pass, the sensitivities to ``directions`` (at most
+        :data:`~dloctl.control.variational.ND` of them; more raise ValueError): the result's
+        ``parameters``. J, J_end and the points are :meth:`compute`'s to the last bit, the parameter
+        columns those of :func:`~dloctl.control.variational.parameter_sensitivities`."""
+        g = model.grid
+        k = plan.idx.shape[0]
+        nd = directions.forcing.shape[0]
+        J, Je, pts = np.empty((3 * k, 12)), np.empty((6, 12)), np.empty((k, 3))
+        Jp, Jpe = np.empty((3 * k, nd)), np.empty((6, nd))
+        pe, Re = np.empty(3), np.empty((3, 3))
+        jacobian_and_sensitivities(
+            gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, plan.idx, plan.off, self.mask,
+            J, Je, pts, pe, Re, g.layout.piece, directions.forcing, directions.initial, Jp, Jpe,
+        )
+        res = self._result(model, plan, J, Je, pts, pe, Re)
+        if not self._identity:
+            Jp_sorted, Jp = Jp, np.empty_like(Jp)
+            Jp.reshape(k, 3, nd)[plan.order] = Jp_sorted.reshape(k, 3, nd)
+        res.parameters = ParameterColumns(directions, Jp, Jpe)
+        return res
+
+    def _result(self, model: RodModel, plan: PointPlan, J: np.ndarray, Je: np.ndarray, pts: np.ndarray,
+                pe: np.ndarray, Re: np.ndarray) -> JacobianResult:
+        """The kernel's outputs (arclength order) as a result in the plan's order."""
+        k = plan.idx.shape[0]
         order = plan.order
         if order is not self._order:  # the loop reuses one plan: compare its order once
             self._order, self._identity = order, bool(np.all(order == np.arange(k)))

@@ -31,7 +31,7 @@ from numba import njit
 from dloctl.control.linalg import singular_values_into
 from dloctl.rod.kernels import _dexpinv, _mul, _rhs
 
-__all__ = ["variational_jacobian", "end_margin", "end_block_margins", "parameter_sensitivities"]
+__all__ = ["variational_jacobian", "end_margin", "end_block_margins", "parameter_sensitivities", "jacobian_and_sensitivities"]
 
 
 @njit(cache=True, inline="always")
@@ -74,7 +74,7 @@ _X = 144  # the forced tangent's R_i^T n_i, R_i^T m_i per stage (24)
 N_CONST = 168
 ND = 12  # row stride of the tangent arrays: at most 12 directions (the Jacobian's 9: θ0, n0, m0), padded to 12 lanes
 _SIXTH = 1.0 / 6.0
-_NO_FORCING = np.zeros((9, 1))  # the forcing argument of the unforced tangent (never read)
+_NO_FORCING = np.zeros(1)  # the forcing argument of the unforced tangent (never read)
 _TWELFTH = 1.0 / 12.0
 
 
@@ -94,7 +94,7 @@ def _put3(C, i, x0, x1, x2):
 @njit(cache=True, inline="always")
 def _rhs_t(C, s, t0, t1, t2, dn0, dn1, dn2, dm0, dm1, dm2, forced, F, j):
     """Tangent of kernels._rhs at stage ``s``: (δd, δu, δq) for (δθ = t, δn, δm); with ``forced`` (a
-    constant at each call site, so the branch compiles away) also for the change ``F[:, j]`` of the
+    constant at each call site, so the branch compiles away) also for the change F[q ND + j], q = 0..8, of the
     step's properties: δ(Kse^-1) (3), δ(Kbt^-1) (3), δu* (3), which add δKse^-1 ∘ (R_i^T n_i) to δv and
     δKbt^-1 ∘ (R_i^T m_i) + δu* to δu."""
     b = 18 * s
@@ -113,14 +113,14 @@ def _rhs_t(C, s, t0, t1, t2, dn0, dn1, dn2, dm0, dm1, dm2, forced, F, j):
     u0 = C[_K + 3] * (C[b] * e0 + C[b + 3] * e1 + C[b + 6] * e2)
     u1 = C[_K + 4] * (C[b + 1] * e0 + C[b + 4] * e1 + C[b + 7] * e2)
     u2 = C[_K + 5] * (C[b + 2] * e0 + C[b + 5] * e1 + C[b + 8] * e2)
-    if forced:  # R_i^T n_i, R_i^T m_i of the stage at _X (written by _tangent_forced); F (9, lanes)
+    if forced:  # R_i^T n_i, R_i^T m_i of the stage at _X (written by _tangent_forced); F (9 ND,)
         x = _X + 6 * s
-        v0 += F[0, j] * C[x]
-        v1 += F[1, j] * C[x + 1]
-        v2 += F[2, j] * C[x + 2]
-        u0 += F[3, j] * C[x + 3] + F[6, j]
-        u1 += F[4, j] * C[x + 4] + F[7, j]
-        u2 += F[5, j] * C[x + 5] + F[8, j]
+        v0 += F[0 * ND + j] * C[x]
+        v1 += F[1 * ND + j] * C[x + 1]
+        v2 += F[2 * ND + j] * C[x + 2]
+        u0 += F[3 * ND + j] * C[x + 3] + F[6 * ND + j]
+        u1 += F[4 * ND + j] * C[x + 4] + F[7 * ND + j]
+        u2 += F[5 * ND + j] * C[x + 5] + F[8 * ND + j]
     x0 = (t1 * d2 - t2 * d1) + (C[b] * v0 + C[b + 1] * v1 + C[b + 2] * v2)
     x1 = (t2 * d0 - t0 * d2) + (C[b + 3] * v0 + C[b + 4] * v1 + C[b + 5] * v2)
     x2 = (t0 * d1 - t1 * d0) + (C[b + 6] * v0 + C[b + 7] * v1 + C[b + 8] * v2)
@@ -172,7 +172,7 @@ def _tangent(C, Tin, Tout, nd):
 
 @njit(cache=True, fastmath={"contract"})
 def _tangent_forced(C, Tin, Tout, nd, F):
-    """:func:`_tangent` with each direction j also a change ``F[:, j]`` (9,) of the step's properties
+    """:func:`_tangent` with each direction j also a change F[q ND + j] (q = 0..8) of the step's properties
     (see :func:`_rhs_t`): the forward sensitivity to a model parameter. First the stages' R_i^T n_i,
     R_i^T m_i, which every direction reads."""
     for s in range(4):
@@ -272,7 +272,7 @@ def _step_t(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C, Tin, Tout, nd):
 
 @njit(cache=True)
 def _step_forced(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C, Tin, Tout, nd, F):
-    """:func:`_step_t` with the property changes ``F`` (9, lanes) of this step (:func:`_tangent_forced`)."""
+    """:func:`_step_t` with the property changes ``F`` (9 ND,) of this step (:func:`_tangent_forced`)."""
     x = _step_c(par, k, h, p0, p1, p2, R, n0, n1, n2, m0, m1, m2, C)
     _tangent_forced(C, Tin, Tout, nd, F)
     return x
@@ -470,7 +470,7 @@ def parameter_sensitivities(p0, R0, n0, m0, h, par, piece, D, T0, pt_idx, pt_off
     T2 = np.zeros(12 * ND)
     Tp = np.zeros(12 * ND)
     C = np.empty(N_CONST)
-    F = np.zeros((9, lanes))  # this step's property changes, a column per direction; padded lanes stay zero
+    F = np.zeros(9 * ND)  # this step's property changes, row q at q ND, a lane per direction; padded lanes stay zero
     for j in range(nd):
         for r in range(12):
             T[r * ND + j] = T0[r, j]
@@ -483,7 +483,7 @@ def parameter_sensitivities(p0, R0, n0, m0, h, par, piece, D, T0, pt_idx, pt_off
             last = piece[k]
             for j in range(nd):
                 for q in range(9):
-                    F[q, j] = D[j, last, q]
+                    F[q * ND + j] = D[j, last, q]
         while jp < npts and pt_idx[jp] == k:
             if pt_off[jp] == 0.0:
                 pts[jp, 0], pts[jp, 1], pts[jp, 2] = a0, a1, a2
@@ -513,3 +513,82 @@ def _param_rows(J, a, T, nd):
     for b in range(3):
         for j in range(nd):
             J[3 * a + b, j] = T[b * ND + j]
+
+
+@njit(cache=True)
+def jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, Je, pts, pe, Re, piece, D, T0, Jp, Jpe):
+    """:func:`variational_jacobian` and :func:`parameter_sensitivities` at the same Γ0 and model in one
+    pass: the forward integration once, each step's two tangents (Γ0's directions, then the model
+    parameters' with their forcing) from the same stage constants. Every output is the two kernels'
+    to the last bit (the forward pass is the IVP kernel's, and each direction's tangent its own
+    arithmetic in the same compiled functions; tests/test_fit_unknowns.py checks it). Arguments: those of
+    the two kernels (``pts``, ``pe``, ``Re`` written once)."""
+    nd = 0
+    cols = np.empty(9, dtype=np.int64)
+    for c in range(3, 12):
+        if mask[c]:
+            cols[nd] = c
+            nd += 1
+    npar = D.shape[0]
+    if npar > ND or T0.shape[1] != npar or Jp.shape[1] != npar or Jpe.shape[1] != npar:
+        raise ValueError("jacobian_and_sensitivities: at most 12 parameter directions, and D, T0, Jp, Jpe for the same ones")
+    lanes = min(ND, (nd + 3) // 4 * 4)
+    plane = min(ND, (npar + 3) // 4 * 4)
+    T = np.zeros(12 * ND)
+    T2 = np.zeros(12 * ND)
+    Tp = np.zeros(12 * ND)
+    P = np.zeros(12 * ND)
+    P2 = np.zeros(12 * ND)
+    Pp = np.zeros(12 * ND)
+    C = np.empty(N_CONST)
+    F = np.zeros(9 * ND)
+    for j in range(nd):
+        T[cols[j] * ND + j] = 1.0
+    for j in range(npar):
+        for r in range(12):
+            P[r * ND + j] = T0[r, j]
+    J[:, :] = 0.0
+    Je[:, :] = 0.0
+    a0, a1, a2, R, b0, b1, b2, c0, c1, c2 = _initial_state(p0, R0, n0, m0)
+    jp = 0
+    npts = pt_idx.shape[0]
+    last = -1
+    for k in range(h.shape[0]):
+        if piece[k] != last:
+            last = piece[k]
+            for j in range(npar):
+                for q in range(9):
+                    F[q * ND + j] = D[j, last, q]
+        while jp < npts and pt_idx[jp] == k:
+            if pt_off[jp] == 0.0:
+                pts[jp, 0], pts[jp, 1], pts[jp, 2] = a0, a1, a2
+                _point_rows(J, jp, T, cols, nd, mask)
+                _param_rows(Jp, jp, P, npar)
+            else:
+                x = _step_c(par, k, pt_off[jp], a0, a1, a2, R, b0, b1, b2, c0, c1, c2, C)
+                _tangent(C, T, Tp, lanes)
+                _tangent_forced(C, P, Pp, plane, F)
+                pts[jp, 0], pts[jp, 1], pts[jp, 2] = x[0], x[1], x[2]
+                _point_rows(J, jp, Tp, cols, nd, mask)
+                _param_rows(Jp, jp, Pp, npar)
+            jp += 1
+        a0, a1, a2, R, b0, b1, b2, c0, c1, c2 = _step_c(par, k, h[k], a0, a1, a2, R, b0, b1, b2, c0, c1, c2, C)
+        _tangent(C, T, T2, lanes)
+        _tangent_forced(C, P, P2, plane, F)
+        T, T2 = T2, T
+        P, P2 = P2, P
+    while jp < npts:
+        pts[jp, 0], pts[jp, 1], pts[jp, 2] = a0, a1, a2
+        _point_rows(J, jp, T, cols, nd, mask)
+        _param_rows(Jp, jp, P, npar)
+        jp += 1
+    _store_end(a0, a1, a2, R, pe, Re)
+    for c in range(3):
+        if mask[c]:
+            Je[c, c] = 1.0
+    for j in range(nd):
+        for r in range(6):
+            Je[r, cols[j]] = T[r * ND + j]
+    for j in range(npar):
+        for r in range(6):
+            Jpe[r, j] = P[r * ND + j]

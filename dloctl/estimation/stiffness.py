@@ -22,7 +22,7 @@ from typing import TypeVar
 
 import numpy as np
 
-from dloctl.contracts import PluginContext, Pose
+from dloctl.contracts import ParameterColumns, ParameterDirections, PluginContext, Pose
 from dloctl.control.linalg import normal_solve_into
 from dloctl.control.variational import parameter_sensitivities
 from dloctl.errors import ConfigError, ConvergenceError, DloctlError
@@ -96,6 +96,8 @@ class AdaptedModel:
         self.model = self.at(0.0) if exact else base
         self.model_h = base if exact else self.at(LOG_STEP)
         self.column_models = self._column_models()
+        self._asked: tuple[ParameterDirections, Gamma0, RodModel] | None = None  # what ask() last gave, at which Γ0, on which model
+        self.supplied_columns = 0  # exact columns taken from a Jacobian's pass (exact_columns' supplied)
 
     @property
     def stiffness_scale(self) -> float:
@@ -146,16 +148,11 @@ class AdaptedModel:
         f = math.exp(LOG_STEP)
         return model_column(self.model_h, Gamma0(prev.p0, prev.R0, prev.n0 * f, prev.m0 * f), plan, at, weights, LOG_STEP)
 
-    def exact_columns(
-        self, prev: Gamma0, plan: PointPlan, weights: np.ndarray, theta: bool = True, components: bool = True
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The exact columns at ``prev`` on the model in use, one per direction: θ first (with ``theta``:
-        α and (n0, m0) grown together, as :meth:`stiffness_column`), then each component of
-        ``exact_index`` (with ``components``). Returns (markers (3 n_c, nd) in the plan's
-        order, s = L position rows (3, nd), s = L rotation rows (3, nd)), the end rows weighted by
-        ``weights`` (6,), world frame: the derivatives the finite-difference columns approximate."""
+    def directions(self, prev: Gamma0, theta: bool = True, components: bool = True) -> ParameterDirections:
+        """The exact columns' directions at ``prev`` on the model in use: θ first (with ``theta``: α and
+        (n0, m0) grown together, as :meth:`stiffness_column`), then each component of ``exact_index``
+        (with ``components``)."""
         model = self.model
-        g = model.grid
         u = self.unknowns
         specs = [s for s in u.specs if s.apply is not None and s.sensitivity is not None] if components else []
         nd = int(theta) + sum(s.size for s in specs)
@@ -169,6 +166,41 @@ class AdaptedModel:
             assert s.sensitivity is not None  # filtered above
             D[j : j + s.size] = s.sensitivity(model, u.get(s.name, u.model_values))
             j += s.size
+        return ParameterDirections(D, T0)
+
+    def ask(self, model: RodModel, prev: Gamma0) -> ParameterDirections | None:
+        """The directions of :meth:`exact_columns` (θ and every exact component) at ``prev`` for a
+        Jacobian's pass on ``model`` (:class:`~dloctl.contracts.SensitivityEstimator`), remembered so that
+        :meth:`exact_columns` knows them again; None when there is nothing to ask (finite-difference
+        columns, ``model`` not the one in use, more directions than one pass carries)."""
+        self._asked = None
+        if not self.exact or model is not self.model or 1 + self.exact_index.size > SENSITIVITY_LANES:
+            return None
+        dirs = self.directions(prev)
+        self._asked = (dirs, prev, model)
+        return dirs
+
+    def exact_columns(
+        self, prev: Gamma0, plan: PointPlan, weights: np.ndarray, theta: bool = True, components: bool = True,
+        supplied: ParameterColumns | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The exact columns at ``prev`` on the model in use, one per direction of :meth:`directions`.
+        Returns (markers (3 n_c, nd) in the plan's order, s = L position rows (3, nd), s = L rotation rows
+        (3, nd)), the end rows weighted by ``weights`` (6,), world frame: the derivatives the
+        finite-difference columns approximate. ``supplied``: a Jacobian's pass's columns (the loop's
+        Jacobian at ``prev``), taken when they are for the directions :meth:`ask` gave at this ``prev`` on
+        this model (the same numbers to the last bit), else integrated here."""
+        asked = self._asked
+        if (supplied is not None and asked is not None and theta and components and supplied.directions is asked[0]
+                and prev is asked[1] and self.model is asked[2]):
+            self.supplied_columns += 1
+            Je = supplied.J_end
+            return supplied.J, weights[:3, None] * Je[:3], weights[3:, None] * Je[3:]
+        model = self.model
+        g = model.grid
+        dirs = self.directions(prev, theta, components)
+        D, T0 = dirs.forcing, dirs.initial
+        nd = D.shape[0]
         k = plan.idx.shape[0]
         Jp, Je = np.empty((3 * k, nd)), np.empty((6, nd))
         pts, pe, Re = np.empty((k, 3)), np.empty(3), np.empty((3, 3))

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from dloctl.config import ControllerConfig, ServoLaw
-from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose
+from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose, SensitivityEstimator, SensitivityJacobian
 from dloctl.control.adaptive import gripper_map
 from dloctl.control.fold import fold_margin
 from dloctl.control.law import LawStep, end_rows, null_space_step, shape_step
@@ -58,6 +58,9 @@ class ShapeStep:
         self._plans: dict[int, tuple[Any, Any, Any]] = {}
         # the measured-response servo (controller.servo): near the target, a stalled model law hands over
         self.servo = MeasuredServo(controller.servo, arms, len(marker_s), model.length) if controller.servo.enabled else None
+        # an estimator that reads model-parameter columns at its estimate, and a Jacobian whose pass can
+        # carry them (the fit's exact columns with the analytic Jacobian): one pass for both
+        self._carries = isinstance(estimator, SensitivityEstimator) and isinstance(jacobian, SensitivityJacobian)
 
     def plans_for(self, model: Any) -> tuple[Any, Any]:
         """The control-point and drawing plans for ``model``, cached per grid layout: the configured
@@ -118,7 +121,7 @@ class ShapeStep:
             return StepResult(np.full_like(self.target, np.nan), t2, fault="non-finite estimate Γ̂0 from the estimator")
         st.gamma_hat = gamma_hat
         plan, shape_plan = self.plans_for(model)
-        jac = self.jacobian.compute(model, gamma_hat, plan)
+        jac = self._jacobian(model, gamma_hat, plan)
         st.jac_prev = jac
         t3 = time.perf_counter()
         timing["jacobian"] = (t3 - t2) * 1e3
@@ -231,9 +234,18 @@ class ShapeStep:
         if not finite(gamma_hat.p0, gamma_hat.R0, gamma_hat.n0, gamma_hat.m0):
             return False
         plan, _ = self.plans_for(model)
-        st.jac_prev = self.jacobian.compute(model, gamma_hat, plan)
+        st.jac_prev = self._jacobian(model, gamma_hat, plan)
         st.gamma_hat = gamma_hat
         return True
+
+    def _jacobian(self, model: Any, gamma_hat: Gamma0, plan: Any) -> JacobianResult:
+        """The Jacobian at the estimate, carrying the model-parameter directions the estimator asks for
+        when both can (``contracts.SensitivityEstimator``); the next update reads them from it."""
+        if self._carries:
+            directions = self.estimator.parameter_directions(model, gamma_hat)
+            if directions is not None:
+                return self.jacobian.compute_with(model, gamma_hat, plan, directions)
+        return self.jacobian.compute(model, gamma_hat, plan)
 
     def _estimate(self, st: LoopState, frame: Frame, grippers: list[Pose], eps: np.ndarray) -> tuple[Gamma0, Any]:
         """Γ̂0 (the estimator's initialize at the start or after a reset, else its update) and the model

@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
+from dloctl.contracts import EstimatorInput, JacobianResult, ParameterDirections, PluginContext, Pose
 from dloctl.errors import ConfigError, DloctlError
 from dloctl.estimation import (
     LOG_STEP,
@@ -266,6 +266,12 @@ class FitEstimator(AdaptingStart):
             self._cols_cache = (key, np.append(cols, extra).astype(int))
         return self._cols_cache[1]
 
+    def parameter_directions(self, model: RodModel, gamma0: Gamma0) -> ParameterDirections | None:
+        """The exact columns' directions at the estimate just made (:class:`~dloctl.contracts.SensitivityEstimator`):
+        the loop's Jacobian integrates them in its own pass and the next update reads them from it
+        (``columns=exact`` only; otherwise None)."""
+        return self.adapted.ask(model, gamma0) if self._adapt else None
+
     # ------------------------------------------------------------------ t = 0
     def initialize(self, data: EstimatorInput) -> Gamma0:
         gamma = self._initial.initialize(data, self.model)
@@ -334,7 +340,7 @@ class FitEstimator(AdaptingStart):
         ad = self.adapted
         if ad.exact and self._adapt:  # θ and the model unknowns with a sensitivity in one pass (module doc)
             c = nj + np.concatenate([[0], 1 + ad.exact_index]).astype(int)
-            A[:k3, c], A[k3 + 6 : k3 + 9, c], A[k3 + 9 : k3 + 12, c] = ad.exact_columns(prev, self._plan, self._weights)
+            A[:k3, c], A[k3 + 6 : k3 + 9, c], A[k3 + 9 : k3 + 12, c] = ad.exact_columns(prev, self._plan, self._weights, supplied=jac.parameters)
         elif self._adapt:  # θ column at the model's θ (model at θ + h cached)
             A[:k3, nj], A[k3 + 6 : k3 + 9, nj], A[k3 + 9 : k3 + 12, nj] = self.adapted.stiffness_column(prev, self._plan, at, self._weights)
         if self._adapt:
