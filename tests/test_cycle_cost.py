@@ -149,6 +149,49 @@ def test_scaled_and_profiled_models_hold_the_same_numbers() -> None:
         assert np.array_equal(profiled.grid.packed, rebuilt.grid.packed)
 
 
+def test_a_model_profiled_in_one_go_is_the_scaled_then_profiled_model() -> None:
+    """RodModel.profiled (the estimators' per-cycle model: one call, the pieces' unchanged arrays made once
+    per set of breaks) holds the numbers of scaled(...).with_profile(...) and with_options(rest_curvature=
+    ...) on top, and so the same grid, bit for bit; it refuses what they refuse."""
+    from dloctl.errors import ParameterError
+
+    base = RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0).with_options(rest_curvature=[0.1, -0.2, 0.05])
+    rng = np.random.default_rng(7)
+    for k in range(20):
+        a, e = float(np.exp(rng.normal())), float(np.exp(0.3 * rng.normal()))
+        breaks = [0.0, 0.264, 0.536, 0.8] if k % 2 else [0.0, 0.2, 0.4, 0.6, 0.8]
+        factors = np.exp(rng.normal(size=len(breaks) - 1)).tolist()
+        u = None if k % 3 == 0 else rng.normal(size=3)
+        want = base.scaled(bending=(a / e, a * e), torsion=a).with_profile(breaks, factors)
+        if u is not None:
+            want = want.with_options(rest_curvature=want.rest_curvature + u)
+        got = base.profiled(breaks, factors, bending=(a / e, a * e), torsion=a, rest_curvature=u)
+        for name in ("breaks", "shear_stiffness", "bending_stiffness", "linear_density", "rest_strain", "rest_curvature"):
+            assert np.array_equal(getattr(got, name), getattr(want, name)), name
+        assert np.array_equal(got.grid.packed, want.grid.packed) and got.characteristic_bending == want.characteristic_bending
+    for kw, match in (({"bending": (0.0, 1.0)}, "bending_x"), ({"torsion": float("nan")}, "torsion"),
+                      ({"factors": [1.0, -1.0, 1.0]}, "positive numbers"), ({"breaks": [0.0, 0.5, 0.4, 0.8]}, "breaks must increase"),
+                      ({"rest_curvature": np.array([np.inf, 0.0, 0.0])}, "rest_curvature must be finite")):
+        args = {"breaks": [0.0, 0.3, 0.5, 0.8], "factors": [1.0, 2.0, 1.0], **kw}
+        with pytest.raises(ParameterError, match=match):
+            base.profiled(**args)  # type: ignore[arg-type]
+    with pytest.raises(ParameterError, match="homogeneous"):
+        base.profiled([0.0, 0.4, 0.8], [1.0, 1.0]).profiled([0.0, 0.4, 0.8], [1.0, 1.0])
+
+
+def test_the_characteristic_bending_is_numpys_sum() -> None:
+    """The mean bending stiffness on Python floats below 8 pieces is the numpy sum it replaced, bit for bit
+    (random pieces, 1 to 11 of them)."""
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        p = int(rng.integers(1, 12))
+        L = float(rng.uniform(0.1, 3.0))
+        breaks = np.concatenate([[0.0], np.sort(rng.uniform(0.0, L, p - 1)), [L]])
+        m = RodModel(L, breaks, np.ones((p, 3)), rng.uniform(1e-3, 100.0, (p, 3)), np.ones(p), np.zeros((p, 3)), np.zeros((p, 3)))
+        w = np.diff(m.breaks) / m.length
+        assert m.characteristic_bending == float(np.sum(w * 0.5 * (m.bending_stiffness[:, 0] + m.bending_stiffness[:, 1])))
+
+
 @pytest.mark.parametrize(("breaks", "factors", "match"), [
     ([0.0, 0.4, 0.4, 0.8], [1.0, 1.0, 1.0], "breaks must increase"),
     ([0.0, 0.4, 0.7], [1.0, 1.0], "breaks must increase strictly from 0 to length"),

@@ -98,6 +98,7 @@ class AdaptedModel:
         self.column_models = self._column_models()
         self._asked: tuple[ParameterDirections, Gamma0, RodModel] | None = None  # what ask() last gave, at which Γ0, on which model
         self.supplied_columns = 0  # exact columns taken from a Jacobian's pass (exact_columns' supplied)
+        self._forcing: tuple[RodModel, np.ndarray] | None = None  # directions()' forcing and the model it is for
 
     @property
     def stiffness_scale(self) -> float:
@@ -154,18 +155,24 @@ class AdaptedModel:
         (with ``components``)."""
         model = self.model
         u = self.unknowns
-        specs = [s for s in u.specs if s.apply is not None and s.sensitivity is not None] if components else []
-        nd = int(theta) + sum(s.size for s in specs)
-        D = np.zeros((nd, model.breaks.size - 1, 9))
-        T0 = np.zeros((12, nd))
-        if theta:  # Kbt^-1 x e^-θ, and the wrench x e^θ
-            D[0, :, 3:6] = -1.0 / model.bending_stiffness
+        cached = self._forcing if theta and components else None
+        if cached is not None and cached[0] is model:  # the forcing depends on the model alone (its values); never modified
+            D = cached[1]
+        else:
+            specs = [s for s in u.specs if s.apply is not None and s.sensitivity is not None] if components else []
+            D = np.zeros((int(theta) + sum(s.size for s in specs), model.breaks.size - 1, 9))
+            if theta:  # Kbt^-1 x e^-θ
+                D[0, :, 3:6] = -1.0 / model.bending_stiffness
+            j = int(theta)
+            for s in specs:
+                assert s.sensitivity is not None  # filtered above
+                D[j : j + s.size] = s.sensitivity(model, u.get(s.name, u.model_values))
+                j += s.size
+            if theta and components:
+                self._forcing = (model, D)
+        T0 = np.zeros((12, D.shape[0]))
+        if theta:  # ... and the wrench x e^θ
             T0[6:9, 0], T0[9:12, 0] = prev.n0, prev.m0
-        j = int(theta)
-        for s in specs:
-            assert s.sensitivity is not None  # filtered above
-            D[j : j + s.size] = s.sensitivity(model, u.get(s.name, u.model_values))
-            j += s.size
         return ParameterDirections(D, T0)
 
     def ask(self, model: RodModel, prev: Gamma0) -> ParameterDirections | None:

@@ -40,6 +40,8 @@ class ModelParameters:
         """``base`` with these parameters: stiffness scaled, then the profile, then the rest curvature.
         ``scaled`` memoises the scaled copies of ``base`` by their factors (EIx, EIy, GJ): the models of
         one refresh share them (the same numbers; a copy is never modified)."""
+        if self.profile is not None and base.breaks.size == 2:  # the per-cycle case: one call, same numbers
+            return base.profiled(*self.profile, bending=self.bending, torsion=self.torsion, rest_curvature=self.rest_curvature)
         key = (self.bending[0], self.bending[1], self.torsion)
         model = None if scaled is None else scaled.get(key)
         if model is None:

@@ -98,9 +98,9 @@ class ShapeStep:
         max_t = c.step_limit * c.safety.max_speed_m_s / c.translation_gain
         max_r = c.step_limit * c.safety.max_angular_speed_rad_s / c.rotation_gain
         factor = 1.0
-        for dp, dr in incs:
-            factor = min(factor, max_t / max(float(np.linalg.norm(dp)), 1e-300),
-                         max_r / max(float(np.linalg.norm(dr)), 1e-300))
+        for dp, dr in incs:  # the norms as np.linalg.norm computes them (sqrt of the dot), without its overhead
+            factor = min(factor, max_t / max(math.sqrt(float(dp @ dp)), 1e-300),
+                         max_r / max(math.sqrt(float(dr @ dr)), 1e-300))
         if factor >= 1.0:
             return law, 1.0
         return LawStep(law.step * factor, law.gain_pinv * factor, law.sigmas), factor

@@ -455,6 +455,51 @@ class RodModel:
             rest_curvature=np.repeat(self.rest_curvature, p, axis=0),
         )
 
+    def profiled(self, breaks: Sequence[float], factors: Sequence[float], bending: tuple[float, float] = (1.0, 1.0),
+                 torsion: float = 1.0, rest_curvature: np.ndarray | None = None) -> RodModel:
+        """``scaled(bending=bending, torsion=torsion).with_profile(breaks, factors)``, then ``rest_curvature``
+        (local frame [1/m]) added to every piece's (None: none), built in one go: the same numbers to the
+        last bit and the same checks, with the pieces' unchanged arrays (density, rest strain, the
+        configured rest curvature repeated) made once per ``breaks`` (the estimators build such a model
+        on most cycles)."""
+        if self.breaks.size != 2:
+            raise ParameterError("with_profile applies to a homogeneous (one-piece) model")
+        fx, fy, ft = float(bending[0]), float(bending[1]), float(torsion)
+        for name, val in (("bending_x", fx), ("bending_y", fy), ("torsion", ft)):
+            check_positive(f"stiffness factor {name}", val)
+        key = tuple(float(b) for b in breaks)
+        cache: dict[tuple[float, ...], tuple[np.ndarray, ...]] = self.__dict__.setdefault("_profiles", {})
+        pieces = cache.get(key)
+        if pieces is None:
+            b = check_finite("profile breaks", breaks)
+            bl = b.tolist() if b.ndim == 1 else None
+            if bl is None or len(bl) < 2 or bl[0] != 0.0 or any(bl[i + 1] <= bl[i] for i in range(len(bl) - 1)) or abs(bl[-1] - self.length) > 1e-12 * self.length:
+                raise ParameterError(f"profile breaks must increase strictly from 0 to length={self.length}, got {b}")
+            p = b.size - 1
+            if len(cache) >= 8:
+                cache.clear()
+            pieces = cache[key] = (b, np.repeat(self.linear_density, p), np.repeat(self.rest_strain, p, axis=0),
+                                   np.repeat(self.rest_curvature, p, axis=0))
+        b, density, strain, curvature = pieces
+        fac = check_finite("profile factors", factors)
+        fl = fac.tolist() if fac.ndim == 1 else None
+        if fac.size != b.size - 1 or fl is None or min(fl, default=1.0) <= 0:
+            raise ParameterError(f"profile factors must be {b.size - 1} positive numbers, got {fac}")
+        column = fac[:, None]
+        # the products scaled() and with_profile() make, in their order (shear x 1.0 is exact)
+        bend = self.bending_stiffness * np.array([fx, fy, ft]) * column
+        shear = self.shear_stiffness * column
+        for name, value in (("bending_stiffness", bend), ("shear_stiffness", shear)):
+            if not _all_finite(value):
+                raise ParameterError(f"{name} must be finite, got {value!r}")
+        trusted = ("breaks", "linear_density", "rest_strain", "rest_curvature", "bending_stiffness", "shear_stiffness")
+        if rest_curvature is None:
+            return self._derived(trusted=trusted, breaks=b, shear_stiffness=shear, bending_stiffness=bend,
+                                 linear_density=density, rest_strain=strain, rest_curvature=curvature)
+        uc = check_finite("rest_curvature", np.broadcast_to(curvature + rest_curvature, curvature.shape).copy())
+        return self._derived(trusted=trusted, breaks=b, shear_stiffness=shear, bending_stiffness=bend,
+                             linear_density=density, rest_strain=strain, rest_curvature=uc)
+
     def _derived(self, *, trusted: tuple[str, ...] = (), **changes: np.ndarray) -> RodModel:
         """A copy with ``changes`` that the caller has already validated, built without ``__post_init__``
         (an estimator derives a few models per cycle; their numbers are those ``replace`` would give).
@@ -506,9 +551,16 @@ class RodModel:
         return replace(self, **changes)  # type: ignore[arg-type]  # fields are re-validated in __post_init__
 
     # ----------------------------------------------------------------- derived
-    @property
+    @cached_property
     def characteristic_bending(self) -> float:
         """Mean bending stiffness EI over the rod [N m^2] (sets force/moment scales EI/L^2, EI/L)."""
+        p = self.breaks.size - 1
+        if p < 8:  # on Python floats, the sum numpy makes of fewer than 8 terms (in order, from 0.0)
+            b, L, B = self.breaks.tolist(), self.length, self.bending_stiffness.tolist()
+            total = 0.0
+            for i in range(p):
+                total += (b[i + 1] - b[i]) / L * 0.5 * (B[i][0] + B[i][1])
+            return total
         w = np.diff(self.breaks) / self.length
         return float(np.sum(w * 0.5 * (self.bending_stiffness[:, 0] + self.bending_stiffness[:, 1])))
 
