@@ -68,6 +68,15 @@ def check_count(name: str, value: object) -> int:
     return int(v)
 
 
+def _profile_factors(factors: object, pieces: int) -> np.ndarray:
+    """``factors`` as ``pieces`` positive finite numbers (an array), or ParameterError."""
+    fac = check_finite("profile factors", factors)
+    fl = fac.tolist() if fac.ndim == 1 else None
+    if fac.size != pieces or fl is None or min(fl, default=1.0) <= 0:
+        raise ParameterError(f"profile factors must be {pieces} positive numbers, got {fac}")
+    return fac
+
+
 def _checked_options(changes: dict[str, object]) -> dict[str, np.ndarray]:
     """``rest_curvature`` (already broadcast to the model's (P, 3)) and ``gravity`` of
     :meth:`RodModel.with_options`, validated exactly as ``__post_init__`` would (same messages)."""
@@ -434,15 +443,9 @@ class RodModel:
         if self.breaks.size != 2:
             raise ParameterError("with_profile applies to a homogeneous (one-piece) model")
         b = check_finite("profile breaks", breaks)
-        fac = check_finite("profile factors", factors)
-        # the checks on Python floats: these arrays hold a handful of numbers (numpy's per-call cost dominates)
-        fl = fac.tolist() if fac.ndim == 1 else None
-        if fac.size != b.size - 1 or fl is None or min(fl, default=1.0) <= 0:
-            raise ParameterError(f"profile factors must be {b.size - 1} positive numbers, got {fac}")
+        fac = _profile_factors(factors, b.size - 1)
         p = fac.size
-        bl = b.tolist() if b.ndim == 1 else None
-        if bl is None or bl[0] != 0.0 or any(bl[i + 1] <= bl[i] for i in range(len(bl) - 1)) or abs(bl[-1] - self.length) > 1e-12 * self.length:
-            raise ParameterError(f"profile breaks must increase strictly from 0 to length={self.length}, got {b}")
+        self._check_profile_breaks(b)
         column = fac[:, None]
         return self._derived(
             trusted=("breaks", "linear_density", "rest_strain", "rest_curvature"),  # checked, or valid ones repeated
@@ -472,20 +475,14 @@ class RodModel:
         pieces = cache.get(key)
         if pieces is None:
             b = check_finite("profile breaks", breaks)
-            bl = b.tolist() if b.ndim == 1 else None
-            if bl is None or len(bl) < 2 or bl[0] != 0.0 or any(bl[i + 1] <= bl[i] for i in range(len(bl) - 1)) or abs(bl[-1] - self.length) > 1e-12 * self.length:
-                raise ParameterError(f"profile breaks must increase strictly from 0 to length={self.length}, got {b}")
+            self._check_profile_breaks(b)
             p = b.size - 1
             if len(cache) >= 8:
                 cache.clear()
             pieces = cache[key] = (b, np.repeat(self.linear_density, p), np.repeat(self.rest_strain, p, axis=0),
                                    np.repeat(self.rest_curvature, p, axis=0))
         b, density, strain, curvature = pieces
-        fac = check_finite("profile factors", factors)
-        fl = fac.tolist() if fac.ndim == 1 else None
-        if fac.size != b.size - 1 or fl is None or min(fl, default=1.0) <= 0:
-            raise ParameterError(f"profile factors must be {b.size - 1} positive numbers, got {fac}")
-        column = fac[:, None]
+        column = _profile_factors(factors, b.size - 1)[:, None]
         # the products scaled() and with_profile() make, in their order (shear x 1.0 is exact)
         bend = self.bending_stiffness * np.array([fx, fy, ft]) * column
         shear = self.shear_stiffness * column
@@ -499,6 +496,14 @@ class RodModel:
         uc = check_finite("rest_curvature", np.broadcast_to(curvature + rest_curvature, curvature.shape).copy())
         return self._derived(trusted=trusted, breaks=b, shear_stiffness=shear, bending_stiffness=bend,
                              linear_density=density, rest_strain=strain, rest_curvature=uc)
+
+    def _check_profile_breaks(self, b: np.ndarray) -> None:
+        """Refuse profile breaks ``b`` (finite) that do not increase strictly from 0 to L (on Python floats:
+        these arrays hold a handful of numbers, and numpy's per-call cost dominates)."""
+        bl = b.tolist() if b.ndim == 1 else None
+        L = self.length
+        if bl is None or len(bl) < 2 or bl[0] != 0.0 or any(bl[i + 1] <= bl[i] for i in range(len(bl) - 1)) or abs(bl[-1] - L) > 1e-12 * L:
+            raise ParameterError(f"profile breaks must increase strictly from 0 to length={L}, got {b}")
 
     def _derived(self, *, trusted: tuple[str, ...] = (), **changes: np.ndarray) -> RodModel:
         """A copy with ``changes`` that the caller has already validated, built without ``__post_init__``
