@@ -98,14 +98,15 @@ def test_exact_guard_equals_the_general_guard(near_fold: tuple[RodModel, Gamma0,
                                               fixed: list[str]) -> None:
     """Barrier (full gradient), ascent alone (null space + the step's direction, which mix p0, rotation
     and wrench components) and barrier alone, with masks with holes: the corrected step, margin and
-    verdicts of the exact shortcut (one compiled pass over the perturbed end blocks) are the general
-    path's, bit for bit."""
+    verdicts of the exact shortcut (one compiled pass over the perturbed end blocks, the margin at Γ0 taken
+    from the loop's Jacobian) are the general path's, bit for bit."""
     model, gamma, plan = near_fold
     fast, slow = guards(zone, ascent_zone, fixed)
     jac = AnalyticJacobian(AnalyticConfig(fixed=fixed)).compute(model, gamma, plan)
     grad = slow.gradient(model, gamma, plan, jac.scale)
     assert np.array_equal(fast.gradient(model, gamma, plan, jac.scale), grad)
     h = fold_margin(jac, model.length)
+    assert np.array_equal(fast.gradient(model, gamma, plan, jac.scale, h), grad)  # the margin at Γ0 from the loop's Jacobian
     rng = np.random.default_rng(3)
     acted = []
     for i in range(6):  # random steps, and steps down the margin's gradient (which the barrier must bend)

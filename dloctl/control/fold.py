@@ -92,20 +92,24 @@ class FoldGuard:
             self._exact.warm_end_margins()
         self.activations = 0
 
-    def gradient(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray) -> np.ndarray:
-        """(12,) ∂h/∂z over the free scaled coordinates z = Γ0 / scale (zeros on fixed columns)."""
+    def gradient(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, h0: float | None = None) -> np.ndarray:
+        """(12,) ∂h/∂z over the free scaled coordinates z = Γ0 / scale (zeros on fixed columns); ``h0``:
+        :meth:`directional`'s."""
         grad = np.zeros(12)
         cols = np.flatnonzero(self.mask)
-        grad[cols] = self.directional(model, gamma, plan, scale, np.eye(12)[:, cols])
+        grad[cols] = self.directional(model, gamma, plan, scale, np.eye(12)[:, cols], h0)
         return grad
 
-    def directional(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    def directional(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, dirs: np.ndarray,
+                    h0: float | None = None) -> np.ndarray:
         """(k,) derivatives of h along the k columns of ``dirs`` (12, k), unit vectors in scaled
         coordinates: forward differences of h from the guard's own exact (analytic) Jacobians, k + 1 in
-        all. The truncation error is ~ rel_step x h'' (1e-5 relative), the rounding error ~1e-10: the
-        analytic Jacobian is exact to rounding, so central differences would buy nothing but cost."""
+        all (k with ``h0``, the margin at ``gamma`` of the loop's own analytic Jacobian there: the same
+        number the exact margins' pass gives). The truncation error is ~ rel_step x h'' (1e-5 relative),
+        the rounding error ~1e-10: the analytic Jacobian is exact to rounding, so central differences would
+        buy nothing but cost."""
         if self._exact is not None:
-            return self._exact_directional(model, gamma, scale, dirs)
+            return self._exact_directional(model, gamma, scale, dirs, h0)
 
         def margin(g: Gamma0) -> float:
             return fold_margin(self._jac.compute(model, g, plan), model.length)
@@ -116,31 +120,35 @@ class FoldGuard:
             out[i] = (margin(gamma.perturbed(self.rel_step * dirs[:, i] * scale)) - h0) / self.rel_step
         return out
 
-    def _exact_directional(self, model: RodModel, gamma: Gamma0, scale: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    def _exact_directional(self, model: RodModel, gamma: Gamma0, scale: np.ndarray, dirs: np.ndarray, h0: float | None = None) -> np.ndarray:
         """:meth:`directional` with the exact Jacobian: the margins at Γ0 and at each perturbed Γ0 in one
         compiled pass (``AnalyticJacobian.end_margins``), the same numbers as a whole Jacobian each. The
         perturbed values are ``Gamma0.perturbed``'s: computed by it where a direction turns R0, else its
         arithmetic on n0 and m0 (R0 exp(0) = R0). p0 is shared: h does not depend on p0 (p feeds nothing
         back: the analytic J_end's (n0, m0) block is the same to the last bit), so a p0-only direction's
-        difference is h0 - h0 (0, or NaN as the quotient of a NaN margin is)."""
+        difference is h0 - h0 (0, or NaN as the quotient of a NaN margin is). With ``h0`` the pass skips Γ0
+        itself."""
         exact = self._exact
         assert exact is not None
         D = self.rel_step * dirs.T * scale  # (k, 12): row i is directional()'s d of column i
         turns = D[:, 3:6].any(axis=1)
         moves = turns | D[:, 6:].any(axis=1)  # a p0-only direction: h0 - h0, as below
         rows = np.flatnonzero(moves)
-        R0s = np.empty((rows.size + 1, 3, 3))
-        n0s, m0s = np.empty((rows.size + 1, 3)), np.empty((rows.size + 1, 3))
-        R0s[0], n0s[0], m0s[0] = gamma.R0, gamma.n0, gamma.m0
-        for j, i in enumerate(rows, start=1):
+        first = 0 if h0 is not None else 1  # the pass's index of the first perturbed Γ0
+        R0s = np.empty((rows.size + first, 3, 3))
+        n0s, m0s = np.empty((rows.size + first, 3)), np.empty((rows.size + first, 3))
+        if h0 is None:
+            R0s[0], n0s[0], m0s[0] = gamma.R0, gamma.n0, gamma.m0
+        for j, i in enumerate(rows, start=first):
             if turns[i]:
                 g = gamma.perturbed(D[i])
                 R0s[j], n0s[j], m0s[j] = g.R0, g.n0, g.m0
             else:
                 R0s[j], n0s[j], m0s[j] = gamma.R0, gamma.n0 + D[i, 6:9], gamma.m0 + D[i, 9:12]
         h = exact.end_margins(model, gamma.p0, R0s, n0s, m0s)
-        out = np.full(dirs.shape[1], (h[0] - h[0]) / self.rel_step)
-        out[rows] = (h[1:] - h[0]) / self.rel_step
+        base = h[0] if h0 is None else h0
+        out = np.full(dirs.shape[1], (base - base) / self.rel_step)
+        out[rows] = (h[first:] - base) / self.rel_step
         return out
 
     def apply(self, step: np.ndarray, jac: JacobianResult, model: RodModel, gamma: Gamma0, plan: PointPlan) -> GuardResult:
@@ -153,8 +161,10 @@ class FoldGuard:
         Js = jac.J[:, cols] * scale[cols]
         # inside the barrier's zone the full gradient is needed anyway; the ascent alone needs only
         # the derivatives along the null space and the nominal step
-        g = self.gradient(model, gamma, plan, scale) if h < self.zone else None
-        active = h < self.ascent_zone and self._ascend(dz, h, Js, cols, g, model, gamma, plan, scale)
+        # the exact margins' pass at Γ̂0 would give h again, to the last bit (tests/test_cycle_cost.py): skipped
+        h0 = h if self._exact is not None else None
+        g = self.gradient(model, gamma, plan, scale, h0) if h < self.zone else None
+        active = h < self.ascent_zone and self._ascend(dz, h, Js, cols, g, model, gamma, plan, scale, h0)
         if g is None:
             return GuardResult(dz * scale, h, active)
         need = -self.rate * (h - self.floor) - float(g @ dz)
@@ -170,9 +180,9 @@ class FoldGuard:
 
     def _ascend(
         self, dz: np.ndarray, h: float, Js: np.ndarray, cols: np.ndarray, g: np.ndarray | None,
-        model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray,
+        model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, h0: float | None = None,
     ) -> bool:
-        """Add the null-space ascent to ``dz`` (scaled, in place); True if it did."""
+        """Add the null-space ascent to ``dz`` (scaled, in place); True if it did. ``h0``: :meth:`directional`'s."""
         nd = float(np.linalg.norm(dz))
         if nd == 0.0 or Js.shape[1] <= Js.shape[0]:
             return False  # nothing to do at rest; no redundancy (e.g. one arm, three markers)
@@ -181,7 +191,7 @@ class FoldGuard:
         N = np.zeros((12, len(cols) - rank))
         N[cols] = Vt[rank:].T
         if g is None:
-            dh = self.directional(model, gamma, plan, scale, np.column_stack([N, dz / nd]))
+            dh = self.directional(model, gamma, plan, scale, np.column_stack([N, dz / nd]), h0)
             dh_null, dh_step = dh[:-1], dh[-1] * nd
         else:
             dh_null, dh_step = N.T @ g, float(g @ dz)
