@@ -511,9 +511,17 @@ def bench_stages(sc: Scene, reps: int) -> list[Row]:
                          for g, t in zip(st.grippers, tg, strict=True)])
 
     raw = twists()
+    est = sc.estimator
+    dirs = est.parameter_directions(est.model, gh) if hasattr(est, "parameter_directions") else None
     stages: list[tuple[str, Callable[[], Any]]] = [
         ("estimator.update (fit)", lambda: sc.estimator.update(data)),
         ("jacobian.compute (analytic)", lambda: sc.jacobian.compute(sc.model, gh, sc.plan)),
+    ]
+    if dirs is not None:  # the runner's Jacobian: the same pass carrying the fit's exact columns' directions
+        n = dirs.forcing.shape[0]
+        stages.append((f"jacobian.compute_with (analytic + the fit's {n} directions)",
+                       lambda: sc.jacobian.compute_with(est.model, gh, sc.plan, dirs)))
+    stages += [
         ("shape_step (pinv + eq. 2)", lambda: shape_step(jac, eps, c.gain, c.damping)),
         ("Gamma0.perturbed", lambda: gh.perturbed(law.step)),
         ("positions_at (targets IVP)", lambda: positions_at(sc.model, gn, sc.plan)),

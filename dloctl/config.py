@@ -415,6 +415,8 @@ def register_schemas() -> None:
     from hydra.core.config_store import ConfigStore  # Hydra only where configs are composed
 
     cs = ConfigStore.instance()
+    if "run_schema.yaml" in cs.repo and "robot_schema.yaml" in cs.repo.get("robot", {}):
+        return  # stored already in this process (each store re-converts the dataclass: ~0.1 s for all)
     cs.store(name="run_schema", node=RunConfig)
     cs.store(group="object", name="object_schema", node=ObjectConfig)
     cs.store(group="task", name="task_schema", node=TaskConfig)

@@ -9,6 +9,8 @@ with a message naming group, plugin and key.
 from __future__ import annotations
 
 import dataclasses
+import os
+import sys
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, Literal, overload
@@ -38,25 +40,55 @@ def _group_name(group: str) -> str:
     return f"dloctl.{group}"
 
 
-def available(group: str) -> dict[str, PluginInfo]:
-    """Installed plugins of ``group`` by name (metadata only, nothing imported)."""
+# group -> (what the scan depended on, its entry points, the plugins by name): scanning the installed
+# distributions' metadata costs ~0.1 s, and a trial looks plugins up a dozen times
+_SCANS: dict[str, tuple[tuple[Any, ...], list[Any], dict[str, PluginInfo]]] = {}
+
+
+def _path_state() -> tuple[Any, ...]:
+    """What a scan of the entry points depends on: the metadata function, sys.path and each entry's
+    modification time (installing or removing a distribution changes its directory's)."""
+    times: list[int | None] = []
+    for entry in sys.path:
+        try:
+            times.append(os.stat(entry or ".").st_mtime_ns)
+        except OSError:
+            times.append(None)
+    return (metadata.entry_points, tuple(sys.path), tuple(times))
+
+
+def _scan(group: str) -> tuple[list[Any], dict[str, PluginInfo]]:
+    """The entry points of ``group`` and the plugins they name (the first of a name wins), scanned again
+    only when :func:`_path_state` changed."""
+    state = _path_state()
+    hit = _SCANS.get(group)
+    if hit is not None and hit[0] == state:
+        return hit[1], hit[2]
+    eps = list(metadata.entry_points(group=_group_name(group)))
     out: dict[str, PluginInfo] = {}
-    for ep in metadata.entry_points(group=_group_name(group)):
+    for ep in eps:
         dist = getattr(ep, "dist", None)
         out.setdefault(
             ep.name,
             PluginInfo(group, ep.name, ep.value, dist.name if dist else "?", dist.version if dist else "?"),
         )
-    return dict(sorted(out.items()))
+    infos = dict(sorted(out.items()))
+    _SCANS[group] = (state, eps, infos)
+    return eps, infos
+
+
+def available(group: str) -> dict[str, PluginInfo]:
+    """Installed plugins of ``group`` by name (metadata only, nothing imported)."""
+    return dict(_scan(group)[1])
 
 
 def load_class(group: str, name: str) -> type:
     """Import and return the class registered as ``name`` in ``group``."""
-    plugins = available(group)
+    eps, plugins = _scan(group)
     if name not in plugins:
         valid = ", ".join(plugins) or "none installed"
         raise PluginError(f"no {group} plugin named {name!r}; installed: {valid}")
-    (ep,) = [e for e in metadata.entry_points(group=_group_name(group)) if e.name == name][:1]
+    (ep,) = [e for e in eps if e.name == name][:1]
     try:
         cls = ep.load()
     except Exception as err:  # a broken third-party plugin must not take the CLI down with a traceback

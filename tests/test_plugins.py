@@ -523,3 +523,30 @@ def test_third_party_plugin_misspelt_param_fails_before_anything_moves(acme: dic
     assert errors[0].startswith("dloctl: error: robot plugin 'acme': bad parameter 'stiffnes_boost'")
     assert "stiffness_boost" in errors[0]  # the valid keys are listed, the plugin's own included
     assert not (tmp_path / "acme_report.json").exists()  # refused before the plugin was built
+
+
+def test_the_registry_scans_the_installed_plugins_again_when_an_installation_changes(tmp_path: Path,
+                                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """The entry-point scan is kept per process (it costs ~0.1 s and a trial looks plugins up a dozen
+    times) but not past a change: a distribution installed into a folder on sys.path after the first
+    lookup is listed and loadable at the next one, and gone once removed."""
+    import shutil
+    import time
+
+    site = tmp_path / "site"
+    site.mkdir()
+    monkeypatch.syspath_prepend(str(site))
+    before = registry.available("robot")
+    assert "late" not in before and registry.available("robot") == before
+    time.sleep(0.01)  # a new directory entry: the folder's modification time moves on
+    (site / "late_robot.py").write_text(ACME_MODULE.replace("AcmeRobot", "LateRobot"), encoding="utf-8")
+    info = site / "late_robot-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: late-robot\nVersion: 0.1\n", encoding="utf-8")
+    (info / "entry_points.txt").write_text("[dloctl.robot]\nlate = late_robot:LateRobot\n", encoding="utf-8")
+    after = registry.available("robot")
+    assert after["late"].distribution == "late-robot" and set(after) == {*before, "late"}
+    assert registry.load_class("robot", "late").__name__ == "LateRobot"
+    time.sleep(0.01)
+    shutil.rmtree(info)
+    assert registry.available("robot") == before

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -252,3 +254,35 @@ def test_repeatability_trials_share_one_target_and_perturb_the_start() -> None:
     assert len(starts) == 3  # a different start per seed
     again = repeatability_trials(rc, [0, 1, 2], bound)[1]
     assert [s.values for s in again] == [s.values for s in specs]  # seeded: the same plan every time
+
+
+def test_the_multirun_launches_without_composing_every_trial_first() -> None:
+    """dloctl sweep's multirun skips Hydra's sweeper composing every job's config before launching
+    (dloctl.sweep.job.skip_batch_validation; the trials' configs were checked by the sweep's preflight):
+    after Hydra's plugin scan has (re)loaded its core plugins, the sweeper it instantiates takes a batch
+    of overrides that could not compose without complaint — and without the skip it refuses them."""
+    code = '''
+import sys
+from dloctl.sweep import job
+if sys.argv[1] == "skip":
+    job.skip_batch_validation()
+from hydra.core.plugins import Plugins
+from hydra.plugins.sweeper import Sweeper
+sweepers = [p for p in Plugins.instance().discover(Sweeper) if p.__name__ == "BasicSweeper"]
+(cls,) = sweepers
+s = cls(max_batch_size=None, params=None)
+s.config = object()
+class Loader:
+    def load_sweep_config(self, master_config, sweep_overrides):
+        raise RuntimeError("composed " + ",".join(sweep_overrides))
+s.config_loader = Loader()
+s.hydra_context = None
+try:
+    s.validate_batch_is_legal([["+trial=no_such_trial"]])
+    print("skipped")
+except RuntimeError as err:
+    print(err)
+'''
+    out = {mode: subprocess.run([sys.executable, "-c", code, mode], capture_output=True, text=True, timeout=120) for mode in ("skip", "keep")}
+    assert out["skip"].returncode == 0 and out["skip"].stdout.strip() == "skipped", out["skip"].stderr[-2000:]
+    assert out["keep"].stdout.strip() == "composed +trial=no_such_trial", out["keep"].stderr[-2000:]

@@ -120,6 +120,7 @@ def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], N
     log_path = sweep_dir / "sweep.log"
     env = dict(os.environ, HYDRA_FULL_ERROR="1", **(extra_env or {}))
     env[PARENT_ENV] = str(os.getpid())
+    env["DLOCTL_SWEEP_PREFLIGHTED"] = "1"  # job.PREFLIGHTED_ENV: the trials' configs were checked before this multirun
     # one worker per core, each single-threaded (joblib's loky workers get this anyway, the 1-worker
     # and submitit paths would not): no oversubscription, and the same BLAS path whatever the launcher
     for var in THREAD_VARS:
