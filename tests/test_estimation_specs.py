@@ -102,11 +102,16 @@ def test_model_parameters_build_the_model_the_rod_api_gives() -> None:
     want = base.scaled(bending=(2.0, 3.0), torsion=1.5).with_profile([0.0, 0.25, 0.5], [1.0, 2.0])
     np.testing.assert_array_equal(built.bending_stiffness, want.bending_stiffness)
     np.testing.assert_array_equal(built.rest_curvature, want.rest_curvature + np.array([0.5, 0.0, 0.0]))
-    # the memo of scaled copies (one refresh's models share them) gives the same numbers
+    # a profiled model is built in one call (RodModel.profiled: no scaled copy to share); without a
+    # profile the memo of scaled copies (one refresh's models share them) gives the same numbers
     memo: dict[tuple[float, float, float], RodModel] = {}
     again = params.build(base, memo)
     other = dataclasses.replace(params, profile=([0.0, 0.25, 0.5], [1.5, 2.0])).build(base, memo)
-    assert len(memo) == 1
+    assert not memo
+    uniform = dataclasses.replace(params, profile=None)
+    first, second = uniform.build(base, memo), uniform.build(base, memo)
+    assert len(memo) == 1 and np.array_equal(first.bending_stiffness, second.bending_stiffness)
+    np.testing.assert_array_equal(first.bending_stiffness, base.scaled(bending=(2.0, 3.0), torsion=1.5).bending_stiffness)
     np.testing.assert_array_equal(again.bending_stiffness, built.bending_stiffness)
     np.testing.assert_array_equal(other.bending_stiffness[1], built.bending_stiffness[1])
     assert other.bending_stiffness[0, 0] == pytest.approx(1.5 * 2.0 * base.bending_stiffness[0, 0], rel=1e-15)  # rounding only

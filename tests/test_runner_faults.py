@@ -343,14 +343,17 @@ def test_a_non_finite_jacobian_or_a_failed_pseudo_inverse_stops_the_arms(tmp_pat
 
     trial = _trial(tmp_path / "nan", "task.timeout_s=10")
     jac = trial.plugins.jacobian
-    compute, calls = jac.compute, []
+    calls: list[int] = []
 
-    def nan_at_4(*args: Any) -> Any:
-        res = compute(*args)
-        calls.append(1)
-        return dataclasses.replace(res, J=res.J * np.nan) if len(calls) == 4 else res
+    def nan_at_4(compute: Any) -> Any:
+        def patched(*args: Any) -> Any:
+            res = compute(*args)
+            calls.append(1)
+            return dataclasses.replace(res, J=res.J * np.nan) if len(calls) == 4 else res
+        return patched
 
-    jac.compute = nan_at_4
+    # the loop calls compute, or compute_with when it carries the fit's directions (both counted)
+    jac.compute, jac.compute_with = nan_at_4(jac.compute), nan_at_4(jac.compute_with)
     summary = trial.run()
     assert summary.status == "safety_stop" and "non-finite Jacobian" in summary.reason and trial.plugins.robot.stopped
     rows = read_trace(str(tmp_path / "nan" / "trace.jsonl"))
