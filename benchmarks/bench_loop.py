@@ -109,6 +109,8 @@ COUNTED = (
     ("ivp", "dloctl.rod.kernels", "integrate_points"),
     ("ivp_end", "dloctl.rod.kernels", "integrate_end"),
     ("jacobian", "dloctl.control.analytic", "variational_jacobian"),
+    ("jacobian_with_columns", "dloctl.control.analytic", "jacobian_and_sensitivities"),  # the Jacobian carrying the fit's directions
+    ("columns", "dloctl.estimation.stiffness", "parameter_sensitivities"),  # the fit's own pass for its columns
     ("jacobian_end_block", "dloctl.control.analytic", "end_block_margins"),  # the fold guard's batches of end blocks
     ("model_copy", "dloctl.rod.model", "RodModel._derived"),
 )
@@ -116,7 +118,8 @@ COUNTED = (
 
 def count_calls(fn: Callable[[], Any], reps: int) -> dict[str, float]:
     """Calls per ``fn()`` of each :data:`COUNTED` function over ``reps`` calls; ``jacobian`` counts
-    whole Jacobians, ``jacobian_end_block`` the fold guard's end blocks (no control points)."""
+    whole Jacobians (``jacobian_with_columns`` those carrying the fit's directions, ``columns`` the fit's
+    own passes), ``jacobian_end_block`` the fold guard's end blocks (no control points)."""
     import importlib
 
     counts = dict.fromkeys([k for k, _, _ in COUNTED], 0)
@@ -577,8 +580,8 @@ def bench_guard(sc: Scene, reps: int) -> list[Row]:
     assert ascent.apply(law.step, jac, sc.model, gh, sc.plan).margin < 10.0  # the zones really contain h
     stages: list[tuple[str, Callable[[], Any]]] = [
         ("fold margin (6x6 SVD, every cycle)", lambda: fold_margin(jac, sc.model.length)),
-        ("fold guard: ascent zone (5 Jacobians)", lambda: ascent.apply(law.step, jac, sc.model, gh, sc.plan)),
-        ("fold guard: barrier zone (13 Jacobians)", lambda: barrier.apply(law.step, jac, sc.model, gh, sc.plan)),
+        ("fold guard: ascent zone (4 end blocks)", lambda: ascent.apply(law.step, jac, sc.model, gh, sc.plan)),
+        ("fold guard: barrier zone (9 end blocks)", lambda: barrier.apply(law.step, jac, sc.model, gh, sc.plan)),
     ]
     return [Row("stage", sc.name, f"{name}, {sc.plan.idx.shape[0]} points", measure(fn, reps)) for name, fn in stages]
 

@@ -136,7 +136,8 @@ class ParameterDirections:
 
     Attributes:
         forcing: (nd, n_pieces, 9) ∂(Kse⁻¹ (3), Kbt⁻¹ (3), u* (3))/∂φ_j on each piece of the model the
-            Jacobian is computed on (local frame), nd ≤ 12.
+            Jacobian is computed on (local frame), nd ≤ 12. Read only: an estimator may hand the same
+            array out every cycle.
         initial: (12, nd) each direction's initial tangent (δp0 [m], δθ0 [rad], δn0 [N], δm0 [N m]), e.g.
             the wrench that grows with a stiffness factor.
     """
@@ -148,12 +149,13 @@ class ParameterDirections:
 @dataclass(frozen=True, eq=False)
 class ParameterColumns:
     """The sensitivities of :class:`ParameterDirections` ``directions`` at the Jacobian's Γ0 and model:
-    ``J`` (3 n_c, nd) ∂p_c/∂φ in the plan's order, ``J_end`` (6, nd) ∂(p(L) [m], θ(L) [rad, world-frame
-    rotation increment])/∂φ, unweighted."""
+    ``J`` (3 n_c, nd) ∂p_c/∂φ at the points of ``plan`` (the PointPlan the Jacobian was computed for), in
+    its order, ``J_end`` (6, nd) ∂(p(L) [m], θ(L) [rad, world-frame rotation increment])/∂φ, unweighted."""
 
     directions: ParameterDirections
     J: np.ndarray
     J_end: np.ndarray
+    plan: Any = None
 
 
 @dataclass
@@ -319,7 +321,8 @@ class SensitivityEstimator(Estimator, Protocol):
     ``fit`` estimator's exact columns). After each estimate the loop asks it for the directions, hands
     them to a :class:`SensitivityJacobian` (the Jacobian's pass carries them) and passes that
     Jacobian back as the next cycle's ``EstimatorInput.jacobian``. The estimator must check that the
-    columns it receives are for its own directions, Γ0 and model, and compute them itself otherwise."""
+    columns it receives are for its own directions, Γ0, model and points (``ParameterColumns.plan``),
+    and compute them itself otherwise."""
 
     def parameter_directions(self, model: RodModel, gamma0: Gamma0) -> ParameterDirections | None:
         """The directions to carry at (``model``, ``gamma0``), None for none this cycle."""

@@ -46,15 +46,17 @@ _SCANS: dict[str, tuple[tuple[Any, ...], list[Any], dict[str, PluginInfo]]] = {}
 
 
 def _path_state() -> tuple[Any, ...]:
-    """What a scan of the entry points depends on: the metadata function, sys.path and each entry's
-    modification time (installing or removing a distribution changes its directory's)."""
+    """What a scan of the entry points depends on: the metadata function, the import finders, sys.path and
+    each entry's modification time (installing or removing a distribution changes its directory's; an
+    entry_points.txt rewritten in place inside an existing distribution is not seen until one of these
+    changes, as importlib.metadata's own path cache would not see it either)."""
     times: list[int | None] = []
     for entry in sys.path:
         try:
             times.append(os.stat(entry or ".").st_mtime_ns)
         except OSError:
             times.append(None)
-    return (metadata.entry_points, tuple(sys.path), tuple(times))
+    return (metadata.entry_points, tuple(map(id, sys.meta_path)), tuple(sys.path), tuple(times))
 
 
 def _scan(group: str) -> tuple[list[Any], dict[str, PluginInfo]]:

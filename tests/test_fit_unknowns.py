@@ -307,15 +307,21 @@ def test_the_exact_columns_take_the_finite_difference_columns_places_in_the_gaus
         assert np.abs(got - ref).max() > 0.0  # a finite difference, not the derivative itself
 
 
-def test_the_jacobians_pass_carries_the_exact_columns_to_the_last_bit() -> None:
+@pytest.mark.parametrize(("fixed", "arclengths"), [
+    ([], [0.41, 0.13, 0.3371]),  # unsorted, between nodes
+    (["p0", "R0"], [0.1, 0.25, 0.4]),  # on the grid's nodes (steps of 0.01 m), a one-arm mask
+    (["R0.z", "m0"], [0.4, 0.1, 0.255, 0.33]),  # a mask with holes, mixed
+])
+def test_the_jacobians_pass_carries_the_exact_columns_to_the_last_bit(fixed: list[str], arclengths: list[float]) -> None:
     """The analytic Jacobian's pass with the fit's directions (θ, three profile pieces, η, u*: 8) gives
     the Jacobian, points and end pose of its plain pass and the exact columns of the estimator's own pass,
-    bit for bit; the estimator takes them only for the directions it asked for at that Γ0 on that model;
-    it asks for nothing it could not take (a model not in use, finite-difference columns, more directions
-    than one pass carries)."""
+    bit for bit (masks with fixed columns, points on and between nodes); the estimator takes them only for
+    the directions it asked for at that Γ0, on that model and at its own points; it asks for nothing it
+    could not take (a model not in use, finite-difference columns, more directions than one pass
+    carries); directions of the wrong shape are refused before the kernel reads them."""
     from dloctl_plugins.estimators.fit import FitConfig, fit_unknowns
 
-    from dloctl.contracts import SensitivityEstimator, SensitivityJacobian
+    from dloctl.contracts import ParameterDirections, SensitivityEstimator, SensitivityJacobian
     from dloctl.estimation.stiffness import AdaptedModel
     from dloctl.estimation.unknowns import Unknowns
     from dloctl.rod import Gamma0
@@ -326,10 +332,10 @@ def test_the_jacobians_pass_carries_the_exact_columns_to_the_last_bit() -> None:
     ad = AdaptedModel(base, Unknowns(fit_unknowns(config, base)), 0.002, exact=True)
     ad.set(0.4, force=True, values=values.copy())
     gamma = Gamma0(np.zeros(3), exp_so3(np.array([0.3, -0.2, 0.1])), np.array([0.3, -0.1, 0.2]), np.array([0.01, 0.02, -0.005]))
-    plan = plan_points(base, np.array([0.41, 0.13, 0.3371]))  # unsorted, between nodes
+    plan = plan_points(base, np.array(arclengths))
     weights = np.array([0.1, 0.1, 0.1, 0.05, 0.05, 0.05])
     ctx = PluginContext(model=base, marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
-    jac = registry.build("jacobian", "analytic", {}, ctx)
+    jac = registry.build("jacobian", "analytic", {"fixed": fixed}, ctx)
     assert isinstance(jac, SensitivityJacobian) and isinstance(registry.build("estimator", "fit", {}, ctx), SensitivityEstimator)
     assert ad.ask(ad.at(0.4), gamma) is None  # the same numbers, another model: not the one in use
     dirs = ad.ask(ad.model, gamma)
@@ -338,7 +344,7 @@ def test_the_jacobians_pass_carries_the_exact_columns_to_the_last_bit() -> None:
     for name in ("J", "J_end", "points", "scale", "mask"):
         np.testing.assert_array_equal(getattr(carried, name), getattr(plain, name), err_msg=name)
     np.testing.assert_array_equal(carried.end_pose.R, plain.end_pose.R)
-    adaptive = registry.build("jacobian", "adaptive", {}, ctx).compute_with(ad.model, gamma, plan, dirs)  # forwards to its model's pass
+    adaptive = registry.build("jacobian", "adaptive", {"fixed": fixed}, ctx).compute_with(ad.model, gamma, plan, dirs)  # forwards to its model's pass
     assert adaptive.parameters is not None and adaptive.parameters.directions is dirs
     np.testing.assert_array_equal(adaptive.parameters.J, carried.parameters.J)  # type: ignore[union-attr]
     own = ad.exact_columns(gamma, plan, weights)
@@ -349,9 +355,17 @@ def test_the_jacobians_pass_carries_the_exact_columns_to_the_last_bit() -> None:
         np.testing.assert_array_equal(a, b)
     other = Gamma0(gamma.p0, gamma.R0, gamma.n0.copy(), gamma.m0)  # equal numbers, another estimate
     ad.exact_columns(other, plan, weights, supplied=carried.parameters)
+    ad.exact_columns(gamma, plan_points(base, np.array(arclengths) + 0.003), weights, supplied=carried.parameters)  # other points
+    assert ad.supplied_columns == 1
+    ad.exact_columns(gamma, plan_points(base, np.array(arclengths)), weights, supplied=carried.parameters)  # an equal plan
+    assert ad.supplied_columns == 2
+    with pytest.raises(ValueError, match="forcing must be"):
+        jac.compute_with(ad.model, gamma, plan, ParameterDirections(dirs.forcing[:, :2], dirs.initial))
+    with pytest.raises(ValueError, match="forcing must be"):
+        jac.compute_with(ad.model, gamma, plan, ParameterDirections(dirs.forcing, dirs.initial[:6]))
     ad.set(0.5, force=True, values=values.copy())  # a refreshed model
     ad.exact_columns(gamma, plan, weights, supplied=carried.parameters)
-    assert ad.supplied_columns == 1
+    assert ad.supplied_columns == 2
     fd = AdaptedModel(base, Unknowns(fit_unknowns(config, base)), 0.002)
     many = AdaptedModel(base, Unknowns(fit_unknowns(FitConfig(adapt_anisotropy=True, adapt_rest_curvature=True, stiffness_pieces=8), base)), 0.002, exact=True)
     assert fd.ask(fd.model, gamma) is None and many.ask(many.model, gamma) is None  # 13 directions

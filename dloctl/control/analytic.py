@@ -16,9 +16,9 @@ import numpy as np
 from dloctl.contracts import JacobianResult, ParameterColumns, ParameterDirections, PluginContext, Pose
 from dloctl.control.fd import characteristic_scales
 from dloctl.control.jacobians import parse_mask
-from dloctl.control.variational import end_block_margins, jacobian_and_sensitivities, variational_jacobian
+from dloctl.control.variational import ND, end_block_margins, jacobian_and_sensitivities, variational_jacobian
 from dloctl.rod import Gamma0, RodModel
-from dloctl.rod.ivp import PointPlan
+from dloctl.rod.ivp import PointPlan, in_plan_order
 
 __all__ = ["AnalyticJacobian", "AnalyticConfig"]
 
@@ -73,19 +73,21 @@ class AnalyticJacobian:
         columns those of :func:`~dloctl.control.variational.parameter_sensitivities`."""
         g = model.grid
         k = plan.idx.shape[0]
-        nd = directions.forcing.shape[0]
+        D = np.ascontiguousarray(directions.forcing, dtype=float)  # the kernel reads them unchecked: shapes first
+        T0 = np.ascontiguousarray(directions.initial, dtype=float)
+        nd = D.shape[0] if D.ndim == 3 else -1
+        if not (0 < nd <= ND and D.shape[1:] == (model.breaks.size - 1, 9) and T0.shape == (12, nd)):
+            raise ValueError(f"parameter directions: forcing must be (nd <= {ND}, {model.breaks.size - 1} pieces, 9) and initial "
+                             f"(12, nd), got {D.shape} and {T0.shape}")
         J, Je, pts = np.empty((3 * k, 12)), np.empty((6, 12)), np.empty((k, 3))
         Jp, Jpe = np.empty((3 * k, nd)), np.empty((6, nd))
         pe, Re = np.empty(3), np.empty((3, 3))
         jacobian_and_sensitivities(
             gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, plan.idx, plan.off, self.mask,
-            J, Je, pts, pe, Re, g.layout.piece, directions.forcing, directions.initial, Jp, Jpe,
+            J, Je, pts, pe, Re, g.layout.piece, D, T0, Jp, Jpe,
         )
         res = self._result(model, plan, J, Je, pts, pe, Re)
-        if not self._identity:
-            Jp_sorted, Jp = Jp, np.empty_like(Jp)
-            Jp.reshape(k, 3, nd)[plan.order] = Jp_sorted.reshape(k, 3, nd)
-        res.parameters = ParameterColumns(directions, Jp, Jpe)
+        res.parameters = ParameterColumns(directions, Jp if self._identity else in_plan_order(Jp, plan.order), Jpe, plan)
         return res
 
     def _result(self, model: RodModel, plan: PointPlan, J: np.ndarray, Je: np.ndarray, pts: np.ndarray,
@@ -96,10 +98,7 @@ class AnalyticJacobian:
         if order is not self._order:  # the loop reuses one plan: compare its order once
             self._order, self._identity = order, bool(np.all(order == np.arange(k)))
         if not self._identity:  # the kernel works in arclength order; return the plan's order
-            J_sorted, pts_sorted = J, pts
-            J, pts = np.empty_like(J), np.empty_like(pts)
-            J.reshape(k, 3, 12)[order] = J_sorted.reshape(k, 3, 12)
-            pts[order] = pts_sorted
+            J, pts = in_plan_order(J, order), in_plan_order(pts, order)
         return JacobianResult(J, self._scales(model).copy(), self.mask.copy(), pts, Pose(pe, Re), Je)
 
     def end_margins(self, model: RodModel, p0: np.ndarray, R0s: np.ndarray, n0s: np.ndarray, m0s: np.ndarray) -> np.ndarray:

@@ -29,7 +29,7 @@ from dloctl.errors import ConfigError, ConvergenceError, DloctlError
 from dloctl.estimation.start import DEFAULT_SEED_SCALE, CandidateSearch, ShootingStart, best_equilibrium, marker_misfit
 from dloctl.estimation.unknowns import ModelParameters, Unknowns
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
-from dloctl.rod.ivp import PointPlan, plan_points, positions_at
+from dloctl.rod.ivp import PointPlan, in_plan_order, plan_points, positions_at, same_plan
 from dloctl.rod.so3 import log_so3
 from dloctl.validation import spec
 
@@ -131,7 +131,7 @@ class AdaptedModel:
         factor = math.exp(theta - self.model_theta)
         self.model_theta = theta
         u.model_values = u.values.copy()
-        scaled: dict[tuple[float, float, float], RodModel] = {}  # the profile's columns share the model's scaled copy
+        scaled: dict[tuple[float, float, float], RodModel] = {}  # without a profile, the columns' models share the scaled copy
         self.model = self.at(theta, scaled=scaled)
         if not self.exact:
             self.model_h = self.at(theta + LOG_STEP, scaled=scaled)
@@ -199,10 +199,9 @@ class AdaptedModel:
         this model (the same numbers to the last bit), else integrated here."""
         asked = self._asked
         if (supplied is not None and asked is not None and theta and components and supplied.directions is asked[0]
-                and prev is asked[1] and self.model is asked[2]):
+                and prev is asked[1] and self.model is asked[2] and supplied.plan is not None and same_plan(supplied.plan, plan)):
             self.supplied_columns += 1
-            Je = supplied.J_end
-            return supplied.J, weights[:3, None] * Je[:3], weights[3:, None] * Je[3:]
+            return supplied.J, *_weighted_end_rows(supplied.J_end, weights)
         model = self.model
         g = model.grid
         dirs = self.directions(prev, theta, components)
@@ -218,9 +217,12 @@ class AdaptedModel:
                                     np.ascontiguousarray(D[a:b]), np.ascontiguousarray(T0[:, a:b]), plan.idx, plan.off,
                                     Jpc, Jec, pts, pe, Re)
             Jp[:, a:b], Je[:, a:b] = Jpc, Jec
-        out = np.empty_like(Jp)  # the kernel works in arclength order; the plan's order
-        out.reshape(k, 3, nd)[plan.order] = Jp.reshape(k, 3, nd)
-        return out, weights[:3, None] * Je[:3], weights[3:, None] * Je[3:]
+        return in_plan_order(Jp, plan.order), *_weighted_end_rows(Je, weights)  # the kernel works in arclength order
+
+
+def _weighted_end_rows(J_end: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(s = L position rows (3, nd), rotation rows (3, nd)) of ``J_end`` (6, nd) weighted by ``weights`` (6,)."""
+    return weights[:3, None] * J_end[:3], weights[3:, None] * J_end[3:]
 
 
 def model_column(

@@ -38,8 +38,9 @@ class ModelParameters:
 
     def build(self, base: RodModel, scaled: dict[tuple[float, float, float], RodModel] | None = None) -> RodModel:
         """``base`` with these parameters: stiffness scaled, then the profile, then the rest curvature.
-        ``scaled`` memoises the scaled copies of ``base`` by their factors (EIx, EIy, GJ): the models of
-        one refresh share them (the same numbers; a copy is never modified)."""
+        A profile on a homogeneous ``base`` is built in one call (:meth:`RodModel.profiled`, the same
+        numbers); otherwise ``scaled`` memoises the scaled copies of ``base`` by their factors (EIx, EIy,
+        GJ): the models of one refresh share them (the same numbers; a copy is never modified)."""
         if self.profile is not None and base.breaks.size == 2:  # the per-cycle case: one call, same numbers
             return base.profiled(*self.profile, bending=self.bending, torsion=self.torsion, rest_curvature=self.rest_curvature)
         key = (self.bending[0], self.bending[1], self.torsion)

@@ -182,6 +182,21 @@ class PointPlan(NamedTuple):
     off: np.ndarray
 
 
+def same_plan(a: PointPlan, b: PointPlan) -> bool:
+    """The same points located on the same steps: the same plan, or one with equal arrays."""
+    return a is b or (np.array_equal(a.order, b.order) and np.array_equal(a.idx, b.idx) and np.array_equal(a.off, b.off))
+
+
+def in_plan_order(rows: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """``rows`` (k blocks of rows, C-contiguous: (k, 3) points or (3 k, n) Jacobian rows) computed in
+    arclength order, returned in the plan's ``order`` (block i of the result is sorted block j where
+    order[j] = i); a copy, no arithmetic."""
+    k = order.shape[0]
+    out = np.empty_like(rows)
+    out.reshape(k, -1)[order] = rows.reshape(k, -1)
+    return out
+
+
 def plan_points(model: RodModel, s: np.ndarray) -> PointPlan:
     """Sort and locate arclengths ``s`` (k,) on the model's grid, refusing values outside [0, L]."""
     s = check_finite("arclengths", s).reshape(-1)

@@ -470,11 +470,13 @@ class RodModel:
         fx, fy, ft = float(bending[0]), float(bending[1]), float(torsion)
         for name, val in (("bending_x", fx), ("bending_y", fy), ("torsion", ft)):
             check_positive(f"stiffness factor {name}", val)
-        key = tuple(float(b) for b in breaks)
+        b = check_finite("profile breaks", breaks)
+        if b.ndim != 1:
+            self._check_profile_breaks(b)  # raises, naming the breaks
+        key = tuple(b.tolist())
         cache: dict[tuple[float, ...], tuple[np.ndarray, ...]] = self.__dict__.setdefault("_profiles", {})
         pieces = cache.get(key)
         if pieces is None:
-            b = check_finite("profile breaks", breaks)
             self._check_profile_breaks(b)
             p = b.size - 1
             if len(cache) >= 8:

@@ -28,14 +28,12 @@ from typing import Any
 
 from dloctl.config import register_schemas
 from dloctl.lifeline import die_with_parent, pass_on_to_workers, stop_group_on_sigterm
+from dloctl.sweep.launch import PREFLIGHTED_ENV
 
 __all__ = ["trial_job", "main", "KILL_SEED_ENV", "RAISE_SEED_ENV", "PREFLIGHTED_ENV", "skip_batch_validation"]
 
 KILL_SEED_ENV = "DLOCTL_TEST_SIGKILL_SEED"
 RAISE_SEED_ENV = "DLOCTL_TEST_RAISE_SEED"
-# set by dloctl sweep (launch.run_multirun): every trial's config was composed and checked before the
-# multirun started (preflight.check_trial), so the multirun does not compose them all again first
-PREFLIGHTED_ENV = "DLOCTL_SWEEP_PREFLIGHTED"
 
 # Launcher workers compose each job's config before calling the task function; unpickling the task
 # function imports this module first, so registering the schemas at import makes them available there.
@@ -117,11 +115,16 @@ def skip_batch_validation() -> None:
     Before launching a batch, ``BasicSweeper.sweep`` composes each job's config once to validate it
     (``validate_batch_is_legal``: ~0.25 s a trial, ~9 s before the first of a 35-trial battery starts),
     and each launcher worker composes it again to run it. A sweep's trial configs are dloctl's own
-    (``battery_conf/trial/*.yaml``) and ``dloctl sweep`` composed and checked each one before starting the
-    multirun (``preflight.check_trial``: a trial whose config fails gets an error summary and is not
-    launched), so the first composition is skipped; a job whose config still failed to compose in its
-    worker would end the multirun with an error, as any failed job does. Raises AttributeError if this
-    Hydra's sweeper has no such step (tests/test_sweep_battery.py checks that it has)."""
+    (``battery_conf/trial/*.yaml``, written by ``plan.write_trial_configs``), and ``dloctl sweep``
+    checked each trial's values on the composed base config before starting the multirun
+    (``preflight.check_trial``: a trial whose values fail gets an error summary and is not launched), so
+    the first composition is skipped when the caller says so (``launch.PREFLIGHTED_ENV``). What the
+    preflight does not exercise — Hydra composing ``+trial=<name>`` from the search path in the worker —
+    then fails in that job's worker instead of before the first trial: the multirun exits non-zero, the
+    trials it cut short are run again, and ``dloctl sweep`` prints the tail of ``sweep.log`` (Hydra's
+    error) and exits 3 (supervise.run_trials).
+    Raises AttributeError if this Hydra's sweeper has no such step (tests/test_sweep_battery.py checks
+    that it has)."""
     # on the sweepers' base class: Hydra's plugin scan re-executes the core plugins' modules (a new
     # BasicSweeper class), while the interface module stays the one imported here (hydra-core 1.3, pinned < 1.4)
     from hydra.plugins.sweeper import Sweeper

@@ -20,6 +20,10 @@ from dloctl.errors import ConfigError
 from dloctl.lifeline import PARENT_ENV, stop_process
 from dloctl.signals import sigterm_as_interrupt
 
+# set (to "1") in a multirun's environment by a caller that checked every trial's config before starting
+# it (dloctl sweep's preflight): the multirun then skips Hydra's composing them all first (job.skip_batch_validation)
+PREFLIGHTED_ENV = "DLOCTL_SWEEP_PREFLIGHTED"
+
 __all__ = ["hydra_quote", "launcher_overrides", "installed_launchers", "cores", "sweep_lock", "run_multirun", "log_tail",
            "POLL_S"]
 
@@ -120,7 +124,6 @@ def run_multirun(sweep_dir: Path, hydra_args: list[str], on_poll: Callable[[], N
     log_path = sweep_dir / "sweep.log"
     env = dict(os.environ, HYDRA_FULL_ERROR="1", **(extra_env or {}))
     env[PARENT_ENV] = str(os.getpid())
-    env["DLOCTL_SWEEP_PREFLIGHTED"] = "1"  # job.PREFLIGHTED_ENV: the trials' configs were checked before this multirun
     # one worker per core, each single-threaded (joblib's loky workers get this anyway, the 1-worker
     # and submitit paths would not): no oversubscription, and the same BLAS path whatever the launcher
     for var in THREAD_VARS:

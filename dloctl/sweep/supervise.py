@@ -27,7 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from dloctl.errors import ConfigError
-from dloctl.sweep.launch import log_tail, run_multirun
+from dloctl.sweep.launch import PREFLIGHTED_ENV, log_tail, run_multirun
 from dloctl.sweep.plan import TrialSpec, move_aside, trial_status
 
 __all__ = ["CHUNK", "run_trials", "started", "died", "make_room", "record_worker_died", "record_error", "say", "ArgsFor"]
@@ -137,7 +137,7 @@ def run_trials(sweep_dir: Path, specs: list[TrialSpec], args_for: ArgsFor, obj: 
     try:
         while queue:
             batch, alone = queue.pop(0)
-            code = run_multirun(sweep_dir, args_for(batch), poll)
+            code = run_multirun(sweep_dir, args_for(batch), poll, {PREFLIGHTED_ENV: "1"})  # specs: preflighted by the sweep
             left = [s for s in batch if trial_status(sweep_dir / s.name) is None]
             if code == 0 or not left:
                 continue
