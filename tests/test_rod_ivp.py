@@ -301,3 +301,21 @@ def test_integrate_refuses_anything_but_gamma0() -> None:
     model, gamma0 = bent_twisted_case()
     with pytest.raises(ParameterError, match="gamma0 must be a Gamma0, got tuple"):
         integrate(model, (gamma0.p0, gamma0.R0))  # type: ignore[arg-type]
+
+
+def test_a_wrench_scaled_estimate_is_the_one_the_constructor_makes() -> None:
+    """Gamma0.wrench_scaled (the estimators' per-cycle stiffness step: the wrench moves with the stiffness)
+    holds the numbers Gamma0(p0, R0, n0 f, m0 f) holds, also for an R0 the constructor re-projected, and
+    refuses a wrench that is not finite as the constructor does."""
+    rng = np.random.default_rng(5)
+    for i in range(200):
+        R = exp_so3(rng.normal(size=3))
+        if i % 2:
+            R = R + 1e-9 * rng.normal(size=(3, 3))  # off SO(3) by more than round-off: projected on construction
+        g = Gamma0(rng.normal(size=3), R, rng.normal(size=3), rng.normal(size=3))
+        f = float(np.exp(rng.normal()))
+        a, b = g.wrench_scaled(f), Gamma0(g.p0, g.R0, g.n0 * f, g.m0 * f)
+        for name in ("p0", "R0", "n0", "m0"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    with pytest.raises(ParameterError, match="n0"), np.errstate(invalid="ignore"):  # inf - inf in the finite check's sum
+        g.wrench_scaled(float("inf"))

@@ -96,6 +96,17 @@ class Gamma0:
         d = np.asarray(delta, dtype=float)
         return Gamma0(self.p0 + d[0:3], exp_so3(d[3:6]) @ self.R0, self.n0 + d[6:9], self.m0 + d[9:12])
 
+    def wrench_scaled(self, factor: float) -> Gamma0:
+        """``Gamma0(p0, R0, n0 * factor, m0 * factor)``, the same numbers, without checking p0 and R0 again
+        (they were checked when this Γ0 was made, and a checked R0 passes unchanged); the new wrench is
+        checked as the constructor checks it."""
+        new = object.__new__(Gamma0)
+        object.__setattr__(new, "p0", self.p0)
+        object.__setattr__(new, "R0", self.R0)
+        object.__setattr__(new, "n0", _vec3("n0", self.n0 * factor))
+        object.__setattr__(new, "m0", _vec3("m0", self.m0 * factor))
+        return new
+
     def minus(self, other: Gamma0) -> np.ndarray:
         """The 12-vector ``delta`` with ``other.perturbed(delta) == self``."""
         return np.concatenate(

@@ -240,6 +240,7 @@ class FitEstimator(AdaptingStart):
         self._pose_rows[:, :6] = np.diag(self._weights)
         self._rows = 3 * len(context.marker_s) + 12 + (1 if self._adapt else 0) + self.unknowns.extra_rows
         self._cols_cache: tuple[bytes, np.ndarray] | None = None
+        self._exact_cache: tuple[int, Any, np.ndarray] | None = None  # (nj, the adapted model it is for, columns)
 
     @property
     def stiffness_profile(self) -> list[float]:
@@ -257,6 +258,13 @@ class FitEstimator(AdaptingStart):
         """What the estimator noticed since the last call (e.g. a slip), for the loop's event column."""
         text, self._events = "; ".join(self._events), []
         return text
+
+    def _exact_cols(self, nj: int) -> np.ndarray:
+        """The Gauss–Newton columns of the exact directions (θ, then ``exact_index``) after ``nj`` Γ0 columns."""
+        hit = self._exact_cache
+        if hit is None or hit[0] != nj or hit[1] is not self.adapted:
+            hit = self._exact_cache = (nj, self.adapted, nj + np.concatenate([[0], 1 + self.adapted.exact_index]).astype(int))
+        return hit[2]
 
     def _cols(self, jac: JacobianResult) -> np.ndarray:
         key = jac.mask.tobytes()
@@ -339,7 +347,7 @@ class FitEstimator(AdaptingStart):
         A[k3 + 6 : k3 + 12, :nj] = self._weights[:, None] * jac.J_end[:, cols[:nj]]
         ad = self.adapted
         if ad.exact and self._adapt:  # θ and the model unknowns with a sensitivity in one pass (module doc)
-            c = nj + np.concatenate([[0], 1 + ad.exact_index]).astype(int)
+            c = self._exact_cols(nj)
             A[:k3, c], A[k3 + 6 : k3 + 9, c], A[k3 + 9 : k3 + 12, c] = ad.exact_columns(prev, self._plan, self._weights, supplied=jac.parameters)
         elif self._adapt:  # θ column at the model's θ (model at θ + h cached)
             A[:k3, nj], A[k3 + 6 : k3 + 9, nj], A[k3 + 9 : k3 + 12, nj] = self.adapted.stiffness_column(prev, self._plan, at, self._weights)
@@ -410,7 +418,7 @@ class FitEstimator(AdaptingStart):
             self._check_slip(phi)
         f = self.set_stiffness(min(max(theta + float(dx[0]), lo), hi), values=phi)
         if f != 1.0:  # the model's stiffness moved: the wrench moves with it (same shape)
-            est = Gamma0(est.p0, est.R0, est.n0 * f, est.m0 * f)
+            est = est.wrench_scaled(f)
         theta = self.adapted.model_theta
         if more:
             r[k3 + 12] = self.config.stiffness_prior_m * (self.adapted.log_stiffness - theta)
