@@ -263,7 +263,10 @@ def test_a_dead_worker_costs_its_own_trial_only(tmp_path: Path, monkeypatch: pyt
         seed = int(name.removeprefix("trial_s"))
         _finished(sweep / name, seed)
 
-    def fake_multirun(sweep_dir: Path, args: list[str], on_poll=None) -> int:
+    def fake_multirun(sweep_dir: Path, args: list[str], on_poll=None, extra_env=None) -> int:
+        from dloctl.sweep.launch import PREFLIGHTED_ENV
+
+        assert extra_env == {PREFLIGHTED_ENV: "1"}  # the trials were preflighted: the multirun may skip Hydra's check
         names = args[0].split(",")
         rounds.append(names)
         for name in names:
@@ -462,7 +465,7 @@ def test_a_smaller_seed_set_into_an_existing_sweep_reports_only_its_own_seeds(tm
     from dloctl.sweep import cli as sweep_cli
     from dloctl.sweep import supervise
 
-    def fake_multirun(sweep_dir: Path, args: list[str], on_poll=None) -> int:
+    def fake_multirun(sweep_dir: Path, args: list[str], on_poll=None, extra_env=None) -> int:
         trials = next(a for a in args if a.startswith("+trial=")).partition("=")[2].split(",")
         for name in trials:
             _finished(sweep_dir / name, int(name.removeprefix("trial_s")))
