@@ -7,7 +7,9 @@ cable model, 3 markers, the given number of arms), then exercises what the contr
 
 - the Config dataclass: its defaults pass the declared ranges (:mod:`dloctl.validation`);
 - construction does no network I/O (socket connects are refused while it runs);
-- the group's Protocol, and the optional capabilities it declares (SimulatingRobot, AdaptingEstimator);
+- the group's Protocol, and the optional capabilities it declares (SimulatingRobot, AdaptingEstimator,
+  SensitivityJacobian: ``compute_with`` gives ``compute``'s Jacobian and the columns of directions whose
+  sensitivities are known without a model derivative);
 - ``stop()`` and ``close()`` are idempotent; a simulating robot's ``command`` keeps poses finite;
 - what the group returns has the documented shapes and is finite (a Frame of (n_c, 3) markers, a
   JacobianResult with J (3 n_c, 12), a finite Γ̂0 from ``initialize``).
@@ -36,8 +38,10 @@ from dloctl.contracts import (
     EstimatorInput,
     Frame,
     JacobianResult,
+    ParameterDirections,
     PluginContext,
     Pose,
+    SensitivityJacobian,
     SimulatedWorld,
     SimulatingRobot,
     missing_members,
@@ -238,6 +242,40 @@ def _check_jacobian(jacobian: Any, ctx: PluginContext, poses: list[Pose], proble
         problems.append("masked columns of J are not zero")
     if res.J_end is not None and (np.shape(res.J_end) != (6, 12) or not _finite(res.J_end)):
         problems.append("JacobianResult.J_end must be finite (6, 12) or None")
+    if isinstance(jacobian, SensitivityJacobian):
+        _check_sensitivities(jacobian, ctx, shape.gamma0, res, problems)
+
+
+def _check_sensitivities(jacobian: Any, ctx: PluginContext, gamma0: Any, res: JacobianResult, problems: list[str]) -> None:
+    """A SensitivityJacobian's ``compute_with``: the same Jacobian as ``compute``, and the columns of two
+    directions it can be checked on without a model derivative: one with no forcing that starts along the
+    first free wrench component (its columns are J's column of it) and one with zero everything (zero
+    columns)."""
+    from dloctl.rod.ivp import plan_points
+
+    pieces = ctx.model.breaks.size - 1
+    free = [c for c in range(6, 12) if bool(np.asarray(res.mask)[c])]  # a wrench column J carries (the mask may fix some)
+    k = free[0] if free else None
+    initial = np.zeros((12, 2))
+    if k is not None:
+        initial[k, 0] = 1.0
+    dirs = ParameterDirections(np.zeros((2, pieces, 9)), initial)
+    got = _try(problems, "compute_with()", lambda: jacobian.compute_with(ctx.model, gamma0, plan_points(ctx.model, ctx.marker_s), dirs))
+    if got is None:
+        return
+    cols = got.parameters if isinstance(got, JacobianResult) else None
+    if cols is None:
+        problems.append("compute_with() returned no JacobianResult.parameters")
+        return
+    if not (np.allclose(got.J, res.J, rtol=1e-9, atol=0.0) and (got.J_end is None) == (res.J_end is None)):
+        problems.append("compute_with() gives another Jacobian than compute() at the same Γ0")
+    n_y = res.J.shape[0]
+    if np.shape(cols.J) != (n_y, 2) or np.shape(cols.J_end) != (6, 2) or not (_finite(cols.J) and _finite(cols.J_end)):
+        problems.append(f"ParameterColumns.J must be finite ({n_y}, 2) and J_end (6, 2), got {np.shape(cols.J)}, {np.shape(cols.J_end)}")
+        return
+    if (k is not None and not np.allclose(cols.J[:, 0], res.J[:, k], rtol=1e-9, atol=1e-12)) or np.any(cols.J[:, 1] != 0.0):
+        problems.append("ParameterColumns.J is not the sensitivity of its directions (a direction along a free wrench "
+                        "component must give J's column of it)")
 
 
 def format_report(group: str, name: str, problems: list[str]) -> str:

@@ -92,7 +92,30 @@ def test_a_jacobian_with_nonzero_masked_columns_is_reported(monkeypatch: pytest.
             self.mask[0] = False
 
     monkeypatch.setattr(registry, "load_class", lambda group, name: Leaky)
-    assert conformance.check_plugin("jacobian", "leaky") == ["masked columns of J are not zero"]
+    # its inherited compute_with (a SensitivityJacobian's) does not leak: the two disagree
+    assert conformance.check_plugin("jacobian", "leaky") == ["masked columns of J are not zero",
+                                                             "compute_with() gives another Jacobian than compute() at the same Γ0"]
+
+
+def test_a_sensitivity_jacobian_whose_columns_are_not_the_sensitivities_is_reported(monkeypatch: pytest.MonkeyPatch) -> None:
+    """compute_with is checked on directions whose sensitivities need no model derivative: one starting
+    along a free wrench component must give J's column of it; a plugin that returns other columns is
+    reported, the analytic Jacobian (above, with every built-in, also with n0 fixed) is not."""
+    import dataclasses
+
+    from dloctl.contracts import ParameterColumns
+    from dloctl.control.analytic import AnalyticJacobian
+
+    class Swapped(AnalyticJacobian):
+        def compute_with(self, model: Any, gamma0: Any, plan: Any, directions: Any) -> Any:
+            res = super().compute_with(model, gamma0, plan, directions)
+            p = res.parameters
+            return dataclasses.replace(res, parameters=ParameterColumns(p.directions, p.J[:, ::-1].copy(), p.J_end, p.plan))
+
+    assert conformance.check_plugin("jacobian", "analytic", {"fixed": ["n0"]}) == []
+    monkeypatch.setattr(registry, "load_class", lambda group, name: Swapped)
+    assert conformance.check_plugin("jacobian", "swapped") == [
+        "ParameterColumns.J is not the sensitivity of its directions (a direction along a free wrench component must give J's column of it)"]
 
 
 def test_check_plugin_command_line() -> None:
