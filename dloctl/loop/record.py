@@ -50,8 +50,11 @@ def build_record(st: LoopState, seen: Sensed, done: Acted, *, wall_s: float, sim
     held = bool(seen.hold_reason)
     frame, step = seen.frame, done.step
     true_nodes = None if world_shape is None else world_shape.p[node_rows(int(world_shape.p.shape[0]), SHAPE_NODES)]
-    shape_max = (float(np.max(np.linalg.norm(true_nodes - target, axis=1))) * 1e3
-                 if true_nodes is not None and target is not None else math.nan)
+    if true_nodes is not None and target is not None:
+        d = true_nodes - target  # np.linalg.norm(d, axis=1)'s arithmetic (sqrt of the row sums of d * d), without its overhead
+        shape_max = float(np.sqrt((d * d).sum(axis=1)).max()) * 1e3
+    else:
+        shape_max = math.nan
     return IterationRecord(
         iteration=st.k, time_s=seen.now, wall_s=wall_s, errors_mm=seen.errors.tolist(),
         mean_error_mm=st.mean, max_error_mm=st.maxe,

@@ -28,9 +28,11 @@ SHAPE_ERROR_NODES = SHAPE_ROWS  # the nodes a whole shape is written with (shape
 
 
 @lru_cache(maxsize=32)
+@lru_cache(maxsize=64)
 def node_rows(rows: int, n: int) -> np.ndarray:
     """Indices (n,) of ``n`` evenly spaced rows of ``rows`` (first and last included), read-only: the
-    same relative arclength on two grids of different sizes (a shape's p has one row per node)."""
+    same relative arclength on two grids of different sizes (a shape's p has one row per node). Kept per
+    (rows, n): every cycle's record asks for the same ones."""
     idx = np.linspace(0, rows - 1, n).round().astype(int)
     idx.flags.writeable = False
     return idx
