@@ -17,10 +17,7 @@ from dloctl.errors import ConfigError, HardwareError
 from dloctl.rod.so3 import log_so3
 from dloctl.twin import fr3
 
-# run in the suite's second, serial phase (-m twin): the emulated FR3 judges every 1 ms tick, and a host
-# loaded by the parallel phase (another worker compiling numba kernels on a cold cache) once made it
-# extrapolate lost packets into a velocity-discontinuity reflex on the fast rotation
-pytestmark = [pytest.mark.twin, pytest.mark.xdist_group("realtime")]
+pytestmark = pytest.mark.xdist_group("realtime")
 pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
