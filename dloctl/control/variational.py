@@ -75,6 +75,7 @@ N_CONST = 168
 ND = 12  # row stride of the tangent arrays: at most 12 directions (the Jacobian's 9: θ0, n0, m0), padded to 12 lanes
 _SIXTH = 1.0 / 6.0
 _NO_FORCING = np.zeros(1)  # the forcing argument of the unforced tangent (never read)
+_NO_DIRECTIONS = np.zeros(12, dtype=np.bool_)  # a mask freeing no Γ0 direction (parameter_sensitivities' fused pass)
 _TWELFTH = 1.0 / 12.0
 
 
@@ -465,46 +466,11 @@ def parameter_sensitivities(p0, R0, n0, m0, h, par, piece, D, T0, pt_idx, pt_off
     nd = D.shape[0]
     if nd > ND or T0.shape[1] != nd or Jp.shape[1] != nd or Jpe.shape[1] != nd:
         raise ValueError("parameter_sensitivities: at most 12 directions, and D, T0, Jp, Jpe for the same ones")
-    lanes = min(ND, (nd + 3) // 4 * 4)
-    T = np.zeros(12 * ND)
-    T2 = np.zeros(12 * ND)
-    Tp = np.zeros(12 * ND)
-    C = np.empty(N_CONST)
-    F = np.zeros(9 * ND)  # this step's property changes, row q at q ND, a lane per direction; padded lanes stay zero
-    for j in range(nd):
-        for r in range(12):
-            T[r * ND + j] = T0[r, j]
-    a0, a1, a2, R, b0, b1, b2, c0, c1, c2 = _initial_state(p0, R0, n0, m0)
-    jp = 0
-    npts = pt_idx.shape[0]
-    last = -1
-    for k in range(h.shape[0]):
-        if piece[k] != last:
-            last = piece[k]
-            for j in range(nd):
-                for q in range(9):
-                    F[q * ND + j] = D[j, last, q]
-        while jp < npts and pt_idx[jp] == k:
-            if pt_off[jp] == 0.0:
-                pts[jp, 0], pts[jp, 1], pts[jp, 2] = a0, a1, a2
-                _param_rows(Jp, jp, T, nd)
-            else:
-                x = _step_forced(par, k, pt_off[jp], a0, a1, a2, R, b0, b1, b2, c0, c1, c2, C, T, Tp, lanes, F)
-                pts[jp, 0], pts[jp, 1], pts[jp, 2] = x[0], x[1], x[2]
-                _param_rows(Jp, jp, Tp, nd)
-            jp += 1
-        a0, a1, a2, R, b0, b1, b2, c0, c1, c2 = _step_forced(
-            par, k, h[k], a0, a1, a2, R, b0, b1, b2, c0, c1, c2, C, T, T2, lanes, F
-        )
-        T, T2 = T2, T
-    while jp < npts:
-        pts[jp, 0], pts[jp, 1], pts[jp, 2] = a0, a1, a2
-        _param_rows(Jp, jp, T, nd)
-        jp += 1
-    _store_end(a0, a1, a2, R, pe, Re)
-    for j in range(nd):
-        for r in range(6):
-            Jpe[r, j] = T[r * ND + j]
+    # the fused pass with no Γ0 direction: its parameter tangents are this kernel's arithmetic (the same
+    # _step_c and _tangent_forced per step), the Jacobian's part is empty
+    k = pt_idx.shape[0]
+    jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, _NO_DIRECTIONS, np.empty((3 * k, 12)), np.empty((6, 12)),
+                               pts, pe, Re, piece, D, T0, Jp, Jpe)
 
 
 @njit(cache=True)
