@@ -44,6 +44,7 @@ from dloctl.contracts import (
     SensitivityJacobian,
     SimulatedWorld,
     SimulatingRobot,
+    takes_shape,
     missing_members,
 )
 from dloctl.errors import DloctlError
@@ -276,6 +277,17 @@ def _check_sensitivities(jacobian: Any, ctx: PluginContext, gamma0: Any, res: Ja
     if (k is not None and not np.allclose(cols.J[:, 0], res.J[:, k], rtol=1e-9, atol=1e-12)) or np.any(cols.J[:, 1] != 0.0):
         problems.append("ParameterColumns.J is not the sensitivity of its directions (a direction along a free wrench "
                         "component must give J's column of it)")
+    if takes_shape(jacobian):  # the optional second set of points: the model's positions there
+        from dloctl.rod.ivp import positions_at
+
+        at = plan_points(ctx.model, np.linspace(0.0, ctx.model.length, 7)[::-1].copy())
+        drawn = _try(problems, "compute_with(shape=...)", lambda: jacobian.compute_with(
+            ctx.model, gamma0, plan_points(ctx.model, ctx.marker_s), dirs, shape=at))
+        ref = positions_at(ctx.model, gamma0, at)[0]
+        if isinstance(drawn, JacobianResult) and not (np.shape(drawn.shape_points) == ref.shape
+                                                      and np.allclose(drawn.shape_points, ref, rtol=1e-9, atol=1e-12)):
+            problems.append("compute_with(shape=plan) must give JacobianResult.shape_points, the model's positions at the "
+                            f"plan's points ({ref.shape}, in the plan's order), got {np.shape(drawn.shape_points)}")
 
 
 def format_report(group: str, name: str, problems: list[str]) -> str:

@@ -16,6 +16,7 @@ R (3, 3) local-to-world); a twist is (v (3,) [m/s], ω (3,) [rad/s]) in the worl
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 
@@ -44,6 +45,7 @@ __all__ = [
     "ParameterColumns",
     "SensitivityEstimator",
     "SensitivityJacobian",
+    "takes_shape",
     "Robot",
     "AdaptingEstimator",
     "SimulatedWorld",
@@ -179,6 +181,8 @@ class JacobianResult:
            probing steps, e.g. when no Jacobian has predicted the recent motion).
         parameters: the model-parameter sensitivities an estimator asked for at the same Γ0 and model
            (:class:`SensitivityJacobian`), else None.
+        shape_points: (k, 3) the model's positions at Γ0 at a further set of arclengths asked for with
+           ``compute_with``'s ``shape`` (the loop's drawing of the whole rod for the trace) [m], else None.
     """
 
     J: np.ndarray
@@ -190,6 +194,7 @@ class JacobianResult:
     J_model: np.ndarray | None = None
     trust: float = 1.0
     parameters: ParameterColumns | None = None
+    shape_points: np.ndarray | None = None
 
 
 @dataclass
@@ -333,9 +338,24 @@ class SensitivityEstimator(Estimator, Protocol):
 class SensitivityJacobian(Jacobian, Protocol):
     """A Jacobian that can integrate model-parameter sensitivities in its own pass."""
 
-    def compute_with(self, model: RodModel, gamma0: Gamma0, plan: PointPlan, directions: ParameterDirections) -> JacobianResult:
-        """:meth:`Jacobian.compute`, with ``parameters`` the sensitivities to ``directions``."""
+    def compute_with(self, model: RodModel, gamma0: Gamma0, plan: PointPlan, directions: ParameterDirections,
+                     shape: PointPlan | None = None) -> JacobianResult:
+        """:meth:`Jacobian.compute`, with ``parameters`` the sensitivities to ``directions``; with ``shape``
+        also ``shape_points``, the model's positions at its points (:func:`dloctl.rod.ivp.positions_at`'s
+        numbers: the loop draws the whole rod from them instead of integrating once more)."""
         ...
+
+
+def takes_shape(jacobian: Any) -> bool:
+    """Whether ``jacobian`` is a :class:`SensitivityJacobian` whose ``compute_with`` takes ``shape`` (an
+    implementation of the four-argument form still is one: the loop then integrates the shape itself)."""
+    if not isinstance(jacobian, SensitivityJacobian):
+        return False
+    try:
+        params = inspect.signature(jacobian.compute_with).parameters
+    except (TypeError, ValueError):  # no signature to read (a builtin, a C extension): do not pass it
+        return False
+    return "shape" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
 
 
 @runtime_checkable

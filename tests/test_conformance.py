@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -116,6 +117,64 @@ def test_a_sensitivity_jacobian_whose_columns_are_not_the_sensitivities_is_repor
     monkeypatch.setattr(registry, "load_class", lambda group, name: Swapped)
     assert conformance.check_plugin("jacobian", "swapped") == [
         "ParameterColumns.J is not the sensitivity of its directions (a direction along a free wrench component must give J's column of it)"]
+
+
+def test_a_sensitivity_jacobian_whose_shape_points_are_wrong_is_reported(monkeypatch: pytest.MonkeyPatch) -> None:
+    """compute_with's optional ``shape``: the analytic Jacobian's points are positions_at's (conformant,
+    above); a plugin that takes ``shape`` and returns other points is reported; one with the four-argument
+    form (Swapped, above) is not asked for them."""
+    from dloctl.contracts import takes_shape
+    from dloctl.control.analytic import AnalyticJacobian
+
+    class Off(AnalyticJacobian):
+        def compute_with(self, model: Any, gamma0: Any, plan: Any, directions: Any, shape: Any = None) -> Any:
+            res = super().compute_with(model, gamma0, plan, directions, shape)
+            if res.shape_points is not None:
+                res.shape_points = res.shape_points + 1e-4  # 0.1 mm off
+            return res
+
+    class Four(AnalyticJacobian):
+        def compute_with(self, model: Any, gamma0: Any, plan: Any, directions: Any) -> Any:
+            return super().compute_with(model, gamma0, plan, directions)
+
+    assert takes_shape(AnalyticJacobian(AnalyticJacobian.Config())) and not takes_shape(Four(Four.Config()))
+    assert not takes_shape(object())
+    monkeypatch.setattr(registry, "load_class", lambda group, name: Off)
+    problems = conformance.check_plugin("jacobian", "off")
+    assert len(problems) == 1 and problems[0].startswith("compute_with(shape=plan) must give JacobianResult.shape_points"), problems
+    monkeypatch.setattr(registry, "load_class", lambda group, name: Four)
+    assert conformance.check_plugin("jacobian", "four") == []
+
+
+def test_a_four_argument_sensitivity_jacobian_runs_the_same_trial(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """A SensitivityJacobian written before ``shape`` existed (compute_with with four arguments) still
+    carries the fit's columns, and the loop integrates the trace's whole rod itself: the same trace rows as
+    the analytic Jacobian drawing it in its own pass, bit for bit (the rows without wall-clock fields)."""
+    import json
+
+    from loop_helpers import run_trial
+
+    from dloctl.control.analytic import AnalyticJacobian
+
+    calls = []
+
+    class Four(AnalyticJacobian):
+        def compute_with(self, model: Any, gamma0: Any, plan: Any, directions: Any) -> Any:
+            calls.append(1)
+            return super().compute_with(model, gamma0, plan, directions)
+
+    def rows(d: Path) -> list[dict[str, Any]]:
+        return [{k: v for k, v in json.loads(line).items() if k not in ("wall_s", "timing_ms") and not k.startswith("t_")}
+                for line in (d / "trace.jsonl").read_text().splitlines()]
+
+    ov = ("object=steel_cable", "seed=2", "task.max_iterations=40", "record=none")
+    run_trial(tmp_path / "analytic", *ov)
+    original = registry.load_class
+    monkeypatch.setattr(registry, "load_class", lambda group, name: Four if (group, name) == ("jacobian", "analytic") else original(group, name))
+    run_trial(tmp_path / "four", *ov)
+    assert len(calls) >= 39  # every cycle's Jacobian carried the columns
+    a, b = rows(tmp_path / "analytic"), rows(tmp_path / "four")
+    assert len(a) == 40 and a == b
 
 
 def test_check_plugin_command_line() -> None:

@@ -344,9 +344,20 @@ def test_the_jacobians_pass_carries_the_exact_columns_to_the_last_bit(fixed: lis
     for name in ("J", "J_end", "points", "scale", "mask"):
         np.testing.assert_array_equal(getattr(carried, name), getattr(plain, name), err_msg=name)
     np.testing.assert_array_equal(carried.end_pose.R, plain.end_pose.R)
-    adaptive = registry.build("jacobian", "adaptive", {"fixed": fixed}, ctx).compute_with(ad.model, gamma, plan, dirs)  # forwards to its model's pass
+    assert carried.shape_points is None and plain.shape_points is None  # none asked for
+    # a second set of points in the same pass (the trace's whole rod): positions_at's, bit for bit, on and
+    # between nodes, unsorted, s = 0 and s = L included; nothing else of the pass changes
+    shape = plan_points(ad.model, np.array([0.5, 0.0, 0.2, 0.137, 0.25, 0.4999, 0.3371]))
+    drawn = jac.compute_with(ad.model, gamma, plan, dirs, shape)
+    assert drawn.shape_points is not None
+    np.testing.assert_array_equal(drawn.shape_points, positions_at(ad.model, gamma, shape)[0])
+    for name in ("J", "J_end", "points"):
+        np.testing.assert_array_equal(getattr(drawn, name), getattr(carried, name), err_msg=name)
+    np.testing.assert_array_equal(drawn.parameters.J, carried.parameters.J)  # type: ignore[union-attr]
+    adaptive = registry.build("jacobian", "adaptive", {"fixed": fixed}, ctx).compute_with(ad.model, gamma, plan, dirs, shape)  # forwards to its model's pass
     assert adaptive.parameters is not None and adaptive.parameters.directions is dirs
     np.testing.assert_array_equal(adaptive.parameters.J, carried.parameters.J)  # type: ignore[union-attr]
+    np.testing.assert_array_equal(adaptive.shape_points, drawn.shape_points)  # type: ignore[arg-type]
     own = ad.exact_columns(gamma, plan, weights)
     assert carried.parameters is not None and ad.supplied_columns == 0
     taken = ad.exact_columns(gamma, plan, weights, supplied=carried.parameters)

@@ -346,8 +346,8 @@ def test_a_non_finite_jacobian_or_a_failed_pseudo_inverse_stops_the_arms(tmp_pat
     calls: list[int] = []
 
     def nan_at_4(compute: Any) -> Any:
-        def patched(*args: Any) -> Any:
-            res = compute(*args)
+        def patched(*args: Any, **kw: Any) -> Any:
+            res = compute(*args, **kw)
             calls.append(1)
             return dataclasses.replace(res, J=res.J * np.nan) if len(calls) == 4 else res
         return patched

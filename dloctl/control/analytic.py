@@ -16,7 +16,14 @@ import numpy as np
 from dloctl.contracts import JacobianResult, ParameterColumns, ParameterDirections, PluginContext, Pose
 from dloctl.control.fd import characteristic_scales
 from dloctl.control.jacobians import parse_mask
-from dloctl.control.variational import ND, end_block_margins, jacobian_and_sensitivities, variational_jacobian
+from dloctl.control.variational import (
+    ND,
+    NO_POINTS_IDX,
+    NO_POINTS_OFF,
+    end_block_margins,
+    jacobian_and_sensitivities,
+    variational_jacobian,
+)
 from dloctl.rod import Gamma0, RodModel
 from dloctl.rod.ivp import PointPlan, in_plan_order
 
@@ -66,11 +73,14 @@ class AnalyticJacobian:
         )
         return self._result(model, plan, J, Je, pts, pe, Re)
 
-    def compute_with(self, model: RodModel, gamma0: Gamma0, plan: PointPlan, directions: ParameterDirections) -> JacobianResult:
+    def compute_with(self, model: RodModel, gamma0: Gamma0, plan: PointPlan, directions: ParameterDirections,
+                     shape: PointPlan | None = None) -> JacobianResult:
         """:meth:`compute` and, in the same compiled pass, the sensitivities to ``directions`` (at most
         :data:`~dloctl.control.variational.ND` of them; more raise ValueError): the result's
-        ``parameters``. J, J_end and the points are :meth:`compute`'s to the last bit, the parameter
-        columns those of :func:`~dloctl.control.variational.parameter_sensitivities`."""
+        ``parameters``, and with ``shape`` the positions at its points (``shape_points``). J, J_end and
+        the points are :meth:`compute`'s to the last bit, the parameter columns those of
+        :func:`~dloctl.control.variational.parameter_sensitivities`, the shape's points
+        :func:`~dloctl.rod.ivp.positions_at`'s."""
         g = model.grid
         k = plan.idx.shape[0]
         D = np.ascontiguousarray(directions.forcing, dtype=float)  # the kernel reads them unchecked: shapes first
@@ -82,12 +92,17 @@ class AnalyticJacobian:
         J, Je, pts = np.empty((3 * k, 12)), np.empty((6, 12)), np.empty((k, 3))
         Jp, Jpe = np.empty((3 * k, nd)), np.empty((6, nd))
         pe, Re = np.empty(3), np.empty((3, 3))
+        sh = np.empty((0 if shape is None else shape.idx.shape[0], 3))
         jacobian_and_sensitivities(
             gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, plan.idx, plan.off, self.mask,
             J, Je, pts, pe, Re, g.layout.piece, D, T0, Jp, Jpe,
+            *((NO_POINTS_IDX, NO_POINTS_OFF) if shape is None else (shape.idx, shape.off)), sh,
         )
         res = self._result(model, plan, J, Je, pts, pe, Re)
         res.parameters = ParameterColumns(directions, Jp if self._identity else in_plan_order(Jp, plan.order), Jpe, plan)
+        if shape is not None:  # as positions_at returns them: in the shape plan's order
+            res.shape_points = np.empty_like(sh)
+            res.shape_points[shape.order] = sh
         return res
 
     def _result(self, model: RodModel, plan: PointPlan, J: np.ndarray, Je: np.ndarray, pts: np.ndarray,

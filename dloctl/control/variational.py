@@ -76,6 +76,10 @@ ND = 12  # row stride of the tangent arrays: at most 12 directions (the Jacobian
 _SIXTH = 1.0 / 6.0
 _NO_FORCING = np.zeros(1)  # the forcing argument of the unforced tangent (never read)
 _NO_DIRECTIONS = np.zeros(12, dtype=np.bool_)  # a mask freeing no Γ0 direction (parameter_sensitivities' fused pass)
+# no further points for jacobian_and_sensitivities' positions-only set (arguments from Python; a
+# compiled caller makes its own: numba reads module arrays as read-only constants)
+NO_POINTS_IDX = np.zeros(0, dtype=np.int64)
+NO_POINTS_OFF = np.zeros(0)
 _TWELFTH = 1.0 / 12.0
 
 
@@ -470,7 +474,7 @@ def parameter_sensitivities(p0, R0, n0, m0, h, par, piece, D, T0, pt_idx, pt_off
     # _step_c and _tangent_forced per step), the Jacobian's part is empty
     k = pt_idx.shape[0]
     jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, _NO_DIRECTIONS, np.empty((3 * k, 12)), np.empty((6, 12)),
-                               pts, pe, Re, piece, D, T0, Jp, Jpe)
+                               pts, pe, Re, piece, D, T0, Jp, Jpe, np.empty(0, dtype=np.int64), np.empty(0), np.empty((0, 3)))
 
 
 @njit(cache=True)
@@ -482,13 +486,16 @@ def _param_rows(J, a, T, nd):
 
 
 @njit(cache=True)
-def jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, Je, pts, pe, Re, piece, D, T0, Jp, Jpe):
+def jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, Je, pts, pe, Re, piece, D, T0, Jp, Jpe,
+                               sh_idx, sh_off, sh_pts):
     """:func:`variational_jacobian` and :func:`parameter_sensitivities` at the same Γ0 and model in one
     pass: the forward integration once, each step's two tangents (Γ0's directions, then the model
     parameters' with their forcing) from the same stage constants. Every output is the two kernels'
     to the last bit (the forward pass is the IVP kernel's, and each direction's tangent its own
     arithmetic in the same compiled functions; tests/test_fit_unknowns.py checks it). Arguments: those of
-    the two kernels (``pts``, ``pe``, ``Re`` written once)."""
+    the two kernels (``pts``, ``pe``, ``Re`` written once), and a second set of points located like the
+    control points (``sh_idx``, ``sh_off`` (k2,), sorted) whose positions alone go to ``sh_pts`` (k2, 3)
+    (the model's shape for the trace; the IVP kernel's numbers to the last bit; k2 = 0: none)."""
     nd = 0
     cols = np.empty(9, dtype=np.int64)
     for c in range(3, 12):
@@ -518,6 +525,8 @@ def jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, 
     a0, a1, a2, R, b0, b1, b2, c0, c1, c2 = _initial_state(p0, R0, n0, m0)
     jp = 0
     npts = pt_idx.shape[0]
+    js = 0
+    nsh = sh_idx.shape[0]
     last = -1
     for k in range(h.shape[0]):
         if piece[k] != last:
@@ -538,6 +547,13 @@ def jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, 
                 _point_rows(J, jp, Tp, cols, nd, mask)
                 _param_rows(Jp, jp, Pp, npar)
             jp += 1
+        while js < nsh and sh_idx[js] == k:  # positions only; C is the full step's again below
+            if sh_off[js] == 0.0:
+                sh_pts[js, 0], sh_pts[js, 1], sh_pts[js, 2] = a0, a1, a2
+            else:
+                x = _step_c(par, k, sh_off[js], a0, a1, a2, R, b0, b1, b2, c0, c1, c2, C)
+                sh_pts[js, 0], sh_pts[js, 1], sh_pts[js, 2] = x[0], x[1], x[2]
+            js += 1
         a0, a1, a2, R, b0, b1, b2, c0, c1, c2 = _step_c(par, k, h[k], a0, a1, a2, R, b0, b1, b2, c0, c1, c2, C)
         _tangent(C, T, T2, lanes)
         _tangent_forced(C, P, P2, plane, F)
@@ -548,6 +564,9 @@ def jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, 
         _point_rows(J, jp, T, cols, nd, mask)
         _param_rows(Jp, jp, P, npar)
         jp += 1
+    while js < nsh:
+        sh_pts[js, 0], sh_pts[js, 1], sh_pts[js, 2] = a0, a1, a2
+        js += 1
     _store_end(a0, a1, a2, R, pe, Re)
     for c in range(3):
         if mask[c]:

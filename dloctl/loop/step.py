@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from dloctl.config import ControllerConfig, ServoLaw
-from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose, SensitivityEstimator, SensitivityJacobian
+from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose, SensitivityEstimator, SensitivityJacobian, takes_shape
 from dloctl.control.adaptive import gripper_map
 from dloctl.control.fold import fold_margin
 from dloctl.control.law import LawStep, end_rows, null_space_step, shape_step
@@ -61,6 +61,7 @@ class ShapeStep:
         # an estimator that reads model-parameter columns at its estimate, and a Jacobian whose pass can
         # carry them (the fit's exact columns with the analytic Jacobian): one pass for both
         self._carries = isinstance(estimator, SensitivityEstimator) and isinstance(jacobian, SensitivityJacobian)
+        self._draws = self._carries and takes_shape(jacobian)  # ... and the trace's whole rod (compute_with's shape)
 
     def plans_for(self, model: Any) -> tuple[Any, Any]:
         """The control-point and drawing plans for ``model``, cached per grid layout: the configured
@@ -121,12 +122,13 @@ class ShapeStep:
             return StepResult(np.full_like(self.target, np.nan), t2, fault="non-finite estimate Γ̂0 from the estimator")
         st.gamma_hat = gamma_hat
         plan, shape_plan = self.plans_for(model)
-        jac = self._jacobian(model, gamma_hat, plan)
+        jac = self._jacobian(model, gamma_hat, plan, shape_plan)
         st.jac_prev = jac
         t3 = time.perf_counter()
         timing["jacobian"] = (t3 - t2) * 1e3
         out = StepResult(jac.points, t3)
-        out.model_shape, _, _ = positions_at(model, gamma_hat, shape_plan)
+        # the model's whole rod at Γ̂0 for the trace: from the Jacobian's pass when it carried the points
+        out.model_shape = jac.shape_points if jac.shape_points is not None else positions_at(model, gamma_hat, shape_plan)[0]
         if not finite(jac.J) or (jac.J_end is not None and not finite(jac.J_end)):
             out.fault = "non-finite Jacobian from the model at the estimate Γ̂0"
             return out
@@ -238,12 +240,15 @@ class ShapeStep:
         st.gamma_hat = gamma_hat
         return True
 
-    def _jacobian(self, model: Any, gamma_hat: Gamma0, plan: Any) -> JacobianResult:
+    def _jacobian(self, model: Any, gamma_hat: Gamma0, plan: Any, shape_plan: Any = None) -> JacobianResult:
         """The Jacobian at the estimate, carrying the model-parameter directions the estimator asks for
-        when both can (``contracts.SensitivityEstimator``); the next update reads them from it."""
+        when both can (``contracts.SensitivityEstimator``); the next update reads them from it. That pass
+        also gives the model's points of ``shape_plan`` (the trace's whole rod), saving an IVP."""
         if self._carries:
             directions = self.estimator.parameter_directions(model, gamma_hat)
             if directions is not None:
+                if self._draws and shape_plan is not None:
+                    return self.jacobian.compute_with(model, gamma_hat, plan, directions, shape=shape_plan)
                 return self.jacobian.compute_with(model, gamma_hat, plan, directions)
         return self.jacobian.compute(model, gamma_hat, plan)
 
