@@ -44,8 +44,8 @@ from dloctl.contracts import (
     SensitivityJacobian,
     SimulatedWorld,
     SimulatingRobot,
-    takes_shape,
     missing_members,
+    takes_shape,
 )
 from dloctl.errors import DloctlError
 from dloctl.validation import check_dataclass
