@@ -284,10 +284,10 @@ def _check_sensitivities(jacobian: Any, ctx: PluginContext, gamma0: Any, res: Ja
         drawn = _try(problems, "compute_with(shape=...)", lambda: jacobian.compute_with(
             ctx.model, gamma0, plan_points(ctx.model, ctx.marker_s), dirs, shape=at))
         ref = positions_at(ctx.model, gamma0, at)[0]
-        if isinstance(drawn, JacobianResult) and not (np.shape(drawn.shape_points) == ref.shape
-                                                      and np.allclose(drawn.shape_points, ref, rtol=1e-9, atol=1e-12)):
+        pts = drawn.shape_points if isinstance(drawn, JacobianResult) else None
+        if drawn is not None and not (pts is not None and np.shape(pts) == ref.shape and np.allclose(pts, ref, rtol=1e-9, atol=1e-12)):
             problems.append("compute_with(shape=plan) must give JacobianResult.shape_points, the model's positions at the "
-                            f"plan's points ({ref.shape}, in the plan's order), got {np.shape(drawn.shape_points)}")
+                            f"plan's points ({ref.shape}, in the plan's order), got {None if pts is None else np.shape(pts)}")
 
 
 def format_report(group: str, name: str, problems: list[str]) -> str:

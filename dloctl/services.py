@@ -252,10 +252,11 @@ class _RunParts:
     viz: Any = None  # dloctl.viz.sink.FoxgloveSink (viz=foxglove)
 
 
-def _run_locked(cfg: Any, run_dir: Path) -> int:
+def _run_locked(cfg: Any, run_dir: Path, extra_sinks: list[Any] | None = None) -> int:
     """``run_job`` once the run dir is ours: build (:func:`_build`), run (:func:`_run_trial`), map the
     summary to an exit code (:func:`_report_end`). An interrupt or an error the trial could not record
-    becomes an ``interrupted`` summary or one line and its exit code."""
+    becomes an ``interrupted`` summary or one line and its exit code. ``extra_sinks``: further sinks of
+    the trial's records, after the run writer (``dloctl replay`` keeps the replayed records)."""
     from dloctl.errors import DloctlError
     from dloctl.signals import ended_before_signal, interrupted_by, signal_count
 
@@ -265,7 +266,7 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
         cfg.run_dir = str(run_dir)
         parts.writer = _ending_run_writer(run_dir)
         try:
-            rc = _build(cfg, run_dir, parts)
+            rc = _build(cfg, run_dir, parts, extra_sinks or [])
         except DloctlError as err:
             return _set_up_failed(err, parts.writer, signals0)
         summary = _run_trial(rc, cfg, run_dir, parts, signals0)
@@ -297,7 +298,7 @@ def _run_locked(cfg: Any, run_dir: Path) -> int:
     return _report_end(summary)
 
 
-def _build(cfg: Any, run_dir: Path, parts: _RunParts) -> Any:
+def _build(cfg: Any, run_dir: Path, parts: _RunParts, extra_sinks: list[Any] | None = None) -> Any:
     """Write config.yaml, choose the sinks (run writer, console, viewer, bag), warm up and build the
     trial into ``parts`` as each comes to exist. Returns the typed ``RunConfig``. Raises DloctlError
     (a bad ``ui``, a port in use, a failed build)."""
@@ -312,7 +313,7 @@ def _build(cfg: Any, run_dir: Path, parts: _RunParts) -> Any:
     from dloctl.loop.runner import build_trial
 
     rc: RunConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]  # schema is RunConfig
-    sinks: list[Any] = [parts.writer]
+    sinks: list[Any] = [parts.writer, *(extra_sinks or [])]
     if rc.ui == "console":
         sinks.append(ConsoleSink())
     elif rc.ui not in ("tui", "none"):

@@ -252,6 +252,19 @@ def test_replay_reproduces_a_recorded_simulated_run_bit_for_bit(tmp_path: Path) 
     assert replay_main([str(run / "rosbag"), f"hydra.run.dir={tmp_path / 'kin'}", "ui=none", "estimator=kinematic"]) == 0
     other = json.loads((tmp_path / "kin" / "replay.json").read_text())
     assert other["cycles_replayed"] == 40 and other["identical_cycles"] < 40 and other["command_diff_max"] > 0
+    # the replay compares the records it kept in memory: the same per-cycle rows and totals as comparing
+    # the trace it wrote, read back from disk (NaN as null, floats round-tripped)
+    from dloctl.bag.reader import load_rows
+    from dloctl.commands.bag import _finite_json, compare
+    from dloctl.loop.records import from_row, read_trace
+    from dloctl.loop.runfiles import trace_records
+
+    recorded = [from_row(row, partial=True) for row in load_rows(run / "rosbag").rows]
+    for name, written in (("replay", total), ("kin", other)):
+        from_disk, disk_total = compare(recorded, trace_records(read_trace(str(tmp_path / name / "trace.jsonl"))))
+        assert json.loads(json.dumps(_finite_json(disk_total))) == {k: v for k, v in written.items() if k != "source"}
+        kept = [json.loads(line) for line in (tmp_path / name / "replay.jsonl").read_text().splitlines()]
+        assert kept == json.loads(json.dumps(_finite_json(from_disk))), name
 
 
 def _per_row_reference(rec: dict[str, Any], rep: dict[str, Any], key: str) -> float:

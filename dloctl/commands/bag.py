@@ -303,6 +303,39 @@ def compare(recorded: list[IterationRecord], replayed: list[IterationRecord]) ->
     return out, total
 
 
+def _nulls(values: list[Any]) -> list[Any]:
+    """``values`` (a list of floats, or of such lists) with NaN as None, as they read back from a trace row."""
+    return [_nulls(v) if isinstance(v, list) else (None if isinstance(v, float) and v != v else v) for v in values]
+
+
+class ReplayedRecords:
+    """A sink keeping the replayed trial's records (after the run writer, which wrote each to
+    trace.jsonl), so the comparison need not read the trace back (~0.5 s for a minute at 100 Hz).
+    :meth:`as_read` gives them as :func:`~dloctl.loop.runfiles.trace_records` of that file would: the
+    compared fields' NaN as the JSON null that reads back as None (floats round-trip exactly)."""
+
+    def __init__(self) -> None:
+        self.records: list[IterationRecord] = []
+
+    def on_start(self, setup: Any) -> None:
+        pass
+
+    def on_iteration(self, record: IterationRecord) -> None:
+        self.records.append(record)
+
+    def on_end(self, summary: Any) -> None:
+        pass
+
+    def as_read(self) -> list[IterationRecord]:
+        import dataclasses
+
+        def read(r: IterationRecord) -> IterationRecord:
+            turned: dict[str, Any] = {k: _nulls(value(r)) for k, value in _COMPARED.items()}
+            return dataclasses.replace(r, **turned)
+
+        return [read(r) for r in self.records]
+
+
 def _finite_json(obj: Any) -> Any:
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
@@ -345,14 +378,14 @@ def replay_main(args: list[str]) -> int:
             return _fail(str(err))
         except KeyboardInterrupt:
             return _fail("interrupted", EXIT_INTERRUPTED)
+        kept = ReplayedRecords()
         try:
-            code = _run_locked(cfg, run_dir)
+            code = _run_locked(cfg, run_dir, [kept])
         finally:
             lock.release()
-    from dloctl.loop.records import from_row, read_trace
-    from dloctl.loop.runfiles import trace_records
+    from dloctl.loop.records import from_row
 
-    replayed = trace_records(read_trace(str(run_dir / "trace.jsonl"))) if (run_dir / "trace.jsonl").exists() else []
+    replayed = kept.as_read()
     recorded = [from_row(row, partial=True) for row in rec.rows]  # a bag of an earlier version may lack keys
     per_cycle, total = compare(recorded, replayed)
     import orjson

@@ -92,11 +92,11 @@ class AnalyticJacobian:
         J, Je, pts = np.empty((3 * k, 12)), np.empty((6, 12)), np.empty((k, 3))
         Jp, Jpe = np.empty((3 * k, nd)), np.empty((6, nd))
         pe, Re = np.empty(3), np.empty((3, 3))
-        sh = np.empty((0 if shape is None else shape.idx.shape[0], 3))
+        sh_idx, sh_off = (NO_POINTS_IDX, NO_POINTS_OFF) if shape is None else (shape.idx, shape.off)
+        sh = np.empty((sh_idx.shape[0], 3))
         jacobian_and_sensitivities(
             gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, plan.idx, plan.off, self.mask,
-            J, Je, pts, pe, Re, g.layout.piece, D, T0, Jp, Jpe,
-            *((NO_POINTS_IDX, NO_POINTS_OFF) if shape is None else (shape.idx, shape.off)), sh,
+            J, Je, pts, pe, Re, g.layout.piece, D, T0, Jp, Jpe, sh_idx, sh_off, sh,
         )
         res = self._result(model, plan, J, Je, pts, pe, Re)
         res.parameters = ParameterColumns(directions, Jp if self._identity else in_plan_order(Jp, plan.order), Jpe, plan)
