@@ -99,6 +99,7 @@ class AdaptedModel:
         self._asked: tuple[ParameterDirections, Gamma0, RodModel] | None = None  # what ask() last gave, at which Γ0, on which model
         self.supplied_columns = 0  # exact columns taken from a Jacobian's pass (exact_columns' supplied)
         self._forcing: tuple[RodModel, np.ndarray] | None = None  # directions()' forcing and the model it is for
+        self._equal_plans: tuple[PointPlan, PointPlan] | None = None  # the last two plans found equal (_same_plans)
 
     @property
     def stiffness_scale(self) -> float:
@@ -187,6 +188,17 @@ class AdaptedModel:
         self._asked = (dirs, prev, model)
         return dirs
 
+    def _same_plans(self, a: PointPlan, b: PointPlan) -> bool:
+        """:func:`same_plan`, remembering the last pair found equal (the loop's plan and the estimator's
+        own: the same two objects every cycle; a plan is never modified)."""
+        hit = self._equal_plans
+        if hit is not None and hit[0] is a and hit[1] is b:
+            return True
+        if same_plan(a, b):
+            self._equal_plans = (a, b)
+            return True
+        return False
+
     def exact_columns(
         self, prev: Gamma0, plan: PointPlan, weights: np.ndarray, theta: bool = True, components: bool = True,
         supplied: ParameterColumns | None = None,
@@ -199,7 +211,7 @@ class AdaptedModel:
         this model (the same numbers to the last bit), else integrated here."""
         asked = self._asked
         if (supplied is not None and asked is not None and theta and components and supplied.directions is asked[0]
-                and prev is asked[1] and self.model is asked[2] and supplied.plan is not None and same_plan(supplied.plan, plan)):
+                and prev is asked[1] and self.model is asked[2] and supplied.plan is not None and self._same_plans(supplied.plan, plan)):
             self.supplied_columns += 1
             return supplied.J, *_weighted_end_rows(supplied.J_end, weights)
         model = self.model

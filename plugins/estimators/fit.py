@@ -240,7 +240,7 @@ class FitEstimator(AdaptingStart):
         self._pose_rows[:, :6] = np.diag(self._weights)
         self._rows = 3 * len(context.marker_s) + 12 + (1 if self._adapt else 0) + self.unknowns.extra_rows
         self._cols_cache: tuple[bytes, np.ndarray] | None = None
-        self._exact_cache: tuple[int, Any, np.ndarray] | None = None  # (nj, the adapted model it is for, columns)
+        self._exact_cache: tuple[int, Any, np.ndarray | slice] | None = None  # (nj, the adapted model it is for, columns)
 
     @property
     def stiffness_profile(self) -> list[float]:
@@ -259,11 +259,14 @@ class FitEstimator(AdaptingStart):
         text, self._events = "; ".join(self._events), []
         return text
 
-    def _exact_cols(self, nj: int) -> np.ndarray:
-        """The Gauss–Newton columns of the exact directions (θ, then ``exact_index``) after ``nj`` Γ0 columns."""
+    def _exact_cols(self, nj: int) -> np.ndarray | slice:
+        """The Gauss–Newton columns of the exact directions (θ, then ``exact_index``) after ``nj`` Γ0 columns:
+        a slice when they are consecutive (the default: θ and the profile), which numpy assigns faster."""
         hit = self._exact_cache
         if hit is None or hit[0] != nj or hit[1] is not self.adapted:
-            hit = self._exact_cache = (nj, self.adapted, nj + np.concatenate([[0], 1 + self.adapted.exact_index]).astype(int))
+            c = nj + np.concatenate([[0], 1 + self.adapted.exact_index]).astype(int)
+            cols: np.ndarray | slice = slice(int(c[0]), int(c[-1]) + 1) if np.array_equal(c, np.arange(c[0], c[0] + c.size)) else c
+            hit = self._exact_cache = (nj, self.adapted, cols)
         return hit[2]
 
     def _cols(self, jac: JacobianResult) -> np.ndarray:
@@ -336,15 +339,16 @@ class FitEstimator(AdaptingStart):
         the unknowns' prior rows over Γ0's free columns, θ and the unknowns (module doc)."""
         ncol = cols.size
         u = self.unknowns
+        free = slice(None) if nj == 12 else cols[:nj]  # Γ0's free columns (all 12 with two arms): a view, not a copy
         sc = np.ones(ncol)
-        sc[:nj] = jac.scale[cols[:nj]]
+        sc[:nj] = jac.scale[free]
         k3 = jac.J.shape[0]
         at = (jac.points, jac.end_pose.p, jac.end_pose.R)
         A = np.zeros((self._rows, ncol))
-        A[:k3, :nj] = jac.J[:, cols[:nj]]
+        A[:k3, :nj] = jac.J[:, free]
         A[k3 : k3 + 6] = self._pose_rows[:, cols]
         assert jac.J_end is not None  # previous_jacobian returns only Jacobians with their s = L block
-        A[k3 + 6 : k3 + 12, :nj] = self._weights[:, None] * jac.J_end[:, cols[:nj]]
+        A[k3 + 6 : k3 + 12, :nj] = self._weights[:, None] * jac.J_end[:, free]
         ad = self.adapted
         if ad.exact and self._adapt:  # θ and the model unknowns with a sensitivity in one pass (module doc)
             c = self._exact_cols(nj)
