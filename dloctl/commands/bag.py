@@ -309,31 +309,30 @@ def _nulls(values: list[Any]) -> list[Any]:
 
 
 class ReplayedRecords:
-    """A sink keeping the replayed trial's records (after the run writer, which wrote each to
-    trace.jsonl), so the comparison need not read the trace back (~0.5 s for a minute at 100 Hz).
+    """A sink keeping what the comparison reads of the replayed trial's records (after the run writer,
+    which wrote each whole to trace.jsonl), so the comparison need not read the trace back (~0.5 s for a
+    minute at 100 Hz). Only those fields are kept: the whole records of a long replay would hold tens of
+    thousands of lists that Python's cyclic collector walks again and again while the loop runs.
     :meth:`as_read` gives them as :func:`~dloctl.loop.runfiles.trace_records` of that file would: the
     compared fields' NaN as the JSON null that reads back as None (floats round-trip exactly)."""
 
     def __init__(self) -> None:
-        self.records: list[IterationRecord] = []
+        self.kept: list[dict[str, Any]] = []
 
     def on_start(self, setup: Any) -> None:
         pass
 
     def on_iteration(self, record: IterationRecord) -> None:
-        self.records.append(record)
+        self.kept.append({"iteration": record.iteration, "cosine": record.cosine,
+                          **{k: value(record) for k, value in _COMPARED.items()}})
 
     def on_end(self, summary: Any) -> None:
         pass
 
     def as_read(self) -> list[IterationRecord]:
-        import dataclasses
+        from dloctl.loop.records import from_row
 
-        def read(r: IterationRecord) -> IterationRecord:
-            turned: dict[str, Any] = {k: _nulls(value(r)) for k, value in _COMPARED.items()}
-            return dataclasses.replace(r, **turned)
-
-        return [read(r) for r in self.records]
+        return [from_row({**row, **{k: _nulls(row[k]) for k in _COMPARED}}, partial=True) for row in self.kept]
 
 
 def _finite_json(obj: Any) -> Any:
