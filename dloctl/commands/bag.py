@@ -24,7 +24,7 @@ import sys
 from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from dloctl.errors import ConfigError, DloctlError
 
@@ -34,6 +34,7 @@ if TYPE_CHECKING:
 __all__ = ["export_main", "replay_main", "compare", "EXPORT_USAGE", "REPLAY_USAGE"]
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
+_T = TypeVar("_T")
 
 EXPORT_USAGE = """usage: dloctl export RUN_DIR [--storage mcap|sqlite3|rosbag1] [--out PATH]
 
@@ -345,8 +346,36 @@ def _finite_json(obj: Any) -> Any:
     return obj
 
 
+def _without_collector(load: Callable[[], _T]) -> _T:
+    """``load()`` with Python's cyclic collector paused, then everything that exists frozen out of its
+    reach (``gc.freeze``): a recording's parsed rows are a large graph of dicts and lists, kept for the
+    comparison, that the collector would otherwise walk again and again while they are read and while
+    the replayed loop runs (measured: ~1.5 s of a minute's replay). They hold no reference cycles to free."""
+    import gc
+
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        return load()
+    finally:
+        if was:
+            gc.enable()
+        gc.freeze()
+
+
 def replay_main(args: list[str]) -> int:
-    """``dloctl replay BAG_OR_RUN [overrides]``; returns the exit code."""
+    """``dloctl replay BAG_OR_RUN [overrides]``; returns the exit code. What the recording's reading froze
+    out of the collector's reach (:func:`_without_collector`) is handed back to it at the end, so an
+    in-process caller (a test, a notebook) does not keep it for good."""
+    import gc
+
+    try:
+        return _replay(args)
+    finally:
+        gc.unfreeze()
+
+
+def _replay(args: list[str]) -> int:
     if not args or any(a in ("-h", "--help") for a in args):
         print(REPLAY_USAGE)
         return EXIT_OK if args else EXIT_USAGE
@@ -359,7 +388,7 @@ def replay_main(args: list[str]) -> int:
     from dloctl.signals import signals_as_interrupt
 
     try:
-        rec = load_rows(Path(args[0]))
+        rec = _without_collector(lambda: load_rows(Path(args[0])))
         cfg, rc, run_dir = replay_config(rec, args[1:])
         if run_dir is None:
             stamp = datetime.now().strftime("%Y-%m-%d/%H-%M-%S-%f")
