@@ -347,15 +347,16 @@ class SensitivityJacobian(Jacobian, Protocol):
 
 
 def takes_shape(jacobian: Any) -> bool:
-    """Whether ``jacobian`` is a :class:`SensitivityJacobian` whose ``compute_with`` takes ``shape`` (an
-    implementation of the four-argument form still is one: the loop then integrates the shape itself)."""
+    """Whether ``jacobian`` is a :class:`SensitivityJacobian` whose ``compute_with`` names a ``shape``
+    parameter (an implementation of the four-argument form still is one: the loop then integrates the
+    shape itself; a ``**kwargs`` wrapper is not taken to accept it, as it may forward to one)."""
     if not isinstance(jacobian, SensitivityJacobian):
         return False
     try:
         params = inspect.signature(jacobian.compute_with).parameters
     except (TypeError, ValueError):  # no signature to read (a builtin, a C extension): do not pass it
         return False
-    return "shape" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    return "shape" in params
 
 
 @runtime_checkable

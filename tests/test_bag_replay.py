@@ -239,7 +239,11 @@ def test_replay_reproduces_a_recorded_simulated_run_bit_for_bit(tmp_path: Path) 
     robot.grippers = grippers
     summary = trial.run()
     assert summary.iterations == 40
+    import gc
+
+    frozen = gc.get_freeze_count()
     assert replay_main([str(run / "rosbag"), f"hydra.run.dir={tmp_path / 'replay'}", "ui=none"]) == 0
+    assert gc.get_freeze_count() <= frozen  # what the reading froze is handed back to the collector
     total = json.loads((tmp_path / "replay" / "replay.json").read_text())
     assert total["cycles_replayed"] == total["identical_cycles"] == 40
     recorded_rows = [json.loads(line) for line in (run / "trace.jsonl").read_text().splitlines()]
@@ -318,3 +322,23 @@ def test_compare_per_cycle_differences_follow_their_definition(ragged: bool) -> 
     assert per_cycle[7]["gamma_next_diff_max"] == float("inf") and per_cycle[2]["gamma_next_diff_max"] == float("inf")
     assert per_cycle[1]["command_diff_max"] == pytest.approx(1e-7, rel=1e-6)  # 1e-7 added to a number of order 1
     assert total["cycles_replayed"] == 12 and total["command_diff_max"] == max(r["command_diff_max"] for r in per_cycle)
+
+
+def test_the_kept_records_read_as_the_trace_reads_back() -> None:
+    """The replay's in-memory comparison turns what the run writer writes as null (NaN, ±inf, in nested
+    lists too) into None, as reading the trace back does; finite values are kept as they are; a freeze
+    of an in-process caller's own survives a replay (only the replay's own is undone)."""
+    import gc
+
+    from dloctl.commands.bag import _nulls, replay_main
+
+    nan, inf = float("nan"), float("inf")
+    assert _nulls([1.5, nan, -inf, [inf, 0.0, [nan, -2.0]], 3]) == [1.5, None, None, [None, 0.0, [None, -2.0]], 3]
+    assert _nulls([]) == []
+    gc.freeze()
+    try:
+        before = gc.get_freeze_count()
+        assert before > 0 and replay_main(["/nonexistent/recording"]) != 0
+        assert gc.get_freeze_count() > 0.9 * before  # still frozen (objects freed by their reference counts leave it)
+    finally:
+        gc.unfreeze()

@@ -358,6 +358,10 @@ def test_the_jacobians_pass_carries_the_exact_columns_to_the_last_bit(fixed: lis
     assert adaptive.parameters is not None and adaptive.parameters.directions is dirs
     np.testing.assert_array_equal(adaptive.parameters.J, carried.parameters.J)  # type: ignore[union-attr]
     np.testing.assert_array_equal(adaptive.shape_points, drawn.shape_points)  # type: ignore[arg-type]
+    finer = plan_points(RodModel.from_stiffness(0.5, bending_stiffness=(1.0, 1.0), torsional_stiffness=1.0, axial_stiffness=1e3,
+                                                n_segments=4 * ad.model.grid.h.shape[0]), np.array([0.49]))
+    with pytest.raises(ValueError, match="beyond this model's"):  # a plan of another grid is refused, not read past the end
+        jac.compute_with(ad.model, gamma, plan, dirs, finer)
     own = ad.exact_columns(gamma, plan, weights)
     assert carried.parameters is not None and ad.supplied_columns == 0
     taken = ad.exact_columns(gamma, plan, weights, supplied=carried.parameters)

@@ -305,8 +305,9 @@ def compare(recorded: list[IterationRecord], replayed: list[IterationRecord]) ->
 
 
 def _nulls(values: list[Any]) -> list[Any]:
-    """``values`` (a list of floats, or of such lists) with NaN as None, as they read back from a trace row."""
-    return [_nulls(v) if isinstance(v, list) else (None if isinstance(v, float) and v != v else v) for v in values]
+    """``values`` (a list of floats, or of such lists) with NaN and ±inf as None, as they read back from a
+    trace row (the run writer writes every non-finite number as null)."""
+    return [_nulls(v) if isinstance(v, list) else (None if isinstance(v, float) and not math.isfinite(v) else v) for v in values]
 
 
 class ReplayedRecords:
@@ -315,7 +316,8 @@ class ReplayedRecords:
     minute at 100 Hz). Only those fields are kept: the whole records of a long replay would hold tens of
     thousands of lists that Python's cyclic collector walks again and again while the loop runs.
     :meth:`as_read` gives them as :func:`~dloctl.loop.runfiles.trace_records` of that file would: the
-    compared fields' NaN as the JSON null that reads back as None (floats round-trip exactly)."""
+    compared fields' non-finite numbers as the JSON null that reads back as None (floats round-trip
+    exactly)."""
 
     def __init__(self) -> None:
         self.kept: list[dict[str, Any]] = []
@@ -346,11 +348,15 @@ def _finite_json(obj: Any) -> Any:
     return obj
 
 
+_FROZE: list[bool] = []  # set by _without_collector when it froze, read (and cleared) by replay_main
+
+
 def _without_collector(load: Callable[[], _T]) -> _T:
     """``load()`` with Python's cyclic collector paused, then everything that exists frozen out of its
-    reach (``gc.freeze``): a recording's parsed rows are a large graph of dicts and lists, kept for the
-    comparison, that the collector would otherwise walk again and again while they are read and while
-    the replayed loop runs (measured: ~1.5 s of a minute's replay). They hold no reference cycles to free."""
+    reach (``gc.freeze``) unless a caller froze already: a recording's parsed rows are a large graph of
+    dicts and lists, kept for the comparison, that the collector would otherwise walk again and again
+    while they are read and while the replayed loop runs (measured: ~1.5 s of a minute's replay).
+    Whatever cyclic garbage exists then stays until :func:`replay_main` unfreezes at its end."""
     import gc
 
     was = gc.isenabled()
@@ -360,19 +366,24 @@ def _without_collector(load: Callable[[], _T]) -> _T:
     finally:
         if was:
             gc.enable()
-        gc.freeze()
+        if gc.get_freeze_count() == 0:  # an in-process caller's own freeze is left as it is
+            gc.freeze()
+            _FROZE.append(True)
 
 
 def replay_main(args: list[str]) -> int:
     """``dloctl replay BAG_OR_RUN [overrides]``; returns the exit code. What the recording's reading froze
     out of the collector's reach (:func:`_without_collector`) is handed back to it at the end, so an
-    in-process caller (a test, a notebook) does not keep it for good."""
+    in-process caller (a test, a notebook) does not keep it for good; a freeze of the caller's own is
+    left alone."""
     import gc
 
     try:
         return _replay(args)
     finally:
-        gc.unfreeze()
+        if _FROZE:
+            _FROZE.clear()
+            gc.unfreeze()
 
 
 def _replay(args: list[str]) -> int:

@@ -93,6 +93,9 @@ class AnalyticJacobian:
         Jp, Jpe = np.empty((3 * k, nd)), np.empty((6, nd))
         pe, Re = np.empty(3), np.empty((3, 3))
         sh_idx, sh_off = (NO_POINTS_IDX, NO_POINTS_OFF) if shape is None else (shape.idx, shape.off)
+        if sh_idx.shape[0] and not 0 <= sh_idx[-1] < g.h.shape[0]:  # the kernel reads them unchecked
+            raise ValueError(f"the shape plan locates points on step {int(sh_idx[-1])}, beyond this model's {g.h.shape[0]} steps "
+                             "(a plan of another grid: plan_points(model, s) on this model)")
         sh = np.empty((sh_idx.shape[0], 3))
         jacobian_and_sensitivities(
             gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, plan.idx, plan.off, self.mask,

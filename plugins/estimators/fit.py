@@ -339,7 +339,7 @@ class FitEstimator(AdaptingStart):
         the unknowns' prior rows over Γ0's free columns, θ and the unknowns (module doc)."""
         ncol = cols.size
         u = self.unknowns
-        free = slice(None) if nj == 12 else cols[:nj]  # Γ0's free columns (all 12 with two arms): a view, not a copy
+        free: slice | np.ndarray = slice(None) if nj == 12 else cols[:nj]  # Γ0's free columns (all 12 with two arms): a view, not a copy
         sc = np.ones(ncol)
         sc[:nj] = jac.scale[free]
         k3 = jac.J.shape[0]
