@@ -8,8 +8,8 @@ cable model, 3 markers, the given number of arms), then exercises what the contr
 - the Config dataclass: its defaults pass the declared ranges (:mod:`dloctl.validation`);
 - construction does no network I/O (socket connects are refused while it runs);
 - the group's Protocol, and the optional capabilities it declares (SimulatingRobot, AdaptingEstimator,
-  SensitivityJacobian: ``compute_with`` gives ``compute``'s Jacobian and the columns of directions whose
-  sensitivities are known without a model derivative);
+  SensitivityJacobian: ``compute_with`` gives ``compute``'s Jacobian, the columns of directions whose
+  sensitivities are known without a model derivative, and with ``shape`` the model's positions there);
 - ``stop()`` and ``close()`` are idempotent; a simulating robot's ``command`` keeps poses finite;
 - what the group returns has the documented shapes and is finite (a Frame of (n_c, 3) markers, a
   JacobianResult with J (3 n_c, 12), a finite Γ̂0 from ``initialize``).
@@ -45,7 +45,6 @@ from dloctl.contracts import (
     SimulatedWorld,
     SimulatingRobot,
     missing_members,
-    takes_shape,
 )
 from dloctl.errors import DloctlError
 from dloctl.validation import check_dataclass
@@ -277,17 +276,17 @@ def _check_sensitivities(jacobian: Any, ctx: PluginContext, gamma0: Any, res: Ja
     if (k is not None and not np.allclose(cols.J[:, 0], res.J[:, k], rtol=1e-9, atol=1e-12)) or np.any(cols.J[:, 1] != 0.0):
         problems.append("ParameterColumns.J is not the sensitivity of its directions (a direction along a free wrench "
                         "component must give J's column of it)")
-    if takes_shape(jacobian):  # the optional second set of points: the model's positions there
-        from dloctl.rod.ivp import positions_at
+    # the second set of points (the trace's whole rod): the model's positions there
+    from dloctl.rod.ivp import positions_at
 
-        at = plan_points(ctx.model, np.linspace(0.0, ctx.model.length, 7)[::-1].copy())
-        drawn = _try(problems, "compute_with(shape=...)", lambda: jacobian.compute_with(
-            ctx.model, gamma0, plan_points(ctx.model, ctx.marker_s), dirs, shape=at))
-        ref = positions_at(ctx.model, gamma0, at)[0]
-        pts = drawn.shape_points if isinstance(drawn, JacobianResult) else None
-        if drawn is not None and not (pts is not None and np.shape(pts) == ref.shape and np.allclose(pts, ref, rtol=1e-9, atol=1e-12)):
-            problems.append("compute_with(shape=plan) must give JacobianResult.shape_points, the model's positions at the "
-                            f"plan's points ({ref.shape}, in the plan's order), got {None if pts is None else np.shape(pts)}")
+    at = plan_points(ctx.model, np.linspace(0.0, ctx.model.length, 7)[::-1].copy())
+    drawn = _try(problems, "compute_with(shape=...)", lambda: jacobian.compute_with(
+        ctx.model, gamma0, plan_points(ctx.model, ctx.marker_s), dirs, shape=at))
+    ref = positions_at(ctx.model, gamma0, at)[0]
+    pts = drawn.shape_points if isinstance(drawn, JacobianResult) else None
+    if drawn is not None and not (pts is not None and np.shape(pts) == ref.shape and np.allclose(pts, ref, rtol=1e-9, atol=1e-12)):
+        problems.append("compute_with(shape=plan) must give JacobianResult.shape_points, the model's positions at the "
+                        f"plan's points ({ref.shape}, in the plan's order), got {None if pts is None else np.shape(pts)}")
 
 
 def format_report(group: str, name: str, problems: list[str]) -> str:

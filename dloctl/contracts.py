@@ -16,7 +16,6 @@ R (3, 3) local-to-world); a twist is (v (3,) [m/s], ω (3,) [rad/s]) in the worl
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 
@@ -45,7 +44,6 @@ __all__ = [
     "ParameterColumns",
     "SensitivityEstimator",
     "SensitivityJacobian",
-    "takes_shape",
     "Robot",
     "AdaptingEstimator",
     "SimulatedWorld",
@@ -342,21 +340,9 @@ class SensitivityJacobian(Jacobian, Protocol):
                      shape: PointPlan | None = None) -> JacobianResult:
         """:meth:`Jacobian.compute`, with ``parameters`` the sensitivities to ``directions``; with ``shape``
         also ``shape_points``, the model's positions at its points (:func:`dloctl.rod.ivp.positions_at`'s
-        numbers: the loop draws the whole rod from them instead of integrating once more)."""
+        numbers: the loop draws the whole rod from them instead of integrating once more). The loop always
+        passes ``shape`` (None outside a shape step)."""
         ...
-
-
-def takes_shape(jacobian: Any) -> bool:
-    """Whether ``jacobian`` is a :class:`SensitivityJacobian` whose ``compute_with`` names a ``shape``
-    parameter (an implementation of the four-argument form still is one: the loop then integrates the
-    shape itself; a ``**kwargs`` wrapper is not taken to accept it, as it may forward to one)."""
-    if not isinstance(jacobian, SensitivityJacobian):
-        return False
-    try:
-        params = inspect.signature(jacobian.compute_with).parameters
-    except (TypeError, ValueError):  # no signature to read (a builtin, a C extension): do not pass it
-        return False
-    return "shape" in params
 
 
 @runtime_checkable

@@ -266,7 +266,7 @@ def _run_locked(cfg: Any, run_dir: Path, extra_sinks: list[Any] | None = None) -
         cfg.run_dir = str(run_dir)
         parts.writer = _ending_run_writer(run_dir)
         try:
-            rc = _build(cfg, run_dir, parts, extra_sinks or [])
+            rc = _build(cfg, run_dir, parts, extra_sinks)
         except DloctlError as err:
             return _set_up_failed(err, parts.writer, signals0)
         summary = _run_trial(rc, cfg, run_dir, parts, signals0)
@@ -313,7 +313,7 @@ def _build(cfg: Any, run_dir: Path, parts: _RunParts, extra_sinks: list[Any] | N
     from dloctl.loop.runner import build_trial
 
     rc: RunConfig = OmegaConf.to_object(cfg)  # type: ignore[assignment]  # schema is RunConfig
-    sinks: list[Any] = [parts.writer, *(extra_sinks or [])]
+    sinks: list[Any] = [parts.writer, *(extra_sinks or ())]
     if rc.ui == "console":
         sinks.append(ConsoleSink())
     elif rc.ui not in ("tui", "none"):

@@ -329,12 +329,18 @@ def test_the_kept_records_read_as_the_trace_reads_back() -> None:
     lists too) into None, as reading the trace back does; finite values are kept as they are; a freeze
     of an in-process caller's own survives a replay (only the replay's own is undone)."""
     import gc
+    import math
 
-    from dloctl.commands.bag import _nulls, replay_main
+    from dloctl.commands.bag import ReplayedRecords, replay_main
+    from dloctl.loop.records import from_row
 
     nan, inf = float("nan"), float("inf")
-    assert _nulls([1.5, nan, -inf, [inf, 0.0, [nan, -2.0]], 3]) == [1.5, None, None, [None, 0.0, [None, -2.0]], 3]
-    assert _nulls([]) == []
+    kept = ReplayedRecords()
+    kept.on_iteration(from_row({"iteration": 3, "cosine": nan, "gamma_hat": [1.5, nan, -inf], "gamma_next": [],
+                                "commands": [[inf, 0.0, -2.0], [nan, 1.0, 3.0]]}, partial=True))
+    (r,) = kept.as_read()
+    assert (r.iteration, r.gamma_hat, r.gamma_next, r.commands) == (3, [1.5, None, None], [], [[None, 0.0, -2.0], [None, 1.0, 3.0]])
+    assert math.isnan(r.cosine)  # a float field: null reads back as NaN
     gc.freeze()
     try:
         before = gc.get_freeze_count()

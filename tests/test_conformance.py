@@ -108,8 +108,8 @@ def test_a_sensitivity_jacobian_whose_columns_are_not_the_sensitivities_is_repor
     from dloctl.control.analytic import AnalyticJacobian
 
     class Swapped(AnalyticJacobian):
-        def compute_with(self, model: Any, gamma0: Any, plan: Any, directions: Any) -> Any:
-            res = super().compute_with(model, gamma0, plan, directions)
+        def compute_with(self, model: Any, gamma0: Any, plan: Any, directions: Any, shape: Any = None) -> Any:
+            res = super().compute_with(model, gamma0, plan, directions, shape)
             p = res.parameters
             return dataclasses.replace(res, parameters=ParameterColumns(p.directions, p.J[:, ::-1].copy(), p.J_end, p.plan))
 
@@ -120,10 +120,9 @@ def test_a_sensitivity_jacobian_whose_columns_are_not_the_sensitivities_is_repor
 
 
 def test_a_sensitivity_jacobian_whose_shape_points_are_wrong_is_reported(monkeypatch: pytest.MonkeyPatch) -> None:
-    """compute_with's optional ``shape``: the analytic Jacobian's points are positions_at's (conformant,
-    above); a plugin that takes ``shape`` and returns other points is reported; one with the four-argument
-    form (Swapped, above) is not asked for them."""
-    from dloctl.contracts import takes_shape
+    """compute_with's ``shape``: the analytic Jacobian's points are positions_at's (conformant, above); a
+    plugin that returns other points is reported, and so is one whose compute_with does not take ``shape``
+    (the loop passes it every cycle)."""
     from dloctl.control.analytic import AnalyticJacobian
 
     class Off(AnalyticJacobian):
@@ -137,17 +136,16 @@ def test_a_sensitivity_jacobian_whose_shape_points_are_wrong_is_reported(monkeyp
         def compute_with(self, model: Any, gamma0: Any, plan: Any, directions: Any) -> Any:
             return super().compute_with(model, gamma0, plan, directions)
 
-    assert takes_shape(AnalyticJacobian(AnalyticJacobian.Config())) and not takes_shape(Four(Four.Config()))
-    assert not takes_shape(object())
     monkeypatch.setattr(registry, "load_class", lambda group, name: Off)
     problems = conformance.check_plugin("jacobian", "off")
     assert len(problems) == 1 and problems[0].startswith("compute_with(shape=plan) must give JacobianResult.shape_points"), problems
     monkeypatch.setattr(registry, "load_class", lambda group, name: Four)
-    assert conformance.check_plugin("jacobian", "four") == []
+    problems = conformance.check_plugin("jacobian", "four")
+    assert len(problems) == 1 and problems[0].startswith("compute_with(shape=...): TypeError"), problems
 
 
-def test_a_four_argument_sensitivity_jacobian_runs_the_same_trial(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """A SensitivityJacobian written before ``shape`` existed (compute_with with four arguments) still
+def test_a_sensitivity_jacobian_that_draws_no_shape_runs_the_same_trial(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """A SensitivityJacobian that leaves ``shape_points`` None (it takes ``shape`` but draws nothing) still
     carries the fit's columns, and the loop integrates the trace's whole rod itself: the same trace rows as
     the analytic Jacobian drawing it in its own pass, bit for bit (the rows without wall-clock fields)."""
     import json
@@ -158,9 +156,9 @@ def test_a_four_argument_sensitivity_jacobian_runs_the_same_trial(monkeypatch: p
 
     calls = []
 
-    class Four(AnalyticJacobian):
-        def compute_with(self, model: Any, gamma0: Any, plan: Any, directions: Any) -> Any:
-            calls.append(1)
+    class NoShape(AnalyticJacobian):
+        def compute_with(self, model: Any, gamma0: Any, plan: Any, directions: Any, shape: Any = None) -> Any:
+            calls.append(shape is not None)
             return super().compute_with(model, gamma0, plan, directions)
 
     def rows(d: Path) -> list[dict[str, Any]]:
@@ -170,10 +168,10 @@ def test_a_four_argument_sensitivity_jacobian_runs_the_same_trial(monkeypatch: p
     ov = ("object=steel_cable", "seed=2", "task.max_iterations=40", "record=none")
     run_trial(tmp_path / "analytic", *ov)
     original = registry.load_class
-    monkeypatch.setattr(registry, "load_class", lambda group, name: Four if (group, name) == ("jacobian", "analytic") else original(group, name))
-    run_trial(tmp_path / "four", *ov)
-    assert len(calls) >= 39  # every cycle's Jacobian carried the columns
-    a, b = rows(tmp_path / "analytic"), rows(tmp_path / "four")
+    monkeypatch.setattr(registry, "load_class", lambda group, name: NoShape if (group, name) == ("jacobian", "analytic") else original(group, name))
+    run_trial(tmp_path / "no_shape", *ov)
+    assert len(calls) >= 39 and sum(calls) >= 39  # every cycle's Jacobian carried the columns and was asked for the shape
+    a, b = rows(tmp_path / "analytic"), rows(tmp_path / "no_shape")
     assert len(a) == 40 and a == b
 
 

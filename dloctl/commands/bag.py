@@ -304,20 +304,14 @@ def compare(recorded: list[IterationRecord], replayed: list[IterationRecord]) ->
     return out, total
 
 
-def _nulls(values: list[Any]) -> list[Any]:
-    """``values`` (a list of floats, or of such lists) with NaN and ±inf as None, as they read back from a
-    trace row (the run writer writes every non-finite number as null)."""
-    return [_nulls(v) if isinstance(v, list) else (None if isinstance(v, float) and not math.isfinite(v) else v) for v in values]
-
-
 class ReplayedRecords:
     """A sink keeping what the comparison reads of the replayed trial's records (after the run writer,
     which wrote each whole to trace.jsonl), so the comparison need not read the trace back (~0.5 s for a
     minute at 100 Hz). Only those fields are kept: the whole records of a long replay would hold tens of
     thousands of lists that Python's cyclic collector walks again and again while the loop runs.
     :meth:`as_read` gives them as :func:`~dloctl.loop.runfiles.trace_records` of that file would: the
-    compared fields' non-finite numbers as the JSON null that reads back as None (floats round-trip
-    exactly)."""
+    compared fields' non-finite numbers as the JSON null that reads back as None (:func:`_finite_json`;
+    floats round-trip exactly)."""
 
     def __init__(self) -> None:
         self.kept: list[dict[str, Any]] = []
@@ -335,7 +329,7 @@ class ReplayedRecords:
     def as_read(self) -> list[IterationRecord]:
         from dloctl.loop.records import from_row
 
-        return [from_row({**row, **{k: _nulls(row[k]) for k in _COMPARED}}, partial=True) for row in self.kept]
+        return [from_row({**row, **{k: _finite_json(row[k]) for k in _COMPARED}}, partial=True) for row in self.kept]
 
 
 def _finite_json(obj: Any) -> Any:
@@ -348,12 +342,9 @@ def _finite_json(obj: Any) -> Any:
     return obj
 
 
-_FROZE: list[bool] = []  # set by _without_collector when it froze, read (and cleared) by replay_main
-
-
 def _without_collector(load: Callable[[], _T]) -> _T:
     """``load()`` with Python's cyclic collector paused, then everything that exists frozen out of its
-    reach (``gc.freeze``) unless a caller froze already: a recording's parsed rows are a large graph of
+    reach (``gc.freeze``) unless a caller froze already (then its freeze is left as it is): a recording's parsed rows are a large graph of
     dicts and lists, kept for the comparison, that the collector would otherwise walk again and again
     while they are read and while the replayed loop runs (measured: ~1.5 s of a minute's replay).
     Whatever cyclic garbage exists then stays until :func:`replay_main` unfreezes at its end."""
@@ -366,9 +357,8 @@ def _without_collector(load: Callable[[], _T]) -> _T:
     finally:
         if was:
             gc.enable()
-        if gc.get_freeze_count() == 0:  # an in-process caller's own freeze is left as it is
+        if gc.get_freeze_count() == 0:
             gc.freeze()
-            _FROZE.append(True)
 
 
 def replay_main(args: list[str]) -> int:
@@ -378,11 +368,11 @@ def replay_main(args: list[str]) -> int:
     left alone."""
     import gc
 
+    ours = gc.get_freeze_count() == 0  # then whatever is frozen at the end was frozen here
     try:
         return _replay(args)
     finally:
-        if _FROZE:
-            _FROZE.clear()
+        if ours:
             gc.unfreeze()
 
 

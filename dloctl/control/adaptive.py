@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from dloctl.contracts import JacobianResult, ParameterDirections, PluginContext, Pose, SensitivityJacobian, takes_shape
+from dloctl.contracts import JacobianResult, ParameterDirections, PluginContext, Pose, SensitivityJacobian
 from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
 from dloctl.control.jacobians import FDConfig, FDJacobian, FDMaskedConfig, FDMaskedJacobian
 from dloctl.control.law import end_map_inverse, end_rows
@@ -216,7 +216,6 @@ class AdaptiveJacobian:
         else:
             inner = FDMaskedJacobian(FDMaskedConfig(fixed=fixed or ["p0", "R0"]), context)
         self.inner = inner
-        self._inner_draws = takes_shape(inner)  # its compute_with takes the shape's points
         self.mask = np.asarray(inner.mask, dtype=bool).copy()
         self.arms = context.arms if context is not None else 2
         self.length = float(context.model.length) if context is not None else 1.0
@@ -237,13 +236,9 @@ class AdaptiveJacobian:
         Jacobian's pass (an inner Jacobian that cannot carry them leaves ``parameters`` and ``shape_points``
         None: the estimator computes its own columns, the loop its own shape)."""
         inner = self.inner
-        if not isinstance(inner, SensitivityJacobian):
-            res = inner.compute(model, gamma0, plan)
-        elif shape is not None and self._inner_draws:
-            res = inner.compute_with(model, gamma0, plan, directions, shape=shape)
-        else:
-            res = inner.compute_with(model, gamma0, plan, directions)
-        return self._corrected(res)
+        if isinstance(inner, SensitivityJacobian):
+            return self._corrected(inner.compute_with(model, gamma0, plan, directions, shape=shape))
+        return self._corrected(inner.compute(model, gamma0, plan))
 
     def _corrected(self, res: JacobianResult) -> JacobianResult:
         """The inner Jacobian's result with the learned correction and the trust factor."""

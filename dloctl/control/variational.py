@@ -493,9 +493,11 @@ def jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, 
     parameters' with their forcing) from the same stage constants. Every output is the two kernels'
     to the last bit (the forward pass is the IVP kernel's, and each direction's tangent its own
     arithmetic in the same compiled functions; tests/test_fit_unknowns.py checks it). Arguments: those of
-    the two kernels (``pts``, ``pe``, ``Re`` written once), and a second set of points located like the
-    control points (``sh_idx``, ``sh_off`` (k2,), sorted) whose positions alone go to ``sh_pts`` (k2, 3)
-    (the model's shape for the trace; the IVP kernel's numbers to the last bit; k2 = 0: none)."""
+    the two kernels (``pts``, ``pe``, ``Re`` written once), and a second set of points
+    (``sh_idx``, ``sh_off`` (k2,), sorted, every step index below the grid's number of steps, as
+    ``RodGrid.locate`` gives them: s = L is a full partial step from the last node) whose positions alone
+    go to ``sh_pts`` (k2, 3) (the model's shape for the trace; the IVP kernel's numbers to the last bit;
+    k2 = 0: none)."""
     nd = 0
     cols = np.empty(9, dtype=np.int64)
     for c in range(3, 12):
@@ -564,9 +566,6 @@ def jacobian_and_sensitivities(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, 
         _point_rows(J, jp, T, cols, nd, mask)
         _param_rows(Jp, jp, P, npar)
         jp += 1
-    while js < nsh:
-        sh_pts[js, 0], sh_pts[js, 1], sh_pts[js, 2] = a0, a1, a2
-        js += 1
     _store_end(a0, a1, a2, R, pe, Re)
     for c in range(3):
         if mask[c]:

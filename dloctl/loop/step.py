@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from dloctl.config import ControllerConfig, ServoLaw
-from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose, SensitivityEstimator, SensitivityJacobian, takes_shape
+from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose, SensitivityEstimator, SensitivityJacobian
 from dloctl.control.adaptive import gripper_map
 from dloctl.control.fold import fold_margin
 from dloctl.control.law import LawStep, end_rows, null_space_step, shape_step
@@ -61,7 +61,6 @@ class ShapeStep:
         # an estimator that reads model-parameter columns at its estimate, and a Jacobian whose pass can
         # carry them (the fit's exact columns with the analytic Jacobian): one pass for both
         self._carries = isinstance(estimator, SensitivityEstimator) and isinstance(jacobian, SensitivityJacobian)
-        self._draws = self._carries and takes_shape(jacobian)  # ... and the trace's whole rod (compute_with's shape)
 
     def plans_for(self, model: Any) -> tuple[Any, Any]:
         """The control-point and drawing plans for ``model``, cached per grid layout: the configured
@@ -247,9 +246,7 @@ class ShapeStep:
         if self._carries:
             directions = self.estimator.parameter_directions(model, gamma_hat)
             if directions is not None:
-                if self._draws and shape_plan is not None:
-                    return self.jacobian.compute_with(model, gamma_hat, plan, directions, shape=shape_plan)
-                return self.jacobian.compute_with(model, gamma_hat, plan, directions)
+                return self.jacobian.compute_with(model, gamma_hat, plan, directions, shape=shape_plan)
         return self.jacobian.compute(model, gamma_hat, plan)
 
     def _estimate(self, st: LoopState, frame: Frame, grippers: list[Pose], eps: np.ndarray) -> tuple[Gamma0, Any]:
