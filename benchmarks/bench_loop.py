@@ -111,7 +111,8 @@ COUNTED = (
     ("jacobian", "dloctl.control.analytic", "variational_jacobian"),
     ("jacobian_with_columns", "dloctl.control.analytic", "jacobian_and_sensitivities"),  # the Jacobian carrying the fit's directions
     ("columns", "dloctl.estimation.stiffness", "parameter_sensitivities"),  # the fit's own pass for its columns
-    ("jacobian_end_block", "dloctl.control.analytic", "end_block_margins"),  # the fold guard's batches of end blocks
+    ("jacobian_end_block", "dloctl.control.analytic", "end_block_margins"),  # the fold guard's batches of end blocks (other paths)
+    ("guard_end_pass", "dloctl.control.analytic", "fold_gradient"),  # the fold guard's gradient: one end pass
     ("model_copy", "dloctl.rod.model", "RodModel._derived"),
 )
 
@@ -119,7 +120,8 @@ COUNTED = (
 def count_calls(fn: Callable[[], Any], reps: int) -> dict[str, float]:
     """Calls per ``fn()`` of each :data:`COUNTED` function over ``reps`` calls; ``jacobian`` counts
     whole Jacobians (``jacobian_with_columns`` those carrying the fit's directions, ``columns`` the fit's
-    own passes), ``jacobian_end_block`` the fold guard's end blocks (no control points)."""
+    own passes), ``jacobian_end_block`` the fold guard's end blocks for differences of h (no control points),
+    ``guard_end_pass`` its exact gradient's one end pass."""
     import importlib
 
     counts = dict.fromkeys([k for k, _, _ in COUNTED], 0)
@@ -580,8 +582,8 @@ def bench_guard(sc: Scene, reps: int) -> list[Row]:
     assert ascent.apply(law.step, jac, sc.model, gh, sc.plan).margin < 10.0  # the zones really contain h
     stages: list[tuple[str, Callable[[], Any]]] = [
         ("fold margin (6x6 SVD, every cycle)", lambda: fold_margin(jac, sc.model.length)),
-        ("fold guard: ascent zone (4 end blocks)", lambda: ascent.apply(law.step, jac, sc.model, gh, sc.plan)),
-        ("fold guard: barrier zone (9 end blocks)", lambda: barrier.apply(law.step, jac, sc.model, gh, sc.plan)),
+        ("fold guard: ascent zone (one end pass)", lambda: ascent.apply(law.step, jac, sc.model, gh, sc.plan)),
+        ("fold guard: barrier zone (one end pass)", lambda: barrier.apply(law.step, jac, sc.model, gh, sc.plan)),
     ]
     return [Row("stage", sc.name, f"{name}, {sc.plan.idx.shape[0]} points", measure(fn, reps)) for name, fn in stages]
 

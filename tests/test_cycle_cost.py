@@ -94,12 +94,13 @@ def guards(zone: float, ascent_zone: float, fixed: list[str] | None = None) -> t
 
 @pytest.mark.parametrize("fixed", [[], ["R0.x"], ["R0.z"], ["p0.z"]])  # (a hole in n0, m0 makes h 0: nothing to guard)
 @pytest.mark.parametrize(("zone", "ascent_zone"), [(10.0, 10.0), (0.0, 10.0), (10.0, 0.0)])
-def test_exact_guard_equals_the_general_guard(near_fold: tuple[RodModel, Gamma0, PointPlan], zone: float, ascent_zone: float,
-                                              fixed: list[str]) -> None:
-    """Barrier (full gradient), ascent alone (null space + the step's direction, which mix p0, rotation
-    and wrench components) and barrier alone, with masks with holes: the corrected step, margin and
-    verdicts of the exact shortcut (one compiled pass over the perturbed end blocks, the margin at Γ0 taken
-    from the loop's Jacobian) are the general path's, bit for bit."""
+def test_exact_guard_against_the_general_guard(near_fold: tuple[RodModel, Gamma0, PointPlan], zone: float, ascent_zone: float,
+                                               fixed: list[str]) -> None:
+    """Barrier (full gradient), ascent alone and barrier alone, with masks with holes. The exact guard's
+    differences of h (one compiled pass over the perturbed end blocks, the margin at Γ0 from the loop's
+    Jacobian) are the general path's bit for bit; its gradient from one end pass (fold.py, "Gradient"),
+    which apply() uses, agrees with them to the differences' own truncation error (~1e-5 relative), and
+    so do the corrected steps, with the same margin and verdicts."""
     model, gamma, plan = near_fold
     fast, slow = guards(zone, ascent_zone, fixed)
     jac = AnalyticJacobian(AnalyticConfig(fixed=fixed)).compute(model, gamma, plan)
@@ -107,13 +108,17 @@ def test_exact_guard_equals_the_general_guard(near_fold: tuple[RodModel, Gamma0,
     assert np.array_equal(fast.gradient(model, gamma, plan, jac.scale), grad)
     h = fold_margin(jac, model.length)
     assert np.array_equal(fast.gradient(model, gamma, plan, jac.scale, h), grad)  # the margin at Γ0 from the loop's Jacobian
+    one_pass = fast.gradient(model, gamma, plan, jac.scale, h, jac.J_end)
+    assert not np.array_equal(one_pass, grad)  # really the other method
+    assert np.abs(one_pass - grad).max() < 1e-4 * np.abs(grad).max()
+    assert np.array_equal(one_pass == 0.0, grad == 0.0)  # the same fixed (and p0) columns
     rng = np.random.default_rng(3)
     acted = []
     for i in range(6):  # random steps, and steps down the margin's gradient (which the barrier must bend)
         # a step down the gradient by twice the margin: the barrier's condition needs it bent
         step = (1e-3 * rng.normal(size=12) if i % 2 else -2.0 * h / float(grad @ grad) * grad) * jac.scale
         a, b = fast.apply(step, jac, model, gamma, plan), slow.apply(step, jac, model, gamma, plan)
-        assert np.array_equal(a.step, b.step)
+        assert np.allclose(a.step / jac.scale, b.step / jac.scale, rtol=1e-3, atol=1e-3 * np.abs(b.step / jac.scale).max())
         assert (a.margin, a.active, a.barrier) == (b.margin, b.active, b.barrier)
         acted.append(a.active)
     assert any(acted)  # the zones contain h: the guard really acted

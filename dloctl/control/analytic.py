@@ -21,6 +21,7 @@ from dloctl.control.variational import (
     NO_POINTS_IDX,
     NO_POINTS_OFF,
     end_block_margins,
+    fold_gradient,
     jacobian_and_sensitivities,
     variational_jacobian,
 )
@@ -128,9 +129,20 @@ class AnalyticJacobian:
         end_block_margins(p0, R0s, n0s, m0s, g.h, g.packed, self.mask & _WRENCH_COLUMNS, self._scales(model), model.length, out)
         return out
 
+    def fold_gradient(self, model: RodModel, gamma0: Gamma0, J_end: np.ndarray, scale: np.ndarray, rel_step: float) -> np.ndarray:
+        """(12,) ∂h/∂z of the fold margin over the coordinates z = Γ0 / ``scale`` (zero on fixed columns) from
+        :meth:`compute`'s ``J_end`` at ``gamma0`` and one compiled end pass at Γ0 + ``rel_step`` w
+        (dloctl.control.fold, "Gradient")."""
+        g, out = model.grid, np.empty(12)
+        fold_gradient(gamma0.p0, gamma0.R0, gamma0.n0, gamma0.m0, g.h, g.packed, self.mask, np.ascontiguousarray(J_end, dtype=float),
+                      np.ascontiguousarray(scale, dtype=float), model.length, float(rel_step), out)
+        return out
+
     def warm_end_margins(self) -> None:
-        """Compile (or load) :meth:`end_margins`' kernel now, not in a real-time cycle: an empty batch (the
-        kernel's argument types; it reads nothing)."""
+        """Compile (or load) :meth:`end_margins`' and :meth:`fold_gradient`'s kernels now, not in a real-time
+        cycle: an empty batch and an empty grid (the kernels' argument types; they read nothing)."""
         e2, e3 = np.empty((0, 0)), np.empty((0, 3))
         end_block_margins(np.zeros(3), np.empty((0, 3, 3)), e3, e3, np.empty(0), e2, self.mask & _WRENCH_COLUMNS,
                           np.ones(12), 1.0, np.empty(0))
+        fold_gradient(np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), np.empty(0), e2, self.mask, np.zeros((6, 12)), np.ones(12), 1.0,
+                      1e-5, np.empty(12))

@@ -6,9 +6,8 @@ Rucker 2017) — becomes singular there, and a real object pushed across snaps t
 one the target is not on. The margin is h = σ_min of Y scaled to dimensionless units (positions / L,
 forces EI/L², moments EI/L); it is free, since the Jacobian already carries Y in ``J_end``.
 
-When h falls below ``zone``, the guard differentiates h along every free Γ0 direction (forward
-differences of exact Jacobians: 13 analytic Jacobians for a bi-arm rod) and imposes the discrete
-control-barrier condition
+When h falls below ``zone``, the guard differentiates h along every free Γ0 direction (below, "Gradient")
+and imposes the discrete control-barrier condition
     ∇h · Δz ≥ -rate · (h - floor)          (Δz: the step in scaled coordinates)
 by the change of the step that changes the markers' predicted motion least: the solution of
     min ‖J (Δz - Δz_nom)‖² + λ‖Δz - Δz_nom‖²   s.t. the condition,
@@ -22,11 +21,25 @@ the step (a deadlock the loop resolves by releasing the guard, and the object sn
 marker to first order. The guard adds the component along N Nᵀ∇h that makes the margin change by at
 least ``ascent_rate`` (ascent_zone - h) per cycle (rate 0: the margin does not fall), no larger than
 ``ascent_cap`` times the nominal step (by default as large as the step at most, and it vanishes with
-the step at the target). It needs only the derivatives of h along N and along the nominal step: 5
-analytic Jacobians (inside the barrier's zone it reuses the full gradient). Without redundancy (one arm
-and three markers: 6 free coordinates for 9 marker rows) there is no null space and no ascent.
+the step at the target). It needs the derivatives of h along N and along the nominal step. Without
+redundancy (one arm and three markers: 6 free coordinates for 9 marker rows) there is no null space and
+no ascent.
 Measured on the rubber-band battery (biarm35, 2x stiffness error): 31 -> 35 of 35 converged; the four
 trials the barrier alone let snap now converge without a snap.
+
+Gradient. With the exact (analytic) Jacobian the whole gradient costs one more end-pose pass. h = uᵀ Y_s v
+with (u, v) the singular vectors of the scaled block Y_s = D_o Y D_i (D_i the (n0, m0) column scales,
+D_o = diag(1/L, 1/L, 1/L, 1, 1, 1)), so for a simple σ_min ∂h/∂x_k = uᵀ D_o ∂_k E_w, where E_w = Y w is the
+end pose's derivative along the wrench direction w = D_i v. The mixed partials of the end position
+commute on the chart Γ0.perturbed (R0 → exp(δθ) R0, p0, n0, m0 additive: the same chart at every base
+point), ∂_k P_w = ∂_w P_k; the rotation rows are world-frame increments ω_a = (∂_a R(L) R(L)ᵀ)^∨, for
+which ∂_k ω_w = ∂_w ω_k + ω_k × ω_w (from ∂_a Rᵀ = -Rᵀ [ω_a]×: the bracket of the two increments). ∂_w of
+every column k is one forward difference of J_end along w (step ``rel_step`` in scaled units, as the
+margins' differences below): J_end at Γ0 is the loop's own, so the gradient needs J_end at Γ0 + ε w alone
+(:meth:`AnalyticJacobian.fold_gradient`, compiled), against one end block per free direction (9 for a
+bi-arm rod) for forward differences of h. Both are first-order accurate in ε; they agree to ~1e-5 relative away from
+a double σ_min (tests/test_fold_guard.py against those differences and against central differences of
+h). Other Jacobians (``fd``, a wrapper) take forward differences of h from their own J_end.
 """
 
 from __future__ import annotations
@@ -92,9 +105,14 @@ class FoldGuard:
             self._exact.warm_end_margins()
         self.activations = 0
 
-    def gradient(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, h0: float | None = None) -> np.ndarray:
-        """(12,) ∂h/∂z over the free scaled coordinates z = Γ0 / scale (zeros on fixed columns); ``h0``:
-        :meth:`directional`'s."""
+    def gradient(self, model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, h0: float | None = None,
+                 J_end: np.ndarray | None = None) -> np.ndarray:
+        """(12,) ∂h/∂z over the free scaled coordinates z = Γ0 / scale (zeros on fixed columns). With the exact
+        Jacobian and ``J_end``, the exact Jacobian's J_end at ``gamma``: from one more end pass (module doc,
+        "Gradient"); otherwise forward differences of h along each free direction (:meth:`directional`,
+        ``h0`` its)."""
+        if J_end is not None and self._exact is not None:
+            return self._pass_gradient(model, gamma, J_end, scale)
         grad = np.zeros(12)
         cols = np.flatnonzero(self.mask)
         grad[cols] = self.directional(model, gamma, plan, scale, np.eye(12)[:, cols], h0)
@@ -119,6 +137,15 @@ class FoldGuard:
         for i in range(dirs.shape[1]):
             out[i] = (margin(gamma.perturbed(self.rel_step * dirs[:, i] * scale)) - h0) / self.rel_step
         return out
+
+    def _pass_gradient(self, model: RodModel, gamma: Gamma0, J_end: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        """:meth:`gradient` from ``J_end`` at ``gamma`` and the exact Jacobian's J_end at Γ0 + ε w, compiled
+        (:func:`dloctl.control.variational.fold_gradient`; module doc, "Gradient")."""
+        exact = self._exact
+        assert exact is not None
+        grad = exact.fold_gradient(model, gamma, J_end, scale, self.rel_step)
+        grad[~self.mask] = 0.0
+        return grad
 
     def _exact_directional(self, model: RodModel, gamma: Gamma0, scale: np.ndarray, dirs: np.ndarray, h0: float | None = None) -> np.ndarray:
         """:meth:`directional` with the exact Jacobian: the margins at Γ0 and at each perturbed Γ0 in one
@@ -159,13 +186,15 @@ class FoldGuard:
         dz = step / scale
         cols = np.flatnonzero(self.mask)
         Js = jac.J[:, cols] * scale[cols]
-        # inside the barrier's zone the full gradient is needed anyway; the ascent alone needs only
-        # the derivatives along the null space and the nominal step
+        # inside the barrier's zone the full gradient is needed anyway; the ascent alone needs only the
+        # derivatives along the null space and the nominal step (by differences of h: other Jacobians)
         # the exact margins' pass at Γ̂0 would give h again, to the last bit (tests/test_cycle_cost.py): skipped
         h0 = h if self._exact is not None else None
-        g = self.gradient(model, gamma, plan, scale, h0) if h < self.zone else None
+        # the exact Jacobian's whole gradient costs one end pass: the ascent takes it too (if it has a step to bend)
+        Je = jac.J_end if self._exact is not None else None
+        g = self.gradient(model, gamma, plan, scale, h0, Je) if h < self.zone or (Je is not None and h < self.ascent_zone and dz.any()) else None
         active = h < self.ascent_zone and self._ascend(dz, h, Js, cols, g, model, gamma, plan, scale, h0)
-        if g is None:
+        if g is None or h >= self.zone:  # (the exact path's gradient may be the ascent's alone)
             return GuardResult(dz * scale, h, active)
         need = -self.rate * (h - self.floor) - float(g @ dz)
         if need <= 0.0 or not np.any(g):

@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 __all__ = [
-    "damped_pinv", "force_moment_sigmas", "damped_pinv_into", "singular_values_into", "normal_solve_into",
+    "damped_pinv", "force_moment_sigmas", "damped_pinv_into", "singular_values_into", "smallest_singular_pair", "normal_solve_into",
     "CHOLESKY_COND_LIMIT",
 ]
 
@@ -89,6 +89,59 @@ def singular_values_into(B: np.ndarray, out: np.ndarray) -> None:
             s += B[r, j] * B[r, j]
         out[j] = math.sqrt(s)
     out[:] = np.sort(out)[::-1]
+
+
+@njit(cache=True)
+def smallest_singular_pair(A: np.ndarray, u: np.ndarray, v: np.ndarray) -> float:
+    """σ_min of ``A`` (m, n), m >= n, and its singular vectors into ``u`` (m,) and ``v`` (n,), A v = σ u (one-
+    sided Jacobi as :func:`singular_values_into`, on a copy, accumulating V; u = 0 when σ = 0)."""
+    m, n = A.shape
+    B = A.copy()
+    V = np.eye(n)
+    tol = m * 2.220446049250313e-16
+    for _ in range(_JACOBI_SWEEPS):
+        rotated = False
+        for i in range(n - 1):
+            for j in range(i + 1, n):
+                a = 0.0
+                b = 0.0
+                c = 0.0
+                for r in range(m):
+                    a += B[r, i] * B[r, i]
+                    b += B[r, j] * B[r, j]
+                    c += B[r, i] * B[r, j]
+                if abs(c) <= tol * math.sqrt(a * b):
+                    continue
+                rotated = True
+                zeta = (b - a) / (2.0 * c)
+                t = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                cs = 1.0 / math.sqrt(1.0 + t * t)
+                sn = cs * t
+                for r in range(m):
+                    x = B[r, i]
+                    y = B[r, j]
+                    B[r, i] = cs * x - sn * y
+                    B[r, j] = sn * x + cs * y
+                for r in range(n):
+                    x = V[r, i]
+                    y = V[r, j]
+                    V[r, i] = cs * x - sn * y
+                    V[r, j] = sn * x + cs * y
+        if not rotated:
+            break
+    best, sig = 0, math.inf
+    for j in range(n):
+        s = 0.0
+        for r in range(m):
+            s += B[r, j] * B[r, j]
+        s = math.sqrt(s)
+        if s < sig:
+            best, sig = j, s
+    for r in range(n):
+        v[r] = V[r, best]
+    for r in range(m):
+        u[r] = B[r, best] / sig if sig > 0.0 else 0.0
+    return sig
 
 
 @njit(cache=True)

@@ -28,7 +28,7 @@ from numba import njit
 
 # The forward pass must be the IVP kernel's to the last bit (so points and end pose equal
 # kernels.integrate_points'); these helpers are shared rather than copied. tests check bit-equality.
-from dloctl.control.linalg import singular_values_into
+from dloctl.control.linalg import singular_values_into, smallest_singular_pair
 from dloctl.rod.kernels import _dexpinv, _mul, _rhs
 
 __all__ = ["variational_jacobian", "end_margin", "end_block_margins", "parameter_sensitivities", "jacobian_and_sensitivities"]
@@ -454,6 +454,65 @@ def end_block_margins(p0, R0s, n0s, m0s, h, par, mask, scale, length, out):
     for i in range(R0s.shape[0]):
         variational_jacobian(p0, R0s[i], n0s[i], m0s[i], h, par, no_idx, no_off, mask, no_rows, Je, no_pts, pe, Re)
         out[i] = end_margin(Je, scale, length)
+
+
+@njit(cache=True)
+def end_jacobian(p0, R0, n0, m0, h, par, mask, Je):
+    """J_end (6, 12) of :func:`variational_jacobian` at one initial value, without control points, into
+    ``Je``: the whole Jacobian's J_end to the last bit (the control points are side steps off the grid's
+    integration). The fold guard's second pass (dloctl.control.fold, "Gradient")."""
+    pe = np.empty(3)
+    Re = np.empty((3, 3))
+    variational_jacobian(p0, R0, n0, m0, h, par, np.empty(0, dtype=np.int64), np.empty(0), mask, np.empty((0, 12)), Je,
+                         np.empty((0, 3)), pe, Re)
+
+
+@njit(cache=True)
+def fold_gradient(p0, R0, n0, m0, h, par, mask, Je, scale, length, rel_step, out):
+    """∂h/∂z (12,) of the fold margin h (:func:`end_margin`) over the scaled coordinates z = Γ0 / ``scale``
+    into ``out`` (zero on columns ``mask`` fixes), from ``Je``, :func:`variational_jacobian`'s J_end at Γ0,
+    and one more end pass at Γ0 + ``rel_step`` w (dloctl.control.fold, "Gradient"): with (u, v) the
+    singular vectors of σ_min of the scaled block and w = D_i v, ∂h/∂x_k = uᵀ D_o (∂_w J_end[:, k] + (0,
+    ω_k × ω_w)), ∂_w by the forward difference."""
+    Y = np.empty((6, 6))
+    for r in range(6):
+        for c in range(6):
+            Y[r, c] = Je[r, 6 + c] * scale[6 + c]
+    for r in range(3):
+        for c in range(6):
+            Y[r, c] /= length
+    u = np.empty(6)
+    v = np.empty(6)
+    smallest_singular_pair(Y, u, v)
+    w = np.empty(6)
+    for c in range(6):
+        w[c] = scale[6 + c] * v[c]
+    n1 = np.empty(3)
+    m1 = np.empty(3)
+    for i in range(3):
+        n1[i] = n0[i] + rel_step * w[i]
+        m1[i] = m0[i] + rel_step * w[3 + i]
+    Jm = np.empty((6, 12))
+    end_jacobian(p0, R0, n1, m1, h, par, mask, Jm)
+    o0 = 0.0
+    o1 = 0.0
+    o2 = 0.0
+    for c in range(6):  # ω_w: the end's world-frame rotation increment along w
+        o0 += Je[3, 6 + c] * w[c]
+        o1 += Je[4, 6 + c] * w[c]
+        o2 += Je[5, 6 + c] * w[c]
+    for k in range(12):
+        if not mask[k]:
+            out[k] = 0.0
+            continue
+        acc = 0.0
+        for r in range(3):
+            acc += u[r] / length * ((Jm[r, k] - Je[r, k]) / rel_step)
+        a0, a1, a2 = Je[3, k], Je[4, k], Je[5, k]  # ω_k
+        acc += u[3] * ((Jm[3, k] - Je[3, k]) / rel_step + (a1 * o2 - a2 * o1))
+        acc += u[4] * ((Jm[4, k] - Je[4, k]) / rel_step + (a2 * o0 - a0 * o2))
+        acc += u[5] * ((Jm[5, k] - Je[5, k]) / rel_step + (a0 * o1 - a1 * o0))
+        out[k] = acc * scale[k]
 
 
 @njit(cache=True)
