@@ -14,7 +14,8 @@ import pytest
 from dloctl.contracts import JacobianResult
 from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
 from dloctl.control.fold import FoldGuard, end_block_margin, fold_margin
-from dloctl.control.linalg import singular_values_into
+from dloctl.control.linalg import singular_values_into, smallest_singular_pair
+from dloctl.control.variational import end_jacobian
 from dloctl.loop.task import tangent_frame
 from dloctl.rod import Gamma0, RodModel, solve_clamped_clamped
 from dloctl.rod.ivp import PointPlan, plan_points
@@ -72,6 +73,40 @@ def test_batched_end_margins_equal_the_whole_jacobians(fixed: list[str]) -> None
         sig = np.empty(6)
         singular_values_into(Y, sig)
         assert end_block_margin(f.J_end, f.scale, model.length) == sig[-1]
+
+
+@pytest.mark.parametrize("fixed", [[], ["R0.x", "n0.y"], ["p0", "R0"]])
+def test_the_guards_end_pass_is_the_whole_jacobians_end_block(fixed: list[str]) -> None:
+    """variational.end_jacobian (the fold guard's second pass, no control points) gives compute's J_end to
+    the last bit, for masks with holes."""
+    model = RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0)
+    jac = AnalyticJacobian(AnalyticConfig(fixed=fixed))
+    plan = plan_points(model, np.array([0.16, 0.32, 0.48, 0.64, 0.1, 0.7, 0.8, 0.0]))
+    g = model.grid
+    for gamma in random_gammas(6, seed=5):
+        Je = np.empty((6, 12))
+        end_jacobian(gamma.p0, gamma.R0, gamma.n0, gamma.m0, g.h, g.packed, jac.mask, Je)
+        assert np.array_equal(Je, jac.compute(model, gamma, plan).J_end)
+
+
+def test_smallest_singular_pair_is_lapacks() -> None:
+    """linalg.smallest_singular_pair (compiled one-sided Jacobi accumulating V) against numpy's SVD: σ_min
+    to a few eps, and its vectors up to a common sign, with A v = σ u; u = 0 for a singular matrix."""
+    rng = np.random.default_rng(7)
+    for shape in [(6, 6), (9, 6), (12, 12)]:
+        for _ in range(20):
+            A = rng.normal(size=shape) * np.logspace(0, -6, shape[1])  # graded columns: a small σ_min
+            u, v = np.empty(shape[0]), np.empty(shape[1])
+            sig = smallest_singular_pair(A, u, v)
+            U, S, Vt = np.linalg.svd(A, full_matrices=False)
+            assert sig == pytest.approx(S[-1], rel=1e-9)
+            sign = np.sign(v @ Vt[-1])
+            assert np.allclose(sign * v, Vt[-1], atol=1e-8) and np.allclose(sign * u, U[:, -1], atol=1e-8)
+            assert np.allclose(A @ v, sig * u, atol=1e-12 * np.abs(A).max())
+    Z = np.zeros((6, 6))
+    Z[:, :5] = rng.normal(size=(6, 5))
+    u, v = np.empty(6), np.empty(6)
+    assert smallest_singular_pair(Z, u, v) == 0.0 and not u.any() and abs(v[5]) == pytest.approx(1.0)
 
 
 def test_margin_does_not_depend_on_p0() -> None:

@@ -31,7 +31,8 @@ from numba import njit
 from dloctl.control.linalg import singular_values_into, smallest_singular_pair
 from dloctl.rod.kernels import _dexpinv, _mul, _rhs
 
-__all__ = ["variational_jacobian", "end_margin", "end_block_margins", "parameter_sensitivities", "jacobian_and_sensitivities"]
+__all__ = ["variational_jacobian", "end_margin", "end_block_margins", "end_jacobian", "fold_gradient", "parameter_sensitivities",
+           "jacobian_and_sensitivities"]
 
 
 @njit(cache=True, inline="always")
