@@ -6,6 +6,7 @@ bit-identical (the golden check of a refactor compares every trace row)."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -107,6 +108,9 @@ def test_smallest_singular_pair_is_lapacks() -> None:
     Z[:, :5] = rng.normal(size=(6, 5))
     u, v = np.empty(6), np.empty(6)
     assert smallest_singular_pair(Z, u, v) == 0.0 and not u.any() and abs(v[5]) == pytest.approx(1.0)
+    for bad in (np.nan, np.inf):  # a non-finite matrix: NaN, not a finite wrong answer
+        Z[2, 3] = bad
+        assert math.isnan(smallest_singular_pair(Z, u, v)) and np.isnan(u).all() and np.isnan(v).all()
 
 
 def test_margin_does_not_depend_on_p0() -> None:

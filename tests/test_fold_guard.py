@@ -63,8 +63,8 @@ def test_margin_is_the_scaled_end_pose_block_and_tracks_the_conjugate_point_test
 @pytest.mark.parametrize(("end", "turn"), [((0.38, 0.03, 0.02), (0.1, 0.5, 0.2)), ((0.3, 0.1, -0.05), (0.6, -0.4, 1.0)),
                                            ((0.45, 0.0, 0.0), (0.0, 0.0, 0.0))])
 def test_one_pass_gradient_is_the_margins_derivative(case, fixed, end, turn):
-    """The guard's gradient from J_end and one end pass (fold.py, "Gradient": the singular vectors, the
-    mixed partials and the bracket of the world-frame rotation increments). Independent reference:
+    """The guard's gradient from J_end and one end pass (fold.py, "Gradient": the singular vectors and the
+    mixed partials; the bracket of the world-frame rotation increments drops out). Independent reference:
     central differences of h itself, each a fresh whole Jacobian at Γ0 ± 1e-4 (scaled) along a free
     column (truncation ~1e-8 relative). The one-pass gradient agrees to 2e-5 of its largest entry — at
     least as well as the forward differences of h it replaces (measured 2e-7 to 1e-5 against 2e-6 to
@@ -86,9 +86,45 @@ def test_one_pass_gradient_is_the_margins_derivative(case, fixed, end, turn):
     assert np.abs(ref).max() > 1e-4  # h really varies here
     assert np.abs(ours - ref).max() < 2e-5 * np.abs(ref).max()
     assert not np.any(ours[~exact.mask])
-    # a wrong bracket sign would be off by the rotation columns' size: the test can tell
+    # no worse than the forward differences of h it replaces
     forward = guard.gradient(model, shape.gamma0, plan, jac.scale)
     assert np.abs(ours - ref).max() <= 1.5 * np.abs(forward - ref).max()
+
+
+def test_a_non_finite_pass_falls_back_to_differences_of_h(case, monkeypatch):
+    """If the one pass gives a non-finite gradient (the pass at Γ0 + ε w left the finite range), the guard
+    takes forward differences of h instead: never a NaN step from the gradient."""
+    model, shape, plan, jac = case
+    exact = AnalyticJacobian(AnalyticConfig())
+    guard = FoldGuard(zone=1.0, floor=0.0, rate=0.5, mask=exact.mask, jacobian=exact)
+    monkeypatch.setattr(exact, "fold_gradient", lambda *a, **k: np.full(12, np.nan))
+    got = guard.gradient(model, shape.gamma0, plan, jac.scale, J_end=jac.J_end)
+    assert np.array_equal(got, guard.gradient(model, shape.gamma0, plan, jac.scale)) and np.all(np.isfinite(got))
+    out = guard.apply(-1e-3 * got / np.linalg.norm(got) * jac.scale, jac, model, shape.gamma0, plan)
+    assert np.all(np.isfinite(out.step))
+
+
+def test_no_end_pass_for_an_ascent_without_a_null_space(case, monkeypatch):
+    """In the ascent's zone but above the barrier's, with as many marker rows as free coordinates (four
+    markers, two arms: the steel and sheathed cables' default) there is no null space to climb in: the
+    guard computes no gradient and returns the step unchanged."""
+    model, shape, _, _ = case
+    plan = plan_points(model, np.array([0.1, 0.2, 0.3, 0.4]))
+    exact = AnalyticJacobian(AnalyticConfig())
+    jac = exact.compute(model, shape.gamma0, plan)
+    h = fold_margin(jac, model.length)
+    calls = []
+    real = exact.fold_gradient
+    monkeypatch.setattr(exact, "fold_gradient", lambda *a, **k: calls.append(1) or real(*a, **k))
+    guard = FoldGuard(zone=0.5 * h, floor=0.0, rate=0.5, mask=exact.mask, jacobian=exact, ascent_zone=2 * h, ascent_rate=0.5)
+    step = 1e-3 * np.linspace(-1, 1, 12) * jac.scale
+    out = guard.apply(step, jac, model, shape.gamma0, plan)
+    assert not out.active and np.array_equal(out.step, step) and not calls
+    # with three markers (9 rows) the same zones do take the pass and ascend
+    plan3 = plan_points(model, MARKERS)
+    jac3 = exact.compute(model, shape.gamma0, plan3)
+    out3 = guard.apply(step, jac3, model, shape.gamma0, plan3)
+    assert calls == [1] and out3.active
 
 
 def test_guard_is_idle_outside_its_zone(case):

@@ -33,13 +33,17 @@ D_o = diag(1/L, 1/L, 1/L, 1, 1, 1)), so for a simple σ_min ∂h/∂x_k = uᵀ D
 end pose's derivative along the wrench direction w = D_i v. The mixed partials of the end position
 commute on the chart Γ0.perturbed (R0 → exp(δθ) R0, p0, n0, m0 additive: the same chart at every base
 point), ∂_k P_w = ∂_w P_k; the rotation rows are world-frame increments ω_a = (∂_a R(L) R(L)ᵀ)^∨, for
-which ∂_k ω_w = ∂_w ω_k + ω_k × ω_w (from ∂_a Rᵀ = -Rᵀ [ω_a]×: the bracket of the two increments). ∂_w of
-every column k is one forward difference of J_end along w (step ``rel_step`` in scaled units, as the
-margins' differences below): J_end at Γ0 is the loop's own, so the gradient needs J_end at Γ0 + ε w alone
-(:meth:`AnalyticJacobian.fold_gradient`, compiled), against one end block per free direction (9 for a
-bi-arm rod) for forward differences of h. Both are first-order accurate in ε; they agree to ~1e-5 relative away from
-a double σ_min (tests/test_fold_guard.py against those differences and against central differences of
-h). Other Jacobians (``fd``, a wrapper) take forward differences of h from their own J_end.
+which ∂_k ω_w = ∂_w ω_k + ω_k × ω_w (from ∂_a Rᵀ = -Rᵀ [ω_a]×: the bracket of the two increments). The
+bracket drops out of h's derivative: D_o is the identity on the rotation rows and Y_s v = σ u, so
+ω_w = σ u_rot and u_rotᵀ (ω_k × ω_w) = 0. Hence ∂h/∂x_k = uᵀ D_o ∂_w J_end[:, k], one forward difference
+of J_end along w (step ``rel_step`` in scaled units, as the margins' differences below): J_end at Γ0 is
+the loop's own, so the gradient needs J_end at Γ0 + ε w alone (:meth:`AnalyticJacobian.fold_gradient`,
+compiled), against one end block per free direction (9 for a bi-arm rod) for forward differences of h.
+Both are first-order accurate in ε; measured against central differences of h the one pass is within
+2e-7 to 1e-5 of the gradient's largest entry and never worse than the forward differences (up to 3e-4
+on a nearly straight cable), away from a double σ_min (tests/test_fold_guard.py). A non-finite result
+falls back to the differences. Other Jacobians (``fd``, a wrapper) take forward differences of h from
+their own J_end.
 """
 
 from __future__ import annotations
@@ -84,9 +88,9 @@ class GuardResult:
 class FoldGuard:
     """See the module docstring. ``zone``, ``floor`` and ``ascent_zone`` are margins h; ``rate`` per
     cycle in (0, 1], ``ascent_rate`` in [0, 1]; ``ascent_cap`` a factor of the nominal step's norm.
-    ``jacobian``: the Jacobian the loop uses (``jacobian=``); the margin's derivatives are forward
-    differences of its ``J_end`` (exact with ``analytic``; with ``fd`` they are differences of finite
-    differences, ~1e-3 relative noise at the default steps)."""
+    ``jacobian``: the Jacobian the loop uses (``jacobian=``); with ``analytic`` the margin's gradient is
+    one more end pass (module doc, "Gradient"), otherwise forward differences of h from its ``J_end``
+    (with ``fd`` differences of finite differences, ~1e-3 relative noise at the default steps)."""
 
     def __init__(
         self, zone: float, floor: float, rate: float, mask: np.ndarray, jacobian: Jacobian, rel_step: float = 1e-5,
@@ -112,7 +116,10 @@ class FoldGuard:
         "Gradient"); otherwise forward differences of h along each free direction (:meth:`directional`,
         ``h0`` its)."""
         if J_end is not None and self._exact is not None:
-            return self._pass_gradient(model, gamma, J_end, scale)
+            grad = self._pass_gradient(model, gamma, J_end, scale)
+            if np.all(np.isfinite(grad)):
+                return grad
+            # the pass at Γ0 + ε w left the finite range: differences of h instead (module doc)
         grad = np.zeros(12)
         cols = np.flatnonzero(self.mask)
         grad[cols] = self.directional(model, gamma, plan, scale, np.eye(12)[:, cols], h0)
@@ -187,12 +194,14 @@ class FoldGuard:
         cols = np.flatnonzero(self.mask)
         Js = jac.J[:, cols] * scale[cols]
         # inside the barrier's zone the full gradient is needed anyway; the ascent alone needs only the
-        # derivatives along the null space and the nominal step (by differences of h: other Jacobians)
-        # the exact margins' pass at Γ̂0 would give h again, to the last bit (tests/test_cycle_cost.py): skipped
+        # derivatives along the null space and the nominal step (by differences of h: other Jacobians, and
+        # the exact one's fallback, whose margins' pass at Γ̂0 would give h again to the last bit: skipped)
         h0 = h if self._exact is not None else None
-        # the exact Jacobian's whole gradient costs one end pass: the ascent takes it too (if it has a step to bend)
+        # the exact Jacobian's whole gradient costs one end pass: the ascent takes it too, if it has a step to
+        # bend and a null space to bend it in (more free coordinates than marker rows)
         Je = jac.J_end if self._exact is not None else None
-        g = self.gradient(model, gamma, plan, scale, h0, Je) if h < self.zone or (Je is not None and h < self.ascent_zone and dz.any()) else None
+        ascent_needs = Je is not None and h < self.ascent_zone and cols.size > Js.shape[0] and bool(dz.any())
+        g = self.gradient(model, gamma, plan, scale, h0, Je) if h < self.zone or ascent_needs else None
         active = h < self.ascent_zone and self._ascend(dz, h, Js, cols, g, model, gamma, plan, scale, h0)
         if g is None or h >= self.zone:  # (the exact path's gradient may be the ascent's alone)
             return GuardResult(dz * scale, h, active)
@@ -227,8 +236,8 @@ class FoldGuard:
         gn = N @ dh_null
         norm = float(np.linalg.norm(gn))
         need = self.ascent_rate * (self.ascent_zone - h) - dh_step
-        # a null direction along which h does not change beyond the forward differences' own error
-        # (~ rel_step x h; 10x that for a margin) is no way up
+        # a null direction along which h does not change beyond its derivatives' own error (forward
+        # differences, ~ rel_step x h; 10x that for a margin) is no way up
         if need <= 0.0 or norm <= 10.0 * self.rel_step * h:
             return False
         dz += min(need / norm, self.ascent_cap * nd) / norm * gn

@@ -94,7 +94,8 @@ def singular_values_into(B: np.ndarray, out: np.ndarray) -> None:
 @njit(cache=True)
 def smallest_singular_pair(A: np.ndarray, u: np.ndarray, v: np.ndarray) -> float:
     """σ_min of ``A`` (m, n), m >= n, and its singular vectors into ``u`` (m,) and ``v`` (n,), A v = σ u (one-
-    sided Jacobi as :func:`singular_values_into`, on a copy, accumulating V; u = 0 when σ = 0)."""
+    sided Jacobi as :func:`singular_values_into`, on a copy, accumulating V; u = 0 when σ = 0). A non-finite
+    ``A`` gives NaN."""
     m, n = A.shape
     B = A.copy()
     V = np.eye(n)
@@ -110,7 +111,7 @@ def smallest_singular_pair(A: np.ndarray, u: np.ndarray, v: np.ndarray) -> float
                     a += B[r, i] * B[r, i]
                     b += B[r, j] * B[r, j]
                     c += B[r, i] * B[r, j]
-                if abs(c) <= tol * math.sqrt(a * b):
+                if not abs(c) > tol * math.sqrt(a * b):  # (also NaN: nothing to rotate by)
                     continue
                 rotated = True
                 zeta = (b - a) / (2.0 * c)
@@ -135,6 +136,10 @@ def smallest_singular_pair(A: np.ndarray, u: np.ndarray, v: np.ndarray) -> float
         for r in range(m):
             s += B[r, j] * B[r, j]
         s = math.sqrt(s)
+        if not math.isfinite(s):
+            u[:] = math.nan
+            v[:] = math.nan
+            return math.nan
         if s < sig:
             best, sig = j, s
     for r in range(n):

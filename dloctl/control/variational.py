@@ -473,8 +473,8 @@ def fold_gradient(p0, R0, n0, m0, h, par, mask, Je, scale, length, rel_step, out
     """∂h/∂z (12,) of the fold margin h (:func:`end_margin`) over the scaled coordinates z = Γ0 / ``scale``
     into ``out`` (zero on columns ``mask`` fixes), from ``Je``, :func:`variational_jacobian`'s J_end at Γ0,
     and one more end pass at Γ0 + ``rel_step`` w (dloctl.control.fold, "Gradient"): with (u, v) the
-    singular vectors of σ_min of the scaled block and w = D_i v, ∂h/∂x_k = uᵀ D_o (∂_w J_end[:, k] + (0,
-    ω_k × ω_w)), ∂_w by the forward difference."""
+    singular vectors of σ_min of the scaled block and w = D_i v, ∂h/∂x_k = uᵀ D_o ∂_w J_end[:, k], ∂_w by
+    the forward difference."""
     Y = np.empty((6, 6))
     for r in range(6):
         for c in range(6):
@@ -495,24 +495,13 @@ def fold_gradient(p0, R0, n0, m0, h, par, mask, Je, scale, length, rel_step, out
         m1[i] = m0[i] + rel_step * w[3 + i]
     Jm = np.empty((6, 12))
     end_jacobian(p0, R0, n1, m1, h, par, mask, Jm)
-    o0 = 0.0
-    o1 = 0.0
-    o2 = 0.0
-    for c in range(6):  # ω_w: the end's world-frame rotation increment along w
-        o0 += Je[3, 6 + c] * w[c]
-        o1 += Je[4, 6 + c] * w[c]
-        o2 += Je[5, 6 + c] * w[c]
     for k in range(12):
         if not mask[k]:
             out[k] = 0.0
             continue
         acc = 0.0
-        for r in range(3):
-            acc += u[r] / length * ((Jm[r, k] - Je[r, k]) / rel_step)
-        a0, a1, a2 = Je[3, k], Je[4, k], Je[5, k]  # ω_k
-        acc += u[3] * ((Jm[3, k] - Je[3, k]) / rel_step + (a1 * o2 - a2 * o1))
-        acc += u[4] * ((Jm[4, k] - Je[4, k]) / rel_step + (a2 * o0 - a0 * o2))
-        acc += u[5] * ((Jm[5, k] - Je[5, k]) / rel_step + (a0 * o1 - a1 * o0))
+        for r in range(6):
+            acc += (u[r] / length if r < 3 else u[r]) * ((Jm[r, k] - Je[r, k]) / rel_step)
         out[k] = acc * scale[k]
 
 
