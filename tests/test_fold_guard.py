@@ -91,6 +91,30 @@ def test_one_pass_gradient_is_the_margins_derivative(case, fixed, end, turn):
     assert np.abs(ours - ref).max() <= 1.5 * np.abs(forward - ref).max()
 
 
+def test_one_pass_gradient_on_a_buckled_steel_cable():
+    """The steel cable's model (conf/object/steel_cable.yaml) compressed from 0.8 m to 0.6 m between aligned
+    grippers: forward differences of h are off by ~3e-4 of the largest entry there (measured 3.3e-4), the
+    one pass by ~3e-6. Reference: central differences of h (fresh whole Jacobians, step 1e-4 scaled)."""
+    model = RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0)
+    shape = solve_clamped_clamped(model, (np.zeros(3), H), (np.array([0.6, 0.0, 0.0]), H))
+    plan = plan_points(model, np.array([0.16, 0.32, 0.48, 0.64]))
+    exact = AnalyticJacobian(AnalyticConfig())
+    jac = exact.compute(model, shape.gamma0, plan)
+    guard = FoldGuard(zone=1.0, floor=0.0, rate=0.5, mask=exact.mask, jacobian=exact)
+    ref = np.zeros(12)
+    for k in np.flatnonzero(exact.mask):
+        d = np.zeros(12)
+        d[k] = 1e-4 * jac.scale[k]
+        hp = fold_margin(exact.compute(model, shape.gamma0.perturbed(d), plan), model.length)
+        hm = fold_margin(exact.compute(model, shape.gamma0.perturbed(-d), plan), model.length)
+        ref[k] = (hp - hm) / 2e-4
+    big = np.abs(ref).max()
+    one = guard.gradient(model, shape.gamma0, plan, jac.scale, J_end=jac.J_end)
+    forward = guard.gradient(model, shape.gamma0, plan, jac.scale)
+    assert np.abs(one - ref).max() < 2e-5 * big
+    assert np.abs(forward - ref).max() > 10 * np.abs(one - ref).max()
+
+
 def test_a_non_finite_pass_falls_back_to_differences_of_h(case, monkeypatch):
     """If the one pass gives a non-finite gradient (the pass at Γ0 + ε w left the finite range), the guard
     takes forward differences of h instead: never a NaN step from the gradient."""
