@@ -157,7 +157,9 @@ def test_exact_guard_against_the_general_guard(near_fold: tuple[RodModel, Gamma0
         # a step down the gradient by twice the margin: the barrier's condition needs it bent
         step = (1e-3 * rng.normal(size=12) if i % 2 else -2.0 * h / float(grad @ grad) * grad) * jac.scale
         a, b = fast.apply(step, jac, model, gamma, plan), slow.apply(step, jac, model, gamma, plan)
-        assert np.allclose(a.step / jac.scale, b.step / jac.scale, rtol=1e-3, atol=1e-3 * np.abs(b.step / jac.scale).max())
+        # the correction is linear in the gradient, which differs by ~1e-5 relative: measured 2.4e-5 of the
+        # step's largest entry at most over these 72 steps
+        assert np.abs(a.step / jac.scale - b.step / jac.scale).max() < 1e-4 * np.abs(b.step / jac.scale).max()
         assert (a.margin, a.active, a.barrier) == (b.margin, b.active, b.barrier)
         acted.append(a.active)
     assert any(acted)  # the zones contain h: the guard really acted

@@ -59,59 +59,50 @@ def test_margin_is_the_scaled_end_pose_block_and_tracks_the_conjugate_point_test
     assert fold_margin(jac, L) > ControllerConfig().fold_floor  # outside the guard's floor
 
 
+def gradients(model: RodModel, end: np.ndarray, turn: np.ndarray, markers: np.ndarray, fixed: list[str]):
+    """At the clamped-clamped equilibrium from the origin to (end, exp(turn)) (tangent frame H): the guard's
+    one-pass gradient, its forward differences of h, and the independent reference — central differences
+    of h itself, each a fresh whole Jacobian at Γ0 ± 1e-4 (scaled) along a free column (truncation ~1e-8
+    relative) — and the free columns."""
+    shape = solve_clamped_clamped(model, (np.zeros(3), H), (np.asarray(end, dtype=float), exp_so3(np.asarray(turn, dtype=float)) @ H))
+    plan = plan_points(model, markers)
+    exact = AnalyticJacobian(AnalyticConfig(fixed=fixed))
+    jac = exact.compute(model, shape.gamma0, plan)
+    guard = FoldGuard(zone=1.0, floor=0.0, rate=0.5, mask=exact.mask, jacobian=exact)
+    ref = np.zeros(12)
+    for k in np.flatnonzero(exact.mask):
+        d = np.zeros(12)
+        d[k] = 1e-4 * jac.scale[k]
+        hp = fold_margin(exact.compute(model, shape.gamma0.perturbed(d), plan), model.length)
+        hm = fold_margin(exact.compute(model, shape.gamma0.perturbed(-d), plan), model.length)
+        ref[k] = (hp - hm) / 2e-4
+    one = guard.gradient(model, shape.gamma0, plan, jac.scale, J_end=jac.J_end)
+    return one, guard.gradient(model, shape.gamma0, plan, jac.scale), ref, exact.mask
+
+
 @pytest.mark.parametrize("fixed", [[], ["R0.x", "p0.z"], ["p0", "R0"]])  # (a hole in n0, m0 makes h 0)
 @pytest.mark.parametrize(("end", "turn"), [((0.38, 0.03, 0.02), (0.1, 0.5, 0.2)), ((0.3, 0.1, -0.05), (0.6, -0.4, 1.0)),
                                            ((0.45, 0.0, 0.0), (0.0, 0.0, 0.0))])
 def test_one_pass_gradient_is_the_margins_derivative(case, fixed, end, turn):
     """The guard's gradient from J_end and one end pass (fold.py, "Gradient": the singular vectors and the
-    mixed partials; the bracket of the world-frame rotation increments drops out). Independent reference:
-    central differences of h itself, each a fresh whole Jacobian at Γ0 ± 1e-4 (scaled) along a free
-    column (truncation ~1e-8 relative). The one-pass gradient agrees to 2e-5 of its largest entry — at
-    least as well as the forward differences of h it replaces (measured 2e-7 to 1e-5 against 2e-6 to
-    1.5e-5) — on three bent strips, one of them straight-ended, with p0 and R0 free or fixed."""
-    model = case[0]
-    shape = solve_clamped_clamped(model, (np.zeros(3), H), (np.array(end), exp_so3(np.array(turn)) @ H))
-    plan = plan_points(model, MARKERS)
-    exact = AnalyticJacobian(AnalyticConfig(fixed=fixed))
-    jac = exact.compute(model, shape.gamma0, plan)
-    guard = FoldGuard(zone=1.0, floor=0.0, rate=0.5, mask=exact.mask, jacobian=exact)
-    ours = guard.gradient(model, shape.gamma0, plan, jac.scale, J_end=jac.J_end)
-    ref = np.zeros(12)
-    for k in np.flatnonzero(exact.mask):
-        d = np.zeros(12)
-        d[k] = 1e-4 * jac.scale[k]
-        hp = fold_margin(exact.compute(model, shape.gamma0.perturbed(d), plan), model.length)
-        hm = fold_margin(exact.compute(model, shape.gamma0.perturbed(-d), plan), model.length)
-        ref[k] = (hp - hm) / 2e-4
+    mixed partials; the bracket of the world-frame rotation increments drops out) against central
+    differences of h (:func:`gradients`): within 2e-5 of its largest entry — at least as well as the
+    forward differences of h it replaces (measured 2e-7 to 1e-5 against 2e-6 to 1.5e-5) — on three bent
+    strips, one of them straight-ended, with p0 and R0 free or fixed."""
+    ours, forward, ref, mask = gradients(case[0], end, turn, MARKERS, fixed)
     assert np.abs(ref).max() > 1e-4  # h really varies here
     assert np.abs(ours - ref).max() < 2e-5 * np.abs(ref).max()
-    assert not np.any(ours[~exact.mask])
-    # no worse than the forward differences of h it replaces
-    forward = guard.gradient(model, shape.gamma0, plan, jac.scale)
-    assert np.abs(ours - ref).max() <= 1.5 * np.abs(forward - ref).max()
+    assert not np.any(ours[~mask])
+    assert np.abs(ours - ref).max() <= 1.5 * np.abs(forward - ref).max()  # no worse than what it replaces
 
 
 def test_one_pass_gradient_on_a_buckled_steel_cable():
     """The steel cable's model (conf/object/steel_cable.yaml) compressed from 0.8 m to 0.6 m between aligned
     grippers: forward differences of h are off by ~3e-4 of the largest entry there (measured 3.3e-4), the
-    one pass by ~3e-6. Reference: central differences of h (fresh whole Jacobians, step 1e-4 scaled)."""
+    one pass by ~3e-6, against central differences of h (:func:`gradients`)."""
     model = RodModel.circular(0.8, 0.002, 5e9, 0.303, 6240.0)
-    shape = solve_clamped_clamped(model, (np.zeros(3), H), (np.array([0.6, 0.0, 0.0]), H))
-    plan = plan_points(model, np.array([0.16, 0.32, 0.48, 0.64]))
-    exact = AnalyticJacobian(AnalyticConfig())
-    jac = exact.compute(model, shape.gamma0, plan)
-    guard = FoldGuard(zone=1.0, floor=0.0, rate=0.5, mask=exact.mask, jacobian=exact)
-    ref = np.zeros(12)
-    for k in np.flatnonzero(exact.mask):
-        d = np.zeros(12)
-        d[k] = 1e-4 * jac.scale[k]
-        hp = fold_margin(exact.compute(model, shape.gamma0.perturbed(d), plan), model.length)
-        hm = fold_margin(exact.compute(model, shape.gamma0.perturbed(-d), plan), model.length)
-        ref[k] = (hp - hm) / 2e-4
-    big = np.abs(ref).max()
-    one = guard.gradient(model, shape.gamma0, plan, jac.scale, J_end=jac.J_end)
-    forward = guard.gradient(model, shape.gamma0, plan, jac.scale)
-    assert np.abs(one - ref).max() < 2e-5 * big
+    one, forward, ref, _ = gradients(model, [0.6, 0.0, 0.0], [0.0, 0.0, 0.0], np.array([0.16, 0.32, 0.48, 0.64]), [])
+    assert np.abs(one - ref).max() < 2e-5 * np.abs(ref).max()
     assert np.abs(forward - ref).max() > 10 * np.abs(one - ref).max()
 
 

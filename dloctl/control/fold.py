@@ -115,9 +115,10 @@ class FoldGuard:
         Jacobian and ``J_end``, the exact Jacobian's J_end at ``gamma``: from one more end pass (module doc,
         "Gradient"); otherwise forward differences of h along each free direction (:meth:`directional`,
         ``h0`` its)."""
-        if J_end is not None and self._exact is not None:
-            grad = self._pass_gradient(model, gamma, J_end, scale)
+        if J_end is not None and self._exact is not None:  # one compiled end pass (variational.fold_gradient)
+            grad = self._exact.fold_gradient(model, gamma, J_end, scale, self.rel_step)
             if np.all(np.isfinite(grad)):
+                grad[~self.mask] = 0.0
                 return grad
             # the pass at Γ0 + ε w left the finite range: differences of h instead (module doc)
         grad = np.zeros(12)
@@ -144,15 +145,6 @@ class FoldGuard:
         for i in range(dirs.shape[1]):
             out[i] = (margin(gamma.perturbed(self.rel_step * dirs[:, i] * scale)) - h0) / self.rel_step
         return out
-
-    def _pass_gradient(self, model: RodModel, gamma: Gamma0, J_end: np.ndarray, scale: np.ndarray) -> np.ndarray:
-        """:meth:`gradient` from ``J_end`` at ``gamma`` and the exact Jacobian's J_end at Γ0 + ε w, compiled
-        (:func:`dloctl.control.variational.fold_gradient`; module doc, "Gradient")."""
-        exact = self._exact
-        assert exact is not None
-        grad = exact.fold_gradient(model, gamma, J_end, scale, self.rel_step)
-        grad[~self.mask] = 0.0
-        return grad
 
     def _exact_directional(self, model: RodModel, gamma: Gamma0, scale: np.ndarray, dirs: np.ndarray, h0: float | None = None) -> np.ndarray:
         """:meth:`directional` with the exact Jacobian: the margins at Γ0 and at each perturbed Γ0 in one
@@ -197,13 +189,10 @@ class FoldGuard:
         # derivatives along the null space and the nominal step (by differences of h: other Jacobians, and
         # the exact one's fallback, whose margins' pass at Γ̂0 would give h again to the last bit: skipped)
         h0 = h if self._exact is not None else None
-        # the exact Jacobian's whole gradient costs one end pass: the ascent takes it too, if it has a step to
-        # bend and a null space to bend it in (more free coordinates than marker rows)
-        Je = jac.J_end if self._exact is not None else None
-        ascent_needs = Je is not None and h < self.ascent_zone and cols.size > Js.shape[0] and bool(dz.any())
-        g = self.gradient(model, gamma, plan, scale, h0, Je) if h < self.zone or ascent_needs else None
-        active = h < self.ascent_zone and self._ascend(dz, h, Js, cols, g, model, gamma, plan, scale, h0)
-        if g is None or h >= self.zone:  # (the exact path's gradient may be the ascent's alone)
+        Je = jac.J_end if self._exact is not None else None  # the exact Jacobian's: the gradient in one end pass
+        g = self.gradient(model, gamma, plan, scale, h0, Je) if h < self.zone else None
+        active = h < self.ascent_zone and self._ascend(dz, h, Js, cols, g, model, gamma, plan, scale, h0, Je)
+        if g is None:
             return GuardResult(dz * scale, h, active)
         need = -self.rate * (h - self.floor) - float(g @ dz)
         if need <= 0.0 or not np.any(g):
@@ -219,8 +208,10 @@ class FoldGuard:
     def _ascend(
         self, dz: np.ndarray, h: float, Js: np.ndarray, cols: np.ndarray, g: np.ndarray | None,
         model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, h0: float | None = None,
+        J_end: np.ndarray | None = None,
     ) -> bool:
-        """Add the null-space ascent to ``dz`` (scaled, in place); True if it did. ``h0``: :meth:`directional`'s."""
+        """Add the null-space ascent to ``dz`` (scaled, in place); True if it did. ``h0``: :meth:`directional`'s;
+        ``J_end``: the exact Jacobian's, whose whole gradient (one end pass) it takes when ``g`` is None."""
         nd = float(np.linalg.norm(dz))
         if nd == 0.0 or Js.shape[1] <= Js.shape[0]:
             return False  # nothing to do at rest; no redundancy (e.g. one arm, three markers)
@@ -228,6 +219,8 @@ class FoldGuard:
         rank = int(np.sum(sv > 1e-9 * sv[0]))  # Js is column-scaled (dimensionless): a relative rank cut
         N = np.zeros((12, len(cols) - rank))
         N[cols] = Vt[rank:].T
+        if g is None and J_end is not None:
+            g = self.gradient(model, gamma, plan, scale, h0, J_end)
         if g is None:
             dh = self.directional(model, gamma, plan, scale, np.column_stack([N, dz / nd]), h0)
             dh_null, dh_step = dh[:-1], dh[-1] * nd

@@ -53,52 +53,11 @@ def force_moment_sigmas(J_scaled: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def singular_values_into(B: np.ndarray, out: np.ndarray) -> None:
-    """Singular values of ``B`` (m, n), descending, into ``out`` (n,) (one-sided Jacobi; B is overwritten
-    by B V, its columns ending mutually orthogonal)."""
+def _jacobi_sweeps(B: np.ndarray, V: np.ndarray) -> None:
+    """One-sided (Hestenes) Jacobi on ``B`` (m, n) in place until its columns are mutually orthogonal (B
+    becomes B V); the rotations also applied to ``V`` (n, n) when it is not empty ((0, 0): none kept)."""
     m, n = B.shape
-    tol = m * 2.220446049250313e-16
-    for _ in range(_JACOBI_SWEEPS):
-        rotated = False
-        for i in range(n - 1):
-            for j in range(i + 1, n):
-                a = 0.0
-                b = 0.0
-                c = 0.0
-                for r in range(m):
-                    a += B[r, i] * B[r, i]
-                    b += B[r, j] * B[r, j]
-                    c += B[r, i] * B[r, j]
-                if abs(c) <= tol * math.sqrt(a * b):
-                    continue
-                rotated = True
-                zeta = (b - a) / (2.0 * c)
-                t = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
-                cs = 1.0 / math.sqrt(1.0 + t * t)
-                sn = cs * t
-                for r in range(m):
-                    x = B[r, i]
-                    y = B[r, j]
-                    B[r, i] = cs * x - sn * y
-                    B[r, j] = sn * x + cs * y
-        if not rotated:
-            break
-    for j in range(n):
-        s = 0.0
-        for r in range(m):
-            s += B[r, j] * B[r, j]
-        out[j] = math.sqrt(s)
-    out[:] = np.sort(out)[::-1]
-
-
-@njit(cache=True)
-def smallest_singular_pair(A: np.ndarray, u: np.ndarray, v: np.ndarray) -> float:
-    """σ_min of ``A`` (m, n), m >= n, and its singular vectors into ``u`` (m,) and ``v`` (n,), A v = σ u (one-
-    sided Jacobi as :func:`singular_values_into`, on a copy, accumulating V; u = 0 when σ = 0). A non-finite
-    ``A`` gives NaN."""
-    m, n = A.shape
-    B = A.copy()
-    V = np.eye(n)
+    keep = V.shape[0] > 0
     tol = m * 2.220446049250313e-16
     for _ in range(_JACOBI_SWEEPS):
         rotated = False
@@ -123,19 +82,46 @@ def smallest_singular_pair(A: np.ndarray, u: np.ndarray, v: np.ndarray) -> float
                     y = B[r, j]
                     B[r, i] = cs * x - sn * y
                     B[r, j] = sn * x + cs * y
-                for r in range(n):
-                    x = V[r, i]
-                    y = V[r, j]
-                    V[r, i] = cs * x - sn * y
-                    V[r, j] = sn * x + cs * y
+                if keep:
+                    for r in range(n):
+                        x = V[r, i]
+                        y = V[r, j]
+                        V[r, i] = cs * x - sn * y
+                        V[r, j] = sn * x + cs * y
         if not rotated:
             break
+
+
+@njit(cache=True, inline="always")
+def _column_norm(B: np.ndarray, j: int) -> float:
+    s = 0.0
+    for r in range(B.shape[0]):
+        s += B[r, j] * B[r, j]
+    return math.sqrt(s)
+
+
+@njit(cache=True)
+def singular_values_into(B: np.ndarray, out: np.ndarray) -> None:
+    """Singular values of ``B`` (m, n), descending, into ``out`` (n,) (one-sided Jacobi; B is overwritten
+    by B V, its columns ending mutually orthogonal)."""
+    _jacobi_sweeps(B, np.empty((0, 0)))
+    for j in range(B.shape[1]):
+        out[j] = _column_norm(B, j)
+    out[:] = np.sort(out)[::-1]
+
+
+@njit(cache=True)
+def smallest_singular_pair(A: np.ndarray, u: np.ndarray, v: np.ndarray) -> float:
+    """σ_min of ``A`` (m, n), m >= n, and its singular vectors into ``u`` (m,) and ``v`` (n,), A v = σ u (the
+    one-sided Jacobi of :func:`singular_values_into`, on a copy, accumulating V; u = 0 when σ = 0). A
+    non-finite ``A`` gives NaN."""
+    m, n = A.shape
+    B = A.copy()
+    V = np.eye(n)
+    _jacobi_sweeps(B, V)
     best, sig = 0, math.inf
     for j in range(n):
-        s = 0.0
-        for r in range(m):
-            s += B[r, j] * B[r, j]
-        s = math.sqrt(s)
+        s = _column_norm(B, j)
         if not math.isfinite(s):
             u[:] = math.nan
             v[:] = math.nan

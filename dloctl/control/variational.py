@@ -422,10 +422,10 @@ def variational_jacobian(p0, R0, n0, m0, h, par, pt_idx, pt_off, mask, J, Je, pt
             Je[r, cols[j]] = T[r * ND + j]
 
 
-@njit(cache=True)
-def end_margin(Je, scale, length):
-    """The fold margin h of J_end (6, 12): σ_min of its (n0, m0) block with the columns × ``scale``[6:]
-    and the position rows / ``length`` [m] (dimensionless: docs/physics.md, "Fold guard")."""
+@njit(cache=True, inline="always")
+def _margin_block(Je, scale, length):
+    """The fold margin's matrix: J_end's (n0, m0) block with the columns × ``scale``[6:] and the position
+    rows / ``length`` [m] (dimensionless: docs/physics.md, "Fold guard")."""
     Y = np.empty((6, 6))
     for r in range(6):
         for c in range(6):
@@ -433,6 +433,13 @@ def end_margin(Je, scale, length):
     for r in range(3):
         for c in range(6):
             Y[r, c] /= length
+    return Y
+
+
+@njit(cache=True)
+def end_margin(Je, scale, length):
+    """The fold margin h of J_end (6, 12): σ_min of :func:`_margin_block`."""
+    Y = _margin_block(Je, scale, length)
     sig = np.empty(6)
     singular_values_into(Y, sig)
     return sig[5]
@@ -475,13 +482,7 @@ def fold_gradient(p0, R0, n0, m0, h, par, mask, Je, scale, length, rel_step, out
     and one more end pass at Γ0 + ``rel_step`` w (dloctl.control.fold, "Gradient"): with (u, v) the
     singular vectors of σ_min of the scaled block and w = D_i v, ∂h/∂x_k = uᵀ D_o ∂_w J_end[:, k], ∂_w by
     the forward difference."""
-    Y = np.empty((6, 6))
-    for r in range(6):
-        for c in range(6):
-            Y[r, c] = Je[r, 6 + c] * scale[6 + c]
-    for r in range(3):
-        for c in range(6):
-            Y[r, c] /= length
+    Y = _margin_block(Je, scale, length)
     u = np.empty(6)
     v = np.empty(6)
     smallest_singular_pair(Y, u, v)
