@@ -225,3 +225,33 @@ def test_no_ascent_without_redundancy(case, fixed):
     step = np.where(mask, np.linspace(-1, 1, 12), 0.0) * 1e-3 * jac.scale
     out = guard.apply(step, jac, model, shape.gamma0, plan)
     assert not out.active and np.array_equal(out.step, step)
+
+
+def test_guard_around_the_adaptive_jacobian_takes_its_model_jacobians_end_pass(case, monkeypatch):
+    """``jacobian=adaptive`` corrects the marker rows only and hands on its model Jacobian's J_end: the guard
+    takes the exact one-pass gradient from that Jacobian (no whole Jacobian per direction through the
+    wrapper) and corrects a step exactly as the guard of the plain analytic Jacobian does."""
+    from dloctl.control.adaptive import AdaptiveConfig, AdaptiveJacobian
+
+    model, shape, plan, jac = case
+    ctx = PluginContext(model=model, marker_s=MARKERS, arms=2, rng=np.random.default_rng(0))
+    adaptive = AdaptiveJacobian(AdaptiveConfig(), ctx)
+    assert adaptive.end_block_source is adaptive.inner
+    ajac = adaptive.compute(model, shape.gamma0, plan)
+    np.testing.assert_array_equal(ajac.J_end, jac.J_end)
+    h = fold_margin(jac, model.length)
+    plain = FoldGuard(zone=2 * h, floor=0.9 * h, rate=0.2, mask=jac.mask, jacobian=EXACT)
+    wrapped = FoldGuard(zone=2 * h, floor=0.9 * h, rate=0.2, mask=jac.mask, jacobian=adaptive)
+    grad = plain.gradient(model, shape.gamma0, plan, jac.scale)
+    step = -0.05 * grad / np.linalg.norm(grad) * jac.scale  # towards the fold: the barrier binds
+    whole: list[int] = []
+    compute = adaptive.compute
+    monkeypatch.setattr(adaptive, "compute", lambda *a, **k: whole.append(1) or compute(*a, **k))
+    passes: list[int] = []
+    one_pass = adaptive.inner.fold_gradient
+    monkeypatch.setattr(adaptive.inner, "fold_gradient", lambda *a, **k: passes.append(1) or one_pass(*a, **k))
+    out = wrapped.apply(step, ajac, model, shape.gamma0, plan)
+    ref = plain.apply(step, jac, model, shape.gamma0, plan)
+    assert out.active and out.barrier and ref.active
+    assert passes == [1] and not whole  # one end pass for the guarded step, no whole Jacobian
+    np.testing.assert_array_equal(out.step, ref.step)

@@ -57,6 +57,11 @@ class Learn(StrEnum):
     correction = "correction"  # Δ = J_true − J_u on top of the model's current map
 
 
+class Weighting(StrEnum):
+    blend = "blend"  # w = 1 - E_corr / E_model: the loop steps with J_d + w x correction
+    select = "select"  # w = 1 when the corrected map halves the model's recent error, else 0
+
+
 class Inner(StrEnum):
     analytic = "analytic"
     fd = "fd"
@@ -72,7 +77,8 @@ class AdaptiveConfig:
     (scaled: m, and rad × L) above which the step was too far for one linear map (re-anchor, no update).
     ``trust_error``: the relative prediction error above which the step is scaled down (``trust_min``
     at twice it). ``outlier_ratio``: a prediction error this many times the recent level is a sudden
-    change. ``max_correction``: |J_L − J_u| (Frobenius) at most this times |J_u|.
+    change. ``max_correction``: |J_L − J_u| (Frobenius) at most this times |J_u|. ``weighting``: how
+    the correction's weight follows the two maps' recent prediction errors (``blend``, ``select``).
     ``fixed``: as for ``analytic``/``fd``."""
 
     model: Inner = Inner.analytic
@@ -86,6 +92,7 @@ class AdaptiveConfig:
     trust_min: float = spec(0.3, gt=0, le=1)
     outlier_ratio: float = spec(8.0, gt=1, le=1e6)
     max_correction: float = spec(2.0, gt=0, le=100)
+    weighting: Weighting = Weighting.blend
     fixed: list[str] = field(default_factory=list)
 
 
@@ -140,7 +147,10 @@ class ResponseModel:
         predicted no better than the model, 1 when it predicted exactly)."""
         if not (math.isfinite(self.e_model) and math.isfinite(self.e_corr)) or self.e_model <= 0:
             return 0.0
-        return float(min(1.0, max(0.0, 1.0 - self.e_corr / self.e_model)))
+        w = float(min(1.0, max(0.0, 1.0 - self.e_corr / self.e_model)))
+        if self.cfg.weighting == Weighting.select:  # one map or the other: a blend of a map and one that
+            return 1.0 if w >= 0.5 else 0.0  # reverses a direction passes through a singular one
+        return w
 
     def relative_errors(self) -> tuple[float, float]:
         """sqrt(E_model / E_y), sqrt(E_corr / E_y): the recent prediction errors relative to the motion."""
@@ -225,6 +235,12 @@ class AdaptiveJacobian:
         self._anchor: _Anchor | None = None  # the ends, markers and scaled J_u at the last update
         self._trust = 1.0
         self._last_event = ""
+
+    @property
+    def end_block_source(self) -> Any:
+        """The Jacobian whose ``J_end`` this one hands on unchanged (the correction acts on the marker
+        rows only): the fold guard takes its margin's gradient from it."""
+        return self.inner
 
     # ------------------------------------------------------------------ the Jacobian
     def compute(self, model: RodModel, gamma0: Gamma0, plan: PointPlan) -> JacobianResult:

@@ -88,8 +88,8 @@ class GuardResult:
 class FoldGuard:
     """See the module docstring. ``zone``, ``floor`` and ``ascent_zone`` are margins h; ``rate`` per
     cycle in (0, 1], ``ascent_rate`` in [0, 1]; ``ascent_cap`` a factor of the nominal step's norm.
-    ``jacobian``: the Jacobian the loop uses (``jacobian=``); with ``analytic`` the margin's gradient is
-    one more end pass (module doc, "Gradient"), otherwise forward differences of h from its ``J_end``
+    ``jacobian``: the Jacobian the loop uses (``jacobian=``); with ``analytic`` (or ``adaptive`` around it,
+    which hands on its ``J_end``: ``end_block_source``) the margin's gradient is one more end pass (module doc, "Gradient"), otherwise forward differences of h from its ``J_end``
     (with ``fd`` differences of finite differences, ~1e-3 relative noise at the default steps)."""
 
     def __init__(
@@ -104,7 +104,10 @@ class FoldGuard:
         self._jac = jacobian  # the loop's own Jacobian plugin (it must provide J_end): the margin's derivatives
         # the exact (analytic) Jacobian's h needs only its (n0, m0) columns of J_end, without control points:
         # the same numbers for a third of the work (tests/test_cycle_cost.py checks them bit for bit)
-        self._exact = jacobian if type(jacobian) is AnalyticJacobian else None
+        # a wrapper that hands on its model Jacobian's J_end unchanged (``end_block_source``: the adaptive
+        # Jacobian, which corrects only the marker rows) has that Jacobian's margin and gradient
+        source = getattr(jacobian, "end_block_source", jacobian)
+        self._exact = source if type(source) is AnalyticJacobian else None
         if self._exact is not None:  # its kernel compiled (or loaded) now: dloctl.warmup builds the guard before the devices open
             self._exact.warm_end_margins()
         self.activations = 0
