@@ -93,6 +93,8 @@ class AdaptiveConfig:
     outlier_ratio: float = spec(8.0, gt=1, le=1e6)
     max_correction: float = spec(2.0, gt=0, le=100)
     weighting: Weighting = Weighting.blend
+    engage_error: float = spec(0.0, ge=0, le=10, why="0: always; else the correction and probing act only while the model's "
+                               "relative prediction error is above this (1: worse than predicting no motion)")
     fixed: list[str] = field(default_factory=list)
 
 
@@ -147,10 +149,18 @@ class ResponseModel:
         predicted no better than the model, 1 when it predicted exactly)."""
         if not (math.isfinite(self.e_model) and math.isfinite(self.e_corr)) or self.e_model <= 0:
             return 0.0
+        if not self.engaged:
+            return 0.0
         w = float(min(1.0, max(0.0, 1.0 - self.e_corr / self.e_model)))
         if self.cfg.weighting == Weighting.select:  # one map or the other: a blend of a map and one that
             return 1.0 if w >= 0.5 else 0.0  # reverses a direction passes through a singular one
         return w
+
+    @property
+    def engaged(self) -> bool:
+        """Whether the model's map predicts badly enough for the correction to act (``engage_error``)."""
+        gate = self.cfg.engage_error
+        return gate <= 0 or self.relative_errors()[0] > gate
 
     def relative_errors(self) -> tuple[float, float]:
         """sqrt(E_model / E_y), sqrt(E_corr / E_y): the recent prediction errors relative to the motion."""
@@ -324,6 +334,8 @@ class AdaptiveJacobian:
         best = min(em, ec) if math.isfinite(em) else math.nan
         if not ok:
             self._trust = c.trust_min
+        elif not rm.engaged:
+            self._trust = 1.0
         elif math.isfinite(best) and best > c.trust_error:
             frac = min(1.0, (best - c.trust_error) / c.trust_error)
             self._trust = 1.0 - frac * (1.0 - c.trust_min)
