@@ -57,11 +57,6 @@ class Learn(StrEnum):
     correction = "correction"  # Δ = J_true − J_u on top of the model's current map
 
 
-class Weighting(StrEnum):
-    blend = "blend"  # w = 1 - E_corr / E_model: the loop steps with J_d + w x correction
-    select = "select"  # w = 1 when the corrected map halves the model's recent error, else 0
-
-
 class Inner(StrEnum):
     analytic = "analytic"
     fd = "fd"
@@ -77,8 +72,7 @@ class AdaptiveConfig:
     (scaled: m, and rad × L) above which the step was too far for one linear map (re-anchor, no update).
     ``trust_error``: the relative prediction error above which the step is scaled down (``trust_min``
     at twice it). ``outlier_ratio``: a prediction error this many times the recent level is a sudden
-    change. ``max_correction``: |J_L − J_u| (Frobenius) at most this times |J_u|. ``weighting``: how
-    the correction's weight follows the two maps' recent prediction errors (``blend``, ``select``).
+    change. ``max_correction``: |J_L − J_u| (Frobenius) at most this times |J_u|.
     ``fixed``: as for ``analytic``/``fd``."""
 
     model: Inner = Inner.analytic
@@ -92,9 +86,6 @@ class AdaptiveConfig:
     trust_min: float = spec(0.3, gt=0, le=1)
     outlier_ratio: float = spec(8.0, gt=1, le=1e6)
     max_correction: float = spec(2.0, gt=0, le=100)
-    weighting: Weighting = Weighting.blend
-    engage_error: float = spec(0.0, ge=0, le=10, why="0: always; else the correction and probing act only while the model's "
-                               "relative prediction error is above this (1: worse than predicting no motion)")
     fixed: list[str] = field(default_factory=list)
 
 
@@ -149,18 +140,7 @@ class ResponseModel:
         predicted no better than the model, 1 when it predicted exactly)."""
         if not (math.isfinite(self.e_model) and math.isfinite(self.e_corr)) or self.e_model <= 0:
             return 0.0
-        if not self.engaged:
-            return 0.0
-        w = float(min(1.0, max(0.0, 1.0 - self.e_corr / self.e_model)))
-        if self.cfg.weighting == Weighting.select:  # one map or the other: a blend of a map and one that
-            return 1.0 if w >= 0.5 else 0.0  # reverses a direction passes through a singular one
-        return w
-
-    @property
-    def engaged(self) -> bool:
-        """Whether the model's map predicts badly enough for the correction to act (``engage_error``)."""
-        gate = self.cfg.engage_error
-        return gate <= 0 or self.relative_errors()[0] > gate
+        return float(min(1.0, max(0.0, 1.0 - self.e_corr / self.e_model)))
 
     def relative_errors(self) -> tuple[float, float]:
         """sqrt(E_model / E_y), sqrt(E_corr / E_y): the recent prediction errors relative to the motion."""
@@ -334,8 +314,6 @@ class AdaptiveJacobian:
         best = min(em, ec) if math.isfinite(em) else math.nan
         if not ok:
             self._trust = c.trust_min
-        elif not rm.engaged:
-            self._trust = 1.0
         elif math.isfinite(best) and best > c.trust_error:
             frac = min(1.0, (best - c.trust_error) / c.trust_error)
             self._trust = 1.0 - frac * (1.0 - c.trust_min)
