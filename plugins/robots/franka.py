@@ -250,6 +250,41 @@ def fr3_joint_speed_limits(q: np.ndarray) -> np.ndarray:
     return np.minimum(up, down)
 
 
+def fr3_joint_speed_bounds(q: np.ndarray, horizon_s: float, margin: float) -> np.ndarray:
+    """The largest joint speeds v [rad/s] (7,) that stay within ``margin`` of the FR3's speed limits
+    (:func:`fr3_joint_speed_limits`) for ``horizon_s`` at that speed: a joint held at v for the horizon
+    comes v x horizon closer to the end of its range, where its limit is lower. Per joint, towards its
+    nearer end at distance d (the lower of the two limits, as there): v <= margin (-c + sqrt(g (d - v T))),
+    with w = v / margin + c, w^2 + g T margin w - g (d + T margin c) <= 0, whose root bounds w; capped at
+    margin x the velocity cap. Horizon 0: margin x the limit at q."""
+    q = np.asarray(q, dtype=float)
+    d = np.minimum(_DQ_UPPER_END - q, q - _DQ_LOWER_END)
+    b = _DQ_GAIN * float(horizon_s) * margin
+    disc = b * b + 4.0 * _DQ_GAIN * (d + float(horizon_s) * margin * _DQ_OFFSET)
+    w = 0.5 * (-b + np.sqrt(np.maximum(disc, 0.0)))
+    return np.minimum(margin * FR3_DQ_MAX, np.maximum(0.0, margin * (w - _DQ_OFFSET)))
+
+
+def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: np.ndarray, horizon_s: float) -> float:
+    """The largest scale s of ``ee_twist`` (joint speeds s ``dq``) with which every joint, held for
+    ``horizon_s`` and then ramped to rest with its twist (each component at ``accel``, franky's per
+    component ramp: the slowest component sets the time, τ s at scale s), travels at most half its
+    distance d to the nearer end of its range: s dq (T + s τ / 2) <= d / 2 (inf when nothing moves)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tau = float(np.nanmax(np.where(np.abs(ee_twist) > 0, np.abs(ee_twist) / accel, 0.0), initial=0.0))
+    d = np.maximum(np.minimum(_DQ_UPPER_END - q, q - _DQ_LOWER_END), 0.0)
+    a, b = dq * tau / 2.0, dq * float(horizon_s)
+    moving = dq > 0
+    if not moving.any():
+        return math.inf
+    a, b, d = a[moving], b[moving], d[moving]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        quad = (-b + np.sqrt(b * b + 2.0 * a * d)) / (2.0 * a)  # a s^2 + b s - d / 2 = 0
+        lin = np.where(b > 0, d / (2.0 * b), math.inf)
+    s = np.where(a > 0, quad, lin)
+    return float(np.min(s))
+
+
 def _joint_maps(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two inverse kinematics of the EE twist (6,) -> joint velocities (7,): the minimum-norm one (the
     pseudo-inverse, what franky-sim resolves) and the one that holds the elbow (joint 3) still (the FR3's
@@ -266,11 +301,18 @@ def _joint_maps(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def joint_safe_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: np.ndarray,
-                        jerk: np.ndarray, margin: float) -> tuple[float, float, float]:
+                        jerk: np.ndarray, margin: float, horizon_s: float = 0.0, ramp: float = 0.0) -> tuple[float, float, float]:
     """(speed scale, acceleration factor, jerk factor) that keep the joint motion an EE twist implies within
     ``margin`` of the FR3's joint limits. J (6, 7): the zero Jacobian of the EE at q; J_ahead: at the
     joints one _JACOBIAN_STEP_S along the motion; ``ee_twist`` (6,) in O; ``accel``/``jerk`` (6,): the
-    per-component Cartesian limits franky's ramp uses at factor 1 (x y z, rotations).
+    per-component Cartesian limits franky's ramp uses at factor 1 (x y z, rotations); ``horizon_s``: how
+    long the arm may hold the scaled twist (the watchdog's hold), over which each joint's speed must stay
+    within its limit as the joint nears the end of its range (:func:`fr3_joint_speed_bounds`); ``ramp`` > 0:
+    the acceleration factor (of ``accel``) the motion ramps at, at most — the twist is then also slow
+    enough that the arm, holding it for the horizon and then ramping it to rest at that rate, stops each
+    joint within half its distance to the end of its range (a command the arm cannot slow down fast
+    enough along the limit's curve ends in a velocity reflex just before the range's end: measured on
+    the emulated FR3, joint 7 at 0.131 rad/s against its 0.1296 limit, decelerating at 1.3 rad/s²).
 
     joint velocity = G v (G: both inverse kinematics, elementwise the larger); joint acceleration <= G a_max
     + |dG/dt v| (the Cartesian ramp is per component, franky/ruckig); joint jerk <= G j_max + 2 |dG/dt| a.
@@ -279,7 +321,9 @@ def joint_safe_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray
     G = np.maximum(np.abs(P), np.abs(Q))
     dq = np.maximum(np.abs(P @ ee_twist), np.abs(Q @ ee_twist))
     with np.errstate(divide="ignore", invalid="ignore"):
-        speed = float(np.nanmin(np.where(dq > 0, margin * fr3_joint_speed_limits(q) / dq, np.inf), initial=np.inf))
+        speed = float(np.nanmin(np.where(dq > 0, fr3_joint_speed_bounds(q, horizon_s, margin) / dq, np.inf), initial=np.inf))
+        if ramp > 0.0 and speed > 0.0:
+            speed = min(speed, _stopping_scale(dq, ee_twist, q, accel * ramp, horizon_s))
     scale = min(1.0, speed)
     v = ee_twist * scale
     dG = (np.linalg.pinv(J_ahead) - P) / _JACOBIAN_STEP_S  # the map's rate along the motion
@@ -750,7 +794,8 @@ class FrankaRobot:
         ahead = q + np.linalg.pinv(J) @ ee * _JACOBIAN_STEP_S
         J_ahead = np.asarray(model.zero_jacobian(franky.Frame.EndEffector, ahead, s.F_T_EE, s.EE_T_K), dtype=float)
         margin = self.config.joint_limit_margin
-        scale, f_acc, f_jerk = joint_safe_dynamics(J, J_ahead, ee, q, arm.accel, arm.jerk, margin)
+        ramp = arm.cfg.relative_dynamics_factor * arm.smooth  # the smooth motions' acceleration factor, at most (_motion)
+        scale, f_acc, f_jerk = joint_safe_dynamics(J, J_ahead, ee, q, arm.accel, arm.jerk, margin, self.watchdog_s, ramp)
         arm.brake = brake_dynamics(J, J_ahead, ee * scale, arm.twist, q, arm.accel, arm.jerk, margin)
         return scale, f_acc, f_jerk
 
