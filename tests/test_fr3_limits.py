@@ -67,6 +67,36 @@ def test_the_joint_limit_factors_bound_the_joint_motion_an_ee_twist_implies() ->
     assert franka.fr3_joint_speed_limits(np.array(fr3.FR3.q_max))[0] == 0.0  # at the end of its range a joint may not move on
 
 
+def test_near_the_end_of_a_joints_range_the_speed_holds_until_the_next_command_and_can_stop() -> None:
+    """Joint 7 (the flange's turn) near the upper end of its range, turned by the EE twist about z through a
+    diagonal Jacobian: the scaled speed (a) is within the margin of the FR3's limit at the position the
+    watchdog's hold takes it to (closed form of fr3_joint_speed_bounds, checked here by evaluating the
+    limit there), and (b) ramped to rest at the motion's acceleration after that hold, the joint travels
+    at most half its distance to its position limit less the keep-out (measured on the emulated FR3 before this bound: a velocity
+    reflex at 9.5 mrad from the end, the joint decelerating slower than its limit fell). Mid-range the
+    bounds change nothing (the closed form of the test above)."""
+    J = np.zeros((6, 7))
+    for k, j in enumerate([0, 1, 3, 4, 5, 6]):
+        J[k, j] = 1.0
+    accel, jerk = np.full(6, 6.0), np.full(6, 5000.0)
+    twist = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.6])  # 0.6 rad/s of joint 7
+    hold, ramp, margin = 0.012, 0.2, 0.8
+    for gap in (0.2, 0.05, 0.02, 0.0095, 0.002, 0.0):
+        q = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 2.53, franka.FR3_Q_MAX[6] - franka._Q_KEEP_OUT - gap])
+        plain, _, _ = franka.joint_safe_dynamics(J, J, twist, q, accel, jerk, margin)
+        scale, _, _ = franka.joint_safe_dynamics(J, J, twist, q, accel, jerk, margin, hold, ramp)
+        v = 0.6 * scale
+        assert 0.0 <= scale <= plain
+        later = q.copy()
+        later[6] += v * hold
+        assert v <= margin * franka.fr3_joint_speed_limits(later)[6] + 1e-12  # (a)
+        stop = v * hold + v * (v / (accel[5] * ramp)) / 2.0  # (b): held, then ramped down at accel x ramp
+        assert stop <= gap / 2.0 + 1e-12  # ... so it stops short of the position limit, by _Q_KEEP_OUT at least
+    mid = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 2.53, 0.0])
+    assert franka.joint_safe_dynamics(J, J, twist, mid, accel, jerk, margin, hold, ramp)[0] == 1.0
+    np.testing.assert_allclose(franka.fr3_joint_speed_bounds(mid, 0.0, margin), margin * franka.fr3_joint_speed_limits(mid))
+
+
 def test_the_plugins_fr3_limits_are_the_emulated_robots() -> None:
     """Two copies on purpose (the robot's limits are not the plugin's); they must agree."""
     assert np.allclose(franka.FR3_Q_MIN, fr3.FR3.q_min) and np.allclose(franka.FR3_Q_MAX, fr3.FR3.q_max)

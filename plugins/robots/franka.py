@@ -78,6 +78,7 @@ _DQ_GAIN = np.array([12.0, 5.17, 7.0, 8.0, 34.0, 11.0, 34.0])  # libfranka compu
 _DQ_OFFSET = np.array([0.30, 0.20, 0.20, 0.30, 0.35, 0.35, 0.35])
 _DQ_UPPER_END = np.array([2.75010, 1.79180, 2.90650, -0.1458, 2.81010, 4.52050, 3.01960])
 _DQ_LOWER_END = np.array([-2.750100, -1.791800, -2.906500, -3.048100, -2.810100, 0.54092, -3.019600])
+_Q_KEEP_OUT = 0.005  # [rad] a joint commanded towards the end of its range stops this far short of its position limit
 _JACOBIAN_STEP_S = 0.01  # the Jacobian's rate along the motion is taken over one 10 ms loop period
 _MIN_FACTOR = 1e-3  # franky's dynamics factors must be in (0, 1]
 _ACCEL_NAMES = ("translation_acceleration_limit", "rotation_acceleration_limit")
@@ -269,10 +270,11 @@ def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: 
     """The largest scale s of ``ee_twist`` (joint speeds s ``dq``) with which every joint, held for
     ``horizon_s`` and then ramped to rest with its twist (each component at ``accel``, franky's per
     component ramp: the slowest component sets the time, τ s at scale s), travels at most half its
-    distance d to the nearer end of its range: s dq (T + s τ / 2) <= d / 2 (inf when nothing moves)."""
+    distance d to the nearer end of its range (its position limit less _Q_KEEP_OUT): s dq (T + s τ / 2)
+    <= d / 2 (inf when nothing moves). So a joint driven towards the end slows down and stops short of it."""
     with np.errstate(divide="ignore", invalid="ignore"):
         tau = float(np.nanmax(np.where(np.abs(ee_twist) > 0, np.abs(ee_twist) / accel, 0.0), initial=0.0))
-    d = np.maximum(np.minimum(_DQ_UPPER_END - q, q - _DQ_LOWER_END), 0.0)
+    d = np.maximum(np.minimum(FR3_Q_MAX - _Q_KEEP_OUT - q, q - FR3_Q_MIN - _Q_KEEP_OUT), 0.0)  # the position limits'
     a, b = dq * tau / 2.0, dq * float(horizon_s)
     moving = dq > 0
     if not moving.any():
