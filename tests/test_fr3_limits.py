@@ -71,8 +71,9 @@ def test_near_the_end_of_a_joints_range_the_speed_holds_until_the_next_command_a
     """Joint 7 (the flange's turn) near the upper end of its range, turned by the EE twist about z through a
     diagonal Jacobian: the scaled speed (a) is within the margin of the FR3's limit at the position the
     watchdog's hold takes it to (closed form of fr3_joint_speed_bounds, checked here by evaluating the
-    limit there), and (b) ramped to rest at the motion's acceleration after that hold, the joint travels
-    at most half its distance to its position limit less the keep-out (measured on the emulated FR3 before this bound: a velocity
+    limit there), (b) ramped to rest at the motion's acceleration after that hold, the joint travels
+    at most half its distance to its position limit less the keep-out, and (c) stays within the margin
+    of its limit all along that ramp, checked at 101 points (measured on the emulated FR3 before this bound: a velocity
     reflex at 9.5 mrad from the end, the joint decelerating slower than its limit fell). Mid-range the
     bounds change nothing (the closed form of the test above)."""
     J = np.zeros((6, 7))
@@ -90,8 +91,13 @@ def test_near_the_end_of_a_joints_range_the_speed_holds_until_the_next_command_a
         later = q.copy()
         later[6] += v * hold
         assert v <= margin * franka.fr3_joint_speed_limits(later)[6] + 1e-12  # (a)
-        stop = v * hold + v * (v / (accel[5] * ramp)) / 2.0  # (b): held, then ramped down at accel x ramp
+        a = 0.6 / (0.6 / (accel[5] * ramp))  # the ramp's deceleration of joint 7: its speed over the ramp's time at scale 1
+        stop = v * hold + v * v / (2.0 * a)  # (b): held, then ramped down
         assert stop <= gap / 2.0 + 1e-12  # ... so it stops short of the position limit, by _Q_KEEP_OUT at least
+        for f in np.linspace(0.0, 1.0, 101):  # (c): within the margin of the falling speed limit all along the ramp
+            at = q.copy()
+            at[6] += v * hold + f * v * v / (2.0 * a)
+            assert v * np.sqrt(1.0 - f) <= margin * franka.fr3_joint_speed_limits(at)[6] + 1e-6
     mid = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 2.53, 0.0])
     assert franka.joint_safe_dynamics(J, J, twist, mid, accel, jerk, margin, hold, ramp)[0] == 1.0
     np.testing.assert_allclose(franka.fr3_joint_speed_bounds(mid, 0.0, margin), margin * franka.fr3_joint_speed_limits(mid))

@@ -78,6 +78,7 @@ _DQ_GAIN = np.array([12.0, 5.17, 7.0, 8.0, 34.0, 11.0, 34.0])  # libfranka compu
 _DQ_OFFSET = np.array([0.30, 0.20, 0.20, 0.30, 0.35, 0.35, 0.35])
 _DQ_UPPER_END = np.array([2.75010, 1.79180, 2.90650, -0.1458, 2.81010, 4.52050, 3.01960])
 _DQ_LOWER_END = np.array([-2.750100, -1.791800, -2.906500, -3.048100, -2.810100, 0.54092, -3.019600])
+RANGE_WARN_RAD = 0.05  # a joint this close to its position limit that slows the arm is reported (_warn_range_end)
 _Q_KEEP_OUT = 0.005  # [rad] a joint commanded towards the end of its range stops this far short of its position limit
 _JACOBIAN_STEP_S = 0.01  # the Jacobian's rate along the motion is taken over one 10 ms loop period
 _MIN_FACTOR = 1e-3  # franky's dynamics factors must be in (0, 1]
@@ -266,25 +267,47 @@ def fr3_joint_speed_bounds(q: np.ndarray, horizon_s: float, margin: float) -> np
     return np.minimum(margin * FR3_DQ_MAX, np.maximum(0.0, margin * (w - _DQ_OFFSET)))
 
 
-def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: np.ndarray, horizon_s: float) -> float:
-    """The largest scale s of ``ee_twist`` (joint speeds s ``dq``) with which every joint, held for
-    ``horizon_s`` and then ramped to rest with its twist (each component at ``accel``, franky's per
-    component ramp: the slowest component sets the time, τ s at scale s), travels at most half its
-    distance d to the nearer end of its range (its position limit less _Q_KEEP_OUT): s dq (T + s τ / 2)
-    <= d / 2 (inf when nothing moves). So a joint driven towards the end slows down and stops short of it."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tau = float(np.nanmax(np.where(np.abs(ee_twist) > 0, np.abs(ee_twist) / accel, 0.0), initial=0.0))
-    d = np.maximum(np.minimum(FR3_Q_MAX - _Q_KEEP_OUT - q, q - FR3_Q_MIN - _Q_KEEP_OUT), 0.0)  # the position limits'
-    a, b = dq * tau / 2.0, dq * float(horizon_s)
+def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: np.ndarray, horizon_s: float,
+                    margin: float, upper: float = 1.0) -> float:
+    """The largest scale s <= ``upper`` of ``ee_twist`` (joint speeds v = s ``dq``) with which every joint,
+    held for ``horizon_s`` (T) and then ramped to rest with its twist (each component at ``accel``,
+    franky's per-component ramp: the slowest component sets the time, τ s at scale s, so joint i
+    decelerates at dq_i / τ whatever s), (a) stays within ``margin`` of its speed limit all along the
+    ramp, as the limit falls towards the end of its range, and (b) stops within half its distance to its
+    position limit less _Q_KEEP_OUT. So a joint driven towards the end of its range slows down and stops
+    short of it. Bisection on s (the conditions only tighten as s grows); inf when nothing moves."""
     moving = dq > 0
     if not moving.any():
         return math.inf
-    a, b, d = a[moving], b[moving], d[moving]
     with np.errstate(divide="ignore", invalid="ignore"):
-        quad = (-b + np.sqrt(b * b + 2.0 * a * d)) / (2.0 * a)  # a s^2 + b s - d / 2 = 0
-        lin = np.where(b > 0, d / (2.0 * b), math.inf)
-    s = np.where(a > 0, quad, lin)
-    return float(np.min(s))
+        tau = float(np.nanmax(np.where(np.abs(ee_twist) > 0, np.abs(ee_twist) / accel, 0.0), initial=0.0))
+    dq, q = dq[moving], q[moving]
+    gain, offset = _DQ_GAIN[moving], _DQ_OFFSET[moving]
+    d_curve = np.minimum(_DQ_UPPER_END[moving] - q, q - _DQ_LOWER_END[moving])
+    d_pos = np.maximum(np.minimum(FR3_Q_MAX[moving] - _Q_KEEP_OUT - q, q - FR3_Q_MIN[moving] - _Q_KEEP_OUT), 0.0)
+    frac = np.linspace(0.0, 1.0, 9)[:, None]  # points along the ramp, as shares of its distance
+    T = float(horizon_s)
+
+    def ok(scale: float) -> bool:
+        v = scale * dq
+        ramp = 0.5 * v * scale * tau  # the ramp's distance: v^2 / (2 a), a = dq / τ
+        if np.any(v * T + ramp > 0.5 * d_pos):
+            return False
+        x = v * T + frac * ramp  # where the joint is along the ramp ...
+        speed = v * np.sqrt(1.0 - frac)  # ... and how fast it still moves there
+        lim = np.maximum(0.0, -offset + np.sqrt(np.maximum(0.0, gain * (d_curve - x))))
+        return bool(np.all(speed <= margin * lim + 1e-12))
+
+    if ok(upper):
+        return upper
+    lo, hi = 0.0, upper
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        if ok(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 def _joint_maps(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -311,8 +334,9 @@ def joint_safe_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray
     long the arm may hold the scaled twist (the watchdog's hold), over which each joint's speed must stay
     within its limit as the joint nears the end of its range (:func:`fr3_joint_speed_bounds`); ``ramp`` > 0:
     the acceleration factor (of ``accel``) the motion ramps at, at most — the twist is then also slow
-    enough that the arm, holding it for the horizon and then ramping it to rest at that rate, stops each
-    joint within half its distance to the end of its range (a command the arm cannot slow down fast
+    enough that the arm, holding it for the horizon and then ramping it to rest at that rate, keeps each
+    joint within its speed limit all along and stops it within half its distance to the end of its range
+    (:func:`_stopping_scale`; a command the arm cannot slow down fast
     enough along the limit's curve ends in a velocity reflex just before the range's end: measured on
     the emulated FR3, joint 7 at 0.131 rad/s against its 0.1296 limit, decelerating at 1.3 rad/s²).
 
@@ -325,7 +349,7 @@ def joint_safe_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray
     with np.errstate(divide="ignore", invalid="ignore"):
         speed = float(np.nanmin(np.where(dq > 0, fr3_joint_speed_bounds(q, horizon_s, margin) / dq, np.inf), initial=np.inf))
         if ramp > 0.0 and speed > 0.0:
-            speed = min(speed, _stopping_scale(dq, ee_twist, q, accel * ramp, horizon_s))
+            speed = _stopping_scale(dq, ee_twist, q, accel * ramp, horizon_s, margin, min(speed, 1.0))
     scale = min(1.0, speed)
     v = ee_twist * scale
     dG = (np.linalg.pinv(J_ahead) - P) / _JACOBIAN_STEP_S  # the map's rate along the motion
@@ -479,6 +503,7 @@ class _Arm:
     brake: tuple[float, float] = (1.0, 1.0)  # the last command's brake (acceleration, jerk factor), for stop()
     twist: np.ndarray = field(default_factory=lambda: np.zeros(6))  # the last EE twist sent (O) [m/s, rad/s]
     warned_rate: float = math.nan  # the highest rate since this arm's last success-rate warning (NaN: none since it recovered)
+    warned_joint: int = -1  # the joint whose range end last slowed this arm, warned once per approach (-1: none)
 
 
 class FrankaRobot:
@@ -799,7 +824,25 @@ class FrankaRobot:
         ramp = arm.cfg.relative_dynamics_factor * arm.smooth  # the smooth motions' acceleration factor, at most (_motion)
         scale, f_acc, f_jerk = joint_safe_dynamics(J, J_ahead, ee, q, arm.accel, arm.jerk, margin, self.watchdog_s, ramp)
         arm.brake = brake_dynamics(J, J_ahead, ee * scale, arm.twist, q, arm.accel, arm.jerk, margin)
+        self._warn_range_end(arm, q, scale)
         return scale, f_acc, f_jerk
+
+    def _warn_range_end(self, arm: _Arm, q: np.ndarray, scale: float) -> None:
+        """A warning (status()["warnings"] and the log), once per approach, when a joint within
+        RANGE_WARN_RAD of its position limit has slowed the arm's motion below half: the object's target needs
+        more of that joint than the arm has left (docs/franka.md, "Joint limits")."""
+        room = np.minimum(FR3_Q_MAX - q, q - FR3_Q_MIN)
+        j = int(np.argmin(room))
+        if room[j] >= RANGE_WARN_RAD:
+            arm.warned_joint = -1
+            return
+        if scale < 0.5 and arm.warned_joint != j:
+            arm.warned_joint = j
+            msg = (f"{self._where(arm)}: joint {j + 1} is {room[j] * 1e3:.0f} mrad from the end of its range: its motion "
+                   f"slowed x{scale:.2f} (it stops {_Q_KEEP_OUT * 1e3:.0f} mrad short of it)")
+            self.warnings.append(msg)
+            del self.warnings[:-MAX_WARNINGS]
+            log.warning(msg)
 
     def _brake(self, arm: _Arm) -> Any:
         """A zero-twist waypoint at the arm's brake factors (``arm.brake``: the largest the joints allow,
