@@ -89,7 +89,8 @@ class FoldGuard:
     """See the module docstring. ``zone``, ``floor`` and ``ascent_zone`` are margins h; ``rate`` per
     cycle in (0, 1], ``ascent_rate`` in [0, 1]; ``ascent_cap`` a factor of the nominal step's norm.
     ``jacobian``: the Jacobian the loop uses (``jacobian=``); with ``analytic`` (or ``adaptive`` around it,
-    which hands on its ``J_end``: ``end_block_source``) the margin's gradient is one more end pass (module doc, "Gradient"), otherwise forward differences of h from its ``J_end``
+    which hands on its ``J_end``: ``end_block_source``) the margin's gradient is one more end pass (module
+    doc, "Gradient"), otherwise forward differences of h from its ``J_end``
     (with ``fd`` differences of finite differences, ~1e-3 relative noise at the default steps)."""
 
     def __init__(
