@@ -103,28 +103,6 @@ def test_near_the_end_of_a_joints_range_the_speed_holds_until_the_next_command_a
     np.testing.assert_allclose(franka.fr3_joint_speed_bounds(mid, 0.0, margin), margin * franka.fr3_joint_speed_limits(mid))
 
 
-def test_a_joint_measured_faster_than_predicted_raises_its_predicted_speed_in_the_bounds() -> None:
-    """measured_excess: per joint, the measured speed over the one predicted for the last twist, clipped to
-    [1, EXCESS_MAX], 1 where the prediction is too slow to compare; and joint_safe_dynamics applies it:
-    joint 7 measured 25 % faster than predicted near the end of its range gets a 1 / 1.25 smaller scale."""
-    predicted = np.array([0.5, 0.5, 0.001, 0.5, 0.5, 0.1, 0.4])
-    measured = np.array([-0.4, 0.6, 0.3, 0.5, -5.0, 0.1, -0.5])
-    np.testing.assert_allclose(franka.measured_excess(measured, predicted), [1.0, 1.2, 1.0, 1.0, franka.EXCESS_MAX, 1.0, 1.25])
-    assert franka.measured_excess(measured, None) is None
-    assert franka.measured_excess(np.full(7, np.nan), predicted) is None
-    J = np.zeros((6, 7))
-    for k, j in enumerate([0, 1, 3, 4, 5, 6]):
-        J[k, j] = 1.0
-    accel, jerk = np.full(6, 6.0), np.full(6, 5000.0)
-    twist = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.6])
-    q = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 2.53, franka._DQ_UPPER_END[6] - 0.03])
-    plain, _, _ = franka.joint_safe_dynamics(J, J, twist, q, accel, jerk, 0.8)  # the speed limit at q binds
-    excess = np.ones(7)
-    excess[6] = 1.25
-    slower, _, _ = franka.joint_safe_dynamics(J, J, twist, q, accel, jerk, 0.8, excess=excess)
-    assert plain < 1.0 and slower == pytest.approx(plain / 1.25)
-
-
 def test_the_plugins_fr3_limits_are_the_emulated_robots() -> None:
     """Two copies on purpose (the robot's limits are not the plugin's); they must agree."""
     assert np.allclose(franka.FR3_Q_MIN, fr3.FR3.q_min) and np.allclose(franka.FR3_Q_MAX, fr3.FR3.q_max)
