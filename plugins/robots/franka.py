@@ -78,8 +78,6 @@ _DQ_GAIN = np.array([12.0, 5.17, 7.0, 8.0, 34.0, 11.0, 34.0])  # libfranka compu
 _DQ_OFFSET = np.array([0.30, 0.20, 0.20, 0.30, 0.35, 0.35, 0.35])
 _DQ_UPPER_END = np.array([2.75010, 1.79180, 2.90650, -0.1458, 2.81010, 4.52050, 3.01960])
 _DQ_LOWER_END = np.array([-2.750100, -1.791800, -2.906500, -3.048100, -2.810100, 0.54092, -3.019600])
-EXCESS_MIN_SPEED = 0.02  # [rad/s] below this predicted joint speed the measured one is not compared (measured_excess)
-EXCESS_MAX = 3.0  # the largest factor by which a joint's measured speed may raise its predicted one
 RANGE_WARN_RAD = 0.05  # a joint this close to its position limit that slows the arm is reported (_warn_range_end)
 _Q_KEEP_OUT = 0.005  # [rad] a joint commanded towards the end of its range stops this far short of its position limit
 _JACOBIAN_STEP_S = 0.01  # the Jacobian's rate along the motion is taken over one 10 ms loop period
@@ -269,19 +267,6 @@ def fr3_joint_speed_bounds(q: np.ndarray, horizon_s: float, margin: float) -> np
     return np.minimum(margin * FR3_DQ_MAX, np.maximum(0.0, margin * (w - _DQ_OFFSET)))
 
 
-def measured_excess(dq_measured: np.ndarray, dq_predicted: np.ndarray | None) -> np.ndarray | None:
-    """Per joint, how much faster the arm moves than predicted for the twist it was sent (>= 1, at most
-    EXCESS_MAX; 1 where the prediction is below EXCESS_MIN_SPEED rad/s or nothing was sent): the arm
-    resolves a Cartesian twist with its own inverse kinematics, which the prediction (pseudo-inverse and
-    elbow-held inverse of the zero Jacobian) need not match (franky-sim adds a damped pseudo-inverse at its
-    own TCP frame; a real FR3's is not public). None: nothing to correct."""
-    if dq_predicted is None or not np.all(np.isfinite(dq_measured)):
-        return None
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(dq_predicted > EXCESS_MIN_SPEED, np.abs(dq_measured) / dq_predicted, 1.0)
-    return np.clip(np.nan_to_num(ratio, nan=1.0), 1.0, EXCESS_MAX)
-
-
 def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: np.ndarray, horizon_s: float,
                     margin: float, upper: float = 1.0) -> float:
     """The largest scale s <= ``upper`` of ``ee_twist`` (joint speeds v = s ``dq``) with which every joint,
@@ -341,8 +326,7 @@ def _joint_maps(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def joint_safe_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: np.ndarray,
-                        jerk: np.ndarray, margin: float, horizon_s: float = 0.0, ramp: float = 0.0,
-                        excess: np.ndarray | None = None) -> tuple[float, float, float]:
+                        jerk: np.ndarray, margin: float, horizon_s: float = 0.0, ramp: float = 0.0) -> tuple[float, float, float]:
     """(speed scale, acceleration factor, jerk factor) that keep the joint motion an EE twist implies within
     ``margin`` of the FR3's joint limits. J (6, 7): the zero Jacobian of the EE at q; J_ahead: at the
     joints one _JACOBIAN_STEP_S along the motion; ``ee_twist`` (6,) in O; ``accel``/``jerk`` (6,): the
@@ -352,9 +336,7 @@ def joint_safe_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray
     the acceleration factor (of ``accel``) the motion ramps at, at most — the twist is then also slow
     enough that the arm, holding it for the horizon and then ramping it to rest at that rate, keeps each
     joint within its speed limit all along and stops it within half its distance to the end of its range
-    (:func:`_stopping_scale`); ``excess`` (7,) >= 1: how much faster than this prediction each joint was
-    measured to move for the last command (the arm's own resolution of the twist), applied to the speed
-    bounds (a command the arm cannot slow down fast
+    (:func:`_stopping_scale`; a command the arm cannot slow down fast
     enough along the limit's curve ends in a velocity reflex just before the range's end: measured on
     the emulated FR3, joint 7 at 0.131 rad/s against its 0.1296 limit, decelerating at 1.3 rad/s²).
 
@@ -364,8 +346,6 @@ def joint_safe_dynamics(J: np.ndarray, J_ahead: np.ndarray, ee_twist: np.ndarray
     P, Q = _joint_maps(J)
     G = np.maximum(np.abs(P), np.abs(Q))
     dq = np.maximum(np.abs(P @ ee_twist), np.abs(Q @ ee_twist))
-    if excess is not None:
-        dq = dq * excess
     with np.errstate(divide="ignore", invalid="ignore"):
         speed = float(np.nanmin(np.where(dq > 0, fr3_joint_speed_bounds(q, horizon_s, margin) / dq, np.inf), initial=np.inf))
         if ramp > 0.0 and speed > 0.0:
@@ -524,7 +504,6 @@ class _Arm:
     twist: np.ndarray = field(default_factory=lambda: np.zeros(6))  # the last EE twist sent (O) [m/s, rad/s]
     warned_rate: float = math.nan  # the highest rate since this arm's last success-rate warning (NaN: none since it recovered)
     warned_joint: int = -1  # the joint whose range end last slowed this arm, warned once per approach (-1: none)
-    dq_predicted: np.ndarray | None = None  # the joint speeds (7,) predicted for the last twist sent (joint_safe_dynamics)
 
 
 class FrankaRobot:
@@ -843,11 +822,7 @@ class FrankaRobot:
         J_ahead = np.asarray(model.zero_jacobian(franky.Frame.EndEffector, ahead, s.F_T_EE, s.EE_T_K), dtype=float)
         margin = self.config.joint_limit_margin
         ramp = arm.cfg.relative_dynamics_factor * arm.smooth  # the smooth motions' acceleration factor, at most (_motion)
-        dq_now = getattr(s, "dq", None)  # libfranka's measured joint velocities (a state without them: no correction)
-        excess = None if dq_now is None else measured_excess(np.asarray(dq_now, dtype=float), arm.dq_predicted)
-        scale, f_acc, f_jerk = joint_safe_dynamics(J, J_ahead, ee, q, arm.accel, arm.jerk, margin, self.watchdog_s, ramp, excess)
-        P, Q = _joint_maps(J)
-        arm.dq_predicted = np.maximum(np.abs(P @ ee), np.abs(Q @ ee)) * scale
+        scale, f_acc, f_jerk = joint_safe_dynamics(J, J_ahead, ee, q, arm.accel, arm.jerk, margin, self.watchdog_s, ramp)
         arm.brake = brake_dynamics(J, J_ahead, ee * scale, arm.twist, q, arm.accel, arm.jerk, margin)
         self._warn_range_end(arm, q, scale)
         return scale, f_acc, f_jerk
