@@ -78,6 +78,7 @@ _DQ_GAIN = np.array([12.0, 5.17, 7.0, 8.0, 34.0, 11.0, 34.0])  # libfranka compu
 _DQ_OFFSET = np.array([0.30, 0.20, 0.20, 0.30, 0.35, 0.35, 0.35])
 _DQ_UPPER_END = np.array([2.75010, 1.79180, 2.90650, -0.1458, 2.81010, 4.52050, 3.01960])
 _DQ_LOWER_END = np.array([-2.750100, -1.791800, -2.906500, -3.048100, -2.810100, 0.54092, -3.019600])
+_RAMP_POINTS = np.linspace(0.0, 1.0, 9)[:, None]  # where _stopping_scale checks the speed limit along a ramp, as shares of its distance
 RANGE_WARN_RAD = 0.05  # a joint this close to its position limit that slows the arm is reported (_warn_range_end)
 _Q_KEEP_OUT = 0.005  # [rad] a joint commanded towards the end of its range stops this far short of its position limit
 _JACOBIAN_STEP_S = 0.01  # the Jacobian's rate along the motion is taken over one 10 ms loop period
@@ -279,20 +280,25 @@ def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: 
     moving = dq > 0
     if not moving.any():
         return math.inf
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tau = float(np.nanmax(np.where(np.abs(ee_twist) > 0, np.abs(ee_twist) / accel, 0.0), initial=0.0))
+    nz = ee_twist != 0.0
+    with np.errstate(divide="ignore"):  # a moving component with no acceleration: τ = inf, no motion at all
+        tau = float(np.max(np.abs(ee_twist[nz]) / accel[nz])) if nz.any() else 0.0
     dq, q = dq[moving], q[moving]
     gain, offset = _DQ_GAIN[moving], _DQ_OFFSET[moving]
     d_curve = np.minimum(_DQ_UPPER_END[moving] - q, q - _DQ_LOWER_END[moving])
     d_pos = np.maximum(np.minimum(FR3_Q_MAX[moving] - _Q_KEEP_OUT - q, q - FR3_Q_MIN[moving] - _Q_KEEP_OUT), 0.0)
-    frac = np.linspace(0.0, 1.0, 9)[:, None]  # points along the ramp, as shares of its distance
+    frac = _RAMP_POINTS
     T = float(horizon_s)
 
     def ok(scale: float) -> bool:
         v = scale * dq
         ramp = 0.5 * v * scale * tau  # the ramp's distance: v^2 / (2 a), a = dq / τ
-        if np.any(v * T + ramp > 0.5 * d_pos):
+        total = v * T + ramp
+        if np.any(total > 0.5 * d_pos):
             return False
+        # the limit only falls along the ramp: the full speed within it at the ramp's end is enough
+        if np.all(v <= margin * np.maximum(0.0, -offset + np.sqrt(np.maximum(0.0, gain * (d_curve - total)))) + 1e-12):
+            return True
         x = v * T + frac * ramp  # where the joint is along the ramp ...
         speed = v * np.sqrt(1.0 - frac)  # ... and how fast it still moves there
         lim = np.maximum(0.0, -offset + np.sqrt(np.maximum(0.0, gain * (d_curve - x))))
@@ -301,7 +307,7 @@ def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: 
     if ok(upper):
         return upper
     lo, hi = 0.0, upper
-    for _ in range(30):
+    for _ in range(16):  # to 2^-16 of the scale
         mid = 0.5 * (lo + hi)
         if ok(mid):
             lo = mid
