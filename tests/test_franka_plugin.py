@@ -28,6 +28,26 @@ def build(params: dict[str, Any], arms: int = 2) -> Any:
     return registry.build("robot", "franka", params, scene_context(arms)[0])
 
 
+def test_a_joint_at_the_end_of_its_range_is_warned_once_per_approach_and_named_in_the_status() -> None:
+    """The range-end bound slows an arm whose joint nears its position limit: one warning per approach
+    (not one per cycle), ``status()["range_end"]`` naming the arm and joint while it lasts (a stalled
+    trial's reason quotes it), cleared once the joint is back away from the end."""
+    r = build({"arms": TWO})
+    arm = r._arms[1]
+    near = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 2.53, franka.FR3_Q_MAX[6] - 0.012])
+    assert r.status()["range_end"] == []
+    for _ in range(3):
+        r._warn_range_end(arm, near, 0.3)
+    assert len(r.warnings) == 1 and "joint 7 is 12 mrad from the end of its range" in r.warnings[0] and "x0.30" in r.warnings[0]
+    assert r.status()["range_end"] == ["robot franka: arm 1 (10.0.0.3, holds sL): joint 7 at the end of its range"]
+    r._warn_range_end(arm, near, 0.9)  # near the end but hardly slowed: nothing new
+    assert len(r.warnings) == 1
+    r._warn_range_end(arm, np.array([0.0, 0.0, 0.0, -1.5, 0.0, 2.53, 0.0]), 1.0)  # back mid-range
+    assert r.status()["range_end"] == [] and len(r.warnings) == 1
+    r._warn_range_end(arm, near, 0.3)  # a new approach: warned again
+    assert len(r.warnings) == 2
+
+
 @pytest.mark.parametrize(("params", "arms", "match"), [
     ({"arms": TWO[:1]}, 2, r"^robot\.params\.arms: task with 2 arms needs two arms"),
     ({"arms": TWO}, 1, r"^robot\.params\.arms: task with 1 arm .*exactly one arm with holds=sL"),

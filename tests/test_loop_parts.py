@@ -174,6 +174,9 @@ def test_the_stop_monitor_reacts_to_divergence_and_progress() -> None:
     assert conv.end is not None and conv.end.status == STATUS_CONVERGED and not conv.may_return
     stalled = m.progress(ProgressMonitor.STALLED, 12.345)
     assert stalled.end is not None and stalled.end.reason.startswith("stalled: mean error 12.35 mm") and stalled.may_return
+    assert stalled.end.reason.endswith("(the target may be unattainable)")
+    held = m.progress(ProgressMonitor.STALLED, 12.345, limited=("arm 1: joint 7 at the end of its range",))
+    assert held.end is not None and held.end.reason.endswith("(the target may be unattainable; arm 1: joint 7 at the end of its range)")
     release = m.progress(ProgressMonitor.RELEASE, 3.0)
     assert release.release_guard and release.end is None and "fold guard released" in release.event
     assert m.progress("", 3.0).end is None and not m.progress("", 3.0).release_guard

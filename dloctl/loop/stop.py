@@ -121,9 +121,11 @@ class StopMonitor:
             return Decision(event=f"divergence guard stood down: {dv.describe(mean_mm)}")
         return NOTHING
 
-    def progress(self, verdict: str, mean_mm: float, ends_mm: float = math.nan, ends_stalled: bool = False) -> Decision:
+    def progress(self, verdict: str, mean_mm: float, ends_mm: float = math.nan, ends_stalled: bool = False,
+                 limited: tuple[str, ...] = ()) -> Decision:
         """The progress monitor's ``verdict`` at mean error ``mean_mm`` [mm]; ``ends_mm`` the grippers'
-        distance to the target's end poses (NaN: not judged), ``ends_stalled`` whether it stalled."""
+        distance to the target's end poses (NaN: not judged), ``ends_stalled`` whether it stalled;
+        ``limited``: what holds the arms back now (a robot's ``range_end``), named in a stall's reason."""
         task = self.task
         if verdict == ProgressMonitor.CONVERGED:
             why = self._markers_converged()
@@ -140,7 +142,8 @@ class StopMonitor:
         if verdict == ProgressMonitor.STALLED:
             return Decision(End(STATUS_NOT_CONVERGED, (
                 f"stalled: mean error {mean_mm:.2f} mm has not improved by {task.stall_ratio:.0%} for "
-                f"{task.stall_s:.1f} s (the target may be unattainable)")), may_return=True)
+                f"{task.stall_s:.1f} s (the target may be unattainable" + (f"; {'; '.join(limited)}" if limited else "")
+                + ")")), may_return=True)
         return NOTHING
 
     def retreat_over(self, back: bool, end_reason: str, best_mm: float, mean_mm: float) -> End:

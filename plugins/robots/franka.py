@@ -772,12 +772,15 @@ class FrankaRobot:
 
     def status(self) -> dict[str, Any]:
         """What the trace/TUI may record: each arm's control_command_success_rate, robot time [s],
-        the fault (or None), the newest success-rate warnings (up to MAX_WARNINGS), and the skew between the arms' last
-        commands (the second arm's move went out this long after the first's) [ms] (NaN: one arm)."""
+        the fault (or None), the newest warnings (up to MAX_WARNINGS), the skew between the arms' last
+        commands (the second arm's move went out this long after the first's) [ms] (NaN: one arm), and
+        ``range_end``: the arms a joint near the end of its range slows now ("arm I joint J"; the loop
+        names them when a trial stalls)."""
         t = self.command_times_s
         skew = float(np.ptp(t)) * 1e3 if len(t) > 1 and np.all(np.isfinite(t)) else math.nan
+        range_end = [f"{self._where(a)}: joint {a.warned_joint + 1} at the end of its range" for a in self._arms if a.warned_joint >= 0]
         return {"success_rate": [a.success_rate for a in self._arms], "robot_time_s": [a.time_s for a in self._arms],
-                "fault": self._fault, "warnings": list(self.warnings), "command_skew_ms": skew}
+                "fault": self._fault, "warnings": list(self.warnings), "command_skew_ms": skew, "range_end": range_end}
 
     # ------------------------------------------------------------------ motion
     def _check(self, arm: _Arm) -> None:
