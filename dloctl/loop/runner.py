@@ -601,7 +601,8 @@ class Trial:
                 return end
         ends_mm = ends_distance_mm(seen.grippers, self.target_poses) if self._judges_ends else math.nan
         verdict = st.progress.observe(st.mean, st.clock.active, done.step.fold_barrier, ends_mm)
-        limited = tuple(str(x) for x in done.robot_status.get("range_end", ())) if done.robot_status else ()
+        # what holds the arms back (a robot's range_end), read only for a stall's reason
+        limited = tuple(str(x) for x in done.robot_status.get("range_end", ())) if verdict == ProgressMonitor.STALLED else ()
         return self._apply(st, self.monitor.progress(verdict, st.mean, ends_mm, st.progress.ends_stalled, limited))
 
     def _retreat_step(self, st: LoopState, grippers: list[Pose]) -> End | None:

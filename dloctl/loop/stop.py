@@ -140,10 +140,10 @@ class StopMonitor:
             return Decision(release_guard=True,
                             event=f"fold guard released after {self.controller.fold_release_s:.1f} s without progress")
         if verdict == ProgressMonitor.STALLED:
+            why = "; ".join(("the target may be unattainable", *limited))
             return Decision(End(STATUS_NOT_CONVERGED, (
                 f"stalled: mean error {mean_mm:.2f} mm has not improved by {task.stall_ratio:.0%} for "
-                f"{task.stall_s:.1f} s (the target may be unattainable" + (f"; {'; '.join(limited)}" if limited else "")
-                + ")")), may_return=True)
+                f"{task.stall_s:.1f} s ({why})")), may_return=True)
         return NOTHING
 
     def retreat_over(self, back: bool, end_reason: str, best_mm: float, mean_mm: float) -> End:

@@ -78,7 +78,9 @@ _DQ_GAIN = np.array([12.0, 5.17, 7.0, 8.0, 34.0, 11.0, 34.0])  # libfranka compu
 _DQ_OFFSET = np.array([0.30, 0.20, 0.20, 0.30, 0.35, 0.35, 0.35])
 _DQ_UPPER_END = np.array([2.75010, 1.79180, 2.90650, -0.1458, 2.81010, 4.52050, 3.01960])
 _DQ_LOWER_END = np.array([-2.750100, -1.791800, -2.906500, -3.048100, -2.810100, 0.54092, -3.019600])
-_RAMP_POINTS = np.linspace(0.0, 1.0, 9)[:, None]  # where _stopping_scale checks the speed limit along a ramp, as shares of its distance
+# where _stopping_scale checks the speed limit along a ramp, as shares of its distance: both curves are
+# smooth and monotone there, and tests/test_fr3_limits.py checks the result at 101 points
+_RAMP_POINTS = np.linspace(0.0, 1.0, 9)[:, None]
 RANGE_WARN_RAD = 0.05  # a joint this close to its position limit that slows the arm is reported (_warn_range_end)
 _Q_KEEP_OUT = 0.005  # [rad] a joint commanded towards the end of its range stops this far short of its position limit
 _JACOBIAN_STEP_S = 0.01  # the Jacobian's rate along the motion is taken over one 10 ms loop period
@@ -247,10 +249,18 @@ def fr3_joint_speed_limits(q: np.ndarray) -> np.ndarray:
     """The FR3's joint speed limits [rad/s] at joint positions q (7,): its velocity caps, lowered towards
     each end of a joint's range (libfranka computeUpper/LowerLimitsJointVelocity; the lower of the two
     directions, so the bound holds whichever way the joint turns)."""
-    q = np.asarray(q, dtype=float)
-    up = np.minimum(FR3_DQ_MAX, np.maximum(0.0, -_DQ_OFFSET + np.sqrt(np.maximum(0.0, _DQ_GAIN * (_DQ_UPPER_END - q)))))
-    down = np.minimum(FR3_DQ_MAX, np.maximum(0.0, -_DQ_OFFSET + np.sqrt(np.maximum(0.0, _DQ_GAIN * (q - _DQ_LOWER_END)))))
-    return np.minimum(up, down)
+    return np.minimum(FR3_DQ_MAX, _curve_speed(_curve_room(np.asarray(q, dtype=float))))
+
+
+def _curve_room(q: np.ndarray) -> np.ndarray:
+    """Each joint's distance [rad] to the nearer end of its speed-limit curve (the gain and offset are the
+    same both ways, so the lower of the two limits is the curve at the nearer end)."""
+    return np.minimum(_DQ_UPPER_END - q, q - _DQ_LOWER_END)
+
+
+def _curve_speed(room: np.ndarray, gain: np.ndarray = _DQ_GAIN, offset: np.ndarray = _DQ_OFFSET) -> np.ndarray:
+    """libfranka's speed-limit curve at distance ``room`` from its end: max(0, -c + sqrt(k room)) [rad/s]."""
+    return np.maximum(0.0, -offset + np.sqrt(np.maximum(0.0, gain * room)))
 
 
 def fr3_joint_speed_bounds(q: np.ndarray, horizon_s: float, margin: float) -> np.ndarray:
@@ -260,8 +270,7 @@ def fr3_joint_speed_bounds(q: np.ndarray, horizon_s: float, margin: float) -> np
     nearer end at distance d (the lower of the two limits, as there): v <= margin (-c + sqrt(g (d - v T))),
     with w = v / margin + c, w^2 + g T margin w - g (d + T margin c) <= 0, whose root bounds w; capped at
     margin x the velocity cap. Horizon 0: margin x the limit at q."""
-    q = np.asarray(q, dtype=float)
-    d = np.minimum(_DQ_UPPER_END - q, q - _DQ_LOWER_END)
+    d = _curve_room(np.asarray(q, dtype=float))
     b = _DQ_GAIN * float(horizon_s) * margin
     disc = b * b + 4.0 * _DQ_GAIN * (d + float(horizon_s) * margin * _DQ_OFFSET)
     w = 0.5 * (-b + np.sqrt(np.maximum(disc, 0.0)))
@@ -283,10 +292,9 @@ def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: 
     nz = ee_twist != 0.0
     with np.errstate(divide="ignore"):  # a moving component with no acceleration: τ = inf, no motion at all
         tau = float(np.max(np.abs(ee_twist[nz]) / accel[nz])) if nz.any() else 0.0
-    dq, q = dq[moving], q[moving]
-    gain, offset = _DQ_GAIN[moving], _DQ_OFFSET[moving]
-    d_curve = np.minimum(_DQ_UPPER_END[moving] - q, q - _DQ_LOWER_END[moving])
-    d_pos = np.maximum(np.minimum(FR3_Q_MAX[moving] - _Q_KEEP_OUT - q, q - FR3_Q_MIN[moving] - _Q_KEEP_OUT), 0.0)
+    d_curve = _curve_room(q)[moving]
+    d_pos = np.maximum(np.minimum(FR3_Q_MAX - _Q_KEEP_OUT - q, q - FR3_Q_MIN - _Q_KEEP_OUT), 0.0)[moving]
+    dq, gain, offset = dq[moving], _DQ_GAIN[moving], _DQ_OFFSET[moving]
     frac = _RAMP_POINTS
     T = float(horizon_s)
 
@@ -297,12 +305,12 @@ def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: 
         if np.any(total > 0.5 * d_pos):
             return False
         # the limit only falls along the ramp: the full speed within it at the ramp's end is enough
-        if np.all(v <= margin * np.maximum(0.0, -offset + np.sqrt(np.maximum(0.0, gain * (d_curve - total)))) + 1e-12):
+        # (1e-12 rad/s: a rounding slack, so that a speed exactly at the bound passes)
+        if np.all(v <= margin * _curve_speed(d_curve - total, gain, offset) + 1e-12):
             return True
         x = v * T + frac * ramp  # where the joint is along the ramp ...
         speed = v * np.sqrt(1.0 - frac)  # ... and how fast it still moves there
-        lim = np.maximum(0.0, -offset + np.sqrt(np.maximum(0.0, gain * (d_curve - x))))
-        return bool(np.all(speed <= margin * lim + 1e-12))
+        return bool(np.all(speed <= margin * _curve_speed(d_curve - x, gain, offset) + 1e-12))
 
     if ok(upper):
         return upper
