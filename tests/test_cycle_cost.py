@@ -206,7 +206,8 @@ def test_a_model_profiled_in_one_go_is_the_scaled_then_profiled_model() -> None:
     rng = np.random.default_rng(7)
     for k in range(20):
         a, e = float(np.exp(rng.normal())), float(np.exp(0.3 * rng.normal()))
-        breaks = [0.0, 0.264, 0.536, 0.8] if k % 2 else [0.0, 0.2, 0.4, 0.6, 0.8]
+        # three and four pieces (the compiled path also gives the characteristic bending), nine (numpy's sum)
+        breaks = [0.0, 0.264, 0.536, 0.8] if k % 2 else [0.0, 0.2, 0.4, 0.6, 0.8] if k % 4 else np.linspace(0.0, 0.8, 10).tolist()
         factors = np.exp(rng.normal(size=len(breaks) - 1)).tolist()
         u = None if k % 3 == 0 else rng.normal(size=3)
         want = base.scaled(bending=(a / e, a * e), torsion=a).with_profile(breaks, factors)
@@ -218,7 +219,10 @@ def test_a_model_profiled_in_one_go_is_the_scaled_then_profiled_model() -> None:
         assert np.array_equal(got.grid.packed, want.grid.packed) and got.characteristic_bending == want.characteristic_bending
     for kw, match in (({"bending": (0.0, 1.0)}, "bending_x"), ({"torsion": float("nan")}, "torsion"),
                       ({"factors": [1.0, -1.0, 1.0]}, "positive numbers"), ({"breaks": [0.0, 0.5, 0.4, 0.8]}, "breaks must increase"),
-                      ({"rest_curvature": np.array([np.inf, 0.0, 0.0])}, "rest_curvature must be finite")):
+                      ({"rest_curvature": np.array([np.inf, 0.0, 0.0])}, "rest_curvature must be finite"),
+                      ({"factors": [1.0, float("nan"), 1.0]}, "profile factors must be finite"),
+                      ({"factors": [1.0, 1e305, 1.0]}, "shear_stiffness must be finite"),  # EA x 1e305 overflows
+                      ({"factors": [1.0, 1e10, 1.0], "bending": (1e305, 1.0)}, "bending_stiffness must be finite")):
         args = {"breaks": [0.0, 0.3, 0.5, 0.8], "factors": [1.0, 2.0, 1.0], **kw}
         with pytest.raises(ParameterError, match=match):
             base.profiled(**args)  # type: ignore[arg-type]

@@ -15,9 +15,11 @@ properties and the fixed-step integrator keeps its order.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from functools import cached_property, lru_cache
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -468,22 +470,47 @@ class RodModel:
         if self.breaks.size != 2:
             raise ParameterError("with_profile applies to a homogeneous (one-piece) model")
         fx, fy, ft = float(bending[0]), float(bending[1]), float(torsion)
-        for name, val in (("bending_x", fx), ("bending_y", fy), ("torsion", ft)):
-            check_positive(f"stiffness factor {name}", val)
-        b = check_finite("profile breaks", breaks)
-        if b.ndim != 1:
-            self._check_profile_breaks(b)  # raises, naming the breaks
-        key = tuple(b.tolist())
-        cache: dict[tuple[float, ...], tuple[np.ndarray, ...]] = self.__dict__.setdefault("_profiles", {})
-        pieces = cache.get(key)
+        if not (0.0 < fx < math.inf and 0.0 < fy < math.inf and 0.0 < ft < math.inf):  # NaN fails the test too
+            for name, val in (("bending_x", fx), ("bending_y", fy), ("torsion", ft)):
+                check_positive(f"stiffness factor {name}", val)
+        cache: dict[tuple[float, ...], tuple[Any, ...]] = self.__dict__.setdefault("_profiles", {})
+        # a list of numbers is its own key (values already validated when they are in the cache)
+        pieces = cache.get(tuple(breaks)) if type(breaks) is list else None
         if pieces is None:
-            self._check_profile_breaks(b)
-            p = b.size - 1
-            if len(cache) >= 8:
-                cache.clear()
-            pieces = cache[key] = (b, np.repeat(self.linear_density, p), np.repeat(self.rest_strain, p, axis=0),
-                                   np.repeat(self.rest_curvature, p, axis=0))
-        b, density, strain, curvature = pieces
+            b = check_finite("profile breaks", breaks)
+            if b.ndim != 1:
+                self._check_profile_breaks(b)  # raises, naming the breaks
+            key = tuple(b.tolist())
+            pieces = cache.get(key)
+            if pieces is None:
+                self._check_profile_breaks(b)
+                p = b.size - 1
+                if len(cache) >= 8:
+                    cache.clear()
+                rows = (b, np.repeat(self.linear_density, p), np.repeat(self.rest_strain, p, axis=0),
+                        np.repeat(self.rest_curvature, p, axis=0))
+                # the layout a model on these breaks has (RodModel.layout), and whether the compiled path applies
+                layout = _layout(float(self.length), int(self.n_segments), np.asarray(b, dtype=float).tobytes())
+                plain = all(_plain(a) for a in (*rows, self.bending_stiffness, self.shear_stiffness, self.gravity, self.distributed_moment))
+                pieces = cache[key] = (*rows, layout, plain)
+        b, density, strain, curvature, layout, plain = pieces
+        trusted = ("breaks", "linear_density", "rest_strain", "rest_curvature", "bending_stiffness", "shear_stiffness")
+        fac = np.asarray(factors, dtype=float) if plain else None
+        if rest_curvature is None and fac is not None and fac.ndim == 1 and fac.size == b.size - 1:
+            # compiled (the estimators' per-cycle case): the same products, checks and grid rows as below and
+            # as RodModel.grid / characteristic_bending make them, in their order, in one call
+            p = fac.size
+            bend, shear, packed = np.empty((p, 3)), np.empty((p, 3)), np.empty((layout.piece.shape[0], 18))
+            code, ei = _profiled_into(self.bending_stiffness, self.shear_stiffness, fx, fy, ft, fac, b, float(self.length), density,
+                                      strain, curvature, self.gravity, self.distributed_moment, layout.piece, bend, shear, packed)
+            if code == 0:
+                new = self._derived(trusted=trusted, breaks=b, shear_stiffness=shear, bending_stiffness=bend,
+                                    linear_density=density, rest_strain=strain, rest_curvature=curvature)
+                new.__dict__["grid"] = RodGrid(layout=layout, packed=packed)
+                if p < 8:
+                    new.__dict__["characteristic_bending"] = ei
+                return new
+            # a factor or a product refused: the checks below name it
         column = _profile_factors(factors, b.size - 1)[:, None]
         # the products scaled() and with_profile() make, in their order (shear x 1.0 is exact)
         bend = self.bending_stiffness * np.array([fx, fy, ft]) * column
@@ -491,7 +518,6 @@ class RodModel:
         for name, value in (("bending_stiffness", bend), ("shear_stiffness", shear)):
             if not _all_finite(value):
                 raise ParameterError(f"{name} must be finite, got {value!r}")
-        trusted = ("breaks", "linear_density", "rest_strain", "rest_curvature", "bending_stiffness", "shear_stiffness")
         if rest_curvature is None:
             return self._derived(trusted=trusted, breaks=b, shear_stiffness=shear, bending_stiffness=bend,
                                  linear_density=density, rest_strain=strain, rest_curvature=curvature)
@@ -512,15 +538,15 @@ class RodModel:
         (an estimator derives a few models per cycle; their numbers are those ``replace`` would give).
         Raises ParameterError if a changed array not named in ``trusted`` (known finite: checked by the
         caller, or entries of this valid model rearranged) is not finite (a product that overflowed)."""
+        untrusted = changes.keys() - trusted
+        for name in _FIELD_NAMES if untrusted else ():  # in the fields' order, as the message names the first
+            if name in untrusted and not _all_finite(changes[name]):
+                raise ParameterError(f"{name} must be finite, got {changes[name]!r}")
         new = object.__new__(type(self))
-        for name in _FIELD_NAMES:
-            if name in changes:
-                value = changes[name]
-                if name not in trusted and not _all_finite(value):
-                    raise ParameterError(f"{name} must be finite, got {value!r}")
-            else:
-                value = getattr(self, name)
-            object.__setattr__(new, name, value)
+        # the fields (a dataclass without slots keeps them in __dict__; not the cached properties), then the changes
+        state = dict(zip(_FIELD_NAMES, _fields_of(self.__dict__), strict=True))
+        state.update(changes)
+        new.__dict__.update(state)
         return new
 
     def refined(self, pieces: int) -> RodModel:
@@ -619,4 +645,43 @@ def _pack_steps(shear, bending, rest_strain, rest_curvature, density, gravity, m
             out[k, 15 + c] = moment[c]
 
 
+def _plain(a: np.ndarray) -> bool:
+    """A float64 C-contiguous ndarray (what the compiled kernels here are compiled for)."""
+    return type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous
+
+
+@njit(cache=True)
+def _profiled_into(bending, shear, fx, fy, ft, factors, breaks, length, density, rest_strain, rest_curvature, gravity, moment,
+                   piece, bend_out, shear_out, packed):
+    """:meth:`RodModel.profiled`'s arrays for a homogeneous model's (1, 3) ``bending``, ``shear``: per piece i,
+    bend_out[i] = bending[0] x (fx, fy, ft) x factors[i], shear_out[i] = shear[0] x factors[i] (numpy's
+    order); then ``packed`` (:func:`_pack_steps`). Returns (0, characteristic bending in the order of
+    :attr:`RodModel.characteristic_bending`'s sum over fewer than 8 pieces), or (1, nan) when a factor is
+    not a positive finite number, (2, nan) when a bending product is not finite, (3, nan) a shear product."""
+    p = factors.shape[0]
+    f = (fx, fy, ft)
+    for i in range(p):
+        c = factors[i]
+        if not (c > 0.0 and c < math.inf):
+            return 1, math.nan
+    for i in range(p):
+        for j in range(3):
+            v = bending[0, j] * f[j] * factors[i]
+            if not math.isfinite(v):
+                return 2, math.nan
+            bend_out[i, j] = v
+    for i in range(p):
+        for j in range(3):
+            v = shear[0, j] * factors[i]
+            if not math.isfinite(v):
+                return 3, math.nan
+            shear_out[i, j] = v
+    _pack_steps(shear_out, bend_out, rest_strain, rest_curvature, density, gravity, moment, piece, packed)
+    total = 0.0
+    for i in range(p):
+        total += (breaks[i + 1] - breaks[i]) / length * 0.5 * (bend_out[i, 0] + bend_out[i, 1])
+    return 0, total
+
+
 _FIELD_NAMES = tuple(f.name for f in fields(RodModel))  # what RodModel._derived copies, in order
+_fields_of = operator.itemgetter(*_FIELD_NAMES)  # a model's __dict__ -> its fields' values, in that order

@@ -177,9 +177,9 @@ def _profile_sensitivity(model: RodModel, values: np.ndarray) -> np.ndarray:
     if model.breaks.size - 1 != p:
         raise ValueError(f"the profile's sensitivity needs the model in use on its {p} pieces, got {model.breaks.size - 1}")
     out = np.zeros((p, p, 9))
-    for j in range(p):
-        out[j, j, 0:3] = -1.0 / model.shear_stiffness[j]
-        out[j, j, 3:6] = -1.0 / model.bending_stiffness[j]
+    j = np.arange(p)
+    out[j, j, 0:3] = -1.0 / model.shear_stiffness  # row j of each: piece j's (the same divisions, in one call)
+    out[j, j, 3:6] = -1.0 / model.bending_stiffness
     return out
 
 
