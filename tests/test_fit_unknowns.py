@@ -401,3 +401,22 @@ def test_an_estimate_with_the_carried_columns_is_the_estimate_without_them() -> 
     assert m0 == m1 and plain.model_unknowns() == carried.model_unknowns()
     for a, b in ((g0.p0, g1.p0), (g0.R0, g1.R0), (g0.n0, g1.n0), (g0.m0, g1.m0)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_markers_whose_plan_moves_by_an_ulp_on_the_profiled_grid_still_share_the_jacobians_pass(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Eight markers on the steel cable: the three-piece model the estimator builds has grid nodes an ulp
+    from the configured model's, and the plan of marker 8 on it differs from the configured plan in the
+    last bit (checked first). The estimator plans the markers on the grid of the model in use, as the
+    loop does, so every update after the first takes its exact columns from the loop's Jacobian pass
+    instead of integrating its own (which cost ~40 % of such a cycle)."""
+    from loop_helpers import run_trial
+
+    s = [0.8 * (i + 1) / 9 for i in range(8)]  # [m] (benchmarks/bench_loop.py's 8-point scene)
+    trial, summary = run_trial(tmp_path, "object=steel_cable", "seed=2", "task.max_iterations=40", "record=none",
+                               f"object.markers=[{','.join(repr(x) for x in s)}]")
+    est = trial.plugins.estimator
+    configured, in_use = plan_points(est.adapted.base, trial.marker_s), plan_points(est.model, trial.marker_s)
+    assert not np.array_equal(configured.off, in_use.off)  # the case this test is about
+    assert summary.iterations == 40
+    assert est.adapted.supplied_columns == 39 - est.reinits
+    assert np.array_equal(est._plan.off, in_use.off) and np.array_equal(est._plan.idx, in_use.idx)

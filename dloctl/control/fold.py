@@ -101,6 +101,7 @@ class FoldGuard:
         self.ascent_zone, self.ascent_rate, self.ascent_cap = float(ascent_zone), float(ascent_rate), float(ascent_cap)
         self.damping = damping
         self.mask = mask.copy()
+        self._cols = np.flatnonzero(self.mask)  # the free columns (the mask is fixed)
         self.rel_step = rel_step
         self._jac = jacobian  # the loop's own Jacobian plugin (it must provide J_end): the margin's derivatives
         # the exact (analytic) Jacobian's h needs only its (n0, m0) columns of J_end, without control points:
@@ -126,7 +127,7 @@ class FoldGuard:
                 return grad
             # the pass at Γ0 + ε w left the finite range: differences of h instead (module doc)
         grad = np.zeros(12)
-        cols = np.flatnonzero(self.mask)
+        cols = self._cols
         grad[cols] = self.directional(model, gamma, plan, scale, np.eye(12)[:, cols], h0)
         return grad
 
@@ -187,8 +188,10 @@ class FoldGuard:
             return GuardResult(step, h, False)
         scale = jac.scale
         dz = step / scale
-        cols = np.flatnonzero(self.mask)
-        Js = jac.J[:, cols] * scale[cols]
+        cols = self._cols
+        # the scaled marker block: for the barrier's solve, and for the ascent's null space, which needs
+        # more free columns than marker rows (none with four markers and two arms: no block to make)
+        Js = jac.J[:, cols] * scale[cols] if h < self.zone or cols.size > jac.J.shape[0] else None
         # inside the barrier's zone the full gradient is needed anyway; the ascent alone needs only the
         # derivatives along the null space and the nominal step (by differences of h: other Jacobians, and
         # the exact one's fallback, whose margins' pass at Γ̂0 would give h again to the last bit: skipped)
@@ -201,6 +204,7 @@ class FoldGuard:
         need = -self.rate * (h - self.floor) - float(g @ dz)
         if need <= 0.0 or not np.any(g):
             return GuardResult(dz * scale, h, active)
+        assert Js is not None  # made whenever h < zone, as g is
         M = Js.T @ Js
         M.flat[:: M.shape[0] + 1] += self.damping * np.trace(M) / M.shape[0]
         direction = np.zeros(12)
@@ -210,14 +214,14 @@ class FoldGuard:
         return GuardResult(dz * scale, h, True, True)
 
     def _ascend(
-        self, dz: np.ndarray, h: float, Js: np.ndarray, cols: np.ndarray, g: np.ndarray | None,
+        self, dz: np.ndarray, h: float, Js: np.ndarray | None, cols: np.ndarray, g: np.ndarray | None,
         model: RodModel, gamma: Gamma0, plan: PointPlan, scale: np.ndarray, h0: float | None = None,
         J_end: np.ndarray | None = None,
     ) -> bool:
         """Add the null-space ascent to ``dz`` (scaled, in place); True if it did. ``h0``: :meth:`directional`'s;
         ``J_end``: the exact Jacobian's, whose whole gradient (one end pass) it takes when ``g`` is None."""
         nd = float(np.linalg.norm(dz))
-        if nd == 0.0 or Js.shape[1] <= Js.shape[0]:
+        if nd == 0.0 or Js is None or Js.shape[1] <= Js.shape[0]:
             return False  # nothing to do at rest; no redundancy (e.g. one arm, three markers)
         _, sv, Vt = np.linalg.svd(Js)
         rank = int(np.sum(sv > 1e-9 * sv[0]))  # Js is column-scaled (dimensionless): a relative rank cut

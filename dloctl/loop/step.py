@@ -25,7 +25,7 @@ from dloctl.control.servo import MODEL, PROBE, SERVO, MeasuredServo
 from dloctl.loop.state import LoopState, StepResult
 from dloctl.loop.task import SHAPE_NODES, TrialTask
 from dloctl.rod import Gamma0
-from dloctl.rod.ivp import plan_points, positions_at
+from dloctl.rod.ivp import PlanCache, positions_at
 from dloctl.rod.so3 import exp_so3, log_so3
 
 __all__ = ["ShapeStep", "finite"]
@@ -53,9 +53,10 @@ class ShapeStep:
         self.target, self.target_poses = task.target, list(task.target_poses)
         self.estimator, self.jacobian, self.adapting = estimator, jacobian, adapting
         self.plan, self.shape_plan = task.plan, task.shape_plan
-        # plans by grid layout (id -> (layout, plan, shape plan)); a layout is shared by every model of
-        # the same arclength structure, so an adapted model built each cycle finds its plans here
-        self._plans: dict[int, tuple[Any, Any, Any]] = {}
+        # the control points' and the drawing's plans per grid layout (an adapted model built each cycle
+        # shares its layout with the configured model's or with the last cycle's)
+        self._marker_plans = PlanCache(model, marker_s, PLAN_CACHE_SIZE, plan=self.plan)
+        self._shape_plans = PlanCache(model, np.linspace(0.0, model.length, SHAPE_NODES), PLAN_CACHE_SIZE, plan=self.shape_plan)
         # the measured-response servo (controller.servo): near the target, a stalled model law hands over
         self.servo = MeasuredServo(controller.servo, arms, len(marker_s), model.length) if controller.servo.enabled else None
         # an estimator that reads model-parameter columns at its estimate, and a Jacobian whose pass can
@@ -63,22 +64,10 @@ class ShapeStep:
         self._carries = isinstance(estimator, SensitivityEstimator) and isinstance(jacobian, SensitivityJacobian)
 
     def plans_for(self, model: Any) -> tuple[Any, Any]:
-        """The control-point and drawing plans for ``model``, cached per grid layout: the configured
-        model's when its integration grid is the same (an adapted copy usually is), else planned anew
-        once per layout (a plan locates arclengths on one grid; on another it would read the wrong points)."""
-        layout = model.grid.layout
-        hit = self._plans.get(id(layout))
-        if hit is not None and hit[0] is layout:
-            return hit[1], hit[2]
-        s0 = self.model.grid.s
-        if layout.s is s0 or (layout.s.shape == s0.shape and np.array_equal(layout.s, s0)):
-            plans = (self.plan, self.shape_plan)
-        else:
-            plans = (plan_points(model, self.marker_s), plan_points(model, np.linspace(0.0, model.length, SHAPE_NODES)))
-        if len(self._plans) >= PLAN_CACHE_SIZE:
-            self._plans.clear()
-        self._plans[id(layout)] = (layout, *plans)
-        return plans
+        """The control-point and drawing plans for ``model`` (:class:`~dloctl.rod.ivp.PlanCache`): the
+        configured model's when its integration grid has the same nodes (an adapted copy usually has),
+        else planned anew once per layout (a plan locates arclengths on one grid)."""
+        return self._marker_plans.for_model(model), self._shape_plans.for_model(model)
 
     def grasped(self, ends: list[_T]) -> list[_T]:
         """Of the (s = 0, s = L) ends' increments or poses, those an arm holds: both, or only s = L with one arm."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -14,7 +14,7 @@ from dloctl.rod import kernels
 from dloctl.rod.model import RodModel, check_finite
 from dloctl.rod.so3 import exp_so3, log_so3
 
-__all__ = ["Gamma0", "RodShape", "RodState", "integrate", "positions_at", "as_rotation"]
+__all__ = ["Gamma0", "RodShape", "RodState", "integrate", "positions_at", "as_rotation", "PlanCache"]
 
 ROTATION_TOL = 1e-6  # how far from SO(3) an input R may be before it is refused (then re-projected)
 
@@ -218,6 +218,35 @@ def plan_points(model: RodModel, s: np.ndarray) -> PointPlan:
     order = np.argsort(s, kind="stable")
     idx, off = model.grid.locate(s[order])
     return PointPlan(order, idx, off)
+
+
+class PlanCache:
+    """The plans of arclengths ``s`` [m] on the grids of models derived from ``model`` (a scaled or profiled
+    copy, rebuilt on most cycles by an estimator), kept per grid layout (at most ``size``): ``model``'s own
+    plan where a layout has the same nodes (the usual case), otherwise planned anew once per layout — a
+    plan locates arclengths on one grid, and on another with nodes even one ulp apart its offsets differ in
+    the last bit (the loop and the estimator must hold the same plan to share one pass's columns)."""
+
+    def __init__(self, model: RodModel, s: np.ndarray, size: int = 16, plan: PointPlan | None = None) -> None:
+        self.s = np.array(s, dtype=float).reshape(-1)
+        self.base_s = model.grid.s
+        self.plan = plan_points(model, self.s) if plan is None else plan  # ``plan``: that plan, already made
+        self.size = size
+        self._plans: dict[int, tuple[Any, PointPlan]] = {}
+
+    def for_model(self, model: RodModel) -> PointPlan:
+        """The plan of the arclengths on ``model``'s grid."""
+        layout = model.grid.layout
+        hit = self._plans.get(id(layout))
+        if hit is not None and hit[0] is layout:
+            return hit[1]
+        s0 = self.base_s
+        same = layout.s is s0 or (layout.s.shape == s0.shape and np.array_equal(layout.s, s0))
+        plan = self.plan if same else plan_points(model, self.s)
+        if len(self._plans) >= self.size:
+            self._plans.clear()
+        self._plans[id(layout)] = (layout, plan)
+        return plan
 
 
 def positions_at(model: RodModel, gamma0: Gamma0, plan: PointPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

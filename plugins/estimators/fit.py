@@ -63,7 +63,7 @@ from dloctl.estimation import (
     pose_residuals,
 )
 from dloctl.rod import Gamma0, RodModel
-from dloctl.rod.ivp import plan_points, positions_at
+from dloctl.rod.ivp import PlanCache, positions_at
 from dloctl.validation import spec
 
 __all__ = ["FitEstimator", "FitConfig", "fit_unknowns"]
@@ -224,7 +224,7 @@ class FitEstimator(AdaptingStart):
                          config.model_refresh, config.stiffness_refit_m, config.stiffness_grid, config.columns)
         self.unknowns = self.adapted.unknowns
         self.config = config
-        self._plan = plan_points(context.model, context.marker_s)
+        self._plans = PlanCache(context.model, context.marker_s)  # the markers on the grid of the model in use
         self.last_misfit_m = float("nan")
         self.reinits = 0
         self._since_reinit = 0
@@ -241,6 +241,13 @@ class FitEstimator(AdaptingStart):
         self._rows = 3 * len(context.marker_s) + 12 + (1 if self._adapt else 0) + self.unknowns.extra_rows
         self._cols_cache: tuple[bytes, np.ndarray] | None = None
         self._exact_cache: tuple[int, Any, np.ndarray | slice] | None = None  # (nj, the adapted model it is for, columns)
+
+    @property
+    def _plan(self) -> Any:
+        """The markers' plan on the model in use's grid: the loop's Jacobian locates them the same way (a
+        profiled model's grid nodes can lie an ulp from the configured one's), so the exact columns its
+        pass carries are the ones this estimator would integrate."""
+        return self._plans.for_model(self.model)
 
     @property
     def stiffness_profile(self) -> list[float]:
