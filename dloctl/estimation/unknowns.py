@@ -237,9 +237,10 @@ class Unknowns:
         """The estimate after the step ``dx`` from ``at``: within each component's per-cycle step of the
         current estimate (where one is set) and within the bounds."""
         new = at + dx
+        # np.clip(x, lo, hi) is minimum(maximum(x, lo), hi) elementwise (NaN kept), at a third of its cost here
         if self._step_limited:
-            new = np.clip(new, self.values - self.max_step, self.values + self.max_step)
-        return np.clip(new, self.lower, self.upper)
+            new = np.minimum(np.maximum(new, self.values - self.max_step), self.values + self.max_step)
+        return np.minimum(np.maximum(new, self.lower), self.upper)
 
     def describe(self, vector: np.ndarray | None = None) -> dict[str, Any]:
         """``{name: reported value}`` of the unknowns that report one, in spec order."""
