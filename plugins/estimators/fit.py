@@ -355,8 +355,8 @@ class FitEstimator(AdaptingStart):
         at = (jac.points, jac.end_pose.p, jac.end_pose.R)
         A = np.zeros((self._rows, ncol))
         A[:k3, :nj] = jac.J[:, free]
-        assert self._cols_cache is not None and self._cols_cache[1] is cols  # _cols(jac) made both
-        A[k3 : k3 + 6] = self._cols_cache[2]
+        hit = self._cols_cache
+        A[k3 : k3 + 6] = hit[2] if hit is not None and hit[1] is cols else self._pose_rows[:, cols]  # cut by _cols(jac)
         assert jac.J_end is not None  # previous_jacobian returns only Jacobians with their s = L block
         A[k3 + 6 : k3 + 12, :nj] = self._weights[:, None] * jac.J_end[:, free]
         ad = self.adapted
