@@ -50,7 +50,9 @@ def _lock_dir() -> Path:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    items.sort(key=lambda item: item.get_closest_marker("twin") is not None)  # stable: twin tests last
+    # stable: the tests marked long first (xdist hands the first items out one per worker, so they run side
+    # by side from the start instead of one of them last, alone), twin tests last
+    items.sort(key=lambda item: (item.get_closest_marker("twin") is not None, item.get_closest_marker("long") is None))
 
 
 @pytest.hookimpl(hookwrapper=True)

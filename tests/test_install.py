@@ -71,6 +71,7 @@ def _pip_install(venv: Path, *args: str, cwd: Path, env: dict[str, str]) -> None
     assert done.returncode == 0, f"{' '.join(cmd)} failed:\n{done.stdout}\n{done.stderr}"
 
 
+@pytest.mark.long
 def test_install_run_then_editable_in_one_venv(tmp_path: Path) -> None:
     src, venv, work, cache_home = tmp_path / "src", tmp_path / "venv", tmp_path / "work", tmp_path / "xdg-cache"
     src.mkdir()

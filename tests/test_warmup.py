@@ -105,6 +105,7 @@ json.dump({"code": code, "before": [d for d, o in seen if not o], "after": [d fo
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_fresh_install_compiles_everything_before_a_real_time_trial_opens_its_devices(tmp_path: Path) -> None:
     """An empty numba cache (a fresh install), a real-time trial (clock=realtime on the simulated rod: the
     same estimator, Jacobian and law kernels as on real arms, without them): numba compiles nothing once the
