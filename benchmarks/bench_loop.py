@@ -422,6 +422,105 @@ def real_step(sc: Scene, warmup_cycles: int = 150) -> Callable[[], Any]:
     return step
 
 
+def _ivp_probe(sc: Scene) -> Callable[[], int]:
+    """One IVP of the ``ivp`` rows' kind (the scene's model on 100 segments, 4 points + the end, at the
+    scene's state), timed [ns]: called once per closed-loop cycle, beside the cycle it is the unit of
+    (the host's speed drifts within one run by more than the changes these rows measure). The third of
+    three in a row is timed: the first after a cycle runs on cold caches (~10 % slower), the ``ivp``
+    rows' repetitions on warm ones."""
+    model = sc.model.with_options(n_segments=100)
+    plan = plan_points(model, np.array([model.length * (i + 1) / 5 for i in range(4)]))
+    g = sc.state.gamma_hat
+    assert g is not None
+    clock = time.perf_counter_ns
+
+    def probe() -> int:
+        positions_at(model, g, plan)
+        positions_at(model, g, plan)
+        a = clock()
+        positions_at(model, g, plan)
+        return clock() - a
+
+    return probe
+
+
+def _with_interleaved_ivp(fig: dict[str, Any], ivp_ns: list[int]) -> dict[str, Any]:
+    """``fig`` with the median of the IVPs timed beside its calls (``ivp_interleaved_us``)."""
+    return {**fig, "ivp_interleaved_us": float(np.median(np.array(ivp_ns, dtype=float))) * 1e-3}
+
+
+def _figures(ns: list[int]) -> dict[str, Any]:
+    """:func:`measure`'s figures [us] of per-call times ``ns`` [ns]."""
+    t = np.array(ns, dtype=float) * 1e-3
+    return {"median_us": float(np.median(t)), "p10_us": float(np.percentile(t, 10)),
+            "p90_us": float(np.percentile(t, 90)), "reps": int(t.size)}
+
+
+def closed_loop_stages(sc: Scene, cycles: int, warmup_cycles: int = 50) -> list[Row]:
+    """The default cycle's stages timed call by call inside a closed-loop trial of the scene (as
+    :func:`closed_loop_step`, defaults): the estimator's update (with the columns the Jacobian's pass
+    carried), the Jacobian (its pass with the estimator's directions), the fold guard, the supervisor.
+    Each is one wrapper around the plugin's own method (~0.2 us each), so this is a separate trial from
+    the ``closed`` rows; calls before ``warmup_cycles`` are dropped."""
+    import copy
+
+    from dloctl.loop.runner import build_trial
+
+    rc = compose_run(f"object={sc.name}", "task=biarm", "estimator=fit", "jacobian=analytic", "robot=sim_rod")
+    rc.object.markers = copy.deepcopy(sc.rc.object.markers)
+    L = rc.object.length
+    rc.task.target, rc.task.target_points = "points", sc.state.target.tolist()
+    rc.task.initial = "poses"
+    rc.task.initial_poses = [[0.0, 0.0, 0.0, 0.0, math.pi / 2, 0.0], [0.7 * L, 0.0, 0.0, 0.0, math.pi / 2, 0.0]]
+    rc.task.max_iterations = warmup_cycles + cycles
+    rc.task.tolerance_mm = 1e-6
+    rc.task.stall_s = rc.task.timeout_s = 3600.0
+    trial = build_trial(rc, [])
+    clock = time.perf_counter_ns
+    calls: dict[str, list[int]] = {}
+    cycling = [False]  # the approach's supervisor calls come before the first shape step: not a cycle's
+    originals = [(FoldGuard, "apply", FoldGuard.apply), (Supervisor, "filter", Supervisor.filter)]
+
+    def wrap(obj: Any, name: str, label: str) -> None:
+        fn = getattr(obj, name)
+        calls[label] = []
+
+        def timed(*args: Any, **kw: Any) -> Any:
+            a = clock()
+            out = fn(*args, **kw)
+            if cycling[0]:
+                calls[label].append(clock() - a)
+            return out
+
+        setattr(obj, name, timed)
+
+    step = trial.shape_step
+    probe, ivp_ns = _ivp_probe(sc), []
+
+    def first(*args: Any, **kw: Any) -> Any:
+        cycling[0] = True
+        ivp_ns.append(probe())
+        return step(*args, **kw)
+
+    trial.shape_step = first  # type: ignore[method-assign]  # instance attribute shadows the method
+    wrap(trial.plugins.estimator, "update", "estimator.update (fit, the columns from the Jacobian's pass)")
+    wrap(trial.plugins.jacobian, "compute_with", "jacobian.compute_with (analytic + the fit's directions)")
+    wrap(FoldGuard, "apply", "fold guard (its margin every cycle, its end pass in its zones)")
+    wrap(Supervisor, "filter", "supervisor.filter")
+    try:
+        trial.run()
+    finally:
+        for owner, name, fn in originals:
+            setattr(owner, name, fn)
+    nc = sc.plan.idx.shape[0]
+    rows = []
+    for label, ns in calls.items():
+        if len(ns) > warmup_cycles:
+            rows.append(Row("closed", sc.name, f"{nc} points, in closed loop: {label}",
+                            _with_interleaved_ivp(_figures(ns[warmup_cycles:]), ivp_ns[warmup_cycles:])))
+    return rows
+
+
 def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int = 50, *overrides: str) -> dict[str, Any]:
     """The runner's own step timed cycle by cycle inside a closed-loop trial of the scene (same object,
     control points and target as :func:`real_step`, the simulated plant moving the object between
@@ -447,8 +546,10 @@ def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int =
     per_cycle: list[int] = []  # ns: shape step + the supervisor calls that follow it
     clock = time.perf_counter_ns
     step_fn, filter_fn = trial.shape_step, Supervisor.filter
+    probe, ivp_ns = _ivp_probe(sc), []
 
     def timed_step(*args: Any, **kw: Any) -> Any:
+        ivp_ns.append(probe())  # before the step: its supervisor calls follow it
         a = clock()
         out = step_fn(*args, **kw)
         per_cycle.append(clock() - a)
@@ -464,11 +565,9 @@ def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int =
     trial.shape_step = timed_step  # type: ignore[method-assign]  # instance attribute shadows the method
     with mock.patch.object(Supervisor, "filter", timed_filter):
         trial.run()
-    t = np.array(per_cycle[warmup_cycles:], dtype=float) * 1e-3
-    if t.size == 0:
+    if len(per_cycle) <= warmup_cycles:
         raise RuntimeError(f"closed loop {sc.name}, jacobian={jacobian}: the trial ended before {warmup_cycles} cycles")
-    return {"median_us": float(np.median(t)), "p10_us": float(np.percentile(t, 10)),
-            "p90_us": float(np.percentile(t, 90)), "reps": int(t.size)}
+    return _with_interleaved_ivp(_figures(per_cycle[warmup_cycles:]), ivp_ns[warmup_cycles:])
 
 
 def bench_closed_loop(sc: Scene, cycles: int) -> list[Row]:
@@ -478,7 +577,7 @@ def bench_closed_loop(sc: Scene, cycles: int) -> list[Row]:
     variants = (("analytic", "analytic", ()), ("analytic, columns=fd", "analytic", ("estimator.params.columns=fd",)),
                 ("adaptive", "adaptive", ()))
     return [Row("closed", sc.name, f"{nc} points, runner step in closed loop, {label}", closed_loop_step(sc, name, cycles, 50, *extra))
-            for label, name, extra in variants]
+            for label, name, extra in variants] + closed_loop_stages(sc, cycles)
 
 
 def add_ivp_units(rows: list[Row]) -> None:
@@ -487,7 +586,8 @@ def add_ivp_units(rows: list[Row]) -> None:
     ivp = {r.obj: r.figure["median_us"] for r in rows if r.group == "ivp" and r.case.startswith("100 segments")}
     first = next(iter(ivp.values()), math.nan)
     for r in rows:
-        unit = ivp.get(r.obj, first)
+        # rows timed beside IVPs of their own (closed loop): in those; the others in the run's IVP row
+        unit = r.figure.get("ivp_interleaved_us") or ivp.get(r.obj, first)
         r.extra["ivp_us"] = unit
         r.extra["ivps"] = r.figure["median_us"] / unit
 
