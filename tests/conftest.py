@@ -50,8 +50,10 @@ def _lock_dir() -> Path:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    # stable: the tests marked long first (xdist hands the first items out one per worker, so they run side
-    # by side from the start instead of one of them last, alone), twin tests last
+    # stable: the tests marked long first, twin tests last. With --dist loadgroup xdist hands out the
+    # largest group first (the 60 real-time tests, one worker) and the next scopes in this order, so the
+    # other worker starts with the two long tests: two streams of similar length from the start, and no
+    # long test left to run alone at the end
     items.sort(key=lambda item: (item.get_closest_marker("twin") is not None, item.get_closest_marker("long") is None))
 
 

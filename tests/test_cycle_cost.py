@@ -228,6 +228,11 @@ def test_a_model_profiled_in_one_go_is_the_scaled_then_profiled_model() -> None:
             base.profiled(**args)  # type: ignore[arg-type]
     with pytest.raises(ParameterError, match="homogeneous"):
         base.profiled([0.0, 0.4, 0.8], [1.0, 1.0]).profiled([0.0, 0.4, 0.8], [1.0, 1.0])
+    # breaks given as a list of 0-d arrays, or nested: validated as before (the cache's key is a list of floats)
+    got = base.profiled([np.array(0.0), np.array(0.4), np.array(0.8)], [1.0, 2.0])
+    assert np.array_equal(got.grid.packed, base.profiled([0.0, 0.4, 0.8], [1.0, 2.0]).grid.packed)
+    with pytest.raises(ParameterError, match="breaks must increase"):
+        base.profiled([[0.0, 0.4, 0.8]], [1.0, 2.0])  # type: ignore[list-item]
 
 
 def test_the_characteristic_bending_is_numpys_sum() -> None:

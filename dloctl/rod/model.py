@@ -474,8 +474,10 @@ class RodModel:
             for name, val in (("bending_x", fx), ("bending_y", fy), ("torsion", ft)):
                 check_positive(f"stiffness factor {name}", val)
         cache: dict[tuple[float, ...], tuple[Any, ...]] = self.__dict__.setdefault("_profiles", {})
-        # a list of numbers is its own key (values already validated when they are in the cache)
-        pieces = cache.get(tuple(breaks)) if type(breaks) is list else None
+        # a list of floats is its own key (values already validated when they are in the cache); anything
+        # else (arrays, nested lists, other numbers) goes through the checks first
+        plain_list = type(breaks) is list and all(type(x) is float for x in breaks)
+        pieces = cache.get(tuple(breaks)) if plain_list else None
         if pieces is None:
             b = check_finite("profile breaks", breaks)
             if b.ndim != 1:
