@@ -456,26 +456,32 @@ def _figures(ns: list[int]) -> dict[str, Any]:
             "p90_us": float(np.percentile(t, 90)), "reps": int(t.size)}
 
 
+def _closed_loop_trial(sc: Scene, jacobian: str, iterations: int, *overrides: str) -> Any:
+    """A closed-loop trial of the scene (its object, control points and target; the simulated plant; the
+    default estimator, ``jacobian`` and ``overrides``) that runs exactly ``iterations`` cycles."""
+    import copy
+
+    from dloctl.loop.runner import build_trial
+
+    rc = compose_run(f"object={sc.name}", "task=biarm", "estimator=fit", f"jacobian={jacobian}", "robot=sim_rod", *overrides)
+    rc.object.markers = copy.deepcopy(sc.rc.object.markers)
+    L = rc.object.length
+    rc.task.target, rc.task.target_points = "points", sc.state.target.tolist()
+    rc.task.initial = "poses"
+    rc.task.initial_poses = [[0.0, 0.0, 0.0, 0.0, math.pi / 2, 0.0], [0.7 * L, 0.0, 0.0, 0.0, math.pi / 2, 0.0]]
+    rc.task.max_iterations = iterations
+    rc.task.tolerance_mm = 1e-6  # out of reach, and no stall or timeout stop: the trial runs every cycle asked for
+    rc.task.stall_s = rc.task.timeout_s = 3600.0
+    return build_trial(rc, [])
+
+
 def closed_loop_stages(sc: Scene, cycles: int, warmup_cycles: int = 50) -> list[Row]:
     """The default cycle's stages timed call by call inside a closed-loop trial of the scene (as
     :func:`closed_loop_step`, defaults): the estimator's update (with the columns the Jacobian's pass
     carried), the Jacobian (its pass with the estimator's directions), the fold guard, the supervisor.
     Each is one wrapper around the plugin's own method (~0.2 us each), so this is a separate trial from
     the ``closed`` rows; calls before ``warmup_cycles`` are dropped."""
-    import copy
-
-    from dloctl.loop.runner import build_trial
-
-    rc = compose_run(f"object={sc.name}", "task=biarm", "estimator=fit", "jacobian=analytic", "robot=sim_rod")
-    rc.object.markers = copy.deepcopy(sc.rc.object.markers)
-    L = rc.object.length
-    rc.task.target, rc.task.target_points = "points", sc.state.target.tolist()
-    rc.task.initial = "poses"
-    rc.task.initial_poses = [[0.0, 0.0, 0.0, 0.0, math.pi / 2, 0.0], [0.7 * L, 0.0, 0.0, 0.0, math.pi / 2, 0.0]]
-    rc.task.max_iterations = warmup_cycles + cycles
-    rc.task.tolerance_mm = 1e-6
-    rc.task.stall_s = rc.task.timeout_s = 3600.0
-    trial = build_trial(rc, [])
+    trial = _closed_loop_trial(sc, "analytic", warmup_cycles + cycles)
     clock = time.perf_counter_ns
     calls: dict[str, list[int]] = {}
     cycling = [False]  # the approach's supervisor calls come before the first shape step: not a cycle's
@@ -529,20 +535,7 @@ def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int =
     Jacobian corrected by the measured response, which learns only from states that move). The first
     ``warmup_cycles`` cycles are dropped; ``overrides``: further run-config overrides (e.g. the fit's
     ``estimator.params.columns=exact``). Figures [us] as :func:`measure` gives them."""
-    import copy
-
-    from dloctl.loop.runner import build_trial
-
-    rc = compose_run(f"object={sc.name}", "task=biarm", "estimator=fit", f"jacobian={jacobian}", "robot=sim_rod", *overrides)
-    rc.object.markers = copy.deepcopy(sc.rc.object.markers)
-    L = rc.object.length
-    rc.task.target, rc.task.target_points = "points", sc.state.target.tolist()
-    rc.task.initial = "poses"
-    rc.task.initial_poses = [[0.0, 0.0, 0.0, 0.0, math.pi / 2, 0.0], [0.7 * L, 0.0, 0.0, 0.0, math.pi / 2, 0.0]]
-    rc.task.max_iterations = warmup_cycles + cycles
-    rc.task.tolerance_mm = 1e-6  # out of reach, and no stall or timeout stop: the trial runs every cycle asked for
-    rc.task.stall_s = rc.task.timeout_s = 3600.0
-    trial = build_trial(rc, [])
+    trial = _closed_loop_trial(sc, jacobian, warmup_cycles + cycles, *overrides)
     per_cycle: list[int] = []  # ns: shape step + the supervisor calls that follow it
     clock = time.perf_counter_ns
     step_fn, filter_fn = trial.shape_step, Supervisor.filter

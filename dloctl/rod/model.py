@@ -500,17 +500,15 @@ class RodModel:
         fac = np.asarray(factors, dtype=float) if plain else None
         if rest_curvature is None and fac is not None and fac.ndim == 1 and fac.size == b.size - 1:
             # compiled (the estimators' per-cycle case): the same products, checks and grid rows as below and
-            # as RodModel.grid / characteristic_bending make them, in their order, in one call
+            # as RodModel.grid makes them, in their order, in one call
             p = fac.size
             bend, shear, packed = np.empty((p, 3)), np.empty((p, 3)), np.empty((layout.piece.shape[0], 18))
-            code, ei = _profiled_into(self.bending_stiffness, self.shear_stiffness, fx, fy, ft, fac, b, float(self.length), density,
-                                      strain, curvature, self.gravity, self.distributed_moment, layout.piece, bend, shear, packed)
+            code = _profiled_into(self.bending_stiffness, self.shear_stiffness, fx, fy, ft, fac, density, strain, curvature,
+                                  self.gravity, self.distributed_moment, layout.piece, bend, shear, packed)
             if code == 0:
                 new = self._derived(trusted=trusted, breaks=b, shear_stiffness=shear, bending_stiffness=bend,
                                     linear_density=density, rest_strain=strain, rest_curvature=curvature)
-                new.__dict__["grid"] = RodGrid(layout=layout, packed=packed)
-                if p < 8:
-                    new.__dict__["characteristic_bending"] = ei
+                new.__dict__["grid"] = RodGrid(layout=layout, packed=packed)  # what the cached property would build
                 return new
             # a factor or a product refused: the checks below name it
         column = _profile_factors(factors, b.size - 1)[:, None]
@@ -616,7 +614,7 @@ class RodModel:
         layout = self.layout
         arrays = (self.shear_stiffness, self.bending_stiffness, self.rest_strain, self.rest_curvature,
                   self.linear_density, self.gravity, self.distributed_moment)
-        if all(type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous for a in arrays):
+        if all(_plain(a) for a in arrays):
             # compiled: the same divisions and products per step, without numpy's per-call cost (an
             # estimator builds a few grids per cycle); any other input takes the numpy path below
             packed = np.empty((layout.piece.shape[0], 18))
@@ -653,36 +651,32 @@ def _plain(a: np.ndarray) -> bool:
 
 
 @njit(cache=True)
-def _profiled_into(bending, shear, fx, fy, ft, factors, breaks, length, density, rest_strain, rest_curvature, gravity, moment,
+def _profiled_into(bending, shear, fx, fy, ft, factors, density, rest_strain, rest_curvature, gravity, moment,
                    piece, bend_out, shear_out, packed):
     """:meth:`RodModel.profiled`'s arrays for a homogeneous model's (1, 3) ``bending``, ``shear``: per piece i,
     bend_out[i] = bending[0] x (fx, fy, ft) x factors[i], shear_out[i] = shear[0] x factors[i] (numpy's
-    order); then ``packed`` (:func:`_pack_steps`). Returns (0, characteristic bending in the order of
-    :attr:`RodModel.characteristic_bending`'s sum over fewer than 8 pieces), or (1, nan) when a factor is
-    not a positive finite number, (2, nan) when a bending product is not finite, (3, nan) a shear product."""
+    order); then ``packed`` (:func:`_pack_steps`). Returns 0, or 1 when a factor is not a positive finite
+    number, 2 when a bending product is not finite, 3 a shear product (the caller's numpy path then names it)."""
     p = factors.shape[0]
     f = (fx, fy, ft)
     for i in range(p):
         c = factors[i]
         if not (c > 0.0 and c < math.inf):
-            return 1, math.nan
+            return 1
     for i in range(p):
         for j in range(3):
             v = bending[0, j] * f[j] * factors[i]
             if not math.isfinite(v):
-                return 2, math.nan
+                return 2
             bend_out[i, j] = v
     for i in range(p):
         for j in range(3):
             v = shear[0, j] * factors[i]
             if not math.isfinite(v):
-                return 3, math.nan
+                return 3
             shear_out[i, j] = v
     _pack_steps(shear_out, bend_out, rest_strain, rest_curvature, density, gravity, moment, piece, packed)
-    total = 0.0
-    for i in range(p):
-        total += (breaks[i + 1] - breaks[i]) / length * 0.5 * (bend_out[i, 0] + bend_out[i, 1])
-    return 0, total
+    return 0
 
 
 _FIELD_NAMES = tuple(f.name for f in fields(RodModel))  # what RodModel._derived copies, in order

@@ -239,7 +239,7 @@ class FitEstimator(AdaptingStart):
         self._pose_rows = np.zeros((6, n))
         self._pose_rows[:, :6] = np.diag(self._weights)
         self._rows = 3 * len(context.marker_s) + 12 + (1 if self._adapt else 0) + self.unknowns.extra_rows
-        self._cols_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
+        self._cols_cache: tuple[bytes, np.ndarray] | None = None
         self._exact_cache: tuple[int, Any, np.ndarray | slice] | None = None  # (nj, the adapted model it is for, columns)
 
     @property
@@ -282,8 +282,7 @@ class FitEstimator(AdaptingStart):
         if self._cols_cache is None or self._cols_cache[0] != key:
             cols = np.flatnonzero(jac.mask)
             extra = ([12] if self._adapt else []) + list(range(13, 13 + self.unknowns.size))
-            cols = np.append(cols, extra).astype(int)
-            self._cols_cache = (key, cols, self._pose_rows[:, cols])  # ... and the grasped ends' rows over them
+            self._cols_cache = (key, np.append(cols, extra).astype(int))
         return self._cols_cache[1]
 
     def parameter_directions(self, model: RodModel, gamma0: Gamma0) -> ParameterDirections | None:
@@ -355,8 +354,7 @@ class FitEstimator(AdaptingStart):
         at = (jac.points, jac.end_pose.p, jac.end_pose.R)
         A = np.zeros((self._rows, ncol))
         A[:k3, :nj] = jac.J[:, free]
-        hit = self._cols_cache
-        A[k3 : k3 + 6] = hit[2] if hit is not None and hit[1] is cols else self._pose_rows[:, cols]  # cut by _cols(jac)
+        A[k3 : k3 + 6] = self._pose_rows[:, cols]
         assert jac.J_end is not None  # previous_jacobian returns only Jacobians with their s = L block
         A[k3 + 6 : k3 + 12, :nj] = self._weights[:, None] * jac.J_end[:, free]
         ad = self.adapted
