@@ -78,6 +78,15 @@ class T0Search(StrEnum):
     in_loop = "in_loop"  # in cycle 0, on cycle 0's frame
 
 
+class RestartHold(StrEnum):
+    """Whether the loop holds the arms at rest while an estimator runs a fresh search mid-trial
+    (``contracts.RestartingEstimator``: a restart, a re-estimation after a reset; hundreds of ms)."""
+
+    auto = "auto"  # on a wall clock (realtime, frame); not in simulation (clock=sim), whose time stands still meanwhile
+    always = "always"  # also under clock=sim (a replay of a wall-clock recording does this)
+    never = "never"  # only under clock=sim: on a wall clock the last command would run on while nothing is sent
+
+
 class EndTargets(StrEnum):
     tangent = "tangent"
     integrated = "integrated"
@@ -360,6 +369,10 @@ class ControllerConfig:
     # ... released (for the rest of the trial, with end_targets reverting to "integrated") once it has
     # held the mean error from improving for this long; 0 never releases it
     fold_release_s: float = spec(2.5, ge=0, le=DAY_S, unit="s", why="0 never releases the guard")
+    # A fresh search of the estimator mid-trial (its restart, the re-estimation after a divergence) takes
+    # hundreds of ms: on a wall clock the arms are brought to rest before it (RestartHold) and the next
+    # command ramps up from rest
+    restart_hold: RestartHold = RestartHold.auto
     cosine_window: int = spec(10, ge=1, le=10000, why="iterations summed for the cosine-similarity metric")
     cosine_min_motion_mm: float = spec(3.0, ge=0, le=10000.0, unit="mm", why="below this measured motion the cosine is not defined")
     safety: SafetyConfig = field(default_factory=SafetyConfig)

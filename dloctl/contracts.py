@@ -22,6 +22,8 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from dloctl.rod import Gamma0, RodModel
     from dloctl.rod.ivp import PointPlan
 
@@ -46,6 +48,8 @@ __all__ = [
     "SensitivityJacobian",
     "Robot",
     "AdaptingEstimator",
+    "RestartingEstimator",
+    "RestingRobot",
     "SimulatedWorld",
     "SimulatingRobot",
     "ReportingRobot",
@@ -305,6 +309,17 @@ class DescribingEstimator(Estimator, Protocol):
 
 
 @runtime_checkable
+class RestartingEstimator(Estimator, Protocol):
+    """An estimator whose ``update`` (or ``initialize`` after a reset) may start a fresh search that takes
+    far longer than a control period (the t = 0 search again: hundreds of ms). The loop sets
+    ``on_restart`` when its cycles start (None: nobody to tell); the estimator calls it with no arguments
+    just before such a search. On a wall clock the loop holds the arms there, at rest before the search
+    (``controller.restart_hold``), and the next command ramps up from rest."""
+
+    on_restart: Callable[[], None] | None
+
+
+@runtime_checkable
 class Jacobian(Protocol):
     """The deformation Jacobian at Γ0 for the planned control points. Pure computation.
 
@@ -457,6 +472,18 @@ class SimulatingRobot(Robot, Protocol):
 
     def place(self, poses: list[Pose]) -> None:
         """Put the grippers at ``poses`` and settle the object there (raises ConfigError if impossible)."""
+        ...
+
+
+@runtime_checkable
+class RestingRobot(Robot, Protocol):
+    """A robot that can say when its arms have come to rest: the loop holds them there before work that
+    takes far longer than a control period (an estimator's fresh search, :class:`RestartingEstimator`),
+    so that no motion runs on the last command while nothing new is sent."""
+
+    def hold_until_rest(self, timeout_s: float) -> bool:
+        """Zero velocity now (as :meth:`Robot.hold`), then wait up to ``timeout_s`` [s] until every arm's
+        motion has ended. Returns True at rest, False at the timeout. Raises HardwareError on a fault."""
         ...
 
 

@@ -217,6 +217,28 @@ def drive_for(robot: object, twists: np.ndarray, robot_s: float, timeout_s: floa
     raise AssertionError(f"robot time did not advance {robot_s} s within {timeout_s} s")
 
 
+def test_hold_until_rest_ends_both_motions_and_the_next_command_starts_a_motion_of_its_own(robot: object) -> None:
+    """contracts.RestingRobot: the loop's hold before an estimator's fresh search. Both arms' motions end
+    (robot mode Idle, franky no longer in control) before it returns, so the long search that follows has
+    no motion running on the last command; the next command starts a new motion, whose success-rate
+    window starts afresh (no stop for its ramp from 0.0, read in the cycle after a 0.3 s gap)."""
+    v = np.zeros((2, 6))
+    v[0, 0] = 0.01
+    v[1, 5] = 0.05
+    drive(robot, v, 30)
+    assert all(robot.raw_state(i).robot_mode.name == "Move" for i in range(2))  # type: ignore[attr-defined]
+    assert robot.hold_until_rest(1.0) is True  # type: ignore[attr-defined]
+    assert [robot.raw_state(i).robot_mode.name for i in range(2)] == ["Idle", "Idle"]  # type: ignore[attr-defined]
+    assert not any(a.robot.is_in_control for a in robot._arms)  # type: ignore[attr-defined]
+    at_rest = robot.grippers()  # type: ignore[attr-defined]
+    time.sleep(0.3)  # the search: nothing sent, nothing moves
+    assert max(float(np.linalg.norm(a.p - b.p)) for a, b in zip(at_rest, robot.grippers(), strict=True)) < 1e-6  # type: ignore[attr-defined]
+    seen = drive_for(robot, v * 0.1, 0.25)
+    assert robot.fault is None, robot.status()  # type: ignore[attr-defined]
+    moving = [r for _, r, mode in seen if mode == "Move"]
+    assert min(moving) < 0.8 and max(moving) >= 0.95, moving  # a new window, from 0.0 up: judged only once full
+
+
 def test_a_motion_start_is_not_a_low_success_rate(robot: object) -> None:
     """In a motion's first states an FR3 reports control_command_success_rate from 0.0 up (the share of the
     last 100 commands, none before the motion): the plugin judges it only once the motion has run 100 ticks.

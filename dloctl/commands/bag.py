@@ -52,7 +52,8 @@ A recording cut short (a killed writer's MCAP) is replayed to its cut, which is 
 Exit 0: every recorded cycle replayed; 3: the replay ended early; 2: usage or config error."""
 
 PLUGIN_GROUPS = ("perception", "estimator", "jacobian", "robot")
-FORCED = ("perception", "robot", "clock", "task.initial", "task.target", "task.target_points", "task.max_iterations", "task.t0_search")
+FORCED = ("perception", "robot", "clock", "task.initial", "task.target", "task.target_points", "task.max_iterations", "task.t0_search",
+          "controller.restart_hold")
 
 
 def _fail(message: str, code: int = EXIT_USAGE) -> int:
@@ -188,6 +189,7 @@ def replay_config(rec: Any, overrides: list[str]) -> tuple[Any, Any, Path | None
         base.task.target = "points"
         base.task.target_points = setup.target
         base.task.t0_search = "before_loop" if setup.t0_before_loop else "in_loop"
+        base.controller.restart_hold = "always" if setup.restart_hold else "never"  # the recording's holds, in the same cycles
         base.task.max_iterations = len(rec.rows)
         base.task.timeout_s = DAY_S
         base.task.stall_s = DAY_S

@@ -9,6 +9,8 @@ wrenches — and the one whose control points best fit the measured markers is k
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from dloctl.contracts import EstimatorInput, JacobianResult, PluginContext, Pose
@@ -100,8 +102,11 @@ class CandidateSearch:
         self.last_misfit_m = float("nan")
         self.found = 0
         self.rng = context.rng.spawn(1)[0]
+        self.before_search: Callable[[], None] | None = None  # called before each search (the loop's restart hold)
 
     def initialize(self, data: EstimatorInput, model: RodModel | None = None) -> Gamma0:
+        if self.before_search is not None:
+            self.before_search()
         start, end = end_poses(data.grippers, self.context.arms, self.context.base_pose)
         shape, self.last_misfit_m, self.found = best_equilibrium(
             self.context, start, end, data.frame.markers, self.candidates, self.seed_scale, model, self.rng,
@@ -117,6 +122,16 @@ class ShootingStart:
         self.context = context
         self.model: RodModel = context.model
         self._initial = CandidateSearch(context, initial_candidates)
+
+    @property
+    def on_restart(self) -> Callable[[], None] | None:
+        """The loop's hook before a fresh search (:class:`~dloctl.contracts.RestartingEstimator`): every
+        search of this start's candidates — the t = 0 one, a restart, a re-estimation after a reset."""
+        return self._initial.before_search
+
+    @on_restart.setter
+    def on_restart(self, hook: Callable[[], None] | None) -> None:
+        self._initial.before_search = hook
 
     def initialize(self, data: EstimatorInput) -> Gamma0:
         return self._initial.initialize(data)

@@ -131,6 +131,8 @@ class RunSetup:
     object_truth: dict[str, Any] | None = None  # simulation: how the true object differs (SimulationTruth.truth())
     # the estimator's t = 0 search ran before the loop, on the frame of initial_markers (ShapeStep.prepare)
     t0_before_loop: bool = False
+    # the arms were held at rest for the estimator's fresh searches (controller.restart_hold; a replay does the same)
+    restart_hold: bool = False
     schema_version: int = SCHEMA_VERSION
 
     def to_dict(self) -> dict[str, Any]:
@@ -238,6 +240,7 @@ class TrialSummary:
     fold_guard_cycles: int = 0  # cycles whose step the fold guard changed (ascent or barrier)
     fold_barrier_cycles: int = 0  # ... of which its barrier bent the step
     servo_probes: int = 0  # probing rounds of the measured-response servo (controller.servo)
+    restart_holds: int = 0  # the arms held at rest for an estimator's fresh search mid-trial (controller.restart_hold)
     snaps: int | None = None  # simulated object's snap-throughs to another branch (None: not simulated)
     clock: str = "sim"  # the loop's time base: sim (dt_s per cycle) or realtime (paced on the monotonic clock)
     schema_version: int = SCHEMA_VERSION

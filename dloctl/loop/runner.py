@@ -53,6 +53,8 @@ from dloctl.contracts import (
     ObservingJacobian,
     Pose,
     ReportingRobot,
+    RestartingEstimator,
+    RestingRobot,
     Robot,
     SimulatingRobot,
     SimulationTruth,
@@ -88,7 +90,9 @@ from dloctl.signals import deferred, interrupt_reason, interrupted_by, signal_co
 from dloctl.targets import target_document
 
 __all__ = ["Trial", "build_trial", "LoopClock", "ProgressMonitor", "CosineWindow", "CLEANUP_ATTEMPTS",
-           "shape_points", "SHAPE_NODES", "Plugins"]
+           "shape_points", "SHAPE_NODES", "Plugins", "REST_TIMEOUT_S"]
+
+REST_TIMEOUT_S = 1.0  # the longest the loop waits for the arms to come to rest before an estimator's fresh search [s]
 
 @dataclass
 class Plugins:
@@ -150,6 +154,11 @@ class Trial:
             raise ConfigError(f"clock=sim needs a simulating robot (robot=sim_rod); robot={cfg.robot.name} drives real arms: use clock=realtime (or auto)")
         self.clock_kind = "sim" if cfg.clock == "sim" or (cfg.clock == "auto" and simulating) else \
             "frame" if cfg.clock == "frame" else "realtime"
+        hold = str(cfg.controller.restart_hold)  # auto | always | never (dloctl.config.RestartHold)
+        if hold == "never" and self.clock_kind != "sim":
+            raise ConfigError(f"controller.restart_hold=never needs clock=sim: on a wall clock (clock={self.clock_kind}) the arms are "
+                              "held at rest while the estimator searches afresh; use auto or always")
+        self.restart_hold = hold == "always" or (hold == "auto" and self.clock_kind != "sim")
         if simulating:
             robot.open()  # a simulation: nothing to connect, and its world is needed to set the task up
             self._opened.append(robot)
@@ -351,6 +360,9 @@ class Trial:
         c = self.cfg.controller
         sup = Supervisor(c.safety, self.model.length, self.arms, self.base)
         self._begin(st)
+        est = self.plugins.estimator
+        if self.restart_hold and isinstance(est, RestartingEstimator):
+            est.on_restart = lambda: self._hold_for_search(st, sup)
         while True:
             end = self._before_cycle(st)
             if end is not None:
@@ -368,6 +380,26 @@ class Trial:
             end = self._after_cycle(st, seen, done)
             if end is not None:
                 return end.status, end.reason
+
+    def _hold_for_search(self, st: LoopState, sup: Supervisor) -> None:
+        """The estimator is about to search afresh inside this cycle (``RestartingEstimator.on_restart``:
+        a restart, the re-estimation after a reset; hundreds of ms): the arms are brought to rest first
+        (a ``RestingRobot`` waits up to REST_TIMEOUT_S for its motions to end, any other robot holds), and
+        the supervisor starts from rest, so the cycle's command ramps up from zero. Not in cycle 0: the
+        arms have not moved yet. The next record's event says so."""
+        if st.k == 0:
+            return
+        robot = self.plugins.robot
+        t = time.perf_counter()
+        rested = robot.hold_until_rest(REST_TIMEOUT_S) if isinstance(robot, RestingRobot) else None
+        if rested is None:
+            robot.hold()
+        sup.hold()
+        st.restart_holds += 1
+        waited = "" if st.clock.simulated else f" after {(time.perf_counter() - t) * 1e3:.0f} ms"
+        note = ("the arms held for the estimator's fresh search" + (f", at rest{waited}" if rested else
+                f", not at rest{waited} (searching anyway)" if rested is False else ""))
+        st.pending_event = "; ".join(e for e in (st.pending_event, note) if e)
 
     def _loop_clock(self, t_wall0: float) -> LoopClock:
         """The loop's clock (``clock_kind``: sim / realtime / frame), started at ``t_wall0``
@@ -388,7 +420,7 @@ class Trial:
         before = self.t0_search == "before_loop" or (self.t0_search == "auto" and self.clock_kind != "sim")
         prepared = before and self.stepper.prepare(st, frame, self.plugins.robot.grippers(), self.plugins.robot.wrenches())
         search_s = clock.wall() - read_at if prepared and not clock.simulated else math.nan
-        self._setup = dataclasses.replace(self._setup_of(st, frame), t0_before_loop=prepared)
+        self._setup = dataclasses.replace(self._setup_of(st, frame), t0_before_loop=prepared, restart_hold=self.restart_hold)
         self.fanout.emit("on_start", self._setup)
         self._start_clock(st, frame, read_at, search_s)
 

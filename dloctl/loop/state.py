@@ -58,6 +58,7 @@ class LoopState:
     guard_cycles: int = 0
     barrier_cycles: int = 0
     servo_probes: int = 0  # probing rounds of the measured-response servo (controller.servo)
+    restart_holds: int = 0  # the arms held at rest for an estimator's fresh search (controller.restart_hold)
     cycle_ms: list[float] = field(default_factory=list)  # compute time of the updating cycles [ms]
     last_seq: int = -1  # the newest frame's sequence number seen so far
     last_new_frame_t: float = 0.0  # loop time at which it arrived [s]

@@ -96,7 +96,7 @@ def trial_summary(status: str, reason: str, tb: str, st: LoopState, cfg: RunConf
         mean_cosine=float(np.mean(st.cosines.values)) if st.cosines.values else math.nan,
         stiffness_scale=stiffness_scale, fold_guard_cycles=st.guard_cycles,
         estimated_model=estimated_model,
-        fold_barrier_cycles=st.barrier_cycles, servo_probes=st.servo_probes, snaps=snaps, traceback=tb,
+        fold_barrier_cycles=st.barrier_cycles, servo_probes=st.servo_probes, restart_holds=st.restart_holds, snaps=snaps, traceback=tb,
         clock=clock_kind, overruns=st.clock.overruns, period_jitter_ms=jitter, period_max_deviation_ms=max_dev,
         first_cycle_s=math.nan if st.clock.first_cycle_s is None else st.clock.first_cycle_s,
         best_mean_error_mm=st.best_mean if math.isfinite(st.best_mean) else math.nan,

@@ -7,6 +7,7 @@ the paper's t = 0 estimate; several equilibria can exist between the same end po
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from dloctl.contracts import EstimatorInput, PluginContext
@@ -32,6 +33,15 @@ class ShootingEstimator:
         self.last_misfit_m = float("nan")
         self.candidates = 0
         self._search = CandidateSearch(context, config.candidates, config.seed_scale)
+
+    @property
+    def on_restart(self) -> Callable[[], None] | None:
+        """The loop's hook before each candidate search (``contracts.RestartingEstimator``)."""
+        return self._search.before_search
+
+    @on_restart.setter
+    def on_restart(self, hook: Callable[[], None] | None) -> None:
+        self._search.before_search = hook
 
     def initialize(self, data: EstimatorInput, model: RodModel | None = None) -> Gamma0:
         gamma0 = self._search.initialize(data, model)

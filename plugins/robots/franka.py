@@ -895,6 +895,25 @@ class FrankaRobot:
         """Zero velocity now (decelerating within the limits); raises HardwareError on a fault."""
         self.command(np.zeros((len(self._arms), 6)), self.dt_s)
 
+    def hold_until_rest(self, timeout_s: float) -> bool:
+        """:meth:`hold`, then wait up to ``timeout_s`` until every arm's motion has ended (the zero twist's
+        hold and its brake: ``contracts.RestingRobot``). The next :meth:`command` then starts a new motion,
+        whose success-rate window starts afresh. Returns False at the timeout; raises HardwareError on a
+        fault (every arm stopped)."""
+        self.hold()
+        if self._stopped:
+            return True
+        deadline = time.monotonic() + timeout_s
+        rested = True
+        for arm in self._arms:
+            try:
+                rested = arm.robot.join_motion(max(0.0, deadline - time.monotonic())) and rested
+            except Exception as err:  # noqa: BLE001  # franky re-raises the motion's own error here (a reflex)
+                self._fail(arm, err)
+        for arm in self._arms:
+            self._read(arm)  # the state at rest (a reflex reported there is a fault)
+        return rested
+
     def stop(self) -> None:
         """Safe stop, idempotent, in any state: every arm brakes now (:meth:`_brake`: the deceleration the
         FR3's joints allow, not the smooth motions'), waited for up to ``stop_timeout_s``; an arm that does
