@@ -314,7 +314,8 @@ class RestartingEstimator(Estimator, Protocol):
     far longer than a control period (the t = 0 search again: hundreds of ms). The loop sets
     ``on_restart`` when its cycles start (None: nobody to tell); the estimator calls it with no arguments
     just before such a search. On a wall clock the loop holds the arms there, at rest before the search
-    (``controller.restart_hold``), and the next command ramps up from rest."""
+    (``controller.restart_hold``), and the next command ramps up from rest. What the hook raises (a robot
+    fault: HardwareError) must propagate; the loop raises it again after ``update`` in any case."""
 
     on_restart: Callable[[], None] | None
 

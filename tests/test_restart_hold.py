@@ -82,3 +82,23 @@ def test_a_recording_with_holds_replays_them_in_the_same_cycles(tmp_path: Path) 
     total = json.loads((tmp_path / "replay" / "replay.json").read_text())
     assert total["cycles_replayed"] == total["identical_cycles"] == 120
     assert json.loads((tmp_path / "replay" / "summary.json").read_text())["restart_holds"] == held.restart_holds  # type: ignore[attr-defined]
+
+
+def test_a_robot_fault_in_the_hold_ends_the_trial_even_where_the_estimator_catches_errors(tmp_path: Path) -> None:
+    """``fit`` wraps its restart's search in ``except DloctlError`` (no equilibrium: keep following), and
+    HardwareError is a DloctlError: the runner keeps the fault the hold raised and raises it again after
+    the update, so the trial ends ``safety_stop`` in that cycle instead of commanding on."""
+    from dloctl.errors import HardwareError
+
+    _, rc = compose_config([*RESTARTING, "controller.restart_hold=always"])
+    trial = build_trial(rc, [])
+    robot = trial.plugins.robot
+
+    def faulty_hold() -> None:
+        raise HardwareError("robot sim: reflex while holding (injected)")
+
+    robot.hold = faulty_hold  # type: ignore[method-assign]
+    summary = trial.run()
+    assert summary.status == "safety_stop" and "reflex while holding (injected)" in summary.reason
+    assert summary.iterations <= 51 and summary.restart_holds == 0
+    assert trial.plugins.estimator.on_restart is None  # type: ignore[attr-defined]  # the hook is gone with the loop

@@ -171,6 +171,9 @@ def replay_config(rec: Any, overrides: list[str]) -> tuple[Any, Any, Path | None
             if key == "hydra.run.dir":
                 run_dir = Path(value)
                 continue
+            if key == "controller.restart_hold":
+                raise ConfigError("controller.restart_hold is set by the replay from the recording's setup.json (the arms held before "
+                                  "the estimator's searches in the same cycles, so the twists replay exactly); leave it out")
             if key.split(".")[0] in ("perception", "robot") or key in FORCED:
                 raise ConfigError(f"{key} is set by the replay (perception=replay, robot=replay, clock=sim, the recorded task); "
                                   "change the estimator, jacobian, controller or object instead")

@@ -10,14 +10,16 @@ from typing import Any
 import numpy as np
 
 from dloctl.config import ControllerConfig, TaskConfig
-from dloctl.contracts import Pose
+from dloctl.contracts import Pose, RestingRobot
 from dloctl.control.law import pose_twist
 from dloctl.control.safety import Supervisor
 from dloctl.errors import HardwareError
 from dloctl.loop.progress import LoopClock
 from dloctl.loop.retreat import near
 
-__all__ = ["approach"]
+__all__ = ["approach", "REST_TIMEOUT_S"]
+
+REST_TIMEOUT_S = 1.0  # the longest the loop waits for the arms to come to rest before a long computation [s]
 
 
 def approach(robot: Any, poses: list[Pose], task: TaskConfig, c: ControllerConfig, length: float, arms: int,
@@ -34,7 +36,12 @@ def approach(robot: Any, poses: list[Pose], task: TaskConfig, c: ControllerConfi
     while True:
         grippers = robot.grippers()
         if near(grippers, poses, tol_t, tol_r):
-            robot.hold()
+            # at rest before the set-up goes on (its t = 0 search may take hundreds of ms): a RestingRobot
+            # waits until its motions have ended, any other holds
+            if isinstance(robot, RestingRobot):
+                robot.hold_until_rest(REST_TIMEOUT_S)
+            else:
+                robot.hold()
             return
         if clock.wall() - clock.t_wall0 > task.approach_timeout_s:
             robot.stop()

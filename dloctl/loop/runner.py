@@ -63,7 +63,7 @@ from dloctl.control.fold import FoldGuard
 from dloctl.control.law import pose_twist
 from dloctl.control.safety import Supervisor
 from dloctl.errors import ConfigError, DloctlError, EndOfStream, HardwareError
-from dloctl.loop.approach import approach
+from dloctl.loop.approach import REST_TIMEOUT_S, approach
 from dloctl.loop.control import LoopControl
 from dloctl.loop.fanout import CLEANUP_ATTEMPTS, Fanout, WriteFailed, retry_interrupted, write_failure
 from dloctl.loop.policy import HOLD, RETREAT, UPDATE, HoldPolicy
@@ -92,7 +92,11 @@ from dloctl.targets import target_document
 __all__ = ["Trial", "build_trial", "LoopClock", "ProgressMonitor", "CosineWindow", "CLEANUP_ATTEMPTS",
            "shape_points", "SHAPE_NODES", "Plugins", "REST_TIMEOUT_S"]
 
-REST_TIMEOUT_S = 1.0  # the longest the loop waits for the arms to come to rest before an estimator's fresh search [s]
+
+
+def _joined(*events: str) -> str:
+    """Events of one record, in order, the empty ones left out."""
+    return "; ".join(e for e in events if e)
 
 @dataclass
 class Plugins:
@@ -361,8 +365,17 @@ class Trial:
         sup = Supervisor(c.safety, self.model.length, self.arms, self.base)
         self._begin(st)
         est = self.plugins.estimator
-        if self.restart_hold and isinstance(est, RestartingEstimator):
+        hooked = self.restart_hold and isinstance(est, RestartingEstimator)
+        if hooked:
             est.on_restart = lambda: self._hold_for_search(st, sup)
+        try:
+            return self._cycles(st, sup, t_wall0)
+        finally:
+            if hooked:
+                est.on_restart = None  # a later search (a test, a benchmark reusing the estimator) holds nothing of this trial
+
+    def _cycles(self, st: LoopState, sup: Supervisor, t_wall0: float) -> tuple[str, str]:
+        """The cycles of :meth:`_run` until the stop monitor or a limit ends them."""
         while True:
             end = self._before_cycle(st)
             if end is not None:
@@ -385,21 +398,27 @@ class Trial:
         """The estimator is about to search afresh inside this cycle (``RestartingEstimator.on_restart``:
         a restart, the re-estimation after a reset; hundreds of ms): the arms are brought to rest first
         (a ``RestingRobot`` waits up to REST_TIMEOUT_S for its motions to end, any other robot holds), and
-        the supervisor starts from rest, so the cycle's command ramps up from zero. Not in cycle 0: the
-        arms have not moved yet. The next record's event says so."""
-        if st.k == 0:
+        the supervisor starts from rest, so the cycle's command ramps up from zero. Not before the loop
+        has commanded any motion (the t = 0 search in cycle 0, or later after held cycles). The next
+        record's event says so. A robot fault here is kept in ``st.hold_fault`` and raised again after
+        the estimator's update (an estimator may catch DloctlError around its search)."""
+        if not st.commanded:
             return
         robot = self.plugins.robot
         t = time.perf_counter()
-        rested = robot.hold_until_rest(REST_TIMEOUT_S) if isinstance(robot, RestingRobot) else None
-        if rested is None:
-            robot.hold()
+        try:
+            rested = robot.hold_until_rest(REST_TIMEOUT_S) if isinstance(robot, RestingRobot) else None
+            if rested is None:
+                robot.hold()
+        except HardwareError as err:  # raised again after the estimator's update, whatever the estimator catches
+            st.hold_fault = err
+            raise
         sup.hold()
         st.restart_holds += 1
         waited = "" if st.clock.simulated else f" after {(time.perf_counter() - t) * 1e3:.0f} ms"
         note = ("the arms held for the estimator's fresh search" + (f", at rest{waited}" if rested else
                 f", not at rest{waited} (searching anyway)" if rested is False else ""))
-        st.pending_event = "; ".join(e for e in (st.pending_event, note) if e)
+        st.pending_event = _joined(st.pending_event, note)
 
     def _loop_clock(self, t_wall0: float) -> LoopClock:
         """The loop's clock (``clock_kind``: sim / realtime / frame), started at ``t_wall0``
@@ -527,6 +546,8 @@ class Trial:
             st.held_cycles += 1
         else:
             self._targets(st, seen, done, mode)
+            if st.hold_fault is not None:  # the hold before a fresh search found a fault: the trial ends on it
+                raise st.hold_fault
             self._supervise(st, seen, done, sup)
             done.sigma_min = st.last_sigma
         done.t_updated = time.perf_counter()
@@ -582,6 +603,7 @@ class Trial:
             # the twists hold for one period dt_s: the supervisor limited them for that long (a
             # paused simulation does not advance: its clock stands still)
             P.robot.command(done.twists, 0.0 if seen.paused and clock.simulated else self.cfg.controller.dt_s)
+            st.commanded = st.commanded or bool(np.any(done.twists))
             done.t_sent = time.perf_counter()
         except HardwareError as err:
             P.robot.stop()
@@ -626,8 +648,8 @@ class Trial:
             reaction = dv.observe(st.mean, st.clock.active, done.cosine)
             decision = self.monitor.divergence(reaction, dv, st.mean)
             if decision.retreat:
-                st.pending_event = start_retreat(st, reaction, dv, st.clock.active, self.cfg.controller.divergence,
-                                                 self.plugins.robot.grippers)
+                st.pending_event = _joined(st.pending_event, start_retreat(st, reaction, dv, st.clock.active, self.cfg.controller.divergence,
+                                                                           self.plugins.robot.grippers))
                 return None
             if (end := self._apply(st, decision)) is not None:
                 return end
@@ -645,7 +667,7 @@ class Trial:
         if st.retreat_end:
             return self.monitor.retreat_over(st.clock.active < st.retreat_until, st.retreat_end, st.best_mean, st.mean)
         st.retreat_to, st.gamma_hat = None, None
-        st.pending_event = f"retreat done: mean error {st.mean:.2f} mm (best {st.best_mean:.2f} mm); re-estimating"
+        st.pending_event = _joined(st.pending_event, f"retreat done: mean error {st.mean:.2f} mm (best {st.best_mean:.2f} mm); re-estimating")
         return None
 
     def _apply(self, st: LoopState, d: Decision) -> End | None:
@@ -664,7 +686,7 @@ class Trial:
         if d.release_guard:
             st.guard, st.end_targets = None, "integrated"
         if d.event:
-            st.pending_event = d.event
+            st.pending_event = _joined(st.pending_event, d.event)
         return None
 
 

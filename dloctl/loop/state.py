@@ -59,6 +59,8 @@ class LoopState:
     barrier_cycles: int = 0
     servo_probes: int = 0  # probing rounds of the measured-response servo (controller.servo)
     restart_holds: int = 0  # the arms held at rest for an estimator's fresh search (controller.restart_hold)
+    commanded: bool = False  # a non-zero twist has been commanded in this loop (a hold before a search needs motion to stop)
+    hold_fault: Exception | None = None  # a robot fault raised by that hold (re-raised after the estimator's update)
     cycle_ms: list[float] = field(default_factory=list)  # compute time of the updating cycles [ms]
     last_seq: int = -1  # the newest frame's sequence number seen so far
     last_new_frame_t: float = 0.0  # loop time at which it arrived [s]

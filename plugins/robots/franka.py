@@ -896,22 +896,28 @@ class FrankaRobot:
         self.command(np.zeros((len(self._arms), 6)), self.dt_s)
 
     def hold_until_rest(self, timeout_s: float) -> bool:
-        """:meth:`hold`, then wait up to ``timeout_s`` until every arm's motion has ended (the zero twist's
-        hold and its brake: ``contracts.RestingRobot``). The next :meth:`command` then starts a new motion,
+        """:meth:`hold`, then wait up to ``timeout_s`` (at least the zero twist's hold and its brake plus
+        0.5 s) until every arm's motion has ended (``contracts.RestingRobot``). The next :meth:`command` then starts a new motion,
         whose success-rate window starts afresh. Returns False at the timeout; raises HardwareError on a
         fault (every arm stopped)."""
-        self.hold()
+        self.hold()  # raises HardwareError after a fault; does nothing once stopped (the arms brake or rest)
         if self._stopped:
             return True
-        deadline = time.monotonic() + timeout_s
+        # at least the zero twist's own hold and its brake, whatever the loop allows (watchdog_periods up to 50)
+        deadline = time.monotonic() + max(timeout_s, self.watchdog_s + BRAKE_HOLD_MS * 1e-3 + 0.5)
         rested = True
         for arm in self._arms:
             try:
                 rested = arm.robot.join_motion(max(0.0, deadline - time.monotonic())) and rested
             except Exception as err:  # noqa: BLE001  # franky re-raises the motion's own error here (a reflex)
                 self._fail(arm, err)
-        for arm in self._arms:
-            self._read(arm)  # the state at rest (a reflex reported there is a fault)
+        for arm in self._arms:  # the states at rest: a reflex reported there, or an SDK error reading them, is a fault
+            try:
+                self._read(arm)
+            except HardwareError:
+                raise
+            except Exception as err:  # noqa: BLE001
+                self._fail(arm, err)
         return rested
 
     def stop(self) -> None:
