@@ -67,6 +67,30 @@ def test_the_joint_limit_factors_bound_the_joint_motion_an_ee_twist_implies() ->
     assert franka.fr3_joint_speed_limits(np.array(fr3.FR3.q_max))[0] == 0.0  # at the end of its range a joint may not move on
 
 
+def test_an_arm_lagging_its_command_is_bounded_at_the_commanded_joints() -> None:
+    """The FCI judges its limits on the commanded joint trajectory (libfranka ``q_d``): an arm held back
+    by a load lags it (on the twin, 4108: joint 6 commanded ~1 rad ahead of the measured one, into the
+    speed-limit curve near its lower end 0.541 rad). ``limiting_joints`` takes, per joint, the one nearer
+    its end, so the bound of that joint is the commanded trajectory's; the measured joints alone leave it
+    at its 4.18 rad/s cap (the test's other half) — the reflex the twin raised."""
+    J = np.zeros((6, 7))
+    for k, j in enumerate([0, 1, 3, 4, 5, 6]):
+        J[k, j] = 0.5
+    q = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 1.56, 0.0])  # joint 6 mid-range where it is
+    q_d = q.copy()
+    q_d[5] = 0.56  # ... and 19 mrad from its curve's end where it is commanded
+    twist = np.array([0.0, 0.0, 0.0, 0.0, -0.1, 0.0])  # joint 6 at -0.2 rad/s, towards that end
+    accel, jerk = np.full(6, 10.0), np.full(6, 5000.0)
+    at = franka.limiting_joints(q, q_d)
+    assert at[5] == 0.56 and np.array_equal(np.delete(at, 5), np.delete(q, 5))
+    measured, _, _ = franka.joint_safe_dynamics(J, J, twist, q, accel, jerk, 0.8, 0.012)
+    commanded, _, _ = franka.joint_safe_dynamics(J, J, twist, at, accel, jerk, 0.8, 0.012)
+    assert measured == 1.0
+    bound = franka.fr3_joint_speed_bounds(at, 0.012, 0.8)[5]
+    assert commanded * 0.2 <= bound + 1e-12 and bound < 0.8 * franka.fr3_joint_speed_limits(at)[5] < 0.2
+    assert np.array_equal(franka.limiting_joints(q, np.full(7, np.nan)), q)  # no commanded joints: the measured ones
+
+
 def test_near_the_end_of_a_joints_range_the_speed_holds_until_the_next_command_and_can_stop() -> None:
     """Joint 7 (the flange's turn) near the upper end of its range, turned by the EE twist about z through a
     diagonal Jacobian: the scaled speed (a) is within the margin of the FR3's limit at the position the

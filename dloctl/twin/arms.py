@@ -135,7 +135,7 @@ class SimArms:
         def state_bytes() -> bytes:
             state = rs.robot_state  # a fresh (frozen) snapshot per call: set its fields in place, replace() costs 8 % of a tick
             changes: dict[str, Any] = {"O_F_ext_hat_K": self._wrench_wire[i], "control_command_success_rate": self.sides[i].success_rate,
-                                       **self.sides[i].idle_command()}
+                                       **self.sides[i].idle_command(), **self.sides[i].commanded_joints()}
             fault = self._faults[i]
             if "errors" in fault:
                 changes.update(errors=fault["errors"], reflex_reason=fault["errors"], robot_mode=proto.RobotMode.kReflex)

@@ -239,6 +239,15 @@ class RobotSide:
             return {}
         return {"O_dP_EE_c": (0.0,) * 6, "O_ddP_EE_c": (0.0,) * 6, "delbow_c": (0.0, 0.0), "ddelbow_c": (0.0, 0.0)}
 
+    def commanded_joints(self) -> dict[str, tuple[float, ...]]:
+        """``q_d`` as an FR3 reports it in a motion: the commanded joint trajectory this emulator judges the
+        limits on (the commanded velocities integrated since the motion's first tick), not franky-sim's
+        (which reports the measured joints there, so a client could not see an arm lagging its command).
+        Empty outside a motion's judged ticks (franky-sim's own then)."""
+        if self._v is None:
+            return {}
+        return {"q_d": tuple(float(v) for v in self._q)}
+
     def explain(self, k: int) -> str:
         """Joint k (0-6) over the last judged ticks: per tick whether a command arrived (R) or the FCI
         extrapolated (x), and the commanded velocity against its limits [rad/s]."""

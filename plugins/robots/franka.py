@@ -82,6 +82,7 @@ _DQ_LOWER_END = np.array([-2.750100, -1.791800, -2.906500, -3.048100, -2.810100,
 # smooth and monotone there, and tests/test_fr3_limits.py checks the result at 101 points
 _RAMP_POINTS = np.linspace(0.0, 1.0, 9)[:, None]
 RANGE_WARN_RAD = 0.05  # a joint this close to its position limit that slows the arm is reported (_warn_range_end)
+_CURVE_ZERO = _DQ_OFFSET**2 / _DQ_GAIN  # [rad] the speed-limit curve is zero this close to its end
 _Q_KEEP_OUT = 0.005  # [rad] a joint commanded towards the end of its range stops this far short of its position limit
 _JACOBIAN_STEP_S = 0.01  # the Jacobian's rate along the motion is taken over one 10 ms loop period
 _MIN_FACTOR = 1e-3  # franky's dynamics factors must be in (0, 1]
@@ -252,6 +253,17 @@ def fr3_joint_speed_limits(q: np.ndarray) -> np.ndarray:
     return np.minimum(FR3_DQ_MAX, _curve_speed(_curve_room(np.asarray(q, dtype=float))))
 
 
+def limiting_joints(q: np.ndarray, q_commanded: np.ndarray) -> np.ndarray:
+    """Per joint, of the measured position ``q`` and the commanded one (libfranka ``RobotState.q_d``, the
+    trajectory the FCI judges its limits on), the one nearer the end of its speed-limit curve: an arm
+    held back by a load lags its commanded trajectory, whose limits are then the tighter ones. A
+    non-finite commanded position counts as the measured one."""
+    q = np.asarray(q, dtype=float)
+    qc = np.asarray(q_commanded, dtype=float)
+    qc = np.where(np.isfinite(qc), qc, q)
+    return np.where(_curve_room(qc) < _curve_room(q), qc, q)
+
+
 def _curve_room(q: np.ndarray) -> np.ndarray:
     """Each joint's distance [rad] to the nearer end of its speed-limit curve (the gain and offset are the
     same both ways, so the lower of the two limits is the curve at the nearer end)."""
@@ -284,7 +296,8 @@ def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: 
     franky's per-component ramp: the slowest component sets the time, τ s at scale s, so joint i
     decelerates at dq_i / τ whatever s), (a) stays within ``margin`` of its speed limit all along the
     ramp, as the limit falls towards the end of its range, and (b) stops within half its distance to its
-    position limit less _Q_KEEP_OUT. So a joint driven towards the end of its range slows down and stops
+    position limit, or to the point where its speed limit reaches zero if that comes first, less
+    _Q_KEEP_OUT. So a joint driven towards the end of its range slows down and stops
     short of it. Bisection on s (the conditions only tighten as s grows); inf when nothing moves."""
     moving = dq > 0
     if not moving.any():
@@ -292,8 +305,11 @@ def _stopping_scale(dq: np.ndarray, ee_twist: np.ndarray, q: np.ndarray, accel: 
     nz = ee_twist != 0.0
     with np.errstate(divide="ignore"):  # a moving component with no acceleration: τ = inf, no motion at all
         tau = float(np.max(np.abs(ee_twist[nz]) / accel[nz])) if nz.any() else 0.0
-    d_curve = _curve_room(q)[moving]
-    d_pos = np.maximum(np.minimum(FR3_Q_MAX - _Q_KEEP_OUT - q, q - FR3_Q_MIN - _Q_KEEP_OUT), 0.0)[moving]
+    room = _curve_room(q)
+    d_curve = room[moving]
+    # the room to stop in: to the position limit or to where the speed limit's curve reaches zero, whichever
+    # comes first (joints 4 and 6: 5-8 mrad inside the position limits), less the keep-out
+    d_pos = np.maximum(np.minimum(np.minimum(FR3_Q_MAX - q, q - FR3_Q_MIN), room - _CURVE_ZERO) - _Q_KEEP_OUT, 0.0)[moving]
     dq, gain, offset = dq[moving], _DQ_GAIN[moving], _DQ_OFFSET[moving]
     frac = _RAMP_POINTS
     T = float(horizon_s)
@@ -834,8 +850,10 @@ class FrankaRobot:
         franky, s = self._franky, arm.state
         model = arm.robot.model
         J = np.asarray(model.zero_jacobian(franky.Frame.EndEffector, s), dtype=float)
-        q = np.asarray(s.q, dtype=float)
-        ahead = q + np.linalg.pinv(J) @ ee * _JACOBIAN_STEP_S
+        q_measured = np.asarray(s.q, dtype=float)
+        ahead = q_measured + np.linalg.pinv(J) @ ee * _JACOBIAN_STEP_S
+        # the limits at whichever of the measured and the commanded joints is nearer a joint's end
+        q = limiting_joints(q_measured, np.asarray(s.q_d, dtype=float))
         J_ahead = np.asarray(model.zero_jacobian(franky.Frame.EndEffector, ahead, s.F_T_EE, s.EE_T_K), dtype=float)
         margin = self.config.joint_limit_margin
         ramp = arm.cfg.relative_dynamics_factor * arm.smooth  # the smooth motions' acceleration factor, at most (_motion)
