@@ -178,6 +178,7 @@ class _Fake(types.ModuleType):
             O_F_ext_hat_K = [0.0] * 6
             control_command_success_rate = 1.0
             q = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+            q_d = list(q)  # the commanded joints (libfranka RobotState.q_d): at rest, the measured ones
             time = Duration(5)
             robot_mode = "RobotMode.Idle"
             current_errors = last_motion_errors = object()
