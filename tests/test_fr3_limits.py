@@ -87,7 +87,8 @@ def test_an_arm_lagging_its_command_is_bounded_at_the_commanded_joints() -> None
     commanded, _, _ = franka.joint_safe_dynamics(J, J, twist, at, accel, jerk, 0.8, 0.012)
     assert measured == 1.0
     bound = franka.fr3_joint_speed_bounds(at, 0.012, 0.8)[5]
-    assert commanded * 0.2 <= bound + 1e-12 and bound < 0.8 * franka.fr3_joint_speed_limits(at)[5] < 0.2
+    speed = abs(np.linalg.pinv(J) @ twist)[5]  # joint 6's speed for the unscaled twist [rad/s]
+    assert commanded * speed <= bound + 1e-12 and bound < 0.8 * franka.fr3_joint_speed_limits(at)[5] < speed
     assert np.array_equal(franka.limiting_joints(q, np.full(7, np.nan)), q)  # no commanded joints: the measured ones
 
 

@@ -11,6 +11,7 @@
 from dloctl.estimation.start import (
     DEFAULT_SEED_SCALE,
     CandidateSearch,
+    SearchHook,
     ShootingStart,
     best_equilibrium,
     end_poses,
@@ -35,7 +36,7 @@ from dloctl.estimation.stiffness import (
 from dloctl.estimation.unknowns import EndShift, ModelParameters, Unknown, Unknowns
 
 __all__ = [
-    "DEFAULT_SEED_SCALE", "CandidateSearch", "ShootingStart", "best_equilibrium", "end_poses", "marker_misfit",
+    "DEFAULT_SEED_SCALE", "CandidateSearch", "SearchHook", "ShootingStart", "best_equilibrium", "end_poses", "marker_misfit",
     "warm_equilibrium", "LOG_STEP", "REFINE_ITERATIONS", "SWEEP_STEP", "AdaptedModel", "AdaptingStart", "BranchPoint",
     "StiffnessConfig", "StiffnessSearch", "damped_step", "golden_section", "log_range", "model_column", "pose_residuals", "EndShift",
     "ModelParameters", "Unknown", "Unknowns",

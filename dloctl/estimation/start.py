@@ -20,7 +20,7 @@ from dloctl.rod.ivp import PointPlan, plan_points, positions_at
 
 DEFAULT_SEED_SCALE = 3.0  # random candidate seeds: wrench components ~ N(0, this) in units EI/L^2, EI/L
 
-__all__ = ["DEFAULT_SEED_SCALE", "warm_equilibrium", "end_poses", "marker_misfit", "best_equilibrium", "CandidateSearch", "ShootingStart"]
+__all__ = ["DEFAULT_SEED_SCALE", "warm_equilibrium", "end_poses", "marker_misfit", "best_equilibrium", "CandidateSearch", "SearchHook", "ShootingStart"]
 
 
 def end_poses(data_grippers: list[Pose], arms: int, base_pose: Pose | None) -> tuple[Pose, Pose]:
@@ -114,7 +114,23 @@ class CandidateSearch:
         return shape.gamma0
 
 
-class ShootingStart:
+class SearchHook:
+    """``on_restart`` (:class:`~dloctl.contracts.RestartingEstimator`) for an estimator whose fresh searches
+    are its :class:`CandidateSearch` ``_initial``'s: the loop's hook runs before every one of them — the
+    t = 0 one, a restart, a re-estimation after a reset."""
+
+    _initial: CandidateSearch
+
+    @property
+    def on_restart(self) -> Callable[[], None] | None:
+        return self._initial.before_search
+
+    @on_restart.setter
+    def on_restart(self, hook: Callable[[], None] | None) -> None:
+        self._initial.before_search = hook
+
+
+class ShootingStart(SearchHook):
     """Base of the estimators whose t = 0 estimate is the shooting one (the paper's protocol) and whose
     cycles refine the previous estimate with the previous cycle's Jacobian."""
 
@@ -122,16 +138,6 @@ class ShootingStart:
         self.context = context
         self.model: RodModel = context.model
         self._initial = CandidateSearch(context, initial_candidates)
-
-    @property
-    def on_restart(self) -> Callable[[], None] | None:
-        """The loop's hook before a fresh search (:class:`~dloctl.contracts.RestartingEstimator`): every
-        search of this start's candidates — the t = 0 one, a restart, a re-estimation after a reset."""
-        return self._initial.before_search
-
-    @on_restart.setter
-    def on_restart(self, hook: Callable[[], None] | None) -> None:
-        self._initial.before_search = hook
 
     def initialize(self, data: EstimatorInput) -> Gamma0:
         return self._initial.initialize(data)

@@ -90,13 +90,13 @@ from dloctl.signals import deferred, interrupt_reason, interrupted_by, signal_co
 from dloctl.targets import target_document
 
 __all__ = ["Trial", "build_trial", "LoopClock", "ProgressMonitor", "CosineWindow", "CLEANUP_ATTEMPTS",
-           "shape_points", "SHAPE_NODES", "Plugins", "REST_TIMEOUT_S"]
-
+           "shape_points", "SHAPE_NODES", "Plugins"]
 
 
 def _joined(*events: str) -> str:
     """Events of one record, in order, the empty ones left out."""
     return "; ".join(e for e in events if e)
+
 
 @dataclass
 class Plugins:
@@ -406,9 +406,11 @@ class Trial:
             return
         robot = self.plugins.robot
         t = time.perf_counter()
+        rested: bool | None = None  # None: a robot that cannot tell
         try:
-            rested = robot.hold_until_rest(REST_TIMEOUT_S) if isinstance(robot, RestingRobot) else None
-            if rested is None:
+            if isinstance(robot, RestingRobot):
+                rested = robot.hold_until_rest(REST_TIMEOUT_S)
+            else:
                 robot.hold()
         except HardwareError as err:  # raised again after the estimator's update, whatever the estimator catches
             st.hold_fault = err
@@ -520,7 +522,7 @@ class Trial:
             if frame.complete:
                 self.plugins.jacobian.observe(grippers, frame.markers, st.jac_prev)
             learned = self.plugins.jacobian.take_events()
-        event = "; ".join(e for e in (self.control.take_events(), st.pending_event, found, learned) if e)
+        event = _joined(self.control.take_events(), st.pending_event, found, learned)
         st.pending_event = ""
         return event
 
@@ -582,7 +584,7 @@ class Trial:
         if done.step.fault:
             # the supervisor would refuse it too; stop here and say what was non-finite
             done.twists, done.stop = sup.hold(), f"{done.step.fault} at iteration {st.k}: the arms were stopped"
-            done.event = "; ".join(e for e in (done.event, done.stop) if e)
+            done.event = _joined(done.event, done.stop)
             return
         # unsaturated here: the supervisor scales all arms together, keeping the direction
         raw = np.array([pose_twist(g, t, c.translation_gain, c.rotation_gain, math.inf, math.inf)

@@ -7,11 +7,10 @@ the paper's t = 0 estimate; several equilibria can exist between the same end po
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 from dloctl.contracts import EstimatorInput, PluginContext
-from dloctl.estimation import DEFAULT_SEED_SCALE, CandidateSearch, warm_equilibrium
+from dloctl.estimation import DEFAULT_SEED_SCALE, CandidateSearch, SearchHook, warm_equilibrium
 from dloctl.rod import Gamma0, RodModel
 from dloctl.validation import spec
 
@@ -24,7 +23,7 @@ class ShootingConfig:
     seed_scale: float = spec(DEFAULT_SEED_SCALE, gt=0, le=1000.0)  # random seeds: wrench components ~ N(0, seed_scale) in units EI/L^2, EI/L
 
 
-class ShootingEstimator:
+class ShootingEstimator(SearchHook):
     Config = ShootingConfig
 
     def __init__(self, config: ShootingConfig, context: PluginContext) -> None:
@@ -32,20 +31,11 @@ class ShootingEstimator:
         self.context = context
         self.last_misfit_m = float("nan")
         self.candidates = 0
-        self._search = CandidateSearch(context, config.candidates, config.seed_scale)
-
-    @property
-    def on_restart(self) -> Callable[[], None] | None:
-        """The loop's hook before each candidate search (``contracts.RestartingEstimator``)."""
-        return self._search.before_search
-
-    @on_restart.setter
-    def on_restart(self, hook: Callable[[], None] | None) -> None:
-        self._search.before_search = hook
+        self._initial = CandidateSearch(context, config.candidates, config.seed_scale)
 
     def initialize(self, data: EstimatorInput, model: RodModel | None = None) -> Gamma0:
-        gamma0 = self._search.initialize(data, model)
-        self.last_misfit_m, self.candidates = self._search.last_misfit_m, self._search.found
+        gamma0 = self._initial.initialize(data, model)
+        self.last_misfit_m, self.candidates = self._initial.last_misfit_m, self._initial.found
         return gamma0
 
     def update(self, data: EstimatorInput) -> Gamma0:
