@@ -252,6 +252,11 @@ class BranchFollowingWorld(ABC, Generic[ShapeT]):
     def markers(self) -> np.ndarray:
         """True marker positions (n_c, 3) [m]; HardwareError before placement (:meth:`placed`)."""
 
+    def markers_of(self, shape: ShapeT) -> np.ndarray:
+        """Where ``shape`` puts the true markers (n_c, 3) [m] (for :meth:`marker_map`); a subclass that
+        can tell implements it."""
+        raise NotImplementedError(f"{self.plugin}: no marker positions of a shape other than the current one")
+
     def placed(self) -> ShapeT:
         """The current shape; HardwareError before the object has been placed."""
         if self.shape is None:
@@ -270,6 +275,33 @@ class BranchFollowingWorld(ABC, Generic[ShapeT]):
         """An equilibrium between two end poses, from ``guess`` or from scratch (counted in ``solves``)."""
         self.solves += 1
         return self._solve(start, end, guess)
+
+    def marker_map(self, step_m: float = 1e-4, step_rad: float = 1e-3) -> np.ndarray:
+        """(3 n_c, 6 arms): the true markers' derivative with respect to the grasped ends' poses at the
+        current shape (world frame; per end the position [m], then the world-frame rotation vector of an
+        orientation change [rad]; s = 0 first with two arms, s = L only with one). Central differences:
+        each end moved by ±``step_m`` along each world axis and turned by ±``step_rad`` about it, the
+        equilibrium warm-started from the current shape — neither counted in ``solves`` nor kept (the
+        object stays where it is). HardwareError before placement; ConvergenceError where a moved end
+        has no equilibrium next to this one."""
+        shape = self.placed()
+        assert self._ends is not None  # set with shape by settle()
+        ends = list(self._ends)
+        grasped = [0, 1] if self.arms == 2 else [1]
+        out = np.empty((3 * self.marker_s.size, 6 * len(grasped)))
+        for a, e in enumerate(grasped):
+            for c in range(6):
+                cols = []
+                for sign in (1.0, -1.0):
+                    d = np.zeros(3)
+                    d[c % 3] = sign * (step_m if c < 3 else step_rad)
+                    g = ends[e]
+                    moved = list(ends)
+                    moved[e] = Pose(g.p + d, g.R) if c < 3 else Pose(g.p, exp_so3(d) @ g.R)
+                    sh = self._solve(moved[0], moved[1], shape)
+                    cols.append(self.markers_of(sh).reshape(-1))
+                out[:, 6 * a + c] = (cols[0] - cols[1]) / (2.0 * (step_m if c < 3 else step_rad))
+        return out
 
     def reset(self) -> None:
         """Forget the current shape: the next :meth:`settle` solves from scratch."""

@@ -647,7 +647,11 @@ class DerWorld(BranchFollowingWorld[DerShape]):
 
     def markers(self) -> np.ndarray:
         """True marker positions (n_c, 3) [m]: the centreline at ``marker_s``, linear between nodes."""
-        return self.placed().points(self.marker_s)
+        return self.markers_of(self.placed())
+
+    def markers_of(self, shape: DerShape) -> np.ndarray:
+        """Where ``shape`` puts the true markers (n_c, 3) [m] (linear between nodes)."""
+        return shape.points(self.marker_s)
 
 
 class DerRodRobot(SimulatedGrippers):

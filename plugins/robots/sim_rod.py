@@ -226,7 +226,10 @@ class SimulatedObject(BranchFollowingWorld[RodShape]):
 
     def markers(self) -> np.ndarray:
         """True marker positions (n_c, 3) [m]."""
-        shape = self.placed()
+        return self.markers_of(self.placed())
+
+    def markers_of(self, shape: RodShape) -> np.ndarray:
+        """Where ``shape`` puts the true markers (n_c, 3) [m]."""
         return np.array([shape.at(s).p for s in self.marker_s])
 
 

@@ -1,0 +1,88 @@
+"""The ``oracle`` Jacobian (simulation only): eq. (2) on the simulated object's own map
+(dloctl/control/oracle.py, docs/robustness.md "The true object's own map")."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from loop_helpers import run_config, run_trial
+
+from dloctl.contracts import PluginContext
+from dloctl.control.adaptive import gripper_map
+from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
+from dloctl.control.oracle import OracleConfig, OracleJacobian
+from dloctl.errors import ConfigError
+from dloctl.rod.ivp import plan_points
+
+HETEROGENEOUS = ("object=steel_cable", "robot.params.profile_breaks=[0,0.25,0.6,1]", "robot.params.profile_factors=[0.5,2.0,1.0]")
+
+
+def test_the_objects_map_is_the_models_when_the_object_is_the_model() -> None:
+    """Reference: the analytic Jacobian (the rod's variational equations, dloctl/control/variational.py)
+    of the configured model at the simulated object's own Γ0, mapped to the ends' motion through the
+    inverse of its end map (J_d G^-1). With the object equal to the model (no stiffness factor, no
+    other error) the object's map measured by central differences of its boundary-value solutions
+    (another code path: the shooting solver, dloctl/rod/shooting.py) must agree to the differences' error."""
+    from dloctl.loop.runner import build_trial
+
+    cfg = run_config("object=steel_cable", "task=biarm", "seed=3", "robot.params.bending_factor=1.0",
+                     "robot.params.torsion_factor=1.0", "jacobian=oracle")
+    trial = build_trial(cfg, [])
+    world = trial.world
+    shape = world.placed()
+    J_true = world.marker_map()
+    model = trial.model
+    res = AnalyticJacobian(AnalyticConfig(), None).compute(model, shape.gamma0, plan_points(model, world.marker_s))
+    J_model = gripper_map(res.J, res, 2)
+    assert J_model is not None and J_true.shape == J_model.shape == (3 * world.marker_s.size, 12)
+    rel = np.linalg.norm(J_true - J_model) / np.linalg.norm(J_model)
+    assert rel < 1e-3, rel
+    assert world.shape is shape  # measuring the map leaves the object where it was
+
+
+def test_a_heterogeneous_cable_runs_away_with_the_models_jacobian_and_converges_on_its_own_map(tmp_path) -> None:
+    """The robustness battery's heterogeneous steel cable (pieces x[0.5, 2, 1] on top of the x2
+    stiffness), seed 1594, measured (docs/robustness.md): with the model's Jacobian the error runs away
+    from its best (86.5 mm at 6.4 s; 170 mm when the 30 s timeout ends it); with the object's own map
+    it converges (0.89 mm). The model's trial is cut at 12 s, by when it has climbed past 120 mm."""
+    _, model = run_trial(tmp_path / "model", *HETEROGENEOUS, "task=biarm", "seed=1594", "task.timeout_s=12")
+    rows = [json.loads(line) for line in (tmp_path / "model" / "trace.jsonl").read_text().splitlines()]
+    best = min(r["mean_error_mm"] for r in rows)
+    assert model.status == "not_converged" and model.final_mean_error_mm > best + 10.0, (model.final_mean_error_mm, best)
+    _, oracle = run_trial(tmp_path / "oracle", *HETEROGENEOUS, "task=biarm", "seed=1594", "jacobian=oracle")
+    assert oracle.status == "converged" and oracle.final_mean_error_mm < 1.0, oracle
+
+
+class _CountingWorld:
+    """A stand-in world with a fixed map (the plugin's own bookkeeping, not a simulation)."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def marker_map(self, step_m: float, step_rad: float) -> np.ndarray:
+        self.calls += 1
+        return np.full((12, 12), float(self.calls))
+
+
+def _context(world: object) -> PluginContext:
+    from dloctl.config import ObjectConfig, build_model
+
+    return PluginContext(model=build_model(ObjectConfig()), marker_s=np.linspace(0.1, 0.4, 4), arms=2,
+                         rng=np.random.default_rng(0), world=world)
+
+
+def test_every_holds_the_measured_map_between_measurements() -> None:
+    world = _CountingWorld()
+    oracle = OracleJacobian(OracleConfig(every=3), _context(world))
+    seen = [float(oracle.object_map()[0, 0]) for _ in range(7)]
+    assert seen == [1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0]
+    assert oracle.measurements == world.calls == 3
+
+
+@pytest.mark.parametrize("context", [None, "no world"])
+def test_without_a_simulated_object_it_is_refused_in_one_line(context) -> None:
+    ctx = None if context is None else _context(None)
+    with pytest.raises(ConfigError, match="jacobian=oracle .* robot=sim_rod or robot=der_rod"):
+        OracleJacobian(OracleConfig(), ctx)
