@@ -86,3 +86,26 @@ def test_without_a_simulated_object_it_is_refused_in_one_line(context) -> None:
     ctx = None if context is None else _context(None)
     with pytest.raises(ConfigError, match="jacobian=oracle .* robot=sim_rod or robot=der_rod"):
         OracleJacobian(OracleConfig(), ctx)
+
+
+def test_the_stability_monitor_reads_the_models_rigidity_not_the_objects_map() -> None:
+    """A Jacobian whose J is another map than the model's (the oracle's J_true G: near a fold of the model
+    G is nearly singular and so is J) hands the model's own J as ``J_model``: the stability monitor
+    (sigma_min) reads that one, the number eq. (2) reports on the model's Jacobian (the oracle's first
+    held-out anisotropy trials stopped on 'sigma_min 1.78e-07' read from J_true G)."""
+    from dloctl.contracts import JacobianResult, Pose
+    from dloctl.control.law import shape_step
+    from dloctl.loop.step import ShapeStep
+
+    rng = np.random.default_rng(11)
+    J_model = rng.normal(size=(12, 12))
+    J_other = J_model.copy()
+    J_other[:, 6:] *= 1e-9  # the force/moment columns nearly singular
+    scale = np.abs(rng.normal(size=12)) + 0.5
+    jac = JacobianResult(J=J_other, points=np.zeros((4, 3)), scale=scale, mask=np.ones(12, bool),
+                         end_pose=Pose(np.zeros(3), np.eye(3)), J_model=J_model)
+    model_only = JacobianResult(J=J_model, points=np.zeros((4, 3)), scale=scale, mask=np.ones(12, bool),
+                                end_pose=Pose(np.zeros(3), np.eye(3)))
+    expected = shape_step(model_only, np.zeros(12), 0.05, 1e-3).sigma_min
+    assert ShapeStep._model_sigma(jac) == pytest.approx(expected, rel=1e-12)
+    assert shape_step(jac, np.zeros(12), 0.05, 1e-3).sigma_min < 1e-6 * expected  # what it read before

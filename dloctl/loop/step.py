@@ -152,7 +152,7 @@ class ShapeStep:
         st.targets_out = targets
         # the stability monitor reads the model's rigidity (its equilibrium's), also while eq. (2) steps
         # with the measured map
-        st.last_sigma = law.sigma_min if law_jac is jac else self._model_sigma(jac)
+        st.last_sigma = law.sigma_min if law_jac is jac and jac.J_model is None else self._model_sigma(jac)
         st.gain_pinv_prev = law.gain_pinv
         st.cosines.predict((law_jac.J @ law.step).reshape(-1, 3))
         return out
@@ -175,9 +175,11 @@ class ShapeStep:
 
     @staticmethod
     def _model_sigma(jac: JacobianResult) -> float:
-        """σ_min of ``jac.J``'s force/moment block, scaled as the law scales it (the number eq. (2)
+        """σ_min of the model's own J's force/moment block (``jac.J_model`` when ``jac.J`` carries a
+        correction or another map, else ``jac.J``), scaled as the law scales it (the number eq. (2)
         reports as ``LawStep.sigma_min`` on that Jacobian)."""
-        s = force_moment_sigmas(jac.J * (jac.scale / jac.scale[0]), jac.mask)
+        J = jac.J if jac.J_model is None else jac.J_model
+        s = force_moment_sigmas(J * (jac.scale / jac.scale[0]), jac.mask)
         return float(s.min()) if s.size else float("nan")
 
     def _servo(self, st: LoopState, frame: Frame, grippers: list[Pose], eps: np.ndarray, gain: float,
