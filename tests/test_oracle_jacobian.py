@@ -109,3 +109,28 @@ def test_the_stability_monitor_reads_the_models_rigidity_not_the_objects_map() -
     expected = shape_step(model_only, np.zeros(12), 0.05, 1e-3).sigma_min
     assert ShapeStep._model_sigma(jac) == pytest.approx(expected, rel=1e-12)
     assert shape_step(jac, np.zeros(12), 0.05, 1e-3).sigma_min < 1e-6 * expected  # what it read before
+
+
+def test_the_estimator_linearises_the_model_not_the_map_the_loop_stepped_with() -> None:
+    """``fit``/``force_torque`` refine Γ̂0 with the previous cycle's Jacobian: the model's own J
+    (``J_model``) when the loop stepped with another map — the oracle's J_true G is not the derivative of
+    the model's control points, and Gauss–Newton on it threw the oracle's anisotropy trials' estimate
+    across the model's folds (fold margins read 1e8-1e13)."""
+    from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose
+    from dloctl.estimation.start import ShootingStart
+    from dloctl.rod import Gamma0
+
+    rng = np.random.default_rng(12)
+    J_model, J_other = rng.normal(size=(12, 12)), rng.normal(size=(12, 12))
+    end = Pose(np.zeros(3), np.eye(3))
+    jac = JacobianResult(J=J_other, points=np.zeros((4, 3)), scale=np.ones(12), mask=np.ones(12, bool), end_pose=end,
+                         J_end=np.eye(6, 12), J_model=J_model)
+    g = Gamma0(np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3))
+    frame = Frame(stamp_s=0.0, markers=np.zeros((4, 3)), seq=0)
+    data = EstimatorInput(frame, np.zeros(12), [end, end], g, g, None, jacobian=jac)
+    used = ShootingStart.previous_jacobian(data)
+    assert used is not None and np.array_equal(used.J, J_model) and used.J_model is None
+    assert np.array_equal(used.J_end, jac.J_end)
+    plain = JacobianResult(J=J_model, points=np.zeros((4, 3)), scale=np.ones(12), mask=np.ones(12, bool), end_pose=end,
+                           J_end=np.eye(6, 12))
+    assert ShootingStart.previous_jacobian(EstimatorInput(frame, np.zeros(12), [end, end], g, g, None, jacobian=plain)) is plain

@@ -9,6 +9,7 @@ wrenches — and the one whose control points best fit the measured markers is k
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -153,8 +154,12 @@ class ShootingStart(SearchHook):
 
     @staticmethod
     def previous_jacobian(data: EstimatorInput) -> JacobianResult | None:
-        """The previous cycle's Jacobian (with its s = L block), or None when there is nothing to refine."""
+        """The previous cycle's Jacobian (with its s = L block), or None when there is nothing to refine.
+        Its J is the model's own: where the loop stepped with another map (``J_model`` set: a learned
+        correction, the simulated object's own map), the estimator linearises the model, not that map."""
         jac = data.jacobian
         if data.previous is None or jac is None or jac.J_end is None:
             return None
+        if jac.J_model is not None:
+            return dataclasses.replace(jac, J=jac.J_model, J_model=None)
         return jac
