@@ -167,7 +167,9 @@ def check_jacobian(jac: Any, ctx: PluginContext, sim: dict[str, Any]) -> None:
     assert np.all(res.J[:, ~res.mask] == 0.0)
     ref = reference_jacobian(model, gamma0, MARKERS)
     free = res.mask
-    err = np.linalg.norm((res.J - ref)[:, free] * res.scale[free]) / np.linalg.norm(ref[:, free] * res.scale[free])
+    # the model's own Jacobian: J, or J_model where J carries another map (a learned correction, the oracle's)
+    J = res.J if res.J_model is None else res.J_model
+    err = np.linalg.norm((J - ref)[:, free] * res.scale[free]) / np.linalg.norm(ref[:, free] * res.scale[free])
     assert err < JACOBIAN_RTOL
     pts, pe, _ = positions_at(model, gamma0, plan)
     # the model at Γ0: the same IVP on the same grid, round-off of 50 steps ~ 50 eps L
