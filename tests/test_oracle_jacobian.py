@@ -13,7 +13,7 @@ from dloctl.contracts import PluginContext
 from dloctl.control.adaptive import gripper_map
 from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
 from dloctl.control.oracle import OracleConfig, OracleJacobian
-from dloctl.errors import ConfigError
+from dloctl.errors import ConfigError, ConvergenceError
 from dloctl.rod.ivp import plan_points
 
 HETEROGENEOUS = ("object=steel_cable", "robot.params.profile_breaks=[0,0.25,0.6,1]", "robot.params.profile_factors=[0.5,2.0,1.0]")
@@ -79,6 +79,25 @@ def test_every_holds_the_measured_map_between_measurements() -> None:
     seen = [float(oracle.object_map()[0, 0]) for _ in range(7)]
     assert seen == [1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0]
     assert oracle.measurements == world.calls == 3
+
+
+class _FailingWorld(_CountingWorld):
+    """Its second measurement meets no equilibrium."""
+
+    def marker_map(self, step_m: float, step_rad: float) -> np.ndarray:
+        if self.calls == 1:
+            self.calls += 1
+            raise ConvergenceError("no equilibrium next to this one", 1.0, 30)
+        return super().marker_map(step_m, step_rad)
+
+
+def test_a_measurement_that_meets_no_equilibrium_keeps_the_last_map() -> None:
+    world = _FailingWorld()
+    oracle = OracleJacobian(OracleConfig(every=1), _context(world))
+    assert float(oracle.object_map()[0, 0]) == 1.0
+    assert float(oracle.object_map()[0, 0]) == 1.0  # the failed measurement: the last map kept
+    assert float(oracle.object_map()[0, 0]) == 3.0
+    assert oracle.failures == 1 and oracle.measurements == 2
 
 
 @pytest.mark.parametrize("context", [None, "no world"])

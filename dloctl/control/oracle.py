@@ -34,7 +34,7 @@ import numpy as np
 from dloctl.contracts import JacobianResult, ParameterDirections, PluginContext
 from dloctl.control.analytic import AnalyticConfig, AnalyticJacobian
 from dloctl.control.law import end_rows
-from dloctl.errors import ConfigError
+from dloctl.errors import ConfigError, ConvergenceError
 from dloctl.rod import Gamma0, RodModel
 from dloctl.rod.ivp import PointPlan
 from dloctl.validation import spec
@@ -70,6 +70,7 @@ class OracleJacobian:
         self.world: Any = world
         self.arms = context.arms
         self.measurements = 0
+        self.failures = 0  # measurements that met no equilibrium (the last map kept)
         self._steps = 0
         self._map: np.ndarray | None = None
 
@@ -87,11 +88,16 @@ class OracleJacobian:
         model's, for the estimator and the trace)."""
         return self._true(self.inner.compute_with(model, gamma0, plan, directions, shape=shape))
 
-    def object_map(self) -> np.ndarray:
-        """J_true (3 n_c, 6 arms) as the last shape step used it, measured anew every ``every`` steps."""
+    def object_map(self) -> np.ndarray | None:
+        """J_true (3 n_c, 6 arms) as the last shape step used it, measured anew every ``every`` steps; where
+        a moved end has no equilibrium next to the object's (ConvergenceError: at a fold of the object) the
+        last map is kept (counted in ``failures``), None before any."""
         if self._map is None or self._steps % self.config.every == 0:
-            self._map = np.asarray(self.world.marker_map(self.config.step_m, self.config.step_rad), dtype=float)
-            self.measurements += 1
+            try:
+                self._map = np.asarray(self.world.marker_map(self.config.step_m, self.config.step_rad), dtype=float)
+                self.measurements += 1
+            except ConvergenceError:
+                self.failures += 1
         self._steps += 1
         return self._map
 
@@ -99,6 +105,8 @@ class OracleJacobian:
         if res.J_end is None:
             return res
         J_true = self.object_map()
+        if J_true is None:  # nothing measured yet: the model's own map this step
+            return res
         if J_true.shape[0] != res.J.shape[0]:
             raise ConfigError(f"jacobian=oracle: the object has {J_true.shape[0] // 3} markers, the loop "
                               f"{res.J.shape[0] // 3} control points (the oracle needs one control point per marker)")
