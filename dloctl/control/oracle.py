@@ -16,7 +16,8 @@ chain rule needs no inverse of G, so it holds next to the model's folds. The map
 (``robot.params.grasp_offset_*``, ``slip_*``): the same map up to that lever (millimetres against the
 object's length).
 
-``every`` = N holds the measured map for N shape steps (a map measured now and then, as a probing
+Where a moved end meets no equilibrium next to the object's (at a fold of the object) the last map is
+kept (``failures``), and before any the step is the model's own. ``every`` = N holds the measured map for N shape steps (a map measured now and then, as a probing
 controller would measure it); ``step_m``/``step_rad`` are the differences' steps (``step_m`` = 4 mm,
 ``step_rad`` = 5 mrad: what physical probes of that size would see of the object's nonlinearity, without
 their noise, their time or their risk).
