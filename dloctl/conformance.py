@@ -117,18 +117,17 @@ def check_plugin(group: str, name: str, params: dict[str, Any] | None = None, ar
         raise DloctlError(f"check-plugin: arms must be 1 or 2, got {arms!r}")
     ctx, poses = scene_context(arms)
     sim_robot = None
-    if group == "perception":  # given a simulated world (the sim perception needs one); opened only if asked
-        if world is None:
+    if group in ("perception", "jacobian") and world is None:
+        # the sim perception reads a simulated world, jacobian=oracle differentiates one: the scene's
+        # sim_rod, placed (for a Jacobian only where sim_rod is installed: another Jacobian ignores it)
+        try:
             sim_robot = registry.build("robot", "sim_rod", {}, scene_context(arms)[0])
             sim_robot.place(poses)  # type: ignore[attr-defined]  # sim_rod is a SimulatingRobot
             world = sim_robot.world  # type: ignore[attr-defined]
-        ctx.world = world
-    elif group == "jacobian":  # a simulated world where one is installed (jacobian=oracle differentiates it)
-        if world is None:
-            with contextlib.suppress(DloctlError):
-                sim_robot = registry.build("robot", "sim_rod", {}, scene_context(arms)[0])
-                sim_robot.place(poses)  # type: ignore[attr-defined]  # sim_rod is a SimulatingRobot
-                world = sim_robot.world  # type: ignore[attr-defined]
+        except DloctlError:
+            if group == "perception":
+                raise
+    if group in ("perception", "jacobian"):
         ctx.world = world
     with _no_network():
         plugin = _try(problems, "construction from Config without I/O", lambda: registry.build(group, name, params or {}, ctx))
@@ -280,8 +279,7 @@ def _check_sensitivities(jacobian: Any, ctx: PluginContext, gamma0: Any, res: Ja
     if np.shape(cols.J) != (n_y, 2) or np.shape(cols.J_end) != (6, 2) or not (_finite(cols.J) and _finite(cols.J_end)):
         problems.append(f"ParameterColumns.J must be finite ({n_y}, 2) and J_end (6, 2), got {np.shape(cols.J)}, {np.shape(cols.J_end)}")
         return
-    J_model = res.J if res.J_model is None else res.J_model  # the columns are the model's: J, or J_model where J is another map
-    if (k is not None and not np.allclose(cols.J[:, 0], J_model[:, k], rtol=1e-9, atol=1e-12)) or np.any(cols.J[:, 1] != 0.0):
+    if (k is not None and not np.allclose(cols.J[:, 0], res.model_J[:, k], rtol=1e-9, atol=1e-12)) or np.any(cols.J[:, 1] != 0.0):
         problems.append("ParameterColumns.J is not the sensitivity of its directions (a direction along a free wrench "
                         "component must give J's column of it)")
     # the second set of points (the trace's whole rod): the model's positions there

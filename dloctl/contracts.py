@@ -177,8 +177,9 @@ class JacobianResult:
         J_end: (6, 12) derivative of the s = L pose (position [m], world-frame rotation vector [rad])
            with respect to Γ0, or None if the plugin does not provide it (the ``kinematic`` estimator
            needs it).
-        J_model: the model's own J when ``J`` carries a correction learned from the measured motion
-           (:class:`ObservingJacobian`), else None (``J`` is the model's).
+        J_model: the model's own J when ``J`` carries another map — a correction learned from the measured
+           motion (:class:`ObservingJacobian`), a measured or the simulated object's own map (the servo,
+           ``jacobian=oracle``) — else None (``J`` is the model's); :attr:`model_J` is the model's either way.
         trust: factor in (0, 1] the loop applies to eq. (2)'s step (below 1: the plugin asks for small
            probing steps, e.g. when no Jacobian has predicted the recent motion).
         parameters: the model-parameter sensitivities an estimator asked for at the same Γ0 and model
@@ -197,6 +198,11 @@ class JacobianResult:
     trust: float = 1.0
     parameters: ParameterColumns | None = None
     shape_points: np.ndarray | None = None
+
+    @property
+    def model_J(self) -> np.ndarray:
+        """The model's own J: ``J_model`` where ``J`` carries another map, else ``J``."""
+        return self.J if self.J_model is None else self.J_model
 
 
 @dataclass

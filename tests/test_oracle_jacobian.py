@@ -32,16 +32,37 @@ def test_the_objects_map_is_the_models_when_the_object_is_the_model() -> None:
     trial = build_trial(cfg, [])
     world = trial.world
     shape = world.placed()
+    markers, solves, ends = world.markers().copy(), world.solves, world._ends
     J_true = world.marker_map()
     model = trial.model
     res = AnalyticJacobian(AnalyticConfig(), None).compute(model, shape.gamma0, plan_points(model, world.marker_s))
     J_model = gripper_map(res.J, res, 2)
     assert J_model is not None and J_true.shape == J_model.shape == (3 * world.marker_s.size, 12)
     rel = np.linalg.norm(J_true - J_model) / np.linalg.norm(J_model)
-    assert rel < 1e-3, rel
-    assert world.shape is shape  # measuring the map leaves the object where it was
+    assert rel < 1e-4, rel  # measured 1.2e-5: the differences' truncation and the solver's tolerance
+    # measuring the map leaves the object where it was, uncounted
+    assert world.shape is shape and world._ends is ends and world.solves == solves
+    np.testing.assert_array_equal(world.markers(), markers)
 
 
+def test_with_one_arm_the_map_is_of_the_s_L_end_alone() -> None:
+    """As above with s = 0 clamped (task=single_arm): the map has the s = L end's 6 columns, the model's
+    J_end alone for G (the same reference)."""
+    from dloctl.loop.runner import build_trial
+
+    cfg = run_config("object=sheathed_cable", "task=single_arm", "seed=2", "robot.params.bending_factor=1.0",
+                     "robot.params.torsion_factor=1.0", "jacobian=oracle")
+    trial = build_trial(cfg, [])
+    world = trial.world
+    J_true = world.marker_map()
+    model = trial.model
+    res = AnalyticJacobian(AnalyticConfig(fixed=["p0", "R0"]), None).compute(model, world.placed().gamma0, plan_points(model, world.marker_s))
+    J_model = gripper_map(res.J, res, 1)
+    assert J_model is not None and J_true.shape == J_model.shape == (3 * world.marker_s.size, 6)
+    assert np.linalg.norm(J_true - J_model) / np.linalg.norm(J_model) < 1e-4
+
+
+@pytest.mark.slow
 def test_a_heterogeneous_cable_runs_away_with_the_models_jacobian_and_converges_on_its_own_map(tmp_path) -> None:
     """The robustness battery's heterogeneous steel cable (pieces x[0.5, 2, 1] on top of the x2
     stiffness), seed 1594, measured (docs/robustness.md): with the model's Jacobian the error runs away
@@ -57,6 +78,8 @@ def test_a_heterogeneous_cable_runs_away_with_the_models_jacobian_and_converges_
 
 class _CountingWorld:
     """A stand-in world with a fixed map (the plugin's own bookkeeping, not a simulation)."""
+
+    marker_s = np.linspace(0.1, 0.4, 4)  # as many markers as the context's control points
 
     def __init__(self) -> None:
         self.calls = 0
@@ -98,6 +121,13 @@ def test_a_measurement_that_meets_no_equilibrium_keeps_the_last_map() -> None:
     assert float(oracle.object_map()[0, 0]) == 1.0  # the failed measurement: the last map kept
     assert float(oracle.object_map()[0, 0]) == 3.0
     assert oracle.failures == 1 and oracle.measurements == 2
+
+
+def test_a_world_with_other_markers_than_the_loops_control_points_is_refused() -> None:
+    world = _CountingWorld()
+    world.marker_s = np.linspace(0.1, 0.4, 3)
+    with pytest.raises(ConfigError, match="3 markers, the loop 4 control points"):
+        OracleJacobian(OracleConfig(), _context(world))
 
 
 @pytest.mark.parametrize("context", [None, "no world"])

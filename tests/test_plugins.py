@@ -167,8 +167,7 @@ def check_jacobian(jac: Any, ctx: PluginContext, sim: dict[str, Any]) -> None:
     assert np.all(res.J[:, ~res.mask] == 0.0)
     ref = reference_jacobian(model, gamma0, MARKERS)
     free = res.mask
-    # the model's own Jacobian: J, or J_model where J carries another map (a learned correction, the oracle's)
-    J = res.J if res.J_model is None else res.J_model
+    J = res.model_J  # the model's own Jacobian (J_model where J carries another map: a learned correction, the oracle's)
     err = np.linalg.norm((J - ref)[:, free] * res.scale[free]) / np.linalg.norm(ref[:, free] * res.scale[free])
     assert err < JACOBIAN_RTOL
     pts, pe, _ = positions_at(model, gamma0, plan)

@@ -303,7 +303,7 @@ class AdaptiveJacobian:
     def _scaled_map(self, jac: JacobianResult) -> np.ndarray | None:
         """The model's map from the ends' motion to the markers' in scaled coordinates (columns × s_u,
         rows / L), from the Jacobian's model part; None at a fold."""
-        J_u = gripper_map(jac.J_model if jac.J_model is not None else jac.J, jac, self.arms)
+        J_u = gripper_map(jac.model_J, jac, self.arms)
         return None if J_u is None else J_u * (self.su / self.length)
 
     def _update_trust(self, ok: bool) -> None:

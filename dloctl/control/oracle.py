@@ -17,10 +17,11 @@ chain rule needs no inverse of G, so it holds next to the model's folds. The map
 object's length).
 
 Where a moved end meets no equilibrium next to the object's (at a fold of the object) the last map is
-kept (``failures``), and before any the step is the model's own. ``every`` = N holds the measured map for N shape steps (a map measured now and then, as a probing
-controller would measure it); ``step_m``/``step_rad`` are the differences' steps (``step_m`` = 4 mm,
-``step_rad`` = 5 mrad: what physical probes of that size would see of the object's nonlinearity, without
-their noise, their time or their risk).
+kept (``failures``), and before any the step is the model's own; a moved solve is not checked for a jump
+to another branch. ``every`` = N holds the measured map for N calls (shape steps, and the estimate the
+loop prepares before a real-time trial's first cycle): a map measured now and then, as a probing
+controller would; ``step_m`` / ``step_rad`` size the differences (4 mm / 5 mrad: what probes of that size
+would see of the object's nonlinearity, without their noise, their time or their risk).
 
 Frames and units: world frame, SI; rotations as world-frame rotation vectors [rad].
 """
@@ -65,6 +66,9 @@ class OracleJacobian:
             raise ConfigError("jacobian=oracle differentiates the simulated object itself: it needs robot=sim_rod or "
                               "robot=der_rod (on a cell use jacobian=analytic or jacobian=adaptive)")
         assert context is not None  # world came from it
+        if len(world.marker_s) != len(context.marker_s):
+            raise ConfigError(f"jacobian=oracle: the object has {len(world.marker_s)} markers, the loop {len(context.marker_s)} control "
+                              "points (it needs one control point per marker)")
         self.config = config
         self.inner = AnalyticJacobian(AnalyticConfig(fixed=list(config.fixed)), context)
         self.mask = self.inner.mask.copy()
@@ -108,8 +112,5 @@ class OracleJacobian:
         J_true = self.object_map()
         if J_true is None:  # nothing measured yet: the model's own map this step
             return res
-        if J_true.shape[0] != res.J.shape[0]:
-            raise ConfigError(f"jacobian=oracle: the object has {J_true.shape[0] // 3} markers, the loop "
-                              f"{res.J.shape[0] // 3} control points (the oracle needs one control point per marker)")
         J = J_true @ end_rows(res.J_end, self.arms)
         return replace(res, J=np.where(self.mask, J, 0.0), J_model=res.J)

@@ -161,5 +161,5 @@ class ShootingStart(SearchHook):
         if data.previous is None or jac is None or jac.J_end is None:
             return None
         if jac.J_model is not None:
-            return dataclasses.replace(jac, J=jac.J_model, J_model=None)
+            return dataclasses.replace(jac, J=jac.model_J, J_model=None)
         return jac

@@ -134,7 +134,7 @@ class ShapeStep:
                 if not finite(J_m):
                     out.fault = "non-finite measured Jacobian (the servo's probes and updates)"
                     return out
-                law_jac = dataclasses.replace(jac, J=J_m, J_model=jac.J)  # eq. (2) on the object's measured response
+                law_jac = dataclasses.replace(jac, J=J_m, J_model=jac.model_J)  # eq. (2) on the object's measured response
         try:
             law, incs = self._law(st, law_jac, eps, grippers, gain, model, gamma_hat, plan, out)
         except np.linalg.LinAlgError as err:  # LAPACK's SVD gave up on a degenerate (finite) Jacobian
@@ -178,8 +178,7 @@ class ShapeStep:
         """σ_min of the model's own J's force/moment block (``jac.J_model`` when ``jac.J`` carries a
         correction or another map, else ``jac.J``), scaled as the law scales it (the number eq. (2)
         reports as ``LawStep.sigma_min`` on that Jacobian)."""
-        J = jac.J if jac.J_model is None else jac.J_model
-        s = force_moment_sigmas(J * (jac.scale / jac.scale[0]), jac.mask)
+        s = force_moment_sigmas(jac.model_J * (jac.scale / jac.scale[0]), jac.mask)
         return float(s.min()) if s.size else float("nan")
 
     def _servo(self, st: LoopState, frame: Frame, grippers: list[Pose], eps: np.ndarray, gain: float,
@@ -200,7 +199,7 @@ class ShapeStep:
         was_probing = servo.mode == PROBE
         targets = servo.targets(st.clock.active, st.mean, grippers, frame.markers, eps, gain, fold_margin(jac, self.model.length))
         if was_probing and servo.mode == SERVO and servo.probes == probes:
-            servo.compare(gripper_map(jac.J, jac, self.arms))  # may hand back to the model's law
+            servo.compare(gripper_map(jac.model_J, jac, self.arms))  # may hand back to the model's law
             if servo.mode == MODEL:
                 targets = None
         event = servo.event
