@@ -117,7 +117,8 @@ def check_plugin(group: str, name: str, params: dict[str, Any] | None = None, ar
         raise DloctlError(f"check-plugin: arms must be 1 or 2, got {arms!r}")
     ctx, poses = scene_context(arms)
     sim_robot = None
-    if group in ("perception", "jacobian") and world is None:
+    reads_world = group in ("perception", "jacobian")
+    if reads_world and world is None:
         # the sim perception reads a simulated world, jacobian=oracle differentiates one: the scene's
         # sim_rod, placed (for a Jacobian only where sim_rod is installed: another Jacobian ignores it)
         try:
@@ -127,7 +128,7 @@ def check_plugin(group: str, name: str, params: dict[str, Any] | None = None, ar
         except DloctlError:
             if group == "perception":
                 raise
-    if group in ("perception", "jacobian"):
+    if reads_world:
         ctx.world = world
     with _no_network():
         plugin = _try(problems, "construction from Config without I/O", lambda: registry.build(group, name, params or {}, ctx))

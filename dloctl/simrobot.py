@@ -290,17 +290,17 @@ class BranchFollowingWorld(ABC, Generic[ShapeT]):
         grasped = [0, 1] if self.arms == 2 else [1]
         out = np.empty((3 * self.marker_s.size, 6 * len(grasped)))
         for a, e in enumerate(grasped):
+            g = ends[e]
             for c in range(6):
+                h = step_m if c < 3 else step_rad
                 cols = []
                 for sign in (1.0, -1.0):
                     d = np.zeros(3)
-                    d[c % 3] = sign * (step_m if c < 3 else step_rad)
-                    g = ends[e]
+                    d[c % 3] = sign * h
                     moved = list(ends)
                     moved[e] = Pose(g.p + d, g.R) if c < 3 else Pose(g.p, exp_so3(d) @ g.R)
-                    sh = self._solve(moved[0], moved[1], shape)
-                    cols.append(self.markers_of(sh).reshape(-1))
-                out[:, 6 * a + c] = (cols[0] - cols[1]) / (2.0 * (step_m if c < 3 else step_rad))
+                    cols.append(self.markers_of(self._solve(moved[0], moved[1], shape)).reshape(-1))
+                out[:, 6 * a + c] = (cols[0] - cols[1]) / (2.0 * h)
         return out
 
     def reset(self) -> None:

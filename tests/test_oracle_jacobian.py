@@ -16,6 +16,7 @@ from dloctl.control.oracle import OracleConfig, OracleJacobian
 from dloctl.errors import ConfigError, ConvergenceError
 from dloctl.rod.ivp import plan_points
 
+MARKERS = np.linspace(0.1, 0.4, 4)  # the stand-in worlds' markers and the context's control points
 HETEROGENEOUS = ("object=steel_cable", "robot.params.profile_breaks=[0,0.25,0.6,1]", "robot.params.profile_factors=[0.5,2.0,1.0]")
 
 
@@ -79,7 +80,7 @@ def test_a_heterogeneous_cable_runs_away_with_the_models_jacobian_and_converges_
 class _CountingWorld:
     """A stand-in world with a fixed map (the plugin's own bookkeeping, not a simulation)."""
 
-    marker_s = np.linspace(0.1, 0.4, 4)  # as many markers as the context's control points
+    marker_s = MARKERS
 
     def __init__(self) -> None:
         self.calls = 0
@@ -92,7 +93,7 @@ class _CountingWorld:
 def _context(world: object) -> PluginContext:
     from dloctl.config import ObjectConfig, build_model
 
-    return PluginContext(model=build_model(ObjectConfig()), marker_s=np.linspace(0.1, 0.4, 4), arms=2,
+    return PluginContext(model=build_model(ObjectConfig()), marker_s=MARKERS, arms=2,
                          rng=np.random.default_rng(0), world=world)
 
 
@@ -125,7 +126,7 @@ def test_a_measurement_that_meets_no_equilibrium_keeps_the_last_map() -> None:
 
 def test_a_world_with_other_markers_than_the_loops_control_points_is_refused() -> None:
     world = _CountingWorld()
-    world.marker_s = np.linspace(0.1, 0.4, 3)
+    world.marker_s = MARKERS[:3]
     with pytest.raises(ConfigError, match="3 markers, the loop 4 control points"):
         OracleJacobian(OracleConfig(), _context(world))
 

@@ -20,8 +20,8 @@ Where a moved end meets no equilibrium next to the object's (at a fold of the ob
 kept (``failures``), and before any the step is the model's own; a moved solve is not checked for a jump
 to another branch. ``every`` = N holds the measured map for N calls (shape steps, and the estimate the
 loop prepares before a real-time trial's first cycle): a map measured now and then, as a probing
-controller would; ``step_m`` / ``step_rad`` size the differences (4 mm / 5 mrad: what probes of that size
-would see of the object's nonlinearity, without their noise, their time or their risk).
+controller would; ``step_m`` / ``step_rad`` size the differences (default 0.1 mm / 1 mrad; e.g. 4 mm / 5 mrad: what probes of that
+size would see of the object's nonlinearity, without their noise, their time or their risk).
 
 Frames and units: world frame, SI; rotations as world-frame rotation vectors [rad].
 """
