@@ -1,17 +1,22 @@
-"""The README's two commands in order on one venv: ``pip install .`` + ``dloctl run``, then ``pip install -e .``.
+"""The README's two commands in order on one venv: ``pip install .`` + ``dloctl run``, then ``pip install -e .``;
+and what a fresh install's first real-time trial compiles.
 
 A fresh venv gets dloctl installed from a copy of this repository's sources (so nothing is built inside
-the checkout), first non-editable; a real short ``dloctl run`` compiles and caches the numba kernels;
-then the same venv switches to an editable install and a fresh interpreter imports ``dloctl.rod``.
-Before the numba cache moved out of the package, ``pip uninstall`` left ``site-packages/dloctl/**/
-__pycache__/*.nbi|*.nbc`` behind, the folder became a namespace package shadowing the editable install,
-and the import failed with "cannot import name 'RodModel' from 'dloctl.rod' (unknown location)".
+the checkout), first non-editable. Its numba cache is empty (a private XDG cache; the installed sources
+have a new path), so its first trial compiles every kernel: that trial is a real-time one
+(``clock=realtime`` on the simulated rod: the same estimator, Jacobian and law kernels as on real arms),
+run through tests/compile_probe.py with the venv's interpreter, and numba must compile nothing once it
+opens its devices (dloctl.warmup). Then the console script ``dloctl run`` runs on the warm cache, and the
+same venv switches to an editable install and a fresh interpreter imports ``dloctl.rod``. Before the
+numba cache moved out of the package, ``pip uninstall`` left ``site-packages/dloctl/**/__pycache__/
+*.nbi|*.nbc`` behind, the folder became a namespace package shadowing the editable install, and the
+import failed with "cannot import name 'RodModel' from 'dloctl.rod' (unknown location)". (One compile
+of the whole kernel set serves both checks: it is the suite's longest step.)
 
 To stay fast and offline the venv does not download dloctl's dependencies: it sees the test
 interpreter's site-packages through symbolic links (every entry except dloctl's own distribution,
 packages and editable hooks), and dloctl is installed ``--no-deps --no-build-isolation``. What is under
 test — dloctl's files in the new venv's site-packages and what they write at run time — is real.
-The run starts with an empty numba cache (the installed sources have a new path), so it compiles once.
 """
 
 from __future__ import annotations
@@ -72,7 +77,7 @@ def _pip_install(venv: Path, *args: str, cwd: Path, env: dict[str, str]) -> None
 
 
 @pytest.mark.long
-def test_install_run_then_editable_in_one_venv(tmp_path: Path) -> None:
+def test_install_run_then_editable_in_one_venv_compiling_before_the_devices_open(tmp_path: Path) -> None:
     src, venv, work, cache_home = tmp_path / "src", tmp_path / "venv", tmp_path / "work", tmp_path / "xdg-cache"
     src.mkdir()
     work.mkdir()
@@ -91,16 +96,35 @@ def test_install_run_then_editable_in_one_venv(tmp_path: Path) -> None:
     installed = site / "dloctl"
     assert (installed / "rod" / "__init__.py").is_file(), "the non-editable install did not put dloctl in site-packages"
 
-    run = _run([str(venv / "bin" / "dloctl"), "run", "ui=none", "task.max_iterations=5"], work, env, timeout=600)
-    summaries = list((work / "runs").rglob("summary.json"))
-    assert run.returncode == 3 and len(summaries) == 1, f"dloctl run: exit {run.returncode}\n{run.stdout}\n{run.stderr}"
-    summary = json.loads(summaries[0].read_text())
-    assert summary["iterations"] == 5 and summary["status"] == "not_converged", summary
+    # The first trial of the fresh install: real-time, with an empty cache (the warm-up compiles before the
+    # devices open). Measured on this (loaded) machine without the warm-up: 27 of 96 compilations came after
+    # the devices opened (the Jacobian's, the law's, the linear algebra's) and the first cycle took 56.1 s;
+    # with it 0 of 97, first cycle 0.54 s. The estimator's t = 0 search runs before the loop on the set-up's
+    # frame (ShapeStep.prepare): counted here, not timed (docs/franka.md, "First cycle").
+    out, run_dir = tmp_path / "probe.json", tmp_path / "rt-run"
+    probe_cmd = [str(venv / "bin" / "python"), str(Path(__file__).with_name("compile_probe.py")), str(out), "run",
+                 "clock=realtime", "task.t0_search=auto", "task.max_iterations=5", "ui=none", "record=none",
+                 f"hydra.run.dir={run_dir}"]
+    proc = _run(probe_cmd, work, {**env, "PYTHONUNBUFFERED": "1"}, timeout=1800)
+    assert "dloctl: compiling the rod kernels before the devices open (first run, ~30 s)..." in proc.stderr, proc.stderr[-2000:]
+    probe = json.loads(out.read_text())
+    assert probe["opened"] and len(probe["before"]) > 10, probe  # it did compile (the cache was empty), and the trial opened
+    assert probe["after"] == [], probe["after"]
+    assert probe["cycle0_searches"] == [0], probe  # cycle 0 of the real trial ran no t = 0 search (ShapeStep.prepare)
+    rt_summary = json.loads((run_dir / "summary.json").read_text())
+    assert rt_summary["iterations"] == 5, rt_summary
 
     cached = [p for pattern in NUMBA_CACHE_FILES for p in (cache_home / "dloctl" / "numba").rglob(pattern)]
     assert any(p.suffix == ".nbi" for p in cached), f"no numba index files under {cache_home}/dloctl/numba"
     in_package = [p for pattern in NUMBA_CACHE_FILES for p in installed.rglob(pattern)]
     assert not in_package, f"numba cache files inside the installed package: {in_package[:3]}"
+
+    # the console script as a user types it (the cache now warm)
+    run = _run([str(venv / "bin" / "dloctl"), "run", "ui=none", "task.max_iterations=5"], work, env, timeout=600)
+    summaries = list((work / "runs").rglob("summary.json"))
+    assert run.returncode == 3 and len(summaries) == 1, f"dloctl run: exit {run.returncode}\n{run.stdout}\n{run.stderr}"
+    summary = json.loads(summaries[0].read_text())
+    assert summary["iterations"] == 5 and summary["status"] == "not_converged", summary
 
     _pip_install(venv, "-e", str(src), cwd=work, env=env)
     probe = "import dloctl; from dloctl.rod import RodModel; print(dloctl.__file__)"

@@ -4,11 +4,7 @@ from the cache, before any device opens — also on a fresh install (an empty nu
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
-import subprocess
-import sys
 import types
 from pathlib import Path
 from typing import Any
@@ -61,75 +57,9 @@ def test_the_line_says_whether_it_compiles_or_loads(tmp_path: Path, monkeypatch:
                      "dloctl: loading the compiled rod kernels before the devices open..."]
 
 
-# Runs `dloctl run` in this interpreter with a listener on numba's compile events (numba.core.event; a
-# load from the cache is not one) and marks when the real (not simulated-clock) trial opens its devices.
-PROBE = r"""
-import json, sys
-import numba.core.event as ev
-seen, opened = [], []
-class Listener(ev.Listener):
-    def on_start(self, event):
-        seen.append((str(event.data.get("dispatcher")), bool(opened)))
-    def on_end(self, event):
-        pass
-ev.register("numba:compile", Listener())
-from dloctl.loop import runner
-original = runner.Trial._open_plugins
-def marked(self):
-    if str(getattr(self.cfg.clock, "value", self.cfg.clock)) != "sim":
-        opened.append(True)
-    return original(self)
-runner.Trial._open_plugins = marked
-from dloctl.estimation.start import CandidateSearch
-from dloctl.loop.step import ShapeStep
-searches, cycle0 = [0], []
-search, step = CandidateSearch.initialize, ShapeStep.__call__
-def counted(self, *a, **k):
-    searches[0] += 1
-    return search(self, *a, **k)
-def stepped(self, st, *a, **k):
-    n = searches[0]
-    out = step(self, st, *a, **k)
-    if st.k == 0 and opened:
-        cycle0.append(searches[0] - n)
-    return out
-CandidateSearch.initialize, ShapeStep.__call__ = counted, stepped
-from dloctl.cli import main
-try:
-    code = main(sys.argv[2:])
-except SystemExit as e:
-    code = e.code
-json.dump({"code": code, "before": [d for d, o in seen if not o], "after": [d for d, o in seen if o], "opened": bool(opened),
-           "cycle0_searches": cycle0}, open(sys.argv[1], "w"))
-"""
-
-
-@pytest.mark.slow
-@pytest.mark.long
-def test_a_fresh_install_compiles_everything_before_a_real_time_trial_opens_its_devices(tmp_path: Path) -> None:
-    """An empty numba cache (a fresh install), a real-time trial (clock=realtime on the simulated rod: the
-    same estimator, Jacobian and law kernels as on real arms, without them): numba compiles nothing once the
-    trial opens its devices. Measured on this (loaded) machine: without the warm-up 27 of 96 compilations came
-    after the devices opened (the Jacobian's, the law's, the linear algebra's: the simulated rod's set-up
-    compiles the rest before) and the first cycle took 56.1 s; with it 0 of 97, first cycle 0.54 s. What
-    cycle 0 held then, the estimator's t = 0 search (177 ms of a 179 ms cycle 0 with this empty cache), runs
-    before the loop on the set-up's frame (ShapeStep.prepare): counted here, not timed (no load-flaky
-    bound); cycle 0's compute measured 2.7 ms after it (docs/franka.md)."""
-    cache = tmp_path / "numba"
-    cache.mkdir()
-    out, run_dir = tmp_path / "probe.json", tmp_path / "run"
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.run([sys.executable, "-c", PROBE, str(out), "run", "clock=realtime", "task.t0_search=auto",
-                           "task.max_iterations=5", "ui=none", "record=none",
-                           f"hydra.run.dir={run_dir}"], capture_output=True, text=True, timeout=1800, env=env)
-    assert "dloctl: compiling the rod kernels before the devices open (first run, ~30 s)..." in proc.stderr, proc.stderr[-2000:]
-    probe = json.loads(out.read_text())
-    assert probe["opened"] and len(probe["before"]) > 10, probe  # it did compile (the cache was empty), and the trial opened
-    assert probe["after"] == [], probe["after"]
-    assert probe["cycle0_searches"] == [0], probe  # cycle 0 of the real trial ran no t = 0 search (ShapeStep.prepare)
-    summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["iterations"] == 5, summary
-    print(f"first cycle {summary['first_cycle_s']:.3f} s (period 0.01 s); {len(probe['before'])} compilations, all before the devices opened")
+# The fresh-install check (an empty numba cache: numba compiles nothing once a real-time trial opens its
+# devices) runs inside tests/test_install.py's fresh venv, which compiles every kernel anyway: one compile
+# of the whole set for both (tests/compile_probe.py has the probe).
 
 
 def test_an_interrupt_during_the_warm_up_is_raised_so_the_trial_does_not_start(monkeypatch: pytest.MonkeyPatch) -> None:
