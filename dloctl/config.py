@@ -30,6 +30,7 @@ __all__ = [
     "SafetyConfig",
     "DivergenceConfig",
     "ServoConfig",
+    "ResponseConfig",
     "ServoLaw",
     "PluginChoice",
     "VizConfig",
@@ -318,6 +319,26 @@ class ServoConfig:
 
 
 @dataclass
+class ResponseConfig:
+    """The object's own map fitted over a sliding window of the loop's measured motion, with a dither
+    on the targets (dloctl.control.response, docs/robustness.md "The object's map from the loop's own
+    motion"): eq. (2) steps with it, the model's map its prior."""
+
+    enabled: bool = False
+    window: int = spec(200, ge=2, le=100000, why="readings kept at most (cycles)")
+    window_m: float = spec(0.02, gt=0, le=10.0, unit="m", why="readings farther than this from the current gripper pose are dropped (rotations x L)")
+    min_samples: int = spec(20, ge=2, le=100000, why="readings before the first fit, and kept however far")
+    noise_m: float = spec(0.0002, gt=0, le=0.05, unit="m", why="the markers' noise per axis, the scale of the model's prior")
+    tau_min: float = spec(0.01, gt=0, le=100.0, why="smallest model-map error assumed (scaled, per entry): the prior's largest weight")
+    dither_ratio: float = spec(0.05, ge=0, le=1.0, why="dither amplitude per gripper axis, as a share of the mean marker error (0: no dither)")
+    dither_min_m: float = spec(0.0002, ge=0, le=0.01, unit="m", why="smallest dither amplitude")
+    dither_max_m: float = spec(0.002, ge=0, le=0.01, unit="m", why="largest dither amplitude")
+    dither_rad_per_m: float = spec(1.5, ge=0, le=100.0, unit="rad/m", why="rotation dither per metre of translation dither")
+    dither_hold: int = spec(4, ge=1, le=10000, why="cycles each dither sign is held")
+    seed: int = spec(0, ge=0, le=2**31 - 1, why="of the dither's random signs")
+
+
+@dataclass
 class ControllerConfig:
     """Paper eqs. (2)-(3): Γ0,k+1 = Γ̂0,k + K J^† ε, then v_t = -K_t e_t, v_a = -K_a e_a."""
 
@@ -378,6 +399,7 @@ class ControllerConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     divergence: DivergenceConfig = field(default_factory=DivergenceConfig)
     servo: ServoConfig = field(default_factory=ServoConfig)
+    response: ResponseConfig = field(default_factory=ResponseConfig)
 
 
 # A host to listen on: an IPv4 or IPv6 address or a host name (letters, digits, '.', '-', ':'; no scheme,
@@ -487,6 +509,14 @@ def validate_controller(c: ControllerConfig) -> None:
                 f"controller.{key} x controller.dt_s must be <= 1 (a proportional step beyond the target "
                 f"oscillates), got {k!r} x {c.dt_s!r}"
             )
+    if c.response.dither_min_m > c.response.dither_max_m:
+        raise ConfigError(f"controller.response.dither_min_m must be <= controller.response.dither_max_m "
+                          f"({c.response.dither_max_m!r}), got {c.response.dither_min_m!r}")
+    if c.response.min_samples > c.response.window:
+        raise ConfigError(f"controller.response.min_samples must be <= controller.response.window "
+                          f"({c.response.window!r}), got {c.response.min_samples!r}")
+    if c.response.enabled and c.servo.enabled:
+        raise ConfigError("controller.response.enabled and controller.servo.enabled: choose one (both replace eq. (2)'s map)")
     if c.servo.engage_mm > c.servo.leave_mm:
         raise ConfigError(
             f"controller.servo.engage_mm must be <= controller.servo.leave_mm ({c.servo.leave_mm!r}), got {c.servo.engage_mm!r}"

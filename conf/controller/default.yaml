@@ -20,3 +20,7 @@ safety:
 # object's Jacobian and steps with it; off by default (measured there)
 servo:
   enabled: false
+# the object's own map fitted over a window of the loop's measured motion, with a small dither on the
+# targets (docs/robustness.md, "The object's map from the loop's own motion"); off by default
+response:
+  enabled: false

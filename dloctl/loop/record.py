@@ -74,4 +74,5 @@ def build_record(st: LoopState, seen: Sensed, done: Acted, *, wall_s: float, sim
         speed_scale=done.speed_scale, fold_margin=step.fold_h, fold_guarded=step.fold_active,
         fold_barrier=step.fold_barrier, stiffness_scale=stiffness_scale, wrenches=done.wrenches,
         robot_status=done.robot_status, jacobian_status=jacobian_status, servo=step.servo,
+        response=step.response,
     )

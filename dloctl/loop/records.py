@@ -89,6 +89,7 @@ class IterationRecord:
     robot_status: dict[str, Any] = field(default_factory=dict)  # a ReportingRobot's status() (e.g. Franka success rates)
     jacobian_status: dict[str, Any] = field(default_factory=dict)  # an ObservingJacobian's status() (prediction errors, weight, trust)
     servo: str = ""  # controller.servo's mode this cycle: model | probe | servo ("" off, or no shape step)
+    response: dict[str, Any] = field(default_factory=dict)  # controller.response.status(): window, tau, dither [mm] ({} off)
     frame_latency_ms: float = math.nan  # the perception's own latency of this frame (exposure to receipt), if it measures one
     command_latency_ms: float = math.nan  # clock=realtime: the frame's capture (stamp_s) to this cycle's command sent [ms]
     frame_number: int = -1  # the sensor's own number of the frame this cycle read (Motive's), -1 if none

@@ -103,6 +103,7 @@ class StepResult:
     fault: str = ""  # non-empty: a non-finite Γ̂0, step or target; nothing was commanded from it
     model_shape: np.ndarray | None = None  # (SHAPE_NODES, 3) the model's rod at Γ̂0 [m], world
     servo: str = ""  # the measured-response servo's mode (model | probe | servo; "" when it is off)
+    response: dict[str, Any] = field(default_factory=dict)  # controller.response's status ({} when it is off)
 
 
 @dataclass

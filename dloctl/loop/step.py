@@ -21,6 +21,7 @@ from dloctl.control.adaptive import gripper_map
 from dloctl.control.fold import fold_margin
 from dloctl.control.law import LawStep, end_rows, null_space_step, shape_step
 from dloctl.control.linalg import force_moment_sigmas
+from dloctl.control.response import ResponseMap
 from dloctl.control.servo import MODEL, PROBE, SERVO, MeasuredServo
 from dloctl.loop.state import LoopState, StepResult
 from dloctl.loop.task import SHAPE_NODES, TrialTask
@@ -59,6 +60,8 @@ class ShapeStep:
         self._shape_plans = PlanCache(model, np.linspace(0.0, model.length, SHAPE_NODES), PLAN_CACHE_SIZE, plan=self.shape_plan)
         # the measured-response servo (controller.servo): near the target, a stalled model law hands over
         self.servo = MeasuredServo(controller.servo, arms, len(marker_s), model.length) if controller.servo.enabled else None
+        # the object's map from the loop's own motion (controller.response): eq. (2) steps with it
+        self.response = ResponseMap(controller.response, arms, len(marker_s), model.length) if controller.response.enabled else None
         # an estimator that reads model-parameter columns at its estimate, and a Jacobian whose pass can
         # carry them (the fit's exact columns with the analytic Jacobian): one pass for both
         self._carries = isinstance(estimator, SensitivityEstimator) and isinstance(jacobian, SensitivityJacobian)
@@ -121,6 +124,14 @@ class ShapeStep:
             out.fault = "non-finite Jacobian from the model at the estimate Γ̂0"
             return out
         law_jac = jac
+        if self.response is not None and jac.J_end is not None:
+            self.response.observe(grippers, frame.markers)
+            J_u = self.response.fit(gripper_map(jac.model_J, jac, self.arms))
+            if J_u is not None:
+                if not finite(J_u):
+                    out.fault = "non-finite map from the measured response (controller.response)"
+                    return out
+                law_jac = dataclasses.replace(jac, J=J_u @ end_rows(jac.J_end, self.arms), J_model=jac.model_J)
         if self.servo is not None:
             try:
                 servo_targets = self._servo(st, frame, grippers, eps, gain, jac, fresh)
@@ -145,6 +156,9 @@ class ShapeStep:
             return out
         gamma_next = gamma_hat.perturbed(law.step)
         targets = self._targets(st, law_jac, gamma_hat, gamma_next, grippers, incs, model, plan)
+        if self.response is not None:
+            targets = self.response.dithered(targets, st.mean)
+            out.response = self.response.status()
         if not finite(*(t.p for t in targets), *(t.R for t in targets)):
             out.fault = "non-finite gripper target"
             return out

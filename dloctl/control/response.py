@@ -1,0 +1,157 @@
+"""The object's own map from the loop's measured motion (``controller.response``; off by default).
+
+Every cycle the loop reads where the grippers are and where the markers are. Over a sliding window of
+those readings this module fits the map J_u from the grippers' motion to the markers' motion of the
+object itself, whatever its structure, and the shape step takes eq. (2) with J = J_u G (G = ∂u/∂Γ0 the
+model's end map: the chain rule, as the servo and ``jacobian=oracle`` do), so the law's scaling, fold
+guard and trust region apply unchanged.
+
+The fit (scaled coordinates: u positions / L, rotations / 1 rad; markers / L) is a ridge regression
+towards the model's own map J_p = J_d G⁻¹ at the current estimate::
+
+    J_u = argmin ‖Y − U Jᵀ‖² + λ ‖J − J_p‖²,   λ = σ² / τ²
+
+with U, Y the window's gripper coordinates and markers, both centred (an intercept), σ the markers'
+noise (``noise_m``) and τ² the model's map error the window itself shows: the part of the squared
+residual of J_p on the window beyond the noise, per unit of excitation,
+τ² = max(‖Y − U J_pᵀ‖² − (W − 1) n_y σ², 0) / (n_y ‖U‖²) (at least ``tau_min``²). Where the model
+predicts the window's motion to within the noise, λ is large and J_u is the model's map; where it does
+not, the data decide along every direction the window excites, and the model's map keeps the others —
+the issue's "weighted by how well each has predicted the recent motion", as the posterior mean of a
+Gaussian prior centred on the model with the variance the residual shows.
+
+The window keeps the last ``window`` readings, dropping the oldest once it lies more than ``window_m``
+from the current gripper pose (scaled norm × L): a secant over a long path is not a local map; at
+least ``min_samples`` are kept. Rotations enter as the sum of each cycle's world-frame rotation
+increment log(R_k R_{k−1}ᵀ) (one logarithm per arm and cycle; to second order the rotation vector).
+
+Excitation: the law moves the grippers along the one direction it steps in, which tells nothing about
+the others. A dither is added to the targets: every ``dither_hold`` cycles each gripper coordinate
+takes a new random sign, amplitude a = clip(``dither_ratio`` × mean error, ``dither_min_m``,
+``dither_max_m``) along the world axes and ``dither_rad_per_m`` × a about them. It is an offset of
+the targets (the increment from last cycle's offset is added), bounded, and it passes the supervisor
+like every command: nothing it adds can exceed a safety limit. Its sequence comes from ``seed`` (a
+trial is reproducible bit for bit).
+
+Cost per cycle: a few (W × 12) products and one 12 × 12 solve; no model integration.
+
+Frames and units: world frame, SI; u stacks per arm (s = 0 first with two arms) the gripper position
+[m] and the accumulated world-frame rotation [rad]; markers [m].
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dloctl.contracts import Pose
+from dloctl.rod.so3 import exp_so3, log_so3
+
+if TYPE_CHECKING:
+    from dloctl.config import ResponseConfig  # config and control are sibling layers: the type only
+
+__all__ = ["ResponseMap"]
+
+
+class ResponseMap:
+    """The windowed map of the module docstring for one trial with ``arms`` arms and ``n_markers``
+    markers on an object of length ``length`` [m]. The shape step calls :meth:`observe` and
+    :meth:`fit` each updating cycle, and :meth:`dithered` on its targets."""
+
+    def __init__(self, config: ResponseConfig, arms: int, n_markers: int, length: float) -> None:
+        self.c = config
+        self.arms, self.n_y, self.length = arms, 3 * n_markers, float(length)
+        self.n_u = 6 * arms
+        self.su = np.tile(np.array([self.length] * 3 + [1.0] * 3), arms)  # u's scales [m, rad]
+        cap = int(config.window)
+        self._U = np.empty((cap, self.n_u))  # ring buffers of the window
+        self._Y = np.empty((cap, self.n_y))
+        self._first, self._n = 0, 0
+        self._u = np.zeros(self.n_u)
+        self._prev: list[Pose] | None = None
+        self._prior: np.ndarray | None = None  # the last model map (scaled), kept where G is singular
+        self.J: np.ndarray | None = None  # the last fitted J_u (physical units)
+        self.tau = math.nan  # the model map's error the window shows (scaled, per entry)
+        self.dither_m = 0.0  # this cycle's dither amplitude [m]
+        self.last_increment = np.zeros(self.n_u)  # the dither's change of the targets this cycle
+        self._rng = np.random.default_rng(config.seed)
+        self._signs = np.zeros(self.n_u)
+        self._offset = np.zeros(self.n_u)
+        self._cycle = 0
+        self._rot = np.tile(np.array([1.0] * 3 + [config.dither_rad_per_m] * 3), arms)
+
+    @property
+    def samples(self) -> int:
+        return self._n
+
+    def observe(self, grippers: list[Pose], markers: np.ndarray) -> None:
+        """One complete reading: the measured gripper poses and markers [m] (world frame)."""
+        u = self._u.copy()
+        for i, g in enumerate(grippers):
+            u[6 * i:6 * i + 3] = g.p
+            if self._prev is not None:
+                u[6 * i + 3:6 * i + 6] += log_so3(g.R @ self._prev[i].R.T)
+        self._u, self._prev = u, list(grippers)
+        cap = self._U.shape[0]
+        if self._n == cap:
+            self._first = (self._first + 1) % cap
+            self._n -= 1
+        j = (self._first + self._n) % cap
+        self._U[j], self._Y[j] = u, np.asarray(markers, dtype=float).reshape(-1)
+        self._n += 1
+        reach = self.c.window_m / self.length
+        while self._n > self.c.min_samples:  # drop what lies too far from here to share one linear map
+            d = (self._U[self._first] - u) / self.su
+            if float(d @ d) <= reach * reach:
+                break
+            self._first = (self._first + 1) % cap
+            self._n -= 1
+
+    def fit(self, J_model: np.ndarray | None) -> np.ndarray | None:
+        """J_u (3 n_c, 6 arms) [physical units] from the window and the model's map ``J_model`` (same
+        layout; None at a fold: the last one is kept); None before ``min_samples`` readings or without
+        any model map yet (the law then steps with the model's Jacobian)."""
+        if J_model is not None:
+            self._prior = J_model * (self.su / self.length)
+        if self._n < self.c.min_samples or self._prior is None:
+            return None
+        idx = (self._first + np.arange(self._n)) % self._U.shape[0]
+        U, Y = self._U[idx], self._Y[idx]
+        U = (U - U.mean(axis=0)) / self.su
+        Y = (Y - Y.mean(axis=0)) / self.length
+        Jp = self._prior
+        sig2 = (self.c.noise_m / self.length) ** 2
+        R = Y - U @ Jp.T
+        excess = float(np.sum(R * R)) - (self._n - 1) * self.n_y * sig2
+        excitation = float(np.sum(U * U)) * self.n_y
+        tau2 = max(excess, 0.0) / excitation if excitation > 0.0 else 0.0
+        tau2 = max(tau2, self.c.tau_min ** 2)
+        self.tau = math.sqrt(tau2)
+        lam = sig2 / tau2
+        A = U.T @ U + lam * np.eye(self.n_u)
+        J_s = np.linalg.solve(A, U.T @ Y + lam * Jp.T).T
+        self.J = J_s * (self.length / self.su)
+        return self.J
+
+    def dithered(self, targets: list[Pose], mean_mm: float) -> list[Pose]:
+        """``targets`` with this cycle's dither (the change of its offset since the last cycle)."""
+        c = self.c
+        a = c.dither_min_m
+        if math.isfinite(mean_mm):
+            a = min(c.dither_max_m, max(c.dither_min_m, c.dither_ratio * mean_mm * 1e-3))
+        if c.dither_ratio <= 0.0:
+            a = 0.0
+        if self._cycle % c.dither_hold == 0:
+            self._signs = self._rng.choice(np.array([-1.0, 1.0]), size=self.n_u)
+        self._cycle += 1
+        offset = a * self._rot * self._signs
+        inc = offset - self._offset
+        self._offset, self.last_increment, self.dither_m = offset, inc, a
+        return [Pose(t.p + inc[6 * i:6 * i + 3], exp_so3(inc[6 * i + 3:6 * i + 6]) @ t.R) for i, t in enumerate(targets)]
+
+    def status(self) -> dict[str, Any]:
+        """The trace's ``response``: readings in the window, the model map's error it shows (τ, scaled
+        per entry: 0.01 = the floor, the model predicts to within the noise), and the dither [mm]."""
+        return {"samples": self._n, "tau": self.tau, "dither_mm": self.dither_m * 1e3}
