@@ -330,11 +330,12 @@ class ResponseConfig:
     min_samples: int = spec(20, ge=2, le=100000, why="readings before the first fit, and kept however far")
     noise_m: float = spec(0.0002, gt=0, le=0.05, unit="m", why="the markers' noise per axis, the scale of the model's prior")
     tau_min: float = spec(0.01, gt=0, le=100.0, why="smallest model-map error assumed (scaled, per entry): the prior's largest weight")
-    dither_ratio: float = spec(0.05, ge=0, le=1.0, why="dither amplitude per gripper axis, as a share of the mean marker error (0: no dither)")
+    gate: float = spec(0.03, ge=0, le=100.0, why="τ below which the model's Jacobian is used unchanged (weight 0 to 1 from gate to 2 gate)")
+    dither_ratio: float = spec(0.0, ge=0, le=1.0, why="dither amplitude per gripper axis, as a share of the mean marker error (0: no dither)")
     dither_min_m: float = spec(0.0002, ge=0, le=0.01, unit="m", why="smallest dither amplitude")
     dither_max_m: float = spec(0.002, ge=0, le=0.01, unit="m", why="largest dither amplitude")
     dither_rad_per_m: float = spec(1.5, ge=0, le=100.0, unit="rad/m", why="rotation dither per metre of translation dither")
-    dither_hold: int = spec(4, ge=1, le=10000, why="cycles each dither sign is held")
+    dither_share: float = spec(0.2, gt=0, le=1.0, why="of the supervisor's acceleration limits a dither move may use through eq. (3)")
     seed: int = spec(0, ge=0, le=2**31 - 1, why="of the dither's random signs")
 
 

@@ -20,18 +20,29 @@ not, the data decide along every direction the window excites, and the model's m
 the issue's "weighted by how well each has predicted the recent motion", as the posterior mean of a
 Gaussian prior centred on the model with the variance the residual shows.
 
+The gate: where the model is right, any map learned from noisy, secant data is a little off it, and
+eq. (2) is sensitive to that (the scaled J's singular values span 10⁴: a 2 % error swamps its weak
+directions) — measured, stepping with the learned map on the default batteries (no structural error)
+slowed the rubber band's median time to 1 mm by 21 %. So the learned map enters with the weight
+w = clip((τ − ``gate``) / ``gate``, 0, 1): below ``gate`` the shape step uses the model's own Jacobian
+unchanged (on the default batteries τ sits at its floor in over 90 % of the cycles), above 2 ``gate``
+the learned map alone, J_p + w (J_u − J_p) between.
+
 The window keeps the last ``window`` readings, dropping the oldest once it lies more than ``window_m``
 from the current gripper pose (scaled norm × L): a secant over a long path is not a local map; at
 least ``min_samples`` are kept. Rotations enter as the sum of each cycle's world-frame rotation
 increment log(R_k R_{k−1}ᵀ) (one logarithm per arm and cycle; to second order the rotation vector).
 
-Excitation: the law moves the grippers along the one direction it steps in, which tells nothing about
-the others. A dither is added to the targets: every ``dither_hold`` cycles each gripper coordinate
-takes a new random sign, amplitude a = clip(``dither_ratio`` × mean error, ``dither_min_m``,
-``dither_max_m``) along the world axes and ``dither_rad_per_m`` × a about them. It is an offset of
-the targets (the increment from last cycle's offset is added), bounded, and it passes the supervisor
-like every command: nothing it adds can exceed a safety limit. Its sequence comes from ``seed`` (a
-trial is reproducible bit for bit).
+Excitation (off by default: ``dither_ratio`` 0): the law moves the grippers along the one direction it
+steps in, which tells nothing about the others; the ridge keeps the model's map there. Measured, the
+law's own motion was enough (docs/robustness.md); optionally a dither is added to the targets: each gripper coordinate moves between random levels ±a
+(a = clip(``dither_ratio`` × mean error, ``dither_min_m``, ``dither_max_m``) along the world axes,
+``dither_rad_per_m`` × a about them), each move a smoothstep (no jump in the commanded velocity) slow
+enough that it uses at most ``dither_share`` of the supervisor's acceleration limits through eq. (3):
+the supervisor scales every arm's twist by one common factor when one of them asks for more, so a
+dither that did would throttle the law's own motion. It is an offset of the targets (the increment from
+last cycle's offset is added), bounded, and it passes the supervisor like every command: nothing it
+adds can exceed a safety limit. Its sequence comes from ``seed`` (a trial is reproducible bit for bit).
 
 Cost per cycle: a few (W × 12) products and one 12 × 12 solve; no model integration.
 
@@ -60,8 +71,12 @@ class ResponseMap:
     markers on an object of length ``length`` [m]. The shape step calls :meth:`observe` and
     :meth:`fit` each updating cycle, and :meth:`dithered` on its targets."""
 
-    def __init__(self, config: ResponseConfig, arms: int, n_markers: int, length: float) -> None:
+    def __init__(self, config: ResponseConfig, arms: int, n_markers: int, length: float, *, dt_s: float = 0.01,
+                 gains: tuple[float, float] = (20.0, 20.0), accel_limits: tuple[float, float] = (1.0, 6.0)) -> None:
         self.c = config
+        self._dt = float(dt_s)
+        self._k_t, self._k_r = (float(g) for g in gains)  # eq. (3)'s K_t, K_a [1/s]
+        self._a_max, self._alpha_max = (float(a) for a in accel_limits)  # the supervisor's [m/s^2, rad/s^2]
         self.arms, self.n_y, self.length = arms, 3 * n_markers, float(length)
         self.n_u = 6 * arms
         self.su = np.tile(np.array([self.length] * 3 + [1.0] * 3), arms)  # u's scales [m, rad]
@@ -73,13 +88,14 @@ class ResponseMap:
         self._prev: list[Pose] | None = None
         self._prior: np.ndarray | None = None  # the last model map (scaled), kept where G is singular
         self.J: np.ndarray | None = None  # the last fitted J_u (physical units)
+        self.weight = 0.0  # of the learned map against the model's (0: the model's Jacobian is used)
         self.tau = math.nan  # the model map's error the window shows (scaled, per entry)
         self.dither_m = 0.0  # this cycle's dither amplitude [m]
         self.last_increment = np.zeros(self.n_u)  # the dither's change of the targets this cycle
         self._rng = np.random.default_rng(config.seed)
-        self._signs = np.zeros(self.n_u)
-        self._offset = np.zeros(self.n_u)
-        self._cycle = 0
+        self._offset = np.zeros(self.n_u)  # the dither's offset of the targets now (u layout)
+        self._from, self._to = np.zeros(self.n_u), np.zeros(self.n_u)  # the transition under way
+        self._steps, self._step = 0, 0
         self._rot = np.tile(np.array([1.0] * 3 + [config.dither_rad_per_m] * 3), arms)
 
     @property
@@ -112,7 +128,8 @@ class ResponseMap:
     def fit(self, J_model: np.ndarray | None) -> np.ndarray | None:
         """J_u (3 n_c, 6 arms) [physical units] from the window and the model's map ``J_model`` (same
         layout; None at a fold: the last one is kept); None before ``min_samples`` readings or without
-        any model map yet (the law then steps with the model's Jacobian)."""
+        any model map yet, and while the weight is 0 (τ below ``gate``): the law then steps with the
+        model's own Jacobian, unchanged."""
         if J_model is not None:
             self._prior = J_model * (self.su / self.length)
         if self._n < self.c.min_samples or self._prior is None:
@@ -132,26 +149,49 @@ class ResponseMap:
         lam = sig2 / tau2
         A = U.T @ U + lam * np.eye(self.n_u)
         J_s = np.linalg.solve(A, U.T @ Y + lam * Jp.T).T
+        g = self.c.gate
+        self.weight = 1.0 if g <= 0.0 else min(1.0, max(0.0, (self.tau - g) / g))
+        if self.weight == 0.0:  # the model predicts the window well enough: its own Jacobian, unchanged
+            self.J = None
+            return None
+        J_s = Jp + self.weight * (J_s - Jp)
         self.J = J_s * (self.length / self.su)
         return self.J
 
     def dithered(self, targets: list[Pose], mean_mm: float) -> list[Pose]:
         """``targets`` with this cycle's dither (the change of its offset since the last cycle)."""
         c = self.c
-        a = c.dither_min_m
-        if math.isfinite(mean_mm):
-            a = min(c.dither_max_m, max(c.dither_min_m, c.dither_ratio * mean_mm * 1e-3))
-        if c.dither_ratio <= 0.0:
-            a = 0.0
-        if self._cycle % c.dither_hold == 0:
-            self._signs = self._rng.choice(np.array([-1.0, 1.0]), size=self.n_u)
-        self._cycle += 1
-        offset = a * self._rot * self._signs
+        if self._step >= self._steps:  # a transition done: the next level, sized to the error now
+            a = c.dither_min_m
+            if math.isfinite(mean_mm):
+                a = min(c.dither_max_m, max(c.dither_min_m, c.dither_ratio * mean_mm * 1e-3))
+            if c.dither_ratio <= 0.0:
+                a = 0.0
+            self.dither_m = a
+            self._from = self._offset
+            self._to = a * self._rot * self._rng.choice(np.array([-1.0, 1.0]), size=self.n_u)
+            self._steps, self._step = self._transition_cycles(self._to - self._from), 0
+        self._step += 1
+        x = self._step / self._steps
+        offset = self._from + (self._to - self._from) * (x * x * (3.0 - 2.0 * x))  # smoothstep: no velocity jump
         inc = offset - self._offset
-        self._offset, self.last_increment, self.dither_m = offset, inc, a
+        self._offset, self.last_increment = offset, inc
         return [Pose(t.p + inc[6 * i:6 * i + 3], exp_so3(inc[6 * i + 3:6 * i + 6]) @ t.R) for i, t in enumerate(targets)]
+
+    def _transition_cycles(self, change: np.ndarray) -> int:
+        """Cycles for a smoothstep move of the targets by ``change`` (u layout) within ``dither_share`` of
+        the supervisor's acceleration limits. Eq. (3) tracks a target moving at speed w with a commanded
+        velocity that changes by at most K dt w per cycle; the smoothstep's peak speed is 1.5 |Δ| / T, so
+        T ≥ 1.5 |Δ| K / (share · a_max) per arm, for translations and rotations alike."""
+        share = self.c.dither_share
+        T = 0.0
+        for i in range(self.arms):
+            d = change[6 * i:6 * i + 6]
+            T = max(T, 1.5 * float(np.linalg.norm(d[:3])) * self._k_t / (share * self._a_max),
+                    1.5 * float(np.linalg.norm(d[3:])) * self._k_r / (share * self._alpha_max))
+        return max(2, math.ceil(T / self._dt))
 
     def status(self) -> dict[str, Any]:
         """The trace's ``response``: readings in the window, the model map's error it shows (τ, scaled
         per entry: 0.01 = the floor, the model predicts to within the noise), and the dither [mm]."""
-        return {"samples": self._n, "tau": self.tau, "dither_mm": self.dither_m * 1e3}
+        return {"samples": self._n, "tau": self.tau, "weight": self.weight, "dither_mm": self.dither_m * 1e3}

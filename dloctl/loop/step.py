@@ -61,7 +61,10 @@ class ShapeStep:
         # the measured-response servo (controller.servo): near the target, a stalled model law hands over
         self.servo = MeasuredServo(controller.servo, arms, len(marker_s), model.length) if controller.servo.enabled else None
         # the object's map from the loop's own motion (controller.response): eq. (2) steps with it
-        self.response = ResponseMap(controller.response, arms, len(marker_s), model.length) if controller.response.enabled else None
+        self.response = ResponseMap(controller.response, arms, len(marker_s), model.length, dt_s=controller.dt_s,
+                                    gains=(controller.translation_gain, controller.rotation_gain),
+                                    accel_limits=(controller.safety.max_accel_m_s2, controller.safety.max_angular_accel_rad_s2),
+                                    ) if controller.response.enabled else None
         # an estimator that reads model-parameter columns at its estimate, and a Jacobian whose pass can
         # carry them (the fit's exact columns with the analytic Jacobian): one pass for both
         self._carries = isinstance(estimator, SensitivityEstimator) and isinstance(jacobian, SensitivityJacobian)
