@@ -30,9 +30,10 @@ def _plant(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _drive(rm: ResponseMap, J_true: np.ndarray, J_model: np.ndarray, cycles: int, noise: float, seed: int = 1,
-           drift: np.ndarray | None = None) -> list[np.ndarray | None]:
-    """Closes a loop around the plant y = y0 + J_true u + noise: the grippers follow the dithered
-    targets exactly (a slow drift of the nominal pose, ``drift`` [per cycle], on top); returns the fits."""
+           drift: np.ndarray | None = None, walk: float = 0.0) -> list[np.ndarray | None]:
+    """Closes a loop around the plant y = y0 + J_true u + noise: the grippers follow the (dithered)
+    targets exactly — the loop's own motion standing in as a random walk of ``walk`` [m per cycle and
+    axis; rad: the same number] about a fixed pose, or a steady ``drift`` [per cycle]; returns the fits."""
     rng = np.random.default_rng(seed)
     poses = [Pose(np.array([0.0, 0.0, 0.5]), np.eye(3)), Pose(np.array([0.6, 0.0, 0.5]), np.eye(3))]
     ref = [Pose(p.p.copy(), p.R.copy()) for p in poses]
@@ -43,8 +44,9 @@ def _drive(rm: ResponseMap, J_true: np.ndarray, J_model: np.ndarray, cycles: int
         y = y0 + J_true @ u + rng.normal(0.0, noise, 12)
         rm.observe(poses, y.reshape(4, 3))
         fits.append(rm.fit(J_model))
-        targets = poses if drift is None else [Pose(g.p + drift[6 * i:6 * i + 3], exp_so3(drift[6 * i + 3:6 * i + 6]) @ g.R)
-                                               for i, g in enumerate(poses)]
+        move = drift if drift is not None else (rng.normal(0.0, walk, 12) - 0.05 * u if walk > 0 else None)
+        targets = poses if move is None else [Pose(g.p + move[6 * i:6 * i + 3], exp_so3(move[6 * i + 3:6 * i + 6]) @ g.R)
+                                              for i, g in enumerate(poses)]
         poses = rm.dithered(targets, 20.0)
     return fits
 
@@ -61,30 +63,34 @@ def _scaled_error(J: np.ndarray, J_ref: np.ndarray) -> float:
 
 
 def test_learns_a_linear_plants_map_the_wrong_model_cannot_give() -> None:
-    """Reference: the plant's own J_true. The model's map is 100 % off (scaled Frobenius); after 200
-    cycles of dither (1 mm at a 20 mm error) with 0.2 mm marker noise the fit is within 10 % of J_true."""
+    """Reference: the plant's own J_true. The model's map is 100 % off (scaled Frobenius); the grippers
+    move as a loop moves them (a random walk of 1 mm / 1 mrad per cycle and axis about a pose, no dither);
+    with 0.2 mm marker noise the fit after 200 cycles is within 10 % of J_true, and the window shows the
+    model's error (τ far above the gate: the learned map has all the weight)."""
     J_true, J_model = _plant()
     assert _scaled_error(J_model, J_true) > 0.8
     rm = ResponseMap(ResponseConfig(enabled=True), arms=2, n_markers=4, length=L)
-    fits = _drive(rm, J_true, J_model, 200, noise=2e-4)
+    fits = _drive(rm, J_true, J_model, 200, noise=2e-4, walk=1e-3)
     assert fits[rm.c.min_samples - 2] is None and fits[-1] is not None  # no fit before min_samples readings
     assert _scaled_error(fits[-1], J_true) < 0.1, _scaled_error(fits[-1], J_true)
-    assert rm.tau > 0.1  # the window shows the model's error
-    assert rm.status()["samples"] == 200 and rm.status()["dither_mm"] == pytest.approx(1.0)
+    assert rm.tau > 2 * rm.c.gate and rm.weight == 1.0
+    assert rm.status()["samples"] == 200 and rm.status()["dither_mm"] == 0.0
 
 
-def test_a_right_model_keeps_its_map() -> None:
-    """Where the model's map predicts the window's motion to within the noise, the fit is the model's
-    (τ at its floor): the noise does not make a right map wrong."""
+def test_a_right_model_keeps_its_own_jacobian() -> None:
+    """Where the model's map predicts the window's motion to within the noise, τ stays at its floor,
+    below the gate: no learned map (the shape step uses the model's Jacobian unchanged). Without the
+    gate the fit is still the model's to 2 %, and a plain least squares on the same data is worse."""
     J_true, _ = _plant()
     rm = ResponseMap(ResponseConfig(enabled=True), arms=2, n_markers=4, length=L)
-    fits = _drive(rm, J_true, J_true, 200, noise=2e-4)
-    assert rm.tau == pytest.approx(rm.c.tau_min)
+    fits = _drive(rm, J_true, J_true, 200, noise=2e-4, walk=1e-3)
+    assert rm.tau == pytest.approx(rm.c.tau_min) and rm.weight == 0.0 and fits[-1] is None
+    ungated = ResponseMap(ResponseConfig(enabled=True, gate=0.0), arms=2, n_markers=4, length=L)
+    fits = _drive(ungated, J_true, J_true, 200, noise=2e-4, walk=1e-3)
     assert _scaled_error(fits[-1], J_true) < 0.02, _scaled_error(fits[-1], J_true)
-    # without the prior's weight (the same data fitted as a plain least squares) the error is larger
-    plain = ResponseMap(ResponseConfig(enabled=True, tau_min=100.0), arms=2, n_markers=4, length=L)
-    fits_plain = _drive(plain, J_true, J_true, 200, noise=2e-4)
-    assert _scaled_error(fits_plain[-1], J_true) > 2 * _scaled_error(fits[-1], J_true)
+    plain = ResponseMap(ResponseConfig(enabled=True, gate=0.0, tau_min=100.0), arms=2, n_markers=4, length=L)
+    fits_plain = _drive(plain, J_true, J_true, 200, noise=2e-4, walk=1e-3)
+    assert _scaled_error(fits_plain[-1], J_true) > 1.5 * _scaled_error(fits[-1], J_true)  # measured 1.8x
 
 
 def test_the_window_drops_readings_far_from_the_current_pose() -> None:
@@ -101,23 +107,39 @@ def test_the_window_drops_readings_far_from_the_current_pose() -> None:
     assert still.samples == still.c.window  # standing still: the window fills to its cap
 
 
-def test_the_dither_is_bounded_reproducible_and_off_at_zero() -> None:
-    rm = ResponseMap(ResponseConfig(enabled=True), arms=2, n_markers=4, length=L)
+def test_the_dither_is_bounded_smooth_within_its_share_of_the_acceleration_limits_and_reproducible() -> None:
+    """The dither's offset stays within ±a per axis (±1.5 a rad/m about them), the increments it adds
+    sum to that offset, and its target speed per arm stays within dither_share × a_max / K (eq. (3)
+    then changes the commanded velocity by at most that share of the supervisor's acceleration limit per
+    cycle); the same seed gives the same sequence; dither_ratio = 0 adds nothing."""
+    c = ResponseConfig(enabled=True, dither_ratio=0.05)
+    kw = {"dt_s": 0.01, "gains": (20.0, 20.0), "accel_limits": (1.0, 6.0)}
+    rm = ResponseMap(c, arms=2, n_markers=4, length=L, **kw)
     poses = [Pose(np.zeros(3), np.eye(3)), Pose(np.ones(3), np.eye(3))]
-    total = np.zeros(3)
+    total, last = np.zeros(12), np.zeros(12)
+    speeds = []
     for mean_mm in (500.0, 20.0, 0.5, float("nan")):
-        for _ in range(8):
+        for _ in range(300):
             out = rm.dithered(poses, mean_mm)
-            total += out[0].p - poses[0].p
-            assert np.all(np.abs(rm._offset[:3]) <= rm.c.dither_max_m + 1e-15)
-        a = min(rm.c.dither_max_m, max(rm.c.dither_min_m, rm.c.dither_ratio * mean_mm * 1e-3)) if mean_mm == mean_mm else rm.c.dither_min_m
+            total[:3] += out[0].p - poses[0].p
+            total[6:9] += out[1].p - poses[1].p
+            np.testing.assert_allclose(total[[0, 1, 2, 6, 7, 8]], rm._offset[[0, 1, 2, 6, 7, 8]], atol=1e-12)
+            assert np.all(np.abs(rm._offset[[0, 1, 2, 6, 7, 8]]) <= c.dither_max_m + 1e-15)
+            assert np.all(np.abs(rm._offset[[3, 4, 5, 9, 10, 11]]) <= c.dither_rad_per_m * c.dither_max_m + 1e-15)
+            d = (rm._offset - last) / 0.01
+            speeds.append((max(np.linalg.norm(d[:3]), np.linalg.norm(d[6:9])), max(np.linalg.norm(d[3:6]), np.linalg.norm(d[9:]))))
+            last = rm._offset.copy()
+        a = c.dither_min_m if mean_mm != mean_mm else min(c.dither_max_m, max(c.dither_min_m, c.dither_ratio * mean_mm * 1e-3))
         assert rm.dither_m == pytest.approx(a)
-        np.testing.assert_allclose(np.abs(total), a, rtol=1e-12)  # the increments sum to the current offset
-    again = ResponseMap(ResponseConfig(enabled=True), arms=2, n_markers=4, length=L)
-    first = [rm_.p for rm_ in ResponseMap(ResponseConfig(enabled=True), arms=2, n_markers=4, length=L).dithered(poses, 20.0)]
-    assert all(np.array_equal(a, b.p) for a, b in zip(first, again.dithered(poses, 20.0), strict=True))  # seeded
-    off = ResponseMap(ResponseConfig(enabled=True, dither_ratio=0.0), arms=2, n_markers=4, length=L)
-    assert all(np.array_equal(o.p, p.p) and np.array_equal(o.R, p.R) for o, p in zip(off.dithered(poses, 20.0), poses, strict=True))
+    v, w = np.max(speeds, axis=0)
+    assert 0.5 * c.dither_share * 1.0 / 20.0 < v <= c.dither_share * 1.0 / 20.0 + 1e-12  # translation budget, and used
+    assert w <= c.dither_share * 6.0 / 20.0 + 1e-12
+    first = [p.p for p in ResponseMap(c, arms=2, n_markers=4, length=L, **kw).dithered(poses, 20.0)]
+    again = ResponseMap(c, arms=2, n_markers=4, length=L, **kw).dithered(poses, 20.0)
+    assert all(np.array_equal(a, b.p) for a, b in zip(first, again, strict=True))  # seeded
+    off = ResponseMap(ResponseConfig(enabled=True), arms=2, n_markers=4, length=L, **kw)
+    for _ in range(10):
+        assert all(np.array_equal(o.p, p.p) and np.array_equal(o.R, p.R) for o, p in zip(off.dithered(poses, 20.0), poses, strict=True))
 
 
 @pytest.mark.parametrize(("overrides", "key"), [
@@ -144,7 +166,7 @@ def test_a_heterogeneous_cable_runs_away_without_it_and_converges_with_it(tmp_pa
     """The robustness battery's heterogeneous steel cable, seed 1594 (measured, docs/robustness.md): the
     model's map runs away from its best (tests/test_oracle_jacobian.py cuts it at 12 s, past 120 mm);
     with the map from the loop's own motion it converges below 1 mm, and the trace records the window,
-    τ (null before its first fit) and the dither every cycle."""
+    τ (null before its first fit), the learned map's weight and the dither (none by default) every cycle."""
     _, model = run_trial(tmp_path / "model", *HETEROGENEOUS, "task=biarm", "seed=1594", "task.timeout_s=12")
     rows = [json.loads(line) for line in (tmp_path / "model" / "trace.jsonl").read_text().splitlines()]
     assert model.status == "not_converged" and model.final_mean_error_mm > min(r["mean_error_mm"] for r in rows) + 10.0
@@ -153,4 +175,6 @@ def test_a_heterogeneous_cable_runs_away_without_it_and_converges_with_it(tmp_pa
     rows = [json.loads(line) for line in (tmp_path / "response" / "trace.jsonl").read_text().splitlines()]
     stepped = [r["response"] for r in rows if r["updated"] and r["response"]]
     assert len(stepped) > 0.9 * len(rows) and max(r["tau"] or 0.0 for r in stepped) > 0.05  # it saw the model's error
-    assert all(0.2 - 1e-9 <= r["dither_mm"] <= 2.0 + 1e-9 for r in stepped)
+    weights = [r["weight"] for r in stepped]
+    assert 0.0 in weights and 1.0 in weights  # the model's Jacobian where it predicted, the learned map where not
+    assert all(r["dither_mm"] == 0.0 for r in stepped)
