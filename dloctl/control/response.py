@@ -14,7 +14,7 @@ towards the model's own map J_p = J_d G⁻¹ at the current estimate::
 with U, Y the window's gripper coordinates and markers, both centred (an intercept), σ the markers'
 noise (``noise_m``) and τ² the model's map error the window itself shows: the part of the squared
 residual of J_p on the window beyond the noise, per unit of excitation,
-τ² = max(‖Y − U J_pᵀ‖² − (W − 1) n_y σ², 0) / (n_y ‖U‖²) (at least ``tau_min``²). Where the model
+τ² = max(‖Y − U J_pᵀ‖² − (W − 1) n_y σ², 0) / (n_y ‖U‖²) (at least ``tau_min``², at most 10²). Where the model
 predicts the window's motion to within the noise, λ is large and J_u is the model's map; where it does
 not, the data decide along every direction the window excites, and the model's map keeps the others —
 the issue's "weighted by how well each has predicted the recent motion", as the posterior mean of a
@@ -64,6 +64,8 @@ if TYPE_CHECKING:
     from dloctl.config import ResponseConfig  # config and control are sibling layers: the type only
 
 __all__ = ["ResponseMap"]
+
+TAU_MAX = 10.0  # the largest model-map error assumed (scaled, per entry; the maps' entries are of order 1)
 
 
 class ResponseMap:
@@ -144,7 +146,7 @@ class ResponseMap:
         excess = float(np.sum(R * R)) - (self._n - 1) * self.n_y * sig2
         excitation = float(np.sum(U * U)) * self.n_y
         tau2 = max(excess, 0.0) / excitation if excitation > 0.0 else 0.0
-        tau2 = max(tau2, self.c.tau_min ** 2)
+        tau2 = min(max(tau2, self.c.tau_min ** 2), TAU_MAX ** 2)  # a window barely moved cannot void the prior
         self.tau = math.sqrt(tau2)
         lam = sig2 / tau2
         A = U.T @ U + lam * np.eye(self.n_u)
@@ -161,12 +163,12 @@ class ResponseMap:
     def dithered(self, targets: list[Pose], mean_mm: float) -> list[Pose]:
         """``targets`` with this cycle's dither (the change of its offset since the last cycle)."""
         c = self.c
+        if c.dither_ratio <= 0.0:  # no dither (the default)
+            return targets
         if self._step >= self._steps:  # a transition done: the next level, sized to the error now
             a = c.dither_min_m
             if math.isfinite(mean_mm):
                 a = min(c.dither_max_m, max(c.dither_min_m, c.dither_ratio * mean_mm * 1e-3))
-            if c.dither_ratio <= 0.0:
-                a = 0.0
             self.dither_m = a
             self._from = self._offset
             self._to = a * self._rot * self._rng.choice(np.array([-1.0, 1.0]), size=self.n_u)
