@@ -107,6 +107,21 @@ def test_the_window_drops_readings_far_from_the_current_pose() -> None:
     assert still.samples == still.c.window  # standing still: the window fills to its cap
 
 
+def test_a_frame_seen_before_is_not_a_new_reading() -> None:
+    """A camera slower than the loop hands the same frame (same seq) to several cycles while the grippers
+    move on: those repeats are not readings (paired with moved grippers they would read as an object that
+    does not follow)."""
+    rm = ResponseMap(ResponseConfig(enabled=True), arms=2, n_markers=4, length=L)
+    poses = [Pose(np.zeros(3), np.eye(3)), Pose(np.ones(3), np.eye(3))]
+    y = np.zeros((4, 3))
+    for k in range(30):
+        moved = [Pose(g.p + 1e-3 * k, g.R) for g in poses]
+        rm.observe(moved, y, seq=k // 3)  # each frame seen by three cycles
+    assert rm.samples == 10
+    rm.observe(poses, y)  # no frame number (a caller that has none): always a reading
+    assert rm.samples == 11
+
+
 def test_the_dither_is_bounded_smooth_within_its_share_of_the_acceleration_limits_and_reproducible() -> None:
     """The dither's offset stays within ±a per axis (±1.5 a rad/m about them), the increments it adds
     sum to that offset, and its target speed per arm stays within dither_share × a_max / K (eq. (3)

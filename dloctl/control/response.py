@@ -88,6 +88,7 @@ class ResponseMap:
         self._first, self._n = 0, 0
         self._u = np.zeros(self.n_u)
         self._prev: list[Pose] | None = None
+        self._seq: int | None = None  # the last frame observed
         self._prior: np.ndarray | None = None  # the last model map (scaled), kept where G is singular
         self.J: np.ndarray | None = None  # the last fitted J_u (physical units)
         self.weight = 0.0  # of the learned map against the model's (0: the model's Jacobian is used)
@@ -104,8 +105,13 @@ class ResponseMap:
     def samples(self) -> int:
         return self._n
 
-    def observe(self, grippers: list[Pose], markers: np.ndarray) -> None:
-        """One complete reading: the measured gripper poses and markers [m] (world frame)."""
+    def observe(self, grippers: list[Pose], markers: np.ndarray, seq: int | None = None) -> None:
+        """One complete reading: the measured gripper poses and markers [m] (world frame). ``seq``: the
+        frame's number; a frame seen before (the camera slower than the loop, a late frame) is not a new
+        reading — paired with grippers that moved on it would read as the object not following."""
+        if seq is not None and seq == self._seq:
+            return
+        self._seq = seq
         u = self._u.copy()
         for i, g in enumerate(grippers):
             u[6 * i:6 * i + 3] = g.p

@@ -128,7 +128,7 @@ class ShapeStep:
             return out
         law_jac = jac
         if self.response is not None and jac.J_end is not None:
-            self.response.observe(grippers, frame.markers)
+            self.response.observe(grippers, frame.markers, frame.seq)
             J_u = self.response.fit(gripper_map(jac.model_J, jac, self.arms))
             if J_u is not None:
                 if not finite(J_u):
