@@ -44,7 +44,10 @@ dither that did would throttle the law's own motion. It is an offset of the targ
 last cycle's offset is added), bounded, and it passes the supervisor like every command: nothing it
 adds can exceed a safety limit. Its sequence comes from ``seed`` (a trial is reproducible bit for bit).
 
-Cost per cycle: a few (W × 12) products and one 12 × 12 solve; no model integration.
+Cost per cycle: a few (W × 12) products and one 12 × 12 solve; no model integration. Measured with a
+full window (W = 200): observe 29 µs, fit 181 µs, together 4.9 IVPs of the same run (one IVP, 4 points:
+56 µs) — the products over the window; running sums of the window's moments would make it independent
+of W (not done).
 
 Frames and units: world frame, SI; u stacks per arm (s = 0 first with two arms) the gripper position
 [m] and the accumulated world-frame rotation [rad]; markers [m].
