@@ -330,6 +330,7 @@ class ResponseConfig:
     min_samples: int = spec(20, ge=2, le=100000, why="readings before the first fit, and kept however far")
     noise_m: float = spec(0.0002, gt=0, le=0.05, unit="m", why="the markers' noise per axis, the scale of the model's prior")
     tau_min: float = spec(0.01, gt=0, le=100.0, why="smallest model-map error assumed (scaled, per entry): the prior's largest weight")
+    noise_estimate: bool = False  # the noise level also from the readings' scatter about their own best linear map
     gate: float = spec(0.03, ge=0, le=100.0, why="τ below which the model's Jacobian is used unchanged (weight 0 to 1 from gate to 2 gate)")
     dither_ratio: float = spec(0.0, ge=0, le=1.0, why="dither amplitude per gripper axis, as a share of the mean marker error (0: no dither)")
     dither_min_m: float = spec(0.0002, ge=0, le=0.01, unit="m", why="smallest dither amplitude")

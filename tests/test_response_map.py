@@ -187,6 +187,7 @@ def test_a_heterogeneous_cable_runs_away_without_it_and_converges_with_it(tmp_pa
     assert model.status == "not_converged" and model.final_mean_error_mm > min(r["mean_error_mm"] for r in rows) + 10.0
     _, learned = run_trial(tmp_path / "response", *HETEROGENEOUS, "task=biarm", "seed=1594", "controller.response.enabled=true")
     assert learned.status == "converged" and learned.final_mean_error_mm < 1.0, learned
+    assert 0 < learned.response_cycles < learned.iterations  # the summary counts the steps on the learned map
     rows = [json.loads(line) for line in (tmp_path / "response" / "trace.jsonl").read_text().splitlines()]
     stepped = [r["response"] for r in rows if r["updated"] and r["response"]]
     assert len(stepped) > 0.9 * len(rows) and max(r["tau"] or 0.0 for r in stepped) > 0.05  # it saw the model's error

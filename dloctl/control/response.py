@@ -152,14 +152,20 @@ class ResponseMap:
         Jp = self._prior
         sig2 = (self.c.noise_m / self.length) ** 2
         R = Y - U @ Jp.T
+        UU, UY = U.T @ U, U.T @ Y
+        if self.c.noise_estimate and self._n - 1 > self.n_u and np.trace(UU) > 0.0:
+            # the readings' own scatter about their best linear map (noise, latency, a curved path): the
+            # model's residual counts only beyond that (an F test of the learned map against the model's)
+            J_ls = np.linalg.solve(UU + 1e-12 * np.trace(UU) * np.eye(self.n_u), UY).T
+            E = Y - U @ J_ls.T
+            sig2 = max(sig2, float(np.sum(E * E)) / (self.n_y * (self._n - 1 - self.n_u)))
         excess = float(np.sum(R * R)) - (self._n - 1) * self.n_y * sig2
         excitation = float(np.sum(U * U)) * self.n_y
         tau2 = max(excess, 0.0) / excitation if excitation > 0.0 else 0.0
         tau2 = min(max(tau2, self.c.tau_min ** 2), TAU_MAX ** 2)  # a window barely moved cannot void the prior
         self.tau = math.sqrt(tau2)
         lam = sig2 / tau2
-        A = U.T @ U + lam * np.eye(self.n_u)
-        J_s = np.linalg.solve(A, U.T @ Y + lam * Jp.T).T
+        J_s = np.linalg.solve(UU + lam * np.eye(self.n_u), UY + lam * Jp.T).T
         g = self.c.gate
         self.weight = 1.0 if g <= 0.0 else min(1.0, max(0.0, (self.tau - g) / g))
         if self.weight == 0.0:  # the model predicts the window well enough: its own Jacobian, unchanged

@@ -241,6 +241,7 @@ class TrialSummary:
     fold_guard_cycles: int = 0  # cycles whose step the fold guard changed (ascent or barrier)
     fold_barrier_cycles: int = 0  # ... of which its barrier bent the step
     servo_probes: int = 0  # probing rounds of the measured-response servo (controller.servo)
+    response_cycles: int = 0  # shape steps that stepped with controller.response's learned map (weight > 0)
     restart_holds: int = 0  # the arms held at rest for an estimator's fresh search mid-trial (controller.restart_hold)
     snaps: int | None = None  # simulated object's snap-throughs to another branch (None: not simulated)
     clock: str = "sim"  # the loop's time base: sim (dt_s per cycle) or realtime (paced on the monotonic clock)

@@ -58,6 +58,7 @@ class LoopState:
     guard_cycles: int = 0
     barrier_cycles: int = 0
     servo_probes: int = 0  # probing rounds of the measured-response servo (controller.servo)
+    response_cycles: int = 0  # shape steps that stepped with controller.response's learned map (weight > 0)
     restart_holds: int = 0  # the arms held at rest for an estimator's fresh search (controller.restart_hold)
     commanded: bool = False  # a non-zero twist has been commanded in this loop (a hold before a search needs motion to stop)
     hold_fault: Exception | None = None  # a robot fault raised by that hold (re-raised after the estimator's update)

@@ -131,6 +131,7 @@ class ShapeStep:
             self.response.observe(grippers, frame.markers, frame.seq)
             J_u = self.response.fit(gripper_map(jac.model_J, jac, self.arms))
             if J_u is not None:
+                st.response_cycles += 1
                 if not finite(J_u):
                     out.fault = "non-finite map from the measured response (controller.response)"
                     return out

@@ -38,7 +38,7 @@ __all__ = [
 ]
 
 # counts: integers in the table and in the parquet (nullable: NA where a trial has no value)
-INT_COLUMNS = ("seed", "iterations", "held_cycles", "fold_guard_cycles", "fold_barrier_cycles", "snaps", "servo_probes", "restart_holds")
+INT_COLUMNS = ("seed", "iterations", "held_cycles", "fold_guard_cycles", "fold_barrier_cycles", "snaps", "servo_probes", "response_cycles", "restart_holds")
 OUTCOME_CLASSES = ("converged", "above_1mm", "failed")  # the outcomes of trials that ran to an end
 OBJECT_ORDER = ("rubber_band", "steel_cable", "sheathed_cable")
 PHASES = ("perception", "estimation", "jacobian", "law", "robot", "cycle")  # the loop's order
@@ -101,8 +101,8 @@ def corrupt_row(sweep: str, run: TrialRun) -> dict[str, Any]:
         "final_mean_error_mm": nan, "final_max_error_mm": nan, "iterations": 0, "time_to_1mm_s": nan,
         "time_to_converge_s": nan, "duration_s": nan, "wall_s": nan, "exp_rate_per_s": nan, "exp_fit_r2": nan,
         "mean_cosine": nan, "compute_rate_hz": nan, "cycle_rate_hz": nan, "wall_rate_hz": nan, "held_cycles": 0,
-        "stiffness_scale": nan, "fold_guard_cycles": 0, "fold_barrier_cycles": 0, "snaps": None, "servo_probes": 0, "restart_holds": 0,
-        "best_error_mm": nan, "above_best_mm": nan, "jacobian_weight_mean": nan, "probing_share": nan,
+        "stiffness_scale": nan, "fold_guard_cycles": 0, "fold_barrier_cycles": 0, "snaps": None, "servo_probes": 0, "response_cycles": 0,
+        "restart_holds": 0, "best_error_mm": nan, "above_best_mm": nan, "jacobian_weight_mean": nan, "probing_share": nan,
         "shape_error_mean_mm": nan, "shape_error_max_mm": nan,
         "reason": "corrupt: " + "; ".join(run.problems),
     }
@@ -132,7 +132,7 @@ def _summary_numbers(s: TrialSummary | None, n_trace: int) -> dict[str, Any]:
                 "iterations": n_trace, "time_to_1mm_s": math.nan, "time_to_converge_s": math.nan,
                 "duration_s": math.nan, "wall_s": math.nan, "mean_cosine": math.nan, **rates(None),
                 "held_cycles": 0, "stiffness_scale": math.nan, "fold_guard_cycles": 0, "fold_barrier_cycles": 0,
-                "snaps": None, "servo_probes": 0, "restart_holds": 0}
+                "snaps": None, "servo_probes": 0, "response_cycles": 0, "restart_holds": 0}
     return {
         "status": s.status or "incomplete", "final_mean_error_mm": s.final_mean_error_mm,
         "final_max_error_mm": s.final_max_error_mm, "iterations": s.iterations,
@@ -143,6 +143,7 @@ def _summary_numbers(s: TrialSummary | None, n_trace: int) -> dict[str, Any]:
         "fold_guard_cycles": s.fold_guard_cycles, "fold_barrier_cycles": s.fold_barrier_cycles,
         "snaps": s.snaps,  # None (NA): not simulated (or a run from before the field)
         "servo_probes": s.servo_probes,
+        "response_cycles": s.response_cycles,  # shape steps on controller.response's learned map
         "restart_holds": s.restart_holds,  # the arms held for the estimator's fresh searches (hardware; 0 in simulation)
     }
 
@@ -176,7 +177,7 @@ def trial_row(sweep: str, run: TrialRun) -> dict[str, Any]:
         "wall_rate_hz": nums["wall_rate_hz"], "held_cycles": nums["held_cycles"],
         "stiffness_scale": nums["stiffness_scale"], "fold_guard_cycles": nums["fold_guard_cycles"],
         "fold_barrier_cycles": nums["fold_barrier_cycles"], "snaps": nums["snaps"], "servo_probes": nums["servo_probes"],
-        "restart_holds": nums["restart_holds"],
+        "response_cycles": nums["response_cycles"], "restart_holds": nums["restart_holds"],
         # the lowest mean error the trace reached, and how far above it the trial ended (a runaway: > 3 mm)
         "best_error_mm": best, "above_best_mm": final - best if math.isfinite(final) and math.isfinite(best) else math.nan,
         # the whole rod against the target shape (simulation): node-wise mean and max over 41 nodes [mm]
