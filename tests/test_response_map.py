@@ -95,13 +95,17 @@ def test_a_right_model_keeps_its_own_jacobian() -> None:
 
 def test_the_window_drops_readings_far_from_the_current_pose() -> None:
     """window_m: a reading more than 20 mm from the current gripper pose is dropped (a secant over a
-    long path is no local map); min_samples are kept however far."""
+    long path is no local map). Moving 1 mm per cycle, the readings 0, 1, ..., 20 mm back are within
+    reach (the one at 20 mm to rounding); with min_samples 5 the window rule alone decides."""
     J_true, J_model = _plant()
-    rm = ResponseMap(ResponseConfig(enabled=True), arms=2, n_markers=4, length=L)
+    rm = ResponseMap(ResponseConfig(enabled=True, min_samples=5), arms=2, n_markers=4, length=L)
     drift = np.zeros(12)
-    drift[0] = 1e-3  # 1 mm per cycle along x for the s = 0 gripper: 20 mm in 20 cycles
+    drift[0] = 1e-3  # 1 mm per cycle along x for the s = 0 gripper
     _drive(rm, J_true, J_model, 100, noise=2e-4, drift=drift)
-    assert rm.c.min_samples <= rm.samples <= 23, rm.samples
+    assert 20 <= rm.samples <= 21, rm.samples
+    floor = ResponseMap(ResponseConfig(enabled=True, min_samples=30), arms=2, n_markers=4, length=L)
+    _drive(floor, J_true, J_model, 100, noise=2e-4, drift=drift)
+    assert floor.samples == 30  # min_samples are kept however far
     still = ResponseMap(ResponseConfig(enabled=True), arms=2, n_markers=4, length=L)
     _drive(still, J_true, J_model, 300, noise=2e-4)
     assert still.samples == still.c.window  # standing still: the window fills to its cap

@@ -61,7 +61,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dloctl.contracts import Pose
-from dloctl.rod.so3 import exp_so3, log_so3
+from dloctl.control.servo import moved
+from dloctl.rod.so3 import log_so3
 
 if TYPE_CHECKING:
     from dloctl.config import ResponseConfig  # config and control are sibling layers: the type only
@@ -93,11 +94,9 @@ class ResponseMap:
         self._prev: list[Pose] | None = None
         self._seq: int | None = None  # the last frame observed
         self._prior: np.ndarray | None = None  # the last model map (scaled), kept where G is singular
-        self.J: np.ndarray | None = None  # the last fitted J_u (physical units)
         self.weight = 0.0  # of the learned map against the model's (0: the model's Jacobian is used)
         self.tau = math.nan  # the model map's error the window shows (scaled, per entry)
         self.dither_m = 0.0  # this cycle's dither amplitude [m]
-        self.last_increment = np.zeros(self.n_u)  # the dither's change of the targets this cycle
         self._rng = np.random.default_rng(config.seed)
         self._offset = np.zeros(self.n_u)  # the dither's offset of the targets now (u layout)
         self._from, self._to = np.zeros(self.n_u), np.zeros(self.n_u)  # the transition under way
@@ -156,6 +155,8 @@ class ResponseMap:
         if self.c.noise_estimate and self._n - 1 > self.n_u and np.trace(UU) > 0.0:
             # the readings' own scatter about their best linear map (noise, latency, a curved path): the
             # model's residual counts only beyond that (an F test of the learned map against the model's)
+            # (a ridge of 1e-12 of the excitation's trace: solvable when the window excites fewer than all
+            # 6 x arms directions, negligible against any direction it does excite)
             J_ls = np.linalg.solve(UU + 1e-12 * np.trace(UU) * np.eye(self.n_u), UY).T
             E = Y - U @ J_ls.T
             sig2 = max(sig2, float(np.sum(E * E)) / (self.n_y * (self._n - 1 - self.n_u)))
@@ -169,11 +170,8 @@ class ResponseMap:
         g = self.c.gate
         self.weight = 1.0 if g <= 0.0 else min(1.0, max(0.0, (self.tau - g) / g))
         if self.weight == 0.0:  # the model predicts the window well enough: its own Jacobian, unchanged
-            self.J = None
             return None
-        J_s = Jp + self.weight * (J_s - Jp)
-        self.J = J_s * (self.length / self.su)
-        return self.J
+        return (Jp + self.weight * (J_s - Jp)) * (self.length / self.su)
 
     def dithered(self, targets: list[Pose], mean_mm: float) -> list[Pose]:
         """``targets`` with this cycle's dither (the change of its offset since the last cycle)."""
@@ -192,8 +190,8 @@ class ResponseMap:
         x = self._step / self._steps
         offset = self._from + (self._to - self._from) * (x * x * (3.0 - 2.0 * x))  # smoothstep: no velocity jump
         inc = offset - self._offset
-        self._offset, self.last_increment = offset, inc
-        return [Pose(t.p + inc[6 * i:6 * i + 3], exp_so3(inc[6 * i + 3:6 * i + 6]) @ t.R) for i, t in enumerate(targets)]
+        self._offset = offset
+        return moved(targets, inc)
 
     def _transition_cycles(self, change: np.ndarray) -> int:
         """Cycles for a smoothstep move of the targets by ``change`` (u layout) within ``dither_share`` of
