@@ -322,9 +322,10 @@ class ServoConfig:
 class ResponseConfig:
     """The object's own map fitted over a sliding window of the loop's measured motion, with a dither
     on the targets (dloctl.control.response, docs/robustness.md "The object's map from the loop's own
-    motion"): eq. (2) steps with it, the model's map its prior."""
+    motion"): eq. (2) steps with it, the model's map its prior. On by default; the measured-response
+    servo (``servo``) replaces the same map and needs it off."""
 
-    enabled: bool = False
+    enabled: bool = True
     window: int = spec(200, ge=2, le=100000, why="readings kept at most (cycles)")
     window_m: float = spec(0.02, gt=0, le=10.0, unit="m", why="readings farther than this from the current gripper pose are dropped (rotations x L)")
     min_samples: int = spec(20, ge=2, le=100000, why="readings before the first fit, and kept however far")
@@ -518,7 +519,8 @@ def validate_controller(c: ControllerConfig) -> None:
         raise ConfigError(f"controller.response.min_samples must be <= controller.response.window "
                           f"({c.response.window!r}), got {c.response.min_samples!r}")
     if c.response.enabled and c.servo.enabled:
-        raise ConfigError("controller.response.enabled and controller.servo.enabled: choose one (both replace eq. (2)'s map)")
+        raise ConfigError("controller.servo.enabled=true needs controller.response.enabled=false (both replace eq. (2)'s map; "
+                          "the response map is on by default)")
     if c.servo.engage_mm > c.servo.leave_mm:
         raise ConfigError(
             f"controller.servo.engage_mm must be <= controller.servo.leave_mm ({c.servo.leave_mm!r}), got {c.servo.engage_mm!r}"

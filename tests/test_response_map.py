@@ -111,6 +111,48 @@ def test_the_window_drops_readings_far_from_the_current_pose() -> None:
     assert still.samples == still.c.window  # standing still: the window fills to its cap
 
 
+def _direct_fit(rm: ResponseMap, J_model: np.ndarray) -> tuple[float, np.ndarray]:
+    """τ and the ungated ridge map straight from the window's readings (centred, scaled), the module
+    docstring's formulas without the running moments: the reference the moments must reproduce."""
+    idx = (rm._first + np.arange(rm.samples)) % rm._U.shape[0]
+    U = (rm._U[idx] - rm._U[idx].mean(axis=0)) / rm.su
+    Y = (rm._Y[idx] - rm._Y[idx].mean(axis=0)) / rm.length
+    Jp = J_model * (rm.su / rm.length)
+    sig2 = (rm.c.noise_m / rm.length) ** 2
+    R = Y - U @ Jp.T
+    tau2 = max(float(np.sum(R * R)) - (rm.samples - 1) * rm.n_y * sig2, 0.0) / (float(np.sum(U * U)) * rm.n_y)
+    tau2 = min(max(tau2, rm.c.tau_min ** 2), 100.0)
+    lam = sig2 / tau2
+    J_s = np.linalg.solve(U.T @ U + lam * np.eye(rm.n_u), U.T @ Y + lam * Jp.T).T
+    return float(np.sqrt(tau2)), J_s * (rm.length / rm.su)
+
+
+def test_the_running_moments_reproduce_the_windows_direct_fit() -> None:
+    """The fit reads the window through running sums (each reading added once, subtracted when it
+    leaves, rebuilt every ``window`` readings): after 1000 cycles of a drifting random walk (readings
+    dropped by distance and by the cap, four rebuilds) τ and the map equal the direct computation over
+    the window's readings to round-off."""
+    J_true, J_model = _plant()
+    rm = ResponseMap(ResponseConfig(enabled=True, gate=0.0, window=150), arms=2, n_markers=4, length=L)
+    rng = np.random.default_rng(7)
+    poses = [Pose(np.array([0.0, 0.0, 0.5]), np.eye(3)), Pose(np.array([0.6, 0.0, 0.5]), np.eye(3))]
+    checked, sizes = 0, set()
+    for k in range(1000):
+        y = rng.normal(0.0, 0.1, 12) if k == 0 else y + J_true @ step + rng.normal(0.0, 2e-4, 12)  # noqa: F821
+        rm.observe(poses, y.reshape(4, 3), seq=k)
+        J_fit = rm.fit(J_model)
+        if k >= 200:
+            sizes.add(rm.samples)
+        if k % 97 == 96:
+            tau, J_ref = _direct_fit(rm, J_model)
+            assert rm.tau == pytest.approx(tau, rel=1e-8)
+            assert np.allclose(J_fit, J_ref, rtol=1e-7, atol=1e-9 * np.abs(J_ref).max())
+            checked += 1
+        step = rng.normal(0.0, 5e-4, 12) + (np.array([3e-4] + [0.0] * 11) if (k // 250) % 2 else 0.0)
+        poses = [Pose(g.p + step[6 * i:6 * i + 3], exp_so3(step[6 * i + 3:6 * i + 6]) @ g.R) for i, g in enumerate(poses)]
+    assert checked == 10 and min(sizes) < 100 and max(sizes) == 150  # the window shrank by distance and filled to its cap
+
+
 def test_a_frame_seen_before_is_not_a_new_reading() -> None:
     """A camera slower than the loop hands the same frame (same seq) to several cycles while the grippers
     move on: those repeats are not readings (paired with moved grippers they would read as an object that
@@ -175,9 +217,14 @@ def test_inconsistent_settings_are_refused_in_one_line(overrides: dict, key: str
 
 
 def test_the_servo_and_the_response_map_are_not_combined() -> None:
-    with pytest.raises(ConfigError, match="choose one") as err:
-        run_config("controller.response.enabled=true", "controller.servo.enabled=true")
+    """On by default; the servo (which replaces the same map) is refused until it is switched off, in one
+    line naming the key; the paper's preset has neither."""
+    assert run_config().controller.response.enabled
+    with pytest.raises(ConfigError, match="controller.response.enabled=false") as err:
+        run_config("controller.servo.enabled=true")
     assert "\n" not in str(err.value)
+    assert run_config("controller.servo.enabled=true", "controller.response.enabled=false").controller.servo.enabled
+    assert not run_config("preset=paper").controller.response.enabled
 
 
 @pytest.mark.slow
@@ -186,10 +233,11 @@ def test_a_heterogeneous_cable_runs_away_without_it_and_converges_with_it(tmp_pa
     model's map runs away from its best (tests/test_oracle_jacobian.py cuts it at 12 s, past 120 mm);
     with the map from the loop's own motion it converges below 1 mm, and the trace records the window,
     τ (null before its first fit), the learned map's weight and the dither (none by default) every cycle."""
-    _, model = run_trial(tmp_path / "model", *HETEROGENEOUS, "task=biarm", "seed=1594", "task.timeout_s=12")
+    _, model = run_trial(tmp_path / "model", *HETEROGENEOUS, "task=biarm", "seed=1594", "task.timeout_s=12",
+                         "controller.response.enabled=false")
     rows = [json.loads(line) for line in (tmp_path / "model" / "trace.jsonl").read_text().splitlines()]
     assert model.status == "not_converged" and model.final_mean_error_mm > min(r["mean_error_mm"] for r in rows) + 10.0
-    _, learned = run_trial(tmp_path / "response", *HETEROGENEOUS, "task=biarm", "seed=1594", "controller.response.enabled=true")
+    _, learned = run_trial(tmp_path / "response", *HETEROGENEOUS, "task=biarm", "seed=1594")  # the default
     assert learned.status == "converged" and learned.final_mean_error_mm < 1.0, learned
     assert 0 < learned.response_cycles < learned.iterations  # the summary counts the steps on the learned map
     rows = [json.loads(line) for line in (tmp_path / "response" / "trace.jsonl").read_text().splitlines()]

@@ -312,7 +312,7 @@ def test_on_the_simulated_rod_a_probe_measures_the_model_s_own_map_and_hands_bac
 
     from loop_helpers import run_trial
 
-    _, s = run_trial(tmp_path, "object=steel_cable", "seed=5", "task.max_iterations=700", "controller.servo.enabled=true",
+    _, s = run_trial(tmp_path, "object=steel_cable", "seed=5", "task.max_iterations=700", "controller.servo.enabled=true", "controller.response.enabled=false",
                      "controller.servo.min_progress=0.99", "controller.servo.max_probes=1", "controller.servo.engage_mm=5")
     rows = [json.loads(line) for line in (tmp_path / "trace.jsonl").read_text().splitlines()]
     modes = [r["servo"] for r in rows if r["servo"]]

@@ -184,7 +184,7 @@ def test_the_servo_does_not_probe_while_the_loop_waits_for_the_ends(tmp_path) ->
 
     from dloctl.config import ControllerConfig
 
-    _, s = run_trial(tmp_path, "object=rubber_band", "seed=24", "controller.shape_gain=1", "controller.servo.enabled=true")
+    _, s = run_trial(tmp_path, "object=rubber_band", "seed=24", "controller.shape_gain=1", "controller.servo.enabled=true", "controller.response.enabled=false")
     rows = [json.loads(ln) for ln in (tmp_path / "trace.jsonl").read_text().splitlines() if ln.strip()]
     first_below = next(i for i, r in enumerate(rows) if r["mean_error_mm"] < 1.0)
     c = ControllerConfig()

@@ -20,7 +20,8 @@ safety:
 # object's Jacobian and steps with it; off by default (measured there)
 servo:
   enabled: false
-# the object's own map fitted over a window of the loop's measured motion, with a small dither on the
-# targets (docs/robustness.md, "The object's map from the loop's own motion"); off by default
+# the object's own map fitted over a window of the loop's measured motion: eq. (2) steps with it where
+# the model's map mispredicts the object's motion (docs/robustness.md, "The object's map from the loop's
+# own motion"); the servo above needs it off
 response:
-  enabled: false
+  enabled: true

@@ -22,5 +22,7 @@ controller:
     enabled: false        # no divergence guard (not in the paper)
   servo:
     enabled: false        # no measured-response servo (not in the paper)
+  response:
+    enabled: false        # no map from the loop's own motion (not in the paper)
 task:
   return_to_best: false   # a trial ends where the method left it (the paper reports the final error)

@@ -44,10 +44,11 @@ dither that did would throttle the law's own motion. It is an offset of the targ
 last cycle's offset is added), bounded, and it passes the supervisor like every command: nothing it
 adds can exceed a safety limit. Its sequence comes from ``seed`` (a trial is reproducible bit for bit).
 
-Cost per cycle: a few (W × 12) products and one 12 × 12 solve; no model integration. Measured with a
-full window (W = 200): observe 29 µs, fit 181 µs, together 4.9 IVPs of the same run (one IVP, 4 points:
-56 µs) — the products over the window; running sums of the window's moments would make it independent
-of W (not done).
+Cost per cycle: the window enters through its running moments (Σ u, Σ y, Σ u uᵀ, Σ u yᵀ, Σ |y|²
+about a reference reading, each reading added once and subtracted once when it leaves, rebuilt from the
+buffers every ``window`` readings to bound round-off), so a cycle costs two outer-product updates and a
+few 12 × 12 products, whatever W; the 12 × 12 solve only where the learned map has weight; no model
+integration (benchmarks/bench_response.py times it against one IVP).
 
 Frames and units: world frame, SI; u stacks per arm (s = 0 first with two arms) the gripper position
 [m] and the accumulated world-frame rotation [rad]; markers [m].
@@ -90,6 +91,16 @@ class ResponseMap:
         self._U = np.empty((cap, self.n_u))  # ring buffers of the window
         self._Y = np.empty((cap, self.n_y))
         self._first, self._n = 0, 0
+        # the window's running moments about a reference reading (u_ref, y_ref) [physical units]:
+        # Σ du, Σ dy, Σ du duᵀ, Σ du dyᵀ, Σ |dy|² — rebuilt from the buffers every ``window`` readings
+        self._ref_u, self._ref_y = np.zeros(self.n_u), np.zeros(self.n_y)
+        self._su, self._sy = np.zeros(self.n_u), np.zeros(self.n_y)
+        self._suu, self._suy = np.zeros((self.n_u, self.n_u)), np.zeros((self.n_u, self.n_y))
+        self._syy = 0.0
+        self._since_rebuild = 0
+        inv_u = 1.0 / self.su
+        self._eye = np.eye(self.n_u)
+        self._scale_uu, self._scale_uy = inv_u[:, None] * inv_u, np.repeat(inv_u[:, None] / self.length, self.n_y, axis=1)
         self._u = np.zeros(self.n_u)
         self._prev: list[Pose] | None = None
         self._seq: int | None = None  # the last frame observed
@@ -120,20 +131,53 @@ class ResponseMap:
             if self._prev is not None:
                 u[6 * i + 3:6 * i + 6] += log_so3(g.R @ self._prev[i].R.T)
         self._u, self._prev = u, list(grippers)
+        y = np.asarray(markers, dtype=float).reshape(-1)
         cap = self._U.shape[0]
+        if self._n == 0:
+            self._ref_u, self._ref_y = u.copy(), y.copy()
         if self._n == cap:
-            self._first = (self._first + 1) % cap
-            self._n -= 1
+            self._drop_oldest()
         j = (self._first + self._n) % cap
-        self._U[j], self._Y[j] = u, np.asarray(markers, dtype=float).reshape(-1)
+        self._U[j], self._Y[j] = u, y
         self._n += 1
+        self._add(u, y, 1.0)
         reach = self.c.window_m / self.length
         while self._n > self.c.min_samples:  # drop what lies too far from here to share one linear map
             d = (self._U[self._first] - u) / self.su
             if float(d @ d) <= reach * reach:
                 break
-            self._first = (self._first + 1) % cap
-            self._n -= 1
+            self._drop_oldest()
+        self._since_rebuild += 1
+        if self._since_rebuild >= cap:  # bound the running sums' round-off: rebuild about the newest reading
+            self._rebuild()
+
+    def _add(self, u: np.ndarray, y: np.ndarray, sign: float) -> None:
+        du, dy = u - self._ref_u, y - self._ref_y
+        if sign < 0.0:
+            self._su -= du
+            self._sy -= dy
+            self._suu -= du[:, None] * du
+            self._suy -= du[:, None] * dy
+        else:
+            self._su += du
+            self._sy += dy
+            self._suu += du[:, None] * du
+            self._suy += du[:, None] * dy
+        self._syy += sign * float(dy @ dy)
+
+    def _drop_oldest(self) -> None:
+        self._add(self._U[self._first], self._Y[self._first], -1.0)
+        self._first = (self._first + 1) % self._U.shape[0]
+        self._n -= 1
+
+    def _rebuild(self) -> None:
+        idx = (self._first + np.arange(self._n)) % self._U.shape[0]
+        self._ref_u, self._ref_y = self._u.copy(), self._Y[idx[-1]].copy()
+        dU, dY = self._U[idx] - self._ref_u, self._Y[idx] - self._ref_y
+        self._su, self._sy = dU.sum(axis=0), dY.sum(axis=0)
+        self._suu, self._suy = dU.T @ dU, dU.T @ dY
+        self._syy = float(np.sum(dY * dY))
+        self._since_rebuild = 0
 
     def fit(self, J_model: np.ndarray | None) -> np.ndarray | None:
         """J_u (3 n_c, 6 arms) [physical units] from the window and the model's map ``J_model`` (same
@@ -144,33 +188,33 @@ class ResponseMap:
             self._prior = J_model * (self.su / self.length)
         if self._n < self.c.min_samples or self._prior is None:
             return None
-        idx = (self._first + np.arange(self._n)) % self._U.shape[0]
-        U, Y = self._U[idx], self._Y[idx]
-        U = (U - U.mean(axis=0)) / self.su
-        Y = (Y - Y.mean(axis=0)) / self.length
+        # the window's centred moments from the running sums, scaled (u / su, markers / L)
+        n = float(self._n)
+        mu, my = self._su / n, self._sy / n
+        UU = (self._suu - n * (mu[:, None] * mu)) * self._scale_uu
+        UY = (self._suy - n * (mu[:, None] * my)) * self._scale_uy
+        YY = (self._syy - n * float(my @ my)) / self.length ** 2
         Jp = self._prior
         sig2 = (self.c.noise_m / self.length) ** 2
-        R = Y - U @ Jp.T
-        UU, UY = U.T @ U, U.T @ Y
-        if self.c.noise_estimate and self._n - 1 > self.n_u and np.trace(UU) > 0.0:
+        trUU = float(UU.trace())
+        if self.c.noise_estimate and self._n - 1 > self.n_u and trUU > 0.0:
             # the readings' own scatter about their best linear map (noise, latency, a curved path): the
             # model's residual counts only beyond that (an F test of the learned map against the model's)
             # (a ridge of 1e-12 of the excitation's trace: solvable when the window excites fewer than all
             # 6 x arms directions, negligible against any direction it does excite)
-            J_ls = np.linalg.solve(UU + 1e-12 * np.trace(UU) * np.eye(self.n_u), UY).T
-            E = Y - U @ J_ls.T
-            sig2 = max(sig2, float(np.sum(E * E)) / (self.n_y * (self._n - 1 - self.n_u)))
-        excess = float(np.sum(R * R)) - (self._n - 1) * self.n_y * sig2
-        excitation = float(np.sum(U * U)) * self.n_y
+            J_ls = np.linalg.solve(UU + 1e-12 * trUU * self._eye, UY).T
+            sig2 = max(sig2, _residual(YY, UU, UY, J_ls) / (self.n_y * (self._n - 1 - self.n_u)))
+        excess = _residual(YY, UU, UY, Jp) - (self._n - 1) * self.n_y * sig2
+        excitation = trUU * self.n_y
         tau2 = max(excess, 0.0) / excitation if excitation > 0.0 else 0.0
         tau2 = min(max(tau2, self.c.tau_min ** 2), TAU_MAX ** 2)  # a window barely moved cannot void the prior
         self.tau = math.sqrt(tau2)
-        lam = sig2 / tau2
-        J_s = np.linalg.solve(UU + lam * np.eye(self.n_u), UY + lam * Jp.T).T
         g = self.c.gate
         self.weight = 1.0 if g <= 0.0 else min(1.0, max(0.0, (self.tau - g) / g))
         if self.weight == 0.0:  # the model predicts the window well enough: its own Jacobian, unchanged
             return None
+        lam = sig2 / tau2
+        J_s = np.linalg.solve(UU + lam * self._eye, UY + lam * Jp.T).T
         return (Jp + self.weight * (J_s - Jp)) * (self.length / self.su)
 
     def dithered(self, targets: list[Pose], mean_mm: float) -> list[Pose]:
@@ -210,3 +254,9 @@ class ResponseMap:
         """The trace's ``response``: readings in the window, the model map's error it shows (τ, scaled
         per entry: 0.01 = the floor, the model predicts to within the noise), and the dither [mm]."""
         return {"samples": self._n, "tau": self.tau, "weight": self.weight, "dither_mm": self.dither_m * 1e3}
+
+
+def _residual(YY: float, UU: np.ndarray, UY: np.ndarray, J: np.ndarray) -> float:
+    """‖Y − U Jᵀ‖² of the (centred, scaled) window from its moments: ‖Y‖² − 2 tr(J UᵀY) + tr(J UᵀU Jᵀ)
+    (at least 0: round-off)."""
+    return max(YY - 2.0 * float((J * UY.T).sum()) + float(((J @ UU) * J).sum()), 0.0)
