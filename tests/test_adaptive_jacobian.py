@@ -108,13 +108,14 @@ def _trace(run_dir):
 @pytest.mark.slow
 def test_a_structural_error_runs_away_without_the_correction_and_converges_with_it(tmp_path) -> None:
     """The robustness battery's heterogeneous steel cable (three pieces x[0.5, 2, 1] on top of the x2
-    stiffness), seed 108, measured in this configuration: with the model's Jacobian the error falls to
+    stiffness), seed 108, measured in this configuration: with the model's Jacobian (and no map from the
+    loop's motion: controller.response off; adaptive runs without it anyway) the error falls to
     8.2 mm, then runs away to 66 mm (stalled); with jacobian=adaptive it converges (0.82 mm). The fit
     estimator keeps the finite-difference columns it was measured with: with its exact columns (the
     default) the adaptive trial of this seed stalls at 13.6 mm (docs/adaptive.md)."""
     from loop_helpers import run_trial
 
-    _, off = run_trial(tmp_path / "off", *HETEROGENEOUS, "seed=108", "estimator.params.columns=fd")
+    _, off = run_trial(tmp_path / "off", *HETEROGENEOUS, "seed=108", "estimator.params.columns=fd", "controller.response.enabled=false")
     rows = _trace(tmp_path / "off")
     best = min(r["mean_error_mm"] for r in rows)
     assert off.status == "not_converged" and off.final_mean_error_mm > best + 10.0, (off.final_mean_error_mm, best)

@@ -78,11 +78,14 @@ def test_opposed_motion_counts_only_when_the_error_is_not_at_its_best() -> None:
 @pytest.mark.slow
 def test_a_diverging_trial_ends_safety_stop_with_the_errors(tmp_path) -> None:
     """Steel cable whose far 60 % is 3x stiffer than the model (issue 13's case), seed 104: without the
-    guard the error runs from 74 mm to 249 mm before a snap-through (measured); with it the trial stops."""
+    guard the error runs from 74 mm to 249 mm before a snap-through (measured, eq. (2) on the model's map:
+    controller.response off — with it this trial does not diverge, 12.2 mm at 5 s, its best); with the
+    guard the trial stops."""
     from test_tui_support import build_trial
 
     trial = build_trial(tmp_path, "object=steel_cable", "seed=104", "+robot.params.profile_breaks=[0,0.4,1]",
-                        "+robot.params.profile_factors=[1.0,3.0]", "controller.divergence.enabled=true", "task.timeout_s=5")
+                        "+robot.params.profile_factors=[1.0,3.0]", "controller.divergence.enabled=true", "task.timeout_s=5",
+                        "controller.response.enabled=false")
     summary = trial.run()
     assert summary.status == "safety_stop" and summary.reason.startswith("diverging: mean error"), summary
     import json

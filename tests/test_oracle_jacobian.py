@@ -68,8 +68,10 @@ def test_a_heterogeneous_cable_runs_away_with_the_models_jacobian_and_converges_
     """The robustness battery's heterogeneous steel cable (pieces x[0.5, 2, 1] on top of the x2
     stiffness), seed 1594, measured (docs/robustness.md): with the model's Jacobian the error runs away
     from its best (86.5 mm at 6.4 s; 170 mm when the 30 s timeout ends it); with the object's own map
-    it converges (0.89 mm). The model's trial is cut at 12 s, by when it has climbed past 120 mm."""
-    _, model = run_trial(tmp_path / "model", *HETEROGENEOUS, "task=biarm", "seed=1594", "task.timeout_s=12")
+    it converges (0.89 mm). The model's trial (controller.response off: eq. (2) on the model's map alone)
+    is cut at 12 s, by when it has climbed past 120 mm."""
+    _, model = run_trial(tmp_path / "model", *HETEROGENEOUS, "task=biarm", "seed=1594", "task.timeout_s=12",
+                         "controller.response.enabled=false")
     rows = [json.loads(line) for line in (tmp_path / "model" / "trace.jsonl").read_text().splitlines()]
     best = min(r["mean_error_mm"] for r in rows)
     assert model.status == "not_converged" and model.final_mean_error_mm > best + 10.0, (model.final_mean_error_mm, best)

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from dloctl.config import ControllerConfig, ServoLaw
-from dloctl.contracts import EstimatorInput, Frame, JacobianResult, Pose, SensitivityEstimator, SensitivityJacobian
+from dloctl.contracts import EstimatorInput, Frame, JacobianResult, ObservingJacobian, Pose, SensitivityEstimator, SensitivityJacobian
 from dloctl.control.adaptive import gripper_map
 from dloctl.control.fold import fold_margin
 from dloctl.control.law import LawStep, end_rows, null_space_step, shape_step
@@ -60,11 +60,13 @@ class ShapeStep:
         self._shape_plans = PlanCache(model, np.linspace(0.0, model.length, SHAPE_NODES), PLAN_CACHE_SIZE, plan=self.shape_plan)
         # the measured-response servo (controller.servo): near the target, a stalled model law hands over
         self.servo = MeasuredServo(controller.servo, arms, len(marker_s), model.length) if controller.servo.enabled else None
-        # the object's map from the loop's own motion (controller.response): eq. (2) steps with it
+        # the object's map from the loop's own motion (controller.response): eq. (2) steps with it where
+        # the model's map mispredicts; not with a Jacobian that learns its own map (jacobian=adaptive), nor
+        # in a cycle whose Jacobian already carries another map than the model's (jacobian=oracle)
         self.response = ResponseMap(controller.response, arms, len(marker_s), model.length, dt_s=controller.dt_s,
                                     gains=(controller.translation_gain, controller.rotation_gain),
                                     accel_limits=(controller.safety.max_accel_m_s2, controller.safety.max_angular_accel_rad_s2),
-                                    ) if controller.response.enabled else None
+                                    ) if controller.response.enabled and not isinstance(jacobian, ObservingJacobian) else None
         # an estimator that reads model-parameter columns at its estimate, and a Jacobian whose pass can
         # carry them (the fit's exact columns with the analytic Jacobian): one pass for both
         self._carries = isinstance(estimator, SensitivityEstimator) and isinstance(jacobian, SensitivityJacobian)
@@ -127,7 +129,7 @@ class ShapeStep:
             out.fault = "non-finite Jacobian from the model at the estimate Γ̂0"
             return out
         law_jac = jac
-        if self.response is not None and jac.J_end is not None:
+        if self.response is not None and jac.J_end is not None and jac.J_model is None:
             self.response.observe(grippers, frame.markers, frame.seq)
             J_u = self.response.fit(gripper_map(jac.model_J, jac, self.arms))
             if J_u is not None:
