@@ -44,11 +44,12 @@ dither that did would throttle the law's own motion. It is an offset of the targ
 last cycle's offset is added), bounded, and it passes the supervisor like every command: nothing it
 adds can exceed a safety limit. Its sequence comes from ``seed`` (a trial is reproducible bit for bit).
 
-Cost per cycle: the window enters through its running moments (Σ u, Σ y, Σ u uᵀ, Σ u yᵀ, Σ |y|²
-about a reference reading, each reading added once and subtracted once when it leaves, rebuilt from the
-buffers every ``window`` readings to bound round-off), so a cycle costs two outer-product updates and a
-few 12 × 12 products, whatever W; the 12 × 12 solve only where the learned map has weight; no model
-integration (benchmarks/bench_response.py times it against one IVP).
+Cost per cycle: the window enters through its running moments (Σ z and Σ z zᵀ of the readings
+z = [u, y] about a reference reading, each reading added once and subtracted once when it leaves,
+rebuilt from the buffer every ``window`` readings to bound round-off), so a cycle costs one logarithm
+per arm, two outer-product updates and a few 12 × 12 products whatever W, the ridge solve only where
+the learned map has weight; no model integration. ``benchmarks/bench_response.py`` times it in IVPs of
+the same run (README, "Speed").
 
 Frames and units: world frame, SI; u stacks per arm (s = 0 first with two arms) the gripper position
 [m] and the accumulated world-frame rotation [rad]; markers [m].
@@ -88,15 +89,14 @@ class ResponseMap:
         self.n_u = 6 * arms
         self.su = np.tile(np.array([self.length] * 3 + [1.0] * 3), arms)  # u's scales [m, rad]
         cap = int(config.window)
-        self._U = np.empty((cap, self.n_u))  # ring buffers of the window
-        self._Y = np.empty((cap, self.n_y))
+        self._Z = np.empty((cap, self.n_u + self.n_y))  # the window's ring buffer: a reading z = [u, y] per row
+        self._U, self._Y = self._Z[:, :self.n_u], self._Z[:, self.n_u:]  # its views
         self._first, self._n = 0, 0
-        # the window's running moments about a reference reading (u_ref, y_ref) [physical units]:
-        # Σ du, Σ dy, Σ du duᵀ, Σ du dyᵀ, Σ |dy|² — rebuilt from the buffers every ``window`` readings
-        self._ref_u, self._ref_y = np.zeros(self.n_u), np.zeros(self.n_y)
-        self._su, self._sy = np.zeros(self.n_u), np.zeros(self.n_y)
-        self._suu, self._suy = np.zeros((self.n_u, self.n_u)), np.zeros((self.n_u, self.n_y))
-        self._syy = 0.0
+        # the window's running moments about a reference reading z_ref [physical units]: Σ dz and Σ dz dzᵀ
+        # (dz = z − z_ref; its blocks Σ du duᵀ, Σ du dyᵀ, Σ dy dyᵀ), rebuilt from the buffer every ``window`` readings
+        self._ref = np.zeros(self.n_u + self.n_y)
+        self._s = np.zeros(self.n_u + self.n_y)
+        self._ss = np.zeros((self.n_u + self.n_y,) * 2)
         self._since_rebuild = 0
         inv_u = 1.0 / self.su
         self._eye = np.eye(self.n_u)
@@ -131,16 +131,18 @@ class ResponseMap:
             if self._prev is not None:
                 u[6 * i + 3:6 * i + 6] += log_so3(g.R @ self._prev[i].R.T)
         self._u, self._prev = u, list(grippers)
-        y = np.asarray(markers, dtype=float).reshape(-1)
-        cap = self._U.shape[0]
-        if self._n == 0:
-            self._ref_u, self._ref_y = u.copy(), y.copy()
+        cap = self._Z.shape[0]
+        j = (self._first + self._n) % cap if self._n < cap else self._first
         if self._n == cap:
             self._drop_oldest()
-        j = (self._first + self._n) % cap
-        self._U[j], self._Y[j] = u, y
+        z = self._Z[j]
+        z[:self.n_u], z[self.n_u:] = u, np.asarray(markers, dtype=float).reshape(-1)
+        if self._n == 0:
+            self._ref = z.copy()
         self._n += 1
-        self._add(u, y, 1.0)
+        dz = z - self._ref
+        self._s += dz
+        self._ss += dz[:, None] * dz
         reach = self.c.window_m / self.length
         while self._n > self.c.min_samples:  # drop what lies too far from here to share one linear map
             d = (self._U[self._first] - u) / self.su
@@ -151,32 +153,18 @@ class ResponseMap:
         if self._since_rebuild >= cap:  # bound the running sums' round-off: rebuild about the newest reading
             self._rebuild()
 
-    def _add(self, u: np.ndarray, y: np.ndarray, sign: float) -> None:
-        du, dy = u - self._ref_u, y - self._ref_y
-        if sign < 0.0:
-            self._su -= du
-            self._sy -= dy
-            self._suu -= du[:, None] * du
-            self._suy -= du[:, None] * dy
-        else:
-            self._su += du
-            self._sy += dy
-            self._suu += du[:, None] * du
-            self._suy += du[:, None] * dy
-        self._syy += sign * float(dy @ dy)
-
     def _drop_oldest(self) -> None:
-        self._add(self._U[self._first], self._Y[self._first], -1.0)
-        self._first = (self._first + 1) % self._U.shape[0]
+        dz = self._Z[self._first] - self._ref
+        self._s -= dz
+        self._ss -= dz[:, None] * dz
+        self._first = (self._first + 1) % self._Z.shape[0]
         self._n -= 1
 
     def _rebuild(self) -> None:
-        idx = (self._first + np.arange(self._n)) % self._U.shape[0]
-        self._ref_u, self._ref_y = self._u.copy(), self._Y[idx[-1]].copy()
-        dU, dY = self._U[idx] - self._ref_u, self._Y[idx] - self._ref_y
-        self._su, self._sy = dU.sum(axis=0), dY.sum(axis=0)
-        self._suu, self._suy = dU.T @ dU, dU.T @ dY
-        self._syy = float(np.sum(dY * dY))
+        idx = (self._first + np.arange(self._n)) % self._Z.shape[0]
+        self._ref = self._Z[idx[-1]].copy()
+        dZ = self._Z[idx] - self._ref
+        self._s, self._ss = dZ.sum(axis=0), dZ.T @ dZ
         self._since_rebuild = 0
 
     def fit(self, J_model: np.ndarray | None) -> np.ndarray | None:
@@ -189,11 +177,12 @@ class ResponseMap:
         if self._n < self.c.min_samples or self._prior is None:
             return None
         # the window's centred moments from the running sums, scaled (u / su, markers / L)
-        n = float(self._n)
-        mu, my = self._su / n, self._sy / n
-        UU = (self._suu - n * (mu[:, None] * mu)) * self._scale_uu
-        UY = (self._suy - n * (mu[:, None] * my)) * self._scale_uy
-        YY = (self._syy - n * float(my @ my)) / self.length ** 2
+        n, k = float(self._n), self.n_u
+        mz = self._s / n
+        C = self._ss - n * (mz[:, None] * mz)  # Σ (z − z̄)(z − z̄)ᵀ
+        UU = C[:k, :k] * self._scale_uu
+        UY = C[:k, k:] * self._scale_uy
+        YY = float(C[k:, k:].trace()) / self.length ** 2
         Jp = self._prior
         sig2 = (self.c.noise_m / self.length) ** 2
         trUU = float(UU.trace())
