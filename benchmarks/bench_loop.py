@@ -564,13 +564,15 @@ def closed_loop_step(sc: Scene, jacobian: str, cycles: int, warmup_cycles: int =
 
 
 def bench_closed_loop(sc: Scene, cycles: int) -> list[Row]:
-    """:func:`closed_loop_step` with the defaults (the fit's exact columns), with its finite-difference
-    columns (``estimator.params.columns=fd``), with ``jacobian=adaptive`` and with the map learnt from
-    the loop's own motion (``controller.response.enabled=true``; ``gate=0``: its fit in every cycle)."""
+    """:func:`closed_loop_step` with the defaults (the fit's exact columns; the map from the loop's own
+    motion, ``controller.response``, on), with its finite-difference columns (``estimator.params.columns=fd``),
+    with ``jacobian=adaptive``, without ``controller.response`` and with it at ``gate=0`` (the learned
+    map and its ridge solve in every cycle)."""
     nc = sc.plan.idx.shape[0]
     variants = (("analytic", "analytic", ()), ("analytic, columns=fd", "analytic", ("estimator.params.columns=fd",)),
                 ("adaptive", "adaptive", ()),
-                ("controller.response", "analytic", ("controller.response.enabled=true", "controller.response.gate=0")))
+                ("controller.response off", "analytic", ("controller.response.enabled=false",)),
+                ("controller.response gate=0", "analytic", ("controller.response.gate=0",)))
     return [Row("closed", sc.name, f"{nc} points, runner step in closed loop, {label}", closed_loop_step(sc, name, cycles, 50, *extra))
             for label, name, extra in variants] + closed_loop_stages(sc, cycles)
 
