@@ -44,7 +44,9 @@ def test_fold_guard_keeps_the_object_off_the_fold_and_converges():
 
 
 def test_without_the_guard_the_same_trial_snaps_through():
-    trial, summary, _ = _run(*SEED4, "controller.fold_zone=0", "controller.fold_ascent_zone=0")
+    # on the model's map alone (controller.response off): with the map from the loop's own motion this
+    # trial does not snap even without the guard (measured), which says nothing about the guard
+    trial, summary, _ = _run(*SEED4, "controller.fold_zone=0", "controller.fold_ascent_zone=0", "controller.response.enabled=false")
     assert trial.world.snaps >= 1 and summary.status != "converged"
     assert summary.fold_guard_cycles == 0
 

@@ -258,6 +258,7 @@ def test_with_law_gamma_the_servo_hands_eq_2_the_measured_map_through_g() -> Non
 
 def test_config_relations_are_checked() -> None:
     c = ControllerConfig()
+    c.response.enabled = False  # the servo needs the response map off (tests/test_response_map.py)
     c.servo = ServoConfig(law=ServoLaw.gripper, enabled=True, engage_mm=50.0, leave_mm=40.0)
     with pytest.raises(ConfigError, match="controller.servo.engage_mm"):
         validate_controller(c)
