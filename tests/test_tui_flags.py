@@ -302,6 +302,34 @@ def test_the_adaptive_jacobians_status_is_shown_when_present() -> None:
     run(scenario())
 
 
+def test_the_response_maps_status_is_shown_when_present() -> None:
+    """controller.response's trace column (window, τ, weight): a line when present, LEARNED while the
+    learned map has weight; nothing for a recording without it."""
+    trial = ReplayTrial(gated=True)
+    for i, row in enumerate(trial.rows):
+        row["jacobian_status"] = {}
+        row["response"] = {} if i < 10 else {"samples": i, "tau": 0.01 if i < 20 else 0.05, "weight": 0.0 if i < 20 else 0.67,
+                                             "dither_mm": 0.0}
+
+    async def scenario() -> None:
+        app = TrialApp(trial, refresh_period_s=0.02)
+        async with app.run_test(size=SIZE) as pilot:
+            trial.release(5)
+            await until(pilot, lambda: "it 5 " in text_of(app, "#status"), what="5 iterations")
+            assert "map " not in text_of(app, "#stability")
+            trial.release(10)
+            await until(pilot, lambda: "it 15 " in text_of(app, "#status"), what="15 iterations")
+            assert "map        τ 0.010  w 0.00  n 14" in text_of(app, "#stability").splitlines()
+            trial.release(10)
+            await until(pilot, lambda: "it 25 " in text_of(app, "#status"), what="25 iterations")
+            assert "map        τ 0.050  w 0.67  n 24  LEARNED" in text_of(app, "#stability").splitlines()
+            trial.control.request_stop()
+            trial.release(1)
+            await until(pilot, lambda: app.view.finished, what="the end")
+
+    run(scenario())
+
+
 def test_a_real_adaptive_trial_shows_its_jacobians_status_and_countdown(tmp_path: Path) -> None:
     """A real simulated trial with jacobian=adaptive (built as `dloctl run` builds it): the countdown is
     its task.timeout_s less its loop time; after a safe stop the panel's line is the last record's

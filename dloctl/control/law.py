@@ -133,10 +133,27 @@ NULL_RANK_TOL = 1e-2  # singular values of the scaled J below this share of the 
 FOLD_CONDITION = 1e12  # a scaled G more ill-conditioned than this is taken as singular (at a fold)
 
 
+_S0_ROWS = np.eye(6, 12)  # the s = 0 end's rows of G: the identity on p0, θ0 (read only)
+_S0_ROWS.setflags(write=False)
+_ROW_SCALES: dict[tuple[float, int], np.ndarray] = {}  # (L, arms) -> G's row scales (read only)
+
+
 def end_rows(J_end: np.ndarray, arms: int) -> np.ndarray:
     """G (6 arms, 12) = ∂u/∂Γ0 in physical units: the identity on p0, θ0 for the s = 0 end (two arms),
     ``J_end`` for the s = L end."""
-    return np.vstack(([np.eye(6, 12)] if arms == 2 else []) + [J_end])
+    return np.concatenate((_S0_ROWS, J_end)) if arms == 2 else np.array(J_end, dtype=float)
+
+
+def _row_scales(L: float, arms: int) -> np.ndarray:
+    """G's row scales per grasped end (L for positions, 1 rad for rotations), kept per (L, arms): one
+    trial asks for the same every cycle."""
+    r = _ROW_SCALES.get((L, arms))
+    if r is None:
+        if len(_ROW_SCALES) > 64:
+            _ROW_SCALES.clear()
+        r = _ROW_SCALES[(L, arms)] = np.tile([L, L, L, 1.0, 1.0, 1.0], arms)
+        r.setflags(write=False)
+    return r
 
 
 def end_map_inverse(jac: JacobianResult, arms: int) -> np.ndarray | None:
@@ -150,7 +167,7 @@ def end_map_inverse(jac: JacobianResult, arms: int) -> np.ndarray | None:
     cols = np.flatnonzero(jac.mask)
     rows = end_rows(jac.J_end, arms)[:, cols]
     L = float(jac.scale[0])
-    r = np.tile([L, L, L, 1.0, 1.0, 1.0], arms)
+    r = _row_scales(L, arms)
     c = jac.scale[cols]
     Gs = rows * (c / r[:, None])
     if Gs.shape[0] != Gs.shape[1]:

@@ -1,4 +1,4 @@
-"""The object's own map from the loop's measured motion (``controller.response``; off by default).
+"""The object's own map from the loop's measured motion (``controller.response``; on by default).
 
 Every cycle the loop reads where the grippers are and where the markers are. Over a sliding window of
 those readings this module fits the map J_u from the grippers' motion to the markers' motion of the
@@ -49,7 +49,7 @@ z = [u, y] about a reference reading, each reading added once and subtracted onc
 rebuilt from the buffer every ``window`` readings to bound round-off), so a cycle costs one logarithm
 per arm, two outer-product updates and a few 12 × 12 products whatever W, the ridge solve only where
 the learned map has weight; no model integration. ``benchmarks/bench_response.py`` times it in IVPs of
-the same run (README, "Speed").
+the same run (README, "Performance").
 
 Frames and units: world frame, SI; u stacks per arm (s = 0 first with two arms) the gripper position
 [m] and the accumulated world-frame rotation [rad]; markers [m].

@@ -49,6 +49,10 @@ What the panels say
             Jacobian (jacobian=adaptive): the learned
             correction's weight, the step's trust factor,
             PROBING while trust is below 1 (smaller steps).
+            map (controller.response): τ, the model map's
+            error its window of readings shows; w, the
+            learned map's weight (LEARNED above 0); n,
+            readings in the window.
  timing     period, overruns (clock=realtime): a cycle that
             ended after the next one's start is an overrun;
             flagged on the status line when one occurs.
@@ -146,10 +150,19 @@ def period_lines(view: TrialView) -> list[Text]:
 
 def jacobian_line(view: TrialView) -> Text | None:
     """The adaptive Jacobian's status this cycle (trace ``jacobian_status``): the learned correction's
-    weight, the step's trust factor and whether it is probing; None when the Jacobian does not observe."""
+    weight, the step's trust factor and whether it is probing; else the map from the loop's own motion
+    (trace ``response``, controller.response): the model map's error τ its window shows, the learned
+    map's weight (0: eq. (2) on the model's Jacobian) and the readings in the window; None for neither."""
     status = view.jacobian_status()
     if not status:
-        return None
+        resp = view.response_status()
+        if not resp:
+            return None
+        w = num(resp.get("weight"))
+        t = Text(f"map        τ {fmt(num(resp.get('tau')), '.3f')}  w {fmt(w, '.2f')}  n {resp.get('samples', 0)}")
+        if math.isfinite(w) and w > 0.0:
+            t.append("  LEARNED", "bold cyan")
+        return t
     t = Text(f"Jacobian   w {fmt(status.get('weight'), '.2f')}  trust {fmt(status.get('trust'), '.2f')}")
     if status.get("probing"):
         t.append("  PROBING", "bold yellow")

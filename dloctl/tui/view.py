@@ -223,6 +223,12 @@ class TrialView:
         status = self.record.jacobian_status if self.record is not None else None
         return dict(status) if isinstance(status, Mapping) else {}
 
+    def response_status(self) -> dict[str, Any]:
+        """The latest record's ``response`` (controller.response: readings in its window, τ, the learned
+        map's weight, the dither), ``{}`` when it is off."""
+        status = self.record.response if self.record is not None else None
+        return dict(status) if isinstance(status, Mapping) else {}
+
     def current_errors_mm(self) -> list[float]:
         return [s.values[-1] if len(s) else math.nan for s in self.point_mm]
 
