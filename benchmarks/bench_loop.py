@@ -428,10 +428,15 @@ def _ivp_probe(sc: Scene) -> Callable[[], int]:
     (the host's speed drifts within one run by more than the changes these rows measure). The third of
     three in a row is timed: the first after a cycle runs on cold caches (~10 % slower), the ``ivp``
     rows' repetitions on warm ones."""
-    model = sc.model.with_options(n_segments=100)
-    plan = plan_points(model, np.array([model.length * (i + 1) / 5 for i in range(4)]))
     g = sc.state.gamma_hat
     assert g is not None
+    return ivp_timer(sc.model, g)
+
+
+def ivp_timer(model: RodModel, g: Gamma0) -> Callable[[], int]:
+    """:func:`_ivp_probe`'s timer for ``model`` (re-gridded to 100 segments, 4 points + the end) at ``g``."""
+    model = model.with_options(n_segments=100)
+    plan = plan_points(model, np.array([model.length * (i + 1) / 5 for i in range(4)]))
     clock = time.perf_counter_ns
 
     def probe() -> int:

@@ -23,32 +23,30 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from bench_loop import compose_run, ivp_timer  # noqa: E402  # the same IVP unit as bench_loop's rows
 
-from dloctl.config import ResponseConfig  # noqa: E402
+from dloctl.config import ResponseConfig, build_model  # noqa: E402
 from dloctl.contracts import Pose  # noqa: E402
 from dloctl.control.response import ResponseMap  # noqa: E402
-from dloctl.rod import Gamma0, RodModel  # noqa: E402
-from dloctl.rod.ivp import PointPlan, plan_points, positions_at  # noqa: E402
+from dloctl.rod import Gamma0  # noqa: E402
 from dloctl.rod.so3 import exp_so3  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 L = 0.8  # object length [m]
 
 
-def ivp_probe() -> tuple[RodModel, Gamma0, PointPlan]:
-    from dloctl.cli import rewrite_overrides
-    from dloctl.config import build_model, compose_config
-
-    rc = compose_config(rewrite_overrides(["ui=none", "object=steel_cable"]))[1]
-    model = build_model(rc.object).with_options(n_segments=100)
-    plan = plan_points(model, np.array([model.length * (i + 1) / 5 for i in range(4)]))
-    return model, Gamma0(p0=np.zeros(3), R0=np.eye(3), n0=np.array([0.0, 0.0, 0.5]), m0=np.array([0.02, 0.0, 0.0])), plan
+def ivp_probe() -> Callable[[], int]:
+    """One IVP timed [ns] (``bench_loop.ivp_timer``: the steel cable's model on 100 segments, 4 points +
+    the end, the third of three calls in a row) at a bent state."""
+    model = build_model(compose_run("object=steel_cable").object)
+    return ivp_timer(model, Gamma0(p0=np.zeros(3), R0=np.eye(3), n0=np.array([0.0, 0.0, 0.5]), m0=np.array([0.02, 0.0, 0.0])))
 
 
-def run(n_markers: int, wrong: bool, cycles: int, probe) -> dict[str, float]:
+def run(n_markers: int, wrong: bool, cycles: int, probe: Callable[[], int]) -> dict[str, float]:
     rng = np.random.default_rng(0)
     n_y, n_u = 3 * n_markers, 12
     su = np.tile(np.array([L] * 3 + [1.0] * 3), 2)
@@ -82,15 +80,7 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=3000)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "response.json"))
     args = ap.parse_args()
-    model, g, plan = ivp_probe()
-    clock = time.perf_counter_ns
-
-    def probe() -> int:
-        positions_at(model, g, plan)
-        a = clock()
-        positions_at(model, g, plan)
-        return clock() - a
-
+    probe = ivp_probe()
     for _ in range(200):
         probe()  # compiled and warm
     rows = [run(n, wrong, args.cycles, probe) for n in (4, 8) for wrong in (False, True)]

@@ -11,7 +11,7 @@ from loop_helpers import run_config, run_trial
 
 from dloctl.config import ResponseConfig, validate_controller
 from dloctl.contracts import Pose
-from dloctl.control.response import ResponseMap
+from dloctl.control.response import TAU_MAX, ResponseMap
 from dloctl.errors import ConfigError
 from dloctl.rod.so3 import exp_so3
 
@@ -114,14 +114,14 @@ def test_the_window_drops_readings_far_from_the_current_pose() -> None:
 def _direct_fit(rm: ResponseMap, J_model: np.ndarray) -> tuple[float, np.ndarray]:
     """τ and the ungated ridge map straight from the window's readings (centred, scaled), the module
     docstring's formulas without the running moments: the reference the moments must reproduce."""
-    idx = (rm._first + np.arange(rm.samples)) % rm._U.shape[0]
-    U = (rm._U[idx] - rm._U[idx].mean(axis=0)) / rm.su
-    Y = (rm._Y[idx] - rm._Y[idx].mean(axis=0)) / rm.length
+    Z = rm._Z[(rm._first + np.arange(rm.samples)) % rm._Z.shape[0]]  # the window's readings [u, y], oldest first
+    U = (Z[:, :rm.n_u] - Z[:, :rm.n_u].mean(axis=0)) / rm.su
+    Y = (Z[:, rm.n_u:] - Z[:, rm.n_u:].mean(axis=0)) / rm.length
     Jp = J_model * (rm.su / rm.length)
     sig2 = (rm.c.noise_m / rm.length) ** 2
     R = Y - U @ Jp.T
     tau2 = max(float(np.sum(R * R)) - (rm.samples - 1) * rm.n_y * sig2, 0.0) / (float(np.sum(U * U)) * rm.n_y)
-    tau2 = min(max(tau2, rm.c.tau_min ** 2), 100.0)
+    tau2 = min(max(tau2, rm.c.tau_min ** 2), TAU_MAX ** 2)
     lam = sig2 / tau2
     J_s = np.linalg.solve(U.T @ U + lam * np.eye(rm.n_u), U.T @ Y + lam * Jp.T).T
     return float(np.sqrt(tau2)), J_s * (rm.length / rm.su)
@@ -131,22 +131,25 @@ def test_the_running_moments_reproduce_the_windows_direct_fit() -> None:
     """The fit reads the window through running sums (each reading added once, subtracted when it
     leaves, rebuilt every ``window`` readings): after 1000 cycles of a drifting random walk (readings
     dropped by distance and by the cap, four rebuilds) τ and the map equal the direct computation over
-    the window's readings to round-off."""
+    the window's readings to round-off (measured: τ to 1e-14 relative, the map's entries to 5e-12 of
+    its largest; asserted 1e-11 and 1e-9: the sums' round-off grows with the readings added and dropped)."""
     J_true, J_model = _plant()
     rm = ResponseMap(ResponseConfig(enabled=True, gate=0.0, window=150), arms=2, n_markers=4, length=L)
     rng = np.random.default_rng(7)
     poses = [Pose(np.array([0.0, 0.0, 0.5]), np.eye(3)), Pose(np.array([0.6, 0.0, 0.5]), np.eye(3))]
     checked, sizes = 0, set()
+    y, step = rng.normal(0.0, 0.1, 12), np.zeros(12)
     for k in range(1000):
-        y = rng.normal(0.0, 0.1, 12) if k == 0 else y + J_true @ step + rng.normal(0.0, 2e-4, 12)  # noqa: F821
+        if k > 0:
+            y = y + J_true @ step + rng.normal(0.0, 2e-4, 12)
         rm.observe(poses, y.reshape(4, 3), seq=k)
         J_fit = rm.fit(J_model)
         if k >= 200:
             sizes.add(rm.samples)
         if k % 97 == 96:
             tau, J_ref = _direct_fit(rm, J_model)
-            assert rm.tau == pytest.approx(tau, rel=1e-8)
-            assert np.allclose(J_fit, J_ref, rtol=1e-7, atol=1e-9 * np.abs(J_ref).max())
+            assert rm.tau == pytest.approx(tau, rel=1e-11)
+            assert J_fit is not None and np.abs(J_fit - J_ref).max() <= 1e-9 * np.abs(J_ref).max()
             checked += 1
         step = rng.normal(0.0, 5e-4, 12) + (np.array([3e-4] + [0.0] * 11) if (k // 250) % 2 else 0.0)
         poses = [Pose(g.p + step[6 * i:6 * i + 3], exp_so3(step[6 * i + 3:6 * i + 6]) @ g.R) for i, g in enumerate(poses)]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numba import njit
@@ -135,7 +136,6 @@ FOLD_CONDITION = 1e12  # a scaled G more ill-conditioned than this is taken as s
 
 _S0_ROWS = np.eye(6, 12)  # the s = 0 end's rows of G: the identity on p0, θ0 (read only)
 _S0_ROWS.setflags(write=False)
-_ROW_SCALES: dict[tuple[float, int], np.ndarray] = {}  # (L, arms) -> G's row scales (read only)
 
 
 def end_rows(J_end: np.ndarray, arms: int) -> np.ndarray:
@@ -144,15 +144,12 @@ def end_rows(J_end: np.ndarray, arms: int) -> np.ndarray:
     return np.concatenate((_S0_ROWS, J_end)) if arms == 2 else np.array(J_end, dtype=float)
 
 
+@lru_cache(maxsize=64)
 def _row_scales(L: float, arms: int) -> np.ndarray:
-    """G's row scales per grasped end (L for positions, 1 rad for rotations), kept per (L, arms): one
-    trial asks for the same every cycle."""
-    r = _ROW_SCALES.get((L, arms))
-    if r is None:
-        if len(_ROW_SCALES) > 64:
-            _ROW_SCALES.clear()
-        r = _ROW_SCALES[(L, arms)] = np.tile([L, L, L, 1.0, 1.0, 1.0], arms)
-        r.setflags(write=False)
+    """G's row scales per grasped end (L for positions, 1 rad for rotations), read only and kept per
+    (L, arms): one trial asks for the same every cycle."""
+    r = np.tile([L, L, L, 1.0, 1.0, 1.0], arms)
+    r.setflags(write=False)
     return r
 
 

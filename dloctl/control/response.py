@@ -90,7 +90,7 @@ class ResponseMap:
         self.su = np.tile(np.array([self.length] * 3 + [1.0] * 3), arms)  # u's scales [m, rad]
         cap = int(config.window)
         self._Z = np.empty((cap, self.n_u + self.n_y))  # the window's ring buffer: a reading z = [u, y] per row
-        self._U, self._Y = self._Z[:, :self.n_u], self._Z[:, self.n_u:]  # its views
+        self._U = self._Z[:, :self.n_u]  # its gripper coordinates (a view)
         self._first, self._n = 0, 0
         # the window's running moments about a reference reading z_ref [physical units]: Σ dz and Σ dz dzᵀ
         # (dz = z − z_ref; its blocks Σ du duᵀ, Σ du dyᵀ, Σ dy dyᵀ), rebuilt from the buffer every ``window`` readings
@@ -100,7 +100,7 @@ class ResponseMap:
         self._since_rebuild = 0
         inv_u = 1.0 / self.su
         self._eye = np.eye(self.n_u)
-        self._scale_uu, self._scale_uy = inv_u[:, None] * inv_u, np.repeat(inv_u[:, None] / self.length, self.n_y, axis=1)
+        self._scale_uu, self._scale_uy = inv_u[:, None] * inv_u, inv_u[:, None] / self.length  # the moments' scales
         self._u = np.zeros(self.n_u)
         self._prev: list[Pose] | None = None
         self._seq: int | None = None  # the last frame observed
@@ -132,10 +132,9 @@ class ResponseMap:
                 u[6 * i + 3:6 * i + 6] += log_so3(g.R @ self._prev[i].R.T)
         self._u, self._prev = u, list(grippers)
         cap = self._Z.shape[0]
-        j = (self._first + self._n) % cap if self._n < cap else self._first
         if self._n == cap:
             self._drop_oldest()
-        z = self._Z[j]
+        z = self._Z[(self._first + self._n) % cap]
         z[:self.n_u], z[self.n_u:] = u, np.asarray(markers, dtype=float).reshape(-1)
         if self._n == 0:
             self._ref = z.copy()

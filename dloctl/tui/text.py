@@ -159,7 +159,7 @@ def jacobian_line(view: TrialView) -> Text | None:
         if not resp:
             return None
         w = num(resp.get("weight"))
-        t = Text(f"map        τ {fmt(num(resp.get('tau')), '.3f')}  w {fmt(w, '.2f')}  n {resp.get('samples', 0)}")
+        t = Text(f"map        τ {fmt(resp.get('tau'), '.3f')}  w {fmt(w, '.2f')}  n {resp.get('samples', 0)}")
         if math.isfinite(w) and w > 0.0:
             t.append("  LEARNED", "bold cyan")
         return t

@@ -217,17 +217,20 @@ class TrialView:
             return self.timeout_s
         return self.timeout_s - self.pauses.active_s(float(self.time_s.values[-1]))
 
+    def _record_mapping(self, name: str) -> dict[str, Any]:
+        """The latest record's mapping field ``name`` as a dict, ``{}`` when absent or not a mapping."""
+        status = getattr(self.record, name, None) if self.record is not None else None
+        return dict(status) if isinstance(status, Mapping) else {}
+
     def jacobian_status(self) -> dict[str, Any]:
         """The latest record's ``jacobian_status`` (an observing Jacobian's weight, trust, probing, ...),
         ``{}`` when the Jacobian does not observe."""
-        status = self.record.jacobian_status if self.record is not None else None
-        return dict(status) if isinstance(status, Mapping) else {}
+        return self._record_mapping("jacobian_status")
 
     def response_status(self) -> dict[str, Any]:
         """The latest record's ``response`` (controller.response: readings in its window, τ, the learned
         map's weight, the dither), ``{}`` when it is off."""
-        status = self.record.response if self.record is not None else None
-        return dict(status) if isinstance(status, Mapping) else {}
+        return self._record_mapping("response")
 
     def current_errors_mm(self) -> list[float]:
         return [s.values[-1] if len(s) else math.nan for s in self.point_mm]
